@@ -1,0 +1,244 @@
+"""Passivity filters: the paper's qp1/qp2, their closed forms, dtcbf, speed_clip, none.
+
+Everything here is pure: arrays and parameters in, results out (no clocks except the
+solve-time measurement around PIQP, no zenoh, no globals).
+
+Notation (per robot, planar): velocity x [m/s], nominal input u_hat [m/s^2], damping a
+[1/s], energy H = 1/2 |x|^2 [J/kg], budget h [J/kg], class-K gain alpha [1/s].
+
+The paper's passivity filter (qp2), decision w = (u_t, sigma), sigma >= 0::
+
+    min |u_t - u_hat|^2 + kappa sigma^2
+    s.t. g(w) = a|x|^2 + sigma|x|^2 - x^T u_t + alpha h >= 0
+
+qp1 is the same with sigma fixed at 0. The applied input is u = u_t - sigma x.
+
+``dtcbf`` and ``speed_clip`` are **this project's sampled-data variants, not the paper's**:
+with the input held for one control period Ts, the exact solution
+x(t) = e^{-a t} x0 + phi(t) u, phi(t) = (1 - e^{-a t})/a, lies on the segment from x0 to
+u/a, so max_{t in [0, Ts]} |x(t)| = max(|x0|, |x(Ts)|). Keeping |x(Ts)| <= r is therefore
+exact over the whole period, and the admissible inputs form the ball
+
+    |u - c| <= r / phi(Ts),   c = -e^{-a Ts} x0 / phi(Ts).
+
+dtcbf takes r^2 = 2 (H_max - e^{-alpha Ts} h), H_max = H(t0) + h0 (a discrete-time CBF on
+h: h_{k+1} >= e^{-alpha Ts} h_k), which keeps H(t) <= H_max at every instant, not just at
+samples; speed_clip takes r = speed_limit. Both project u_hat onto that ball.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from delayfleet.agent.qp import PiqpSolver, QpProblem
+
+__all__ = [
+    "FilterOutput",
+    "held_input_ball",
+    "passivity_constraint",
+    "passivity_qp",
+    "phi",
+    "project_ball",
+    "qp_closed_form",
+    "solve_passivity",
+]
+
+Vec = NDArray[np.float64]
+Status = Literal["ok", "inactive", "active", "fallback_closed_form", "infeasible"]
+
+_X_EPS = 1e-12  # |x|^2 below this counts as "at rest" [m^2/s^2]
+
+
+@dataclass(frozen=True)
+class FilterOutput:
+    """What a filter decided for one control tick.
+
+    Attributes
+    ----------
+    u_t: (2,) filtered input of the paper [m/s^2].
+    sigma: damping injection [1/s] (0 outside qp2).
+    constraint: the filter's constraint value at the solution (>= 0 when satisfied).
+    status: ``inactive`` (u_hat passed), ``active`` (u_hat modified), ``fallback_closed_form``
+        (PIQP failed, the closed form was used: logged), ``infeasible`` (no input can
+        satisfy the constraint; zero input applied).
+    solver_status: backend status (PIQP status name, or ``closed_form``).
+    iterations: PIQP iterations (0 for closed forms).
+    solve_time_ns: wall time spent in the filter [ns].
+    """
+
+    u_t: Vec
+    sigma: float
+    constraint: float
+    status: Status
+    solver_status: str
+    iterations: int
+    solve_time_ns: int
+
+
+def passivity_constraint(
+    x: Vec, u_t: Vec, sigma: float, damping: float, alpha: float, h: float
+) -> float:
+    """g = a|x|^2 + sigma|x|^2 - x^T u_t + alpha h  [m^2/s^3]."""
+    xx = float(x @ x)
+    return damping * xx + sigma * xx - float(x @ u_t) + alpha * h
+
+
+def qp_closed_form(
+    u_hat: Vec, x: Vec, damping: float, alpha: float, h: float, kappa: float, with_sigma: bool
+) -> tuple[Vec, float, Status]:
+    """Exact solution of qp2 (``with_sigma``) or qp1: a weighted projection onto a half-space.
+
+    With g0 = a|x|^2 + alpha h - x^T u_hat (the constraint at u_hat, sigma = 0):
+    if g0 >= 0 the filter is inactive; otherwise, for qp2,
+    sigma = -g0 / (kappa + |x|^2) and u_t = u_hat + g0 kappa x / (|x|^2 (kappa + |x|^2));
+    for qp1, u_t = u_hat + g0 x / |x|^2. At x = 0 the constraint does not depend on the
+    input: it holds iff h >= 0 (else ``infeasible``, zero input).
+    """
+    xx = float(x @ x)
+    g0 = damping * xx + alpha * h - float(x @ u_hat)
+    if g0 >= 0.0:
+        return u_hat.copy(), 0.0, "inactive"
+    if xx < _X_EPS:
+        return np.zeros(2), 0.0, "infeasible"
+    if with_sigma:
+        sigma = -g0 / (kappa + xx)
+        u_t = u_hat + (g0 * kappa / (xx * (kappa + xx))) * x
+        return u_t, sigma, "active"
+    return u_hat + (g0 / xx) * x, 0.0, "active"
+
+
+def passivity_qp(
+    u_hat: Vec, x: Vec, damping: float, alpha: float, h: float, kappa: float, with_sigma: bool
+) -> QpProblem:
+    """qp2 (w = (u_t, sigma)) or qp1 (w = u_t) in PIQP's form.
+
+    |u_t - u_hat|^2 + kappa sigma^2 = 1/2 w' (2W) w - 2 (W w0)' w + const, W = diag(1, 1, kappa);
+    the constraint g >= 0 is x^T u_t - |x|^2 sigma <= a|x|^2 + alpha h.
+    """
+    xx = float(x @ x)
+    rhs = np.array([damping * xx + alpha * h])
+    if with_sigma:
+        return QpProblem(
+            P=np.diag([2.0, 2.0, 2.0 * kappa]),
+            c=np.array([-2.0 * u_hat[0], -2.0 * u_hat[1], 0.0]),
+            G=np.array([[x[0], x[1], -xx]]),
+            h_u=rhs,
+            x_l=np.array([-np.inf, -np.inf, 0.0]),
+        )
+    return QpProblem(
+        P=np.diag([2.0, 2.0]),
+        c=-2.0 * u_hat,
+        G=np.array([[x[0], x[1]]]),
+        h_u=rhs,
+        x_l=np.array([-np.inf, -np.inf]),
+    )
+
+
+def phi(damping: float, t: float) -> float:
+    """phi(t) = (1 - e^{-a t}) / a  [s], the velocity response to a unit held input (t at a = 0)."""
+    at = damping * t
+    if at < 1e-8:
+        return t * (1.0 - 0.5 * at)
+    return -math.expm1(-at) / damping
+
+
+def held_input_ball(x0: Vec, damping: float, period_s: float, radius: float) -> tuple[Vec, float]:
+    """Centre [m/s^2] and radius [m/s^2] of the inputs u, held for ``period_s``, with |x(Ts)| <= radius.
+
+    By convexity of the trajectory (see module docstring) this is also max over the period
+    whenever |x0| <= radius. A negative radius means the set is empty; it is clamped at 0
+    (the input that brings x(Ts) closest to zero).
+    """
+    p = phi(damping, period_s)
+    centre = -math.exp(-damping * period_s) / p * x0
+    return centre, max(radius, 0.0) / p
+
+
+def project_ball(u: Vec, centre: Vec, radius: float) -> tuple[Vec, bool]:
+    """Euclidean projection of u onto the closed ball; returns (point, moved)."""
+    diff = u - centre
+    dist = float(np.hypot(diff[0], diff[1]))
+    if dist <= radius:
+        return u.copy(), False
+    return centre + (radius / dist) * diff, True
+
+
+def solve_passivity(
+    mode: Literal["none", "qp1", "qp2", "dtcbf", "speed_clip"],
+    u_hat: Vec,
+    x: Vec,
+    h: float,
+    *,
+    damping: float,
+    alpha: float,
+    kappa: float,
+    period_s: float,
+    energy_max: float,
+    speed_limit: float,
+    solver: PiqpSolver | None,
+) -> FilterOutput:
+    """Run one passivity filter.
+
+    Parameters
+    ----------
+    mode: which filter.
+    u_hat: (2,) nominal input [m/s^2].
+    x: (2,) current velocity [m/s].
+    h: current budget h = h0 + H(t0) - H(t) [J/kg].
+    damping: a [1/s]. alpha: [1/s]. kappa: sigma weight [-].
+    period_s: control period Ts over which the input is held [s] (dtcbf, speed_clip).
+    energy_max: H_max = H(t0) + h0 [J/kg] (dtcbf).
+    speed_limit: [m/s] (speed_clip).
+    solver: PIQP backend for qp1/qp2, or None for their closed forms.
+    """
+    start = time.perf_counter_ns()
+    if mode == "none":
+        g = passivity_constraint(x, u_hat, 0.0, damping, alpha, h)
+        return FilterOutput(
+            u_hat.copy(), 0.0, g, "inactive", "none", 0, time.perf_counter_ns() - start
+        )
+    if mode in ("dtcbf", "speed_clip"):
+        if mode == "dtcbf":
+            decay = math.exp(-alpha * period_s)
+            r2 = 2.0 * ((1.0 - decay) * energy_max + decay * (energy_max - h))
+        else:
+            r2 = speed_limit * speed_limit
+        centre, rho = held_input_ball(x, damping, period_s, math.sqrt(max(r2, 0.0)))
+        u, moved = project_ball(u_hat, centre, rho)
+        x_end = math.exp(-damping * period_s) * x + phi(damping, period_s) * u
+        g = r2 - float(x_end @ x_end)
+        status: Status = "infeasible" if r2 < 0 else ("active" if moved else "inactive")
+        return FilterOutput(u, 0.0, g, status, "closed_form", 0, time.perf_counter_ns() - start)
+    with_sigma = mode == "qp2"
+    if solver is not None:
+        sol = solver.solve(passivity_qp(u_hat, x, damping, alpha, h, kappa, with_sigma))
+        if sol.found:
+            u_t = sol.x[:2].copy()
+            sigma = max(float(sol.x[2]), 0.0) if with_sigma else 0.0
+            g = passivity_constraint(x, u_t, sigma, damping, alpha, h)
+            moved = bool(np.any(np.abs(u_t - u_hat) > 1e-7)) or sigma > 1e-9
+            return FilterOutput(
+                u_t,
+                sigma,
+                g,
+                "active" if moved else "inactive",
+                sol.status,
+                sol.iterations,
+                time.perf_counter_ns() - start,
+            )
+        # PIQP failed: the closed form is exact for this problem; use it and say so.
+        u_t, sigma, cf_status = qp_closed_form(u_hat, x, damping, alpha, h, kappa, with_sigma)
+        g = passivity_constraint(x, u_t, sigma, damping, alpha, h)
+        status = "infeasible" if cf_status == "infeasible" else "fallback_closed_form"
+        return FilterOutput(
+            u_t, sigma, g, status, sol.status, sol.iterations, time.perf_counter_ns() - start
+        )
+    u_t, sigma, status = qp_closed_form(u_hat, x, damping, alpha, h, kappa, with_sigma)
+    g = passivity_constraint(x, u_t, sigma, damping, alpha, h)
+    return FilterOutput(u_t, sigma, g, status, "closed_form", 0, time.perf_counter_ns() - start)

@@ -1,0 +1,146 @@
+"""The ``delayfleet`` command line (Typer). Parsing happens here and nowhere else."""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as _dt
+import sys
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+from delayfleet.errors import DelayfleetError
+from delayfleet.scenario import Scenario, bundled_scenarios, load_scenario
+
+__all__ = ["app", "main"]
+
+app = typer.Typer(
+    name="delayfleet",
+    help="Does this decentralized controller survive real communication latency? "
+    "Simulate or run a robot fleet over an emulated network, record MCAP, analyse it.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+err = Console(stderr=True, soft_wrap=True)
+out = Console(soft_wrap=True)
+
+ScenarioArg = Annotated[
+    str | None,
+    typer.Argument(
+        help=f"Scenario TOML file, or a bundled name ({', '.join(bundled_scenarios())}); default: hexagon.",
+        show_default=False,
+    ),
+]
+SetOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--set",
+        help="Override a scenario key: dotted.key=value (repeatable), e.g. control.passivity=dtcbf.",
+    ),
+]
+OutOpt = Annotated[
+    Path | None,
+    typer.Option("--out", "-o", help="MCAP log to write; default logs/<name>-<timestamp>.mcap."),
+]
+
+
+@contextlib.contextmanager
+def errors_to_exit() -> Iterator[None]:
+    """Turn delayfleet's own errors into a message on stderr and exit code 2."""
+    try:
+        yield
+    except DelayfleetError as exc:
+        err.print(f"[bold red]error:[/] {exc}", markup=True, highlight=False)
+        raise typer.Exit(2) from None
+
+
+def default_log_path(scenario: Scenario, mode: str) -> Path:
+    """logs/<name>-<mode>-<passivity>-<UTC timestamp>.mcap, never overwriting a file."""
+    stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%d-%H%M%S")
+    base = f"{scenario.run.name}-{mode}-{scenario.control.passivity}-{stamp}"
+    path = Path("logs") / f"{base}.mcap"
+    k = 1
+    while path.exists():
+        path = Path("logs") / f"{base}-{k}.mcap"
+        k += 1
+    return path
+
+
+@app.command()
+def validate(scenario: ScenarioArg = None, set_: SetOpt = None) -> None:
+    """Check a scenario file and print it fully resolved (every default filled in), or the errors."""
+    with errors_to_exit():
+        sc = load_scenario(scenario, set_ or [])
+        out.print(sc.to_toml(), markup=False, highlight=False, end="")
+        err.print(
+            f"ok: {sc.source} is a valid schema-1 scenario ({sc.robots} robots, {len(sc.formation.edges)} edges)"
+        )
+
+
+@app.command()
+def sim(
+    scenario: ScenarioArg = None,
+    set_: SetOpt = None,
+    out_path: OutOpt = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress display.")] = False,
+) -> None:
+    """Run a scenario in the deterministic in-process simulator and write an MCAP log."""
+    from delayfleet.launch.sim import simulate
+    from delayfleet.world.recorder import Recorder
+
+    with errors_to_exit():
+        sc = load_scenario(scenario, set_ or [])
+        path = out_path or default_log_path(sc, "sim")
+        with Recorder(path) as rec, _progress(sc, quiet) as progress:
+            result = simulate(sc, rec, progress=progress)
+        verdict = f"[red]diverged[/]: {result.diverged}" if result.diverged else "completed"
+        err.print(
+            f"sim {sc.run.name} ({sc.control.passivity}): {verdict}; {result.end_s:.2f} s simulated "
+            f"in {result.wall_s:.2f} s ({result.realtime_factor:.1f}x real time), {result.ticks} ticks"
+        )
+        err.print(f"log: {path}")
+        _print_summary(path)
+
+
+def _print_summary(path: Path) -> None:
+    """Print the analysis summary of a log, when the analysis package is available."""
+    try:
+        from delayfleet.analysis.report import analyze_log, format_summary
+    except ImportError:
+        return
+    out.print(format_summary(analyze_log(path)), markup=False, highlight=False)
+
+
+@contextlib.contextmanager
+def _progress(sc: Scenario, quiet: bool) -> Iterator[Callable[[float], None] | None]:
+    if quiet or not sys.stderr.isatty():
+        yield None
+        return
+    with Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        TextColumn("{task.completed:.1f}/{task.total:.1f} s simulated"),
+        TimeElapsedColumn(),
+        console=err,
+        transient=True,
+    ) as bar:
+        task = bar.add_task(sc.run.name, total=sc.run.duration_s)
+
+        def update(t_s: float) -> None:
+            bar.update(task, completed=t_s)
+
+        yield update
+
+
+def main() -> None:
+    """Console-script entry point."""
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,158 @@
+"""Link models of the emulated network. Pure and seeded: the simulator and the relay
+process use this very code, so the same scenario and seed give the same delays in both.
+
+Per directed link src -> dst (a message from robot ``src`` to robot ``dst``):
+
+- a base delay [ms]: a number, or drawn once per link from the scenario's distribution
+  with the stream ``SeedSequence([seed, STREAM_LINK_BASE, src, dst])``;
+- per message, from ``SeedSequence([seed, STREAM_LINK_MESSAGES, src, dst])``, in message
+  order: a loss draw (Bernoulli ``loss``) and a jitter draw, both taken for every
+  message so the k-th message of a link always sees the same draws;
+- ordering: ``fifo`` never releases a message before an earlier one of the same link
+  (its release is pushed back to the previous release), ``any`` lets them overtake.
+
+Times are integer nanoseconds of the shared clock.
+"""
+
+from __future__ import annotations
+
+import heapq
+from dataclasses import dataclass, field
+from typing import Generic, TypeVar
+
+import numpy as np
+
+from delayfleet.scenario import STREAM_LINK_BASE, STREAM_LINK_MESSAGES, LinkSpec, Scenario
+
+__all__ = ["DelayLine", "LinkModel", "Scheduled", "build_links"]
+
+T = TypeVar("T")
+
+
+@dataclass(frozen=True)
+class Scheduled:
+    """The fate of one message on a link.
+
+    Attributes
+    ----------
+    seq: 0-based message index on this link.
+    sent_ns: sender stamp [ns].
+    release_ns: when the message is to be released [ns]; None if it is lost.
+    """
+
+    seq: int
+    sent_ns: int
+    release_ns: int | None
+
+    @property
+    def lost(self) -> bool:
+        return self.release_ns is None
+
+
+def _draw_base_ms(spec: LinkSpec, rng: np.random.Generator) -> float:
+    d = spec.delay
+    if d.kind == "fixed":
+        return d.values[0]
+    if d.kind == "uniform":
+        return float(rng.uniform(d.values[0], d.values[1]))
+    if d.kind == "normal":
+        return max(0.0, float(rng.normal(d.values[0], d.values[1])))
+    return float(d.values[int(rng.integers(len(d.values)))])
+
+
+class LinkModel:
+    """One directed link: base delay, jitter, loss and ordering."""
+
+    def __init__(self, spec: LinkSpec, seed: int, src: int, dst: int) -> None:
+        self.spec = spec
+        self.src = src
+        self.dst = dst
+        base_rng = np.random.default_rng(np.random.SeedSequence([seed, STREAM_LINK_BASE, src, dst]))
+        self.base_delay_ms = _draw_base_ms(spec, base_rng)
+        self.base_delay_ns = round(self.base_delay_ms * 1e6)
+        self._rng = np.random.default_rng(
+            np.random.SeedSequence([seed, STREAM_LINK_MESSAGES, src, dst])
+        )
+        self._seq = 0
+        self._last_release_ns: int | None = None
+
+    @property
+    def mean_delay_ms(self) -> float:
+        """Expected delay of a delivered message before fifo push-back [ms]."""
+        j = self.spec.jitter
+        extra = {
+            "none": 0.0,
+            "uniform": 0.5 * j.scale_ms,
+            "normal": 0.0,
+            "exponential": j.scale_ms,
+            "pareto": j.scale_ms / (j.shape - 1.0) if j.shape > 1.0 else float("inf"),
+        }[j.dist]
+        return self.base_delay_ms + extra
+
+    def _jitter_ms(self) -> float:
+        j = self.spec.jitter
+        if j.dist == "none":
+            return 0.0
+        if j.dist == "uniform":
+            return float(self._rng.uniform(0.0, j.scale_ms))
+        if j.dist == "normal":
+            return float(self._rng.normal(0.0, j.scale_ms))
+        if j.dist == "exponential":
+            return float(self._rng.exponential(j.scale_ms))
+        return float(j.scale_ms * self._rng.pareto(j.shape))  # Lomax: heavy tail, >= 0
+
+    def schedule(self, sent_ns: int) -> Scheduled:
+        """Decide the fate of the next message on this link, sent at ``sent_ns``."""
+        seq = self._seq
+        self._seq += 1
+        lost = float(self._rng.random()) < self.spec.loss
+        delay_ns = max(0, self.base_delay_ns + round(self._jitter_ms() * 1e6))
+        if lost:
+            return Scheduled(seq, sent_ns, None)
+        release = sent_ns + delay_ns
+        if self.spec.order == "fifo" and self._last_release_ns is not None:
+            release = max(release, self._last_release_ns)
+        self._last_release_ns = release
+        return Scheduled(seq, sent_ns, release)
+
+
+def build_links(scenario: Scenario) -> dict[tuple[int, int], LinkModel]:
+    """A seeded LinkModel for every directed link (src, dst) of the formation graph."""
+    seed = scenario.run.seed
+    return {
+        (src, dst): LinkModel(spec, seed, src, dst)
+        for (src, dst), spec in sorted(scenario.netem.links.items())
+    }
+
+
+@dataclass(order=True)
+class _Entry(Generic[T]):
+    release_ns: int
+    tie: int
+    item: T = field(compare=False)
+
+
+class DelayLine(Generic[T]):
+    """Messages waiting for their release time (a heap; ties released in push order)."""
+
+    def __init__(self) -> None:
+        self._heap: list[_Entry[T]] = []
+        self._count = 0
+
+    def __len__(self) -> int:
+        return len(self._heap)
+
+    def push(self, release_ns: int, item: T) -> None:
+        heapq.heappush(self._heap, _Entry(release_ns, self._count, item))
+        self._count += 1
+
+    def next_release_ns(self) -> int | None:
+        return self._heap[0].release_ns if self._heap else None
+
+    def pop_due(self, now_ns: int) -> list[tuple[int, T]]:
+        """Every (release_ns, item) with release_ns <= now_ns, in release order."""
+        out: list[tuple[int, T]] = []
+        while self._heap and self._heap[0].release_ns <= now_ns:
+            e = heapq.heappop(self._heap)
+            out.append((e.release_ns, e.item))
+        return out

@@ -1,0 +1,121 @@
+"""The MCAP recorder: JSON + jsonschema channels (see delayfleet.channels), any stream.
+
+The writer takes a path or any binary stream (tests use BytesIO). Channels and schemas
+are registered on first use. ``flush_every_s`` bounds what a crash can lose: the open
+chunk is closed and written at least that often (a killed recorder leaves a file whose
+complete chunks the reader recovers).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from types import TracebackType
+from typing import IO, Any
+
+from mcap.writer import CompressionType, Writer
+
+from delayfleet.channels import SCHEMAS, encode, schema_for_topic
+
+__all__ = ["Recorder"]
+
+
+class Recorder:
+    """Write delayfleet channels to one MCAP file."""
+
+    def __init__(
+        self,
+        output: str | Path | IO[bytes],
+        *,
+        chunk_size: int = 1 << 20,
+        flush_every_s: float | None = None,
+        profile: str = "delayfleet",
+    ) -> None:
+        if isinstance(output, str | Path):
+            path = Path(output)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self._stream: IO[bytes] = open(path, "wb")  # noqa: SIM115 - closed in close()
+            self._owns = True
+        else:
+            self._stream = output
+            self._owns = False
+        self._writer = Writer(self._stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._writer.start(profile=profile, library="delayfleet")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._seq: dict[str, int] = {}
+        self._flush_every_ns = None if flush_every_s is None else int(flush_every_s * 1e9)
+        self._last_flush = time.monotonic_ns()
+        self.messages = 0
+        self._closed = False
+
+    def _channel(self, topic: str) -> int:
+        cid = self._channels.get(topic)
+        if cid is None:
+            name = schema_for_topic(topic)
+            sid = self._schemas.get(name)
+            if sid is None:
+                sid = self._writer.register_schema(
+                    name=name, encoding="jsonschema", data=json.dumps(SCHEMAS[name]).encode()
+                )
+                self._schemas[name] = sid
+            cid = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+            self._channels[topic] = cid
+            self._seq[topic] = 0
+        return cid
+
+    def write(
+        self, topic: str, msg: dict[str, Any], log_time_ns: int, publish_time_ns: int | None = None
+    ) -> None:
+        """Record one message (``msg`` holds plain Python values)."""
+        cid = self._channel(topic)
+        seq = self._seq[topic]
+        self._seq[topic] = seq + 1
+        self._writer.add_message(
+            channel_id=cid,
+            log_time=log_time_ns,
+            data=encode(msg),
+            publish_time=log_time_ns if publish_time_ns is None else publish_time_ns,
+            sequence=seq,
+        )
+        self.messages += 1
+        if self._flush_every_ns is not None:
+            now = time.monotonic_ns()
+            if now - self._last_flush >= self._flush_every_ns:
+                self.flush()
+
+    def flush(self) -> None:
+        """Close the open chunk and push it to the OS (bounded loss on a crash)."""
+        self._writer.flush()  # type: ignore[no-untyped-call]
+        self._stream.flush()
+        self._last_flush = time.monotonic_ns()
+
+    def metadata(self, name: str, data: dict[str, str]) -> None:
+        self._writer.add_metadata(name=name, data=data)
+
+    def attachment(self, name: str, data: bytes, media_type: str, log_time_ns: int) -> None:
+        self._writer.add_attachment(
+            create_time=log_time_ns,
+            log_time=log_time_ns,
+            name=name,
+            data=data,
+            media_type=media_type,
+        )
+
+    def close(self) -> None:
+        """Finish the file (summary, indexes) and close a stream we opened."""
+        if self._closed:
+            return
+        self._closed = True
+        self._writer.finish()  # type: ignore[no-untyped-call]
+        if self._owns:
+            self._stream.close()
+
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(
+        self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()

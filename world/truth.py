@@ -1,0 +1,57 @@
+"""Ground-truth bookkeeping shared by the simulator and the world process."""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from delayfleet.world.dynamics import energy
+
+__all__ = ["EnergyPeak", "divergence", "truth_message"]
+
+Arr = NDArray[np.float64]
+
+
+class EnergyPeak:
+    """Running max of each robot's energy between two records.
+
+    With a held input the velocity moves along a straight segment, so |x| peaks at an
+    end of each integration interval: sampling every interval end is exact.
+    """
+
+    def __init__(self, x: Arr) -> None:
+        self.peak = energy(x)
+
+    def update(self, x: Arr) -> Arr:
+        e = energy(x)
+        np.maximum(self.peak, e, out=self.peak)
+        return e
+
+    def take(self, x: Arr) -> list[float]:
+        """The peaks since the last take (then restart from the current energy)."""
+        out = [float(v) for v in self.peak]
+        self.peak = energy(x)
+        return out
+
+
+def truth_message(t_s: float, z: Arr, x: Arr, peak: list[float]) -> dict[str, object]:
+    """The ``/world/truth`` record: z (N, 2) [m], x (N, 2) [m/s], energies [J/kg]."""
+    return {
+        "t": t_s,
+        "z": z.tolist(),
+        "x": x.tolist(),
+        "energy": energy(x).tolist(),
+        "energy_peak": peak,
+    }
+
+
+def divergence(z: Arr, x: Arr, radius_m: float) -> str | None:
+    """Why the run must stop (a robot beyond ``radius_m`` or a non-finite value), else None."""
+    if not (np.all(np.isfinite(z)) and np.all(np.isfinite(x))):
+        bad = int(np.flatnonzero(~(np.isfinite(z).all(1) & np.isfinite(x).all(1)))[0])
+        return f"robot {bad} has a non-finite state"
+    dist = np.hypot(z[:, 0], z[:, 1])
+    k = int(np.argmax(dist))
+    if dist[k] > radius_m:
+        return f"robot {k} is {dist[k]:.1f} m from the origin (> {radius_m:g} m)"
+    return None
