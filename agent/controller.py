@@ -16,7 +16,7 @@ from delayfleet.agent.law import nominal_input
 from delayfleet.agent.qp import PiqpSolver
 from delayfleet.scenario import ControlConfig, Scenario
 
-__all__ = ["ControlOutput", "Controller"]
+__all__ = ["ControlOutput", "Controller", "diag_message", "phase_offset_ns"]
 
 Vec = NDArray[np.float64]
 
@@ -117,3 +117,14 @@ def diag_message(robot: int, tick: int, t_s: float, out: ControlOutput) -> dict[
         "solve_time_us": f.solve_time_ns * 1e-3,
         "neighbours": out.neighbours,
     }
+
+
+def phase_offset_ns(scenario: Scenario, robot: int) -> int:
+    """Tick phase of a robot within its control period [ns].
+
+    ``spread`` (default): robot i ticks i/N of a period after robot 0, so the fleet does not
+    wake all at once (FACTS.md: a shared grid costs latency); ``aligned``: all at 0.
+    """
+    if scenario.control.phase == "aligned":
+        return 0
+    return (robot * scenario.control.period_ns) // scenario.robots

@@ -19,20 +19,19 @@ import heapq
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from importlib.metadata import version
 
 import numpy as np
 
 from delayfleet import channels
-from delayfleet.agent.controller import Controller, diag_message
+from delayfleet.agent.controller import Controller, diag_message, phase_offset_ns
 from delayfleet.agent.neighbours import NeighbourTable
-from delayfleet.netem.links import DelayLine, build_links
+from delayfleet.netem.links import DelayLine, LinkTally, build_links
 from delayfleet.scenario import Scenario
 from delayfleet.world.dynamics import step
-from delayfleet.world.recorder import Recorder
+from delayfleet.world.recorder import Recorder, run_info
 from delayfleet.world.truth import EnergyPeak, divergence, truth_message
 
-__all__ = ["SimResult", "phase_offset_ns", "simulate"]
+__all__ = ["SimResult", "phase_offset_ns", "simulate"]  # phase_offset_ns re-exported
 
 
 @dataclass
@@ -57,48 +56,6 @@ class SimResult:
     def realtime_factor(self) -> float:
         """Simulated seconds per wall-clock second."""
         return self.end_s / self.wall_s if self.wall_s > 0 else float("inf")
-
-
-def phase_offset_ns(scenario: Scenario, robot: int) -> int:
-    """Tick phase of a robot within its control period [ns] (``spread``: i/N of a period)."""
-    if scenario.control.phase == "aligned":
-        return 0
-    return (robot * scenario.control.period_ns) // scenario.robots
-
-
-@dataclass
-class _LinkCounters:
-    sent: int = 0
-    delivered: int = 0
-    lost: int = 0
-    delays_ms: list[float] = field(default_factory=list)
-
-
-def link_info(scenario: Scenario) -> list[dict[str, object]]:
-    """The drawn base delay and configured mean of every directed link (for /run/info)."""
-    return [
-        {
-            "from": src,
-            "to": dst,
-            "base_delay_ms": m.base_delay_ms,
-            "configured_mean_ms": m.mean_delay_ms,
-            "jitter": m.spec.jitter.dist,
-            "loss": m.spec.loss,
-            "order": m.spec.order,
-        }
-        for (src, dst), m in build_links(scenario).items()
-    ]
-
-
-def run_info(scenario: Scenario, mode: str, t0_ns: int) -> dict[str, object]:
-    return {
-        "t": 0.0,
-        "mode": mode,
-        "version": version("delayfleet"),
-        "t0_ns": t0_ns,
-        "scenario": scenario.to_dict(),
-        "links": link_info(scenario),
-    }
 
 
 def simulate(
@@ -129,7 +86,7 @@ def simulate(
     lines: dict[tuple[int, int], DelayLine[tuple[int, float, float]]] = {
         k: DelayLine() for k in links
     }
-    counters = {k: _LinkCounters() for k in links}
+    tally = LinkTally(links)
     out_links = {i: [k for k in links if k[0] == i] for i in range(n)}
     in_links = {i: [k for k in links if k[1] == i] for i in range(n)}
     controllers = [Controller.for_scenario(sc) for _ in range(n)]
@@ -188,19 +145,14 @@ def simulate(
         for i, _k in due:  # publish first: a zero-delay link delivers at this very instant
             for key in out_links[i]:
                 fate = links[key].schedule(t)
-                c = counters[key]
-                c.sent += 1
-                if fate.release_ns is None:
-                    c.lost += 1
-                else:
+                tally.on_sent(key, fate.lost)
+                if fate.release_ns is not None:
                     lines[key].push(fate.release_ns, (t, float(z[i, 0]), float(z[i, 1])))
         for i, k in due:
             table = tables[i]
             for key in in_links[i]:
                 for release, (stamp, zx, zy) in lines[key].pop_due(t):
-                    c = counters[key]
-                    c.delivered += 1
-                    c.delays_ms.append((release - stamp) * 1e-6)
+                    tally.on_delivered(key, (release - stamp) * 1e-6)
                     table.offer(key[0], stamp, zx, zy)
             view = table.view(t)
             out = controllers[i].step(z[i], x[i], view.z, view.d)
@@ -219,21 +171,7 @@ def simulate(
                 progress(t * 1e-9)
                 last_progress = now
 
-    stats: list[dict[str, object]] = [
-        {
-            "from": src,
-            "to": dst,
-            "configured_mean_ms": links[(src, dst)].mean_delay_ms,
-            "base_delay_ms": links[(src, dst)].base_delay_ms,
-            "sent": c.sent,
-            "delivered": c.delivered,
-            "lost": c.lost,
-            "measured_mean_ms": float(np.mean(c.delays_ms)) if c.delays_ms else None,
-            "measured_p50_ms": float(np.percentile(c.delays_ms, 50)) if c.delays_ms else None,
-            "measured_p99_ms": float(np.percentile(c.delays_ms, 99)) if c.delays_ms else None,
-        }
-        for (src, dst), c in counters.items()
-    ]
+    stats = tally.summary()
     log(channels.LINK_STATS, {"t": t * 1e-9, "links": stats}, t)
     log(
         channels.EVENTS,

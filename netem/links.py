@@ -24,7 +24,7 @@ import numpy as np
 
 from delayfleet.scenario import STREAM_LINK_BASE, STREAM_LINK_MESSAGES, LinkSpec, Scenario
 
-__all__ = ["DelayLine", "LinkModel", "Scheduled", "build_links"]
+__all__ = ["DelayLine", "LinkModel", "LinkTally", "Scheduled", "build_links"]
 
 T = TypeVar("T")
 
@@ -155,4 +155,47 @@ class DelayLine(Generic[T]):
         while self._heap and self._heap[0].release_ns <= now_ns:
             e = heapq.heappop(self._heap)
             out.append((e.release_ns, e.item))
+        return out
+
+
+class LinkTally:
+    """Per-link counts and realized delays, summarized in the ``/netem/link_stats`` format.
+
+    Shared by the simulator and the world process so both logs say the same thing.
+    """
+
+    def __init__(self, links: dict[tuple[int, int], LinkModel]) -> None:
+        self.links = links
+        self.sent = dict.fromkeys(links, 0)
+        self.lost = dict.fromkeys(links, 0)
+        self.delays_ms: dict[tuple[int, int], list[float]] = {k: [] for k in links}
+
+    def on_sent(self, link: tuple[int, int], lost: bool) -> None:
+        if link in self.sent:
+            self.sent[link] += 1
+            if lost:
+                self.lost[link] += 1
+
+    def on_delivered(self, link: tuple[int, int], delay_ms: float) -> None:
+        if link in self.delays_ms:
+            self.delays_ms[link].append(delay_ms)
+
+    def summary(self) -> list[dict[str, object]]:
+        out: list[dict[str, object]] = []
+        for key, model in self.links.items():
+            d = self.delays_ms[key]
+            out.append(
+                {
+                    "from": key[0],
+                    "to": key[1],
+                    "configured_mean_ms": model.mean_delay_ms,
+                    "base_delay_ms": model.base_delay_ms,
+                    "sent": self.sent[key],
+                    "delivered": len(d),
+                    "lost": self.lost[key],
+                    "measured_mean_ms": float(np.mean(d)) if d else None,
+                    "measured_p50_ms": float(np.percentile(d, 50)) if d else None,
+                    "measured_p99_ms": float(np.percentile(d, 99)) if d else None,
+                }
+            )
         return out

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import time
+from importlib.metadata import version
 from pathlib import Path
 from types import TracebackType
 from typing import IO, Any
@@ -17,8 +18,10 @@ from typing import IO, Any
 from mcap.writer import CompressionType, Writer
 
 from delayfleet.channels import SCHEMAS, encode, schema_for_topic
+from delayfleet.netem.links import build_links
+from delayfleet.scenario import Scenario
 
-__all__ = ["Recorder"]
+__all__ = ["Recorder", "link_info", "run_info"]
 
 
 class Recorder:
@@ -119,3 +122,30 @@ class Recorder:
         self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None
     ) -> None:
         self.close()
+
+
+def link_info(scenario: Scenario) -> list[dict[str, object]]:
+    """The drawn base delay and configured mean of every directed link (for /run/info)."""
+    return [
+        {
+            "from": src,
+            "to": dst,
+            "base_delay_ms": m.base_delay_ms,
+            "configured_mean_ms": m.mean_delay_ms,
+            "jitter": m.spec.jitter.dist,
+            "loss": m.spec.loss,
+            "order": m.spec.order,
+        }
+        for (src, dst), m in build_links(scenario).items()
+    ]
+
+
+def run_info(scenario: Scenario, mode: str, t0_ns: int) -> dict[str, object]:
+    return {
+        "t": 0.0,
+        "mode": mode,
+        "version": version("delayfleet"),
+        "t0_ns": t0_ns,
+        "scenario": scenario.to_dict(),
+        "links": link_info(scenario),
+    }

@@ -1,0 +1,142 @@
+"""The agent process: one robot, ticking on the wall clock, never waiting for anyone.
+
+Thin shell around :class:`~delayfleet.agent.controller.Controller` (the simulator's
+code). Zenoh callbacks only decode and store: odometry goes into a keep-newest ring that
+the tick drains; neighbour states go into the NeighbourTable (newest by sender stamp)
+together with their arrival delay. Each tick: take the newest odometry and the usable
+neighbour data, run the controller, publish the command, the own state (to the netem
+relay) and the diagnostics.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from delayfleet.agent.controller import Controller, diag_message, phase_offset_ns
+from delayfleet.agent.neighbours import NeighbourTable
+from delayfleet.errors import WireError
+from delayfleet.keys import Keys
+from delayfleet.role import Role
+from delayfleet.scenario import Scenario
+from delayfleet.wire import CmdMsg, DiagMsg, OdomMsg, StateMsg
+
+__all__ = ["agent_main"]
+
+
+class _Inbox:
+    """Neighbour data arriving on Zenoh threads (guarded by one lock)."""
+
+    def __init__(self, table: NeighbourTable) -> None:
+        self.lock = threading.Lock()
+        self.table = table
+        self.deliveries: list[tuple[int, float]] = []
+
+
+def agent_main(
+    scenario: Scenario, robot: int, connect: str, run_id: str, *, start_timeout_s: float = 60.0
+) -> int:
+    """Run robot ``robot`` until the end of the run; returns the process exit code."""
+    sc = scenario
+    if not 0 <= robot < sc.robots:
+        raise ValueError(f"robot id {robot} out of range 0..{sc.robots - 1}")
+    keys = Keys(run_id)
+    neighbours = sc.formation.neighbours(robot)
+    known = {j for j, _ in neighbours}
+    inbox = _Inbox(NeighbourTable(neighbours, round(sc.control.neighbour_timeout_s * 1e9)))
+    controller = Controller.for_scenario(sc)
+    with Role(f"agent/{robot}", keys, connect, sc.robots) as role:
+        counters = role.counters
+
+        def on_link(sample: Any) -> None:
+            now = time.time_ns()
+            key = str(sample.key_expr)
+            try:
+                msg = StateMsg.decode(sample.payload.to_bytes(), sc.robots)
+                if msg.robot != keys.index(key, 1) or msg.robot not in known:
+                    raise WireError(f"link message from robot {msg.robot} on {key}")
+            except WireError:
+                counters.drop("link/*/*")
+                return
+            with inbox.lock:
+                inbox.table.offer(msg.robot, msg.stamp_ns, msg.z[0], msg.z[1])
+                inbox.deliveries.append((msg.robot, (now - msg.stamp_ns) * 1e-6))
+
+        odom = role.session.declare_subscriber(keys.odom, zenoh.handlers.RingChannel(1))
+        role.subscribe(keys.link_to(robot), on_link)
+        role.ready()
+        start = role.wait_start(start_timeout_s)
+        if start is None:
+            return 0 if role.stopping.is_set() else 3
+        period = sc.control.period_ns
+        phase = phase_offset_ns(sc, robot)
+        z = np.zeros(2)
+        x = np.zeros(2)
+        have_odom = False
+        k = 0
+        tick = 0
+        missed = 0
+        last_stats = time.monotonic()
+        while not role.stopping.is_set():
+            due = start.t0_ns + phase + k * period
+            if due > start.end_ns or not role.sleep_until(due):
+                break
+            now = time.time_ns()
+            late = now - due
+            if late >= period:  # fell behind: skip the slots that are gone, say so
+                skipped = late // period
+                missed += int(skipped)
+                k += int(skipped)
+                late -= skipped * period
+            sample = odom.try_recv()
+            if sample is not None:
+                try:
+                    o = OdomMsg.decode(sample.payload.to_bytes(), sc.robots)
+                    z = np.array(o.z[2 * robot : 2 * robot + 2])
+                    x = np.array(o.x[2 * robot : 2 * robot + 2])
+                    have_odom = True
+                except WireError:
+                    counters.drop("odom")
+            k += 1
+            if not have_odom:
+                continue
+            with inbox.lock:
+                view = inbox.table.view(now)
+                deliveries = inbox.deliveries
+                inbox.deliveries = []
+            out = controller.step(z, x, view.z, view.d)
+            stamp = time.time_ns()
+            s = role.session
+            s.put(
+                keys.cmd(robot),
+                CmdMsg(
+                    robot, tick, stamp, (float(out.u[0]), float(out.u[1])), float(out.damping)
+                ).encode(),
+            )
+            s.put(
+                keys.state(robot),
+                StateMsg(
+                    robot, tick, stamp, (float(z[0]), float(z[1])), (float(x[0]), float(x[1]))
+                ).encode(),
+            )
+            fields = diag_message(robot, tick, (now - start.t0_ns) * 1e-9, out)
+            fields["tick_late_ms"] = late * 1e-6
+            fields["missed_ticks"] = missed
+            fields["neighbour_age_ms"] = {str(j): a for j, a in view.age_ms.items()}
+            fields["stale_neighbours"] = view.stale
+            s.put(keys.diag(robot), DiagMsg(robot, stamp, fields, tuple(deliveries)).encode())
+            tick += 1
+            if time.monotonic() - last_stats > 1.0:
+                counters.counts["ticks"] = tick
+                counters.counts["missed_ticks"] = missed
+                role.publish_stats()
+                last_stats = time.monotonic()
+        counters.counts["ticks"] = tick
+        counters.counts["missed_ticks"] = missed
+        role.publish_stats()
+        odom.undeclare()
+    return 0

@@ -1,0 +1,143 @@
+"""Zenoh key expressions of one run, defined once. Every key sits under
+``delayfleet/<run_id>/`` so two runs on one router never hear each other.
+
+========================  ===========  ==========================================
+key                        from -> to   payload (delayfleet.wire)
+========================  ===========  ==========================================
+odom                       world ->     OdomMsg: every robot's true state, per step
+                           agents
+state/<i>                  agent i ->   StateMsg: robot i's position, sender stamp
+                           netem
+link/<src>/<dst>           netem ->     StateMsg of src, released after the link
+                           agent dst    delay
+cmd/<i>                    agent i ->   CmdMsg: held input u, extra damping
+                           world
+diag/<i>                   agent i ->   DiagMsg: one tick's diagnostics + deliveries
+                           world
+netem/events/<shard>       netem ->     LinkEventsMsg: sent/scheduled/released/lost
+                           world
+stats/<role>               any ->       StatsMsg: invalid-message counters
+                           world
+ctl/start                  launcher ->  StartMsg: t0 and end of the run (repeated)
+                           all
+ctl/stop                   any -> all   StopMsg: stop now, with the reason
+progress                   world ->     ProgressMsg: for the launcher's display
+                           launcher
+alive/<role>               liveliness   a role is subscribed and ready
+========================  ===========  ==========================================
+
+Roles: ``launcher``, ``world``, ``netem/<shard>``, ``agent/<i>``.
+"""
+
+from __future__ import annotations
+
+import re
+import secrets
+from dataclasses import dataclass
+
+__all__ = ["Keys", "new_run_id"]
+
+ROOT = "delayfleet"
+_RUN_ID = re.compile(r"[A-Za-z0-9_-]{1,64}")
+
+
+def new_run_id() -> str:
+    """A fresh random run id (12 hex digits)."""
+    return secrets.token_hex(6)
+
+
+def valid_run_id(run_id: str) -> bool:
+    return bool(_RUN_ID.fullmatch(run_id))
+
+
+@dataclass(frozen=True)
+class Keys:
+    run_id: str
+
+    def __post_init__(self) -> None:
+        if not valid_run_id(self.run_id):
+            raise ValueError(f"run id must match {_RUN_ID.pattern}, got {self.run_id!r}")
+
+    @property
+    def prefix(self) -> str:
+        return f"{ROOT}/{self.run_id}"
+
+    @property
+    def odom(self) -> str:
+        return f"{self.prefix}/odom"
+
+    def state(self, i: int) -> str:
+        return f"{self.prefix}/state/{i}"
+
+    @property
+    def state_all(self) -> str:
+        return f"{self.prefix}/state/*"
+
+    def link(self, src: int, dst: int) -> str:
+        return f"{self.prefix}/link/{src}/{dst}"
+
+    def link_to(self, dst: int) -> str:
+        return f"{self.prefix}/link/*/{dst}"
+
+    def cmd(self, i: int) -> str:
+        return f"{self.prefix}/cmd/{i}"
+
+    @property
+    def cmd_all(self) -> str:
+        return f"{self.prefix}/cmd/*"
+
+    def diag(self, i: int) -> str:
+        return f"{self.prefix}/diag/{i}"
+
+    @property
+    def diag_all(self) -> str:
+        return f"{self.prefix}/diag/*"
+
+    def netem_events(self, shard: int) -> str:
+        return f"{self.prefix}/netem/events/{shard}"
+
+    @property
+    def netem_events_all(self) -> str:
+        return f"{self.prefix}/netem/events/*"
+
+    def stats(self, role: str) -> str:
+        return f"{self.prefix}/stats/{role}"
+
+    @property
+    def stats_all(self) -> str:
+        return f"{self.prefix}/stats/**"
+
+    @property
+    def start(self) -> str:
+        return f"{self.prefix}/ctl/start"
+
+    @property
+    def stop(self) -> str:
+        return f"{self.prefix}/ctl/stop"
+
+    @property
+    def progress(self) -> str:
+        return f"{self.prefix}/progress"
+
+    def alive(self, role: str) -> str:
+        return f"{self.prefix}/alive/{role}"
+
+    @property
+    def alive_all(self) -> str:
+        return f"{self.prefix}/alive/**"
+
+    def role_of_alive(self, key: str) -> str | None:
+        head = f"{self.prefix}/alive/"
+        return key[len(head) :] if key.startswith(head) else None
+
+    def topic(self, key: str) -> str:
+        """The key without the run prefix and robot ids, for counters (``link/*/*``)."""
+        rest = key[len(self.prefix) + 1 :] if key.startswith(self.prefix + "/") else key
+        return "/".join("*" if p.isdigit() else p for p in rest.split("/"))
+
+    def index(self, key: str, position: int) -> int | None:
+        """The integer at ``position`` after the prefix (``state/3`` -> 3 at position 1)."""
+        parts = key[len(self.prefix) + 1 :].split("/")
+        if position < len(parts) and parts[position].isdigit():
+            return int(parts[position])
+        return None

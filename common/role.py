@@ -1,0 +1,151 @@
+"""The lifecycle every fleet process shares: connect, get ready, wait for t0, stop.
+
+A role opens one Zenoh client session, listens for ``ctl/start`` (t0 and the end of the
+run), ``ctl/stop`` and the launcher's liveliness token (if the launcher vanishes, the
+role stops: no orphans), declares its own liveliness token once it is subscribed to
+everything it needs (the launcher starts the clock only when every role is ready), and
+publishes its counters. SIGTERM and SIGINT ask it to stop; the session is always closed
+(an unclosed session hangs the interpreter at exit, FACTS.md).
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+import time
+from types import FrameType, TracebackType
+from typing import Any
+
+import zenoh
+
+from delayfleet.bus import client_config
+from delayfleet.errors import FleetError, WireError
+from delayfleet.keys import Keys
+from delayfleet.wire import Counters, StartMsg, StopMsg
+
+__all__ = ["Role"]
+
+
+class Role:
+    """One fleet process's connection and lifecycle (use as a context manager)."""
+
+    def __init__(
+        self, name: str, keys: Keys, connect: str, robots: int, *, handle_signals: bool = True
+    ) -> None:
+        self.name = name
+        self.keys = keys
+        self.connect = connect
+        self.robots = robots
+        self.counters = Counters()
+        self.stopping = threading.Event()
+        self.started = threading.Event()
+        self.stop_reason = ""
+        self.start: StartMsg | None = None
+        self.session: Any = None
+        self._handle_signals = handle_signals
+        self._token: Any = None
+        self._subs: list[Any] = []
+        self._launcher_seen = False
+
+    # -- lifecycle
+    def __enter__(self) -> Role:
+        if self._handle_signals and threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, self._on_signal)
+            signal.signal(signal.SIGINT, self._on_signal)
+        try:
+            self.session = zenoh.open(client_config(self.connect))
+        except zenoh.ZError as exc:
+            raise FleetError(
+                f"{self.name}: cannot connect to the router at {self.connect}: {exc}"
+            ) from None
+        self.subscribe(self.keys.start, self._on_start)
+        self.subscribe(self.keys.stop, self._on_stop)
+        self._subs.append(
+            self.session.liveliness().declare_subscriber(
+                self.keys.alive("launcher"), self._on_launcher, history=True
+            )
+        )
+        return self
+
+    def __exit__(
+        self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        try:
+            if self._token is not None:
+                self._token.undeclare()
+            for sub in self._subs:
+                sub.undeclare()
+        finally:
+            self.session.close()
+
+    def ready(self) -> None:
+        """Declare this role's liveliness token: it is subscribed and can start."""
+        self._token = self.session.liveliness().declare_token(self.keys.alive(self.name))
+
+    def wait_start(self, timeout_s: float) -> StartMsg | None:
+        """Block until ``ctl/start`` arrives (None on stop or timeout)."""
+        deadline = time.monotonic() + timeout_s
+        while not self.started.is_set():
+            if self.stopping.is_set() or time.monotonic() > deadline:
+                return None
+            self.started.wait(0.05)
+        return self.start
+
+    def request_stop(self, reason: str) -> None:
+        if not self.stopping.is_set():
+            self.stop_reason = reason
+            self.stopping.set()
+
+    def sleep_until(self, t_ns: int) -> bool:
+        """Sleep until host time ``t_ns``; False if asked to stop meanwhile."""
+        while True:
+            remaining = (t_ns - time.time_ns()) * 1e-9
+            if self.stopping.is_set():
+                return False
+            if remaining <= 0:
+                return True
+            if remaining > 0.05:
+                self.stopping.wait(remaining - 0.01)
+            else:
+                time.sleep(remaining)
+
+    # -- messaging helpers
+    def subscribe(self, key: str, handler: Any) -> Any:
+        sub = self.session.declare_subscriber(key, handler)
+        self._subs.append(sub)
+        return sub
+
+    def publish_stats(self) -> None:
+        self.session.put(self.keys.stats(self.name), self.counters.message(self.name).encode())
+
+    def broadcast_stop(self, reason: str) -> None:
+        self.session.put(self.keys.stop, StopMsg(reason).encode())
+
+    # -- callbacks (tiny: decode, store, set a flag)
+    def _on_start(self, sample: Any) -> None:
+        try:
+            msg = StartMsg.decode(sample.payload.to_bytes(), self.robots)
+        except WireError:
+            self.counters.drop("ctl/start")
+            return
+        if self.start is None:
+            self.start = msg
+            self.started.set()
+
+    def _on_stop(self, sample: Any) -> None:
+        try:
+            msg = StopMsg.decode(sample.payload.to_bytes(), self.robots)
+        except WireError:
+            self.counters.drop("ctl/stop")
+            return
+        self.request_stop(f"stop requested: {msg.reason}")
+
+    def _on_launcher(self, sample: Any) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._launcher_seen = True
+        elif self._launcher_seen:
+            self.request_stop("the launcher is gone")
+
+    def _on_signal(self, signum: int, frame: FrameType | None) -> None:
+        del frame
+        self.request_stop(f"signal {signal.Signals(signum).name}")

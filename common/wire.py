@@ -1,0 +1,409 @@
+"""Wire messages (msgpack), defined once, with strict decoding.
+
+Every message is a msgpack map with ``"v": WIRE_VERSION``. Decoding checks the size,
+the version, every field's type and shape, that numbers are finite and that robot ids
+are known; anything else raises :class:`~delayfleet.errors.WireError`. Receivers drop
+such messages and count them per topic (:class:`Counters`); nothing crashes.
+
+Stamps are integer nanoseconds of the host clock (time.time_ns), shared by every
+process on one host (across hosts: synchronize the clocks, e.g. with chrony/PTP).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import msgpack
+
+from delayfleet.errors import WireError
+
+__all__ = [
+    "MAX_MESSAGE_BYTES",
+    "WIRE_VERSION",
+    "CmdMsg",
+    "Counters",
+    "DiagMsg",
+    "LinkEventsMsg",
+    "OdomMsg",
+    "ProgressMsg",
+    "StartMsg",
+    "StateMsg",
+    "StatsMsg",
+    "StopMsg",
+]
+
+WIRE_VERSION = 1
+MAX_MESSAGE_BYTES = 1 << 20  # 1 MiB; the largest honest message (odom of 10k robots) is < 400 kB
+_I64 = 1 << 63
+
+
+def pack(d: Mapping[str, Any]) -> bytes:
+    return msgpack.packb({"v": WIRE_VERSION, **d}, use_bin_type=True)  # type: ignore[no-any-return]
+
+
+def unpack(data: bytes, kind: str) -> dict[str, Any]:
+    if len(data) > MAX_MESSAGE_BYTES:
+        raise WireError(f"{kind}: {len(data)} bytes exceeds {MAX_MESSAGE_BYTES}")
+    try:
+        obj = msgpack.unpackb(data, raw=False, strict_map_key=True)
+    except (ValueError, TypeError, msgpack.UnpackException) as exc:
+        raise WireError(f"{kind}: not msgpack ({type(exc).__name__})") from None
+    if not isinstance(obj, dict):
+        raise WireError(f"{kind}: expected a map, got {type(obj).__name__}")
+    if obj.get("v") != WIRE_VERSION:
+        raise WireError(f"{kind}: wire version {obj.get('v')!r}, expected {WIRE_VERSION}")
+    return obj
+
+
+def _int(d: Mapping[str, Any], key: str, lo: int = -_I64, hi: int = _I64 - 1) -> int:
+    v = d.get(key)
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise WireError(f"{key}: expected an integer, got {type(v).__name__}")
+    if not lo <= v <= hi:
+        raise WireError(f"{key}: {v} out of range [{lo}, {hi}]")
+    return v
+
+
+def _robot(d: Mapping[str, Any], key: str, robots: int) -> int:
+    v = _int(d, key, 0, _I64 - 1)
+    if v >= robots:
+        raise WireError(f"{key}: unknown robot {v} (there are {robots})")
+    return v
+
+
+def _float(d: Mapping[str, Any], key: str) -> float:
+    v = d.get(key)
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise WireError(f"{key}: expected a number, got {type(v).__name__}")
+    f = float(v)
+    if not math.isfinite(f):
+        raise WireError(f"{key}: not finite")
+    return f
+
+
+def _floats(d: Mapping[str, Any], key: str, n: int) -> tuple[float, ...]:
+    v = d.get(key)
+    if not isinstance(v, list | tuple) or len(v) != n:
+        raise WireError(f"{key}: expected {n} numbers")
+    out = []
+    for c in v:
+        if isinstance(c, bool) or not isinstance(c, int | float) or not math.isfinite(float(c)):
+            raise WireError(f"{key}: expected finite numbers")
+        out.append(float(c))
+    return tuple(out)
+
+
+def _str(d: Mapping[str, Any], key: str, max_len: int = 256) -> str:
+    v = d.get(key)
+    if not isinstance(v, str) or len(v) > max_len:
+        raise WireError(f"{key}: expected a string of at most {max_len} characters")
+    return v
+
+
+@dataclass(frozen=True)
+class StateMsg:
+    """A robot's state as it publishes it (and as the relay forwards it, unchanged).
+
+    stamp_ns: sender stamp [ns]; z: position [m]; x: velocity [m/s].
+    """
+
+    robot: int
+    tick: int
+    stamp_ns: int
+    z: tuple[float, float]
+    x: tuple[float, float]
+
+    def encode(self) -> bytes:
+        return pack(
+            {
+                "robot": self.robot,
+                "tick": self.tick,
+                "stamp_ns": self.stamp_ns,
+                "z": list(self.z),
+                "x": list(self.x),
+            }
+        )
+
+    @classmethod
+    def decode(cls, data: bytes, robots: int) -> StateMsg:
+        d = unpack(data, "state")
+        z = _floats(d, "z", 2)
+        x = _floats(d, "x", 2)
+        return cls(
+            _robot(d, "robot", robots),
+            _int(d, "tick", 0),
+            _int(d, "stamp_ns", 0),
+            (z[0], z[1]),
+            (x[0], x[1]),
+        )
+
+
+@dataclass(frozen=True)
+class OdomMsg:
+    """True state of every robot at one world step. z, x: flattened (2N,) [m], [m/s]."""
+
+    stamp_ns: int
+    step: int
+    z: tuple[float, ...]
+    x: tuple[float, ...]
+
+    def encode(self) -> bytes:
+        return pack(
+            {"stamp_ns": self.stamp_ns, "step": self.step, "z": list(self.z), "x": list(self.x)}
+        )
+
+    @classmethod
+    def decode(cls, data: bytes, robots: int) -> OdomMsg:
+        d = unpack(data, "odom")
+        return cls(
+            _int(d, "stamp_ns", 0),
+            _int(d, "step", 0),
+            _floats(d, "z", 2 * robots),
+            _floats(d, "x", 2 * robots),
+        )
+
+
+@dataclass(frozen=True)
+class CmdMsg:
+    """A command: input u [m/s^2] held by the world, extra damping [1/s] applied continuously."""
+
+    robot: int
+    tick: int
+    stamp_ns: int
+    u: tuple[float, float]
+    damping: float
+
+    def encode(self) -> bytes:
+        return pack(
+            {
+                "robot": self.robot,
+                "tick": self.tick,
+                "stamp_ns": self.stamp_ns,
+                "u": list(self.u),
+                "damping": self.damping,
+            }
+        )
+
+    @classmethod
+    def decode(cls, data: bytes, robots: int) -> CmdMsg:
+        d = unpack(data, "cmd")
+        u = _floats(d, "u", 2)
+        damping = _float(d, "damping")
+        if damping < 0:
+            raise WireError("damping: must be >= 0")
+        return cls(
+            _robot(d, "robot", robots),
+            _int(d, "tick", 0),
+            _int(d, "stamp_ns", 0),
+            (u[0], u[1]),
+            damping,
+        )
+
+
+_DIAG_NUMBERS = (
+    "t",
+    "sigma",
+    "damping",
+    "h",
+    "energy",
+    "constraint",
+    "solve_time_us",
+    "tick_late_ms",
+)
+_DIAG_VECS = ("u_hat", "u_t", "u")
+
+
+@dataclass(frozen=True)
+class DiagMsg:
+    """One tick's diagnostics (the /robot/<i>/diag record) plus the neighbour deliveries
+    since the previous tick: ``deliveries`` = [(from, delay_ms), ...], delay from sender
+    stamp to arrival at this agent."""
+
+    robot: int
+    stamp_ns: int
+    fields: dict[str, Any]
+    deliveries: tuple[tuple[int, float], ...] = field(default=())
+
+    def encode(self) -> bytes:
+        return pack(
+            {
+                "robot": self.robot,
+                "stamp_ns": self.stamp_ns,
+                "fields": self.fields,
+                "deliveries": [list(p) for p in self.deliveries],
+            }
+        )
+
+    @classmethod
+    def decode(cls, data: bytes, robots: int) -> DiagMsg:
+        d = unpack(data, "diag")
+        robot = _robot(d, "robot", robots)
+        fields = d.get("fields")
+        if not isinstance(fields, dict):
+            raise WireError("fields: expected a map")
+        for key in _DIAG_NUMBERS:
+            if key in fields:
+                _float(fields, key)
+        for key in _DIAG_VECS:
+            if key in fields:
+                _floats(fields, key, 2)
+        for key in ("tick", "neighbours", "iterations", "missed_ticks"):
+            if key in fields:
+                _int(fields, key, 0)
+        if fields.get("robot", robot) != robot:
+            raise WireError("fields.robot disagrees with robot")
+        for key in ("status", "solver_status"):
+            if key in fields:
+                _str(fields, key, 64)
+        raw = d.get("deliveries", [])
+        if not isinstance(raw, list):
+            raise WireError("deliveries: expected a list")
+        deliveries = []
+        for p in raw:
+            if not isinstance(p, list) or len(p) != 2:
+                raise WireError("deliveries: expected [from, delay_ms] pairs")
+            pair = {"from": p[0], "delay_ms": p[1]}
+            deliveries.append((_robot(pair, "from", robots), _float(pair, "delay_ms")))
+        return cls(robot, _int(d, "stamp_ns", 0), fields, tuple(deliveries))
+
+
+LinkEvent = tuple[
+    int, int, int, int, int | None, int | None
+]  # src, dst, seq, sent, scheduled, released
+
+
+@dataclass(frozen=True)
+class LinkEventsMsg:
+    """A batch of per-message link events from one relay shard (ns stamps; None = lost)."""
+
+    shard: int
+    events: tuple[LinkEvent, ...]
+
+    def encode(self) -> bytes:
+        return pack({"shard": self.shard, "events": [list(e) for e in self.events]})
+
+    @classmethod
+    def decode(cls, data: bytes, robots: int) -> LinkEventsMsg:
+        d = unpack(data, "netem events")
+        raw = d.get("events")
+        if not isinstance(raw, list):
+            raise WireError("events: expected a list")
+        out: list[LinkEvent] = []
+        for e in raw:
+            if not isinstance(e, list) or len(e) != 6:
+                raise WireError("events: expected 6-element entries")
+            m = {"src": e[0], "dst": e[1], "seq": e[2], "sent": e[3]}
+            src, dst = _robot(m, "src", robots), _robot(m, "dst", robots)
+            seq, sent = _int(m, "seq", 0), _int(m, "sent", 0)
+            sched = None if e[4] is None else _int({"s": e[4]}, "s", 0)
+            rel = None if e[5] is None else _int({"r": e[5]}, "r", 0)
+            out.append((src, dst, seq, sent, sched, rel))
+        return cls(_int(d, "shard", 0), tuple(out))
+
+
+@dataclass(frozen=True)
+class StatsMsg:
+    """Cumulative counters of one role: ``invalid`` per topic, plus named counts."""
+
+    role: str
+    invalid: dict[str, int]
+    counts: dict[str, int]
+
+    def encode(self) -> bytes:
+        return pack({"role": self.role, "invalid": self.invalid, "counts": self.counts})
+
+    @classmethod
+    def decode(cls, data: bytes, robots: int) -> StatsMsg:
+        del robots
+        d = unpack(data, "stats")
+        out: list[dict[str, int]] = []
+        for key in ("invalid", "counts"):
+            m = d.get(key)
+            if not isinstance(m, dict) or len(m) > 256:
+                raise WireError(f"{key}: expected a map")
+            out.append({str(k)[:128]: _int(m, k, 0) for k in m})
+        return cls(_str(d, "role", 64), out[0], out[1])
+
+
+@dataclass(frozen=True)
+class StartMsg:
+    """The run's t0 and end [ns]; the launcher repeats it until the run ends."""
+
+    t0_ns: int
+    end_ns: int
+
+    def encode(self) -> bytes:
+        return pack({"t0_ns": self.t0_ns, "end_ns": self.end_ns})
+
+    @classmethod
+    def decode(cls, data: bytes, robots: int) -> StartMsg:
+        del robots
+        d = unpack(data, "start")
+        t0, end = _int(d, "t0_ns", 0), _int(d, "end_ns", 0)
+        if end < t0:
+            raise WireError("end_ns before t0_ns")
+        return cls(t0, end)
+
+
+@dataclass(frozen=True)
+class StopMsg:
+    reason: str
+
+    def encode(self) -> bytes:
+        return pack({"reason": self.reason})
+
+    @classmethod
+    def decode(cls, data: bytes, robots: int) -> StopMsg:
+        del robots
+        return cls(_str(unpack(data, "stop"), "reason", 1024))
+
+
+@dataclass(frozen=True)
+class ProgressMsg:
+    """What the world tells the launcher's live display."""
+
+    t: float
+    ticks: int
+    worst_edge_error_m: float
+    faults: int
+
+    def encode(self) -> bytes:
+        return pack(
+            {
+                "t": self.t,
+                "ticks": self.ticks,
+                "worst": self.worst_edge_error_m,
+                "faults": self.faults,
+            }
+        )
+
+    @classmethod
+    def decode(cls, data: bytes, robots: int) -> ProgressMsg:
+        del robots
+        d = unpack(data, "progress")
+        return cls(_float(d, "t"), _int(d, "ticks", 0), _float(d, "worst"), _int(d, "faults", 0))
+
+
+class Counters:
+    """Thread-safe counters: invalid messages per topic and named counts."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.invalid: dict[str, int] = {}
+        self.counts: dict[str, int] = {}
+
+    def drop(self, topic: str) -> None:
+        with self._lock:
+            self.invalid[topic] = self.invalid.get(topic, 0) + 1
+
+    def add(self, name: str, k: int = 1) -> None:
+        with self._lock:
+            self.counts[name] = self.counts.get(name, 0) + k
+
+    def message(self, role: str) -> StatsMsg:
+        with self._lock:
+            return StatsMsg(role, dict(self.invalid), dict(self.counts))
