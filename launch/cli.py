@@ -137,6 +137,76 @@ def _progress(sc: Scenario, quiet: bool) -> Iterator[Callable[[float], None] | N
         yield update
 
 
+LogArg = Annotated[
+    Path,
+    typer.Argument(help="MCAP log written by delayfleet (sim or run).", show_default=False),
+]
+JsonOpt = Annotated[
+    bool,
+    typer.Option("--json", help="Print JSON only (nothing else on stdout)."),
+]
+
+
+@app.command("analyze")
+def analyze_cmd(
+    log: LogArg,
+    json_: JsonOpt = False,
+    plots: Annotated[
+        Path | None,
+        typer.Option("--plots", help="Write PNG figures (edges, budget, intervention, ...) here."),
+    ] = None,
+) -> None:
+    """Analyse one log: formation error, energy bound, filter and QP, links, timing.
+
+    A log whose writer was killed (no summary) is read up to its last complete chunk,
+    and the report says so ("recovered").
+    """
+    from delayfleet.analysis.reader import read_log
+    from delayfleet.analysis.report import analyze, format_summary, report_json
+
+    with errors_to_exit():
+        data = read_log(log)
+        report = analyze(data)
+        if data.recovered:
+            err.print(f"[yellow]warning:[/] {data.recovery_note}", highlight=False)
+        if plots is not None:
+            from delayfleet.analysis.plots import write_plots
+
+            paths = write_plots(data, plots)
+            report["plots"] = [str(p) for p in paths]
+            err.print(f"plots: {len(paths)} PNG files in {plots}", highlight=False)
+        if json_:
+            typer.echo(report_json(report))
+        else:
+            out.print(format_summary(report), markup=False, highlight=False)
+
+
+@app.command("compare")
+def compare_cmd(
+    logs: Annotated[
+        list[Path],
+        typer.Argument(help="Two or more MCAP logs (one column each).", show_default=False),
+    ],
+    json_: JsonOpt = False,
+) -> None:
+    """Compare logs side by side (e.g. passivity none / qp2 / dtcbf / speed_clip, or sim vs run)."""
+    from delayfleet.analysis.compare import compare_table
+    from delayfleet.analysis.report import analyze_log, report_json
+
+    with errors_to_exit():
+        reports = [analyze_log(p) for p in logs]
+        if json_:
+            typer.echo(report_json(reports))
+        else:
+            out.print(compare_table(reports))
+
+
+# the fleet commands (run, agent, world, netem) register themselves on `app`
+from delayfleet.launch import cli_fleet as _cli_fleet  # noqa: E402
+
+del _cli_fleet
+
+
 def main() -> None:
     """Console-script entry point."""
     app()

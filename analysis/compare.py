@@ -1,0 +1,118 @@
+"""Side-by-side comparison of several reports (one column per log, one row per metric).
+
+:func:`compare_rows` is pure (reports in, formatted cells out); :func:`compare_table`
+wraps it in a rich Table. The typical use is one scenario under passivity none, qp2,
+dtcbf and speed_clip, or a sim log against a run log of the same scenario.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from rich.table import Table
+from rich.text import Text
+
+from delayfleet.analysis.report import Report
+
+__all__ = ["ROWS", "column_labels", "compare_rows", "compare_table"]
+
+
+def _g(report: Report, path: str) -> Any:
+    cur: Any = report
+    for key in path.split("."):
+        if not isinstance(cur, dict):
+            return None
+        cur = cur.get(key)
+    return cur
+
+
+def _fmt(v: Any, spec: str = ".3g", scale: float = 1.0) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return f"{v * scale:{spec}}"
+    return str(v)
+
+
+def _field(path: str, spec: str = ".3g", scale: float = 1.0) -> Callable[[Report], str]:
+    return lambda r: _fmt(_g(r, path), spec, scale)
+
+
+def _mean_measured_delay(r: Report) -> str:
+    vals = [
+        x["measured_mean_ms"] for x in r.get("links") or [] if x.get("measured_mean_ms") is not None
+    ]
+    return _fmt(sum(vals) / len(vals), ".1f") if vals else "-"
+
+
+def _failures(r: Report) -> str:
+    return f"{_fmt(_g(r, 'qp.failures'))} / {_fmt(_g(r, 'qp.solves'))}"
+
+
+def _lost(r: Report) -> str:
+    lost, sent = _g(r, "link_summary.lost"), _g(r, "link_summary.sent")
+    return "-" if lost is None else f"{lost} / {_fmt(sent)}"
+
+
+ROWS: list[tuple[str, Callable[[Report], str]]] = [
+    ("mode", _field("run.mode")),
+    ("passivity", _field("run.passivity")),
+    ("duration [s]", _field("run.duration_s", ".2f")),
+    ("recovered (killed writer)", _field("recovered")),
+    ("diverged", _field("formation.diverged")),
+    ("converged (tail |e| <= 1 cm)", _field("formation.converged")),
+    ("time to converge (5 % of d) [s]", _field("formation.time_to_converge_s", ".2f")),
+    ("final RMS |e| [mm]", _field("formation.final_rms_error_m", ".3g", 1e3)),
+    ("tail max |e| [mm]", _field("formation.tail_max_abs_error_m", ".3g", 1e3)),
+    ("energy bound held", _field("passivity.bound_held")),
+    ("max energy excess [J/kg]", _field("passivity.energy_excess_max", ".3g")),
+    ("robots over the bound", _field("passivity.robots_violating")),
+    ("h_min [J/kg]", _field("passivity.h_min", ".3g")),
+    ("filter failures / ticks", _failures),
+    ("filter active [%]", _field("filter.active_fraction", ".1f", 100.0)),
+    ("mean |u_t - u_hat| [m/s^2]", _field("filter.intervention_mean", ".3g")),
+    ("solve time p50 [us]", _field("qp.solve_time_us.p50", ".1f")),
+    ("solve time p99 [us]", _field("qp.solve_time_us.p99", ".1f")),
+    ("link delay source", _field("link_summary.source")),
+    ("mean measured link delay [ms]", _mean_measured_delay),
+    ("worst link |meas - conf| mean [ms]", _field("link_summary.max_abs_mean_error_ms", ".2f")),
+    ("messages lost / sent", _lost),
+    ("tick lateness p50 [ms]", _field("timing.tick_late_ms.p50", ".2f")),
+    ("tick lateness p99 [ms]", _field("timing.tick_late_ms.p99", ".2f")),
+    ("missed ticks", _field("timing.missed_ticks")),
+    ("invalid messages", _field("messages.invalid")),
+]
+"""(row label, cell formatter) of every compared metric; "-" where a log cannot tell."""
+
+
+def column_labels(reports: Sequence[Report]) -> list[str]:
+    """``name/mode/passivity`` per report; the file name is added where labels repeat."""
+    base = [f"{_g(r, 'run.name')}/{_g(r, 'run.mode')}/{_g(r, 'run.passivity')}" for r in reports]
+    out = []
+    for label, r in zip(base, reports, strict=True):
+        if base.count(label) > 1:
+            label = f"{label}\n{Path(str(r.get('log', '?'))).name}"
+        out.append(label)
+    return out
+
+
+def compare_rows(reports: Sequence[Report]) -> list[tuple[str, list[str]]]:
+    """Every row of :data:`ROWS` as (label, one formatted cell per report)."""
+    return [(label, [cell(r) for r in reports]) for label, cell in ROWS]
+
+
+def compare_table(reports: Sequence[Report], title: str | None = None) -> Table:
+    """A rich Table: first column the metric, then one column per report."""
+    table = Table(title=title, show_lines=False, header_style="bold")
+    table.add_column("metric", style="bold", no_wrap=True)
+    for label in column_labels(reports):
+        table.add_column(Text(label), justify="right")
+    for label, cells in compare_rows(reports):  # Text: "[s]" is a unit, not rich markup
+        table.add_row(Text(label), *(Text(c) for c in cells))
+    return table

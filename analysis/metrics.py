@@ -1,0 +1,306 @@
+"""Metrics of a run: arrays in, numbers out (no I/O, no clocks, nothing at import).
+
+Shapes: T records, N robots, E formation edges, K samples. Units in every name or
+docstring: metres, seconds, J/kg, microseconds (``_us``), milliseconds (``_ms``).
+Non-finite samples (NaN, the log's null) never count as "within tolerance".
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+__all__ = [
+    "BOUND_TOLERANCE",
+    "CONVERGED_TOLERANCE_M",
+    "FAILURE_STATUSES",
+    "SETTLE_FRACTION",
+    "TAIL_FRACTION",
+    "Distribution",
+    "EnergyMetrics",
+    "FormationMetrics",
+    "QpMetrics",
+    "distribution",
+    "edge_errors",
+    "edge_lengths",
+    "energy_excess",
+    "energy_metrics",
+    "formation_metrics",
+    "intervention",
+    "qp_metrics",
+    "tail_start",
+    "time_to_converge",
+]
+
+F64 = NDArray[np.float64]
+I64 = NDArray[np.int64]
+
+TAIL_FRACTION = 0.2
+"""The tail of a run: its last 20 % of records."""
+CONVERGED_TOLERANCE_M = 0.01
+"""Converged: every |e_ij| <= 1 cm over the tail (and not diverged)."""
+SETTLE_FRACTION = 0.05
+"""time_to_converge: from when every |e_ij| <= 5 % of d_ij holds to the end."""
+BOUND_TOLERANCE = 1e-12
+"""Energy bound held: H_i(t) - H_i(t0) - h0 <= this [J/kg] (float rounding only)."""
+FAILURE_STATUSES = ("fallback_closed_form", "infeasible")
+"""Filter statuses that count as a QP failure."""
+
+
+def _finite(values: ArrayLike) -> F64:
+    arr = np.asarray(values, dtype=np.float64).ravel()
+    return arr[np.isfinite(arr)]
+
+
+def _nanmax(values: ArrayLike) -> float | None:
+    """Max over the finite entries, or None if there are none."""
+    arr = _finite(values)
+    return float(arr.max()) if arr.size else None
+
+
+# --------------------------------------------------------------------------- formation
+
+
+def edge_lengths(z: F64, i: I64, j: I64) -> F64:
+    """|z_i - z_j| of every edge at every record.
+
+    Parameters
+    ----------
+    z: (T, N, 2) positions [m].
+    i, j: (E,) edge end points (robot ids).
+
+    Returns
+    -------
+    (T, E) lengths [m].
+    """
+    diff = z[:, i, :] - z[:, j, :]
+    return np.asarray(np.hypot(diff[..., 0], diff[..., 1]), dtype=np.float64)
+
+
+def edge_errors(z: F64, i: I64, j: I64, d: F64) -> F64:
+    """e_ij = |z_i - z_j| - d_ij, (T, E) [m]; see :func:`edge_lengths`, d: (E,) [m]."""
+    return edge_lengths(z, i, j) - d[np.newaxis, :]
+
+
+def tail_start(records: int, fraction: float = TAIL_FRACTION) -> int:
+    """Index of the first record of the tail (the last ``fraction`` of ``records``, >= 1)."""
+    if records <= 0:
+        return 0
+    k = max(1, math.ceil(fraction * records - 1e-9))
+    return max(0, records - k)
+
+
+def time_to_converge(t: F64, err: F64, d: F64, fraction: float = SETTLE_FRACTION) -> float | None:
+    """First time after which every |e_ij| <= ``fraction`` d_ij holds to the end.
+
+    Parameters
+    ----------
+    t: (T,) record times [s].
+    err: (T, E) edge errors [m].
+    d: (E,) desired lengths [m].
+
+    Returns
+    -------
+    The time [s] of the first record of the final run of in-tolerance records, or None
+    if the last record is out of tolerance (or there are no records).
+    """
+    if t.shape[0] == 0:
+        return None
+    with np.errstate(invalid="ignore"):
+        ok = np.all(np.abs(err) <= fraction * np.abs(d)[np.newaxis, :], axis=1)
+    if not ok[-1]:
+        return None
+    bad = np.flatnonzero(~ok)
+    k = 0 if bad.size == 0 else int(bad[-1]) + 1
+    return float(t[k])
+
+
+@dataclass(frozen=True)
+class FormationMetrics:
+    """How well the team reached the target shape.
+
+    Attributes
+    ----------
+    final_rms_error_m: RMS of e_ij over the edges at the last record [m].
+    final_max_abs_error_m: max |e_ij| at the last record [m].
+    tail_max_abs_error_m: max |e_ij| over the tail (last 20 % of records) [m].
+    converged: tail_max_abs_error_m <= 1 cm and not diverged.
+    time_to_converge_s: see :func:`time_to_converge`; None if never or diverged [s].
+    diverged: the run was stopped because it diverged.
+    """
+
+    final_rms_error_m: float | None
+    final_max_abs_error_m: float | None
+    tail_max_abs_error_m: float | None
+    converged: bool
+    time_to_converge_s: float | None
+    diverged: bool
+
+
+def formation_metrics(
+    t: F64,
+    z: F64,
+    i: I64,
+    j: I64,
+    d: F64,
+    diverged: bool,
+    *,
+    tail_fraction: float = TAIL_FRACTION,
+    tolerance_m: float = CONVERGED_TOLERANCE_M,
+    settle_fraction: float = SETTLE_FRACTION,
+) -> FormationMetrics:
+    """Formation metrics from ground truth.
+
+    Parameters
+    ----------
+    t: (T,) record times [s].
+    z: (T, N, 2) positions [m].
+    i, j, d: (E,) edges and desired lengths [m].
+    diverged: whether the run diverged (a ``diverged`` event exists).
+
+    A value is None when it cannot be computed (no records, no edges, or only
+    non-finite samples); a non-finite tail is never converged.
+    """
+    if t.shape[0] == 0 or d.shape[0] == 0:
+        return FormationMetrics(None, None, None, False, None, diverged)
+    err = edge_errors(z, i, j, d)
+    last = err[-1]
+    final_rms = float(np.sqrt(np.mean(last**2))) if np.all(np.isfinite(last)) else None
+    final_max = float(np.max(np.abs(last))) if np.all(np.isfinite(last)) else None
+    tail = err[tail_start(t.shape[0], tail_fraction) :]
+    tail_finite = bool(np.all(np.isfinite(tail)))
+    tail_max = float(np.max(np.abs(tail))) if tail_finite else None
+    converged = (not diverged) and tail_max is not None and tail_max <= tolerance_m
+    ttc = None if diverged else time_to_converge(t, err, d, settle_fraction)
+    return FormationMetrics(final_rms, final_max, tail_max, converged, ttc, diverged)
+
+
+# --------------------------------------------------------------------------- energy
+
+
+def energy_excess(energy_peak: F64, energy0: F64, h0: float) -> F64:
+    """H_i peak - H_i(t0) - h0 per record and robot, (T, N) [J/kg]; <= 0: the bound held.
+
+    Parameters
+    ----------
+    energy_peak: (T, N) max H_i since the previous record [J/kg].
+    energy0: (N,) H_i(t0), the energy at the first record [J/kg].
+    h0: the initial budget h(t0) [J/kg].
+    """
+    return energy_peak - energy0[np.newaxis, :] - h0
+
+
+@dataclass(frozen=True)
+class EnergyMetrics:
+    """The passivity bound H_i(t) <= H_i(t0) + h0 and the budget h, as measured.
+
+    Attributes
+    ----------
+    h_min: min of the budget h over every robot's ticks [J/kg] (None without diag).
+    energy_excess_max: max over robots and time of H_i peak - H_i(t0) - h0 [J/kg];
+        <= 0 means the bound held (None without finite truth).
+    energy_excess_max_per_robot: (N,) the same per robot [J/kg].
+    bound_held: energy_excess_max <= :data:`BOUND_TOLERANCE`.
+    robots_violating: robots whose excess ever exceeded the tolerance.
+    first_violation_s: first record time at which some robot exceeded it [s], or None.
+    """
+
+    h_min: float | None
+    energy_excess_max: float | None
+    energy_excess_max_per_robot: list[float | None]
+    bound_held: bool | None
+    robots_violating: int
+    first_violation_s: float | None
+
+
+def energy_metrics(
+    t: F64, energy_peak: F64, energy0: F64, h0: float, h: Iterable[F64]
+) -> EnergyMetrics:
+    """Energy-bound metrics from ground truth and the agents' budgets.
+
+    Parameters
+    ----------
+    t: (T,) record times [s].
+    energy_peak: (T, N) [J/kg]; energy0: (N,) [J/kg]; h0: [J/kg].
+    h: per robot, (K,) budgets h from the diagnostics [J/kg].
+    """
+    excess = energy_excess(energy_peak, energy0, h0)
+    per_robot = [_nanmax(excess[:, r]) for r in range(excess.shape[1])]
+    finite = [v for v in per_robot if v is not None]
+    worst = max(finite) if finite else None
+    with np.errstate(invalid="ignore"):
+        over = excess > BOUND_TOLERANCE
+    violating = int(np.count_nonzero(np.any(over, axis=0)))
+    rows = np.flatnonzero(np.any(over, axis=1))
+    first = float(t[rows[0]]) if rows.size else None
+    h_all = [_finite(v) for v in h]
+    h_cat = np.concatenate(h_all) if h_all else np.zeros(0)
+    h_min = float(h_cat.min()) if h_cat.size else None
+    held = None if worst is None else worst <= BOUND_TOLERANCE
+    return EnergyMetrics(h_min, worst, per_robot, held, violating, first)
+
+
+# --------------------------------------------------------------------------- QP / filter
+
+
+@dataclass(frozen=True)
+class Distribution:
+    """Summary of a sample (finite values only): count, mean, p50, p99, max; None if empty."""
+
+    count: int
+    mean: float | None
+    p50: float | None
+    p99: float | None
+    max: float | None
+
+
+def distribution(values: ArrayLike) -> Distribution:
+    """Count, mean, median, 99th percentile and max of the finite entries of ``values``."""
+    arr = _finite(values)
+    if arr.size == 0:
+        return Distribution(0, None, None, None, None)
+    p50, p99 = np.percentile(arr, [50.0, 99.0])
+    return Distribution(int(arr.size), float(arr.mean()), float(p50), float(p99), float(arr.max()))
+
+
+@dataclass(frozen=True)
+class QpMetrics:
+    """What the passivity filter did over every tick of every robot.
+
+    Attributes
+    ----------
+    solves: filter calls (diagnostic records).
+    failures: ticks with status ``fallback_closed_form`` or ``infeasible``.
+    status_counts: ticks per status.
+    active_fraction: share of ticks where the filter changed u_hat (status ``active``).
+    solve_time_us: distribution of the time spent in the filter [us].
+    """
+
+    solves: int
+    failures: int
+    status_counts: dict[str, int]
+    active_fraction: float | None
+    solve_time_us: Distribution
+
+
+def qp_metrics(statuses: Sequence[NDArray[np.str_]], solve_time_us: Sequence[F64]) -> QpMetrics:
+    """Filter metrics from per-robot status (K,) and solve-time (K,) [us] arrays."""
+    counts: Counter[str] = Counter()
+    for s in statuses:
+        counts.update(str(v) for v in s)
+    solves = sum(counts.values())
+    failures = sum(counts[s] for s in FAILURE_STATUSES)
+    active = counts["active"] / solves if solves else None
+    times = np.concatenate(list(solve_time_us)) if solve_time_us else np.zeros(0)
+    return QpMetrics(solves, failures, dict(sorted(counts.items())), active, distribution(times))
+
+
+def intervention(u_t: F64, u_hat: F64) -> F64:
+    """|u_t - u_hat| per tick, (K,) [m/s^2] from (K, 2) inputs: how much the filter changed."""
+    diff = u_t - u_hat
+    return np.asarray(np.hypot(diff[:, 0], diff[:, 1]), dtype=np.float64)

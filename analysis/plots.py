@@ -1,0 +1,207 @@
+"""Figures of one log as PNG files (matplotlib, Agg backend chosen when plotting).
+
+:func:`write_plots` writes, into a folder:
+
+- ``edges.png``: every edge length |z_i - z_j| [m] over time with the desired d_ij
+  dashed (the paper's Fig. 2 / 3a);
+- ``budget.png``: the passivity budget h_i [J/kg] of every robot (Fig. 3b);
+- ``intervention.png``: |u_t - u_hat| [m/s^2] of every robot, log scale (Fig. 3c);
+- ``energy.png``: H_i peak - H_i(t0) - h0 [J/kg] with the bound 0 (above 0: violated);
+- ``trajectories.png``: paths in the plane with the start and end formations drawn
+  (Fig. 4).
+
+Nothing is imported or configured at module import; the backend is selected inside
+:func:`write_plots` without touching global rc settings.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from delayfleet.analysis import metrics as M
+from delayfleet.analysis.reader import LogData
+from delayfleet.analysis.report import edges_of
+
+__all__ = ["PLOT_NAMES", "write_plots"]
+
+PLOT_NAMES = ("edges", "budget", "intervention", "energy", "trajectories")
+_DPI = 110
+
+
+def _title(log: LogData, what: str) -> str:
+    sc = log.scenario
+    name = (sc.get("run") or {}).get("name", "?")
+    passivity = (sc.get("control") or {}).get("passivity", "?")
+    mode = log.info.get("mode", "?")
+    note = " (recovered)" if log.recovered else ""
+    return f"{what}: {name}, {mode}, passivity={passivity}{note}"
+
+
+def _colours(n: int) -> list[Any]:
+    import matplotlib
+
+    cmap = matplotlib.colormaps["tab10" if n <= 10 else "tab20"]
+    return [cmap(k % cmap.N) for k in range(n)]
+
+
+def _robot_legend(fig: Any, log: LogData) -> None:
+    if log.diag:
+        fig.legend(fontsize=7, loc="outside right upper")
+
+
+def write_plots(log: LogData, out_dir: str | Path) -> list[Path]:
+    """Write the figures of ``log`` into ``out_dir`` (created); return the PNG paths.
+
+    Parameters
+    ----------
+    log: a log read by :func:`delayfleet.analysis.reader.read_log`.
+    out_dir: destination folder; existing files of the same names are replaced.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    from matplotlib.figure import Figure
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    truth = log.truth
+    t = truth.t
+    n = truth.robots
+    colours = _colours(n)
+    i, j, d = edges_of(log.scenario)
+    paths: list[Path] = []
+
+    def save(fig: Any, name: str) -> None:
+        path = out / f"{name}.png"
+        fig.savefig(path, dpi=_DPI)
+        paths.append(path)
+
+    # edges: lengths with the desired lengths dashed
+    fig = Figure(figsize=(8, 4.5), layout="constrained")
+    ax = fig.add_subplot()
+    if d.size:
+        lengths = M.edge_lengths(truth.z, i, j)
+        ecol = _colours(d.size)
+        for k in range(d.size):
+            ax.plot(t, lengths[:, k], lw=1.0, color=ecol[k], label=f"{i[k]}-{j[k]}")
+        for dk in np.unique(np.round(d, 6)):
+            ax.axhline(float(dk), color="black", ls="--", lw=0.9)
+        if d.size <= 30:
+            fig.legend(
+                fontsize=7,
+                ncols=1 if d.size <= 15 else 2,
+                loc="outside right upper",
+                title="edge i-j\n(dashed: d_ij)",
+                title_fontsize=7,
+            )
+        finite = lengths[np.isfinite(lengths)]
+        top = float(finite.max()) if finite.size else 1.0
+        if top > 20.0 * float(d.max()):  # a diverged run: keep the interesting part visible
+            top = float(np.percentile(finite, 95.0))
+        ax.set_ylim(0.0, 1.05 * max(top, float(d.max())))
+    ax.set_xlabel("time t [s]")
+    ax.set_ylabel("edge length |z_i - z_j| [m]")
+    ax.set_title(_title(log, "Edge lengths"))
+    ax.grid(alpha=0.3)
+    save(fig, "edges")
+
+    # budget h_i
+    fig = Figure(figsize=(8, 4), layout="constrained")
+    ax = fig.add_subplot()
+    for r, dg in log.diag.items():
+        ax.plot(dg.t, dg.h, lw=1.0, color=colours[r % n], label=f"robot {r}")
+    ax.axhline(0.0, color="black", lw=0.8)
+    ax.set_xlabel("time t [s]")
+    ax.set_ylabel("passivity budget h_i [J/kg]")
+    ax.set_title(_title(log, "Budget h"))
+    _robot_legend(fig, log)
+    ax.grid(alpha=0.3)
+    save(fig, "budget")
+
+    # filter intervention |u_t - u_hat|
+    fig = Figure(figsize=(8, 4), layout="constrained")
+    ax = fig.add_subplot()
+    any_positive = False
+    for r, dg in log.diag.items():
+        iv = M.intervention(dg.u_t, dg.u_hat)
+        pos = iv > 0
+        any_positive = any_positive or bool(pos.any())
+        ax.plot(dg.t, np.where(pos, iv, np.nan), lw=0.8, color=colours[r % n], label=f"robot {r}")
+    if any_positive:
+        ax.set_yscale("log")
+        ax.set_ylabel("|u_t - u_hat| [m/s^2] (log; 0 not drawn)")
+    else:
+        ax.text(
+            0.5,
+            0.5,
+            "u_t = u_hat at every tick (the filter never changed the input)",
+            transform=ax.transAxes,
+            ha="center",
+            va="center",
+        )
+        ax.set_ylabel("|u_t - u_hat| [m/s^2]")
+    if t.size:
+        ax.set_xlim(float(t[0]), float(t[-1]))
+    ax.set_xlabel("time t [s]")
+    ax.set_title(_title(log, "Filter intervention"))
+    _robot_legend(fig, log)
+    ax.grid(alpha=0.3, which="both")
+    save(fig, "intervention")
+
+    # energy excess over the bound
+    fig = Figure(figsize=(8, 4), layout="constrained")
+    ax = fig.add_subplot()
+    h0 = (log.scenario.get("control") or {}).get("h0", 0.0)
+    if t.size:
+        excess = M.energy_excess(truth.energy_peak, truth.energy[0], float(h0))
+        for r in range(n):
+            ax.plot(t, excess[:, r], lw=1.0, color=colours[r], label=f"robot {r}")
+    ax.axhline(0.0, color="red", ls="--", lw=1.0, label="bound\n(violated above)")
+    ax.set_xlabel("time t [s]")
+    ax.set_ylabel("peak H_i - H_i(t0) - h0 [J/kg]")
+    ax.set_title(_title(log, "Energy vs. passivity bound"))
+    fig.legend(fontsize=7, loc="outside right upper")
+    ax.grid(alpha=0.3)
+    save(fig, "energy")
+
+    # trajectories with start and end formations
+    fig = Figure(figsize=(8, 6), layout="constrained")
+    ax = fig.add_subplot()
+    if t.size:
+        z = truth.z
+        last = (
+            int(np.flatnonzero(np.isfinite(z).all(axis=(1, 2)))[-1]) if np.isfinite(z).any() else 0
+        )
+        styles: tuple[tuple[int, dict[str, Any]], ...] = (
+            (0, {"color": "0.55", "ls": ":", "lw": 0.8}),
+            (last, {"color": "0.15", "lw": 0.8}),
+        )
+        for k in range(d.size):
+            for idx, style in styles:
+                seg = z[idx, [i[k], j[k]], :]
+                ax.plot(seg[:, 0], seg[:, 1], zorder=1, **style)
+        for r in range(n):
+            path = z[: last + 1, r, :]
+            ax.plot(path[:, 0], path[:, 1], lw=1.0, color=colours[r], zorder=2, label=f"robot {r}")
+            ax.plot(*z[0, r], "o", mfc="white", mec=colours[r], ms=7, zorder=3)
+            ax.plot(*z[last, r], "o", color=colours[r], ms=7, zorder=3)
+        ax.plot(
+            [], [], "o:", mfc="white", mec="black", color="0.55", label=f"start, t = {t[0]:.1f} s"
+        )
+        ax.plot([], [], "o-", color="0.15", label=f"end, t = {t[last]:.1f} s")
+        ax.set_aspect("equal", adjustable="datalim")
+        fig.legend(
+            fontsize=7,
+            loc="outside right upper",
+            title="edges drawn at\nstart and end",
+            title_fontsize=7,
+        )
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(_title(log, "Trajectories"))
+    ax.grid(alpha=0.3)
+    save(fig, "trajectories")
+    return paths

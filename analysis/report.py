@@ -1,0 +1,429 @@
+"""The report of one log: a plain JSON-ready dict, and its readable summary text.
+
+:func:`analyze_log` reads a log and returns :func:`analyze` of it; :func:`format_summary`
+turns a report into text; :func:`report_json` into one JSON object. Sections (every key
+is always present; a value is null when the log cannot tell, e.g. timing in a sim log)::
+
+    log, recovered, recovery_note
+    run        name, mode, passivity, robots, edges, duration_s, configured_duration_s,
+               seed, hold, solver, rate_hz, h0, version
+    formation  final_rms_error_m, final_max_abs_error_m, tail_max_abs_error_m, converged,
+               time_to_converge_s, diverged, diverged_detail
+    passivity  h0, h_min, energy_excess_max, energy_excess_max_per_robot, bound_held,
+               robots_violating, first_violation_s
+    qp         solves, failures, status_counts, solve_time_us{mean, p50, p99, max}
+    filter     active_fraction, intervention_mean, intervention_max,
+               intervention_mean_per_robot, sigma_max, stale_tick_fraction
+    timing     tick_late_ms{mean, p50, p99, max} | null, missed_ticks | null
+    links      [{from, to, configured_mean_ms, measured_mean_ms, measured_p50_ms,
+                 measured_p99_ms, sent, delivered, lost, source}]
+    link_summary  source, count, sent, delivered, lost, max_abs_mean_error_ms
+    netem      messages, lost, release_error_ms{...} | null (run logs with /netem/events)
+    messages   invalid, invalid_by_role, commands
+    events     counts{kind: n}, faults[...]
+
+Units are in the key names (``_m``, ``_s``, ``_ms``, ``_us``); energies are J/kg.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from delayfleet.analysis import metrics as M
+from delayfleet.analysis.reader import LogData, read_log
+
+__all__ = ["Report", "analyze", "analyze_log", "edges_of", "format_summary", "report_json"]
+
+Report = dict[str, Any]
+
+_FAULTS_LISTED = 10
+
+
+def _plain(obj: Any) -> Any:
+    """JSON-ready: numpy scalars to Python, non-finite floats to None, tuples to lists."""
+    if isinstance(obj, dict):
+        return {str(k): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _plain(obj.tolist())
+    if isinstance(obj, np.bool_ | bool):
+        return bool(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, float | np.floating):
+        v = float(obj)
+        return v if math.isfinite(v) else None
+    return obj
+
+
+def _get(d: Any, *keys: str) -> Any:
+    for k in keys:
+        if not isinstance(d, dict):
+            return None
+        d = d.get(k)
+    return d
+
+
+def edges_of(scenario: dict[str, Any]) -> tuple[M.I64, M.I64, M.F64]:
+    """Formation edges ``[[i, j, d], ...]`` of a scenario dict as (E,) arrays i, j, d [m]."""
+    raw = _get(scenario, "formation", "edges")
+    rows = [e for e in raw if isinstance(e, list) and len(e) == 3] if isinstance(raw, list) else []
+    i = np.array([int(e[0]) for e in rows], dtype=np.int64)
+    j = np.array([int(e[1]) for e in rows], dtype=np.int64)
+    d = np.array([float(e[2]) for e in rows], dtype=np.float64)
+    return i, j, d
+
+
+def _dist(dist: M.Distribution) -> dict[str, Any] | None:
+    if dist.count == 0:
+        return None
+    return {"mean": dist.mean, "p50": dist.p50, "p99": dist.p99, "max": dist.max}
+
+
+def _run(log: LogData) -> dict[str, Any]:
+    sc = log.scenario
+    t = log.truth.t
+    i, _, _ = edges_of(sc)
+    return {
+        "name": _get(sc, "run", "name"),
+        "mode": log.info.get("mode"),
+        "passivity": _get(sc, "control", "passivity"),
+        "robots": log.robots,
+        "edges": int(i.shape[0]),
+        "duration_s": float(t[-1] - t[0]) if t.size else 0.0,
+        "configured_duration_s": _get(sc, "run", "duration_s"),
+        "seed": _get(sc, "run", "seed"),
+        "hold": _get(sc, "control", "hold"),
+        "solver": _get(sc, "control", "solver"),
+        "rate_hz": _get(sc, "control", "rate_hz"),
+        "h0": _get(sc, "control", "h0"),
+        "version": log.info.get("version"),
+    }
+
+
+def _events(log: LogData) -> tuple[dict[str, Any], str | None]:
+    counts: dict[str, int] = {}
+    faults: list[dict[str, Any]] = []
+    diverged: str | None = None
+    for e in log.events:
+        kind = str(e.get("kind", "?"))
+        counts[kind] = counts.get(kind, 0) + 1
+        if kind == "diverged" and diverged is None:
+            diverged = str(e.get("detail", ""))
+        if kind == "fault" and len(faults) < _FAULTS_LISTED:
+            faults.append({"t": e.get("t"), "robot": e.get("robot"), "detail": e.get("detail")})
+    return {"counts": dict(sorted(counts.items())), "faults": faults}, diverged
+
+
+def _filter(log: LogData) -> dict[str, Any]:
+    per_robot: list[float | None] = []
+    all_iv: list[M.F64] = []
+    sigma_max: float | None = None
+    stale = 0
+    ticks = 0
+    for r in range(log.robots):
+        dg = log.diag.get(r)
+        if dg is None or len(dg) == 0:
+            per_robot.append(None)
+            continue
+        iv = M.intervention(dg.u_t, dg.u_hat)
+        all_iv.append(iv)
+        per_robot.append(M.distribution(iv).mean)
+        s = M.distribution(dg.sigma).max
+        if s is not None:
+            sigma_max = s if sigma_max is None else max(sigma_max, s)
+        stale += int(np.count_nonzero(dg.stale > 0))
+        ticks += len(dg)
+    overall = M.distribution(np.concatenate(all_iv) if all_iv else np.zeros(0))
+    qp = M.qp_metrics([d.status for d in log.diag.values()], [])
+    return {
+        "active_fraction": qp.active_fraction,
+        "intervention_mean": overall.mean,
+        "intervention_max": overall.max,
+        "intervention_mean_per_robot": per_robot,
+        "sigma_max": sigma_max,
+        "stale_tick_fraction": stale / ticks if ticks else None,
+    }
+
+
+def _timing(log: LogData) -> dict[str, Any]:
+    late = [d.tick_late_ms for d in log.diag.values()]
+    late_dist = M.distribution(np.concatenate(late) if late else np.zeros(0))
+    missed = [
+        int(d.missed_ticks[-1]) for d in log.diag.values() if len(d) and d.missed_ticks.max() >= 0
+    ]
+    return {
+        "tick_late_ms": _dist(late_dist),
+        "missed_ticks": sum(missed) if missed else None,
+    }
+
+
+def _links(log: LogData) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    configured: dict[tuple[int, int], dict[str, Any]] = {}
+    for link in log.info.get("links") or []:
+        if isinstance(link, dict) and isinstance(link.get("from"), int):
+            configured[(link["from"], link["to"])] = link
+    stats: dict[tuple[int, int], dict[str, Any]] = {}
+    for link in log.link_stats or []:
+        if isinstance(link.get("from"), int) and isinstance(link.get("to"), int):
+            stats[(link["from"], link["to"])] = link
+    keys = sorted(set(configured) | set(stats))
+    ev = log.link_events
+    rows: list[dict[str, Any]] = []
+    for src, dst in keys:
+        cfg = configured.get((src, dst), {})
+        st = stats.get((src, dst), {})
+        row: dict[str, Any] = {
+            "from": src,
+            "to": dst,
+            "configured_mean_ms": cfg.get("configured_mean_ms", st.get("configured_mean_ms")),
+            "measured_mean_ms": None,
+            "measured_p50_ms": None,
+            "measured_p99_ms": None,
+            "sent": st.get("sent"),
+            "delivered": st.get("delivered"),
+            "lost": st.get("lost"),
+            "source": None,
+        }
+        dl = log.deliveries.get(dst)
+        if dl is not None:
+            dist = M.distribution(dl.delay_ms[dl.src == src])
+            row.update(
+                measured_mean_ms=dist.mean,
+                measured_p50_ms=dist.p50,
+                measured_p99_ms=dist.p99,
+                source="delivery",
+            )
+            if row["delivered"] is None:
+                row["delivered"] = dist.count
+        elif st:
+            row.update(
+                measured_mean_ms=st.get("measured_mean_ms"),
+                measured_p50_ms=st.get("measured_p50_ms"),
+                measured_p99_ms=st.get("measured_p99_ms"),
+                source="link_stats",
+            )
+        if not st and ev is not None:
+            mask = (ev.src == src) & (ev.dst == dst)
+            row["sent"] = int(np.count_nonzero(mask))
+            row["lost"] = int(np.count_nonzero(mask & ev.lost))
+            if log.deliveries.get(dst) is None:
+                row["delivered"] = int(np.count_nonzero(mask & np.isfinite(ev.released_ns)))
+        rows.append(row)
+
+    def total(key: str) -> int | None:
+        vals = [r[key] for r in rows if isinstance(r[key], int)]
+        return sum(vals) if vals else None
+
+    errs = [
+        abs(r["measured_mean_ms"] - r["configured_mean_ms"])
+        for r in rows
+        if isinstance(r["measured_mean_ms"], float) and isinstance(r["configured_mean_ms"], float)
+    ]
+    sources = sorted({r["source"] for r in rows if r["source"]})
+    summary = {
+        "source": "+".join(sources) if sources else None,
+        "count": len(rows),
+        "sent": total("sent"),
+        "delivered": total("delivered"),
+        "lost": total("lost"),
+        "max_abs_mean_error_ms": max(errs) if errs else None,
+    }
+    return rows, summary
+
+
+def _netem(log: LogData) -> dict[str, Any] | None:
+    ev = log.link_events
+    if ev is None:
+        return None
+    released = np.isfinite(ev.released_ns) & np.isfinite(ev.scheduled_ns) & ~ev.lost
+    err_ms = (ev.released_ns[released] - ev.scheduled_ns[released]) * 1e-6
+    return {
+        "messages": int(ev.src.shape[0]),
+        "lost": int(np.count_nonzero(ev.lost)),
+        "release_error_ms": _dist(M.distribution(err_ms)),
+    }
+
+
+def _messages(log: LogData) -> dict[str, Any]:
+    invalid_by_role: dict[str, int] = {}
+    for role, counters in log.stats.items():
+        inv = counters.get("invalid")
+        if isinstance(inv, dict):
+            invalid_by_role[role] = sum(int(v) for v in inv.values() if isinstance(v, int | float))
+        elif isinstance(inv, int | float):
+            invalid_by_role[role] = int(inv)
+    return {
+        "invalid": sum(invalid_by_role.values()) if log.stats else None,
+        "invalid_by_role": dict(sorted(invalid_by_role.items())) if log.stats else None,
+        "commands": sum(log.commands.values()) if log.commands else None,
+    }
+
+
+def analyze(log: LogData) -> Report:
+    """The report of a log that has been read (pure: no I/O). See the module docstring."""
+    sc = log.scenario
+    truth = log.truth
+    events, diverged_detail = _events(log)
+    i, j, d = edges_of(sc)
+    form = M.formation_metrics(truth.t, truth.z, i, j, d, diverged_detail is not None)
+    h0 = _get(sc, "control", "h0")
+    h0f = float(h0) if isinstance(h0, int | float) else 0.0
+    energy0 = truth.energy[0] if truth.t.size else np.zeros(truth.robots)
+    en = M.energy_metrics(
+        truth.t, truth.energy_peak, energy0, h0f, [dg.h for dg in log.diag.values()]
+    )
+    qp = M.qp_metrics(
+        [dg.status for dg in log.diag.values()], [dg.solve_time_us for dg in log.diag.values()]
+    )
+    links, link_summary = _links(log)
+    report: Report = {
+        "log": log.source,
+        "recovered": log.recovered,
+        "recovery_note": log.recovery_note,
+        "run": _run(log),
+        "formation": {**asdict(form), "diverged_detail": diverged_detail},
+        "passivity": {"h0": h0, **asdict(en)},
+        "qp": {
+            "solves": qp.solves,
+            "failures": qp.failures,
+            "status_counts": qp.status_counts,
+            "solve_time_us": _dist(qp.solve_time_us),
+        },
+        "filter": _filter(log),
+        "timing": _timing(log),
+        "links": links,
+        "link_summary": link_summary,
+        "netem": _netem(log),
+        "messages": _messages(log),
+        "events": events,
+    }
+    out: Report = _plain(report)
+    return out
+
+
+def analyze_log(path: str | Path) -> Report:
+    """Read the MCAP log at ``path`` and return its report.
+
+    Raises
+    ------
+    LogError: the file is missing, not MCAP, or lacks ``/run/info`` or ``/world/truth``.
+    """
+    return analyze(read_log(path))
+
+
+def report_json(report: Report | list[Report], indent: int | None = 2) -> str:
+    """One JSON document (strict: no NaN) of a report or a list of reports."""
+    return json.dumps(report, indent=indent, allow_nan=False)
+
+
+# --------------------------------------------------------------------------- text
+
+
+def _num(v: Any, fmt: str = ".3g", unit: str = "") -> str:
+    if v is None:
+        return "n/a"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, int):
+        return f"{v}{unit}"
+    return f"{v:{fmt}}{unit}"
+
+
+def _mm(v: Any) -> str:
+    """A length [m] in mm below 1 m, else in m."""
+    if v is None:
+        return "n/a"
+    return f"{v * 1e3:.2f} mm" if abs(v) < 1.0 else f"{v:.3g} m"
+
+
+def format_summary(report: Report) -> str:
+    """A readable multi-line summary of a report (plain text, no markup)."""
+    run, form, pas = report["run"], report["formation"], report["passivity"]
+    qp, flt, tim = report["qp"], report["filter"], report["timing"]
+    ls, msg, ev = report["link_summary"], report["messages"], report["events"]
+    lines: list[str] = []
+    head = (
+        f"{run['name']} [{run['mode']}, passivity={run['passivity']}]  {run['robots']} robots, "
+        f"{run['edges']} edges, {_num(run['duration_s'], '.2f', ' s')}"
+        f" of {_num(run['configured_duration_s'], 'g', ' s')}, seed {run['seed']}"
+    )
+    lines.append(head)
+    lines.append(f"  log        {report['log']}")
+    if report["recovered"]:
+        lines.append(f"  RECOVERED  {report['recovery_note']}")
+    if form["diverged"]:
+        verdict = f"DIVERGED ({form['diverged_detail']})"
+    elif form["converged"]:
+        verdict = (
+            f"converged (within 5 % of d from {_num(form['time_to_converge_s'], '.2f', ' s')})"
+        )
+    elif form["time_to_converge_s"] is not None:
+        verdict = (
+            f"within 5 % of d from {_num(form['time_to_converge_s'], '.2f', ' s')}, "
+            "not converged (tail > 1 cm)"
+        )
+    else:
+        verdict = "not converged"
+    lines.append(
+        f"  formation  {verdict}; final RMS |e| {_mm(form['final_rms_error_m'])}, "
+        f"tail max |e| {_mm(form['tail_max_abs_error_m'])}"
+    )
+    held = pas["bound_held"]
+    bound = "n/a" if held is None else ("held" if held else "VIOLATED")
+    viol = ""
+    if held is False:
+        viol = (
+            f", {pas['robots_violating']} robot(s), first at "
+            f"{_num(pas['first_violation_s'], '.2f', ' s')}"
+        )
+    lines.append(
+        f"  passivity  energy bound H_i <= H_i(t0) + h0 {bound} "
+        f"(max excess {_num(pas['energy_excess_max'], '.3g')} J/kg{viol}); "
+        f"h_min {_num(pas['h_min'], '.3g')} J/kg, h0 {_num(pas['h0'], 'g')} J/kg"
+    )
+    st = qp["solve_time_us"] or {}
+    lines.append(
+        f"  filter     {qp['solves']} ticks, {qp['failures']} failures, active "
+        f"{_num(None if flt['active_fraction'] is None else 100 * flt['active_fraction'], '.1f', ' %')}; "
+        f"mean |u_t - u_hat| {_num(flt['intervention_mean'], '.3g')} m/s^2; "
+        f"solve p50 {_num(st.get('p50'), '.1f')} us, p99 {_num(st.get('p99'), '.1f')} us"
+    )
+    if ls["count"]:
+        conf = [
+            r["configured_mean_ms"] for r in report["links"] if r["configured_mean_ms"] is not None
+        ]
+        meas = [r["measured_mean_ms"] for r in report["links"] if r["measured_mean_ms"] is not None]
+        lost = "" if ls["lost"] is None else f", lost {ls['lost']} of {ls['sent']} sent"
+        lines.append(
+            f"  links      {ls['count']} directed ({ls['source'] or 'no measurement'}): "
+            f"mean delay configured {_num(float(np.mean(conf)) if conf else None, '.1f', ' ms')}, "
+            f"measured {_num(float(np.mean(meas)) if meas else None, '.1f', ' ms')}, "
+            f"worst link |measured - configured| {_num(ls['max_abs_mean_error_ms'], '.2f', ' ms')}"
+            f"{lost}"
+        )
+    if tim["tick_late_ms"] is not None or tim["missed_ticks"] is not None:
+        late = tim["tick_late_ms"] or {}
+        lines.append(
+            f"  timing     tick lateness p50 {_num(late.get('p50'), '.2f', ' ms')}, "
+            f"p99 {_num(late.get('p99'), '.2f', ' ms')}; missed ticks {_num(tim['missed_ticks'])}"
+        )
+    net = report["netem"]
+    if net is not None:
+        rel = net["release_error_ms"] or {}
+        lines.append(
+            f"  netem      {net['messages']} messages, {net['lost']} lost; release error "
+            f"p50 {_num(rel.get('p50'), '.2f', ' ms')}, p99 {_num(rel.get('p99'), '.2f', ' ms')}"
+        )
+    if msg["invalid"] is not None:
+        lines.append(f"  messages   invalid (dropped) {msg['invalid']}")
+    counts = ", ".join(f"{k} {v}" for k, v in ev["counts"].items()) or "none"
+    lines.append(f"  events     {counts}")
+    return "\n".join(lines)
