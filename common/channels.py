@@ -132,6 +132,17 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "lost": {"type": "boolean"},
         },
     },
+    "delayfleet.Delivery": {
+        "type": "object",
+        "title": "delayfleet.Delivery",
+        "description": "Neighbour messages an agent received since its previous tick: sender ids and delay from sender stamp to arrival [ms].",
+        "properties": {
+            "t": _num,
+            "robot": {"type": "integer"},
+            "from": {"type": "array", "items": {"type": "integer"}},
+            "delay_ms": _nums,
+        },
+    },
     "delayfleet.Stats": {
         "type": "object",
         "title": "delayfleet.Stats",
@@ -170,6 +181,8 @@ def schema_for_topic(topic: str) -> str:
         return _TOPIC_SCHEMA[topic]
     if topic.startswith("/robot/") and topic.endswith("/diag"):
         return "delayfleet.Diagnostics"
+    if topic.startswith("/robot/") and topic.endswith("/delivery"):
+        return "delayfleet.Delivery"
     if topic.startswith("/robot/") and topic.endswith("/cmd"):
         return "delayfleet.Command"
     if topic.startswith("/stats"):

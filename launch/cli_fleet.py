@@ -1,0 +1,196 @@
+"""Fleet commands of the CLI: ``run`` and the roles ``agent``, ``world``, ``netem``.
+
+Registered on the app of :mod:`delayfleet.launch.cli` (imported at its end).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Annotated, Literal, cast
+
+import typer
+from rich.live import Live
+from rich.text import Text
+
+from delayfleet.errors import FleetError
+from delayfleet.launch.cli import (
+    OutOpt,
+    ScenarioArg,
+    SetOpt,
+    _print_summary,
+    app,
+    default_log_path,
+    err,
+    errors_to_exit,
+)
+from delayfleet.scenario import load_scenario
+
+ConnectOpt = Annotated[
+    str,
+    typer.Option(
+        "--connect",
+        help="Router endpoint to connect to, e.g. tcp/127.0.0.1:7447 (printed by `delayfleet run`).",
+    ),
+]
+RunIdOpt = Annotated[
+    str,
+    typer.Option(
+        "--run-id", help="Run id: the key prefix delayfleet/<run-id>/ shared by every role."
+    ),
+]
+
+
+@app.command()
+def run(
+    scenario: ScenarioArg = None,
+    set_: SetOpt = None,
+    out_path: OutOpt = None,
+    on_failure: Annotated[
+        str,
+        typer.Option(
+            "--on-failure",
+            help="When a child dies: continue (its robot's input is zeroed) or abort.",
+        ),
+    ] = "continue",
+    shards: Annotated[
+        int,
+        typer.Option("--shards", min=1, help="netem relay processes (links split by destination)."),
+    ] = 1,
+    listen: Annotated[
+        str | None,
+        typer.Option(
+            "--listen",
+            help="Router endpoint (default: a free port on 127.0.0.1). Use tcp/0.0.0.0:PORT to accept other hosts.",
+        ),
+    ] = None,
+    remote: Annotated[
+        list[int] | None,
+        typer.Option(
+            "--remote",
+            help="Robot id started on another host with `delayfleet agent` (repeatable).",
+        ),
+    ] = None,
+    run_id: Annotated[
+        str | None, typer.Option("--run-id", help="Fixed run id (default: random).")
+    ] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No live display.")] = False,
+) -> None:
+    """Run a scenario as a real fleet: one OS process per robot over Zenoh, a netem relay, a world process."""
+    from delayfleet.launch.fleet import ChildFailure, FleetOptions, run_fleet
+    from delayfleet.wire import ProgressMsg
+
+    with errors_to_exit():
+        if on_failure not in ("continue", "abort"):
+            raise FleetError(f"--on-failure must be continue or abort, got {on_failure!r}")
+        sc = load_scenario(scenario, set_ or [])
+        bad = [i for i in (remote or []) if not 0 <= i < sc.robots]
+        if bad:
+            raise FleetError(f"--remote names robot {bad[0]}, but there are {sc.robots} robots")
+        path = out_path or default_log_path(sc, "run")
+        live: Live | None = None
+        t_start = time.monotonic()
+
+        def progress(p: ProgressMsg, failures: list[ChildFailure]) -> None:
+            if live is None:
+                return
+            line = (
+                f"{sc.run.name} run: {p.t:6.1f}/{sc.run.duration_s:g} s  ticks {p.ticks}  "
+                f"worst edge error {p.worst_edge_error_m * 100:6.2f} cm  faults {p.faults}  "
+                f"dead children {len(failures)}  wall {time.monotonic() - t_start:5.1f} s"
+            )
+            live.update(Text(line))
+
+        opts = FleetOptions(
+            out=path,
+            on_failure=cast(Literal["continue", "abort"], on_failure),
+            shards=shards,
+            listen=listen,
+            run_id=run_id,
+            remote_agents=frozenset(remote or []),
+            progress=progress,
+            announce=lambda text: err.print(text, highlight=False, markup=False),
+        )
+        if quiet:
+            result = run_fleet(sc, opts)
+        else:
+            with Live(
+                Text(f"{sc.run.name}: starting {sc.robots + shards + 1} processes"),
+                console=err,
+                transient=False,
+            ) as live:
+                result = run_fleet(sc, opts)
+        for f in result.failures:
+            err.print(f"[red]{f.role} exited with code {f.exit_code}[/]", highlight=False)
+            for line in f.stderr_tail.splitlines():
+                err.print(f"    | {line}", highlight=False, markup=False)
+        err.print(
+            f"run {sc.run.name} ({sc.control.passivity}): {result.stop_reason}; {result.wall_s:.1f} s wall",
+            highlight=False,
+        )
+        if result.failures:
+            err.print(f"children's stderr kept in {result.workdir}", highlight=False)
+        err.print(f"log: {path}", highlight=False)
+        _print_summary(path)
+        if result.failures and on_failure == "abort":
+            raise typer.Exit(1)
+
+
+@app.command()
+def agent(
+    scenario: ScenarioArg = None,
+    robot: Annotated[int, typer.Option("--id", help="Robot id (0-based).")] = 0,
+    connect: ConnectOpt = "tcp/127.0.0.1:7447",
+    run_id: RunIdOpt = "default",
+    set_: SetOpt = None,
+) -> None:
+    """One robot's agent process (normally started by `delayfleet run`; start it by hand on another host)."""
+    from delayfleet.agent.process import agent_main
+
+    with errors_to_exit():
+        sc = load_scenario(scenario, set_ or [])
+        if not 0 <= robot < sc.robots:
+            raise FleetError(f"--id {robot}: there are {sc.robots} robots (ids 0..{sc.robots - 1})")
+        raise typer.Exit(agent_main(sc, robot, connect, run_id))
+
+
+@app.command()
+def world(
+    scenario: ScenarioArg = None,
+    connect: ConnectOpt = "tcp/127.0.0.1:7447",
+    run_id: RunIdOpt = "default",
+    out_path: Annotated[Path, typer.Option("--out", "-o", help="MCAP log to write.")] = Path(
+        "logs/world.mcap"
+    ),
+    set_: SetOpt = None,
+) -> None:
+    """The world process: true dynamics on the wall clock and the MCAP recorder."""
+    from delayfleet.world.process import world_main
+
+    with errors_to_exit():
+        sc = load_scenario(scenario, set_ or [])
+        raise typer.Exit(world_main(sc, connect, run_id, out_path))
+
+
+@app.command()
+def netem(
+    scenario: ScenarioArg = None,
+    connect: ConnectOpt = "tcp/127.0.0.1:7447",
+    run_id: RunIdOpt = "default",
+    shard: Annotated[
+        int,
+        typer.Option(
+            "--shard", min=0, help="This relay's shard (links with dst % shards == shard)."
+        ),
+    ] = 0,
+    shards: Annotated[int, typer.Option("--shards", min=1, help="Number of relay shards.")] = 1,
+    set_: SetOpt = None,
+) -> None:
+    """One netem relay shard: the emulated network between the agents."""
+    from delayfleet.netem.relay import relay_main
+
+    with errors_to_exit():
+        if shard >= shards:
+            raise FleetError(f"--shard {shard} must be < --shards {shards}")
+        sc = load_scenario(scenario, set_ or [])
+        raise typer.Exit(relay_main(sc, connect, run_id, shard, shards))

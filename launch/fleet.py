@@ -1,0 +1,334 @@
+"""The fleet supervisor behind ``delayfleet run``.
+
+It hosts the run's Zenoh router in its own process, starts the world, the netem relay
+shard(s) and one process per robot as fresh interpreters (never fork: a forked Zenoh
+session hangs), waits until every role has declared its liveliness token, sets t0, shows
+progress, watches the children, and stops everything at the end, on Ctrl-C/SIGTERM, or
+on a child's failure (``on_failure = "abort"``). Children run in their own process
+group, so a terminal Ctrl-C reaches only the supervisor, which then stops them in order
+(the world last, so it can finish the MCAP file). If the supervisor itself is killed,
+its liveliness token vanishes and every child stops by itself: no orphans.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import FrameType
+from typing import Any, Literal
+
+import zenoh
+
+from delayfleet.bus import open_router
+from delayfleet.errors import FleetError, WireError
+from delayfleet.keys import Keys, new_run_id
+from delayfleet.scenario import Scenario
+from delayfleet.wire import ProgressMsg, StartMsg, StopMsg
+
+__all__ = ["ChildFailure", "FleetOptions", "FleetResult", "run_fleet"]
+
+START_MARGIN_S = 0.3  # t0 = ready time + this, so every role hears ctl/start before t0
+STOP_GRACE_S = 4.0  # after ctl/stop, SIGTERM; after as long again, SIGKILL
+
+
+@dataclass
+class FleetOptions:
+    """How to run a fleet.
+
+    Attributes
+    ----------
+    out: the MCAP log to write.
+    on_failure: ``continue`` (the run goes on; the world zeroes a dead robot's input) or
+        ``abort`` (stop the whole run) when a child dies.
+    shards: netem relay processes (links split by destination).
+    listen: router endpoint (default: a free port on 127.0.0.1).
+    run_id: key prefix id (default: random).
+    remote_agents: robot ids started elsewhere (``delayfleet agent ... --connect``).
+    ready_timeout_s: how long to wait for every role's liveliness token [s].
+    progress: called about 4 times a second with the world's progress.
+    """
+
+    out: Path
+    on_failure: Literal["continue", "abort"] = "continue"
+    shards: int = 1
+    listen: str | None = None
+    run_id: str | None = None
+    remote_agents: frozenset[int] = frozenset()
+    ready_timeout_s: float = 60.0
+    progress: Callable[[ProgressMsg, list[ChildFailure]], None] | None = None
+    announce: Callable[[str], None] | None = None
+
+
+@dataclass(frozen=True)
+class ChildFailure:
+    """A child that ended badly: its role, exit code and the tail of its stderr."""
+
+    role: str
+    exit_code: int
+    stderr_tail: str
+
+
+@dataclass
+class FleetResult:
+    out: Path
+    run_id: str
+    endpoint: str
+    wall_s: float
+    stop_reason: str
+    failures: list[ChildFailure] = field(default_factory=list)
+    workdir: Path | None = None
+
+
+@dataclass
+class _Child:
+    role: str
+    proc: subprocess.Popen[bytes]
+    stderr_path: Path
+    reported: bool = False
+
+    def tail(self, lines: int = 15) -> str:
+        try:
+            text = self.stderr_path.read_text(errors="replace")
+        except OSError:
+            return ""
+        return "\n".join(text.strip().splitlines()[-lines:])
+
+
+class _Interrupted(Exception):
+    pass
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum: int, frame: FrameType | None) -> None:
+        del frame
+        raise _Interrupted(signal.Signals(signum).name)
+
+    old_term = signal.signal(signal.SIGTERM, handler)
+    old_int = signal.signal(signal.SIGINT, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old_term)
+        signal.signal(signal.SIGINT, old_int)
+
+
+def _spawn(role: str, args: list[str], workdir: Path) -> _Child:
+    stderr_path = workdir / f"{role.replace('/', '-')}.stderr"
+    cmd = [sys.executable, "-m", "delayfleet.launch", *args]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    with open(stderr_path, "wb") as err:
+        proc = subprocess.Popen(
+            cmd,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=err,
+            env=env,
+            start_new_session=True,
+        )
+    return _Child(role, proc, stderr_path)
+
+
+def run_fleet(scenario: Scenario, opts: FleetOptions) -> FleetResult:
+    """Run the scenario as a distributed fleet; returns when every child has ended."""
+    wall0 = time.monotonic()
+    run_id = opts.run_id or new_run_id()
+    keys = Keys(run_id)
+    workdir = Path(tempfile.mkdtemp(prefix=f"delayfleet-{run_id}-"))
+    scen_path = workdir / "scenario.toml"
+    scen_path.write_text(scenario.to_toml())
+    opts.out.parent.mkdir(parents=True, exist_ok=True)
+    router, endpoint = open_router(opts.listen)
+    children: list[_Child] = []
+    failures: list[ChildFailure] = []
+    alive: set[str] = set()
+    alive_lock = threading.Lock()
+    latest_progress: list[ProgressMsg] = []
+    stop_heard: list[str] = []
+    stop_reason = "end of run"
+    subs: list[Any] = []
+
+    def on_alive(sample: Any) -> None:
+        role = keys.role_of_alive(str(sample.key_expr))
+        if role is None:
+            return
+        with alive_lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                alive.add(role)
+            else:
+                alive.discard(role)
+
+    def on_progress(sample: Any) -> None:
+        with contextlib.suppress(WireError):
+            latest_progress[:] = [ProgressMsg.decode(sample.payload.to_bytes(), scenario.robots)]
+
+    def on_stop(sample: Any) -> None:
+        with contextlib.suppress(WireError):
+            stop_heard.append(StopMsg.decode(sample.payload.to_bytes(), scenario.robots).reason)
+
+    def check_children(running: bool) -> None:
+        for c in children:
+            code = c.proc.poll()
+            if code is None or c.reported:
+                continue
+            c.reported = True
+            if code != 0 or running:
+                failures.append(ChildFailure(c.role, code, c.tail()))
+
+    token = None
+    try:
+        with _sigterm_as_interrupt():
+            subs.append(
+                router.liveliness().declare_subscriber(keys.alive_all, on_alive, history=True)
+            )
+            subs.append(router.declare_subscriber(keys.progress, on_progress))
+            subs.append(router.declare_subscriber(keys.stop, on_stop))
+            token = router.liveliness().declare_token(keys.alive("launcher"))
+            common = ["--connect", endpoint, "--run-id", run_id]
+            children.append(
+                _spawn("world", ["world", str(scen_path), *common, "--out", str(opts.out)], workdir)
+            )
+            for k in range(opts.shards):
+                children.append(
+                    _spawn(
+                        f"netem/{k}",
+                        [
+                            "netem",
+                            str(scen_path),
+                            *common,
+                            "--shard",
+                            str(k),
+                            "--shards",
+                            str(opts.shards),
+                        ],
+                        workdir,
+                    )
+                )
+            for i in range(scenario.robots):
+                if i not in opts.remote_agents:
+                    children.append(
+                        _spawn(
+                            f"agent/{i}",
+                            ["agent", str(scen_path), "--id", str(i), *common],
+                            workdir,
+                        )
+                    )
+            expected = (
+                {"world"}
+                | {f"netem/{k}" for k in range(opts.shards)}
+                | {f"agent/{i}" for i in range(scenario.robots)}
+            )
+            if opts.remote_agents and opts.announce:
+                for i in sorted(opts.remote_agents):
+                    opts.announce(
+                        f"waiting for remote robot {i}: delayfleet agent SCENARIO --id {i} --connect {endpoint} --run-id {run_id}"
+                    )
+            deadline = time.monotonic() + opts.ready_timeout_s
+            while True:
+                with alive_lock:
+                    missing = expected - alive
+                if not missing:
+                    break
+                check_children(running=True)
+                if failures:
+                    raise FleetError(_describe("a role died while starting", failures))
+                if time.monotonic() > deadline:
+                    raise FleetError(
+                        f"roles not ready after {opts.ready_timeout_s:g} s: {', '.join(sorted(missing))}"
+                    )
+                time.sleep(0.02)
+            t0 = time.time_ns() + int(START_MARGIN_S * 1e9)
+            end = t0 + round(scenario.run.duration_s * 1e9)
+            start_msg = StartMsg(t0, end).encode()
+            world = children[0]
+            next_start = 0.0
+            while world.proc.poll() is None:
+                if time.monotonic() >= next_start:
+                    router.put(keys.start, start_msg)  # repeated: a late joiner still hears it
+                    next_start = time.monotonic() + 0.5
+                n_fail = len(failures)
+                check_children(running=time.time_ns() < end)
+                if len(failures) > n_fail and opts.on_failure == "abort":
+                    stop_reason = _describe("aborted", failures[n_fail:])
+                    router.put(keys.stop, StopMsg(stop_reason).encode())
+                    break
+                if stop_heard and stop_reason == "end of run":
+                    stop_reason = stop_heard[0]
+                if opts.progress is not None and latest_progress:
+                    opts.progress(latest_progress[0], failures)
+                time.sleep(0.05)
+    except _Interrupted as sig:
+        stop_reason = f"interrupted ({sig})"
+        router.put(keys.stop, StopMsg(stop_reason).encode())
+    finally:
+        _shutdown(children, router, keys, stop_reason)
+        check_children(running=False)
+        for sub in subs:
+            sub.undeclare()
+        if token is not None:
+            token.undeclare()
+        router.close()
+    if opts.progress is not None and latest_progress:
+        opts.progress(latest_progress[0], failures)
+    world_child = children[0] if children else None
+    if (
+        world_child is not None
+        and world_child.proc.returncode not in (0, None)
+        and not opts.out.exists()
+    ):
+        raise FleetError(_describe("the world failed and wrote no log", failures))
+    return FleetResult(
+        opts.out, run_id, endpoint, time.monotonic() - wall0, stop_reason, failures, workdir
+    )
+
+
+def _shutdown(children: list[_Child], router: Any, keys: Keys, reason: str) -> None:
+    """Agents and relays first, the world last (it finishes the MCAP file)."""
+    if not children:
+        return
+    others = [c for c in children if c.role != "world"]
+    world = [c for c in children if c.role == "world"]
+    if any(c.proc.poll() is None for c in children) and reason != "end of run":
+        with contextlib.suppress(zenoh.ZError):
+            router.put(keys.stop, StopMsg(reason).encode())
+    for group in (others, world):
+        deadline = time.monotonic() + STOP_GRACE_S
+        for c in group:
+            _wait(c.proc, deadline)
+        for c in group:
+            if c.proc.poll() is None:
+                c.proc.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + STOP_GRACE_S
+        for c in group:
+            _wait(c.proc, deadline)
+        for c in group:
+            if c.proc.poll() is None:
+                c.proc.kill()
+                c.proc.wait()
+
+
+def _wait(proc: subprocess.Popen[bytes], deadline: float) -> None:
+    with contextlib.suppress(subprocess.TimeoutExpired):
+        proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+
+
+def _describe(what: str, failures: list[ChildFailure]) -> str:
+    parts = [what + ":"]
+    for f in failures:
+        parts.append(f"  {f.role} exited with code {f.exit_code}")
+        if f.stderr_tail:
+            parts.extend("    | " + line for line in f.stderr_tail.splitlines())
+    return "\n".join(parts)
