@@ -21,7 +21,7 @@ from delayfleet.agent.controller import Controller, diag_message, phase_offset_n
 from delayfleet.agent.neighbours import NeighbourTable
 from delayfleet.errors import WireError
 from delayfleet.keys import Keys
-from delayfleet.role import Role
+from delayfleet.role import RECORD, Role
 from delayfleet.scenario import Scenario
 from delayfleet.wire import CmdMsg, DiagMsg, OdomMsg, StateMsg
 
@@ -128,7 +128,11 @@ def agent_main(
             fields["missed_ticks"] = missed
             fields["neighbour_age_ms"] = {str(j): a for j, a in view.age_ms.items()}
             fields["stale_neighbours"] = view.stale
-            s.put(keys.diag(robot), DiagMsg(robot, stamp, fields, tuple(deliveries)).encode())
+            s.put(
+                keys.diag(robot),
+                DiagMsg(robot, stamp, fields, tuple(deliveries)).encode(),
+                congestion_control=RECORD,
+            )
             tick += 1
             if time.monotonic() - last_stats > 1.0:
                 counters.counts["ticks"] = tick

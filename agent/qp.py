@@ -14,6 +14,7 @@ Problem form::
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -60,10 +61,15 @@ class QpProblem:
             raise SolverInputError(f"h_u must be ({self.G.shape[0]},), got {self.h_u.shape}")
         if self.x_l.shape != (n,):
             raise SolverInputError(f"x_l must be ({n},), got {self.x_l.shape}")
-        for name in ("P", "c", "G", "h_u"):
-            if not np.all(np.isfinite(getattr(self, name))):
-                raise SolverInputError(f"{name} has non-finite entries")
-        if np.any(np.isnan(self.x_l)) or np.any(self.x_l == np.inf):
+        # one reduction per array: a sum is finite iff every entry is (an overflow to inf
+        # is rejected too, which is what we want for a QP this small)
+        total = (
+            float(self.P.sum()) + float(self.c.sum()) + float(self.G.sum()) + float(self.h_u.sum())
+        )
+        if not math.isfinite(total):
+            bad = [n for n in ("P", "c", "G", "h_u") if not np.isfinite(getattr(self, n)).all()]
+            raise SolverInputError(f"{', '.join(bad) or 'the arrays'} have non-finite entries")
+        if np.isnan(self.x_l).any() or (self.x_l == np.inf).any():
             raise SolverInputError("x_l must be finite or -inf")
 
 

@@ -23,7 +23,11 @@ from delayfleet.errors import FleetError, WireError
 from delayfleet.keys import Keys
 from delayfleet.wire import Counters, StartMsg, StopMsg
 
-__all__ = ["Role"]
+__all__ = ["RECORD", "Role"]
+
+# what is only recorded must not be dropped under load (the default DROP lost 65 %,
+# FACTS.md); fresh-state topics (odom, state, link, cmd) keep DROP: newest wins anyway
+RECORD = zenoh.CongestionControl.BLOCK
 
 
 class Role:
@@ -116,7 +120,11 @@ class Role:
         return sub
 
     def publish_stats(self) -> None:
-        self.session.put(self.keys.stats(self.name), self.counters.message(self.name).encode())
+        self.session.put(
+            self.keys.stats(self.name),
+            self.counters.message(self.name).encode(),
+            congestion_control=RECORD,
+        )
 
     def broadcast_stop(self, reason: str) -> None:
         self.session.put(self.keys.stop, StopMsg(reason).encode())

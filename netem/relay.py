@@ -19,7 +19,7 @@ from typing import Any
 from delayfleet.errors import WireError
 from delayfleet.keys import Keys
 from delayfleet.netem.links import DelayLine, LinkModel, build_links
-from delayfleet.role import Role
+from delayfleet.role import RECORD, Role
 from delayfleet.scenario import Scenario
 from delayfleet.wire import LinkEvent, LinkEventsMsg, StateMsg
 
@@ -117,4 +117,8 @@ def _flush(
         batch = tuple(events)
         events.clear()
     for k in range(0, len(batch), 2000):
-        session.put(keys.netem_events(shard), LinkEventsMsg(shard, batch[k : k + 2000]).encode())
+        session.put(
+            keys.netem_events(shard),
+            LinkEventsMsg(shard, batch[k : k + 2000]).encode(),
+            congestion_control=RECORD,
+        )
