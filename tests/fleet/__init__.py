@@ -1,0 +1,1 @@
+"""Distributed-fleet tests: real processes and a real Zenoh router on loopback."""

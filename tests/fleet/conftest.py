@@ -1,0 +1,93 @@
+"""Helpers for fleet tests: run a real fleet (router in this process, every role a fresh
+interpreter), bounded in time, on a free loopback port, under a unique run id; and check
+that no process of the run survives it."""
+
+from __future__ import annotations
+
+import os
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from delayfleet.keys import new_run_id
+from delayfleet.launch.fleet import FleetOptions, FleetResult, run_fleet
+from delayfleet.scenario import Scenario, load_scenario
+
+
+def processes_of(run_id: str) -> list[int]:
+    """PIDs of live processes whose command line names this run id."""
+    pids = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit() or int(entry) == os.getpid():
+            continue
+        try:
+            with open(f"/proc/{entry}/cmdline", "rb") as f:
+                cmd = f.read().split(b"\0")
+            with open(f"/proc/{entry}/stat") as f:
+                state = f.read().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            continue
+        if state != "Z" and run_id.encode() in cmd:
+            pids.append(int(entry))
+    return pids
+
+
+def pid_of(run_id: str, *args: str) -> int | None:
+    """PID of the live process of this run whose command line holds ``args`` in order."""
+    want = [a.encode() for a in args]
+    for pid in processes_of(run_id):
+        try:
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                cmd = f.read().split(b"\0")
+        except OSError:
+            continue
+        if any(cmd[k : k + len(want)] == want for k in range(len(cmd))):
+            return pid
+    return None
+
+
+def short(name: str = "hexagon", *overrides: str) -> Scenario:
+    return load_scenario(name, list(overrides))
+
+
+class Fleet:
+    """A fleet run in a background thread (so the test can act on it meanwhile)."""
+
+    def __init__(self, scenario: Scenario, out: Path, **opts: object) -> None:
+        self.run_id = str(opts.pop("run_id", None) or new_run_id())
+        self.options = FleetOptions(out=out, run_id=self.run_id, ready_timeout_s=60.0, **opts)  # type: ignore[arg-type]
+        self.scenario = scenario
+        self.result: FleetResult | None = None
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        try:
+            self.result = run_fleet(self.scenario, self.options)
+        except BaseException as exc:  # reported by join()
+            self.error = exc
+
+    def start(self) -> Fleet:
+        self._thread.start()
+        return self
+
+    def join(self, timeout_s: float) -> FleetResult:
+        self._thread.join(timeout_s)
+        assert not self._thread.is_alive(), (
+            f"fleet {self.run_id} did not finish within {timeout_s} s"
+        )
+        if self.error is not None:
+            raise self.error
+        assert self.result is not None
+        return self.result
+
+
+@pytest.fixture
+def no_orphans() -> Iterator[list[str]]:
+    """Register run ids; after the test, no process of those runs may be alive."""
+    runs: list[str] = []
+    yield runs
+    left = {r: processes_of(r) for r in runs}
+    assert not any(left.values()), f"orphan processes after the test: {left}"

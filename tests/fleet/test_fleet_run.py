@@ -1,0 +1,85 @@
+"""A real fleet on loopback: the science holds across real asynchrony, per-link delays
+are what the scenario says, and a fleet run's log reads like a sim log."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from delayfleet.analysis.reader import read_log
+from delayfleet.analysis.report import analyze
+from tests.fleet.conftest import Fleet, short
+
+pytestmark = pytest.mark.timeout(180)
+
+
+def rms_edge_error(log_path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(t, RMS over edges of |e_ij|) from the log's ground truth."""
+    log = read_log(log_path)
+    z = log.truth.z
+    edges = log.scenario["formation"]["edges"]
+    e = np.array([np.hypot(*(z[:, i] - z[:, j]).T) - d for i, j, d in edges]).T
+    return log.truth.t, np.sqrt(np.mean(e**2, axis=1))
+
+
+def test_qp2_fleet_bounded_and_converging_none_fleet_grows(
+    tmp_path: Path, no_orphans: list[str]
+) -> None:
+    qp2 = Fleet(short("hexagon", "run.duration_s=12"), tmp_path / "qp2.mcap")
+    no_orphans.append(qp2.run_id)
+    res = qp2.start().join(120)
+    assert res.failures == []
+    report = analyze(read_log(res.out))
+    assert report["run"]["mode"] == "run"
+    assert not report["formation"]["diverged"]
+    t, rms = rms_edge_error(res.out)
+    assert t[-1] == pytest.approx(12.0, abs=0.05)
+    early, late = rms[t < 1.0].mean(), rms[t > t[-1] - 1.0].mean()
+    assert late < 0.5 * early, (early, late)
+    z = read_log(res.out).truth.z
+    assert np.abs(z).max() < 5.0  # bounded: the formation stays near where it started
+
+    none = Fleet(
+        short("hexagon", "run.duration_s=10", "control.passivity=none"), tmp_path / "none.mcap"
+    )
+    no_orphans.append(none.run_id)
+    res = none.start().join(120)
+    report = analyze(read_log(res.out))
+    t, rms = rms_edge_error(res.out)
+    # the nominal law under these delays blows up (DESIGN.md: 20/20 in planning)
+    assert report["formation"]["diverged"] or rms[-1] > 10 * rms[0]
+    assert rms[-1] > rms[t < 1.0].mean()
+
+
+def test_measured_link_delays_match_configuration(tmp_path: Path, no_orphans: list[str]) -> None:
+    """Per directed link, the delay measured from sender stamp to arrival at the agent
+    equals the drawn base delay plus the transport floor.
+
+    Tolerance: with no jitter, measured - configured = relay release error + one
+    client-router-client hop. On this 2-core machine that floor measured 0.3-0.8 ms at
+    the median and under ~3 ms at the mean with other tests running; we allow 5 ms on the
+    mean and 3 ms on the median of every link, and require the realized delay to never be
+    below the configured one by more than 0.5 ms (the relay never releases early).
+    """
+    sc = short("hexagon", "run.duration_s=6", "netem.default.delay_ms={ uniform = [20.0, 200.0] }")
+    fleet = Fleet(sc, tmp_path / "links.mcap")
+    no_orphans.append(fleet.run_id)
+    res = fleet.start().join(120)
+    report = analyze(read_log(res.out))
+    links = report["links"]
+    assert len(links) == 30
+    for link in links:
+        assert link["delivered"] > 100, link
+        assert link["lost"] == 0
+        conf = link["configured_mean_ms"]
+        assert abs(link["measured_mean_ms"] - conf) < 5.0, link
+        assert abs(link["measured_p50_ms"] - conf) < 3.0, link
+    override = next(lk for lk in links if lk["from"] == 0 and lk["to"] == 1)
+    assert override["configured_mean_ms"] == pytest.approx(120.0)
+    log = read_log(res.out)
+    ev = log.link_events
+    assert ev is not None
+    early = ev.released_ns[~ev.lost] - ev.scheduled_ns[~ev.lost]
+    assert early.min() > -0.5e6, "the relay released a message before its scheduled time"
