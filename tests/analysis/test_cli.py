@@ -1,0 +1,159 @@
+"""`delayfleet analyze` and `delayfleet compare` on short real simulations (CliRunner)."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+from typing import Any
+
+import pytest
+from typer.testing import CliRunner
+
+from delayfleet.launch.cli import app
+from delayfleet.launch.sim import simulate
+from delayfleet.scenario import load_scenario
+from delayfleet.world.recorder import Recorder
+
+from .conftest import T0_NS, to_bytes, write_triangle
+
+runner = CliRunner()
+
+
+def analyze_json(*args: str) -> dict[str, Any]:
+    res = runner.invoke(app, ["analyze", *args, "--json"])
+    assert res.exit_code == 0, res.output
+    report = json.loads(res.stdout)  # exactly one JSON object, nothing else on stdout
+    assert isinstance(report, dict)
+    return report
+
+
+@pytest.mark.parametrize("passivity", ["qp2", "dtcbf"])
+def test_analyze_json_of_a_real_sim(sim_logs: dict[str, Path], passivity: str) -> None:
+    r = analyze_json(str(sim_logs[passivity]))
+    for key in ("run", "formation", "passivity", "qp", "filter", "timing", "links", "messages"):
+        assert key in r
+    run = r["run"]
+    assert {k: run[k] for k in ("name", "mode", "passivity", "robots", "seed")} == {
+        "name": "hexagon",
+        "mode": "sim",
+        "passivity": passivity,
+        "robots": 6,
+        "seed": 0,
+    }
+    assert run["duration_s"] == pytest.approx(5.0)
+    form = r["formation"]
+    assert set(form) >= {
+        "final_rms_error_m",
+        "tail_max_abs_error_m",
+        "converged",
+        "time_to_converge_s",
+        "diverged",
+    }
+    # 5 s is far too short for the hexagon to form (it takes about 23 s), but it is bounded
+    assert form["diverged"] is False
+    assert form["converged"] is False
+    assert 0.01 < form["tail_max_abs_error_m"] < 3.0
+    qp = r["qp"]
+    assert qp["solves"] == 6 * 250  # 50 Hz for 5 s, six robots
+    assert qp["failures"] == 0
+    assert 0 < qp["solve_time_us"]["p50"] <= qp["solve_time_us"]["p99"]
+    pas = r["passivity"]
+    assert pas["h0"] == 0.02
+    if passivity == "dtcbf":  # the sampled-data-exact filter keeps the bound ...
+        assert pas["bound_held"] is True
+        assert pas["energy_excess_max"] <= 0.0
+        assert pas["h_min"] >= 0.0
+    else:  # ... the paper's QP leaks energy in sampled data, and the report shows it
+        assert pas["bound_held"] is False
+        assert pas["energy_excess_max"] > 0.0
+        assert pas["h_min"] < 0.0
+    links = r["links"]
+    assert len(links) == 30  # K6, both directions
+    l01 = next(x for x in links if (x["from"], x["to"]) == (0, 1))
+    assert l01["configured_mean_ms"] == 120.0  # the scenario's override of link 0 -> 1
+    for link in links:  # no jitter: every message is delayed by exactly the base delay
+        assert link["measured_mean_ms"] == pytest.approx(link["configured_mean_ms"], abs=1e-5)
+        assert link["sent"] == 250
+        assert link["lost"] == 0
+        assert link["sent"] - 17 <= link["delivered"] <= link["sent"]  # <= 333 ms in flight
+    assert r["timing"] == {"tick_late_ms": None, "missed_ticks": None}
+    assert r["recovered"] is False
+
+
+def test_analyze_prints_a_readable_summary(sim_logs: dict[str, Path]) -> None:
+    res = runner.invoke(app, ["analyze", str(sim_logs["dtcbf"])])
+    assert res.exit_code == 0, res.output
+    out = res.stdout
+    assert out.startswith("hexagon [sim, passivity=dtcbf]  6 robots, 15 edges, 5.00 s")
+    assert "energy bound H_i <= H_i(t0) + h0 held" in out
+    assert "9000" not in out and "1500 ticks, 0 failures" in out
+    assert "30 directed (link_stats)" in out
+
+
+def test_analyze_plots_writes_non_empty_pngs(sim_logs: dict[str, Path], tmp_path: Path) -> None:
+    import matplotlib.image
+
+    out = tmp_path / "figs"
+    r = analyze_json(str(sim_logs["qp2"]), "--plots", str(out))
+    names = sorted(p.name for p in out.iterdir())
+    assert names == [
+        "budget.png",
+        "edges.png",
+        "energy.png",
+        "intervention.png",
+        "trajectories.png",
+    ]
+    assert sorted(Path(p).name for p in r["plots"]) == names
+    for name in names:
+        data = (out / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n"
+        img = matplotlib.image.imread(out / name)
+        assert img.shape[0] > 300 and img.shape[1] > 500
+        assert img[..., :3].std() > 0.05  # not a blank canvas
+
+
+def test_compare_json_and_table(sim_logs: dict[str, Path]) -> None:
+    logs = [str(sim_logs["qp2"]), str(sim_logs["dtcbf"])]
+    res = runner.invoke(app, ["compare", *logs, "--json"])
+    assert res.exit_code == 0, res.output
+    reports = json.loads(res.stdout)
+    assert [x["run"]["passivity"] for x in reports] == ["qp2", "dtcbf"]
+    assert [x["passivity"]["bound_held"] for x in reports] == [False, True]
+    res = runner.invoke(app, ["compare", *logs], env={"COLUMNS": "160"})
+    assert res.exit_code == 0, res.output
+    assert "hexagon/sim/qp2" in res.stdout and "hexagon/sim/dtcbf" in res.stdout
+    bound = next(line for line in res.stdout.splitlines() if "energy bound held" in line)
+    cells = [c.strip() for c in re.split(r"[│|]", bound) if c.strip()]
+    assert cells == ["energy bound held", "no", "yes"]
+    assert "duration [s]" in res.stdout  # units are text, not rich markup
+
+
+def test_analyze_recovers_a_killed_log(tmp_path: Path) -> None:
+    # small chunks, as the fleet's recorder flushes often: a cut loses only the open chunk
+    sc = load_scenario(None, ["run.duration_s=5", "control.passivity=dtcbf"])
+    with Recorder(tmp_path / "full.mcap", chunk_size=1 << 15) as rec:
+        simulate(sc, rec, t0_ns=T0_NS)
+    data = (tmp_path / "full.mcap").read_bytes()
+    cut = tmp_path / "killed.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.7)])
+    r = analyze_json(str(cut))
+    assert r["recovered"] is True
+    assert 0.0 < r["run"]["duration_s"] < 5.0
+    res = runner.invoke(app, ["analyze", str(cut)])
+    assert res.exit_code == 0
+    assert "RECOVERED" in res.stdout
+
+
+def test_missing_or_foreign_logs_exit_with_code_2(tmp_path: Path) -> None:
+    res = runner.invoke(app, ["analyze", str(tmp_path / "nope.mcap")])
+    assert res.exit_code == 2
+    assert "no such file" in res.stderr
+    assert res.stdout == ""
+    foreign = tmp_path / "foreign.mcap"
+    data = to_bytes(write_triangle)
+    foreign.write_bytes(b"not mcap" + data)
+    res = runner.invoke(app, ["compare", str(foreign), str(foreign), "--json"])
+    assert res.exit_code == 2
+    assert "not an MCAP file" in res.stderr
+    assert res.stdout == ""

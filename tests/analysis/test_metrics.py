@@ -1,0 +1,168 @@
+"""Metrics on synthetic arrays with known answers."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from delayfleet.analysis import metrics as M
+
+from .conftest import TRIANGLE
+
+EI = np.array([0, 0, 1])
+EJ = np.array([1, 2, 2])
+D = np.ones(3)
+
+
+def still(z: np.ndarray, records: int) -> np.ndarray:
+    return np.repeat(z[np.newaxis], records, axis=0)
+
+
+def test_formation_exactly_at_target_has_zero_error_and_converges_at_once() -> None:
+    t = np.linspace(0.0, 10.0, 101)
+    m = M.formation_metrics(t, still(TRIANGLE, 101), EI, EJ, D, diverged=False)
+    assert m.final_rms_error_m == pytest.approx(0.0, abs=1e-15)
+    assert m.tail_max_abs_error_m == pytest.approx(0.0, abs=1e-15)
+    assert m.converged is True
+    assert m.time_to_converge_s == 0.0
+    assert m.diverged is False
+
+
+def test_edge_errors_of_a_scaled_triangle() -> None:
+    z = still(1.5 * TRIANGLE, 3)
+    err = M.edge_errors(z, EI, EJ, D)
+    assert err.shape == (3, 3)
+    np.testing.assert_allclose(err, 0.5)
+    np.testing.assert_allclose(M.edge_lengths(z, EI, EJ), 1.5)
+
+
+def test_time_to_converge_of_an_exponential_approach() -> None:
+    # two robots on a line at distance 1 + 0.5 exp(-t); within 5 % of d = 1 once t >= ln 10
+    t = np.round(np.arange(0.0, 10.0 + 1e-9, 0.01), 10)
+    gap = 1.0 + 0.5 * np.exp(-t)
+    z = np.zeros((t.size, 2, 2))
+    z[:, 1, 0] = gap
+    m = M.formation_metrics(t, z, np.array([0]), np.array([1]), np.array([1.0]), diverged=False)
+    assert m.time_to_converge_s == pytest.approx(math.ceil(100 * math.log(10.0)) / 100)
+    assert m.tail_max_abs_error_m == pytest.approx(0.5 * math.exp(-8.0))
+    assert m.final_rms_error_m == pytest.approx(0.5 * math.exp(-10.0))
+    assert m.converged is True
+
+
+def test_time_to_converge_restarts_after_a_late_excursion_and_is_none_if_it_ends_outside() -> None:
+    t = np.arange(10, dtype=np.float64)
+    err = np.zeros((10, 1))
+    err[:3] = 0.2  # outside until t = 3
+    err[6] = -0.06  # a late excursion beyond 5 % of d = 1 at t = 6
+    assert M.time_to_converge(t, err, np.array([1.0])) == 7.0
+    err[-1] = 0.051
+    assert M.time_to_converge(t, err, np.array([1.0])) is None
+    assert M.time_to_converge(np.zeros(0), np.zeros((0, 1)), np.array([1.0])) is None
+
+
+def test_the_tail_is_the_last_fifth_of_the_records() -> None:
+    assert M.tail_start(10) == 8
+    assert M.tail_start(6001) == 6001 - 1201
+    assert M.tail_start(1) == 0
+    assert M.tail_start(0) == 0
+
+
+def test_a_tail_error_above_one_centimetre_is_not_converged() -> None:
+    t = np.linspace(0.0, 1.0, 11)
+    z = still(TRIANGLE, 11)
+    z[-1, 1, 0] += 0.011  # edges 0-1 and 1-2 change by about 1 cm at the very end
+    m = M.formation_metrics(t, z, EI, EJ, D, diverged=False)
+    assert m.tail_max_abs_error_m is not None and m.tail_max_abs_error_m > 0.01
+    assert m.converged is False
+    assert m.time_to_converge_s == 0.0  # still within 5 % of d all along
+
+
+def test_a_diverged_run_never_converges() -> None:
+    t = np.linspace(0.0, 1.0, 11)
+    m = M.formation_metrics(t, still(TRIANGLE, 11), EI, EJ, D, diverged=True)
+    assert m.diverged is True
+    assert m.converged is False
+    assert m.time_to_converge_s is None
+
+
+def test_non_finite_positions_are_never_within_tolerance() -> None:
+    t = np.linspace(0.0, 1.0, 11)
+    z = still(TRIANGLE, 11)
+    z[-1, 0, 0] = np.nan
+    m = M.formation_metrics(t, z, EI, EJ, D, diverged=False)
+    assert m.final_rms_error_m is None
+    assert m.tail_max_abs_error_m is None
+    assert m.converged is False
+    assert m.time_to_converge_s is None
+
+
+def test_no_records_or_no_edges_give_nothing() -> None:
+    m = M.formation_metrics(np.zeros(0), np.zeros((0, 3, 2)), EI, EJ, D, diverged=False)
+    assert (m.final_rms_error_m, m.converged, m.time_to_converge_s) == (None, False, None)
+    e = np.zeros(0, dtype=np.int64)
+    m = M.formation_metrics(np.zeros(3), np.zeros((3, 3, 2)), e, e, np.zeros(0), diverged=False)
+    assert m.tail_max_abs_error_m is None
+
+
+def test_energy_excess_finds_the_violating_robot_and_the_first_time() -> None:
+    t = np.array([0.0, 1.0, 2.0, 3.0])
+    peak = np.array([[0.0, 0.01], [0.01, 0.02], [0.02, 0.035], [0.005, 0.01]])
+    energy0 = np.array([0.0, 0.01])
+    h = [np.array([0.02, 0.01]), np.array([0.03, -0.005])]
+    m = M.energy_metrics(t, peak, energy0, 0.02, h)
+    assert m.energy_excess_max == pytest.approx(0.005)
+    assert m.energy_excess_max_per_robot == pytest.approx([0.0, 0.005])
+    assert m.bound_held is False
+    assert m.robots_violating == 1
+    assert m.first_violation_s == 2.0
+    assert m.h_min == -0.005
+
+
+def test_energy_exactly_at_the_bound_holds() -> None:
+    t = np.array([0.0, 1.0])
+    peak = np.array([[0.0], [0.02 + 1e-17]])
+    m = M.energy_metrics(t, peak, np.zeros(1), 0.02, [])
+    assert m.bound_held is True
+    assert m.robots_violating == 0
+    assert m.first_violation_s is None
+    assert m.h_min is None
+    np.testing.assert_allclose(
+        M.energy_excess(peak, np.zeros(1), 0.02), [[-0.02], [0.0]], atol=1e-15
+    )
+
+
+def test_distribution_ignores_non_finite_values() -> None:
+    d = M.distribution([1.0, 2.0, np.nan, 3.0, np.inf, 4.0])
+    assert d.count == 4
+    assert d.mean == 2.5
+    assert d.p50 == 2.5
+    assert d.max == 4.0
+    assert d.p99 == pytest.approx(np.percentile([1, 2, 3, 4], 99))
+    assert M.distribution([]) == M.Distribution(0, None, None, None, None)
+
+
+def test_qp_metrics_count_fallbacks_and_infeasible_as_failures() -> None:
+    s0 = np.array(["inactive", "active", "fallback_closed_form"])
+    s1 = np.array(["infeasible", "active"])
+    m = M.qp_metrics([s0, s1], [np.array([1.0, 2.0, 3.0]), np.array([4.0, 100.0])])
+    assert m.solves == 5
+    assert m.failures == 2
+    assert m.status_counts == {
+        "active": 2,
+        "fallback_closed_form": 1,
+        "inactive": 1,
+        "infeasible": 1,
+    }
+    assert m.active_fraction == pytest.approx(0.4)
+    assert m.solve_time_us.p50 == 3.0
+    assert m.solve_time_us.max == 100.0
+    empty = M.qp_metrics([], [])
+    assert (empty.solves, empty.failures, empty.active_fraction) == (0, 0, None)
+
+
+def test_intervention_is_the_norm_of_the_change() -> None:
+    u_hat = np.array([[3.0, 4.0], [1.0, 1.0]])
+    u_t = np.array([[0.0, 0.0], [1.0, 1.0]])
+    np.testing.assert_allclose(M.intervention(u_t, u_hat), [5.0, 0.0])
