@@ -34,7 +34,7 @@ from delayfleet.keys import Keys, new_run_id
 from delayfleet.scenario import Scenario
 from delayfleet.wire import ProgressMsg, StartMsg, StopMsg
 
-__all__ = ["ChildFailure", "FleetOptions", "FleetResult", "run_fleet"]
+__all__ = ["ChildFailure", "FleetOptions", "FleetResult", "run_fleet", "run_processes"]
 
 START_MARGIN_S = 0.3  # t0 = ready time + this, so every role hears ctl/start before t0
 STOP_GRACE_S = 4.0  # after ctl/stop, SIGTERM; after as long again, SIGKILL
@@ -332,3 +332,22 @@ def _describe(what: str, failures: list[ChildFailure]) -> str:
         if f.stderr_tail:
             parts.extend("    | " + line for line in f.stderr_tail.splitlines())
     return "\n".join(parts)
+
+
+def run_processes(run_id: str) -> dict[int, list[str]]:
+    """Live processes (pid -> command line) whose command line names this run id (Linux /proc)."""
+    found: dict[int, list[str]] = {}
+    me = os.getpid()
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit() or int(entry) == me:
+            continue
+        try:
+            with open(f"/proc/{entry}/cmdline", "rb") as f:
+                cmd = [p.decode(errors="replace") for p in f.read().split(b"\0") if p]
+            with open(f"/proc/{entry}/stat") as f:
+                state = f.read().rsplit(")", 1)[1].split()[0]
+        except (OSError, IndexError):
+            continue
+        if state != "Z" and run_id in cmd:
+            found[int(entry)] = cmd
+    return found

@@ -4,7 +4,6 @@ that no process of the run survives it."""
 
 from __future__ import annotations
 
-import os
 import threading
 from collections.abc import Iterator
 from pathlib import Path
@@ -12,38 +11,19 @@ from pathlib import Path
 import pytest
 
 from delayfleet.keys import new_run_id
-from delayfleet.launch.fleet import FleetOptions, FleetResult, run_fleet
+from delayfleet.launch.fleet import FleetOptions, FleetResult, run_fleet, run_processes
 from delayfleet.scenario import Scenario, load_scenario
 
 
 def processes_of(run_id: str) -> list[int]:
     """PIDs of live processes whose command line names this run id."""
-    pids = []
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit() or int(entry) == os.getpid():
-            continue
-        try:
-            with open(f"/proc/{entry}/cmdline", "rb") as f:
-                cmd = f.read().split(b"\0")
-            with open(f"/proc/{entry}/stat") as f:
-                state = f.read().rsplit(")", 1)[1].split()[0]
-        except OSError:
-            continue
-        if state != "Z" and run_id.encode() in cmd:
-            pids.append(int(entry))
-    return pids
+    return sorted(run_processes(run_id))
 
 
 def pid_of(run_id: str, *args: str) -> int | None:
     """PID of the live process of this run whose command line holds ``args`` in order."""
-    want = [a.encode() for a in args]
-    for pid in processes_of(run_id):
-        try:
-            with open(f"/proc/{pid}/cmdline", "rb") as f:
-                cmd = f.read().split(b"\0")
-        except OSError:
-            continue
-        if any(cmd[k : k + len(want)] == want for k in range(len(cmd))):
+    for pid, cmd in run_processes(run_id).items():
+        if any(cmd[k : k + len(args)] == list(args) for k in range(len(cmd))):
             return pid
     return None
 

@@ -1,0 +1,206 @@
+"""``delayfleet bench fleet``: what real asynchrony costs on this machine, measured.
+
+For growing fleets it runs a real fleet (one process per robot, a relay, a world) and
+reports, from one run each: tick lateness p50/p99 and the share of ticks more than 5 ms
+late, missed ticks, filter solve time, the relay's release error (released - scheduled)
+p50/p99, the delivered delay minus the configured one p50/p99, CPU share and resident
+memory per process kind. A zero-delay run of the bundled hexagon gives the latency
+floor from an agent's publish to the delivery at its neighbour (two Zenoh hops and the
+relay). Figures are distributions from one run: this machine is shared and noisy.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from delayfleet.analysis.reader import read_log
+from delayfleet.keys import new_run_id
+from delayfleet.launch.fleet import FleetOptions, run_fleet, run_processes
+from delayfleet.scenario import Scenario, load_scenario, parse_scenario
+
+__all__ = ["bench_fleet", "ring_scenario"]
+
+_TICK = os.sysconf("SC_CLK_TCK")
+_PAGE = os.sysconf("SC_PAGE_SIZE")
+
+
+def ring_scenario(
+    n: int, duration_s: float, neighbours: int = 3, passivity: str = "qp2"
+) -> Scenario:
+    """N robots on a circle (0.3 m apart), each linked to its ``neighbours`` nearest on each
+    side (2 x neighbours links per robot), delays U[0, 100] ms per link."""
+    radius = 0.3 * n / (2 * np.pi)
+    pts = [
+        [
+            round(radius * float(np.cos(2 * np.pi * k / n)), 6),
+            round(radius * float(np.sin(2 * np.pi * k / n)), 6),
+        ]
+        for k in range(n)
+    ]
+    hops = min(neighbours, (n - 1) // 2)
+    edges = sorted(
+        {(min(i, (i + h) % n), max(i, (i + h) % n)) for i in range(n) for h in range(1, hops + 1)}
+    )
+    box = radius + 0.5
+    return parse_scenario(
+        {
+            "run": {"name": f"ring{n}", "duration_s": duration_s, "seed": 0},
+            "formation": {"gain": 1.0, "points": pts, "edges": [list(e) for e in edges]},
+            "start": {"random": {"box": [[-box, -box], [box, box]], "min_separation": 0.1}},
+            "control": {"passivity": passivity},
+            "netem": {"default": {"delay_ms": {"uniform": [0.0, 100.0]}}},
+        },
+        f"<ring of {n}>",
+    )
+
+
+@dataclass
+class _ProcSample:
+    role: str
+    first_cpu_s: float
+    first_t: float
+    last_cpu_s: float
+    last_t: float
+    rss_max_mb: float
+
+
+def _role(cmd: list[str]) -> str:
+    for name in ("agent", "world", "netem"):
+        if name in cmd:
+            return name
+    return "other"
+
+
+@dataclass
+class _CpuSampler:
+    run_id: str
+    period_s: float = 0.5
+    seen: dict[int, _ProcSample] = field(default_factory=dict)
+    _stop: threading.Event = field(default_factory=threading.Event)
+
+    def sample(self) -> None:
+        now = time.monotonic()
+        for pid, cmd in run_processes(self.run_id).items():
+            try:
+                with open(f"/proc/{pid}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+                cpu = (int(fields[11]) + int(fields[12])) / _TICK
+                rss = int(fields[21]) * _PAGE / 2**20
+            except (OSError, IndexError, ValueError):
+                continue
+            s = self.seen.get(pid)
+            if s is None:
+                self.seen[pid] = _ProcSample(_role(cmd), cpu, now, cpu, now, rss)
+            else:
+                s.last_cpu_s, s.last_t, s.rss_max_mb = cpu, now, max(s.rss_max_mb, rss)
+
+    def run(self) -> None:
+        while not self._stop.wait(self.period_s):
+            self.sample()
+
+    def per_role(self) -> dict[str, dict[str, float]]:
+        out: dict[str, dict[str, float]] = {}
+        for role in sorted({s.role for s in self.seen.values()}):
+            ss = [s for s in self.seen.values() if s.role == role and s.last_t - s.first_t > 1.0]
+            if not ss:
+                continue
+            shares = [100 * (s.last_cpu_s - s.first_cpu_s) / (s.last_t - s.first_t) for s in ss]
+            out[role] = {
+                "processes": len(ss),
+                "cpu_pct_mean": float(np.mean(shares)),
+                "cpu_pct_total": float(np.sum(shares)),
+                "rss_mb_mean": float(np.mean([s.rss_max_mb for s in ss])),
+            }
+        return out
+
+
+def _pcts(values: np.ndarray) -> dict[str, float | None]:
+    v = values[np.isfinite(values)]
+    if v.size == 0:
+        return {"p50": None, "p99": None}
+    return {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99))}
+
+
+def measure(sc: Scenario, workdir: Path) -> dict[str, Any]:
+    """Run one fleet and return its timing figures."""
+    run_id = new_run_id()
+    sampler = _CpuSampler(run_id)
+    thread = threading.Thread(target=sampler.run, daemon=True)
+    thread.start()
+    out = workdir / f"{sc.run.name}-{run_id}.mcap"
+    try:
+        res = run_fleet(sc, FleetOptions(out=out, run_id=run_id, ready_timeout_s=120.0))
+    finally:
+        sampler._stop.set()
+        thread.join()
+    log = read_log(out)
+    late = np.concatenate([d.tick_late_ms for d in log.diag.values()]) if log.diag else np.zeros(0)
+    solve = (
+        np.concatenate([d.solve_time_us for d in log.diag.values()]) if log.diag else np.zeros(0)
+    )
+    missed = sum(int(d.missed_ticks[-1]) for d in log.diag.values() if len(d))
+    ticks = int(late.size)
+    ev = log.link_events
+    release_err = np.zeros(0)
+    if ev is not None:
+        ok = ~ev.lost
+        release_err = (ev.released_ns[ok] - ev.scheduled_ns[ok]) * 1e-6
+    base = {
+        (int(lk["from"]), int(lk["to"])): float(lk["configured_mean_ms"])
+        for lk in log.info.get("links", [])
+    }
+    excess = [
+        dl.delay_ms - np.array([base[(int(s), dst)] for s in dl.src])
+        for dst, dl in log.deliveries.items()
+        if dl.src.size
+    ]
+    delivery_excess = np.concatenate(excess) if excess else np.zeros(0)
+    delivered = (
+        np.concatenate([dl.delay_ms for dl in log.deliveries.values()])
+        if log.deliveries
+        else np.zeros(0)
+    )
+    return {
+        "robots": sc.robots,
+        "links": len(sc.netem.links),
+        "failures": len(res.failures),
+        "ticks": ticks,
+        "tick_late_ms": _pcts(late),
+        "late_over_5ms_pct": float(100 * np.mean(late > 5.0)) if ticks else None,
+        "missed_ticks": missed,
+        "missed_pct": 100 * missed / max(1, ticks + missed),
+        "solve_time_us": _pcts(solve),
+        "relay_release_error_ms": _pcts(release_err),
+        "delivery_minus_configured_ms": _pcts(delivery_excess),
+        "delivery_ms": _pcts(delivered),
+        "cpu": sampler.per_role(),
+        "wall_s": res.wall_s,
+    }
+
+
+def bench_fleet(sizes: list[int], duration_s: float, report: Any = print) -> list[dict[str, Any]]:
+    """Measure the zero-delay floor on the hexagon, then ring fleets of the given sizes."""
+    results = []
+    with tempfile.TemporaryDirectory(prefix="delayfleet-bench-") as tmp:
+        floor_sc = load_scenario(
+            "hexagon",
+            [f"run.duration_s={duration_s}", "netem.default.delay_ms=0.0", "netem.link=[]"],
+        )
+        floor = measure(floor_sc, Path(tmp))
+        floor["name"] = "hexagon, zero delay"
+        report(floor)
+        results.append(floor)
+        for n in sizes:
+            r = measure(ring_scenario(n, duration_s), Path(tmp))
+            r["name"] = f"ring of {n}"
+            report(r)
+            results.append(r)
+    return results
