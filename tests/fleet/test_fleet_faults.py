@@ -78,6 +78,26 @@ def test_kill_minus_9_of_one_agent(tmp_path: Path, no_orphans: list[str]) -> Non
         assert log.diag[i].t[-1] > 7.5
 
 
+def test_on_failure_abort_stops_the_run(tmp_path: Path, no_orphans: list[str]) -> None:
+    fleet = Fleet(
+        short("hexagon", "run.duration_s=30"), tmp_path / "abort.mcap", on_failure="abort"
+    )
+    no_orphans.append(fleet.run_id)
+    fleet.start()
+    wait_for(lambda: (tmp_path / "abort.mcap").exists(), 60, "the log")
+    time.sleep(1.5)
+    pid = pid_of(fleet.run_id, "--id", "4")
+    assert pid is not None
+    os.kill(pid, signal.SIGKILL)
+    res = fleet.join(60)
+    assert res.stop_reason.startswith("aborted")
+    assert "agent/4 exited with code -9" in res.stop_reason
+    assert finished(res.out)
+    log = read_log(res.out)
+    assert log.truth.t[-1] < 15.0
+    assert any(e["kind"] == "stop" and "aborted" in e["detail"] for e in log.events)
+
+
 def _garbage(keys: Keys) -> list[tuple[str, bytes]]:
     def v(d: dict[str, object]) -> bytes:
         packed: bytes = msgpack.packb({"v": WIRE_VERSION, **d})

@@ -64,7 +64,7 @@ def test_measured_link_delays_match_configuration(tmp_path: Path, no_orphans: li
     below the configured one by more than 0.5 ms (the relay never releases early).
     """
     sc = short("hexagon", "run.duration_s=6", "netem.default.delay_ms={ uniform = [20.0, 200.0] }")
-    fleet = Fleet(sc, tmp_path / "links.mcap")
+    fleet = Fleet(sc, tmp_path / "links.mcap", shards=2)  # two relay shards split the links
     no_orphans.append(fleet.run_id)
     res = fleet.start().join(120)
     report = analyze(read_log(res.out))
@@ -83,3 +83,9 @@ def test_measured_link_delays_match_configuration(tmp_path: Path, no_orphans: li
     assert ev is not None
     early = ev.released_ns[~ev.lost] - ev.scheduled_ns[~ev.lost]
     assert early.min() > -0.5e6, "the relay released a message before its scheduled time"
+    # each shard relayed exactly the links whose destination it owns
+    assert {"netem/0", "netem/1"} <= set(log.stats)
+    assert set(ev.dst[ev.dst % 2 == 0]) == {0, 2, 4} and set(ev.dst[ev.dst % 2 == 1]) == {1, 3, 5}
+    released = {r: log.stats[f"netem/{r}"]["released"] for r in (0, 1)}
+    assert released[0] == int(np.sum(~ev.lost & (ev.dst % 2 == 0)))
+    assert released[1] == int(np.sum(~ev.lost & (ev.dst % 2 == 1)))
