@@ -17,6 +17,7 @@ from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
     "BOUND_TOLERANCE",
+    "CHANGE_EPS",
     "CONVERGED_TOLERANCE_M",
     "FAILURE_STATUSES",
     "SETTLE_FRACTION",
@@ -25,6 +26,7 @@ __all__ = [
     "EnergyMetrics",
     "FormationMetrics",
     "QpMetrics",
+    "changed_fraction",
     "distribution",
     "edge_errors",
     "edge_lengths",
@@ -50,6 +52,9 @@ BOUND_TOLERANCE = 1e-12
 """Energy bound held: H_i(t) - H_i(t0) - h0 <= this [J/kg] (float rounding only)."""
 FAILURE_STATUSES = ("fallback_closed_form", "infeasible")
 """Filter statuses that count as a QP failure."""
+CHANGE_EPS = 1e-6
+"""A tick changed the input if |u_t - u_hat| > this [m/s^2] or sigma > this [1/s]: above
+the interior-point residue of PIQP (~1e-9), which the filter status counts as active."""
 
 
 def _finite(values: ArrayLike) -> F64:
@@ -304,3 +309,23 @@ def intervention(u_t: F64, u_hat: F64) -> F64:
     """|u_t - u_hat| per tick, (K,) [m/s^2] from (K, 2) inputs: how much the filter changed."""
     diff = u_t - u_hat
     return np.asarray(np.hypot(diff[:, 0], diff[:, 1]), dtype=np.float64)
+
+
+def changed_fraction(
+    u_t: Sequence[F64], u_hat: Sequence[F64], sigma: Sequence[F64], eps: float = CHANGE_EPS
+) -> float | None:
+    """Share of ticks where the filter changed the input by more than ``eps``.
+
+    Parameters
+    ----------
+    u_t, u_hat: per robot, (K, 2) inputs [m/s^2].
+    sigma: per robot, (K,) damping injection [1/s].
+    eps: threshold for both |u_t - u_hat| [m/s^2] and sigma [1/s].
+    """
+    changed = 0
+    ticks = 0
+    for ut, uh, sg in zip(u_t, u_hat, sigma, strict=True):
+        with np.errstate(invalid="ignore"):
+            changed += int(np.count_nonzero((intervention(ut, uh) > eps) | (sg > eps)))
+        ticks += int(ut.shape[0])
+    return changed / ticks if ticks else None

@@ -37,6 +37,8 @@ def _title(log: LogData, what: str) -> str:
     passivity = (sc.get("control") or {}).get("passivity", "?")
     mode = log.info.get("mode", "?")
     note = " (recovered)" if log.recovered else ""
+    if any(e.get("kind") == "diverged" for e in log.events):
+        note += " DIVERGED"
     return f"{what}: {name}, {mode}, passivity={passivity}{note}"
 
 
@@ -159,6 +161,23 @@ def write_plots(log: LogData, out_dir: str | Path) -> list[Path]:
         excess = M.energy_excess(truth.energy_peak, truth.energy[0], float(h0))
         for r in range(n):
             ax.plot(t, excess[:, r], lw=1.0, color=colours[r], label=f"robot {r}")
+        finite = excess[np.isfinite(excess)]
+        if finite.size:  # a tiny violation is invisible at this scale: say it in words
+            k = np.unravel_index(
+                int(np.nanargmax(np.where(np.isfinite(excess), excess, -np.inf))), excess.shape
+            )
+            worst = float(excess[k])
+            verdict = "bound held" if worst <= M.BOUND_TOLERANCE else "bound VIOLATED"
+            ax.text(
+                0.99,
+                0.03,
+                f"max excess {worst:.3g} J/kg (robot {k[1]}, t = {t[k[0]]:.2f} s): {verdict}",
+                transform=ax.transAxes,
+                ha="right",
+                va="bottom",
+                fontsize=8,
+                bbox={"facecolor": "white", "alpha": 0.8, "edgecolor": "0.7"},
+            )
     ax.axhline(0.0, color="red", ls="--", lw=1.0, label="bound\n(violated above)")
     ax.set_xlabel("time t [s]")
     ax.set_ylabel("peak H_i - H_i(t0) - h0 [J/kg]")

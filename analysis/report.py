@@ -12,7 +12,8 @@ is always present; a value is null when the log cannot tell, e.g. timing in a si
     passivity  h0, h_min, energy_excess_max, energy_excess_max_per_robot, bound_held,
                robots_violating, first_violation_s
     qp         solves, failures, status_counts, solve_time_us{mean, p50, p99, max}
-    filter     active_fraction, intervention_mean, intervention_max,
+    filter     active_fraction (status "active"), changed_fraction (|u_t - u_hat| or
+               sigma > 1e-6), intervention_mean, intervention_max,
                intervention_mean_per_robot, sigma_max, stale_tick_fraction
     timing     tick_late_ms{mean, p50, p99, max} | null, missed_ticks | null
     links      [{from, to, configured_mean_ms, measured_mean_ms, measured_p50_ms,
@@ -20,6 +21,7 @@ is always present; a value is null when the log cannot tell, e.g. timing in a si
     link_summary  source, count, sent, delivered, lost, max_abs_mean_error_ms
     netem      messages, lost, release_error_ms{...} | null (run logs with /netem/events)
     messages   invalid, invalid_by_role, commands
+    stats      {role: last counters} | null (run logs: ticks, missed_ticks, late_steps, ...)
     events     counts{kind: n}, faults[...]
 
 Units are in the key names (``_m``, ``_s``, ``_ms``, ``_us``); energies are J/kg.
@@ -143,8 +145,13 @@ def _filter(log: LogData) -> dict[str, Any]:
         ticks += len(dg)
     overall = M.distribution(np.concatenate(all_iv) if all_iv else np.zeros(0))
     qp = M.qp_metrics([d.status for d in log.diag.values()], [])
+    diags = list(log.diag.values())
+    changed = M.changed_fraction(
+        [dg.u_t for dg in diags], [dg.u_hat for dg in diags], [dg.sigma for dg in diags]
+    )
     return {
         "active_fraction": qp.active_fraction,
+        "changed_fraction": changed,
         "intervention_mean": overall.mean,
         "intervention_max": overall.max,
         "intervention_mean_per_robot": per_robot,
@@ -303,6 +310,7 @@ def analyze(log: LogData) -> Report:
         "link_summary": link_summary,
         "netem": _netem(log),
         "messages": _messages(log),
+        "stats": log.stats or None,
         "events": events,
     }
     out: Report = _plain(report)
@@ -335,6 +343,10 @@ def _num(v: Any, fmt: str = ".3g", unit: str = "") -> str:
     if isinstance(v, int):
         return f"{v}{unit}"
     return f"{v:{fmt}}{unit}"
+
+
+def _pct(v: Any) -> str:
+    return "n/a" if v is None else f"{100 * v:.1f} %"
 
 
 def _mm(v: Any) -> str:
@@ -391,8 +403,8 @@ def format_summary(report: Report) -> str:
     )
     st = qp["solve_time_us"] or {}
     lines.append(
-        f"  filter     {qp['solves']} ticks, {qp['failures']} failures, active "
-        f"{_num(None if flt['active_fraction'] is None else 100 * flt['active_fraction'], '.1f', ' %')}; "
+        f"  filter     {qp['solves']} ticks, {qp['failures']} failures, status active "
+        f"{_pct(flt['active_fraction'])} (changed u by > 1e-6: {_pct(flt['changed_fraction'])}); "
         f"mean |u_t - u_hat| {_num(flt['intervention_mean'], '.3g')} m/s^2; "
         f"solve p50 {_num(st.get('p50'), '.1f')} us, p99 {_num(st.get('p99'), '.1f')} us"
     )

@@ -166,3 +166,12 @@ def test_intervention_is_the_norm_of_the_change() -> None:
     u_hat = np.array([[3.0, 4.0], [1.0, 1.0]])
     u_t = np.array([[0.0, 0.0], [1.0, 1.0]])
     np.testing.assert_allclose(M.intervention(u_t, u_hat), [5.0, 0.0])
+
+
+def test_changed_fraction_ignores_solver_residue() -> None:
+    u_hat = np.zeros((4, 2))
+    u_t = np.array([[1e-10, 0.0], [0.0, 0.0], [0.5, 0.0], [0.0, 0.0]])
+    sigma = np.array([1e-9, 0.0, 0.0, 0.3])
+    # tick 0: PIQP residue only; tick 2 changed u_t; tick 3 injected damping
+    assert M.changed_fraction([u_t], [u_hat], [sigma]) == 0.5
+    assert M.changed_fraction([], [], []) is None

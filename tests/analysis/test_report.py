@@ -60,6 +60,7 @@ def test_a_triangle_at_its_target_reports_zero_error_and_convergence() -> None:
     assert r["timing"] == {"tick_late_ms": None, "missed_ticks": None}
     assert r["netem"] is None
     assert r["messages"] == {"invalid": None, "invalid_by_role": None, "commands": None}
+    assert r["stats"] is None
     assert r["recovered"] is False
     # links known only from /run/info: configured, nothing measured
     assert len(r["links"]) == 6
@@ -159,6 +160,7 @@ def test_run_log_extras_are_reported() -> None:
     assert r["messages"]["invalid"] == 3 + 3
     assert r["messages"]["invalid_by_role"] == {"agent-0": 3, "world": 3}
     assert r["messages"]["commands"] == 1
+    assert r["stats"]["world"] == {"invalid": {"cmd": 2, "diag": 1}, "steps": 10}
     links = {(x["from"], x["to"]): x for x in r["links"]}
     l01 = links[(0, 1)]
     assert l01["source"] == "delivery"
