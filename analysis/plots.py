@@ -163,15 +163,14 @@ def write_plots(log: LogData, out_dir: str | Path) -> list[Path]:
             ax.plot(t, excess[:, r], lw=1.0, color=colours[r], label=f"robot {r}")
         finite = excess[np.isfinite(excess)]
         if finite.size:  # a tiny violation is invisible at this scale: say it in words
-            k = np.unravel_index(
-                int(np.nanargmax(np.where(np.isfinite(excess), excess, -np.inf))), excess.shape
-            )
-            worst = float(excess[k])
+            flat = int(np.argmax(np.where(np.isfinite(excess), excess, -np.inf)))
+            row, robot = divmod(flat, excess.shape[1])
+            worst = float(excess[row, robot])
             verdict = "bound held" if worst <= M.BOUND_TOLERANCE else "bound VIOLATED"
             ax.text(
                 0.99,
                 0.03,
-                f"max excess {worst:.3g} J/kg (robot {k[1]}, t = {t[k[0]]:.2f} s): {verdict}",
+                f"max excess {worst:.3g} J/kg (robot {robot}, t = {t[row]:.2f} s): {verdict}",
                 transform=ax.transAxes,
                 ha="right",
                 va="bottom",
