@@ -17,7 +17,7 @@ Times are integer nanoseconds of the shared clock.
 from __future__ import annotations
 
 import heapq
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Generic, TypeVar
 
 import numpy as np
@@ -125,36 +125,30 @@ def build_links(scenario: Scenario) -> dict[tuple[int, int], LinkModel]:
     }
 
 
-@dataclass(order=True)
-class _Entry(Generic[T]):
-    release_ns: int
-    tie: int
-    item: T = field(compare=False)
-
-
 class DelayLine(Generic[T]):
     """Messages waiting for their release time (a heap; ties released in push order)."""
 
     def __init__(self) -> None:
-        self._heap: list[_Entry[T]] = []
+        # (release_ns, push count, item): the unique count breaks ties, items never compare
+        self._heap: list[tuple[int, int, T]] = []
         self._count = 0
 
     def __len__(self) -> int:
         return len(self._heap)
 
     def push(self, release_ns: int, item: T) -> None:
-        heapq.heappush(self._heap, _Entry(release_ns, self._count, item))
+        heapq.heappush(self._heap, (release_ns, self._count, item))
         self._count += 1
 
     def next_release_ns(self) -> int | None:
-        return self._heap[0].release_ns if self._heap else None
+        return self._heap[0][0] if self._heap else None
 
     def pop_due(self, now_ns: int) -> list[tuple[int, T]]:
         """Every (release_ns, item) with release_ns <= now_ns, in release order."""
         out: list[tuple[int, T]] = []
-        while self._heap and self._heap[0].release_ns <= now_ns:
-            e = heapq.heappop(self._heap)
-            out.append((e.release_ns, e.item))
+        while self._heap and self._heap[0][0] <= now_ns:
+            release, _, item = heapq.heappop(self._heap)
+            out.append((release, item))
         return out
 
 
