@@ -13,7 +13,7 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-from delayfleet.errors import DelayfleetError
+from delayfleet.errors import DelayfleetError, LogError
 from delayfleet.scenario import Scenario, bundled_scenarios, load_scenario
 
 __all__ = ["app", "main"]
@@ -96,7 +96,11 @@ def sim(
     with errors_to_exit():
         sc = load_scenario(scenario, set_ or [])
         path = out_path or default_log_path(sc, "sim")
-        with Recorder(path) as rec, _progress(sc, quiet) as progress:
+        # small chunks flushed every second: an interrupted sim still leaves a readable log
+        with (
+            Recorder(path, chunk_size=256 << 10, flush_every_s=1.0) as rec,
+            _progress(sc, quiet) as progress,
+        ):
             result = simulate(sc, rec, progress=progress)
         verdict = f"[red]diverged[/]: {result.diverged}" if result.diverged else "completed"
         err.print(
@@ -194,6 +198,8 @@ def compare_cmd(
     from delayfleet.analysis.report import analyze_log, report_json
 
     with errors_to_exit():
+        if len(logs) < 2:
+            raise LogError(f"compare needs two or more logs, got {len(logs)} (use analyze for one)")
         reports = [analyze_log(p) for p in logs]
         if json_:
             typer.echo(report_json(reports))

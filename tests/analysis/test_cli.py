@@ -157,3 +157,9 @@ def test_missing_or_foreign_logs_exit_with_code_2(tmp_path: Path) -> None:
     assert res.exit_code == 2
     assert "not an MCAP file" in res.stderr
     assert res.stdout == ""
+
+
+def test_compare_needs_two_logs(sim_logs: dict[str, Path]) -> None:
+    res = runner.invoke(app, ["compare", str(sim_logs["qp2"])])
+    assert res.exit_code == 2
+    assert "two or more logs" in res.stderr
