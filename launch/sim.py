@@ -139,7 +139,7 @@ def simulate(
         if t >= end_ns:
             break
         due: list[tuple[int, int]] = []
-        while ticks_heap[0][0] == t:
+        while ticks_heap and ticks_heap[0][0] == t:
             _, i, k = heapq.heappop(ticks_heap)
             due.append((i, k))
         for i, _k in due:  # publish first: a zero-delay link delivers at this very instant
