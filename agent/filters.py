@@ -52,8 +52,6 @@ __all__ = [
 Vec = NDArray[np.float64]
 Status = Literal["ok", "inactive", "active", "fallback_closed_form", "infeasible"]
 
-_X_EPS = 1e-12  # |x|^2 below this counts as "at rest" [m^2/s^2]
-
 
 @dataclass(frozen=True)
 class FilterOutput:
@@ -98,19 +96,29 @@ def qp_closed_form(
     if g0 >= 0 the filter is inactive; otherwise, for qp2,
     sigma = -g0 / (kappa + |x|^2) and u_t = u_hat + g0 kappa x / (|x|^2 (kappa + |x|^2));
     for qp1, u_t = u_hat + g0 x / |x|^2. At x = 0 the constraint does not depend on the
-    input: it holds iff h >= 0 (else ``infeasible``, zero input).
+    input: it holds iff h >= 0 (else ``infeasible``, zero input). For any x != 0 the QP is
+    feasible and its exact solution is returned, computed with x / |x| so that it neither
+    underflows nor divides by zero as x -> 0. The correction is |g0| / |x| <= |u_hat| +
+    a |x| when h >= 0; with h < 0 it grows like alpha |h| / |x|, which the controller never
+    meets (its h = h0 + H(t0) - H >= -|x|^2 / 2). Should it overflow, the result is
+    ``infeasible`` (zero input), never a non-finite input.
     """
     xx = float(x @ x)
     g0 = damping * xx + alpha * h - float(x @ u_hat)
     if g0 >= 0.0:
         return u_hat.copy(), 0.0, "inactive"
-    if xx < _X_EPS:
+    norm = math.hypot(float(x[0]), float(x[1]))
+    if norm == 0.0:
         return np.zeros(2), 0.0, "infeasible"
+    e = x / norm
     if with_sigma:
         sigma = -g0 / (kappa + xx)
-        u_t = u_hat + (g0 * kappa / (xx * (kappa + xx))) * x
-        return u_t, sigma, "active"
-    return u_hat + (g0 / xx) * x, 0.0, "active"
+        u_t = u_hat + (g0 / norm) * (kappa / (kappa + xx)) * e
+    else:
+        sigma, u_t = 0.0, u_hat + (g0 / norm) * e
+    if not (math.isfinite(sigma) and np.all(np.isfinite(u_t))):
+        return np.zeros(2), 0.0, "infeasible"
+    return u_t, sigma, "active"
 
 
 def passivity_qp(
@@ -119,22 +127,33 @@ def passivity_qp(
     """qp2 (w = (u_t, sigma)) or qp1 (w = u_t) in PIQP's form.
 
     |u_t - u_hat|^2 + kappa sigma^2 = 1/2 w' (2W) w - 2 (W w0)' w + const, W = diag(1, 1, kappa);
-    the constraint g >= 0 is x^T u_t - |x|^2 sigma <= a|x|^2 + alpha h.
+    the constraint g >= 0 is x^T u_t - |x|^2 sigma <= a|x|^2 + alpha h, divided by |x|
+    (when x != 0) so that its row has unit norm in u_t: PIQP's absolute tolerance (1e-9)
+    on an unscaled row of norm |x| ~ 1e-6 let it report PIQP_SOLVED for inputs that
+    violate the constraint by far more than the closed form's rounding.
+
+    For qp2 with kappa < 1 the cost is also multiplied by 1/sqrt(kappa) (same minimizer),
+    so the diagonal of P is balanced around 1: with kappa = 1e-9 the multiplier is otherwise
+    O(kappa), PIQP's duality-gap test then leaves the constraint slack, and the applied
+    input came out wrong by up to ~3e-3 (relative); balanced, < 1e-6 (tests/test_qp.py).
     """
     xx = float(x @ x)
-    rhs = np.array([damping * xx + alpha * h])
+    norm = math.hypot(float(x[0]), float(x[1]))
+    scale = 1.0 / norm if norm > 1e-100 else 1.0  # (1/norm must stay finite)
+    rhs = np.array([(damping * xx + alpha * h) * scale])
     if with_sigma:
+        f = 1.0 / math.sqrt(min(kappa, 1.0))
         return QpProblem(
-            P=np.diag([2.0, 2.0, 2.0 * kappa]),
-            c=np.array([-2.0 * u_hat[0], -2.0 * u_hat[1], 0.0]),
-            G=np.array([[x[0], x[1], -xx]]),
+            P=np.diag([2.0 * f, 2.0 * f, 2.0 * kappa * f]),
+            c=np.array([-2.0 * f * u_hat[0], -2.0 * f * u_hat[1], 0.0]),
+            G=np.array([[x[0] * scale, x[1] * scale, -xx * scale]]),
             h_u=rhs,
             x_l=np.array([-np.inf, -np.inf, 0.0]),
         )
     return QpProblem(
         P=np.diag([2.0, 2.0]),
         c=-2.0 * u_hat,
-        G=np.array([[x[0], x[1]]]),
+        G=np.array([[x[0] * scale, x[1] * scale]]),
         h_u=rhs,
         x_l=np.array([-np.inf, -np.inf]),
     )
@@ -222,7 +241,10 @@ def solve_passivity(
             u_t = sol.x[:2].copy()
             sigma = max(float(sol.x[2]), 0.0) if with_sigma else 0.0
             g = passivity_constraint(x, u_t, sigma, damping, alpha, h)
-            moved = bool(np.any(np.abs(u_t - u_hat) > 1e-7)) or sigma > 1e-9
+            # judged on the applied input u_t - sigma x: an interior-point sigma of ~1e-7 on
+            # an inactive bound (or a sigma at x = 0) changes nothing the robot receives
+            tol = 1e-6 * (1.0 + float(np.abs(u_hat).max()))
+            moved = bool(np.any(np.abs(u_t - sigma * x - u_hat) > tol))
             return FilterOutput(
                 u_t,
                 sigma,

@@ -184,12 +184,9 @@ class JitterSpec:
     shape: float  # pareto tail index
 
     def to_toml(self) -> dict[str, Any]:
-        if self.dist == "none":
-            return {"dist": "none"}
-        out: dict[str, Any] = {"dist": self.dist, "scale_ms": self.scale_ms}
-        if self.dist == "pareto":
-            out["shape"] = self.shape
-        return out
+        # every field, even those the distribution ignores: the resolved scenario must
+        # parse back to an equal one (a dropped ``shape`` or ``scale_ms`` would not)
+        return {"dist": self.dist, "scale_ms": self.scale_ms, "shape": self.shape}
 
 
 @dataclass(frozen=True)

@@ -13,6 +13,8 @@ the filter's sigma here: -sigma x(t) acts continuously). For a held input the so
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -21,14 +23,26 @@ __all__ = ["energy", "step"]
 Arr = NDArray[np.float64]
 
 
+# 1 / (k + 2)! for k = 0..11: phi2 = t^2 sum_k (-a t)^k / (k + 2)!
+_PHI2_SERIES = tuple(1.0 / math.factorial(k + 2) for k in range(12))
+
+
 def _phis(a: Arr, t: float) -> tuple[Arr, Arr, Arr]:
-    """e^{-a t}, phi1, phi2 for each entry of a (N,)."""
+    """e^{-a t}, phi1, phi2 for each entry of a (N,).
+
+    phi2 = (t - phi1) / a cancels digits as a t -> 0 (relative error ~ 1e-16 / (a t)), so
+    it is summed as a series below a t = 0.1 (12 terms: truncation < 1e-21).
+    """
     at = a * t
     small = at < 1e-6
     safe = np.where(small, 1.0, a)
     em1 = np.expm1(-at)  # e^{-at} - 1
     phi1 = np.where(small, t * (1.0 - at / 2.0 + at * at / 6.0), -em1 / safe)
-    phi2 = np.where(small, t * t * (0.5 - at / 6.0 + at * at / 24.0), (t - (-em1 / safe)) / safe)
+    series = np.zeros_like(at)
+    for coef in reversed(_PHI2_SERIES):
+        series = series * -at + coef
+    far = np.where(at < 0.1, 1.0, a)
+    phi2 = np.where(at < 0.1, t * t * series, (t - (-em1 / far)) / far)
     return em1 + 1.0, phi1, phi2
 
 

@@ -1,0 +1,172 @@
+"""Shared helpers of the core tests: a small valid scenario, an in-memory run, a log reader.
+
+The log reader here is deliberately small and local (``/world/truth``, diagnostics and
+events as plain arrays and dicts), so that the core tests do not depend on the analysis
+package.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from collections import defaultdict
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, settings
+from mcap.reader import make_reader
+from numpy.typing import NDArray
+
+from delayfleet.errors import Issue, ScenarioError
+from delayfleet.launch.sim import SimResult, simulate
+from delayfleet.scenario import Scenario, load_scenario, parse_scenario
+from delayfleet.world.recorder import Recorder
+
+# Two cores shared with other work: wall-clock deadlines would make property tests flaky.
+settings.register_profile(
+    "delayfleet", deadline=None, suppress_health_check=[HealthCheck.too_slow], max_examples=200
+)
+# a longer hunt, on demand: pytest --hypothesis-profile=thorough
+settings.register_profile("thorough", parent=settings.get_profile("delayfleet"), max_examples=5000)
+settings.load_profile("delayfleet")
+
+Arr = NDArray[np.float64]
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.addinivalue_line(
+        "markers",
+        "science: reproduces the planning facts on the bundled scenarios (runs by default; "
+        "select with -m science)",
+    )
+    # Hypothesis imports a deprecated mypy_extensions name while it reports a failure;
+    # under "warnings are errors" that would hide the failure behind an INTERNALERROR.
+    config.addinivalue_line(
+        "filterwarnings", "ignore:mypy_extensions.TypedDict is deprecated:DeprecationWarning"
+    )
+
+
+def triangle_data() -> dict[str, Any]:
+    """A small valid scenario dict: three robots on a triangle, fixed starts, 1 s."""
+    return {
+        "schema": 1,
+        "run": {"name": "tri", "duration_s": 1.0, "seed": 0},
+        "robot": {"damping": 0.5},
+        "formation": {
+            "gain": 1.0,
+            "points": [[0.0, 0.3], [-0.26, -0.15], [0.26, -0.15]],
+            "edges": "complete",
+        },
+        "start": {"positions": [[0.0, 1.0], [-1.0, -0.5], [1.0, -0.4]]},
+        "control": {"rate_hz": 50.0, "passivity": "qp2"},
+        "world": {"rate_hz": 1000.0, "record_hz": 100.0},
+        "netem": {"default": {"delay_ms": 40.0}},
+    }
+
+
+def issues_of(data: dict[str, Any]) -> list[Issue]:
+    """Every issue parse_scenario reports for ``data`` (fails the test if it is valid)."""
+    with pytest.raises(ScenarioError) as info:
+        parse_scenario(data)
+    return info.value.issues
+
+
+def issue_map(issues: list[Issue]) -> dict[str, str]:
+    """path -> message (messages of a repeated path joined with ' | ')."""
+    out: dict[str, str] = {}
+    for issue in issues:
+        out[issue.path] = (
+            f"{out[issue.path]} | {issue.message}" if issue.path in out else issue.message
+        )
+    return out
+
+
+def hexagon(*overrides: str) -> Scenario:
+    """The bundled hexagon scenario with ``--set`` overrides."""
+    return load_scenario("hexagon", list(overrides))
+
+
+@dataclass
+class Log:
+    """A decoded delayfleet log.
+
+    Attributes
+    ----------
+    truth_t: (T,) [s]; truth_log_ns: (T,) log_time [ns].
+    z, x: (T, N, 2) positions [m] and velocities [m/s]; energy, energy_peak: (T, N) [J/kg].
+    diag: robot -> list of (log_time_ns, message).
+    events: every /events message.
+    run_info: the /run/info message.
+    schemas: topic -> (schema name, schema encoding, message encoding).
+    """
+
+    truth_t: Arr
+    truth_log_ns: NDArray[np.int64]
+    z: Arr
+    x: Arr
+    energy: Arr
+    energy_peak: Arr
+    diag: dict[int, list[tuple[int, dict[str, Any]]]] = field(default_factory=dict)
+    events: list[dict[str, Any]] = field(default_factory=list)
+    run_info: dict[str, Any] = field(default_factory=dict)
+    schemas: dict[str, tuple[str, str, str]] = field(default_factory=dict)
+
+
+def read_log(data: bytes) -> Log:
+    """Decode an MCAP log (bytes) with mcap's own reader."""
+    reader = make_reader(io.BytesIO(data))
+    t: list[float] = []
+    log_ns: list[int] = []
+    z: list[Any] = []
+    x: list[Any] = []
+    energy: list[Any] = []
+    peak: list[Any] = []
+    diag: dict[int, list[tuple[int, dict[str, Any]]]] = defaultdict(list)
+    events: list[dict[str, Any]] = []
+    run_info: dict[str, Any] = {}
+    schemas: dict[str, tuple[str, str, str]] = {}
+    for schema, channel, message in reader.iter_messages():
+        assert schema is not None
+        schemas[channel.topic] = (schema.name, schema.encoding, channel.message_encoding)
+        msg = json.loads(message.data)
+        if channel.topic == "/world/truth":
+            t.append(msg["t"])
+            log_ns.append(message.log_time)
+            z.append(msg["z"])
+            x.append(msg["x"])
+            energy.append(msg["energy"])
+            peak.append(msg["energy_peak"])
+        elif channel.topic.endswith("/diag"):
+            diag[int(msg["robot"])].append((message.log_time, msg))
+        elif channel.topic == "/events":
+            events.append(msg)
+        elif channel.topic == "/run/info":
+            run_info = msg
+    return Log(
+        np.array(t),
+        np.array(log_ns, dtype=np.int64),
+        np.array(z, dtype=np.float64),
+        np.array(x, dtype=np.float64),
+        np.array(energy, dtype=np.float64),
+        np.array(peak, dtype=np.float64),
+        dict(diag),
+        events,
+        run_info,
+        schemas,
+    )
+
+
+def run_recorded(scenario: Scenario, t0_ns: int = 1_000_000_000) -> tuple[SimResult, bytes]:
+    """Simulate into an in-memory MCAP file; returns the result and the file's bytes."""
+    buf = io.BytesIO()
+    with Recorder(buf) as rec:
+        result = simulate(scenario, rec, t0_ns=t0_ns)
+    return result, buf.getvalue()
+
+
+def edge_errors(scenario: Scenario, z: Arr) -> Arr:
+    """(T, E) edge errors |z_i - z_j| - d_ij [m] of every formation edge."""
+    cols = [np.hypot(*(z[:, e.i] - z[:, e.j]).T) - e.d for e in scenario.formation.edges]
+    return np.stack(cols, axis=1)

@@ -1,0 +1,159 @@
+"""Exact integration of the damped double integrator (world/dynamics.py) and the truth."""
+
+from __future__ import annotations
+
+import math
+
+import mpmath  # type: ignore[import-untyped]
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from numpy.typing import NDArray
+
+from delayfleet.world.dynamics import energy, step
+from delayfleet.world.truth import EnergyPeak, divergence, truth_message
+
+Arr = NDArray[np.float64]
+
+coords = st.floats(-10.0, 10.0)
+states = st.lists(st.tuples(coords, coords), min_size=2, max_size=2).map(
+    lambda v: np.array(v, dtype=np.float64)
+)
+dampings = st.one_of(st.just(0.0), st.floats(1e-12, 1e-5), st.floats(1e-5, 20.0))
+
+
+def rk4(z: Arr, x: Arr, u: Arr, a: Arr, dt: float, n: int) -> tuple[Arr, Arr]:
+    """Classical RK4 on dz = x, dx = -a x + u with n steps."""
+    h = dt / n
+    for _ in range(n):
+
+        def f(zz: Arr, xx: Arr) -> tuple[Arr, Arr]:
+            return xx, -a[:, None] * xx + u
+
+        k1z, k1x = f(z, x)
+        k2z, k2x = f(z + 0.5 * h * k1z, x + 0.5 * h * k1x)
+        k3z, k3x = f(z + 0.5 * h * k2z, x + 0.5 * h * k2x)
+        k4z, k4x = f(z + h * k3z, x + h * k3x)
+        z = z + h / 6.0 * (k1z + 2 * k2z + 2 * k3z + k4z)
+        x = x + h / 6.0 * (k1x + 2 * k2x + 2 * k3x + k4x)
+    return z, x
+
+
+@given(
+    z=states,
+    x=states,
+    u=states,
+    a=st.tuples(dampings, dampings).map(np.array),
+    dt=st.floats(1e-4, 0.5),
+)
+def test_exact_step_matches_fine_rk4(z: Arr, x: Arr, u: Arr, a: Arr, dt: float) -> None:
+    # RK4's global error ~ (a h)^4 a dt |.|: with h = dt / 200 and a dt <= 10 that is < 1e-9
+    ze, xe = step(z, x, u, a, dt)
+    zr, xr = rk4(z, x, u, a, dt, 200)
+    size = 1.0 + np.abs(z).max() + np.abs(x).max() + np.abs(u).max()
+    np.testing.assert_allclose(ze, zr, rtol=0, atol=1e-9 * size)
+    np.testing.assert_allclose(xe, xr, rtol=0, atol=1e-9 * size)
+
+
+@given(
+    z=states,
+    x=states,
+    u=states,
+    a=st.tuples(dampings, dampings).map(np.array),
+    dt1=st.floats(0.0, 0.3),
+    dt2=st.floats(0.0, 0.3),
+)
+def test_composition(z: Arr, x: Arr, u: Arr, a: Arr, dt1: float, dt2: float) -> None:
+    """step(dt1 + dt2) == step(dt2) after step(dt1): the flow of a held input is a semigroup."""
+    z12, x12 = step(z, x, u, a, dt1 + dt2)
+    z1, x1 = step(z, x, u, a, dt1)
+    z2, x2 = step(z1, x1, u, a, dt2)
+    size = 1.0 + np.abs(z).max() + np.abs(x).max() + np.abs(u).max()
+    np.testing.assert_allclose(z2, z12, rtol=0, atol=1e-13 * size)
+    np.testing.assert_allclose(x2, x12, rtol=0, atol=1e-13 * size)
+
+
+def test_zero_step_is_the_identity() -> None:
+    z = np.array([[1.0, 2.0]])
+    x = np.array([[0.3, -0.1]])
+    z1, x1 = step(z, x, np.array([[5.0, 5.0]]), np.array([0.5]), 0.0)
+    assert np.array_equal(z1, z) and np.array_equal(x1, x)
+
+
+@given(z=states, x=states, u=states, dt=st.floats(1e-4, 2.0))
+def test_no_damping_is_the_double_integrator(z: Arr, x: Arr, u: Arr, dt: float) -> None:
+    z1, x1 = step(z, x, u, np.zeros(2), dt)
+    np.testing.assert_allclose(x1, x + dt * u, rtol=1e-14, atol=1e-14)
+    np.testing.assert_allclose(z1, z + dt * x + 0.5 * dt * dt * u, rtol=1e-14, atol=1e-13)
+
+
+def _reference(z0: float, x0: float, u: float, a: float, t: float) -> tuple[float, float]:
+    """The exact solution in 50-digit arithmetic."""
+    with mpmath.workdps(50):
+        am, tm = mpmath.mpf(a), mpmath.mpf(t)
+        if a == 0.0:
+            p1, p2 = tm, tm * tm / 2
+        else:
+            p1 = -mpmath.expm1(-am * tm) / am
+            p2 = (tm - p1) / am
+        e = mpmath.exp(-am * tm)
+        x = e * x0 + p1 * u
+        z = z0 + p1 * x0 + p2 * u
+        return float(z), float(x)
+
+
+@pytest.mark.parametrize(
+    "a", [0.0, 1e-15, 1e-9, 9.99e-7, 1e-6, 1.01e-6, 5e-6, 1e-4, 1e-2, 0.099, 0.1, 0.101, 1.0, 30.0]
+)
+@pytest.mark.parametrize("t", [1e-3, 0.02, 1.0])
+def test_small_damping_limits_against_high_precision(a: float, t: float) -> None:
+    """Across the series / closed-form switches (a t = 1e-6, 0.1) the step stays exact to
+    rounding: no jump, no cancellation in phi2 = (t - phi1) / a (regression: it lost up to
+    ~5e-11 relative just above a t = 1e-6)."""
+    z0, x0, u = 0.7, -0.3, 2.0
+    z_ref, x_ref = _reference(z0, x0, u, a, t)
+    z1, x1 = step(
+        np.array([[z0, 0.0]]), np.array([[x0, 0.0]]), np.array([[u, 0.0]]), np.array([a]), t
+    )
+    assert x1[0, 0] == pytest.approx(x_ref, rel=1e-14, abs=1e-15)
+    assert z1[0, 0] == pytest.approx(z_ref, rel=1e-14, abs=1e-15)
+
+
+def test_vectorized_over_robots() -> None:
+    rng = np.random.default_rng(0)
+    z, x, u = (rng.normal(size=(5, 2)) for _ in range(3))
+    a = np.array([0.0, 1e-9, 0.5, 2.0, 10.0])
+    zs, xs = step(z, x, u, a, 0.05)
+    for i in range(5):
+        zi, xi = step(z[i : i + 1], x[i : i + 1], u[i : i + 1], a[i : i + 1], 0.05)
+        assert np.array_equal(zi[0], zs[i]) and np.array_equal(xi[0], xs[i])
+
+
+def test_energy() -> None:
+    x = np.array([[3.0, 4.0], [0.0, 0.0], [-0.2, 0.0]])
+    np.testing.assert_allclose(energy(x), [12.5, 0.0, 0.02])
+
+
+def test_energy_peak_and_truth_message() -> None:
+    x0 = np.array([[0.1, 0.0], [0.0, 0.0]])
+    peak = EnergyPeak(x0)
+    peak.update(np.array([[0.3, 0.0], [0.0, 0.1]]))
+    last = np.array([[0.2, 0.0], [0.0, 0.05]])
+    e = peak.update(last)
+    np.testing.assert_allclose(e, [0.02, 0.00125])
+    got = peak.take(last)
+    assert got == pytest.approx([0.045, 0.005])
+    assert peak.take(last) == pytest.approx([0.02, 0.00125])  # restarted at the current energy
+    msg = truth_message(1.5, np.zeros((2, 2)), last, got)
+    assert msg["t"] == 1.5 and msg["energy_peak"] == got
+    assert msg["x"] == last.tolist() and msg["energy"] == pytest.approx([0.02, 0.00125])
+
+
+def test_divergence_reasons() -> None:
+    z = np.array([[0.0, 0.0], [60.0, 80.0]])
+    x = np.zeros((2, 2))
+    assert divergence(z, x, 200.0) is None
+    assert divergence(z, x, 99.0) == "robot 1 is 100.0 m from the origin (> 99 m)"
+    x[0, 1] = math.nan
+    assert divergence(z, x, 200.0) == "robot 0 has a non-finite state"

@@ -1,0 +1,342 @@
+"""Optimality of the passivity filters (KKT with explicit multipliers) and the
+sampled-data guarantee of dtcbf / speed_clip on the exact held-input trajectory."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import assume, given
+from hypothesis import strategies as st
+from numpy.typing import NDArray
+
+from delayfleet.agent.filters import (
+    held_input_ball,
+    passivity_constraint,
+    phi,
+    project_ball,
+    qp_closed_form,
+    solve_passivity,
+)
+from delayfleet.world.dynamics import step
+
+Arr = NDArray[np.float64]
+ZERO = np.zeros(2)
+
+
+def vectors(lo_exp: float, hi_exp: float) -> st.SearchStrategy[Arr]:
+    """Planar vectors of any direction with |v| = 10**e, e in [lo_exp, hi_exp]."""
+    return st.tuples(st.floats(0.0, 2.0 * math.pi), st.floats(lo_exp, hi_exp)).map(
+        lambda p: 10.0 ** p[1] * np.array([math.cos(p[0]), math.sin(p[0])])
+    )
+
+
+def log_floats(lo_exp: float, hi_exp: float) -> st.SearchStrategy[float]:
+    return st.floats(lo_exp, hi_exp).map(lambda e: float(10.0**e))
+
+
+velocities = st.one_of(st.just(ZERO), vectors(-9.0, 1.0), vectors(-200.0, -150.0))
+dampings = st.one_of(st.just(0.0), st.floats(1e-9, 5.0))
+budgets = st.one_of(st.just(0.0), st.floats(-1.0, 1.0))
+
+
+# ------------------------------------------------------------------------- qp1 / qp2: KKT
+
+
+@given(
+    u_hat=vectors(-3.0, 2.0),
+    x=velocities,
+    a=dampings,
+    alpha=st.floats(0.01, 10.0),
+    h=budgets,
+    kappa=log_floats(-9.0, 3.0),
+    with_sigma=st.booleans(),
+)
+def test_closed_form_satisfies_kkt(
+    u_hat: Arr, x: Arr, a: float, alpha: float, h: float, kappa: float, with_sigma: bool
+) -> None:
+    """min |u_t - u_hat|^2 + kappa s^2  s.t.  g = a|x|^2 + s|x|^2 - x^T u_t + alpha h >= 0, s >= 0.
+
+    Lagrangian L = |u_t - u_hat|^2 + kappa s^2 - lam g - mu s, so KKT reads
+    2 (u_t - u_hat) + lam x = 0,  2 kappa s - lam |x|^2 - mu = 0,  g >= 0, s >= 0,
+    lam >= 0, mu >= 0, lam g = 0, mu s = 0 (qp1: s = 0 fixed, no mu).
+    """
+    u_t, sigma, status = qp_closed_form(u_hat, x, a, alpha, h, kappa, with_sigma)
+    if status == "infeasible":
+        # only at rest with the budget exhausted: alpha h >= 0 cannot hold
+        assert h < 0.0 and np.array_equal(x, ZERO)
+        assert np.array_equal(u_t, ZERO) and sigma == 0.0
+        return
+    assert np.all(np.isfinite(u_t)) and math.isfinite(sigma)
+    assert sigma >= 0.0
+    if not with_sigma:
+        assert sigma == 0.0
+    g = passivity_constraint(x, u_t, sigma, a, alpha, h)
+    # |x| without underflow (the strategy reaches |x| ~ 1e-200, where |x|^2 is 0.0)
+    norm_x = math.hypot(float(x[0]), float(x[1]))
+    e = x / norm_x if norm_x > 0.0 else ZERO
+    # size of the terms that make up g: the rounding error of g is a few ulps of this
+    g_scale = (
+        (a + sigma) * norm_x**2
+        + alpha * abs(h)
+        + norm_x * (float(np.abs(u_t).sum()) + float(np.abs(u_hat).sum()))
+    )
+    # primal feasibility
+    assert g >= -1e-12 * g_scale
+    # explicit multiplier from the stationarity in u_t, scaled by |x| to stay finite:
+    # lam |x| = 2 (u_hat - u_t)^T x / |x|
+    lam_x = 2.0 * float((u_hat - u_t) @ e)
+    resid = 2.0 * (u_t - u_hat) + lam_x * e
+    assert np.abs(resid).max() <= 1e-12 * (1.0 + float(np.abs(u_t - u_hat).max()))
+    # dual feasibility (lam >= 0, up to rounding of u_t - u_hat)
+    assert lam_x >= -1e-13 * (1.0 + float(np.abs(u_hat).max()))
+    # complementary slackness lam g = 0
+    if lam_x > 0.0:
+        assert abs(g) <= 1e-10 * g_scale
+    else:
+        assert np.array_equal(u_t, u_hat)
+    if with_sigma:
+        mu = 2.0 * kappa * sigma - lam_x * norm_x
+        # relative rounding, plus that of lam (a few ulps of u_hat) times |x|
+        mu_tol = 1e-10 * (2.0 * kappa * sigma + abs(lam_x) * norm_x) + 1e-14 * norm_x * (
+            1.0 + float(np.abs(u_hat).max())
+        )
+        assert mu >= -mu_tol  # dual feasibility
+        if sigma > 0.0:
+            assert abs(mu) <= mu_tol  # mu s = 0
+    if status == "inactive":
+        assert np.array_equal(u_t, u_hat) and sigma == 0.0
+    else:
+        assert status == "active"
+
+
+def test_closed_form_at_rest() -> None:
+    u_hat = np.array([1.0, -2.0])
+    for with_sigma in (False, True):
+        # x = 0, h >= 0: the constraint alpha h >= 0 holds whatever the input
+        u_t, sigma, status = qp_closed_form(u_hat, ZERO, 0.5, 2.0, 0.0, 1.0, with_sigma)
+        assert status == "inactive" and np.array_equal(u_t, u_hat) and sigma == 0.0
+        # x = 0, h < 0: no input can satisfy alpha h >= 0
+        u_t, sigma, status = qp_closed_form(u_hat, ZERO, 0.5, 2.0, -1e-3, 1.0, with_sigma)
+        assert status == "infeasible" and np.array_equal(u_t, ZERO) and sigma == 0.0
+
+
+@pytest.mark.parametrize("norm", [1e-3, 1e-7, 1e-9, 1e-30, 1e-170])
+@pytest.mark.parametrize("with_sigma", [False, True])
+def test_closed_form_near_rest_is_continuous(norm: float, with_sigma: bool) -> None:
+    """Regression: |x| < 1e-6 used to return zero input labelled infeasible.
+
+    With h = 0 and x = s e (s -> 0) the exact solution tends to u_hat minus its component
+    along e (when that component pushes energy in), a finite, feasible input. At 1e-170,
+    |x|^2 underflows to 0: the closed form must still neither divide by zero nor give up.
+    """
+    e = np.array([0.6, 0.8])
+    u_hat = np.array([1.0, 1.0])
+    limit = u_hat - float(e @ u_hat) * e
+    u_t, sigma, status = qp_closed_form(u_hat, norm * e, 0.5, 2.0, 0.0, 1.0, with_sigma)
+    assert status == "active"
+    np.testing.assert_allclose(u_t - sigma * norm * e, limit, rtol=0, atol=2 * norm + 1e-15)
+    assert passivity_constraint(norm * e, u_t, sigma, 0.5, 2.0, 0.0) >= -1e-15
+
+
+@given(
+    u_hat=vectors(-3.0, 2.0),
+    x=velocities,
+    a=dampings,
+    alpha=st.floats(0.01, 10.0),
+    h=budgets,
+    kappa=log_floats(-9.0, 3.0),
+)
+def test_qp1_and_qp2_apply_the_same_held_input(
+    u_hat: Arr, x: Arr, a: float, alpha: float, h: float, kappa: float
+) -> None:
+    """With u = u_t - sigma x held (hold = applied), qp2 and qp1 give the same input."""
+    u1, s1, st1 = qp_closed_form(u_hat, x, a, alpha, h, kappa, False)
+    u2, s2, st2 = qp_closed_form(u_hat, x, a, alpha, h, kappa, True)
+    assert st1 == st2 and s1 == 0.0
+    applied = u2 - s2 * x
+    np.testing.assert_allclose(applied, u1, rtol=1e-9, atol=1e-12 * (1 + np.abs(u_hat).max()))
+
+
+def test_mode_none_passes_the_nominal_input() -> None:
+    u_hat = np.array([3.0, -1.0])
+    x = np.array([0.1, 0.2])
+    out = solve_passivity(
+        "none",
+        u_hat,
+        x,
+        -5.0,
+        damping=0.5,
+        alpha=2.0,
+        kappa=1.0,
+        period_s=0.02,
+        energy_max=0.02,
+        speed_limit=0.2,
+        solver=None,
+    )
+    assert np.array_equal(out.u_t, u_hat) and out.sigma == 0.0 and out.status == "inactive"
+    assert out.constraint == pytest.approx(passivity_constraint(x, u_hat, 0.0, 0.5, 2.0, -5.0))
+
+
+# ------------------------------------------------------------------------- dtcbf, speed_clip
+
+
+def _x_at(x0: Arr, u: Arr, a: float, t: float) -> Arr:
+    """The exact held-input velocity x(t) [m/s], through the world's own integrator."""
+    _, x = step(np.zeros((1, 2)), x0[None, :], u[None, :], np.array([a]), t)
+    return np.asarray(x[0], dtype=np.float64)
+
+
+def _ball(x0: Arr, a: float, ts: float, r: float) -> tuple[Arr, float]:
+    """Inputs u with |e^{-a Ts} x0 + phi u| <= r, computed here independently: (centre, radius)."""
+    p = ts if a == 0.0 else -math.expm1(-a * ts) / a
+    return -math.exp(-a * ts) * x0 / p, r / p
+
+
+def _check_projection(
+    u: Arr, u_hat: Arr, centre: Arr, rho: float, rng: np.random.Generator
+) -> None:
+    """u is the point of the ball closest to u_hat (membership + variational inequality)."""
+    tol = 1e-9 * (1.0 + float(np.abs(u_hat).max()) + float(np.abs(centre).max()) + rho)
+    assert float(np.hypot(*(u - centre))) <= rho + tol
+    if float(np.hypot(*(u_hat - centre))) <= rho:
+        assert np.array_equal(u, u_hat)
+    angles = rng.uniform(0.0, 2.0 * math.pi, 64)
+    radii = rho * np.sqrt(rng.uniform(0.0, 1.0, 64))
+    radii[:16] = rho  # boundary points
+    vs = centre + radii[:, None] * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    best = float(np.hypot(*(u - u_hat)))
+    for v in vs:
+        assert float(np.hypot(*(v - u_hat))) >= best - tol
+        assert float((u_hat - u) @ (v - u)) <= tol * (1.0 + best)
+
+
+@given(
+    x0=st.one_of(st.just(ZERO), vectors(-6.0, 0.0)),
+    u_hat=vectors(-3.0, 2.0),
+    a=dampings,
+    ts=st.floats(1e-3, 0.2),
+    alpha=st.floats(0.01, 10.0),
+    headroom=st.floats(0.0, 0.5),
+    seed=st.integers(0, 2**16),
+)
+def test_dtcbf_is_the_projection_and_keeps_the_bound_over_the_period(
+    x0: Arr, u_hat: Arr, a: float, ts: float, alpha: float, headroom: float, seed: int
+) -> None:
+    energy = 0.5 * float(x0 @ x0)
+    energy_max = energy + headroom  # H(t0) + h0 in the controller
+    h = energy_max - energy  # the budget from the energy identity (>= 0 here)
+    out = solve_passivity(
+        "dtcbf",
+        u_hat,
+        x0,
+        h,
+        damping=a,
+        alpha=alpha,
+        kappa=1.0,
+        period_s=ts,
+        energy_max=energy_max,
+        speed_limit=0.2,
+        solver=None,
+    )
+    r2 = 2.0 * (energy_max - math.exp(-alpha * ts) * h)  # docstring of agent/filters.py
+    assert r2 >= float(x0 @ x0) * (1 - 1e-12)
+    centre, rho = _ball(x0, a, ts, math.sqrt(r2))
+    _check_projection(out.u_t, u_hat, centre, rho, np.random.default_rng(seed))
+    assert out.status == ("inactive" if np.array_equal(out.u_t, u_hat) else "active")
+    assert out.sigma == 0.0
+    # the exact held-input trajectory: H(t) <= H_max at every instant of the period
+    x_end = _x_at(x0, out.u_t, a, ts)
+    assert out.constraint == pytest.approx(r2 - float(x_end @ x_end), abs=1e-12 * (1 + r2))
+    for t in np.linspace(0.0, ts, 201):
+        xt = _x_at(x0, out.u_t, a, float(t))
+        assert 0.5 * float(xt @ xt) <= energy_max * (1 + 1e-12) + 1e-15
+
+
+@given(
+    x0=st.one_of(st.just(ZERO), vectors(-6.0, 0.5)),
+    u_hat=vectors(-3.0, 2.0),
+    a=dampings,
+    ts=st.floats(1e-3, 0.2),
+    limit=st.floats(0.01, 1.0),
+    seed=st.integers(0, 2**16),
+)
+def test_speed_clip_is_the_projection_and_keeps_the_limit_over_the_period(
+    x0: Arr, u_hat: Arr, a: float, ts: float, limit: float, seed: int
+) -> None:
+    out = solve_passivity(
+        "speed_clip",
+        u_hat,
+        x0,
+        0.0,
+        damping=a,
+        alpha=1.0,
+        kappa=1.0,
+        period_s=ts,
+        energy_max=0.0,
+        speed_limit=limit,
+        solver=None,
+    )
+    centre, rho = _ball(x0, a, ts, limit)
+    _check_projection(out.u_t, u_hat, centre, rho, np.random.default_rng(seed))
+    speed0 = float(np.hypot(*x0))
+    bound = max(speed0, limit)  # starting above the limit, the speed only comes down
+    assert float(np.hypot(*_x_at(x0, out.u_t, a, ts))) <= limit * (1 + 1e-12) + 1e-15
+    for t in np.linspace(0.0, ts, 201):
+        assert float(np.hypot(*_x_at(x0, out.u_t, a, float(t)))) <= bound * (1 + 1e-12) + 1e-15
+
+
+@given(
+    x0=vectors(-6.0, 1.0),
+    u=vectors(-3.0, 3.0),
+    a=dampings,
+    ts=st.floats(1e-3, 1.0),
+)
+def test_held_input_speed_peaks_at_an_end_of_the_period(
+    x0: Arr, u: Arr, a: float, ts: float
+) -> None:
+    """The convexity argument of agent/filters.py (and world/truth.py's exact peaks):
+    x(t) runs along the segment from x0 towards u/a, so max |x(t)| = max(|x0|, |x(Ts)|)."""
+    ends = max(float(np.hypot(*x0)), float(np.hypot(*_x_at(x0, u, a, ts))))
+    for t in np.linspace(0.0, ts, 101):
+        assert float(np.hypot(*_x_at(x0, u, a, float(t)))) <= ends * (1 + 1e-12)
+
+
+def test_dtcbf_with_no_admissible_input_brings_the_speed_to_zero() -> None:
+    x0 = np.array([0.3, 0.0])
+    # an inconsistent, over-large budget makes r^2 < 0: the set is empty
+    out = solve_passivity(
+        "dtcbf",
+        np.array([1.0, 1.0]),
+        x0,
+        10.0,
+        damping=0.5,
+        alpha=2.0,
+        kappa=1.0,
+        period_s=0.02,
+        energy_max=0.01,
+        speed_limit=0.2,
+        solver=None,
+    )
+    assert out.status == "infeasible"
+    np.testing.assert_allclose(_x_at(x0, out.u_t, 0.5, 0.02), ZERO, atol=1e-15)
+
+
+@given(a=st.one_of(st.just(0.0), log_floats(-12.0, 1.0)), t=st.floats(1e-4, 1.0))
+def test_phi_matches_its_definition(a: float, t: float) -> None:
+    assume(a * t > 0 or a == 0.0)
+    exact = t if a == 0.0 else -math.expm1(-a * t) / a
+    assert phi(a, t) == pytest.approx(exact, rel=1e-14)
+
+
+def test_held_input_ball_and_project_ball() -> None:
+    centre, rho = held_input_ball(np.array([0.1, 0.0]), 0.0, 0.5, 0.2)
+    np.testing.assert_allclose(centre, [-0.2, 0.0])
+    assert rho == pytest.approx(0.4)
+    _, rho0 = held_input_ball(np.array([0.1, 0.0]), 0.5, 0.5, -1.0)
+    assert rho0 == 0.0
+    p, moved = project_ball(np.array([3.0, 4.0]), ZERO, 1.0)
+    assert moved and np.allclose(p, [0.6, 0.8])
+    p, moved = project_ball(np.array([0.3, 0.4]), ZERO, 1.0)
+    assert not moved and np.array_equal(p, [0.3, 0.4])

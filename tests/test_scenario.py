@@ -1,0 +1,438 @@
+"""Scenario schema v1: every kind of error with its dotted path, overrides, round trips."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from delayfleet.errors import DelayfleetError, ScenarioError
+from delayfleet.scenario import (
+    apply_overrides,
+    bundled_scenarios,
+    load_scenario,
+    parse_scenario,
+)
+from tests.conftest import issue_map, issues_of, triangle_data
+
+
+def test_triangle_is_valid_and_resolved() -> None:
+    sc = parse_scenario(triangle_data())
+    assert sc.robots == 3
+    assert len(sc.formation.edges) == 3  # "complete"
+    assert sc.formation.edges[0].d == pytest.approx(((0.26) ** 2 + 0.45**2) ** 0.5)
+    # defaults filled in
+    assert sc.control.h0 == 0.02 and sc.control.hold == "applied" and sc.run.stop_radius_m == 100
+    # every directed link of the graph has a resolved spec
+    assert set(sc.netem.links) == {(i, j) for i in range(3) for j in range(3) if i != j}
+
+
+# ----------------------------------------------------------------------------- unknown keys
+
+
+@pytest.mark.parametrize(
+    ("where", "path"),
+    [
+        (("colour",), "colour"),
+        (("run", "durations"), "run.durations"),
+        (("control", "rate"), "control.rate"),
+        (("world", "recordhz"), "world.recordhz"),
+        (("netem", "default", "dealy_ms"), "netem.default.dealy_ms"),
+    ],
+)
+def test_unknown_key_reports_dotted_path(where: tuple[str, ...], path: str) -> None:
+    data = triangle_data()
+    node: dict[str, Any] = data
+    for part in where[:-1]:
+        node = node[part]
+    node[where[-1]] = 1
+    assert issue_map(issues_of(data)) == {path: "unknown key"}
+
+
+def test_unknown_keys_deep_inside_tables_and_arrays() -> None:
+    data = triangle_data()
+    data["netem"]["default"]["jitter"] = {"dist": "uniform", "scale_ms": 2.0, "scael": 1}
+    data["netem"]["link"] = [{"from": 0, "to": 1, "delay_ms": 5.0, "odrer": "fifo"}]
+    data["start"] = {"random": {"box": [[-1, -1], [1, 1]], "min_sep": 0.1}}
+    data["netem"]["default"]["delay_ms"] = {"uniformly": [0, 1]}
+    issues = issue_map(issues_of(data))
+    assert issues == {
+        "netem.default.jitter.scael": "unknown key",
+        "netem.link[0].odrer": "unknown key",
+        "start.random.min_sep": "unknown key",
+        "netem.default.delay_ms.uniformly": "unknown key (expected uniform, normal or choice)",
+    }
+
+
+# ----------------------------------------------------------------------------- types, ranges
+
+
+@pytest.mark.parametrize(
+    ("section", "key", "value", "message"),
+    [
+        ("run", "duration_s", "10", "must be a number, got a string"),
+        ("run", "duration_s", True, "must be a number, got a boolean"),
+        ("run", "seed", 1.5, "must be an integer, got a float"),
+        ("run", "name", 3, "must be a string, got an integer"),
+        ("control", "passivity", ["qp2"], "must be a string, got an array"),
+        ("control", "kappa", {"v": 1}, "must be a number, got a table"),
+        ("robot", "damping", "high", "must be a number, got a string"),
+    ],
+)
+def test_wrong_types(section: str, key: str, value: object, message: str) -> None:
+    data = triangle_data()
+    data.setdefault(section, {})[key] = value
+    assert issue_map(issues_of(data)) == {f"{section}.{key}": message}
+
+
+@pytest.mark.parametrize(
+    ("section", "key", "value", "fragment"),
+    [
+        ("run", "duration_s", 0.0, "must be > 0"),
+        ("run", "duration_s", -1.0, "must be > 0"),
+        ("run", "seed", -1, "must be >= 0"),
+        ("robot", "damping", -0.1, "must be >= 0"),
+        ("control", "rate_hz", 0.0, "must be > 0"),
+        ("control", "rate_hz", 1e6, "must be <= 10000"),
+        ("control", "kappa", 0.0, "must be > 0"),
+        ("control", "h0", -0.01, "must be >= 0"),
+        ("control", "passivity", "cbf", "must be one of none, qp1, qp2, dtcbf, speed_clip"),
+        ("control", "hold", "zoh", "must be one of applied, split"),
+        ("world", "record_hz", 2000.0, "must be <= world.rate_hz (1000)"),
+        ("run", "name", "my run", "must use only letters"),
+    ],
+)
+def test_out_of_range(section: str, key: str, value: object, fragment: str) -> None:
+    data = triangle_data()
+    data[section][key] = value
+    issues = issue_map(issues_of(data))
+    assert list(issues) == [f"{section}.{key}"]
+    assert fragment in issues[f"{section}.{key}"]
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "fragment"),
+    [
+        ("loss", 1.5, "must be <= 1"),
+        ("loss", -0.5, "must be >= 0"),
+        ("delay_ms", -3.0, "must be a finite number >= 0"),
+        ("order", "lifo", "must be one of fifo, any"),
+    ],
+)
+def test_link_fields_out_of_range(key: str, value: object, fragment: str) -> None:
+    data = triangle_data()
+    data["netem"]["default"][key] = value
+    issues = issue_map(issues_of(data))
+    assert list(issues) == [f"netem.default.{key}"]
+    assert fragment in issues[f"netem.default.{key}"]
+
+
+def test_delay_distribution_errors() -> None:
+    data = triangle_data()
+    data["netem"]["default"]["delay_ms"] = {"uniform": [5.0, 1.0]}
+    assert "needs lo <= hi" in issue_map(issues_of(data))["netem.default.delay_ms.uniform"]
+    data["netem"]["default"]["delay_ms"] = {"normal": [5.0]}
+    assert "exactly 2 values" in issue_map(issues_of(data))["netem.default.delay_ms.normal"]
+    data["netem"]["default"]["delay_ms"] = {"choice": []}
+    assert "must not be empty" in issue_map(issues_of(data))["netem.default.delay_ms.choice"]
+
+
+def test_jitter_needs_a_scale() -> None:
+    data = triangle_data()
+    data["netem"]["default"]["jitter"] = {"dist": "exponential"}
+    assert issue_map(issues_of(data)) == {
+        "netem.default.jitter.scale_ms": "is required for dist = 'exponential'"
+    }
+
+
+def test_missing_required_sections() -> None:
+    issues = issue_map(issues_of({"schema": 1}))
+    assert issues["run"] == "is required"
+    assert issues["formation"] == "is required"
+    assert issues["start"] == "is required"
+    assert issues["run.duration_s"] == "is required"
+
+
+def test_wrong_schema_version() -> None:
+    data = triangle_data()
+    data["schema"] = 2
+    assert "reads schema 1, got 2" in issue_map(issues_of(data))["schema"]
+
+
+# ----------------------------------------------------------------------------- the graph
+
+
+def test_edge_naming_a_missing_robot() -> None:
+    data = triangle_data()
+    data["formation"]["edges"] = [[0, 1], [1, 2], [2, 7]]
+    issues = issue_map(issues_of(data))
+    assert list(issues) == ["formation.edges[2]"]
+    assert "names robot 7, but there are 3 robots" in issues["formation.edges[2]"]
+
+
+def test_self_loop_and_duplicate_edges() -> None:
+    data = triangle_data()
+    data["formation"]["edges"] = [[0, 1], [1, 1], [1, 0], [1, 2]]
+    issues = issue_map(issues_of(data))
+    assert issues == {
+        "formation.edges[1]": "is a self-loop on robot 1",
+        "formation.edges[2]": "duplicates the edge 0-1",
+    }
+
+
+def test_malformed_edges() -> None:
+    data = triangle_data()
+    data["formation"]["edges"] = [[0, 1, -0.3], [0, "b"], [1, 2]]
+    issues = issue_map(issues_of(data))
+    assert "desired distance must be a finite number > 0" in issues["formation.edges[0]"]
+    assert "integer robot ids" in issues["formation.edges[1]"]
+
+
+def test_disconnected_graph() -> None:
+    data = triangle_data()
+    data["formation"]["points"] = [[0, 0], [1, 0], [0, 1], [1, 1]]
+    data["start"]["positions"] = [[0, 0], [2, 0], [0, 2], [2, 2]]
+    data["formation"]["edges"] = [[0, 1], [2, 3]]
+    assert issue_map(issues_of(data)) == {
+        "formation.edges": "the formation graph is disconnected: every robot must be reachable"
+    }
+
+
+def test_netem_link_on_a_non_edge_and_unknown_robot_and_duplicate() -> None:
+    data = triangle_data()
+    data["formation"]["edges"] = [[0, 1], [1, 2]]
+    data["netem"]["link"] = [
+        {"from": 0, "to": 2, "delay_ms": 5.0},  # 0-2 is not an edge
+        {"from": 0, "to": 9, "delay_ms": 5.0},
+        {"from": 1, "to": 2, "delay_ms": 5.0},
+        {"from": 1, "to": 2, "delay_ms": 6.0},
+    ]
+    issues = issue_map(issues_of(data))
+    assert issues == {
+        "netem.link[0]": "robots 0 and 2 are not neighbours in the formation graph",
+        "netem.link[1]": "names robot 9, but there are 3 robots",
+        "netem.link[3]": "duplicates the override of link 1 -> 2",
+    }
+
+
+def test_netem_link_override_applies_to_one_direction_only() -> None:
+    data = triangle_data()
+    data["netem"]["link"] = [{"from": 0, "to": 1, "delay_ms": 5.0, "loss": 0.5}]
+    sc = parse_scenario(data)
+    assert sc.netem.links[(0, 1)].delay.values == (5.0,)
+    assert sc.netem.links[(0, 1)].loss == 0.5
+    assert sc.netem.links[(1, 0)] == sc.netem.default
+
+
+# ----------------------------------------------------------------------------- starts
+
+
+def test_start_box_too_small_for_min_separation() -> None:
+    data = triangle_data()
+    data["start"] = {"random": {"box": [[0.0, 0.0], [0.1, 0.1]], "min_separation": 1.0}}
+    assert issue_map(issues_of(data)) == {
+        "start.random.min_separation": "cannot place 3 robots 1 m apart in the box"
+    }
+
+
+def test_random_starts_respect_box_and_separation_and_seed() -> None:
+    data = triangle_data()
+    data["start"] = {"random": {"box": [[-1.0, -0.5], [1.0, 0.5]], "min_separation": 0.4}}
+    a = parse_scenario(data)
+    b = parse_scenario(data)
+    data["run"]["seed"] = 1
+    c = parse_scenario(data)
+    assert a.start.positions == b.start.positions != c.start.positions
+    for p in a.start.positions:
+        assert -1.0 <= p[0] <= 1.0 and -0.5 <= p[1] <= 0.5
+    pts = a.start.positions
+    for i in range(3):
+        for j in range(i + 1, 3):
+            assert ((pts[i][0] - pts[j][0]) ** 2 + (pts[i][1] - pts[j][1]) ** 2) ** 0.5 >= 0.4
+
+
+def test_start_needs_exactly_one_of_random_or_positions() -> None:
+    data = triangle_data()
+    data["start"]["random"] = {"box": [[0, 0], [1, 1]]}
+    assert "give exactly one" in issue_map(issues_of(data))["start.random"]
+    data["start"] = {"positions": [[0, 0], [1, 1]]}
+    assert issue_map(issues_of(data)) == {
+        "start.positions": "has 2 entries, but there are 3 robots"
+    }
+
+
+# ----------------------------------------------------------------------------- collecting
+
+
+def test_every_error_is_collected_at_once() -> None:
+    data = triangle_data()
+    data["run"]["duration_s"] = -2.0
+    data["run"]["bogus"] = 1
+    data["control"]["passivity"] = "magic"
+    data["robot"]["damping"] = "x"
+    data["formation"]["edges"] = [[0, 1], [1, 1], [1, 2]]
+    data["netem"]["default"]["loss"] = 2.0
+    with pytest.raises(ScenarioError) as info:
+        parse_scenario(data, source="demo.toml")
+    paths = [i.path for i in info.value.issues]
+    assert sorted(paths) == sorted(
+        [
+            "run.duration_s",
+            "run.bogus",
+            "control.passivity",
+            "robot.damping",
+            "formation.edges[1]",
+            "netem.default.loss",
+        ]
+    )
+    text = str(info.value)
+    assert text.startswith("invalid scenario demo.toml:")
+    assert all(f"  - {p}: " in text for p in paths)
+    assert isinstance(info.value, DelayfleetError)
+
+
+def test_toml_syntax_error_reports_the_line(tmp_path: Path) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text('schema = 1\n[run]\nname = "x"\nduration_s = = 3\n', encoding="utf-8")
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(path)
+    (issue,) = info.value.issues
+    assert issue.line == 4
+    assert issue.message.startswith("TOML syntax error")
+    assert "(line 4)" in str(info.value)
+    assert info.value.source == str(path)
+
+
+def test_missing_file_and_unknown_bundled_name() -> None:
+    with pytest.raises(ScenarioError) as info:
+        load_scenario("no/such/file.toml")
+    assert "not a bundled scenario (hexagon, paper)" in str(info.value)
+
+
+# ----------------------------------------------------------------------------- --set
+
+
+def test_set_overrides_are_typed_by_the_schema() -> None:
+    sc = load_scenario(
+        "hexagon",
+        [
+            "run.seed=3",  # int
+            "control.kappa=0.5",  # float
+            "control.alpha=4",  # int where a float is wanted: accepted
+            "control.passivity=dtcbf",  # bare string
+            'run.name="quoted"',  # TOML string
+            "netem.default.delay_ms={ uniform = [0, 100] }",  # inline table
+            "netem.default.jitter={ dist = 'normal', scale_ms = 2.5 }",
+        ],
+    )
+    assert sc.run.seed == 3
+    assert sc.control.kappa == 0.5
+    assert sc.control.alpha == 4.0 and isinstance(sc.control.alpha, float)
+    assert sc.control.passivity == "dtcbf"
+    assert sc.run.name == "quoted"
+    assert sc.netem.default.delay.kind == "uniform"
+    assert sc.netem.default.delay.values == (0.0, 100.0)
+    assert sc.netem.default.jitter.dist == "normal" and sc.netem.default.jitter.scale_ms == 2.5
+    # the 0 -> 1 override of the file keeps its own delay, the others take the new default
+    assert sc.netem.links[(0, 1)].delay.values == (120.0,)
+    assert sc.netem.links[(1, 0)].delay.kind == "uniform"
+
+
+def test_set_values_still_go_through_validation() -> None:
+    with pytest.raises(ScenarioError) as info:
+        load_scenario("hexagon", ["run.seed=abc", "control.rate_hz=-5", "control.bogus=1"])
+    assert issue_map(info.value.issues) == {
+        "run.seed": "must be an integer, got a string",
+        "control.rate_hz": "must be > 0, got -5",
+        "control.bogus": "unknown key",
+    }
+
+
+@pytest.mark.parametrize(
+    ("text", "path", "fragment"),
+    [
+        ("run.seed", "run.seed", "needs dotted.key=value"),
+        ("=3", "=3", "needs dotted.key=value"),
+        ("run..seed=3", "run..seed", "needs dotted.key=value"),
+        ("run.name.first=3", "run.name", "is not a table"),
+    ],
+)
+def test_malformed_set(text: str, path: str, fragment: str) -> None:
+    with pytest.raises(ScenarioError) as info:
+        apply_overrides({"run": {"name": "x"}}, [text])
+    (issue,) = info.value.issues
+    assert issue.path == path and fragment in issue.message
+    assert info.value.source == "--set"
+
+
+def test_set_does_not_modify_the_input() -> None:
+    data = triangle_data()
+    out = apply_overrides(data, ["run.seed=5", "new.table.key=1"])
+    assert data == triangle_data()
+    assert out["run"]["seed"] == 5 and out["new"] == {"table": {"key": 1}}
+
+
+# ----------------------------------------------------------------------------- round trips
+
+
+@pytest.mark.parametrize("name", bundled_scenarios())
+def test_bundled_scenarios_round_trip(name: str) -> None:
+    sc = load_scenario(name)
+    again = parse_scenario(tomllib.loads(sc.to_toml()))
+    assert again == sc
+    # and the resolved form is itself a fixed point
+    assert again.to_toml() == sc.to_toml()
+
+
+def test_bundled_names() -> None:
+    assert bundled_scenarios() == ["hexagon", "paper"]
+    assert load_scenario(None) == load_scenario("hexagon")
+
+
+_delay = st.one_of(
+    st.floats(0, 500).map(lambda v: v),
+    st.tuples(st.floats(0, 100), st.floats(0, 100)).map(lambda p: {"uniform": [min(p), max(p)]}),
+    st.tuples(st.floats(0, 100), st.floats(0, 50)).map(lambda p: {"normal": list(p)}),
+    st.lists(st.floats(0, 300), min_size=1, max_size=4).map(lambda v: {"choice": v}),
+)
+_jitter = st.fixed_dictionaries(
+    {"dist": st.sampled_from(["none", "uniform", "normal", "exponential", "pareto"])},
+    optional={"scale_ms": st.floats(0, 50), "shape": st.floats(0.5, 5)},
+).filter(lambda j: j["dist"] == "none" or "scale_ms" in j)
+
+
+@given(
+    seed=st.integers(0, 2**32),
+    passivity=st.sampled_from(["none", "qp1", "qp2", "dtcbf", "speed_clip"]),
+    hold=st.sampled_from(["applied", "split"]),
+    rate=st.floats(1, 1000),
+    kappa=st.floats(1e-9, 1e3),
+    delay=_delay,
+    jitter=_jitter,
+    loss=st.floats(0, 1),
+    override=st.booleans(),
+)
+def test_any_resolved_scenario_round_trips(
+    seed: int,
+    passivity: str,
+    hold: str,
+    rate: float,
+    kappa: float,
+    delay: Any,
+    jitter: dict[str, Any],
+    loss: float,
+    override: bool,
+) -> None:
+    data = triangle_data()
+    data["run"]["seed"] = seed
+    data["start"] = {"random": {"box": [[-1, -1], [1, 1]], "min_separation": 0.1}}
+    data["control"].update(passivity=passivity, hold=hold, rate_hz=rate, kappa=kappa)
+    data["netem"]["default"] = {"delay_ms": delay, "jitter": jitter, "loss": loss}
+    if override:
+        data["netem"]["link"] = [{"from": 2, "to": 0, "jitter": jitter, "order": "any"}]
+    sc = parse_scenario(data)
+    assert parse_scenario(tomllib.loads(sc.to_toml())) == sc
