@@ -213,6 +213,44 @@ from delayfleet.launch import cli_fleet as _cli_fleet  # noqa: E402
 del _cli_fleet
 
 
+bench = typer.Typer(
+    help="Measure this machine: simulator speed and filter solve times (bench sim).",
+    no_args_is_help=True,
+)
+app.add_typer(bench, name="bench")
+
+
+@bench.command("sim")
+def bench_sim_cmd(
+    scenario: ScenarioArg = None,
+    set_: SetOpt = None,
+    repeat: Annotated[
+        int, typer.Option("--repeat", "-n", min=1, help="Simulator runs per variant (median).")
+    ] = 1,
+    problems: Annotated[
+        int, typer.Option("--problems", min=1, help="Random filter problems to time.")
+    ] = 2000,
+    seed: Annotated[int, typer.Option("--seed", min=0, help="Seed of the problem set.")] = 0,
+    json_: JsonOpt = False,
+) -> None:
+    """Simulator speed per passivity mode, and filter solve times (PIQP vs closed forms).
+
+    Prints simulated seconds per wall-clock second of the scenario (default: hexagon) for
+    every passivity mode, and p50/p90/p99/max solve times in microseconds of qp1/qp2 on
+    PIQP and in closed form, and of dtcbf, on one random problem set, with the ratio.
+    """
+    from delayfleet.launch.bench import bench_sim, format_bench
+
+    with errors_to_exit():
+        report = bench_sim(scenario, set_ or [], repeat=repeat, problems=problems, seed=seed)
+        if json_:
+            import json
+
+            typer.echo(json.dumps(report.to_dict(), indent=2))
+        else:
+            out.print(format_bench(report), markup=False, highlight=False)
+
+
 def main() -> None:
     """Console-script entry point."""
     app()

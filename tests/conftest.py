@@ -114,8 +114,8 @@ class Log:
     schemas: dict[str, tuple[str, str, str]] = field(default_factory=dict)
 
 
-def read_log(data: bytes) -> Log:
-    """Decode an MCAP log (bytes) with mcap's own reader."""
+def read_log(data: bytes, topics: list[str] | None = None) -> Log:
+    """Decode an MCAP log (bytes) with mcap's own reader (only ``topics``, if given)."""
     reader = make_reader(io.BytesIO(data))
     t: list[float] = []
     log_ns: list[int] = []
@@ -127,7 +127,7 @@ def read_log(data: bytes) -> Log:
     events: list[dict[str, Any]] = []
     run_info: dict[str, Any] = {}
     schemas: dict[str, tuple[str, str, str]] = {}
-    for schema, channel, message in reader.iter_messages():
+    for schema, channel, message in reader.iter_messages(topics=topics):
         assert schema is not None
         schemas[channel.topic] = (schema.name, schema.encoding, channel.message_encoding)
         msg = json.loads(message.data)

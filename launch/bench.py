@@ -1,0 +1,343 @@
+"""``delayfleet bench sim``: how fast the simulator and the passivity filters are, here.
+
+Two measurements, each taken in one run on this machine (a timing figure is a ratio or a
+distribution from one run, never an absolute promise: the machine may be shared):
+
+- simulator speed: simulated seconds per wall-clock second for one scenario (default: the
+  bundled hexagon) under every passivity mode, with PIQP and with the closed forms for
+  qp1/qp2. A run that diverges stops early; its speed is reported and marked as such.
+- filter solve time: the same random problem set, drawn like the controller's own
+  inputs, solved by every filter in turn (problem by problem, so machine noise hits every
+  filter alike): p50 / p90 / p99 / max in microseconds of the filter's own
+  ``solve_time_ns`` (what the diagnostics log), and the PIQP / closed-form ratio.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any, Literal
+
+import numpy as np
+
+from delayfleet.agent.filters import passivity_qp, solve_passivity
+from delayfleet.agent.qp import PiqpSolver
+from delayfleet.launch.sim import simulate
+from delayfleet.scenario import Scenario, load_scenario
+
+__all__ = [
+    "SIM_VARIANTS",
+    "SOLVERS",
+    "BenchReport",
+    "FilterProblem",
+    "SimSpeed",
+    "SolveTimes",
+    "bench_filters",
+    "bench_sim",
+    "bench_sim_speed",
+    "format_bench",
+    "random_problems",
+]
+
+Mode = Literal["none", "qp1", "qp2", "dtcbf", "speed_clip"]
+Solver = Literal["piqp", "closed_form"]
+
+# (passivity, solver) pairs whose simulator speed is measured
+SIM_VARIANTS: tuple[tuple[Mode, Solver], ...] = (
+    ("none", "closed_form"),
+    ("qp1", "piqp"),
+    ("qp1", "closed_form"),
+    ("qp2", "piqp"),
+    ("qp2", "closed_form"),
+    ("dtcbf", "closed_form"),
+    ("speed_clip", "closed_form"),
+)
+# filters whose solve time is measured: (label, mode, uses PIQP)
+SOLVERS: tuple[tuple[str, Mode, bool], ...] = (
+    ("qp1 piqp", "qp1", True),
+    ("qp1 closed form", "qp1", False),
+    ("qp2 piqp", "qp2", True),
+    ("qp2 closed form", "qp2", False),
+    ("dtcbf closed form", "dtcbf", False),
+)
+
+
+@dataclass(frozen=True)
+class SimSpeed:
+    """Speed of one simulator run configuration.
+
+    Attributes
+    ----------
+    passivity, solver: what ran.
+    simulated_s: simulated time reached [s] (less than the duration if it diverged).
+    wall_s: wall-clock time of each repeat [s].
+    ticks: control ticks over all robots (one repeat).
+    diverged: why the run stopped early, or None.
+    """
+
+    passivity: str
+    solver: str
+    simulated_s: float
+    wall_s: tuple[float, ...]
+    ticks: int
+    diverged: str | None
+
+    @property
+    def realtime_factor(self) -> float:
+        """Simulated seconds per wall-clock second (median over repeats)."""
+        wall = statistics.median(self.wall_s)
+        return self.simulated_s / wall if wall > 0 else math.inf
+
+    @property
+    def tick_us(self) -> float:
+        """Wall time per control tick [us] (median over repeats)."""
+        return statistics.median(self.wall_s) / self.ticks * 1e6 if self.ticks else math.nan
+
+
+@dataclass(frozen=True)
+class SolveTimes:
+    """Solve-time distribution of one filter over the problem set.
+
+    Attributes
+    ----------
+    label: filter and backend.
+    us: (P,) solve time of every problem [us].
+    statuses: how often each filter status occurred.
+    """
+
+    label: str
+    us: np.ndarray[Any, np.dtype[np.float64]]
+    statuses: dict[str, int] = field(default_factory=dict)
+
+    def percentile(self, q: float) -> float:
+        return float(np.percentile(self.us, q))
+
+    @property
+    def p50(self) -> float:
+        return self.percentile(50)
+
+    @property
+    def p90(self) -> float:
+        return self.percentile(90)
+
+    @property
+    def p99(self) -> float:
+        return self.percentile(99)
+
+    @property
+    def max(self) -> float:
+        return float(self.us.max())
+
+
+@dataclass(frozen=True)
+class FilterProblem:
+    """One filter input, as a controller would see it.
+
+    Attributes
+    ----------
+    u_hat: (2,) nominal input [m/s^2]. x: (2,) velocity [m/s]. h: budget [J/kg].
+    """
+
+    u_hat: np.ndarray[Any, np.dtype[np.float64]]
+    x: np.ndarray[Any, np.dtype[np.float64]]
+    h: float
+
+
+@dataclass(frozen=True)
+class BenchReport:
+    """Everything ``bench sim`` measured."""
+
+    scenario: str
+    repeat: int
+    speeds: list[SimSpeed]
+    solve_times: list[SolveTimes]
+    problems: int
+
+    def ratio(self, mode: str, q: float = 50) -> float:
+        """PIQP / closed form solve-time ratio of qp1 or qp2 at percentile ``q``."""
+        by = {s.label: s for s in self.solve_times}
+        return by[f"{mode} piqp"].percentile(q) / by[f"{mode} closed form"].percentile(q)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "scenario": self.scenario,
+            "repeat": self.repeat,
+            "sim": [
+                {
+                    "passivity": s.passivity,
+                    "solver": s.solver,
+                    "simulated_s": s.simulated_s,
+                    "wall_s": list(s.wall_s),
+                    "realtime_factor": s.realtime_factor,
+                    "tick_us": s.tick_us,
+                    "ticks": s.ticks,
+                    "diverged": s.diverged,
+                }
+                for s in self.speeds
+            ],
+            "problems": self.problems,
+            "solve_time_us": {
+                s.label: {
+                    "p50": s.p50,
+                    "p90": s.p90,
+                    "p99": s.p99,
+                    "max": s.max,
+                    "statuses": s.statuses,
+                }
+                for s in self.solve_times
+            },
+            "piqp_over_closed_form_p50": {m: self.ratio(m) for m in ("qp1", "qp2")},
+            "piqp_over_closed_form_p99": {m: self.ratio(m, 99) for m in ("qp1", "qp2")},
+        }
+
+
+def bench_sim_speed(
+    scenario: Scenario,
+    variants: Sequence[tuple[Mode, Solver]] = SIM_VARIANTS,
+    repeat: int = 1,
+) -> list[SimSpeed]:
+    """Simulate ``scenario`` (no recorder: the engine alone) once per variant and repeat."""
+    if repeat < 1:
+        raise ValueError(f"repeat must be >= 1, got {repeat}")
+    out: list[SimSpeed] = []
+    for mode, solver in variants:
+        sc = _with_control(scenario, mode, solver)
+        walls: list[float] = []
+        result = None
+        for _ in range(repeat):
+            result = simulate(sc)
+            walls.append(result.wall_s)
+        assert result is not None
+        out.append(
+            SimSpeed(mode, solver, result.end_s, tuple(walls), result.ticks, result.diverged)
+        )
+    return out
+
+
+def _with_control(scenario: Scenario, mode: Mode, solver: Solver) -> Scenario:
+    control = replace(scenario.control, passivity=mode, solver=solver)
+    return replace(scenario, control=control)
+
+
+def random_problems(scenario: Scenario, n: int, seed: int = 0) -> list[FilterProblem]:
+    """``n`` filter inputs drawn like the controller's: robots that started at rest.
+
+    |x| uniform in [0, 1.25 v0] with v0 = sqrt(2 h0) (so some robots are beyond the energy
+    bound: h < 0), h = h0 - |x|^2 / 2 (the energy identity with H(t0) = 0), u_hat of
+    random direction and log-uniform magnitude in [0.01, 10] m/s^2. Some of them make
+    qp1/qp2 active (the report counts the statuses).
+    """
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0xBE7C]))
+    h0 = scenario.control.h0
+    v0 = math.sqrt(2.0 * h0) if h0 > 0 else 0.2
+    problems: list[FilterProblem] = []
+    for _ in range(n):
+        speed = 1.25 * v0 * float(rng.random())
+        ax, au = rng.uniform(0.0, 2.0 * math.pi, 2)
+        mag = 10.0 ** float(rng.uniform(-2.0, 1.0))
+        x = speed * np.array([math.cos(ax), math.sin(ax)])
+        u_hat = mag * np.array([math.cos(au), math.sin(au)])
+        problems.append(FilterProblem(u_hat, x, h0 - 0.5 * speed * speed))
+    return problems
+
+
+def bench_filters(
+    scenario: Scenario,
+    problems: Sequence[FilterProblem],
+    solvers: Sequence[tuple[str, Mode, bool]] = SOLVERS,
+) -> list[SolveTimes]:
+    """Solve every problem with every filter, problem by problem; solve times in us.
+
+    Besides the filters' own times (QP build, validation, PIQP, fallback), the bare PIQP
+    call (``QpSolution.solve_time_ns``: setup + solve) is reported as ``qpN piqp call``.
+    """
+    c = scenario.control
+    piqp = PiqpSolver()
+    energy_max = c.h0  # H(t0) = 0: started at rest
+    labels = [label for label, _, _ in solvers] + ["qp1 piqp call", "qp2 piqp call"]
+    times = {label: np.empty(len(problems)) for label in labels}
+    statuses: dict[str, dict[str, int]] = {label: {} for label in labels}
+    a = scenario.robot.damping
+    for k, p in enumerate(problems):
+        for label, with_sigma in (("qp1 piqp call", False), ("qp2 piqp call", True)):
+            sol = piqp.solve(passivity_qp(p.u_hat, p.x, a, c.alpha, p.h, c.kappa, with_sigma))
+            times[label][k] = sol.solve_time_ns * 1e-3
+            statuses[label][sol.status] = statuses[label].get(sol.status, 0) + 1
+        for label, mode, uses_piqp in solvers:
+            out = solve_passivity(
+                mode,
+                p.u_hat,
+                p.x,
+                p.h,
+                damping=a,
+                alpha=c.alpha,
+                kappa=c.kappa,
+                period_s=c.period_ns * 1e-9,
+                energy_max=energy_max,
+                speed_limit=c.speed_limit,
+                solver=piqp if uses_piqp else None,
+            )
+            times[label][k] = out.solve_time_ns * 1e-3
+            statuses[label][out.status] = statuses[label].get(out.status, 0) + 1
+    return [SolveTimes(label, times[label], statuses[label]) for label in labels]
+
+
+def bench_sim(
+    scenario: str | None = None,
+    overrides: Sequence[str] = (),
+    *,
+    repeat: int = 1,
+    problems: int = 2000,
+    seed: int = 0,
+) -> BenchReport:
+    """Run both measurements of ``delayfleet bench sim``.
+
+    Parameters
+    ----------
+    scenario: a TOML file or bundled name (default: hexagon); ``overrides`` as ``--set``.
+    repeat: simulator runs per variant (the median wall time is reported).
+    problems: size of the random filter problem set.
+    seed: seed of the problem set.
+    """
+    if problems < 1:
+        raise ValueError(f"problems must be >= 1, got {problems}")
+    sc = load_scenario(scenario, list(overrides))
+    speeds = bench_sim_speed(sc, repeat=repeat)
+    solve_times = bench_filters(sc, random_problems(sc, problems, seed))
+    return BenchReport(sc.source, repeat, speeds, solve_times, problems)
+
+
+def format_bench(report: BenchReport) -> str:
+    """The report as plain-text tables."""
+    lines = [
+        f"simulator speed: {report.scenario}, no recorder, median of {report.repeat} run(s)",
+        f"  {'passivity':<11} {'solver':<12} {'simulated':>10} {'wall':>8} {'sim s / wall s':>15} "
+        f"{'us / tick':>10}  outcome",
+    ]
+    for s in report.speeds:
+        outcome = f"diverged: {s.diverged}" if s.diverged else "completed"
+        lines.append(
+            f"  {s.passivity:<11} {s.solver:<12} {s.simulated_s:>9.2f}s "
+            f"{statistics.median(s.wall_s):>7.2f}s {s.realtime_factor:>15.1f} {s.tick_us:>10.1f}  "
+            f"{outcome}"
+        )
+    lines.append("")
+    lines.append(
+        f"filter solve time [us], {report.problems} random problems, each solved by every "
+        "filter in turn (solve_time_ns as logged)"
+    )
+    lines.append(f"  {'filter':<18} {'p50':>7} {'p90':>7} {'p99':>7} {'max':>8}  statuses")
+    for t in report.solve_times:
+        st = ", ".join(f"{k} {v}" for k, v in sorted(t.statuses.items()))
+        lines.append(
+            f"  {t.label:<18} {t.p50:>7.2f} {t.p90:>7.2f} {t.p99:>7.2f} {t.max:>8.1f}  {st}"
+        )
+    lines.append("")
+    for m in ("qp1", "qp2"):
+        lines.append(
+            f"  {m}: PIQP / closed form = {report.ratio(m):.1f}x at p50, "
+            f"{report.ratio(m, 99):.1f}x at p99"
+        )
+    return "\n".join(lines)

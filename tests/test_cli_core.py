@@ -1,0 +1,290 @@
+"""The core CLI (validate, sim, bench sim) through Typer's runner, and the python-control
+habit: an unknown option is an error at every public entry point."""
+
+from __future__ import annotations
+
+import inspect
+import io
+import json
+import tomllib
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import typer
+from mcap.reader import make_reader
+from typer.testing import CliRunner
+
+from delayfleet import scenario as scenario_module
+from delayfleet.agent import controller, filters, law, neighbours, qp
+from delayfleet.launch import bench, sim
+from delayfleet.launch.cli import app
+from delayfleet.netem import links
+from delayfleet.scenario import load_scenario, parse_scenario
+from delayfleet.world import dynamics, recorder, truth
+from tests.conftest import hexagon
+
+runner = CliRunner()
+
+
+def _invoke(*args: str) -> Any:
+    return runner.invoke(app, list(args))
+
+
+# ----------------------------------------------------------------------------- validate
+
+
+def test_validate_bundled_prints_the_resolved_scenario() -> None:
+    result = _invoke("validate", "paper")
+    assert result.exit_code == 0, result.output
+    assert parse_scenario(tomllib.loads(result.stdout)) == load_scenario("paper")
+    assert "ok: <bundled paper> is a valid schema-1 scenario (6 robots, 10 edges)" in result.stderr
+
+
+def test_validate_a_file_with_overrides(tmp_path: Path) -> None:
+    path = tmp_path / "mine.toml"
+    path.write_text(hexagon().to_toml(), encoding="utf-8")
+    result = _invoke("validate", str(path), "--set", "control.passivity=dtcbf")
+    assert result.exit_code == 0, result.output
+    resolved = parse_scenario(tomllib.loads(result.stdout))
+    assert resolved.control.passivity == "dtcbf"
+    assert f"ok: {path}" in result.stderr
+
+
+def test_validate_a_bad_file_exits_2_with_the_key_paths(tmp_path: Path) -> None:
+    text = hexagon().to_toml().replace("damping = 0.5", "damping = -1.0")
+    text = text.replace('passivity = "qp2"', 'passivity = "qp3"\ncolour = "red"')
+    path = tmp_path / "bad.toml"
+    path.write_text(text, encoding="utf-8")
+    result = _invoke("validate", str(path))
+    assert result.exit_code == 2
+    assert result.stdout == ""
+    assert f"invalid scenario {path}" in result.stderr
+    assert "robot.damping: must be >= 0, got -1" in result.stderr
+    assert "control.passivity: must be one of none, qp1, qp2, dtcbf, speed_clip; got 'qp3'" in (
+        result.stderr
+    )
+    assert "control.colour: unknown key" in result.stderr
+
+
+def test_validate_a_toml_syntax_error_names_the_line(tmp_path: Path) -> None:
+    path = tmp_path / "broken.toml"
+    path.write_text("schema = 1\n\n[run\nname = 'x'\n", encoding="utf-8")
+    result = _invoke("validate", str(path))
+    assert result.exit_code == 2
+    assert "(line 3): TOML syntax error" in result.stderr
+
+
+def test_validate_unknown_set_key_and_missing_file() -> None:
+    result = _invoke("validate", "hexagon", "--set", "control.bogus=1", "--set", "run.seed=x")
+    assert result.exit_code == 2
+    assert "control.bogus: unknown key" in result.stderr
+    assert "run.seed: must be an integer, got a string" in result.stderr
+    result = _invoke("validate", "does/not/exist.toml")
+    assert result.exit_code == 2
+    assert "no such file, and not a bundled scenario" in result.stderr
+
+
+# ----------------------------------------------------------------------------- sim
+
+
+def test_sim_writes_a_readable_mcap(tmp_path: Path) -> None:
+    out = tmp_path / "logs" / "run.mcap"
+    result = _invoke(
+        "sim",
+        "hexagon",
+        "--set",
+        "run.duration_s=2",
+        "--set",
+        "control.passivity=dtcbf",
+        "--out",
+        str(out),
+        "--quiet",
+    )
+    assert result.exit_code == 0, result.output
+    assert "sim hexagon (dtcbf): completed; 2.00 s simulated" in result.stderr
+    assert f"log: {out}" in result.stderr
+    with out.open("rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None
+        topics = {c.topic for c in summary.channels.values()}
+        assert {"/run/info", "/world/truth", "/events", "/netem/link_stats"} <= topics
+        assert {f"/robot/{i}/diag" for i in range(6)} <= topics
+        truth = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/world/truth"])]
+    assert len(truth) == 201 and truth[-1]["t"] == pytest.approx(2.0)
+    assert np.array(truth[-1]["z"]).shape == (6, 2)
+
+
+def test_sim_with_a_bad_scenario_writes_nothing(tmp_path: Path) -> None:
+    out = tmp_path / "never.mcap"
+    result = _invoke("sim", "--set", "run.duration_s=0", "--out", str(out), "-q")
+    assert result.exit_code == 2
+    assert "run.duration_s: must be > 0, got 0" in result.stderr
+    assert not out.exists()
+
+
+def test_sim_reports_divergence(tmp_path: Path) -> None:
+    out = tmp_path / "none.mcap"
+    result = _invoke(
+        "sim",
+        "--set",
+        "control.passivity=none",
+        "--set",
+        "run.stop_radius_m=5",
+        "-o",
+        str(out),
+        "-q",
+    )
+    assert result.exit_code == 0, result.output
+    assert "sim hexagon (none): diverged: robot" in result.stderr
+    assert out.exists()
+
+
+# ----------------------------------------------------------------------------- bench
+
+
+def test_bench_sim_json() -> None:
+    result = _invoke("bench", "sim", "--set", "run.duration_s=0.5", "--problems", "30", "--json")
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout)
+    assert [(s["passivity"], s["solver"]) for s in report["sim"]] == [
+        (m, s) for m, s in bench.SIM_VARIANTS
+    ]
+    for s in report["sim"]:
+        assert s["simulated_s"] == pytest.approx(0.5) and s["realtime_factor"] > 0
+        assert s["diverged"] is None and s["ticks"] == 6 * 25
+    times = report["solve_time_us"]
+    assert set(times) == {label for label, _, _ in bench.SOLVERS} | {
+        "qp1 piqp call",
+        "qp2 piqp call",
+    }
+    for t in times.values():
+        assert 0 < t["p50"] <= t["p90"] <= t["p99"] <= t["max"]
+        assert sum(t["statuses"].values()) == 30
+    assert report["piqp_over_closed_form_p50"]["qp2"] > 0
+
+
+def test_bench_sim_text() -> None:
+    result = _invoke("bench", "sim", "paper", "--set", "run.duration_s=0.3", "--problems", "10")
+    assert result.exit_code == 0, result.output
+    assert "simulator speed: <bundled paper>" in result.stdout
+    assert "qp2: PIQP / closed form = " in result.stdout
+
+
+def test_bench_rejects_bad_counts() -> None:
+    assert _invoke("bench", "sim", "--repeat", "0").exit_code == 2
+    with pytest.raises(ValueError, match="problems must be >= 1"):
+        bench.bench_sim(problems=0)
+
+
+# ----------------------------------------------------------------------------- unknown options
+
+
+def _commands(group: Any, prefix: tuple[str, ...] = ()) -> Iterator[tuple[str, ...]]:
+    """Every leaf command path of a (Typer's own, vendored) click group."""
+    for name, cmd in sorted(group.commands.items()):
+        if hasattr(cmd, "commands"):
+            yield from _commands(cmd, (*prefix, name))
+        else:
+            yield (*prefix, name)
+
+
+ALL_COMMANDS = sorted(_commands(typer.main.get_group(app)))
+
+
+def test_the_core_commands_are_there() -> None:
+    assert {("validate",), ("sim",), ("bench", "sim")} <= set(ALL_COMMANDS)
+
+
+@pytest.mark.parametrize("command", ALL_COMMANDS, ids=" ".join)
+def test_every_command_rejects_an_unknown_option(command: tuple[str, ...]) -> None:
+    result = _invoke(*command, "--no-such-option", "1")
+    assert result.exit_code == 2
+    assert "No such option: --no-such-option" in result.output
+
+
+PUBLIC_MODULES = [
+    scenario_module,
+    controller,
+    filters,
+    law,
+    neighbours,
+    qp,
+    dynamics,
+    recorder,
+    truth,
+    links,
+    sim,
+    bench,
+]
+
+
+def _public_callables() -> Iterator[tuple[str, Callable[..., Any]]]:
+    for module in PUBLIC_MODULES:
+        for name in getattr(module, "__all__", []):
+            obj = getattr(module, name)
+            if inspect.isclass(obj) or inspect.isfunction(obj):
+                yield f"{module.__name__}.{name}", obj
+
+
+def test_no_public_entry_point_swallows_unknown_options() -> None:
+    """No public function or class of the core takes **kwargs: a misspelled option can
+    only raise, never be ignored."""
+    checked = 0
+    for name, obj in _public_callables():
+        target = obj.__init__ if inspect.isclass(obj) else obj
+        if target is object.__init__:
+            continue
+        params = inspect.signature(target).parameters.values()
+        assert all(p.kind is not inspect.Parameter.VAR_KEYWORD for p in params), name
+        checked += 1
+    assert checked >= 30
+
+
+def _entry_points() -> list[tuple[str, Callable[[], object]]]:
+    sc = hexagon("run.duration_s=0.1")
+    z = np.zeros((1, 2))
+    bogus: dict[str, Any] = {"colour": 1}
+    return [
+        ("load_scenario", lambda: scenario_module.load_scenario("hexagon", **bogus)),
+        ("parse_scenario", lambda: scenario_module.parse_scenario({}, **bogus)),
+        ("apply_overrides", lambda: scenario_module.apply_overrides({}, [], **bogus)),
+        ("simulate", lambda: sim.simulate(sc, **bogus)),
+        ("Recorder", lambda: recorder.Recorder(io.BytesIO(), **bogus)),
+        ("PiqpSolver", lambda: qp.PiqpSolver(**bogus)),
+        ("Controller.for_scenario", lambda: controller.Controller.for_scenario(sc, **bogus)),
+        (
+            "solve_passivity",
+            lambda: filters.solve_passivity(
+                "qp2",
+                np.zeros(2),
+                np.zeros(2),
+                0.0,
+                damping=0.5,
+                alpha=1.0,
+                kappa=1.0,
+                period_s=0.02,
+                energy_max=0.02,
+                speed_limit=0.2,
+                solver=None,
+                **bogus,
+            ),
+        ),
+        ("qp_closed_form", lambda: filters.qp_closed_form(z[0], z[0], 0, 1, 0, 1, True, **bogus)),
+        ("step", lambda: dynamics.step(z, z, z, np.zeros(1), 0.1, **bogus)),
+        ("nominal_input", lambda: law.nominal_input(z[0], z, np.ones(1), 1.0, **bogus)),
+        ("build_links", lambda: links.build_links(sc, **bogus)),
+        ("LinkModel", lambda: links.LinkModel(sc.netem.default, 0, 0, 1, **bogus)),
+        ("bench_sim", lambda: bench.bench_sim(**bogus)),
+    ]
+
+
+@pytest.mark.parametrize(("name", "call"), _entry_points(), ids=[n for n, _ in _entry_points()])
+def test_public_entry_points_raise_on_an_unknown_option(
+    name: str, call: Callable[[], object]
+) -> None:
+    with pytest.raises(TypeError, match="colour"):
+        call()

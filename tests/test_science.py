@@ -1,0 +1,211 @@
+"""The science: the energy identity, and the planning facts on scenarios/hexagon.toml.
+
+Reproduced here (DESIGN.md, "Facts established while planning"), on seeds 0, 1, 2 of the
+bundled hexagon (K6, U[0, 333] ms per directed link, a = 0.5, h0 = 0.02, 60 s):
+
+- without a filter ("none") the nominal law diverges (finite-time blow-up);
+- the paper's filter (qp2) and this project's sampled-data filter (dtcbf) both reach the
+  shape: max |e_ij| over the last 20 % of the run <= 1 cm;
+- dtcbf keeps the energy bound H_i(t) <= H_i(t0) + h0 at every instant (the log's
+  energy_peak is exact), up to rounding: energy_excess_max <= 1e-6 J/kg;
+- qp2 VIOLATES that bound in sampled data: energy_excess_max > 0, and by far more than
+  rounding (the held input leaks energy over each period). This must stay visible.
+
+Every test here is marked ``science`` (``pytest -m science`` selects them) and runs by
+default. The metrics are computed from the MCAP log twice: by a small local reader and,
+when it is installed, by delayfleet.analysis.report.analyze_log; the two must agree.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from numpy.typing import NDArray
+
+from delayfleet.launch.sim import SimResult, simulate
+from delayfleet.scenario import Scenario
+from delayfleet.world.dynamics import step
+from delayfleet.world.recorder import Recorder
+from tests.conftest import Log, edge_errors, hexagon, read_log, run_recorded
+
+pytestmark = pytest.mark.science
+
+Arr = NDArray[np.float64]
+SEEDS = (0, 1, 2)
+
+
+# ----------------------------------------------------------------------------- energy identity
+
+
+# 12-point Gauss-Legendre nodes and weights on [0, 1]: per control period the integrand is
+# a sum of exponentials with rates <= 2 (a + sigma) Ts < 2, for which 12 nodes are exact
+# to rounding (error ~ rate^24 / 24!)
+_NODES, _WEIGHTS = np.polynomial.legendre.leggauss(12)
+_NODES = 0.5 * (_NODES + 1.0)
+_WEIGHTS = 0.5 * _WEIGHTS
+
+
+def test_energy_identity_with_split_hold_and_euler_drift() -> None:
+    """With hold = split (u_t held, -sigma x(t) continuous: damping a + sigma in the world)
+
+        H(t) + h_paper(t) = H(t0) + h0,  h_paper(t) = h0 + int_t0^t (a + sigma)|x|^2 - u_t^T x ds
+
+    exactly; the integral is evaluated here numerically (12-point Gauss-Legendre in every
+    control period) on the true trajectory, taken from world.dynamics.step. Euler
+    integration of the same h at the control period drifts, by orders of magnitude more.
+    """
+    sc = hexagon("run.duration_s=10", "control.hold=split", "control.phase=aligned")
+    _, data = run_recorded(sc)
+    log = read_log(data)
+    a = sc.robot.damping
+    h0 = sc.control.h0
+    ts = sc.control.period_ns * 1e-9
+    rec = {int(v): k for k, v in enumerate(log.truth_log_ns)}
+    n = sc.robots
+    ticks = [log.diag[i] for i in range(n)]
+    k_max = len(ticks[0])
+    assert all(len(t) == k_max for t in ticks)
+    grid = ts * _NODES
+    h_paper = np.full(n, h0)
+    h_euler = np.full(n, h0)
+    identity_err = 0.0
+    euler_err = 0.0
+    controller_err = 0.0
+    sigma_seen = 0.0
+    energy0 = log.energy[0]
+    for k in range(k_max - 1):
+        t_log = ticks[0][k][0]
+        assert all(t[k][0] == t_log for t in ticks)  # aligned phases: one instant
+        x0 = log.x[rec[t_log]]
+        msgs = [t[k][1] for t in ticks]
+        u_t = np.array([m["u_t"] for m in msgs])
+        sigma = np.array([m["sigma"] for m in msgs])
+        sigma_seen = max(sigma_seen, float(sigma.max()))
+        energy = 0.5 * np.einsum("ij,ij->i", x0, x0)
+        # the identity at this tick, and the controller's own h (from the identity)
+        identity_err = max(identity_err, float(np.abs(energy + h_paper - energy0 - h0).max()))
+        euler_err = max(euler_err, float(np.abs(energy + h_euler - energy0 - h0).max()))
+        controller_err = max(
+            controller_err, float(np.abs(np.array([m["h"] for m in msgs]) - h_paper).max())
+        )
+        # the true trajectory over the period, from the world's own integrator
+        damping = a + sigma
+        xs = np.stack([step(np.zeros((n, 2)), x0, u_t, damping, float(s))[1] for s in grid])
+        integrand = damping * np.einsum("tij,tij->ti", xs, xs) - np.einsum("tij,ij->ti", xs, u_t)
+        h_paper = h_paper + ts * np.tensordot(_WEIGHTS, integrand, axes=1)
+        h_euler = h_euler + ts * (
+            damping * np.einsum("ij,ij->i", x0, x0) - np.einsum("ij,ij->i", u_t, x0)
+        )
+        # the world did integrate with damping a + sigma: its next state is this one
+        x_end = step(np.zeros((n, 2)), x0, u_t, damping, ts)[1]
+        np.testing.assert_allclose(log.x[rec[ticks[0][k + 1][0]]], x_end, rtol=0, atol=1e-15)
+    assert sigma_seen > 0.1  # qp2 injected damping: the split hold was exercised
+    # measured: identity ~2e-16 J/kg (rounding); Euler 0.22 J/kg, ten times h0 itself
+    assert identity_err < 1e-13
+    assert controller_err < 1e-13
+    assert euler_err > h0
+    assert euler_err > 1e9 * identity_err
+
+
+# ----------------------------------------------------------------------------- hexagon facts
+
+
+def _local_metrics(sc: Scenario, log: Log) -> dict[str, float]:
+    """tail max |e_ij| [m] over the last 20 % of records, and max energy excess [J/kg]."""
+    err = np.abs(edge_errors(sc, log.z))  # (T, E)
+    records = len(log.truth_t)
+    tail = err[records - max(1, int(np.ceil(0.2 * records))) :]
+    excess = log.energy_peak - log.energy[0] - sc.control.h0  # (T, N)
+    return {"tail_max_abs_error_m": float(tail.max()), "energy_excess_max": float(excess.max())}
+
+
+_analyze_log: Callable[[Path], dict[str, Any]] | None
+try:
+    from delayfleet.analysis.report import analyze_log as _analyze_log
+except ImportError:  # the analysis package is optional for the core tests
+    _analyze_log = None
+
+
+class _Runs:
+    """The nine 60 s runs, made once per test session, written to a temporary folder."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = folder
+        self.cache: dict[tuple[int, str], tuple[Scenario, SimResult, Log, dict[str, Any]]] = {}
+
+    def get(self, seed: int, mode: str) -> tuple[Scenario, SimResult, Log, dict[str, Any]]:
+        if (seed, mode) not in self.cache:
+            sc = hexagon(f"run.seed={seed}", f"control.passivity={mode}")
+            path = self.folder / f"hexagon-{mode}-{seed}.mcap"
+            with Recorder(path) as rec:
+                result = simulate(sc, rec, t0_ns=1_000_000_000)
+            log = read_log(path.read_bytes(), topics=["/world/truth", "/events"])
+            metrics: dict[str, Any] = _local_metrics(sc, log)
+            if _analyze_log is not None:
+                report = _analyze_log(path)
+                metrics["report"] = report
+            self.cache[(seed, mode)] = (sc, result, log, metrics)
+        return self.cache[(seed, mode)]
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory: pytest.TempPathFactory) -> _Runs:
+    return _Runs(tmp_path_factory.mktemp("science"))
+
+
+def _agree(metrics: dict[str, Any], key: str, section: str) -> float:
+    """The local value; the analysis package's must agree with it when present."""
+    value = float(metrics[key])
+    report = metrics.get("report")
+    if report is not None:
+        theirs = report[section][key]
+        assert theirs is not None
+        assert float(theirs) == pytest.approx(value, rel=1e-9, abs=1e-12)
+    return value
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_no_filter_diverges(runs: _Runs, seed: int) -> None:
+    _, result, log, metrics = runs.get(seed, "none")
+    assert result.diverged is not None, "the nominal law with these delays must blow up"
+    assert "from the origin (> 100 m)" in result.diverged
+    assert result.end_s < 10.0  # finite-time blow-up, early in the 60 s run
+    assert [e["kind"] for e in log.events] == ["start", "diverged", "stop"]
+    report = metrics.get("report")
+    if report is not None:
+        assert report["formation"]["diverged"] is True
+        assert report["formation"]["converged"] is False
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("mode", ["qp2", "dtcbf"])
+def test_filters_reach_the_shape(runs: _Runs, seed: int, mode: str) -> None:
+    sc, result, _, metrics = runs.get(seed, mode)
+    assert result.diverged is None
+    assert result.end_s == pytest.approx(sc.run.duration_s)
+    tail = _agree(metrics, "tail_max_abs_error_m", "formation")
+    assert tail <= 0.01, f"{mode} seed {seed}: tail max |e_ij| = {tail:.4f} m"
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_dtcbf_keeps_the_energy_bound(runs: _Runs, seed: int) -> None:
+    _, _, _, metrics = runs.get(seed, "dtcbf")
+    excess = _agree(metrics, "energy_excess_max", "passivity")
+    assert excess <= 1e-6, f"dtcbf seed {seed}: H exceeded H(t0) + h0 by {excess:.3g} J/kg"
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_qp2_leaks_energy_in_sampled_data(runs: _Runs, seed: int) -> None:
+    """Planning predicted it and we reproduce it: the paper's QP, sampled at 50 Hz with
+    the input held, lets H exceed H(t0) + h0. Measured: 0.32, 0.057, 0.18 J/kg on seeds
+    0, 1, 2 (the budget itself is 0.02): not rounding, a leak."""
+    _, _, _, metrics = runs.get(seed, "qp2")
+    excess = _agree(metrics, "energy_excess_max", "passivity")
+    assert excess > 1e-3, f"qp2 seed {seed}: the sampled-data leak is gone ({excess:.3g} J/kg)?"
+    report = metrics.get("report")
+    if report is not None:
+        assert report["passivity"]["bound_held"] is False
