@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import decimal
 import math
+from decimal import Decimal
 
-import mpmath  # type: ignore[import-untyped]
 import numpy as np
 import pytest
 from hypothesis import given
@@ -89,17 +90,18 @@ def test_no_damping_is_the_double_integrator(z: Arr, x: Arr, u: Arr, dt: float) 
 
 
 def _reference(z0: float, x0: float, u: float, a: float, t: float) -> tuple[float, float]:
-    """The exact solution in 50-digit arithmetic."""
-    with mpmath.workdps(50):
-        am, tm = mpmath.mpf(a), mpmath.mpf(t)
+    """The exact solution in 60-digit decimal arithmetic."""
+    with decimal.localcontext() as ctx:
+        ctx.prec = 60  # 60 digits: the cancellations below cost at most ~20 of them
+        am, tm = Decimal(a), Decimal(t)
+        e = (-am * tm).exp()
         if a == 0.0:
             p1, p2 = tm, tm * tm / 2
         else:
-            p1 = -mpmath.expm1(-am * tm) / am
+            p1 = (1 - e) / am
             p2 = (tm - p1) / am
-        e = mpmath.exp(-am * tm)
-        x = e * x0 + p1 * u
-        z = z0 + p1 * x0 + p2 * u
+        x = e * Decimal(x0) + p1 * Decimal(u)
+        z = Decimal(z0) + p1 * Decimal(x0) + p2 * Decimal(u)
         return float(z), float(x)
 
 
