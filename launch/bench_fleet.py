@@ -204,3 +204,25 @@ def bench_fleet(sizes: list[int], duration_s: float, report: Any = print) -> lis
             report(r)
             results.append(r)
     return results
+
+
+def _f(v: Any, digits: int = 2) -> str:
+    return "-" if v is None else f"{v:.{digits}f}"
+
+
+def format_fleet_row(r: dict[str, Any]) -> str:
+    """One result as a block of text lines."""
+    cpu = r["cpu"]
+    parts = [
+        f"{r['name']}: {r['robots']} robots, {r['links']} links, {r['ticks']} ticks, {r['failures']} failed children",
+        f"  tick lateness p50/p99 {_f(r['tick_late_ms']['p50'])}/{_f(r['tick_late_ms']['p99'])} ms, "
+        f"ticks > 5 ms late {_f(r['late_over_5ms_pct'], 1)} %, missed {r['missed_ticks']} ({_f(r['missed_pct'], 2)} %)",
+        f"  filter solve p50/p99 {_f(r['solve_time_us']['p50'], 0)}/{_f(r['solve_time_us']['p99'], 0)} us",
+        f"  relay release error (released - scheduled) p50/p99 {_f(r['relay_release_error_ms']['p50'])}/{_f(r['relay_release_error_ms']['p99'])} ms",
+        f"  delivered delay - configured p50/p99 {_f(r['delivery_minus_configured_ms']['p50'])}/{_f(r['delivery_minus_configured_ms']['p99'])} ms",
+    ]
+    for role, c in cpu.items():
+        parts.append(
+            f"  {role:6s} x{int(c['processes']):<3d} CPU {c['cpu_pct_mean']:5.1f} % of a core each ({c['cpu_pct_total']:5.1f} % total), RSS {c['rss_mb_mean']:5.1f} MB each"
+        )
+    return "\n".join(parts)

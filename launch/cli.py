@@ -214,7 +214,7 @@ del _cli_fleet
 
 
 bench = typer.Typer(
-    help="Measure this machine: simulator speed and filter solve times (bench sim).",
+    help="Measure this machine: simulator speed and filter solve times (bench sim), real fleets (bench fleet).",
     no_args_is_help=True,
 )
 app.add_typer(bench, name="bench")
@@ -249,6 +249,39 @@ def bench_sim_cmd(
             typer.echo(json.dumps(report.to_dict(), indent=2))
         else:
             out.print(format_bench(report), markup=False, highlight=False)
+
+
+@bench.command("fleet")
+def bench_fleet_cmd(
+    sizes: Annotated[
+        list[int] | None,
+        typer.Option(
+            "--size", "-n", min=2, help="Fleet sizes to run (repeatable); default 6 12 24 48."
+        ),
+    ] = None,
+    duration: Annotated[float, typer.Option("--duration", min=1.0, help="Seconds per run.")] = 15.0,
+    json_: JsonOpt = False,
+) -> None:
+    """Real fleets on this machine: tick lateness, solve time, relay error, latency floor, CPU and memory.
+
+    First a zero-delay run of the hexagon (the latency floor from an agent's publish to
+    the delivery at its neighbour), then rings of growing size (each robot linked to its 3
+    nearest on each side, delays U[0, 100] ms, qp2 on PIQP). Every figure is a
+    distribution from one run; nothing is compared with a fixed threshold.
+    """
+    from delayfleet.launch.bench_fleet import bench_fleet, format_fleet_row
+
+    with errors_to_exit():
+
+        def show(r: dict[str, object]) -> None:
+            if not json_:
+                out.print(format_fleet_row(r), markup=False, highlight=False)
+
+        results = bench_fleet(sizes or [6, 12, 24, 48], duration, report=show)
+        if json_:
+            import json
+
+            typer.echo(json.dumps(results, indent=2))
 
 
 def main() -> None:
