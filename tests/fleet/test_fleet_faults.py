@@ -158,7 +158,8 @@ def test_malformed_messages_on_every_topic(tmp_path: Path, no_orphans: list[str]
         wait_for(lambda: len(progress) > 2, 60, "the run to start")
         for _ in range(3):
             for key, payload in _garbage(keys):
-                s.put(key, payload)
+                # BLOCK: under DROP the 1 MiB messages would crowd out their neighbours
+                s.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
             time.sleep(0.2)
         sub.undeclare()  # type: ignore[no-untyped-call]
     res = fleet.join(120)
@@ -169,7 +170,11 @@ def test_malformed_messages_on_every_topic(tmp_path: Path, no_orphans: list[str]
     world = invalid["world"]
     for topic in ("cmd/*", "diag/*", "netem/events/*", "stats/agent/*"):
         assert world.get(topic, 0) >= 3 * 6, (topic, world)
-    assert invalid["agent/1"].get("odom", 0) >= 1  # ring of one: the agent sees the newest only
+    # odom is a keep-newest ring of one drained at each tick: garbage is usually replaced
+    # by the next world step (1 ms) before the agent looks, so it may never be counted;
+    # what matters is that no garbage state reached a controller
+    assert np.isfinite(log.truth.z).all() and np.isfinite(log.truth.x).all()
+    assert all(np.isfinite(d.u).all() for d in log.diag.values())
     assert invalid["agent/1"].get("link/*/*", 0) >= 3 * 6
     assert invalid["netem/0"].get("state/*", 0) >= 3 * 6
     for role in ("world", "netem/0", "agent/0"):

@@ -1,0 +1,144 @@
+"""Wire messages and key expressions: symmetric encode/decode, strict rejection."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import msgpack
+import pytest
+
+from delayfleet.errors import WireError
+from delayfleet.keys import Keys
+from delayfleet.wire import (
+    MAX_MESSAGE_BYTES,
+    WIRE_VERSION,
+    CmdMsg,
+    Counters,
+    DiagMsg,
+    LinkEventsMsg,
+    OdomMsg,
+    ProgressMsg,
+    StartMsg,
+    StateMsg,
+    StatsMsg,
+    StopMsg,
+)
+
+N = 4
+EXAMPLES: list[Any] = [
+    StateMsg(2, 7, 1_700_000_000_000_000_000, (0.5, -1.25), (0.01, 0.0)),
+    OdomMsg(123, 9, tuple(float(k) for k in range(2 * N)), tuple(0.1 * k for k in range(2 * N))),
+    CmdMsg(3, 11, 456, (1.5, -2.0), 0.25),
+    DiagMsg(
+        1,
+        789,
+        {
+            "t": 0.5,
+            "robot": 1,
+            "tick": 3,
+            "u": [0.0, 1.0],
+            "status": "active",
+            "neighbour_age_ms": {"0": 12.5},
+        },
+        ((0, 12.5), (2, 3.0)),
+    ),
+    LinkEventsMsg(0, ((0, 1, 5, 100, 200, 201), (1, 0, 6, 100, None, None))),
+    StatsMsg("agent/1", {"link/*/*": 3}, {"ticks": 100}),
+    StartMsg(10, 20),
+    StopMsg("because"),
+    ProgressMsg(1.5, 42, 0.123, 1),
+]
+
+
+@pytest.mark.parametrize("msg", EXAMPLES, ids=lambda m: type(m).__name__)
+def test_round_trip(msg: Any) -> None:
+    assert type(msg).decode(msg.encode(), N) == msg
+
+
+def packed(**fields: object) -> bytes:
+    data: bytes = msgpack.packb({"v": WIRE_VERSION, **fields})
+    return data
+
+
+GOOD_STATE = {"robot": 1, "tick": 0, "stamp_ns": 5, "z": [0.0, 0.0], "x": [0.0, 0.0]}
+
+
+@pytest.mark.parametrize(
+    ("data", "reason"),
+    [
+        (b"\xc1", "not msgpack"),
+        (b"\x00" * (MAX_MESSAGE_BYTES + 1), "exceeds"),
+        (msgpack.packb([1, 2, 3]), "expected a map"),
+        (msgpack.packb({"v": 0, **GOOD_STATE}), "wire version"),
+        (packed(**{**GOOD_STATE, "robot": N}), "unknown robot"),
+        (packed(**{**GOOD_STATE, "robot": -1}), "out of range"),
+        (packed(**{**GOOD_STATE, "robot": True}), "expected an integer"),
+        (packed(**{**GOOD_STATE, "z": [math.nan, 0.0]}), "finite"),
+        (packed(**{**GOOD_STATE, "z": [math.inf, 0.0]}), "finite"),
+        (packed(**{**GOOD_STATE, "z": [0.0]}), "expected 2 numbers"),
+        (packed(**{**GOOD_STATE, "x": "fast"}), "expected 2 numbers"),
+        (packed(**{**GOOD_STATE, "stamp_ns": 1.5}), "expected an integer"),
+        (packed(**{k: v for k, v in GOOD_STATE.items() if k != "tick"}), "tick"),
+    ],
+)
+def test_state_rejects(data: bytes, reason: str) -> None:
+    with pytest.raises(WireError, match=reason):
+        StateMsg.decode(data, N)
+
+
+def test_odom_needs_every_robot_and_finite_values() -> None:
+    good = OdomMsg(1, 1, (0.0,) * (2 * N), (0.0,) * (2 * N))
+    with pytest.raises(WireError):
+        OdomMsg.decode(good.encode(), N + 1)  # a different fleet size
+    bad = packed(stamp_ns=1, step=1, z=[0.0] * (2 * N - 1) + [math.nan], x=[0.0] * (2 * N))
+    with pytest.raises(WireError, match="finite"):
+        OdomMsg.decode(bad, N)
+
+
+def test_cmd_and_diag_and_events_reject_garbage() -> None:
+    with pytest.raises(WireError, match="damping"):
+        CmdMsg.decode(packed(robot=0, tick=0, stamp_ns=0, u=[0.0, 0.0], damping=-1.0), N)
+    with pytest.raises(WireError, match="fields"):
+        DiagMsg.decode(packed(robot=0, stamp_ns=0, fields=[1, 2]), N)
+    with pytest.raises(WireError, match="h"):
+        DiagMsg.decode(packed(robot=0, stamp_ns=0, fields={"h": math.nan}), N)
+    with pytest.raises(WireError, match="disagrees"):
+        DiagMsg.decode(packed(robot=0, stamp_ns=0, fields={"robot": 2}), N)
+    with pytest.raises(WireError, match="unknown robot"):
+        DiagMsg.decode(packed(robot=0, stamp_ns=0, fields={}, deliveries=[[9, 1.0]]), N)
+    with pytest.raises(WireError, match="6-element"):
+        LinkEventsMsg.decode(packed(shard=0, events=[[0, 1, 2]]), N)
+    with pytest.raises(WireError, match="end_ns before"):
+        StartMsg.decode(packed(t0_ns=10, end_ns=5), N)
+    with pytest.raises(WireError, match="string"):
+        StopMsg.decode(packed(reason="x" * 5000), N)
+
+
+def test_counters_are_per_topic_and_cumulative() -> None:
+    c = Counters()
+    c.drop("cmd/*")
+    c.drop("cmd/*")
+    c.drop("odom")
+    c.add("ticks", 5)
+    m = c.message("world")
+    assert m.invalid == {"cmd/*": 2, "odom": 1} and m.counts == {"ticks": 5}
+    assert StatsMsg.decode(m.encode(), N) == m
+
+
+def test_keys_sit_under_the_run_prefix() -> None:
+    k = Keys("abc123")
+    assert k.state(3) == "delayfleet/abc123/state/3"
+    assert k.link(1, 2) == "delayfleet/abc123/link/1/2"
+    assert k.link_to(2) == "delayfleet/abc123/link/*/2"
+    assert k.topic(k.link(1, 2)) == "link/*/*"
+    assert k.topic(k.stats("agent/4")) == "stats/agent/*"
+    assert k.index(k.cmd(7), 1) == 7
+    assert k.role_of_alive(k.alive("netem/0")) == "netem/0"
+    assert all(
+        key.startswith(k.prefix + "/") for key in (k.odom, k.start, k.stop, k.progress, k.diag(0))
+    )
+    with pytest.raises(ValueError, match="run id"):
+        Keys("a/b")
+    with pytest.raises(ValueError, match="run id"):
+        Keys("**")
