@@ -76,6 +76,7 @@ def agent_main(
         phase = phase_offset_ns(sc, robot)
         z = np.zeros(2)
         x = np.zeros(2)
+        odom_stamp = 0
         have_odom = False
         k = 0
         tick = 0
@@ -98,6 +99,7 @@ def agent_main(
                     o = OdomMsg.decode(sample.payload.to_bytes(), sc.robots)
                     z = np.array(o.z[2 * robot : 2 * robot + 2])
                     x = np.array(o.x[2 * robot : 2 * robot + 2])
+                    odom_stamp = o.stamp_ns
                     have_odom = True
                 except WireError:
                     counters.drop("odom")
@@ -126,6 +128,7 @@ def agent_main(
             fields = diag_message(robot, tick, (now - start.t0_ns) * 1e-9, out)
             fields["tick_late_ms"] = late * 1e-6
             fields["missed_ticks"] = missed
+            fields["odom_age_ms"] = (now - odom_stamp) * 1e-6
             fields["neighbour_age_ms"] = {str(j): a for j, a in view.age_ms.items()}
             fields["stale_neighbours"] = view.stale
             s.put(

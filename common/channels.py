@@ -83,6 +83,8 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "solve_time_us": _num,
             "neighbours": {"type": "integer"},
             "tick_late_ms": _num,
+            "odom_age_ms": _num,
+            "missed_ticks": {"type": "integer"},
             "neighbour_age_ms": {"type": "object"},
             "stale_neighbours": {"type": "array", "items": {"type": "integer"}},
         },

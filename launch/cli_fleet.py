@@ -5,6 +5,7 @@ Registered on the app of :mod:`delayfleet.launch.cli` (imported at its end).
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 from typing import Annotated, Literal, cast
@@ -74,6 +75,15 @@ def run(
     run_id: Annotated[
         str | None, typer.Option("--run-id", help="Fixed run id (default: random).")
     ] = None,
+    agent_nice: Annotated[
+        int,
+        typer.Option(
+            "--agent-nice",
+            min=0,
+            max=19,
+            help="Lower the agents' priority by this much, so that the world and relay keep time when CPU runs out.",
+        ),
+    ] = 5,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No live display.")] = False,
 ) -> None:
     """Run a scenario as a real fleet: one OS process per robot over Zenoh, a netem relay, a world process."""
@@ -108,6 +118,7 @@ def run(
             listen=listen,
             run_id=run_id,
             remote_agents=frozenset(remote or []),
+            agent_nice=agent_nice,
             progress=progress,
             announce=lambda text: err.print(text, highlight=False, markup=False),
         )
@@ -143,6 +154,12 @@ def agent(
     connect: ConnectOpt = "tcp/127.0.0.1:7447",
     run_id: RunIdOpt = "default",
     set_: SetOpt = None,
+    nice: Annotated[
+        int,
+        typer.Option(
+            "--nice", min=0, max=19, help="Add this niceness to the process (lower priority)."
+        ),
+    ] = 0,
 ) -> None:
     """One robot's agent process (normally started by `delayfleet run`; start it by hand on another host)."""
     from delayfleet.agent.process import agent_main
@@ -151,6 +168,8 @@ def agent(
         sc = load_scenario(scenario, set_ or [])
         if not 0 <= robot < sc.robots:
             raise FleetError(f"--id {robot}: there are {sc.robots} robots (ids 0..{sc.robots - 1})")
+        if nice:
+            os.nice(nice)
         raise typer.Exit(agent_main(sc, robot, connect, run_id))
 
 

@@ -54,6 +54,10 @@ class FleetOptions:
     run_id: key prefix id (default: random).
     remote_agents: robot ids started elsewhere (``delayfleet agent ... --connect``).
     ready_timeout_s: how long to wait for every role's liveliness token [s].
+    agent_nice: niceness added to agent processes, so that when the machine saturates the
+        world (the physics) and the relay (the network) keep their clocks and the agents
+        are the ones that run late: late agents are the asynchrony under study, a late
+        world or relay would corrupt the experiment. 0 disables it.
     progress: called about 4 times a second with the world's progress.
     """
 
@@ -64,6 +68,7 @@ class FleetOptions:
     run_id: str | None = None
     remote_agents: frozenset[int] = frozenset()
     ready_timeout_s: float = 60.0
+    agent_nice: int = 5
     progress: Callable[[ProgressMsg, list[ChildFailure]], None] | None = None
     announce: Callable[[str], None] | None = None
 
@@ -185,7 +190,8 @@ def run_fleet(scenario: Scenario, opts: FleetOptions) -> FleetResult:
             if code is None or c.reported:
                 continue
             c.reported = True
-            if code != 0 or running:
+            # exit 0 is a failure only if the child left a run that nobody stopped
+            if code != 0 or (running and not stop_heard):
                 failures.append(ChildFailure(c.role, code, c.tail()))
 
     token = None
