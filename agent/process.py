@@ -66,6 +66,7 @@ def agent_main(
                 inbox.table.offer(msg.robot, msg.stamp_ns, msg.z[0], msg.z[1])
                 inbox.deliveries.append((msg.robot, (now - msg.stamp_ns) * 1e-6))
 
+        _warm_up(sc, robot)
         odom = role.session.declare_subscriber(keys.odom, zenoh.handlers.RingChannel(1))
         role.subscribe(keys.link_to(robot), on_link)
         role.ready()
@@ -147,3 +148,14 @@ def agent_main(
         role.publish_stats()
         odom.undeclare()
     return 0
+
+
+def _warm_up(scenario: Scenario, robot: int) -> None:
+    """Run the tick's code path once on a throwaway controller before t0, so that the
+    first real ticks do not pay for first calls (lazy imports, PIQP set-up, caches)."""
+    ctrl = Controller.for_scenario(scenario)
+    x = np.array([0.01, 0.0])
+    out = ctrl.step(np.zeros(2), x, np.ones((1, 2)), np.ones(1))
+    fields = diag_message(robot, 0, 0.0, out)
+    DiagMsg(robot, 0, fields, ()).encode()
+    CmdMsg(robot, 0, 0, (0.0, 0.0), 0.0).encode()

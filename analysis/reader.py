@@ -137,7 +137,8 @@ class Deliveries:
 
 @dataclass(frozen=True)
 class LinkEvents:
-    """``/netem/events``: one row per message through the emulated network.
+    """``/netem/events``: one row per message through the emulated network (the log holds
+    them in batches, one MCAP message per relay batch).
 
     Attributes
     ----------
@@ -350,20 +351,31 @@ def _deliveries(msgs: list[dict[str, Any]]) -> Deliveries:
 
 
 def _link_events(msgs: list[dict[str, Any]]) -> LinkEvents:
-    def ints(key: str) -> I64:
-        return np.array([int(m.get(key) or 0) for m in msgs], dtype=np.int64)
+    """Rows from ``/netem/events``: batch messages (one list per field, as the world
+    records them) or one message per row."""
+    keys = ("from", "to", "seq", "sent_ns", "scheduled_ns", "released_ns", "lost")
+    cols: dict[str, list[Any]] = {k: [] for k in keys}
+    for m in msgs:
+        if isinstance(m.get("from"), list):
+            n = len(m["from"])
+            if all(isinstance(m.get(k), list) and len(m[k]) == n for k in keys):
+                for k in keys:
+                    cols[k].extend(m[k])
+        else:
+            for k in keys:
+                cols[k].append(m.get(k))
 
-    def stamps(key: str) -> F64:
-        return _f64([m.get(key) for m in msgs])
+    def ints(key: str) -> I64:
+        return np.array([int(v or 0) for v in cols[key]], dtype=np.int64)
 
     return LinkEvents(
         src=ints("from"),
         dst=ints("to"),
         seq=ints("seq"),
-        sent_ns=stamps("sent_ns"),
-        scheduled_ns=stamps("scheduled_ns"),
-        released_ns=stamps("released_ns"),
-        lost=np.array([bool(m.get("lost")) for m in msgs], dtype=np.bool_),
+        sent_ns=_f64(cols["sent_ns"]),
+        scheduled_ns=_f64(cols["scheduled_ns"]),
+        released_ns=_f64(cols["released_ns"]),
+        lost=np.array([bool(v) for v in cols["lost"]], dtype=np.bool_),
     )
 
 

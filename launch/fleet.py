@@ -36,7 +36,7 @@ from delayfleet.wire import ProgressMsg, StartMsg, StopMsg
 
 __all__ = ["ChildFailure", "FleetOptions", "FleetResult", "run_fleet", "run_processes"]
 
-START_MARGIN_S = 0.3  # t0 = ready time + this, so every role hears ctl/start before t0
+START_MARGIN_S = 1.0  # t0 = ready time + this: every role hears ctl/start and settles first
 STOP_GRACE_S = 4.0  # after ctl/stop, SIGTERM; after as long again, SIGKILL
 
 

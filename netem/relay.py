@@ -7,14 +7,17 @@ simulator's :class:`~delayfleet.netem.links.LinkModel` (same code, same seed: sa
 delays and per-message draws), and releases each message at its sender stamp plus the
 sampled delay, so the hop into the relay is absorbed. The payload is forwarded
 unchanged. Every message's sent, scheduled and released stamps (or its loss) are sent to
-the recorder in batches every 0.1 s.
+the recorder in batches every 0.1 s. One thread does all of it: incoming states wait in a
+Zenoh FIFO and are drained at least every 0.5 ms, which costs far less than a Python
+callback per sample (each one a GIL hand-off, FACTS.md) and never contends for a lock.
 """
 
 from __future__ import annotations
 
-import threading
 import time
 from typing import Any
+
+import zenoh
 
 from delayfleet.errors import WireError
 from delayfleet.keys import Keys
@@ -25,7 +28,9 @@ from delayfleet.wire import LinkEvent, LinkEventsMsg, StateMsg
 
 __all__ = ["relay_main", "shard_links"]
 
-BATCH_S = 0.1
+BATCH_S = 0.1  # link events go to the recorder this often [s]
+POLL_S = 0.0005  # longest the relay sleeps before looking for new messages [s]
+INBOX = 1 << 16  # FIFO of incoming states (drained every POLL_S at most)
 
 
 def shard_links(scenario: Scenario, shard: int, shards: int) -> dict[tuple[int, int], LinkModel]:
@@ -52,13 +57,12 @@ def relay_main(
     for (src, dst), model in links.items():
         by_src.setdefault(src, []).append((dst, model))
     line: DelayLine[tuple[int, int, int, int, bytes]] = DelayLine()
-    wake = threading.Condition()
     events: list[LinkEvent] = []
 
     with Role(f"netem/{shard}", keys, connect, sc.robots) as role:
         counters = role.counters
 
-        def on_state(sample: Any) -> None:
+        def accept(sample: Any) -> None:
             data = sample.payload.to_bytes()
             try:
                 msg = StateMsg.decode(data, sc.robots)
@@ -67,55 +71,53 @@ def relay_main(
             except WireError:
                 counters.drop("state/*")
                 return
-            targets = by_src.get(msg.robot, ())
-            if not targets:
-                return
-            with wake:
-                for dst, model in targets:
-                    fate = model.schedule(msg.stamp_ns)
-                    if fate.release_ns is None:
-                        events.append((msg.robot, dst, fate.seq, msg.stamp_ns, None, None))
-                    else:
-                        line.push(fate.release_ns, (msg.robot, dst, fate.seq, msg.stamp_ns, data))
-                wake.notify()
+            for dst, model in by_src.get(msg.robot, ()):
+                fate = model.schedule(msg.stamp_ns)
+                if fate.release_ns is None:
+                    events.append((msg.robot, dst, fate.seq, msg.stamp_ns, None, None))
+                else:
+                    line.push(fate.release_ns, (msg.robot, dst, fate.seq, msg.stamp_ns, data))
 
-        role.subscribe(keys.state_all, on_state)
+        # one thread does everything: incoming states wait in a Zenoh FIFO (no Python
+        # callback, no GIL hand-off per sample) and are drained between releases
+        inbox = role.session.declare_subscriber(keys.state_all, zenoh.handlers.FifoChannel(INBOX))
         role.ready()
         start = role.wait_start(start_timeout_s)
         if start is None:
+            inbox.undeclare()
             return 0 if role.stopping.is_set() else 3
         session = role.session
+        # one declared publisher per link: cheaper per put than resolving the key each time
+        publishers = {k: session.declare_publisher(keys.link(*k)) for k in links}
         next_batch = time.monotonic() + BATCH_S
         released = 0
         while not role.stopping.is_set() and time.time_ns() < start.end_ns + 200_000_000:
-            with wake:
-                nxt = line.next_release_ns()
-                wait = BATCH_S if nxt is None else max(0.0, (nxt - time.time_ns()) * 1e-9)
-                if wait > 0:
-                    wake.wait(min(wait, BATCH_S))
-                due = line.pop_due(time.time_ns())
-            for scheduled, (src, dst, seq, sent, data) in due:
-                session.put(keys.link(src, dst), data)
-                now = time.time_ns()
+            while (sample := inbox.try_recv()) is not None:
+                accept(sample)
+            for scheduled, (src, dst, seq, sent, data) in line.pop_due(time.time_ns()):
+                publishers[(src, dst)].put(data)
+                events.append((src, dst, seq, sent, scheduled, time.time_ns()))
                 released += 1
-                with wake:
-                    events.append((src, dst, seq, sent, scheduled, now))
             if time.monotonic() >= next_batch:
-                _flush(session, keys, shard, events, wake)
+                _flush(session, keys, shard, events)
                 next_batch = time.monotonic() + BATCH_S
-        _flush(session, keys, shard, events, wake)
+            nxt = line.next_release_ns()
+            pause = POLL_S if nxt is None else min(POLL_S, (nxt - time.time_ns()) * 1e-9)
+            if pause > 0:
+                time.sleep(pause)
+        _flush(session, keys, shard, events)
+        for pub in publishers.values():
+            pub.undeclare()
+        inbox.undeclare()
         counters.counts["released"] = released
         counters.counts["pending_at_stop"] = len(line)
         role.publish_stats()
     return 0
 
 
-def _flush(
-    session: Any, keys: Keys, shard: int, events: list[LinkEvent], lock: threading.Condition
-) -> None:
-    with lock:
-        batch = tuple(events)
-        events.clear()
+def _flush(session: Any, keys: Keys, shard: int, events: list[LinkEvent]) -> None:
+    batch = tuple(events)
+    events.clear()
     for k in range(0, len(batch), 2000):
         session.put(
             keys.netem_events(shard),

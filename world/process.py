@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import zenoh
 
 from delayfleet import channels
 from delayfleet.errors import WireError
@@ -33,6 +34,7 @@ from delayfleet.world.truth import EnergyPeak, divergence, truth_message
 __all__ = ["world_main"]
 
 FLUSH_EVERY_S = 0.5
+INBOX = 1 << 16  # capacity of each input FIFO (drained every world step)
 SETTLE_S = 0.4  # after the end: wait this long for the last diagnostics and counters
 
 
@@ -55,8 +57,7 @@ def world_main(
         counters = role.counters
 
         def receiver(kind: str, decode: Any) -> Any:
-            def callback(sample: Any) -> None:
-                now = time.time_ns()
+            def handle(sample: Any, now: int) -> None:
                 try:
                     msg = decode(sample.payload.to_bytes(), n)
                     if kind in ("cmd", "diag") and msg.robot != keys.index(str(sample.key_expr), 1):
@@ -68,12 +69,30 @@ def world_main(
                     latest[msg.robot] = (msg, now)
                 inbox.append((kind, now, msg))
 
-            return callback
+            return handle
 
-        role.subscribe(keys.cmd_all, receiver("cmd", CmdMsg.decode))
-        role.subscribe(keys.diag_all, receiver("diag", DiagMsg.decode))
-        role.subscribe(keys.netem_events_all, receiver("events", LinkEventsMsg.decode))
-        role.subscribe(keys.stats_all, receiver("stats", StatsMsg.decode))
+        # everything arrives in Zenoh FIFOs drained by the step loop (every 1/world.rate_hz):
+        # no Python callback per sample, so no GIL hand-off per sample (FACTS.md); the
+        # receive time is the drain time, at most one world step late
+        inputs = [
+            (
+                role.session.declare_subscriber(key, zenoh.handlers.FifoChannel(INBOX)),
+                receiver(kind, dec),
+            )
+            for key, kind, dec in (
+                (keys.cmd_all, "cmd", CmdMsg.decode),
+                (keys.diag_all, "diag", DiagMsg.decode),
+                (keys.netem_events_all, "events", LinkEventsMsg.decode),
+                (keys.stats_all, "stats", StatsMsg.decode),
+            )
+        ]
+
+        def pump() -> None:
+            now = time.time_ns()
+            for sub, handle in inputs:
+                while (sample := sub.try_recv()) is not None:
+                    handle(sample, now)
+
         role.ready()
         start = role.wait_start(start_timeout_s)
         if start is None:
@@ -143,22 +162,27 @@ def world_main(
                             msg.stamp_ns,
                         )
                 elif kind == "events":
-                    for src, dst, seq, sent, sched, rel in msg.events:
+                    # one record per relay batch, a list per field: 7k rows/s at 24 robots
+                    # would cost the world more as single JSON messages than everything else
+                    rows = msg.events
+                    for src, dst, _seq, _sent, sched, _rel in rows:
                         tally.on_sent((src, dst), sched is None)
+                    if rows:
                         rec.write(
                             channels.LINK_EVENTS,
                             {
-                                "t": (sent - t0) * 1e-9,
-                                "from": src,
-                                "to": dst,
-                                "seq": seq,
-                                "sent_ns": sent,
-                                "scheduled_ns": sched,
-                                "released_ns": rel,
-                                "lost": sched is None,
+                                "t": (rows[0][3] - t0) * 1e-9,
+                                "shard": msg.shard,
+                                "from": [r[0] for r in rows],
+                                "to": [r[1] for r in rows],
+                                "seq": [r[2] for r in rows],
+                                "sent_ns": [r[3] for r in rows],
+                                "scheduled_ns": [r[4] for r in rows],
+                                "released_ns": [r[5] for r in rows],
+                                "lost": [r[4] is None for r in rows],
                             },
                             recv,
-                            sent,
+                            rows[0][3],
                         )
                 else:
                     rec.write(
@@ -198,6 +222,7 @@ def world_main(
             due = min(t0 + k * period, start.end_ns)
             if not role.sleep_until(due):
                 break
+            pump()
             now = min(time.time_ns(), start.end_ns)
             dt_ns = now - t_last
             if dt_ns > 1.5 * period:
@@ -257,9 +282,13 @@ def world_main(
         # let the last diagnostics, link events and counters arrive
         settle = time.monotonic() + SETTLE_S
         while time.monotonic() < settle:
+            pump()
             drain()
             time.sleep(0.01)
+        pump()
         drain()
+        for sub, _ in inputs:
+            sub.undeclare()
         counters.counts.update({"steps": steps, "late_steps": late_steps, "faults": faults})
         record_own_stats(end)
         rec.write(channels.LINK_STATS, {"t": (end - t0) * 1e-9, "links": tally.summary()}, end)
