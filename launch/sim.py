@@ -20,8 +20,6 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-import numpy as np
-
 from delayfleet import channels
 from delayfleet.agent.controller import Controller, diag_message, phase_offset_ns
 from delayfleet.agent.neighbours import NeighbourTable
@@ -29,7 +27,7 @@ from delayfleet.netem.links import DelayLine, LinkTally, build_links
 from delayfleet.scenario import Scenario
 from delayfleet.world.dynamics import step
 from delayfleet.world.recorder import Recorder, run_info
-from delayfleet.world.truth import EnergyPeak, divergence, truth_message
+from delayfleet.world.truth import EnergyPeak, divergence, initial_state, truth_message
 
 __all__ = ["SimResult", "phase_offset_ns", "simulate"]  # phase_offset_ns re-exported
 
@@ -77,10 +75,7 @@ def simulate(
     t0 = time.time_ns() if t0_ns is None else t0_ns
     sc = scenario
     n = sc.robots
-    z = np.array(sc.start.positions, dtype=np.float64).reshape(n, 2)
-    x = np.array(sc.start.velocities, dtype=np.float64).reshape(n, 2)
-    u = np.zeros((n, 2))
-    extra = np.zeros(n)
+    z, x, u, extra = initial_state(sc)
     a = sc.robot.damping
     links = build_links(sc)
     lines: dict[tuple[int, int], DelayLine[tuple[int, float, float]]] = {

@@ -29,7 +29,7 @@ from delayfleet.scenario import Scenario
 from delayfleet.wire import CmdMsg, DiagMsg, LinkEventsMsg, OdomMsg, ProgressMsg, StatsMsg
 from delayfleet.world.dynamics import step
 from delayfleet.world.recorder import Recorder, run_info
-from delayfleet.world.truth import EnergyPeak, divergence, truth_message
+from delayfleet.world.truth import EnergyPeak, divergence, initial_state, truth_message
 
 __all__ = ["world_main"]
 
@@ -109,10 +109,7 @@ def world_main(
 
         links = build_links(sc)
         tally = LinkTally(links)
-        z = np.array(sc.start.positions, dtype=np.float64).reshape(n, 2)
-        x = np.array(sc.start.velocities, dtype=np.float64).reshape(n, 2)
-        u = np.zeros((n, 2))
-        extra = np.zeros(n)
+        z, x, u, extra = initial_state(sc)
         a = sc.robot.damping
         peak = EnergyPeak(x)
         period = round(1e9 / sc.world.rate_hz)

@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from delayfleet.scenario import Scenario
 from delayfleet.world.dynamics import energy
 
-__all__ = ["EnergyPeak", "divergence", "truth_message"]
+__all__ = ["EnergyPeak", "divergence", "initial_state", "truth_message"]
 
 Arr = NDArray[np.float64]
 
@@ -55,3 +56,11 @@ def divergence(z: Arr, x: Arr, radius_m: float) -> str | None:
     if dist[k] > radius_m:
         return f"robot {k} is {dist[k]:.1f} m from the origin (> {radius_m:g} m)"
     return None
+
+
+def initial_state(scenario: Scenario) -> tuple[Arr, Arr, Arr, Arr]:
+    """(z, x, u, extra damping) at t0: (N, 2) [m], (N, 2) [m/s], zero input, zero damping."""
+    n = scenario.robots
+    z = np.array(scenario.start.positions, dtype=np.float64).reshape(n, 2)
+    x = np.array(scenario.start.velocities, dtype=np.float64).reshape(n, 2)
+    return z, x, np.zeros((n, 2)), np.zeros(n)
