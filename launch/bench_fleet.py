@@ -122,6 +122,11 @@ class _CpuSampler:
         return out
 
 
+def _own_rss_mb() -> float:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * _PAGE / 2**20
+
+
 def _pcts(values: np.ndarray) -> dict[str, float | None]:
     v = values[np.isfinite(values)]
     if v.size == 0:
@@ -136,11 +141,15 @@ def measure(sc: Scenario, workdir: Path) -> dict[str, Any]:
     thread = threading.Thread(target=sampler.run, daemon=True)
     thread.start()
     out = workdir / f"{sc.run.name}-{run_id}.mcap"
+    cpu0, wall0 = os.times(), time.monotonic()
     try:
         res = run_fleet(sc, FleetOptions(out=out, run_id=run_id, ready_timeout_s=120.0))
     finally:
         sampler._stop.set()
         thread.join()
+    cpu1, wall1 = os.times(), time.monotonic()
+    # this process hosts the router (and the supervisor loop, and the sampler)
+    launcher_pct = 100 * ((cpu1.user - cpu0.user) + (cpu1.system - cpu0.system)) / (wall1 - wall0)
     log = read_log(out)
     late = np.concatenate([d.tick_late_ms for d in log.diag.values()]) if log.diag else np.zeros(0)
     solve = (
@@ -181,7 +190,16 @@ def measure(sc: Scenario, workdir: Path) -> dict[str, Any]:
         "relay_release_error_ms": _pcts(release_err),
         "delivery_minus_configured_ms": _pcts(delivery_excess),
         "delivery_ms": _pcts(delivered),
-        "cpu": sampler.per_role(),
+        "cpu": {
+            **sampler.per_role(),
+            "launcher": {
+                "processes": 1,
+                "cpu_pct_mean": launcher_pct,
+                "cpu_pct_total": launcher_pct,
+                "rss_mb_mean": _own_rss_mb(),
+            },
+        },
+        "stop": res.stop_reason,
         "wall_s": res.wall_s,
     }
 
@@ -214,7 +232,7 @@ def format_fleet_row(r: dict[str, Any]) -> str:
     """One result as a block of text lines."""
     cpu = r["cpu"]
     parts = [
-        f"{r['name']}: {r['robots']} robots, {r['links']} links, {r['ticks']} ticks, {r['failures']} failed children",
+        f"{r['name']}: {r['robots']} robots, {r['links']} links, {r['ticks']} ticks, {r['failures']} failed children; {r['stop']}",
         f"  tick lateness p50/p99 {_f(r['tick_late_ms']['p50'])}/{_f(r['tick_late_ms']['p99'])} ms, "
         f"ticks > 5 ms late {_f(r['late_over_5ms_pct'], 1)} %, missed {r['missed_ticks']} ({_f(r['missed_pct'], 2)} %)",
         f"  filter solve p50/p99 {_f(r['solve_time_us']['p50'], 0)}/{_f(r['solve_time_us']['p99'], 0)} us",
@@ -223,6 +241,6 @@ def format_fleet_row(r: dict[str, Any]) -> str:
     ]
     for role, c in cpu.items():
         parts.append(
-            f"  {role:6s} x{int(c['processes']):<3d} CPU {c['cpu_pct_mean']:5.1f} % of a core each ({c['cpu_pct_total']:5.1f} % total), RSS {c['rss_mb_mean']:5.1f} MB each"
+            f"  {role:8s} x{int(c['processes']):<3d} CPU {c['cpu_pct_mean']:5.1f} % of a core each ({c['cpu_pct_total']:5.1f} % total), RSS {c['rss_mb_mean']:5.1f} MB each"
         )
     return "\n".join(parts)
