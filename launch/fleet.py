@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -90,7 +91,7 @@ class FleetResult:
     wall_s: float
     stop_reason: str
     failures: list[ChildFailure] = field(default_factory=list)
-    workdir: Path | None = None
+    workdir: Path | None = None  # the resolved scenario and children's stderr, kept on failure
 
 
 @dataclass
