@@ -297,8 +297,12 @@ def run_fleet(scenario: Scenario, opts: FleetOptions) -> FleetResult:
         and not opts.out.exists()
     ):
         raise FleetError(_describe("the world failed and wrote no log", failures))
+    kept: Path | None = workdir
+    if not failures:  # the children's stderr is only worth keeping when one failed
+        shutil.rmtree(workdir, ignore_errors=True)
+        kept = None
     return FleetResult(
-        opts.out, run_id, endpoint, time.monotonic() - wall0, stop_reason, failures, workdir
+        opts.out, run_id, endpoint, time.monotonic() - wall0, stop_reason, failures, kept
     )
 
 
