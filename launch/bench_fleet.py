@@ -134,7 +134,7 @@ def _pcts(values: np.ndarray) -> dict[str, float | None]:
     return {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99))}
 
 
-def measure(sc: Scenario, workdir: Path) -> dict[str, Any]:
+def measure(sc: Scenario, workdir: Path, agent_nice: int = 5) -> dict[str, Any]:
     """Run one fleet and return its timing figures."""
     run_id = new_run_id()
     sampler = _CpuSampler(run_id)
@@ -143,7 +143,9 @@ def measure(sc: Scenario, workdir: Path) -> dict[str, Any]:
     out = workdir / f"{sc.run.name}-{run_id}.mcap"
     cpu0, wall0 = os.times(), time.monotonic()
     try:
-        res = run_fleet(sc, FleetOptions(out=out, run_id=run_id, ready_timeout_s=120.0))
+        res = run_fleet(
+            sc, FleetOptions(out=out, run_id=run_id, ready_timeout_s=120.0, agent_nice=agent_nice)
+        )
     finally:
         sampler._stop.set()
         thread.join()
@@ -204,20 +206,27 @@ def measure(sc: Scenario, workdir: Path) -> dict[str, Any]:
     }
 
 
-def bench_fleet(sizes: list[int], duration_s: float, report: Any = print) -> list[dict[str, Any]]:
+def bench_fleet(
+    sizes: list[int],
+    duration_s: float,
+    report: Any = print,
+    agent_nice: int = 5,
+    floor: bool = True,
+) -> list[dict[str, Any]]:
     """Measure the zero-delay floor on the hexagon, then ring fleets of the given sizes."""
-    results = []
+    results: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="delayfleet-bench-") as tmp:
-        floor_sc = load_scenario(
-            "hexagon",
-            [f"run.duration_s={duration_s}", "netem.default.delay_ms=0.0", "netem.link=[]"],
-        )
-        floor = measure(floor_sc, Path(tmp))
-        floor["name"] = "hexagon, zero delay"
-        report(floor)
-        results.append(floor)
+        if floor:
+            floor_sc = load_scenario(
+                "hexagon",
+                [f"run.duration_s={duration_s}", "netem.default.delay_ms=0.0", "netem.link=[]"],
+            )
+            base = measure(floor_sc, Path(tmp), agent_nice)
+            base["name"] = "hexagon, zero delay"
+            report(base)
+            results.append(base)
         for n in sizes:
-            r = measure(ring_scenario(n, duration_s), Path(tmp))
+            r = measure(ring_scenario(n, duration_s), Path(tmp), agent_nice)
             r["name"] = f"ring of {n}"
             report(r)
             results.append(r)

@@ -260,6 +260,12 @@ def bench_fleet_cmd(
         ),
     ] = None,
     duration: Annotated[float, typer.Option("--duration", min=1.0, help="Seconds per run.")] = 15.0,
+    agent_nice: Annotated[
+        int, typer.Option("--agent-nice", min=0, max=19, help="Niceness added to agent processes.")
+    ] = 5,
+    no_floor: Annotated[
+        bool, typer.Option("--no-floor", help="Skip the zero-delay hexagon run.")
+    ] = False,
     json_: JsonOpt = False,
 ) -> None:
     """Real fleets on this machine: tick lateness, solve time, relay error, latency floor, CPU and memory.
@@ -277,7 +283,13 @@ def bench_fleet_cmd(
             if not json_:
                 out.print(format_fleet_row(r), markup=False, highlight=False)
 
-        results = bench_fleet(sizes or [6, 12, 24, 48], duration, report=show)
+        results = bench_fleet(
+            sizes or [6, 12, 24, 48],
+            duration,
+            report=show,
+            agent_nice=agent_nice,
+            floor=not no_floor,
+        )
         if json_:
             import json
 
