@@ -24,6 +24,7 @@ from delayfleet.keys import Keys
 from delayfleet.role import RECORD, Role
 from delayfleet.scenario import Scenario
 from delayfleet.wire import CmdMsg, DiagMsg, OdomMsg, StateMsg
+from delayfleet.world.dynamics import step
 
 __all__ = ["agent_main"]
 
@@ -49,6 +50,7 @@ def agent_main(
     known = {j for j, _ in neighbours}
     inbox = _Inbox(NeighbourTable(neighbours, round(sc.control.neighbour_timeout_s * 1e9)))
     controller = Controller.for_scenario(sc)
+    damping = np.array([sc.robot.damping])
     with Role(f"agent/{robot}", keys, connect, sc.robots) as role:
         counters = role.counters
 
@@ -79,6 +81,10 @@ def agent_main(
         x = np.zeros(2)
         odom_stamp = 0
         have_odom = False
+        held_u = np.zeros((1, 2))  # what this agent last commanded (for state prediction)
+        held_damping = np.zeros(1)
+        predict = sc.control.predict_state
+        actuation_ns = round(sc.control.actuation_delay_s * 1e9)
         k = 0
         tick = 0
         missed = 0
@@ -111,7 +117,18 @@ def agent_main(
                 view = inbox.table.view(now)
                 deliveries = inbox.deliveries
                 inbox.deliveries = []
-            out = controller.step(z, x, view.z, view.d)
+            zc, xc, horizon_ns = z, x, 0
+            if predict:
+                # where the robot will be when this command acts: the odometry's age plus
+                # the actuation delay, under the input this agent commanded last
+                horizon_ns = now - odom_stamp + actuation_ns
+                zp, xp = step(
+                    z[None, :], x[None, :], held_u, damping + held_damping, horizon_ns * 1e-9
+                )
+                zc, xc = zp[0], xp[0]
+            out = controller.step(zc, xc, view.z, view.d)
+            held_u[0] = out.u
+            held_damping[0] = out.damping
             stamp = time.time_ns()
             s = role.session
             s.put(
@@ -130,6 +147,7 @@ def agent_main(
             fields["tick_late_ms"] = late * 1e-6
             fields["missed_ticks"] = missed
             fields["odom_age_ms"] = (now - odom_stamp) * 1e-6
+            fields["prediction_ms"] = horizon_ns * 1e-6
             fields["neighbour_age_ms"] = {str(j): a for j, a in view.age_ms.items()}
             fields["stale_neighbours"] = view.stale
             s.put(

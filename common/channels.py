@@ -84,6 +84,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "neighbours": {"type": "integer"},
             "tick_late_ms": _num,
             "odom_age_ms": _num,
+            "prediction_ms": _num,
             "missed_ticks": {"type": "integer"},
             "neighbour_age_ms": {"type": "object"},
             "stale_neighbours": {"type": "array", "items": {"type": "integer"}},

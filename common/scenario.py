@@ -135,6 +135,8 @@ class ControlConfig:
     speed_limit: float
     phase: Phase
     neighbour_timeout_s: float
+    predict_state: bool = False
+    actuation_delay_s: float = 0.001
 
     @property
     def period_ns(self) -> int:
@@ -271,6 +273,8 @@ class Scenario:
                 "speed_limit": c.speed_limit,
                 "phase": c.phase,
                 "neighbour_timeout_s": c.neighbour_timeout_s,
+                "predict_state": c.predict_state,
+                "actuation_delay_s": c.actuation_delay_s,
             },
             "world": {
                 "rate_hz": self.world.rate_hz,
@@ -363,6 +367,18 @@ class _Table:
             return 0
         if lo is not None and value < lo:
             self.error(name, f"must be >= {lo}, got {value}")
+        return value
+
+    def boolean(self, name: str, default: bool | _Missing = MISSING) -> bool:
+        value = self.raw(name)
+        if value is MISSING:
+            if default is MISSING:
+                self.error(name, "is required")
+                return False
+            return cast(bool, default)
+        if not isinstance(value, bool):
+            self.error(name, f"must be true or false, got {_typename(value)}")
+            return False
         return value
 
     def string(self, name: str, default: str | _Missing = MISSING) -> str:
@@ -648,6 +664,8 @@ def _read_control(t: _Table) -> ControlConfig:
     speed = t.number("speed_limit", 0.2, lo=0.0, lo_open=True)
     phase = t.choice("phase", ("spread", "aligned"), "spread")
     timeout = t.number("neighbour_timeout_s", 1.0, lo=0.0, lo_open=True)
+    predict = t.boolean("predict_state", False)
+    actuation = t.number("actuation_delay_s", 0.001, lo=0.0, hi=10.0)
     t.finish()
     return ControlConfig(
         rate,
@@ -660,6 +678,8 @@ def _read_control(t: _Table) -> ControlConfig:
         speed,
         cast(Phase, phase),
         timeout,
+        predict,
+        actuation,
     )
 
 

@@ -3,6 +3,7 @@ are what the scenario says, and a fleet run's log reads like a sim log."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -89,3 +90,30 @@ def test_measured_link_delays_match_configuration(tmp_path: Path, no_orphans: li
     released = {r: log.stats[f"netem/{r}"]["released"] for r in (0, 1)}
     assert released[0] == int(np.sum(~ev.lost & (ev.dst % 2 == 0)))
     assert released[1] == int(np.sum(~ev.lost & (ev.dst % 2 == 1)))
+
+
+def test_dtcbf_with_state_prediction_keeps_the_energy_bound_in_a_fleet(
+    tmp_path: Path, no_orphans: list[str]
+) -> None:
+    """In a fleet an input acts about a millisecond after the odometry it was computed
+    from (measured leak without prediction on this scenario: ~1e-6 J/kg from t ~ 5.5 s).
+    Predicting the state at actuation under the last command restores dtcbf's bound."""
+    sc = short(
+        "hexagon", "run.duration_s=8", "control.passivity=dtcbf", "control.predict_state=true"
+    )
+    fleet = Fleet(sc, tmp_path / "pred.mcap")
+    no_orphans.append(fleet.run_id)
+    res = fleet.start().join(120)
+    assert res.failures == []
+    log = read_log(res.out)
+    report = analyze(log)
+    assert report["passivity"]["energy_excess_max"] <= 0.0, report["passivity"]
+    with open(res.out, "rb") as f:
+        from mcap.reader import make_reader
+
+        horizons = [
+            json.loads(m.data)["prediction_ms"]
+            for _, _, m in make_reader(f).iter_messages(topics=["/robot/0/diag"])
+        ]
+    # the prediction horizon is the odometry's age plus the 1 ms actuation delay
+    assert min(horizons) >= 1.0 and float(np.median(horizons)) < 10.0
