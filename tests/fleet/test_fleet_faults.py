@@ -16,6 +16,7 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
+from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
 from delayfleet.analysis.reader import read_log
@@ -40,7 +41,10 @@ def wait_for(predicate: object, timeout_s: float, what: str) -> None:
 def finished(path: Path) -> bool:
     """True if the MCAP file has its summary (the writer finished it)."""
     with open(path, "rb") as f:
-        return make_reader(f).get_summary() is not None
+        try:
+            return make_reader(f).get_summary() is not None
+        except McapError:  # a killed writer leaves no footer, maybe a torn record
+            return False
 
 
 def test_kill_minus_9_of_one_agent(tmp_path: Path, no_orphans: list[str]) -> None:
@@ -262,3 +266,29 @@ def test_two_runs_at_once_do_not_interfere(tmp_path: Path, no_orphans: list[str]
                 for _, ch, m in make_reader(f).iter_messages(topics=["/run/info"])
             )
         assert info["scenario"]["run"]["name"] == ("hexagon" if robots == 6 else "triangle")
+
+
+def test_kill_minus_9_of_the_world_leaves_a_recoverable_log(
+    tmp_path: Path, no_orphans: list[str]
+) -> None:
+    fleet = Fleet(short("hexagon", "run.duration_s=30"), tmp_path / "world.mcap")
+    no_orphans.append(fleet.run_id)
+    fleet.start()
+    wait_for(lambda: (tmp_path / "world.mcap").exists(), 60, "the log")
+    time.sleep(3.0)
+    pid = pid_of(fleet.run_id, "world")
+    assert pid is not None
+    os.kill(pid, signal.SIGKILL)
+    res = fleet.join(60)
+    assert ("world", -9) in [(f.role, f.exit_code) for f in res.failures]
+    assert (
+        res.workdir is not None and (res.workdir / "world.stderr").exists()
+    )  # kept for the post-mortem
+    assert not finished(res.out)
+    log = read_log(res.out)
+    assert log.recovered and log.recovery_note
+    # chunks are flushed every 0.5 s: at most about a second is lost
+    assert 1.0 < log.truth.t[-1] < 3.5
+    assert sorted(log.diag) == list(range(6))
+    report = analyze(log)
+    assert report["recovered"] is True
