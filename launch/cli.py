@@ -112,11 +112,9 @@ def sim(
 
 
 def _print_summary(path: Path) -> None:
-    """Print the analysis summary of a log, when the analysis package is available."""
-    try:
-        from delayfleet.analysis.report import analyze_log, format_summary
-    except ImportError:
-        return
+    """Print the analysis summary of a log (after sim and run)."""
+    from delayfleet.analysis.report import analyze_log, format_summary
+
     out.print(format_summary(analyze_log(path)), markup=False, highlight=False)
 
 

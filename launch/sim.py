@@ -29,7 +29,7 @@ from delayfleet.world.dynamics import step
 from delayfleet.world.recorder import Recorder, run_info
 from delayfleet.world.truth import EnergyPeak, divergence, initial_state, truth_message
 
-__all__ = ["SimResult", "phase_offset_ns", "simulate"]  # phase_offset_ns re-exported
+__all__ = ["SimResult", "simulate"]
 
 
 @dataclass
