@@ -26,7 +26,7 @@ from delayfleet.agent.neighbours import NeighbourTable
 from delayfleet.netem.links import DelayLine, LinkTally, build_links
 from delayfleet.scenario import Scenario
 from delayfleet.world.dynamics import step
-from delayfleet.world.recorder import Recorder, run_info
+from delayfleet.world.recorder import Recorder
 from delayfleet.world.truth import EnergyPeak, divergence, initial_state, truth_message
 
 __all__ = ["SimResult", "simulate"]
@@ -103,7 +103,8 @@ def simulate(
         if recorder is not None:
             recorder.write(topic, msg, t0 + at_ns, t0 + at_ns)
 
-    log(channels.RUN_INFO, run_info(sc, "sim", t0), 0)
+    if recorder is not None:
+        recorder.write_run_info(sc, "sim", t0)
     log(
         channels.EVENTS,
         {"t": 0.0, "kind": "start", "robot": None, "detail": f"sim of {sc.run.name}, {n} robots"},

@@ -306,3 +306,30 @@ def test_a_sim_log_has_every_channel_with_delayfleet_schemas() -> None:
     assert info["mode"] == "sim" and info["t0_ns"] == T0
     assert parse_scenario(info["scenario"]) == triangle()  # the resolved scenario, replayable
     assert log.z.shape == (101, 3, 2) and log.energy.shape == (101, 3)
+
+
+def test_the_log_carries_the_resolved_scenario_as_attachment_and_metadata() -> None:
+    import io
+    import tomllib
+
+    from mcap.reader import make_reader
+
+    from delayfleet.launch.sim import simulate
+    from delayfleet.scenario import load_scenario, parse_scenario
+    from delayfleet.world.recorder import Recorder
+
+    sc = load_scenario(None, ["run.duration_s=0.5", "control.passivity=dtcbf"])
+    buf = io.BytesIO()
+    with Recorder(buf) as rec:
+        simulate(sc, rec)
+    buf.seek(0)
+    reader = make_reader(buf)
+    (att,) = list(reader.iter_attachments())
+    assert att.name == "scenario.toml" and att.media_type == "application/toml"
+    assert parse_scenario(tomllib.loads(att.data.decode())) == sc
+    (meta,) = list(reader.iter_metadata())
+    assert (
+        meta.name == "delayfleet"
+        and meta.metadata["mode"] == "sim"
+        and meta.metadata["name"] == "hexagon"
+    )

@@ -28,7 +28,7 @@ from delayfleet.role import Role
 from delayfleet.scenario import Scenario
 from delayfleet.wire import CmdMsg, DiagMsg, LinkEventsMsg, OdomMsg, ProgressMsg, StatsMsg
 from delayfleet.world.dynamics import step
-from delayfleet.world.recorder import Recorder, run_info
+from delayfleet.world.recorder import Recorder
 from delayfleet.world.truth import EnergyPeak, divergence, initial_state, truth_message
 
 __all__ = ["world_main"]
@@ -98,7 +98,7 @@ def world_main(
         if start is None:
             return 0 if role.stopping.is_set() else 3
         t0 = start.t0_ns
-        rec.write(channels.RUN_INFO, run_info(sc, "run", t0), t0)
+        rec.write_run_info(sc, "run", t0)
 
         def event(kind: str, robot: int | None, detail: str, at_ns: int) -> None:
             rec.write(

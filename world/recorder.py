@@ -17,7 +17,7 @@ from typing import IO, Any
 
 from mcap.writer import CompressionType, Writer
 
-from delayfleet.channels import SCHEMAS, encode, schema_for_topic
+from delayfleet.channels import RUN_INFO, SCHEMAS, encode, schema_for_topic
 from delayfleet.netem.links import build_links
 from delayfleet.scenario import Scenario
 
@@ -105,6 +105,23 @@ class Recorder:
             data=data,
             media_type=media_type,
         )
+
+    def write_run_info(self, scenario: Scenario, mode: str, t0_ns: int) -> None:
+        """How the log was made, three ways: the ``/run/info`` message (what the analysis
+        reads, also after a crash), an MCAP metadata record and a ``scenario.toml``
+        attachment with the resolved scenario (what Foxglove and ``mcap`` tools show)."""
+        info = run_info(scenario, mode, t0_ns)
+        self.write(RUN_INFO, info, t0_ns)
+        self.metadata(
+            "delayfleet",
+            {
+                "mode": mode,
+                "version": str(info["version"]),
+                "t0_ns": str(t0_ns),
+                "name": scenario.run.name,
+            },
+        )
+        self.attachment("scenario.toml", scenario.to_toml().encode(), "application/toml", t0_ns)
 
     def close(self) -> None:
         """Finish the file (summary, indexes) and close a stream we opened."""
