@@ -71,6 +71,10 @@ def agent_main(
         _warm_up(sc, robot)
         odom = role.session.declare_subscriber(keys.odom, zenoh.handlers.RingChannel(1))
         role.subscribe(keys.link_to(robot), on_link)
+        # declared before ready(): the first put on a key must not pay for routing at t0
+        pub_cmd = role.session.declare_publisher(keys.cmd(robot))
+        pub_state = role.session.declare_publisher(keys.state(robot))
+        pub_diag = role.session.declare_publisher(keys.diag(robot), congestion_control=RECORD)
         role.ready()
         start = role.wait_start(start_timeout_s)
         if start is None:
@@ -130,15 +134,12 @@ def agent_main(
             held_u[0] = out.u
             held_damping[0] = out.damping
             stamp = time.time_ns()
-            s = role.session
-            s.put(
-                keys.cmd(robot),
+            pub_cmd.put(
                 CmdMsg(
                     robot, tick, stamp, (float(out.u[0]), float(out.u[1])), float(out.damping)
                 ).encode(),
             )
-            s.put(
-                keys.state(robot),
+            pub_state.put(
                 StateMsg(
                     robot, tick, stamp, (float(z[0]), float(z[1])), (float(x[0]), float(x[1]))
                 ).encode(),
@@ -150,11 +151,7 @@ def agent_main(
             fields["prediction_ms"] = horizon_ns * 1e-6
             fields["neighbour_age_ms"] = {str(j): a for j, a in view.age_ms.items()}
             fields["stale_neighbours"] = view.stale
-            s.put(
-                keys.diag(robot),
-                DiagMsg(robot, stamp, fields, tuple(deliveries)).encode(),
-                congestion_control=RECORD,
-            )
+            pub_diag.put(DiagMsg(robot, stamp, fields, tuple(deliveries)).encode())
             tick += 1
             if time.monotonic() - last_stats > 1.0:
                 counters.counts["ticks"] = tick
@@ -164,7 +161,8 @@ def agent_main(
         counters.counts["ticks"] = tick
         counters.counts["missed_ticks"] = missed
         role.publish_stats()
-        odom.undeclare()
+        for entity in (odom, pub_cmd, pub_state, pub_diag):
+            entity.undeclare()
     return 0
 
 

@@ -10,6 +10,7 @@ publishes its counters. SIGTERM and SIGINT ask it to stop; the session is always
 
 from __future__ import annotations
 
+import gc
 import signal
 import threading
 import time
@@ -83,7 +84,15 @@ class Role:
             self.session.close()
 
     def ready(self) -> None:
-        """Declare this role's liveliness token: it is subscribed and can start."""
+        """Declare this role's liveliness token: it is subscribed and can start.
+
+        Everything allocated so far (imported modules, the scenario, the solver) is moved
+        out of the garbage collector's reach first: a full collection over that heap
+        took tens of milliseconds, which in a relay or world loop is a stall of the
+        emulated network or of the physics.
+        """
+        gc.collect()
+        gc.freeze()
         self._token = self.session.liveliness().declare_token(self.keys.alive(self.name))
 
     def wait_start(self, timeout_s: float) -> StartMsg | None:

@@ -81,14 +81,15 @@ def relay_main(
         # one thread does everything: incoming states wait in a Zenoh FIFO (no Python
         # callback, no GIL hand-off per sample) and are drained between releases
         inbox = role.session.declare_subscriber(keys.state_all, zenoh.handlers.FifoChannel(INBOX))
+        session = role.session
+        # one declared publisher per link, before ready(): cheaper per put than resolving
+        # the key each time, and the first put does not pay for routing at t0
+        publishers = {k: session.declare_publisher(keys.link(*k)) for k in links}
         role.ready()
         start = role.wait_start(start_timeout_s)
         if start is None:
             inbox.undeclare()
             return 0 if role.stopping.is_set() else 3
-        session = role.session
-        # one declared publisher per link: cheaper per put than resolving the key each time
-        publishers = {k: session.declare_publisher(keys.link(*k)) for k in links}
         next_batch = time.monotonic() + BATCH_S
         released = 0
         while not role.stopping.is_set() and time.time_ns() < start.end_ns + 200_000_000:

@@ -93,6 +93,7 @@ def world_main(
                 while (sample := sub.try_recv()) is not None:
                     handle(sample, now)
 
+        odom_pub = role.session.declare_publisher(keys.odom)  # before ready(): routed by t0
         role.ready()
         start = role.wait_start(start_timeout_s)
         if start is None:
@@ -248,8 +249,7 @@ def world_main(
             t_last = now
             steps += 1
             peak.update(x)
-            role.session.put(
-                keys.odom,
+            odom_pub.put(
                 OdomMsg(now, steps, tuple(z.ravel().tolist()), tuple(x.ravel().tolist())).encode(),
             )
             why = divergence(z, x, sc.run.stop_radius_m)
