@@ -36,7 +36,9 @@ def ring_scenario(
     n: int, duration_s: float, neighbours: int = 3, passivity: str = "qp2"
 ) -> Scenario:
     """N robots on a circle (0.3 m apart), each linked to its ``neighbours`` nearest on each
-    side (2 x neighbours links per robot), delays U[0, 100] ms per link."""
+    side (2 x neighbours links per robot), delays U[0, 100] ms per link, starting within
+    0.1 m of their places (a timing benchmark: moderate inputs, no blow-up from far-off
+    random starts)."""
     radius = 0.3 * n / (2 * np.pi)
     pts = [
         [
@@ -49,12 +51,15 @@ def ring_scenario(
     edges = sorted(
         {(min(i, (i + h) % n), max(i, (i + h) % n)) for i in range(n) for h in range(1, hops + 1)}
     )
-    box = radius + 0.5
+    rng = np.random.default_rng(0)
+    starts = [
+        [p[0] + float(rng.uniform(-0.1, 0.1)), p[1] + float(rng.uniform(-0.1, 0.1))] for p in pts
+    ]
     return parse_scenario(
         {
             "run": {"name": f"ring{n}", "duration_s": duration_s, "seed": 0},
             "formation": {"gain": 1.0, "points": pts, "edges": [list(e) for e in edges]},
-            "start": {"random": {"box": [[-box, -box], [box, box]], "min_separation": 0.1}},
+            "start": {"positions": starts},
             "control": {"passivity": passivity},
             "netem": {"default": {"delay_ms": {"uniform": [0.0, 100.0]}}},
         },
