@@ -86,6 +86,8 @@ ROWS: list[tuple[str, Callable[[Report], str]]] = [
     ("messages lost / sent", _lost),
     ("tick lateness p50 [ms]", _field("timing.tick_late_ms.p50", ".2f")),
     ("tick lateness p99 [ms]", _field("timing.tick_late_ms.p99", ".2f")),
+    ("odometry age p50 [ms]", _field("timing.odom_age_ms.p50", ".2f")),
+    ("odometry age p99 [ms]", _field("timing.odom_age_ms.p99", ".2f")),
     ("missed ticks", _field("timing.missed_ticks")),
     ("invalid messages", _field("messages.invalid")),
 ]

@@ -97,6 +97,7 @@ class Diagnostics:
     stale: (K,) neighbours listed as stale at the tick.
     tick_late_ms: (K,) lateness of the tick [ms] (run logs; NaN in sim logs).
     missed_ticks: (K,) cumulative missed ticks (run logs; -1 in sim logs).
+    odom_age_ms: (K,) age of the odometry the tick used [ms] (run logs; NaN in sim logs).
     """
 
     t: F64
@@ -114,6 +115,7 @@ class Diagnostics:
     stale: I64
     tick_late_ms: F64
     missed_ticks: I64
+    odom_age_ms: F64
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
@@ -331,6 +333,7 @@ def _diag(msgs: list[dict[str, Any]]) -> Diagnostics:
         stale=np.array([len(m.get("stale_neighbours") or []) for m in msgs], dtype=np.int64),
         tick_late_ms=col("tick_late_ms"),
         missed_ticks=ints("missed_ticks", -1),
+        odom_age_ms=col("odom_age_ms"),
     )
 
 

@@ -15,7 +15,8 @@ is always present; a value is null when the log cannot tell, e.g. timing in a si
     filter     active_fraction (status "active"), changed_fraction (|u_t - u_hat| or
                sigma > 1e-6), intervention_mean, intervention_max,
                intervention_mean_per_robot, sigma_max, stale_tick_fraction
-    timing     tick_late_ms{mean, p50, p99, max} | null, missed_ticks | null
+    timing     tick_late_ms{mean, p50, p99, max} | null, missed_ticks | null,
+               odom_age_ms{mean, p50, p99, max} | null
     links      [{from, to, configured_mean_ms, measured_mean_ms, measured_p50_ms,
                  measured_p99_ms, sent, delivered, lost, source}]
     link_summary  source, count, sent, delivered, lost, max_abs_mean_error_ms
@@ -166,9 +167,12 @@ def _timing(log: LogData) -> dict[str, Any]:
     missed = [
         int(d.missed_ticks[-1]) for d in log.diag.values() if len(d) and d.missed_ticks.max() >= 0
     ]
+    ages = [d.odom_age_ms for d in log.diag.values()]
+    age_dist = M.distribution(np.concatenate(ages) if ages else np.zeros(0))
     return {
         "tick_late_ms": _dist(late_dist),
         "missed_ticks": sum(missed) if missed else None,
+        "odom_age_ms": _dist(age_dist),
     }
 
 
@@ -426,6 +430,11 @@ def format_summary(report: Report) -> str:
         lines.append(
             f"  timing     tick lateness p50 {_num(late.get('p50'), '.2f', ' ms')}, "
             f"p99 {_num(late.get('p99'), '.2f', ' ms')}; missed ticks {_num(tim['missed_ticks'])}"
+            + (
+                f"; odometry age p50 {_num(age.get('p50'), '.2f', ' ms')}, p99 {_num(age.get('p99'), '.2f', ' ms')}"
+                if (age := tim["odom_age_ms"] or {})
+                else ""
+            )
         )
     net = report["netem"]
     if net is not None:

@@ -77,7 +77,7 @@ def test_analyze_json_of_a_real_sim(sim_logs: dict[str, Path], passivity: str) -
         assert link["sent"] == 250
         assert link["lost"] == 0
         assert link["sent"] - 17 <= link["delivered"] <= link["sent"]  # <= 333 ms in flight
-    assert r["timing"] == {"tick_late_ms": None, "missed_ticks": None}
+    assert r["timing"] == {"tick_late_ms": None, "missed_ticks": None, "odom_age_ms": None}
     assert r["recovered"] is False
 
 

@@ -57,7 +57,7 @@ def test_a_triangle_at_its_target_reports_zero_error_and_convergence() -> None:
     assert flt["intervention_mean"] == pytest.approx(2.5)  # |(3, 4)| on every other tick
     assert flt["intervention_mean_per_robot"] == pytest.approx([2.5, 2.5, 2.5])
     # a sim log has no timing, no relay events, no counters
-    assert r["timing"] == {"tick_late_ms": None, "missed_ticks": None}
+    assert r["timing"] == {"tick_late_ms": None, "missed_ticks": None, "odom_age_ms": None}
     assert r["netem"] is None
     assert r["messages"] == {"invalid": None, "invalid_by_role": None, "commands": None}
     assert r["stats"] is None
@@ -105,6 +105,7 @@ def write_run_log(rec: Recorder) -> None:
                 "solve_time_us": 2.0,
                 "tick_late_ms": 0.1 * (k + 1),
                 "missed_ticks": k // 5 + r,  # cumulative: robot r ends with 1 + r
+                "odom_age_ms": 0.5 + r,  # robots 0, 1, 2: 0.5, 1.5, 2.5 ms
             }
             rec.write(channels.diag_topic(r), msg, T0_NS + k * 10**8)
             # robot r hears every other robot j with a delay of 10 (j + 1) + k ms
@@ -157,6 +158,8 @@ def test_run_log_extras_are_reported() -> None:
     assert late["p50"] == pytest.approx(0.55)
     assert late["max"] == pytest.approx(1.0)
     assert r["timing"]["missed_ticks"] == 1 + 2 + 3
+    age = r["timing"]["odom_age_ms"]
+    assert age["p50"] == pytest.approx(1.5) and age["max"] == pytest.approx(2.5)
     assert r["messages"]["invalid"] == 3 + 3
     assert r["messages"]["invalid_by_role"] == {"agent-0": 3, "world": 3}
     assert r["messages"]["commands"] == 1
