@@ -136,7 +136,7 @@ class ControlConfig:
     phase: Phase
     neighbour_timeout_s: float
     predict_state: bool = False
-    actuation_delay_s: float = 0.001
+    actuation_delay_s: float = 0.0
 
     @property
     def period_ns(self) -> int:
@@ -148,6 +148,8 @@ class WorldConfig:
     rate_hz: float
     record_hz: float
     command_timeout_s: float
+    odom_rate_hz: float = 0.0  # 0: every world step (fleet), at every tick exactly (simulator)
+    odom_latency_s: float = 0.0  # odometry is delivered this long after it is sampled [s]
 
 
 @dataclass(frozen=True)
@@ -280,6 +282,8 @@ class Scenario:
                 "rate_hz": self.world.rate_hz,
                 "record_hz": self.world.record_hz,
                 "command_timeout_s": self.world.command_timeout_s,
+                "odom_rate_hz": self.world.odom_rate_hz,
+                "odom_latency_s": self.world.odom_latency_s,
             },
             "netem": netem,
         }
@@ -665,7 +669,7 @@ def _read_control(t: _Table) -> ControlConfig:
     phase = t.choice("phase", ("spread", "aligned"), "spread")
     timeout = t.number("neighbour_timeout_s", 1.0, lo=0.0, lo_open=True)
     predict = t.boolean("predict_state", False)
-    actuation = t.number("actuation_delay_s", 0.001, lo=0.0, hi=10.0)
+    actuation = t.number("actuation_delay_s", 0.0, lo=0.0, hi=1.0)
     t.finish()
     return ControlConfig(
         rate,
@@ -687,10 +691,14 @@ def _read_world(t: _Table) -> WorldConfig:
     rate = t.number("rate_hz", 1000.0, lo=0.0, lo_open=True, hi=100_000.0)
     record = t.number("record_hz", 100.0, lo=0.0, lo_open=True, hi=100_000.0)
     timeout = t.number("command_timeout_s", 0.25, lo=0.0, lo_open=True)
+    odom_rate = t.number("odom_rate_hz", 0.0, lo=0.0, hi=100_000.0)
+    odom_latency = t.number("odom_latency_s", 0.0, lo=0.0, hi=1.0)
     if math.isfinite(rate) and math.isfinite(record) and record > rate:
         t.error("record_hz", f"must be <= world.rate_hz ({rate:g}), got {record:g}")
+    if math.isfinite(rate) and math.isfinite(odom_rate) and odom_rate > rate:
+        t.error("odom_rate_hz", f"must be <= world.rate_hz ({rate:g}), got {odom_rate:g}")
     t.finish()
-    return WorldConfig(rate, record, timeout)
+    return WorldConfig(rate, record, timeout, odom_rate, odom_latency)
 
 
 def _read_delay(value: Any, path: str, issues: list[Issue]) -> DelaySpec | None:
