@@ -14,6 +14,17 @@ from delayfleet.keys import new_run_id
 from delayfleet.launch.fleet import FleetOptions, FleetResult, run_fleet, run_processes
 from delayfleet.scenario import Scenario, load_scenario
 
+_HERE = Path(__file__).parent
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Mark every test under tests/fleet/ ``fleet`` (``-m "not fleet"`` skips them all).
+
+    pytest calls this hook of every conftest with all collected items, so filter by path."""
+    for item in items:
+        if item.path.is_relative_to(_HERE):
+            item.add_marker(pytest.mark.fleet)
+
 
 def processes_of(run_id: str) -> list[int]:
     """PIDs of live processes whose command line names this run id."""
