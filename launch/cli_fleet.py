@@ -5,6 +5,7 @@ Registered on the app of :mod:`delayfleet.launch.cli` (imported at its end).
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 from pathlib import Path
@@ -40,6 +41,22 @@ RunIdOpt = Annotated[
         "--run-id", help="Run id: the key prefix delayfleet/<run-id>/ shared by every role."
     ),
 ]
+
+
+def lower_priority(by: int) -> int:
+    """Add ``by`` to this process's niceness, in every thread; returns the new niceness.
+
+    On Linux niceness belongs to a thread and os.nice changes the calling thread's only.
+    Threads started later inherit it, but threads already running keep theirs (numpy's
+    OpenBLAS starts a worker thread at import, before any command runs), so each thread
+    listed in /proc/self/task is set too (lowering one's own priority needs no privilege).
+    """
+    new = os.nice(by)
+    with contextlib.suppress(OSError):  # no /proc: the calling thread's niceness only
+        for tid in os.listdir("/proc/self/task"):
+            with contextlib.suppress(OSError, ValueError):  # a thread that just ended
+                os.setpriority(os.PRIO_PROCESS, int(tid), new)
+    return new
 
 
 @app.command()
@@ -169,7 +186,7 @@ def agent(
         if not 0 <= robot < sc.robots:
             raise FleetError(f"--id {robot}: there are {sc.robots} robots (ids 0..{sc.robots - 1})")
         if nice:
-            os.nice(nice)
+            lower_priority(nice)
         raise typer.Exit(agent_main(sc, robot, connect, run_id))
 
 

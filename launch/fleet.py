@@ -58,7 +58,9 @@ class FleetOptions:
     agent_nice: niceness added to agent processes, so that when the machine saturates the
         world (the physics) and the relay (the network) keep their clocks and the agents
         are the ones that run late: late agents are the asynchrony under study, a late
-        world or relay would corrupt the experiment. 0 disables it.
+        world or relay would corrupt the experiment. 0 disables it. Passed to each local
+        agent as ``delayfleet agent --nice N`` (relative to the launcher's niceness);
+        remote agents set their own.
     progress: called about 4 times a second with the world's progress.
     """
 
@@ -151,6 +153,8 @@ def _spawn(role: str, args: list[str], workdir: Path) -> _Child:
 def run_fleet(scenario: Scenario, opts: FleetOptions) -> FleetResult:
     """Run the scenario as a distributed fleet; returns when every child has ended."""
     wall0 = time.monotonic()
+    if not 0 <= opts.agent_nice <= 19:
+        raise FleetError(f"agent_nice must be in 0..19, got {opts.agent_nice}")
     run_id = opts.run_id or new_run_id()
     keys = Keys(run_id)
     workdir = Path(tempfile.mkdtemp(prefix=f"delayfleet-{run_id}-"))
@@ -205,6 +209,9 @@ def run_fleet(scenario: Scenario, opts: FleetOptions) -> FleetResult:
             subs.append(router.declare_subscriber(keys.stop, on_stop))
             token = router.liveliness().declare_token(keys.alive("launcher"))
             common = ["--connect", endpoint, "--run-id", run_id]
+            # the agent adds this niceness to its own (os.nice): agents end up at the
+            # launcher's niceness + agent_nice, the world and the relays stay at the launcher's
+            nice = ["--nice", str(opts.agent_nice)] if opts.agent_nice else []
             children.append(
                 _spawn("world", ["world", str(scen_path), *common, "--out", str(opts.out)], workdir)
             )
@@ -229,7 +236,7 @@ def run_fleet(scenario: Scenario, opts: FleetOptions) -> FleetResult:
                     children.append(
                         _spawn(
                             f"agent/{i}",
-                            ["agent", str(scen_path), "--id", str(i), *common],
+                            ["agent", str(scen_path), "--id", str(i), *common, *nice],
                             workdir,
                         )
                     )

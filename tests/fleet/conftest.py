@@ -5,14 +5,23 @@ that no process of the run survives it."""
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
 from delayfleet.keys import new_run_id
-from delayfleet.launch.fleet import FleetOptions, FleetResult, run_fleet, run_processes
+from delayfleet.launch.fleet import (
+    ChildFailure,
+    FleetOptions,
+    FleetResult,
+    run_fleet,
+    run_processes,
+)
 from delayfleet.scenario import Scenario, load_scenario
+from delayfleet.wire import ProgressMsg
 
 _HERE = Path(__file__).parent
 
@@ -44,25 +53,82 @@ def short(name: str = "hexagon", *overrides: str) -> Scenario:
 
 
 class Fleet:
-    """A fleet run in a background thread (so the test can act on it meanwhile)."""
+    """A fleet run in a background thread (so the test can act on it meanwhile).
 
-    def __init__(self, scenario: Scenario, out: Path, **opts: object) -> None:
+    The run's own progress (FleetOptions.progress, about 4 times a second: ``t`` is the
+    world's run time, seconds since t0) is kept, so a test synchronizes on what the run
+    says (``wait_run_time``), never on a sleep that hopes the run got somewhere."""
+
+    def __init__(self, scenario: Scenario, out: Path, **opts: Any) -> None:
         self.run_id = str(opts.pop("run_id", None) or new_run_id())
-        self.options = FleetOptions(out=out, run_id=self.run_id, ready_timeout_s=60.0, **opts)  # type: ignore[arg-type]
+        self._user_progress = opts.pop("progress", None)
+        self.options = FleetOptions(
+            out=out, run_id=self.run_id, ready_timeout_s=60.0, progress=self._on_progress, **opts
+        )
         self.scenario = scenario
         self.result: FleetResult | None = None
         self.error: BaseException | None = None
+        self._progress: ProgressMsg | None = None
+        self._done = False
+        self._cond = threading.Condition()
         self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _on_progress(self, msg: ProgressMsg, failures: list[ChildFailure]) -> None:
+        with self._cond:
+            self._progress = msg
+            self._cond.notify_all()
+        if callable(self._user_progress):
+            self._user_progress(msg, failures)
 
     def _run(self) -> None:
         try:
             self.result = run_fleet(self.scenario, self.options)
         except BaseException as exc:  # reported by join()
             self.error = exc
+        finally:
+            with self._cond:
+                self._done = True
+                self._cond.notify_all()
 
     def start(self) -> Fleet:
         self._thread.start()
         return self
+
+    @property
+    def progress(self) -> ProgressMsg | None:
+        """The newest progress the run reported (None before t0)."""
+        with self._cond:
+            return self._progress
+
+    def run_time(self) -> float | None:
+        """The newest run time the world reported [s since t0] (None before t0)."""
+        p = self.progress
+        return None if p is None else p.t
+
+    def wait_run_time(self, t_s: float, timeout_s: float = 90.0) -> float:
+        """Block until the world reports run time >= ``t_s``; returns the time reported.
+
+        Fails if the run ends first or nothing gets there within ``timeout_s`` (wall
+        clock, start-up included: a generous bound, not a timing assertion)."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while self._progress is None or self._progress.t < t_s:
+                if self._done:
+                    raise AssertionError(
+                        f"fleet {self.run_id} ended at run time {self._run_time_locked()} "
+                        f"before {t_s} s (error: {self.error!r})"
+                    )
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise AssertionError(
+                        f"fleet {self.run_id} not at run time {t_s} s within {timeout_s} s "
+                        f"(last reported: {self._run_time_locked()})"
+                    )
+                self._cond.wait(left)
+            return self._progress.t
+
+    def _run_time_locked(self) -> float | None:
+        return None if self._progress is None else self._progress.t
 
     def join(self, timeout_s: float) -> FleetResult:
         self._thread.join(timeout_s)

@@ -3,7 +3,9 @@ are what the scenario says, and a fleet run's log reads like a sim log."""
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +13,7 @@ import pytest
 
 from delayfleet.analysis.reader import read_log
 from delayfleet.analysis.report import analyze
-from tests.fleet.conftest import Fleet, short
+from tests.fleet.conftest import Fleet, pid_of, short
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -117,3 +119,42 @@ def test_dtcbf_with_state_prediction_keeps_the_energy_bound_in_a_fleet(
         ]
     # the prediction horizon is the odometry's age plus the 1 ms actuation delay
     assert min(horizons) >= 1.0 and float(np.median(horizons)) < 10.0
+
+
+def _niceness_of_threads(pid: int) -> set[int]:
+    """The niceness of every thread of ``pid`` (field 19 of /proc/<pid>/task/<tid>/stat):
+    on Linux niceness belongs to a thread, so every one of them must carry it."""
+    found: set[int] = set()
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        # a thread that just ended has no stat any more
+        with contextlib.suppress(OSError), open(f"/proc/{pid}/task/{tid}/stat") as f:
+            found.add(int(f.read().rsplit(")", 1)[1].split()[16]))
+    return found
+
+
+def test_agent_nice_reaches_the_agents_only(tmp_path: Path, no_orphans: list[str]) -> None:
+    """agent_nice = 7: every thread of every agent runs at the launcher's niceness + 7
+    (capped at 19), the world and the relay at the launcher's own."""
+    fleet = Fleet(short("hexagon", "run.duration_s=4"), tmp_path / "nice.mcap", agent_nice=7)
+    no_orphans.append(fleet.run_id)
+    base = os.getpriority(os.PRIO_PROCESS, 0)  # what the children inherit
+    fleet.start()
+    # after t0 every role is past its start-up (an agent renices itself before it connects)
+    fleet.wait_run_time(0.5)
+    seen: dict[str, set[int]] = {}
+    for role, args in [
+        ("world", ("world",)),
+        ("netem/0", ("netem",)),
+        *[(f"agent/{i}", ("--id", str(i))) for i in range(6)],
+    ]:
+        pid = pid_of(fleet.run_id, *args)
+        assert pid is not None, role
+        seen[role] = _niceness_of_threads(pid)
+    res = fleet.join(120)
+    assert res.failures == []
+    expected_agent = min(19, base + 7)
+    assert seen == {
+        "world": {base},
+        "netem/0": {base},
+        **{f"agent/{i}": {expected_agent} for i in range(6)},
+    }
