@@ -3,8 +3,9 @@
 For growing fleets it runs a real fleet (one process per robot, a relay, a world) and
 reports, from one run each: tick lateness p50/p99 and the share of ticks more than 5 ms
 late, missed ticks, filter solve time, the relay's release error (released - scheduled)
-p50/p99, the delivered delay minus the configured one p50/p99, CPU share and resident
-memory per process kind. A zero-delay run of the bundled hexagon gives the latency
+p50/p99, the delivered delay minus the configured one p50/p99, CPU share, resident
+memory and niceness per process kind (so a run shows that ``agent_nice`` reached the
+agents). A zero-delay run of the bundled hexagon gives the latency
 floor from an agent's publish to the delivery at its neighbour (two Zenoh hops and the
 relay). Figures are distributions from one run: this machine is shared and noisy.
 """
@@ -75,6 +76,7 @@ class _ProcSample:
     last_cpu_s: float
     last_t: float
     rss_max_mb: float
+    nice: int  # the process's niceness as sampled (agents: the launcher's + agent_nice)
 
 
 def _role(cmd: list[str]) -> str:
@@ -99,13 +101,15 @@ class _CpuSampler:
                     fields = f.read().rsplit(")", 1)[1].split()
                 cpu = (int(fields[11]) + int(fields[12])) / _TICK
                 rss = int(fields[21]) * _PAGE / 2**20
+                nice = int(fields[16])  # field 19 of /proc/<pid>/stat
             except (OSError, IndexError, ValueError):
                 continue
             s = self.seen.get(pid)
             if s is None:
-                self.seen[pid] = _ProcSample(_role(cmd), cpu, now, cpu, now, rss)
+                self.seen[pid] = _ProcSample(_role(cmd), cpu, now, cpu, now, rss, nice)
             else:
                 s.last_cpu_s, s.last_t, s.rss_max_mb = cpu, now, max(s.rss_max_mb, rss)
+                s.nice = nice
 
     def run(self) -> None:
         while not self._stop.wait(self.period_s):
@@ -123,6 +127,8 @@ class _CpuSampler:
                 "cpu_pct_mean": float(np.mean(shares)),
                 "cpu_pct_total": float(np.sum(shares)),
                 "rss_mb_mean": float(np.mean([s.rss_max_mb for s in ss])),
+                "nice_min": min(s.nice for s in ss),
+                "nice_max": max(s.nice for s in ss),
             }
         return out
 
@@ -204,6 +210,8 @@ def measure(sc: Scenario, workdir: Path, agent_nice: int = 10) -> dict[str, Any]
                 "cpu_pct_mean": launcher_pct,
                 "cpu_pct_total": launcher_pct,
                 "rss_mb_mean": _own_rss_mb(),
+                "nice_min": os.getpriority(os.PRIO_PROCESS, 0),
+                "nice_max": os.getpriority(os.PRIO_PROCESS, 0),
             },
         },
         "stop": res.stop_reason,
@@ -254,7 +262,9 @@ def format_fleet_row(r: dict[str, Any]) -> str:
         f"  delivered delay - configured p50/p99 {_f(r['delivery_minus_configured_ms']['p50'])}/{_f(r['delivery_minus_configured_ms']['p99'])} ms",
     ]
     for role, c in cpu.items():
+        lo, hi = int(c["nice_min"]), int(c["nice_max"])
+        nice = f"nice {lo}" if lo == hi else f"nice {lo}..{hi}"
         parts.append(
-            f"  {role:8s} x{int(c['processes']):<3d} CPU {c['cpu_pct_mean']:5.1f} % of a core each ({c['cpu_pct_total']:5.1f} % total), RSS {c['rss_mb_mean']:5.1f} MB each"
+            f"  {role:8s} x{int(c['processes']):<3d} CPU {c['cpu_pct_mean']:5.1f} % of a core each ({c['cpu_pct_total']:5.1f} % total), RSS {c['rss_mb_mean']:5.1f} MB each, {nice}"
         )
     return "\n".join(parts)
