@@ -17,6 +17,7 @@ Times are integer nanoseconds of the shared clock.
 from __future__ import annotations
 
 import heapq
+import math
 from dataclasses import dataclass
 from typing import Generic, TypeVar
 
@@ -60,6 +61,16 @@ def _draw_base_ms(spec: LinkSpec, rng: np.random.Generator) -> float:
     return float(d.values[int(rng.integers(len(d.values)))])
 
 
+def _clamped_normal_extra_ms(base_ms: float, scale_ms: float) -> float:
+    """E[max(0, b + s N(0, 1))] - b [ms] for a base delay b >= 0 and a jitter sigma s >= 0."""
+    if scale_ms <= 0.0:
+        return 0.0
+    beta = base_ms / scale_ms
+    pdf = math.exp(-0.5 * beta * beta) / math.sqrt(2.0 * math.pi)
+    tail = 0.5 * math.erfc(beta / math.sqrt(2.0))  # Phi(-beta)
+    return scale_ms * pdf - base_ms * tail
+
+
 class LinkModel:
     """One directed link: base delay, jitter, loss and ordering."""
 
@@ -78,12 +89,16 @@ class LinkModel:
 
     @property
     def mean_delay_ms(self) -> float:
-        """Expected delay of a delivered message before fifo push-back [ms]."""
+        """Expected delay of a delivered message before fifo push-back [ms].
+
+        Normal jitter is clamped with the base delay b at zero total delay, so its mean is
+        E[max(0, b + s N)] = b + s phi(b / s) - b Phi(-b / s), not b (they agree when b >> s).
+        """
         j = self.spec.jitter
         extra = {
             "none": 0.0,
             "uniform": 0.5 * j.scale_ms,
-            "normal": 0.0,
+            "normal": _clamped_normal_extra_ms(self.base_delay_ms, j.scale_ms),
             "exponential": j.scale_ms,
             "pareto": j.scale_ms / (j.shape - 1.0) if j.shape > 1.0 else float("inf"),
         }[j.dist]
