@@ -86,17 +86,147 @@ def test_loss_rate_matches_p(p: float) -> None:
         assert lost == n * p
 
 
-def test_jitter_statistics_and_never_negative_delay() -> None:
-    n = 20_000
-    for jitter, mean in (("uniform", 10.0), ("exponential", 20.0), ("normal", 0.0)):
-        base = 0.0 if jitter == "normal" else 5.0
-        link = LinkModel(spec(base, jitter, 20.0, order="any"), 1, 0, 1)
-        delays = np.array([(link.schedule(k * MS).release_ns or 0) - k * MS for k in range(n)])
-        assert delays.min() >= 0  # a negative jitter is clamped at zero delay
-        if jitter != "normal":
-            expected = link.base_delay_ms + mean
-            assert link.mean_delay_ms == expected
-            assert delays.mean() / MS == pytest.approx(expected, rel=0.03)
+N_DRAWS = 20_000
+Z5 = 5.0  # standard errors: a seeded draw outside 5 SE would have probability < 6e-7
+
+
+def _delays_ms(link: LinkModel, n: int = N_DRAWS) -> np.ndarray:
+    """Per-message delays [ms] of n messages 1 ms apart (order "any": no push-back)."""
+    fates = [link.schedule(k * MS) for k in range(n)]
+    return np.array([(f.release_ns - f.sent_ns) / MS for f in fates if f.release_ns is not None])
+
+
+def _check_mean(delays: np.ndarray, mean: float, std: float) -> None:
+    """The sample mean within 5 standard errors (std / sqrt(n)) of the law's mean."""
+    assert abs(float(delays.mean()) - mean) <= Z5 * std / math.sqrt(delays.size)
+
+
+def _check_fraction(hits: np.ndarray, p: float) -> None:
+    """A binomial share within 5 standard errors of p."""
+    n = hits.size
+    assert abs(float(np.count_nonzero(hits)) - n * p) <= Z5 * math.sqrt(n * p * (1.0 - p))
+
+
+def _check_spread(delays: np.ndarray, std: float, kurtosis: float) -> None:
+    """The sample standard deviation within 5 of its standard errors,
+    SE(s) ~ std sqrt((kurtosis - 1) / (4 n)) (kurtosis: 4th central moment / std^4)."""
+    se = std * math.sqrt((kurtosis - 1.0) / (4.0 * delays.size))
+    assert abs(float(delays.std(ddof=1)) - std) <= Z5 * se
+
+
+def test_uniform_jitter_is_u_0_scale_on_top_of_the_base_delay() -> None:
+    s, base = 20.0, 5.0
+    link = LinkModel(spec(base, "uniform", s, order="any"), 1, 0, 1)
+    d = _delays_ms(link)
+    assert link.mean_delay_ms == base + s / 2
+    assert d.min() >= base and d.max() <= base + s
+    _check_mean(d, base + s / 2, s / math.sqrt(12.0))
+    _check_spread(d, s / math.sqrt(12.0), 1.8)
+    _check_fraction(d <= base + s / 4, 0.25)
+
+
+def test_normal_jitter_is_n_0_scale_clamped_at_zero_total_delay() -> None:
+    """delay = max(0, base + s N(0, 1)): with base = s / 2 about 31 % of the draws clamp.
+    Mean of the clamped law: base Phi(b) + s phi(b), b = base / s."""
+    s, base = 20.0, 10.0
+    link = LinkModel(spec(base, "normal", s, order="any"), 1, 0, 1)
+    d = _delays_ms(link)
+    b = base / s
+    cdf = 0.5 * (1.0 + math.erf(b / math.sqrt(2.0)))
+    pdf = math.exp(-0.5 * b * b) / math.sqrt(2.0 * math.pi)
+    mean = base * cdf + s * pdf
+    second = (base * base + s * s) * cdf + base * s * pdf  # E[max(0, base + s N)^2]
+    std = math.sqrt(second - mean * mean)
+    assert d.min() == 0.0  # a negative total delay is clamped at zero
+    _check_fraction(d == 0.0, 1.0 - cdf)
+    _check_mean(d, mean, std)
+    assert link.mean_delay_ms == pytest.approx(mean, rel=1e-12)
+    # the spread of the unclamped part: among draws above the base, base + s |N| (half-normal)
+    upper = d[d > base] - base
+    half_std = s * math.sqrt(1.0 - 2.0 / math.pi)
+    _check_mean(upper, s * math.sqrt(2.0 / math.pi), half_std)
+    _check_fraction(d > base + s, 0.5 * math.erfc(1.0 / math.sqrt(2.0)))
+
+
+def test_normal_jitter_far_from_zero_keeps_its_mean_and_sigma() -> None:
+    s, base = 4.0, 40.0  # 10 sigma from the clamp
+    link = LinkModel(spec(base, "normal", s, order="any"), 2, 0, 1)
+    d = _delays_ms(link)
+    assert link.mean_delay_ms == pytest.approx(base, rel=1e-12)
+    _check_mean(d, base, s)
+    _check_spread(d, s, 3.0)
+
+
+def test_exponential_jitter_has_mean_scale() -> None:
+    s, base = 20.0, 5.0
+    link = LinkModel(spec(base, "exponential", s, order="any"), 1, 0, 1)
+    d = _delays_ms(link)
+    assert link.mean_delay_ms == base + s
+    assert d.min() >= base
+    _check_mean(d, base + s, s)
+    _check_spread(d, s, 9.0)
+    _check_fraction(d - base > s, math.exp(-1.0))
+
+
+@pytest.mark.parametrize("shape", [3.0, 6.0])
+def test_pareto_jitter_is_scale_times_lomax(shape: float) -> None:
+    """s Lomax(shape): P(J > j) = (1 + j / s)^-shape, mean s / (shape - 1),
+    variance s^2 shape / ((shape - 1)^2 (shape - 2))."""
+    s, base = 20.0, 5.0
+    link = LinkModel(
+        LinkSpec(DelaySpec("fixed", (base,)), JitterSpec("pareto", s, shape), 0.0, "any"), 4, 0, 1
+    )
+    d = _delays_ms(link)
+    mean = s / (shape - 1.0)
+    std = s * math.sqrt(shape / ((shape - 1.0) ** 2 * (shape - 2.0)))
+    assert link.mean_delay_ms == pytest.approx(base + mean, rel=1e-15)
+    assert d.min() >= base
+    _check_mean(d, base + mean, std)
+    for j in (0.1 * s, s, 3.0 * s):  # the body and the tail of the law
+        _check_fraction(d - base > j, (1.0 + j / s) ** -shape)
+
+
+def test_pareto_mean_is_infinite_for_a_tail_index_of_one_or_less() -> None:
+    for shape in (0.5, 1.0):
+        link = LinkModel(
+            LinkSpec(DelaySpec("fixed", (5.0,)), JitterSpec("pareto", 20.0, shape), 0.0, "any"),
+            0,
+            0,
+            1,
+        )
+        assert link.mean_delay_ms == math.inf
+    assert LinkModel(spec(7.0), 0, 0, 1).mean_delay_ms == 7.0  # no jitter: the base delay
+
+
+def test_lost_messages_take_their_jitter_draw_too() -> None:
+    """The k-th message of a link sees the same draws whatever the loss: the delivered
+    messages of a lossy link are released exactly as on the loss-free link."""
+    clean = LinkModel(spec(5.0, "exponential", 20.0, order="any"), 9, 1, 2)
+    lossy = LinkModel(spec(5.0, "exponential", 20.0, loss=0.4, order="any"), 9, 1, 2)
+    a = [clean.schedule(k * MS) for k in range(2000)]
+    b = [lossy.schedule(k * MS) for k in range(2000)]
+    assert [f.seq for f in b] == list(range(2000))
+    kept = [(x.release_ns, y.release_ns) for x, y in zip(a, b, strict=True) if not y.lost]
+    assert 1000 < len(kept) < 1400
+    assert all(x == y for x, y in kept)
+    assert all(f.lost == (f.release_ns is None) for f in b)
+
+
+def test_fifo_push_back_ignores_lost_messages() -> None:
+    """A lost message holds nothing back: the next one is pushed back only to the last
+    release of a delivered message."""
+    link = LinkModel(spec(10.0, "uniform", 50.0, loss=0.5, order="fifo"), 5, 0, 1)
+    free = LinkModel(spec(10.0, "uniform", 50.0, loss=0.5, order="any"), 5, 0, 1)
+    last: int | None = None
+    for k in range(500):
+        got = link.schedule(k * MS)
+        raw = free.schedule(k * MS)
+        assert got.lost == raw.lost
+        if raw.release_ns is None:
+            continue
+        expect = raw.release_ns if last is None else max(raw.release_ns, last)
+        assert got.release_ns == expect
+        last = expect
 
 
 def _draws(link: LinkModel, n: int = 40) -> list[int | None]:
