@@ -3,12 +3,14 @@ and a second run on the same machine."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -22,20 +24,39 @@ from mcap.reader import make_reader
 from delayfleet.analysis.reader import read_log
 from delayfleet.analysis.report import analyze
 from delayfleet.bus import client_config, free_port
+from delayfleet.errors import WireError
 from delayfleet.keys import Keys, new_run_id
-from delayfleet.wire import MAX_MESSAGE_BYTES, WIRE_VERSION
+from delayfleet.wire import MAX_MESSAGE_BYTES, WIRE_VERSION, ProgressMsg
 from tests.fleet.conftest import Fleet, pid_of, processes_of, short
 
 pytestmark = pytest.mark.timeout(180)
 
 
-def wait_for(predicate: object, timeout_s: float, what: str) -> None:
+# the world's recorder closes its open chunk and hands it to the OS at its first write
+# 0.5 s or more after the previous flush (README, "chunks are flushed every 0.5 s")
+FLUSH_EVERY_S = 0.5
+
+
+def connect(port: int, timeout_s: float = 60.0) -> zenoh.Session:
+    """A client session to the launcher's router (retried while the router comes up)."""
     deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():  # type: ignore[operator]
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
+    while True:
+        try:
+            return zenoh.open(client_config(f"tcp/127.0.0.1:{port}"))
+        except zenoh.ZError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.1)
+
+
+def commands_of(path: Path, robot: int) -> list[tuple[float, int]]:
+    """(receive time at the world [s since t0], sender stamp [ns]) of every command of
+    ``robot`` the world recorded."""
+    with open(path, "rb") as f:
+        return [
+            (json.loads(m.data)["t"], m.publish_time)
+            for _, _, m in make_reader(f).iter_messages(topics=[f"/robot/{robot}/cmd"])
+        ]
 
 
 def finished(path: Path) -> bool:
@@ -52,10 +73,7 @@ def test_kill_minus_9_of_one_agent(tmp_path: Path, no_orphans: list[str]) -> Non
     fleet = Fleet(sc, tmp_path / "kill.mcap")
     no_orphans.append(fleet.run_id)
     fleet.start()
-    wait_for(lambda: pid_of(fleet.run_id, "agent") is not None, 60, "agent processes")
-    time.sleep(0.5)
-    wait_for(lambda: (tmp_path / "kill.mcap").exists(), 60, "the log")
-    time.sleep(3.0)  # well into the run
+    fleet.wait_run_time(3.0)  # well into the run
     pid = pid_of(fleet.run_id, "--id", "2")
     assert pid is not None
     os.kill(pid, signal.SIGKILL)
@@ -65,11 +83,22 @@ def test_kill_minus_9_of_one_agent(tmp_path: Path, no_orphans: list[str]) -> Non
     assert res.stop_reason == "end of run"  # --on-failure continue: the run goes on
     assert finished(res.out)
     log = read_log(res.out)
-    faults = [e for e in log.events if e["kind"] == "fault" and e["robot"] == 2]
-    assert len(faults) == 1, log.events
-    t0 = log.info["t0_ns"]
-    t_fault = faults[0]["t"]
-    assert (killed_at - t0) * 1e-9 < t_fault < (killed_at - t0) * 1e-9 + 0.6
+    cmds = commands_of(res.out, 2)
+    assert cmds
+    assert max(stamp for _, stamp in cmds) <= killed_at  # nothing sent after the kill
+    t_last_cmd = max(t for t, _ in cmds)
+    # the fault that zeroed robot 2's input is its last fault/recovered event (an earlier
+    # pair could come from a stall of a niced agent on a loaded machine)
+    marks = [e for e in log.events if e["robot"] == 2 and e["kind"] in ("fault", "recovered")]
+    assert marks and marks[-1]["kind"] == "fault", log.events
+    t_fault = marks[-1]["t"]
+    # The world zeroes a robot's input at its first step more than command_timeout_s after
+    # the last command it received from that robot, and it checks the commands at every
+    # step, so also at the step of the first truth record after that instant. Both bounds
+    # follow from the scenario's timeout and the log, however late the world's steps are.
+    timeout_s = sc.world.command_timeout_s
+    assert t_fault > t_last_cmd + timeout_s
+    assert t_fault <= log.truth.t[log.truth.t > t_last_cmd + timeout_s][0]
     assert log.truth.t[-1] == pytest.approx(8.0, abs=0.05)
     # input zeroed: from the fault on, robot 2 is a free damped mass, x(t) = x(tf) e^{-a (t - tf)}
     a = sc.robot.damping
@@ -77,9 +106,9 @@ def test_kill_minus_9_of_one_agent(tmp_path: Path, no_orphans: list[str]) -> Non
     t, x = log.truth.t[after], log.truth.x[after, 2]
     predicted = x[0] * np.exp(-a * (t - t[0]))[:, None]
     assert np.allclose(x, predicted, atol=1e-6)
-    # the others kept ticking to the end
+    # the others kept ticking after robot 2 was gone
     for i in (0, 1, 3, 4, 5):
-        assert log.diag[i].t[-1] > 7.5
+        assert log.diag[i].t[-1] > t_fault
 
 
 def test_on_failure_abort_stops_the_run(tmp_path: Path, no_orphans: list[str]) -> None:
@@ -88,8 +117,7 @@ def test_on_failure_abort_stops_the_run(tmp_path: Path, no_orphans: list[str]) -
     )
     no_orphans.append(fleet.run_id)
     fleet.start()
-    wait_for(lambda: (tmp_path / "abort.mcap").exists(), 60, "the log")
-    time.sleep(1.5)
+    t_before_kill = fleet.wait_run_time(1.5)
     pid = pid_of(fleet.run_id, "--id", "4")
     assert pid is not None
     os.kill(pid, signal.SIGKILL)
@@ -98,8 +126,12 @@ def test_on_failure_abort_stops_the_run(tmp_path: Path, no_orphans: list[str]) -
     assert "agent/4 exited with code -9" in res.stop_reason
     assert finished(res.out)
     log = read_log(res.out)
-    assert log.truth.t[-1] < 15.0
-    assert any(e["kind"] == "stop" and "aborted" in e["detail"] for e in log.events)
+    stops = [e for e in log.events if e["kind"] == "stop" and "aborted" in e["detail"]]
+    assert stops, log.events
+    # the launcher aborts when it sees the child gone and the world stops on ctl/stop: after
+    # the kill and before the scheduled end (how soon depends on the load, so no bound)
+    assert t_before_kill <= stops[0]["t"] < fleet.scenario.run.duration_s
+    assert log.truth.t[-1] < fleet.scenario.run.duration_s
 
 
 def _garbage(keys: Keys) -> list[tuple[str, bytes]]:
@@ -141,31 +173,19 @@ def test_malformed_messages_on_every_topic(tmp_path: Path, no_orphans: list[str]
         run_id=run_id,
     )
     no_orphans.append(run_id)
-    progress: list[bytes] = []
     fleet.start()
-    wait_for(lambda: pid_of(run_id, "world") is not None, 60, "the world")
-
-    def connect() -> zenoh.Session:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                return zenoh.open(client_config(f"tcp/127.0.0.1:{port}"))
-            except zenoh.ZError:
-                if time.monotonic() > deadline:
-                    raise
-                time.sleep(0.1)
-
-    with connect() as s:
-        sub = s.declare_subscriber(
-            keys.progress, lambda sample: progress.append(sample.payload.to_bytes())
-        )
-        wait_for(lambda: len(progress) > 2, 60, "the run to start")
+    fleet.wait_run_time(0.5)  # every role is past t0 and listening
+    with connect(port) as s:
         for _ in range(3):
             for key, payload in _garbage(keys):
                 # BLOCK: under DROP the 1 MiB messages would crowd out their neighbours
                 s.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
-            time.sleep(0.2)
-        sub.undeclare()  # type: ignore[no-untyped-call]
+            time.sleep(0.2)  # pacing: three separate bursts, not a synchronization
+    sent_by = fleet.run_time()
+    assert sent_by is not None
+    # the counts below need the roles to receive it all while they run (they publish their
+    # counters until the end): a machine too slow for that shows here, not as a bad count
+    assert sent_by < fleet.scenario.run.duration_s - 1.0, f"garbage sent only by t = {sent_by}"
     res = fleet.join(120)
     assert res.failures == [] and res.stop_reason == "end of run"
     assert finished(res.out)
@@ -191,6 +211,8 @@ def test_malformed_messages_on_every_topic(tmp_path: Path, no_orphans: list[str]
 
 def test_sigint_leaves_a_finished_log(tmp_path: Path, no_orphans: list[str]) -> None:
     run_id = new_run_id()
+    keys = Keys(run_id)
+    port = free_port()
     no_orphans.append(run_id)
     out = tmp_path / "int.mcap"
     proc = subprocess.Popen(
@@ -206,25 +228,40 @@ def test_sigint_leaves_a_finished_log(tmp_path: Path, no_orphans: list[str]) -> 
             str(out),
             "--run-id",
             run_id,
+            "--listen",
+            f"tcp/127.0.0.1:{port}",
             "--quiet",
         ],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
     )
+    reached = threading.Event()
+
+    def on_progress(sample: zenoh.Sample) -> None:
+        # the world's progress on the run's own key: ``t`` is its run time
+        with contextlib.suppress(WireError):
+            if ProgressMsg.decode(sample.payload.to_bytes(), 6).t >= 1.0:
+                reached.set()
+
     try:
-        wait_for(lambda: out.exists() and out.stat().st_size > 2000, 90, "the log to grow")
-        time.sleep(1.0)
+        with connect(port, timeout_s=90) as s:
+            sub = s.declare_subscriber(keys.progress, on_progress)
+            # bounded wait on what the run says: 1 s of run time, start-up not included
+            assert reached.wait(90), "the run never reached t = 1 s"
+            sub.undeclare()  # type: ignore[no-untyped-call]
         proc.send_signal(signal.SIGINT)
         stdout, stderr = proc.communicate(timeout=30)
     finally:
         if proc.poll() is None:
             proc.kill()
+            proc.communicate()
     assert proc.returncode == 0, stderr.decode()
     assert b"interrupted" in stderr
     assert finished(out)
     log = read_log(out)
     assert not log.recovered
-    assert log.truth.t[-1] < 30.0
+    # interrupted after t = 1 s (the world had recorded up to there) and before the end
+    assert 1.0 - 1.0 / log.scenario["world"]["record_hz"] <= log.truth.t[-1] < 60.0
     stops = [e for e in log.events if e["kind"] == "stop"]
     assert stops and "interrupted" in stops[-1]["detail"]
     assert b"formation" in stdout  # the analysis summary was printed
@@ -256,8 +293,18 @@ def test_two_runs_at_once_do_not_interfere(tmp_path: Path, no_orphans: list[str]
         assert log.robots == robots
         assert sorted(log.diag) == list(range(robots))
         for i, dg in log.diag.items():
-            # one run's ticks only: about duration * rate, never the other fleet's too
-            assert 0.9 * 5 * rate <= len(dg) <= 5 * rate + 1, (i, len(dg))
+            # one run's ticks only, never the other fleet's too: every tick slot of the 5 s
+            # is either a tick or a missed tick (the agent counts those), so ticks + missed
+            # is duration * rate up to the slots at the ends (no odometry yet at the first
+            # slot, the last diagnostics arriving after the world's settle time) however
+            # loaded the machine; the ticks alone are never more than the slots
+            slots = 5 * rate
+            assert len(dg) <= slots + 1, (i, len(dg))
+            assert slots - 3 <= len(dg) + int(dg.missed_ticks[-1]) <= slots + 1, (
+                i,
+                len(dg),
+                int(dg.missed_ticks[-1]),
+            )
         invalid = sum(sum(c.get("invalid", {}).values()) for c in log.stats.values())
         assert invalid == 0
         with open(res.out, "rb") as f:
@@ -274,11 +321,11 @@ def test_kill_minus_9_of_the_world_leaves_a_recoverable_log(
     fleet = Fleet(short("hexagon", "run.duration_s=30"), tmp_path / "world.mcap")
     no_orphans.append(fleet.run_id)
     fleet.start()
-    wait_for(lambda: (tmp_path / "world.mcap").exists(), 60, "the log")
-    time.sleep(3.0)
+    t_seen = fleet.wait_run_time(3.0)  # the world had stepped to here before the kill
     pid = pid_of(fleet.run_id, "world")
     assert pid is not None
     os.kill(pid, signal.SIGKILL)
+    killed_at = time.time_ns()
     res = fleet.join(60)
     assert ("world", -9) in [(f.role, f.exit_code) for f in res.failures]
     assert (
@@ -287,8 +334,15 @@ def test_kill_minus_9_of_the_world_leaves_a_recoverable_log(
     assert not finished(res.out)
     log = read_log(res.out)
     assert log.recovered and log.recovery_note
-    # chunks are flushed every 0.5 s: at most about a second is lost
-    assert 1.0 < log.truth.t[-1] < 3.5
+    # Nothing after the kill, and at most a flush period (plus the truth record at the
+    # flush, one record period apart) lost before the last progress we saw: the world
+    # writes a truth record at least every record period of its run time and flushes at
+    # its first write FLUSH_EVERY_S after the previous flush, so before it reported t_seen
+    # it had flushed everything up to t_seen - FLUSH_EVERY_S - 2 record periods. A stalled
+    # world shifts both, so the bound holds on a loaded machine too.
+    record_period_s = 1.0 / log.scenario["world"]["record_hz"]
+    t_killed = (killed_at - log.info["t0_ns"]) * 1e-9
+    assert t_seen - FLUSH_EVERY_S - 2 * record_period_s < log.truth.t[-1] <= t_killed
     assert sorted(log.diag) == list(range(6))
     report = analyze(log)
     assert report["recovered"] is True
