@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 
 import numpy as np
 import pytest
@@ -14,7 +15,7 @@ from delayfleet.analysis.reader import read_stream
 from delayfleet.analysis.report import Report, analyze, format_summary, report_json
 from delayfleet.world.recorder import Recorder
 
-from .conftest import T0_NS, to_bytes, write_triangle
+from .conftest import T0_NS, TRIANGLE, diag_msg, run_info, to_bytes, write_triangle
 
 
 def report_of(data: bytes) -> Report:
@@ -232,3 +233,155 @@ def test_compare_rows_put_one_cell_per_report_and_label_repeats_by_file() -> Non
     assert labels[1] == "tri/run/dtcbf"
     assert labels[0] == labels[2] == "tri/sim/dtcbf\nmem.mcap"
     assert np.all([len(cells) == 3 for cells in rows.values()])
+
+
+def write_moving_triangle(rec: Recorder) -> None:
+    """A triangle whose robot 1 drifts 3 cm off at the end, with energies over the bound,
+    damping injection and stale neighbours on some ticks, two failures and one fault.
+
+    Records every 0.1 s (11); ticks every 0.1 s (4 per robot).
+    energy_peak: robot 0 stays at rest; robot 1 starts at 0.01 J/kg and peaks at
+    0.01 + h0 + 0.004 at t = 0.6 s; robot 2 starts at rest and peaks at h0 + 0.001 at
+    t = 0.3 s (so the first violation is at 0.3 s, by robot 2).
+    """
+    rec.write(channels.RUN_INFO, run_info(), T0_NS)
+    rec.write(channels.EVENTS, {"t": 0.0, "kind": "start", "robot": None, "detail": ""}, T0_NS)
+    for k in range(11):
+        z = TRIANGLE.copy()
+        if k == 10:
+            z[1, 0] += 0.03
+        peak = [0.0, 0.01, 0.0]
+        if k == 6:
+            peak[1] = 0.01 + 0.02 + 0.004
+        if k == 3:
+            peak[2] = 0.02 + 0.001
+        msg = {
+            "t": 0.1 * k,
+            "z": z.tolist(),
+            "x": np.zeros((3, 2)).tolist(),
+            "energy": [0.0, 0.01, 0.0],
+            "energy_peak": peak,
+        }
+        rec.write(channels.TRUTH, msg, T0_NS + k * 100_000_000)
+    # per robot: (sigma, status, stale neighbours, u_t) of its 4 ticks; u_hat = (3, 4)
+    plan = {
+        0: [
+            (0.0, "inactive", [], [3.0, 4.0]),
+            (0.3, "active", [1], [3.0, 4.0]),
+            (0.0, "active", [], [0.0, 4.0]),
+            (0.1, "active", [], [3.0, 4.0]),
+        ],
+        1: [
+            (0.7, "active", [0, 2], [3.0, 4.0]),
+            (0.1, "fallback_closed_form", [], [3.0, 4.0]),
+            (0.0, "inactive", [], [3.0, 4.0]),
+            (0.0, "inactive", [], [3.0, 4.0]),
+        ],
+        2: [
+            (0.0, "infeasible", [], [0.0, 0.0]),
+            (0.0, "inactive", [], [3.0, 4.0]),
+            (0.0, "inactive", [], [3.0, 4.0]),
+            (1e-9, "inactive", [], [3.0, 4.0 + 1e-9]),  # solver residue only
+        ],
+    }
+    for r, ticks in plan.items():
+        for k, (sigma, status, stale, u_t) in enumerate(ticks):
+            msg = diag_msg(
+                r,
+                k,
+                0.1 * k,
+                sigma=sigma,
+                status=status,
+                stale_neighbours=stale,
+                u_t=u_t,
+                h=0.02 - 0.005 * r - 0.001 * k,
+                solve_time_us=float(10 * r + k + 1),
+            )
+            rec.write(channels.diag_topic(r), msg, T0_NS + k * 100_000_000)
+    rec.write(
+        channels.EVENTS,
+        {"t": 0.5, "kind": "fault", "robot": 2, "detail": "commands timed out"},
+        T0_NS + 500_000_000,
+    )
+
+
+def test_every_formation_passivity_qp_and_filter_field_of_a_moving_triangle() -> None:
+    r = report_of(to_bytes(write_moving_triangle))
+    assert (r["log"], r["recovered"], r["recovery_note"]) == ("mem.mcap", False, None)
+    assert r["run"]["duration_s"] == pytest.approx(1.0)
+    f = r["formation"]
+    # at the end edge 0-1 is 1.03 m and edge 1-2 runs from (1.03, 0) to (0.5, sqrt(3) / 2)
+    e12 = math.hypot(0.53, math.sqrt(3.0) / 2.0) - 1.0
+    assert f["final_max_abs_error_m"] == pytest.approx(0.03, rel=1e-9)
+    assert f["tail_max_abs_error_m"] == pytest.approx(0.03, rel=1e-9)
+    assert f["final_rms_error_m"] == pytest.approx(math.sqrt((0.03**2 + e12**2) / 3.0), rel=1e-9)
+    assert f["converged"] is False  # 3 cm > 1 cm over the tail
+    assert f["time_to_converge_s"] == 0.0  # within 5 % of d all along
+    assert (f["diverged"], f["diverged_detail"]) == (False, None)
+    p = r["passivity"]
+    assert p["h0"] == 0.02
+    assert p["h_min"] == pytest.approx(0.02 - 0.010 - 0.003)
+    assert p["energy_excess_max"] == pytest.approx(0.004)
+    assert p["energy_excess_max_per_robot"] == pytest.approx([-0.02, 0.004, 0.001])
+    assert p["bound_held"] is False
+    assert p["robots_violating"] == 2
+    assert p["first_violation_s"] == pytest.approx(0.3)
+    q = r["qp"]
+    assert q["solves"] == 12
+    assert q["failures"] == 2
+    assert q["status_counts"] == {
+        "active": 4,
+        "fallback_closed_form": 1,
+        "inactive": 6,
+        "infeasible": 1,
+    }
+    times = [10.0 * rr + k + 1 for rr in range(3) for k in range(4)]
+    st = q["solve_time_us"]
+    assert st["mean"] == pytest.approx(np.mean(times))
+    assert st["p50"] == pytest.approx(np.percentile(times, 50))
+    assert st["p99"] == pytest.approx(np.percentile(times, 99))
+    assert st["max"] == 24.0
+    flt = r["filter"]
+    assert flt["active_fraction"] == pytest.approx(4 / 12)
+    # changed: robot 0 ticks 1, 2, 3 (sigma, u_t, sigma), robot 1 ticks 0, 1 (sigma),
+    # robot 2 tick 0 (u_t = 0); robot 2's tick 3 is below 1e-6 in both
+    assert flt["changed_fraction"] == pytest.approx(6 / 12)
+    # |u_t - u_hat|: robot 0 one tick of 3, robot 2 one tick of 5 (and 1e-9)
+    assert flt["intervention_mean"] == pytest.approx((3.0 + 5.0 + 1e-9) / 12)
+    assert flt["intervention_max"] == pytest.approx(5.0)
+    assert flt["intervention_mean_per_robot"] == pytest.approx([0.75, 0.0, (5.0 + 1e-9) / 4])
+    assert flt["sigma_max"] == 0.7  # the max over robots of each robot's max
+    assert flt["stale_tick_fraction"] == pytest.approx(2 / 12)
+    assert r["events"] == {
+        "counts": {"fault": 1, "start": 1},
+        "faults": [{"t": 0.5, "robot": 2, "detail": "commands timed out"}],
+    }
+    text = format_summary(r)
+    assert "VIOLATED" in text and "2 robot(s), first at 0.30 s" in text
+    assert "within 5 % of d from 0.00 s, not converged (tail > 1 cm)" in text
+
+
+def test_timing_netem_and_link_summary_totals_of_a_run_log() -> None:
+    r = report_of(to_bytes(write_run_log))
+    late = r["timing"]["tick_late_ms"]
+    lateness = [0.1 * (k + 1) for k in range(10)] * 3  # the same on the three robots
+    assert late["mean"] == pytest.approx(np.mean(lateness))
+    assert late["p99"] == pytest.approx(np.percentile(lateness, 99))
+    age = r["timing"]["odom_age_ms"]
+    assert age["mean"] == pytest.approx(1.5) and age["p99"] == pytest.approx(2.5, rel=1e-2)
+    rel = r["netem"]["release_error_ms"]
+    assert rel == {
+        "mean": pytest.approx(0.5),
+        "p50": pytest.approx(0.5),
+        "p99": pytest.approx(0.5),
+        "max": pytest.approx(0.5),
+    }
+    s = r["link_summary"]
+    # six directed links; only link 0 -> 1 had relay events (4 sent, 1 lost); every link
+    # delivered 10 messages to its receiving agent
+    assert s["count"] == 6
+    assert (s["sent"], s["lost"], s["delivered"]) == (4, 1, 60)
+    links = {(x["from"], x["to"]): x for x in r["links"]}
+    assert links[(1, 2)]["measured_p99_ms"] == pytest.approx(
+        np.percentile(20.0 + np.arange(10), 99)
+    )
