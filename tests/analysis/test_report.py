@@ -264,7 +264,7 @@ def write_moving_triangle(rec: Recorder) -> None:
         }
         rec.write(channels.TRUTH, msg, T0_NS + k * 100_000_000)
     # per robot: (sigma, status, stale neighbours, u_t) of its 4 ticks; u_hat = (3, 4)
-    plan = {
+    plan: dict[int, list[tuple[float, str, list[int], list[float]]]] = {
         0: [
             (0.0, "inactive", [], [3.0, 4.0]),
             (0.3, "active", [1], [3.0, 4.0]),
