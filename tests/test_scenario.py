@@ -35,22 +35,46 @@ def test_triangle_is_valid_and_resolved() -> None:
 
 
 @pytest.mark.parametrize(
-    ("where", "path"),
+    ("where", "path", "message"),
     [
-        (("colour",), "colour"),
-        (("run", "durations"), "run.durations"),
-        (("control", "rate"), "control.rate"),
-        (("world", "recordhz"), "world.recordhz"),
-        (("netem", "default", "dealy_ms"), "netem.default.dealy_ms"),
+        (
+            ("colour",),
+            "colour",
+            "unknown key 'colour'; valid keys here: "
+            "schema, run, robot, formation, start, control, world, netem",
+        ),
+        (
+            ("run", "durations"),
+            "run.durations",
+            "unknown key 'durations'; did you mean 'duration_s'?",
+        ),
+        (("control", "rate"), "control.rate", "unknown key 'rate'; did you mean 'rate_hz'?"),
+        (
+            ("control", "pasivity"),
+            "control.pasivity",
+            "unknown key 'pasivity'; did you mean 'passivity'?",
+        ),
+        (
+            ("world", "recordhz"),
+            "world.recordhz",
+            "unknown key 'recordhz'; did you mean 'record_hz'?",
+        ),
+        (
+            ("netem", "default", "dealy_ms"),
+            "netem.default.dealy_ms",
+            "unknown key 'dealy_ms'; did you mean 'delay_ms'?",
+        ),
     ],
 )
-def test_unknown_key_reports_dotted_path(where: tuple[str, ...], path: str) -> None:
+def test_unknown_key_reports_dotted_path_and_the_closest_key(
+    where: tuple[str, ...], path: str, message: str
+) -> None:
     data = triangle_data()
     node: dict[str, Any] = data
     for part in where[:-1]:
         node = node[part]
     node[where[-1]] = 1
-    assert issue_map(issues_of(data)) == {path: "unknown key"}
+    assert issue_map(issues_of(data)) == {path: message}
 
 
 def test_unknown_keys_deep_inside_tables_and_arrays() -> None:
@@ -61,10 +85,10 @@ def test_unknown_keys_deep_inside_tables_and_arrays() -> None:
     data["netem"]["default"]["delay_ms"] = {"uniformly": [0, 1]}
     issues = issue_map(issues_of(data))
     assert issues == {
-        "netem.default.jitter.scael": "unknown key",
-        "netem.link[0].odrer": "unknown key",
-        "start.random.min_sep": "unknown key",
-        "netem.default.delay_ms.uniformly": "unknown key (expected uniform, normal or choice)",
+        "netem.default.jitter.scael": "unknown key 'scael'; did you mean 'scale_ms'?",
+        "netem.link[0].odrer": "unknown key 'odrer'; did you mean 'order'?",
+        "start.random.min_sep": "unknown key 'min_sep'; did you mean 'min_separation'?",
+        "netem.default.delay_ms.uniformly": "unknown key 'uniformly'; did you mean 'uniform'?",
     }
 
 
@@ -96,9 +120,9 @@ def test_wrong_types(section: str, key: str, value: object, message: str) -> Non
         ("run", "duration_s", -1.0, "must be > 0"),
         ("run", "seed", -1, "must be >= 0"),
         ("robot", "damping", -0.1, "must be >= 0"),
-        ("control", "rate_hz", 0.0, "must be > 0"),
+        ("control", "rate_hz", 0.0, "must be >= 0.1, got 0 (allowed: in [0.1, 10000])"),
         ("control", "rate_hz", 1e6, "must be <= 10000"),
-        ("control", "kappa", 0.0, "must be > 0"),
+        ("control", "kappa", 0.0, "must be >= 1e-12"),
         ("control", "h0", -0.01, "must be >= 0"),
         ("control", "passivity", "cbf", "must be one of none, qp1, qp2, dtcbf, speed_clip"),
         ("control", "hold", "zoh", "must be one of applied, split"),
@@ -346,10 +370,15 @@ def test_set_values_still_go_through_validation() -> None:
     with pytest.raises(ScenarioError) as info:
         load_scenario("hexagon", ["run.seed=abc", "control.rate_hz=-5", "control.bogus=1"])
     assert issue_map(info.value.issues) == {
-        "run.seed": "must be an integer, got a string",
-        "control.rate_hz": "must be > 0, got -5",
-        "control.bogus": "unknown key",
+        "run.seed": "must be an integer, got a string; from --set run.seed=abc",
+        "control.rate_hz": "must be >= 0.1, got -5 (allowed: in [0.1, 10000]); "
+        "from --set control.rate_hz=-5",
+        "control.bogus": "unknown key 'bogus'; valid keys here: rate_hz, passivity, alpha, "
+        "kappa, h0, hold, solver, speed_limit, phase, neighbour_timeout_s, predict_state, "
+        "actuation_delay_s; from --set control.bogus=1",
     }
+    # every issue comes from an override: the error names --set, not the file
+    assert info.value.source == "--set"
 
 
 @pytest.mark.parametrize(
@@ -401,7 +430,7 @@ _delay = st.one_of(
 )
 _jitter = st.fixed_dictionaries(
     {"dist": st.sampled_from(["none", "uniform", "normal", "exponential", "pareto"])},
-    optional={"scale_ms": st.floats(0, 50), "shape": st.floats(0.5, 5)},
+    optional={"scale_ms": st.floats(0, 50), "shape": st.floats(1.01, 5)},
 ).filter(lambda j: j["dist"] == "none" or "scale_ms" in j)
 
 

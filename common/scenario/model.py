@@ -1,0 +1,636 @@
+"""The typed scenario model: frozen dataclasses whose fields are the key table.
+
+Every scalar key of a scenario file is one dataclass field declared with :func:`key`: its
+type is the annotation (``float``, ``int``, ``bool``, ``str`` or a ``Literal`` of the
+allowed words), and its default, range, unit and documentation live in the field's
+metadata. That one declaration is read by the reader (:mod:`.sections`), by the TOML
+writer (:meth:`Scenario.to_dict`) and by the JSON Schema (:mod:`.json_schema`), so a
+default or a bound is written exactly once. Keys with a structure of their own (points,
+edges, delays, link overrides) are declared with :func:`structured`, which carries their
+JSON Schema fragment and documentation; their reading is hand-written in
+:mod:`.sections`.
+"""
+
+# key() and structured() are dataclass field specifiers (they return dataclasses.field)
+# ruff: noqa: RUF009
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, Literal, get_args, get_origin, get_type_hints
+
+import numpy as np
+
+from delayfleet.scenario.writer import dumps_toml
+
+__all__ = [
+    "COORD_MAX_M",
+    "DELAY_MAX_MS",
+    "JITTER_DISTS",
+    "MAX_ROBOTS",
+    "MISSING",
+    "PASSIVITY_MODES",
+    "SCHEMA_VERSION",
+    "STREAM_LINK_BASE",
+    "STREAM_LINK_MESSAGES",
+    "STREAM_START",
+    "ControlConfig",
+    "DelaySpec",
+    "Edge",
+    "FormationConfig",
+    "JitterSpec",
+    "Key",
+    "LinkSpec",
+    "NetemConfig",
+    "RandomStart",
+    "RobotConfig",
+    "RunConfig",
+    "Scenario",
+    "StartConfig",
+    "Structured",
+    "WorldConfig",
+    "choices",
+    "key_fields",
+    "key_of",
+    "structured_of",
+]
+
+SCHEMA_VERSION = 1
+
+Passivity = Literal["none", "qp1", "qp2", "dtcbf", "speed_clip"]
+JitterDist = Literal["none", "uniform", "normal", "exponential", "pareto"]
+DelayKind = Literal["fixed", "uniform", "normal", "choice"]
+Hold = Literal["applied", "split"]
+SolverName = Literal["piqp", "closed_form"]
+Order = Literal["fifo", "any"]
+Phase = Literal["spread", "aligned"]
+
+# the word lists exist once, as the Literal types; these tuples are derived from them
+PASSIVITY_MODES: tuple[str, ...] = get_args(Passivity)
+JITTER_DISTS: tuple[str, ...] = get_args(JitterDist)
+
+# Independent random streams derived from the run seed (numpy SeedSequence spawn keys).
+STREAM_START = 1
+STREAM_LINK_BASE = 2
+STREAM_LINK_MESSAGES = 3
+
+# Bounds of the structured keys (the scalar keys carry theirs in their field).
+MAX_ROBOTS = 1000
+COORD_MAX_M = 1e4  # |x|, |y| of every point, start position and box corner [m]
+SPEED_MAX_M_S = 1e3  # |vx|, |vy| of a start velocity [m/s]
+DISTANCE_MAX_M = 1e5  # an explicit desired edge length [m]
+DELAY_MAX_MS = 60_000.0  # every base-delay value (and a normal's std) [ms]
+INT_MAX = 2**63 - 1  # TOML integers are signed 64-bit
+
+
+class _Missing:
+    def __repr__(self) -> str:
+        return "MISSING"
+
+
+MISSING: Any = _Missing()
+
+
+# --------------------------------------------------------------------------- the key table
+
+
+@dataclass(frozen=True)
+class Key:
+    """One scalar key: default (``MISSING``: required), range, unit, documentation.
+
+    The type comes from the field annotation. Numbers must lie in [lo, hi] (``lo_open``:
+    in (lo, hi]); ``zero_ok`` also admits exactly 0 below ``lo`` (0 meaning "off").
+    """
+
+    default: Any = MISSING
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    zero_ok: bool = False
+    unit: str = ""
+    doc: str = ""
+    pattern: str | None = None  # strings: a regular expression the whole value must match
+
+    @property
+    def required(self) -> bool:
+        return self.default is MISSING
+
+    def range_text(self) -> str:
+        """The range in words, as the README and the JSON Schema give it ("in (0, 3600]")."""
+        if self.lo is None and self.hi is None:
+            return ""
+        if self.lo is None:
+            text = f"<= {fmt(self.hi)}"
+        elif self.hi is None:
+            text = f"{'>' if self.lo_open else '>='} {fmt(self.lo)}"
+        else:
+            text = f"in {'(' if self.lo_open else '['}{fmt(self.lo)}, {fmt(self.hi)}]"
+        return f"0 or {text}" if self.zero_ok else text
+
+
+def fmt(v: float | None) -> str:
+    """A bound for people: 100000 rather than 1e+05, 1e+12 rather than twelve zeros."""
+    if v is None:
+        return ""
+    if float(v).is_integer() and abs(v) < 1e7:
+        return str(int(v))
+    if v == INT_MAX:
+        return "2^63 - 1"
+    return f"{v:g}"
+
+
+@dataclass(frozen=True)
+class Structured:
+    """A key with a structure of its own, read by hand; its JSON Schema and documentation."""
+
+    schema: Mapping[str, Any]
+    doc: str = ""
+    toml: str | None = None  # the TOML key, if it differs from the field name
+
+
+def key(
+    default: Any = MISSING,
+    *,
+    lo: float | None = None,
+    hi: float | None = None,
+    lo_open: bool = False,
+    zero_ok: bool = False,
+    unit: str = "",
+    doc: str = "",
+    pattern: str | None = None,
+) -> Any:
+    """Declare a scalar key as a dataclass field (see :class:`Key`)."""
+    spec = Key(default, lo, hi, lo_open, zero_ok, unit, doc, pattern)
+    if default is MISSING:
+        return field(metadata={"key": spec})
+    return field(default=default, metadata={"key": spec})
+
+
+def structured(
+    schema: Mapping[str, Any],
+    *,
+    doc: str = "",
+    default: Any = MISSING,
+    toml: str | None = None,
+    compare: bool = True,
+) -> Any:
+    """Declare a structured key as a dataclass field (see :class:`Structured`)."""
+    meta = {"structured": Structured(schema, doc, toml)}
+    if default is MISSING:
+        return field(metadata=meta, compare=compare)
+    return field(default=default, metadata=meta, compare=compare)
+
+
+@functools.cache
+def _hints(cls: type) -> dict[str, Any]:
+    return get_type_hints(cls)
+
+
+def key_fields(cls: type) -> list[tuple[str, Key, Any]]:
+    """(name, spec, type) of every scalar key of a section class, in declaration order."""
+    out = []
+    for f in dataclasses.fields(cls):
+        spec = f.metadata.get("key")
+        if spec is not None:
+            out.append((f.name, spec, _hints(cls)[f.name]))
+    return out
+
+
+def key_of(cls: type, name: str) -> Key:
+    """The :class:`Key` of one field."""
+    spec: Key = next(f for f in dataclasses.fields(cls) if f.name == name).metadata["key"]
+    return spec
+
+
+def structured_of(cls: type) -> list[tuple[str, Structured]]:
+    """(TOML key, spec) of every structured key of a section class."""
+    out = []
+    for f in dataclasses.fields(cls):
+        spec = f.metadata.get("structured")
+        if spec is not None:
+            out.append((spec.toml or f.name, spec))
+    return out
+
+
+def choices(tp: Any) -> tuple[str, ...] | None:
+    """The allowed words of a ``Literal`` type (None for any other type)."""
+    return tuple(get_args(tp)) if get_origin(tp) is Literal else None
+
+
+def scalar_values(obj: Any) -> dict[str, Any]:
+    """Every scalar key of a section instance, by name (the TOML writer's view)."""
+    return {name: getattr(obj, name) for name, _, _ in key_fields(type(obj))}
+
+
+# --------------------------------------------------------------------------- schema pieces
+
+_NUMBER = {"type": "number"}
+_POINT = {
+    "type": "array",
+    "items": {"type": "number", "minimum": -COORD_MAX_M, "maximum": COORD_MAX_M},
+    "minItems": 2,
+    "maxItems": 2,
+}
+_VELOCITY = {
+    "type": "array",
+    "items": {"type": "number", "minimum": -SPEED_MAX_M_S, "maximum": SPEED_MAX_M_S},
+    "minItems": 2,
+    "maxItems": 2,
+}
+_ROBOT_ID = {"type": "integer", "minimum": 0, "maximum": MAX_ROBOTS - 1}
+_DELAY_VALUE = {"type": "number", "minimum": 0, "maximum": DELAY_MAX_MS}
+_PAIR = {"type": "array", "items": _DELAY_VALUE, "minItems": 2, "maxItems": 2}
+DELAY_SCHEMA: dict[str, Any] = {
+    "oneOf": [
+        _DELAY_VALUE,
+        {
+            "type": "object",
+            "additionalProperties": False,
+            "minProperties": 1,
+            "maxProperties": 1,
+            "properties": {
+                "uniform": _PAIR,
+                "normal": _PAIR,
+                "choice": {"type": "array", "items": _DELAY_VALUE, "minItems": 1},
+            },
+        },
+    ]
+}
+
+
+# --------------------------------------------------------------------------- config types
+
+
+@dataclass(frozen=True, kw_only=True)
+class RunConfig:
+    name: str = key(
+        "scenario",
+        pattern=r"[A-Za-z0-9_.-]+",
+        doc="used in log names; letters, digits, `_-.`",
+    )
+    duration_s: float = key(lo=0.0, lo_open=True, hi=1e6, unit="s", doc="run length")
+    seed: int = key(
+        0,
+        lo=0,
+        hi=INT_MAX,
+        doc="seeds every random draw: starts, link base delays, jitter, loss",
+    )
+    stop_radius_m: float = key(
+        100.0,
+        lo=0.0,
+        lo_open=True,
+        hi=1e6,
+        unit="m",
+        doc='a robot beyond this, or a non-finite value, stops the run as "diverged"',
+    )
+
+
+@dataclass(frozen=True, kw_only=True)
+class RobotConfig:
+    damping: float = key(0.5, lo=0.0, hi=1e3, unit="1/s", doc="a")
+
+
+@dataclass(frozen=True)
+class Edge:
+    """Undirected formation edge between robots ``i`` and ``j`` with desired length ``d`` [m]."""
+
+    i: int
+    j: int
+    d: float
+
+
+@dataclass(frozen=True, kw_only=True)
+class FormationConfig:
+    gain: float = key(1.0, lo=0.0, lo_open=True, hi=1e4, doc="k_p")
+    points: tuple[tuple[float, float], ...] = structured(
+        {"type": "array", "items": _POINT, "minItems": 2, "maxItems": MAX_ROBOTS},
+        doc=f"target shape [[x, y], ...] in m (|x|, |y| <= {COORD_MAX_M:g}); required; "
+        f"its length is the number of robots N, 2 <= N <= {MAX_ROBOTS}",
+    )  # (N, 2) target shape [m]
+    edges: tuple[Edge, ...] = structured(
+        {
+            "oneOf": [
+                {"const": "complete"},
+                {
+                    "type": "array",
+                    "minItems": 1,
+                    "items": {
+                        "type": "array",
+                        "prefixItems": [
+                            _ROBOT_ID,
+                            _ROBOT_ID,
+                            {
+                                "type": "number",
+                                "exclusiveMinimum": 0,
+                                "maximum": DISTANCE_MAX_M,
+                            },
+                        ],
+                        "minItems": 2,
+                        "maxItems": 3,
+                    },
+                },
+            ],
+            "default": "complete",
+        },
+        doc='"complete", [[i, j], ...] or [[i, j, d], ...]; undirected edges (0-based ids); '
+        "d_ij = |xi_i - xi_j| unless given",
+    )
+
+    @property
+    def robots(self) -> int:
+        return len(self.points)
+
+    def neighbours(self, i: int) -> list[tuple[int, float]]:
+        """Neighbours ``j`` of robot ``i`` with the desired distance d_ij [m]."""
+        out: list[tuple[int, float]] = []
+        for e in self.edges:
+            if e.i == i:
+                out.append((e.j, e.d))
+            elif e.j == i:
+                out.append((e.i, e.d))
+        return sorted(out)
+
+    def directed_links(self) -> list[tuple[int, int]]:
+        """Every directed link (sender, receiver) of the graph, sorted."""
+        links = {(e.i, e.j) for e in self.edges} | {(e.j, e.i) for e in self.edges}
+        return sorted(links)
+
+
+@dataclass(frozen=True, kw_only=True)
+class RandomStart:
+    """The ``start.random`` table (read and documented; the draw lands in StartConfig)."""
+
+    box: tuple[tuple[float, float], tuple[float, float]] = structured(
+        {"type": "array", "items": _POINT, "minItems": 2, "maxItems": 2},
+        doc="[[xmin, ymin], [xmax, ymax]] in m; required",
+    )
+    min_separation: float = key(
+        0.0, lo=0.0, hi=COORD_MAX_M, unit="m", doc="least pairwise distance of the starts"
+    )
+
+
+@dataclass(frozen=True, kw_only=True)
+class StartConfig:
+    positions: tuple[tuple[float, float], ...] = structured(
+        {"type": "array", "items": _POINT, "minItems": 2, "maxItems": MAX_ROBOTS},
+        doc="explicit starts [[x, y], ...] in m (exactly one of random / positions)",
+    )  # resolved (N, 2) [m]
+    velocities: tuple[tuple[float, float], ...] = structured(
+        {"type": "array", "items": _VELOCITY, "minItems": 2, "maxItems": MAX_ROBOTS},
+        doc=f"[[vx, vy], ...] in m/s (|v| <= {SPEED_MAX_M_S:g}); default: at rest",
+    )  # (N, 2) [m/s]
+    # how the positions were drawn (informational; the draw itself is resolved above)
+    random_box: tuple[tuple[float, float], tuple[float, float]] | None = field(
+        default=None, compare=False
+    )
+    min_separation: float | None = field(default=None, compare=False)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ControlConfig:
+    rate_hz: float = key(
+        50.0, lo=0.1, hi=10_000.0, unit="Hz", doc="any rate, not only divisors of the world rate"
+    )
+    passivity: Passivity = key("qp2", doc="the filter")
+    alpha: float = key(2.0, lo=0.0, lo_open=True, hi=1e6, unit="1/s", doc="gamma(h) = alpha h")
+    kappa: float = key(1.0, lo=1e-12, hi=1e12, doc="weight of sigma^2 in qp2")
+    h0: float = key(0.02, lo=0.0, hi=1e6, unit="J/kg", doc="initial energy budget")
+    hold: Hold = key("applied", doc="see above")
+    solver: SolverName = key("piqp", doc="for qp1/qp2")
+    speed_limit: float = key(
+        0.2, lo=0.0, lo_open=True, hi=SPEED_MAX_M_S, unit="m/s", doc="for speed_clip"
+    )
+    phase: Phase = key(
+        "spread",
+        doc="robot i ticks i/N of a period after robot 0 (spread) or all together",
+    )
+    neighbour_timeout_s: float = key(
+        1.0,
+        lo=0.0,
+        lo_open=True,
+        hi=3600.0,
+        unit="s",
+        doc="neighbour data older than this is not used (listed as stale in diagnostics)",
+    )
+    predict_state: bool = key(
+        False,
+        doc="fleet only: each tick, predict the own state at the moment the command will act "
+        "(odometry age + `actuation_delay_s`) under the last command, exactly, and control "
+        "from that",
+    )
+    actuation_delay_s: float = key(
+        0.0,
+        lo=0.0,
+        hi=1.0,
+        unit="s",
+        doc="the expected delay from a tick to its command acting on the robot "
+        "(used by `predict_state`)",
+    )
+
+    @property
+    def period_ns(self) -> int:
+        return round(1e9 / self.rate_hz)
+
+
+@dataclass(frozen=True, kw_only=True)
+class WorldConfig:
+    rate_hz: float = key(
+        1000.0,
+        lo=1.0,
+        hi=100_000.0,
+        unit="Hz",
+        doc="world integration step of the fleet (the simulator applies commands at their "
+        "exact instants)",
+    )
+    record_hz: float = key(
+        100.0, lo=0.1, hi=100_000.0, unit="Hz", doc="ground-truth records; <= world.rate_hz"
+    )
+    command_timeout_s: float = key(
+        0.25,
+        lo=0.0,
+        lo_open=True,
+        hi=3600.0,
+        unit="s",
+        doc="a robot whose commands are older gets zero input and a fault event",
+    )
+    odom_rate_hz: float = key(
+        0.0,
+        lo=0.1,
+        hi=100_000.0,
+        zero_ok=True,
+        unit="Hz",
+        doc="odometry rate; 0: every world step (fleet), at every tick exactly (simulator); "
+        "<= world.rate_hz",
+    )
+    odom_latency_s: float = key(
+        0.0,
+        lo=0.0,
+        hi=1.0,
+        unit="s",
+        doc="odometry is delivered this long after it is sampled",
+    )
+
+
+@dataclass(frozen=True)
+class DelaySpec:
+    """Base delay of a link [ms]: fixed, or a distribution drawn once per link with the seed."""
+
+    kind: DelayKind
+    values: tuple[float, ...]  # fixed: (v,); uniform: (lo, hi); normal: (mean, std); choice
+
+    @property
+    def mean_ms(self) -> float:
+        if self.kind in ("fixed", "normal"):
+            return self.values[0]
+        if self.kind == "uniform":
+            return 0.5 * (self.values[0] + self.values[1])
+        return float(np.mean(self.values))
+
+    def to_toml(self) -> Any:
+        if self.kind == "fixed":
+            return self.values[0]
+        return {self.kind: list(self.values)}
+
+
+@dataclass(frozen=True)
+class JitterSpec:
+    """Per-message extra delay [ms] added to the base delay (total clamped at >= 0)."""
+
+    dist: JitterDist = key(
+        "none",
+        doc="uniform: U[0, scale]; normal: N(0, scale); exponential: mean scale; "
+        "pareto: scale x Lomax(shape)",
+    )
+    scale_ms: float = key(
+        0.0, lo=0.0, hi=DELAY_MAX_MS, unit="ms", doc="required unless dist = none"
+    )
+    shape: float = key(
+        2.0,
+        lo=1.01,
+        hi=100.0,
+        doc="pareto tail index (> 1: a finite mean; the sampled tail stays finite)",
+    )
+
+    def to_toml(self) -> dict[str, Any]:
+        # every field, even those the distribution ignores: the resolved scenario must
+        # parse back to an equal one (a dropped ``shape`` or ``scale_ms`` would not)
+        return scalar_values(self)
+
+
+@dataclass(frozen=True)
+class LinkSpec:
+    delay: DelaySpec = structured(
+        DELAY_SCHEMA,
+        default=DelaySpec("fixed", (0.0,)),
+        toml="delay_ms",
+        doc=f"number, {{ uniform = [lo, hi] }}, {{ normal = [mean, std] }}, {{ choice = [...] }}, "
+        f"ms, every value in [0, {DELAY_MAX_MS:g}]; a distribution is drawn once per link with "
+        "the seed",
+    )
+    jitter: JitterSpec = structured(
+        {},  # filled in from JitterSpec by the JSON Schema builder
+        default=JitterSpec(),
+        doc="per-message extra delay; total clamped at >= 0",
+    )
+    loss: float = key(0.0, lo=0.0, hi=1.0, doc="Bernoulli loss per message")
+    order: Order = key(
+        "fifo", doc="fifo: a message never overtakes an earlier one on the same link"
+    )
+
+    def to_toml(self) -> dict[str, Any]:
+        return {
+            "delay_ms": self.delay.to_toml(),
+            "jitter": self.jitter.to_toml(),
+            **scalar_values(self),
+        }
+
+
+@dataclass(frozen=True, kw_only=True)
+class NetemConfig:
+    default: LinkSpec = field(default=LinkSpec())
+    overrides: tuple[tuple[int, int, Mapping[str, Any]], ...] = ()  # (from, to, raw table)
+    links: Mapping[tuple[int, int], LinkSpec] = field(
+        default_factory=dict
+    )  # resolved spec of every directed link
+
+
+# the TOML tables of a scenario whose scalar keys are declared by one class
+SECTIONS: dict[str, type] = {
+    "run": RunConfig,
+    "robot": RobotConfig,
+    "formation": FormationConfig,
+    "control": ControlConfig,
+    "world": WorldConfig,
+}
+
+
+@dataclass(frozen=True, kw_only=True)
+class Scenario:
+    """A fully resolved, validated scenario (frozen)."""
+
+    run: RunConfig
+    robot: RobotConfig
+    formation: FormationConfig
+    start: StartConfig
+    control: ControlConfig
+    world: WorldConfig
+    netem: NetemConfig
+    source: str = field(default="<scenario>", compare=False)
+
+    @property
+    def robots(self) -> int:
+        return self.formation.robots
+
+    def to_dict(self) -> dict[str, Any]:
+        """The resolved scenario as a TOML-shaped dict; parsing it gives the same scenario.
+
+        Start positions are written out explicitly (the random draw is resolved).
+        """
+        links = [
+            {"from": src, "to": dst, **_plain(table)} for src, dst, table in self.netem.overrides
+        ]
+        netem: dict[str, Any] = {"default": self.netem.default.to_toml()}
+        if links:
+            netem["link"] = links
+        return {
+            "schema": SCHEMA_VERSION,
+            "run": scalar_values(self.run),
+            "robot": scalar_values(self.robot),
+            "formation": {
+                **scalar_values(self.formation),
+                "points": [list(p) for p in self.formation.points],
+                "edges": [[e.i, e.j, e.d] for e in self.formation.edges],
+            },
+            "start": {
+                "positions": [list(p) for p in self.start.positions],
+                "velocities": [list(v) for v in self.start.velocities],
+            },
+            "control": scalar_values(self.control),
+            "world": scalar_values(self.world),
+            "netem": netem,
+        }
+
+    def to_toml(self) -> str:
+        """The resolved scenario as TOML text (small arrays inline, long ones one item a line)."""
+        return dumps_toml(self.to_dict())
+
+
+def _plain(obj: Any) -> Any:
+    if isinstance(obj, Mapping):
+        return {k: _plain(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_plain(v) for v in obj]
+    return obj
+
+
+def is_finite_number(value: Any) -> bool:
+    """A TOML number (int or float, not a boolean) that is finite."""
+    return (
+        isinstance(value, int | float)
+        and not isinstance(value, bool)
+        and math.isfinite(float(value))
+    )

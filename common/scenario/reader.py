@@ -1,0 +1,250 @@
+"""The validating reader: TOML text, ``--set`` overrides, and a table view that collects issues.
+
+:class:`Table` reads one TOML table: each key it is asked for is recorded, each problem
+becomes an :class:`~delayfleet.errors.Issue` with its dotted key path, and
+:meth:`Table.finish` reports every key that was never asked for as unknown, with the
+closest valid key as a suggestion. :meth:`Table.fields` reads every scalar key a section
+class declares (:func:`delayfleet.scenario.model.key`), taking type, default and range
+from the declaration.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import re
+import tomllib
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+from delayfleet.errors import Issue, ScenarioError
+from delayfleet.scenario.model import MISSING, Key, choices, key_fields
+
+__all__ = [
+    "Table",
+    "apply_overrides",
+    "override_keys",
+    "read_toml",
+    "typename",
+    "unknown_key_message",
+]
+
+
+def typename(value: Any) -> str:
+    """The TOML kind of a value, with its article: "a string", "an array"..."""
+    if isinstance(value, bool):
+        return "a boolean"
+    if isinstance(value, int):
+        return "an integer"
+    if isinstance(value, float):
+        return "a float"
+    if isinstance(value, str):
+        return "a string"
+    if isinstance(value, Mapping):
+        return "a table"
+    if isinstance(value, list):
+        return "an array"
+    return type(value).__name__
+
+
+def unknown_key_message(name: str, valid: Sequence[str]) -> str:
+    """``unknown key 'x'`` with the closest valid key, or the valid keys if none is close."""
+    close = difflib.get_close_matches(name, valid, n=1, cutoff=0.6)
+    if close:
+        return f"unknown key {name!r}; did you mean {close[0]!r}?"
+    if valid:
+        return f"unknown key {name!r}; valid keys here: {', '.join(valid)}"
+    return f"unknown key {name!r}"
+
+
+class Table:
+    """A view of one TOML table that records every key it reads and every issue it finds."""
+
+    def __init__(self, data: Mapping[str, Any], path: str, issues: list[Issue]) -> None:
+        self.data = data
+        self.path = path
+        self.issues = issues
+        self.seen: list[str] = []
+
+    def key(self, name: str) -> str:
+        return f"{self.path}.{name}" if self.path else name
+
+    def error(self, name: str, message: str) -> None:
+        self.issues.append(Issue(self.key(name), message))
+
+    def raw(self, name: str) -> Any:
+        if name not in self.seen:
+            self.seen.append(name)
+        return self.data.get(name, MISSING)
+
+    def has(self, name: str) -> bool:
+        return name in self.data
+
+    # ------------------------------------------------------------------ typed reads
+
+    def value(self, name: str, spec: Key, tp: Any, default: Any = MISSING) -> Any:
+        """Read one scalar key by its declaration; on any problem: record it, return None.
+
+        ``default`` replaces the declared default (netem link overrides inherit theirs
+        from netem.default).
+        """
+        value = self.raw(name)
+        if default is MISSING:
+            default = spec.default
+        if value is MISSING:
+            if default is MISSING:
+                self.error(name, "is required")
+                return None
+            return default
+        words = choices(tp)
+        if words is not None or tp is str:
+            if not isinstance(value, str):
+                self.error(name, f"must be a string, got {typename(value)}")
+                return None
+            if words is not None and value not in words:
+                self.error(name, f"must be one of {', '.join(words)}; got {value!r}")
+                return None
+            if spec.pattern and not re.fullmatch(spec.pattern, value):
+                self.error(name, f"must use only letters, digits, '_', '-' and '.', got {value!r}")
+                return None
+            return value
+        if tp is bool:
+            if not isinstance(value, bool):
+                self.error(name, f"must be true or false, got {typename(value)}")
+                return None
+            return value
+        if tp is int:
+            if isinstance(value, bool) or not isinstance(value, int):
+                self.error(name, f"must be an integer, got {typename(value)}")
+                return None
+            return value if self._in_range(name, spec, value) else None
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            self.error(name, f"must be a number, got {typename(value)}")
+            return None
+        v = float(value)
+        if not math.isfinite(v):
+            self.error(name, f"must be finite, got {v}")
+            return None
+        return v if self._in_range(name, spec, v) else None
+
+    def _in_range(self, name: str, spec: Key, v: float) -> bool:
+        if spec.zero_ok and v == 0:
+            return True
+        bad = ""
+        if spec.lo is not None and (v <= spec.lo if spec.lo_open else v < spec.lo):
+            bad = f"must be {'>' if spec.lo_open else '>='} {spec.lo:g}"
+        elif spec.hi is not None and v > spec.hi:
+            bad = f"must be <= {spec.hi:g}"
+        if not bad:
+            return True
+        if spec.zero_ok:
+            bad = "must be 0 (off)"
+        self.error(name, f"{bad}, got {v:g} (allowed: {spec.range_text()})")
+        return False
+
+    def fields(self, cls: type, defaults: Mapping[str, Any] | None = None) -> dict[str, Any]:
+        """Every scalar key ``cls`` declares, read and checked; a bad one maps to None."""
+        return {
+            name: self.value(name, spec, tp, (defaults or {}).get(name, MISSING))
+            for name, spec, tp in key_fields(cls)
+        }
+
+    def table(self, name: str, *, required: bool = False) -> Table:
+        value = self.raw(name)
+        if value is MISSING:
+            if required:
+                self.error(name, "is required")
+            value = {}
+        elif not isinstance(value, Mapping):
+            self.error(name, f"must be a table, got {typename(value)}")
+            value = {}
+        return Table(value, self.key(name), self.issues)
+
+    def finish(self, also_valid: Sequence[str] = ()) -> None:
+        """Report every key that was present but never read (unknown keys are errors)."""
+        valid = [*self.seen, *(k for k in also_valid if k not in self.seen)]
+        for name in self.data:
+            if name not in self.seen:
+                self.error(name, unknown_key_message(name, valid))
+
+
+# --------------------------------------------------------------------------- TOML and --set
+
+
+def read_toml(text: str, source: str) -> dict[str, Any]:
+    """Parse TOML text; a syntax error becomes a ScenarioError with the line number."""
+    try:
+        data: dict[str, Any] = tomllib.loads(text)
+        return data
+    except tomllib.TOMLDecodeError as exc:
+        msg = str(exc)
+        m = re.search(r"\(at line (\d+), column (\d+)\)", msg)
+        line = int(m.group(1)) if m else None
+        reason = re.sub(r"\s*\(at line \d+, column \d+\)", "", msg)
+        if m:
+            reason = f"{reason} (column {m.group(2)})"
+        raise ScenarioError([Issue("", f"TOML syntax error: {reason}", line)], source) from None
+
+
+_DOTTED = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*")
+
+
+def override_keys(overrides: Sequence[str]) -> list[tuple[str, str]]:
+    """(dotted key, the whole override text) of every well-formed override."""
+    out = []
+    for text in overrides:
+        k, sep, _ = text.partition("=")
+        if sep and _DOTTED.fullmatch(k.strip()):
+            out.append((k.strip(), text))
+    return out
+
+
+def apply_overrides(data: dict[str, Any], overrides: Sequence[str]) -> dict[str, Any]:
+    """Apply ``dotted.key=value`` overrides to a raw scenario dict (a deep copy is returned).
+
+    The value is read as a TOML value (``3``, ``2.5``, ``true``, ``[0, 1]``,
+    ``{ uniform = [0, 100] }``, ``"text"``); anything that is not valid TOML is taken as a
+    bare string (``control.passivity=dtcbf``). Types are then checked by the schema.
+    """
+    out: dict[str, Any] = _deepcopy(data)
+    issues: list[Issue] = []
+    for text in overrides:
+        key, sep, value = text.partition("=")
+        key = key.strip()
+        if not sep or not key or not _DOTTED.fullmatch(key):
+            issues.append(Issue(key or text, f"--set needs dotted.key=value, got {text!r}"))
+            continue
+        parsed: Any
+        try:
+            parsed = tomllib.loads(f"v = {value.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            parsed = value.strip()
+        parts = key.split(".")
+        node: Any = out
+        for k, part in enumerate(parts[:-1]):
+            nxt = node.get(part) if isinstance(node, dict) else None
+            if nxt is None:
+                nxt = {}
+                node[part] = nxt
+            if not isinstance(nxt, dict):
+                issues.append(
+                    Issue(
+                        ".".join(parts[: k + 1]),
+                        f"is not a table; cannot set a key inside it (--set {text})",
+                    )
+                )
+                break
+            node = nxt
+        else:
+            node[parts[-1]] = parsed
+    if issues:
+        raise ScenarioError(issues, "--set")
+    return out
+
+
+def _deepcopy(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {k: _deepcopy(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_deepcopy(v) for v in obj]
+    return obj

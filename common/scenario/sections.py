@@ -1,0 +1,580 @@
+"""The section readers: one per TOML table, and the entry points that chain them.
+
+Scalar keys are read from their declarations (:meth:`Table.fields`); what is left here is
+what a declaration cannot say: points and edges, the start draw, delay distributions,
+link overrides, and the checks across keys. When the number of robots is unknown
+(``formation.points`` missing or malformed), every check that needs it is skipped, so one
+bad key gives one issue, not a cascade.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from delayfleet.errors import Issue, ScenarioError
+from delayfleet.scenario.model import (
+    COORD_MAX_M,
+    DELAY_MAX_MS,
+    DISTANCE_MAX_M,
+    MAX_ROBOTS,
+    MISSING,
+    SCHEMA_VERSION,
+    SECTIONS,
+    SPEED_MAX_M_S,
+    STREAM_START,
+    ControlConfig,
+    DelaySpec,
+    Edge,
+    FormationConfig,
+    JitterSpec,
+    LinkSpec,
+    NetemConfig,
+    RandomStart,
+    RobotConfig,
+    RunConfig,
+    Scenario,
+    StartConfig,
+    WorldConfig,
+    fmt,
+    is_finite_number,
+    key_of,
+    scalar_values,
+)
+from delayfleet.scenario.reader import (
+    Table,
+    apply_overrides,
+    override_keys,
+    read_toml,
+    typename,
+    unknown_key_message,
+)
+
+__all__ = [
+    "bundled_scenario",
+    "bundled_scenarios",
+    "load_scenario",
+    "parse_scenario",
+]
+
+Point = tuple[float, float]
+
+
+def _points(
+    value: Any, path: str, issues: list[Issue], what: str, limit: float = COORD_MAX_M
+) -> list[Point] | None:
+    """An array of [x, y] pairs of finite numbers within +-limit; None (and issues) if not.
+
+    ``what`` names the array in the messages ("[x, y] points", "[vx, vy] velocities").
+    """
+    if not isinstance(value, list):
+        issues.append(Issue(path, f"must be an array of {what}, got {typename(value)}"))
+        return None
+    out: list[Point] = []
+    ok = True
+    for k, p in enumerate(value):
+        if not isinstance(p, list) or len(p) != 2 or not all(is_finite_number(c) for c in p):
+            issues.append(Issue(f"{path}[{k}]", f"must be a pair of finite numbers, got {p!r}"))
+            ok = False
+            continue
+        if not all(abs(float(c)) <= limit for c in p):
+            issues.append(
+                Issue(f"{path}[{k}]", f"must have |coordinates| <= {fmt(limit)}, got {p!r}")
+            )
+            ok = False
+            continue
+        out.append((float(p[0]), float(p[1])))
+    return out if ok else None
+
+
+def _read_run(t: Table) -> RunConfig:
+    v = t.fields(RunConfig)
+    t.finish()
+    return RunConfig(**_or_defaults(RunConfig, v, duration_s=math.nan))
+
+
+def _or_defaults(cls: type, values: dict[str, Any], **placeholder: Any) -> dict[str, Any]:
+    """Replace the None of a rejected value with a placeholder, so a (discarded) object
+    can still be built and the remaining sections checked."""
+    out = {}
+    for name, value in values.items():
+        if value is None:
+            value = placeholder.get(name, key_of(cls, name).default)
+        out[name] = value
+    return out
+
+
+def _read_robot(t: Table) -> RobotConfig:
+    v = t.fields(RobotConfig)
+    t.finish()
+    return RobotConfig(**_or_defaults(RobotConfig, v))
+
+
+def _read_formation(t: Table) -> tuple[FormationConfig, int | None]:
+    """The formation and the number of robots (None when the points are unusable)."""
+    v = t.fields(FormationConfig)
+    raw_points = t.raw("points")
+    points: list[Point] | None = None
+    if raw_points is MISSING:
+        t.error("points", "is required (the target shape: an array of [x, y] points in metres)")
+    else:
+        points = _points(raw_points, t.key("points"), t.issues, "[x, y] points")
+        if points is not None and not 2 <= len(points) <= MAX_ROBOTS:
+            t.error(
+                "points",
+                f"needs between 2 and {MAX_ROBOTS} robots (one point each), got {len(points)}",
+            )
+            points = None
+    n = len(points) if points is not None else None
+    spec = t.raw("edges")
+    if spec is MISSING:
+        spec = "complete"
+    edges: list[Edge] = []
+    if isinstance(spec, str):
+        if spec != "complete":
+            t.error("edges", f'must be "complete" or an array of [i, j] or [i, j, d]; got {spec!r}')
+        elif points is not None:
+            edges = [
+                Edge(i, j, _dist(points[i], points[j]))
+                for i in range(len(points))
+                for j in range(i + 1, len(points))
+            ]
+    elif isinstance(spec, list):
+        edges = _read_edges(t, spec, points)
+        if not spec:
+            t.error("edges", "must not be empty")
+    else:
+        t.error("edges", f'must be "complete" or an array of edges, got {typename(spec)}')
+    if n is not None and edges and not _connected(n, edges):
+        t.error("edges", "the formation graph is disconnected: every robot must be reachable")
+    t.finish()
+    formation = FormationConfig(
+        **_or_defaults(FormationConfig, v),
+        points=tuple(points or ()),
+        edges=tuple(sorted(edges, key=lambda e: (e.i, e.j))),
+    )
+    return formation, n
+
+
+def _read_edges(t: Table, spec: list[Any], points: list[Point] | None) -> list[Edge]:
+    n = len(points) if points is not None else None
+    edges: list[Edge] = []
+    seen: set[tuple[int, int]] = set()
+    for k, e in enumerate(spec):
+        key = t.key(f"edges[{k}]")
+        if (
+            not isinstance(e, list)
+            or len(e) not in (2, 3)
+            or not all(isinstance(v, int) and not isinstance(v, bool) for v in e[:2])
+        ):
+            t.issues.append(
+                Issue(key, f"must be [i, j] or [i, j, d] with integer robot ids, got {e!r}")
+            )
+            continue
+        i, j = int(e[0]), int(e[1])
+        if min(i, j) < 0:
+            t.issues.append(Issue(key, f"robot ids must be >= 0, got {e!r}"))
+            continue
+        if n is not None and not (i < n and j < n):
+            t.issues.append(
+                Issue(
+                    key,
+                    f"names robot {i if i >= n else j}, but there are {n} robots (ids 0..{n - 1})",
+                )
+            )
+            continue
+        if i == j:
+            t.issues.append(Issue(key, f"is a self-loop on robot {i}"))
+            continue
+        pair = (min(i, j), max(i, j))
+        if pair in seen:
+            t.issues.append(Issue(key, f"duplicates the edge {pair[0]}-{pair[1]}"))
+            continue
+        seen.add(pair)
+        if len(e) == 3:
+            d = e[2]
+            if not is_finite_number(d) or not 0 < float(d) <= DISTANCE_MAX_M:
+                t.issues.append(
+                    Issue(
+                        key,
+                        f"desired distance must be a finite number > 0 and <= "
+                        f"{fmt(DISTANCE_MAX_M)} m, got {d!r}",
+                    )
+                )
+                continue
+            dist = float(d)
+        elif points is not None:
+            dist = _dist(points[i], points[j])
+            if dist <= 0:
+                t.issues.append(Issue(key, f"robots {i} and {j} have the same target point"))
+                continue
+        else:
+            continue  # no points to measure d_ij from (already reported)
+        edges.append(Edge(pair[0], pair[1], dist))
+    return edges
+
+
+def _dist(p: Point, q: Point) -> float:
+    return math.hypot(p[0] - q[0], p[1] - q[1])
+
+
+def _connected(n: int, edges: Sequence[Edge]) -> bool:
+    adj: dict[int, set[int]] = {k: set() for k in range(n)}
+    for e in edges:
+        adj[e.i].add(e.j)
+        adj[e.j].add(e.i)
+    seen = {0}
+    stack = [0]
+    while stack:
+        for m in adj[stack.pop()]:
+            if m not in seen:
+                seen.add(m)
+                stack.append(m)
+    return len(seen) == n
+
+
+def _read_start(t: Table, n: int | None, seed: int) -> StartConfig:
+    rnd = t.raw("random")
+    pos = t.raw("positions")
+    vel = t.raw("velocities")
+    positions: list[Point] | None = None
+    box = None
+    min_sep = None
+    if (rnd is MISSING) == (pos is MISSING):
+        t.error(
+            "random" if rnd is not MISSING else "positions",
+            "give exactly one of start.random or start.positions",
+        )
+    elif pos is not MISSING:
+        positions = _points(pos, t.key("positions"), t.issues, "[x, y] positions")
+        if positions is not None and n is not None and len(positions) != n:
+            t.error("positions", f"has {len(positions)} entries, but there are {n} robots")
+            positions = None
+    else:
+        r = t.table("random")
+        raw_box = r.raw("box")
+        corners = None
+        if raw_box is MISSING:
+            r.error("box", "is required ([[xmin, ymin], [xmax, ymax]] in metres)")
+        else:
+            corners = _points(raw_box, r.key("box"), t.issues, "[x, y] corners")
+            if corners is not None and len(corners) != 2:
+                r.error("box", "must be [[xmin, ymin], [xmax, ymax]]")
+                corners = None
+            if corners is not None and not (
+                corners[0][0] < corners[1][0] and corners[0][1] < corners[1][1]
+            ):
+                r.error("box", "needs xmin < xmax and ymin < ymax")
+                corners = None
+        min_sep = r.fields(RandomStart)["min_separation"]
+        r.finish()
+        if corners is not None and n is not None and min_sep is not None:
+            box = (corners[0], corners[1])
+            positions = _random_starts(n, box, min_sep, seed)
+            if positions is None:
+                r.error("min_separation", f"cannot place {n} robots {min_sep:g} m apart in the box")
+    velocities: list[Point] = [(0.0, 0.0)] * (n or 0)
+    if vel is not MISSING:
+        got = _points(vel, t.key("velocities"), t.issues, "[vx, vy] velocities", SPEED_MAX_M_S)
+        if got is not None and n is not None:
+            if len(got) != n:
+                t.error("velocities", f"has {len(got)} entries, but there are {n} robots")
+            else:
+                velocities = got
+    t.finish()
+    return StartConfig(
+        positions=tuple(positions or ()),
+        velocities=tuple(velocities),
+        random_box=box,
+        min_separation=min_sep,
+    )
+
+
+def _random_starts(
+    n: int, box: tuple[Point, Point], min_sep: float, seed: int
+) -> list[Point] | None:
+    """Uniform starts in the box with pairwise distance >= min_sep (rejection sampling)."""
+    rng = np.random.default_rng(np.random.SeedSequence([seed, STREAM_START]))
+    lo = np.array(box[0])
+    hi = np.array(box[1])
+    for _attempt in range(200):
+        pts: list[np.ndarray] = []
+        tries = 0
+        while len(pts) < n and tries < 20 * n + 100:
+            tries += 1
+            p = lo + (hi - lo) * rng.random(2)
+            if all(float(np.hypot(*(p - q))) >= min_sep for q in pts):
+                pts.append(p)
+        if len(pts) == n:
+            return [(float(p[0]), float(p[1])) for p in pts]
+    return None
+
+
+def _read_control(t: Table) -> ControlConfig:
+    v = t.fields(ControlConfig)
+    t.finish()
+    return ControlConfig(**_or_defaults(ControlConfig, v))
+
+
+def _read_world(t: Table) -> WorldConfig:
+    v = t.fields(WorldConfig)
+    rate = v["rate_hz"]
+    for name in ("record_hz", "odom_rate_hz"):
+        if rate is not None and v[name] is not None and v[name] > rate:
+            t.error(name, f"must be <= world.rate_hz ({rate:g}), got {v[name]:g}")
+    t.finish()
+    return WorldConfig(**_or_defaults(WorldConfig, v))
+
+
+_DELAY_KINDS = ("uniform", "normal", "choice")
+
+
+def _read_delay(value: Any, path: str, issues: list[Issue]) -> DelaySpec | None:
+    top = f"[0, {fmt(DELAY_MAX_MS)}]"
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        v = float(value)
+        if not math.isfinite(v) or not 0 <= v <= DELAY_MAX_MS:
+            issues.append(Issue(path, f"must be a finite number >= 0 [ms] in {top}, got {value!r}"))
+            return None
+        return DelaySpec("fixed", (v,))
+    if not isinstance(value, Mapping) or len(value) != 1:
+        issues.append(
+            Issue(
+                path,
+                "must be a number [ms] or one of {uniform = [lo, hi]}, {normal = [mean, std]}, "
+                "{choice = [...]}",
+            )
+        )
+        return None
+    ((kind, arg),) = value.items()
+    if kind not in _DELAY_KINDS:
+        issues.append(Issue(f"{path}.{kind}", unknown_key_message(kind, _DELAY_KINDS)))
+        return None
+    where = f"{path}.{kind}"
+    if not isinstance(arg, list) or not all(
+        isinstance(v, int | float) and not isinstance(v, bool) for v in arg
+    ):
+        issues.append(Issue(where, f"must be an array of numbers, got {arg!r}"))
+        return None
+    vals = tuple(float(v) for v in arg)
+    if not all(math.isfinite(v) and 0 <= v <= DELAY_MAX_MS for v in vals):
+        issues.append(Issue(where, f"values must be finite and in {top} [ms], got {arg!r}"))
+        return None
+    if kind in ("uniform", "normal") and len(vals) != 2:
+        issues.append(Issue(where, f"must have exactly 2 values, got {len(vals)}"))
+        return None
+    if kind == "uniform" and vals[0] > vals[1]:
+        issues.append(Issue(where, f"needs lo <= hi, got {arg!r}"))
+        return None
+    if kind == "choice" and not vals:
+        issues.append(Issue(where, "must not be empty"))
+        return None
+    return DelaySpec(kind, vals)
+
+
+def _read_jitter(t: Table) -> JitterSpec:
+    v = t.fields(JitterSpec)
+    if v["dist"] not in ("none", None) and not t.has("scale_ms"):
+        t.error("scale_ms", f"is required for dist = {v['dist']!r}")
+    t.finish()
+    return JitterSpec(**_or_defaults(JitterSpec, v))
+
+
+def _read_link_fields(t: Table, base: LinkSpec | None) -> LinkSpec:
+    """The link keys of ``t``; what it leaves out comes from ``base`` (or the defaults)."""
+    start = base or LinkSpec()
+    raw_delay = t.raw("delay_ms")
+    delay = start.delay
+    if raw_delay is not MISSING:
+        delay = _read_delay(raw_delay, t.key("delay_ms"), t.issues) or delay
+    if t.has("jitter") or base is None:
+        jitter = _read_jitter(t.table("jitter"))
+    else:
+        t.raw("jitter")
+        jitter = base.jitter
+    v = t.fields(LinkSpec, scalar_values(start))
+    v = {k: (x if x is not None else getattr(start, k)) for k, x in v.items()}
+    return LinkSpec(delay=delay, jitter=jitter, **v)
+
+
+def _read_netem(t: Table, formation: FormationConfig, n: int | None) -> NetemConfig:
+    d = t.table("default")
+    default = _read_link_fields(d, None)
+    d.finish()
+    graph_links = set(formation.directed_links())
+    links: dict[tuple[int, int], LinkSpec] = dict.fromkeys(sorted(graph_links), default)
+    overrides: list[tuple[int, int, Mapping[str, Any]]] = []
+    raw_links = t.raw("link")
+    if raw_links is not MISSING:
+        if not isinstance(raw_links, list):
+            t.error(
+                "link", f"must be an array of tables ([[netem.link]]), got {typename(raw_links)}"
+            )
+            raw_links = []
+        seen: set[tuple[int, int]] = set()
+        for k, entry in enumerate(raw_links):
+            path = t.key(f"link[{k}]")
+            if not isinstance(entry, Mapping):
+                t.issues.append(Issue(path, f"must be a table, got {typename(entry)}"))
+                continue
+            lt = Table(entry, path, t.issues)
+            src = _robot_id(lt, "from")
+            dst = _robot_id(lt, "to")
+            spec = _read_link_fields(lt, default)
+            lt.finish()
+            if src is None or dst is None or n is None:
+                continue
+            if src >= n or dst >= n:
+                t.issues.append(
+                    Issue(path, f"names robot {max(src, dst)}, but there are {n} robots")
+                )
+                continue
+            if (src, dst) not in graph_links:
+                t.issues.append(
+                    Issue(path, f"robots {src} and {dst} are not neighbours in the formation graph")
+                )
+                continue
+            if (src, dst) in seen:
+                t.issues.append(Issue(path, f"duplicates the override of link {src} -> {dst}"))
+                continue
+            seen.add((src, dst))
+            links[(src, dst)] = spec
+            overrides.append(
+                (src, dst, {k2: v for k2, v in entry.items() if k2 not in ("from", "to")})
+            )
+    t.finish()
+    return NetemConfig(default=default, overrides=tuple(overrides), links=links)
+
+
+def _robot_id(t: Table, name: str) -> int | None:
+    value = t.raw(name)
+    if value is MISSING:
+        t.error(name, "is required")
+        return None
+    if isinstance(value, bool) or not isinstance(value, int):
+        t.error(name, f"must be an integer robot id, got {typename(value)}")
+        return None
+    if not 0 <= value < MAX_ROBOTS:
+        t.error(name, f"must be a robot id in [0, {MAX_ROBOTS - 1}], got {value}")
+        return None
+    return value
+
+
+# --------------------------------------------------------------------------- entry points
+
+
+def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scenario:
+    """Validate a TOML-shaped dict and resolve it into a :class:`Scenario`.
+
+    Raises
+    ------
+    ScenarioError
+        With every problem found, each with its dotted key path.
+    """
+    issues: list[Issue] = []
+    top = Table(data, "", issues)
+    schema = top.raw("schema")
+    if schema is not MISSING and schema != SCHEMA_VERSION:
+        top.error("schema", f"this delayfleet reads schema {SCHEMA_VERSION}, got {schema!r}")
+    run = _read_run(top.table("run", required=True))
+    robot = _read_robot(top.table("robot"))
+    formation, n = _read_formation(top.table("formation", required=True))
+    start = _read_start(top.table("start", required=True), n, run.seed)
+    control = _read_control(top.table("control"))
+    world = _read_world(top.table("world"))
+    netem = _read_netem(top.table("netem"), formation, n)
+    top.finish(also_valid=[*SECTIONS, "start", "netem"])
+    if issues:
+        raise ScenarioError(issues, source)
+    return Scenario(
+        run=run,
+        robot=robot,
+        formation=formation,
+        start=start,
+        control=control,
+        world=world,
+        netem=netem,
+        source=source,
+    )
+
+
+def load_scenario(path: str | Path | None = None, overrides: Sequence[str] = ()) -> Scenario:
+    """Read, override, validate and resolve a scenario file.
+
+    Parameters
+    ----------
+    path:
+        A TOML file, the name of a bundled scenario (``hexagon``, ``paper``), or None for
+        the bundled default (``hexagon``).
+    overrides:
+        ``dotted.key=value`` strings, applied before validation. An issue with a key an
+        override set names that override (``--set control.rate_hz=abc``); if every issue
+        does, the error's source is ``--set`` rather than the file.
+    """
+    text, source = _scenario_text(path)
+    data = read_toml(text, source)
+    data = apply_overrides(data, overrides)
+    try:
+        return parse_scenario(data, source)
+    except ScenarioError as exc:
+        raise _blame_overrides(exc, overrides) from None
+
+
+def _blame_overrides(exc: ScenarioError, overrides: Sequence[str]) -> ScenarioError:
+    keys = override_keys(overrides)
+    if not keys:
+        return exc
+    issues = []
+    blamed = 0
+    for issue in exc.issues:
+        # the last override of a key wins, so it is the one to name
+        text = next(
+            (
+                t
+                for k, t in reversed(keys)
+                if issue.path == k or issue.path.startswith((f"{k}.", f"{k}["))
+            ),
+            None,
+        )
+        if text is None:
+            issues.append(issue)
+            continue
+        blamed += 1
+        issues.append(Issue(issue.path, f"{issue.message}; from --set {text}", issue.line))
+    return ScenarioError(issues, "--set" if blamed == len(issues) else exc.source)
+
+
+def _scenario_text(path: str | Path | None) -> tuple[str, str]:
+    if path is None:
+        path = "hexagon"
+    p = Path(path)
+    if p.is_file():
+        try:
+            return p.read_text(encoding="utf-8"), str(p)
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ScenarioError([Issue("", f"cannot read file: {exc}")], str(p)) from None
+    name = str(path)
+    if name in bundled_scenarios():
+        return bundled_scenario(name), f"<bundled {name}>"
+    raise ScenarioError(
+        [Issue("", f"no such file, and not a bundled scenario ({', '.join(bundled_scenarios())})")],
+        str(path),
+    )
+
+
+def bundled_scenarios() -> list[str]:
+    """Names of the scenarios shipped with delayfleet."""
+    files = resources.files("delayfleet.scenarios")
+    return sorted(f.name[:-5] for f in files.iterdir() if f.name.endswith(".toml"))
+
+
+def bundled_scenario(name: str) -> str:
+    """The TOML text of a bundled scenario."""
+    return (
+        resources.files("delayfleet.scenarios").joinpath(f"{name}.toml").read_text(encoding="utf-8")
+    )
