@@ -7,7 +7,8 @@ bundled hexagon (K6, U[0, 333] ms per directed link, a = 0.5, h0 = 0.02, 60 s):
 - the paper's filter (qp2) and this project's sampled-data filter (dtcbf) both reach the
   shape: max |e_ij| over the last 20 % of the run <= 1 cm;
 - dtcbf keeps the energy bound H_i(t) <= H_i(t0) + h0 at every instant (the log's
-  energy_peak is exact), up to rounding: energy_excess_max <= 1e-6 J/kg;
+  energy_peak is exact), up to rounding: energy_excess_max <= 1e-12 J/kg (measured
+  -1.3e-7: the bound is approached, never crossed; see ENERGY_ROUNDING);
 - qp2 VIOLATES that bound in sampled data: energy_excess_max > 0, and by far more than
   rounding (the held input leaks energy over each period). This must stay visible.
 
@@ -191,11 +192,27 @@ def test_filters_reach_the_shape(runs: _Runs, seed: int, mode: str) -> None:
     assert tail <= 0.01, f"{mode} seed {seed}: tail max |e_ij| = {tail:.4f} m"
 
 
+# The rounding of an energy excess H_peak - H(t0) - h0 [J/kg]. At |x| ~ 0.2 m/s,
+# H = |x|^2 / 2 ~ 0.02 J/kg lies in [2^-6, 2^-5), where one ulp is 2^-58 = 3.5e-18 J/kg;
+# |x|^2 / 2 is rounded within ~2 ulps, and so are dtcbf's ball radius r^2 = 2 (H_max -
+# e^{-alpha Ts} h) and the world's held-input step (a few relative eps of x), so a robot
+# driven exactly onto the ball's boundary ends up at most ~1e-17 J/kg above H(t0) + h0.
+# 1e-12 J/kg (also analysis.metrics.BOUND_TOLERANCE, for bound_held) leaves a factor of
+# 1e5 over that and still fails a real breach such as +3.8e-7 J/kg.
+ENERGY_ROUNDING = 1e-12
+
+
 @pytest.mark.parametrize("seed", SEEDS)
 def test_dtcbf_keeps_the_energy_bound(runs: _Runs, seed: int) -> None:
     _, _, _, metrics = runs.get(seed, "dtcbf")
     excess = _agree(metrics, "energy_excess_max", "passivity")
-    assert excess <= 1e-6, f"dtcbf seed {seed}: H exceeded H(t0) + h0 by {excess:.3g} J/kg"
+    assert excess <= ENERGY_ROUNDING, (
+        f"dtcbf seed {seed}: H exceeded H(t0) + h0 by {excess:.3g} J/kg"
+    )
+    report = metrics.get("report")
+    if report is not None:
+        assert report["passivity"]["bound_held"] is True
+        assert report["passivity"]["robots_violating"] == 0
 
 
 @pytest.mark.parametrize("seed", SEEDS)
