@@ -3,7 +3,7 @@
 A :class:`QpProblem` goes in; a :class:`QpSolution` comes out with ``found``, the PIQP
 status, iterations and the solve time. Shapes and finiteness are validated before PIQP
 sees the arrays: PIQP does not raise on bad input, it prints to stderr and the next solve
-segfaults (FACTS.md). A failed solve is reported as ``found = False``, never swallowed;
+segfaults (docs/facts.md). A failed solve is reported as ``found = False``, never swallowed;
 the caller decides the fallback and logs it.
 
 Problem form::

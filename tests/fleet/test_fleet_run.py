@@ -51,7 +51,8 @@ def test_qp2_fleet_bounded_and_converging_none_fleet_grows(
     res = none.start().join(120)
     report = analyze(read_log(res.out))
     t, rms = rms_edge_error(res.out)
-    # the nominal law under these delays blows up (DESIGN.md: 20/20 in planning)
+    # the nominal law under these delays blows up: in the simulator it diverges on every
+    # seed tried (tests/test_science.py: seeds 0, 1, 2, stopped at 100 m within 10 s)
     assert report["formation"]["diverged"] or rms[-1] > 10 * rms[0]
     assert rms[-1] > rms[t < 1.0].mean()
 
