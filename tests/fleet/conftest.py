@@ -62,6 +62,12 @@ class Fleet:
     def __init__(self, scenario: Scenario, out: Path, **opts: Any) -> None:
         self.run_id = str(opts.pop("run_id", None) or new_run_id())
         self._user_progress = opts.pop("progress", None)
+        # Agents at the launcher's niceness unless a test asks otherwise: niceness is
+        # relative to every process on the machine, and next to other CPU-bound work (other
+        # test runs on a shared 2-core machine) agents niced by 10 get about a tenth of a
+        # core's share each, so their odometry ages to tens of ms and the timing-sensitive
+        # assertions (dtcbf's energy bound) measure the neighbours' load, not the fleet.
+        opts.setdefault("agent_nice", 0)
         self.options = FleetOptions(
             out=out, run_id=self.run_id, ready_timeout_s=60.0, progress=self._on_progress, **opts
         )

@@ -102,7 +102,11 @@ def test_dtcbf_with_state_prediction_keeps_the_energy_bound_in_a_fleet(
     from (measured leak without prediction on this scenario: ~1e-6 J/kg from t ~ 5.5 s).
     Predicting the state at actuation under the last command restores dtcbf's bound."""
     sc = short(
-        "hexagon", "run.duration_s=8", "control.passivity=dtcbf", "control.predict_state=true"
+        "hexagon",
+        "run.duration_s=8",
+        "control.passivity=dtcbf",
+        "control.predict_state=true",
+        "control.actuation_delay_s=0.001",  # the world applies a command at its next 1 ms step
     )
     fleet = Fleet(sc, tmp_path / "pred.mcap")
     no_orphans.append(fleet.run_id)
