@@ -83,6 +83,16 @@ def validate(scenario: ScenarioArg = None, set_: SetOpt = None) -> None:
 
 
 @app.command()
+def schema() -> None:
+    """Print the JSON Schema (draft 2020-12) of a scenario file, for editors (Taplo, Even Better TOML)."""
+    import json
+
+    from delayfleet.scenario import scenario_json_schema
+
+    out.print(json.dumps(scenario_json_schema(), indent=2), markup=False, highlight=False)
+
+
+@app.command()
 def sim(
     scenario: ScenarioArg = None,
     set_: SetOpt = None,

@@ -25,9 +25,7 @@ from delayfleet.scenario.model import (
     structured_of,
 )
 
-__all__ = ["SCHEMA_ID", "scenario_json_schema"]
-
-SCHEMA_ID = "https://delayfleet.invalid/scenario-v1.schema.json"
+__all__ = ["scenario_json_schema"]
 
 
 def _describe(doc: str, unit: str = "", range_text: str = "") -> str:
@@ -123,7 +121,6 @@ def scenario_json_schema() -> dict[str, Any]:
     order = ["schema", "run", "robot", "formation", "start", "control", "world", "netem"]
     return {
         "$schema": "https://json-schema.org/draft/2020-12/schema",
-        "$id": SCHEMA_ID,
         "title": f"delayfleet scenario (schema {SCHEMA_VERSION})",
         "description": "A delayfleet scenario file (TOML). `delayfleet validate FILE` checks "
         "what a schema cannot (edges naming missing robots, a disconnected graph...).",

@@ -18,7 +18,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from delayfleet.errors import Issue, ScenarioError
-from delayfleet.scenario.model import MISSING, Key, choices, key_fields
+from delayfleet.scenario.model import MISSING, Key, choices, fmt, key_fields
 
 __all__ = [
     "Table",
@@ -132,14 +132,15 @@ class Table:
             return True
         bad = ""
         if spec.lo is not None and (v <= spec.lo if spec.lo_open else v < spec.lo):
-            bad = f"must be {'>' if spec.lo_open else '>='} {spec.lo:g}"
+            bad = f"must be {'>' if spec.lo_open else '>='} {fmt(spec.lo)}"
         elif spec.hi is not None and v > spec.hi:
-            bad = f"must be <= {spec.hi:g}"
+            bad = f"must be <= {fmt(spec.hi)}"
         if not bad:
             return True
         if spec.zero_ok:
-            bad = "must be 0 (off)"
-        self.error(name, f"{bad}, got {v:g} (allowed: {spec.range_text()})")
+            self.error(name, f"must be {spec.range_text()}, got {v:g}")
+        else:
+            self.error(name, f"{bad}, got {v:g} (allowed: {spec.range_text()})")
         return False
 
     def fields(self, cls: type, defaults: Mapping[str, Any] | None = None) -> dict[str, Any]:
