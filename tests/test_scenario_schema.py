@@ -312,7 +312,7 @@ def test_the_fastest_rates_run() -> None:
     sc = load_scenario(
         "hexagon",
         [
-            "run.duration_s=0.05",
+            "run.duration_s=0.02",
             "control.rate_hz=10000",
             "world.rate_hz=100000",
             "world.record_hz=100000",
