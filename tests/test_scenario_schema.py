@@ -97,7 +97,7 @@ def test_values_that_overflowed_at_run_time_are_rejected(override: str, path: st
         load_scenario("hexagon", [override])
     (issue,) = info.value.issues
     assert issue.path == (path or "netem.default.jitter.shape")
-    assert f"from --set {override}" in issue.message
+    assert f"[--set {override}]" in issue.message
 
 
 def test_a_thousand_robots_at_most() -> None:
@@ -200,15 +200,15 @@ def test_set_errors_name_the_override_and_not_the_file(tmp_path: Path) -> None:
     issues = issue_map(info.value.issues)
     assert issues == {
         "robot.damping": "must be >= 0, got -1 (allowed: in [0, 1000])",
-        "control.rate_hz": "must be a number, got a string; from --set control.rate_hz=abc",
-        "control.pasivity": "unknown key 'pasivity'; did you mean 'passivity'?; "
-        "from --set control.pasivity=qp1",
+        "control.rate_hz": "must be a number, got a string [--set control.rate_hz=abc]",
+        "control.pasivity": "unknown key 'pasivity'; did you mean 'passivity'? "
+        "[--set control.pasivity=qp1]",
     }
     assert info.value.source == str(path)  # the file has a problem of its own
     result = runner.invoke(app, ["validate", "hexagon", "--set", "control.rate_hz=abc"])
     assert result.exit_code == 2
     assert "invalid scenario --set:" in result.stderr
-    assert "control.rate_hz: must be a number, got a string; from --set control.rate_hz=abc" in (
+    assert "control.rate_hz: must be a number, got a string [--set control.rate_hz=abc]" in (
         result.stderr
     )
 
@@ -217,7 +217,7 @@ def test_the_last_override_of_a_key_is_the_one_named() -> None:
     with pytest.raises(ScenarioError) as info:
         load_scenario("hexagon", ["control.rate_hz=5", "control.rate_hz=abc"])
     (issue,) = info.value.issues
-    assert issue.message.endswith("from --set control.rate_hz=abc")
+    assert issue.message.endswith("[--set control.rate_hz=abc]")
 
 
 # ----------------------------------------------------------------------------- any valid run

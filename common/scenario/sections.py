@@ -545,7 +545,7 @@ def _blame_overrides(exc: ScenarioError, overrides: Sequence[str]) -> ScenarioEr
             issues.append(issue)
             continue
         blamed += 1
-        issues.append(Issue(issue.path, f"{issue.message}; from --set {text}", issue.line))
+        issues.append(Issue(issue.path, f"{issue.message} [--set {text}]", issue.line))
     return ScenarioError(issues, "--set" if blamed == len(issues) else exc.source)
 
 
