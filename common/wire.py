@@ -407,3 +407,19 @@ class Counters:
     def message(self, role: str) -> StatsMsg:
         with self._lock:
             return StatsMsg(role, dict(self.invalid), dict(self.counts))
+
+
+def bus_decoder(decode: Any, robots: int, keys: Any = None) -> Any:
+    """A bus decoder ``(key, payload) -> message`` from a ``Msg.decode(data, robots)``.
+
+    With ``keys`` (a :class:`~delayfleet.keys.Keys`), the message must name the robot of
+    its key (``cmd/3`` carries robot 3): a peer cannot speak for another robot's key.
+    """
+
+    def dec(key: str, data: bytes) -> Any:
+        msg = decode(data, robots)
+        if keys is not None and msg.robot != keys.index(key, 1):
+            raise WireError(f"robot {msg.robot} on key {key}")
+        return msg
+
+    return dec

@@ -291,16 +291,22 @@ def test_recorder_writes_json_with_jsonschema_readable_by_mcap() -> None:
 
 
 def test_a_sim_log_has_every_channel_with_delayfleet_schemas() -> None:
+    """The simulator runs the fleet's nodes, so its log has the fleet's channels (all but
+    the per-process counters, /stats)."""
     _, data = run_recorded(triangle())
     log = read_log(data)
+    per_robot = {
+        f"/robot/{i}/{what}": (f"delayfleet.{schema}", "jsonschema", "json")
+        for i in range(3)
+        for what, schema in (("diag", "Diagnostics"), ("cmd", "Command"), ("delivery", "Delivery"))
+    }
     assert log.schemas == {
         "/run/info": ("delayfleet.RunInfo", "jsonschema", "json"),
         "/events": ("delayfleet.Event", "jsonschema", "json"),
         "/world/truth": ("delayfleet.Truth", "jsonschema", "json"),
-        "/robot/0/diag": ("delayfleet.Diagnostics", "jsonschema", "json"),
-        "/robot/1/diag": ("delayfleet.Diagnostics", "jsonschema", "json"),
-        "/robot/2/diag": ("delayfleet.Diagnostics", "jsonschema", "json"),
         "/netem/link_stats": ("delayfleet.LinkStats", "jsonschema", "json"),
+        "/netem/events": ("delayfleet.LinkEvent", "jsonschema", "json"),
+        **per_robot,
     }
     info = log.run_info
     assert info["mode"] == "sim" and info["t0_ns"] == T0

@@ -77,7 +77,9 @@ def test_analyze_json_of_a_real_sim(sim_logs: dict[str, Path], passivity: str) -
         assert link["sent"] == 250
         assert link["lost"] == 0
         assert link["sent"] - 17 <= link["delivered"] <= link["sent"]  # <= 333 ms in flight
-    assert r["timing"] == {"tick_late_ms": None, "missed_ticks": None, "odom_age_ms": None}
+    # the simulator's ticks come exactly on time, with exact odometry (the defaults)
+    zero = {"mean": 0.0, "p50": 0.0, "p99": 0.0, "max": 0.0}
+    assert r["timing"] == {"tick_late_ms": zero, "missed_ticks": 0, "odom_age_ms": zero}
     assert r["recovered"] is False
 
 
@@ -88,7 +90,7 @@ def test_analyze_prints_a_readable_summary(sim_logs: dict[str, Path]) -> None:
     assert out.startswith("hexagon [sim, passivity=dtcbf]  6 robots, 15 edges, 5.00 s")
     assert "energy bound H_i <= H_i(t0) + h0 held" in out
     assert "9000" not in out and "1500 ticks, 0 failures" in out
-    assert "30 directed (link_stats)" in out
+    assert "30 directed (delivery)" in out  # measured at the receiving agents, as in a fleet
 
 
 def test_analyze_plots_writes_non_empty_pngs(sim_logs: dict[str, Path], tmp_path: Path) -> None:

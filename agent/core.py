@@ -1,0 +1,178 @@
+"""One robot's agent as a pure state machine: what arrived and ``now`` in, what to send out.
+
+No I/O, no Zenoh, no clock of its own: every call takes ``now`` (integer ns of the run's
+clock; wall clock in the fleet, virtual in the simulator), so the simulator and the agent
+process run exactly this code and a test can drive it tick by tick.
+
+A tick (:meth:`AgentCore.tick`, or :meth:`state` then :meth:`decide`, which the
+simulator calls in two passes so that at one instant every robot publishes before any
+decides) does:
+
+1. schedule: the tick is due at ``t0 + phase + k * period``; a tick that comes a whole
+   period late skips the lost slots and counts them (``missed_ticks``);
+2. sensing: the newest own odometry (position z [m], velocity x [m/s], sample stamp);
+3. prediction (``control.predict_state``): the own state at the instant this tick's
+   command will act, i.e. ``now + control.actuation_delay_s``, integrated exactly from the
+   odometry under the input this agent commanded last (which is what acts until then);
+   the horizon is the odometry's age plus the actuation delay, and odometry stamped after
+   ``now`` (a clock race) counts as age 0, never as a backwards integration;
+4. neighbours: the newest state of each neighbour by sender stamp, unless older than
+   ``control.neighbour_timeout_s``;
+5. control: nominal law -> passivity filter -> held command (:class:`Controller`);
+6. out: the command (stamped with the tick instant), the own state for the emulated
+   network, and the tick's diagnostics with the neighbour deliveries since the last tick.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from delayfleet.agent.controller import Controller, diag_message, phase_offset_ns
+from delayfleet.agent.neighbours import NeighbourTable
+from delayfleet.dynamics import step
+from delayfleet.scenario import Scenario
+from delayfleet.wire import CmdMsg, DiagMsg, OdomMsg, StateMsg
+
+__all__ = ["AgentCore", "Odometry", "TickOutput"]
+
+Vec = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Odometry:
+    """One robot's sensed state: position z (2,) [m], velocity x (2,) [m/s], sample stamp [ns]."""
+
+    stamp_ns: int
+    z: Vec
+    x: Vec
+
+    @classmethod
+    def of(cls, msg: OdomMsg, robot: int) -> Odometry:
+        """Robot ``robot``'s part of a world odometry message."""
+        k = 2 * robot
+        return cls(
+            msg.stamp_ns, np.array(msg.z[k : k + 2], dtype=np.float64), np.array(msg.x[k : k + 2])
+        )
+
+
+@dataclass(frozen=True)
+class TickOutput:
+    """What one tick sends: the command to the world and its diagnostics."""
+
+    cmd: CmdMsg
+    diag: DiagMsg
+
+
+class AgentCore:
+    """Robot ``robot`` of ``scenario``; ticks from ``t0_ns`` on.
+
+    Parameters
+    ----------
+    scenario: the validated scenario.
+    robot: 0-based id.
+    t0_ns: the run's t0 [ns].
+    """
+
+    def __init__(self, scenario: Scenario, robot: int, t0_ns: int) -> None:
+        if not 0 <= robot < scenario.robots:
+            raise ValueError(f"robot id {robot} out of range 0..{scenario.robots - 1}")
+        c = scenario.control
+        self.robot = robot
+        self.t0_ns = t0_ns
+        self.period_ns = c.period_ns
+        self.phase_ns = phase_offset_ns(scenario, robot)
+        self.predict = c.predict_state
+        self.actuation_ns = round(c.actuation_delay_s * 1e9)
+        neighbours = scenario.formation.neighbours(robot)
+        self.known = frozenset(j for j, _ in neighbours)
+        self.table = NeighbourTable(neighbours, round(c.neighbour_timeout_s * 1e9))
+        self.controller = Controller.for_scenario(scenario)
+        self.damping = scenario.robot.damping
+        self.odometry: Odometry | None = None
+        self.slot = 0  # index k of the next due tick
+        self.ticks = 0  # ticks that produced a command
+        self.missed = 0  # slots skipped because a tick came a whole period late
+        self.deliveries: list[tuple[int, float]] = []  # (from, delay_ms) since the last tick
+        self.held_u = np.zeros(2)  # what this agent commanded last [m/s^2]
+        self.held_damping = 0.0  # and its extra damping [1/s]
+
+    # -- inputs
+    @property
+    def next_due_ns(self) -> int:
+        """When the next tick is due [ns]."""
+        return self.t0_ns + self.phase_ns + self.slot * self.period_ns
+
+    def on_odometry(self, odom: Odometry) -> None:
+        """Keep the newest odometry (by sample stamp)."""
+        if self.odometry is None or odom.stamp_ns >= self.odometry.stamp_ns:
+            self.odometry = odom
+
+    def on_neighbour(self, msg: StateMsg, arrival_ns: int) -> bool:
+        """A neighbour's state arrived at ``arrival_ns``; False if the sender is no neighbour."""
+        if msg.robot not in self.known:
+            return False
+        self.table.offer(msg.robot, msg.stamp_ns, msg.z[0], msg.z[1])
+        self.deliveries.append((msg.robot, (arrival_ns - msg.stamp_ns) * 1e-6))
+        return True
+
+    # -- the tick
+    def state(self, now: int) -> StateMsg | None:
+        """The own state to publish at this tick (None before the first odometry)."""
+        o = self.odometry
+        if o is None:
+            return None
+        return StateMsg(
+            self.robot,
+            self.ticks,
+            now,
+            (float(o.z[0]), float(o.z[1])),
+            (float(o.x[0]), float(o.x[1])),
+        )
+
+    def decide(self, now: int) -> TickOutput | None:
+        """Run the tick due at :attr:`next_due_ns` at ``now`` (>= due); None without odometry."""
+        late = now - self.next_due_ns
+        if late >= self.period_ns:  # fell behind: skip the slots that are gone, say so
+            skipped = late // self.period_ns
+            self.missed += skipped
+            self.slot += skipped
+            late -= skipped * self.period_ns
+        self.slot += 1
+        o = self.odometry
+        if o is None:
+            return None
+        age_ns = max(0, now - o.stamp_ns)
+        z, x, horizon_ns = o.z, o.x, 0
+        if self.predict:
+            horizon_ns = age_ns + self.actuation_ns
+            zp, xp = step(
+                o.z[None, :],
+                o.x[None, :],
+                self.held_u[None, :],
+                np.array([self.damping + self.held_damping]),
+                horizon_ns * 1e-9,
+            )
+            z, x = zp[0], xp[0]
+        view = self.table.view(now)
+        out = self.controller.step(z, x, view.z, view.d)
+        self.held_u = out.u
+        self.held_damping = out.damping
+        cmd = CmdMsg(self.robot, self.ticks, now, (float(out.u[0]), float(out.u[1])), out.damping)
+        fields = diag_message(self.robot, self.ticks, (now - self.t0_ns) * 1e-9, out)
+        fields["neighbour_age_ms"] = {str(j): a for j, a in view.age_ms.items()}
+        fields["stale_neighbours"] = view.stale
+        fields["tick_late_ms"] = late * 1e-6
+        fields["missed_ticks"] = self.missed
+        fields["odom_age_ms"] = age_ns * 1e-6
+        fields["prediction_ms"] = horizon_ns * 1e-6
+        diag = DiagMsg(self.robot, now, fields, tuple(self.deliveries))
+        self.deliveries = []
+        self.ticks += 1
+        return TickOutput(cmd, diag)
+
+    def tick(self, now: int) -> tuple[StateMsg | None, TickOutput | None]:
+        """:meth:`state` then :meth:`decide` (the fleet's order)."""
+        return self.state(now), self.decide(now)

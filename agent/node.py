@@ -1,0 +1,71 @@
+"""The agent's node: the agent core wired to a bus (shared by the agent process and the
+simulator).
+
+Subscriptions: the world's odometry (keep-newest), the neighbour states that the relay
+releases on ``link/*/<i>`` (stamped on arrival: their delay is measured). Publishers:
+``cmd/<i>`` to the world, ``state/<i>`` to the relay, ``diag/<i>`` to the recorder.
+"""
+
+from __future__ import annotations
+
+from delayfleet.agent.core import AgentCore, Odometry, TickOutput
+from delayfleet.keys import Keys
+from delayfleet.scenario import Scenario
+from delayfleet.transport import Bus
+from delayfleet.wire import Counters, OdomMsg, StateMsg, bus_decoder
+
+__all__ = ["AgentNode"]
+
+
+class AgentNode:
+    """Robot ``robot`` on a bus."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        robot: int,
+        bus: Bus,
+        keys: Keys,
+        t0_ns: int,
+        counters: Counters | None = None,
+    ) -> None:
+        n = scenario.robots
+        self.robot = robot
+        self.core = AgentCore(scenario, robot, t0_ns)
+        self.counters = counters if counters is not None else Counters()
+
+        self.odom = bus.subscribe(
+            keys.odom, bus_decoder(OdomMsg.decode, n), topic="odom", newest=True
+        )
+        # link/<src>/<dst>: the message must be src's state
+        self.links = bus.subscribe(
+            keys.link_to(robot),
+            bus_decoder(StateMsg.decode, n, keys),
+            topic="link/*/*",
+            stamp_on_arrival=True,
+        )
+        self.pub_cmd = bus.publisher(keys.cmd(robot))
+        self.pub_state = bus.publisher(keys.state(robot))
+        self.pub_diag = bus.publisher(keys.diag(robot), record=True)
+
+    def sense(self) -> None:
+        """Take the newest odometry."""
+        for r in self.odom.drain():
+            self.core.on_odometry(Odometry.of(r.msg, self.robot))
+
+    def broadcast(self, now_ns: int) -> None:
+        """Publish the own state (the first half of a tick)."""
+        state = self.core.state(now_ns)
+        if state is not None:
+            self.pub_state.put(state)
+
+    def decide(self, now_ns: int) -> TickOutput | None:
+        """Take the neighbour states that arrived, tick, publish command and diagnostics."""
+        for r in self.links.drain():
+            if not self.core.on_neighbour(r.msg, r.recv_ns):
+                self.counters.drop("link/*/*")
+        out = self.core.decide(now_ns)
+        if out is not None:
+            self.pub_cmd.put(out.cmd)
+            self.pub_diag.put(out.diag)
+        return out

@@ -1,0 +1,201 @@
+"""The bus every role talks through: a small protocol with two implementations.
+
+A role's node (agent, world, relay) declares publishers and subscriptions on a
+:class:`Bus`, puts messages, and drains what arrived; it never sees Zenoh or a clock.
+
+- :class:`MemoryBus` (here): the simulator's bus, in memory, on a virtual clock. A message
+  put at virtual time ``t`` on a key is delivered at ``t + latency(key)``; subscriptions
+  hand out only what is delivered by the drain instant. Messages are passed as the objects
+  they are (no encoding: the simulator stays fast), in put order.
+- ``delayfleet.bus.ZenohBus``: the fleet's bus over a Zenoh session: puts encode,
+  subscriptions decode and validate (a message that fails is dropped and counted under
+  the subscription's topic pattern), receive times are host-clock nanoseconds.
+
+Key expressions follow Zenoh's: ``/``-separated chunks, ``*`` matches one chunk, ``**``
+any number of chunks.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Generic, Protocol, TypeVar
+
+__all__ = [
+    "Bus",
+    "MemoryBus",
+    "Publisher",
+    "Received",
+    "Subscription",
+    "VirtualClock",
+    "key_matches",
+]
+
+M = TypeVar("M")
+
+
+@dataclass(frozen=True, slots=True)
+class Received(Generic[M]):
+    """One message as a subscription handed it out.
+
+    Attributes
+    ----------
+    key: the key it was put on.
+    msg: the decoded message.
+    recv_ns: when it was delivered to this subscription [ns] (host clock or virtual).
+    """
+
+    key: str
+    msg: M
+    recv_ns: int
+
+
+class Publisher(Protocol):
+    def put(self, msg: Any) -> None:
+        """Send one message (an object with ``encode() -> bytes``) on this key."""
+
+
+class Subscription(Protocol[M]):
+    def drain(self) -> list[Received[M]]:
+        """Everything delivered since the last drain, oldest first (``newest``: at most 1)."""
+
+
+class Bus(Protocol):
+    def publisher(self, key: str, *, record: bool = False) -> Publisher:
+        """Declare a publisher on ``key``; ``record``: the message is only recorded, so a
+        congested transport must block rather than drop it."""
+
+    def subscribe(
+        self,
+        key_expr: str,
+        decode: Callable[[str, bytes], M],
+        *,
+        topic: str,
+        newest: bool = False,
+        stamp_on_arrival: bool = False,
+    ) -> Subscription[M]:
+        """Declare a subscription.
+
+        Parameters
+        ----------
+        key_expr: what to receive (``*``, ``**`` wildcards).
+        decode: (key, payload) -> message; raises WireError for anything invalid (the
+            message is then dropped and counted under ``topic``). The memory bus does not
+            decode: it passes objects.
+        topic: the counter name for invalid messages (a pattern such as ``cmd/*``, never
+            a key chosen by the sender).
+        newest: keep only the newest message (odometry), else a FIFO of all.
+        stamp_on_arrival: stamp each message when it arrives rather than when it is
+            drained (the fleet then takes a callback per message: use it only where the
+            arrival time is measured, i.e. neighbour states).
+        """
+
+    def close(self) -> None:
+        """Undeclare everything this bus declared."""
+
+
+def key_matches(expr: str, key: str) -> bool:
+    """Whether the key expression ``expr`` (``*``, ``**``) matches the concrete ``key``."""
+    return _match(expr.split("/"), key.split("/"))
+
+
+def _match(e: list[str], k: list[str]) -> bool:
+    if not e:
+        return not k
+    if e[0] == "**":
+        return any(_match(e[1:], k[i:]) for i in range(len(k) + 1))
+    if not k:
+        return False
+    return (e[0] == "*" or e[0] == k[0]) and _match(e[1:], k[1:])
+
+
+class VirtualClock:
+    """The simulator's clock: integer nanoseconds, set by the driver."""
+
+    def __init__(self, now_ns: int = 0) -> None:
+        self.now_ns = now_ns
+
+
+class _MemorySubscription(Generic[M]):
+    def __init__(self, clock: VirtualClock, newest: bool) -> None:
+        self._clock = clock
+        self._newest = newest
+        # (deliver_ns, key, msg), in put order; deliver times are non-decreasing per key
+        # when latencies are constant per key, which is how MemoryBus assigns them
+        self._queue: list[tuple[int, str, M]] = []
+
+    def offer(self, deliver_ns: int, key: str, msg: M) -> None:
+        self._queue.append((deliver_ns, key, msg))
+
+    def drain(self) -> list[Received[M]]:
+        now = self._clock.now_ns
+        q = self._queue
+        if not q:
+            return []
+        if q[-1][0] <= now:  # the common case: everything is due
+            due, self._queue = q, []
+        else:
+            due = [e for e in q if e[0] <= now]
+            self._queue = [e for e in q if e[0] > now]
+        if self._newest and due:
+            due = due[-1:]
+        return [Received(key, msg, t) for t, key, msg in due]
+
+
+class _MemoryPublisher:
+    def __init__(self, bus: MemoryBus, key: str) -> None:
+        self._bus = bus
+        self._key = key
+
+    def put(self, msg: Any) -> None:
+        self._bus.deliver(self._key, msg, self._bus.clock.now_ns)
+
+
+class MemoryBus:
+    """In-memory bus on a virtual clock (the simulator's).
+
+    Parameters
+    ----------
+    clock: the driver's virtual clock.
+    latency_ns: per-key delivery latency [ns] (default none): a function of the key.
+    """
+
+    def __init__(self, clock: VirtualClock, latency_ns: Callable[[str], int] | None = None) -> None:
+        self.clock = clock
+        self._latency = latency_ns
+        self._subs: list[tuple[str, _MemorySubscription[Any]]] = []
+        self._routes: dict[str, tuple[int, list[_MemorySubscription[Any]]]] = {}
+
+    def publisher(self, key: str, *, record: bool = False) -> Publisher:
+        del record
+        return _MemoryPublisher(self, key)
+
+    def subscribe(
+        self,
+        key_expr: str,
+        decode: Callable[[str, bytes], M],
+        *,
+        topic: str,
+        newest: bool = False,
+        stamp_on_arrival: bool = False,
+    ) -> Subscription[M]:
+        del decode, topic, stamp_on_arrival
+        sub: _MemorySubscription[M] = _MemorySubscription(self.clock, newest)
+        self._subs.append((key_expr, sub))
+        self._routes.clear()
+        return sub
+
+    def deliver(self, key: str, msg: Any, sent_ns: int) -> None:
+        """Put ``msg`` on ``key`` as sent at ``sent_ns`` (a publisher's put uses now)."""
+        route = self._routes.get(key)
+        if route is None:
+            latency = self._latency(key) if self._latency is not None else 0
+            route = (latency, [s for e, s in self._subs if key_matches(e, key)])
+            self._routes[key] = route
+        latency, subs = route
+        for sub in subs:
+            sub.offer(sent_ns + latency, key, msg)
+
+    def close(self) -> None:
+        self._subs.clear()
+        self._routes.clear()

@@ -1,0 +1,88 @@
+"""The relay's node: the relay core wired to a bus (shared by the relay process and the
+simulator).
+
+It subscribes to every robot's ``state/<i>``, offers each state to the core by its
+sender stamp (so the hop into the relay is absorbed), publishes each release on
+``link/<src>/<dst>`` (the payload unchanged) and sends the link events to the recorder
+in batches every :data:`BATCH_NS`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from delayfleet.keys import Keys
+from delayfleet.netem.core import RelayCore
+from delayfleet.netem.links import LinkModel, build_links
+from delayfleet.scenario import Scenario
+from delayfleet.transport import Bus, Publisher
+from delayfleet.wire import LinkEventsMsg, StateMsg, bus_decoder
+
+__all__ = ["BATCH_NS", "MAX_BATCH", "RelayNode", "shard_links"]
+
+BATCH_NS = 100_000_000  # link events go to the recorder this often [ns]
+MAX_BATCH = 2000  # link events per message
+
+
+def shard_links(scenario: Scenario, shard: int, shards: int) -> dict[tuple[int, int], LinkModel]:
+    """The links (src, dst) shard ``shard`` of ``shards`` owns: those with dst % shards == shard."""
+    if not (shards >= 1 and 0 <= shard < shards):
+        raise ValueError(f"shard {shard} of {shards} is not valid")
+    return {k: m for k, m in build_links(scenario).items() if k[1] % shards == shard}
+
+
+class RelayNode:
+    """One relay shard on a bus; :meth:`step` at every release instant (or poll)."""
+
+    def __init__(
+        self, scenario: Scenario, bus: Bus, keys: Keys, shard: int = 0, shards: int = 1
+    ) -> None:
+        self.shard = shard
+        self.core: RelayCore[Any] = RelayCore(shard_links(scenario, shard, shards))
+        self.states = bus.subscribe(
+            keys.state_all, bus_decoder(StateMsg.decode, scenario.robots, keys), topic="state/*"
+        )
+        # one declared publisher per link: cheaper per put than resolving the key each
+        # time, and declared before the run so the first put does not pay for routing
+        self.links: dict[tuple[int, int], Publisher] = {
+            k: bus.publisher(keys.link(*k)) for k in self.core.links
+        }
+        self.events = bus.publisher(keys.netem_events(shard), record=True)
+        self.next_batch_ns: int | None = None
+
+    def take_states(self) -> None:
+        """Offer every state that arrived to the core."""
+        for r in self.states.drain():
+            self.core.offer(r.msg.robot, r.msg.stamp_ns, r.msg)
+
+    def release(self, now_ns: int) -> int:
+        """Publish every message due by ``now_ns``; returns how many."""
+        due = self.core.due(now_ns)
+        for rel in due:
+            self.links[(rel.src, rel.dst)].put(rel.payload)
+        return len(due)
+
+    def step(self, now_ns: int) -> int:
+        """Take the states that arrived, release what is due, send the link events when a
+        batch is due; returns how many messages were released."""
+        self.take_states()
+        released = self.release(now_ns)
+        self.batch(now_ns)
+        return released
+
+    def batch(self, now_ns: int) -> None:
+        """Send the link events if a batch is due."""
+        if self.next_batch_ns is None:
+            self.next_batch_ns = now_ns + BATCH_NS
+        elif now_ns >= self.next_batch_ns:
+            self.flush_events()
+            self.next_batch_ns = now_ns + BATCH_NS
+
+    def flush_events(self, *, final: bool = False) -> None:
+        """Send the link events gathered so far to the recorder (``final``: also the
+        messages still waiting, as never released)."""
+        if final:
+            self.core.abandon_pending()
+        batch = self.core.take_events()
+        for k in range(0, len(batch), MAX_BATCH):
+            self.events.put(LinkEventsMsg(self.shard, batch[k : k + MAX_BATCH]))

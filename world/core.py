@@ -1,0 +1,211 @@
+"""The world as a pure state machine: commands as received and ``now`` in; odometry, ground
+truth and events out.
+
+No I/O, no Zenoh, no clock of its own: the world process calls :meth:`WorldCore.advance`
+every world step on the wall clock, the simulator at every instant something happens on
+its virtual clock; both run this code.
+
+:meth:`advance` integrates the damped double integrator exactly (held input, see
+:mod:`delayfleet.dynamics`) from the last instant to ``now``, split at every instant
+where something changes or is observed, in time order:
+
+- a command acts at ``max(tick stamp + control.actuation_delay_s, receive time)``
+  (a command cannot act before it arrives);
+- a robot whose newest command was received ``world.command_timeout_s`` ago (or that
+  has had none since t0 for that long) gets zero input from then on, with a ``fault``
+  event; a command arriving again gives a ``recovered`` event;
+- ground truth is recorded on the grid ``t0 + k / world.record_hz``, with the energy
+  peak since the previous record (exact: with a held input |x| peaks at an end of
+  each piece);
+- odometry is sampled on the grid ``t0 + k / world.odom_rate_hz`` (or, with 0, once at
+  every ``advance``) and released ``world.odom_latency_s`` after its sample instant;
+- a robot beyond ``run.stop_radius_m`` or a non-finite value stops the world (``diverged``).
+
+At one instant the order is: integrate to it, record and sample, then switch inputs
+(staleness, then commands), so what is observed at ``t`` is the state under the inputs
+that acted before ``t``.
+"""
+
+from __future__ import annotations
+
+import heapq
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from delayfleet.dynamics import step
+from delayfleet.scenario import Scenario
+from delayfleet.wire import CmdMsg, OdomMsg
+from delayfleet.world.truth import EnergyPeak, divergence, initial_state, truth_message
+
+__all__ = ["WorldCore", "WorldEvent", "WorldOutput"]
+
+Arr = NDArray[np.float64]
+NEVER = 2**63 - 1  # a deadline that never comes [ns]
+
+
+@dataclass(frozen=True)
+class WorldEvent:
+    """A ``/events`` record: at [ns], kind (fault | recovered | diverged), robot, detail."""
+
+    at_ns: int
+    kind: str
+    robot: int | None
+    detail: str
+
+
+@dataclass
+class WorldOutput:
+    """What one :meth:`WorldCore.advance` produced.
+
+    Attributes
+    ----------
+    odometry: odometry messages released by ``now`` (sample stamp, every robot's state).
+    truth: (at_ns, ``/world/truth`` record) on the record grid.
+    events: faults, recoveries, divergence.
+    """
+
+    odometry: list[OdomMsg] = field(default_factory=list)
+    truth: list[tuple[int, dict[str, object]]] = field(default_factory=list)
+    events: list[WorldEvent] = field(default_factory=list)
+
+
+class WorldCore:
+    """Every robot's true state and the rules that change it."""
+
+    def __init__(self, scenario: Scenario, t0_ns: int) -> None:
+        sc = scenario
+        self.n = sc.robots
+        self.t0_ns = t0_ns
+        self.t_ns = t0_ns  # the instant z, x hold
+        self.z, self.x, self.u, self.extra = initial_state(sc)
+        self.damping = sc.robot.damping
+        self.stop_radius_m = sc.run.stop_radius_m
+        self.peak = EnergyPeak(self.x)
+        self.actuation_ns = round(sc.control.actuation_delay_s * 1e9)
+        self.timeout_ns = round(sc.world.command_timeout_s * 1e9)
+        self.record_period_ns = round(1e9 / sc.world.record_hz)
+        self.next_record_ns = t0_ns
+        odom_hz = sc.world.odom_rate_hz
+        self.odom_period_ns = round(1e9 / odom_hz) if odom_hz > 0 else 0
+        self.next_odom_ns = t0_ns
+        self.odom_latency_ns = round(sc.world.odom_latency_s * 1e9)
+        self._odom_out: deque[OdomMsg] = deque()  # sampled, not yet released
+        self._pending: list[tuple[int, int, int, tuple[float, float], float]] = []
+        self._seq = 0
+        self.last_recv_ns: list[int | None] = [None] * self.n
+        self.stale = [False] * self.n
+        # when each robot's input goes stale [ns] (never, once it is stale)
+        self._deadline = [t0_ns + self.timeout_ns] * self.n
+        self.faults = 0
+        self.samples = 0
+        self.diverged: str | None = None
+
+    # -- inputs
+    def receive(self, cmd: CmdMsg, recv_ns: int, out: WorldOutput) -> None:
+        """A command arrived at ``recv_ns``; it acts at its tick stamp + actuation delay."""
+        i = cmd.robot
+        self.last_recv_ns[i] = recv_ns
+        self._deadline[i] = recv_ns + self.timeout_ns
+        if self.stale[i]:
+            self.stale[i] = False
+            out.events.append(WorldEvent(recv_ns, "recovered", i, "commands resumed"))
+        act = max(cmd.stamp_ns + self.actuation_ns, recv_ns, self.t_ns)
+        heapq.heappush(self._pending, (act, self._seq, i, cmd.u, cmd.damping))
+        self._seq += 1
+
+    # -- time
+    def advance(self, now_ns: int, out: WorldOutput | None = None) -> WorldOutput:
+        """Integrate exactly to ``now_ns``; returns (or extends ``out`` with) what happened."""
+        out = WorldOutput() if out is None else out
+        while self.diverged is None:
+            s = self._next_switch()
+            final = s is None or s >= now_ns
+            at = now_ns if final or s is None else s
+            if at > self.t_ns:
+                self._integrate_to(at, out)
+                if self.diverged is not None:
+                    break
+            self._observe(at, out, sample_now=final and self.odom_period_ns == 0)
+            self._switch(at, out)
+            if final:
+                break
+        while self._odom_out and self._odom_out[0].stamp_ns + self.odom_latency_ns <= now_ns:
+            out.odometry.append(self._odom_out.popleft())
+        return out
+
+    def _next_switch(self) -> int | None:
+        """The next instant after which something changes or is observed (or None)."""
+        cands = [self.next_record_ns]
+        if self.odom_period_ns:
+            cands.append(self.next_odom_ns)
+        if self._pending:
+            cands.append(self._pending[0][0])
+        cands.append(min(self._deadline))
+        s = min(cands)
+        return s if s > self.t_ns else self.t_ns
+
+    def _integrate_to(self, at_ns: int, out: WorldOutput) -> None:
+        self.z, self.x = step(
+            self.z, self.x, self.u, self.damping + self.extra, (at_ns - self.t_ns) * 1e-9
+        )
+        self.t_ns = at_ns
+        self.peak.update(self.x)
+        why = divergence(self.z, self.x, self.stop_radius_m)
+        if why is not None:
+            self.diverged = why
+            out.truth.append((at_ns, self._truth(at_ns)))
+            out.events.append(WorldEvent(at_ns, "diverged", None, why))
+
+    def _truth(self, at_ns: int) -> dict[str, object]:
+        return truth_message((at_ns - self.t0_ns) * 1e-9, self.z, self.x, self.peak.take(self.x))
+
+    def _observe(self, at_ns: int, out: WorldOutput, *, sample_now: bool) -> None:
+        if at_ns >= self.next_record_ns:
+            out.truth.append((at_ns, self._truth(at_ns)))
+            self.next_record_ns += self.record_period_ns
+        if self.odom_period_ns and at_ns >= self.next_odom_ns:
+            self._sample(at_ns)
+            self.next_odom_ns += self.odom_period_ns
+        elif sample_now:
+            self._sample(at_ns)
+
+    def _sample(self, at_ns: int) -> None:
+        self.samples += 1
+        self._odom_out.append(
+            OdomMsg(
+                at_ns, self.samples, tuple(self.z.ravel().tolist()), tuple(self.x.ravel().tolist())
+            )
+        )
+
+    def _switch(self, at_ns: int, out: WorldOutput) -> None:
+        for i in range(self.n) if at_ns >= min(self._deadline) else ():
+            if at_ns >= self._deadline[i]:
+                r = self.last_recv_ns[i]
+                self._deadline[i] = NEVER
+                self.stale[i] = True
+                self.faults += 1
+                self.u[i] = 0.0
+                self.extra[i] = 0.0
+                what = (
+                    "no command yet"
+                    if r is None
+                    else f"last command {(at_ns - r) * 1e-6:.0f} ms ago"
+                )
+                out.events.append(
+                    WorldEvent(at_ns, "fault", i, f"commands stale ({what}): input zeroed")
+                )
+        while self._pending and self._pending[0][0] <= at_ns:
+            _, _, i, u, damping = heapq.heappop(self._pending)
+            if not self.stale[i]:
+                self.u[i] = u
+                self.extra[i] = damping
+
+    # -- what the display shows
+    def worst_edge_error_m(self, edges: list[tuple[int, int, float]]) -> float:
+        """max |(|z_i - z_j| - d_ij)| over the given edges [m]."""
+        return max(
+            (abs(float(np.hypot(*(self.z[i] - self.z[j]))) - d) for i, j, d in edges), default=0.0
+        )

@@ -1,0 +1,202 @@
+"""The world's node: the world core and the run's recorder, wired to a bus.
+
+Shared by the world process (wall clock, Zenoh) and the simulator (virtual clock, memory
+bus). One :meth:`WorldNode.step` drains the commands and hands them to the core,
+advances the core to ``now``, publishes the odometry it released, and records
+everything: ground truth, events, and what the other roles sent (commands, diagnostics
+with their neighbour deliveries, link events, counters), in the formats of
+:mod:`delayfleet.channels`.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol
+
+from delayfleet import channels
+from delayfleet.keys import Keys
+from delayfleet.netem.links import LinkTally, build_links
+from delayfleet.scenario import Scenario
+from delayfleet.transport import Bus, Received
+from delayfleet.wire import CmdMsg, DiagMsg, LinkEventsMsg, StatsMsg, bus_decoder
+from delayfleet.world.core import WorldCore, WorldEvent, WorldOutput
+
+__all__ = ["Sink", "WorldNode"]
+
+
+class Sink(Protocol):
+    """Where records go (the MCAP :class:`~delayfleet.world.recorder.Recorder`)."""
+
+    def write(
+        self, topic: str, msg: dict[str, Any], log_time_ns: int, publish_time_ns: int | None = None
+    ) -> None: ...
+
+
+class WorldNode:
+    """The world core plus recording, on a bus.
+
+    Parameters
+    ----------
+    scenario, bus, keys: what to run, on what.
+    t0_ns: the run's t0.
+    sink: the recorder, or None (nothing is recorded; the link tally is still kept).
+    """
+
+    def __init__(
+        self, scenario: Scenario, bus: Bus, keys: Keys, t0_ns: int, sink: Sink | None
+    ) -> None:
+        n = scenario.robots
+        self.scenario = scenario
+        self.core = WorldCore(scenario, t0_ns)
+        self.t0_ns = t0_ns
+        self.sink = sink
+        self.tally = LinkTally(build_links(scenario))
+        self.diag_count = 0
+        self.odom = bus.publisher(keys.odom)
+        self.cmds = bus.subscribe(keys.cmd_all, bus_decoder(CmdMsg.decode, n, keys), topic="cmd/*")
+        # diagnostics and link events feed the link tally even when nothing is recorded
+        self._recorded: list[tuple[Any, Any]] = [
+            (
+                bus.subscribe(keys.diag_all, bus_decoder(DiagMsg.decode, n, keys), topic="diag/*"),
+                self._diag,
+            ),
+            (
+                bus.subscribe(
+                    keys.netem_events_all,
+                    bus_decoder(LinkEventsMsg.decode, n),
+                    topic="netem/events/*",
+                ),
+                self._link_events,
+            ),
+            (
+                bus.subscribe(keys.stats_all, bus_decoder(StatsMsg.decode, n), topic="stats/*"),
+                self._stats,
+            ),
+        ]
+        self.edges = [(e.i, e.j, e.d) for e in scenario.formation.edges]
+
+    # -- the step
+    def step(self, now_ns: int) -> WorldOutput:
+        """Take the commands that arrived, advance to ``now_ns``, publish, record."""
+        out = WorldOutput()
+        for r in self.cmds.drain():
+            self.core.receive(r.msg, r.recv_ns, out)
+            self._cmd(r)
+        self.core.advance(now_ns, out)
+        for o in out.odometry:
+            self.odom.put(o)
+        if self.sink is not None:
+            for at, truth in out.truth:
+                self.sink.write(channels.TRUTH, truth, at)
+            for e in out.events:
+                self.event(e)
+        return out
+
+    def record_inputs(self) -> None:
+        """Record what the other roles sent since the last call."""
+        for sub, handle in self._recorded:
+            for r in sub.drain():
+                handle(r)
+
+    # -- records
+    def _t(self, at_ns: int) -> float:
+        return (at_ns - self.t0_ns) * 1e-9
+
+    def event(self, e: WorldEvent) -> None:
+        if self.sink is not None:
+            self.sink.write(
+                channels.EVENTS,
+                {"t": self._t(e.at_ns), "kind": e.kind, "robot": e.robot, "detail": e.detail},
+                e.at_ns,
+            )
+
+    def _cmd(self, r: Received[CmdMsg]) -> None:
+        if self.sink is None:
+            return
+        m = r.msg
+        self.sink.write(
+            channels.cmd_topic(m.robot),
+            {
+                "t": self._t(r.recv_ns),
+                "robot": m.robot,
+                "tick": m.tick,
+                "u": list(m.u),
+                "damping": m.damping,
+                "age_ms": (r.recv_ns - m.stamp_ns) * 1e-6,
+            },
+            r.recv_ns,
+            m.stamp_ns,
+        )
+
+    def _diag(self, r: Received[DiagMsg]) -> None:
+        m = r.msg
+        self.diag_count += 1
+        for src, delay in m.deliveries:
+            self.tally.on_delivered((src, m.robot), delay)
+        if self.sink is None:
+            return
+        self.sink.write(channels.diag_topic(m.robot), m.fields, r.recv_ns, m.stamp_ns)
+        if m.deliveries:
+            self.sink.write(
+                channels.DELIVERY.format(i=m.robot),
+                {
+                    "t": m.fields.get("t", self._t(r.recv_ns)),
+                    "robot": m.robot,
+                    "from": [d[0] for d in m.deliveries],
+                    "delay_ms": [d[1] for d in m.deliveries],
+                },
+                r.recv_ns,
+                m.stamp_ns,
+            )
+
+    def _link_events(self, r: Received[LinkEventsMsg]) -> None:
+        # one record per relay batch, a list per field: 7k rows/s at 24 robots would cost
+        # the recorder more as single JSON messages than everything else
+        rows = r.msg.events
+        for src, dst, _seq, _sent, sched, _rel in rows:
+            self.tally.on_sent((src, dst), sched is None)
+        if rows and self.sink is not None:
+            self.sink.write(
+                channels.LINK_EVENTS,
+                {
+                    "t": self._t(rows[0][3]),
+                    "shard": r.msg.shard,
+                    "from": [e[0] for e in rows],
+                    "to": [e[1] for e in rows],
+                    "seq": [e[2] for e in rows],
+                    "sent_ns": [e[3] for e in rows],
+                    "scheduled_ns": [e[4] for e in rows],
+                    "released_ns": [e[5] for e in rows],
+                    "lost": [e[4] is None for e in rows],
+                },
+                r.recv_ns,
+                rows[0][3],
+            )
+
+    def _stats(self, r: Received[StatsMsg]) -> None:
+        self.stats_record(r.msg, r.recv_ns)
+
+    def stats_record(self, m: StatsMsg, at_ns: int) -> None:
+        if self.sink is not None:
+            self.sink.write(
+                channels.STATS,
+                {
+                    "t": self._t(at_ns),
+                    "role": m.role,
+                    "counters": {"invalid": m.invalid, **m.counts},
+                },
+                at_ns,
+            )
+
+    def link_stats(self, at_ns: int) -> list[dict[str, object]]:
+        """Record (and return) the per-link summary."""
+        stats = self.tally.summary()
+        if self.sink is not None:
+            self.sink.write(channels.LINK_STATS, {"t": self._t(at_ns), "links": stats}, at_ns)
+        return stats
+
+    def lifecycle(self, at_ns: int, kind: str, detail: str) -> None:
+        """A start or stop event."""
+        self.event(WorldEvent(at_ns, kind, None, detail))
+
+    def worst_edge_error_m(self) -> float:
+        return self.core.worst_edge_error_m(self.edges)
