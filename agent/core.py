@@ -19,13 +19,17 @@ decides) does:
 4. neighbours: the newest state of each neighbour by sender stamp, unless older than
    ``control.neighbour_timeout_s``;
 5. control: nominal law -> passivity filter -> held command (:class:`Controller`);
-6. out: the command (stamped with the tick instant), the own state for the emulated
+6. a control output that is not finite (an overflow in the law or a filter, e.g. from an
+   implausible neighbour state) is never sent: the command is zero input and the
+   diagnostics say ``numerical_failure``;
+7. out: the command (stamped with the tick instant), the own state for the emulated
    network, and the tick's diagnostics with the neighbour deliveries since the last tick.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -98,6 +102,7 @@ class AgentCore:
         self.deliveries: list[tuple[int, float]] = []  # (from, delay_ms) since the last tick
         self.held_u = np.zeros(2)  # what this agent commanded last [m/s^2]
         self.held_damping = 0.0  # and its extra damping [1/s]
+        self.numerical_failures = 0  # ticks whose input was not finite (zero input sent)
 
     # -- inputs
     @property
@@ -157,7 +162,12 @@ class AgentCore:
             )
             z, x = zp[0], xp[0]
         view = self.table.view(now)
-        out = self.controller.step(z, x, view.z, view.d)
+        with np.errstate(all="ignore"):  # a non-finite result is answered just below
+            out = self.controller.step(z, x, view.z, view.d)
+        failed = not (np.all(np.isfinite(out.u)) and math.isfinite(out.damping))
+        if failed:  # never send what the world cannot integrate: a safe (zero) input
+            self.numerical_failures += 1
+            out = replace(out, u=np.zeros(2), damping=0.0)
         self.held_u = out.u
         self.held_damping = out.damping
         cmd = CmdMsg(self.robot, self.ticks, now, (float(out.u[0]), float(out.u[1])), out.damping)
@@ -168,6 +178,8 @@ class AgentCore:
         fields["missed_ticks"] = self.missed
         fields["odom_age_ms"] = age_ns * 1e-6
         fields["prediction_ms"] = horizon_ns * 1e-6
+        if failed:
+            fields["status"] = "numerical_failure"
         diag = DiagMsg(self.robot, now, fields, tuple(self.deliveries))
         self.deliveries = []
         self.ticks += 1
