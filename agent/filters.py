@@ -111,11 +111,12 @@ def qp_closed_form(
     if norm == 0.0:
         return np.zeros(2), 0.0, "infeasible"
     e = x / norm
-    if with_sigma:
-        sigma = -g0 / (kappa + xx)
-        u_t = u_hat + (g0 / norm) * (kappa / (kappa + xx)) * e
-    else:
-        sigma, u_t = 0.0, u_hat + (g0 / norm) * e
+    with np.errstate(over="ignore", invalid="ignore"):  # an overflow is handled just below
+        if with_sigma:
+            sigma = -g0 / (kappa + xx)
+            u_t = u_hat + (g0 / norm) * (kappa / (kappa + xx)) * e
+        else:
+            sigma, u_t = 0.0, u_hat + (g0 / norm) * e
     if not (math.isfinite(sigma) and np.all(np.isfinite(u_t))):
         return np.zeros(2), 0.0, "infeasible"
     return u_t, sigma, "active"
