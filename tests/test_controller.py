@@ -198,3 +198,21 @@ def test_phase_offsets_spread_over_the_period_or_aligned() -> None:
     assert phase_offset_ns(sc, 5) == 16_666_666  # floor, not round
     aligned = hexagon("control.phase=aligned")
     assert [phase_offset_ns(aligned, i) for i in range(6)] == [0] * 6
+
+
+def test_nominal_input_is_the_formation_law_of_the_paper() -> None:
+    """u_hat_i = k_p sum_j (|z_i - z_j|^2 - d_ij^2) (z_j - z_i), worked by hand.
+
+    z_i = (1, 0); j = a at (1, 2), d = 0.5: z_j - z_i = (0, 2), 4 - 0.25 = 3.75 -> (0, 7.5);
+    j = b at (4, 0), d = 2: (3, 0), 9 - 4 = 5 -> (15, 0); times k_p = 2: (30, 15).
+    """
+    z_i = np.array([1.0, 0.0])
+    zn = np.array([[1.0, 2.0], [4.0, 0.0]])
+    u = nominal_input(z_i, zn, np.array([0.5, 2.0]), 2.0)
+    np.testing.assert_allclose(u, [30.0, 15.0], rtol=1e-15)
+    assert u.shape == (2,) and u.dtype == np.float64
+    # a neighbour closer than d pushes away: |z_i - z_j|^2 - d^2 = 0.25 - 1 < 0
+    np.testing.assert_allclose(
+        nominal_input(z_i, np.array([[1.5, 0.0]]), np.array([1.0]), 1.0), [-0.375, 0.0]
+    )
+    assert np.array_equal(nominal_input(z_i, np.zeros((0, 2)), np.zeros(0), 2.0), np.zeros(2))

@@ -340,3 +340,15 @@ def test_held_input_ball_and_project_ball() -> None:
     assert moved and np.allclose(p, [0.6, 0.8])
     p, moved = project_ball(np.array([0.3, 0.4]), ZERO, 1.0)
     assert not moved and np.array_equal(p, [0.3, 0.4])
+
+
+@pytest.mark.parametrize("with_sigma", [False, True])
+def test_closed_form_overflow_gives_zero_input_labelled_infeasible(with_sigma: bool) -> None:
+    """h < 0 at a subnormal |x| = 1e-310: the correction alpha |h| / |x| overflows to inf
+    while sigma = alpha |h| / kappa stays finite. The result must be the documented
+    infeasible zero input (shape (2,), sigma 0), never a non-finite input."""
+    x = np.array([1e-310, 0.0])
+    u_t, sigma, status = qp_closed_form(np.array([1.0, 0.0]), x, 0.5, 2.0, -1.0, 1.0, with_sigma)
+    assert status == "infeasible"
+    assert u_t.shape == (2,) and np.array_equal(u_t, ZERO)
+    assert sigma == 0.0 and isinstance(sigma, float)

@@ -293,3 +293,13 @@ def test_delay_line_pops_in_release_order_ties_in_push_order() -> None:
     assert line.pop_due(35) == [(30, "c")]
     assert line.pop_due(10**9) == [(40, "d")]
     assert len(line) == 0
+
+
+def test_delay_line_breaks_ties_by_push_order_not_by_the_items() -> None:
+    """Items never compare (dicts cannot): ties keep the order they were pushed in."""
+    line: DelayLine[dict[str, int]] = DelayLine()
+    items = [{"k": 3}, {"k": 1}, {"k": 2}]
+    for item in items:
+        line.push(50, item)
+    line.push(40, {"k": 0})
+    assert [item["k"] for _, item in line.pop_due(50)] == [0, 3, 1, 2]

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from delayfleet.scenario import parse_scenario
-from delayfleet.world.truth import EnergyPeak, divergence, initial_state
+from delayfleet.world.truth import EnergyPeak, divergence, initial_state, truth_message
 from tests.conftest import triangle_data
 
 
@@ -53,3 +53,16 @@ def test_initial_state_is_the_scenarios_start_at_zero_input() -> None:
     np.testing.assert_array_equal(z, [[0.0, 1.0], [-1.0, -0.5], [1.0, -0.4]])
     np.testing.assert_array_equal(x, [[0.1, 0.0], [0.0, 0.2], [-0.3, 0.4]])
     assert not u.any() and not extra.any()
+
+
+def test_truth_message_carries_every_field() -> None:
+    z = np.array([[1.0, 2.0], [3.0, -4.0]])
+    x = np.array([[0.3, 0.4], [0.0, -0.1]])
+    msg = truth_message(2.5, z, x, [0.2, 0.01])
+    assert msg == {
+        "t": 2.5,
+        "z": [[1.0, 2.0], [3.0, -4.0]],
+        "x": [[0.3, 0.4], [0.0, -0.1]],
+        "energy": pytest.approx([0.125, 0.005]),
+        "energy_peak": [0.2, 0.01],
+    }
