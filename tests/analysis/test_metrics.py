@@ -175,3 +175,70 @@ def test_changed_fraction_ignores_solver_residue() -> None:
     # tick 0: PIQP residue only; tick 2 changed u_t; tick 3 injected damping
     assert M.changed_fraction([u_t], [u_hat], [sigma]) == 0.5
     assert M.changed_fraction([], [], []) is None
+
+
+def test_changed_fraction_adds_up_over_robots_and_is_strict_at_eps() -> None:
+    eps = M.CHANGE_EPS
+    u_hat = [np.zeros((3, 2)), np.zeros((2, 2))]
+    # robot 0: exactly eps in u_t (not changed), 2 eps (changed), nothing
+    u_t = [np.array([[eps, 0.0], [2 * eps, 0.0], [0.0, 0.0]]), np.zeros((2, 2))]
+    # robot 1: sigma exactly eps (not changed), then 2 eps (changed)
+    sigma = [np.zeros(3), np.array([eps, 2 * eps])]
+    assert M.changed_fraction(u_t, u_hat, sigma) == pytest.approx(2 / 5)
+    assert M.changed_fraction(u_t, u_hat, sigma, eps=3 * eps) == 0.0
+    with pytest.raises(ValueError):  # one robot's arrays missing: never silently dropped
+        M.changed_fraction(u_t, u_hat[:1], sigma)
+
+
+def test_energy_metrics_count_robots_not_records_and_are_strict_at_the_tolerance() -> None:
+    t = np.array([0.0, 1.0, 2.0, 3.0])
+    tol = M.BOUND_TOLERANCE
+    peak = np.zeros((4, 3))
+    peak[2, 1] = peak[2, 2] = 0.5  # two robots over the bound, at the same record
+    peak[1, 0] = tol  # robot 0 exactly at the tolerance: held
+    m = M.energy_metrics(t, peak, np.zeros(3), 0.0, [np.array([0.1])])
+    assert m.robots_violating == 2
+    assert m.first_violation_s == 2.0
+    assert m.energy_excess_max_per_robot == [tol, 0.5, 0.5]
+    edge = M.energy_metrics(t, peak[:, :1], np.zeros(1), 0.0, [])
+    assert edge.bound_held is True and edge.robots_violating == 0
+    assert edge.energy_excess_max == tol
+
+
+def test_energy_metrics_without_finite_truth_say_nothing() -> None:
+    t = np.array([0.0, 1.0])
+    peak = np.array([[np.nan, 0.01], [np.nan, 0.015]])
+    m = M.energy_metrics(t, peak, np.array([np.nan, 0.0]), 0.02, [np.array([np.nan])])
+    assert m.energy_excess_max_per_robot[0] is None
+    assert m.energy_excess_max == pytest.approx(-0.005)
+    assert m.h_min is None  # only non-finite budgets
+    blind = M.energy_metrics(t, np.full((2, 1), np.nan), np.zeros(1), 0.02, [])
+    assert (blind.energy_excess_max, blind.bound_held, blind.robots_violating) == (None, None, 0)
+
+
+def test_formation_metrics_use_the_given_fractions_and_tolerance() -> None:
+    # two robots at 1 + e(k) apart, e = 0.2, 0.1, 0.05, 0.03, 0.02 (d = 1)
+    t = np.arange(5, dtype=np.float64)
+    gaps = np.array([1.2, 1.1, 1.05, 1.03, 1.02])
+    z = np.zeros((5, 2, 2))
+    z[:, 1, 0] = gaps
+    i, j, d = np.array([0]), np.array([1]), np.array([1.0])
+    err = M.edge_errors(z, i, j, d)[:, 0]
+    m = M.formation_metrics(t, z, i, j, d, False)
+    assert m.final_max_abs_error_m == err[-1]
+    assert m.tail_max_abs_error_m == err[-1]  # 20 % of 5 records: the last one
+    # within 5 % of d from t = 3 (1.05 - 1 rounds to just above 0.05)
+    assert m.time_to_converge_s == 3.0
+    half = M.formation_metrics(
+        t, z, i, j, d, False, tail_fraction=0.4, settle_fraction=0.11, tolerance_m=float(err[-2])
+    )
+    assert half.tail_max_abs_error_m == err[-2]  # the last 2 records
+    assert half.converged is True  # exactly at the tolerance counts as converged
+    assert half.time_to_converge_s == 1.0  # from e = 0.1 <= 11 % of d on
+    strict = M.formation_metrics(t, z, i, j, d, False, tolerance_m=float(np.nextafter(err[-1], 0)))
+    assert strict.converged is False
+    z[-1, 0, 0] = np.nan
+    m = M.formation_metrics(t, z, i, j, d, False)
+    assert (m.final_max_abs_error_m, m.final_rms_error_m) == (None, None)
+    none = M.formation_metrics(np.zeros(0), np.zeros((0, 2, 2)), i, j, d, True)
+    assert none.diverged is True and none.converged is False
