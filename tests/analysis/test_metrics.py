@@ -60,6 +60,8 @@ def test_time_to_converge_restarts_after_a_late_excursion_and_is_none_if_it_ends
     err[-1] = 0.051
     assert M.time_to_converge(t, err, np.array([1.0])) is None
     assert M.time_to_converge(np.zeros(0), np.zeros((0, 1)), np.array([1.0])) is None
+    # exactly 5 % of d is within tolerance
+    assert M.time_to_converge(t[:2], np.array([[0.2], [0.05]]), np.array([1.0])) == 1.0
 
 
 def test_the_tail_is_the_last_fifth_of_the_records() -> None:
@@ -160,6 +162,7 @@ def test_qp_metrics_count_fallbacks_and_infeasible_as_failures() -> None:
     assert m.solve_time_us.max == 100.0
     empty = M.qp_metrics([], [])
     assert (empty.solves, empty.failures, empty.active_fraction) == (0, 0, None)
+    assert empty.solve_time_us == M.Distribution(0, None, None, None, None)
 
 
 def test_intervention_is_the_norm_of_the_change() -> None:
