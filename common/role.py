@@ -5,7 +5,7 @@ run), ``ctl/stop`` and the launcher's liveliness token (if the launcher vanishes
 role stops: no orphans), declares its own liveliness token once it is subscribed to
 everything it needs (the launcher starts the clock only when every role is ready), and
 publishes its counters. SIGTERM and SIGINT ask it to stop; the session is always closed
-(an unclosed session hangs the interpreter at exit, FACTS.md).
+(an unclosed session hangs the interpreter at exit: docs/facts.md).
 """
 
 from __future__ import annotations
@@ -19,16 +19,12 @@ from typing import Any
 
 import zenoh
 
-from delayfleet.bus import client_config
+from delayfleet.bus import RECORD, client_config
 from delayfleet.errors import FleetError, WireError
 from delayfleet.keys import Keys
 from delayfleet.wire import Counters, StartMsg, StopMsg
 
-__all__ = ["RECORD", "Role"]
-
-# what is only recorded must not be dropped under load (the default DROP lost 65 %,
-# FACTS.md); fresh-state topics (odom, state, link, cmd) keep DROP: newest wins anyway
-RECORD = zenoh.CongestionControl.BLOCK
+__all__ = ["Role"]
 
 
 class Role:

@@ -92,13 +92,11 @@ def test_kill_minus_9_of_one_agent(tmp_path: Path, no_orphans: list[str]) -> Non
     marks = [e for e in log.events if e["robot"] == 2 and e["kind"] in ("fault", "recovered")]
     assert marks and marks[-1]["kind"] == "fault", log.events
     t_fault = marks[-1]["t"]
-    # The world zeroes a robot's input at its first step more than command_timeout_s after
-    # the last command it received from that robot, and it checks the commands at every
-    # step, so also at the step of the first truth record after that instant. Both bounds
-    # follow from the scenario's timeout and the log, however late the world's steps are.
+    # The world core zeroes a robot's input exactly command_timeout_s after the last command
+    # it received from that robot (it integrates piecewise to that instant), however late
+    # the world's steps are: both times are the world's own receive times in the log.
     timeout_s = sc.world.command_timeout_s
-    assert t_fault > t_last_cmd + timeout_s
-    assert t_fault <= log.truth.t[log.truth.t > t_last_cmd + timeout_s][0]
+    assert t_fault == pytest.approx(t_last_cmd + timeout_s, abs=1e-6)
     assert log.truth.t[-1] == pytest.approx(8.0, abs=0.05)
     # input zeroed: from the fault on, robot 2 is a free damped mass, x(t) = x(tf) e^{-a (t - tf)}
     a = sc.robot.damping

@@ -1,0 +1,329 @@
+"""The role cores on their own: agent, world, relay, driven call by call without a bus,
+a router or a clock (each test runs in milliseconds)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+
+from delayfleet.agent.core import AgentCore, Odometry
+from delayfleet.dynamics import step
+from delayfleet.netem.core import RelayCore
+from delayfleet.netem.links import LinkModel
+from delayfleet.scenario import DelaySpec, JitterSpec, LinkSpec, Scenario, parse_scenario
+from delayfleet.wire import CmdMsg, StateMsg
+from delayfleet.world.core import WorldCore, WorldOutput
+from tests.conftest import triangle_data
+
+MS = 1_000_000
+T0 = 5_000_000_000
+
+
+def tri(**sections: dict[str, Any]) -> Scenario:
+    data = triangle_data()
+    for name, values in sections.items():
+        data.setdefault(name, {}).update(values)
+    return parse_scenario(data)
+
+
+def odom(stamp: int, z: tuple[float, float], x: tuple[float, float]) -> Odometry:
+    return Odometry(stamp, np.array(z), np.array(x))
+
+
+# ----------------------------------------------------------------------------- agent core
+
+
+def test_agent_ticks_on_its_phase_and_counts_skipped_slots() -> None:
+    sc = tri()  # 50 Hz, spread phases: robot 1 ticks a third of a period after robot 0
+    core = AgentCore(sc, 1, T0)
+    period = sc.control.period_ns
+    assert core.next_due_ns == T0 + period // 3
+    core.on_odometry(odom(T0, (0.0, 1.0), (0.0, 0.0)))
+    due = core.next_due_ns
+    out = core.decide(due + 2 * period + period // 2)  # two and a half periods late
+    assert out is not None
+    assert core.missed == 2
+    assert out.diag.fields["missed_ticks"] == 2
+    assert out.diag.fields["tick_late_ms"] == pytest.approx((period // 2) * 1e-6)
+    assert core.next_due_ns == due + 3 * period  # the lost slots are skipped, not replayed
+    out = core.decide(core.next_due_ns)
+    assert out is not None and out.diag.fields["tick_late_ms"] == 0.0 and core.missed == 2
+
+
+def test_agent_without_odometry_sends_nothing_but_keeps_its_schedule() -> None:
+    sc = tri()
+    core = AgentCore(sc, 0, T0)
+    assert core.state(T0) is None
+    assert core.decide(T0) is None
+    assert core.ticks == 0 and core.next_due_ns == T0 + sc.control.period_ns
+
+
+def test_agent_command_is_stamped_with_the_tick_and_its_state_with_the_odometry() -> None:
+    sc = tri()
+    core = AgentCore(sc, 0, T0)
+    core.on_odometry(odom(T0 - 3 * MS, (0.1, 0.2), (0.01, -0.02)))
+    state, out = core.tick(T0)
+    assert state == StateMsg(0, 0, T0, (0.1, 0.2), (0.01, -0.02))
+    assert out is not None and out.cmd.stamp_ns == T0 and out.cmd.tick == 0
+    assert out.diag.fields["odom_age_ms"] == pytest.approx(3.0)
+    assert out.diag.fields["prediction_ms"] == 0.0  # predict_state is off by default
+
+
+def test_agent_keeps_the_newest_odometry() -> None:
+    core = AgentCore(tri(), 0, T0)
+    core.on_odometry(odom(T0, (1.0, 0.0), (0.0, 0.0)))
+    core.on_odometry(odom(T0 - MS, (2.0, 0.0), (0.0, 0.0)))  # older: ignored
+    assert core.odometry is not None and core.odometry.z[0] == 1.0
+
+
+def _held(sc: Scenario, predict: bool) -> tuple[AgentCore, np.ndarray, float]:
+    """A core that has ticked once (so it holds a command) and the command it holds."""
+    sc2 = tri(control={"predict_state": predict, "actuation_delay_s": 0.002, "passivity": "none"})
+    core = AgentCore(sc2, 0, T0)
+    core.on_odometry(odom(T0, (0.0, 1.0), (0.05, 0.0)))
+    for j, z in ((1, (-1.0, -0.5)), (2, (1.0, -0.4))):
+        core.on_neighbour(StateMsg(j, 0, T0, z, (0.0, 0.0)), T0)
+    first = core.decide(T0)
+    assert first is not None
+    return core, np.array(first.cmd.u), first.cmd.damping
+
+
+def test_prediction_integrates_the_held_command_over_odometry_age_plus_actuation() -> None:
+    sc = tri()
+    core, u_held, damping = _held(sc, predict=True)
+    period = sc.control.period_ns
+    stamp = T0 + period - 3 * MS  # odometry 3 ms old at the tick
+    z0, x0 = np.array([0.01, 1.0]), np.array([0.04, 0.01])
+    core.on_odometry(Odometry(stamp, z0, x0))
+    out = core.decide(T0 + period)
+    assert out is not None
+    assert out.diag.fields["prediction_ms"] == pytest.approx(3.0 + 2.0)
+    _zp, xp = step(z0[None], x0[None], u_held[None], np.array([0.5 + damping]), 0.005)
+    assert out.diag.fields["energy"] == pytest.approx(0.5 * float(xp[0] @ xp[0]), rel=1e-12)
+    # without prediction the very same inputs use the odometry as it is
+    plain, _, _ = _held(sc, predict=False)
+    plain.on_odometry(Odometry(stamp, z0, x0))
+    out2 = plain.decide(T0 + period)
+    assert out2 is not None
+    assert out2.diag.fields["energy"] == pytest.approx(0.5 * float(x0 @ x0), rel=1e-12)
+    assert out2.diag.fields["prediction_ms"] == 0.0
+
+
+def test_odometry_stamped_after_now_never_integrates_backwards() -> None:
+    """The clock race: odometry sampled after the tick read its clock counts as age 0."""
+    sc = tri()
+    core, _, _ = _held(sc, predict=True)
+    now = T0 + sc.control.period_ns
+    core.on_odometry(odom(now + 4 * MS, (0.0, 1.0), (0.05, 0.0)))
+    out = core.decide(now)
+    assert out is not None
+    assert out.diag.fields["odom_age_ms"] == 0.0
+    assert out.diag.fields["prediction_ms"] == pytest.approx(2.0)  # the actuation delay only
+
+
+def test_agent_ignores_states_of_robots_that_are_not_neighbours_and_measures_delays() -> None:
+    data = triangle_data()
+    data["formation"]["edges"] = [[0, 1], [1, 2]]
+    core = AgentCore(parse_scenario(data), 0, T0)
+    assert core.on_neighbour(StateMsg(2, 0, T0, (0.0, 0.0), (0.0, 0.0)), T0 + MS) is False
+    assert core.on_neighbour(StateMsg(1, 0, T0, (0.0, 0.0), (0.0, 0.0)), T0 + 7 * MS) is True
+    core.on_odometry(odom(T0, (0.0, 1.0), (0.0, 0.0)))
+    out = core.decide(T0 + 10 * MS)
+    assert out is not None
+    ((src, delay),) = out.diag.deliveries
+    assert src == 1 and delay == pytest.approx(7.0)
+    assert out.diag.fields["neighbours"] == 1
+    again = core.decide(core.next_due_ns)
+    assert again is not None and again.diag.deliveries == ()  # reported once
+
+
+def test_a_non_finite_control_output_becomes_zero_input() -> None:
+    core = AgentCore(tri(control={"passivity": "none"}), 0, T0)
+    core.on_odometry(odom(T0, (0.0, 0.0), (0.0, 0.0)))
+    core.on_neighbour(StateMsg(1, 0, T0, (1e200, 1e200), (0.0, 0.0)), T0)  # overflows the law
+    out = core.decide(T0)
+    assert out is not None
+    assert out.cmd.u == (0.0, 0.0) and out.cmd.damping == 0.0
+    assert out.diag.fields["status"] == "numerical_failure"
+    assert core.numerical_failures == 1
+
+
+def test_same_inputs_give_the_same_outputs() -> None:
+    def run() -> list[tuple[Any, ...]]:
+        sc = tri(control={"predict_state": True, "actuation_delay_s": 0.001})
+        core = AgentCore(sc, 2, T0)
+        outs = []
+        for k in range(20):
+            t = core.next_due_ns
+            core.on_odometry(odom(t - MS, (0.01 * k, 1.0), (0.02, 0.01 * k)))
+            core.on_neighbour(StateMsg(0, k, t - 40 * MS, (0.0, 0.3 * k), (0.0, 0.0)), t - MS)
+            out = core.decide(t)
+            assert out is not None
+            f = {k2: v for k2, v in out.diag.fields.items() if k2 != "solve_time_us"}
+            outs.append((out.cmd, f))
+        return outs
+
+    assert run() == run()
+
+
+# ----------------------------------------------------------------------------- world core
+
+
+def world(**sections: dict[str, Any]) -> tuple[Scenario, WorldCore]:
+    sc = tri(**sections)
+    return sc, WorldCore(sc, T0)
+
+
+def cmd(robot: int, stamp: int, u: tuple[float, float], damping: float = 0.0) -> CmdMsg:
+    return CmdMsg(robot, 0, stamp, u, damping)
+
+
+def test_world_integrates_a_held_command_exactly_from_its_act_instant() -> None:
+    sc, w = world(control={"actuation_delay_s": 0.005})
+    out = WorldOutput()
+    w.advance(T0, out)
+    w.receive(cmd(0, T0 + MS, (0.3, -0.1)), T0 + 2 * MS, out)  # acts at T0 + 6 ms
+    w.advance(T0 + 10 * MS, out)
+    z0 = np.array(sc.start.positions)
+    x0 = np.zeros((3, 2))
+    a = np.full(3, sc.robot.damping)
+    z1, x1 = step(z0, x0, np.zeros((3, 2)), a, 0.006)
+    u = np.zeros((3, 2))
+    u[0] = (0.3, -0.1)
+    z2, x2 = step(z1, x1, u, a, 0.004)
+    np.testing.assert_allclose(w.z, z2, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(w.x, x2, rtol=0, atol=1e-15)
+
+
+def test_a_command_cannot_act_before_it_arrives() -> None:
+    _sc, w = world()  # actuation delay 0: acts at max(stamp, arrival)
+    w.advance(T0 + 10 * MS)
+    w.receive(cmd(1, T0, (1.0, 0.0)), T0 + 10 * MS, WorldOutput())
+    w.advance(T0 + 20 * MS)
+    x1 = float(np.exp(-0.5 * 0.01) * 0 + (1 - np.exp(-0.5 * 0.01)) / 0.5)
+    assert w.x[1, 0] == pytest.approx(x1, rel=1e-12)
+
+
+def test_stale_commands_zero_the_input_at_exactly_the_timeout_and_recover() -> None:
+    _sc, w = world(world={"command_timeout_s": 0.1})
+    out = WorldOutput()
+    for i in range(3):
+        w.receive(cmd(i, T0, (0.2, 0.0), 0.3), T0, out)
+    w.advance(T0 + 100 * MS - 1, out)
+    assert not any(w.stale) and out.events == []
+    for i in (1, 2):
+        w.receive(cmd(i, T0 + 50 * MS, (0.2, 0.0)), T0 + 50 * MS, out)
+    w.advance(T0 + 200 * MS, out)
+    faults = [e for e in out.events if e.kind == "fault"]
+    assert [(e.robot, e.at_ns) for e in faults] == [
+        (0, T0 + 100 * MS),
+        (1, T0 + 150 * MS),
+        (2, T0 + 150 * MS),
+    ]
+    assert "last command 100 ms ago" in faults[0].detail
+    assert w.u[0].tolist() == [0.0, 0.0] and w.extra[0] == 0.0 and w.faults == 3
+    w.receive(cmd(0, T0 + 210 * MS, (0.1, 0.0)), T0 + 210 * MS, out)
+    assert out.events[-1].kind == "recovered" and out.events[-1].robot == 0
+    w.advance(T0 + 220 * MS, out)
+    assert w.u[0].tolist() == [0.1, 0.0] and not w.stale[0]
+
+
+def test_a_robot_that_never_commands_gets_a_fault_at_t0_plus_the_timeout() -> None:
+    _sc, w = world(world={"command_timeout_s": 0.05})
+    out = w.advance(T0 + 60 * MS)
+    assert [(e.kind, e.robot, e.at_ns) for e in out.events] == [
+        ("fault", i, T0 + 50 * MS) for i in range(3)
+    ]
+    assert "no command yet" in out.events[0].detail
+
+
+def test_truth_on_the_record_grid_and_odometry_with_rate_and_latency() -> None:
+    _sc, w = world(world={"record_hz": 100.0, "odom_rate_hz": 500.0, "odom_latency_s": 0.003})
+    out = w.advance(T0 + 25 * MS + 1)
+    assert [at - T0 for at, _ in out.truth] == [0, 10 * MS, 20 * MS]
+    assert [o.stamp_ns - T0 for o in out.odometry] == [
+        0,
+        2 * MS,
+        4 * MS,
+        6 * MS,
+        8 * MS,
+        10 * MS,
+        12 * MS,
+        14 * MS,
+        16 * MS,
+        18 * MS,
+        20 * MS,
+        22 * MS,
+    ]
+    out2 = w.advance(T0 + 27 * MS)
+    assert [o.stamp_ns - T0 for o in out2.odometry] == [24 * MS]
+
+
+def test_without_an_odometry_rate_every_advance_samples_once() -> None:
+    _sc, w = world()
+    stamps = [o.stamp_ns - T0 for t in (0, 3, 7) for o in w.advance(T0 + t * MS).odometry]
+    assert stamps == [0, 3 * MS, 7 * MS]
+
+
+def test_divergence_in_the_first_step_stops_the_world() -> None:
+    sc = tri(
+        run={"stop_radius_m": 2.0},
+        start={
+            "positions": [[0.0, 1.0], [-1.0, -0.5], [1.0, -0.4]],
+            "velocities": [[0.0, 0.0], [0.0, 0.0], [50.0, 0.0]],
+        },
+    )
+    w = WorldCore(sc, T0)
+    out = w.advance(T0 + 100 * MS)
+    assert w.diverged is not None and "robot 2" in w.diverged
+    assert [e.kind for e in out.events] == ["diverged"]
+    at = out.events[0].at_ns
+    assert out.truth[-1][0] == at  # the state at divergence is recorded
+    t_at = w.t_ns
+    later = w.advance(T0 + 200 * MS)
+    assert w.t_ns == t_at and later.truth == [] and later.odometry == []
+
+
+def test_exactly_at_the_stop_radius_is_not_divergence() -> None:
+    sc = tri(
+        run={"stop_radius_m": 1.0}, start={"positions": [[0.0, 1.0], [-0.5, -0.5], [0.5, -0.4]]}
+    )
+    w = WorldCore(sc, T0)
+    w.advance(T0 + MS)
+    assert w.diverged is None
+
+
+# ----------------------------------------------------------------------------- relay core
+
+
+def link(delay_ms: float, loss: float = 0.0, src: int = 0, dst: int = 1) -> LinkModel:
+    spec = LinkSpec(DelaySpec("fixed", (delay_ms,)), JitterSpec("none", 0.0, 2.0), loss, "fifo")
+    return LinkModel(spec, 0, src, dst)
+
+
+def test_relay_releases_at_sender_stamp_plus_delay_and_keeps_every_fate() -> None:
+    core: RelayCore[str] = RelayCore(
+        {(0, 1): link(10.0), (0, 2): link(0.0, src=0, dst=2), (1, 0): link(5.0, 1.0, 1, 0)}
+    )
+    core.offer(0, T0, "a")
+    core.offer(1, T0, "b")  # lost on its only link
+    assert core.next_release_ns == T0
+    rel = core.due(T0 + 3 * MS)
+    assert [(r.src, r.dst, r.scheduled_ns, r.payload) for r in rel] == [(0, 2, T0, "a")]
+    assert core.pending == 1 and core.due(T0 + 10 * MS - 1) == []
+    assert [r.dst for r in core.due(T0 + 10 * MS)] == [1]
+    assert core.take_events() == (
+        (1, 0, 0, T0, None, None),
+        (0, 2, 0, T0, T0, T0 + 3 * MS),
+        (0, 1, 0, T0, T0 + 10 * MS, T0 + 10 * MS),
+    )
+    assert core.released == 2 and core.take_events() == ()
+
+
+def test_relay_at_the_end_records_what_never_left_as_sent_not_lost() -> None:
+    core: RelayCore[str] = RelayCore({(0, 1): link(100.0)})
+    core.offer(0, T0, "a")
+    assert core.abandon_pending() == 1 and core.pending == 0
+    assert core.take_events() == ((0, 1, 0, T0, T0 + 100 * MS, None),)

@@ -1,0 +1,87 @@
+"""The in-memory bus (the simulator's) and the drivers' loops without a router."""
+
+from __future__ import annotations
+
+import pytest
+
+from delayfleet.keys import Keys
+from delayfleet.scenario import parse_scenario
+from delayfleet.transport import MemoryBus, VirtualClock, key_matches
+from delayfleet.wire import StartMsg
+from delayfleet.world.node import WorldNode
+from delayfleet.world.process import _loop
+from tests.conftest import triangle_data
+
+
+@pytest.mark.parametrize(
+    ("expr", "key", "match"),
+    [
+        ("a/b/c", "a/b/c", True),
+        ("a/*/c", "a/x/c", True),
+        ("a/*/c", "a/x/y/c", False),
+        ("a/**", "a/x/y", True),
+        ("a/**", "a", True),
+        ("a/**/c", "a/c", True),
+        ("a/*", "a", False),
+        ("a/b", "a/bc", False),
+    ],
+)
+def test_key_expressions_match_like_zenoh(expr: str, key: str, match: bool) -> None:
+    assert key_matches(expr, key) is match
+
+
+def test_memory_bus_delivers_after_the_key_latency_in_put_order() -> None:
+    clock = VirtualClock(0)
+    bus = MemoryBus(clock, latency_ns=lambda key: 5 if key.startswith("slow/") else 0)
+
+    def never(key: str, data: bytes) -> int:  # the memory bus passes objects: no decoding
+        raise AssertionError(key)
+
+    fast = bus.subscribe("fast/*", never, topic="fast/*")
+    slow = bus.subscribe("slow/**", never, topic="slow/**")
+    newest = bus.subscribe("fast/*", never, topic="fast/*", newest=True)
+    for t, key, msg in ((0, "fast/a", 1), (1, "slow/a", 2), (2, "fast/b", 3), (3, "slow/b/c", 4)):
+        clock.now_ns = t
+        bus.publisher(key).put(msg)
+    clock.now_ns = 5
+    assert [(r.key, r.msg, r.recv_ns) for r in fast.drain()] == [("fast/a", 1, 0), ("fast/b", 3, 2)]
+    assert [r.msg for r in newest.drain()] == [3]
+    assert fast.drain() == []
+    assert slow.drain() == []  # not yet at t = 5
+    clock.now_ns = 6
+    assert [(r.msg, r.recv_ns) for r in slow.drain()] == [(2, 6)]
+    clock.now_ns = 8
+    assert [(r.msg, r.recv_ns) for r in slow.drain()] == [(4, 8)]
+
+
+class _StoppedRole:
+    """A role asked to stop before the first world step (no router needed)."""
+
+    stop_reason = "stop requested: test"
+
+    def sleep_until(self, t_ns: int) -> bool:
+        return False
+
+    def broadcast_stop(self, reason: str) -> None:  # pragma: no cover - not reached
+        raise AssertionError(reason)
+
+
+class _Sink:
+    def __init__(self) -> None:
+        self.topics: list[str] = []
+
+    def write(
+        self, topic: str, msg: object, log_time_ns: int, publish_time_ns: int | None = None
+    ) -> None:
+        self.topics.append(topic)
+
+
+def test_a_stop_before_the_first_world_step_ends_the_loop_with_its_reason() -> None:
+    sc = parse_scenario(triangle_data())
+    clock = VirtualClock(0)
+    bus = MemoryBus(clock)
+    node = WorldNode(sc, bus, Keys("t"), 0, _Sink())
+    node.begin(10)
+    reason = _loop(node, _StoppedRole(), bus.publisher("p"), StartMsg(10, 10 + 10**9))  # type: ignore[arg-type]
+    assert reason == "stop requested: test"
+    assert node.steps == 0 and node.core.t_ns == 10

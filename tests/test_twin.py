@@ -1,0 +1,63 @@
+"""The simulator can show what the fleet shows: sensing and actuation latency, faults.
+
+A fleet on this project's machine measures its odometry about 1 ms old at a tick (p50
+1.0 ms: the world publishes every 1 ms step, plus ~0.5 ms of transport), and its commands
+act about 1 ms after the tick. dtcbf's ball is exact only for the state it was computed
+from, so in the fleet dtcbf leaked ~1e-6 J/kg on the hexagon from t ~ 5.5 s, and state
+prediction removed the leak. The simulator, given those latencies through the scenario
+keys both honour, shows the same leak and the same fix.
+"""
+
+from __future__ import annotations
+
+import io
+from typing import Any
+
+import pytest
+
+from delayfleet.analysis.reader import read_stream
+from delayfleet.analysis.report import analyze
+from delayfleet.launch.sim import simulate
+from delayfleet.scenario import load_scenario
+from delayfleet.world.recorder import Recorder
+
+# what a fleet measures on this machine (README, "What it tells you")
+FLEET_LATENCIES = (
+    "world.odom_rate_hz=1000",  # odometry sampled every world step
+    "world.odom_latency_s=0.0005",  # transport to the agent
+    "control.actuation_delay_s=0.001",  # a command acts 1 ms after its tick
+)
+
+
+def _passivity(*overrides: str) -> dict[str, Any]:
+    sc = load_scenario("hexagon", ["run.duration_s=8", "control.passivity=dtcbf", *overrides])
+    buf = io.BytesIO()
+    with Recorder(buf) as rec:
+        simulate(sc, rec, t0_ns=1_000_000_000)
+    buf.seek(0)
+    report = analyze(read_stream(buf))
+    assert isinstance(report["passivity"], dict) and isinstance(report["timing"], dict)
+    return {**report["passivity"], "odom_age_ms": report["timing"]["odom_age_ms"]}
+
+
+def test_the_twin_shows_the_fleets_dtcbf_leak_and_its_fix() -> None:
+    exact = _passivity()
+    assert exact["energy_excess_max"] <= 1e-12  # the simulator's default: exact sensing
+
+    late = _passivity(*FLEET_LATENCIES)
+    age = late["odom_age_ms"]
+    assert isinstance(age, dict) and age["p50"] == pytest.approx(1.0, abs=0.01)
+    assert late["bound_held"] is False
+    assert 1e-8 < late["energy_excess_max"] < 1e-4  # small, as in the fleet (~1e-6 J/kg)
+
+    predicted = _passivity(*FLEET_LATENCIES, "control.predict_state=true")
+    assert predicted["bound_held"] is True
+    assert predicted["energy_excess_max"] <= 1e-12
+
+
+def test_with_zero_latencies_prediction_changes_nothing() -> None:
+    """At the defaults the odometry is exact and commands act at their tick: the predicted
+    state is the measured one, so the run is the same."""
+    plain = _passivity()
+    predicted = _passivity("control.predict_state=true")
+    assert plain["energy_excess_max"] == predicted["energy_excess_max"]
