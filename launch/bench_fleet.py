@@ -145,7 +145,7 @@ def _pcts(values: np.ndarray) -> dict[str, float | None]:
     return {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99))}
 
 
-def measure(sc: Scenario, workdir: Path, agent_nice: int = 10) -> dict[str, Any]:
+def measure(sc: Scenario, workdir: Path, agent_nice: int = 0) -> dict[str, Any]:
     """Run one fleet and return its timing figures."""
     run_id = new_run_id()
     sampler = _CpuSampler(run_id)
@@ -223,7 +223,7 @@ def bench_fleet(
     sizes: list[int],
     duration_s: float,
     report: Any = print,
-    agent_nice: int = 10,
+    agent_nice: int = 0,
     floor: bool = True,
 ) -> list[dict[str, Any]]:
     """Measure the zero-delay floor on the hexagon, then ring fleets of the given sizes."""

@@ -270,7 +270,7 @@ def bench_fleet_cmd(
     duration: Annotated[float, typer.Option("--duration", min=1.0, help="Seconds per run.")] = 15.0,
     agent_nice: Annotated[
         int, typer.Option("--agent-nice", min=0, max=19, help="Niceness added to agent processes.")
-    ] = 10,
+    ] = 0,
     no_floor: Annotated[
         bool, typer.Option("--no-floor", help="Skip the zero-delay hexagon run.")
     ] = False,

@@ -100,7 +100,7 @@ def run(
             max=19,
             help="Lower the agents' priority by this much, so that the world and relay keep time when CPU runs out.",
         ),
-    ] = 10,
+    ] = 0,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No live display.")] = False,
 ) -> None:
     """Run a scenario as a real fleet: one OS process per robot over Zenoh, a netem relay, a world process."""

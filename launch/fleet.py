@@ -71,7 +71,7 @@ class FleetOptions:
     run_id: str | None = None
     remote_agents: frozenset[int] = frozenset()
     ready_timeout_s: float = 60.0
-    agent_nice: int = 10
+    agent_nice: int = 0
     progress: Callable[[ProgressMsg, list[ChildFailure]], None] | None = None
     announce: Callable[[str], None] | None = None
 
