@@ -15,7 +15,7 @@ from delayfleet.agent.controller import Controller, diag_message, phase_offset_n
 from delayfleet.agent.filters import solve_passivity
 from delayfleet.agent.law import nominal_input
 from delayfleet.scenario import ControlConfig
-from delayfleet.world.dynamics import step
+from delayfleet.dynamics import step
 from tests.conftest import hexagon
 
 Arr = NDArray[np.float64]

@@ -1,4 +1,4 @@
-"""Exact integration of the damped double integrator (world/dynamics.py) and the truth."""
+"""Exact integration of the damped double integrator (common/dynamics.py) and the truth."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from numpy.typing import NDArray
 
-from delayfleet.world.dynamics import energy, step
+from delayfleet.dynamics import energy, step
 from delayfleet.world.truth import EnergyPeak, divergence, truth_message
 
 Arr = NDArray[np.float64]

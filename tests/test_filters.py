@@ -19,7 +19,7 @@ from delayfleet.agent.filters import (
     qp_closed_form,
     solve_passivity,
 )
-from delayfleet.world.dynamics import step
+from delayfleet.dynamics import step
 
 Arr = NDArray[np.float64]
 ZERO = np.zeros(2)

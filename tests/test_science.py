@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 
 from delayfleet.launch.sim import SimResult, simulate
 from delayfleet.scenario import Scenario
-from delayfleet.world.dynamics import step
+from delayfleet.dynamics import step
 from delayfleet.world.recorder import Recorder
 from tests.conftest import Log, edge_errors, hexagon, read_log, run_recorded
 
@@ -56,7 +56,7 @@ def test_energy_identity_with_split_hold_and_euler_drift() -> None:
         H(t) + h_paper(t) = H(t0) + h0,  h_paper(t) = h0 + int_t0^t (a + sigma)|x|^2 - u_t^T x ds
 
     exactly; the integral is evaluated here numerically (12-point Gauss-Legendre in every
-    control period) on the true trajectory, taken from world.dynamics.step. Euler
+    control period) on the true trajectory, taken from delayfleet.dynamics.step. Euler
     integration of the same h at the control period drifts, by orders of magnitude more.
     """
     sc = hexagon("run.duration_s=10", "control.hold=split", "control.phase=aligned")

@@ -6,7 +6,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from delayfleet.scenario import Scenario
-from delayfleet.world.dynamics import energy
+from delayfleet.dynamics import energy
 
 __all__ = ["EnergyPeak", "divergence", "initial_state", "truth_message"]
 
