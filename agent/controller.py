@@ -14,9 +14,10 @@ from numpy.typing import NDArray
 from delayfleet.agent.filters import FilterOutput, solve_passivity
 from delayfleet.agent.law import nominal_input
 from delayfleet.agent.qp import PiqpSolver
+from delayfleet.records import DiagRecord
 from delayfleet.scenario import ControlConfig, Scenario
 
-__all__ = ["ControlOutput", "Controller", "diag_message", "phase_offset_ns"]
+__all__ = ["ControlOutput", "Controller", "diag_message", "diag_record", "phase_offset_ns"]
 
 Vec = NDArray[np.float64]
 
@@ -96,27 +97,54 @@ class Controller:
         return ControlOutput(u_hat, u, extra, h, energy, out, int(z_neighbours.shape[0]))
 
 
-def diag_message(robot: int, tick: int, t_s: float, out: ControlOutput) -> dict[str, object]:
-    """The ``/robot/<i>/diag`` record of one tick (see delayfleet.channels)."""
+def diag_record(
+    robot: int,
+    tick: int,
+    t_s: float,
+    out: ControlOutput,
+    *,
+    status: str | None = None,
+    neighbour_age_ms: dict[int, float] | None = None,
+    stale_neighbours: tuple[int, ...] | None = None,
+    tick_late_ms: float | None = None,
+    missed_ticks: int | None = None,
+    odom_age_ms: float | None = None,
+    prediction_ms: float | None = None,
+) -> DiagRecord:
+    """The ``/robot/<i>/diag`` record of one tick (:class:`~delayfleet.records.DiagRecord`):
+    the controller's fields, ``status`` (default: the filter's), and what the agent adds
+    (neighbour ages, stale neighbours, timing; None: left out)."""
     f = out.filter
-    return {
-        "t": t_s,
-        "robot": robot,
-        "tick": tick,
-        "u_hat": [float(out.u_hat[0]), float(out.u_hat[1])],
-        "u_t": [float(f.u_t[0]), float(f.u_t[1])],
-        "sigma": float(f.sigma),
-        "u": [float(out.u[0]), float(out.u[1])],
-        "damping": float(out.damping),
-        "h": float(out.h),
-        "energy": float(out.energy),
-        "constraint": float(f.constraint),
-        "status": f.status,
-        "solver_status": f.solver_status,
-        "iterations": f.iterations,
-        "solve_time_us": f.solve_time_ns * 1e-3,
-        "neighbours": out.neighbours,
-    }
+    return DiagRecord(
+        t=t_s,
+        robot=robot,
+        tick=tick,
+        u_hat=(float(out.u_hat[0]), float(out.u_hat[1])),
+        u_t=(float(f.u_t[0]), float(f.u_t[1])),
+        sigma=float(f.sigma),
+        u=(float(out.u[0]), float(out.u[1])),
+        damping=float(out.damping),
+        h=float(out.h),
+        energy=float(out.energy),
+        constraint=float(f.constraint),
+        status=f.status if status is None else status,
+        solver_status=f.solver_status,
+        iterations=f.iterations,
+        solve_time_us=f.solve_time_ns * 1e-3,
+        neighbours=out.neighbours,
+        neighbour_age_ms=neighbour_age_ms,
+        stale_neighbours=stale_neighbours,
+        tick_late_ms=tick_late_ms,
+        missed_ticks=missed_ticks,
+        odom_age_ms=odom_age_ms,
+        prediction_ms=prediction_ms,
+    )
+
+
+def diag_message(robot: int, tick: int, t_s: float, out: ControlOutput) -> dict[str, object]:
+    """The controller's part of the ``/robot/<i>/diag`` record as JSON (see
+    :func:`diag_record`)."""
+    return diag_record(robot, tick, t_s, out).to_json()
 
 
 def phase_offset_ns(scenario: Scenario, robot: int) -> int:

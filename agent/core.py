@@ -34,7 +34,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from delayfleet.agent.controller import Controller, diag_message, phase_offset_ns
+from delayfleet.agent.controller import Controller, diag_record, phase_offset_ns
 from delayfleet.agent.neighbours import NeighbourTable
 from delayfleet.dynamics import step
 from delayfleet.scenario import Scenario
@@ -164,23 +164,28 @@ class AgentCore:
         view = self.table.view(now)
         with np.errstate(all="ignore"):  # a non-finite result is answered just below
             out = self.controller.step(z, x, view.z, view.d)
-        failed = not (np.all(np.isfinite(out.u)) and math.isfinite(out.damping))
+        u0, u1 = float(out.u[0]), float(out.u[1])
+        failed = not (math.isfinite(u0) and math.isfinite(u1) and math.isfinite(out.damping))
         if failed:  # never send what the world cannot integrate: a safe (zero) input
             self.numerical_failures += 1
             out = replace(out, u=np.zeros(2), damping=0.0)
         self.held_u = out.u
         self.held_damping = out.damping
         cmd = CmdMsg(self.robot, self.ticks, now, (float(out.u[0]), float(out.u[1])), out.damping)
-        fields = diag_message(self.robot, self.ticks, (now - self.t0_ns) * 1e-9, out)
-        fields["neighbour_age_ms"] = {str(j): a for j, a in view.age_ms.items()}
-        fields["stale_neighbours"] = view.stale
-        fields["tick_late_ms"] = late * 1e-6
-        fields["missed_ticks"] = self.missed
-        fields["odom_age_ms"] = age_ns * 1e-6
-        fields["prediction_ms"] = horizon_ns * 1e-6
-        if failed:
-            fields["status"] = "numerical_failure"
-        diag = DiagMsg(self.robot, now, fields, tuple(self.deliveries))
+        record = diag_record(
+            self.robot,
+            self.ticks,
+            (now - self.t0_ns) * 1e-9,
+            out,
+            status="numerical_failure" if failed else None,
+            neighbour_age_ms=view.age_ms,
+            stale_neighbours=tuple(view.stale),
+            tick_late_ms=late * 1e-6,
+            missed_ticks=self.missed,
+            odom_age_ms=age_ns * 1e-6,
+            prediction_ms=horizon_ns * 1e-6,
+        )
+        diag = DiagMsg(self.robot, now, record, tuple(self.deliveries))
         self.deliveries = []
         self.ticks += 1
         return TickOutput(cmd, diag)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 from collections import defaultdict
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -28,8 +29,8 @@ from mcap.exceptions import InvalidMagic, McapError
 from mcap.reader import NonSeekingReader, make_reader
 from numpy.typing import NDArray
 
-from delayfleet import channels
-from delayfleet.errors import LogError
+from delayfleet import channels, records
+from delayfleet.errors import LogError, WireError
 
 __all__ = [
     "Deliveries",
@@ -178,6 +179,9 @@ class LogData:
     recovered: True if the log had no readable summary and was read by streaming its
         complete chunks (the writer was killed); messages of the cut tail are lost.
     recovery_note: what the recovery found, or None.
+    run_info: the ``/run/info`` record, typed (:class:`~delayfleet.records.RunInfoRecord`).
+    skipped: per topic, the records that failed validation against their record type
+        (wrongly typed fields, inconsistent lengths) and were left out of the analysis.
     """
 
     source: str
@@ -193,6 +197,8 @@ class LogData:
     topics: dict[str, int] = field(default_factory=dict)
     recovered: bool = False
     recovery_note: str | None = None
+    run_info: records.RunInfoRecord | None = None
+    skipped: dict[str, int] = field(default_factory=dict)
 
     @property
     def scenario(self) -> dict[str, Any]:
@@ -276,162 +282,187 @@ def _decode_all(stream: IO[bytes]) -> _Raw:
 # --------------------------------------------------------------------------- assembly
 
 
-def _time_key(msg: dict[str, Any]) -> float:
-    t = msg.get("t")
-    return float(t) if isinstance(t, int | float) else 0.0
+def _time_key(rec: Any) -> float:
+    t = rec.t
+    return t if isinstance(t, float) and math.isfinite(t) else 0.0
 
 
-def _by_time(msgs: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Stable sort by ``t`` (a message without a numeric ``t`` sorts as t = 0)."""
-    return sorted(msgs, key=_time_key)
+class _Valid:
+    """The records of the log that pass their record type's validation (partial: absent
+    fields are allowed, wrongly typed ones are not); the others are skipped and counted."""
+
+    def __init__(self, raw: _Raw) -> None:
+        self.topics = raw.by_topic
+        self.skipped: dict[str, int] = {}
+
+    def skip(self, topic: str, k: int = 1) -> None:
+        self.skipped[topic] = self.skipped.get(topic, 0) + k
+
+    def of(
+        self, topic: str, robots: int | None, msgs: list[dict[str, Any]] | None = None
+    ) -> list[tuple[dict[str, Any], Any]]:
+        """(raw message, record) of every valid message of ``topic``, stable by ``t``."""
+        cls = channels.record_for_topic(topic)
+        out: list[tuple[dict[str, Any], Any]] = []
+        for m in self.topics.get(topic, []) if msgs is None else msgs:
+            try:
+                out.append((m, cls.validate(m, robots, partial=True)))
+            except WireError:
+                self.skip(topic)
+        return sorted(out, key=lambda p: _time_key(p[1]))
 
 
-def _truth(msgs: list[dict[str, Any]]) -> Truth:
-    msgs = _by_time(msgs)
-    n = len(msgs[0].get("z") or [])
-    msgs = [m for m in msgs if len(m.get("z") or []) == n]
-    t = _f64([m.get("t") for m in msgs])
-    z = _f64([m["z"] for m in msgs], (n, 2)).reshape(len(msgs), n, 2)
-    x = _f64([m.get("x") or [[None, None]] * n for m in msgs], (n, 2)).reshape(len(msgs), n, 2)
-    energy = _f64([m.get("energy") or [None] * n for m in msgs], (n,)).reshape(len(msgs), n)
-    peak = _f64([m.get("energy_peak") or [None] * n for m in msgs], (n,)).reshape(len(msgs), n)
+def _truth(valid: _Valid) -> Truth:
+    recs: list[records.TruthRecord] = [r for _, r in valid.of(channels.TRUTH, None)]
+    if not recs:
+        raise LogError(f"no valid {channels.TRUTH} records")
+    n = len(recs[0].z)
+    keep = []
+    for r in recs:
+        if len(r.z) == n and all(len(v) in (0, n) for v in (r.x, r.energy, r.energy_peak)):
+            keep.append(r)
+        else:
+            valid.skip(channels.TRUTH)
+    k = len(keep)
+    nan2 = ((math.nan, math.nan),) * n
+    t = _f64([r.t for r in keep])
+    z = _f64([r.z for r in keep], (n, 2)).reshape(k, n, 2)
+    x = _f64([r.x or nan2 for r in keep], (n, 2)).reshape(k, n, 2)
+    energy = _f64([r.energy or (math.nan,) * n for r in keep], (n,)).reshape(k, n)
+    peak = _f64([r.energy_peak or (math.nan,) * n for r in keep], (n,)).reshape(k, n)
     return Truth(t, z, x, energy, peak)
 
 
-def _vec2(m: dict[str, Any], key: str) -> list[float | None]:
-    v = m.get(key)
-    return v if isinstance(v, list) and len(v) == 2 else [None, None]
-
-
-def _diag(msgs: list[dict[str, Any]]) -> Diagnostics:
-    msgs = _by_time(msgs)
-    k = len(msgs)
-
-    def col(key: str) -> F64:
-        return _f64([m.get(key) for m in msgs])
-
-    def vec(key: str) -> F64:
-        return _f64([_vec2(m, key) for m in msgs], (2,)).reshape(k, 2)
-
-    def ints(key: str, missing: int) -> I64:
-        vals = [m.get(key) for m in msgs]
-        return np.array([v if isinstance(v, int) else missing for v in vals], dtype=np.int64)
-
+def _diag(recs: list[records.DiagRecord]) -> Diagnostics:
+    c = records.columns(records.DiagRecord, recs)
     return Diagnostics(
-        t=col("t"),
-        tick=ints("tick", -1),
-        u_hat=vec("u_hat"),
-        u_t=vec("u_t"),
-        u=vec("u"),
-        sigma=col("sigma"),
-        h=col("h"),
-        energy=col("energy"),
-        constraint=col("constraint"),
-        status=np.array([str(m.get("status", "")) for m in msgs], dtype=np.str_),
-        solve_time_us=col("solve_time_us"),
-        neighbours=ints("neighbours", -1),
-        stale=np.array([len(m.get("stale_neighbours") or []) for m in msgs], dtype=np.int64),
-        tick_late_ms=col("tick_late_ms"),
-        missed_ticks=ints("missed_ticks", -1),
-        odom_age_ms=col("odom_age_ms"),
+        t=c["t"],
+        tick=c["tick"],
+        u_hat=c["u_hat"],
+        u_t=c["u_t"],
+        u=c["u"],
+        sigma=c["sigma"],
+        h=c["h"],
+        energy=c["energy"],
+        constraint=c["constraint"],
+        status=c["status"],
+        solve_time_us=c["solve_time_us"],
+        neighbours=c["neighbours"],
+        stale=np.array([len(r.stale_neighbours or ()) for r in recs], dtype=np.int64),
+        tick_late_ms=c["tick_late_ms"],
+        missed_ticks=c["missed_ticks"],
+        odom_age_ms=c["odom_age_ms"],
     )
 
 
-def _deliveries(msgs: list[dict[str, Any]]) -> Deliveries:
+def _deliveries(valid: _Valid, topic: str, robots: int) -> Deliveries:
     t: list[float] = []
     src: list[int] = []
-    delay: list[float | None] = []
-    for m in _by_time(msgs):
-        froms, delays = m.get("from") or [], m.get("delay_ms") or []
-        if len(froms) != len(delays):
+    delay: list[float] = []
+    for _, r in valid.of(topic, robots):
+        if len(r.src) != len(r.delay_ms):
+            valid.skip(topic)
             continue
-        for j, d in zip(froms, delays, strict=True):
-            if isinstance(j, int):
-                t.append(float(m.get("t") or 0.0))
-                src.append(j)
-                delay.append(d if isinstance(d, int | float) else None)
+        t.extend([_time_key(r)] * len(r.src))
+        src.extend(r.src)
+        delay.extend(r.delay_ms)
     return Deliveries(_f64(t), np.array(src, dtype=np.int64), _f64(delay))
 
 
-def _link_events(msgs: list[dict[str, Any]]) -> LinkEvents:
+_LINK_EVENT_KEYS = ("from", "to", "seq", "sent_ns", "scheduled_ns", "released_ns", "lost")
+
+
+def _link_events(valid: _Valid, robots: int) -> LinkEvents:
     """Rows from ``/netem/events``: batch messages (one list per field, as the world
     records them) or one message per row."""
-    keys = ("from", "to", "seq", "sent_ns", "scheduled_ns", "released_ns", "lost")
-    cols: dict[str, list[Any]] = {k: [] for k in keys}
-    for m in msgs:
-        if isinstance(m.get("from"), list):
-            n = len(m["from"])
-            if all(isinstance(m.get(k), list) and len(m[k]) == n for k in keys):
-                for k in keys:
-                    cols[k].extend(m[k])
+    topic = channels.LINK_EVENTS
+    msgs = []
+    for m in valid.topics.get(topic, []):
+        if not isinstance(m.get("from"), list):  # one row per message: a batch of one
+            m = {k: [m[k]] if k in _LINK_EVENT_KEYS and k in m else v for k, v in m.items()}
+        msgs.append(m)
+    rows: list[records.LinkEventsRecord] = []
+    for _, r in valid.of(topic, robots, msgs):
+        cols = (r.src, r.dst, r.seq, r.sent_ns, r.scheduled_ns, r.released_ns, r.lost)
+        if len({len(c) for c in cols}) == 1:
+            rows.append(r)
         else:
-            for k in keys:
-                cols[k].append(m.get(k))
+            valid.skip(topic)
 
-    def ints(key: str) -> I64:
-        return np.array([int(v or 0) for v in cols[key]], dtype=np.int64)
+    def ints(attr: str) -> I64:
+        return np.array([v for r in rows for v in getattr(r, attr)], dtype=np.int64)
+
+    def stamps(attr: str) -> F64:
+        return _f64([v for r in rows for v in getattr(r, attr)])
 
     return LinkEvents(
-        src=ints("from"),
-        dst=ints("to"),
+        src=ints("src"),
+        dst=ints("dst"),
         seq=ints("seq"),
-        sent_ns=_f64(cols["sent_ns"]),
-        scheduled_ns=_f64(cols["scheduled_ns"]),
-        released_ns=_f64(cols["released_ns"]),
-        lost=np.array([bool(v) for v in cols["lost"]], dtype=np.bool_),
+        sent_ns=stamps("sent_ns"),
+        scheduled_ns=stamps("scheduled_ns"),
+        released_ns=stamps("released_ns"),
+        lost=np.array([v for r in rows for v in r.lost], dtype=np.bool_),
     )
 
 
 def _assemble(raw: _Raw, source: str) -> LogData:
     topics = raw.by_topic
-    infos = topics.get(channels.RUN_INFO)
+    valid = _Valid(raw)
     lost = " (the log was recovered from a killed writer; it may have been lost)"
     extra = lost if raw.recovered else ""
-    if not infos:
+    if not topics.get(channels.RUN_INFO):
         raise LogError(f"{source}: no {channels.RUN_INFO} message{extra}: not a delayfleet log?")
-    truth_msgs = topics.get(channels.TRUTH)
-    if not truth_msgs:
+    infos = valid.of(channels.RUN_INFO, None)
+    if not infos:
+        raise LogError(f"{source}: the {channels.RUN_INFO} message is not valid")
+    if not topics.get(channels.TRUTH):
         raise LogError(f"{source}: no {channels.TRUTH} records{extra}")
-    truth = _truth(truth_msgs)
+    try:
+        truth = _truth(valid)
+    except LogError as exc:
+        raise LogError(f"{source}: {exc}") from None
+    n = truth.robots
     diag: dict[int, Diagnostics] = {}
     deliveries: dict[int, Deliveries] = {}
     commands: dict[int, int] = {}
-    for topic, msgs in topics.items():
+    for topic in list(topics):
         robot = channels.robot_of_topic(topic)
         if robot is None:
             continue
         if topic == channels.diag_topic(robot):
-            diag[robot] = _diag(msgs)
+            recs = [r for _, r in valid.of(topic, n)]
+            if recs:
+                diag[robot] = _diag(recs)
         elif topic == channels.DELIVERY.format(i=robot):
-            deliveries[robot] = _deliveries(msgs)
+            deliveries[robot] = _deliveries(valid, topic, n)
         elif topic == channels.cmd_topic(robot):
-            commands[robot] = len(msgs)
-    stats_msgs = topics.get(channels.STATS, [])
+            commands[robot] = len(valid.of(topic, n))
     stats: dict[str, dict[str, Any]] = {}
-    for m in _by_time(stats_msgs):
-        counters = m.get("counters")
-        if isinstance(counters, dict):
-            stats[str(m.get("role", "?"))] = counters
-    link_stats_msgs = topics.get(channels.LINK_STATS)
+    for m, r in valid.of(channels.STATS, None):
+        if isinstance(m.get("counters"), dict):
+            stats[r.role or "?"] = m["counters"]
     link_stats = None
-    if link_stats_msgs:
-        last = _by_time(link_stats_msgs)[-1].get("links")
-        link_stats = [x for x in last if isinstance(x, dict)] if isinstance(last, list) else None
-    link_event_msgs = topics.get(channels.LINK_EVENTS)
+    ls = valid.of(channels.LINK_STATS, n)
+    if ls and isinstance(ls[-1][0].get("links"), list):
+        link_stats = list(ls[-1][0]["links"])
+    link_events = _link_events(valid, n) if topics.get(channels.LINK_EVENTS) else None
     return LogData(
         source=source,
-        info=infos[0],
+        info=infos[0][0],
         truth=truth,
         diag=dict(sorted(diag.items())),
-        events=_by_time(topics.get(channels.EVENTS, [])),
+        events=[m for m, _ in valid.of(channels.EVENTS, n)],
         link_stats=link_stats,
         deliveries=dict(sorted(deliveries.items())),
-        link_events=_link_events(link_event_msgs) if link_event_msgs else None,
+        link_events=link_events,
         stats=stats,
         commands=dict(sorted(commands.items())),
         topics={k: len(v) for k, v in sorted(topics.items())},
         recovered=raw.recovered,
         recovery_note=raw.note,
+        run_info=infos[0][1],
+        skipped=dict(sorted(valid.skipped.items())),
     )
 
 

@@ -20,6 +20,7 @@ from typing import Any
 import msgpack
 
 from delayfleet.errors import WireError
+from delayfleet.records import DiagRecord
 
 __all__ = [
     "MAX_MESSAGE_BYTES",
@@ -204,36 +205,31 @@ class CmdMsg:
         )
 
 
-_DIAG_NUMBERS = (
-    "t",
-    "sigma",
-    "damping",
-    "h",
-    "energy",
-    "constraint",
-    "solve_time_us",
-    "tick_late_ms",
-)
-_DIAG_VECS = ("u_hat", "u_t", "u")
-
-
 @dataclass(frozen=True)
 class DiagMsg:
-    """One tick's diagnostics (the /robot/<i>/diag record) plus the neighbour deliveries
-    since the previous tick: ``deliveries`` = [(from, delay_ms), ...], delay from sender
-    stamp to arrival at this agent."""
+    """One tick's diagnostics (the /robot/<i>/diag record, a
+    :class:`~delayfleet.records.DiagRecord`) plus the neighbour deliveries since the
+    previous tick: ``deliveries`` = [(from, delay_ms), ...], delay from sender stamp to
+    arrival at this agent. On the wire the record travels as its JSON form
+    (:meth:`DiagRecord.to_json`); decoding validates every field of it
+    (:meth:`DiagRecord.validate`, robot ids against the fleet size)."""
 
     robot: int
     stamp_ns: int
-    fields: dict[str, Any]
+    record: DiagRecord
     deliveries: tuple[tuple[int, float], ...] = field(default=())
+
+    @property
+    def fields(self) -> dict[str, Any]:
+        """The record as it is written to the log."""
+        return self.record.to_json()
 
     def encode(self) -> bytes:
         return pack(
             {
                 "robot": self.robot,
                 "stamp_ns": self.stamp_ns,
-                "fields": self.fields,
+                "fields": self.record.to_json(),
                 "deliveries": [list(p) for p in self.deliveries],
             }
         )
@@ -245,20 +241,9 @@ class DiagMsg:
         fields = d.get("fields")
         if not isinstance(fields, dict):
             raise WireError("fields: expected a map")
-        for key in _DIAG_NUMBERS:
-            if key in fields:
-                _float(fields, key)
-        for key in _DIAG_VECS:
-            if key in fields:
-                _floats(fields, key, 2)
-        for key in ("tick", "neighbours", "iterations", "missed_ticks"):
-            if key in fields:
-                _int(fields, key, 0)
         if fields.get("robot", robot) != robot:
             raise WireError("fields.robot disagrees with robot")
-        for key in ("status", "solver_status"):
-            if key in fields:
-                _str(fields, key, 64)
+        record = DiagRecord.validate(fields, robots)
         raw = d.get("deliveries", [])
         if not isinstance(raw, list):
             raise WireError("deliveries: expected a list")
@@ -268,7 +253,7 @@ class DiagMsg:
                 raise WireError("deliveries: expected [from, delay_ms] pairs")
             pair = {"from": p[0], "delay_ms": p[1]}
             deliveries.append((_robot(pair, "from", robots), _float(pair, "delay_ms")))
-        return cls(robot, _int(d, "stamp_ns", 0), fields, tuple(deliveries))
+        return cls(robot, _int(d, "stamp_ns", 0), record, tuple(deliveries))
 
 
 LinkEvent = tuple[

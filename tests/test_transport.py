@@ -24,6 +24,10 @@ from tests.conftest import triangle_data
         ("a/**/c", "a/c", True),
         ("a/*", "a", False),
         ("a/b", "a/bc", False),
+        ("a/**/c", "a/x", False),  # what follows ** must still match
+        ("**/c", "a/b", False),
+        ("a/**/c", "a/x/y/c", True),
+        ("a/**/*/c", "a/c", False),
     ],
 )
 def test_key_expressions_match_like_zenoh(expr: str, key: str, match: bool) -> None:
@@ -52,6 +56,78 @@ def test_memory_bus_delivers_after_the_key_latency_in_put_order() -> None:
     assert [(r.msg, r.recv_ns) for r in slow.drain()] == [(2, 6)]
     clock.now_ns = 8
     assert [(r.msg, r.recv_ns) for r in slow.drain()] == [(4, 8)]
+
+
+def _never(key: str, data: bytes) -> object:  # the memory bus passes objects: no decoding
+    raise AssertionError(key)
+
+
+def test_a_virtual_clock_starts_at_zero_or_where_it_is_told() -> None:
+    assert VirtualClock().now_ns == 0
+    assert VirtualClock(7).now_ns == 7
+
+
+def test_without_latencies_a_message_is_delivered_the_instant_it_is_put() -> None:
+    clock = VirtualClock(10)
+    bus = MemoryBus(clock)
+    sub = bus.subscribe("k", _never, topic="k")
+    bus.publisher("k").put("a")
+    assert [(r.key, r.msg, r.recv_ns) for r in sub.drain()] == [("k", "a", 10)]
+
+
+def test_a_put_at_a_given_instant_is_delivered_from_that_instant() -> None:
+    clock = VirtualClock(0)
+    bus = MemoryBus(clock, latency_ns=lambda key: 2)
+    sub = bus.subscribe("k", _never, topic="k")
+    bus.publisher("k").put("a", at_ns=5)  # the relay releasing at a scheduled instant
+    clock.now_ns = 6
+    assert sub.drain() == []
+    clock.now_ns = 7
+    assert [(r.msg, r.recv_ns) for r in sub.drain()] == [("a", 7)]
+
+
+def test_newest_hands_out_only_the_last_of_many() -> None:
+    clock = VirtualClock(0)
+    bus = MemoryBus(clock)
+    newest = bus.subscribe("k/*", _never, topic="k/*", newest=True)
+    every = bus.subscribe("k/*", _never, topic="k/*")
+    for k in range(4):
+        bus.publisher(f"k/{k}").put(k)
+    assert [r.msg for r in newest.drain()] == [3]
+    assert [r.msg for r in every.drain()] == [0, 1, 2, 3]
+    assert newest.drain() == []
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="bug: drain's fast path takes the last put's delivery time for the latest one",
+)
+def test_a_subscription_over_keys_of_different_latencies_never_hands_out_early() -> None:
+    """A slow key's message put before a fast key's is not due when the fast one is."""
+    clock = VirtualClock(0)
+    bus = MemoryBus(clock, latency_ns=lambda key: 10 if key == "slow" else 0)
+    sub = bus.subscribe("*", _never, topic="*")
+    bus.publisher("slow").put("s")  # due at 10
+    clock.now_ns = 1
+    bus.publisher("fast").put("f")  # due at 1
+    clock.now_ns = 2
+    assert [(r.key, r.recv_ns) for r in sub.drain()] == [("fast", 1)]
+    clock.now_ns = 10
+    assert [(r.key, r.recv_ns) for r in sub.drain()] == [("slow", 10)]
+
+
+def test_a_subscription_declared_later_gets_only_later_puts_and_close_ends_delivery() -> None:
+    clock = VirtualClock(0)
+    bus = MemoryBus(clock)
+    first = bus.subscribe("k", _never, topic="k")
+    bus.publisher("k").put(1)
+    second = bus.subscribe("k", _never, topic="k")  # the cached route must see it
+    bus.publisher("k").put(2)
+    assert [r.msg for r in first.drain()] == [1, 2]
+    assert [r.msg for r in second.drain()] == [2]
+    bus.close()
+    bus.publisher("k").put(3)
+    assert first.drain() == [] and second.drain() == []
 
 
 class _StoppedRole:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
@@ -10,6 +11,7 @@ import pytest
 
 from delayfleet.errors import WireError
 from delayfleet.keys import Keys
+from delayfleet.records import DiagRecord
 from delayfleet.wire import (
     MAX_MESSAGE_BYTES,
     WIRE_VERSION,
@@ -26,23 +28,35 @@ from delayfleet.wire import (
 )
 
 N = 4
+DIAG = DiagRecord(
+    t=0.5,
+    robot=1,
+    tick=3,
+    u_hat=(1.0, -2.0),
+    u_t=(0.5, -1.0),
+    sigma=0.0,
+    u=(0.0, 1.0),
+    damping=0.0,
+    h=0.02,
+    energy=0.1,
+    constraint=-0.5,
+    status="active",
+    solver_status="closed_form",
+    iterations=0,
+    solve_time_us=3.5,
+    neighbours=2,
+    neighbour_age_ms={0: 12.5, 2: 3.0},
+    stale_neighbours=(3,),
+    tick_late_ms=0.25,
+    missed_ticks=1,
+    odom_age_ms=1.5,
+    prediction_ms=0.0,
+)
 EXAMPLES: list[Any] = [
     StateMsg(2, 7, 1_700_000_000_000_000_000, (0.5, -1.25), (0.01, 0.0)),
     OdomMsg(123, 9, tuple(float(k) for k in range(2 * N)), tuple(0.1 * k for k in range(2 * N))),
     CmdMsg(3, 11, 456, (1.5, -2.0), 0.25),
-    DiagMsg(
-        1,
-        789,
-        {
-            "t": 0.5,
-            "robot": 1,
-            "tick": 3,
-            "u": [0.0, 1.0],
-            "status": "active",
-            "neighbour_age_ms": {"0": 12.5},
-        },
-        ((0, 12.5), (2, 3.0)),
-    ),
+    DiagMsg(1, 789, DIAG, ((0, 12.5), (2, 3.0))),
     LinkEventsMsg(0, ((0, 1, 5, 100, 200, 201), (1, 0, 6, 100, None, None))),
     StatsMsg("agent/1", {"link/*/*": 3}, {"ticks": 100}),
     StartMsg(10, 20),
@@ -101,18 +115,61 @@ def test_cmd_and_diag_and_events_reject_garbage() -> None:
         CmdMsg.decode(packed(robot=0, tick=0, stamp_ns=0, u=[0.0, 0.0], damping=-1.0), N)
     with pytest.raises(WireError, match="fields"):
         DiagMsg.decode(packed(robot=0, stamp_ns=0, fields=[1, 2]), N)
-    with pytest.raises(WireError, match="h"):
-        DiagMsg.decode(packed(robot=0, stamp_ns=0, fields={"h": math.nan}), N)
+    with pytest.raises(WireError, match="tick_late_ms: not finite"):
+        DiagMsg.decode(diag_packed(tick_late_ms=math.nan), N)
     with pytest.raises(WireError, match="disagrees"):
-        DiagMsg.decode(packed(robot=0, stamp_ns=0, fields={"robot": 2}), N)
+        DiagMsg.decode(diag_packed(robot=2), N)
     with pytest.raises(WireError, match="unknown robot"):
-        DiagMsg.decode(packed(robot=0, stamp_ns=0, fields={}, deliveries=[[9, 1.0]]), N)
+        DiagMsg.decode(packed(robot=1, stamp_ns=0, fields=DIAG.to_json(), deliveries=[[9, 1.0]]), N)
     with pytest.raises(WireError, match="6-element"):
         LinkEventsMsg.decode(packed(shard=0, events=[[0, 1, 2]]), N)
     with pytest.raises(WireError, match="end_ns before"):
         StartMsg.decode(packed(t0_ns=10, end_ns=5), N)
     with pytest.raises(WireError, match="string"):
         StopMsg.decode(packed(reason="x" * 5000), N)
+
+
+def diag_packed(**fields: object) -> bytes:
+    return packed(robot=1, stamp_ns=5, fields={**DIAG.to_json(), **fields})
+
+
+@pytest.mark.parametrize(
+    ("fields", "reason"),
+    [
+        ({"odom_age_ms": "late"}, r"odom_age_ms: expected a number"),
+        ({"prediction_ms": math.inf}, r"prediction_ms: not finite"),
+        ({"stale_neighbours": 3}, r"stale_neighbours: expected a list"),
+        ({"stale_neighbours": [N]}, r"stale_neighbours: unknown robot"),
+        ({"stale_neighbours": [True]}, r"stale_neighbours: expected an integer"),
+        ({"neighbour_age_ms": [1.0]}, r"neighbour_age_ms: expected a map"),
+        ({"neighbour_age_ms": {"x": 1.0}}, r"neighbour_age_ms: key 'x'"),
+        ({"neighbour_age_ms": {"01": 1.0}}, r"neighbour_age_ms: key '01'"),
+        ({"neighbour_age_ms": {str(N): 1.0}}, r"neighbour_age_ms: unknown robot"),
+        ({"neighbour_age_ms": {"0": "old"}}, r"neighbour_age_ms: \[0\]: expected a number"),
+        ({"u": [0.0, math.nan]}, r"\.u: not finite"),
+        ({"u_hat": [0.0]}, r"u_hat: expected 2 numbers"),
+        ({"status": 7}, r"status: expected a string"),
+        ({"missed_ticks": -1}, r"missed_ticks: -1 out of range"),
+        ({"iterations": 1.5}, r"iterations: expected an integer"),
+        ({"extra": 1}, r"unknown field 'extra'"),
+    ],
+)
+def test_diag_checks_every_field(fields: dict[str, object], reason: str) -> None:
+    with pytest.raises(WireError, match=reason):
+        DiagMsg.decode(diag_packed(**fields), N)
+
+
+def test_diag_requires_the_controller_fields_and_allows_non_finite_filter_values() -> None:
+    for key in ("t", "u", "status", "neighbours"):
+        fields = {k: v for k, v in DIAG.to_json().items() if k != key}
+        with pytest.raises(WireError, match=f"{key}: is required"):
+            DiagMsg.decode(packed(robot=1, stamp_ns=5, fields=fields), N)
+    # a numerical failure (agent.core) sends zero input but its diagnostics keep the
+    # non-finite nominal input and budget: they travel (null) and come back as NaN
+    bad = DiagMsg(1, 5, dataclasses.replace(DIAG, u_hat=(math.inf, 0.0), h=math.nan))
+    got = DiagMsg.decode(bad.encode(), N).record
+    assert math.isnan(got.u_hat[0]) and math.isnan(got.h) and got.u_hat[1] == 0.0
+    assert bad.fields["u_hat"] == [None, 0.0] and bad.fields["h"] is None
 
 
 def test_counters_are_per_topic_and_cumulative() -> None:

@@ -15,6 +15,15 @@ from typing import Any, Protocol
 from delayfleet import channels
 from delayfleet.keys import Keys
 from delayfleet.netem.links import LinkTally, build_links
+from delayfleet.records import (
+    CommandRecord,
+    DeliveryRecord,
+    EventRecord,
+    LinkEventsRecord,
+    LinkStat,
+    LinkStatsRecord,
+    StatsRecord,
+)
 from delayfleet.scenario import Scenario
 from delayfleet.transport import Bus, Received
 from delayfleet.wire import CmdMsg, DiagMsg, LinkEventsMsg, StatsMsg, bus_decoder
@@ -103,29 +112,17 @@ class WorldNode:
 
     def event(self, e: WorldEvent) -> None:
         if self.sink is not None:
-            self.sink.write(
-                channels.EVENTS,
-                {"t": self._t(e.at_ns), "kind": e.kind, "robot": e.robot, "detail": e.detail},
-                e.at_ns,
-            )
+            rec = EventRecord(self._t(e.at_ns), e.kind, e.robot, e.detail)
+            self.sink.write(channels.EVENTS, rec.to_json(), e.at_ns)
 
     def _cmd(self, r: Received[CmdMsg]) -> None:
         if self.sink is None:
             return
         m = r.msg
-        self.sink.write(
-            channels.cmd_topic(m.robot),
-            {
-                "t": self._t(r.recv_ns),
-                "robot": m.robot,
-                "tick": m.tick,
-                "u": list(m.u),
-                "damping": m.damping,
-                "age_ms": (r.recv_ns - m.stamp_ns) * 1e-6,
-            },
-            r.recv_ns,
-            m.stamp_ns,
+        rec = CommandRecord(
+            self._t(r.recv_ns), m.robot, m.tick, m.u, m.damping, (r.recv_ns - m.stamp_ns) * 1e-6
         )
+        self.sink.write(channels.cmd_topic(m.robot), rec.to_json(), r.recv_ns, m.stamp_ns)
 
     def _diag(self, r: Received[DiagMsg]) -> None:
         m = r.msg
@@ -134,19 +131,20 @@ class WorldNode:
             self.tally.on_delivered((src, m.robot), delay)
         if self.sink is None:
             return
-        self.sink.write(channels.diag_topic(m.robot), m.fields, r.recv_ns, m.stamp_ns)
+        # to_json checks every field against the contract (delayfleet.records) as it
+        # encodes: a record from the wire was validated field by field on decoding, one
+        # the simulator's agents built is checked here (a bad one raises WireError)
+        d = m.record
+        self.sink.write(channels.diag_topic(m.robot), d.to_json(), r.recv_ns, m.stamp_ns)
         if m.deliveries:
-            self.sink.write(
-                channels.DELIVERY.format(i=m.robot),
-                {
-                    "t": m.fields.get("t", self._t(r.recv_ns)),
-                    "robot": m.robot,
-                    "from": [d[0] for d in m.deliveries],
-                    "delay_ms": [d[1] for d in m.deliveries],
-                },
-                r.recv_ns,
-                m.stamp_ns,
+            rec = DeliveryRecord(
+                d.t,
+                m.robot,
+                tuple([p[0] for p in m.deliveries]),
+                tuple([p[1] for p in m.deliveries]),
             )
+            delivery = channels.DELIVERY.format(i=m.robot)
+            self.sink.write(delivery, rec.to_json(), r.recv_ns, m.stamp_ns)
 
     def _link_events(self, r: Received[LinkEventsMsg]) -> None:
         # one record per relay batch, a list per field: 7k rows/s at 24 robots would cost
@@ -155,43 +153,34 @@ class WorldNode:
         for src, dst, _seq, _sent, sched, _rel in rows:
             self.tally.on_sent((src, dst), sched is None)
         if rows and self.sink is not None:
-            self.sink.write(
-                channels.LINK_EVENTS,
-                {
-                    "t": self._t(rows[0][3]),
-                    "shard": r.msg.shard,
-                    "from": [e[0] for e in rows],
-                    "to": [e[1] for e in rows],
-                    "seq": [e[2] for e in rows],
-                    "sent_ns": [e[3] for e in rows],
-                    "scheduled_ns": [e[4] for e in rows],
-                    "released_ns": [e[5] for e in rows],
-                    "lost": [e[4] is None for e in rows],
-                },
-                r.recv_ns,
-                rows[0][3],
+            rec = LinkEventsRecord(
+                self._t(rows[0][3]),
+                r.msg.shard,
+                tuple([e[0] for e in rows]),
+                tuple([e[1] for e in rows]),
+                tuple([e[2] for e in rows]),
+                tuple([e[3] for e in rows]),
+                tuple([e[4] for e in rows]),
+                tuple([e[5] for e in rows]),
+                tuple([e[4] is None for e in rows]),
             )
+            self.sink.write(channels.LINK_EVENTS, rec.to_json(), r.recv_ns, rows[0][3])
 
     def _stats(self, r: Received[StatsMsg]) -> None:
         self.stats_record(r.msg, r.recv_ns)
 
     def stats_record(self, m: StatsMsg, at_ns: int) -> None:
         if self.sink is not None:
-            self.sink.write(
-                channels.STATS,
-                {
-                    "t": self._t(at_ns),
-                    "role": m.role,
-                    "counters": {"invalid": m.invalid, **m.counts},
-                },
-                at_ns,
-            )
+            rec = StatsRecord(self._t(at_ns), m.role, {"invalid": m.invalid, **m.counts})
+            self.sink.write(channels.STATS, rec.to_json(), at_ns)
 
     def link_stats(self, at_ns: int) -> list[dict[str, object]]:
         """Record (and return) the per-link summary."""
         stats = self.tally.summary()
         if self.sink is not None:
-            self.sink.write(channels.LINK_STATS, {"t": self._t(at_ns), "links": stats}, at_ns)
+            links = tuple(LinkStat.validate(s, self.scenario.robots) for s in stats)
+            rec = LinkStatsRecord(self._t(at_ns), links)
+            self.sink.write(channels.LINK_STATS, rec.to_json(), at_ns)
         return stats
 
     def lifecycle(self, at_ns: int, kind: str, detail: str) -> None:

@@ -19,6 +19,7 @@ from mcap.writer import CompressionType, Writer
 
 from delayfleet.channels import RUN_INFO, SCHEMAS, encode, schema_for_topic
 from delayfleet.netem.links import build_links
+from delayfleet.records import LinkInfo, RunInfoRecord
 from delayfleet.scenario import Scenario
 
 __all__ = ["Recorder", "link_info", "run_info"]
@@ -158,11 +159,13 @@ def link_info(scenario: Scenario) -> list[dict[str, object]]:
 
 
 def run_info(scenario: Scenario, mode: str, t0_ns: int) -> dict[str, object]:
-    return {
-        "t": 0.0,
-        "mode": mode,
-        "version": version("delayfleet"),
-        "t0_ns": t0_ns,
-        "scenario": scenario.to_dict(),
-        "links": link_info(scenario),
-    }
+    """The ``/run/info`` record (:class:`~delayfleet.records.RunInfoRecord`) as JSON."""
+    rec = RunInfoRecord(
+        0.0,
+        mode,
+        version("delayfleet"),
+        t0_ns,
+        scenario.to_dict(),
+        tuple(LinkInfo.validate(d, scenario.robots) for d in link_info(scenario)),
+    )
+    return rec.to_json()

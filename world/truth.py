@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from delayfleet.scenario import Scenario
 from delayfleet.dynamics import energy
+from delayfleet.records import TruthRecord
+from delayfleet.scenario import Scenario
 
 __all__ = ["EnergyPeak", "divergence", "initial_state", "truth_message"]
 
@@ -36,19 +37,21 @@ class EnergyPeak:
 
 
 def truth_message(t_s: float, z: Arr, x: Arr, peak: list[float]) -> dict[str, object]:
-    """The ``/world/truth`` record: z (N, 2) [m], x (N, 2) [m/s], energies [J/kg]."""
-    return {
-        "t": t_s,
-        "z": z.tolist(),
-        "x": x.tolist(),
-        "energy": energy(x).tolist(),
-        "energy_peak": peak,
-    }
+    """The ``/world/truth`` record (:class:`~delayfleet.records.TruthRecord`) as JSON:
+    z (N, 2) [m], x (N, 2) [m/s], energies [J/kg]; non-finite values become null."""
+    rec = TruthRecord(
+        t_s,
+        tuple(map(tuple, z.tolist())),
+        tuple(map(tuple, x.tolist())),
+        tuple(energy(x).tolist()),
+        tuple(peak),
+    )
+    return rec.to_json()
 
 
 def divergence(z: Arr, x: Arr, radius_m: float) -> str | None:
     """Why the run must stop (a robot beyond ``radius_m`` or a non-finite value), else None."""
-    if not (np.all(np.isfinite(z)) and np.all(np.isfinite(x))):
+    if not (np.isfinite(z).all() and np.isfinite(x).all()):
         bad = int(np.flatnonzero(~(np.isfinite(z).all(1) & np.isfinite(x).all(1)))[0])
         return f"robot {bad} has a non-finite state"
     dist = np.hypot(z[:, 0], z[:, 1])

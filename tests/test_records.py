@@ -1,0 +1,216 @@
+"""The log contract (delayfleet.records): one definition per record type, from which the
+schema, the encoder, the validation and the reader's decoding come; they must agree with
+each other, with what the code writes, and with the README's table."""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import re
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import jsonschema
+import pytest
+from mcap.reader import make_reader
+
+from delayfleet import channels, records
+from delayfleet.errors import WireError
+from delayfleet.launch.sim import simulate
+from delayfleet.records import (
+    CommandRecord,
+    DeliveryRecord,
+    DiagRecord,
+    EventRecord,
+    LinkEventsRecord,
+    LinkInfo,
+    LinkStat,
+    LinkStatsRecord,
+    Record,
+    RunInfoRecord,
+    StatsRecord,
+    TruthRecord,
+)
+from delayfleet.world.recorder import Recorder
+from tests.conftest import hexagon
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+DIAG = DiagRecord(
+    t=0.5,
+    robot=1,
+    tick=3,
+    u_hat=(1.0, -2.0),
+    u_t=(0.5, -1.0),
+    sigma=0.25,
+    u=(0.5, -1.0),
+    damping=0.25,
+    h=0.02,
+    energy=0.1,
+    constraint=-0.5,
+    status="active",
+    solver_status="closed_form",
+    iterations=4,
+    solve_time_us=3.5,
+    neighbours=2,
+    neighbour_age_ms={0: 12.5, 2: 3.0},
+    stale_neighbours=(3,),
+    tick_late_ms=0.25,
+    missed_ticks=1,
+    odom_age_ms=1.5,
+    prediction_ms=2.0,
+)
+LINK = LinkInfo(0, 1, 10.0, 12.5, "normal", 0.01, "fifo")
+STAT = LinkStat(0, 1, 12.5, 10.0, 100, 99, 1, 12.0, 11.5, 20.0)
+EXAMPLES: list[Record] = [
+    RunInfoRecord(0.0, "sim", "0.1.0", 10**18, {"run": {"name": "x"}}, (LINK, LINK)),
+    TruthRecord(
+        1.5, ((0.0, 1.0), (2.0, 3.0)), ((0.1, 0.0), (0.0, -0.1)), (0.005, 0.005), (0.01, 0.0)
+    ),
+    DIAG,
+    CommandRecord(0.5, 1, 3, (0.5, -1.0), 0.25, 1.25),
+    DeliveryRecord(0.5, 1, (0, 2), (12.5, 3.0)),
+    EventRecord(2.0, "fault", 3, "no command for 0.5 s"),
+    EventRecord(0.0, "start", None, ""),
+    LinkEventsRecord(
+        0.1, 0, (0, 1), (1, 0), (5, 6), (100, 101), (200, None), (201, None), (False, True)
+    ),
+    LinkStatsRecord(60.0, (STAT,)),
+    StatsRecord(1.0, "world", {"invalid": {"cmd/*": 2}, "steps": 10}),
+]
+
+
+@pytest.mark.parametrize("rec", EXAMPLES, ids=lambda r: type(r).__name__)
+def test_round_trip(rec: Record) -> None:
+    data = json.loads(channels.encode(rec.to_json()))
+    assert type(rec).validate(data, 4) == rec
+    assert type(rec).validate(data, 4, partial=True) == rec
+    jsonschema.Draft202012Validator(type(rec).schema()).validate(data)
+
+
+def test_every_record_type_has_a_channel_schema_derived_from_it() -> None:
+    assert {type(r) for r in EXAMPLES} == set(records.CHANNEL_RECORDS.values())
+    for name, cls in records.CHANNEL_RECORDS.items():
+        schema = channels.SCHEMAS[name]
+        assert schema == cls.schema() and schema["title"] == name
+        jsonschema.Draft202012Validator.check_schema(schema)
+        assert set(schema["properties"]) == {f.key for f in cls.fields()}
+        for key, prop in schema["properties"].items():
+            assert prop["description"], key
+    assert (
+        "[ms]"
+        in channels.SCHEMAS["delayfleet.Diagnostics"]["properties"]["odom_age_ms"]["description"]
+    )
+
+
+def test_non_finite_values_are_null_where_they_can_happen_and_refused_elsewhere() -> None:
+    bad = DiagRecord.validate({**DIAG.to_json(), "u_hat": [None, 1.0], "h": None})
+    assert math.isnan(bad.u_hat[0]) and math.isnan(bad.h)
+    nan = DiagRecord(
+        **{**{f: getattr(DIAG, f) for f in DIAG.__dataclass_fields__}, "sigma": math.inf}
+    )
+    assert nan.to_json()["sigma"] is None
+    broken = DiagRecord(
+        **{**{f: getattr(DIAG, f) for f in DIAG.__dataclass_fields__}, "t": math.nan}
+    )
+    with pytest.raises(WireError, match=r"Diagnostics\.t: not finite"):
+        broken.to_json()
+    wrong = DiagRecord(**{**{f: getattr(DIAG, f) for f in DIAG.__dataclass_fields__}, "tick": "3"})
+    with pytest.raises(WireError, match=r"tick: expected an integer"):
+        wrong.to_json()
+
+
+def test_validation_names_the_field_and_partial_reading_fills_what_is_absent() -> None:
+    with pytest.raises(
+        WireError, match=r"delayfleet\.LinkStats\.links: \[0\]\.delayfleet\.LinkStat\.sent"
+    ):
+        LinkStatsRecord.validate({"t": 1.0, "links": [{**STAT.to_json(), "sent": "many"}]})
+    got = DiagRecord.validate({"t": 1.0, "robot": 0, "extra": 1}, partial=True)
+    assert got.tick == -1 and math.isnan(got.h) and got.status == "" and got.tick_late_ms is None
+    with pytest.raises(WireError, match="unknown field"):
+        DiagRecord.validate({**DIAG.to_json(), "extra": 1})
+    cols = records.columns(DiagRecord, [DIAG, got])
+    assert cols["tick"].tolist() == [3, -1] and cols["u_hat"].shape == (2, 2)
+    assert cols["missed_ticks"].tolist() == [1, -1] and math.isnan(cols["odom_age_ms"][1])
+
+
+def _sim_log(*overrides: str) -> dict[str, list[dict[str, Any]]]:
+    buf = io.BytesIO()
+    with Recorder(buf) as rec:
+        simulate(hexagon("run.duration_s=1.5", *overrides), rec, t0_ns=10**12)
+    out: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for schema, _channel, message in make_reader(io.BytesIO(buf.getvalue())).iter_messages():
+        assert schema is not None
+        out[schema.name].append(json.loads(message.data))
+    return out
+
+
+def test_every_field_the_code_writes_is_in_the_schema_and_every_field_is_written() -> None:
+    by_schema = _sim_log("netem.default.loss=0.2")
+    # the simulator runs the fleet's nodes: every channel of a fleet log but /stats
+    assert set(by_schema) == set(channels.SCHEMAS) - {"delayfleet.Stats"}
+    for name, msgs in by_schema.items():
+        cls = records.CHANNEL_RECORDS[name]
+        validator = jsonschema.Draft202012Validator(cls.schema())
+        written: set[str] = set()
+        for m in msgs:
+            validator.validate(m)  # additionalProperties: false
+            cls.validate(m, 6)  # strict: every required field, nothing else
+            written |= set(m)
+        assert written == {f.key for f in cls.fields()}, name
+    diag = by_schema["delayfleet.Diagnostics"][0]
+    assert diag["tick_late_ms"] == diag["odom_age_ms"] == diag["missed_ticks"] == 0  # virtual clock
+    # /stats comes from the fleet's counters (WorldNode.stats_record)
+    stats = StatsRecord(1.0, "world", {"invalid": {}, "ticks": 3}).to_json()
+    assert set(stats) == {f.key for f in StatsRecord.fields()}
+
+
+def test_a_numerical_failure_is_recorded_with_nulls() -> None:
+    # an implausible neighbour makes the nominal law overflow: the agent sends zero input
+    # and records numerical_failure; the non-finite fields are null, the record is valid
+    import numpy as np
+
+    from delayfleet.agent.core import AgentCore, Odometry
+    from delayfleet.wire import DiagMsg, StateMsg
+
+    sc = hexagon("control.passivity=none")
+    core = AgentCore(sc, 0, 0)
+    core.on_odometry(Odometry(0, np.zeros(2), np.zeros(2)))
+    j = next(iter(core.known))
+    core.on_neighbour(StateMsg(j, 0, 0, (1e200, 1e200), (0.0, 0.0)), 0)
+    out = core.decide(core.next_due_ns)
+    assert out is not None and out.diag.record.status == "numerical_failure"
+    fields = out.diag.fields
+    assert fields["u"] == [0.0, 0.0] and None in fields["u_hat"]
+    jsonschema.Draft202012Validator(DiagRecord.schema()).validate(fields)
+    back = DiagMsg.decode(out.diag.encode(), sc.robots).record
+    assert back.status == "numerical_failure" and math.isnan(back.u_hat[0])
+
+
+def _readme_log_table() -> dict[str, str]:
+    text = README.read_text(encoding="utf-8")
+    section = text.split("## Log format (MCAP)", 1)[1].split("\n## ", 1)[0]
+    rows: dict[str, str] = {}
+    for line in section.splitlines():
+        cells = [c.strip() for c in line.split(" | ")]
+        if line.startswith("| `/") and len(cells) >= 3:
+            rows[cells[1]] = line
+    return rows
+
+
+def test_the_readme_log_table_lists_every_field_of_every_record_type() -> None:
+    rows = _readme_log_table()
+    nested: dict[str, list[type[Record]]] = {"RunInfo": [LinkInfo], "LinkStats": [LinkStat]}
+    for name, cls in records.CHANNEL_RECORDS.items():
+        short = name.removeprefix("delayfleet.")
+        assert short in rows, f"README log table has no row for {short}"
+        listed = set(re.findall(r"`([a-z_0-9]+)`", rows[short]))
+        for sub in [cls, *nested.get(short, [])]:
+            for f in sub.fields():
+                if f.key == "t":
+                    continue  # said once above the table: every message carries t
+                assert f.key in listed, f"README: {short} does not list `{f.key}`"
+                if f.unit:
+                    assert f.unit in rows[short], f"README: {short} does not give the unit {f.unit}"
