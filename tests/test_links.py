@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from delayfleet.netem.links import DelayLine, LinkModel, build_links
+from delayfleet.netem.links import DelayLine, LinkModel, LinkTally, build_links
 from delayfleet.scenario import DelaySpec, JitterSpec, LinkSpec
 from tests.conftest import hexagon
 
@@ -303,3 +303,50 @@ def test_delay_line_breaks_ties_by_push_order_not_by_the_items() -> None:
         line.push(50, item)
     line.push(40, {"k": 0})
     assert [item["k"] for _, item in line.pop_due(50)] == [0, 3, 1, 2]
+
+
+def test_link_tally_counts_per_link_and_summarizes_realized_delays() -> None:
+    links = {
+        (0, 1): LinkModel(spec(10.0, "uniform", 4.0), 0, 0, 1),
+        (1, 0): LinkModel(spec(DelaySpec("fixed", (3.0,))), 0, 1, 0),
+    }
+    tally = LinkTally(links)
+    for lost in (False, True, False, False, True):
+        tally.on_sent((0, 1), lost)
+    tally.on_sent((2, 0), False)  # not a link of this tally: ignored
+    for d in (10.0, 12.0, 14.0):
+        tally.on_delivered((0, 1), d)
+    tally.on_delivered((0, 2), 1.0)  # ignored too
+    stat01, stat10 = tally.summary()
+    assert stat01 == {
+        "from": 0,
+        "to": 1,
+        "configured_mean_ms": 12.0,  # base + E[U(0, 4)]
+        "base_delay_ms": 10.0,
+        "sent": 5,
+        "delivered": 3,
+        "lost": 2,
+        "measured_mean_ms": 12.0,
+        "measured_p50_ms": 12.0,
+        "measured_p99_ms": pytest.approx(10.0 + 4.0 * 0.99),
+    }
+    # a link that carried nothing: zero counts (not missing), no measured delays
+    assert stat10 == {
+        "from": 1,
+        "to": 0,
+        "configured_mean_ms": 3.0,
+        "base_delay_ms": 3.0,
+        "sent": 0,
+        "delivered": 0,
+        "lost": 0,
+        "measured_mean_ms": None,
+        "measured_p50_ms": None,
+        "measured_p99_ms": None,
+    }
+
+
+def test_link_tally_of_no_links_summarizes_to_nothing() -> None:
+    tally = LinkTally({})
+    tally.on_sent((0, 1), True)
+    tally.on_delivered((0, 1), 5.0)
+    assert tally.summary() == []
