@@ -97,7 +97,8 @@ class _ZenohPublisher:
     def __init__(self, pub: Any) -> None:
         self._pub = pub
 
-    def put(self, msg: Any) -> None:
+    def put(self, msg: Any, at_ns: int | None = None) -> None:
+        del at_ns  # a real transport sends now
         self._pub.put(msg.encode())
 
 

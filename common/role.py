@@ -1,16 +1,26 @@
 """The lifecycle every fleet process shares: connect, get ready, wait for t0, stop.
 
 A role opens one Zenoh client session, listens for ``ctl/start`` (t0 and the end of the
-run), ``ctl/stop`` and the launcher's liveliness token (if the launcher vanishes, the
-role stops: no orphans), declares its own liveliness token once it is subscribed to
+run), ``ctl/stop`` and the launcher's liveliness token, declares its own liveliness token once it is subscribed to
 everything it needs (the launcher starts the clock only when every role is ready), and
 publishes its counters. SIGTERM and SIGINT ask it to stop; the session is always closed
 (an unclosed session hangs the interpreter at exit: docs/facts.md).
+
+When is the launcher gone? A liveliness token disappears ~1 s (the lease) after its
+owner stops answering, but also when *this* process was the one stopped (SIGSTOP, a long
+GC pause, a starved machine): on resuming it sees every watched token go and come back
+within milliseconds (docs/facts.md). So a token's disappearance alone never stops a
+role. A role the launcher spawned knows the launcher's pid (``DELAYFLEET_LAUNCHER_PID``)
+and checks every :data:`WATCH_S` whether that process still lives: a killed launcher
+stops its children within about that long (no orphans), a stalled one does not. A role
+started by hand (another host) has no pid to check: it stops when the launcher's token
+has been absent for :data:`LAUNCHER_GRACE_S` without interruption.
 """
 
 from __future__ import annotations
 
 import gc
+import os
 import signal
 import threading
 import time
@@ -24,7 +34,27 @@ from delayfleet.errors import FleetError, WireError
 from delayfleet.keys import Keys
 from delayfleet.wire import Counters, StartMsg, StopMsg
 
-__all__ = ["Role"]
+__all__ = ["LAUNCHER_GRACE_S", "LAUNCHER_PID_ENV", "WATCH_S", "Role"]
+
+LAUNCHER_PID_ENV = "DELAYFLEET_LAUNCHER_PID"
+LAUNCHER_GRACE_S = 15.0  # a launcher token absent this long (no pid to check): it is gone
+WATCH_S = 0.25  # how often the launcher's presence is checked [s]
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # exists, owned by someone else
+        return True
+    return True
+
+
+def launcher_pid_from_env() -> int | None:
+    """The launcher's pid if this process was spawned by one (else None)."""
+    raw = os.environ.get(LAUNCHER_PID_ENV, "")
+    return int(raw) if raw.isdigit() else None
 
 
 class Role:
@@ -47,6 +77,9 @@ class Role:
         self._token: Any = None
         self._subs: list[Any] = []
         self._launcher_seen = False
+        self._launcher_lost_at: float | None = None  # monotonic time the token went away
+        self.launcher_pid = launcher_pid_from_env()
+        self._watch: threading.Thread | None = None
 
     # -- lifecycle
     def __enter__(self) -> Role:
@@ -66,6 +99,8 @@ class Role:
                 self.keys.alive("launcher"), self._on_launcher, history=True
             )
         )
+        self._watch = threading.Thread(target=self._watch_launcher, daemon=True)
+        self._watch.start()
         return self
 
     def __exit__(
@@ -156,8 +191,26 @@ class Role:
     def _on_launcher(self, sample: Any) -> None:
         if sample.kind == zenoh.SampleKind.PUT:
             self._launcher_seen = True
-        elif self._launcher_seen:
-            self.request_stop("the launcher is gone")
+            self._launcher_lost_at = None
+        elif self._launcher_seen and self._launcher_lost_at is None:
+            self._launcher_lost_at = time.monotonic()  # maybe gone, maybe a lease hiccup
+
+    def launcher_gone(self, now: float) -> str | None:
+        """Why the launcher counts as gone at monotonic time ``now``, else None."""
+        if self.launcher_pid is not None:
+            if not _pid_alive(self.launcher_pid):
+                return f"the launcher (pid {self.launcher_pid}) is gone"
+            return None
+        lost = self._launcher_lost_at
+        if lost is not None and now - lost > LAUNCHER_GRACE_S:
+            return f"the launcher is gone (no liveliness for {LAUNCHER_GRACE_S:g} s)"
+        return None
+
+    def _watch_launcher(self) -> None:
+        while not self.stopping.wait(WATCH_S):
+            why = self.launcher_gone(time.monotonic())
+            if why is not None:
+                self.request_stop(why)
 
     def _on_signal(self, signum: int, frame: FrameType | None) -> None:
         del frame

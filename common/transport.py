@@ -51,8 +51,13 @@ class Received(Generic[M]):
 
 
 class Publisher(Protocol):
-    def put(self, msg: Any) -> None:
-        """Send one message (an object with ``encode() -> bytes``) on this key."""
+    def put(self, msg: Any, at_ns: int | None = None) -> None:
+        """Send one message (an object with ``encode() -> bytes``) on this key.
+
+        ``at_ns``: the instant the message leaves, when the sender knows it better than
+        the clock (the relay releasing at a scheduled instant). A virtual clock honours
+        it exactly; a real transport can only send now and ignores it.
+        """
 
 
 class Subscription(Protocol[M]):
@@ -120,35 +125,42 @@ class _MemorySubscription(Generic[M]):
     def __init__(self, clock: VirtualClock, newest: bool) -> None:
         self._clock = clock
         self._newest = newest
-        # (deliver_ns, key, msg), in put order; deliver times are non-decreasing per key
-        # when latencies are constant per key, which is how MemoryBus assigns them
-        self._queue: list[tuple[int, str, M]] = []
-
-    def offer(self, deliver_ns: int, key: str, msg: M) -> None:
-        self._queue.append((deliver_ns, key, msg))
+        # in put order; publishers append here directly (the simulator's hot path)
+        self.queue: list[Received[M]] = []
 
     def drain(self) -> list[Received[M]]:
-        now = self._clock.now_ns
-        q = self._queue
+        q = self.queue
         if not q:
             return []
-        if q[-1][0] <= now:  # the common case: everything is due
-            due, self._queue = q, []
-        else:
-            due = [e for e in q if e[0] <= now]
-            self._queue = [e for e in q if e[0] > now]
-        if self._newest and due:
+        now = self._clock.now_ns
+        due = [r for r in q if r.recv_ns <= now]
+        if len(due) == len(q):
+            q.clear()
+        else:  # keys of different latencies on one subscription: keep what is not due
+            q[:] = [r for r in q if r.recv_ns > now]
+        if self._newest and len(due) > 1:
             due = due[-1:]
-        return [Received(key, msg, t) for t, key, msg in due]
+        return due
 
 
 class _MemoryPublisher:
     def __init__(self, bus: MemoryBus, key: str) -> None:
         self._bus = bus
         self._key = key
+        self._generation = -1
+        self._latency = 0
+        self._queues: list[list[Received[Any]]] = []
 
-    def put(self, msg: Any) -> None:
-        self._bus.deliver(self._key, msg, self._bus.clock.now_ns)
+    def put(self, msg: Any, at_ns: int | None = None) -> None:
+        bus = self._bus
+        if self._generation != bus.generation:  # a subscription came or went: re-route
+            self._latency, subs = bus.route(self._key)
+            self._queues = [sub.queue for sub in subs]
+            self._generation = bus.generation
+        sent = bus.clock.now_ns if at_ns is None else at_ns
+        r = Received(self._key, msg, sent + self._latency)
+        for q in self._queues:
+            q.append(r)
 
 
 class MemoryBus:
@@ -164,7 +176,7 @@ class MemoryBus:
         self.clock = clock
         self._latency = latency_ns
         self._subs: list[tuple[str, _MemorySubscription[Any]]] = []
-        self._routes: dict[str, tuple[int, list[_MemorySubscription[Any]]]] = {}
+        self.generation = 0  # bumped whenever the subscriptions change
 
     def publisher(self, key: str, *, record: bool = False) -> Publisher:
         del record
@@ -182,20 +194,14 @@ class MemoryBus:
         del decode, topic, stamp_on_arrival
         sub: _MemorySubscription[M] = _MemorySubscription(self.clock, newest)
         self._subs.append((key_expr, sub))
-        self._routes.clear()
+        self.generation += 1
         return sub
 
-    def deliver(self, key: str, msg: Any, sent_ns: int) -> None:
-        """Put ``msg`` on ``key`` as sent at ``sent_ns`` (a publisher's put uses now)."""
-        route = self._routes.get(key)
-        if route is None:
-            latency = self._latency(key) if self._latency is not None else 0
-            route = (latency, [s for e, s in self._subs if key_matches(e, key)])
-            self._routes[key] = route
-        latency, subs = route
-        for sub in subs:
-            sub.offer(sent_ns + latency, key, msg)
+    def route(self, key: str) -> tuple[int, list[_MemorySubscription[Any]]]:
+        """The latency of ``key`` and the subscriptions that receive it."""
+        latency = self._latency(key) if self._latency is not None else 0
+        return latency, [s for e, s in self._subs if key_matches(e, key)]
 
     def close(self) -> None:
         self._subs.clear()
-        self._routes.clear()
+        self.generation += 1

@@ -32,6 +32,7 @@ import zenoh
 from delayfleet.bus import open_router
 from delayfleet.errors import FleetError, WireError
 from delayfleet.keys import Keys, new_run_id
+from delayfleet.role import LAUNCHER_PID_ENV
 from delayfleet.scenario import Scenario
 from delayfleet.wire import ProgressMsg, StartMsg, StopMsg
 
@@ -137,7 +138,8 @@ def _sigterm_as_interrupt() -> Iterator[None]:
 def _spawn(role: str, args: list[str], workdir: Path) -> _Child:
     stderr_path = workdir / f"{role.replace('/', '-')}.stderr"
     cmd = [sys.executable, "-m", "delayfleet.launch", *args]
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    # the launcher's pid: a child tells a dead launcher from a liveliness hiccup by it
+    env = dict(os.environ, PYTHONUNBUFFERED="1", **{LAUNCHER_PID_ENV: str(os.getpid())})
     with open(stderr_path, "wb") as err:
         proc = subprocess.Popen(
             cmd,

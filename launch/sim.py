@@ -13,7 +13,8 @@ At one tick instant ``t``, in this order:
 1. the world advances to ``t`` (commands that arrived, faults, records, odometry);
 2. every agent due at ``t`` takes its odometry and publishes its state;
 3. the relay takes those states and releases everything scheduled up to ``t``, each at
-   its own instant (so a zero-delay link delivers the state of this very instant);
+   its own scheduled instant (so a zero-delay link delivers the state of this very
+   instant, and every delivery delay is exact);
 4. every agent due at ``t`` takes its neighbour states, decides and publishes its command
    (acting at ``t + control.actuation_delay_s``) and diagnostics;
 5. the recorder takes what was sent.
@@ -117,12 +118,7 @@ def simulate(
         for i in due:
             agents[i].sense()
             agents[i].broadcast(t)
-        relay.take_states()
-        while (r := relay.core.next_release_ns) is not None and r <= t:
-            clock.now_ns = r  # each message released at its exact instant
-            relay.release(r)
-        clock.now_ns = t
-        relay.batch(t)
+        relay.step(t, on_time=True)  # each message leaves at its exact scheduled instant
         for i in due:
             if agents[i].decide(t) is not None:
                 ticks += 1

@@ -52,12 +52,16 @@ class RelayCore(Generic[P]):
             else:
                 self._line.push(fate.release_ns, (src, dst, fate.seq, sent_ns, payload))
 
-    def due(self, now_ns: int) -> list[Release[P]]:
-        """Every message whose release time has come, in release order (released now)."""
+    def due(self, now_ns: int, *, on_time: bool = False) -> list[Release[P]]:
+        """Every message whose release time has come, in release order.
+
+        Released now, or with ``on_time`` at its scheduled instant (a driver on a virtual
+        clock, which can deliver each message at that instant).
+        """
         out: list[Release[P]] = []
         for scheduled, (src, dst, seq, sent, payload) in self._line.pop_due(now_ns):
             out.append(Release(src, dst, scheduled, payload))
-            self.events.append((src, dst, seq, sent, scheduled, now_ns))
+            self.events.append((src, dst, seq, sent, scheduled, scheduled if on_time else now_ns))
         self.released += len(out)
         return out
 

@@ -55,18 +55,20 @@ class RelayNode:
         for r in self.states.drain():
             self.core.offer(r.msg.robot, r.msg.stamp_ns, r.msg)
 
-    def release(self, now_ns: int) -> int:
-        """Publish every message due by ``now_ns``; returns how many."""
-        due = self.core.due(now_ns)
+    def release(self, now_ns: int, *, on_time: bool = False) -> int:
+        """Publish every message due by ``now_ns``; returns how many. ``on_time``: each
+        leaves at its scheduled instant (the simulator's virtual clock can do that)."""
+        due = self.core.due(now_ns, on_time=on_time)
+        links = self.links
         for rel in due:
-            self.links[(rel.src, rel.dst)].put(rel.payload)
+            links[(rel.src, rel.dst)].put(rel.payload, rel.scheduled_ns if on_time else None)
         return len(due)
 
-    def step(self, now_ns: int) -> int:
+    def step(self, now_ns: int, *, on_time: bool = False) -> int:
         """Take the states that arrived, release what is due, send the link events when a
         batch is due; returns how many messages were released."""
         self.take_states()
-        released = self.release(now_ns)
+        released = self.release(now_ns, on_time=on_time)
         self.batch(now_ns)
         return released
 

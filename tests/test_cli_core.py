@@ -17,13 +17,14 @@ import typer
 from mcap.reader import make_reader
 from typer.testing import CliRunner
 
+from delayfleet import dynamics
 from delayfleet import scenario as scenario_module
 from delayfleet.agent import controller, filters, law, neighbours, qp
 from delayfleet.launch import bench, sim
 from delayfleet.launch.cli import app
 from delayfleet.netem import links
 from delayfleet.scenario import load_scenario, parse_scenario
-from delayfleet.world import dynamics, recorder, truth
+from delayfleet.world import recorder, truth
 from tests.conftest import hexagon
 
 runner = CliRunner()

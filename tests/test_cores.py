@@ -184,7 +184,7 @@ def test_world_integrates_a_held_command_exactly_from_its_act_instant() -> None:
     sc, w = world(control={"actuation_delay_s": 0.005})
     out = WorldOutput()
     w.advance(T0, out)
-    w.receive(cmd(0, T0 + MS, (0.3, -0.1)), T0 + 2 * MS, out)  # acts at T0 + 6 ms
+    w.receive(cmd(0, T0 + MS, (0.3, -0.1)), T0 + 2 * MS)  # acts at T0 + 6 ms
     w.advance(T0 + 10 * MS, out)
     z0 = np.array(sc.start.positions)
     x0 = np.zeros((3, 2))
@@ -200,7 +200,7 @@ def test_world_integrates_a_held_command_exactly_from_its_act_instant() -> None:
 def test_a_command_cannot_act_before_it_arrives() -> None:
     _sc, w = world()  # actuation delay 0: acts at max(stamp, arrival)
     w.advance(T0 + 10 * MS)
-    w.receive(cmd(1, T0, (1.0, 0.0)), T0 + 10 * MS, WorldOutput())
+    w.receive(cmd(1, T0, (1.0, 0.0)), T0 + 10 * MS)
     w.advance(T0 + 20 * MS)
     x1 = float(np.exp(-0.5 * 0.01) * 0 + (1 - np.exp(-0.5 * 0.01)) / 0.5)
     assert w.x[1, 0] == pytest.approx(x1, rel=1e-12)
@@ -210,11 +210,12 @@ def test_stale_commands_zero_the_input_at_exactly_the_timeout_and_recover() -> N
     _sc, w = world(world={"command_timeout_s": 0.1})
     out = WorldOutput()
     for i in range(3):
-        w.receive(cmd(i, T0, (0.2, 0.0), 0.3), T0, out)
+        w.receive(cmd(i, T0, (0.2, 0.0), 0.3), T0)
+    w.advance(T0 + 40 * MS, out)
+    for i in (1, 2):
+        w.receive(cmd(i, T0 + 50 * MS, (0.2, 0.0)), T0 + 50 * MS)
     w.advance(T0 + 100 * MS - 1, out)
     assert not any(w.stale) and out.events == []
-    for i in (1, 2):
-        w.receive(cmd(i, T0 + 50 * MS, (0.2, 0.0)), T0 + 50 * MS, out)
     w.advance(T0 + 200 * MS, out)
     faults = [e for e in out.events if e.kind == "fault"]
     assert [(e.robot, e.at_ns) for e in faults] == [
@@ -224,10 +225,34 @@ def test_stale_commands_zero_the_input_at_exactly_the_timeout_and_recover() -> N
     ]
     assert "last command 100 ms ago" in faults[0].detail
     assert w.u[0].tolist() == [0.0, 0.0] and w.extra[0] == 0.0 and w.faults == 3
-    w.receive(cmd(0, T0 + 210 * MS, (0.1, 0.0)), T0 + 210 * MS, out)
-    assert out.events[-1].kind == "recovered" and out.events[-1].robot == 0
+    w.receive(cmd(0, T0 + 210 * MS, (0.1, 0.0)), T0 + 210 * MS)
     w.advance(T0 + 220 * MS, out)
+    assert (out.events[-1].kind, out.events[-1].robot) == ("recovered", 0)
+    assert out.events[-1].at_ns == T0 + 210 * MS
     assert w.u[0].tolist() == [0.1, 0.0] and not w.stale[0]
+
+
+def test_after_a_stall_the_stalled_interval_is_integrated_as_it_happened() -> None:
+    """The world process stopped for 2 s (SIGSTOP): when it resumes, a command that arrives
+    now must not act over the stall. The robot went stale at its old deadline, free and
+    damped from then on, and recovers at the new command's arrival."""
+    sc, w = world(world={"command_timeout_s": 0.25})
+    w.receive(cmd(0, T0, (0.5, 0.0)), T0)
+    w.advance(T0 + 10 * MS)
+    w.receive(cmd(0, T0 + 2010 * MS, (0.5, 0.0)), T0 + 2010 * MS)  # after the stall
+    out = w.advance(T0 + 2010 * MS)
+    assert [(e.kind, e.robot, e.at_ns) for e in out.events if e.robot == 0] == [
+        ("fault", 0, T0 + 250 * MS),
+        ("recovered", 0, T0 + 2010 * MS),
+    ]
+    a = np.full(3, sc.robot.damping)
+    u = np.zeros((3, 2))
+    u[0] = (0.5, 0.0)
+    z = np.array(sc.start.positions)
+    z1, x1 = step(z, np.zeros((3, 2)), u, a, 0.25)
+    z2, x2 = step(z1, x1, np.zeros((3, 2)), a, 1.76)
+    np.testing.assert_allclose(w.z[0], z2[0], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(w.x[0], x2[0], rtol=0, atol=1e-12)
 
 
 def test_a_robot_that_never_commands_gets_a_fault_at_t0_plus_the_timeout() -> None:
@@ -242,7 +267,7 @@ def test_a_robot_that_never_commands_gets_a_fault_at_t0_plus_the_timeout() -> No
 def test_truth_on_the_record_grid_and_odometry_with_rate_and_latency() -> None:
     _sc, w = world(world={"record_hz": 100.0, "odom_rate_hz": 500.0, "odom_latency_s": 0.003})
     out = w.advance(T0 + 25 * MS + 1)
-    assert [at - T0 for at, _ in out.truth] == [0, 10 * MS, 20 * MS]
+    assert [s.at_ns - T0 for s in out.truth] == [0, 10 * MS, 20 * MS]
     assert [o.stamp_ns - T0 for o in out.odometry] == [
         0,
         2 * MS,
@@ -280,7 +305,7 @@ def test_divergence_in_the_first_step_stops_the_world() -> None:
     assert w.diverged is not None and "robot 2" in w.diverged
     assert [e.kind for e in out.events] == ["diverged"]
     at = out.events[0].at_ns
-    assert out.truth[-1][0] == at  # the state at divergence is recorded
+    assert out.truth[-1].at_ns == at  # the state at divergence is recorded
     t_at = w.t_ns
     later = w.advance(T0 + 200 * MS)
     assert w.t_ns == t_at and later.truth == [] and later.odometry == []

@@ -98,10 +98,6 @@ def test_newest_hands_out_only_the_last_of_many() -> None:
     assert newest.drain() == []
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug: drain's fast path takes the last put's delivery time for the latest one",
-)
 def test_a_subscription_over_keys_of_different_latencies_never_hands_out_early() -> None:
     """A slow key's message put before a fast key's is not due when the fast one is."""
     clock = VirtualClock(0)

@@ -22,8 +22,8 @@ where something changes or is observed, in time order:
 - a robot beyond ``run.stop_radius_m`` or a non-finite value stops the world (``diverged``).
 
 At one instant the order is: integrate to it, record and sample, then switch inputs
-(staleness, then commands), so what is observed at ``t`` is the state under the inputs
-that acted before ``t``.
+(arrivals, staleness, then commands acting), so what is observed at ``t`` is the state
+under the inputs that acted before ``t``.
 """
 
 from __future__ import annotations
@@ -38,9 +38,9 @@ from numpy.typing import NDArray
 from delayfleet.dynamics import step
 from delayfleet.scenario import Scenario
 from delayfleet.wire import CmdMsg, OdomMsg
-from delayfleet.world.truth import EnergyPeak, divergence, initial_state, truth_message
+from delayfleet.world.truth import EnergyPeak, divergence, initial_state
 
-__all__ = ["WorldCore", "WorldEvent", "WorldOutput"]
+__all__ = ["TruthSample", "WorldCore", "WorldEvent", "WorldOutput"]
 
 Arr = NDArray[np.float64]
 NEVER = 2**63 - 1  # a deadline that never comes [ns]
@@ -56,6 +56,18 @@ class WorldEvent:
     detail: str
 
 
+@dataclass(frozen=True, slots=True)
+class TruthSample:
+    """Every robot's state at one record instant: z, x (N, 2) [m], [m/s] (the arrays are
+    the core's and are never modified in place), energy peaks since the previous record
+    (N,) [J/kg]."""
+
+    at_ns: int
+    z: Arr
+    x: Arr
+    peak: list[float]
+
+
 @dataclass
 class WorldOutput:
     """What one :meth:`WorldCore.advance` produced.
@@ -63,12 +75,12 @@ class WorldOutput:
     Attributes
     ----------
     odometry: odometry messages released by ``now`` (sample stamp, every robot's state).
-    truth: (at_ns, ``/world/truth`` record) on the record grid.
+    truth: ground-truth samples on the record grid (the ``/world/truth`` records).
     events: faults, recoveries, divergence.
     """
 
     odometry: list[OdomMsg] = field(default_factory=list)
-    truth: list[tuple[int, dict[str, object]]] = field(default_factory=list)
+    truth: list[TruthSample] = field(default_factory=list)
     events: list[WorldEvent] = field(default_factory=list)
 
 
@@ -93,7 +105,8 @@ class WorldCore:
         self.next_odom_ns = t0_ns
         self.odom_latency_ns = round(sc.world.odom_latency_s * 1e9)
         self._odom_out: deque[OdomMsg] = deque()  # sampled, not yet released
-        self._pending: list[tuple[int, int, int, tuple[float, float], float]] = []
+        self._arrivals: list[tuple[int, int, CmdMsg]] = []  # (receive time, seq, command)
+        self._pending: list[tuple[int, int, int, tuple[float, float], float]] = []  # to act
         self._seq = 0
         self.last_recv_ns: list[int | None] = [None] * self.n
         self.stale = [False] * self.n
@@ -104,15 +117,22 @@ class WorldCore:
         self.diverged: str | None = None
 
     # -- inputs
-    def receive(self, cmd: CmdMsg, recv_ns: int, out: WorldOutput) -> None:
-        """A command arrived at ``recv_ns``; it acts at its tick stamp + actuation delay."""
+    def receive(self, cmd: CmdMsg, recv_ns: int) -> None:
+        """A command arrived at ``recv_ns``; it is taken in time order by :meth:`advance`
+        (so a robot that went stale before it arrived is zeroed until then: after a stall
+        of the world, the stalled interval is integrated as it happened), and it acts at
+        its tick stamp + actuation delay."""
+        heapq.heappush(self._arrivals, (max(recv_ns, self.t_ns), self._seq, cmd))
+        self._seq += 1
+
+    def _arrive(self, recv_ns: int, cmd: CmdMsg, out: WorldOutput) -> None:
         i = cmd.robot
         self.last_recv_ns[i] = recv_ns
         self._deadline[i] = recv_ns + self.timeout_ns
         if self.stale[i]:
             self.stale[i] = False
             out.events.append(WorldEvent(recv_ns, "recovered", i, "commands resumed"))
-        act = max(cmd.stamp_ns + self.actuation_ns, recv_ns, self.t_ns)
+        act = max(cmd.stamp_ns + self.actuation_ns, recv_ns)
         heapq.heappush(self._pending, (act, self._seq, i, cmd.u, cmd.damping))
         self._seq += 1
 
@@ -143,6 +163,8 @@ class WorldCore:
             cands.append(self.next_odom_ns)
         if self._pending:
             cands.append(self._pending[0][0])
+        if self._arrivals:
+            cands.append(self._arrivals[0][0])
         cands.append(min(self._deadline))
         s = min(cands)
         return s if s > self.t_ns else self.t_ns
@@ -156,15 +178,15 @@ class WorldCore:
         why = divergence(self.z, self.x, self.stop_radius_m)
         if why is not None:
             self.diverged = why
-            out.truth.append((at_ns, self._truth(at_ns)))
+            out.truth.append(self._truth(at_ns))
             out.events.append(WorldEvent(at_ns, "diverged", None, why))
 
-    def _truth(self, at_ns: int) -> dict[str, object]:
-        return truth_message((at_ns - self.t0_ns) * 1e-9, self.z, self.x, self.peak.take(self.x))
+    def _truth(self, at_ns: int) -> TruthSample:
+        return TruthSample(at_ns, self.z, self.x, self.peak.take(self.x))
 
     def _observe(self, at_ns: int, out: WorldOutput, *, sample_now: bool) -> None:
         if at_ns >= self.next_record_ns:
-            out.truth.append((at_ns, self._truth(at_ns)))
+            out.truth.append(self._truth(at_ns))
             self.next_record_ns += self.record_period_ns
         if self.odom_period_ns and at_ns >= self.next_odom_ns:
             self._sample(at_ns)
@@ -181,6 +203,10 @@ class WorldCore:
         )
 
     def _switch(self, at_ns: int, out: WorldOutput) -> None:
+        # arrivals first: a command arriving exactly at the timeout is in time
+        while self._arrivals and self._arrivals[0][0] <= at_ns:
+            recv, _, cmd = heapq.heappop(self._arrivals)
+            self._arrive(recv, cmd, out)
         for i in range(self.n) if at_ns >= min(self._deadline) else ():
             if at_ns >= self._deadline[i]:
                 r = self.last_recv_ns[i]

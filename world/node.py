@@ -28,6 +28,7 @@ from delayfleet.scenario import Scenario
 from delayfleet.transport import Bus, Received
 from delayfleet.wire import CmdMsg, DiagMsg, LinkEventsMsg, StatsMsg, bus_decoder
 from delayfleet.world.core import WorldCore, WorldEvent, WorldOutput
+from delayfleet.world.truth import truth_message
 
 __all__ = ["Sink", "WorldNode"]
 
@@ -60,6 +61,8 @@ class WorldNode:
         self.sink = sink
         self.tally = LinkTally(build_links(scenario))
         self.diag_count = 0
+        self.steps = 0  # world steps taken by the driver (fleet)
+        self.late_steps = 0  # of which more than 1.5 periods after the previous one
         self.odom = bus.publisher(keys.odom)
         self.cmds = bus.subscribe(keys.cmd_all, bus_decoder(CmdMsg.decode, n, keys), topic="cmd/*")
         # diagnostics and link events feed the link tally even when nothing is recorded
@@ -83,19 +86,37 @@ class WorldNode:
         ]
         self.edges = [(e.i, e.j, e.d) for e in scenario.formation.edges]
 
+    def begin(self, t0_ns: int) -> None:
+        """Start the world at ``t0_ns`` (the fleet learns t0 after its node is declared)."""
+        self.core = WorldCore(self.scenario, t0_ns)
+        self.t0_ns = t0_ns
+
     # -- the step
     def step(self, now_ns: int) -> WorldOutput:
         """Take the commands that arrived, advance to ``now_ns``, publish, record."""
-        out = WorldOutput()
+        self.receive()
+        return self.advance(now_ns)
+
+    def receive(self) -> None:
+        """Hand the commands that arrived to the core (and record them)."""
         for r in self.cmds.drain():
-            self.core.receive(r.msg, r.recv_ns, out)
+            self.core.receive(r.msg, r.recv_ns)
             self._cmd(r)
-        self.core.advance(now_ns, out)
+
+    def record_late_commands(self) -> None:
+        """After the end: record the commands that still arrive, without applying them."""
+        for r in self.cmds.drain():
+            self._cmd(r)
+
+    def advance(self, now_ns: int) -> WorldOutput:
+        """Advance the core to ``now_ns``; publish the odometry it released; record."""
+        out = self.core.advance(now_ns)
         for o in out.odometry:
             self.odom.put(o)
         if self.sink is not None:
-            for at, truth in out.truth:
-                self.sink.write(channels.TRUTH, truth, at)
+            for ts in out.truth:
+                msg = truth_message(self.run_time_s(ts.at_ns), ts.z, ts.x, ts.peak)
+                self.sink.write(channels.TRUTH, msg, ts.at_ns)
             for e in out.events:
                 self.event(e)
         return out
@@ -107,12 +128,13 @@ class WorldNode:
                 handle(r)
 
     # -- records
-    def _t(self, at_ns: int) -> float:
+    def run_time_s(self, at_ns: int) -> float:
+        """Seconds since t0."""
         return (at_ns - self.t0_ns) * 1e-9
 
     def event(self, e: WorldEvent) -> None:
         if self.sink is not None:
-            rec = EventRecord(self._t(e.at_ns), e.kind, e.robot, e.detail)
+            rec = EventRecord(self.run_time_s(e.at_ns), e.kind, e.robot, e.detail)
             self.sink.write(channels.EVENTS, rec.to_json(), e.at_ns)
 
     def _cmd(self, r: Received[CmdMsg]) -> None:
@@ -120,7 +142,12 @@ class WorldNode:
             return
         m = r.msg
         rec = CommandRecord(
-            self._t(r.recv_ns), m.robot, m.tick, m.u, m.damping, (r.recv_ns - m.stamp_ns) * 1e-6
+            self.run_time_s(r.recv_ns),
+            m.robot,
+            m.tick,
+            m.u,
+            m.damping,
+            (r.recv_ns - m.stamp_ns) * 1e-6,
         )
         self.sink.write(channels.cmd_topic(m.robot), rec.to_json(), r.recv_ns, m.stamp_ns)
 
@@ -154,7 +181,7 @@ class WorldNode:
             self.tally.on_sent((src, dst), sched is None)
         if rows and self.sink is not None:
             rec = LinkEventsRecord(
-                self._t(rows[0][3]),
+                self.run_time_s(rows[0][3]),
                 r.msg.shard,
                 tuple([e[0] for e in rows]),
                 tuple([e[1] for e in rows]),
@@ -171,7 +198,7 @@ class WorldNode:
 
     def stats_record(self, m: StatsMsg, at_ns: int) -> None:
         if self.sink is not None:
-            rec = StatsRecord(self._t(at_ns), m.role, {"invalid": m.invalid, **m.counts})
+            rec = StatsRecord(self.run_time_s(at_ns), m.role, {"invalid": m.invalid, **m.counts})
             self.sink.write(channels.STATS, rec.to_json(), at_ns)
 
     def link_stats(self, at_ns: int) -> list[dict[str, object]]:
@@ -179,7 +206,7 @@ class WorldNode:
         stats = self.tally.summary()
         if self.sink is not None:
             links = tuple(LinkStat.validate(s, self.scenario.robots) for s in stats)
-            rec = LinkStatsRecord(self._t(at_ns), links)
+            rec = LinkStatsRecord(self.run_time_s(at_ns), links)
             self.sink.write(channels.LINK_STATS, rec.to_json(), at_ns)
         return stats
 

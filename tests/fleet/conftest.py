@@ -122,7 +122,9 @@ class Fleet:
                 if self._done:
                     raise AssertionError(
                         f"fleet {self.run_id} ended at run time {self._run_time_locked()} "
-                        f"before {t_s} s (error: {self.error!r})"
+                        f"before {t_s} s (error: {self.error!r}; "
+                        f"stop: {self.result.stop_reason if self.result else None}; "
+                        f"failures: {self.result.failures if self.result else None})"
                     )
                 left = deadline - time.monotonic()
                 if left <= 0:

@@ -344,3 +344,59 @@ def test_kill_minus_9_of_the_world_leaves_a_recoverable_log(
     assert sorted(log.diag) == list(range(6))
     report = analyze(log)
     assert report["recovered"] is True
+
+
+def _stop_for(pid: int, seconds: float) -> None:
+    """SIGSTOP a process, wait (a bounded sleep is the fault itself), SIGCONT it."""
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        time.sleep(seconds)
+    finally:
+        os.kill(pid, signal.SIGCONT)
+
+
+def test_an_agent_stopped_for_three_seconds_rejoins(tmp_path: Path, no_orphans: list[str]) -> None:
+    """SIGSTOP of one agent for 3 s (three times the liveliness lease): it must not take the
+    lease hiccup for a dead launcher. Its robot's input is zeroed meanwhile (fault), and its
+    commands resume (recovered) and go on to the end."""
+    sc = short("hexagon", "run.duration_s=10", "world.command_timeout_s=0.25")
+    fleet = Fleet(sc, tmp_path / "stop.mcap")
+    no_orphans.append(fleet.run_id)
+    fleet.start()
+    fleet.wait_run_time(2.0)
+    pid = pid_of(fleet.run_id, "--id", "3")
+    assert pid is not None
+    _stop_for(pid, 3.0)
+    res = fleet.join(120)
+    assert res.failures == [] and res.stop_reason == "end of run"
+    log = read_log(res.out)
+    marks = [(e["kind"], e["t"]) for e in log.events if e["robot"] == 3]
+    kinds = [k for k, _ in marks]
+    assert "fault" in kinds and "recovered" in kinds, log.events
+    t_fault = next(t for k, t in marks if k == "fault")
+    t_back = next(t for k, t in marks if k == "recovered" and t > t_fault)
+    assert t_back - t_fault > 2.0  # the stall, less the timeout, at least
+    assert log.diag[3].t[-1] > sc.run.duration_s - 1.0  # it kept ticking after the stall
+    assert log.diag[3].missed_ticks[-1] > 100  # and says it missed the slots (3 s at 50 Hz)
+
+
+def test_the_world_stopped_for_three_seconds_carries_on(
+    tmp_path: Path, no_orphans: list[str]
+) -> None:
+    """SIGSTOP of the world for 3 s: the run is not cut short; the world integrates the
+    stalled interval when it resumes and records a stall event."""
+    sc = short("hexagon", "run.duration_s=10")
+    fleet = Fleet(sc, tmp_path / "wstop.mcap")
+    no_orphans.append(fleet.run_id)
+    fleet.start()
+    fleet.wait_run_time(2.0)
+    pid = pid_of(fleet.run_id, "world")
+    assert pid is not None
+    _stop_for(pid, 3.0)
+    res = fleet.join(120)
+    assert res.failures == [] and res.stop_reason == "end of run"
+    log = read_log(res.out)
+    stalls = [e for e in log.events if e["kind"] == "stall"]
+    assert stalls and any("ms after the previous one" in e["detail"] for e in stalls)
+    assert log.truth.t[-1] == pytest.approx(sc.run.duration_s, abs=0.05)
+    assert np.all(np.isfinite(log.truth.z))
