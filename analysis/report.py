@@ -4,7 +4,8 @@
 turns a report into text; :func:`report_json` into one JSON object. Sections (every key
 is always present; a value is null when the log cannot tell, e.g. timing in a sim log)::
 
-    log, recovered, recovery_note
+    log, recovered, recovery_note, skipped ({topic: n}: log records that failed validation
+               against their record type and were left out; {} when none)
     run        name, mode, passivity, robots, edges, duration_s, configured_duration_s,
                seed, hold, solver, rate_hz, h0, version
     formation  final_rms_error_m, final_max_abs_error_m, tail_max_abs_error_m, converged,
@@ -299,6 +300,7 @@ def analyze(log: LogData) -> Report:
         "log": log.source,
         "recovered": log.recovered,
         "recovery_note": log.recovery_note,
+        "skipped": dict(log.skipped),
         "run": _run(log),
         "formation": {**asdict(form), "diverged_detail": diverged_detail},
         "passivity": {"h0": h0, **asdict(en)},

@@ -40,6 +40,45 @@ def test_round_trip_through_the_recorder() -> None:
     assert log.topics[channels.TRUTH] == 11
 
 
+def test_forged_records_with_wrongly_typed_fields_are_skipped_and_counted() -> None:
+    def write(rec: Recorder) -> None:
+        write_triangle(rec)
+        forged = {
+            channels.diag_topic(0): [
+                diag_msg(0, 99, 0.95, stale_neighbours=3),
+                diag_msg(0, 98, 0.96, neighbour_age_ms={"1": "old"}),
+                diag_msg(0, 97, 0.97, h="high"),
+                diag_msg(0, 96, 0.98, u_hat=[1.0]),
+                {**diag_msg(0, 95, 0.99), "tick": -4},
+            ],
+            channels.TRUTH: [{**truth_msg(0.55, TRIANGLE), "x": [[0.0, 0.0]]}],
+            channels.EVENTS: [{"t": 0.5, "kind": ["fault"], "robot": 1, "detail": ""}],
+            channels.DELIVERY.format(i=1): [{"t": 0.5, "robot": 1, "from": [0], "delay_ms": []}],
+            channels.LINK_EVENTS: [{"t": 0.1, "from": "0", "to": 1, "seq": 0}],
+            channels.STATS: [{"t": 1.0, "role": "world", "counters": {"invalid": "many"}}],
+            channels.LINK_STATS: [{"t": 1.0, "links": [{"from": 0, "to": "1"}]}],
+        }
+        for topic, msgs in forged.items():
+            for m in msgs:
+                rec.write(topic, m, T0_NS + 10**9)
+
+    log = read_stream(io.BytesIO(to_bytes(write)), "forged")
+    assert len(log.diag[0]) == 10  # the honest ticks only
+    assert log.skipped == {
+        channels.diag_topic(0): 5,
+        channels.DELIVERY.format(i=1): 1,
+        channels.EVENTS: 1,
+        channels.LINK_EVENTS: 1,
+        channels.LINK_STATS: 1,
+        channels.STATS: 1,
+        channels.TRUTH: 1,
+    }
+    r = analyze(log)
+    assert r["skipped"] == log.skipped
+    assert r["filter"]["stale_tick_fraction"] == 0.0
+    assert r["events"]["counts"] == {"start": 1}
+
+
 def test_null_values_come_back_as_nan() -> None:
     def write(rec: Recorder) -> None:
         rec.write(channels.RUN_INFO, run_info(), T0_NS)
