@@ -157,7 +157,7 @@ class AgentCore:
                 o.z[None, :],
                 o.x[None, :],
                 self.held_u[None, :],
-                np.array([self.damping + self.held_damping]),
+                self.damping + self.held_damping,
                 horizon_ns * 1e-9,
             )
             z, x = zp[0], xp[0]

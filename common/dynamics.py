@@ -46,19 +46,38 @@ def _phis(a: Arr, t: float) -> tuple[Arr, Arr, Arr]:
     return em1 + 1.0, phi1, phi2
 
 
-def step(z: Arr, x: Arr, u: Arr, damping: Arr, dt: float) -> tuple[Arr, Arr]:
+def _phis_scalar(a: float, t: float) -> tuple[float, float, float]:
+    """:func:`_phis` for one damping shared by every robot: the same operations on floats
+    (so the same results, bit for bit), without a dozen numpy calls on tiny arrays."""
+    at = a * t
+    em1 = math.expm1(-at)
+    phi1 = t * (1.0 - at / 2.0 + at * at / 6.0) if at < 1e-6 else -em1 / a
+    if at < 0.1:
+        series = 0.0
+        for coef in reversed(_PHI2_SERIES):
+            series = series * -at + coef
+        phi2 = t * t * series
+    else:
+        phi2 = (t - (-em1 / a)) / a
+    return em1 + 1.0, phi1, phi2
+
+
+def step(z: Arr, x: Arr, u: Arr, damping: Arr | float, dt: float) -> tuple[Arr, Arr]:
     """Advance every robot by dt [s] with its input held.
 
     Parameters
     ----------
     z, x, u: (N, 2) positions [m], velocities [m/s], held inputs [m/s^2].
-    damping: (N,) total damping a_i [1/s] (>= 0).
+    damping: (N,) total damping a_i [1/s] (>= 0), or one float for every robot.
     dt: step [s] (>= 0).
 
     Returns
     -------
     (z(dt), x(dt)), each (N, 2).
     """
+    if isinstance(damping, float):
+        d, p1, p2 = _phis_scalar(damping, dt)
+        return z + p1 * x + p2 * u, d * x + p1 * u
     decay, phi1, phi2 = _phis(damping, dt)
     x_new = decay[:, None] * x + phi1[:, None] * u
     z_new = z + phi1[:, None] * x + phi2[:, None] * u

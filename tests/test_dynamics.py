@@ -159,3 +159,15 @@ def test_divergence_reasons() -> None:
     assert divergence(z, x, 99.0) == "robot 1 is 100.0 m from the origin (> 99 m)"
     x[0, 1] = math.nan
     assert divergence(z, x, 200.0) == "robot 0 has a non-finite state"
+
+
+@pytest.mark.parametrize("a", [0.0, 1e-9, 0.5, 3.0, 250.0])
+@pytest.mark.parametrize("dt", [0.0, 1e-7, 0.001, 0.0333, 2.0])
+def test_one_shared_damping_gives_the_array_result_bit_for_bit(a: float, dt: float) -> None:
+    """The float fast path (every robot with the same damping) does the same float
+    operations as the array path: the results are identical, not merely close."""
+    rng = np.random.default_rng(7)
+    z, x, u = (rng.normal(size=(5, 2)) for _ in range(3))
+    fast = step(z, x, u, a, dt)
+    slow = step(z, x, u, np.full(5, a), dt)
+    assert np.array_equal(fast[0], slow[0]) and np.array_equal(fast[1], slow[1])

@@ -96,6 +96,7 @@ class WorldCore:
         self.damping = sc.robot.damping
         self.stop_radius_m = sc.run.stop_radius_m
         self.peak = EnergyPeak(self.x)
+        self._extra_damping = False  # whether any robot has extra damping (hold = split)
         self.actuation_ns = round(sc.control.actuation_delay_s * 1e9)
         self.timeout_ns = round(sc.world.command_timeout_s * 1e9)
         self.record_period_ns = round(1e9 / sc.world.record_hz)
@@ -170,9 +171,8 @@ class WorldCore:
         return s if s > self.t_ns else self.t_ns
 
     def _integrate_to(self, at_ns: int, out: WorldOutput) -> None:
-        self.z, self.x = step(
-            self.z, self.x, self.u, self.damping + self.extra, (at_ns - self.t_ns) * 1e-9
-        )
+        damping = self.damping + self.extra if self._extra_damping else self.damping
+        self.z, self.x = step(self.z, self.x, self.u, damping, (at_ns - self.t_ns) * 1e-9)
         self.t_ns = at_ns
         self.peak.update(self.x)
         why = divergence(self.z, self.x, self.stop_radius_m)
@@ -228,6 +228,7 @@ class WorldCore:
             if not self.stale[i]:
                 self.u[i] = u
                 self.extra[i] = damping
+                self._extra_damping = self._extra_damping or damping != 0.0
 
     # -- what the display shows
     def worst_edge_error_m(self, edges: list[tuple[int, int, float]]) -> float:
