@@ -151,7 +151,7 @@ def phase_offset_ns(scenario: Scenario, robot: int) -> int:
     """Tick phase of a robot within its control period [ns].
 
     ``spread`` (default): robot i ticks i/N of a period after robot 0, so the fleet does not
-    wake all at once (FACTS.md: a shared grid costs latency); ``aligned``: all at 0.
+    wake all at once (a shared grid costs latency: docs/facts.md); ``aligned``: all at 0.
     """
     if scenario.control.phase == "aligned":
         return 0

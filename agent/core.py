@@ -34,9 +34,11 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from delayfleet.agent.controller import Controller, diag_record, phase_offset_ns
+from delayfleet.agent.controller import Controller, ControlOutput, diag_record, phase_offset_ns
+from delayfleet.agent.filters import FilterOutput
 from delayfleet.agent.neighbours import NeighbourTable
 from delayfleet.dynamics import step
+from delayfleet.errors import SolverInputError
 from delayfleet.scenario import Scenario
 from delayfleet.wire import CmdMsg, DiagMsg, OdomMsg, StateMsg
 
@@ -162,8 +164,7 @@ class AgentCore:
             )
             z, x = zp[0], xp[0]
         view = self.table.view(now)
-        with np.errstate(all="ignore"):  # a non-finite result is answered just below
-            out = self.controller.step(z, x, view.z, view.d)
+        out = self._control(z, x, view.z, view.d)
         u0, u1 = float(out.u[0]), float(out.u[1])
         failed = not (math.isfinite(u0) and math.isfinite(u1) and math.isfinite(out.damping))
         if failed:  # never send what the world cannot integrate: a safe (zero) input
@@ -189,6 +190,19 @@ class AgentCore:
         self.deliveries = []
         self.ticks += 1
         return TickOutput(cmd, diag)
+
+    def _control(self, z: Vec, x: Vec, zn: Vec, d: Vec) -> ControlOutput:
+        """The controller's output; a non-finite one (an overflow) or inputs that the QP
+        refuses (non-finite after an overflow) come back as non-finite input, which
+        :meth:`decide` answers with zero input."""
+        with np.errstate(all="ignore"):
+            try:
+                return self.controller.step(z, x, zn, d)
+            except SolverInputError:
+                nan = np.full(2, math.nan)
+                f = FilterOutput(nan, math.nan, math.nan, "infeasible", "invalid_input", 0, 0)
+                e = 0.5 * float(x @ x)
+                return ControlOutput(nan, nan, math.nan, math.nan, e, f, int(zn.shape[0]))
 
     def tick(self, now: int) -> tuple[StateMsg | None, TickOutput | None]:
         """:meth:`state` then :meth:`decide` (the fleet's order)."""

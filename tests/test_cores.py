@@ -139,15 +139,24 @@ def test_agent_ignores_states_of_robots_that_are_not_neighbours_and_measures_del
     assert again is not None and again.diag.deliveries == ()  # reported once
 
 
-def test_a_non_finite_control_output_becomes_zero_input() -> None:
-    core = AgentCore(tri(control={"passivity": "none"}), 0, T0)
+@pytest.mark.parametrize(
+    ("passivity", "solver"),
+    [("none", "piqp"), ("qp2", "piqp"), ("qp1", "closed_form"), ("dtcbf", "piqp")],
+)
+def test_a_non_finite_control_output_becomes_zero_input(passivity: str, solver: str) -> None:
+    """An implausible neighbour state overflows the law: whatever the filter does with an
+    infinite u_hat (PIQP refuses non-finite input), the robot gets zero input."""
+    core = AgentCore(tri(control={"passivity": passivity, "solver": solver}), 0, T0)
     core.on_odometry(odom(T0, (0.0, 0.0), (0.0, 0.0)))
     core.on_neighbour(StateMsg(1, 0, T0, (1e200, 1e200), (0.0, 0.0)), T0)  # overflows the law
     out = core.decide(T0)
     assert out is not None
     assert out.cmd.u == (0.0, 0.0) and out.cmd.damping == 0.0
-    assert out.diag.fields["status"] == "numerical_failure"
-    assert core.numerical_failures == 1
+    if solver == "closed_form":  # the closed forms answer an overflow themselves: zero input
+        assert out.diag.fields["status"] == "infeasible"
+    else:
+        assert out.diag.fields["status"] == "numerical_failure"
+        assert core.numerical_failures == 1
 
 
 def test_same_inputs_give_the_same_outputs() -> None:

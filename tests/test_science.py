@@ -1,6 +1,6 @@
 """The science: the energy identity, and the planning facts on scenarios/hexagon.toml.
 
-Reproduced here (DESIGN.md, "Facts established while planning"), on seeds 0, 1, 2 of the
+Reproduced here (the facts established while planning this project), on seeds 0, 1, 2 of the
 bundled hexagon (K6, U[0, 333] ms per directed link, a = 0.5, h0 = 0.02, 60 s):
 
 - without a filter ("none") the nominal law diverges (finite-time blow-up);

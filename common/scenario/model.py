@@ -418,17 +418,19 @@ class ControlConfig:
     )
     predict_state: bool = key(
         False,
-        doc="fleet only: each tick, predict the own state at the moment the command will act "
+        doc="each tick, predict the own state at the instant the command will act "
         "(odometry age + `actuation_delay_s`) under the last command, exactly, and control "
-        "from that",
+        "from that (simulator and fleet)",
     )
     actuation_delay_s: float = key(
         0.0,
         lo=0.0,
         hi=1.0,
         unit="s",
-        doc="the expected delay from a tick to its command acting on the robot "
-        "(used by `predict_state`)",
+        doc="a command acts this long after its tick: the world holds it until tick + delay "
+        "(or applies it on arrival if that is later); `predict_state` integrates over it. "
+        "In a fleet, set it above the transport latency (about 1 ms on one host) to make "
+        "actuation deterministic",
     )
 
     @property
@@ -443,8 +445,8 @@ class WorldConfig:
         lo=1.0,
         hi=100_000.0,
         unit="Hz",
-        doc="world integration step of the fleet (the simulator applies commands at their "
-        "exact instants)",
+        doc="step of the fleet's world process (it integrates exactly over each step, split "
+        "at every instant a command acts or goes stale; the simulator has no step)",
     )
     record_hz: float = key(
         100.0, lo=0.1, hi=100_000.0, unit="Hz", doc="ground-truth records; <= world.rate_hz"
@@ -455,7 +457,8 @@ class WorldConfig:
         lo_open=True,
         hi=3600.0,
         unit="s",
-        doc="a robot whose commands are older gets zero input and a fault event",
+        doc="a robot whose newest command is older gets zero input from exactly then on, "
+        "and a fault event (simulator and fleet)",
     )
     odom_rate_hz: float = key(
         0.0,
