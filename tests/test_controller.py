@@ -14,8 +14,8 @@ from numpy.typing import NDArray
 from delayfleet.agent.controller import Controller, diag_message, phase_offset_ns
 from delayfleet.agent.filters import solve_passivity
 from delayfleet.agent.law import nominal_input
-from delayfleet.scenario import ControlConfig
 from delayfleet.dynamics import step
+from delayfleet.scenario import ControlConfig
 from tests.conftest import hexagon
 
 Arr = NDArray[np.float64]

@@ -27,9 +27,9 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
+from delayfleet.dynamics import step
 from delayfleet.launch.sim import SimResult, simulate
 from delayfleet.scenario import Scenario
-from delayfleet.dynamics import step
 from delayfleet.world.recorder import Recorder
 from tests.conftest import Log, edge_errors, hexagon, read_log, run_recorded
 
