@@ -14,7 +14,7 @@ from delayfleet.netem.core import RelayCore
 from delayfleet.netem.links import LinkModel
 from delayfleet.scenario import DelaySpec, JitterSpec, LinkSpec, Scenario, parse_scenario
 from delayfleet.wire import CmdMsg, StateMsg
-from delayfleet.world.core import WorldCore, WorldOutput
+from delayfleet.world.core import WorldCore, WorldEvent, WorldOutput
 from tests.conftest import triangle_data
 
 MS = 1_000_000
@@ -329,6 +329,132 @@ def test_exactly_at_the_stop_radius_is_not_divergence() -> None:
     assert w.diverged is None
 
 
+def test_whole_second_settings_land_on_exact_nanoseconds() -> None:
+    """Delays, timeout and periods of whole seconds are exact integers of ns (no drift)."""
+    s = 1_000_000_000
+    _sc, w = world(
+        control={"actuation_delay_s": 1.0},
+        world={
+            "command_timeout_s": 2.0,
+            "record_hz": 1.0,
+            "odom_rate_hz": 1.0,
+            "odom_latency_s": 1.0,
+        },
+    )
+    w.receive(cmd(0, T0, (1.0, 0.0)), T0)
+    out = w.advance(T0 + s - 1)
+    assert w.x[0].tolist() == [0.0, 0.0]  # not acting yet
+    assert [o.stamp_ns for o in out.odometry] == []  # the T0 sample is 1 s late
+    w.advance(T0 + 2 * s, out)
+    assert [t.at_ns for t in out.truth] == [T0, T0 + s, T0 + 2 * s]
+    assert [o.stamp_ns for o in out.odometry] == [T0, T0 + s]
+    # it acts at exactly T0 + 1 s: 1 s of the held input by T0 + 2 s
+    assert w.x[0, 0] == pytest.approx((1 - np.exp(-0.5)) / 0.5, rel=1e-12)
+    assert [(e.kind, e.robot, e.at_ns) for e in out.events] == [
+        ("fault", i, T0 + 2 * s) for i in range(3)
+    ]
+    assert "last command 2000 ms ago" in out.events[0].detail
+
+
+def test_an_odometry_rate_below_one_hertz_is_a_rate_not_every_advance() -> None:
+    _sc, w = world(world={"odom_rate_hz": 0.5})
+    stamps = [o.stamp_ns - T0 for t in (0, 1, 2, 3) for o in w.advance(T0 + t * 10**9).odometry]
+    assert stamps == [0, 2 * 10**9]
+
+
+def test_with_an_odometry_rate_samples_are_only_on_its_grid() -> None:
+    _sc, w = world(world={"odom_rate_hz": 500.0})
+    out = w.advance(T0 + 3 * MS)  # ends between two samples: no extra sample at the end
+    assert [o.stamp_ns - T0 for o in out.odometry] == [0, 2 * MS]
+    assert [o.stamp_ns - T0 for o in w.advance(T0 + 4 * MS).odometry] == [4 * MS]
+
+
+def test_without_an_odometry_rate_one_advance_over_record_instants_samples_once() -> None:
+    _sc, w = world()  # records every 10 ms
+    w.advance(T0)
+    out = w.advance(T0 + 25 * MS)
+    assert [t.at_ns - T0 for t in out.truth] == [10 * MS, 20 * MS]
+    assert [o.stamp_ns - T0 for o in out.odometry] == [25 * MS]
+
+
+def test_odometry_numbers_its_samples_and_carries_the_state_at_the_sample() -> None:
+    sc, w = world(start={"velocities": [[0.1, 0.0], [0.0, -0.2], [0.3, 0.4]]})
+    outs = [w.advance(T0 + t * MS).odometry for t in (0, 4)]
+    (first,), (second,) = outs
+    assert (first.step, second.step) == (1, 2) and w.samples == 2
+    assert first.z == tuple(np.ravel(sc.start.positions).tolist())
+    assert first.x == (0.1, 0.0, 0.0, -0.2, 0.3, 0.4)
+    assert second.z == tuple(w.z.ravel().tolist()) and second.x == tuple(w.x.ravel().tolist())
+    assert second.x != first.x  # damped over the 4 ms
+
+
+def test_truth_samples_carry_the_state_and_the_energy_peak_since_the_last_record() -> None:
+    v = [[0.1, 0.0], [0.0, -0.2], [0.3, 0.4]]
+    sc, w = world(start={"velocities": v})
+    first, second = w.advance(T0 + 10 * MS).truth
+    assert first.at_ns == T0 and first.z.tolist() == [list(p) for p in sc.start.positions]
+    assert first.x.tolist() == v
+    assert first.peak == pytest.approx([0.005, 0.02, 0.125], rel=1e-12)  # |x|^2 / 2 at rest
+    assert second.at_ns == T0 + 10 * MS
+    np.testing.assert_array_equal(second.z, w.z)
+    np.testing.assert_array_equal(second.x, w.x)
+    # no input: |x| only decays, so the peak since the previous record is at its start
+    assert second.peak == pytest.approx([0.005, 0.02, 0.125], rel=1e-12)
+
+
+def test_a_commands_damping_adds_to_the_robots_damping() -> None:
+    _sc, w = world(start={"velocities": [[1.0, 0.0], [0.0, 0.0], [0.0, 0.0]]})
+    w.receive(cmd(0, T0, (0.0, 0.0), 0.7), T0)
+    w.advance(T0 + 10 * MS)
+    assert w.x[0, 0] == pytest.approx(np.exp(-(0.5 + 0.7) * 0.01), rel=1e-12)
+
+
+def test_of_two_commands_acting_at_one_instant_the_later_received_holds() -> None:
+    _sc, w = world(control={"actuation_delay_s": 0.005})
+    w.receive(cmd(0, T0, (0.5, 0.0)), T0 + MS)
+    w.receive(cmd(0, T0, (0.1, 0.0)), T0 + 2 * MS)  # the same tick stamp: acts with it
+    w.receive(cmd(1, T0, (0.2, 0.0)), T0 + 2 * MS)  # and others at the same instant
+    w.receive(cmd(2, T0, (0.3, 0.0)), T0 + 2 * MS)
+    w.advance(T0 + 10 * MS)
+    assert w.u[:, 0].tolist() == [0.1, 0.2, 0.3]
+
+
+def test_fault_and_recovery_events_say_what_happened() -> None:
+    _sc, w = world(world={"command_timeout_s": 0.05})
+    out = w.advance(T0 + 50 * MS)
+    assert out.events[0] == WorldEvent(
+        T0 + 50 * MS, "fault", 0, "commands stale (no command yet): input zeroed"
+    )
+    assert w.stale == [True, True, True]
+    w.receive(cmd(0, T0 + 60 * MS, (0.0, 0.0)), T0 + 60 * MS)
+    out = w.advance(T0 + 70 * MS)
+    assert out.events == [WorldEvent(T0 + 60 * MS, "recovered", 0, "commands resumed")]
+    assert w.stale == [False, True, True]
+
+
+def test_divergence_is_an_event_with_its_reason() -> None:
+    sc = tri(
+        run={"stop_radius_m": 2.0},
+        start={
+            "positions": [[0.0, 1.0], [-1.0, -0.5], [1.0, -0.4]],
+            "velocities": [[0.0, 0.0], [0.0, 0.0], [50.0, 0.0]],
+        },
+    )
+    w = WorldCore(sc, T0)
+    out = w.advance(T0 + 100 * MS)
+    (event,) = out.events
+    assert event.kind == "diverged" and event.robot is None
+    assert event.detail == w.diverged and "robot 2" in event.detail
+
+
+def test_worst_edge_error_is_the_largest_absolute_length_error() -> None:
+    _sc, w = world(start={"positions": [[0.0, 0.0], [3.0, 4.0], [0.0, 1.0]]})
+    assert w.worst_edge_error_m([(0, 1, 5.0)]) == 0.0
+    assert w.worst_edge_error_m([(0, 1, 4.5), (0, 2, 1.25)]) == pytest.approx(0.5)
+    assert w.worst_edge_error_m([(0, 1, 5.0), (1, 0, 6.0), (0, 2, 1.0)]) == pytest.approx(1.0)
+    assert w.worst_edge_error_m([]) == 0.0
+
+
 # ----------------------------------------------------------------------------- relay core
 
 
@@ -361,3 +487,25 @@ def test_relay_at_the_end_records_what_never_left_as_sent_not_lost() -> None:
     core.offer(0, T0, "a")
     assert core.abandon_pending() == 1 and core.pending == 0
     assert core.take_events() == ((0, 1, 0, T0, T0 + 100 * MS, None),)
+
+
+def test_relay_on_time_records_each_release_at_its_scheduled_instant() -> None:
+    core: RelayCore[str] = RelayCore({(0, 1): link(10.0)})
+    core.offer(0, T0, "a")
+    (rel,) = core.due(T0 + 25 * MS, on_time=True)  # a virtual clock delivers it on time
+    assert rel.scheduled_ns == T0 + 10 * MS
+    assert core.take_events() == ((0, 1, 0, T0, T0 + 10 * MS, T0 + 10 * MS),)
+
+
+def test_relay_ignores_a_sender_it_owns_no_link_of() -> None:
+    core: RelayCore[str] = RelayCore({(0, 1): link(10.0)})
+    core.offer(2, T0, "a")
+    assert core.pending == 0 and core.take_events() == () and core.next_release_ns is None
+
+
+def test_relay_at_the_end_abandons_whatever_the_schedule() -> None:
+    core: RelayCore[str] = RelayCore({(0, 1): link(0.0)})
+    last = 2**63 - 1  # the latest int64 instant
+    core.offer(0, last, "a")
+    assert core.abandon_pending() == 1
+    assert core.take_events() == ((0, 1, 0, last, last, None),)
