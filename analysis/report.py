@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Mapping
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -41,8 +42,19 @@ import numpy as np
 
 from delayfleet.analysis import metrics as M
 from delayfleet.analysis.reader import LogData, read_log
+from delayfleet.channels import RUN_INFO
+from delayfleet.errors import LogError, ScenarioError
+from delayfleet.scenario import Scenario, parse_scenario
 
-__all__ = ["Report", "analyze", "analyze_log", "edges_of", "format_summary", "report_json"]
+__all__ = [
+    "Report",
+    "analyze",
+    "analyze_log",
+    "edges_of",
+    "format_summary",
+    "report_json",
+    "scenario_of",
+]
 
 Report = dict[str, Any]
 
@@ -67,21 +79,26 @@ def _plain(obj: Any) -> Any:
     return obj
 
 
-def _get(d: Any, *keys: str) -> Any:
-    for k in keys:
-        if not isinstance(d, dict):
-            return None
-        d = d.get(k)
-    return d
+def scenario_of(log: LogData) -> Scenario:
+    """The log's scenario (``/run/info``), parsed into the typed model.
+
+    Raises
+    ------
+    LogError: the log's scenario does not parse (every issue is listed).
+    """
+    try:
+        return parse_scenario(log.scenario, f"{log.source} {RUN_INFO} scenario")
+    except ScenarioError as exc:
+        raise LogError(f"{log.source}: the log's scenario does not parse: {exc}") from None
 
 
-def edges_of(scenario: dict[str, Any]) -> tuple[M.I64, M.I64, M.F64]:
-    """Formation edges ``[[i, j, d], ...]`` of a scenario dict as (E,) arrays i, j, d [m]."""
-    raw = _get(scenario, "formation", "edges")
-    rows = [e for e in raw if isinstance(e, list) and len(e) == 3] if isinstance(raw, list) else []
-    i = np.array([int(e[0]) for e in rows], dtype=np.int64)
-    j = np.array([int(e[1]) for e in rows], dtype=np.int64)
-    d = np.array([float(e[2]) for e in rows], dtype=np.float64)
+def edges_of(scenario: Scenario | Mapping[str, Any]) -> tuple[M.I64, M.I64, M.F64]:
+    """Formation edges of a scenario (or of its dict form) as (E,) arrays i, j, d [m]."""
+    sc = scenario if isinstance(scenario, Scenario) else parse_scenario(scenario)
+    edges = sc.formation.edges
+    i = np.array([e.i for e in edges], dtype=np.int64)
+    j = np.array([e.j for e in edges], dtype=np.int64)
+    d = np.array([e.d for e in edges], dtype=np.float64)
     return i, j, d
 
 
@@ -91,23 +108,22 @@ def _dist(dist: M.Distribution) -> dict[str, Any] | None:
     return {"mean": dist.mean, "p50": dist.p50, "p99": dist.p99, "max": dist.max}
 
 
-def _run(log: LogData) -> dict[str, Any]:
-    sc = log.scenario
+def _run(log: LogData, sc: Scenario) -> dict[str, Any]:
     t = log.truth.t
-    i, _, _ = edges_of(sc)
+    c = sc.control
     return {
-        "name": _get(sc, "run", "name"),
+        "name": sc.run.name,
         "mode": log.info.get("mode"),
-        "passivity": _get(sc, "control", "passivity"),
+        "passivity": c.passivity,
         "robots": log.robots,
-        "edges": int(i.shape[0]),
+        "edges": len(sc.formation.edges),
         "duration_s": float(t[-1] - t[0]) if t.size else 0.0,
-        "configured_duration_s": _get(sc, "run", "duration_s"),
-        "seed": _get(sc, "run", "seed"),
-        "hold": _get(sc, "control", "hold"),
-        "solver": _get(sc, "control", "solver"),
-        "rate_hz": _get(sc, "control", "rate_hz"),
-        "h0": _get(sc, "control", "h0"),
+        "configured_duration_s": sc.run.duration_s,
+        "seed": sc.run.seed,
+        "hold": c.hold,
+        "solver": c.solver,
+        "rate_hz": c.rate_hz,
+        "h0": c.h0,
         "version": log.info.get("version"),
     }
 
@@ -281,13 +297,13 @@ def _messages(log: LogData) -> dict[str, Any]:
 
 def analyze(log: LogData) -> Report:
     """The report of a log that has been read (pure: no I/O). See the module docstring."""
-    sc = log.scenario
+    sc = scenario_of(log)
     truth = log.truth
     events, diverged_detail = _events(log)
     i, j, d = edges_of(sc)
     form = M.formation_metrics(truth.t, truth.z, i, j, d, diverged_detail is not None)
-    h0 = _get(sc, "control", "h0")
-    h0f = float(h0) if isinstance(h0, int | float) else 0.0
+    h0 = sc.control.h0
+    h0f = float(h0)
     energy0 = truth.energy[0] if truth.t.size else np.zeros(truth.robots)
     en = M.energy_metrics(
         truth.t, truth.energy_peak, energy0, h0f, [dg.h for dg in log.diag.values()]
@@ -301,7 +317,7 @@ def analyze(log: LogData) -> Report:
         "recovered": log.recovered,
         "recovery_note": log.recovery_note,
         "skipped": dict(log.skipped),
-        "run": _run(log),
+        "run": _run(log, sc),
         "formation": {**asdict(form), "diverged_detail": diverged_detail},
         "passivity": {"h0": h0, **asdict(en)},
         "qp": {
@@ -328,7 +344,8 @@ def analyze_log(path: str | Path) -> Report:
 
     Raises
     ------
-    LogError: the file is missing, not MCAP, or lacks ``/run/info`` or ``/world/truth``.
+    LogError: the file is missing, not MCAP, lacks ``/run/info`` or ``/world/truth``, or
+        its scenario does not parse.
     """
     return analyze(read_log(path))
 

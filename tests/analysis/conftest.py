@@ -12,7 +12,7 @@ import pytest
 
 from delayfleet import channels
 from delayfleet.launch.sim import simulate
-from delayfleet.scenario import load_scenario
+from delayfleet.scenario import load_scenario, parse_scenario
 from delayfleet.world.recorder import Recorder
 
 T0_NS = 1_000_000_000_000
@@ -46,11 +46,17 @@ def run_info(
         "mode": mode,
         "version": "test",
         "t0_ns": T0_NS,
-        "scenario": {
-            "run": {"name": "tri", "duration_s": 1.0, "seed": 7},
-            "formation": {"edges": TRIANGLE_EDGES if edges is None else edges},
-            "control": {"passivity": "dtcbf", "h0": h0, "rate_hz": 10.0},
-        },
+        "scenario": parse_scenario(
+            {
+                "run": {"name": "tri", "duration_s": 1.0, "seed": 7},
+                "formation": {
+                    "points": TRIANGLE.tolist(),
+                    "edges": TRIANGLE_EDGES if edges is None else edges,
+                },
+                "start": {"positions": TRIANGLE.tolist()},
+                "control": {"passivity": "dtcbf", "h0": h0, "rate_hz": 10.0},
+            }
+        ).to_dict(),
         "links": [
             {
                 "from": s,

@@ -33,8 +33,8 @@ def test_a_triangle_at_its_target_reports_zero_error_and_convergence() -> None:
         "duration_s": pytest.approx(1.0),
         "configured_duration_s": 1.0,
         "seed": 7,
-        "hold": None,
-        "solver": None,
+        "hold": "applied",  # defaults of the typed scenario, which the log's scenario resolves to
+        "solver": "piqp",
         "rate_hz": 10.0,
         "h0": 0.02,
         "version": "test",
