@@ -13,7 +13,7 @@ from delayfleet.dynamics import step
 from delayfleet.netem.core import RelayCore
 from delayfleet.netem.links import LinkModel
 from delayfleet.scenario import DelaySpec, JitterSpec, LinkSpec, Scenario, parse_scenario
-from delayfleet.wire import CmdMsg, StateMsg
+from delayfleet.wire import CmdMsg, OdomMsg, StateMsg
 from delayfleet.world.core import WorldCore, WorldEvent, WorldOutput
 from tests.conftest import triangle_data
 
@@ -76,6 +76,30 @@ def test_agent_keeps_the_newest_odometry() -> None:
     core.on_odometry(odom(T0, (1.0, 0.0), (0.0, 0.0)))
     core.on_odometry(odom(T0 - MS, (2.0, 0.0), (0.0, 0.0)))  # older: ignored
     assert core.odometry is not None and core.odometry.z[0] == 1.0
+
+
+def test_odometry_of_a_world_message_is_the_robots_own_part() -> None:
+    msg = OdomMsg(T0, 3, (0.0, 1.0, -1.0, -0.5, 1.0, -0.4), (0.1, 0.2, 0.3, 0.4, 0.5, 0.6))
+    o = Odometry.of(msg, 1)
+    assert o.stamp_ns == T0
+    assert o.z.tolist() == [-1.0, -0.5] and o.x.tolist() == [0.3, 0.4]
+    assert o.z.dtype == np.float64 and o.x.dtype == np.float64
+    assert Odometry.of(msg, 2).x.tolist() == [0.5, 0.6]
+
+
+def test_diagnostics_give_each_neighbours_age_and_the_stale_ones() -> None:
+    core = AgentCore(tri(control={"neighbour_timeout_s": 0.05}), 0, T0)
+    core.on_odometry(odom(T0, (0.0, 1.0), (0.0, 0.0)))
+    core.on_neighbour(StateMsg(1, 0, T0 - 60 * MS, (-1.0, -0.5), (0.0, 0.0)), T0)
+    core.on_neighbour(StateMsg(2, 0, T0 - 20 * MS, (1.0, -0.4), (0.0, 0.0)), T0)
+    out = core.decide(T0)
+    assert out is not None
+    rec = out.diag.record
+    assert rec.neighbour_age_ms is not None
+    assert sorted(rec.neighbour_age_ms) == [1, 2]
+    assert rec.neighbour_age_ms[1] == pytest.approx(60.0)
+    assert rec.neighbour_age_ms[2] == pytest.approx(20.0)
+    assert rec.stale_neighbours == (1,) and rec.neighbours == 1  # the stale one is left out
 
 
 def _held(sc: Scenario, predict: bool) -> tuple[AgentCore, np.ndarray, float]:
@@ -448,7 +472,7 @@ def test_divergence_is_an_event_with_its_reason() -> None:
 
 
 def test_worst_edge_error_is_the_largest_absolute_length_error() -> None:
-    _sc, w = world(start={"positions": [[0.0, 0.0], [3.0, 4.0], [0.0, 1.0]]})
+    _sc, w = world(start={"positions": [[1.0, 1.0], [4.0, 5.0], [1.0, 2.0]]})
     assert w.worst_edge_error_m([(0, 1, 5.0)]) == 0.0
     assert w.worst_edge_error_m([(0, 1, 4.5), (0, 2, 1.25)]) == pytest.approx(0.5)
     assert w.worst_edge_error_m([(0, 1, 5.0), (1, 0, 6.0), (0, 2, 1.0)]) == pytest.approx(1.0)
@@ -501,6 +525,7 @@ def test_relay_ignores_a_sender_it_owns_no_link_of() -> None:
     core: RelayCore[str] = RelayCore({(0, 1): link(10.0)})
     core.offer(2, T0, "a")
     assert core.pending == 0 and core.take_events() == () and core.next_release_ns is None
+    assert list(core.links) == [(0, 1)]  # the relay node declares a publisher per link
 
 
 def test_relay_at_the_end_abandons_whatever_the_schedule() -> None:

@@ -126,6 +126,25 @@ def test_a_subscription_declared_later_gets_only_later_puts_and_close_ends_deliv
     assert first.drain() == [] and second.drain() == []
 
 
+def test_a_publisher_follows_subscriptions_declared_and_closed_after_it() -> None:
+    clock = VirtualClock(0)
+    bus = MemoryBus(clock)
+    pub = bus.publisher("k")  # declared once, as the nodes do
+    first = bus.subscribe("k", _never, topic="k")
+    pub.put(1)
+    second = bus.subscribe("k", _never, topic="k")
+    pub.put(2)
+    assert [r.msg for r in first.drain()] == [1, 2]
+    assert [r.msg for r in second.drain()] == [2]
+    bus.close()
+    pub.put(3)
+    assert first.drain() == [] and second.drain() == []
+    third = bus.subscribe("k", _never, topic="k")
+    pub.put(4)
+    assert [r.msg for r in third.drain()] == [4]
+    assert first.drain() == [] and second.drain() == []
+
+
 class _StoppedRole:
     """A role asked to stop before the first world step (no router needed)."""
 
