@@ -12,8 +12,9 @@ process on one host (across hosts: synchronize the clocks, e.g. with chrony/PTP)
 from __future__ import annotations
 
 import math
+import re
 import threading
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -35,11 +36,17 @@ __all__ = [
     "StateMsg",
     "StatsMsg",
     "StopMsg",
+    "bus_decoder",
+    "stats_decoder",
 ]
 
 WIRE_VERSION = 1
 MAX_MESSAGE_BYTES = 1 << 20  # 1 MiB; the largest honest message (odom of 10k robots) is < 400 kB
 _I64 = 1 << 63
+MAX_COUNTERS = 32  # counters of each kind a StatsMsg may carry
+_ROLE = re.compile(r"(world|launcher|agent|netem)(?:/(\d{1,6}))?")
+_TOPIC = re.compile(r"[a-z_]{1,24}(?:/(?:[a-z_]{1,24}|\*\*?)){0,3}")  # a topic pattern
+_COUNT = re.compile(r"[a-z_]{1,32}")
 
 
 def pack(d: Mapping[str, Any]) -> bytes:
@@ -218,11 +225,15 @@ class DiagMsg:
     stamp_ns: int
     record: DiagRecord
     deliveries: tuple[tuple[int, float], ...] = field(default=())
+    # the JSON form as it crossed the wire, once every field of it was validated: the
+    # recorder writes it as it is instead of encoding the record again (the world's
+    # hot path: one diagnostics message per robot and tick)
+    wire_json: dict[str, Any] | None = field(default=None, compare=False, repr=False)
 
     @property
     def fields(self) -> dict[str, Any]:
         """The record as it is written to the log."""
-        return self.record.to_json()
+        return self.wire_json if self.wire_json is not None else self.record.to_json()
 
     def encode(self) -> bytes:
         return pack(
@@ -253,7 +264,7 @@ class DiagMsg:
                 raise WireError("deliveries: expected [from, delay_ms] pairs")
             pair = {"from": p[0], "delay_ms": p[1]}
             deliveries.append((_robot(pair, "from", robots), _float(pair, "delay_ms")))
-        return cls(robot, _int(d, "stamp_ns", 0), record, tuple(deliveries))
+        return cls(robot, _int(d, "stamp_ns", 0), record, tuple(deliveries), fields)
 
 
 LinkEvent = tuple[
@@ -303,15 +314,25 @@ class StatsMsg:
 
     @classmethod
     def decode(cls, data: bytes, robots: int) -> StatsMsg:
-        del robots
+        """Counter names are not the sender's to choose freely: a role is ``world``,
+        ``launcher``, ``agent/<i>`` (a known robot) or ``netem/<k>``; ``invalid`` is keyed
+        by topic patterns (``cmd/*``, ``link/*/*``, ``ctl/start``: lower-case words and
+        ``*``), ``counts`` by lower-case names; at most :data:`MAX_COUNTERS` of each."""
         d = unpack(data, "stats")
+        role = _str(d, "role", 64)
+        m = _ROLE.fullmatch(role)
+        if m is None or (m.group(1) == "agent" and int(m.group(2)) >= robots):
+            raise WireError(f"role: {role[:64]!r} is not a role of this run")
         out: list[dict[str, int]] = []
-        for key in ("invalid", "counts"):
-            m = d.get(key)
-            if not isinstance(m, dict) or len(m) > 256:
-                raise WireError(f"{key}: expected a map")
-            out.append({str(k)[:128]: _int(m, k, 0) for k in m})
-        return cls(_str(d, "role", 64), out[0], out[1])
+        for key, pattern in (("invalid", _TOPIC), ("counts", _COUNT)):
+            raw = d.get(key)
+            if not isinstance(raw, dict) or len(raw) > MAX_COUNTERS:
+                raise WireError(f"{key}: expected a map of at most {MAX_COUNTERS} counters")
+            for k in raw:
+                if not isinstance(k, str) or pattern.fullmatch(k) is None:
+                    raise WireError(f"{key}: counter name {str(k)[:64]!r} is not allowed")
+            out.append({k: _int(raw, k, 0) for k in raw})
+        return cls(role, out[0], out[1])
 
 
 @dataclass(frozen=True)
@@ -394,17 +415,37 @@ class Counters:
             return StatsMsg(role, dict(self.invalid), dict(self.counts))
 
 
-def bus_decoder(decode: Any, robots: int, keys: Any = None) -> Any:
+def bus_decoder(
+    decode: Any, robots: int, keys: Any = None, check: Callable[[Any], None] | None = None
+) -> Any:
     """A bus decoder ``(key, payload) -> message`` from a ``Msg.decode(data, robots)``.
 
     With ``keys`` (a :class:`~delayfleet.keys.Keys`), the message must name the robot of
     its key (``cmd/3`` carries robot 3): a peer cannot speak for another robot's key.
+    With ``check``, the decoded message must pass it (``check(msg)`` raises WireError,
+    e.g. :class:`~delayfleet.plausibility.Implausible`, else it is dropped): the
+    plausibility bounds of :mod:`delayfleet.plausibility`. Only the fleet's bus decodes,
+    so the simulator never pays for either.
     """
 
     def dec(key: str, data: bytes) -> Any:
         msg = decode(data, robots)
         if keys is not None and msg.robot != keys.index(key, 1):
             raise WireError(f"robot {msg.robot} on key {key}")
+        if check is not None:
+            check(msg)
+        return msg
+
+    return dec
+
+
+def stats_decoder(robots: int, keys: Any) -> Any:
+    """The decoder of ``stats/<role>``: the message's role must be its key's."""
+
+    def dec(key: str, data: bytes) -> StatsMsg:
+        msg = StatsMsg.decode(data, robots)
+        if key != keys.stats(msg.role):
+            raise WireError(f"role {msg.role} on key {key}")
         return msg
 
     return dec

@@ -10,11 +10,13 @@ with their neighbour deliveries, link events, counters), in the formats of
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any, Protocol
 
 from delayfleet import channels
 from delayfleet.keys import Keys
 from delayfleet.netem.links import LinkTally, build_links
+from delayfleet.plausibility import Plausibility
 from delayfleet.records import (
     CommandRecord,
     DeliveryRecord,
@@ -26,7 +28,14 @@ from delayfleet.records import (
 )
 from delayfleet.scenario import Scenario
 from delayfleet.transport import Bus, Received
-from delayfleet.wire import CmdMsg, DiagMsg, LinkEventsMsg, StatsMsg, bus_decoder
+from delayfleet.wire import (
+    CmdMsg,
+    DiagMsg,
+    LinkEventsMsg,
+    StatsMsg,
+    bus_decoder,
+    stats_decoder,
+)
 from delayfleet.world.core import WorldCore, WorldEvent, WorldOutput
 from delayfleet.world.truth import truth_message
 
@@ -49,10 +58,18 @@ class WorldNode:
     scenario, bus, keys: what to run, on what.
     t0_ns: the run's t0.
     sink: the recorder, or None (nothing is recorded; the link tally is still kept).
+    clock: the receiver's clock for the stamp window of the plausibility checks (the
+        fleet's ``time.time_ns``; None: stamps are not checked).
     """
 
     def __init__(
-        self, scenario: Scenario, bus: Bus, keys: Keys, t0_ns: int, sink: Sink | None
+        self,
+        scenario: Scenario,
+        bus: Bus,
+        keys: Keys,
+        t0_ns: int,
+        sink: Sink | None,
+        clock: Callable[[], int] | None = None,
     ) -> None:
         n = scenario.robots
         self.scenario = scenario
@@ -64,23 +81,42 @@ class WorldNode:
         self.steps = 0  # world steps taken by the driver (fleet)
         self.late_steps = 0  # of which more than 1.5 periods after the previous one
         self.odom = bus.publisher(keys.odom)
-        self.cmds = bus.subscribe(keys.cmd_all, bus_decoder(CmdMsg.decode, n, keys), topic="cmd/*")
+        # implausible messages are dropped by the fleet's decoders (delayfleet.plausibility)
+        plaus = Plausibility.for_scenario(scenario)
+        self.plausibility = plaus
+
+        def t0() -> int:
+            return self.t0_ns
+
+        self.cmds = bus.subscribe(
+            keys.cmd_all,
+            bus_decoder(CmdMsg.decode, n, keys, plaus.checker(plaus.cmd, clock, t0)),
+            topic="cmd/*",
+        )
         # diagnostics and link events feed the link tally even when nothing is recorded
         self._recorded: list[tuple[Any, Any]] = [
             (
-                bus.subscribe(keys.diag_all, bus_decoder(DiagMsg.decode, n, keys), topic="diag/*"),
+                bus.subscribe(
+                    keys.diag_all,
+                    bus_decoder(DiagMsg.decode, n, keys, plaus.checker(plaus.diag, clock, t0)),
+                    topic="diag/*",
+                ),
                 self._diag,
             ),
             (
                 bus.subscribe(
                     keys.netem_events_all,
-                    bus_decoder(LinkEventsMsg.decode, n),
+                    bus_decoder(
+                        LinkEventsMsg.decode,
+                        n,
+                        check=plaus.checker(plaus.link_events, clock, t0),
+                    ),
                     topic="netem/events/*",
                 ),
                 self._link_events,
             ),
             (
-                bus.subscribe(keys.stats_all, bus_decoder(StatsMsg.decode, n), topic="stats/*"),
+                bus.subscribe(keys.stats_all, stats_decoder(n, keys), topic="stats/**"),
                 self._stats,
             ),
         ]
@@ -158,11 +194,11 @@ class WorldNode:
             self.tally.on_delivered((src, m.robot), delay)
         if self.sink is None:
             return
-        # to_json checks every field against the contract (delayfleet.records) as it
-        # encodes: a record from the wire was validated field by field on decoding, one
-        # the simulator's agents built is checked here (a bad one raises WireError)
+        # a record from the wire was validated field by field on decoding and is written
+        # in the form it came in; one the simulator's agents built is checked here by
+        # to_json (delayfleet.records; a bad one raises WireError)
         d = m.record
-        self.sink.write(channels.diag_topic(m.robot), d.to_json(), r.recv_ns, m.stamp_ns)
+        self.sink.write(channels.diag_topic(m.robot), m.fields, r.recv_ns, m.stamp_ns)
         if m.deliveries:
             rec = DeliveryRecord(
                 d.t,

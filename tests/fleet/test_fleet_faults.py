@@ -190,7 +190,8 @@ def test_malformed_messages_on_every_topic(tmp_path: Path, no_orphans: list[str]
     log = read_log(res.out)
     invalid = {role: c.get("invalid", {}) for role, c in log.stats.items()}
     world = invalid["world"]
-    for topic in ("cmd/*", "diag/*", "netem/events/*", "stats/agent/*"):
+    # counters are named after the subscription's pattern, never after the sender's key
+    for topic in ("cmd/*", "diag/*", "netem/events/*", "stats/**"):
         assert world.get(topic, 0) >= 3 * 6, (topic, world)
     # odom is a keep-newest ring of one drained at each tick: garbage is usually replaced
     # by the next world step (1 ms) before the agent looks, so it may never be counted;
