@@ -8,8 +8,11 @@ releases on ``link/*/<i>`` (stamped on arrival: their delay is measured). Publis
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 from delayfleet.agent.core import AgentCore, Odometry, TickOutput
 from delayfleet.keys import Keys
+from delayfleet.plausibility import Plausibility
 from delayfleet.scenario import Scenario
 from delayfleet.transport import Bus
 from delayfleet.wire import Counters, OdomMsg, StateMsg, bus_decoder
@@ -28,19 +31,32 @@ class AgentNode:
         keys: Keys,
         t0_ns: int,
         counters: Counters | None = None,
+        clock: Callable[[], int] | None = None,
     ) -> None:
+        """``clock``: the receiver's clock for the stamp window of the plausibility checks
+        (the fleet's ``time.time_ns``; None: stamps are not checked)."""
         n = scenario.robots
         self.robot = robot
         self.core = AgentCore(scenario, robot, t0_ns)
         self.counters = counters if counters is not None else Counters()
 
+        # implausible messages are dropped by the fleet's decoders (delayfleet.plausibility)
+        plaus = Plausibility.for_scenario(scenario)
+        self.plausibility = plaus
+
+        def t0() -> int:
+            return self.core.t0_ns
+
         self.odom = bus.subscribe(
-            keys.odom, bus_decoder(OdomMsg.decode, n), topic="odom", newest=True
+            keys.odom,
+            bus_decoder(OdomMsg.decode, n, check=plaus.checker(plaus.odom, clock, t0)),
+            topic="odom",
+            newest=True,
         )
         # link/<src>/<dst>: the message must be src's state
         self.links = bus.subscribe(
             keys.link_to(robot),
-            bus_decoder(StateMsg.decode, n, keys),
+            bus_decoder(StateMsg.decode, n, keys, plaus.checker(plaus.state, clock, t0)),
             topic="link/*/*",
             stamp_on_arrival=True,
         )

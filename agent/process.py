@@ -36,7 +36,7 @@ def agent_main(
     ):
         _warm_up(scenario, robot)
         # declared before ready(): the first put on a key must not pay for routing at t0
-        node = AgentNode(scenario, robot, bus, keys, 0, role.counters)
+        node = AgentNode(scenario, robot, bus, keys, 0, role.counters, clock=time.time_ns)
         role.ready()
         start = role.wait_start(start_timeout_s)
         if start is None:

@@ -23,22 +23,38 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
 from types import TracebackType
 from typing import Any, Generic, TypeVar
 
 import zenoh
 
 from delayfleet.errors import FleetError, WireError
+from delayfleet.plausibility import Implausible
+from delayfleet.security import Credentials, RunSecurity, TlsFiles
 from delayfleet.transport import Publisher, Received, Subscription
-from delayfleet.wire import Counters
+from delayfleet.wire import MAX_MESSAGE_BYTES, Counters
 
-__all__ = ["ZenohBus", "client_config", "free_port", "open_router", "router_config"]
+__all__ = [
+    "LIMITS",
+    "Limits",
+    "ZenohBus",
+    "client_config",
+    "free_port",
+    "open_router",
+    "router_config",
+]
 
 M = TypeVar("M")
 INBOX = 1 << 16  # capacity of a FIFO subscription (drained every loop of its role)
 # what is only recorded must not be dropped under load (DROP, the default, lost 65 % of
 # puts under overload: docs/facts.md); fresh-state topics keep DROP: newest wins anyway
 RECORD = zenoh.CongestionControl.BLOCK
+# the receiver refuses (drops) any network message larger than this [bytes]: the
+# defragmentation limit transport/link/rx/max_message_size (default 1 GiB). A payload up to
+# MAX_MESSAGE_BYTES plus its key and framing fits; a 10 MB flood never reaches a decoder
+RX_MAX_BYTES = MAX_MESSAGE_BYTES + (64 << 10)
 
 
 def _base(mode: str) -> zenoh.Config:
@@ -47,21 +63,55 @@ def _base(mode: str) -> zenoh.Config:
     c.insert_json5("scouting/multicast/enabled", "false")
     # detect a frozen peer within ~1 s instead of the 10 s default (liveliness: docs/facts.md)
     c.insert_json5("transport/link/tx/lease", "1000")
+    # shared memory (on by default) carries payloads over 3 kB between processes of one
+    # host outside the transport, bypassing rx/max_message_size (measured: a 10 MB put was
+    # delivered); every honest message but the odometry of ~80+ robots is smaller anyway
+    c.insert_json5("transport/shared_memory/enabled", "false")
     return c
 
 
-def client_config(connect: str) -> zenoh.Config:
-    """A client that connects to one router endpoint, e.g. ``tcp/127.0.0.1:7447``."""
+def client_config(
+    connect: str, *, credentials: Credentials | None = None, tls: TlsFiles | None = None
+) -> zenoh.Config:
+    """A client that connects to one router endpoint, e.g. ``tcp/127.0.0.1:7447``.
+
+    ``credentials``: the role's Zenoh user and password (a secure run's router accepts
+    nothing else). ``tls``: present the client certificate and trust the run's CA (for a
+    ``tls/`` endpoint)."""
     c = _base("client")
     c.insert_json5("connect/endpoints", json.dumps([connect]))
+    if credentials is not None:
+        c.insert_json5("transport/auth/usrpwd/user", json.dumps(credentials.user))
+        c.insert_json5("transport/auth/usrpwd/password", json.dumps(credentials.password))
+    if tls is not None:
+        _tls(c, "connect", tls.client_key, tls.client_cert, tls.ca)
     return c
 
 
-def router_config(listen: str) -> zenoh.Config:
+def router_config(
+    listen: str, *, security: RunSecurity | None = None, tls: TlsFiles | None = None
+) -> zenoh.Config:
+    """The run's router. ``security``: accept only the run's users (usrpwd dictionary)
+    and apply its access-control list; None leaves the router open (``--insecure``).
+    ``tls``: serve the router certificate and require client certificates (mTLS)."""
     c = _base("router")
     c.insert_json5("listen/endpoints", json.dumps([listen]))
     c.insert_json5("scouting/gossip/enabled", "false")
+    if security is not None:
+        c.insert_json5(
+            "transport/auth/usrpwd/dictionary_file", json.dumps(str(security.dictionary))
+        )
+        c.insert_json5("access_control", json.dumps(security.acl))
+    if tls is not None:
+        _tls(c, "listen", tls.router_key, tls.router_cert, tls.ca)
     return c
+
+
+def _tls(c: zenoh.Config, side: str, key: Path, cert: Path, ca: Path) -> None:
+    c.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(ca)))
+    c.insert_json5(f"transport/link/tls/{side}_private_key", json.dumps(str(key)))
+    c.insert_json5(f"transport/link/tls/{side}_certificate", json.dumps(str(cert)))
+    c.insert_json5("transport/link/tls/enable_mtls", "true")
 
 
 def free_port() -> int:
@@ -72,17 +122,28 @@ def free_port() -> int:
         return port
 
 
-def open_router(listen: str | None = None, attempts: int = 5) -> tuple[Any, str]:
+def open_router(
+    listen: str | None = None,
+    attempts: int = 5,
+    *,
+    security: RunSecurity | None = None,
+    tls: TlsFiles | None = None,
+) -> tuple[Any, str]:
     """Open the run's router session; returns (session, endpoint clients connect to).
 
-    With ``listen`` None a free loopback port is chosen (retried if another process takes
-    it first). Raises FleetError if the endpoint cannot be bound.
+    With ``listen`` None a free loopback port is chosen (``tls/`` with ``tls``, else
+    ``tcp/``; retried if another process takes it first). Raises FleetError if the
+    endpoint cannot be bound. ``security`` and ``tls``: see :func:`router_config`.
     """
+    if tls is not None and listen is not None and not listen.startswith("tls/"):
+        raise FleetError(f"with TLS the router listens on a tls/ endpoint, got {listen}")
+    scheme = "tls" if tls is not None else "tcp"
     last: Exception | None = None
     for _ in range(attempts if listen is None else 1):
-        endpoint = listen or f"tcp/127.0.0.1:{free_port()}"
+        endpoint = listen or f"{scheme}/127.0.0.1:{free_port()}"
         try:
-            return zenoh.open(router_config(endpoint)), _connectable(endpoint)
+            config = router_config(endpoint, security=security, tls=tls)
+            return zenoh.open(config), _connectable(endpoint)
         except zenoh.ZError as exc:
             last = exc
     raise FleetError(f"cannot open the Zenoh router on {listen or 'a loopback port'}: {last}")
@@ -102,54 +163,123 @@ class _ZenohPublisher:
         self._pub.put(msg.encode())
 
 
+@dataclass(frozen=True)
+class Limits:
+    """How much one subscription may hold and hand out.
+
+    max_bytes: a larger payload is dropped (and counted) before it is copied or decoded.
+    capacity: samples the Zenoh channel (or the stamping callback's queue) holds.
+    per_drain: samples handed out per drain, the rest wait for the next (None: all).
+    ring: a full channel drops its oldest sample instead of blocking Zenoh's receive
+        thread (a full FIFO stalls every subscription of the session: docs/facts.md).
+    """
+
+    max_bytes: int = MAX_MESSAGE_BYTES
+    capacity: int = INBOX
+    per_drain: int | None = None
+    ring: bool = False
+
+
+# Per topic pattern (the subscriptions' ``topic``). Honest sizes: a state or a command is
+# under 100 B, a diagnostics record under 2 kB plus ~12 B per delivery, a link-event
+# batch at most MAX_BATCH (2000) events of ~40 B, a counter message under 2 kB.
+# Recorded-only topics (diag, netem events, stats) are rings drained at most ``per_drain``
+# per loop: a flood on one of them costs the world's step at most that many drops or
+# decodes and can never block the session's commands (which are never capped), and what
+# they hold is at most capacity x RX_MAX_BYTES (measured figures: README, "Hostile values
+# and floods"). Honest rates: 6 robots at 50 Hz send 300 diagnostics/s; at a 1000 Hz
+# world step that is 0.3 per drain.
+LIMITS: dict[str, Limits] = {
+    "cmd/*": Limits(max_bytes=4096),
+    "state/*": Limits(max_bytes=4096),
+    "link/*/*": Limits(max_bytes=4096, capacity=4096),
+    "diag/*": Limits(max_bytes=64 << 10, capacity=256, per_drain=32, ring=True),
+    "netem/events/*": Limits(max_bytes=256 << 10, capacity=64, per_drain=8, ring=True),
+    "stats/*": Limits(max_bytes=16 << 10, capacity=64, per_drain=8, ring=True),
+    "stats/**": Limits(max_bytes=16 << 10, capacity=64, per_drain=8, ring=True),
+}
+
+
+def _count(counters: Counters, topic: str, exc: WireError) -> None:
+    counters.drop(topic)
+    if isinstance(exc, Implausible):
+        counters.add("implausible")
+
+
 class _ChannelSubscription(Generic[M]):
     """A FIFO (or keep-newest ring) drained by the role's loop; received = drained."""
 
     def __init__(
-        self, sub: Any, decode: Callable[[str, bytes], M], topic: str, counters: Counters
+        self,
+        sub: Any,
+        decode: Callable[[str, bytes], M],
+        topic: str,
+        counters: Counters,
+        limits: Limits,
     ) -> None:
         self._sub = sub
         self._decode = decode
         self._topic = topic
         self._counters = counters
+        self._max_bytes = limits.max_bytes
+        self._per_drain = limits.per_drain if limits.per_drain is not None else -1
 
     def drain(self) -> list[Received[M]]:
         out: list[Received[M]] = []
         now = time.time_ns()
-        while (sample := self._sub.try_recv()) is not None:
+        left = self._per_drain  # -1: no cap
+        while left != 0 and (sample := self._sub.try_recv()) is not None:
+            left -= 1
+            payload = sample.payload
+            if len(payload) > self._max_bytes:  # never copied, never decoded
+                self._counters.drop(self._topic)
+                self._counters.add("oversized")
+                continue
             key = str(sample.key_expr)
             try:
-                out.append(Received(key, self._decode(key, sample.payload.to_bytes()), now))
-            except WireError:
-                self._counters.drop(self._topic)
+                out.append(Received(key, self._decode(key, payload.to_bytes()), now))
+            except WireError as exc:
+                _count(self._counters, self._topic, exc)
         return out
 
 
 class _StampedSubscription(Generic[M]):
-    """A tiny callback stamps each sample on arrival and stores it; decoded at drain."""
+    """A tiny callback stamps each sample on arrival and stores it; decoded at drain.
+    Oversized payloads are dropped in the callback, before they are copied; the queue
+    keeps at most ``capacity`` samples (the oldest go first)."""
 
-    def __init__(self, decode: Callable[[str, bytes], M], topic: str, counters: Counters) -> None:
+    def __init__(
+        self, decode: Callable[[str, bytes], M], topic: str, counters: Counters, limits: Limits
+    ) -> None:
         self._decode = decode
         self._topic = topic
         self._counters = counters
+        self._max_bytes = limits.max_bytes
+        self._capacity = limits.capacity
         self._lock = threading.Lock()
-        self._raw: deque[tuple[str, bytes, int]] = deque(maxlen=INBOX)
+        self._raw: deque[tuple[str, bytes, int]] = deque(maxlen=self._capacity)
         self.sub: Any = None
 
     def on_sample(self, sample: Any) -> None:
-        item = (str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
+        at = time.time_ns()
+        payload = sample.payload
+        if len(payload) > self._max_bytes:
+            self._counters.drop(self._topic)
+            self._counters.add("oversized")
+            return
+        item = (str(sample.key_expr), payload.to_bytes(), at)
         with self._lock:
             self._raw.append(item)
 
     def drain(self) -> list[Received[M]]:
         with self._lock:
-            raw, self._raw = self._raw, deque(maxlen=INBOX)
+            raw, self._raw = self._raw, deque(maxlen=self._capacity)
         out: list[Received[M]] = []
         for key, data, at in raw:
             try:
                 out.append(Received(key, self._decode(key, data), at))
-            except WireError:
-                self._counters.drop(self._topic)
+            except WireError as exc:
+                _count(self._counters, self._topic, exc)
         return out
 
 
@@ -160,11 +290,16 @@ class ZenohBus:
     ----------
     session: an open Zenoh session (the role's).
     counters: where dropped (invalid) messages are counted, per topic pattern.
+    limits: per topic pattern, what a subscription may hold and hand out per drain
+        (default :data:`LIMITS`; other topics get ``Limits()``).
     """
 
-    def __init__(self, session: Any, counters: Counters) -> None:
+    def __init__(
+        self, session: Any, counters: Counters, limits: dict[str, Limits] | None = None
+    ) -> None:
         self.session = session
         self.counters = counters
+        self.limits = LIMITS if limits is None else limits
         self._entities: list[Any] = []
 
     def publisher(self, key: str, *, record: bool = False) -> Publisher:
@@ -185,17 +320,24 @@ class ZenohBus:
         newest: bool = False,
         stamp_on_arrival: bool = False,
     ) -> Subscription[M]:
+        lim = self.limits.get(topic, Limits())
         if stamp_on_arrival:
-            stamped: _StampedSubscription[M] = _StampedSubscription(decode, topic, self.counters)
+            stamped: _StampedSubscription[M] = _StampedSubscription(
+                decode, topic, self.counters, lim
+            )
             stamped.sub = self.session.declare_subscriber(key_expr, stamped.on_sample)
             self._entities.append(stamped.sub)
             return stamped
-        handler: Any = (
-            zenoh.handlers.RingChannel(1) if newest else zenoh.handlers.FifoChannel(INBOX)
-        )
+        handler: Any
+        if newest:
+            handler = zenoh.handlers.RingChannel(1)
+        elif lim.ring:
+            handler = zenoh.handlers.RingChannel(lim.capacity)
+        else:
+            handler = zenoh.handlers.FifoChannel(lim.capacity)
         sub = self.session.declare_subscriber(key_expr, handler)
         self._entities.append(sub)
-        return _ChannelSubscription(sub, decode, topic, self.counters)
+        return _ChannelSubscription(sub, decode, topic, self.counters, lim)
 
     def close(self) -> None:
         for entity in reversed(self._entities):

@@ -26,6 +26,7 @@ from delayfleet.records import DiagRecord
 __all__ = [
     "MAX_MESSAGE_BYTES",
     "WIRE_VERSION",
+    "ChildExitMsg",
     "CmdMsg",
     "Counters",
     "DiagMsg",
@@ -353,6 +354,24 @@ class StartMsg:
         if end < t0:
             raise WireError("end_ns before t0_ns")
         return cls(t0, end)
+
+
+@dataclass(frozen=True)
+class ChildExitMsg:
+    """The launcher saw a child process end badly: its role, exit code, when [ns]."""
+
+    role: str
+    exit_code: int
+    at_ns: int
+
+    def encode(self) -> bytes:
+        return pack({"role": self.role, "exit_code": self.exit_code, "at_ns": self.at_ns})
+
+    @classmethod
+    def decode(cls, data: bytes, robots: int) -> ChildExitMsg:
+        del robots
+        d = unpack(data, "child exit")
+        return cls(_str(d, "role", 64), _int(d, "exit_code", -255, 255), _int(d, "at_ns", 0))
 
 
 @dataclass(frozen=True)

@@ -9,11 +9,13 @@ in batches every :data:`BATCH_NS`.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 from delayfleet.keys import Keys
 from delayfleet.netem.core import RelayCore
 from delayfleet.netem.links import LinkModel, build_links
+from delayfleet.plausibility import Plausibility
 from delayfleet.scenario import Scenario
 from delayfleet.transport import Bus, Publisher
 from delayfleet.wire import LinkEventsMsg, StateMsg, bus_decoder
@@ -35,12 +37,33 @@ class RelayNode:
     """One relay shard on a bus; :meth:`step` at every release instant (or poll)."""
 
     def __init__(
-        self, scenario: Scenario, bus: Bus, keys: Keys, shard: int = 0, shards: int = 1
+        self,
+        scenario: Scenario,
+        bus: Bus,
+        keys: Keys,
+        shard: int = 0,
+        shards: int = 1,
+        clock: Callable[[], int] | None = None,
     ) -> None:
+        """``clock``: the receiver's clock for the stamp window of the plausibility checks
+        (the fleet's ``time.time_ns``; None: stamps are not checked); the lower end of the
+        window is :attr:`t0_ns` once the shell sets it."""
         self.shard = shard
         self.core: RelayCore[Any] = RelayCore(shard_links(scenario, shard, shards))
+        self.t0_ns = 0  # the run's t0, for the stamp window (0: not known yet)
+        # implausible states are dropped by the fleet's decoder (delayfleet.plausibility):
+        # the relay never forwards them
+        plaus = Plausibility.for_scenario(scenario)
+        self.plausibility = plaus
         self.states = bus.subscribe(
-            keys.state_all, bus_decoder(StateMsg.decode, scenario.robots, keys), topic="state/*"
+            keys.state_all,
+            bus_decoder(
+                StateMsg.decode,
+                scenario.robots,
+                keys,
+                plaus.checker(plaus.state, clock, lambda: self.t0_ns),
+            ),
+            topic="state/*",
         )
         # one declared publisher per link: cheaper per put than resolving the key each
         # time, and declared before the run so the first put does not pay for routing

@@ -40,11 +40,12 @@ def relay_main(
         Role(f"netem/{shard}", keys, connect, scenario.robots) as role,
         ZenohBus(role.session, role.counters) as bus,
     ):
-        node = RelayNode(scenario, bus, keys, shard, shards)
+        node = RelayNode(scenario, bus, keys, shard, shards, clock=time.time_ns)
         role.ready()
         start = role.wait_start(start_timeout_s)
         if start is None:
             return 0 if role.stopping.is_set() else 3
+        node.t0_ns = start.t0_ns  # the stamp window's lower end
         while not role.stopping.is_set() and time.time_ns() < start.end_ns + LINGER_NS:
             node.step(time.time_ns())
             nxt = node.core.next_release_ns

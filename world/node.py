@@ -29,6 +29,7 @@ from delayfleet.records import (
 from delayfleet.scenario import Scenario
 from delayfleet.transport import Bus, Received
 from delayfleet.wire import (
+    ChildExitMsg,
     CmdMsg,
     DiagMsg,
     LinkEventsMsg,
@@ -118,6 +119,12 @@ class WorldNode:
             (
                 bus.subscribe(keys.stats_all, stats_decoder(n, keys), topic="stats/**"),
                 self._stats,
+            ),
+            (  # the launcher tells which child processes died (the log must say so)
+                bus.subscribe(
+                    keys.child_exit, bus_decoder(ChildExitMsg.decode, n), topic="ctl/child"
+                ),
+                self._child_exit,
             ),
         ]
         self.edges = [(e.i, e.j, e.d) for e in scenario.formation.edges]
@@ -245,6 +252,14 @@ class WorldNode:
             rec = LinkStatsRecord(self.run_time_s(at_ns), links)
             self.sink.write(channels.LINK_STATS, rec.to_json(), at_ns)
         return stats
+
+    def _child_exit(self, r: Received[ChildExitMsg]) -> None:
+        m = r.msg
+        robot = None
+        if m.role.startswith("agent/") and m.role[6:].isdigit():
+            robot = int(m.role[6:])
+        what = f"{m.role} exited with code {m.exit_code}"
+        self.event(WorldEvent(m.at_ns, "child_exit", robot, what))
 
     def lifecycle(self, at_ns: int, kind: str, detail: str) -> None:
         """A start or stop event."""

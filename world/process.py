@@ -44,7 +44,7 @@ def world_main(
         Recorder(out, flush_every_s=FLUSH_EVERY_S) as rec,
         ZenohBus(role.session, role.counters) as bus,
     ):
-        node = WorldNode(scenario, bus, keys, 0, rec)
+        node = WorldNode(scenario, bus, keys, 0, rec, clock=time.time_ns)
         progress = bus.publisher(keys.progress)  # declared before ready(): routed by t0
         role.ready()
         start = role.wait_start(start_timeout_s)
