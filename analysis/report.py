@@ -125,6 +125,40 @@ def _run(log: LogData, sc: Scenario) -> dict[str, Any]:
         "rate_hz": c.rate_hz,
         "h0": c.h0,
         "version": log.info.get("version"),
+        **_outcome(log),
+    }
+
+
+def _outcome(log: LogData) -> dict[str, Any]:
+    """Whether the run completed, and if not why: from its stop and child_exit events.
+
+    ``outcome``: complete (ran to its end), diverged (stopped at the stop radius: a
+    result), failed children (ran to its end while child processes died), interrupted,
+    aborted, stopped (another stop request), truncated (no stop event: the recorder was
+    killed or the world died).
+    """
+    stops = [str(e.get("detail", "")) for e in log.events if e.get("kind") == "stop"]
+    dead = [str(e.get("detail", "")) for e in log.events if e.get("kind") == "child_exit"]
+    if not stops:
+        why = "no stop event: the recorder ended before the run did"
+        return {"completed": False, "outcome": "truncated", "outcome_detail": why}
+    detail = stops[-1]
+    if detail == "end of run":
+        kind = "failed children" if dead else "complete"
+    elif detail.startswith("diverged"):
+        kind = "diverged"
+    elif "interrupted" in detail or "signal" in detail:
+        kind = "interrupted"
+    elif "aborted" in detail:
+        kind = "aborted"
+    else:
+        kind = "stopped"
+    if dead:
+        detail = f"{detail}; " + "; ".join(dead)
+    return {
+        "completed": kind in ("complete", "diverged"),
+        "outcome": kind,
+        "outcome_detail": None if kind == "complete" else detail,
     }
 
 
@@ -379,6 +413,19 @@ def _mm(v: Any) -> str:
     return f"{v * 1e3:.2f} mm" if abs(v) < 1.0 else f"{v:.3g} m"
 
 
+def _health(report: Report) -> str:
+    """Stale neighbour data and world lateness, when not negligible (> 1 %), else ''."""
+    parts = []
+    stale = report["filter"].get("stale_tick_fraction")
+    if isinstance(stale, float) and stale > 0.01:
+        parts.append(f"stale neighbour data at {stale * 100:.1f} % of ticks")
+    world = (report.get("stats") or {}).get("world") or {}
+    steps, late = world.get("steps"), world.get("late_steps")
+    if isinstance(steps, int) and isinstance(late, int) and steps and late / steps > 0.01:
+        parts.append(f"world steps late: {late} of {steps} ({late / steps * 100:.1f} %)")
+    return "; ".join(parts)
+
+
 def format_summary(report: Report) -> str:
     """A readable multi-line summary of a report (plain text, no markup)."""
     run, form, pas = report["run"], report["formation"], report["passivity"]
@@ -394,6 +441,9 @@ def format_summary(report: Report) -> str:
     lines.append(f"  log        {report['log']}")
     if report["recovered"]:
         lines.append(f"  RECOVERED  {report['recovery_note']}")
+    if run.get("outcome") not in (None, "complete", "diverged"):
+        detail = " ".join(str(run.get("outcome_detail") or "").split())
+        lines.append(f"  OUTCOME    {str(run['outcome']).upper()}: {detail}")
     if form["diverged"]:
         verdict = f"DIVERGED ({form['diverged_detail']})"
     elif form["converged"]:
@@ -455,6 +505,9 @@ def format_summary(report: Report) -> str:
                 else ""
             )
         )
+    health = _health(report)
+    if health:
+        lines.append(f"  health     {health}")
     net = report["netem"]
     if net is not None:
         rel = net["release_error_ms"] or {}

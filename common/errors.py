@@ -10,6 +10,7 @@ message and a non-zero exit code)::
      ├── LogError           an MCAP log cannot be read or lacks what the analysis needs
      ├── WireError          a message on the wire failed to decode or validate
      └── FleetError         a distributed run could not start or a role failed
+          └── StartError    the fleet could not start (a role died or was not ready)
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ __all__ = [
     "LogError",
     "ScenarioError",
     "SolverInputError",
+    "StartError",
     "WireError",
 ]
 
@@ -84,3 +86,7 @@ class WireError(DelayfleetError):
 
 class FleetError(DelayfleetError):
     """A distributed run could not start, or one of its roles failed."""
+
+
+class StartError(FleetError):
+    """A fleet could not start: a role died while starting, or was not ready in time."""

@@ -21,6 +21,8 @@ stats/<role>               any ->       StatsMsg: invalid-message counters
 ctl/start                  launcher ->  StartMsg: t0 and end of the run (repeated)
                            all
 ctl/stop                   any -> all   StopMsg: stop now, with the reason
+ctl/child                  launcher ->  ChildExitMsg: a child process ended badly
+                           world
 progress                   world ->     ProgressMsg: for the launcher's display
                            launcher
 alive/<role>               liveliness   a role is subscribed and ready
@@ -114,6 +116,10 @@ class Keys:
     @property
     def stop(self) -> str:
         return f"{self.prefix}/ctl/stop"
+
+    @property
+    def child_exit(self) -> str:
+        return f"{self.prefix}/ctl/child"
 
     @property
     def progress(self) -> str:

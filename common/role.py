@@ -32,6 +32,7 @@ import zenoh
 from delayfleet.bus import RECORD, client_config
 from delayfleet.errors import FleetError, WireError
 from delayfleet.keys import Keys
+from delayfleet.security import credentials_from_env, tls_from_env
 from delayfleet.wire import Counters, StartMsg, StopMsg
 
 __all__ = ["LAUNCHER_GRACE_S", "LAUNCHER_PID_ENV", "WATCH_S", "Role"]
@@ -87,7 +88,12 @@ class Role:
             signal.signal(signal.SIGTERM, self._on_signal)
             signal.signal(signal.SIGINT, self._on_signal)
         try:
-            self.session = zenoh.open(client_config(self.connect))
+            # a secure run's child gets the path of its credentials file (and the TLS
+            # folder) in its environment, never the password itself (delayfleet.security)
+            config = client_config(
+                self.connect, credentials=credentials_from_env(), tls=tls_from_env()
+            )
+            self.session = zenoh.open(config)
         except zenoh.ZError as exc:
             raise FleetError(
                 f"{self.name}: cannot connect to the router at {self.connect}: {exc}"

@@ -13,7 +13,7 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-from delayfleet.errors import DelayfleetError, LogError
+from delayfleet.errors import DelayfleetError, LogError, StartError
 from delayfleet.scenario import Scenario, bundled_scenarios, load_scenario
 
 __all__ = ["app", "main"]
@@ -54,6 +54,9 @@ def errors_to_exit() -> Iterator[None]:
     """Turn delayfleet's own errors into a message on stderr and exit code 2."""
     try:
         yield
+    except StartError as exc:  # a fleet that could not start: its own exit code
+        err.print(f"[bold red]error:[/] {exc}", markup=True, highlight=False)
+        raise typer.Exit(4) from None
     except DelayfleetError as exc:
         err.print(f"[bold red]error:[/] {exc}", markup=True, highlight=False)
         raise typer.Exit(2) from None

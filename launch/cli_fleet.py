@@ -1,4 +1,5 @@
-"""Fleet commands of the CLI: ``run`` and the roles ``agent``, ``world``, ``netem``.
+"""Fleet commands of the CLI: ``run``, the roles ``agent``, ``world``, ``netem``, and
+``certs`` (TLS certificates for multi-host runs).
 
 Registered on the app of :mod:`delayfleet.launch.cli` (imported at its end).
 """
@@ -41,6 +42,33 @@ RunIdOpt = Annotated[
         "--run-id", help="Run id: the key prefix delayfleet/<run-id>/ shared by every role."
     ),
 ]
+CredentialsOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--credentials",
+        help="This role's credentials file (written by `delayfleet run`, mode 0600). Without it only an --insecure run accepts the connection.",
+    ),
+]
+TlsOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--tls",
+        help="Folder made by `delayfleet certs`: connect over TLS with the client certificate (the endpoint must be tls/...).",
+    ),
+]
+
+
+def use_security(credentials: Path | None, tls: Path | None) -> None:
+    """Check a role's credentials file and TLS folder, and hand their paths to the role
+    (:class:`~delayfleet.role.Role` reads them from the environment: paths, never the
+    password)."""
+    from delayfleet.security import CREDENTIALS_ENV, TLS_ENV, Credentials, TlsFiles
+
+    if credentials is not None:
+        Credentials.read(credentials)  # a clear error now rather than a refused connection
+        os.environ[CREDENTIALS_ENV] = str(credentials.resolve())
+    if tls is not None:
+        os.environ[TLS_ENV] = str(TlsFiles.of(tls, router=False).ca.parent)
 
 
 def lower_priority(by: int) -> int:
@@ -102,6 +130,20 @@ def run(
         ),
     ] = 0,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No live display.")] = False,
+    insecure: Annotated[
+        bool,
+        typer.Option(
+            "--insecure",
+            help="No authentication, no access control: any local user can read, drive and stop the run.",
+        ),
+    ] = False,
+    tls: Annotated[
+        Path | None,
+        typer.Option(
+            "--tls",
+            help="Folder made by `delayfleet certs`: the router listens on tls/ and requires client certificates (mutual TLS).",
+        ),
+    ] = None,
 ) -> None:
     """Run a scenario as a real fleet: one OS process per robot over Zenoh, a netem relay, a world process."""
     from delayfleet.launch.fleet import ChildFailure, FleetOptions, run_fleet
@@ -115,6 +157,13 @@ def run(
         if bad:
             raise FleetError(f"--remote names robot {bad[0]}, but there are {sc.robots} robots")
         path = out_path or default_log_path(sc, "run")
+        if insecure:
+            err.print(
+                "WARNING: --insecure: authentication and access control are off; any local "
+                "user can read this run, drive its robots and stop it",
+                highlight=False,
+                markup=False,
+            )
         live: Live | None = None
         t_start = time.monotonic()
 
@@ -138,6 +187,8 @@ def run(
             agent_nice=agent_nice,
             progress=progress,
             announce=lambda text: err.print(text, highlight=False, markup=False),
+            insecure=insecure,
+            tls=tls,
         )
         if quiet:
             result = run_fleet(sc, opts)
@@ -160,8 +211,9 @@ def run(
             err.print(f"children's stderr kept in {result.workdir}", highlight=False)
         err.print(f"log: {path}", highlight=False)
         _print_summary(path)
-        if result.failures and on_failure == "abort":
-            raise typer.Exit(1)
+        if result.exit_code:  # README, "Exit codes"
+            err.print(f"outcome: {result.outcome} (exit code {result.exit_code})", highlight=False)
+            raise typer.Exit(result.exit_code)
 
 
 @app.command()
@@ -177,11 +229,14 @@ def agent(
             "--nice", min=0, max=19, help="Add this niceness to the process (lower priority)."
         ),
     ] = 0,
+    credentials: CredentialsOpt = None,
+    tls: TlsOpt = None,
 ) -> None:
     """One robot's agent process (normally started by `delayfleet run`; start it by hand on another host)."""
     from delayfleet.agent.process import agent_main
 
     with errors_to_exit():
+        use_security(credentials, tls)
         sc = load_scenario(scenario, set_ or [])
         if not 0 <= robot < sc.robots:
             raise FleetError(f"--id {robot}: there are {sc.robots} robots (ids 0..{sc.robots - 1})")
@@ -199,11 +254,14 @@ def world(
         "logs/world.mcap"
     ),
     set_: SetOpt = None,
+    credentials: CredentialsOpt = None,
+    tls: TlsOpt = None,
 ) -> None:
     """The world process: true dynamics on the wall clock and the MCAP recorder."""
     from delayfleet.world.process import world_main
 
     with errors_to_exit():
+        use_security(credentials, tls)
         sc = load_scenario(scenario, set_ or [])
         raise typer.Exit(world_main(sc, connect, run_id, out_path))
 
@@ -221,12 +279,48 @@ def netem(
     ] = 0,
     shards: Annotated[int, typer.Option("--shards", min=1, help="Number of relay shards.")] = 1,
     set_: SetOpt = None,
+    credentials: CredentialsOpt = None,
+    tls: TlsOpt = None,
 ) -> None:
     """One netem relay shard: the emulated network between the agents."""
     from delayfleet.netem.relay import relay_main
 
     with errors_to_exit():
+        use_security(credentials, tls)
         if shard >= shards:
             raise FleetError(f"--shard {shard} must be < --shards {shards}")
         sc = load_scenario(scenario, set_ or [])
         raise typer.Exit(relay_main(sc, connect, run_id, shard, shards))
+
+
+@app.command()
+def certs(
+    folder: Annotated[Path, typer.Argument(help="Folder to create (mode 0700) for the files.")],
+    host: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--host",
+            help="Another name or IP address of the launcher's host for the router certificate (repeatable; localhost and 127.0.0.1 are always in it).",
+        ),
+    ] = None,
+    days: Annotated[int, typer.Option("--days", min=1, help="Validity [days].")] = 365,
+) -> None:
+    """TLS files for `run --tls` / `agent --tls`: a CA, a router and a client certificate."""
+    from delayfleet.security import make_certs
+
+    with errors_to_exit():
+        files = make_certs(folder, host or [], days)
+        for p in (
+            files.ca,
+            files.router_cert,
+            files.router_key,
+            files.client_cert,
+            files.client_key,
+        ):
+            typer.echo(str(p))
+        err.print(
+            f"copy {files.ca.name}, {files.client_cert.name} and {files.client_key.name} to each "
+            f"remote host's copy of {folder}; keep ca.key private",
+            highlight=False,
+            markup=False,
+        )

@@ -30,13 +30,21 @@ from typing import Any, Literal
 import zenoh
 
 from delayfleet.bus import open_router
-from delayfleet.errors import FleetError, WireError
+from delayfleet.errors import FleetError, StartError, WireError
 from delayfleet.keys import Keys, new_run_id
 from delayfleet.role import LAUNCHER_PID_ENV
 from delayfleet.scenario import Scenario
-from delayfleet.wire import ProgressMsg, StartMsg, StopMsg
+from delayfleet.security import CREDENTIALS_ENV, TLS_ENV, RunSecurity, TlsFiles, make_run_security
+from delayfleet.wire import ChildExitMsg, ProgressMsg, StartMsg, StopMsg
 
-__all__ = ["ChildFailure", "FleetOptions", "FleetResult", "run_fleet", "run_processes"]
+__all__ = [
+    "EXIT_CODES",
+    "ChildFailure",
+    "FleetOptions",
+    "FleetResult",
+    "run_fleet",
+    "run_processes",
+]
 
 START_MARGIN_S = 1.0  # t0 = ready time + this: every role hears ctl/start and settles first
 STOP_GRACE_S = 4.0  # after ctl/stop, SIGTERM; after as long again, SIGKILL
@@ -63,6 +71,12 @@ class FleetOptions:
         agent as ``delayfleet agent --nice N`` (relative to the launcher's niceness);
         remote agents set their own.
     progress: called about 4 times a second with the world's progress.
+    insecure: no authentication and no access control (any local user can then read and
+        drive the run). By default every role gets its own random credentials, written to
+        the run's private work folder, and the router lets each only put and subscribe
+        its own keys (:mod:`delayfleet.security`).
+    tls: a folder made by ``delayfleet certs``: the router listens on ``tls/`` and every
+        client must present a certificate signed by its CA (mutual TLS).
     """
 
     out: Path
@@ -75,6 +89,8 @@ class FleetOptions:
     agent_nice: int = 0
     progress: Callable[[ProgressMsg, list[ChildFailure]], None] | None = None
     announce: Callable[[str], None] | None = None
+    insecure: bool = False
+    tls: Path | None = None
 
 
 @dataclass(frozen=True)
@@ -86,6 +102,17 @@ class ChildFailure:
     stderr_tail: str
 
 
+# How a run ended, and the exit code ``delayfleet run`` gives it (documented in the README;
+# 2 is every user mistake, reported before anything starts)
+EXIT_CODES: dict[str, int] = {
+    "complete": 0,  # ran to its end (or stopped on divergence, a result), every child fine
+    "failed children": 1,  # ran on with --on-failure continue while children died
+    "aborted": 3,  # a child died and --on-failure abort stopped the run
+    "start failed": 4,  # a role died while starting or was not ready in time
+    "interrupted": 130,  # Ctrl-C or SIGTERM on the launcher
+}
+
+
 @dataclass
 class FleetResult:
     out: Path
@@ -95,6 +122,19 @@ class FleetResult:
     stop_reason: str
     failures: list[ChildFailure] = field(default_factory=list)
     workdir: Path | None = None  # the resolved scenario and children's stderr, kept on failure
+
+    @property
+    def outcome(self) -> str:
+        """complete, failed children, aborted or interrupted (see :data:`EXIT_CODES`)."""
+        if self.stop_reason.startswith("interrupted"):
+            return "interrupted"
+        if self.stop_reason.startswith("aborted"):
+            return "aborted"
+        return "failed children" if self.failures else "complete"
+
+    @property
+    def exit_code(self) -> int:
+        return EXIT_CODES[self.outcome]
 
 
 @dataclass
@@ -135,11 +175,25 @@ def _sigterm_as_interrupt() -> Iterator[None]:
         signal.signal(signal.SIGINT, old_int)
 
 
-def _spawn(role: str, args: list[str], workdir: Path) -> _Child:
+def _spawn(
+    role: str,
+    args: list[str],
+    workdir: Path,
+    security: RunSecurity | None = None,
+    tls: TlsFiles | None = None,
+) -> _Child:
     stderr_path = workdir / f"{role.replace('/', '-')}.stderr"
+    # a secure child gets the path of its own credentials file (the password is only
+    # that file's content, readable by this user alone: never an argument or a variable)
+    if security is not None:
+        args = [*args, "--credentials", str(security.files[role])]
+    if tls is not None:
+        args = [*args, "--tls", str(tls.ca.parent)]
     cmd = [sys.executable, "-m", "delayfleet.launch", *args]
     # the launcher's pid: a child tells a dead launcher from a liveliness hiccup by it
     env = dict(os.environ, PYTHONUNBUFFERED="1", **{LAUNCHER_PID_ENV: str(os.getpid())})
+    for name in (CREDENTIALS_ENV, TLS_ENV):  # never the launcher's own, if it has any
+        env.pop(name, None)
     with open(stderr_path, "wb") as err:
         proc = subprocess.Popen(
             cmd,
@@ -163,7 +217,11 @@ def run_fleet(scenario: Scenario, opts: FleetOptions) -> FleetResult:
     scen_path = workdir / "scenario.toml"
     scen_path.write_text(scenario.to_toml())
     opts.out.parent.mkdir(parents=True, exist_ok=True)
-    router, endpoint = open_router(opts.listen)
+    tls = TlsFiles.of(opts.tls) if opts.tls is not None else None
+    security = (
+        None if opts.insecure else make_run_security(workdir, keys, scenario.robots, opts.shards)
+    )
+    router, endpoint = open_router(opts.listen, security=security, tls=tls)
     children: list[_Child] = []
     failures: list[ChildFailure] = []
     alive: set[str] = set()
@@ -200,6 +258,11 @@ def run_fleet(scenario: Scenario, opts: FleetOptions) -> FleetResult:
             # exit 0 is a failure only if the child left a run that nobody stopped
             if code != 0 or (running and not stop_heard):
                 failures.append(ChildFailure(c.role, code, c.tail()))
+                if c.role != "world":  # the log says who died, when, with which code
+                    with contextlib.suppress(zenoh.ZError):
+                        router.put(
+                            keys.child_exit, ChildExitMsg(c.role, code, time.time_ns()).encode()
+                        )
 
     token = None
     try:
@@ -215,7 +278,13 @@ def run_fleet(scenario: Scenario, opts: FleetOptions) -> FleetResult:
             # launcher's niceness + agent_nice, the world and the relays stay at the launcher's
             nice = ["--nice", str(opts.agent_nice)] if opts.agent_nice else []
             children.append(
-                _spawn("world", ["world", str(scen_path), *common, "--out", str(opts.out)], workdir)
+                _spawn(
+                    "world",
+                    ["world", str(scen_path), *common, "--out", str(opts.out)],
+                    workdir,
+                    security,
+                    tls,
+                )
             )
             for k in range(opts.shards):
                 children.append(
@@ -231,6 +300,8 @@ def run_fleet(scenario: Scenario, opts: FleetOptions) -> FleetResult:
                             str(opts.shards),
                         ],
                         workdir,
+                        security,
+                        tls,
                     )
                 )
             for i in range(scenario.robots):
@@ -240,6 +311,8 @@ def run_fleet(scenario: Scenario, opts: FleetOptions) -> FleetResult:
                             f"agent/{i}",
                             ["agent", str(scen_path), "--id", str(i), *common, *nice],
                             workdir,
+                            security,
+                            tls,
                         )
                     )
             expected = (
@@ -249,9 +322,16 @@ def run_fleet(scenario: Scenario, opts: FleetOptions) -> FleetResult:
             )
             if opts.remote_agents and opts.announce:
                 for i in sorted(opts.remote_agents):
-                    opts.announce(
-                        f"waiting for remote robot {i}: delayfleet agent SCENARIO --id {i} --connect {endpoint} --run-id {run_id}"
+                    how = (
+                        f"delayfleet agent SCENARIO --id {i} --connect {endpoint} --run-id {run_id}"
                     )
+                    if security is not None:
+                        cred = security.files[f"agent/{i}"]
+                        opts.announce(f"credentials of remote robot {i}: {cred}")
+                        how += f" --credentials {cred.name}"
+                    if tls is not None:
+                        how += " --tls CERTS_DIR"
+                    opts.announce(f"waiting for remote robot {i}: {how}")
             deadline = time.monotonic() + opts.ready_timeout_s
             while True:
                 with alive_lock:
@@ -260,9 +340,9 @@ def run_fleet(scenario: Scenario, opts: FleetOptions) -> FleetResult:
                     break
                 check_children(running=True)
                 if failures:
-                    raise FleetError(_describe("a role died while starting", failures))
+                    raise StartError(_describe("a role died while starting", failures))
                 if time.monotonic() > deadline:
-                    raise FleetError(
+                    raise StartError(
                         f"roles not ready after {opts.ready_timeout_s:g} s: {', '.join(sorted(missing))}"
                     )
                 time.sleep(0.02)
@@ -286,6 +366,8 @@ def run_fleet(scenario: Scenario, opts: FleetOptions) -> FleetResult:
                 if opts.progress is not None and latest_progress:
                     opts.progress(latest_progress[0], failures)
                 time.sleep(0.05)
+            if world.proc.returncode not in (0, None) and stop_reason == "end of run":
+                stop_reason = f"the world exited with code {world.proc.returncode}: run cut short"
     except _Interrupted as sig:
         stop_reason = f"interrupted ({sig})"
         router.put(keys.stop, StopMsg(stop_reason).encode())

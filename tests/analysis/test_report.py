@@ -38,6 +38,10 @@ def test_a_triangle_at_its_target_reports_zero_error_and_convergence() -> None:
         "rate_hz": 10.0,
         "h0": 0.02,
         "version": "test",
+        # this hand-made log has no stop event: the analysis cannot call it complete
+        "completed": False,
+        "outcome": "truncated",
+        "outcome_detail": "no stop event: the recorder ended before the run did",
     }
     f = r["formation"]
     assert f["final_rms_error_m"] == pytest.approx(0.0, abs=1e-12)
@@ -385,3 +389,41 @@ def test_timing_netem_and_link_summary_totals_of_a_run_log() -> None:
     assert links[(1, 2)]["measured_p99_ms"] == pytest.approx(
         np.percentile(20.0 + np.arange(10), 99)
     )
+
+
+@pytest.mark.parametrize(
+    ("events", "completed", "outcome"),
+    [
+        ([("stop", None, "end of run")], True, "complete"),
+        (
+            [("diverged", None, "robot 2 is far"), ("stop", None, "diverged: robot 2 is far")],
+            True,
+            "diverged",
+        ),
+        (
+            [("child_exit", 3, "agent/3 exited with code -9"), ("stop", None, "end of run")],
+            False,
+            "failed children",
+        ),
+        ([("stop", None, "interrupted (SIGINT)")], False, "interrupted"),
+        ([("stop", None, "aborted:\n  agent/4 exited with code -9")], False, "aborted"),
+        ([("stop", None, "stop requested: test")], False, "stopped"),
+        ([("start", None, "run")], False, "truncated"),
+    ],
+)
+def test_the_report_says_whether_the_run_completed_and_why_not(
+    events: list[tuple[str, int | None, str]], completed: bool, outcome: str
+) -> None:
+    from delayfleet.analysis.reader import LogData
+    from delayfleet.analysis.report import _outcome
+
+    log = LogData.__new__(LogData)
+    log.events = [{"t": 1.0, "kind": k, "robot": r, "detail": d} for k, r, d in events]
+    got = _outcome(log)
+    assert (got["completed"], got["outcome"]) == (completed, outcome)
+    if outcome == "complete":
+        assert got["outcome_detail"] is None
+    else:
+        assert got["outcome_detail"]
+    if outcome == "failed children":
+        assert "agent/3 exited with code -9" in str(got["outcome_detail"])

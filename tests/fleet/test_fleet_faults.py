@@ -254,7 +254,7 @@ def test_sigint_leaves_a_finished_log(tmp_path: Path, no_orphans: list[str]) -> 
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
-    assert proc.returncode == 0, stderr.decode()
+    assert proc.returncode == 130, stderr.decode()  # README, "Exit codes": interrupted
     assert b"interrupted" in stderr
     assert finished(out)
     log = read_log(out)
@@ -401,3 +401,155 @@ def test_the_world_stopped_for_three_seconds_carries_on(
     assert stalls and any("ms after the previous one" in e["detail"] for e in stalls)
     assert log.truth.t[-1] == pytest.approx(sc.run.duration_s, abs=0.05)
     assert np.all(np.isfinite(log.truth.z))
+
+
+# --------------------------------------------------------------------------- issue 7
+# hostile values and floods: a peer that speaks the protocol but sends what the run
+# cannot honestly produce, or far too much of it
+
+
+def _secure_opts() -> dict[str, object]:
+    """Options for a run that a test may inject into: insecure when runs have access
+    control (only the run's roles may publish then), else the default."""
+    from delayfleet.launch.fleet import FleetOptions
+
+    return {"insecure": True} if "insecure" in FleetOptions.__dataclass_fields__ else {}
+
+
+def client_for(fleet: Fleet, role: str) -> zenoh.Session:
+    """A client session of the run ``fleet`` publishing as ``role`` would. The run is
+    insecure (``_secure_opts``), so any client of its router may; ``fleet.options.listen``
+    is the router's loopback endpoint."""
+    del role  # with access control, the role's credentials would be chosen here
+    listen = fleet.options.listen
+    assert listen is not None and listen.startswith("tcp/127.0.0.1:")
+    return connect(int(listen.rsplit(":", 1)[1]))
+
+
+def _hostile_fleet(tmp_path: Path, name: str, duration_s: int) -> tuple[Fleet, Keys]:
+    run_id = new_run_id()
+    fleet = Fleet(
+        short("hexagon", f"run.duration_s={duration_s}"),
+        tmp_path / f"{name}.mcap",
+        listen=f"tcp/127.0.0.1:{free_port()}",
+        run_id=run_id,
+        **_secure_opts(),
+    )
+    return fleet, Keys(run_id)
+
+
+def test_hostile_values_are_dropped_and_the_run_completes(
+    tmp_path: Path, no_orphans: list[str]
+) -> None:
+    """Issue 7's probe: a neighbour state at 1e300, one stamped in the future, 0.3 s of
+    odometry at 1e300 and commands with u = 1e308, into a real run. They are dropped and
+    counted where they arrive; nothing diverges; the analysis succeeds."""
+    from delayfleet.wire import CmdMsg, OdomMsg, StateMsg
+
+    fleet, keys = _hostile_fleet(tmp_path, "hostile", 6)
+    no_orphans.append(fleet.run_id)
+    fleet.start()
+    fleet.wait_run_time(1.0)
+    n = fleet.scenario.robots
+    with client_for(fleet, "netem/0") as relay, client_for(fleet, "world") as world:
+        now = time.time_ns()
+        for k in range(5):  # as the relay would release them to robot 1
+            relay.put(keys.link(0, 1), StateMsg(0, k, now, (1e300, 1e300), (0.0, 0.0)).encode())
+            relay.put(keys.state(3), StateMsg(3, k, now, (1e300, 1e300), (0.0, 0.0)).encode())
+            relay.put(
+                keys.link(2, 1),
+                StateMsg(2, k, now + 2_800_000_000_000_000_000, (0.1, 0.1), (0.0, 0.0)).encode(),
+            )
+            relay.put(keys.cmd(4), CmdMsg(4, 10**6 + k, now, (1e308, 0.0), 0.0).encode())
+        huge = OdomMsg(time.time_ns(), 10**9, (1e300,) * (2 * n), (0.0,) * (2 * n)).encode()
+        end = time.monotonic() + 0.3
+        while time.monotonic() < end:  # 0.3 s of odometry at 1e300, about every ms
+            world.put(keys.odom, huge)
+            time.sleep(0.001)
+    res = fleet.join(120)
+    assert res.failures == [] and res.stop_reason == "end of run"
+    log = read_log(res.out)
+    assert not [e for e in log.events if e["kind"] in ("diverged", "fault")], log.events
+    assert np.all(np.isfinite(log.truth.z)) and np.abs(log.truth.z).max() < 10.0
+    invalid = {role: c.get("invalid", {}) for role, c in log.stats.items()}
+    assert invalid["agent/1"].get("link/*/*", 0) >= 10  # 5 at 1e300, 5 from the future
+    assert invalid["netem/0"].get("state/*", 0) >= 5
+    assert invalid["world"].get("cmd/*", 0) >= 5
+    # odometry is a keep-newest ring drained at each tick (50 Hz): over 0.3 s of hostile
+    # odometry every ~ms, some ticks find it the newest, drop it and keep the last good one
+    assert sum(invalid[f"agent/{i}"].get("odom", 0) for i in range(n)) >= 1
+    for i in range(n):
+        assert log.stats[f"agent/{i}"].get("numerical_failures", 0) == 0
+    assert log.stats["agent/1"].get("implausible", 0) >= 10
+    # the future-stamped state was never used: every age the agent reports is >= 0 ms
+    # less the tolerance (1 s), never -2.8e12 ms, and every measured delay is sane
+    report = analyze(log)
+    assert report["formation"]["diverged"] is False
+    for link in report["links"]:
+        if link["measured_mean_ms"] is not None:
+            assert -1000.0 < link["measured_mean_ms"] < 1000.0, link
+    assert report["messages"]["invalid"] >= 20
+
+
+def _vm(pid: int, field: str) -> int:
+    """A /proc/<pid>/status memory figure [kB] (0 if the process is gone)."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith(field + ":"):
+                    return int(line.split()[1])
+    except FileNotFoundError:
+        pass
+    return 0
+
+
+def test_a_flood_on_one_key_starves_nothing_and_bounds_memory(
+    tmp_path: Path, no_orphans: list[str]
+) -> None:
+    """2 s of ~1 MiB messages as fast as one client can send them (BLOCK: no loss) on
+    diag/1, in the middle of a run: no robot's commands go stale, the world records no
+    stall, and its peak RSS stays bounded."""
+    fleet, keys = _hostile_fleet(tmp_path, "flood", 8)
+    no_orphans.append(fleet.run_id)
+    fleet.start()
+    fleet.wait_run_time(2.0)
+    pid = pid_of(fleet.run_id, "world")
+    assert pid is not None
+    before_kb = _vm(pid, "VmRSS")
+    payload = b"\x00" * (MAX_MESSAGE_BYTES - 1024)
+    sent = 0
+    peak_kb = before_kb
+    with client_for(fleet, "agent/1") as s:
+        pub = s.declare_publisher(keys.diag(1), congestion_control=zenoh.CongestionControl.BLOCK)
+        t_start = fleet.run_time()
+        end = time.monotonic() + 2.0
+        while time.monotonic() < end:
+            pub.put(payload)
+            sent += 1
+            if sent % 50 == 0:
+                peak_kb = max(peak_kb, _vm(pid, "VmRSS"))
+        pub.undeclare()  # type: ignore[no-untyped-call]
+    hwm_kb = _vm(pid, "VmHWM")
+    res = fleet.join(120)
+    assert res.failures == [] and res.stop_reason == "end of run"
+    log = read_log(res.out)
+    faults = [e for e in log.events if e["kind"] in ("fault", "stall", "diverged")]
+    # the widest gap between two commands of one robot as the world received them, over
+    # the flood (50 Hz: 20 ms when nothing interferes)
+    assert t_start is not None
+    gaps = []
+    for i in range(fleet.scenario.robots):
+        t = np.array([t for t, _ in commands_of(res.out, i)])
+        t = t[(t > t_start) & (t < t_start + 2.5)]
+        gaps.append(float(np.diff(t).max()))
+    print(
+        f"flood: {sent} messages of {len(payload)} B in 2 s ({sent * len(payload) / 2e6:.0f} MB/s); "
+        f"world RSS {before_kb / 1024:.0f} MB before, peak sampled {peak_kb / 1024:.0f} MB, "
+        f"VmHWM {hwm_kb / 1024:.0f} MB; widest command gap {max(gaps) * 1e3:.1f} ms; "
+        f"invalid {log.stats['world'].get('invalid')}"
+    )
+    assert sent > 100  # it was a flood
+    assert faults == [], faults
+    assert max(gaps) < 0.2
+    assert log.stats["world"]["invalid"].get("diag/*", 0) > 0
+    assert hwm_kb < 200 * 1024
