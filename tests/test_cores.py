@@ -3,12 +3,14 @@ a router or a clock (each test runs in milliseconds)."""
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
 import pytest
 
 from delayfleet.agent.core import AgentCore, Odometry
+from delayfleet.agent.law import nominal_input
 from delayfleet.dynamics import step
 from delayfleet.netem.core import RelayCore
 from delayfleet.netem.links import LinkModel
@@ -199,6 +201,148 @@ def test_same_inputs_give_the_same_outputs() -> None:
         return outs
 
     assert run() == run()
+
+
+def test_agent_robot_id_must_be_one_of_the_fleet() -> None:
+    sc = tri()
+    for robot in (-1, 3):
+        with pytest.raises(ValueError, match=rf"^robot id {robot} out of range 0\.\.2$"):
+            AgentCore(sc, robot, T0)
+    assert AgentCore(sc, 2, T0).robot == 2
+
+
+def test_agent_command_and_diagnostics_name_the_robot_tick_and_time() -> None:
+    sc = tri()
+    core = AgentCore(sc, 2, T0)
+    period = sc.control.period_ns
+    core.on_odometry(odom(T0, (1.0, -0.4), (0.0, 0.0)))
+    ticks, times = [], []
+    for _ in range(3):
+        now = core.next_due_ns
+        out = core.decide(now)
+        assert out is not None
+        assert out.cmd.robot == 2 and out.cmd.stamp_ns == now
+        assert out.diag.robot == 2 and out.diag.stamp_ns == now
+        ticks.append((out.cmd.tick, out.diag.fields["tick"]))
+        times.append(out.diag.fields["t"])
+    assert ticks == [(0, 0), (1, 1), (2, 2)] and core.ticks == 3
+    phase = core.phase_ns
+    assert times == pytest.approx([(phase + k * period) * 1e-9 for k in range(3)], rel=1e-12)
+
+
+def test_agent_exactly_one_period_late_skips_one_slot_and_counts_every_skip() -> None:
+    sc = tri()
+    core = AgentCore(sc, 0, T0)
+    period = sc.control.period_ns
+    core.on_odometry(odom(T0, (0.0, 1.0), (0.0, 0.0)))
+    out = core.decide(T0 + period)  # the T0 slot, exactly one period late
+    assert out is not None and core.missed == 1
+    assert out.diag.fields["tick_late_ms"] == 0.0
+    assert core.next_due_ns == T0 + 2 * period
+    out = core.decide(T0 + 5 * period)  # the 2-period slot, three periods late
+    assert out is not None and core.missed == 4 and out.diag.fields["missed_ticks"] == 4
+    assert core.next_due_ns == T0 + 6 * period
+
+
+def test_agent_odometry_of_the_same_stamp_replaces_the_one_held() -> None:
+    core = AgentCore(tri(), 0, T0)
+    core.on_odometry(odom(T0, (1.0, 0.0), (0.0, 0.0)))
+    core.on_odometry(odom(T0, (2.0, 0.0), (0.0, 0.0)))
+    assert core.odometry is not None and core.odometry.z[0] == 2.0
+
+
+def test_agent_law_uses_each_neighbours_position_as_sent() -> None:
+    sc = tri(control={"passivity": "none"})
+    core = AgentCore(sc, 0, T0)
+    core.on_odometry(odom(T0, (0.1, 0.9), (0.0, 0.0)))
+    zn = {1: (-1.2, -0.3), 2: (0.8, -0.6)}
+    for j, z in zn.items():
+        core.on_neighbour(StateMsg(j, 0, T0, z, (0.0, 0.0)), T0)
+    out = core.decide(T0)
+    assert out is not None
+    d = dict(sc.formation.neighbours(0))
+    expected = nominal_input(
+        np.array([0.1, 0.9]), np.array([zn[1], zn[2]]), np.array([d[1], d[2]]), 1.0
+    )
+    assert out.cmd.u == pytest.approx(tuple(expected.tolist()), rel=1e-12)
+
+
+def test_agent_whole_second_actuation_delay_and_neighbour_timeout_are_exact() -> None:
+    sc = tri(control={"predict_state": True, "actuation_delay_s": 1.0, "neighbour_timeout_s": 1.0})
+    core = AgentCore(sc, 0, T0)
+    core.on_odometry(odom(T0, (0.0, 1.0), (0.0, 0.0)))
+    core.on_neighbour(StateMsg(1, 0, T0 - 10**9, (-1.0, -0.5), (0.0, 0.0)), T0)  # 1 s: used
+    core.on_neighbour(StateMsg(2, 0, T0 - 10**9 - 1, (1.0, -0.4), (0.0, 0.0)), T0)  # stale
+    out = core.decide(T0)
+    assert out is not None
+    assert out.diag.fields["prediction_ms"] == 10**9 * 1e-6
+    assert out.diag.fields["stale_neighbours"] == [2] and out.diag.fields["neighbours"] == 1
+
+
+def test_prediction_integrates_with_the_held_extra_damping() -> None:
+    """qp2 with hold = split holds its sigma as extra damping: the prediction of the next
+    tick integrates with the robot's damping plus that (and none before the first)."""
+    sc = tri(
+        control={
+            "passivity": "qp2",
+            "hold": "split",
+            "solver": "closed_form",
+            "h0": 0.0,
+            "kappa": 1e-3,
+            "predict_state": True,
+            "actuation_delay_s": 0.002,
+        }
+    )
+    core = AgentCore(sc, 0, T0)
+    core.on_odometry(odom(T0 - 3 * MS, (0.0, 1.0), (0.0, -1.0)))
+    for j, z in ((1, (-1.0, -3.5)), (2, (1.0, -3.4))):
+        core.on_neighbour(StateMsg(j, 0, T0, z, (0.0, 0.0)), T0)
+    first = core.decide(T0)
+    assert first is not None
+    x_first = np.exp(-0.5 * 0.005) * -1.0  # no held input, no held damping yet
+    assert first.diag.fields["energy"] == pytest.approx(0.5 * x_first * x_first, rel=1e-12)
+    u_held, damping = np.array(first.cmd.u), first.cmd.damping
+    assert damping > 1.0  # the filter was active: sigma is held as damping
+    period = sc.control.period_ns
+    z0, x0 = np.array([0.0, 0.99]), np.array([0.0, -0.5])
+    core.on_odometry(Odometry(T0 + period - 3 * MS, z0, x0))
+    out = core.decide(T0 + period)
+    assert out is not None
+    _zp, xp = step(z0[None], x0[None], u_held[None], 0.5 + damping, 0.005)
+    assert out.diag.fields["energy"] == pytest.approx(0.5 * float(xp[0] @ xp[0]), rel=1e-12)
+
+
+def test_an_overflow_in_one_component_only_is_a_numerical_failure_too() -> None:
+    core = AgentCore(tri(control={"passivity": "none", "predict_state": True}), 0, T0)
+    core.on_odometry(odom(T0, (0.0, 1.0), (0.0, 0.0)))
+    # |diff|^2 ~ 1e308 is finite, times diff_x it is not; diff_y = 0: u = (+-inf, finite)
+    core.on_neighbour(StateMsg(1, 0, T0, (1e154, 1.0), (0.0, 0.0)), T0)
+    core.on_neighbour(StateMsg(2, 0, T0, (1.0, -0.4), (0.0, 0.0)), T0)
+    out = core.decide(T0)
+    assert out is not None
+    assert not math.isfinite(out.diag.record.u_hat[0])
+    assert math.isfinite(out.diag.record.u_hat[1])
+    assert out.cmd.u == (0.0, 0.0) and out.diag.fields["status"] == "numerical_failure"
+    again = core.decide(core.next_due_ns)  # still the same neighbour state: fails again
+    assert again is not None and core.numerical_failures == 2
+    # after a failure the held input is zero: the prediction integrates no input
+    core.on_neighbour(StateMsg(1, 1, core.next_due_ns, (-1.0, -0.5), (0.0, 0.0)), T0)
+    ok = core.decide(core.next_due_ns)
+    assert ok is not None and ok.diag.fields["status"] != "numerical_failure"
+    assert ok.diag.fields["energy"] == 0.0
+
+
+def test_inputs_the_qp_refuses_are_reported_as_such() -> None:
+    core = AgentCore(tri(control={"passivity": "qp2", "solver": "piqp"}), 0, T0)
+    core.on_odometry(odom(T0, (0.0, 0.0), (0.3, 0.4)))
+    core.on_neighbour(StateMsg(1, 0, T0, (1e200, 1e200), (0.0, 0.0)), T0)  # overflows the law
+    out = core.decide(T0)
+    assert out is not None
+    f = out.diag.fields
+    assert f["status"] == "numerical_failure" and f["solver_status"] == "invalid_input"
+    assert f["iterations"] == 0 and f["solve_time_us"] == 0.0
+    assert f["energy"] == pytest.approx(0.125, rel=1e-12)  # |x|^2 / 2 at the tick
+    assert f["neighbours"] == 1  # robot 2 was never heard from
 
 
 # ----------------------------------------------------------------------------- world core
@@ -441,6 +585,15 @@ def test_of_two_commands_acting_at_one_instant_the_later_received_holds() -> Non
     w.receive(cmd(2, T0, (0.3, 0.0)), T0 + 2 * MS)
     w.advance(T0 + 10 * MS)
     assert w.u[:, 0].tolist() == [0.1, 0.2, 0.3]
+
+
+def test_of_two_commands_of_one_robot_arriving_at_one_instant_the_later_sent_holds() -> None:
+    """A burst (the world resumes after a stall): both act on arrival, in receive order."""
+    _sc, w = world()
+    w.receive(cmd(0, T0, (0.5, 0.0)), T0 + 2 * MS)
+    w.receive(cmd(0, T0 + MS, (0.1, 0.0)), T0 + 2 * MS)
+    w.advance(T0 + 3 * MS)
+    assert w.u[0].tolist() == [0.1, 0.0]
 
 
 def test_fault_and_recovery_events_say_what_happened() -> None:
