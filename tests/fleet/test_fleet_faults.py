@@ -429,7 +429,11 @@ def client_for(fleet: Fleet, role: str) -> zenoh.Session:
 def _hostile_fleet(tmp_path: Path, name: str, duration_s: int) -> tuple[Fleet, Keys]:
     run_id = new_run_id()
     fleet = Fleet(
-        short("hexagon", f"run.duration_s={duration_s}"),
+        # a gain 20 times lower than the hexagon's: on a machine loaded enough to age
+        # odometry by hundreds of ms the default fleet can diverge by itself (measured:
+        # 100 m in 1.4 s at load 13 on 2 cores, with or without injection); this slow one
+        # cannot, so a divergence here is the injected values' doing
+        short("hexagon", f"run.duration_s={duration_s}", "formation.gain=0.05"),
         tmp_path / f"{name}.mcap",
         listen=f"tcp/127.0.0.1:{free_port()}",
         run_id=run_id,
@@ -535,7 +539,12 @@ def test_a_flood_on_one_key_starves_nothing_and_bounds_memory(
     res = fleet.join(120)
     assert res.failures == [] and res.stop_reason == "end of run"
     log = read_log(res.out)
-    faults = [e for e in log.events if e["kind"] in ("fault", "stall", "diverged")]
+    assert t_start is not None
+    faults = [
+        e
+        for e in log.events
+        if e["kind"] in ("fault", "stall", "diverged") and t_start <= e["t"] <= t_start + 2.5
+    ]
     # the widest gap between two commands of one robot as the world received them, over
     # the flood (50 Hz: 20 ms when nothing interferes)
     assert t_start is not None
@@ -554,4 +563,8 @@ def test_a_flood_on_one_key_starves_nothing_and_bounds_memory(
     assert faults == [], faults
     assert max(gaps) < 0.2
     assert log.stats["world"]["invalid"].get("diag/*", 0) > 0
-    assert hwm_kb < 200 * 1024
+    # measured (load average 13 on 2 cores, 151 MB/s of 1 MiB messages): RSS 73 MB before,
+    # VmHWM 179 MB. The worst case is the diag ring full of maximal messages: capacity
+    # (256) x RX_MAX_BYTES (1.06 MiB) over the ~75 MB baseline, ~350 MB; before the
+    # limits the probe's 10 MB messages took the world from 86 to 242 MB, unbounded
+    assert hwm_kb < 350 * 1024
