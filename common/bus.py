@@ -188,12 +188,13 @@ class Limits:
 # decodes and can never block the session's commands (which are never capped), and what
 # they hold is at most capacity x RX_MAX_BYTES (measured figures: README, "Hostile values
 # and floods"). Honest rates: 6 robots at 50 Hz send 300 diagnostics/s; at a 1000 Hz
-# world step that is 0.3 per drain.
+# world step that is 0.3 per drain. The diagnostics ring holds 1024: a world stalled for
+# 1 s with 20 robots at 50 Hz still loses none (a ring drops the oldest silently).
 LIMITS: dict[str, Limits] = {
     "cmd/*": Limits(max_bytes=4096),
     "state/*": Limits(max_bytes=4096),
     "link/*/*": Limits(max_bytes=4096, capacity=4096),
-    "diag/*": Limits(max_bytes=64 << 10, capacity=256, per_drain=32, ring=True),
+    "diag/*": Limits(max_bytes=64 << 10, capacity=1024, per_drain=64, ring=True),
     "netem/events/*": Limits(max_bytes=256 << 10, capacity=64, per_drain=8, ring=True),
     "stats/*": Limits(max_bytes=16 << 10, capacity=64, per_drain=8, ring=True),
     "stats/**": Limits(max_bytes=16 << 10, capacity=64, per_drain=8, ring=True),

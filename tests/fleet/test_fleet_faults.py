@@ -31,6 +31,11 @@ from tests.fleet.conftest import Fleet, pid_of, processes_of, short
 
 pytestmark = pytest.mark.timeout(180)
 
+# These tests are about faults, not about the filter: speed_clip keeps every robot under
+# 0.2 m/s whatever the timing, so a fleet starved of CPU on a loaded machine (late ticks,
+# huge realized delays) cannot diverge and end the run before the fault under test.
+STEADY = "control.passivity=speed_clip"
+
 
 # the world's recorder closes its open chunk and hands it to the OS at its first write
 # 0.5 s or more after the previous flush (README, "chunks are flushed every 0.5 s")
@@ -69,7 +74,7 @@ def finished(path: Path) -> bool:
 
 
 def test_kill_minus_9_of_one_agent(tmp_path: Path, no_orphans: list[str]) -> None:
-    sc = short("hexagon", "run.duration_s=8", "world.command_timeout_s=0.2")
+    sc = short("hexagon", STEADY, "run.duration_s=8", "world.command_timeout_s=0.2")
     fleet = Fleet(sc, tmp_path / "kill.mcap")
     no_orphans.append(fleet.run_id)
     fleet.start()
@@ -111,7 +116,7 @@ def test_kill_minus_9_of_one_agent(tmp_path: Path, no_orphans: list[str]) -> Non
 
 def test_on_failure_abort_stops_the_run(tmp_path: Path, no_orphans: list[str]) -> None:
     fleet = Fleet(
-        short("hexagon", "run.duration_s=30"), tmp_path / "abort.mcap", on_failure="abort"
+        short("hexagon", STEADY, "run.duration_s=30"), tmp_path / "abort.mcap", on_failure="abort"
     )
     no_orphans.append(fleet.run_id)
     fleet.start()
@@ -165,7 +170,7 @@ def test_malformed_messages_on_every_topic(tmp_path: Path, no_orphans: list[str]
     run_id = new_run_id()
     keys = Keys(run_id)
     fleet = Fleet(
-        short("hexagon", "run.duration_s=6"),
+        short("hexagon", STEADY, "run.duration_s=6"),
         tmp_path / "junk.mcap",
         listen=f"tcp/127.0.0.1:{port}",
         run_id=run_id,
@@ -268,7 +273,7 @@ def test_sigint_leaves_a_finished_log(tmp_path: Path, no_orphans: list[str]) -> 
 
 
 def test_two_runs_at_once_do_not_interfere(tmp_path: Path, no_orphans: list[str]) -> None:
-    hexagon = Fleet(short("hexagon", "run.duration_s=5"), tmp_path / "a.mcap")
+    hexagon = Fleet(short("hexagon", STEADY, "run.duration_s=5"), tmp_path / "a.mcap")
     triangle = Fleet(
         short(
             "hexagon",
@@ -317,7 +322,7 @@ def test_two_runs_at_once_do_not_interfere(tmp_path: Path, no_orphans: list[str]
 def test_kill_minus_9_of_the_world_leaves_a_recoverable_log(
     tmp_path: Path, no_orphans: list[str]
 ) -> None:
-    fleet = Fleet(short("hexagon", "run.duration_s=30"), tmp_path / "world.mcap")
+    fleet = Fleet(short("hexagon", STEADY, "run.duration_s=30"), tmp_path / "world.mcap")
     no_orphans.append(fleet.run_id)
     fleet.start()
     t_seen = fleet.wait_run_time(3.0)  # the world had stepped to here before the kill
@@ -360,7 +365,7 @@ def test_an_agent_stopped_for_three_seconds_rejoins(tmp_path: Path, no_orphans: 
     """SIGSTOP of one agent for 3 s (three times the liveliness lease): it must not take the
     lease hiccup for a dead launcher. Its robot's input is zeroed meanwhile (fault), and its
     commands resume (recovered) and go on to the end."""
-    sc = short("hexagon", "run.duration_s=10", "world.command_timeout_s=0.25")
+    sc = short("hexagon", STEADY, "run.duration_s=10", "world.command_timeout_s=0.25")
     fleet = Fleet(sc, tmp_path / "stop.mcap")
     no_orphans.append(fleet.run_id)
     fleet.start()
@@ -386,7 +391,7 @@ def test_the_world_stopped_for_three_seconds_carries_on(
 ) -> None:
     """SIGSTOP of the world for 3 s: the run is not cut short; the world integrates the
     stalled interval when it resumes and records a stall event."""
-    sc = short("hexagon", "run.duration_s=10")
+    sc = short("hexagon", STEADY, "run.duration_s=10")
     fleet = Fleet(sc, tmp_path / "wstop.mcap")
     no_orphans.append(fleet.run_id)
     fleet.start()
