@@ -570,11 +570,12 @@ def test_truth_samples_carry_the_state_and_the_energy_peak_since_the_last_record
     assert second.peak == pytest.approx([0.005, 0.02, 0.125], rel=1e-12)
 
 
-def test_a_commands_damping_adds_to_the_robots_damping() -> None:
+@pytest.mark.parametrize("extra", [0.7, 1.0])
+def test_a_commands_damping_adds_to_the_robots_damping(extra: float) -> None:
     _sc, w = world(start={"velocities": [[1.0, 0.0], [0.0, 0.0], [0.0, 0.0]]})
-    w.receive(cmd(0, T0, (0.0, 0.0), 0.7), T0)
+    w.receive(cmd(0, T0, (0.0, 0.0), extra), T0)
     w.advance(T0 + 10 * MS)
-    assert w.x[0, 0] == pytest.approx(np.exp(-(0.5 + 0.7) * 0.01), rel=1e-12)
+    assert w.x[0, 0] == pytest.approx(np.exp(-(0.5 + extra) * 0.01), rel=1e-12)
 
 
 def test_of_two_commands_acting_at_one_instant_the_later_received_holds() -> None:

@@ -171,3 +171,14 @@ def test_one_shared_damping_gives_the_array_result_bit_for_bit(a: float, dt: flo
     fast = step(z, x, u, a, dt)
     slow = step(z, x, u, np.full(5, a), dt)
     assert np.array_equal(fast[0], slow[0]) and np.array_equal(fast[1], slow[1])
+
+
+@pytest.mark.parametrize("dt", [2e-7, 1e-6, 1.6e-6, 2e-6, 2.4e-6, 0.15, 0.2, 0.25])
+def test_one_shared_damping_is_bit_identical_at_the_series_switches(dt: float) -> None:
+    """Around a t = 1e-6 (phi1's series) and a t = 0.1 (phi2's), a = 0.5: exactly at, just
+    below and just above each switch."""
+    rng = np.random.default_rng(11)
+    z, x, u = (rng.normal(size=(4, 2)) for _ in range(3))
+    fast = step(z, x, u, 0.5, dt)
+    slow = step(z, x, u, np.full(4, 0.5), dt)
+    assert np.array_equal(fast[0], slow[0]) and np.array_equal(fast[1], slow[1])

@@ -12,7 +12,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from delayfleet.netem.links import DelayLine, LinkModel, LinkTally, build_links
-from delayfleet.scenario import DelaySpec, JitterSpec, LinkSpec
+from delayfleet.scenario import STREAM_LINK_MESSAGES, DelaySpec, JitterSpec, LinkSpec
 from tests.conftest import hexagon
 
 MS = 1_000_000  # ns
@@ -350,3 +350,48 @@ def test_link_tally_of_no_links_summarizes_to_nothing() -> None:
     tally.on_sent((0, 1), True)
     tally.on_delivered((0, 1), 5.0)
     assert tally.summary() == []
+
+
+def test_uniform_and_normal_base_delays_follow_their_parameters() -> None:
+    uniform = [LinkModel(spec(DelaySpec("uniform", (10.0, 20.0))), s, 0, 1) for s in range(100)]
+    u = np.array([m.base_delay_ms for m in uniform])
+    assert u.min() >= 10.0 and u.max() <= 20.0 and u.max() - u.min() > 9.0
+    normal = [LinkModel(spec(DelaySpec("normal", (50.0, 10.0))), s, 0, 1) for s in range(400)]
+    n = np.array([m.base_delay_ms for m in normal])
+    assert len(set(n.tolist())) == 400  # drawn, not one of the two parameters
+    assert abs(n.mean() - 50.0) < 4 * 10.0 / math.sqrt(400)
+    assert 8.0 < n.std() < 12.0
+    near_zero = [LinkModel(spec(DelaySpec("normal", (0.0, 0.1))), s, 0, 1) for s in range(50)]
+    z = [m.base_delay_ms for m in near_zero]
+    assert min(z) == 0.0 and 0.0 < max(z) < 1.0  # clamped at zero, not above
+
+
+def test_messages_take_exactly_their_loss_then_jitter_draws() -> None:
+    """The k-th message's delay is base + round(jitter draw in ns), from the link's own
+    message stream: one uniform loss draw, then one jitter draw, per message."""
+    link = LinkModel(spec(5.0, "uniform", 40.0, loss=0.3), 7, 2, 1)
+    rng = np.random.default_rng(np.random.SeedSequence([7, STREAM_LINK_MESSAGES, 2, 1]))
+    for k in range(200):
+        lost = float(rng.random()) < 0.3
+        jitter_ns = round(float(rng.uniform(0.0, 40.0)) * 1e6)
+        fate = link.schedule(k * 100 * MS)  # far apart: fifo never pushes back
+        assert fate.sent_ns == k * 100 * MS and fate.lost is lost
+        if not lost:
+            assert fate.release_ns == k * 100 * MS + 5 * MS + jitter_ns
+
+
+def test_no_jitter_takes_no_draw_whatever_its_scale() -> None:
+    link = LinkModel(spec(3.0, "none", 25.0, loss=0.5), 1, 0, 1)
+    rng = np.random.default_rng(np.random.SeedSequence([1, STREAM_LINK_MESSAGES, 0, 1]))
+    for k in range(100):
+        fate = link.schedule(k * MS)
+        assert fate.lost is (float(rng.random()) < 0.5)
+        assert fate.lost or fate.release_ns == k * MS + 3 * MS
+    assert link.mean_delay_ms == 3.0
+
+
+def test_clamped_normal_jitter_mean_for_small_and_zero_scales() -> None:
+    half = LinkModel(spec(0.0, "normal", 0.5), 0, 0, 1)
+    assert half.mean_delay_ms == pytest.approx(0.5 / math.sqrt(2.0 * math.pi), rel=1e-12)
+    none = LinkModel(spec(2.0, "normal", 0.0), 0, 0, 1)
+    assert none.mean_delay_ms == 2.0
