@@ -174,6 +174,9 @@ def test_malformed_messages_on_every_topic(tmp_path: Path, no_orphans: list[str]
         tmp_path / "junk.mcap",
         listen=f"tcp/127.0.0.1:{port}",
         run_id=run_id,
+        # garbage from a peer the ACL would have let in: decoding is what is tested here
+        # (tests/fleet/test_security.py tests that a stranger gets nowhere)
+        insecure=True,
     )
     no_orphans.append(run_id)
     fleet.start()
@@ -235,6 +238,7 @@ def test_sigint_leaves_a_finished_log(tmp_path: Path, no_orphans: list[str]) -> 
             "--listen",
             f"tcp/127.0.0.1:{port}",
             "--quiet",
+            "--insecure",  # the test watches the run's progress with a plain client
         ],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
