@@ -352,3 +352,17 @@ def test_closed_form_overflow_gives_zero_input_labelled_infeasible(with_sigma: b
     assert status == "infeasible"
     assert u_t.shape == (2,) and np.array_equal(u_t, ZERO)
     assert sigma == 0.0 and isinstance(sigma, float)
+
+
+@pytest.mark.parametrize("with_sigma", [False, True])
+def test_closed_form_whose_sum_overflows_gives_zero_input_without_a_warning(
+    with_sigma: bool,
+) -> None:
+    """A finite correction g0 / |x| ~ -1.7e308 added to u_hat ~ -1.7e308 overflows in the
+    sum (not in the correction): still the infeasible zero input, and no RuntimeWarning
+    (warnings are errors in this suite)."""
+    x = np.array([1e-300, 0.0])
+    u_hat = np.array([-1.7e308, 0.0])  # -x^T u_hat = 1.7e8
+    u_t, sigma, status = qp_closed_form(u_hat, x, 0.5, 2.0, -1.7e8, 1.0, with_sigma)
+    assert status == "infeasible"
+    assert np.array_equal(u_t, ZERO) and sigma == 0.0
