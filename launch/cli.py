@@ -12,6 +12,7 @@ from typing import Annotated
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.text import Text
 
 from delayfleet.errors import DelayfleetError, LogError, StartError
 from delayfleet.scenario import Scenario, bundled_scenarios, load_scenario
@@ -26,8 +27,16 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-err = Console(stderr=True, soft_wrap=True)
-out = Console(soft_wrap=True)
+# markup off: user text and values (paths, stop reasons, scenario values) are printed
+# literally; styles are given as Text spans (styled())
+err = Console(stderr=True, soft_wrap=True, markup=False, highlight=False)
+out = Console(soft_wrap=True, markup=False, highlight=False)
+
+
+def styled(style: str, head: str, rest: str = "") -> Text:
+    """``head`` in ``style`` followed by ``rest``, both literal (never markup)."""
+    return Text.assemble((head, style), rest)
+
 
 ScenarioArg = Annotated[
     str | None,
@@ -55,10 +64,10 @@ def errors_to_exit() -> Iterator[None]:
     try:
         yield
     except StartError as exc:  # a fleet that could not start: its own exit code
-        err.print(f"[bold red]error:[/] {exc}", markup=True, highlight=False)
+        err.print(styled("bold red", "error: ", str(exc)))
         raise typer.Exit(4) from None
     except DelayfleetError as exc:
-        err.print(f"[bold red]error:[/] {exc}", markup=True, highlight=False)
+        err.print(styled("bold red", "error: ", str(exc)))
         raise typer.Exit(2) from None
 
 
@@ -115,7 +124,7 @@ def sim(
             _progress(sc, quiet) as progress,
         ):
             result = simulate(sc, rec, progress=progress)
-        verdict = f"[red]diverged[/]: {result.diverged}" if result.diverged else "completed"
+        verdict = f"diverged: {result.diverged}" if result.diverged else "completed"
         err.print(
             f"sim {sc.run.name} ({sc.control.passivity}): {verdict}; {result.end_s:.2f} s simulated "
             f"in {result.wall_s:.2f} s ({result.realtime_factor:.1f}x real time), {result.ticks} ticks"
@@ -183,7 +192,7 @@ def analyze_cmd(
         data = read_log(log)
         report = analyze(data)
         if data.recovered:
-            err.print(f"[yellow]warning:[/] {data.recovery_note}", highlight=False)
+            err.print(styled("yellow", "warning: ", str(data.recovery_note)))
         if plots is not None:
             from delayfleet.analysis.plots import write_plots
 

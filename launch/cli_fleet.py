@@ -26,6 +26,7 @@ from delayfleet.launch.cli import (
     default_log_path,
     err,
     errors_to_exit,
+    styled,
 )
 from delayfleet.scenario import load_scenario
 
@@ -200,7 +201,7 @@ def run(
             ) as live:
                 result = run_fleet(sc, opts)
         for f in result.failures:
-            err.print(f"[red]{f.role} exited with code {f.exit_code}[/]", highlight=False)
+            err.print(styled("red", f"{f.role} exited with code {f.exit_code}"))
             for line in f.stderr_tail.splitlines():
                 err.print(f"    | {line}", highlight=False, markup=False)
         err.print(

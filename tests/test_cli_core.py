@@ -289,3 +289,11 @@ def test_public_entry_points_raise_on_an_unknown_option(
 ) -> None:
     with pytest.raises(TypeError, match="colour"):
         call()
+
+
+def test_user_text_is_printed_literally_never_as_markup() -> None:
+    """A value with rich markup in it ("[/", "[ms]") must neither crash the CLI nor vanish."""
+    res = _invoke("validate", "--set", "run.name=[/bold]x[ms]")
+    assert res.exit_code == 2, res.output
+    assert "[/bold]x[ms]" in res.output
+    assert "MarkupError" not in res.output and "Traceback" not in res.output
