@@ -145,6 +145,22 @@ def test_a_publisher_follows_subscriptions_declared_and_closed_after_it() -> Non
     assert first.drain() == [] and second.drain() == []
 
 
+def test_publishers_routed_before_a_close_never_deliver_to_what_was_closed() -> None:
+    clock = VirtualClock(0)
+    bus = MemoryBus(clock)
+    a, b = bus.publisher("k"), bus.publisher("k")
+    old = bus.subscribe("k", _never, topic="k")
+    a.put(1)
+    b.put(2)
+    assert [r.msg for r in old.drain()] == [1, 2]
+    bus.close()
+    a.put(3)  # right after the close
+    new = bus.subscribe("k", _never, topic="k")
+    b.put(4)  # after a new subscription, with no put in between
+    assert old.drain() == []
+    assert [r.msg for r in new.drain()] == [4]
+
+
 class _StoppedRole:
     """A role asked to stop before the first world step (no router needed)."""
 
