@@ -176,9 +176,11 @@ def test_one_shared_damping_gives_the_array_result_bit_for_bit(a: float, dt: flo
 @pytest.mark.parametrize("dt", [2e-7, 1e-6, 1.6e-6, 2e-6, 2.4e-6, 0.15, 0.2, 0.25])
 def test_one_shared_damping_is_bit_identical_at_the_series_switches(dt: float) -> None:
     """Around a t = 1e-6 (phi1's series) and a t = 0.1 (phi2's), a = 0.5: exactly at, just
-    below and just above each switch."""
+    below and just above each switch. From rest at the origin the result is phi1 u, phi2 u
+    themselves (not absorbed into z + ..., x + ...), so every bit of the phis is compared."""
     rng = np.random.default_rng(11)
-    z, x, u = (rng.normal(size=(4, 2)) for _ in range(3))
-    fast = step(z, x, u, 0.5, dt)
-    slow = step(z, x, u, np.full(4, 0.5), dt)
-    assert np.array_equal(fast[0], slow[0]) and np.array_equal(fast[1], slow[1])
+    u = rng.normal(size=(4, 2))
+    for z, x in ((np.zeros((4, 2)), np.zeros((4, 2))), (rng.normal(size=(4, 2)), u[::-1])):
+        fast = step(z, x, u, 0.5, dt)
+        slow = step(z, x, u, np.full(4, 0.5), dt)
+        assert np.array_equal(fast[0], slow[0]) and np.array_equal(fast[1], slow[1])
