@@ -4,6 +4,7 @@ sampled-data guarantee of dtcbf / speed_clip on the exact held-input trajectory.
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 import pytest
@@ -366,3 +367,36 @@ def test_closed_form_whose_sum_overflows_gives_zero_input_without_a_warning(
     u_t, sigma, status = qp_closed_form(u_hat, x, 0.5, 2.0, -1.7e8, 1.0, with_sigma)
     assert status == "infeasible"
     assert np.array_equal(u_t, ZERO) and sigma == 0.0
+
+
+def test_projection_leaves_a_point_on_the_sphere_where_it_is() -> None:
+    p, moved = project_ball(np.array([3.0, 4.0]), ZERO, 5.0)  # |u| = 5 exactly
+    assert not moved and np.array_equal(p, [3.0, 4.0])
+
+
+def test_no_filter_passes_the_nominal_input_and_reports_no_solver() -> None:
+    u_hat, x = np.array([0.3, -0.2]), np.array([0.1, 0.4])
+    before = time.perf_counter_ns()
+    out = solve_passivity(
+        "none",
+        u_hat,
+        x,
+        0.01,
+        damping=0.5,
+        alpha=1.0,
+        kappa=1.0,
+        period_s=0.02,
+        energy_max=1.0,
+        speed_limit=1.0,
+        solver=None,
+    )
+    elapsed = time.perf_counter_ns() - before
+    assert np.array_equal(out.u_t, u_hat) and out.u_t is not u_hat
+    assert (out.sigma, out.status, out.solver_status, out.iterations) == (
+        0.0,
+        "inactive",
+        "none",
+        0,
+    )
+    assert out.constraint == pytest.approx(0.5 * 0.17 - float(x @ u_hat) + 0.01, rel=1e-12)
+    assert 0 <= out.solve_time_ns <= elapsed  # the time spent inside the call
