@@ -52,9 +52,11 @@ INBOX = 1 << 16  # capacity of a FIFO subscription (drained every loop of its ro
 # puts under overload: docs/facts.md); fresh-state topics keep DROP: newest wins anyway
 RECORD = zenoh.CongestionControl.BLOCK
 # the receiver refuses (drops) any network message larger than this [bytes]: the
-# defragmentation limit transport/link/rx/max_message_size (default 1 GiB). A payload up to
-# MAX_MESSAGE_BYTES plus its key and framing fits; a 10 MB flood never reaches a decoder
-RX_MAX_BYTES = MAX_MESSAGE_BYTES + (64 << 10)
+# defragmentation limit transport/link/rx/max_message_size (default 1 GiB). The largest
+# honest message is a batch of 2000 link events (~120 kB) or the odometry of 1000 robots
+# (~40 kB); 256 KiB leaves room, and bounds what a ring of recorded messages can hold
+# (capacity x this: see LIMITS). A 10 MB (or 1 MB) flood never reaches a decoder.
+RX_MAX_BYTES = 256 << 10
 
 
 def _base(mode: str) -> zenoh.Config:
@@ -188,13 +190,14 @@ class Limits:
 # decodes and can never block the session's commands (which are never capped), and what
 # they hold is at most capacity x RX_MAX_BYTES (measured figures: README, "Hostile values
 # and floods"). Honest rates: 6 robots at 50 Hz send 300 diagnostics/s; at a 1000 Hz
-# world step that is 0.3 per drain. The diagnostics ring holds 1024: a world stalled for
-# 1 s with 20 robots at 50 Hz still loses none (a ring drops the oldest silently).
+# world step that is 0.3 per drain. The diagnostics ring holds 512 (at most 512 x 256 KiB
+# = 128 MB under a flood): a world stalled for 1 s with 10 robots at 50 Hz loses none (a
+# ring drops the oldest silently).
 LIMITS: dict[str, Limits] = {
     "cmd/*": Limits(max_bytes=4096),
     "state/*": Limits(max_bytes=4096),
     "link/*/*": Limits(max_bytes=4096, capacity=4096),
-    "diag/*": Limits(max_bytes=64 << 10, capacity=1024, per_drain=64, ring=True),
+    "diag/*": Limits(max_bytes=64 << 10, capacity=512, per_drain=64, ring=True),
     "netem/events/*": Limits(max_bytes=256 << 10, capacity=64, per_drain=8, ring=True),
     "stats/*": Limits(max_bytes=16 << 10, capacity=64, per_drain=8, ring=True),
     "stats/**": Limits(max_bytes=16 << 10, capacity=64, per_drain=8, ring=True),
