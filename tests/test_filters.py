@@ -400,3 +400,21 @@ def test_no_filter_passes_the_nominal_input_and_reports_no_solver() -> None:
     )
     assert out.constraint == pytest.approx(0.5 * 0.17 - float(x @ u_hat) + 0.01, rel=1e-12)
     assert 0 <= out.solve_time_ns <= elapsed  # the time spent inside the call
+
+
+@pytest.mark.parametrize("mode", ["dtcbf", "speed_clip"])
+def test_ball_filters_report_their_closed_form_and_no_iterations(mode: str) -> None:
+    out = solve_passivity(
+        mode,  # type: ignore[arg-type]
+        np.array([0.3, -0.2]),
+        np.array([0.1, 0.4]),
+        0.01,
+        damping=0.5,
+        alpha=1.0,
+        kappa=1.0,
+        period_s=0.02,
+        energy_max=1.0,
+        speed_limit=1.0,
+        solver=None,
+    )
+    assert (out.solver_status, out.iterations, out.sigma) == ("closed_form", 0, 0.0)
