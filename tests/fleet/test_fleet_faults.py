@@ -218,13 +218,10 @@ def test_malformed_messages_on_every_topic(tmp_path: Path, no_orphans: list[str]
     assert log.truth.t[-1] == pytest.approx(6.0, abs=0.05)
 
 
-def test_sigint_leaves_a_finished_log(tmp_path: Path, no_orphans: list[str]) -> None:
-    run_id = new_run_id()
-    keys = Keys(run_id)
-    port = free_port()
-    no_orphans.append(run_id)
-    out = tmp_path / "int.mcap"
-    proc = subprocess.Popen(
+def _cli_run(run_id: str, port: int, out: Path, duration_s: float) -> subprocess.Popen[bytes]:
+    """``delayfleet run`` as a user starts it, in a child process (insecure: the test
+    watches the run's progress with a plain client)."""
+    return subprocess.Popen(
         [
             sys.executable,
             "-m",
@@ -232,7 +229,9 @@ def test_sigint_leaves_a_finished_log(tmp_path: Path, no_orphans: list[str]) -> 
             "run",
             "hexagon",
             "--set",
-            "run.duration_s=60",
+            f"run.duration_s={duration_s}",
+            "--set",
+            STEADY,
             "--out",
             str(out),
             "--run-id",
@@ -240,25 +239,62 @@ def test_sigint_leaves_a_finished_log(tmp_path: Path, no_orphans: list[str]) -> 
             "--listen",
             f"tcp/127.0.0.1:{port}",
             "--quiet",
-            "--insecure",  # the test watches the run's progress with a plain client
+            "--insecure",
         ],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
     )
+
+
+def _wait_run_time(port: int, keys: Keys, t_s: float) -> None:
+    """Block until the world reports run time >= t_s on the run's own progress key
+    (bounded: 90 s, start-up included)."""
     reached = threading.Event()
 
     def on_progress(sample: zenoh.Sample) -> None:
-        # the world's progress on the run's own key: ``t`` is its run time
         with contextlib.suppress(WireError):
-            if ProgressMsg.decode(sample.payload.to_bytes(), 6).t >= 1.0:
+            if ProgressMsg.decode(sample.payload.to_bytes(), 6).t >= t_s:
                 reached.set()
 
+    with connect(port, timeout_s=90) as s:
+        sub = s.declare_subscriber(keys.progress, on_progress)
+        assert reached.wait(90), f"the run never reached t = {t_s} s"
+        sub.undeclare()  # type: ignore[no-untyped-call]
+
+
+def test_kill_minus_9_of_the_launcher_leaves_no_orphans(
+    tmp_path: Path, no_orphans: list[str]
+) -> None:
+    """Children check every 0.25 s that the launcher's process lives: after its SIGKILL
+    every child of the run is gone within seconds (bounded polling, no sleep-and-hope)."""
+    run_id = new_run_id()
+    port = free_port()
+    no_orphans.append(run_id)
+    proc = _cli_run(run_id, port, tmp_path / "orphans.mcap", 60)
     try:
-        with connect(port, timeout_s=90) as s:
-            sub = s.declare_subscriber(keys.progress, on_progress)
-            # bounded wait on what the run says: 1 s of run time, start-up not included
-            assert reached.wait(90), "the run never reached t = 1 s"
-            sub.undeclare()  # type: ignore[no-untyped-call]
+        _wait_run_time(port, Keys(run_id), 1.0)
+        assert len(processes_of(run_id)) >= 8  # the launcher, a world, a relay, six agents
+        proc.kill()
+        proc.communicate(timeout=30)
+        deadline = time.monotonic() + 30
+        while processes_of(run_id) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert processes_of(run_id) == []
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+
+
+def test_sigint_leaves_a_finished_log(tmp_path: Path, no_orphans: list[str]) -> None:
+    run_id = new_run_id()
+    keys = Keys(run_id)
+    port = free_port()
+    no_orphans.append(run_id)
+    out = tmp_path / "int.mcap"
+    proc = _cli_run(run_id, port, out, 60)
+    try:
+        _wait_run_time(port, keys, 1.0)  # on what the run says: 1 s of run time
         proc.send_signal(signal.SIGINT)
         stdout, stderr = proc.communicate(timeout=30)
     finally:
