@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 from numpy.typing import NDArray
 
 from delayfleet.agent.filters import (
+    FilterOutput,
     held_input_ball,
     passivity_constraint,
     phi,
@@ -20,6 +21,7 @@ from delayfleet.agent.filters import (
     qp_closed_form,
     solve_passivity,
 )
+from delayfleet.agent.qp import PiqpSolver
 from delayfleet.dynamics import step
 
 Arr = NDArray[np.float64]
@@ -418,3 +420,51 @@ def test_ball_filters_report_their_closed_form_and_no_iterations(mode: str) -> N
         solver=None,
     )
     assert (out.solver_status, out.iterations, out.sigma) == ("closed_form", 0, 0.0)
+
+
+def _filter(mode: str, solver: PiqpSolver | None) -> tuple[FilterOutput, int]:
+    """An active problem (u_hat speeds the robot up, no budget); the output and the time
+    the call took [ns]."""
+    before = time.perf_counter_ns()
+    out = solve_passivity(
+        mode,  # type: ignore[arg-type]
+        np.array([3.0, 1.0]),
+        np.array([0.2, 0.1]),
+        0.0,
+        damping=0.5,
+        alpha=2.0,
+        kappa=1.0,
+        period_s=0.02,
+        energy_max=0.02,
+        speed_limit=0.2,
+        solver=solver,
+    )
+    return out, time.perf_counter_ns() - before
+
+
+@pytest.mark.parametrize(
+    ("mode", "solver"),
+    [
+        ("none", None),
+        ("dtcbf", None),
+        ("speed_clip", None),
+        ("qp1", None),
+        ("qp2", None),
+        ("qp1", PiqpSolver()),
+        ("qp2", PiqpSolver()),
+        ("qp2", PiqpSolver(max_iter=1)),  # PIQP fails: the closed-form fallback
+    ],
+)
+def test_every_filter_reports_the_time_spent_in_the_call(
+    mode: str, solver: PiqpSolver | None
+) -> None:
+    out, elapsed = _filter(mode, solver)
+    assert 0 <= out.solve_time_ns <= elapsed
+
+
+def test_the_fallback_reports_its_constraint_and_piqps_iterations() -> None:
+    out, _ = _filter("qp2", PiqpSolver(max_iter=1))
+    assert out.status == "fallback_closed_form" and out.iterations == 1
+    x = np.array([0.2, 0.1])
+    g = passivity_constraint(x, out.u_t, out.sigma, 0.5, 2.0, 0.0)
+    assert out.constraint == g and abs(g) < 1e-12  # active: on the constraint
