@@ -468,3 +468,25 @@ def test_the_fallback_reports_its_constraint_and_piqps_iterations() -> None:
     x = np.array([0.2, 0.1])
     g = passivity_constraint(x, out.u_t, out.sigma, 0.5, 2.0, 0.0)
     assert out.constraint == g and abs(g) < 1e-12  # active: on the constraint
+
+
+@pytest.mark.parametrize("mode", ["qp1", "qp2"])
+def test_piqp_inactive_with_a_large_nominal_input_is_reported_inactive(mode: str) -> None:
+    """PIQP returns u_hat only to its tolerance (~4e-8 at |u_hat| = 1000): 'moved' is judged
+    relative to |u_hat|, so an inactive constraint is reported inactive."""
+    u_hat = np.array([-1000.0, 300.0])  # slows the robot down: the constraint holds
+    out = solve_passivity(
+        mode,  # type: ignore[arg-type]
+        u_hat,
+        np.array([0.2, 0.1]),
+        0.05,
+        damping=0.5,
+        alpha=2.0,
+        kappa=1.0,
+        period_s=0.02,
+        energy_max=1.0,
+        speed_limit=1.0,
+        solver=PiqpSolver(),
+    )
+    assert out.status == "inactive"
+    assert np.allclose(out.u_t - out.sigma * np.array([0.2, 0.1]), u_hat, rtol=0, atol=1e-6)
