@@ -25,7 +25,8 @@ ctl/child                  launcher ->  ChildExitMsg: a child process ended badl
                            world
 progress                   world ->     ProgressMsg: for the launcher's display
                            launcher
-alive/<role>               liveliness   a role is subscribed and ready
+alive/<role>/<digest>      liveliness   a role is subscribed and ready, running the
+                                        scenario with this digest
 ========================  ===========  ==========================================
 
 Roles: ``launcher``, ``world``, ``netem/<shard>``, ``agent/<i>``.
@@ -125,16 +126,24 @@ class Keys:
     def progress(self) -> str:
         return f"{self.prefix}/progress"
 
-    def alive(self, role: str) -> str:
-        return f"{self.prefix}/alive/{role}"
+    def alive(self, role: str, digest: str = "*") -> str:
+        """A role's liveliness token: ``alive/<role>/<scenario digest>`` (``*``: any)."""
+        return f"{self.prefix}/alive/{role}/{digest}"
 
     @property
     def alive_all(self) -> str:
         return f"{self.prefix}/alive/**"
 
     def role_of_alive(self, key: str) -> str | None:
+        """The role of a liveliness token's key (None if it is not one of this run)."""
         head = f"{self.prefix}/alive/"
-        return key[len(head) :] if key.startswith(head) else None
+        if not key.startswith(head) or "/" not in key[len(head) :]:
+            return None
+        return key[len(head) :].rsplit("/", 1)[0]
+
+    def digest_of_alive(self, key: str) -> str | None:
+        """The scenario digest a liveliness token's key carries."""
+        return key.rsplit("/", 1)[1] if self.role_of_alive(key) is not None else None
 
     def topic(self, key: str) -> str:
         """The key without the run prefix and robot ids, for counters (``link/*/*``)."""

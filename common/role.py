@@ -62,9 +62,17 @@ class Role:
     """One fleet process's connection and lifecycle (use as a context manager)."""
 
     def __init__(
-        self, name: str, keys: Keys, connect: str, robots: int, *, handle_signals: bool = True
+        self,
+        name: str,
+        keys: Keys,
+        connect: str,
+        robots: int,
+        *,
+        digest: str = "0",
+        handle_signals: bool = True,
     ) -> None:
         self.name = name
+        self.digest = digest  # of the resolved scenario: the launcher refuses a mismatch
         self.keys = keys
         self.connect = connect
         self.robots = robots
@@ -130,7 +138,9 @@ class Role:
         """
         gc.collect()
         gc.freeze()
-        self._token = self.session.liveliness().declare_token(self.keys.alive(self.name))
+        self._token = self.session.liveliness().declare_token(
+            self.keys.alive(self.name, self.digest)
+        )
 
     def wait_start(self, timeout_s: float) -> StartMsg | None:
         """Block until ``ctl/start`` arrives (None on stop or timeout)."""

@@ -231,13 +231,21 @@ def run_fleet(scenario: Scenario, opts: FleetOptions) -> FleetResult:
     stop_reason = "end of run"
     subs: list[Any] = []
 
+    digest = scenario.digest()
+    mismatched: dict[str, str] = {}  # role -> the digest of the scenario it runs
+
     def on_alive(sample: Any) -> None:
-        role = keys.role_of_alive(str(sample.key_expr))
+        key = str(sample.key_expr)
+        role = keys.role_of_alive(key)
         if role is None:
             return
         with alive_lock:
             if sample.kind == zenoh.SampleKind.PUT:
-                alive.add(role)
+                other = keys.digest_of_alive(key)
+                if other != digest and role != "launcher":
+                    mismatched[role] = str(other)
+                else:
+                    alive.add(role)
             else:
                 alive.discard(role)
 
@@ -272,7 +280,7 @@ def run_fleet(scenario: Scenario, opts: FleetOptions) -> FleetResult:
             )
             subs.append(router.declare_subscriber(keys.progress, on_progress))
             subs.append(router.declare_subscriber(keys.stop, on_stop))
-            token = router.liveliness().declare_token(keys.alive("launcher"))
+            token = router.liveliness().declare_token(keys.alive("launcher", digest))
             common = ["--connect", endpoint, "--run-id", run_id]
             # the agent adds this niceness to its own (os.nice): agents end up at the
             # launcher's niceness + agent_nice, the world and the relays stay at the launcher's
@@ -336,6 +344,9 @@ def run_fleet(scenario: Scenario, opts: FleetOptions) -> FleetResult:
             while True:
                 with alive_lock:
                     missing = expected - alive
+                    wrong = dict(mismatched)
+                if wrong:
+                    raise StartError(_mismatch(wrong, digest))
                 if not missing:
                     break
                 check_children(running=True)
@@ -425,6 +436,16 @@ def _shutdown(children: list[_Child], router: Any, keys: Keys, reason: str) -> N
 def _wait(proc: subprocess.Popen[bytes], deadline: float) -> None:
     with contextlib.suppress(subprocess.TimeoutExpired):
         proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+
+
+def _mismatch(wrong: dict[str, str], digest: str) -> str:
+    roles = ", ".join(f"{r} (scenario digest {d})" for r, d in sorted(wrong.items()))
+    return (
+        f"refused: {roles} run(s) another scenario than the launcher's (digest {digest}). "
+        "Start every role with the same scenario file and the same --set overrides; "
+        "`delayfleet validate SCENARIO [--set ...]` prints the resolved scenario on each "
+        "host to compare"
+    )
 
 
 def _describe(what: str, failures: list[ChildFailure]) -> str:

@@ -40,7 +40,7 @@ def world_main(
     """Run the world until the end of the run (or a stop); returns the exit code."""
     keys = Keys(run_id)
     with (
-        Role("world", keys, connect, scenario.robots) as role,
+        Role("world", keys, connect, scenario.robots, digest=scenario.digest()) as role,
         Recorder(out, flush_every_s=FLUSH_EVERY_S) as rec,
         ZenohBus(role.session, role.counters) as bus,
     ):

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -620,6 +621,11 @@ class Scenario:
     def to_toml(self) -> str:
         """The resolved scenario as TOML text (small arrays inline, long ones one item a line)."""
         return dumps_toml(self.to_dict())
+
+    def digest(self) -> str:
+        """A short hash of the resolved scenario (16 hex digits): two processes of a run
+        that report the same digest run the same scenario, defaults and draws included."""
+        return hashlib.sha256(self.to_toml().encode()).hexdigest()[:16]
 
 
 def _plain(obj: Any) -> Any:

@@ -6,6 +6,8 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -197,3 +199,34 @@ def test_agent_nice_reaches_the_agents_only(tmp_path: Path, no_orphans: list[str
         "netem/0": {base},
         **{f"agent/{i}": {expected_agent} for i in range(6)},
     }
+
+
+def test_a_robot_with_another_scenario_is_refused(tmp_path: Path, no_orphans: list[str]) -> None:
+    """Every role's liveliness token carries the digest of its resolved scenario: a remote
+    robot started with another filter is refused, and the error names it."""
+    from delayfleet.bus import free_port
+    from delayfleet.errors import StartError
+
+    overrides = ("run.duration_s=4", "control.passivity=speed_clip")
+    port = free_port()
+    fleet = Fleet(
+        short("hexagon", *overrides),
+        tmp_path / "mismatch.mcap",
+        listen=f"tcp/127.0.0.1:{port}",
+        remote_agents=frozenset({5}),
+        insecure=True,
+    )
+    no_orphans.append(fleet.run_id)
+    fleet.start()
+    cmd = [sys.executable, "-m", "delayfleet.launch", "agent", "hexagon", "--id", "5"]
+    cmd += ["--connect", f"tcp/127.0.0.1:{port}", "--run-id", fleet.run_id]
+    for o in (*overrides, "control.passivity=qp2"):  # the last one differs
+        cmd += ["--set", o]
+    stray = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        with pytest.raises(StartError, match="agent/5") as info:
+            fleet.join(120)
+        assert "another scenario" in str(info.value)
+    finally:
+        stray.kill()
+        stray.wait()

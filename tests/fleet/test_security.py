@@ -202,7 +202,8 @@ def test_hostile_peer_probes_fail_against_a_default_run(
         )
         # probe 2: tokens for other roles (robot 4 is not started yet: a fake token that
         # counted would make the launcher start the run without it)
-        fakes = [keys.alive("agent/4"), keys.alive("world2"), keys.alive("netem/9")]
+        digest = sc.digest()  # the right scenario: a fake that counted would start the run
+        fakes = [keys.alive(r, digest) for r in ("agent/4", "world2", "netem/9")]
         entities += [hostile.liveliness().declare_token(k) for k in fakes]
         # probe 3: eavesdropping on keys that are not agent 5's; odom is (positive control)
         spy = {
@@ -220,7 +221,7 @@ def test_hostile_peer_probes_fail_against_a_default_run(
         entities.append(control.declare_subscriber(keys.odom, seen.callback("odom")))
 
         procs.append(start_agent(workdir, 5, endpoint, run_id, creds[5]))
-        seen.wait_for("alive", keys.alive("agent/5"), 60)  # declared long after the fakes
+        seen.wait_for("alive", keys.alive("agent/5", digest), 60)  # long after the fakes
         alive = {k for k, _ in seen.get("alive")}
         assert not alive & set(fakes), alive
         assert fleet.progress is None, "the run started without robot 4: a fake token counted"
@@ -331,10 +332,12 @@ def test_each_role_puts_and_hears_only_its_own_keys(tmp_path: Path) -> None:
                     sessions[r].put(key, payload)
                     forbidden.append(payload)
         expected: dict[str, set[bytes]] = {r: set() for r in roles}
+        allowed: list[tuple[str, str, bytes]] = []
         for r in roles:
             for key in own(r):
                 payload = f"allowed {r} {key}".encode()
                 sessions[r].put(key, payload)
+                allowed.append((r, key, payload))
                 for reader in roles:
                     if reader != r and any(
                         zenoh.KeyExpr(e).intersects(zenoh.KeyExpr(key))
@@ -348,7 +351,13 @@ def test_each_role_puts_and_hears_only_its_own_keys(tmp_path: Path) -> None:
                 left = deadline - time.monotonic()
                 missing = {r: expected[r] - got[r] for r in roles if expected[r] - got[r]}
                 assert left > 0, f"allowed puts that never arrived: {missing}"
-                lock.wait(left)
+                lock.wait(min(left, 0.5))
+                # a put made before the router had propagated a fresh subscription is not
+                # delivered to it (no history): put what is still missing again
+                lost = set().union(*missing.values())
+                for r, key, payload in allowed:
+                    if payload in lost:
+                        sessions[r].put(key, payload)
             # (a session hears its own puts locally, before any router: not a leak)
             leaked = {
                 r: {
