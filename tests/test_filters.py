@@ -203,8 +203,12 @@ def _check_projection(
     """u is the point of the ball closest to u_hat (membership + variational inequality)."""
     tol = 1e-9 * (1.0 + float(np.abs(u_hat).max()) + float(np.abs(centre).max()) + rho)
     assert float(np.hypot(*(u - centre))) <= rho + tol
-    if float(np.hypot(*(u_hat - centre))) <= rho:
+    d_hat = float(np.hypot(*(u_hat - centre)))
+    if d_hat <= rho - tol:  # inside: passed unchanged
         assert np.array_equal(u, u_hat)
+    elif d_hat <= rho + tol:  # on the sphere up to rounding (this ball is computed apart
+        # from the filter's): unchanged, or moved by rounding only
+        assert float(np.hypot(*(u - u_hat))) <= tol
     angles = rng.uniform(0.0, 2.0 * math.pi, 64)
     radii = rho * np.sqrt(rng.uniform(0.0, 1.0, 64))
     radii[:16] = rho  # boundary points
