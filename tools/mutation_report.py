@@ -75,7 +75,10 @@ def main() -> int:
                     survivors.append(name)
             elif status == "no tests":
                 c["no tests"] += 1
-                survivors.append(f"{name} (no tests)")
+                if name in equivalent:
+                    c["equiv"] += 1
+                else:
+                    survivors.append(f"{name} (no tests)")
             elif status == "not checked":
                 c["not run"] += 1
             else:
