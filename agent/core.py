@@ -39,12 +39,39 @@ from delayfleet.agent.filters import FilterOutput
 from delayfleet.agent.neighbours import NeighbourTable
 from delayfleet.dynamics import step
 from delayfleet.errors import SolverInputError
+from delayfleet.records import DiagRecord
 from delayfleet.scenario import Scenario
 from delayfleet.wire import CmdMsg, DiagMsg, OdomMsg, StateMsg
 
 __all__ = ["AgentCore", "Odometry", "TickOutput"]
 
 Vec = NDArray[np.float64]
+
+
+def _not_recorded() -> DiagRecord:
+    """The placeholder record of a core told to build no diagnostics (never written)."""
+    nan = (math.nan, math.nan)
+    return DiagRecord(
+        t=math.nan,
+        robot=0,
+        tick=0,
+        u_hat=nan,
+        u_t=nan,
+        sigma=math.nan,
+        u=nan,
+        damping=0.0,
+        h=math.nan,
+        energy=math.nan,
+        constraint=math.nan,
+        status="not_recorded",
+        solver_status="not_recorded",
+        iterations=0,
+        solve_time_us=0.0,
+        neighbours=0,
+    )
+
+
+NOT_RECORDED = _not_recorded()
 
 
 @dataclass(frozen=True)
@@ -82,7 +109,9 @@ class AgentCore:
     t0_ns: the run's t0 [ns].
     """
 
-    def __init__(self, scenario: Scenario, robot: int, t0_ns: int) -> None:
+    def __init__(
+        self, scenario: Scenario, robot: int, t0_ns: int, *, diagnostics: bool = True
+    ) -> None:
         if not 0 <= robot < scenario.robots:
             raise ValueError(f"robot id {robot} out of range 0..{scenario.robots - 1}")
         c = scenario.control
@@ -97,6 +126,9 @@ class AgentCore:
         self.table = NeighbourTable(neighbours, round(c.neighbour_timeout_s * 1e9))
         self.controller = Controller.for_scenario(scenario)
         self.damping = scenario.robot.damping
+        # build the per-tick diagnostics record (off only where nothing records it: the
+        # simulator without a recorder; the deliveries still go out for the link tally)
+        self.diagnostics = diagnostics
         self.odometry: Odometry | None = None
         self.slot = 0  # index k of the next due tick
         self.ticks = 0  # ticks that produced a command
@@ -173,18 +205,22 @@ class AgentCore:
         self.held_u = out.u
         self.held_damping = out.damping
         cmd = CmdMsg(self.robot, self.ticks, now, (float(out.u[0]), float(out.u[1])), out.damping)
-        record = diag_record(
-            self.robot,
-            self.ticks,
-            (now - self.t0_ns) * 1e-9,
-            out,
-            status="numerical_failure" if failed else None,
-            neighbour_age_ms=view.age_ms,
-            stale_neighbours=tuple(view.stale),
-            tick_late_ms=late * 1e-6,
-            missed_ticks=self.missed,
-            odom_age_ms=age_ns * 1e-6,
-            prediction_ms=horizon_ns * 1e-6,
+        record = (
+            NOT_RECORDED
+            if not self.diagnostics
+            else diag_record(
+                self.robot,
+                self.ticks,
+                (now - self.t0_ns) * 1e-9,
+                out,
+                status="numerical_failure" if failed else None,
+                neighbour_age_ms=view.age_ms,
+                stale_neighbours=tuple(view.stale),
+                tick_late_ms=late * 1e-6,
+                missed_ticks=self.missed,
+                odom_age_ms=age_ns * 1e-6,
+                prediction_ms=horizon_ns * 1e-6,
+            )
         )
         diag = DiagMsg(self.robot, now, record, tuple(self.deliveries))
         self.deliveries = []

@@ -32,12 +32,14 @@ class AgentNode:
         t0_ns: int,
         counters: Counters | None = None,
         clock: Callable[[], int] | None = None,
+        *,
+        diagnostics: bool = True,
     ) -> None:
         """``clock``: the receiver's clock for the stamp window of the plausibility checks
         (the fleet's ``time.time_ns``; None: stamps are not checked)."""
         n = scenario.robots
         self.robot = robot
-        self.core = AgentCore(scenario, robot, t0_ns)
+        self.core = AgentCore(scenario, robot, t0_ns, diagnostics=diagnostics)
         self.counters = counters if counters is not None else Counters()
 
         # implausible messages are dropped by the fleet's decoders (delayfleet.plausibility)

@@ -241,7 +241,7 @@ class DiagMsg:
             {
                 "robot": self.robot,
                 "stamp_ns": self.stamp_ns,
-                "fields": self.record.to_json(),
+                "fields": self.fields,
                 "deliveries": [list(p) for p in self.deliveries],
             }
         )

@@ -98,7 +98,9 @@ def simulate(
         recorder.write_run_info(sc, "sim", t0)
     world = WorldNode(sc, bus, keys, t0, recorder)
     relay = RelayNode(sc, bus, keys)
-    agents = [AgentNode(sc, i, bus, keys, t0) for i in range(n)]
+    # without a recorder nobody reads the diagnostics records: they are not built (the
+    # deliveries still reach the world's link tally)
+    agents = [AgentNode(sc, i, bus, keys, t0, diagnostics=recorder is not None) for i in range(n)]
     world.lifecycle(t0, "start", f"sim of {sc.run.name}, {n} robots")
     end = t0 + round(sc.run.duration_s * 1e9)
     heap = [(a.core.next_due_ns, i) for i, a in enumerate(agents)]

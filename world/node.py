@@ -204,11 +204,11 @@ class WorldNode:
         # a record from the wire was validated field by field on decoding and is written
         # in the form it came in; one the simulator's agents built is checked here by
         # to_json (delayfleet.records; a bad one raises WireError)
-        d = m.record
-        self.sink.write(channels.diag_topic(m.robot), m.fields, r.recv_ns, m.stamp_ns)
+        fields = m.fields
+        self.sink.write(channels.diag_topic(m.robot), fields, r.recv_ns, m.stamp_ns)
         if m.deliveries:
             rec = DeliveryRecord(
-                d.t,
+                fields["t"],
                 m.robot,
                 tuple([p[0] for p in m.deliveries]),
                 tuple([p[1] for p in m.deliveries]),

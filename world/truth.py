@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -51,6 +53,12 @@ def truth_message(t_s: float, z: Arr, x: Arr, peak: list[float]) -> dict[str, ob
 
 def divergence(z: Arr, x: Arr, radius_m: float) -> str | None:
     """Why the run must stop (a robot beyond ``radius_m`` or a non-finite value), else None."""
+    # the common case in one pass each: every |z_i|^2 inside the radius (NaN compares
+    # false) and every |x_i|^2 finite; anything else is looked at in detail below
+    if float(np.einsum("ij,ij->", x, x)) < math.inf and float(
+        np.einsum("ij,ij->i", z, z).max()
+    ) < radius_m * radius_m * (1.0 - 1e-12):
+        return None
     if not (np.isfinite(z).all() and np.isfinite(x).all()):
         bad = int(np.flatnonzero(~(np.isfinite(z).all(1) & np.isfinite(x).all(1)))[0])
         return f"robot {bad} has a non-finite state"
