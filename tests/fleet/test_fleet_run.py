@@ -85,7 +85,8 @@ def test_measured_link_delays_match_configuration(tmp_path: Path, no_orphans: li
     # starved of CPU, and then the emulated network is (truthfully) not the configured one;
     # the analysis reports that (netem.release_error_ms). Measure it, and judge the
     # delays only when the relay was on time.
-    error_ms = (ev.released_ns[~ev.lost] - ev.scheduled_ns[~ev.lost]) * 1e-6
+    gone = ~ev.lost & np.isfinite(ev.released_ns)  # released (not still waiting at the end)
+    error_ms = (ev.released_ns[gone] - ev.scheduled_ns[gone]) * 1e-6
     p99 = float(np.percentile(error_ms, 99))
     if p99 > 3.0:
         pytest.skip(f"relay starved in this run: release error p99 {p99:.1f} ms > 3 ms")
@@ -97,7 +98,8 @@ def test_measured_link_delays_match_configuration(tmp_path: Path, no_orphans: li
         assert abs(link["measured_p50_ms"] - conf) < 3.0, link
     override = next(lk for lk in links if lk["from"] == 0 and lk["to"] == 1)
     assert override["configured_mean_ms"] == pytest.approx(120.0)
-    early = ev.released_ns[~ev.lost] - ev.scheduled_ns[~ev.lost]
+    out = ~ev.lost & np.isfinite(ev.released_ns)  # (still waiting at the end: never released)
+    early = ev.released_ns[out] - ev.scheduled_ns[out]
     assert early.min() > -0.5e6, "the relay released a message before its scheduled time"
     # each shard relayed exactly the links whose destination it owns
     assert {"netem/0", "netem/1"} <= set(log.stats)
@@ -110,15 +112,18 @@ def test_measured_link_delays_match_configuration(tmp_path: Path, no_orphans: li
 def test_dtcbf_with_state_prediction_keeps_the_energy_bound_in_a_fleet(
     tmp_path: Path, no_orphans: list[str]
 ) -> None:
-    """In a fleet an input acts about a millisecond after the odometry it was computed
-    from (measured leak without prediction on this scenario: ~1e-6 J/kg from t ~ 5.5 s).
-    Predicting the state at actuation under the last command restores dtcbf's bound."""
+    """In a fleet an input acts a little after the odometry it was computed from (measured
+    leak without prediction on this scenario: ~1e-6 J/kg from t ~ 5.5 s). With an
+    actuation delay above the transport latency the world applies each command at exactly
+    tick + delay, and predicting the state at that instant restores dtcbf's bound."""
     sc = short(
         "hexagon",
         "run.duration_s=8",
         "control.passivity=dtcbf",
         "control.predict_state=true",
-        "control.actuation_delay_s=0.001",  # the world applies a command at its next 1 ms step
+        # above the transport latency (~0.5 ms) plus the world's 1 ms step: commands act
+        # at exactly tick + 3 ms (the prediction's premise) unless one arrives later
+        "control.actuation_delay_s=0.003",
     )
     fleet = Fleet(sc, tmp_path / "pred.mcap")
     no_orphans.append(fleet.run_id)
@@ -133,26 +138,30 @@ def test_dtcbf_with_state_prediction_keeps_the_energy_bound_in_a_fleet(
     assert np.allclose(horizon, odom_age + 1e3 * sc.control.actuation_delay_s, atol=1e-6)
     passivity = report["passivity"]
     if passivity["energy_excess_max"] > 0.0:
-        # The prediction is exact only if each command acts when predicted: about
-        # actuation_delay_s after its tick. A world stalled by other work on the machine
-        # receives commands late and the previous one acts meanwhile, which leaks (that is
-        # the leak this test is about). So a violation fails the test unless the world got
-        # a command sent in the second before it more than half a control period late.
+        # The prediction is exact only if each command acts when predicted: at
+        # actuation_delay_s after its tick. A command that reaches the world later acts
+        # late and the previous one acts meanwhile, which leaks (that is the leak this test
+        # is about). So a violation fails the test unless a command of a robot over the
+        # bound, sent in the three control periods before the violation, reached the world
+        # later than the actuation delay.
         t_v = passivity["first_violation_s"]
-        half_period_ms = 0.5e3 / sc.control.rate_hz
+        delay_ms = 1e3 * sc.control.actuation_delay_s
+        over = [i for i, e in enumerate(passivity["energy_excess_max_per_robot"]) if e > 0.0]
+        window_s = 3.0 / sc.control.rate_hz
         late = [
             c["age_ms"]
-            for i in range(sc.robots)
+            for i in over
             for c in _records(res.out, f"/robot/{i}/cmd")
-            if t_v - 1.0 <= c["t"] - 1e-3 * c["age_ms"] <= t_v  # sent then
+            if t_v - window_s <= c["t"] - 1e-3 * c["age_ms"] <= t_v  # sent then
         ]
-        assert late and max(late) > half_period_ms, (
+        assert late and max(late) > delay_ms, (
             f"bound broken at t = {t_v} s with every command on time",
             passivity,
         )
         pytest.skip(
-            f"the machine stalled the world (a command {max(late):.0f} ms late just before "
-            f"the violation at t = {t_v:.2f} s): the prediction's premise did not hold"
+            f"a command reached the world {max(late):.1f} ms after its tick (> the "
+            f"{delay_ms:g} ms actuation delay) just before the violation at t = {t_v:.2f} s: "
+            "the prediction's premise did not hold"
         )
 
 
