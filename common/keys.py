@@ -145,11 +145,6 @@ class Keys:
         """The scenario digest a liveliness token's key carries."""
         return key.rsplit("/", 1)[1] if self.role_of_alive(key) is not None else None
 
-    def topic(self, key: str) -> str:
-        """The key without the run prefix and robot ids, for counters (``link/*/*``)."""
-        rest = key[len(self.prefix) + 1 :] if key.startswith(self.prefix + "/") else key
-        return "/".join("*" if p.isdigit() else p for p in rest.split("/"))
-
     def index(self, key: str, position: int) -> int | None:
         """The integer at ``position`` after the prefix (``state/3`` -> 3 at position 1)."""
         parts = key[len(self.prefix) + 1 :].split("/")

@@ -188,8 +188,6 @@ def test_keys_sit_under_the_run_prefix() -> None:
     assert k.state(3) == "delayfleet/abc123/state/3"
     assert k.link(1, 2) == "delayfleet/abc123/link/1/2"
     assert k.link_to(2) == "delayfleet/abc123/link/*/2"
-    assert k.topic(k.link(1, 2)) == "link/*/*"
-    assert k.topic(k.stats("agent/4")) == "stats/agent/*"
     assert k.index(k.cmd(7), 1) == 7
     assert k.role_of_alive(k.alive("netem/0")) == "netem/0"
     assert all(
