@@ -13,7 +13,8 @@ decides) does:
 2. sensing: the newest own odometry (position z [m], velocity x [m/s], sample stamp);
 3. prediction (``control.predict_state``): the own state at the instant this tick's
    command will act, i.e. ``now + control.actuation_delay_s``, integrated exactly from the
-   odometry under the input this agent commanded last (which is what acts until then);
+   odometry under the inputs this agent commanded since (each from the instant it acts,
+   its tick + the actuation delay, which is what the world does);
    the horizon is the odometry's age plus the actuation delay, and odometry stamped after
    ``now`` (a clock race) counts as age 0, never as a backwards integration;
 4. neighbours: the newest state of each neighbour by sender stamp, unless older than
@@ -29,6 +30,7 @@ decides) does:
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -46,6 +48,9 @@ from delayfleet.wire import CmdMsg, DiagMsg, OdomMsg, StateMsg
 __all__ = ["AgentCore", "Odometry", "TickOutput"]
 
 Vec = NDArray[np.float64]
+
+HISTORY = 256  # commands kept for the prediction (5 s of ticks at 50 Hz)
+ZERO_INPUT: Vec = np.zeros(2)  # [m/s^2]
 
 
 def _not_recorded() -> DiagRecord:
@@ -107,16 +112,25 @@ class AgentCore:
     scenario: the validated scenario.
     robot: 0-based id.
     t0_ns: the run's t0 [ns].
+    end_ns: the run's end [ns], if known: a late tick never counts slots after it as missed
+        (those slots are not part of the run), so ticks + missed <= the run's slots.
     """
 
     def __init__(
-        self, scenario: Scenario, robot: int, t0_ns: int, *, diagnostics: bool = True
+        self,
+        scenario: Scenario,
+        robot: int,
+        t0_ns: int,
+        *,
+        end_ns: int | None = None,
+        diagnostics: bool = True,
     ) -> None:
         if not 0 <= robot < scenario.robots:
             raise ValueError(f"robot id {robot} out of range 0..{scenario.robots - 1}")
         c = scenario.control
         self.robot = robot
         self.t0_ns = t0_ns
+        self.end_ns = end_ns
         self.period_ns = c.period_ns
         self.phase_ns = phase_offset_ns(scenario, robot)
         self.predict = c.predict_state
@@ -134,8 +148,10 @@ class AgentCore:
         self.ticks = 0  # ticks that produced a command
         self.missed = 0  # slots skipped because a tick came a whole period late
         self.deliveries: list[tuple[int, float]] = []  # (from, delay_ms) since the last tick
-        self.held_u = np.zeros(2)  # what this agent commanded last [m/s^2]
-        self.held_damping = 0.0  # and its extra damping [1/s]
+        # the commands sent, oldest first, as (instant it acts [ns], u [m/s^2], extra damping
+        # [1/s]); pruned to those acting at or after the odometry's stamp. Bounded: odometry
+        # older than HISTORY ticks predicts from the oldest one kept.
+        self.sent: deque[tuple[int, Vec, float]] = deque(maxlen=HISTORY)
         self.numerical_failures = 0  # ticks whose input was not finite (zero input sent)
 
     # -- inputs
@@ -176,6 +192,9 @@ class AgentCore:
         late = now - self.next_due_ns
         if late >= self.period_ns:  # fell behind: skip the slots that are gone, say so
             skipped = late // self.period_ns
+            if self.end_ns is not None:  # the slot ticked now is at most the run's last one
+                last = (self.end_ns - self.t0_ns - self.phase_ns) // self.period_ns
+                skipped = max(0, min(skipped, last - self.slot))
             self.missed += skipped
             self.slot += skipped
             late -= skipped * self.period_ns
@@ -187,14 +206,7 @@ class AgentCore:
         z, x, horizon_ns = o.z, o.x, 0
         if self.predict:
             horizon_ns = age_ns + self.actuation_ns
-            zp, xp = step(
-                o.z[None, :],
-                o.x[None, :],
-                self.held_u[None, :],
-                self.damping + self.held_damping,
-                horizon_ns * 1e-9,
-            )
-            z, x = zp[0], xp[0]
+            z, x = self._predict(o, now - age_ns, now + self.actuation_ns)
         view = self.table.view(now)
         out = self._control(z, x, view.z, view.d)
         u0, u1 = float(out.u[0]), float(out.u[1])
@@ -202,8 +214,7 @@ class AgentCore:
         if failed:  # never send what the world cannot integrate: a safe (zero) input
             self.numerical_failures += 1
             out = replace(out, u=np.zeros(2), damping=0.0)
-        self.held_u = out.u
-        self.held_damping = out.damping
+        self.sent.append((now + self.actuation_ns, out.u, out.damping))
         cmd = CmdMsg(self.robot, self.ticks, now, (float(out.u[0]), float(out.u[1])), out.damping)
         record = (
             NOT_RECORDED
@@ -226,6 +237,29 @@ class AgentCore:
         self.deliveries = []
         self.ticks += 1
         return TickOutput(cmd, diag)
+
+    def _predict(self, o: Odometry, since_ns: int, until_ns: int) -> tuple[Vec, Vec]:
+        """The own (z, x) at ``until_ns``, integrated exactly from odometry ``o`` taken as of
+        ``since_ns`` under every command this agent sent, each from the instant it acts
+        (tick + actuation delay) to the next one's: the world applies them in that order, so
+        with commands held for less than the odometry's age the last one alone is wrong
+        (a deadbeat filter such as speed_clip alternates its input and diverges on it)."""
+        sent = self.sent
+        while len(sent) >= 2 and sent[1][0] <= since_ns:  # superseded before the sample
+            sent.popleft()
+        z, x = o.z[None, :], o.x[None, :]
+        t = since_ns
+        u, a = ZERO_INPUT, 0.0  # before the first command acts, the world applies none
+        for acts_ns, u_next, a_next in sent:
+            if acts_ns >= until_ns:
+                break
+            if acts_ns > t:
+                z, x = step(z, x, u[None, :], self.damping + a, (acts_ns - t) * 1e-9)
+                t = acts_ns
+            u, a = u_next, a_next
+        if until_ns > t:
+            z, x = step(z, x, u[None, :], self.damping + a, (until_ns - t) * 1e-9)
+        return z[0], x[0]
 
     def _control(self, z: Vec, x: Vec, zn: Vec, d: Vec) -> ControlOutput:
         """The controller's output; a non-finite one (an overflow) or inputs that the QP

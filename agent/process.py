@@ -41,7 +41,7 @@ def agent_main(
         start = role.wait_start(start_timeout_s)
         if start is None:
             return 0 if role.stopping.is_set() else 3
-        node.core.t0_ns = start.t0_ns
+        node.core.t0_ns, node.core.end_ns = start.t0_ns, start.end_ns
         last_stats = time.monotonic()
         while not role.stopping.is_set():
             due = node.core.next_due_ns

@@ -244,6 +244,32 @@ def test_agent_exactly_one_period_late_skips_one_slot_and_counts_every_skip() ->
     assert core.next_due_ns == T0 + 6 * period
 
 
+def test_agent_late_at_the_end_counts_no_slot_after_the_run_as_missed() -> None:
+    # a tick that wakes periods late near the end ticks the run's last slot and counts
+    # only the slots before it: ticks + missed never exceed the run's slots (a fleet
+    # agent that woke 3 periods late at the end once reported 252 of 250)
+    sc = tri()
+    period = sc.control.period_ns
+    end = T0 + 10 * period  # slots 0..10 of robot 0 (phase 0) lie in [T0, end]
+    core = AgentCore(sc, 0, T0, end_ns=end)
+    core.on_odometry(odom(T0, (0.0, 1.0), (0.0, 0.0)))
+    for _ in range(9):  # slots 0..8 on time
+        assert core.decide(core.next_due_ns) is not None
+    out = core.decide(T0 + 9 * period + 3 * period + 1)  # slot 9 woken 3 periods late
+    assert out is not None
+    assert core.missed == 1  # slot 9 skipped; slot 10 ticked now; 11, 12 are after the end
+    assert out.diag.fields["tick_late_ms"] == pytest.approx((2 * period + 1) * 1e-6)
+    assert core.next_due_ns > end
+    assert core.ticks + core.missed == 11
+    # without an end the same wake counts the lost slots as before
+    free = AgentCore(sc, 0, T0)
+    free.on_odometry(odom(T0, (0.0, 1.0), (0.0, 0.0)))
+    for _ in range(9):
+        free.decide(free.next_due_ns)
+    free.decide(T0 + 9 * period + 3 * period + 1)
+    assert free.missed == 3
+
+
 def test_agent_odometry_of_the_same_stamp_replaces_the_one_held() -> None:
     core = AgentCore(tri(), 0, T0)
     core.on_odometry(odom(T0, (1.0, 0.0), (0.0, 0.0)))
@@ -310,6 +336,35 @@ def test_prediction_integrates_with_the_held_extra_damping() -> None:
     assert out is not None
     _zp, xp = step(z0[None], x0[None], u_held[None], 0.5 + damping, 0.005)
     assert out.diag.fields["energy"] == pytest.approx(0.5 * float(xp[0] @ xp[0]), rel=1e-12)
+
+
+def test_prediction_replays_every_command_sent_since_the_odometry() -> None:
+    """Odometry two periods old: the prediction integrates no input until the first
+    command acts (tick + actuation delay), then each command until the next one acts, to
+    the instant this tick's command will act; not the last command over the whole age."""
+    act = 2 * MS
+    sc = tri(control={"passivity": "none", "predict_state": True, "actuation_delay_s": 0.002})
+    core = AgentCore(sc, 0, T0)
+    period = sc.control.period_ns
+    z0, x0 = np.array([0.0, 1.0]), np.array([0.1, -0.2])
+    core.on_odometry(Odometry(T0, z0, x0))
+    for j, z in ((1, (-1.0, -3.5)), (2, (1.0, -3.4))):
+        core.on_neighbour(StateMsg(j, 0, T0, z, (0.0, 0.0)), T0)
+    sent = []
+    for k in range(2):
+        out = core.decide(T0 + k * period)
+        assert out is not None
+        sent.append(np.array(out.cmd.u))
+    assert not np.allclose(sent[0], sent[1])  # two different inputs to replay
+    out = core.decide(T0 + 2 * period)
+    assert out is not None and out.diag.fields["prediction_ms"] == pytest.approx(42.0)
+    a = sc.robot.damping
+    zp, x = step(z0[None], x0[None], np.zeros((1, 2)), a, act * 1e-9)
+    zp, x = step(zp, x, sent[0][None], a, period * 1e-9)
+    zp, x = step(zp, x, sent[1][None], a, period * 1e-9)
+    assert out.diag.fields["energy"] == pytest.approx(0.5 * float(x[0] @ x[0]), rel=1e-12)
+    _, x_last = step(z0[None], x0[None], sent[1][None], a, (2 * period + act) * 1e-9)
+    assert abs(float(x_last[0] @ x_last[0]) - float(x[0] @ x[0])) > 1e-6  # not the old way
 
 
 def test_an_overflow_in_one_component_only_is_a_numerical_failure_too() -> None:

@@ -226,3 +226,35 @@ def test_qp2_leaks_energy_in_sampled_data(runs: _Runs, seed: int) -> None:
     report = metrics.get("report")
     if report is not None:
         assert report["passivity"]["bound_held"] is False
+
+
+# ----------------------------------------------------------------------------- late odometry
+
+# 40 ms of odometry latency (two control periods at 50 Hz) on hexagon seed 0, 8 s. speed_clip
+# and dtcbf project u_hat onto the ball |u - c| <= r / phi(Ts) whose centre
+# c = -e^{-a Ts} x0 / phi(Ts) cancels the sampled velocity x0 in one period: a deadbeat
+# velocity loop. Fed a velocity two periods old, x_{k+1} ~ x_k - x_{k-2} has roots outside
+# the unit circle, and the fleet diverges (measured: robot 5 past 100 m at 1.61 s). The
+# prediction replays every command sent since the odometry's stamp, each from the instant
+# it acts, which recovers x_k exactly. (It once used the last command only: it diverged
+# faster, at 0.46 s.)
+LATE_ODOMETRY = ("run.seed=0", "run.duration_s=8", "world.odom_latency_s=0.04")
+
+
+def test_speed_clip_diverges_on_late_odometry_without_prediction() -> None:
+    result = simulate(hexagon(*LATE_ODOMETRY, "control.passivity=speed_clip"))
+    assert result.diverged is not None and result.end_s < 8.0
+
+
+@pytest.mark.parametrize("mode", ["speed_clip", "dtcbf"])
+def test_prediction_replaying_the_commands_sent_survives_late_odometry(mode: str) -> None:
+    sc = hexagon(*LATE_ODOMETRY, f"control.passivity={mode}", "control.predict_state=true")
+    result, data = run_recorded(sc)
+    assert result.diverged is None and result.end_s == pytest.approx(8.0)
+    log = read_log(data, topics=["/world/truth"])
+    speed = np.hypot(log.x[..., 0], log.x[..., 1])  # (T, N) [m/s]
+    if mode == "speed_clip":  # the limit holds at every recorded instant, up to rounding
+        assert float(speed.max()) <= sc.control.speed_limit * (1 + 1e-9)
+    else:  # the energy bound holds at every instant (energy_peak is exact)
+        excess = log.energy_peak - (log.energy[0] + sc.control.h0)
+        assert float(excess.max()) <= ENERGY_ROUNDING

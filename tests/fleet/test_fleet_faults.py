@@ -31,10 +31,11 @@ from tests.fleet.conftest import Fleet, pid_of, processes_of, short
 
 pytestmark = pytest.mark.timeout(180)
 
-# These tests are about faults, not about the filter: speed_clip keeps every robot under
-# 0.2 m/s whatever the timing, so a fleet starved of CPU on a loaded machine (late ticks,
-# huge realized delays) cannot diverge and end the run before the fault under test.
-STEADY = "control.passivity=speed_clip"
+# These tests are about faults, not about the filter: qp2 (the paper's filter) keeps a fleet
+# starved of CPU bounded. speed_clip does not: its deadbeat velocity loop diverges when the
+# odometry it uses is two periods old and control.predict_state is off (tests/test_science.py),
+# as it was when two fleets started at once on 2 cores (odometry ages of 25 to 75 ms).
+STEADY = "control.passivity=qp2"
 
 
 # the world's recorder closes its open chunk and hands it to the OS at its first write
@@ -337,6 +338,7 @@ def test_two_runs_at_once_do_not_interfere(tmp_path: Path, no_orphans: list[str]
         assert res.failures == []
         log = read_log(res.out)
         assert log.robots == robots
+        assert [e for e in log.events if e["kind"] == "diverged"] == []
         assert sorted(log.diag) == list(range(robots))
         for i, dg in log.diag.items():
             # one run's ticks only, never the other fleet's too: every tick slot of the 5 s
