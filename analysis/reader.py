@@ -16,7 +16,6 @@ Non-finite values are stored as JSON null in the log and come back as NaN.
 from __future__ import annotations
 
 import io
-import json
 import math
 from collections import defaultdict
 from collections.abc import Iterator
@@ -271,7 +270,7 @@ def _decode_all(stream: IO[bytes]) -> _Raw:
     raw = _Raw()
     for topic, data in _iter_raw(stream, raw):
         try:
-            msg = json.loads(data)
+            msg = channels.decode(data)
         except (ValueError, UnicodeDecodeError):
             continue  # a record we cannot decode tells us nothing; the counts say how many
         if isinstance(msg, dict):

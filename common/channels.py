@@ -13,6 +13,8 @@ import json
 import math
 from typing import Any
 
+import orjson
+
 from delayfleet.records import CHANNEL_RECORDS, Record
 
 __all__ = [
@@ -99,12 +101,22 @@ def _clean(obj: Any) -> Any:
 
 
 def encode(msg: dict[str, Any]) -> bytes:
-    """Compact JSON; only plain Python values (convert numpy first)."""
+    """Compact JSON of plain Python values; non-finite floats become null.
+
+    orjson (about ten times faster than the standard library here, which matters: the
+    world encodes every record it logs on its own loop) writes the same values (NaN and
+    infinities as null, non-string keys as strings); what it refuses (an int beyond 64
+    bits, a float subclass such as numpy's) goes through the standard library."""
     try:
-        return json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
-    except ValueError:
+        return orjson.dumps(msg, option=orjson.OPT_NON_STR_KEYS)
+    except TypeError:
         return json.dumps(_clean(msg), separators=(",", ":"), allow_nan=False).encode()
 
 
 def decode(data: bytes) -> Any:
-    return json.loads(data)
+    """The value of a JSON document (orjson; what it refuses, e.g. a NaN literal that
+    another writer put there, through the standard library)."""
+    try:
+        return orjson.loads(data)
+    except orjson.JSONDecodeError:
+        return json.loads(data)
