@@ -19,7 +19,10 @@ when it is installed, by delayfleet.analysis.report.analyze_log; the two must ag
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import multiprocessing
+import os
+from collections.abc import Callable, Iterator
+from concurrent.futures import Executor, ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -131,31 +134,48 @@ except ImportError:  # the analysis package is optional for the core tests
     _analyze_log = None
 
 
-class _Runs:
-    """The nine 60 s runs, made once per test session, written to a temporary folder."""
+def _make_run(folder: Path, seed: int, mode: str) -> tuple[SimResult, dict[str, Any] | None]:
+    """One 60 s run written to ``folder``, and the analysis package's report of it (run
+    in a worker process: the nine runs take about a minute of CPU)."""
+    sc = hexagon(f"run.seed={seed}", f"control.passivity={mode}")
+    path = folder / f"hexagon-{mode}-{seed}.mcap"
+    with Recorder(path) as rec:
+        result = simulate(sc, rec, t0_ns=1_000_000_000)
+    return result, (_analyze_log(path) if _analyze_log is not None else None)
 
-    def __init__(self, folder: Path) -> None:
+
+class _Runs:
+    """The nine 60 s runs, made once per test module on all cores (spawned workers: the
+    parent may hold threads from earlier tests, which fork does not copy safely), written
+    to a temporary folder; the tests read them through a local reader."""
+
+    def __init__(self, folder: Path, pool: Executor) -> None:
         self.folder = folder
         self.cache: dict[tuple[int, str], tuple[Scenario, SimResult, Log, dict[str, Any]]] = {}
+        self.futures = {
+            (seed, mode): pool.submit(_make_run, folder, seed, mode)
+            for mode in ("none", "qp2", "dtcbf")
+            for seed in SEEDS
+        }
 
     def get(self, seed: int, mode: str) -> tuple[Scenario, SimResult, Log, dict[str, Any]]:
         if (seed, mode) not in self.cache:
             sc = hexagon(f"run.seed={seed}", f"control.passivity={mode}")
+            result, report = self.futures[(seed, mode)].result()
             path = self.folder / f"hexagon-{mode}-{seed}.mcap"
-            with Recorder(path) as rec:
-                result = simulate(sc, rec, t0_ns=1_000_000_000)
             log = read_log(path.read_bytes(), topics=["/world/truth", "/events"])
             metrics: dict[str, Any] = _local_metrics(sc, log)
-            if _analyze_log is not None:
-                report = _analyze_log(path)
+            if report is not None:
                 metrics["report"] = report
             self.cache[(seed, mode)] = (sc, result, log, metrics)
         return self.cache[(seed, mode)]
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory: pytest.TempPathFactory) -> _Runs:
-    return _Runs(tmp_path_factory.mktemp("science"))
+def runs(tmp_path_factory: pytest.TempPathFactory) -> Iterator[_Runs]:
+    workers = max(1, min(len(os.sched_getaffinity(0)), 9))
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        yield _Runs(tmp_path_factory.mktemp("science"), pool)
 
 
 def _agree(metrics: dict[str, Any], key: str, section: str) -> float:
