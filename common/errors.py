@@ -80,6 +80,11 @@ class LogError(DelayfleetError):
     """An MCAP log cannot be read, or lacks the channels the analysis needs."""
 
 
+class LogWriteError(LogError):
+    """The recorder could not write its log (a full disk, a vanished folder): the file keeps
+    the chunks written before, which the reader recovers."""
+
+
 class WireError(DelayfleetError):
     """A wire message is malformed, oversized, wrongly typed, non-finite or names an unknown robot."""
 

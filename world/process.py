@@ -14,10 +14,12 @@ MCAP chunks are flushed every :data:`FLUSH_EVERY_S`, so a crash loses at most th
 
 from __future__ import annotations
 
+import sys
 import time
 from pathlib import Path
 
 from delayfleet.bus import ZenohBus
+from delayfleet.errors import LogWriteError
 from delayfleet.keys import Keys
 from delayfleet.role import Role
 from delayfleet.scenario import Scenario
@@ -39,39 +41,62 @@ def world_main(
 ) -> int:
     """Run the world until the end of the run (or a stop); returns the exit code."""
     keys = Keys(run_id)
+    try:
+        return _world(scenario, connect, keys, out, start_timeout_s)
+    except LogWriteError as exc:  # a full disk: one line, no traceback; the run was stopped
+        print(f"world: {exc}; the log keeps what was written before", file=sys.stderr)
+        return 1
+
+
+def _world(scenario: Scenario, connect: str, keys: Keys, out: Path, start_timeout_s: float) -> int:
     with (
         Role("world", keys, connect, scenario.robots, digest=scenario.digest()) as role,
         Recorder(out, flush_every_s=FLUSH_EVERY_S) as rec,
         ZenohBus(role.session, role.counters) as bus,
     ):
-        node = WorldNode(scenario, bus, keys, 0, rec, clock=time.time_ns)
-        progress = bus.publisher(keys.progress)  # declared before ready(): routed by t0
-        role.ready()
-        start = role.wait_start(start_timeout_s)
-        if start is None:
-            return 0 if role.stopping.is_set() else 3
-        t0 = start.t0_ns
-        rec.write_run_info(scenario, "run", t0)
-        node.begin(t0)
-        sc = scenario
-        node.lifecycle(
-            t0,
-            "start",
-            f"run of {sc.run.name}, {sc.robots} robots, world at {sc.world.rate_hz:g} Hz",
-        )
-        if role.sleep_until(t0):
-            reason = _loop(node, role, progress, start)
-        else:
-            reason = role.stop_reason or "stopped"
-        end = time.time_ns()
-        _settle(node)
-        role.counters.counts.update(
-            {"steps": node.steps, "late_steps": node.late_steps, "faults": node.core.faults}
-        )
-        node.stats_record(role.counters.message("world"), end)
-        node.link_stats(end)
-        node.lifecycle(end, "stop", reason)
-        progress.put(_progress(node))
+        try:
+            return _recorded(scenario, role, rec, bus, keys, start_timeout_s)
+        except LogWriteError as exc:  # stop the others: a run whose log is gone is over
+            role.broadcast_stop(str(exc))
+            raise
+
+
+def _recorded(
+    scenario: Scenario,
+    role: Role,
+    rec: Recorder,
+    bus: ZenohBus,
+    keys: Keys,
+    start_timeout_s: float,
+) -> int:
+    node = WorldNode(scenario, bus, keys, 0, rec, clock=time.time_ns)
+    progress = bus.publisher(keys.progress)  # declared before ready(): routed by t0
+    role.ready()
+    start = role.wait_start(start_timeout_s)
+    if start is None:
+        return 0 if role.stopping.is_set() else 3
+    t0 = start.t0_ns
+    rec.write_run_info(scenario, "run", t0)
+    node.begin(t0)
+    sc = scenario
+    node.lifecycle(
+        t0,
+        "start",
+        f"run of {sc.run.name}, {sc.robots} robots, world at {sc.world.rate_hz:g} Hz",
+    )
+    if role.sleep_until(t0):
+        reason = _loop(node, role, progress, start)
+    else:
+        reason = role.stop_reason or "stopped"
+    end = time.time_ns()
+    _settle(node)
+    role.counters.counts.update(
+        {"steps": node.steps, "late_steps": node.late_steps, "faults": node.core.faults}
+    )
+    node.stats_record(role.counters.message("world"), end)
+    node.link_stats(end)
+    node.lifecycle(end, "stop", reason)
+    progress.put(_progress(node))
     return 0
 
 

@@ -8,6 +8,7 @@ complete chunks the reader recovers).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 from importlib.metadata import version
@@ -18,6 +19,7 @@ from typing import IO, Any
 from mcap.writer import CompressionType, Writer
 
 from delayfleet.channels import RUN_INFO, SCHEMAS, encode, schema_for_topic
+from delayfleet.errors import LogWriteError
 from delayfleet.netem.links import build_links
 from delayfleet.records import LinkInfo, RunInfoRecord
 from delayfleet.scenario import Scenario
@@ -53,6 +55,12 @@ class Recorder:
         self._last_flush = time.monotonic_ns()
         self.messages = 0
         self._closed = False
+        self.failed: OSError | None = None  # the write that failed; nothing is written after
+        self._name = str(output) if isinstance(output, str | Path) else "the log stream"
+
+    def _fail(self, exc: OSError) -> LogWriteError:
+        self.failed = exc
+        return LogWriteError(f"cannot write the log {self._name}: {exc.strerror or exc}")
 
     def _channel(self, topic: str) -> int:
         cid = self._channels.get(topic)
@@ -73,16 +81,21 @@ class Recorder:
         self, topic: str, msg: dict[str, Any], log_time_ns: int, publish_time_ns: int | None = None
     ) -> None:
         """Record one message (``msg`` holds plain Python values)."""
-        cid = self._channel(topic)
-        seq = self._seq[topic]
-        self._seq[topic] = seq + 1
-        self._writer.add_message(
-            channel_id=cid,
-            log_time=log_time_ns,
-            data=encode(msg),
-            publish_time=log_time_ns if publish_time_ns is None else publish_time_ns,
-            sequence=seq,
-        )
+        if self.failed is not None:
+            raise LogWriteError(f"the log {self._name} failed earlier: {self.failed}")
+        try:
+            cid = self._channel(topic)
+            seq = self._seq[topic]
+            self._seq[topic] = seq + 1
+            self._writer.add_message(
+                channel_id=cid,
+                log_time=log_time_ns,
+                data=encode(msg),
+                publish_time=log_time_ns if publish_time_ns is None else publish_time_ns,
+                sequence=seq,
+            )
+        except OSError as exc:  # a chunk reached a full disk: say so once, write no more
+            raise self._fail(exc) from None
         self.messages += 1
         if self._flush_every_ns is not None:
             now = time.monotonic_ns()
@@ -91,8 +104,13 @@ class Recorder:
 
     def flush(self) -> None:
         """Close the open chunk and push it to the OS (bounded loss on a crash)."""
-        self._writer.flush()  # type: ignore[no-untyped-call]
-        self._stream.flush()
+        if self.failed is not None:
+            return
+        try:
+            self._writer.flush()  # type: ignore[no-untyped-call]
+            self._stream.flush()
+        except OSError as exc:
+            raise self._fail(exc) from None
         self._last_flush = time.monotonic_ns()
 
     def metadata(self, name: str, data: dict[str, str]) -> None:
@@ -129,9 +147,16 @@ class Recorder:
         if self._closed:
             return
         self._closed = True
-        self._writer.finish()  # type: ignore[no-untyped-call]
-        if self._owns:
-            self._stream.close()
+        try:
+            if self.failed is None:
+                self._writer.finish()  # type: ignore[no-untyped-call]
+        except OSError as exc:
+            raise self._fail(exc) from None
+        finally:
+            if self._owns:
+                # the buffered tail of a failed log: what is on disk stays
+                with contextlib.suppress(OSError):
+                    self._stream.close()
 
     def __enter__(self) -> Recorder:
         return self

@@ -635,3 +635,40 @@ def test_a_flood_on_one_key_starves_nothing_and_bounds_memory(
     # cores): RSS 74 MB before, VmHWM 210 MB. Before the limits the probe's 10 MB messages
     # took the world from 86 to 242 MB and nothing bounded it.
     assert hwm_kb < 700 * 1024
+
+
+def test_a_full_disk_stops_the_run_with_one_clear_message(
+    tmp_path: Path, no_orphans: list[str]
+) -> None:
+    """The log's folder is a 256 KiB tmpfs (root only): the world's write fails with ENOSPC
+    a few seconds in. The world stops the run and says why in one line (no traceback), the
+    launcher exits 1 (failed children: README, "Exit codes"), and the log keeps its flushed
+    chunks, which the reader recovers."""
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    mounted = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(disk)], capture_output=True
+    )
+    if os.geteuid() != 0 or mounted.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs here: {mounted.stderr.decode().strip()}")
+    try:
+        run_id = new_run_id()
+        no_orphans.append(run_id)
+        out = disk / "full.mcap"
+        proc = _cli_run(run_id, free_port(), out, 60)
+        try:
+            _, stderr = proc.communicate(timeout=120)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+        text = stderr.decode()
+        assert proc.returncode == 1, text
+        assert "No space left on device" in text
+        assert "Traceback" not in text
+        log = read_log(out)  # recovered from the complete chunks
+        assert log.recovered
+        assert 0.0 < log.truth.t[-1] < 60.0
+        assert processes_of(run_id) == []
+    finally:
+        subprocess.run(["umount", "-l", str(disk)], capture_output=True)

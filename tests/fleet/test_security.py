@@ -152,9 +152,16 @@ def test_hostile_peer_probes_fail_against_a_default_run(
             if len(creds) == 2:
                 announced.set()
 
-    # speed_clip: no robot can leave the formation's neighbourhood however loaded the machine
-    # is (|x| <= 0.2 m/s), so a divergence or a fast robot could only come from a forgery
-    sc = short("hexagon", "run.duration_s=8", "control.passivity=speed_clip")
+    # speed_clip with the state prediction: no robot can leave the formation's neighbourhood
+    # (|x| <= 0.2 m/s) even when a loaded machine delivers its odometry periods late (without
+    # the prediction, speed_clip's deadbeat loop diverges on two-period-old odometry:
+    # tests/test_science.py), so a divergence or a fast robot could only come from a forgery
+    sc = short(
+        "hexagon",
+        "run.duration_s=8",
+        "control.passivity=speed_clip",
+        "control.predict_state=true",
+    )
     fleet = Fleet(
         sc,
         tmp_path / "secure.mcap",
