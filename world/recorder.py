@@ -56,7 +56,7 @@ class Recorder:
         self.messages = 0
         self._closed = False
         self.failed: OSError | None = None  # the write that failed; nothing is written after
-        self._name = str(output) if isinstance(output, str | Path) else "the log stream"
+        self._name = str(output) if isinstance(output, str | Path) else "(a stream)"
 
     def _fail(self, exc: OSError) -> LogWriteError:
         self.failed = exc

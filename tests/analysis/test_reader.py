@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import errno
 import io
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -12,7 +14,9 @@ from mcap.reader import make_reader
 from delayfleet import channels
 from delayfleet.analysis.reader import read_log, read_stream
 from delayfleet.analysis.report import analyze
-from delayfleet.errors import LogError
+from delayfleet.errors import LogError, LogWriteError
+from delayfleet.launch.sim import simulate
+from delayfleet.scenario import load_scenario
 from delayfleet.world.recorder import Recorder
 
 from .conftest import T0_NS, TRIANGLE, diag_msg, run_info, to_bytes, truth_msg, write_triangle
@@ -182,3 +186,31 @@ def test_a_log_without_run_info_or_truth_is_a_log_error() -> None:
         read_stream(io.BytesIO(to_bytes(no_info)))
     with pytest.raises(LogError, match="/world/truth"):
         read_stream(io.BytesIO(to_bytes(no_truth)))
+
+
+class _FullDisk(io.BytesIO):
+    """A stream that takes ``room`` bytes, then fails every write with ENOSPC."""
+
+    def __init__(self, room: int) -> None:
+        super().__init__()
+        self.room = room
+
+    def write(self, b: Any) -> int:
+        if self.tell() + len(bytes(b)) > self.room:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return super().write(b)
+
+
+def test_a_full_disk_is_one_log_write_error_and_the_written_chunks_stay_readable() -> None:
+    sc = load_scenario("hexagon", ["run.duration_s=20"])
+    stream = _FullDisk(60_000)
+    rec = Recorder(stream, chunk_size=4096)
+    with pytest.raises(LogWriteError, match="No space left on device"):
+        simulate(sc, rec, t0_ns=1_000_000_000)
+    assert rec.failed is not None and rec.failed.errno == errno.ENOSPC
+    with pytest.raises(LogWriteError, match="failed earlier"):  # nothing more is written
+        rec.write("/events", {"t": 0.0}, 0)
+    rec.close()  # no second error: the file keeps what was written
+    data = read_stream(io.BytesIO(stream.getvalue()))
+    assert data.recovered
+    assert 0.0 < data.truth.t[-1] < 20.0
