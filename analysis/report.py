@@ -19,8 +19,11 @@ is always present; a value is null when the log cannot tell, e.g. timing in a si
     timing     tick_late_ms{mean, p50, p99, max} | null, missed_ticks | null,
                odom_age_ms{mean, p50, p99, max} | null
     links      [{from, to, configured_mean_ms, measured_mean_ms, measured_p50_ms,
-                 measured_p99_ms, sent, delivered, lost, source}]
-    link_summary  source, count, sent, delivered, lost, max_abs_mean_error_ms
+                 measured_p99_ms, sent, delivered, lost, offered, unforwarded, source}]
+               (offered: states the sender published, one per tick; unforwarded: offered
+               but never taken by the relay, e.g. after it died; sent >= delivered + lost)
+    link_summary  source, count, sent, delivered, lost, offered, unforwarded,
+               max_abs_mean_error_ms
     netem      messages, lost, release_error_ms{...} | null (run logs with /netem/events)
     messages   invalid, invalid_by_role, commands
     stats      {role: last counters} | null (run logs: ticks, missed_ticks, late_steps, ...)
@@ -278,6 +281,19 @@ def _links(log: LogData) -> tuple[list[dict[str, Any]], dict[str, Any]]:
             row["lost"] = int(np.count_nonzero(mask & ev.lost))
             if log.deliveries.get(dst) is None:
                 row["delivered"] = int(np.count_nonzero(mask & np.isfinite(ev.released_ns)))
+        # what the sender offered the relay: one state per tick (the state's tick counter
+        # runs with the diagnostics'), and what the relay never took (a dead relay): sent
+        # is at least what arrived or was dropped by the model, whatever the relay managed
+        # to report before it died
+        dg = log.diag.get(src)
+        offered = int(np.max(dg.tick)) + 1 if dg is not None and len(dg.tick) else None
+        row["offered"] = offered
+        row["unforwarded"] = None
+        if isinstance(row["sent"], int):
+            done = (row["delivered"] or 0) + (row["lost"] or 0)
+            row["sent"] = max(row["sent"], done)
+            if offered is not None:
+                row["unforwarded"] = max(0, offered - row["sent"])
         rows.append(row)
 
     def total(key: str) -> int | None:
@@ -296,6 +312,8 @@ def _links(log: LogData) -> tuple[list[dict[str, Any]], dict[str, Any]]:
         "sent": total("sent"),
         "delivered": total("delivered"),
         "lost": total("lost"),
+        "offered": total("offered"),
+        "unforwarded": total("unforwarded"),
         "max_abs_mean_error_ms": max(errs) if errs else None,
     }
     return rows, summary
@@ -487,6 +505,12 @@ def format_summary(report: Report) -> str:
         ]
         meas = [r["measured_mean_ms"] for r in report["links"] if r["measured_mean_ms"] is not None]
         lost = "" if ls["lost"] is None else f", lost {ls['lost']} of {ls['sent']} sent"
+        # a message or so per link is still on its way to the relay when the run ends
+        if (ls["unforwarded"] or 0) > 2 * ls["count"]:
+            lost += (
+                f"; {ls['unforwarded']} of {ls['offered']} offered never forwarded "
+                "(the relay stopped taking messages)"
+            )
         lines.append(
             f"  links      {ls['count']} directed ({ls['source'] or 'no measurement'}): "
             f"mean delay configured {_num(float(np.mean(conf)) if conf else None, '.1f', ' ms')}, "

@@ -175,10 +175,14 @@ def test_run_log_extras_are_reported() -> None:
     assert l01["measured_mean_ms"] == pytest.approx(10.0 + 4.5)
     assert l01["measured_p50_ms"] == pytest.approx(14.5)
     assert l01["configured_mean_ms"] == 10.0
-    # without /netem/link_stats the counts come from the relay's events (and deliveries)
-    assert (l01["sent"], l01["lost"], l01["delivered"]) == (4, 1, 10)
-    assert links[(2, 0)]["measured_mean_ms"] == pytest.approx(34.5)
-    assert links[(2, 0)]["sent"] == 0
+    # without /netem/link_stats the counts come from the relay's events (4 sent, 1 lost)
+    # and the deliveries (10): sent is never below delivered + lost (a relay that died
+    # before it reported what it had forwarded)
+    assert (l01["lost"], l01["delivered"]) == (1, 10)
+    assert l01["sent"] == 10 + 1
+    l20 = links[(2, 0)]
+    assert l20["measured_mean_ms"] == pytest.approx(34.5)
+    assert l20["sent"] == l20["delivered"] + l20["lost"] > 0
     assert r["link_summary"]["source"] == "delivery"
     assert r["link_summary"]["max_abs_mean_error_ms"] == pytest.approx(4.5)
     net = r["netem"]
@@ -220,6 +224,8 @@ def test_link_stats_are_used_when_there_are_no_deliveries() -> None:
         "sent": 10,
         "delivered": 8,
         "lost": 1,
+        "offered": 10,  # robot 0's diagnostics: ticks 0..9, one state each
+        "unforwarded": 0,
         "source": "link_stats",
     }
     assert r["link_summary"]["max_abs_mean_error_ms"] == pytest.approx(1.0)
@@ -382,9 +388,10 @@ def test_timing_netem_and_link_summary_totals_of_a_run_log() -> None:
     }
     s = r["link_summary"]
     # six directed links; only link 0 -> 1 had relay events (4 sent, 1 lost); every link
-    # delivered 10 messages to its receiving agent
+    # delivered 10 messages to its receiving agent, so each sent at least 10 (+ 1 lost)
     assert s["count"] == 6
-    assert (s["sent"], s["lost"], s["delivered"]) == (4, 1, 60)
+    assert (s["sent"], s["lost"], s["delivered"]) == (6 * 10 + 1, 1, 60)
+    assert s["offered"] == 6 * 10 and s["unforwarded"] == 0
     links = {(x["from"], x["to"]): x for x in r["links"]}
     assert links[(1, 2)]["measured_p99_ms"] == pytest.approx(
         np.percentile(20.0 + np.arange(10), 99)

@@ -672,3 +672,35 @@ def test_a_full_disk_stops_the_run_with_one_clear_message(
         assert processes_of(run_id) == []
     finally:
         subprocess.run(["umount", "-l", str(disk)], capture_output=True)
+
+
+def test_kill_minus_9_of_the_relay_counts_what_was_never_forwarded(
+    tmp_path: Path, no_orphans: list[str]
+) -> None:
+    """The relay dies at about 3 s of 8: the log has a child_exit event for it, the agents'
+    states offered after it are counted as never forwarded (not as sent, not as lost), and
+    the counts stay consistent (sent >= delivered + lost; offered = sent + unforwarded)."""
+    fleet = Fleet(short("hexagon", STEADY, "run.duration_s=8"), tmp_path / "relay.mcap")
+    no_orphans.append(fleet.run_id)
+    fleet.start()
+    fleet.wait_run_time(3.0)
+    pid = pid_of(fleet.run_id, "netem")
+    assert pid is not None
+    os.kill(pid, signal.SIGKILL)
+    res = fleet.join(120)
+    assert [(f.role, f.exit_code) for f in res.failures] == [("netem/0", -9)]
+    log = read_log(res.out)
+    exits = [e for e in log.events if e["kind"] == "child_exit"]
+    assert exits and "netem/0" in exits[0]["detail"], log.events
+    report = analyze(log)
+    ls = report["link_summary"]
+    assert ls["sent"] >= ls["delivered"] + ls["lost"]
+    for row in report["links"]:
+        assert row["sent"] >= (row["delivered"] or 0) + (row["lost"] or 0)
+        assert row["offered"] is not None and row["unforwarded"] is not None
+        assert row["offered"] >= row["sent"] - 1  # the state of a tick in flight
+    # robots tick 50 times a second for the ~5 s after the kill, each state offered to
+    # every out-link: at least half of that is counted as never forwarded, whatever the
+    # machine's load (30 directed links x 50 Hz x 5 s = 7500)
+    t_exit = exits[0]["t"]
+    assert ls["unforwarded"] >= 0.5 * 30 * 50 * (8.0 - t_exit)
