@@ -32,11 +32,11 @@ def agent_main(
     keys = Keys(run_id)
     with (
         Role(f"agent/{robot}", keys, connect, scenario.robots, digest=scenario.digest()) as role,
-        ZenohBus(role.session, role.counters) as bus,
+        ZenohBus(role.session, role.counters, clock=role.clock) as bus,
     ):
         _warm_up(scenario, robot)
         # declared before ready(): the first put on a key must not pay for routing at t0
-        node = AgentNode(scenario, robot, bus, keys, 0, role.counters, clock=time.time_ns)
+        node = AgentNode(scenario, robot, bus, keys, 0, role.counters, clock=role.clock)
         role.ready()
         start = role.wait_start(start_timeout_s)
         if start is None:
@@ -48,7 +48,7 @@ def agent_main(
             if due > start.end_ns or not role.sleep_until(due):
                 break
             node.sense()
-            now = time.time_ns()
+            now = role.clock()
             node.broadcast(now)
             node.decide(now)
             if time.monotonic() - last_stats > STATS_EVERY_S:

@@ -170,6 +170,7 @@ class LogData:
     diag: per robot id, its diagnostics (robots without diag records are absent).
     events: ``/events`` messages in time order.
     link_stats: the last ``/netem/link_stats`` message's ``links`` list, or None.
+    clocks: the ``/run/clocks`` message's ``roles`` (role, offset_ms, rtt_ms), or None.
     deliveries: per receiving robot, its deliveries (empty dict when absent).
     link_events: ``/netem/events`` rows, or None.
     stats: per role, the counters of its last ``/stats`` message (empty when absent).
@@ -198,6 +199,7 @@ class LogData:
     recovery_note: str | None = None
     run_info: records.RunInfoRecord | None = None
     skipped: dict[str, int] = field(default_factory=dict)
+    clocks: list[dict[str, Any]] | None = None
 
     @property
     def scenario(self) -> dict[str, Any]:
@@ -446,6 +448,10 @@ def _assemble(raw: _Raw, source: str) -> LogData:
     if ls and isinstance(ls[-1][0].get("links"), list):
         link_stats = list(ls[-1][0]["links"])
     link_events = _link_events(valid, n) if topics.get(channels.LINK_EVENTS) else None
+    clk = valid.of(channels.CLOCKS, n)
+    clocks = (
+        list(clk[-1][0]["roles"]) if clk and isinstance(clk[-1][0].get("roles"), list) else None
+    )
     return LogData(
         source=source,
         info=infos[0][0],
@@ -462,6 +468,7 @@ def _assemble(raw: _Raw, source: str) -> LogData:
         recovery_note=raw.note,
         run_info=infos[0][1],
         skipped=dict(sorted(valid.skipped.items())),
+        clocks=clocks,
     )
 
 

@@ -25,6 +25,9 @@ is always present; a value is null when the log cannot tell, e.g. timing in a si
     link_summary  source, count, sent, delivered, lost, offered, unforwarded,
                max_abs_mean_error_ms
     netem      messages, lost, release_error_ms{...} | null (run logs with /netem/events)
+    clocks     roles[{role, offset_ms, rtt_ms}], max_abs_offset_ms, max_offset_role,
+               max_rtt_ms, warn_above_ms, warning | null (run logs: each role's clock
+               against the launcher's, measured before t0)
     messages   invalid, invalid_by_role, commands
     stats      {role: last counters} | null (run logs: ticks, missed_ticks, late_steps, ...)
     events     counts{kind: n}, faults[...]
@@ -319,6 +322,31 @@ def _links(log: LogData) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     return rows, summary
 
 
+# Above this a role's clock offset from the launcher's is flagged (launch/fleet.py
+# announces it at start too): delays between hosts are measured from the sender's stamp to
+# the receiver's clock, so the offset adds to them
+CLOCK_WARN_MS = 2.0
+
+
+def _clocks(log: LogData) -> dict[str, Any] | None:
+    rows = [
+        r
+        for r in log.clocks or []
+        if isinstance(r.get("offset_ms"), float | int) and isinstance(r.get("rtt_ms"), float | int)
+    ]
+    if not rows:
+        return None
+    worst = max(rows, key=lambda r: abs(r["offset_ms"]))
+    return {
+        "roles": rows,
+        "max_abs_offset_ms": abs(float(worst["offset_ms"])),
+        "max_offset_role": worst.get("role"),
+        "max_rtt_ms": max(float(r["rtt_ms"]) for r in rows),
+        "warn_above_ms": CLOCK_WARN_MS,
+        "warning": abs(float(worst["offset_ms"])) > CLOCK_WARN_MS,
+    }
+
+
 def _netem(log: LogData) -> dict[str, Any] | None:
     ev = log.link_events
     if ev is None:
@@ -383,6 +411,7 @@ def analyze(log: LogData) -> Report:
         "links": links,
         "link_summary": link_summary,
         "netem": _netem(log),
+        "clocks": _clocks(log),
         "messages": _messages(log),
         "stats": log.stats or None,
         "events": events,
@@ -538,6 +567,17 @@ def format_summary(report: Report) -> str:
         lines.append(
             f"  netem      {net['messages']} messages, {net['lost']} lost; release error "
             f"p50 {_num(rel.get('p50'), '.2f', ' ms')}, p99 {_num(rel.get('p99'), '.2f', ' ms')}"
+        )
+    clk = report.get("clocks")
+    if clk is not None:
+        flag = (
+            f"  WARNING: above {clk['warn_above_ms']:g} ms, delays on its links are off by as much"
+            if clk["warning"]
+            else ""
+        )
+        lines.append(
+            f"  clocks     max |offset| from the launcher {clk['max_abs_offset_ms']:.2f} ms "
+            f"({clk['max_offset_role']}), round trips <= {clk['max_rtt_ms']:.2f} ms{flag}"
         )
     if msg["invalid"] is not None:
         lines.append(f"  messages   invalid (dropped) {msg['invalid']}")

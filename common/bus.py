@@ -221,17 +221,19 @@ class _ChannelSubscription(Generic[M]):
         topic: str,
         counters: Counters,
         limits: Limits,
+        clock: Callable[[], int],
     ) -> None:
         self._sub = sub
         self._decode = decode
         self._topic = topic
+        self._clock = clock
         self._counters = counters
         self._max_bytes = limits.max_bytes
         self._per_drain = limits.per_drain if limits.per_drain is not None else -1
 
     def drain(self) -> list[Received[M]]:
         out: list[Received[M]] = []
-        now = time.time_ns()
+        now = self._clock()
         left = self._per_drain  # -1: no cap
         while left != 0 and (sample := self._sub.try_recv()) is not None:
             left -= 1
@@ -254,10 +256,16 @@ class _StampedSubscription(Generic[M]):
     keeps at most ``capacity`` samples (the oldest go first)."""
 
     def __init__(
-        self, decode: Callable[[str, bytes], M], topic: str, counters: Counters, limits: Limits
+        self,
+        decode: Callable[[str, bytes], M],
+        topic: str,
+        counters: Counters,
+        limits: Limits,
+        clock: Callable[[], int],
     ) -> None:
         self._decode = decode
         self._topic = topic
+        self._clock = clock
         self._counters = counters
         self._max_bytes = limits.max_bytes
         self._capacity = limits.capacity
@@ -266,7 +274,7 @@ class _StampedSubscription(Generic[M]):
         self.sub: Any = None
 
     def on_sample(self, sample: Any) -> None:
-        at = time.time_ns()
+        at = self._clock()
         payload = sample.payload
         if len(payload) > self._max_bytes:
             self._counters.drop(self._topic)
@@ -300,9 +308,15 @@ class ZenohBus:
     """
 
     def __init__(
-        self, session: Any, counters: Counters, limits: dict[str, Limits] | None = None
+        self,
+        session: Any,
+        counters: Counters,
+        limits: dict[str, Limits] | None = None,
+        *,
+        clock: Callable[[], int] = time.time_ns,
     ) -> None:
         self.session = session
+        self.clock = clock  # the arrival stamps' clock [ns] (the role's)
         self.counters = counters
         self.limits = LIMITS if limits is None else limits
         self._entities: list[Any] = []
@@ -328,7 +342,7 @@ class ZenohBus:
         lim = self.limits.get(topic, Limits())
         if stamp_on_arrival:
             stamped: _StampedSubscription[M] = _StampedSubscription(
-                decode, topic, self.counters, lim
+                decode, topic, self.counters, lim, self.clock
             )
             stamped.sub = self.session.declare_subscriber(key_expr, stamped.on_sample)
             self._entities.append(stamped.sub)
@@ -342,7 +356,7 @@ class ZenohBus:
             handler = zenoh.handlers.FifoChannel(lim.capacity)
         sub = self.session.declare_subscriber(key_expr, handler)
         self._entities.append(sub)
-        return _ChannelSubscription(sub, decode, topic, self.counters, lim)
+        return _ChannelSubscription(sub, decode, topic, self.counters, lim, self.clock)
 
     def close(self) -> None:
         for entity in reversed(self._entities):

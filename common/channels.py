@@ -18,6 +18,7 @@ import orjson
 from delayfleet.records import CHANNEL_RECORDS, Record
 
 __all__ = [
+    "CLOCKS",
     "DIAG",
     "EVENTS",
     "LINK_STATS",
@@ -41,6 +42,7 @@ CMD = "/robot/{i}/cmd"
 LINK_EVENTS = "/netem/events"
 DELIVERY = "/robot/{i}/delivery"
 STATS = "/stats"
+CLOCKS = "/run/clocks"
 
 SCHEMAS: dict[str, dict[str, Any]] = {name: r.schema() for name, r in CHANNEL_RECORDS.items()}
 """The JSON schema of every record type, by schema name (from :mod:`delayfleet.records`)."""
@@ -51,6 +53,7 @@ _TOPIC_SCHEMA = {
     EVENTS: "delayfleet.Event",
     LINK_STATS: "delayfleet.LinkStats",
     LINK_EVENTS: "delayfleet.LinkEvent",
+    CLOCKS: "delayfleet.Clocks",
 }
 
 

@@ -123,6 +123,24 @@ class Keys:
         return f"{self.prefix}/ctl/child"
 
     @property
+    def clock_ping(self) -> str:
+        """The launcher's clock probe (ClockPing), answered by every role on :meth:`clock`."""
+        return f"{self.prefix}/ctl/clock"
+
+    @property
+    def clock_report(self) -> str:
+        """The measured clock offsets (ClockReport), launcher -> world (recorded)."""
+        return f"{self.prefix}/ctl/clocks"
+
+    def clock(self, role: str) -> str:
+        """A role's answer to a clock probe (ClockPong)."""
+        return f"{self.prefix}/clock/{role}"
+
+    @property
+    def clock_all(self) -> str:
+        return f"{self.prefix}/clock/**"
+
+    @property
     def progress(self) -> str:
         return f"{self.prefix}/progress"
 

@@ -54,6 +54,8 @@ from delayfleet.errors import WireError
 
 __all__ = [
     "CHANNEL_RECORDS",
+    "ClockOffset",
+    "ClocksRecord",
     "CommandRecord",
     "DeliveryRecord",
     "DiagRecord",
@@ -741,6 +743,30 @@ class StatsRecord(Record):
     )
 
 
+@record(
+    "ClockOffset",
+    "One role's clock against the launcher's, measured before t0 by a round-trip exchange.",
+)
+class ClockOffset(Record):
+    role: str = spec(String(64), "", "the role (world, agent/<i>, netem/<k>)")
+    offset_ms: float = spec(
+        _num(), "ms", "role clock - launcher clock, at the probe with the shortest round trip"
+    )
+    rtt_ms: float = spec(
+        _num(), "ms", "that probe's round trip (the offset's uncertainty is half of it)"
+    )
+
+
+@record(
+    "Clocks",
+    "Every role's clock offset from the launcher's (fleet runs): delays between hosts are "
+    "measured from the sender's stamp to the receiver's clock, so an offset adds to them.",
+)
+class ClocksRecord(Record):
+    t: float = spec(_num(), "s", _T)
+    roles: tuple[ClockOffset, ...] = spec(Nested(ClockOffset), "", "one entry per role")
+
+
 CHANNEL_RECORDS: dict[str, type[Record]] = {
     r.NAME: r
     for r in (
@@ -753,6 +779,7 @@ CHANNEL_RECORDS: dict[str, type[Record]] = {
         LinkEventsRecord,
         DeliveryRecord,
         StatsRecord,
+        ClocksRecord,
     )
 }
 

@@ -19,6 +19,7 @@ has been absent for :data:`LAUNCHER_GRACE_S` without interruption.
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import os
 import signal
@@ -33,7 +34,7 @@ from delayfleet.bus import RECORD, client_config
 from delayfleet.errors import FleetError, WireError
 from delayfleet.keys import Keys
 from delayfleet.security import credentials_from_env, tls_from_env
-from delayfleet.wire import Counters, StartMsg, StopMsg
+from delayfleet.wire import ClockPing, ClockPong, Counters, StartMsg, StopMsg
 
 __all__ = ["LAUNCHER_GRACE_S", "LAUNCHER_PID_ENV", "WATCH_S", "Role"]
 
@@ -56,6 +57,24 @@ def launcher_pid_from_env() -> int | None:
     """The launcher's pid if this process was spawned by one (else None)."""
     raw = os.environ.get(LAUNCHER_PID_ENV, "")
     return int(raw) if raw.isdigit() else None
+
+
+CLOCK_OFFSET_ENV = "DELAYFLEET_TEST_CLOCK_OFFSET"
+"""Test-only: ``ROLE=NS[,ROLE=NS...]`` shifts the clock of the named roles by NS
+nanoseconds (everything the role times and stamps, and its answers to the launcher's clock
+probes), as a host whose clock is off would. Never set by delayfleet itself."""
+
+
+def clock_offset_from_env(role: str) -> int:
+    """The test-only clock offset of ``role`` [ns] (0 unless :data:`CLOCK_OFFSET_ENV` names it)."""
+    for item in os.environ.get(CLOCK_OFFSET_ENV, "").split(","):
+        name, _, raw = item.strip().partition("=")
+        if name == role:
+            try:
+                return int(raw)
+            except ValueError:
+                raise FleetError(f"{CLOCK_OFFSET_ENV}: {item!r} is not ROLE=NS") from None
+    return 0
 
 
 class Role:
@@ -89,6 +108,7 @@ class Role:
         self._launcher_lost_at: float | None = None  # monotonic time the token went away
         self.launcher_pid = launcher_pid_from_env()
         self._watch: threading.Thread | None = None
+        self.clock_offset_ns = clock_offset_from_env(name)
 
     # -- lifecycle
     def __enter__(self) -> Role:
@@ -108,6 +128,7 @@ class Role:
             ) from None
         self.subscribe(self.keys.start, self._on_start)
         self.subscribe(self.keys.stop, self._on_stop)
+        self.subscribe(self.keys.clock_ping, self._on_clock_ping)
         self._subs.append(
             self.session.liveliness().declare_subscriber(
                 self.keys.alive("launcher"), self._on_launcher, history=True
@@ -156,10 +177,14 @@ class Role:
             self.stop_reason = reason
             self.stopping.set()
 
+    def clock(self) -> int:
+        """This role's clock [ns]: the host's (plus the test-only offset)."""
+        return time.time_ns() + self.clock_offset_ns
+
     def sleep_until(self, t_ns: int) -> bool:
-        """Sleep until host time ``t_ns``; False if asked to stop meanwhile."""
+        """Sleep until this role's clock reads ``t_ns``; False if asked to stop meanwhile."""
         while True:
-            remaining = (t_ns - time.time_ns()) * 1e-9
+            remaining = (t_ns - self.clock()) * 1e-9
             if self.stopping.is_set():
                 return False
             if remaining <= 0:
@@ -186,6 +211,18 @@ class Role:
         self.session.put(self.keys.stop, StopMsg(reason).encode())
 
     # -- callbacks (tiny: decode, store, set a flag)
+    def _on_clock_ping(self, sample: Any) -> None:
+        t_ns = self.clock()  # first: the answer's stamp is the probe's arrival
+        try:
+            ping = ClockPing.decode(sample.payload.to_bytes(), self.robots)
+        except WireError:
+            self.counters.drop("ctl/clock")
+            return
+        with contextlib.suppress(zenoh.ZError):
+            self.session.put(
+                self.keys.clock(self.name), ClockPong(self.name, ping.seq, t_ns).encode()
+            )
+
     def _on_start(self, sample: Any) -> None:
         try:
             msg = StartMsg.decode(sample.payload.to_bytes(), self.robots)

@@ -15,12 +15,14 @@ What the ACL allows (every key under ``delayfleet/<run-id>/``; see :func:`role_p
 ==========  ====================================================  ==========================================
 role        puts                                                  subscribes to
 ==========  ====================================================  ==========================================
-agent i     cmd/i, state/i, diag/i, stats/agent/i, alive/agent/i   odom, link/*/i, ctl/*, alive/launcher
-world       odom, progress, stats/world, ctl/stop, alive/world     cmd/*, diag/*, netem/events/*, stats/**,
-                                                                  ctl/*, alive/launcher
+agent i     cmd/i, state/i, diag/i, stats/agent/i, alive/agent/i,  odom, link/*/i, ctl/*, alive/launcher
+            clock/agent/i
+world       odom, progress, stats/world, ctl/stop, alive/world,    cmd/*, diag/*, netem/events/*, stats/**,
+            clock/world                                           ctl/*, alive/launcher
 netem k     link/*/j (j of its shard), netem/events/k,             state/*, ctl/*, alive/launcher
-            stats/netem/k, alive/netem/k
-launcher    ctl/*, alive/launcher                                  progress, ctl/stop, stats/**, alive/**
+            stats/netem/k, alive/netem/k, clock/netem/k
+launcher    ctl/*, alive/launcher                                  progress, ctl/stop, stats/**, clock/**,
+                                                                  alive/**
 ==========  ====================================================  ==========================================
 
 (alive/... entries are liveliness tokens and liveliness subscriptions.) The world may put
@@ -152,13 +154,13 @@ def role_permissions(role: str, keys: Keys, robots: int, shards: int) -> Permiss
     if role == "launcher":
         return Permissions(
             put=(ctl,),
-            subscribe=(keys.progress, keys.stop, keys.stats_all),
+            subscribe=(keys.progress, keys.stop, keys.stats_all, keys.clock_all),
             token=(launcher,),
             watch=(keys.alive_all,),
         )
     if role == "world":
         return Permissions(
-            put=(keys.odom, keys.progress, keys.stats("world"), keys.stop),
+            put=(keys.odom, keys.progress, keys.stats("world"), keys.stop, keys.clock("world")),
             subscribe=(keys.cmd_all, keys.diag_all, keys.netem_events_all, keys.stats_all, ctl),
             token=(keys.alive("world"),),
             watch=(launcher,),
@@ -171,6 +173,7 @@ def role_permissions(role: str, keys: Keys, robots: int, shards: int) -> Permiss
                 *(keys.link_to(j) for j in range(robots) if j % shards == k),
                 keys.netem_events(k),
                 keys.stats(role),
+                keys.clock(role),
             ),
             subscribe=(keys.state_all, ctl),
             token=(keys.alive(role),),
@@ -179,7 +182,7 @@ def role_permissions(role: str, keys: Keys, robots: int, shards: int) -> Permiss
     if kind == "agent" and index.isdigit() and int(index) < robots:
         i = int(index)
         return Permissions(
-            put=(keys.cmd(i), keys.state(i), keys.diag(i), keys.stats(role)),
+            put=(keys.cmd(i), keys.state(i), keys.diag(i), keys.stats(role), keys.clock(role)),
             subscribe=(keys.odom, keys.link_to(i), ctl),
             token=(keys.alive(role),),
             watch=(launcher,),

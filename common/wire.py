@@ -27,6 +27,9 @@ __all__ = [
     "MAX_MESSAGE_BYTES",
     "WIRE_VERSION",
     "ChildExitMsg",
+    "ClockPing",
+    "ClockPong",
+    "ClockReport",
     "CmdMsg",
     "Counters",
     "DiagMsg",
@@ -372,6 +375,64 @@ class ChildExitMsg:
         del robots
         d = unpack(data, "child exit")
         return cls(_str(d, "role", 64), _int(d, "exit_code", -255, 255), _int(d, "at_ns", 0))
+
+
+@dataclass(frozen=True)
+class ClockPing:
+    """The launcher's clock probe number ``seq``."""
+
+    seq: int
+
+    def encode(self) -> bytes:
+        return pack({"seq": self.seq})
+
+    @classmethod
+    def decode(cls, data: bytes, robots: int) -> ClockPing:
+        del robots
+        return cls(_int(unpack(data, "clock ping"), "seq", 0, 1 << 20))
+
+
+@dataclass(frozen=True)
+class ClockPong:
+    """A role's answer to probe ``seq``: its own clock when it answered [ns]."""
+
+    role: str
+    seq: int
+    t_ns: int
+
+    def encode(self) -> bytes:
+        return pack({"role": self.role, "seq": self.seq, "t_ns": self.t_ns})
+
+    @classmethod
+    def decode(cls, data: bytes, robots: int) -> ClockPong:
+        del robots
+        d = unpack(data, "clock pong")
+        return cls(_str(d, "role", 64), _int(d, "seq", 0, 1 << 20), _int(d, "t_ns", 0))
+
+
+@dataclass(frozen=True)
+class ClockReport:
+    """Each role's clock offset from the launcher's [ns] (role clock - launcher clock, at
+    the probe with the shortest round trip) and that round trip [ns]."""
+
+    roles: tuple[tuple[str, int, int], ...]  # (role, offset_ns, rtt_ns)
+
+    def encode(self) -> bytes:
+        return pack({"roles": [list(r) for r in self.roles]})
+
+    @classmethod
+    def decode(cls, data: bytes, robots: int) -> ClockReport:
+        d = unpack(data, "clock report")
+        rows = d.get("roles")
+        if not isinstance(rows, list) or len(rows) > robots + 64:
+            raise WireError("clock report: roles must be a list of at most robots + 64")
+        out: list[tuple[str, int, int]] = []
+        for row in rows:
+            if not (isinstance(row, list) and len(row) == 3):
+                raise WireError("clock report: each role is [role, offset_ns, rtt_ns]")
+            r = {"role": row[0], "offset_ns": row[1], "rtt_ns": row[2]}
+            out.append((_str(r, "role", 64), _int(r, "offset_ns"), _int(r, "rtt_ns", 0)))
+        return cls(tuple(out))
 
 
 @dataclass(frozen=True)

@@ -35,7 +35,15 @@ from delayfleet.keys import Keys, new_run_id
 from delayfleet.role import LAUNCHER_PID_ENV
 from delayfleet.scenario import Scenario
 from delayfleet.security import CREDENTIALS_ENV, TLS_ENV, RunSecurity, TlsFiles, make_run_security
-from delayfleet.wire import ChildExitMsg, ProgressMsg, StartMsg, StopMsg
+from delayfleet.wire import (
+    ChildExitMsg,
+    ClockPing,
+    ClockPong,
+    ClockReport,
+    ProgressMsg,
+    StartMsg,
+    StopMsg,
+)
 
 __all__ = [
     "EXIT_CODES",
@@ -357,6 +365,15 @@ def run_fleet(scenario: Scenario, opts: FleetOptions) -> FleetResult:
                         f"roles not ready after {opts.ready_timeout_s:g} s: {', '.join(sorted(missing))}"
                     )
                 time.sleep(0.02)
+            clocks = measure_clocks(router, keys, sorted(expected), scenario.robots)
+            router.put(keys.clock_report, ClockReport(tuple(clocks)).encode())
+            for role, offset, rtt in clocks:
+                if abs(offset) > CLOCK_WARN_NS and opts.announce is not None:
+                    opts.announce(
+                        f"warning: the clock of {role} is {offset * 1e-6:+.1f} ms off the "
+                        f"launcher's (+- {rtt * 0.5e-6:.1f} ms): delays measured on its links "
+                        "are off by as much"
+                    )
             t0 = time.time_ns() + int(START_MARGIN_S * 1e9)
             end = t0 + round(scenario.run.duration_s * 1e9)
             start_msg = StartMsg(t0, end).encode()
@@ -436,6 +453,63 @@ def _shutdown(children: list[_Child], router: Any, keys: Keys, reason: str) -> N
 def _wait(proc: subprocess.Popen[bytes], deadline: float) -> None:
     with contextlib.suppress(subprocess.TimeoutExpired):
         proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+
+
+CLOCK_PROBES = 5  # round trips per measurement; the shortest one is kept
+CLOCK_PROBE_GAP_S = 0.02
+CLOCK_WAIT_S = 1.0  # for the answers to the last probe
+# Above this a role's clock offset is announced and flagged by the analysis: delays on a
+# link between two hosts are measured from the sender's stamp to the receiver's clock, so
+# an offset adds to them; on one host the measured offset is within the round trip
+CLOCK_WARN_NS = 2_000_000
+
+
+def measure_clocks(
+    session: Any, keys: Keys, roles: list[str], robots: int
+) -> list[tuple[str, int, int]]:
+    """Each role's clock offset from this process's [ns] and the round trip it was
+    measured with [ns]: ``CLOCK_PROBES`` probes on ``ctl/clock``; a role answers each with
+    its own clock on ``clock/<role>``; offset = t_role - (t_sent + t_received) / 2 at the
+    probe with the shortest round trip (NTP's estimate: exact when the two legs take equally
+    long, off by at most half the round trip otherwise). Roles that never answer are left
+    out (they are reported missing by the start-up checks)."""
+    sent: dict[int, int] = {}
+    answers: dict[str, list[tuple[int, int, int]]] = {r: [] for r in roles}  # (t1, t2, t_role)
+    lock = threading.Lock()
+
+    def on_pong(sample: Any) -> None:
+        t2 = time.time_ns()
+        try:
+            pong = ClockPong.decode(sample.payload.to_bytes(), robots)
+        except WireError:
+            return
+        with lock:
+            t1 = sent.get(pong.seq)
+            if t1 is not None and pong.role in answers:
+                answers[pong.role].append((t1, t2, pong.t_ns))
+
+    sub = session.declare_subscriber(keys.clock_all, on_pong)
+    try:
+        for seq in range(CLOCK_PROBES):
+            with lock:
+                sent[seq] = time.time_ns()
+            session.put(keys.clock_ping, ClockPing(seq).encode())
+            time.sleep(CLOCK_PROBE_GAP_S)
+        deadline = time.monotonic() + CLOCK_WAIT_S
+        while time.monotonic() < deadline:
+            with lock:
+                if all(len(a) >= CLOCK_PROBES for a in answers.values()):
+                    break
+            time.sleep(0.01)
+    finally:
+        sub.undeclare()
+    out: list[tuple[str, int, int]] = []
+    with lock:
+        for role, got in answers.items():
+            if got:
+                t1, t2, tr = min(got, key=lambda a: a[1] - a[0])
+                out.append((role, tr - (t1 + t2) // 2, t2 - t1))
+    return out
 
 
 def _mismatch(wrong: dict[str, str], digest: str) -> str:

@@ -38,18 +38,18 @@ def relay_main(
     keys = Keys(run_id)
     with (
         Role(f"netem/{shard}", keys, connect, scenario.robots, digest=scenario.digest()) as role,
-        ZenohBus(role.session, role.counters) as bus,
+        ZenohBus(role.session, role.counters, clock=role.clock) as bus,
     ):
-        node = RelayNode(scenario, bus, keys, shard, shards, clock=time.time_ns)
+        node = RelayNode(scenario, bus, keys, shard, shards, clock=role.clock)
         role.ready()
         start = role.wait_start(start_timeout_s)
         if start is None:
             return 0 if role.stopping.is_set() else 3
         node.t0_ns = start.t0_ns  # the stamp window's lower end
-        while not role.stopping.is_set() and time.time_ns() < start.end_ns + LINGER_NS:
-            node.step(time.time_ns())
+        while not role.stopping.is_set() and role.clock() < start.end_ns + LINGER_NS:
+            node.step(role.clock())
             nxt = node.core.next_release_ns
-            pause = POLL_S if nxt is None else min(POLL_S, (nxt - time.time_ns()) * 1e-9)
+            pause = POLL_S if nxt is None else min(POLL_S, (nxt - role.clock()) * 1e-9)
             if pause > 0:
                 time.sleep(pause)
         pending = node.core.pending

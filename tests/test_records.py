@@ -20,6 +20,8 @@ from delayfleet import channels, records
 from delayfleet.errors import WireError
 from delayfleet.launch.sim import simulate
 from delayfleet.records import (
+    ClockOffset,
+    ClocksRecord,
     CommandRecord,
     DeliveryRecord,
     DiagRecord,
@@ -79,6 +81,7 @@ EXAMPLES: list[Record] = [
     ),
     LinkStatsRecord(60.0, (STAT,)),
     StatsRecord(1.0, "world", {"invalid": {"cmd/*": 2}, "steps": 10}),
+    ClocksRecord(0.002, (ClockOffset("world", -0.12, 0.9), ClockOffset("agent/3", 25.0, 1.1))),
 ]
 
 
@@ -149,8 +152,9 @@ def _sim_log(*overrides: str) -> dict[str, list[dict[str, Any]]]:
 
 def test_every_field_the_code_writes_is_in_the_schema_and_every_field_is_written() -> None:
     by_schema = _sim_log("netem.default.loss=0.2")
-    # the simulator runs the fleet's nodes: every channel of a fleet log but /stats
-    assert set(by_schema) == set(channels.SCHEMAS) - {"delayfleet.Stats"}
+    # the simulator runs the fleet's nodes: every channel of a fleet log but /stats and
+    # /run/clocks (the launcher's measurement; tests/fleet/test_fleet_run.py reads it)
+    assert set(by_schema) == set(channels.SCHEMAS) - {"delayfleet.Stats", "delayfleet.Clocks"}
     for name, msgs in by_schema.items():
         cls = records.CHANNEL_RECORDS[name]
         validator = jsonschema.Draft202012Validator(cls.schema())

@@ -197,3 +197,19 @@ def test_keys_sit_under_the_run_prefix() -> None:
         Keys("a/b")
     with pytest.raises(ValueError, match="run id"):
         Keys("**")
+
+
+def test_clock_messages_round_trip_and_refuse_garbage() -> None:
+    from delayfleet.wire import ClockPing, ClockPong, ClockReport
+
+    assert ClockPing.decode(ClockPing(3).encode(), 6) == ClockPing(3)
+    pong = ClockPong("agent/3", 4, 1_700_000_000_000_000_000)
+    assert ClockPong.decode(pong.encode(), 6) == pong
+    report = ClockReport((("world", -120_000, 900_000), ("agent/0", 25_000_000, 1_100_000)))
+    assert ClockReport.decode(report.encode(), 6) == report
+    with pytest.raises(WireError):
+        ClockReport.decode(packed(roles=[["world", 1]]), 6)
+    with pytest.raises(WireError):
+        ClockReport.decode(packed(roles=[["world", 0, 0]] * 100), 6)
+    with pytest.raises(WireError):
+        ClockPong.decode(packed(role="x", seq=-1, t_ns=0), 6)

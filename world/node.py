@@ -18,6 +18,8 @@ from delayfleet.keys import Keys
 from delayfleet.netem.links import LinkTally, build_links
 from delayfleet.plausibility import Plausibility
 from delayfleet.records import (
+    ClockOffset,
+    ClocksRecord,
     CommandRecord,
     DeliveryRecord,
     EventRecord,
@@ -30,6 +32,7 @@ from delayfleet.scenario import Scenario
 from delayfleet.transport import Bus, Received
 from delayfleet.wire import (
     ChildExitMsg,
+    ClockReport,
     CmdMsg,
     DiagMsg,
     LinkEventsMsg,
@@ -125,6 +128,12 @@ class WorldNode:
                     keys.child_exit, bus_decoder(ChildExitMsg.decode, n), topic="ctl/child"
                 ),
                 self._child_exit,
+            ),
+            (  # the launcher's measurement of every role's clock, before t0
+                bus.subscribe(
+                    keys.clock_report, bus_decoder(ClockReport.decode, n), topic="ctl/clocks"
+                ),
+                self._clocks,
             ),
         ]
         self.edges = [(e.i, e.j, e.d) for e in scenario.formation.edges]
@@ -260,6 +269,14 @@ class WorldNode:
             robot = int(m.role[6:])
         what = f"{m.role} exited with code {m.exit_code}"
         self.event(WorldEvent(m.at_ns, "child_exit", robot, what))
+
+    def _clocks(self, r: Received[ClockReport]) -> None:
+        if self.sink is not None:
+            roles = tuple(
+                ClockOffset(role, off * 1e-6, rtt * 1e-6) for role, off, rtt in r.msg.roles
+            )
+            rec = ClocksRecord(self.run_time_s(r.recv_ns), roles)
+            self.sink.write(channels.CLOCKS, rec.to_json(), r.recv_ns)
 
     def lifecycle(self, at_ns: int, kind: str, detail: str) -> None:
         """A start or stop event."""

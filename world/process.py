@@ -52,7 +52,7 @@ def _world(scenario: Scenario, connect: str, keys: Keys, out: Path, start_timeou
     with (
         Role("world", keys, connect, scenario.robots, digest=scenario.digest()) as role,
         Recorder(out, flush_every_s=FLUSH_EVERY_S) as rec,
-        ZenohBus(role.session, role.counters) as bus,
+        ZenohBus(role.session, role.counters, clock=role.clock) as bus,
     ):
         try:
             return _recorded(scenario, role, rec, bus, keys, start_timeout_s)
@@ -69,7 +69,7 @@ def _recorded(
     keys: Keys,
     start_timeout_s: float,
 ) -> int:
-    node = WorldNode(scenario, bus, keys, 0, rec, clock=time.time_ns)
+    node = WorldNode(scenario, bus, keys, 0, rec, clock=role.clock)
     progress = bus.publisher(keys.progress)  # declared before ready(): routed by t0
     role.ready()
     start = role.wait_start(start_timeout_s)
@@ -88,7 +88,7 @@ def _recorded(
         reason = _loop(node, role, progress, start)
     else:
         reason = role.stop_reason or "stopped"
-    end = time.time_ns()
+    end = role.clock()
     _settle(node)
     role.counters.counts.update(
         {"steps": node.steps, "late_steps": node.late_steps, "faults": node.core.faults}
@@ -110,7 +110,7 @@ def _loop(node: WorldNode, role: Role, progress: Publisher, start: StartMsg) -> 
         if not role.sleep_until(min(start.t0_ns + k * period, start.end_ns)):
             return role.stop_reason or "stopped"
         node.receive()  # before the clock is read: every command arrived by now
-        now = min(time.time_ns(), start.end_ns)
+        now = min(role.clock(), start.end_ns)
         gap = now - node.core.t_ns
         if gap > 1.5 * period:
             node.late_steps += 1

@@ -239,3 +239,32 @@ def test_a_robot_with_another_scenario_is_refused(tmp_path: Path, no_orphans: li
     finally:
         stray.kill()
         stray.wait()
+
+
+def test_a_role_whose_clock_is_off_is_measured_and_flagged(
+    tmp_path: Path, no_orphans: list[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Agent 3's clock runs 25 ms ahead (the test-only DELAYFLEET_TEST_CLOCK_OFFSET, which
+    shifts everything that role times and stamps). The launcher's round-trip measurement
+    before t0 finds it: the log's /run/clocks says +25 ms for agent/3 within 1 ms, the
+    others within 1 ms of 0, and the analysis flags it. The estimate's error is at most
+    half the probe's round trip; where that exceeds 1 ms (a starved machine) the test
+    allows half the measured round trip instead, and says so."""
+    offset_ms = 25.0
+    monkeypatch.setenv("DELAYFLEET_TEST_CLOCK_OFFSET", f"agent/3={round(offset_ms * 1e6)}")
+    sc = short("hexagon", "run.duration_s=2", "control.passivity=speed_clip")
+    fleet = Fleet(sc, tmp_path / "clock.mcap")
+    no_orphans.append(fleet.run_id)
+    res = fleet.start().join(120)
+    assert res.failures == []
+    log = read_log(res.out)
+    assert log.clocks is not None
+    roles = {r["role"]: r for r in log.clocks}
+    assert set(roles) == {"world", "netem/0", *(f"agent/{i}" for i in range(sc.robots))}
+    for role, r in roles.items():
+        expected = offset_ms if role == "agent/3" else 0.0
+        bound = max(1.0, 0.5 * r["rtt_ms"])
+        assert abs(r["offset_ms"] - expected) <= bound, (role, r)
+    report = analyze(log)
+    clk = report["clocks"]
+    assert clk["max_offset_role"] == "agent/3" and clk["warning"] is True
