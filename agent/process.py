@@ -31,7 +31,7 @@ def agent_main(
     """Run robot ``robot`` until the end of the run; returns the process exit code."""
     keys = Keys(run_id)
     with (
-        Role(f"agent/{robot}", keys, connect, scenario.robots, digest=scenario.digest()) as role,
+        Role(f"agent/{robot}", keys, connect, scenario.robots, digest=scenario.identity()) as role,
         ZenohBus(role.session, role.counters, clock=role.clock) as bus,
     ):
         _warm_up(scenario, robot)

@@ -240,7 +240,9 @@ def run_fleet(scenario: Scenario, opts: FleetOptions) -> FleetResult:
     subs: list[Any] = []
 
     digest = scenario.digest()
-    mismatched: dict[str, str] = {}  # role -> the digest of the scenario it runs
+    mismatched: dict[
+        str, str
+    ] = {}  # role -> the identity (digest.fingerprint) of the scenario it runs
 
     def on_alive(sample: Any) -> None:
         key = str(sample.key_expr)
@@ -249,9 +251,9 @@ def run_fleet(scenario: Scenario, opts: FleetOptions) -> FleetResult:
             return
         with alive_lock:
             if sample.kind == zenoh.SampleKind.PUT:
-                other = keys.digest_of_alive(key)
-                if other != digest and role != "launcher":
-                    mismatched[role] = str(other)
+                other = str(keys.digest_of_alive(key))
+                if other.partition(".")[0] != digest and role != "launcher":
+                    mismatched[role] = other
                 else:
                     alive.add(role)
             else:
@@ -354,7 +356,7 @@ def run_fleet(scenario: Scenario, opts: FleetOptions) -> FleetResult:
                     missing = expected - alive
                     wrong = dict(mismatched)
                 if wrong:
-                    raise StartError(_mismatch(wrong, digest))
+                    raise StartError(_mismatch(wrong, scenario))
                 if not missing:
                     break
                 check_children(running=True)
@@ -512,13 +514,22 @@ def measure_clocks(
     return out
 
 
-def _mismatch(wrong: dict[str, str], digest: str) -> str:
-    roles = ", ".join(f"{r} (scenario digest {d})" for r, d in sorted(wrong.items()))
+def _mismatch(wrong: dict[str, str], scenario: Scenario) -> str:
+    """Who runs another scenario, and in which keys it differs from the launcher's."""
+    parts = []
+    for role, identity in sorted(wrong.items()):
+        differ = scenario.differing_keys(identity)
+        what = (
+            f"differs in {', '.join(differ)}"
+            if differ
+            else "differs (its keys cannot be compared: another delayfleet version?)"
+        )
+        parts.append(f"{role} (scenario digest {identity.partition('.')[0]}) {what}")
     return (
-        f"refused: {roles} run(s) another scenario than the launcher's (digest {digest}). "
-        "Start every role with the same scenario file and the same --set overrides; "
-        "`delayfleet validate SCENARIO [--set ...]` prints the resolved scenario on each "
-        "host to compare"
+        f"refused: {'; '.join(parts)}: another scenario than the launcher's (digest "
+        f"{scenario.digest()}). Start every role with the same scenario file and the same "
+        "--set overrides; `delayfleet validate SCENARIO [--set ...]` prints the resolved "
+        "scenario on each host to compare"
     )
 
 

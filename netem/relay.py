@@ -37,7 +37,7 @@ def relay_main(
     """Relay this shard's links until the end of the run; returns the exit code."""
     keys = Keys(run_id)
     with (
-        Role(f"netem/{shard}", keys, connect, scenario.robots, digest=scenario.digest()) as role,
+        Role(f"netem/{shard}", keys, connect, scenario.robots, digest=scenario.identity()) as role,
         ZenohBus(role.session, role.counters, clock=role.clock) as bus,
     ):
         node = RelayNode(scenario, bus, keys, shard, shards, clock=role.clock)

@@ -465,3 +465,17 @@ def test_any_resolved_scenario_round_trips(
         data["netem"]["link"] = [{"from": 2, "to": 0, "jitter": jitter, "order": "any"}]
     sc = parse_scenario(data)
     assert parse_scenario(tomllib.loads(sc.to_toml())) == sc
+
+
+def test_an_identity_names_the_keys_in_which_two_scenarios_differ() -> None:
+    a = load_scenario("hexagon")
+    b = load_scenario("hexagon", ["control.passivity=dtcbf", "world.rate_hz=500"])
+    assert a.identity().startswith(a.digest() + ".")
+    assert len(a.fingerprint()) == 2 * len(a.key_paths())
+    assert a.differing_keys(a.identity()) == []
+    assert a.differing_keys(b.identity()) == ["control.passivity", "world.rate_hz"]
+    c = load_scenario("hexagon", ["formation.points=[[0, 1], [1, 0], [0, -1], [-1, 0]]"])
+    named = a.differing_keys(c.identity())
+    assert named is not None and "formation.points" in named
+    assert a.differing_keys(b.digest()) is None  # no fingerprint to compare
+    assert a.differing_keys(b.digest() + ".00") is None  # another set of keys

@@ -50,7 +50,7 @@ def world_main(
 
 def _world(scenario: Scenario, connect: str, keys: Keys, out: Path, start_timeout_s: float) -> int:
     with (
-        Role("world", keys, connect, scenario.robots, digest=scenario.digest()) as role,
+        Role("world", keys, connect, scenario.robots, digest=scenario.identity()) as role,
         Recorder(out, flush_every_s=FLUSH_EVERY_S) as rec,
         ZenohBus(role.session, role.counters, clock=role.clock) as bus,
     ):

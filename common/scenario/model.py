@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import hashlib
+import json
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -626,6 +627,51 @@ class Scenario:
         """A short hash of the resolved scenario (16 hex digits): two processes of a run
         that report the same digest run the same scenario, defaults and draws included."""
         return hashlib.sha256(self.to_toml().encode()).hexdigest()[:16]
+
+    def key_paths(self) -> list[str]:
+        """The keys of the resolved scenario, two levels deep (``control.passivity``,
+        ``netem.default``, ``formation.points``), sorted: what :meth:`fingerprint` hashes."""
+        d = self.to_dict()
+        return sorted(
+            f"{section}.{key}" if isinstance(body, dict) else section
+            for section, body in d.items()
+            for key in (body if isinstance(body, dict) else [None])
+        )
+
+    def _values(self) -> dict[str, Any]:
+        d = self.to_dict()
+        return {
+            path: (d[path] if "." not in path else d[path.split(".")[0]][path.split(".", 1)[1]])
+            for path in self.key_paths()
+        }
+
+    def fingerprint(self) -> str:
+        """Two hex digits per key of :meth:`key_paths` (of a hash of its value): compared
+        with another process's, it names the keys whose values differ (a false "same" has
+        a chance of 1 in 256 per key; the full :meth:`digest` decides)."""
+        return "".join(
+            hashlib.sha256(json.dumps(v, sort_keys=True).encode()).hexdigest()[:2]
+            for v in self._values().values()
+        )
+
+    def identity(self) -> str:
+        """``<digest>.<fingerprint>``: what every fleet role announces in its liveliness
+        token, so that the launcher can refuse another scenario and name what differs."""
+        return f"{self.digest()}.{self.fingerprint()}"
+
+    def differing_keys(self, identity: str) -> list[str] | None:
+        """The keys whose values differ from another process's :meth:`identity` ([] when
+        the digests agree), or None when the two cannot be compared key by key (another
+        set of keys: another delayfleet version, or an identity without a fingerprint)."""
+        digest, _, other = identity.partition(".")
+        if digest == self.digest():
+            return []
+        mine, paths = self.fingerprint(), self.key_paths()
+        if len(other) != len(mine):
+            return None
+        return [
+            p for k, p in enumerate(paths) if other[2 * k : 2 * k + 2] != mine[2 * k : 2 * k + 2]
+        ]
 
 
 def _plain(obj: Any) -> Any:

@@ -236,6 +236,8 @@ def test_a_robot_with_another_scenario_is_refused(tmp_path: Path, no_orphans: li
         with pytest.raises(StartError, match="agent/5") as info:
             fleet.join(120)
         assert "another scenario" in str(info.value)
+        assert "agent/5 (scenario digest " in str(info.value)
+        assert "differs in control.passivity:" in str(info.value)  # the one key, named
     finally:
         stray.kill()
         stray.wait()

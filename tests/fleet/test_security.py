@@ -209,7 +209,7 @@ def test_hostile_peer_probes_fail_against_a_default_run(
         )
         # probe 2: tokens for other roles (robot 4 is not started yet: a fake token that
         # counted would make the launcher start the run without it)
-        digest = sc.digest()  # the right scenario: a fake that counted would start the run
+        digest = sc.identity()  # the right scenario: a fake that counted would start the run
         fakes = [keys.alive(r, digest) for r in ("agent/4", "world2", "netem/9")]
         entities += [hostile.liveliness().declare_token(k) for k in fakes]
         # probe 3: eavesdropping on keys that are not agent 5's; odom is (positive control)
