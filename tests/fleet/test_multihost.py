@@ -128,10 +128,11 @@ def test_robots_on_another_host_over_mutual_tls(
             _, agent_err = p.communicate(timeout=30)
             assert p.returncode == 0, agent_err.decode()
     finally:
-        for p in (launcher, *agents):
-            if p.poll() is None:
-                p.kill()
-                p.wait()
+        procs: list[subprocess.Popen[str] | subprocess.Popen[bytes]] = [launcher, *agents]
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
         reader.join(10)
         if launcher.stderr is not None:
             launcher.stderr.close()
