@@ -405,18 +405,24 @@ def _stop_for(pid: int, seconds: float) -> None:
         os.kill(pid, signal.SIGCONT)
 
 
-def test_an_agent_stopped_for_three_seconds_rejoins(tmp_path: Path, no_orphans: list[str]) -> None:
-    """SIGSTOP of one agent for 3 s (three times the liveliness lease): it must not take the
-    lease hiccup for a dead launcher. Its robot's input is zeroed meanwhile (fault), and its
+# A role spawned by the launcher survives a stop of any length while the launcher lives
+# (it checks the launcher's pid); one started by hand waits 15 s for the launcher's token
+# (common/role.py). The tests stop a role for the 10 s the README promises at least.
+STALL_S = 10.0
+
+
+def test_an_agent_stopped_for_ten_seconds_rejoins(tmp_path: Path, no_orphans: list[str]) -> None:
+    """SIGSTOP of one agent for 10 s (the documented minimum a role survives; ten times the
+    liveliness lease): it must not take the lease hiccup for a dead launcher. Its robot's input is zeroed meanwhile (fault), and its
     commands resume (recovered) and go on to the end."""
-    sc = short("hexagon", STEADY, "run.duration_s=10", "world.command_timeout_s=0.25")
+    sc = short("hexagon", STEADY, "run.duration_s=16", "world.command_timeout_s=0.25")
     fleet = Fleet(sc, tmp_path / "stop.mcap")
     no_orphans.append(fleet.run_id)
     fleet.start()
     fleet.wait_run_time(2.0)
     pid = pid_of(fleet.run_id, "--id", "3")
     assert pid is not None
-    _stop_for(pid, 3.0)
+    _stop_for(pid, STALL_S)
     res = fleet.join(120)
     assert res.failures == [] and res.stop_reason == "end of run"
     log = read_log(res.out)
@@ -425,24 +431,24 @@ def test_an_agent_stopped_for_three_seconds_rejoins(tmp_path: Path, no_orphans: 
     assert "fault" in kinds and "recovered" in kinds, log.events
     t_fault = next(t for k, t in marks if k == "fault")
     t_back = next(t for k, t in marks if k == "recovered" and t > t_fault)
-    assert t_back - t_fault > 2.0  # the stall, less the timeout, at least
+    assert t_back - t_fault > STALL_S - 1.0  # the stall, less the timeout, at least
     assert log.diag[3].t[-1] > sc.run.duration_s - 1.0  # it kept ticking after the stall
-    assert log.diag[3].missed_ticks[-1] > 100  # and says it missed the slots (3 s at 50 Hz)
+    assert log.diag[3].missed_ticks[-1] > 0.8 * STALL_S * 50  # and counts the slots it missed
 
 
-def test_the_world_stopped_for_three_seconds_carries_on(
+def test_the_world_stopped_for_ten_seconds_carries_on(
     tmp_path: Path, no_orphans: list[str]
 ) -> None:
-    """SIGSTOP of the world for 3 s: the run is not cut short; the world integrates the
+    """SIGSTOP of the world for 10 s: the run is not cut short; the world integrates the
     stalled interval when it resumes and records a stall event."""
-    sc = short("hexagon", STEADY, "run.duration_s=10")
+    sc = short("hexagon", STEADY, "run.duration_s=16")
     fleet = Fleet(sc, tmp_path / "wstop.mcap")
     no_orphans.append(fleet.run_id)
     fleet.start()
     fleet.wait_run_time(2.0)
     pid = pid_of(fleet.run_id, "world")
     assert pid is not None
-    _stop_for(pid, 3.0)
+    _stop_for(pid, STALL_S)
     res = fleet.join(120)
     assert res.failures == [] and res.stop_reason == "end of run"
     log = read_log(res.out)
