@@ -24,6 +24,7 @@ import numpy as np
 from delayfleet.analysis import metrics as M
 from delayfleet.analysis.reader import LogData
 from delayfleet.analysis.report import edges_of
+from delayfleet.outputs import prepare_dir
 
 __all__ = ["PLOT_NAMES", "write_plots"]
 
@@ -60,15 +61,18 @@ def write_plots(log: LogData, out_dir: str | Path) -> list[Path]:
     Parameters
     ----------
     log: a log read by :func:`delayfleet.analysis.reader.read_log`.
-    out_dir: destination folder; existing files of the same names are replaced.
+    out_dir: destination folder (created); existing files of the same names are replaced.
+
+    Raises
+    ------
+    OutputError: ``out_dir`` is a file, or cannot be made or written.
     """
     import matplotlib
 
     matplotlib.use("Agg", force=True)
     from matplotlib.figure import Figure
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = prepare_dir(out_dir, what="plots folder")
     truth = log.truth
     t = truth.t
     n = truth.robots

@@ -499,6 +499,11 @@ def read_log(path: str | Path) -> LogData:
         raise LogError(f"{p}: no such file")
     if not p.is_file():
         raise LogError(f"{p}: not a file")
+    if p.stat().st_size == 0:
+        raise LogError(
+            f"{p}: empty file (0 bytes): nothing was written to it yet "
+            "(a run that is still starting, or one that failed before its first record)"
+        )
     try:
         with open(p, "rb") as f:
             return read_stream(f, str(p))

@@ -8,6 +8,7 @@ message and a non-zero exit code)::
      ├── ScenarioError      a scenario file or override is invalid (carries every issue)
      ├── SolverInputError   a QP was about to be handed arrays of wrong shape or non-finite
      ├── LogError           an MCAP log cannot be read or lacks what the analysis needs
+     ├── OutputError        an output path (log, figures, tables) cannot be written
      ├── WireError          a message on the wire failed to decode or validate
      └── FleetError         a distributed run could not start or a role failed
           └── StartError    the fleet could not start (a role died or was not ready)
@@ -22,6 +23,7 @@ __all__ = [
     "FleetError",
     "Issue",
     "LogError",
+    "OutputError",
     "ScenarioError",
     "SolverInputError",
     "StartError",
@@ -78,6 +80,11 @@ class SolverInputError(DelayfleetError):
 
 class LogError(DelayfleetError):
     """An MCAP log cannot be read, or lacks the channels the analysis needs."""
+
+
+class OutputError(DelayfleetError):
+    """An output path is a folder where a file is needed (or the reverse), exists without
+    ``--force``, or cannot be created or written; raised before anything starts."""
 
 
 class WireError(DelayfleetError):

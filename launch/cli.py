@@ -10,16 +10,32 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+import typer._click as click
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.text import Text
+from typer.core import TyperGroup, TyperOption
 
 from delayfleet.errors import DelayfleetError, LogError, StartError
 from delayfleet.scenario import Scenario, bundled_scenarios, load_scenario
 
 __all__ = ["app", "main"]
 
+
+class _Group(TyperGroup):
+    """Help without a type on plain flags: ``--quiet``, not ``--quiet <bool>``."""
+
+    def get_command(self, ctx: click.Context, cmd_name: str) -> click.Command | None:
+        cmd = super().get_command(ctx, cmd_name)
+        if cmd is not None:
+            for p in cmd.get_params(ctx):  # the --help option too
+                if isinstance(p, TyperOption) and p.is_bool_flag and p.metavar is None:
+                    p.metavar = ""
+        return cmd
+
+
 app = typer.Typer(
+    cls=_Group,
     name="delayfleet",
     help="Does this decentralized controller survive real communication latency? "
     "Simulate or run a robot fleet over an emulated network, record MCAP, analyse it.",
@@ -54,7 +70,16 @@ SetOpt = Annotated[
 ]
 OutOpt = Annotated[
     Path | None,
-    typer.Option("--out", "-o", help="MCAP log to write; default logs/<name>-<timestamp>.mcap."),
+    typer.Option(
+        "--out",
+        "-o",
+        help="MCAP log to write (refused if it exists, unless --force); default "
+        "logs/<name>-<mode>-<passivity>-<UTC time>.mcap, never an existing name.",
+    ),
+]
+ForceOpt = Annotated[
+    bool,
+    typer.Option("--force", help="Overwrite the --out file if it exists."),
 ]
 
 
@@ -71,16 +96,30 @@ def errors_to_exit() -> Iterator[None]:
         raise typer.Exit(2) from None
 
 
-def default_log_path(scenario: Scenario, mode: str) -> Path:
-    """logs/<name>-<mode>-<passivity>-<UTC timestamp>.mcap, never overwriting a file."""
+def reserve_log(scenario: Scenario, mode: str, out: Path | None, force: bool) -> Path:
+    """Create the log file before anything starts: ``out`` (refused if it exists unless
+    ``force``), or logs/<name>-<mode>-<passivity>-<UTC timestamp>[-k].mcap, created
+    exclusively (two runs started in the same second get two names)."""
+    from delayfleet.outputs import reserve_default_log, reserve_file
+
+    if out is not None:
+        return reserve_file(out, force=force)
     stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%d-%H%M%S")
-    base = f"{scenario.run.name}-{mode}-{scenario.control.passivity}-{stamp}"
-    path = Path("logs") / f"{base}.mcap"
-    k = 1
-    while path.exists():
-        path = Path("logs") / f"{base}-{k}.mcap"
-        k += 1
-    return path
+    return reserve_default_log(
+        f"{scenario.run.name}-{mode}-{scenario.control.passivity}-{stamp}", "logs"
+    )
+
+
+@contextlib.contextmanager
+def released_on_error(path: Path) -> Iterator[None]:
+    """Remove the reserved log again if the command fails before writing to it."""
+    from delayfleet.outputs import release_if_empty
+
+    try:
+        yield
+    except BaseException:
+        release_if_empty(path)
+        raise
 
 
 @app.command()
@@ -109,6 +148,7 @@ def sim(
     scenario: ScenarioArg = None,
     set_: SetOpt = None,
     out_path: OutOpt = None,
+    force: ForceOpt = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress display.")] = False,
 ) -> None:
     """Run a scenario in the deterministic in-process simulator and write an MCAP log."""
@@ -117,9 +157,10 @@ def sim(
 
     with errors_to_exit():
         sc = load_scenario(scenario, set_ or [])
-        path = out_path or default_log_path(sc, "sim")
+        path = reserve_log(sc, "sim", out_path, force)
         # small chunks flushed every second: an interrupted sim still leaves a readable log
         with (
+            released_on_error(path),
             Recorder(path, chunk_size=256 << 10, flush_every_s=1.0) as rec,
             _progress(sc, quiet) as progress,
         ):
@@ -189,6 +230,10 @@ def analyze_cmd(
     from delayfleet.analysis.report import analyze, format_summary, report_json
 
     with errors_to_exit():
+        if plots is not None:  # a bad folder is said before the work, not after it
+            from delayfleet.outputs import prepare_dir
+
+            prepare_dir(plots, what="--plots")
         data = read_log(log)
         report = analyze(data)
         if data.recovered:
@@ -234,6 +279,7 @@ del _cli_fleet
 
 
 bench = typer.Typer(
+    cls=_Group,
     help="Measure this machine: simulator speed and filter solve times (bench sim), real fleets (bench fleet).",
     no_args_is_help=True,
 )

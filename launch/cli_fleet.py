@@ -18,14 +18,16 @@ from rich.text import Text
 
 from delayfleet.errors import FleetError
 from delayfleet.launch.cli import (
+    ForceOpt,
     OutOpt,
     ScenarioArg,
     SetOpt,
     _print_summary,
     app,
-    default_log_path,
     err,
     errors_to_exit,
+    released_on_error,
+    reserve_log,
     styled,
 )
 from delayfleet.scenario import load_scenario
@@ -93,6 +95,7 @@ def run(
     scenario: ScenarioArg = None,
     set_: SetOpt = None,
     out_path: OutOpt = None,
+    force: ForceOpt = False,
     on_failure: Annotated[
         str,
         typer.Option(
@@ -157,7 +160,11 @@ def run(
         bad = [i for i in (remote or []) if not 0 <= i < sc.robots]
         if bad:
             raise FleetError(f"--remote names robot {bad[0]}, but there are {sc.robots} robots")
-        path = out_path or default_log_path(sc, "run")
+        if tls is not None:  # checked before the log is made
+            from delayfleet.security import TlsFiles
+
+            TlsFiles.of(tls)
+        path = reserve_log(sc, "run", out_path, force)
         if insecure:
             err.print(
                 "WARNING: --insecure: authentication and access control are off; any local "
@@ -192,13 +199,17 @@ def run(
             tls=tls,
         )
         if quiet:
-            result = run_fleet(sc, opts)
+            with released_on_error(path):
+                result = run_fleet(sc, opts)
         else:
-            with Live(
-                Text(f"{sc.run.name}: starting {sc.robots + shards + 1} processes"),
-                console=err,
-                transient=False,
-            ) as live:
+            with (
+                released_on_error(path),
+                Live(
+                    Text(f"{sc.run.name}: starting {sc.robots + shards + 1} processes"),
+                    console=err,
+                    transient=False,
+                ) as live,
+            ):
                 result = run_fleet(sc, opts)
         for f in result.failures:
             err.print(styled("red", f"{f.role} exited with code {f.exit_code}"))
@@ -208,7 +219,7 @@ def run(
             f"run {sc.run.name} ({sc.control.passivity}): {result.stop_reason}; {result.wall_s:.1f} s wall",
             highlight=False,
         )
-        if result.failures:
+        if result.workdir is not None:
             err.print(f"children's stderr kept in {result.workdir}", highlight=False)
         err.print(f"log: {path}", highlight=False)
         _print_summary(path)
@@ -251,19 +262,25 @@ def world(
     scenario: ScenarioArg = None,
     connect: ConnectOpt = "tcp/127.0.0.1:7447",
     run_id: RunIdOpt = "default",
-    out_path: Annotated[Path, typer.Option("--out", "-o", help="MCAP log to write.")] = Path(
-        "logs/world.mcap"
-    ),
+    out_path: Annotated[
+        Path,
+        typer.Option(
+            "--out", "-o", help="MCAP log to write (refused if it exists, unless --force)."
+        ),
+    ] = Path("logs/world.mcap"),
+    force: ForceOpt = False,
     set_: SetOpt = None,
     credentials: CredentialsOpt = None,
     tls: TlsOpt = None,
 ) -> None:
     """The world process: true dynamics on the wall clock and the MCAP recorder."""
+    from delayfleet.outputs import reserve_file
     from delayfleet.world.process import world_main
 
     with errors_to_exit():
         use_security(credentials, tls)
         sc = load_scenario(scenario, set_ or [])
+        reserve_file(out_path, force=force)
         raise typer.Exit(world_main(sc, connect, run_id, out_path))
 
 

@@ -32,6 +32,7 @@ import zenoh
 from delayfleet.bus import open_router
 from delayfleet.errors import FleetError, StartError, WireError
 from delayfleet.keys import Keys, new_run_id
+from delayfleet.outputs import reserve_file
 from delayfleet.role import LAUNCHER_PID_ENV
 from delayfleet.scenario import Scenario
 from delayfleet.security import CREDENTIALS_ENV, TLS_ENV, RunSecurity, TlsFiles, make_run_security
@@ -44,8 +45,11 @@ __all__ = [
     "FleetResult",
     "run_fleet",
     "run_processes",
+    "sweep_work_folders",
 ]
 
+WORK_PREFIX = "delayfleet-"  # work folders: <temp dir>/delayfleet-<run-id>-<random>
+LAUNCHER_FILE = "launcher.pid"  # in a work folder: "<pid> <start time>" of its launcher
 START_MARGIN_S = 1.0  # t0 = ready time + this: every role hears ctl/start and settles first
 STOP_GRACE_S = 4.0  # after ctl/stop, SIGTERM; after as long again, SIGKILL
 
@@ -213,14 +217,40 @@ def run_fleet(scenario: Scenario, opts: FleetOptions) -> FleetResult:
         raise FleetError(f"agent_nice must be in 0..19, got {opts.agent_nice}")
     run_id = opts.run_id or new_run_id()
     keys = Keys(run_id)
-    workdir = Path(tempfile.mkdtemp(prefix=f"delayfleet-{run_id}-"))
-    scen_path = workdir / "scenario.toml"
-    scen_path.write_text(scenario.to_toml())
-    opts.out.parent.mkdir(parents=True, exist_ok=True)
+    # the log is checked (and created) before any child exists: a world that cannot write
+    # its log is never started
+    reserve_file(opts.out, force=True, what="log")
     tls = TlsFiles.of(opts.tls) if opts.tls is not None else None
-    security = (
-        None if opts.insecure else make_run_security(workdir, keys, scenario.robots, opts.shards)
-    )
+    sweep_work_folders()
+    workdir = Path(tempfile.mkdtemp(prefix=f"{WORK_PREFIX}{run_id}-"))
+    try:
+        (workdir / LAUNCHER_FILE).write_text(_launcher_stamp(os.getpid()))
+        scen_path = workdir / "scenario.toml"
+        scen_path.write_text(scenario.to_toml())
+        security = (
+            None
+            if opts.insecure
+            else make_run_security(workdir, keys, scenario.robots, opts.shards)
+        )
+        return _run_in(scenario, opts, run_id, keys, workdir, scen_path, tls, security, wall0)
+    except BaseException as exc:
+        kept = _tidy_work_folder(workdir, keep=True)  # a failed start: keep what explains it
+        if kept is not None and isinstance(exc, FleetError):
+            exc.args = (f"{exc}\nchildren's stderr kept in {kept}",)
+        raise
+
+
+def _run_in(
+    scenario: Scenario,
+    opts: FleetOptions,
+    run_id: str,
+    keys: Keys,
+    workdir: Path,
+    scen_path: Path,
+    tls: TlsFiles | None,
+    security: RunSecurity | None,
+    wall0: float,
+) -> FleetResult:
     router, endpoint = open_router(opts.listen, security=security, tls=tls)
     children: list[_Child] = []
     failures: list[ChildFailure] = []
@@ -288,7 +318,7 @@ def run_fleet(scenario: Scenario, opts: FleetOptions) -> FleetResult:
             children.append(
                 _spawn(
                     "world",
-                    ["world", str(scen_path), *common, "--out", str(opts.out)],
+                    ["world", str(scen_path), *common, "--out", str(opts.out), "--force"],
                     workdir,
                     security,
                     tls,
@@ -396,13 +426,11 @@ def run_fleet(scenario: Scenario, opts: FleetOptions) -> FleetResult:
     if (
         world_child is not None
         and world_child.proc.returncode not in (0, None)
-        and not opts.out.exists()
+        and not _written(opts.out)
     ):
         raise FleetError(_describe("the world failed and wrote no log", failures))
-    kept: Path | None = workdir
-    if not failures:  # the children's stderr is only worth keeping when one failed
-        shutil.rmtree(workdir, ignore_errors=True)
-        kept = None
+    # the children's stderr is only worth keeping when one failed
+    kept = _tidy_work_folder(workdir, keep=bool(failures))
     return FleetResult(
         opts.out, run_id, endpoint, time.monotonic() - wall0, stop_reason, failures, kept
     )
@@ -474,3 +502,64 @@ def run_processes(run_id: str) -> dict[int, list[str]]:
         if state != "Z" and run_id in cmd:
             found[int(entry)] = cmd
     return found
+
+
+def _written(path: Path) -> bool:
+    try:
+        return path.stat().st_size > 0
+    except OSError:
+        return False
+
+
+def _tidy_work_folder(workdir: Path, keep: bool) -> Path | None:
+    """Remove the run's work folder, or keep it when ``keep`` and it holds something
+    useful: a child's non-empty ``*.stderr``.
+
+    A kept folder loses its credentials (the run is over: they open nothing any more)
+    and its empty files. Returns the kept folder, or None when it was removed.
+    """
+    if not (keep and any(_written(p) for p in workdir.glob("*.stderr"))):
+        shutil.rmtree(workdir, ignore_errors=True)
+        return None
+    for p in workdir.iterdir():
+        if p.suffix == ".credentials" or p.name in ("users.txt", LAUNCHER_FILE) or not _written(p):
+            with contextlib.suppress(OSError):
+                p.unlink()
+    return workdir
+
+
+def _launcher_stamp(pid: int) -> str:
+    """``"<pid> <start time>"``: a pid with its start time in clock ticks since boot
+    (Linux ``/proc/<pid>/stat``), so a reused pid is not taken for the launcher."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            start = f.read().rsplit(")", 1)[1].split()[19]
+    except (OSError, IndexError):
+        start = "?"
+    return f"{pid} {start}"
+
+
+def sweep_work_folders(tmp: Path | None = None) -> list[Path]:
+    """Remove the work folders of launchers that are gone (``kill -9`` of a launcher
+    leaves its folder behind: nothing of it runs any more to remove it).
+
+    Only folders ``delayfleet-*`` in the temp dir that are this user's and name their
+    launcher (``launcher.pid``) are touched, and only when that process (same pid, same
+    start time) no longer exists. Returns the folders removed.
+    """
+    base = Path(tmp or tempfile.gettempdir())
+    removed: list[Path] = []
+    for d in base.glob(f"{WORK_PREFIX}*"):
+        stamp_file = d / LAUNCHER_FILE
+        try:
+            if d.is_symlink() or d.stat().st_uid != os.getuid():
+                continue
+            stamp = stamp_file.read_text().strip()
+            pid = int(stamp.split()[0])
+        except (OSError, ValueError, IndexError):
+            continue  # not a work folder of this kind, or its launcher is still starting
+        if "?" in stamp or _launcher_stamp(pid) == stamp:
+            continue  # that launcher still runs (or this system cannot tell)
+        shutil.rmtree(d, ignore_errors=True)
+        removed.append(d)
+    return removed

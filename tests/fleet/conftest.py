@@ -4,6 +4,8 @@ that no process of the run survives it."""
 
 from __future__ import annotations
 
+import shutil
+import tempfile
 import threading
 import time
 from collections.abc import Iterator
@@ -61,6 +63,7 @@ class Fleet:
 
     def __init__(self, scenario: Scenario, out: Path, **opts: Any) -> None:
         self.run_id = str(opts.pop("run_id", None) or new_run_id())
+        _RUN_IDS.append(self.run_id)
         self._user_progress = opts.pop("progress", None)
         # Agents at the launcher's niceness unless a test asks otherwise: niceness is
         # relative to every process on the machine, and next to other CPU-bound work (other
@@ -147,6 +150,21 @@ class Fleet:
             raise self.error
         assert self.result is not None
         return self.result
+
+
+_RUN_IDS: list[str] = []
+
+
+@pytest.fixture(autouse=True)
+def _remove_kept_work_folders() -> Iterator[None]:
+    """A run with failed children keeps its work folder for the post-mortem (the
+    children's stderr); a test has asserted what it needs by its end, so remove the
+    folders of the runs it started (never another run's)."""
+    yield
+    while _RUN_IDS:
+        run_id = _RUN_IDS.pop()
+        for d in Path(tempfile.gettempdir()).glob(f"delayfleet-{run_id}-*"):
+            shutil.rmtree(d, ignore_errors=True)
 
 
 @pytest.fixture

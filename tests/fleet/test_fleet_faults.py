@@ -10,6 +10,7 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -26,6 +27,7 @@ from delayfleet.analysis.report import analyze
 from delayfleet.bus import client_config, free_port
 from delayfleet.errors import WireError
 from delayfleet.keys import Keys, new_run_id
+from delayfleet.launch.fleet import sweep_work_folders
 from delayfleet.wire import WIRE_VERSION, ProgressMsg
 from tests.fleet.conftest import Fleet, pid_of, processes_of, short
 
@@ -281,6 +283,11 @@ def test_kill_minus_9_of_the_launcher_leaves_no_orphans(
         while processes_of(run_id) and time.monotonic() < deadline:
             time.sleep(0.1)
         assert processes_of(run_id) == []
+        # its work folder outlives it; the next launcher (here: its sweep) removes it
+        left = list(Path(tempfile.gettempdir()).glob(f"delayfleet-{run_id}-*"))
+        assert len(left) == 1
+        assert left[0] in sweep_work_folders()
+        assert not left[0].exists()
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -376,9 +383,11 @@ def test_kill_minus_9_of_the_world_leaves_a_recoverable_log(
     killed_at = time.time_ns()
     res = fleet.join(60)
     assert ("world", -9) in [(f.role, f.exit_code) for f in res.failures]
-    assert (
-        res.workdir is not None and (res.workdir / "world.stderr").exists()
-    )  # kept for the post-mortem
+    # the work folder is kept for the post-mortem only if a child said something there
+    if res.workdir is not None:
+        kept = list(res.workdir.iterdir())
+        assert kept and all(p.stat().st_size > 0 for p in kept), kept
+        assert not any(p.suffix == ".credentials" for p in kept)
     assert not finished(res.out)
     log = read_log(res.out)
     assert log.recovered and log.recovery_note

@@ -8,6 +8,7 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -236,6 +237,14 @@ def test_a_robot_with_another_scenario_is_refused(tmp_path: Path, no_orphans: li
         with pytest.raises(StartError, match="agent/5") as info:
             fleet.join(120)
         assert "another scenario" in str(info.value)
+        # a failed start keeps its work folder only if a child said something there, and
+        # then the error names it
+        left = list(Path(tempfile.gettempdir()).glob(f"delayfleet-{fleet.run_id}-*"))
+        assert len(left) <= 1
+        if left:
+            assert f"children's stderr kept in {left[0]}" in str(info.value)
+            kept = list(left[0].iterdir())
+            assert all(p.stat().st_size and p.suffix != ".credentials" for p in kept), kept
     finally:
         stray.kill()
         stray.wait()

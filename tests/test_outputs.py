@@ -1,0 +1,193 @@
+"""Output paths: checked before anything starts, one clear message and exit code 2, no
+overwriting without --force, default log names that never collide, and no work folder
+left behind unless it holds something useful."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from delayfleet.errors import OutputError
+from delayfleet.launch import fleet
+from delayfleet.launch.cli import app
+from delayfleet.launch.fleet import FleetOptions, run_fleet, sweep_work_folders
+from delayfleet.outputs import prepare_dir, release_if_empty, reserve_default_log, reserve_file
+from delayfleet.scenario import load_scenario
+
+runner = CliRunner()
+SHORT = ["--set", "run.duration_s=0.5", "-q"]
+
+
+def _fails_cleanly(*args: str) -> str:
+    res = runner.invoke(app, list(args))
+    assert res.exit_code == 2, res.output
+    assert res.exception is None or isinstance(res.exception, SystemExit)
+    assert "Traceback" not in res.output
+    assert res.stdout == ""
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), res.stderr
+    return lines[0]
+
+
+def test_sim_out_a_folder_is_one_message(tmp_path: Path) -> None:
+    msg = _fails_cleanly("sim", *SHORT, "--out", str(tmp_path))
+    assert (
+        msg
+        == f"error: --out {tmp_path} is a folder; give a file name, e.g. {tmp_path / 'run.mcap'}"
+    )
+
+
+def test_sim_out_under_a_file_or_where_nothing_can_be_made(tmp_path: Path) -> None:
+    (tmp_path / "f").write_text("x")
+    msg = _fails_cleanly("sim", *SHORT, "--out", str(tmp_path / "f" / "run.mcap"))
+    assert f"{tmp_path / 'f'} is a file, not a folder" in msg
+    msg = _fails_cleanly("sim", *SHORT, "--out", "/proc/delayfleet-no/run.mcap")
+    assert "cannot create the folder /proc/delayfleet-no" in msg
+
+
+def test_out_refuses_an_existing_file_unless_force(tmp_path: Path) -> None:
+    log = tmp_path / "run.mcap"
+    log.write_bytes(b"precious")
+    msg = _fails_cleanly("sim", *SHORT, "--out", str(log))
+    assert msg == f"error: --out {log} exists; pass --force to overwrite it, or choose another name"
+    assert log.read_bytes() == b"precious"
+    res = runner.invoke(app, ["sim", *SHORT, "--out", str(log), "--force"])
+    assert res.exit_code == 0, res.output
+    assert log.read_bytes()[:8] == b"\x89MCAP0\r\n"
+
+
+def test_run_out_a_folder_or_existing_fails_before_any_process(tmp_path: Path) -> None:
+    before = set(Path(tempfile.gettempdir()).glob("delayfleet-*"))
+    msg = _fails_cleanly("run", *SHORT, "--out", str(tmp_path))
+    assert "is a folder" in msg
+    (tmp_path / "x.mcap").write_bytes(b"x")
+    assert "exists; pass --force" in _fails_cleanly(
+        "run", *SHORT, "--out", str(tmp_path / "x.mcap")
+    )
+    assert set(Path(tempfile.gettempdir()).glob("delayfleet-*")) <= before  # no work folder
+
+
+def test_run_fleet_never_starts_children_that_cannot_write_their_log(tmp_path: Path) -> None:
+    sc = load_scenario(None, ["run.duration_s=0.5"])
+    before = set(Path(tempfile.gettempdir()).glob("delayfleet-*"))
+    with pytest.raises(OutputError, match="is a folder"):
+        run_fleet(sc, FleetOptions(out=tmp_path, run_id="outcheck"))
+    assert fleet.run_processes("outcheck") == {}
+    assert set(Path(tempfile.gettempdir()).glob("delayfleet-*")) <= before
+
+
+def test_world_out_is_checked_too(tmp_path: Path) -> None:
+    (tmp_path / "w.mcap").write_bytes(b"x")
+    msg = _fails_cleanly("world", "--out", str(tmp_path / "w.mcap"), "--run-id", "nope")
+    assert "exists; pass --force" in msg
+
+
+def test_plots_into_an_existing_file_is_one_message_before_the_analysis(tmp_path: Path) -> None:
+    f = tmp_path / "figs"
+    f.write_text("not a folder")
+    # the log does not even exist: the folder is checked first
+    msg = _fails_cleanly("analyze", str(tmp_path / "missing.mcap"), "--plots", str(f))
+    assert msg == f"error: --plots {f} is a file; give a folder (it is created if missing)"
+
+
+def test_an_empty_log_says_so(tmp_path: Path) -> None:
+    empty = tmp_path / "e.mcap"
+    empty.touch()
+    msg = _fails_cleanly("analyze", str(empty))
+    assert "empty file (0 bytes)" in msg
+
+
+def test_default_log_names_never_collide(tmp_path: Path) -> None:
+    barrier = threading.Barrier(8)
+    got: list[Path] = []
+    lock = threading.Lock()
+
+    def one() -> None:
+        barrier.wait()
+        p = reserve_default_log("same-second", tmp_path)
+        with lock:
+            got.append(p)
+
+    threads = [threading.Thread(target=one) for _ in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    names = sorted(p.name for p in got)
+    assert names == sorted(["same-second.mcap", *(f"same-second-{k}.mcap" for k in range(1, 8))])
+    assert all(p.stat().st_size == 0 for p in got)
+
+
+def test_two_sims_in_the_same_second_write_two_logs(tmp_path: Path) -> None:
+    env = dict(os.environ)
+    cmd = [sys.executable, "-m", "delayfleet.launch", "sim", "--set", "run.duration_s=0.3", "-q"]
+    procs = [
+        subprocess.Popen(
+            cmd, cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+        )
+        for _ in range(2)
+    ]
+    errs = [p.communicate(timeout=120)[1].decode() for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], errs
+    logs = sorted((tmp_path / "logs").glob("*.mcap"))
+    assert len(logs) == 2
+    assert {e.split("log: ")[1].split()[0] for e in errs} == {
+        str(p.relative_to(tmp_path)) for p in logs
+    }
+
+
+def test_reserve_and_release(tmp_path: Path) -> None:
+    p = reserve_file(tmp_path / "a" / "b" / "log.mcap")
+    assert p.exists() and p.stat().st_size == 0
+    with pytest.raises(OutputError, match="exists"):
+        reserve_file(p)
+    release_if_empty(p)
+    assert not p.exists()
+    p.write_bytes(b"data")
+    release_if_empty(p)
+    assert p.read_bytes() == b"data"
+    assert prepare_dir(tmp_path / "new" / "figs", what="--plots").is_dir()
+
+
+def test_a_failed_start_keeps_its_work_folder_only_with_something_in_it(tmp_path: Path) -> None:
+    quiet = tmp_path / "quiet"
+    quiet.mkdir()
+    (quiet / "agent-0.stderr").write_text("")
+    (quiet / "scenario.toml").write_text("x")
+    assert fleet._tidy_work_folder(quiet, keep=True) is None
+    assert not quiet.exists()
+    told = tmp_path / "told"
+    told.mkdir()
+    (told / "world.stderr").write_text("Traceback ...\n")
+    (told / "agent-0.stderr").write_text("")
+    (told / "agent-0.credentials").write_text("{}")
+    (told / "users.txt").write_text("a:b")
+    (told / "scenario.toml").write_text("x")
+    assert fleet._tidy_work_folder(told, keep=True) == told
+    assert sorted(p.name for p in told.iterdir()) == ["scenario.toml", "world.stderr"]
+    assert fleet._tidy_work_folder(told, keep=False) is None
+    assert not told.exists()
+
+
+def test_the_work_folders_of_killed_launchers_are_swept(tmp_path: Path) -> None:
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    gone = tmp_path / "delayfleet-r1-abc"
+    gone.mkdir()
+    (gone / fleet.LAUNCHER_FILE).write_text(fleet._launcher_stamp(dead.pid).replace("?", "1"))
+    mine = tmp_path / "delayfleet-r2-abc"
+    mine.mkdir()
+    (mine / fleet.LAUNCHER_FILE).write_text(fleet._launcher_stamp(os.getpid()))
+    starting = tmp_path / "delayfleet-r3-abc"  # no launcher file yet: never touched
+    starting.mkdir()
+    other = tmp_path / "delayfleet-notes"
+    other.write_text("a file of that name")
+    assert sweep_work_folders(tmp_path) == [gone]
+    assert not gone.exists() and mine.exists() and starting.exists() and other.exists()
