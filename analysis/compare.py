@@ -1,7 +1,8 @@
 """Side-by-side comparison of several reports (one column per log, one row per metric).
 
 :func:`compare_rows` is pure (reports in, formatted cells out); :func:`compare_table`
-wraps it in a rich Table. The typical use is one scenario under passivity none, qp2,
+wraps it in a rich Table, :func:`compare_markdown` and :func:`compare_csv` in text (every
+cell whole: nothing is cut to a terminal's width). The typical use is one scenario under passivity none, qp2,
 dtcbf and speed_clip, or a sim log against a run log of the same scenario.
 """
 
@@ -16,7 +17,18 @@ from rich.text import Text
 
 from delayfleet.analysis.report import Report
 
-__all__ = ["ROWS", "column_labels", "compare_rows", "compare_table"]
+__all__ = [
+    "FORMATS",
+    "ROWS",
+    "column_labels",
+    "compare_csv",
+    "compare_markdown",
+    "compare_rows",
+    "compare_table",
+]
+
+FORMATS = ("table", "markdown", "csv", "json")
+"""Output formats of ``delayfleet compare --format``."""
 
 
 def _g(report: Report, path: str) -> Any:
@@ -113,9 +125,40 @@ def compare_rows(reports: Sequence[Report]) -> list[tuple[str, list[str]]]:
 def compare_table(reports: Sequence[Report], title: str | None = None) -> Table:
     """A rich Table: first column the metric, then one column per report."""
     table = Table(title=title, show_lines=False, header_style="bold")
-    table.add_column("metric", style="bold", no_wrap=True)
+    # a table wider than the console folds cells onto more lines: no character is cut
+    table.add_column("metric", style="bold", overflow="fold")
     for label in column_labels(reports):
-        table.add_column(Text(label), justify="right")
+        table.add_column(Text(label), justify="right", overflow="fold")
     for label, cells in compare_rows(reports):  # Text: "[s]" is a unit, not rich markup
         table.add_row(Text(label), *(Text(c) for c in cells))
     return table
+
+
+def _one_line(label: str) -> str:
+    return " ".join(label.split())
+
+
+def compare_markdown(reports: Sequence[Report]) -> str:
+    """A GitHub-flavoured Markdown table (``|`` in a cell escaped), one line per metric."""
+
+    def row(cells: Sequence[str]) -> str:
+        return "| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |"
+
+    labels = [_one_line(x) for x in column_labels(reports)]
+    lines = [row(["metric", *labels]), row(["---"] * (len(labels) + 1))]
+    lines += [row([label, *cells]) for label, cells in compare_rows(reports)]
+    return "\n".join(lines) + "\n"
+
+
+def compare_csv(reports: Sequence[Report]) -> str:
+    """CSV (RFC 4180 quoting): a header ``metric,<label>...``, then one row per metric;
+    cells are the formatted values of the table ("-" where a log cannot tell)."""
+    import csv
+    import io
+
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["metric", *(_one_line(x) for x in column_labels(reports))])
+    for label, cells in compare_rows(reports):
+        w.writerow([label, *cells])
+    return buf.getvalue()

@@ -49,6 +49,14 @@ err = Console(stderr=True, soft_wrap=True, markup=False, highlight=False)
 out = Console(soft_wrap=True, markup=False, highlight=False)
 
 
+def table_console() -> Console:
+    """stdout for tables: a terminal's width, or when stdout is not a terminal (a file, a
+    pipe, CI) no limit at all, so that no cell is ever cut to 80 columns."""
+    if out.is_terminal:
+        return out
+    return Console(soft_wrap=True, markup=False, highlight=False, width=1 << 16)
+
+
 def styled(style: str, head: str, rest: str = "") -> Text:
     """``head`` in ``style`` followed by ``rest``, both literal (never markup)."""
     return Text.assemble((head, style), rest)
@@ -256,20 +264,35 @@ def compare_cmd(
         list[Path],
         typer.Argument(help="Two or more MCAP logs (one column each).", show_default=False),
     ],
-    json_: JsonOpt = False,
+    json_: Annotated[bool, typer.Option("--json", help="Same as --format json.")] = False,
+    fmt: Annotated[
+        str,
+        typer.Option(
+            "--format",
+            "-f",
+            help="table (rich; full width when stdout is not a terminal), markdown, csv, "
+            "or json (the analysis of every log).",
+        ),
+    ] = "table",
 ) -> None:
     """Compare logs side by side (e.g. passivity none / qp2 / dtcbf / speed_clip, or sim vs run)."""
-    from delayfleet.analysis.compare import compare_table
+    from delayfleet.analysis.compare import FORMATS, compare_csv, compare_markdown, compare_table
     from delayfleet.analysis.report import analyze_log, report_json
 
     with errors_to_exit():
+        if fmt not in FORMATS:
+            raise LogError(f"--format must be one of {', '.join(FORMATS)}; got {fmt!r}")
         if len(logs) < 2:
             raise LogError(f"compare needs two or more logs, got {len(logs)} (use analyze for one)")
         reports = [analyze_log(p) for p in logs]
-        if json_:
+        if json_ or fmt == "json":
             typer.echo(report_json(reports))
+        elif fmt == "markdown":
+            typer.echo(compare_markdown(reports), nl=False)
+        elif fmt == "csv":
+            typer.echo(compare_csv(reports), nl=False)
         else:
-            out.print(compare_table(reports))
+            table_console().print(compare_table(reports))
 
 
 # the fleet commands (run, agent, world, netem) register themselves on `app`

@@ -90,6 +90,21 @@ def lower_priority(by: int) -> int:
     return new
 
 
+LINE_EVERY_S = 10.0  # the status line when stderr is not a terminal: one line this often
+
+
+def status_line(parts: list[str], width: int) -> str:
+    """``parts`` joined by two spaces, as many as fit in ``width`` columns, in order (the
+    first ones matter most); the first part alone is cut to ``width`` only when even it
+    does not fit."""
+    line = parts[0][: max(width, 1)] if parts else ""
+    for part in parts[1:]:
+        if len(line) + 2 + len(part) > width:
+            break
+        line += "  " + part
+    return line
+
+
 @app.command()
 def run(
     scenario: ScenarioArg = None,
@@ -174,16 +189,22 @@ def run(
             )
         live: Live | None = None
         t_start = time.monotonic()
+        next_line = [t_start]  # stderr not a terminal: a plain line every LINE_EVERY_S
 
         def progress(p: ProgressMsg, failures: list[ChildFailure]) -> None:
-            if live is None:
-                return
-            line = (
-                f"{sc.run.name} run: {p.t:6.1f}/{sc.run.duration_s:g} s  ticks {p.ticks}  "
-                f"worst edge error {p.worst_edge_error_m * 100:6.2f} cm  faults {p.faults}  "
-                f"dead children {len(failures)}  wall {time.monotonic() - t_start:5.1f} s"
-            )
-            live.update(Text(line))
+            parts = [
+                f"{sc.run.name} run: {p.t:6.1f}/{sc.run.duration_s:g} s",
+                f"worst edge error {p.worst_edge_error_m * 100:6.2f} cm",
+                f"faults {p.faults}",
+                f"dead children {len(failures)}",
+                f"ticks {p.ticks}",
+                f"wall {time.monotonic() - t_start:5.1f} s",
+            ]
+            if live is not None:
+                live.update(Text(status_line(parts, err.width - 1)))
+            elif not quiet and time.monotonic() >= next_line[0]:
+                err.print("  ".join(parts), highlight=False, markup=False)
+                next_line[0] = time.monotonic() + LINE_EVERY_S
 
         opts = FleetOptions(
             out=path,
@@ -198,14 +219,17 @@ def run(
             insecure=insecure,
             tls=tls,
         )
-        if quiet:
+        starting = f"{sc.run.name}: starting {sc.robots + shards + 1} processes"
+        if quiet or not err.is_terminal:
+            if not quiet:
+                err.print(starting, highlight=False, markup=False)
             with released_on_error(path):
                 result = run_fleet(sc, opts)
         else:
             with (
                 released_on_error(path),
                 Live(
-                    Text(f"{sc.run.name}: starting {sc.robots + shards + 1} processes"),
+                    Text(starting),
                     console=err,
                     transient=False,
                 ) as live,

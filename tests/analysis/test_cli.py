@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 import re
 from pathlib import Path
@@ -165,3 +166,101 @@ def test_compare_needs_two_logs(sim_logs: dict[str, Path]) -> None:
     res = runner.invoke(app, ["compare", str(sim_logs["qp2"])])
     assert res.exit_code == 2
     assert "two or more logs" in res.stderr
+
+
+# ------------------------------------------------------------ output that is never cut
+
+
+def _reports(sim_logs: dict[str, Path]) -> list[dict[str, Any]]:
+    from delayfleet.analysis.report import analyze_log
+
+    return [analyze_log(sim_logs["qp2"]), analyze_log(sim_logs["dtcbf"])]
+
+
+def test_compare_table_is_whole_when_stdout_is_not_a_terminal(sim_logs: dict[str, Path]) -> None:
+    from delayfleet.analysis.compare import column_labels, compare_rows
+
+    logs = [str(sim_logs["qp2"]), str(sim_logs["dtcbf"])]
+    # a pipe or a file: no terminal width applies, COLUMNS=40 included
+    res = runner.invoke(app, ["compare", *logs], env={"COLUMNS": "40"})
+    assert res.exit_code == 0, res.output
+    assert "…" not in res.stdout
+    rows = {}
+    for line in res.stdout.splitlines():
+        cells = [c.strip() for c in re.split(r"[│┃]", line)[1:-1]]
+        if len(cells) == 3:
+            rows[cells[0]] = cells[1:]
+    assert rows["metric"] == column_labels(_reports(sim_logs))
+    for label, cells in compare_rows(_reports(sim_logs)):
+        assert rows[label] == cells, label
+
+
+def test_compare_table_in_a_narrow_terminal_folds_and_loses_no_character(
+    sim_logs: dict[str, Path],
+) -> None:
+    from rich.console import Console
+
+    from delayfleet.analysis.compare import column_labels, compare_rows, compare_table
+
+    reports = _reports(sim_logs)
+    con = Console(width=44, record=True, force_terminal=True, color_system=None, file=io.StringIO())
+    con.print(compare_table(reports))
+    text = con.export_text()
+    assert max(len(line) for line in text.splitlines()) <= 44
+    want = "metric" + "".join(column_labels(reports))
+    want += "".join(label + "".join(cells) for label, cells in compare_rows(reports))
+    keep = re.compile(r"[^\s│┃┏┓┗┛━─┡┩└┘┼╇╈╋┳┻┣┫├┤┬┴┌┐]")
+    assert sorted(keep.findall(text)) == sorted(keep.findall(want))
+
+
+def test_compare_markdown_and_csv_hold_every_cell(sim_logs: dict[str, Path]) -> None:
+    import csv
+
+    from delayfleet.analysis.compare import column_labels, compare_rows
+
+    logs = [str(sim_logs["qp2"]), str(sim_logs["dtcbf"])]
+    reports = _reports(sim_logs)
+    want = [["metric", *column_labels(reports)], *([k, *v] for k, v in compare_rows(reports))]
+    res = runner.invoke(app, ["compare", *logs, "--format", "csv"])
+    assert res.exit_code == 0, res.output
+    assert list(csv.reader(io.StringIO(res.stdout))) == want
+    res = runner.invoke(app, ["compare", *logs, "--format", "markdown"])
+    assert res.exit_code == 0, res.output
+    lines = res.stdout.splitlines()
+    assert lines[1] == "| --- | --- | --- |"
+    parsed = [
+        [c.strip().replace("\\|", "|") for c in re.split(r"(?<!\\)\|", line)[1:-1]]
+        for line in lines
+        if line != lines[1]
+    ]
+    assert parsed == want
+    assert "| final RMS \\|e\\| [mm] |" in res.stdout  # a pipe in a label is escaped
+    res = runner.invoke(app, ["compare", *logs, "--format", "json"])
+    assert [r["run"]["passivity"] for r in json.loads(res.stdout)] == ["qp2", "dtcbf"]
+    res = runner.invoke(app, ["compare", *logs, "--format", "html"])
+    assert res.exit_code == 2
+    assert "--format must be one of table, markdown, csv, json; got 'html'" in res.stderr
+
+
+def test_the_status_line_fits_the_width_and_keeps_the_first_parts() -> None:
+    from delayfleet.launch.cli_fleet import status_line
+
+    parts = ["hexagon run:   12.0/60 s", "worst edge error   1.20 cm", "faults 0", "ticks 3600"]
+    assert status_line(parts, 200) == "  ".join(parts)
+    assert (
+        status_line(parts, 62) == "hexagon run:   12.0/60 s  worst edge error   1.20 cm  faults 0"
+    )
+    assert status_line(parts, 61) == "hexagon run:   12.0/60 s  worst edge error   1.20 cm"
+    assert status_line(parts, 30) == "hexagon run:   12.0/60 s"
+    assert status_line(parts, 10) == "hexagon ru"
+    assert all(len(status_line(parts, w)) <= w for w in range(1, 120))
+
+
+def test_the_summary_is_whole_when_stdout_is_not_a_terminal(sim_logs: dict[str, Path]) -> None:
+    from delayfleet.analysis.report import analyze_log, format_summary
+
+    res = runner.invoke(app, ["analyze", str(sim_logs["qp2"])], env={"COLUMNS": "40"})
+    assert res.exit_code == 0, res.output
+    want = format_summary(analyze_log(sim_logs["qp2"]))
+    assert max(len(line) for line in want.splitlines()) > 40
+    assert res.stdout == want + "\n"
