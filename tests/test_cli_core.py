@@ -207,6 +207,14 @@ def test_every_command_rejects_an_unknown_option(command: tuple[str, ...]) -> No
     assert "No such option: --no-such-option" in result.output
 
 
+@pytest.mark.parametrize("command", ALL_COMMANDS, ids=" ".join)
+def test_help_shows_no_type_on_plain_flags(command: tuple[str, ...]) -> None:
+    result = runner.invoke(app, [*command, "--help"], env={"COLUMNS": "200"})
+    assert result.exit_code == 0, result.output
+    assert "--help" in result.stdout
+    assert "<bool>" not in result.stdout
+
+
 PUBLIC_MODULES = [
     scenario_module,
     controller,
