@@ -2,7 +2,9 @@
 
 :func:`analyze_log` reads a log and returns :func:`analyze` of it; :func:`format_summary`
 turns a report into text; :func:`report_json` into one JSON object. Sections (every key
-is always present; a value is null when the log cannot tell, e.g. timing in a sim log)::
+is always present; a value or a whole section is null when the log cannot tell, e.g.
+``stats`` in a sim log; the README's Analysis JSON table lists every key, a test keeps it
+in step)::
 
     log, recovered, recovery_note, skipped ({topic: n}: log records that failed validation
                against their record type and were left out; {} when none)
