@@ -82,6 +82,8 @@ ROWS: list[tuple[str, Callable[[Report], str]]] = [
     ("time to converge (5 % of d) [s]", _field("formation.time_to_converge_s", ".2f")),
     ("final RMS |e| [mm]", _field("formation.final_rms_error_m", ".3g", 1e3)),
     ("tail max |e| [mm]", _field("formation.tail_max_abs_error_m", ".3g", 1e3)),
+    ("min distance between robots [mm]", _field("proximity.min_distance_m", ".3g", 1e3)),
+    ("collisions (contact episodes)", _field("proximity.collisions")),
     ("energy bound held", _field("passivity.bound_held")),
     ("max energy excess [J/kg]", _field("passivity.energy_excess_max", ".3g")),
     ("robots over the bound", _field("passivity.robots_violating")),

@@ -25,6 +25,7 @@ __all__ = [
     "Distribution",
     "EnergyMetrics",
     "FormationMetrics",
+    "ProximityMetrics",
     "QpMetrics",
     "changed_fraction",
     "distribution",
@@ -34,6 +35,7 @@ __all__ = [
     "energy_metrics",
     "formation_metrics",
     "intervention",
+    "proximity_metrics",
     "qp_metrics",
     "tail_start",
     "time_to_converge",
@@ -183,6 +185,99 @@ def formation_metrics(
     converged = (not diverged) and tail_max is not None and tail_max <= tolerance_m
     ttc = None if diverged else time_to_converge(t, err, d, settle_fraction)
     return FormationMetrics(final_rms, final_max, tail_max, converged, ttc, diverged)
+
+
+# --------------------------------------------------------------------------- proximity
+
+
+@dataclass(frozen=True)
+class ProximityMetrics:
+    """How close any two robots came, over the ground-truth records.
+
+    Attributes
+    ----------
+    min_distance_m: least |z_i - z_j| over every pair i < j and every record [m]; None
+        without two robots and a finite record.
+    min_distance_t_s: the record time of that minimum [s] (the first, if it repeats).
+    min_distance_pair: [i, j] of that minimum.
+    radius_m: the robots' radius [m], None when the scenario gives none.
+    collisions: contact episodes: for each pair, the number of runs of consecutive
+        records with |z_i - z_j| < 2 r (a pair in contact at the first record counts
+        once; a record where the distance is not finite neither starts nor ends one);
+        None without a radius.
+    collision_pairs: the pairs [i, j] with at least one episode, in order.
+    first_collision_s: the record time at which the first episode begins [s], or None.
+    """
+
+    min_distance_m: float | None
+    min_distance_t_s: float | None
+    min_distance_pair: list[int] | None
+    radius_m: float | None
+    collisions: int | None
+    collision_pairs: list[list[int]] | None
+    first_collision_s: float | None
+
+
+def proximity_metrics(
+    t: F64, z: F64, radius_m: float | None, *, chunk: int = 1 << 22
+) -> ProximityMetrics:
+    """Minimum distance between any two robots, and collisions given a radius.
+
+    Parameters
+    ----------
+    t: (T,) record times [s].
+    z: (T, N, 2) positions [m]; non-finite entries are ignored.
+    radius_m: every robot's radius [m] (a disc); None or 0: no collisions counted.
+    chunk: at most this many pair distances are held at once (memory bound for large N).
+
+    Sampled at the records: a contact shorter than a record period can fall between
+    two records and go unseen.
+    """
+    n = z.shape[1] if z.ndim == 3 else 0
+    radius = radius_m if radius_m else None
+    ii, jj = np.triu_indices(n, k=1)
+    if t.shape[0] == 0 or ii.size == 0:
+        return ProximityMetrics(None, None, None, radius, None, None, None)
+    best = math.inf
+    best_at = (0, 0)
+    # contact[k] of pair k at the previous record, episodes per pair, first episode start
+    prev = np.zeros(ii.size, dtype=bool)
+    episodes = np.zeros(ii.size, dtype=np.int64)
+    first: float | None = None
+    step = max(1, chunk // ii.size)
+    for a in range(0, t.shape[0], step):
+        zc = z[a : a + step]
+        dist = np.linalg.norm(zc[:, ii, :] - zc[:, jj, :], axis=2)  # (t, P) [m]
+        finite = np.where(np.isfinite(dist), dist, np.inf)
+        flat = int(np.argmin(finite))
+        row, k = divmod(flat, ii.size)
+        if finite[row, k] < best:
+            best, best_at = float(finite[row, k]), (a + row, k)
+        if radius is not None:
+            contact = finite < 2.0 * radius
+            if not np.isfinite(dist).all():  # an unknown distance keeps the pair's state
+                known = np.isfinite(dist)
+                for r in range(contact.shape[0]):
+                    before = prev if r == 0 else contact[r - 1]
+                    contact[r] = np.where(known[r], contact[r], before)
+            starts = contact & ~np.vstack([prev[None, :], contact[:-1]])
+            episodes += starts.sum(axis=0)
+            if first is None and starts.any():
+                first = float(t[a + int(np.flatnonzero(starts.any(axis=1))[0])])
+            prev = contact[-1]
+    if not math.isfinite(best):
+        return ProximityMetrics(None, None, None, radius, None, None, None)
+    row, k = best_at
+    pairs = [[int(ii[q]), int(jj[q])] for q in np.flatnonzero(episodes)]
+    return ProximityMetrics(
+        best,
+        float(t[row]),
+        [int(ii[k]), int(jj[k])],
+        radius,
+        None if radius is None else int(episodes.sum()),
+        None if radius is None else pairs,
+        first,
+    )
 
 
 # --------------------------------------------------------------------------- energy

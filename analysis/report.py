@@ -12,6 +12,8 @@ in step)::
                seed, hold, solver, rate_hz, h0, version
     formation  final_rms_error_m, final_max_abs_error_m, tail_max_abs_error_m, converged,
                time_to_converge_s, diverged, diverged_detail
+    proximity  min_distance_m, min_distance_t_s, min_distance_pair, radius_m, collisions,
+               collision_pairs, first_collision_s
     passivity  h0, h_min, energy_excess_max, energy_excess_max_per_robot, bound_held,
                robots_violating, first_violation_s
     qp         solves, failures, status_counts, solve_time_us{mean, p50, p99, max}
@@ -355,6 +357,7 @@ def analyze(log: LogData) -> Report:
         "skipped": dict(log.skipped),
         "run": _run(log, sc),
         "formation": {**asdict(form), "diverged_detail": diverged_detail},
+        "proximity": asdict(M.proximity_metrics(truth.t, truth.z, sc.robot.radius_m)),
         "passivity": {"h0": h0, **asdict(en)},
         "qp": {
             "solves": qp.solves,
@@ -415,6 +418,27 @@ def _mm(v: Any) -> str:
     return f"{v * 1e3:.2f} mm" if abs(v) < 1.0 else f"{v:.3g} m"
 
 
+def _proximity_line(px: Mapping[str, Any]) -> str:
+    """``closest    ...``: the minimum distance, and the collisions given a radius."""
+    if px["min_distance_m"] is None:
+        return "  closest    n/a"
+    i, j = px["min_distance_pair"]
+    line = (
+        f"  closest    {_mm(px['min_distance_m'])} between robots {i} and {j} at "
+        f"t = {px['min_distance_t_s']:.2f} s"
+    )
+    if px["radius_m"] is None:
+        return line + "; collisions not counted (no robot.radius_m)"
+    n = px["collisions"]
+    if not n:
+        return line + f"; no collision (radius {_mm(px['radius_m'])})"
+    pairs = ", ".join(f"{a}-{b}" for a, b in px["collision_pairs"])
+    return line + (
+        f"; COLLISIONS: {n} contact episode(s) (distance < 2 x {_mm(px['radius_m'])}) "
+        f"of pair(s) {pairs}, first at t = {px['first_collision_s']:.2f} s"
+    )
+
+
 def _health(report: Report) -> str:
     """Stale neighbour data and world lateness, when not negligible (> 1 %), else ''."""
     parts = []
@@ -463,6 +487,7 @@ def format_summary(report: Report) -> str:
         f"  formation  {verdict}; final RMS |e| {_mm(form['final_rms_error_m'])}, "
         f"tail max |e| {_mm(form['tail_max_abs_error_m'])}"
     )
+    lines.append(_proximity_line(report["proximity"]))
     held = pas["bound_held"]
     bound = "n/a" if held is None else ("held" if held else "VIOLATED")
     viol = ""

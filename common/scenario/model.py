@@ -293,6 +293,14 @@ class RunConfig:
 @dataclass(frozen=True, kw_only=True)
 class RobotConfig:
     damping: float = key(0.5, lo=0.0, hi=1e3, unit="1/s", doc="a")
+    radius_m: float = key(
+        0.0,
+        lo=0.0,
+        hi=100.0,
+        unit="m",
+        doc="radius of every robot (a disc), for the analysis only: two robots closer than "
+        "2 r are in contact (collisions are counted); 0: not given, no collisions counted",
+    )
 
 
 @dataclass(frozen=True)

@@ -245,3 +245,63 @@ def test_formation_metrics_use_the_given_fractions_and_tolerance() -> None:
     assert (m.final_max_abs_error_m, m.final_rms_error_m) == (None, None)
     none = M.formation_metrics(np.zeros(0), np.zeros((0, 2, 2)), i, j, d, True)
     assert none.diverged is True and none.converged is False
+
+
+# --------------------------------------------------------------------------- proximity
+
+
+def _three_robots() -> tuple[np.ndarray, np.ndarray]:
+    """t = 0, 0.1, ..., 2.0 s. Robot 0 at the origin; robot 1 on the x axis at the
+    distance table below; robot 2 right above robot 1, 0.15 m away at t = 0 and then
+    moving away at 1 m/s."""
+    t = np.round(np.arange(21) * 0.1, 10)
+    z = np.zeros((21, 3, 2))
+    # distance 0-1: 0.5 everywhere except two dips below 0.2 (two episodes) and its
+    # minimum 0.07 at t = 1.3
+    d01 = np.full(21, 0.5)
+    d01[[4, 5]] = [0.15, 0.19]
+    d01[[12, 13, 14]] = [0.1, 0.07, 0.12]
+    z[:, 1, 0] = d01
+    z[:, 2, 0] = d01  # robot 2 sits above robot 1: 0.15 m at t = 0, then leaves
+    z[:, 2, 1] = 0.15 + t
+    return t, z
+
+
+def test_minimum_distance_between_any_two_robots_and_when() -> None:
+    t, z = _three_robots()
+    m = M.proximity_metrics(t, z, None)
+    assert m.min_distance_m == pytest.approx(0.07)
+    assert m.min_distance_t_s == pytest.approx(1.3)
+    assert m.min_distance_pair == [0, 1]
+    assert m.radius_m is None
+    assert m.collisions is None and m.collision_pairs is None and m.first_collision_s is None
+
+
+def test_collisions_count_contact_episodes_per_pair() -> None:
+    t, z = _three_robots()
+    m = M.proximity_metrics(t, z, 0.1)  # contact: distance < 0.2 m
+    # pair 0-1: records 4-5 and 12-14 (two episodes); pair 1-2: in contact at the first
+    # record only (0.15 and then 0.25 m: one episode); pair 0-2 never
+    assert m.collisions == 3
+    assert m.collision_pairs == [[0, 1], [1, 2]]
+    assert m.first_collision_s == 0.0
+    m = M.proximity_metrics(t, z, 0.0725)  # 2r = 0.145: only the dip to 0.1 / 0.07 / 0.12
+    assert (m.collisions, m.collision_pairs) == (1, [[0, 1]])
+    assert m.first_collision_s == pytest.approx(1.2)
+    assert M.proximity_metrics(t, z, 0.035).collisions == 0  # 2r = 0.07 is not < 0.07
+
+
+def test_proximity_in_chunks_equals_at_once_and_ignores_non_finite_records() -> None:
+    t, z = _three_robots()
+    whole = M.proximity_metrics(t, z, 0.1)
+    for chunk in (1, 3, 7, 10):  # chunk // 3 pairs: 1, 1, 2, 3 records at a time
+        assert M.proximity_metrics(t, z, 0.1, chunk=chunk) == whole
+    z = z.copy()
+    z[13, 1] = np.nan  # the minimum's record is lost: the next lowest is 0.1 at t = 1.2
+    m = M.proximity_metrics(t, z, 0.1)
+    assert m.min_distance_m == pytest.approx(0.1) and m.min_distance_t_s == pytest.approx(1.2)
+    assert m.collisions == 3  # an unknown record does not split the episode 1.2 - 1.4 s
+    empty = M.proximity_metrics(t[:0], z[:0], 0.1)
+    assert empty.min_distance_m is None and empty.collisions is None
+    one = M.proximity_metrics(t, z[:, :1], 0.1)
+    assert one.min_distance_m is None

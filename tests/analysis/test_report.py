@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -427,3 +428,36 @@ def test_the_report_says_whether_the_run_completed_and_why_not(
         assert got["outcome_detail"]
     if outcome == "failed children":
         assert "agent/3 exited with code -9" in str(got["outcome_detail"])
+
+
+def test_the_report_gives_the_closest_approach_and_counts_collisions_with_a_radius(
+    tmp_path: Path,
+) -> None:
+    from delayfleet.analysis import metrics as M
+    from delayfleet.analysis.reader import read_log
+    from delayfleet.analysis.report import analyze, format_summary
+
+    from .conftest import sim_log
+
+    plain = analyze(read_log(sim_log(tmp_path / "plain.mcap")))
+    px = plain["proximity"]
+    log = read_log(tmp_path / "plain.mcap")
+    z = log.truth.z
+    i, j = px["min_distance_pair"]
+    row = int(np.flatnonzero(log.truth.t == px["min_distance_t_s"])[0])
+    assert float(np.linalg.norm(z[row, i] - z[row, j])) == px["min_distance_m"]
+    every = np.linalg.norm(z[:, :, None, :] - z[:, None, :, :], axis=3)
+    every[:, range(6), range(6)] = np.inf
+    assert px["min_distance_m"] == pytest.approx(float(every.min()), rel=1e-12)
+    assert px["radius_m"] is None and px["collisions"] is None
+    assert "collisions not counted (no robot.radius_m)" in format_summary(plain)
+    # a radius just above half the closest approach: at least that pair collides
+    r = px["min_distance_m"] / 2 * 1.01
+    touched = analyze(read_log(sim_log(tmp_path / "r.mcap", f"robot.radius_m={r}")))
+    tp = touched["proximity"]
+    assert tp["radius_m"] == r and [i, j] in tp["collision_pairs"] and tp["collisions"] >= 1
+    assert tp == M.proximity_metrics(log.truth.t, z, r).__dict__
+    assert "COLLISIONS" in format_summary(touched)
+    small = analyze(read_log(sim_log(tmp_path / "s.mcap", f"robot.radius_m={r / 1.02}")))
+    assert small["proximity"]["collisions"] == 0
+    assert "no collision" in format_summary(small)
