@@ -17,7 +17,7 @@ import typer
 from mcap.reader import make_reader
 from typer.testing import CliRunner
 
-from delayfleet import dynamics
+from delayfleet import api, dynamics
 from delayfleet import scenario as scenario_module
 from delayfleet.agent import controller, filters, law, neighbours, qp
 from delayfleet.launch import bench, sim
@@ -216,6 +216,7 @@ def test_help_shows_no_type_on_plain_flags(command: tuple[str, ...]) -> None:
 
 
 PUBLIC_MODULES = [
+    api,
     scenario_module,
     controller,
     filters,

@@ -248,3 +248,16 @@ def test_a_robot_with_another_scenario_is_refused(tmp_path: Path, no_orphans: li
     finally:
         stray.kill()
         stray.wait()
+
+
+def test_the_python_api_runs_a_fleet(tmp_path: Path, no_orphans: list[str]) -> None:
+    from delayfleet import api
+
+    sc = api.load("hexagon", ["run.duration_s=2", "control.passivity=speed_clip"])
+    res = api.run_fleet(sc, tmp_path / "api.mcap", insecure=True)
+    no_orphans.append(res["run_id"])
+    assert (res["outcome"], res["exit_code"], res["failures"]) == ("complete", 0, [])
+    assert res["workdir"] is None
+    report = api.analyze(res["log"])
+    assert report["run"]["mode"] == "run" and report["run"]["completed"] is True
+    assert report["timing"]["tick_late_ms"] is not None

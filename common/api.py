@@ -1,0 +1,235 @@
+"""delayfleet's Python API: what the command line does, as typed functions.
+
+Everything a script or a notebook needs, in one import::
+
+    from delayfleet import api
+
+    sc = api.load("hexagon", ["control.passivity=dtcbf", "run.duration_s=20"])
+    api.simulate(sc, "logs/dtcbf.mcap")
+    report = api.analyze("logs/dtcbf.mcap")
+    report["passivity"]["bound_held"], report["proximity"]["min_distance_m"]
+    print(api.compare(["logs/qp2.mcap", "logs/dtcbf.mcap"], "markdown"))
+
+Errors are :class:`~delayfleet.errors.DelayfleetError` subclasses with the message the
+CLI prints (a bad scenario lists every issue with its key path; a bad output path is an
+:class:`~delayfleet.errors.OutputError` raised before anything runs). Reports are the
+plain dicts of ``delayfleet analyze --json`` (README, "Analysis JSON"); logs are MCAP
+files (README, "Log format").
+"""
+
+from __future__ import annotations
+
+import tomllib
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, Literal
+
+from delayfleet.analysis.reader import LogData
+from delayfleet.errors import DelayfleetError, LogError
+from delayfleet.outputs import release_if_empty, reserve_file
+from delayfleet.scenario import Scenario, load_scenario, parse_scenario
+from delayfleet.scenario.reader import apply_overrides
+
+__all__ = [
+    "analyze",
+    "compare",
+    "load",
+    "override",
+    "read_log",
+    "run_fleet",
+    "simulate",
+]
+
+Report = dict[str, Any]
+LogLike = str | Path | LogData
+
+
+def load(scenario: str | Path | None = None, overrides: Sequence[str] = ()) -> Scenario:
+    """Read, override and validate a scenario.
+
+    Parameters
+    ----------
+    scenario: a TOML file, a bundled name (``"hexagon"``, ``"paper"``), or None for
+        the default (``hexagon``).
+    overrides: ``"dotted.key=value"`` strings, as ``--set`` takes them (the value is
+        read as TOML; a bare word is a string).
+
+    Returns
+    -------
+    The resolved, frozen scenario (every default filled in, random starts drawn).
+
+    Raises
+    ------
+    ScenarioError: every problem found, each with its key path.
+    """
+    return load_scenario(scenario, list(overrides))
+
+
+def override(scenario: Scenario, overrides: Sequence[str]) -> Scenario:
+    """A copy of ``scenario`` with ``"dotted.key=value"`` overrides applied and validated.
+
+    The starts of the result are those of ``scenario`` (already drawn), unless an
+    override sets them.
+
+    Raises
+    ------
+    ScenarioError: an override names an unknown key or gives a bad value.
+    """
+    data = tomllib.loads(scenario.to_toml())
+    return parse_scenario(apply_overrides(data, list(overrides)), f"{scenario.source} --set")
+
+
+def simulate(
+    scenario: Scenario, out: str | Path | None = None, *, force: bool = False
+) -> dict[str, Any]:
+    """Run ``scenario`` in the deterministic simulator.
+
+    Parameters
+    ----------
+    scenario: from :func:`load` or :func:`override`.
+    out: the MCAP log to write (None: run without a log).
+    force: overwrite ``out`` if it exists (otherwise an existing file is refused).
+
+    Returns
+    -------
+    ``end_s`` (simulated time reached [s]), ``diverged`` (why it was stopped, or None),
+    ``ticks`` (control ticks, all robots), ``wall_s`` [s], ``log`` (the path or None).
+    """
+    from delayfleet.launch.sim import simulate as _simulate
+    from delayfleet.world.recorder import Recorder
+
+    if out is None:
+        res = _simulate(scenario)
+        path = None
+    else:
+        path = reserve_file(out, force=force, what="out")
+        try:
+            with Recorder(path, chunk_size=256 << 10, flush_every_s=1.0) as rec:
+                res = _simulate(scenario, rec)
+        except BaseException:
+            release_if_empty(path)
+            raise
+    return {
+        "end_s": res.end_s,
+        "diverged": res.diverged,
+        "ticks": res.ticks,
+        "wall_s": res.wall_s,
+        "log": None if path is None else str(path),
+    }
+
+
+def run_fleet(
+    scenario: Scenario,
+    out: str | Path,
+    *,
+    force: bool = False,
+    on_failure: Literal["continue", "abort"] = "continue",
+    shards: int = 1,
+    insecure: bool = False,
+) -> dict[str, Any]:
+    """Run ``scenario`` as a real fleet (one process per robot over Zenoh, on loopback),
+    as ``delayfleet run`` does; returns when every process has ended.
+
+    Parameters
+    ----------
+    scenario: from :func:`load` or :func:`override`.
+    out: the MCAP log the world process writes; refused if it exists unless ``force``.
+    on_failure: when a child dies, ``"continue"`` or ``"abort"`` the run.
+    shards: netem relay processes.
+    insecure: no authentication and no access control (README, "Faults and security").
+
+    Returns
+    -------
+    ``log``, ``run_id``, ``outcome`` and ``exit_code`` (README, "Exit codes"),
+    ``stop_reason``, ``wall_s`` [s], ``failures`` [{role, exit_code, stderr_tail}],
+    ``workdir`` (kept only when a failed child left something there, else None).
+
+    Raises
+    ------
+    OutputError: ``out`` cannot be written (before any process starts).
+    StartError: the fleet could not start.
+    """
+    from delayfleet.launch.fleet import FleetOptions
+    from delayfleet.launch.fleet import run_fleet as _run_fleet
+
+    path = reserve_file(out, force=force, what="out")
+    opts = FleetOptions(out=path, on_failure=on_failure, shards=shards, insecure=insecure)
+    try:
+        res = _run_fleet(scenario, opts)
+    except BaseException:
+        release_if_empty(path)
+        raise
+    return {
+        "log": str(path),
+        "run_id": res.run_id,
+        "outcome": res.outcome,
+        "exit_code": res.exit_code,
+        "stop_reason": res.stop_reason,
+        "wall_s": res.wall_s,
+        "failures": [
+            {"role": f.role, "exit_code": f.exit_code, "stderr_tail": f.stderr_tail}
+            for f in res.failures
+        ],
+        "workdir": None if res.workdir is None else str(res.workdir),
+    }
+
+
+def read_log(path: str | Path) -> LogData:
+    """Read a delayfleet MCAP log (also one whose writer was killed: ``recovered``).
+
+    The result holds the time series as numpy arrays: ``truth`` (``t`` (T,) [s], ``z``
+    (T, N, 2) [m], ``x`` (T, N, 2) [m/s], ``energy`` (T, N) [J/kg]...), ``diag`` per
+    robot, ``scenario`` (the resolved scenario as a dict), ``events``, and more (see
+    :class:`~delayfleet.analysis.reader.LogData`).
+
+    Raises
+    ------
+    LogError: the file is missing, empty, not MCAP, or not a delayfleet log.
+    """
+    from delayfleet.analysis.reader import read_log as _read_log
+
+    return _read_log(path)
+
+
+def analyze(log: LogLike) -> Report:
+    """The analysis of one log: the dict ``delayfleet analyze --json`` prints (formation
+    error, closest approach and collisions, energy bound, filter and QP, links, timing).
+
+    ``log`` is a path or what :func:`read_log` returned.
+    """
+    from delayfleet.analysis.report import analyze as _analyze
+
+    return _analyze(log if isinstance(log, LogData) else read_log(log))
+
+
+def compare(
+    logs: Sequence[LogLike | Report], fmt: Literal["markdown", "csv", "json", "rows"] = "rows"
+) -> str | list[tuple[str, list[str]]]:
+    """Compare logs (or their reports) side by side, as ``delayfleet compare``.
+
+    Parameters
+    ----------
+    logs: two or more paths, logs read by :func:`read_log`, or reports of :func:`analyze`.
+    fmt: ``"rows"``: a list of (metric, [one cell per log]) with a first row
+        ("metric", [column labels]); ``"markdown"``, ``"csv"`` or ``"json"``: text.
+    """
+    from delayfleet.analysis.compare import (
+        column_labels,
+        compare_csv,
+        compare_markdown,
+        compare_rows,
+    )
+    from delayfleet.analysis.report import report_json
+
+    if len(logs) < 2:
+        raise LogError(f"compare needs two or more logs, got {len(logs)}")
+    reports = [x if isinstance(x, dict) else analyze(x) for x in logs]
+    if fmt == "rows":
+        return [("metric", column_labels(reports)), *compare_rows(reports)]
+    if fmt == "markdown":
+        return compare_markdown(reports)
+    if fmt == "csv":
+        return compare_csv(reports)
+    if fmt == "json":
+        return report_json(reports)
+    raise DelayfleetError(f"fmt must be one of rows, markdown, csv, json; got {fmt!r}")

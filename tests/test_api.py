@@ -1,0 +1,81 @@
+"""The Python API, used as a script would: nothing but ``delayfleet.api`` (and the errors
+it documents)."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from delayfleet import api
+from delayfleet.errors import LogError, OutputError, ScenarioError
+
+
+def test_load_override_simulate_read_analyze_compare(tmp_path: Path) -> None:
+    sc = api.load("hexagon", ["run.duration_s=2", "control.passivity=dtcbf"])
+    assert (sc.robots, sc.control.passivity, sc.run.duration_s) == (6, "dtcbf", 2.0)
+    qp2 = api.override(sc, ["control.passivity=qp2", "robot.radius_m=0.05"])
+    assert qp2.control.passivity == "qp2" and qp2.robot.radius_m == 0.05
+    assert qp2.start == sc.start  # the drawn starts are kept
+    assert sc.control.passivity == "dtcbf"  # the original is untouched (frozen)
+
+    a = api.simulate(sc, tmp_path / "dtcbf.mcap")
+    b = api.simulate(qp2, tmp_path / "qp2.mcap")
+    assert a["end_s"] == pytest.approx(2.0) and a["diverged"] is None and a["ticks"] == 600
+    assert a["log"] == str(tmp_path / "dtcbf.mcap")
+    with pytest.raises(OutputError, match="exists; pass --force"):
+        api.simulate(sc, tmp_path / "dtcbf.mcap")
+    assert api.simulate(sc)["log"] is None  # no log at all
+
+    log = api.read_log(a["log"])
+    assert log.truth.z.shape == (201, 6, 2) and log.truth.t[-1] == pytest.approx(2.0)
+    report = api.analyze(log)
+    assert report == api.analyze(a["log"])
+    assert report["run"]["passivity"] == "dtcbf" and report["passivity"]["bound_held"] is True
+    d = np.linalg.norm(log.truth.z[:, :, None] - log.truth.z[:, None], axis=3)
+    d[:, range(6), range(6)] = np.inf
+    assert report["proximity"]["min_distance_m"] == pytest.approx(float(d.min()))
+
+    rows = api.compare([a["log"], b["log"]])
+    assert isinstance(rows, list)
+    assert rows[0] == ("metric", ["hexagon/sim/dtcbf", "hexagon/sim/qp2"])
+    table = dict(rows[1:])
+    assert table["energy bound held"] == ["yes", "no"]
+    text = api.compare([report, api.analyze(b["log"])], "csv")
+    assert isinstance(text, str)
+    assert list(csv.reader(io.StringIO(text))) == [[k, *v] for k, v in rows]
+    js = api.compare([a["log"], b["log"]], "json")
+    assert isinstance(js, str)
+    assert [r["run"]["passivity"] for r in json.loads(js)] == ["dtcbf", "qp2"]
+    md = api.compare([a["log"], b["log"]], "markdown")
+    assert isinstance(md, str) and md.startswith("| metric | hexagon/sim/dtcbf | hexagon/sim/qp2 |")
+
+
+def test_api_errors_are_the_documented_ones(tmp_path: Path) -> None:
+    with pytest.raises(ScenarioError, match="did you mean 'passivity'"):
+        api.load(None, ["control.pasivity=qp2"])
+    with pytest.raises(ScenarioError, match=r"robot\.radius_m: must be >= 0"):
+        api.override(api.load(), ["robot.radius_m=-1"])
+    with pytest.raises(OutputError, match="is a folder"):
+        api.run_fleet(api.load(), tmp_path)  # refused before any process starts
+    with pytest.raises(LogError, match="no such file"):
+        api.analyze(tmp_path / "missing.mcap")
+    with pytest.raises(LogError, match="two or more"):
+        api.compare([tmp_path / "one.mcap"])
+
+
+def test_every_public_function_is_typed_and_documented() -> None:
+    import inspect
+
+    for name in api.__all__:
+        fn = getattr(api, name)
+        sig = inspect.signature(fn)
+        assert fn.__doc__ and len(fn.__doc__.strip()) > 40, name
+        assert sig.return_annotation is not inspect.Signature.empty, name
+        for p in sig.parameters.values():
+            assert p.annotation is not inspect.Parameter.empty, (name, p.name)
+            assert p.kind is not inspect.Parameter.VAR_KEYWORD, (name, p.name)
