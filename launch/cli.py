@@ -295,6 +295,32 @@ def compare_cmd(
             table_console().print(compare_table(reports))
 
 
+@app.command("export")
+def export_cmd(
+    log: LogArg,
+    out_dir: Annotated[
+        Path,
+        typer.Option("--out", "-o", help="Folder for the tables (created; same names replaced)."),
+    ],
+    fmt: Annotated[
+        str, typer.Option("--format", "-f", help="csv, or parquet (needs pyarrow).")
+    ] = "csv",
+) -> None:
+    """Write a log's time series as tables: truth, diagnostics, deliveries, link_events.
+
+    One row per record and robot (or message), units in the column names (t_s, z_x_m,
+    u_t_x_m_per_s2, delay_ms, ...), ready for pandas or polars.
+    """
+    from delayfleet.analysis.export import check_format, write_tables
+    from delayfleet.analysis.reader import read_log
+
+    with errors_to_exit():
+        check_format(fmt)
+        paths = write_tables(read_log(log), out_dir, fmt)  # the folder checked first
+        for p in paths:
+            typer.echo(str(p))
+
+
 # the fleet commands (run, agent, world, netem) register themselves on `app`
 from delayfleet.launch import cli_fleet as _cli_fleet  # noqa: E402
 

@@ -1,0 +1,101 @@
+"""`delayfleet export`: a log's time series as tables, units in the column names."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+from typer.testing import CliRunner
+
+from delayfleet.analysis.reader import read_log
+from delayfleet.launch.cli import app
+
+runner = CliRunner()
+
+
+def _read_csv(path: Path) -> dict[str, list[str]]:
+    with open(path, newline="", encoding="utf-8") as f:
+        rows = list(csv.reader(f))
+    return {name: [r[k] for r in rows[1:]] for k, name in enumerate(rows[0])}
+
+
+def _floats(cells: list[str]) -> np.ndarray:
+    return np.array([float(c) if c else np.nan for c in cells])
+
+
+def test_export_csv_holds_every_record_of_the_log(
+    sim_logs: dict[str, Path], tmp_path: Path
+) -> None:
+    src = sim_logs["qp2"]
+    res = runner.invoke(app, ["export", str(src), "--out", str(tmp_path / "tables")])
+    assert res.exit_code == 0, res.output
+    names = sorted(Path(p).name for p in res.stdout.split())
+    assert names == ["deliveries.csv", "diagnostics.csv", "link_events.csv", "truth.csv"]
+    log = read_log(src)
+    truth = _read_csv(tmp_path / "tables" / "truth.csv")
+    assert list(truth) == [
+        "t_s", "robot", "z_x_m", "z_y_m", "x_x_m_per_s", "x_y_m_per_s",
+        "energy_j_per_kg", "energy_peak_j_per_kg",
+    ]  # fmt: skip
+    n = log.truth.robots
+    assert np.array_equal(_floats(truth["z_y_m"]).reshape(-1, n), log.truth.z[:, :, 1])
+    assert np.array_equal(_floats(truth["t_s"])[::n], log.truth.t)
+    diag = _read_csv(tmp_path / "tables" / "diagnostics.csv")
+    assert len(diag["t_s"]) == sum(len(d) for d in log.diag.values())
+    robot3 = np.array(diag["robot"]) == "3"
+    assert np.array_equal(_floats(diag["u_t_x_m_per_s2"])[robot3], log.diag[3].u_t[:, 0])
+    assert np.array_equal(_floats(diag["h_j_per_kg"])[robot3], log.diag[3].h)
+    assert set(diag["status"]) <= {"inactive", "active", "fallback_closed_form", "infeasible"}
+    dl = _read_csv(tmp_path / "tables" / "deliveries.csv")
+    assert list(dl) == ["t_s", "robot", "from", "delay_ms"]
+    assert np.array_equal(
+        _floats(dl["delay_ms"])[np.array(dl["robot"]) == "1"], log.deliveries[1].delay_ms
+    )
+    ev = _read_csv(tmp_path / "tables" / "link_events.csv")
+    assert log.link_events is not None
+    assert [int(x) for x in ev["sent_ns"]] == [int(x) for x in log.link_events.sent_ns]
+    assert set(ev["lost"]) <= {"true", "false"}
+    # a lost message has no release: an empty cell, never "nan"
+    assert all(c != "nan" for col in ev.values() for c in col)
+
+
+def test_export_parquet_or_a_clear_message(sim_logs: dict[str, Path], tmp_path: Path) -> None:
+    args = ["export", str(sim_logs["qp2"]), "--out", str(tmp_path / "pq"), "--format", "parquet"]
+    res = runner.invoke(app, args)
+    if importlib.util.find_spec("pyarrow") is None:
+        assert res.exit_code == 2
+        assert "--format parquet needs pyarrow" in res.stderr
+        assert not (tmp_path / "pq").exists()  # checked before anything is written
+        return
+    import pyarrow.parquet as pq
+
+    assert res.exit_code == 0, res.output
+    table = pq.read_table(tmp_path / "pq" / "truth.parquet")
+    assert table.column_names[:3] == ["t_s", "robot", "z_x_m"]
+
+
+def test_export_bad_format_or_out_is_one_message(sim_logs: dict[str, Path], tmp_path: Path) -> None:
+    res = runner.invoke(app, ["export", str(sim_logs["qp2"]), "--out", str(tmp_path), "-f", "xls"])
+    assert res.exit_code == 2 and "--format must be one of csv, parquet; got 'xls'" in res.stderr
+    f = tmp_path / "file"
+    f.write_text("x")
+    res = runner.invoke(app, ["export", str(sim_logs["qp2"]), "--out", str(f)])
+    assert res.exit_code == 2 and "is a file; give a folder" in res.stderr
+
+
+def test_export_of_a_missing_log_makes_no_folder(tmp_path: Path) -> None:
+    res = runner.invoke(app, ["export", str(tmp_path / "nope.mcap"), "--out", str(tmp_path / "t")])
+    assert res.exit_code == 2 and "no such file" in res.stderr
+    assert not (tmp_path / "t").exists()
+
+
+def test_the_readme_lists_every_exported_column(sim_logs: dict[str, Path]) -> None:
+    from delayfleet.analysis.export import log_tables
+
+    readme = (Path(__file__).parents[2] / "README.md").read_text(encoding="utf-8")
+    section = readme[readme.index("### Tables (`delayfleet export") :]
+    for name, cols in log_tables(read_log(sim_logs["qp2"])).items():
+        row = next(line for line in section.splitlines() if line.startswith(f"| `{name}.csv` |"))
+        assert [c for c in row.split("`") if c in cols] == list(cols), name
