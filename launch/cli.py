@@ -10,16 +10,32 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+import typer._click as click
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.text import Text
+from typer.core import TyperGroup, TyperOption
 
 from delayfleet.errors import DelayfleetError, LogError, StartError
 from delayfleet.scenario import Scenario, bundled_scenarios, load_scenario
 
 __all__ = ["app", "main"]
 
+
+class _Group(TyperGroup):
+    """Help without a type on plain flags: ``--quiet``, not ``--quiet <bool>``."""
+
+    def get_command(self, ctx: click.Context, cmd_name: str) -> click.Command | None:
+        cmd = super().get_command(ctx, cmd_name)
+        if cmd is not None:
+            for p in cmd.get_params(ctx):  # the --help option too
+                if isinstance(p, TyperOption) and p.is_bool_flag and p.metavar is None:
+                    p.metavar = ""
+        return cmd
+
+
 app = typer.Typer(
+    cls=_Group,
     name="delayfleet",
     help="Does this decentralized controller survive real communication latency? "
     "Simulate or run a robot fleet over an emulated network, record MCAP, analyse it.",
@@ -31,6 +47,14 @@ app = typer.Typer(
 # literally; styles are given as Text spans (styled())
 err = Console(stderr=True, soft_wrap=True, markup=False, highlight=False)
 out = Console(soft_wrap=True, markup=False, highlight=False)
+
+
+def table_console() -> Console:
+    """stdout for tables: a terminal's width, or when stdout is not a terminal (a file, a
+    pipe, CI) no limit at all, so that no cell is ever cut to 80 columns."""
+    if out.is_terminal:
+        return out
+    return Console(soft_wrap=True, markup=False, highlight=False, width=1 << 16)
 
 
 def styled(style: str, head: str, rest: str = "") -> Text:
@@ -54,7 +78,16 @@ SetOpt = Annotated[
 ]
 OutOpt = Annotated[
     Path | None,
-    typer.Option("--out", "-o", help="MCAP log to write; default logs/<name>-<timestamp>.mcap."),
+    typer.Option(
+        "--out",
+        "-o",
+        help="MCAP log to write (refused if it exists, unless --force); default "
+        "logs/<name>-<mode>-<passivity>-<UTC time>.mcap, never an existing name.",
+    ),
+]
+ForceOpt = Annotated[
+    bool,
+    typer.Option("--force", help="Overwrite the --out file if it exists."),
 ]
 
 
@@ -71,16 +104,30 @@ def errors_to_exit() -> Iterator[None]:
         raise typer.Exit(2) from None
 
 
-def default_log_path(scenario: Scenario, mode: str) -> Path:
-    """logs/<name>-<mode>-<passivity>-<UTC timestamp>.mcap, never overwriting a file."""
+def reserve_log(scenario: Scenario, mode: str, out: Path | None, force: bool) -> Path:
+    """Create the log file before anything starts: ``out`` (refused if it exists unless
+    ``force``), or logs/<name>-<mode>-<passivity>-<UTC timestamp>[-k].mcap, created
+    exclusively (two runs started in the same second get two names)."""
+    from delayfleet.outputs import reserve_default_log, reserve_file
+
+    if out is not None:
+        return reserve_file(out, force=force)
     stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%d-%H%M%S")
-    base = f"{scenario.run.name}-{mode}-{scenario.control.passivity}-{stamp}"
-    path = Path("logs") / f"{base}.mcap"
-    k = 1
-    while path.exists():
-        path = Path("logs") / f"{base}-{k}.mcap"
-        k += 1
-    return path
+    return reserve_default_log(
+        f"{scenario.run.name}-{mode}-{scenario.control.passivity}-{stamp}", "logs"
+    )
+
+
+@contextlib.contextmanager
+def released_on_error(path: Path) -> Iterator[None]:
+    """Remove the reserved log again if the command fails before writing to it."""
+    from delayfleet.outputs import release_if_empty
+
+    try:
+        yield
+    except BaseException:
+        release_if_empty(path)
+        raise
 
 
 @app.command()
@@ -109,6 +156,7 @@ def sim(
     scenario: ScenarioArg = None,
     set_: SetOpt = None,
     out_path: OutOpt = None,
+    force: ForceOpt = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress display.")] = False,
 ) -> None:
     """Run a scenario in the deterministic in-process simulator and write an MCAP log."""
@@ -117,9 +165,10 @@ def sim(
 
     with errors_to_exit():
         sc = load_scenario(scenario, set_ or [])
-        path = out_path or default_log_path(sc, "sim")
+        path = reserve_log(sc, "sim", out_path, force)
         # small chunks flushed every second: an interrupted sim still leaves a readable log
         with (
+            released_on_error(path),
             Recorder(path, chunk_size=256 << 10, flush_every_s=1.0) as rec,
             _progress(sc, quiet) as progress,
         ):
@@ -189,6 +238,10 @@ def analyze_cmd(
     from delayfleet.analysis.report import analyze, format_summary, report_json
 
     with errors_to_exit():
+        if plots is not None:  # a bad folder is said before the work, not after it
+            from delayfleet.outputs import prepare_dir
+
+            prepare_dir(plots, what="--plots")
         data = read_log(log)
         report = analyze(data)
         if data.recovered:
@@ -211,20 +264,61 @@ def compare_cmd(
         list[Path],
         typer.Argument(help="Two or more MCAP logs (one column each).", show_default=False),
     ],
-    json_: JsonOpt = False,
+    json_: Annotated[bool, typer.Option("--json", help="Same as --format json.")] = False,
+    fmt: Annotated[
+        str,
+        typer.Option(
+            "--format",
+            "-f",
+            help="table (rich; full width when stdout is not a terminal), markdown, csv, "
+            "or json (the analysis of every log).",
+        ),
+    ] = "table",
 ) -> None:
     """Compare logs side by side (e.g. passivity none / qp2 / dtcbf / speed_clip, or sim vs run)."""
-    from delayfleet.analysis.compare import compare_table
+    from delayfleet.analysis.compare import FORMATS, compare_csv, compare_markdown, compare_table
     from delayfleet.analysis.report import analyze_log, report_json
 
     with errors_to_exit():
+        if fmt not in FORMATS:
+            raise LogError(f"--format must be one of {', '.join(FORMATS)}; got {fmt!r}")
         if len(logs) < 2:
             raise LogError(f"compare needs two or more logs, got {len(logs)} (use analyze for one)")
         reports = [analyze_log(p) for p in logs]
-        if json_:
+        if json_ or fmt == "json":
             typer.echo(report_json(reports))
+        elif fmt == "markdown":
+            typer.echo(compare_markdown(reports), nl=False)
+        elif fmt == "csv":
+            typer.echo(compare_csv(reports), nl=False)
         else:
-            out.print(compare_table(reports))
+            table_console().print(compare_table(reports))
+
+
+@app.command("export")
+def export_cmd(
+    log: LogArg,
+    out_dir: Annotated[
+        Path,
+        typer.Option("--out", "-o", help="Folder for the tables (created; same names replaced)."),
+    ],
+    fmt: Annotated[
+        str, typer.Option("--format", "-f", help="csv, or parquet (needs pyarrow).")
+    ] = "csv",
+) -> None:
+    """Write a log's time series as tables: truth, diagnostics, deliveries, link_events.
+
+    One row per record and robot (or message), units in the column names (t_s, z_x_m,
+    u_t_x_m_per_s2, delay_ms, ...), ready for pandas or polars.
+    """
+    from delayfleet.analysis.export import check_format, write_tables
+    from delayfleet.analysis.reader import read_log
+
+    with errors_to_exit():
+        check_format(fmt)
+        paths = write_tables(read_log(log), out_dir, fmt)  # the folder checked first
+        for p in paths:
+            typer.echo(str(p))
 
 
 # the fleet commands (run, agent, world, netem) register themselves on `app`
@@ -234,6 +328,7 @@ del _cli_fleet
 
 
 bench = typer.Typer(
+    cls=_Group,
     help="Measure this machine: simulator speed and filter solve times (bench sim), real fleets (bench fleet).",
     no_args_is_help=True,
 )

@@ -8,6 +8,7 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -238,6 +239,14 @@ def test_a_robot_with_another_scenario_is_refused(tmp_path: Path, no_orphans: li
         assert "another scenario" in str(info.value)
         assert "agent/5 (scenario digest " in str(info.value)
         assert "differs in control.passivity:" in str(info.value)  # the one key, named
+        # a failed start keeps its work folder only if a child said something there, and
+        # then the error names it
+        left = list(Path(tempfile.gettempdir()).glob(f"delayfleet-{fleet.run_id}-*"))
+        assert len(left) <= 1
+        if left:
+            assert f"children's stderr kept in {left[0]}" in str(info.value)
+            kept = list(left[0].iterdir())
+            assert all(p.stat().st_size and p.suffix != ".credentials" for p in kept), kept
     finally:
         stray.kill()
         stray.wait()
@@ -270,3 +279,16 @@ def test_a_role_whose_clock_is_off_is_measured_and_flagged(
     report = analyze(log)
     clk = report["clocks"]
     assert clk["max_offset_role"] == "agent/3" and clk["warning"] is True
+
+
+def test_the_python_api_runs_a_fleet(tmp_path: Path, no_orphans: list[str]) -> None:
+    from delayfleet import api
+
+    sc = api.load("hexagon", ["run.duration_s=2", "control.passivity=speed_clip"])
+    res = api.run_fleet(sc, tmp_path / "api.mcap", insecure=True)
+    no_orphans.append(res["run_id"])
+    assert (res["outcome"], res["exit_code"], res["failures"]) == ("complete", 0, [])
+    assert res["workdir"] is None
+    report = api.analyze(res["log"])
+    assert report["run"]["mode"] == "run" and report["run"]["completed"] is True
+    assert report["timing"]["tick_late_ms"] is not None
