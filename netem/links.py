@@ -8,6 +8,8 @@ Per directed link src -> dst (a message from robot ``src`` to robot ``dst``):
 - per message, from ``SeedSequence([seed, STREAM_LINK_MESSAGES, src, dst])``, in message
   order: a loss draw (Bernoulli ``loss``) and a jitter draw, both taken for every
   message so the k-th message of a link always sees the same draws;
+- ``netem.scale``: the base delay and every jitter draw are multiplied by it (after the
+  draws, so the same seed gives the same links at every scale, only stretched);
 - ordering: ``fifo`` never releases a message before an earlier one of the same link
   (its release is pushed back to the previous release), ``any`` lets them overtake.
 
@@ -74,12 +76,15 @@ def _clamped_normal_extra_ms(base_ms: float, scale_ms: float) -> float:
 class LinkModel:
     """One directed link: base delay, jitter, loss and ordering."""
 
-    def __init__(self, spec: LinkSpec, seed: int, src: int, dst: int) -> None:
+    def __init__(self, spec: LinkSpec, seed: int, src: int, dst: int, scale: float = 1.0) -> None:
+        """``scale``: ``netem.scale``, multiplying the base delay and each jitter draw."""
         self.spec = spec
         self.src = src
         self.dst = dst
+        self.scale = scale
         base_rng = np.random.default_rng(np.random.SeedSequence([seed, STREAM_LINK_BASE, src, dst]))
-        self.base_delay_ms = _draw_base_ms(spec, base_rng)
+        self._drawn_base_ms = _draw_base_ms(spec, base_rng)  # before the scale [ms]
+        self.base_delay_ms = scale * self._drawn_base_ms
         self.base_delay_ns = round(self.base_delay_ms * 1e6)
         self._rng = np.random.default_rng(
             np.random.SeedSequence([seed, STREAM_LINK_MESSAGES, src, dst])
@@ -93,16 +98,17 @@ class LinkModel:
 
         Normal jitter is clamped with the base delay b at zero total delay, so its mean is
         E[max(0, b + s N)] = b + s phi(b / s) - b Phi(-b / s), not b (they agree when b >> s).
+        The scale multiplies the whole delay, hence its mean.
         """
         j = self.spec.jitter
         extra = {
             "none": 0.0,
             "uniform": 0.5 * j.scale_ms,
-            "normal": _clamped_normal_extra_ms(self.base_delay_ms, j.scale_ms),
+            "normal": _clamped_normal_extra_ms(self._drawn_base_ms, j.scale_ms),
             "exponential": j.scale_ms,
             "pareto": j.scale_ms / (j.shape - 1.0) if j.shape > 1.0 else float("inf"),
         }[j.dist]
-        return self.base_delay_ms + extra
+        return self.scale * (self._drawn_base_ms + extra)
 
     def _jitter_ms(self) -> float:
         j = self.spec.jitter
@@ -121,7 +127,7 @@ class LinkModel:
         seq = self._seq
         self._seq += 1
         lost = float(self._rng.random()) < self.spec.loss
-        delay_ns = max(0, self.base_delay_ns + round(self._jitter_ms() * 1e6))
+        delay_ns = max(0, self.base_delay_ns + round(self.scale * self._jitter_ms() * 1e6))
         if lost:
             return Scheduled(seq, sent_ns, None)
         release = sent_ns + delay_ns
@@ -135,7 +141,7 @@ def build_links(scenario: Scenario) -> dict[tuple[int, int], LinkModel]:
     """A seeded LinkModel for every directed link (src, dst) of the formation graph."""
     seed = scenario.run.seed
     return {
-        (src, dst): LinkModel(spec, seed, src, dst)
+        (src, dst): LinkModel(spec, seed, src, dst, scenario.netem.scale)
         for (src, dst), spec in sorted(scenario.netem.links.items())
     }
 

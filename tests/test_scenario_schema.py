@@ -34,6 +34,7 @@ from delayfleet.scenario.model import (
     JitterSpec,
     Key,
     LinkSpec,
+    NetemConfig,
     Passivity,
     RandomStart,
     choices,
@@ -57,6 +58,7 @@ def _all_keys() -> list[tuple[str, Key, Any]]:
     for section, cls in SECTIONS.items():
         out += [(f"{section}.{n}", s, t) for n, s, t in key_fields(cls)]
     out += [(f"start.random.{n}", s, t) for n, s, t in key_fields(RandomStart)]
+    out += [(f"netem.{n}", s, t) for n, s, t in key_fields(NetemConfig)]
     out += [(f"netem.default.{n}", s, t) for n, s, t in key_fields(LinkSpec)]
     out += [(f"netem.default.jitter.{n}", s, t) for n, s, t in key_fields(JitterSpec)]
     return out

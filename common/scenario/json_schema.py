@@ -18,6 +18,7 @@ from delayfleet.scenario.model import (
     JitterSpec,
     Key,
     LinkSpec,
+    NetemConfig,
     RandomStart,
     StartConfig,
     choices,
@@ -109,10 +110,12 @@ def scenario_json_schema() -> dict[str, Any]:
     start["properties"]["random"]["description"] = "uniform starts with the run seed"
     start["oneOf"] = [{"required": ["random"]}, {"required": ["positions"]}]
     props["start"] = start
+    netem = _object(NetemConfig)
     props["netem"] = {
         "type": "object",
         "additionalProperties": False,
         "properties": {
+            **netem["properties"],
             "default": _link(override=False),
             "link": {"type": "array", "items": _link(override=True)},
         },

@@ -553,8 +553,19 @@ class LinkSpec:
         }
 
 
+SCALE_MAX = 100.0  # the largest netem.scale
+
+
 @dataclass(frozen=True, kw_only=True)
 class NetemConfig:
+    scale: float = key(
+        1.0,
+        lo=0.0,
+        hi=SCALE_MAX,
+        doc="multiplies every link's base delay and jitter (netem.default and every "
+        "[[netem.link]] override alike), after the draws: one knob for a sweep over the "
+        "delay magnitude; 0 removes every delay",
+    )
     default: LinkSpec = field(default=LinkSpec())
     overrides: tuple[tuple[int, int, Mapping[str, Any]], ...] = ()  # (from, to, raw table)
     links: Mapping[tuple[int, int], LinkSpec] = field(
@@ -597,7 +608,10 @@ class Scenario:
         links = [
             {"from": src, "to": dst, **_plain(table)} for src, dst, table in self.netem.overrides
         ]
-        netem: dict[str, Any] = {"default": self.netem.default.to_toml()}
+        netem: dict[str, Any] = {
+            **scalar_values(self.netem),
+            "default": self.netem.default.to_toml(),
+        }
         if links:
             netem["link"] = links
         return {

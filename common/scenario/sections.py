@@ -403,6 +403,7 @@ def _read_link_fields(t: Table, base: LinkSpec | None) -> LinkSpec:
 
 
 def _read_netem(t: Table, formation: FormationConfig, n: int | None) -> NetemConfig:
+    v = t.fields(NetemConfig)
     d = t.table("default")
     default = _read_link_fields(d, None)
     d.finish()
@@ -448,7 +449,9 @@ def _read_netem(t: Table, formation: FormationConfig, n: int | None) -> NetemCon
                 (src, dst, {k2: v for k2, v in entry.items() if k2 not in ("from", "to")})
             )
     t.finish()
-    return NetemConfig(default=default, overrides=tuple(overrides), links=links)
+    return NetemConfig(
+        **_or_defaults(NetemConfig, v), default=default, overrides=tuple(overrides), links=links
+    )
 
 
 def _robot_id(t: Table, name: str) -> int | None:
