@@ -232,6 +232,11 @@ from delayfleet.launch import cli_fleet as _cli_fleet  # noqa: E402
 
 del _cli_fleet
 
+# sweep and sweep-report register themselves on `app`
+from delayfleet.launch import cli_sweep as _cli_sweep  # noqa: E402
+
+del _cli_sweep
+
 
 bench = typer.Typer(
     help="Measure this machine: simulator speed and filter solve times (bench sim), real fleets (bench fleet).",

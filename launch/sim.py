@@ -39,6 +39,7 @@ from delayfleet.keys import Keys
 from delayfleet.netem.node import RelayNode
 from delayfleet.scenario import Scenario
 from delayfleet.transport import MemoryBus, VirtualClock
+from delayfleet.world.core import WorldOutput
 from delayfleet.world.node import WorldNode
 from delayfleet.world.recorder import Recorder
 
@@ -77,6 +78,7 @@ def simulate(
     recorder: Recorder | None = None,
     progress: Callable[[float], None] | None = None,
     t0_ns: int | None = None,
+    observe: Callable[[WorldOutput], None] | None = None,
 ) -> SimResult:
     """Simulate a scenario; write the log to ``recorder`` if given.
 
@@ -86,6 +88,8 @@ def simulate(
     recorder: where to write the MCAP log (None: run without recording).
     progress: called with the simulated time [s] about every 0.2 s of wall time.
     t0_ns: the log's t0 (host clock, ns); default: now. Metrics do not depend on it.
+    observe: called with what the world produced at every step (ground truth on the
+        record grid, events): a sweep computes its metrics from that without a recorder.
     """
     wall0 = time.perf_counter()
     t0 = time.time_ns() if t0_ns is None else t0_ns
@@ -110,7 +114,9 @@ def simulate(
     while True:
         t = min(heap[0][0], end)
         clock.now_ns = t
-        world.step(t)
+        out = world.step(t)
+        if observe is not None:
+            observe(out)
         world.record_inputs()
         if world.core.diverged is not None or t >= end:
             break

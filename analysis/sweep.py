@@ -1,0 +1,334 @@
+"""The report of a sweep: rows in, per-point statistics, delay margins and figures out.
+
+Pure except :func:`write_sweep_plots` (which writes PNGs). A row is one run of
+``delayfleet sweep`` (see :mod:`delayfleet.launch.sweep`): its grid values
+(``grid.<key>``), ``status`` and the analysis fields. Failed runs are counted, never
+averaged in.
+
+Per grid point: the probability of convergence and of divergence with Wilson 95 %
+score intervals, the median time to converge (over the runs that converged), the energy
+excess (median and max over runs; <= 0: the bound held) and the share of runs that kept
+the bound. The delay margin of a filter is the largest ``netem.scale`` of the grid up to
+which the convergence probability stays >= :data:`MARGIN_LEVEL` at every scale.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import tomllib
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+__all__ = [
+    "MARGIN_LEVEL",
+    "SCALE_KEY",
+    "Margin",
+    "PointSummary",
+    "delay_margins",
+    "format_sweep_report",
+    "summarize",
+    "wilson_interval",
+    "write_sweep_plots",
+]
+
+Z95 = 1.959963984540054
+"""The standard normal quantile of 0.975 (two-sided 95 %)."""
+MARGIN_LEVEL = 0.9
+"""The delay margin: the largest scale up to which P(converge) >= this."""
+SCALE_KEY = "netem.scale"
+FILTER_KEY = "control.passivity"
+
+
+def wilson_interval(k: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """The Wilson score interval of a binomial proportion k / n (95 % by default).
+
+    Unlike the normal approximation it stays inside [0, 1] and is not empty at k = 0 or
+    k = n. With n = 0 nothing is known: (0, 1).
+    """
+    if not 0 <= k <= n:
+        raise ValueError(f"need 0 <= k <= n, got k={k}, n={n}")
+    if n == 0:
+        return (0.0, 1.0)
+    p = k / n
+    z2 = z * z
+    denom = 1.0 + z2 / n
+    centre = (p + z2 / (2 * n)) / denom
+    half = z * math.sqrt(p * (1.0 - p) / n + z2 / (4.0 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+@dataclass(frozen=True)
+class PointSummary:
+    """One grid point over its seeds (probabilities of the runs that completed, ``runs``)."""
+
+    values: dict[str, str]
+    runs: int
+    failed: int
+    converged: int
+    p_converge: float | None
+    p_converge_ci: tuple[float, float]
+    diverged: int
+    p_diverge: float | None
+    p_diverge_ci: tuple[float, float]
+    median_time_to_converge_s: float | None
+    energy_excess_median: float | None
+    energy_excess_max: float | None
+    kept_bound: int
+    share_kept_bound: float | None
+
+
+def summarize(axes: Sequence[str], rows: Sequence[Mapping[str, Any]]) -> list[PointSummary]:
+    """One summary per grid point, in the order the points first appear."""
+    groups: dict[tuple[str, ...], list[Mapping[str, Any]]] = {}
+    for r in rows:
+        groups.setdefault(tuple(str(r[f"grid.{a}"]) for a in axes), []).append(r)
+    out = []
+    for key, rs in groups.items():
+        ok = [r for r in rs if r["status"] == "ok"]
+        n = len(ok)
+        conv = sum(1 for r in ok if r["converged"])
+        div = sum(1 for r in ok if r["diverged"])
+        kept = sum(1 for r in ok if r["bound_held"])
+        ttc = [r["time_to_converge_s"] for r in ok if r["converged"]]
+        ttc = [v for v in ttc if v is not None]
+        excess = [r["energy_excess_max"] for r in ok if r["energy_excess_max"] is not None]
+        out.append(
+            PointSummary(
+                values=dict(zip(axes, key, strict=True)),
+                runs=n,
+                failed=len(rs) - n,
+                converged=conv,
+                p_converge=conv / n if n else None,
+                p_converge_ci=wilson_interval(conv, n),
+                diverged=div,
+                p_diverge=div / n if n else None,
+                p_diverge_ci=wilson_interval(div, n),
+                median_time_to_converge_s=statistics.median(ttc) if ttc else None,
+                energy_excess_median=statistics.median(excess) if excess else None,
+                energy_excess_max=max(excess) if excess else None,
+                kept_bound=kept,
+                share_kept_bound=kept / n if n else None,
+            )
+        )
+    return out
+
+
+def _number(text: str) -> float | None:
+    """A grid value as a number, if it is one (TOML, like ``--set``)."""
+    try:
+        v = tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return None
+    return float(v) if isinstance(v, int | float) and not isinstance(v, bool) else None
+
+
+def _series_label(values: Mapping[str, str], x_axis: str) -> str:
+    rest = {k: v for k, v in values.items() if k != x_axis}
+    if list(rest) == [FILTER_KEY]:
+        return rest[FILTER_KEY]
+    return ", ".join(f"{k}={v}" for k, v in rest.items()) or "all"
+
+
+def _x_axis(axes: Sequence[str], points: Sequence[PointSummary]) -> str | None:
+    """The axis to plot along: netem.scale if swept, else the first numeric axis."""
+    numeric = [a for a in axes if all(_number(p.values[a]) is not None for p in points)]
+    if SCALE_KEY in numeric:
+        return SCALE_KEY
+    return numeric[0] if numeric else None
+
+
+def _series(
+    points: Sequence[PointSummary], x_axis: str
+) -> dict[str, list[tuple[float, PointSummary]]]:
+    out: dict[str, list[tuple[float, PointSummary]]] = {}
+    for p in points:
+        x = _number(p.values[x_axis])
+        assert x is not None
+        out.setdefault(_series_label(p.values, x_axis), []).append((x, p))
+    for s in out.values():
+        s.sort(key=lambda item: item[0])
+    return out
+
+
+@dataclass(frozen=True)
+class Margin:
+    """The delay margin of one series (a filter, and any other axis values).
+
+    margin: the largest scale up to which P(converge) >= the level at every scale of the
+        grid, or None when it is below the level already at the smallest scale.
+    reached: False when P(converge) never fell below the level (the margin is at least
+        the largest scale swept).
+    first_below: the smallest scale where it fell below, and P(converge) there.
+    """
+
+    series: str
+    margin: float | None
+    reached: bool
+    first_below: tuple[float, float] | None
+
+
+def delay_margins(
+    axes: Sequence[str], points: Sequence[PointSummary], level: float = MARGIN_LEVEL
+) -> list[Margin]:
+    """The delay margin of every series; [] if ``netem.scale`` is not a numeric axis."""
+    if SCALE_KEY not in axes or _x_axis(axes, points) != SCALE_KEY:
+        return []
+    out = []
+    for label, pts in _series(points, SCALE_KEY).items():
+        margin: float | None = None
+        below: tuple[float, float] | None = None
+        for x, p in pts:
+            if p.p_converge is None or p.p_converge < level:
+                below = (x, p.p_converge if p.p_converge is not None else math.nan)
+                break
+            margin = x
+        out.append(Margin(label, margin, below is not None, below))
+    return out
+
+
+# --------------------------------------------------------------------------- text
+
+
+def _g(v: float | None, fmt: str = ".3g") -> str:
+    return "-" if v is None else format(v, fmt)
+
+
+def _p(p: float | None, ci: tuple[float, float]) -> str:
+    return "-" if p is None else f"{p:.2f} [{ci[0]:.2f}, {ci[1]:.2f}]"
+
+
+def format_sweep_report(axes: Sequence[str], points: Sequence[PointSummary]) -> str:
+    """A Markdown table (one row per grid point) and the delay margins."""
+    head = [
+        *axes,
+        "runs",
+        "failed",
+        "P(converge) [95 % CI]",
+        "P(diverge) [95 % CI]",
+        "median time to converge [s]",
+        "energy excess median / max [J/kg]",
+        "kept the bound",
+    ]
+    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+    for p in points:
+        cells = [
+            *(p.values[a] for a in axes),
+            str(p.runs),
+            str(p.failed),
+            _p(p.p_converge, p.p_converge_ci),
+            _p(p.p_diverge, p.p_diverge_ci),
+            _g(p.median_time_to_converge_s, ".2f"),
+            f"{_g(p.energy_excess_median)} / {_g(p.energy_excess_max)}",
+            "-" if p.share_kept_bound is None else f"{p.kept_bound}/{p.runs}",
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    margins = delay_margins(axes, points)
+    if margins:
+        lines.append("")
+        lines.append(f"delay margin (largest {SCALE_KEY} with P(converge) >= {MARGIN_LEVEL:g}):")
+        for m in margins:
+            if m.margin is None:
+                assert m.first_below is not None
+                text = f"none (P(converge) = {m.first_below[1]:.2f} at the smallest scale)"
+            elif not m.reached:
+                text = f">= {m.margin:g} (never below {MARGIN_LEVEL:g} in the grid)"
+            else:
+                assert m.first_below is not None
+                text = (
+                    f"{m.margin:g} (P(converge) = {m.first_below[1]:.2f} at {m.first_below[0]:g})"
+                )
+            lines.append(f"  {m.series}: {text}")
+    return "\n".join(lines)
+
+
+def report_dict(axes: Sequence[str], points: Sequence[PointSummary]) -> dict[str, Any]:
+    """The report as plain JSON-ready data."""
+    return {
+        "axes": list(axes),
+        "points": [asdict(p) for p in points],
+        "margin_level": MARGIN_LEVEL,
+        "delay_margins": [asdict(m) for m in delay_margins(axes, points)],
+    }
+
+
+# --------------------------------------------------------------------------- figures
+
+
+def write_sweep_plots(
+    axes: Sequence[str], points: Sequence[PointSummary], out_dir: str | Path
+) -> list[Path]:
+    """``delay_margin.png`` (P(converge) against the x axis, one curve per series, Wilson
+    intervals) when an axis is numeric, ``heatmap.png`` when the grid has two axes."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+    x_axis = _x_axis(axes, points)
+    if x_axis is not None:
+        fig, ax = plt.subplots(figsize=(7, 4.5))
+        for label, pts in _series(points, x_axis).items():
+            xs = [x for x, p in pts if p.p_converge is not None]
+            ps = [p.p_converge for _, p in pts if p.p_converge is not None]
+            lo = [p.p_converge - p.p_converge_ci[0] for _, p in pts if p.p_converge is not None]
+            hi = [p.p_converge_ci[1] - p.p_converge for _, p in pts if p.p_converge is not None]
+            ax.errorbar(xs, ps, yerr=[lo, hi], marker="o", capsize=4, label=label)
+        ax.axhline(MARGIN_LEVEL, color="grey", linestyle="--", linewidth=1)
+        ax.text(ax.get_xlim()[0], MARGIN_LEVEL, f" {MARGIN_LEVEL:g}", va="bottom", color="grey")
+        ax.set_xlabel("delay scale (netem.scale)" if x_axis == SCALE_KEY else x_axis)
+        ax.set_ylabel("P(converge), Wilson 95 % CI")
+        ax.set_ylim(-0.05, 1.05)
+        runs = sorted({p.runs for p in points})
+        ax.set_title(f"convergence probability ({'/'.join(map(str, runs))} runs per point)")
+        ax.grid(True, alpha=0.3)
+        ax.legend(title=FILTER_KEY if FILTER_KEY in axes else None)
+        fig.tight_layout()
+        path = out / "delay_margin.png"
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        written.append(path)
+    if len(axes) == 2:
+        written.append(_heatmap(axes, points, out, plt))
+    return written
+
+
+def _ordered(axis: str, points: Sequence[PointSummary]) -> list[str]:
+    vals = list(dict.fromkeys(p.values[axis] for p in points))
+    if all(_number(v) is not None for v in vals):
+        vals.sort(key=lambda v: _number(v) or 0.0)
+    return vals
+
+
+def _heatmap(axes: Sequence[str], points: Sequence[PointSummary], out: Path, plt: Any) -> Path:
+    import numpy as np
+
+    ya, xa = (axes[0], axes[1]) if axes[1] == SCALE_KEY else (axes[1], axes[0])
+    xs, ys = _ordered(xa, points), _ordered(ya, points)
+    grid = np.full((len(ys), len(xs)), np.nan)
+    for p in points:
+        if p.p_converge is not None:
+            grid[ys.index(p.values[ya]), xs.index(p.values[xa])] = p.p_converge
+    fig, ax = plt.subplots(figsize=(1.2 * len(xs) + 3, 0.7 * len(ys) + 2))
+    im = ax.imshow(grid, vmin=0.0, vmax=1.0, cmap="viridis", aspect="auto")
+    for r in range(len(ys)):
+        for c in range(len(xs)):
+            v = grid[r, c]
+            text = "-" if np.isnan(v) else f"{v:.2f}"
+            ax.text(c, r, text, ha="center", va="center", color="white" if v < 0.5 else "black")
+    ax.set_xticks(range(len(xs)), xs)
+    ax.set_yticks(range(len(ys)), ys)
+    ax.set_xlabel(xa)
+    ax.set_ylabel(ya)
+    ax.set_title("P(converge)")
+    fig.colorbar(im, ax=ax)
+    fig.tight_layout()
+    path = out / "heatmap.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

@@ -1,0 +1,119 @@
+"""Sweep commands of the CLI: ``sweep`` (every grid point x seed in the simulator) and
+``sweep-report`` (read a sweep's table back: intervals, delay margins, figures).
+
+Registered on the app of :mod:`delayfleet.launch.cli` (imported at its end).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from delayfleet.launch.cli import ScenarioArg, SetOpt, app, err, errors_to_exit, out
+
+
+@app.command("sweep")
+def sweep_cmd(
+    scenario: ScenarioArg = None,
+    grid: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--grid",
+            help="A grid axis KEY=V1,V2,... (repeatable; values read as TOML like --set), "
+            "e.g. control.passivity=qp2,dtcbf or netem.scale=0.5,1,2.",
+        ),
+    ] = None,
+    seeds: Annotated[
+        int, typer.Option("--seeds", min=1, help="Seeds per grid point (run.seed = 0..N-1).")
+    ] = 1,
+    workers: Annotated[
+        int | None,
+        typer.Option("--workers", min=1, help="Local worker processes; default: one per core."),
+    ] = None,
+    scheduler: Annotated[
+        str | None,
+        typer.Option(
+            "--scheduler",
+            help="Address of an existing Dask distributed scheduler (tcp://host:8786) to run "
+            "on instead of local processes (pip install 'delayfleet[sweep]').",
+        ),
+    ] = None,
+    out_dir: Annotated[
+        Path,
+        typer.Option("--out", "-o", help="Sweep folder (resumable: same arguments, same folder)."),
+    ] = Path("logs/sweep"),
+    set_: SetOpt = None,
+    keep_logs: Annotated[
+        bool, typer.Option("--keep-logs", help="Also write every run's MCAP log to OUT/logs/.")
+    ] = False,
+) -> None:
+    """Run every grid point x seed in the simulator, in parallel; record one table of results.
+
+    Resumable: started again with the same arguments and --out, it skips the runs already
+    done. Writes OUT/results.csv (and results.parquet when pyarrow is installed), then
+    prints the report (`delayfleet sweep-report OUT`).
+    """
+    from delayfleet.launch.sweep import plan_sweep, run_sweep
+
+    with errors_to_exit():
+        plan = plan_sweep(
+            scenario, grid or [], seeds, set_ or [], out_dir / "logs" if keep_logs else None
+        )
+        where = f"Dask scheduler {scheduler}" if scheduler else f"{workers or 'all'} local workers"
+        err.print(
+            f"sweep: {len(plan.tasks)} runs ({len(plan.tasks) // seeds} points x {seeds} seeds) on {where}"
+        )
+        try:
+            counts = run_sweep(plan, out_dir, workers=workers, scheduler=scheduler)
+        except KeyboardInterrupt:
+            err.print(f"sweep interrupted: what finished is in {out_dir} (run again to resume)")
+            raise typer.Exit(130) from None
+        err.print(
+            f"sweep: {counts['ran']} ran, {counts['skipped']} already done, "
+            f"{counts['failed']} failed; table: {out_dir / 'results.csv'}"
+        )
+        _report(out_dir, out_dir, json_=False)
+        if counts["failed"]:
+            raise typer.Exit(1)
+
+
+def _report(folder: Path, plots: Path | None, *, json_: bool) -> None:
+    from delayfleet.analysis.sweep import (
+        format_sweep_report,
+        report_dict,
+        summarize,
+        write_sweep_plots,
+    )
+    from delayfleet.launch.sweep import read_results
+
+    axes, rows = read_results(folder)
+    points = summarize(axes, rows)
+    if json_:
+        typer.echo(json.dumps(report_dict(axes, points), indent=2, allow_nan=False))
+    else:
+        out.print(format_sweep_report(axes, points), markup=False, highlight=False)
+    if plots is not None:
+        for path in write_sweep_plots(axes, points, plots):
+            err.print(f"figure: {path}")
+
+
+@app.command("sweep-report")
+def sweep_report_cmd(
+    folder: Annotated[Path, typer.Argument(help="A sweep folder (delayfleet sweep --out).")],
+    plots: Annotated[
+        Path | None,
+        typer.Option("--plots", help="Folder for the PNG figures; default: the sweep folder."),
+    ] = None,
+    no_plots: Annotated[bool, typer.Option("--no-plots", help="Write no figures.")] = False,
+    json_: Annotated[
+        bool, typer.Option("--json", help="Print the report as one JSON object.")
+    ] = False,
+) -> None:
+    """The report of a sweep: per grid point P(converge) and P(diverge) with Wilson 95 %
+    intervals, median time to converge, energy excess, the share that kept the bound; the
+    delay margin of each filter; delay_margin.png and (two-axis grids) heatmap.png."""
+    with errors_to_exit():
+        _report(folder, None if no_plots else (plots or folder), json_=json_)

@@ -1,0 +1,593 @@
+"""``delayfleet sweep``: every grid point x seed in the simulator, in parallel, resumable.
+
+A sweep is a base scenario, grid axes (``KEY=V1,V2,...``, each value read as TOML like
+``--set``) and a number of seeds (``run.seed`` = 0 .. N - 1). Every combination is
+resolved and validated before anything runs (a bad value is reported with its key, exit
+code 2), and is identified by the digest of its resolved scenario.
+
+Runs go to local worker processes (:class:`concurrent.futures.ProcessPoolExecutor`,
+fresh interpreters: ``spawn``, one per core by default) or to an existing Dask
+distributed cluster (``--scheduler ADDRESS``; its workers need delayfleet installed). A
+run sends the resolved scenario's TOML text to its worker and gets back one row: the
+seed, the grid values and the analysis fields computed from the ground truth the
+simulator produced (:func:`delayfleet.launch.sim.simulate`'s ``observe``), with no
+recorder; ``--keep-logs`` also writes each run's full MCAP log.
+
+The sweep folder holds ``sweep.json`` (the plan: every run's digest), ``runs.jsonl``
+(one line per finished run, appended as it finishes: an interrupted sweep loses at most
+the runs in flight) and the results table, ``results.csv`` (always) and
+``results.parquet`` (when pyarrow is installed), rewritten at the end. Started again
+with the same arguments and folder, a sweep skips every run already done (a failed run
+is tried again); a folder that holds another sweep is refused.
+"""
+
+from __future__ import annotations
+
+import csv
+import itertools
+import json
+import math
+import multiprocessing
+import os
+import sys
+import time
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+
+from delayfleet.errors import DelayfleetError
+from delayfleet.scenario import Scenario, load_scenario, parse_scenario, read_toml
+
+__all__ = [
+    "METRIC_COLUMNS",
+    "Axis",
+    "RunTask",
+    "SweepError",
+    "SweepPlan",
+    "parse_grid",
+    "plan_sweep",
+    "read_results",
+    "run_one",
+    "run_sweep",
+    "split_values",
+]
+
+PLAN_FILE = "sweep.json"
+RUNS_FILE = "runs.jsonl"
+CSV_FILE = "results.csv"
+PARQUET_FILE = "results.parquet"
+
+# the analysis fields of a row, with their types (the CSV reader converts by these)
+METRIC_COLUMNS: dict[str, type] = {
+    "end_s": float,
+    "diverged": bool,
+    "converged": bool,
+    "time_to_converge_s": float,
+    "final_rms_error_m": float,
+    "tail_max_abs_error_m": float,
+    "energy_excess_max": float,
+    "bound_held": bool,
+    "robots_violating": int,
+    "first_violation_s": float,
+    "mean_link_delay_ms": float,
+    "ticks": int,
+    "wall_s": float,
+}
+# every row starts with these; then one ``grid.<key>`` column per axis, then the metrics
+HEAD_COLUMNS: dict[str, type] = {
+    "run_id": str,
+    "point": int,
+    "seed": int,
+    "status": str,
+    "error": str,
+}
+TAIL_COLUMNS: dict[str, type] = {"log": str, "scenario": str}
+
+
+class SweepError(DelayfleetError):
+    """A sweep cannot start: a bad grid, or a folder that holds another sweep."""
+
+
+@dataclass(frozen=True)
+class Axis:
+    """One grid axis: a dotted scenario key and its values as written (TOML text)."""
+
+    key: str
+    values: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class RunTask:
+    """One run, as sent to a worker (picklable, no open resources).
+
+    Attributes
+    ----------
+    run_id: digest of the resolved scenario.
+    point: index of the grid point; seed: ``run.seed``.
+    grid: axis key -> value text of this point.
+    scenario_toml: the resolved scenario.
+    log_path: where to write the MCAP log, or None (no recorder).
+    """
+
+    run_id: str
+    point: int
+    seed: int
+    grid: Mapping[str, str]
+    scenario_toml: str
+    log_path: str | None = None
+
+
+@dataclass(frozen=True)
+class SweepPlan:
+    """Every run of a sweep, in order (point-major, then seed)."""
+
+    source: str
+    axes: tuple[Axis, ...]
+    seeds: int
+    tasks: tuple[RunTask, ...]
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "source": self.source,
+            "axes": [{"key": a.key, "values": list(a.values)} for a in self.axes],
+            "seeds": self.seeds,
+            "runs": [t.run_id for t in self.tasks],
+        }
+
+
+# --------------------------------------------------------------------------- the plan
+
+
+def split_values(text: str) -> list[str]:
+    """Split ``V1,V2,...`` at the commas outside brackets, braces and quotes.
+
+    ``0.5,1`` -> ["0.5", "1"]; ``[0, 1],[2, 3]`` -> ["[0, 1]", "[2, 3]"];
+    ``{ uniform = [0, 10] },5`` -> ["{ uniform = [0, 10] }", "5"].
+    """
+    out: list[str] = []
+    depth = 0
+    quote: str | None = None
+    cur: list[str] = []
+    for ch in text:
+        if quote is not None:
+            quote = None if ch == quote else quote
+        elif ch in "\"'":
+            quote = ch
+        elif ch in "[{":
+            depth += 1
+        elif ch in "]}":
+            depth -= 1
+        elif ch == "," and depth == 0:
+            out.append("".join(cur).strip())
+            cur = []
+            continue
+        cur.append(ch)
+    out.append("".join(cur).strip())
+    return out
+
+
+def parse_grid(specs: Sequence[str]) -> tuple[Axis, ...]:
+    """``KEY=V1,V2,...`` strings into axes (raises :class:`SweepError`)."""
+    axes: list[Axis] = []
+    for spec in specs:
+        key, sep, rest = spec.partition("=")
+        key = key.strip()
+        values = split_values(rest) if sep else []
+        if not key or not values or any(not v for v in values):
+            raise SweepError(f"--grid needs KEY=V1,V2,... with no empty value, got {spec!r}")
+        if key == "run.seed":
+            raise SweepError("run.seed is not a grid axis: use --seeds N")
+        if any(a.key == key for a in axes):
+            raise SweepError(f"--grid {key} is given twice")
+        if len(set(values)) != len(values):
+            raise SweepError(f"--grid {key} repeats a value: {spec!r}")
+        axes.append(Axis(key, tuple(values)))
+    return tuple(axes)
+
+
+def plan_sweep(
+    scenario: str | None,
+    grid: Sequence[str],
+    seeds: int,
+    overrides: Sequence[str] = (),
+    logs_dir: Path | None = None,
+) -> SweepPlan:
+    """Resolve and validate every run of a sweep (every problem raised before any runs).
+
+    ``overrides`` (``--set``) apply to every run, before the grid values.
+    """
+    if seeds < 1:
+        raise SweepError(f"--seeds must be >= 1, got {seeds}")
+    axes = parse_grid(grid)
+    tasks: list[RunTask] = []
+    seen: dict[str, tuple[int, int]] = {}
+    points = list(itertools.product(*(a.values for a in axes)))
+    for p, values in enumerate(points):
+        point_sets = [f"{a.key}={v}" for a, v in zip(axes, values, strict=True)]
+        for seed in range(seeds):
+            sc = load_scenario(scenario, [*overrides, *point_sets, f"run.seed={seed}"])
+            digest = sc.digest()
+            if digest in seen:
+                raise SweepError(
+                    f"grid points {seen[digest][0]} and {p} resolve to the same scenario "
+                    f"({', '.join(point_sets)}): an axis value has no effect"
+                )
+            seen[digest] = (p, seed)
+            log = None if logs_dir is None else str(logs_dir / f"{digest}.mcap")
+            grid_values = {a.key: v for a, v in zip(axes, values, strict=True)}
+            tasks.append(RunTask(digest, p, seed, grid_values, sc.to_toml(), log))
+    return SweepPlan(scenario or "hexagon", axes, seeds, tuple(tasks))
+
+
+# --------------------------------------------------------------------------- one run
+
+
+class _Truth:
+    """Collects the ground truth the world produced (what the report needs, nothing else)."""
+
+    def __init__(self) -> None:
+        self.at_ns: list[int] = []
+        self.z: list[np.ndarray] = []
+        self.peak: list[list[float]] = []
+        self.x0: np.ndarray | None = None
+
+    def __call__(self, out: Any) -> None:
+        for ts in out.truth:
+            if self.x0 is None:
+                self.x0 = ts.x
+            self.at_ns.append(ts.at_ns)
+            self.z.append(ts.z)
+            self.peak.append(ts.peak)
+
+
+def run_metrics(
+    sc: Scenario, t0_ns: int, truth: _Truth, diverged: bool, link_stats: Sequence[Mapping[str, Any]]
+) -> dict[str, Any]:
+    """The analysis fields of one run from its ground truth (the same functions as
+    ``delayfleet analyze``: :mod:`delayfleet.analysis.metrics`)."""
+    from delayfleet.analysis import metrics as M
+    from delayfleet.analysis.report import edges_of
+    from delayfleet.dynamics import energy
+
+    n = sc.robots
+    t = ((np.asarray(truth.at_ns, dtype=np.int64) - t0_ns) * 1e-9).astype(np.float64)
+    z = np.asarray(truth.z, dtype=np.float64).reshape(-1, n, 2)
+    peak = np.asarray(truth.peak, dtype=np.float64).reshape(-1, n)
+    i, j, d = edges_of(sc)
+    form = M.formation_metrics(t, z, i, j, d, diverged)
+    e0 = energy(truth.x0) if truth.x0 is not None else np.zeros(n)
+    en = M.energy_metrics(t, peak, np.asarray(e0, dtype=np.float64), float(sc.control.h0), [])
+    delays = [
+        (float(r["measured_mean_ms"]), int(r["delivered"]))
+        for r in link_stats
+        if r.get("measured_mean_ms") is not None
+    ]
+    weight = sum(w for _, w in delays)
+    return {
+        "diverged": form.diverged,
+        "converged": form.converged,
+        "time_to_converge_s": form.time_to_converge_s,
+        "final_rms_error_m": form.final_rms_error_m,
+        "tail_max_abs_error_m": form.tail_max_abs_error_m,
+        "energy_excess_max": en.energy_excess_max,
+        "bound_held": en.bound_held,
+        "robots_violating": en.robots_violating,
+        "first_violation_s": en.first_violation_s,
+        "mean_link_delay_ms": sum(m * w for m, w in delays) / weight if weight else None,
+    }
+
+
+def run_one(task: RunTask) -> dict[str, Any]:
+    """Simulate one run and return its row (never raises: a failure is a row too)."""
+    from delayfleet.launch.sim import simulate
+    from delayfleet.world.recorder import Recorder
+
+    row: dict[str, Any] = {
+        "run_id": task.run_id,
+        "point": task.point,
+        "seed": task.seed,
+        "status": "ok",
+        "error": "",
+        **{f"grid.{k}": v for k, v in task.grid.items()},
+    }
+    wall0 = time.perf_counter()
+    row["scenario"] = ""
+    try:
+        data = read_toml(task.scenario_toml, f"<sweep run {task.run_id}>")
+        row["scenario"] = json.dumps(data, sort_keys=True)
+        sc = parse_scenario(data)
+        truth = _Truth()
+        t0 = time.time_ns()
+        if task.log_path is None:
+            res = simulate(sc, None, t0_ns=t0, observe=truth)
+        else:
+            Path(task.log_path).parent.mkdir(parents=True, exist_ok=True)
+            with Recorder(task.log_path) as rec:
+                res = simulate(sc, rec, t0_ns=t0, observe=truth)
+        row.update(run_metrics(sc, t0, truth, res.diverged is not None, res.link_stats))
+        row.update(end_s=res.end_s, ticks=res.ticks)
+    except Exception as exc:  # a failed run is a result of the sweep, not its end
+        row.update(status="failed", error=f"{type(exc).__name__}: {exc}")
+    for k, v in row.items():  # the table has no NaN: what cannot be told is empty
+        if isinstance(v, float) and not math.isfinite(v):
+            row[k] = None
+    row["wall_s"] = time.perf_counter() - wall0
+    row["log"] = task.log_path or ""
+    return row
+
+
+# --------------------------------------------------------------------------- executors
+
+
+def _failed(task: RunTask, exc: BaseException) -> dict[str, Any]:
+    return {
+        "run_id": task.run_id,
+        "point": task.point,
+        "seed": task.seed,
+        "status": "failed",
+        "error": f"{type(exc).__name__}: {exc}",
+        **{f"grid.{k}": v for k, v in task.grid.items()},
+        "log": task.log_path or "",
+        "scenario": "",
+    }
+
+
+def run_local(tasks: Sequence[RunTask], workers: int) -> Iterator[dict[str, Any]]:
+    """Rows as runs finish, on ``workers`` local processes (fresh interpreters: spawn)."""
+    if not tasks:
+        return
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        pending: dict[Future[dict[str, Any]], RunTask] = {}
+        todo = iter(tasks)
+        try:
+            # at most two runs queued per worker: an interrupt leaves little to cancel
+            for task in itertools.islice(todo, 2 * workers):
+                pending[pool.submit(run_one, task)] = task
+            while pending:
+                done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    task = pending.pop(fut)
+                    try:
+                        yield fut.result()
+                    except Exception as exc:  # a worker process died (BrokenProcessPool)
+                        yield _failed(task, exc)
+                    nxt = next(todo, None)
+                    if nxt is not None:
+                        pending[pool.submit(run_one, nxt)] = nxt
+        finally:
+            for fut in pending:
+                fut.cancel()
+
+
+def run_dask(tasks: Sequence[RunTask], address: str) -> Iterator[dict[str, Any]]:
+    """Rows as runs finish, on the Dask distributed cluster at ``address``."""
+    try:
+        from dask.distributed import Client, as_completed
+    except ImportError:
+        raise SweepError(
+            "--scheduler needs dask.distributed: pip install 'delayfleet[sweep]'"
+        ) from None
+    if not tasks:
+        return
+    try:
+        client = Client(address, timeout=10)  # type: ignore[no-untyped-call]
+    except OSError as exc:
+        raise SweepError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
+    with client:
+        futures = {
+            client.submit(run_one, t, pure=False, key=f"delayfleet-sweep-{t.run_id}"): t
+            for t in tasks
+        }
+        try:
+            for fut in as_completed(futures):  # type: ignore[no-untyped-call]
+                task = futures[fut]
+                try:
+                    yield fut.result()
+                except Exception as exc:  # the worker died or the task was lost
+                    yield _failed(task, exc)
+        finally:
+            client.cancel(list(futures))  # type: ignore[no-untyped-call]
+
+
+# --------------------------------------------------------------------------- the folder
+
+
+def _check_folder(out: Path, plan: SweepPlan) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / PLAN_FILE
+    mine = plan.to_json()
+    if path.exists():
+        try:
+            theirs = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as exc:
+            raise SweepError(f"{path}: not a sweep plan ({exc})") from None
+        if theirs.get("runs") != mine["runs"]:
+            raise SweepError(
+                f"{out} holds another sweep (other scenario, grid or seeds): "
+                "give another --out, or the same arguments to resume it"
+            )
+    else:
+        path.write_text(json.dumps(mine, indent=1) + "\n", encoding="utf-8")
+
+
+def read_rows(out: Path) -> dict[str, dict[str, Any]]:
+    """The newest row of every run in ``runs.jsonl`` (a line cut by an interrupt is skipped)."""
+    rows: dict[str, dict[str, Any]] = {}
+    path = out / RUNS_FILE
+    if not path.exists():
+        return rows
+    for line in path.read_text(encoding="utf-8").splitlines():
+        try:
+            row = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(row, dict) and isinstance(row.get("run_id"), str):
+            rows[row["run_id"]] = row
+    return rows
+
+
+def columns_of(plan_axes: Iterable[str]) -> list[str]:
+    return [*HEAD_COLUMNS, *(f"grid.{k}" for k in plan_axes), *METRIC_COLUMNS, *TAIL_COLUMNS]
+
+
+def write_table(out: Path, plan: SweepPlan, rows: Mapping[str, Mapping[str, Any]]) -> list[Path]:
+    """``results.csv`` (and ``results.parquet`` with pyarrow): one row per run, plan order."""
+    cols = columns_of(a.key for a in plan.axes)
+    ordered = [rows[t.run_id] for t in plan.tasks if t.run_id in rows]
+    path = out / CSV_FILE
+    with open(path, "w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f)
+        w.writerow(cols)
+        for r in ordered:
+            w.writerow(["" if r.get(c) is None else r.get(c) for c in cols])
+    written = [path]
+    try:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+    except ImportError:
+        return written
+    table = pa.Table.from_pylist([{c: r.get(c) for c in cols} for r in ordered])
+    pq.write_table(table, out / PARQUET_FILE)
+    written.append(out / PARQUET_FILE)
+    return written
+
+
+def _cell(text: str, tp: type) -> Any:
+    if text == "":
+        return "" if tp is str else None
+    if tp is bool:
+        return text == "True"
+    if tp is int:
+        return int(text)
+    if tp is float:
+        return float(text)
+    return text
+
+
+def read_results(out: Path) -> tuple[list[str], list[dict[str, Any]]]:
+    """The grid axes and the rows of ``results.csv`` in ``out``, typed."""
+    path = Path(out) / CSV_FILE
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            reader = csv.reader(f)
+            header = next(reader)
+            body = list(reader)
+    except (OSError, StopIteration) as exc:
+        raise SweepError(f"{path}: no sweep results here ({exc})") from None
+    types = {**HEAD_COLUMNS, **METRIC_COLUMNS, **TAIL_COLUMNS}
+    axes = [c[5:] for c in header if c.startswith("grid.")]
+    rows = [
+        {c: _cell(v, types.get(c, str)) for c, v in zip(header, line, strict=True)} for line in body
+    ]
+    return axes, rows
+
+
+# --------------------------------------------------------------------------- the driver
+
+
+class Progress:
+    """Runs done, failed and the ETA on one line (rewritten on a terminal)."""
+
+    def __init__(self, total: int, skipped: int, stream: TextIO) -> None:
+        self.total = total
+        self.done = skipped
+        self.failed = 0
+        self.fresh = 0
+        self.t0 = time.monotonic()
+        self.stream = stream
+        self.tty = stream.isatty()
+        self._last = 0.0
+        self._shown = -1  # ``done`` when the line was last shown
+
+    def update(self, ok: bool) -> None:
+        self.done += 1
+        self.fresh += 1
+        self.failed += 0 if ok else 1
+        now = time.monotonic()
+        if self.tty or now - self._last >= 2.0 or self.done == self.total:
+            self._last = now
+            self.show()
+
+    def line(self) -> str:
+        elapsed = time.monotonic() - self.t0
+        left = self.total - self.done
+        eta = elapsed / self.fresh * left if self.fresh else math.nan
+        eta_text = "-" if math.isnan(eta) else f"{eta:.0f} s"
+        return (
+            f"sweep: {self.done}/{self.total} done, {self.failed} failed, "
+            f"{elapsed:.0f} s elapsed, ETA {eta_text}"
+        )
+
+    def finish(self) -> None:
+        """Show the final count (if the last update was not shown)."""
+        if self._shown != self.done:
+            self.show()
+
+    def show(self) -> None:
+        self._shown = self.done
+        end = "\r" if self.tty and self.done < self.total else "\n"
+        self.stream.write(self.line() + end)
+        self.stream.flush()
+
+
+def run_sweep(
+    plan: SweepPlan,
+    out: Path,
+    *,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    stream: TextIO | None = None,
+    limit: int | None = None,
+    executor: Callable[[Sequence[RunTask]], Iterator[dict[str, Any]]] | None = None,
+) -> dict[str, Any]:
+    """Run what is not done yet; append each row as it arrives; write the table.
+
+    ``limit``: run at most this many runs now (the rest stays to resume). Returns
+    counts: total, skipped (done before), ran, failed.
+    """
+    stream = stream or sys.stderr
+    _check_folder(out, plan)
+    rows = read_rows(out)
+    todo = [t for t in plan.tasks if rows.get(t.run_id, {}).get("status") != "ok"]
+    skipped = len(plan.tasks) - len(todo)
+    if limit is not None:
+        todo = todo[:limit]
+    if executor is None:
+        if scheduler is not None:
+
+            def executor(ts: Sequence[RunTask]) -> Iterator[dict[str, Any]]:
+                return run_dask(ts, scheduler)
+        else:
+            k = workers or os.cpu_count() or 1
+
+            def executor(ts: Sequence[RunTask]) -> Iterator[dict[str, Any]]:
+                return run_local(ts, k)
+
+    progress = Progress(len(plan.tasks), skipped, stream)
+    if skipped:
+        stream.write(f"sweep: {skipped} of {len(plan.tasks)} runs already done in {out}\n")
+    failed = 0
+    try:
+        with open(out / RUNS_FILE, "a", encoding="utf-8") as log:
+            for row in executor(todo):
+                log.write(json.dumps(row, allow_nan=False, default=_json_default) + "\n")
+                log.flush()
+                rows[row["run_id"]] = row
+                ok = row["status"] == "ok"
+                failed += 0 if ok else 1
+                progress.update(ok)
+        progress.finish()
+    finally:
+        write_table(out, plan, rows)
+    return {"total": len(plan.tasks), "skipped": skipped, "ran": progress.fresh, "failed": failed}
+
+
+def _json_default(v: Any) -> Any:
+    if isinstance(v, np.generic):
+        return v.item()
+    raise TypeError(f"not JSON: {type(v).__name__}")

@@ -1,0 +1,325 @@
+"""``delayfleet sweep``: the grid, local and Dask workers, resumption, the table, the report."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import pytest
+import tomli_w
+from typer.testing import CliRunner
+
+from delayfleet.analysis.report import analyze_log
+from delayfleet.analysis.sweep import (
+    PointSummary,
+    delay_margins,
+    format_sweep_report,
+    summarize,
+    wilson_interval,
+)
+from delayfleet.errors import ScenarioError
+from delayfleet.launch.cli import app
+from delayfleet.launch.sweep import (
+    CSV_FILE,
+    PARQUET_FILE,
+    RUNS_FILE,
+    SweepError,
+    parse_grid,
+    plan_sweep,
+    read_results,
+    run_local,
+    run_one,
+    run_sweep,
+    split_values,
+)
+from tests.conftest import triangle_data
+
+runner = CliRunner()
+
+
+@pytest.fixture
+def tri(tmp_path: Path) -> str:
+    """A three-robot scenario file, 1 s runs, delays U[0, 60] ms drawn per seed."""
+    data = triangle_data()
+    data["netem"] = {"default": {"delay_ms": {"uniform": [0.0, 60.0]}}}
+    path = tmp_path / "tri.toml"
+    path.write_text(tomli_w.dumps(data), encoding="utf-8")
+    return str(path)
+
+
+# ----------------------------------------------------------------------------- the grid
+
+
+@pytest.mark.parametrize(
+    ("text", "values"),
+    [
+        ("0.5,1,2", ["0.5", "1", "2"]),
+        ("none, qp2", ["none", "qp2"]),
+        ("[0, 1],[2, 3]", ["[0, 1]", "[2, 3]"]),
+        ("{ uniform = [0, 10] },5", ["{ uniform = [0, 10] }", "5"]),
+        ('"a,b",c', ['"a,b"', "c"]),
+    ],
+)
+def test_grid_values_split_at_top_level_commas_only(text: str, values: list[str]) -> None:
+    assert split_values(text) == values
+
+
+@pytest.mark.parametrize(
+    ("spec", "message"),
+    [
+        (["netem.scale"], "KEY=V1,V2"),
+        (["netem.scale=1,,2"], "no empty value"),
+        (["run.seed=1,2"], "--seeds"),
+        (["netem.scale=1,1"], "repeats"),
+        (["netem.scale=1", "netem.scale=2"], "twice"),
+    ],
+)
+def test_bad_grids_are_refused(spec: list[str], message: str) -> None:
+    with pytest.raises(SweepError, match=message):
+        parse_grid(spec)
+
+
+def test_every_point_and_seed_is_validated_before_anything_runs(tri: str) -> None:
+    plan = plan_sweep(tri, ["control.passivity=none,dtcbf", "netem.scale=0,2"], 3)
+    assert len(plan.tasks) == 12
+    assert len({t.run_id for t in plan.tasks}) == 12
+    assert [t.seed for t in plan.tasks[:3]] == [0, 1, 2]
+    assert plan.tasks[3].grid == {"control.passivity": "none", "netem.scale": "2"}
+    with pytest.raises(ScenarioError, match=r"control\.rate_hz"):
+        plan_sweep(tri, ["control.rate_hz=50,abc"], 1)
+    with pytest.raises(SweepError, match="no effect"):
+        plan_sweep(tri, ["netem.scale=1,1.0"], 1)
+
+
+# ----------------------------------------------------------------------------- Wilson
+
+
+@pytest.mark.parametrize(
+    ("k", "n", "lo", "hi"),
+    [  # textbook values of the 95 % Wilson score interval
+        (0, 10, 0.0, 0.2775),
+        (1, 10, 0.0179, 0.4042),
+        (5, 10, 0.2366, 0.7634),
+        (10, 10, 0.7225, 1.0),
+        (81, 263, 0.2553, 0.3662),
+    ],
+)
+def test_wilson_interval_matches_known_values(k: int, n: int, lo: float, hi: float) -> None:
+    got = wilson_interval(k, n)
+    assert got == pytest.approx((lo, hi), abs=5e-5)
+
+
+def test_wilson_interval_without_runs_and_with_bad_counts() -> None:
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+    with pytest.raises(ValueError):
+        wilson_interval(3, 2)
+
+
+# ----------------------------------------------------------------------------- the report
+
+
+def _row(passivity: str, scale: str, converged: bool, **extra: Any) -> dict[str, Any]:
+    return {
+        "grid.control.passivity": passivity,
+        "grid.netem.scale": scale,
+        "status": extra.pop("status", "ok"),
+        "converged": converged,
+        "diverged": extra.pop("diverged", False),
+        "bound_held": extra.pop("bound_held", True),
+        "time_to_converge_s": extra.pop("ttc", 10.0 if converged else None),
+        "energy_excess_max": extra.pop("excess", -1e-7),
+    }
+
+
+def test_summary_counts_intervals_medians_and_failures() -> None:
+    axes = ["control.passivity", "netem.scale"]
+    rows = [
+        _row("qp2", "1", True, ttc=10.0, excess=0.3, bound_held=False),
+        _row("qp2", "1", True, ttc=20.0, excess=0.1, bound_held=False),
+        _row("qp2", "1", False, diverged=True, excess=5.0, bound_held=False),
+        _row("qp2", "1", True, ttc=12.0, excess=-1.0),
+        _row("qp2", "1", False, status="failed"),
+    ]
+    (p,) = summarize(axes, rows)
+    assert (p.runs, p.failed, p.converged, p.diverged, p.kept_bound) == (4, 1, 3, 1, 1)
+    assert p.p_converge == 0.75 and p.p_converge_ci == wilson_interval(3, 4)
+    assert p.p_diverge_ci == wilson_interval(1, 4)
+    assert p.median_time_to_converge_s == 12.0
+    assert p.energy_excess_median == pytest.approx(0.2) and p.energy_excess_max == 5.0
+    assert p.share_kept_bound == 0.25
+
+
+def _points(curves: dict[str, list[float]], scales: list[str]) -> list[PointSummary]:
+    rows = []
+    for f, ps in curves.items():
+        for s, p in zip(scales, ps, strict=True):
+            k = round(10 * p)
+            rows += [_row(f, s, True)] * k + [_row(f, s, False)] * (10 - k)
+    return summarize(["control.passivity", "netem.scale"], rows)
+
+
+def test_delay_margin_is_the_largest_scale_up_to_which_convergence_stays_high() -> None:
+    scales = ["0.5", "1", "1.5", "2"]
+    points = _points(
+        {"a": [1.0, 0.9, 0.6, 0.9], "b": [0.8, 1.0, 1.0, 1.0], "c": [1.0, 1.0, 1.0, 1.0]},
+        scales,
+    )
+    margins = {m.series: m for m in delay_margins(["control.passivity", "netem.scale"], points)}
+    assert margins["a"].margin == 1.0 and margins["a"].first_below == (1.5, 0.6)
+    assert margins["b"].margin is None  # below the level at the smallest scale already
+    assert margins["c"].margin == 2.0 and not margins["c"].reached
+    text = format_sweep_report(["control.passivity", "netem.scale"], points)
+    assert "a: 1 (P(converge) = 0.60 at 1.5)" in text
+    assert "c: >= 2 (never below 0.9 in the grid)" in text
+    assert delay_margins(["control.passivity"], points[:1]) == []
+
+
+# ----------------------------------------------------------------------------- end to end
+
+
+def test_a_run_without_a_recorder_gives_the_analysis_of_its_full_log(
+    tri: str, tmp_path: Path
+) -> None:
+    plan = plan_sweep(tri, ["control.passivity=qp2"], 1, logs_dir=tmp_path / "logs")
+    row = run_one(plan.tasks[0])
+    bare = run_one(type(plan.tasks[0])(**{**plan.tasks[0].__dict__, "log_path": None}))
+    assert row["status"] == "ok", row["error"]
+    report = analyze_log(row["log"])
+    for key in (
+        "converged",
+        "diverged",
+        "time_to_converge_s",
+        "final_rms_error_m",
+        "tail_max_abs_error_m",
+    ):
+        assert row[key] == report["formation"][key] == bare[key], key
+    for key in ("energy_excess_max", "bound_held", "robots_violating", "first_violation_s"):
+        assert row[key] == report["passivity"][key] == bare[key], key
+    links = [r for r in report["links"] if r["delivered"]]
+    weighted = sum(r["measured_mean_ms"] * r["delivered"] for r in links)
+    mean = weighted / sum(r["delivered"] for r in links)
+    assert row["mean_link_delay_ms"] == pytest.approx(mean, rel=1e-9)
+    assert bare["log"] == "" and json.loads(bare["scenario"])["run"]["seed"] == 0
+
+
+def test_local_sweep_end_to_end_then_resumed_after_an_interruption(
+    tri: str, tmp_path: Path
+) -> None:
+    out = tmp_path / "sweep"
+    plan = plan_sweep(tri, ["control.passivity=none,dtcbf", "netem.scale=0.5,2"], 2)
+    log = tmp_path / "progress.txt"
+    with open(log, "w") as stream:
+        first = run_sweep(plan, out, workers=2, stream=stream, limit=3)  # interrupted after 3
+    assert first == {"total": 8, "skipped": 0, "ran": 3, "failed": 0}
+    assert "sweep: 3/8 done, 0 failed" in log.read_text()
+    with open(out / RUNS_FILE, "a") as f:
+        f.write('{"run_id": "cut sho')  # the line an interrupt cut
+    done_before = {r["run_id"] for r in read_results(out)[1]}
+    calls: list[str] = []
+
+    def counting(tasks: Any) -> Any:
+        calls.extend(t.run_id for t in tasks)
+        return run_local(tasks, 2)
+
+    with open(log, "w") as stream:
+        second = run_sweep(plan, out, stream=stream, executor=counting)
+    assert second == {"total": 8, "skipped": 3, "ran": 5, "failed": 0}
+    assert not done_before & set(calls) and len(calls) == 5
+    axes, rows = read_results(out)
+    assert axes == ["control.passivity", "netem.scale"]
+    assert [r["run_id"] for r in rows] == [t.run_id for t in plan.tasks]
+    assert all(r["status"] == "ok" for r in rows)
+    # every row carries its resolved scenario: the grid values and the seed are in it
+    for r in rows:
+        sc = json.loads(r["scenario"])
+        assert sc["control"]["passivity"] == r["grid.control.passivity"]
+        assert sc["netem"]["scale"] == float(r["grid.netem.scale"])
+        assert sc["run"]["seed"] == r["seed"]
+    pq = pytest.importorskip("pyarrow.parquet")
+    table = pq.read_table(out / PARQUET_FILE).to_pylist()
+    assert [r["run_id"] for r in table] == [r["run_id"] for r in rows]
+    assert [r["converged"] for r in table] == [r["converged"] for r in rows]
+    # another sweep in the same folder is refused
+    with pytest.raises(SweepError, match="another sweep"):
+        run_sweep(plan_sweep(tri, ["control.passivity=none"], 2), out)
+
+
+def test_a_failed_run_is_a_row_and_is_retried_on_resume(tri: str, tmp_path: Path) -> None:
+    plan = plan_sweep(tri, ["netem.scale=1"], 2)
+    broken = [type(t)(**{**t.__dict__, "scenario_toml": "not toml ["}) for t in plan.tasks[:1]]
+    row = run_one(broken[0])
+    assert row["status"] == "failed" and "ScenarioError" in row["error"]
+    out = tmp_path / "s"
+
+    def once(tasks: Any) -> Any:
+        return iter([row, *run_local(tasks[1:], 1)])
+
+    with open(tmp_path / "p.txt", "w") as stream:
+        assert run_sweep(plan, out, stream=stream, executor=once)["failed"] == 1
+        assert run_sweep(plan, out, stream=stream, workers=1) == {
+            "total": 2,
+            "skipped": 1,
+            "ran": 1,
+            "failed": 0,
+        }
+
+
+def test_a_sweep_on_a_dask_local_cluster(tri: str, tmp_path: Path) -> None:
+    distributed = pytest.importorskip("dask.distributed")
+    plan = plan_sweep(tri, ["control.passivity=none,dtcbf"], 2)
+    with distributed.LocalCluster(
+        n_workers=1,
+        threads_per_worker=2,
+        processes=True,
+        host="127.0.0.1",
+        dashboard_address=None,
+    ) as cluster:
+        assert cluster.scheduler_address.startswith("tcp://127.0.0.1:")
+        with open(tmp_path / "p.txt", "w") as stream:
+            counts = run_sweep(
+                plan, tmp_path / "s", scheduler=cluster.scheduler_address, stream=stream
+            )
+    assert counts == {"total": 4, "skipped": 0, "ran": 4, "failed": 0}
+    _, rows = read_results(tmp_path / "s")
+    local = [run_one(t) for t in plan.tasks]
+    for r, expect in zip(rows, local, strict=True):  # deterministic wherever it ran
+        assert r["run_id"] == expect["run_id"]
+        assert r["final_rms_error_m"] == pytest.approx(expect["final_rms_error_m"], rel=1e-12)
+
+
+def test_sweep_and_sweep_report_commands(tri: str, tmp_path: Path) -> None:
+    out = tmp_path / "cli"
+    res = runner.invoke(
+        app,
+        [
+            "sweep",
+            tri,
+            "--grid",
+            "control.passivity=none,dtcbf",
+            "--grid",
+            "netem.scale=0.5,1",
+            "--seeds",
+            "1",
+            "--workers",
+            "2",
+            "--out",
+            str(out),
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    assert "delay margin" in res.output and (out / CSV_FILE).exists()
+    for name in ("delay_margin.png", "heatmap.png"):
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    res = runner.invoke(app, ["sweep-report", str(out), "--json", "--no-plots"])
+    assert res.exit_code == 0, res.output
+    report = json.loads(res.output)
+    assert report["points"][0]["values"] == {
+        "control.passivity": "none",
+        "netem.scale": "0.5",
+    }
+    assert all(p["runs"] == 1 for p in report["points"])
+    assert not math.isnan(report["points"][0]["p_converge_ci"][1])
+    bad = runner.invoke(app, ["sweep-report", str(tmp_path / "nothing")])
+    assert bad.exit_code == 2 and "no sweep results" in bad.output
