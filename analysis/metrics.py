@@ -20,10 +20,12 @@ __all__ = [
     "CHANGE_EPS",
     "CONVERGED_TOLERANCE_M",
     "FAILURE_STATUSES",
+    "RECOVERY_TOLERANCE_M",
     "SETTLE_FRACTION",
     "TAIL_FRACTION",
     "Distribution",
     "EnergyMetrics",
+    "EventWindow",
     "FormationMetrics",
     "QpMetrics",
     "changed_fraction",
@@ -32,6 +34,7 @@ __all__ = [
     "edge_lengths",
     "energy_excess",
     "energy_metrics",
+    "event_window",
     "formation_metrics",
     "intervention",
     "qp_metrics",
@@ -329,3 +332,70 @@ def changed_fraction(
             changed += int(np.count_nonzero((intervention(ut, uh) > eps) | (sg > eps)))
         ticks += int(ut.shape[0])
     return changed / ticks if ticks else None
+
+
+# --------------------------------------------------------------------------- network events
+
+RECOVERY_TOLERANCE_M = 1e-3
+"""Recovered: max |e_ij| back within this of its value when the event began [m]."""
+
+
+@dataclass(frozen=True)
+class EventWindow:
+    """The formation around one scripted network event (max |e_ij| over the edges).
+
+    Attributes
+    ----------
+    at_s, end_s: the event's span [s].
+    error_at_start_m: max |e_ij| at the last record before the event [m].
+    before_max_m: max over the span of equal length before it [m].
+    during_max_m: max over the event [m].
+    after_max_m: max over the span of equal length after it [m].
+    time_to_recover_s: from the event's end until max |e_ij| is first back within
+        :data:`RECOVERY_TOLERANCE_M` of ``error_at_start_m`` (0 if it never left; None
+        if not within the run) [s].
+    """
+
+    at_s: float
+    end_s: float
+    error_at_start_m: float | None
+    before_max_m: float | None
+    during_max_m: float | None
+    after_max_m: float | None
+    time_to_recover_s: float | None
+
+
+def event_window(
+    t: F64, err_max: F64, at_s: float, duration_s: float, tol_m: float = RECOVERY_TOLERANCE_M
+) -> EventWindow:
+    """The formation before, during and after an event.
+
+    Parameters
+    ----------
+    t: (T,) record times [s]; err_max: (T,) max |e_ij| over the edges per record [m].
+    at_s, duration_s: the event's span [s].
+    """
+    end = at_s + duration_s
+
+    def peak(lo: float, hi: float) -> float | None:
+        return _nanmax(err_max[(t >= lo) & (t < hi)])
+
+    before_idx = np.flatnonzero(t < at_s)
+    start = float(err_max[before_idx[-1]]) if before_idx.size else None
+    if start is not None and not math.isfinite(start):
+        start = None
+    ttr: float | None = None
+    if start is not None:
+        with np.errstate(invalid="ignore"):
+            back = np.flatnonzero((t >= end) & (err_max <= start + tol_m))
+        if back.size:
+            ttr = max(0.0, float(t[back[0]]) - end)
+    return EventWindow(
+        at_s,
+        end,
+        start,
+        peak(at_s - duration_s, at_s),
+        peak(at_s, end),
+        peak(end, end + duration_s),
+        ttr,
+    )

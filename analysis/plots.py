@@ -23,7 +23,8 @@ import numpy as np
 
 from delayfleet.analysis import metrics as M
 from delayfleet.analysis.reader import LogData
-from delayfleet.analysis.report import edges_of
+from delayfleet.analysis.report import edges_of, scenario_of
+from delayfleet.errors import DelayfleetError
 
 __all__ = ["PLOT_NAMES", "write_plots"]
 
@@ -54,6 +55,25 @@ def _robot_legend(fig: Any, log: LogData) -> None:
         fig.legend(fontsize=7, loc="outside right upper")
 
 
+def _event_spans(log: LogData) -> list[tuple[float, float, str]]:
+    """(start, end [s], what) of every scripted network event of the log's scenario."""
+    try:
+        sc = scenario_of(log)
+    except DelayfleetError:
+        return []
+    return [(e.at_s, e.at_s + e.duration_s, e.describe()) for e in sc.netem.events]
+
+
+def _shade(ax: Any, spans: list[tuple[float, float, str]]) -> None:
+    """Shade each network event's span (labelled once, in the legend if there is one)."""
+    for k, (a, b, what) in enumerate(spans):
+        ax.axvspan(
+            a, b, color="tab:red", alpha=0.12, lw=0, label=f"network: {what}" if k < 3 else None
+        )
+    if spans and ax.get_legend() is not None:
+        ax.legend(fontsize="small", loc="best")
+
+
 def write_plots(log: LogData, out_dir: str | Path) -> list[Path]:
     """Write the figures of ``log`` into ``out_dir`` (created); return the PNG paths.
 
@@ -76,7 +96,12 @@ def write_plots(log: LogData, out_dir: str | Path) -> list[Path]:
     i, j, d = edges_of(log.scenario)
     paths: list[Path] = []
 
+    spans = _event_spans(log)
+
     def save(fig: Any, name: str) -> None:
+        if name != "trajectories":  # every other figure has time on its x axis
+            for ax in fig.axes:
+                _shade(ax, spans)
         path = out / f"{name}.png"
         fig.savefig(path, dpi=_DPI)
         paths.append(path)

@@ -25,6 +25,10 @@ is always present; a value is null when the log cannot tell, e.g. timing in a si
     messages   invalid, invalid_by_role, commands
     stats      {role: last counters} | null (run logs: ticks, missed_ticks, late_steps, ...)
     events     counts{kind: n}, faults[...]
+    network_events  [{what, at_s, duration_s, end_s, links, sent, lost, error_at_start_m,
+               before_max_m, during_max_m, after_max_m, time_to_recover_s}]: each scripted
+               [[netem.event]], messages sent on its links during it (null without link
+               events) and max |e_ij| before / during / after it
 
 Units are in the key names (``_m``, ``_s``, ``_ms``, ``_us``); energies are J/kg.
 """
@@ -329,6 +333,35 @@ def _messages(log: LogData) -> dict[str, Any]:
     }
 
 
+def _network_events(log: LogData, sc: Scenario, err_max: M.F64) -> list[dict[str, Any]]:
+    out = []
+    links = sc.formation.directed_links()
+    ev = log.link_events
+    for e in sc.netem.events:
+        hit = [k for k in links if e.hits(*k)]
+        win = M.event_window(log.truth.t, err_max, e.at_s, e.duration_s)
+        sent = lost = None
+        if ev is not None:
+            t_sent = (ev.sent_ns - float(log.info.get("t0_ns") or 0)) * 1e-9
+            on = np.zeros(ev.src.shape, dtype=bool)
+            for a, b in hit:
+                on |= (ev.src == a) & (ev.dst == b)
+            during = on & (t_sent >= e.at_s) & (t_sent < e.at_s + e.duration_s)
+            sent = int(np.count_nonzero(during))
+            lost = int(np.count_nonzero(during & ev.lost))
+        out.append(
+            {
+                "what": e.describe(),
+                "duration_s": e.duration_s,
+                "links": len(hit),
+                "sent": sent,
+                "lost": lost,
+                **asdict(win),
+            }
+        )
+    return out
+
+
 def analyze(log: LogData) -> Report:
     """The report of a log that has been read (pure: no I/O). See the module docstring."""
     sc = scenario_of(log)
@@ -336,6 +369,9 @@ def analyze(log: LogData) -> Report:
     events, diverged_detail = _events(log)
     i, j, d = edges_of(sc)
     form = M.formation_metrics(truth.t, truth.z, i, j, d, diverged_detail is not None)
+    err = M.edge_errors(truth.z, i, j, d)
+    with np.errstate(invalid="ignore"):
+        err_max = np.max(np.abs(err), axis=1) if err.size else np.zeros(truth.t.shape)
     h0 = sc.control.h0
     h0f = float(h0)
     energy0 = truth.energy[0] if truth.t.size else np.zeros(truth.robots)
@@ -368,6 +404,7 @@ def analyze(log: LogData) -> Report:
         "messages": _messages(log),
         "stats": log.stats or None,
         "events": events,
+        "network_events": _network_events(log, sc, err_max),
     }
     out: Report = _plain(report)
     return out
@@ -519,4 +556,13 @@ def format_summary(report: Report) -> str:
         lines.append(f"  messages   invalid (dropped) {msg['invalid']}")
     counts = ", ".join(f"{k} {v}" for k, v in ev["counts"].items()) or "none"
     lines.append(f"  events     {counts}")
+    for ne in report.get("network_events") or []:
+        lost = "" if ne["sent"] is None else f", {ne['lost']} of {ne['sent']} messages lost"
+        rec = ne["time_to_recover_s"]
+        lines.append(
+            f"  network    {ne['at_s']:g}-{ne['end_s']:g} s {ne['what']} ({ne['links']} links{lost}); "
+            f"max |e| before {_mm(ne['before_max_m'])}, during {_mm(ne['during_max_m'])}, "
+            f"after {_mm(ne['after_max_m'])}; "
+            + ("not recovered" if rec is None else f"recovered {rec:.2f} s after")
+        )
     return "\n".join(lines)

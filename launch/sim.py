@@ -102,6 +102,7 @@ def simulate(
         recorder.write_run_info(sc, "sim", t0)
     world = WorldNode(sc, bus, keys, t0, recorder)
     relay = RelayNode(sc, bus, keys)
+    relay.t0_ns = t0  # scripted network events are placed from t0
     # without a recorder nobody reads the diagnostics records: they are not built (the
     # deliveries still reach the world's link tally)
     agents = [AgentNode(sc, i, bus, keys, t0, diagnostics=recorder is not None) for i in range(n)]

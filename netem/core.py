@@ -43,6 +43,11 @@ class RelayCore(Generic[P]):
         self.events: list[LinkEvent] = []
         self.released = 0
 
+    def begin(self, t0_ns: int) -> None:
+        """The run's t0 [ns]: every link places its scripted events relative to it."""
+        for model in self.links.values():
+            model.begin(t0_ns)
+
     def offer(self, src: int, sent_ns: int, payload: P) -> None:
         """Robot ``src`` sent ``payload`` stamped ``sent_ns``: schedule it on each link."""
         for dst, model in self._by_src.get(src, ()):

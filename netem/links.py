@@ -10,6 +10,13 @@ Per directed link src -> dst (a message from robot ``src`` to robot ``dst``):
   message so the k-th message of a link always sees the same draws;
 - ``netem.scale``: the base delay and every jitter draw are multiplied by it (after the
   draws, so the same seed gives the same links at every scale, only stretched);
+- scripted events (``[[netem.event]]``, :class:`~delayfleet.scenario.NetemEvent`): a
+  message whose sender stamp falls in [t0 + at_s, t0 + at_s + duration_s) on a link the
+  event hits gets its added delay and an extra U[0, jitter_ms] draw, may be lost (loss)
+  or is lost (partition); the event draws come from their own stream
+  ``SeedSequence([seed, STREAM_LINK_EVENTS, src, dst])``, so a scenario with events
+  gives every other message the draws it has without them. Events need the run's t0
+  (:meth:`LinkModel.begin`); before it they are not applied;
 - ordering: ``fifo`` never releases a message before an earlier one of the same link
   (its release is pushed back to the previous release), ``any`` lets them overtake.
 
@@ -25,7 +32,14 @@ from typing import Generic, TypeVar
 
 import numpy as np
 
-from delayfleet.scenario import STREAM_LINK_BASE, STREAM_LINK_MESSAGES, LinkSpec, Scenario
+from delayfleet.scenario import (
+    STREAM_LINK_BASE,
+    STREAM_LINK_EVENTS,
+    STREAM_LINK_MESSAGES,
+    LinkSpec,
+    NetemEvent,
+    Scenario,
+)
 
 __all__ = ["DelayLine", "LinkModel", "LinkTally", "Scheduled", "build_links"]
 
@@ -76,9 +90,27 @@ def _clamped_normal_extra_ms(base_ms: float, scale_ms: float) -> float:
 class LinkModel:
     """One directed link: base delay, jitter, loss and ordering."""
 
-    def __init__(self, spec: LinkSpec, seed: int, src: int, dst: int, scale: float = 1.0) -> None:
-        """``scale``: ``netem.scale``, multiplying the base delay and each jitter draw."""
+    def __init__(
+        self,
+        spec: LinkSpec,
+        seed: int,
+        src: int,
+        dst: int,
+        scale: float = 1.0,
+        events: tuple[NetemEvent, ...] = (),
+    ) -> None:
+        """``scale``: ``netem.scale``, multiplying the base delay and each jitter draw;
+        ``events``: the scripted events of the scenario (those that hit this link act)."""
         self.spec = spec
+        self.events = tuple(
+            (round(e.at_s * 1e9), round((e.at_s + e.duration_s) * 1e9), e)
+            for e in events
+            if e.hits(src, dst)
+        )  # (start, end) [ns after t0], event
+        self._event_rng = np.random.default_rng(
+            np.random.SeedSequence([seed, STREAM_LINK_EVENTS, src, dst])
+        )
+        self.t0_ns: int | None = None
         self.src = src
         self.dst = dst
         self.scale = scale
@@ -122,12 +154,39 @@ class LinkModel:
             return float(self._rng.exponential(j.scale_ms))
         return float(j.scale_ms * self._rng.pareto(j.shape))  # Lomax: heavy tail, >= 0
 
+    def begin(self, t0_ns: int) -> None:
+        """The run's t0 [ns]: scripted events are placed relative to it."""
+        self.t0_ns = t0_ns
+
+    def _event_effect(self, sent_ns: int) -> tuple[bool, int]:
+        """(lost, added delay [ns]) of the events active at ``sent_ns``."""
+        if self.t0_ns is None:
+            return False, 0
+        rel = sent_ns - self.t0_ns
+        lost = False
+        added = 0
+        for start, end, e in self.events:
+            if not start <= rel < end:
+                continue
+            lost = lost or e.partition
+            if e.loss > 0.0:
+                lost = float(self._event_rng.random()) < e.loss or lost
+            extra = e.delay_ms
+            if e.jitter_ms > 0.0:
+                extra += float(self._event_rng.uniform(0.0, e.jitter_ms))
+            added += round(extra * 1e6)
+        return lost, added
+
     def schedule(self, sent_ns: int) -> Scheduled:
         """Decide the fate of the next message on this link, sent at ``sent_ns``."""
         seq = self._seq
         self._seq += 1
         lost = float(self._rng.random()) < self.spec.loss
         delay_ns = max(0, self.base_delay_ns + round(self.scale * self._jitter_ms() * 1e6))
+        if self.events:
+            event_lost, added_ns = self._event_effect(sent_ns)
+            lost = lost or event_lost
+            delay_ns += added_ns
         if lost:
             return Scheduled(seq, sent_ns, None)
         release = sent_ns + delay_ns
@@ -141,7 +200,7 @@ def build_links(scenario: Scenario) -> dict[tuple[int, int], LinkModel]:
     """A seeded LinkModel for every directed link (src, dst) of the formation graph."""
     seed = scenario.run.seed
     return {
-        (src, dst): LinkModel(spec, seed, src, dst, scenario.netem.scale)
+        (src, dst): LinkModel(spec, seed, src, dst, scenario.netem.scale, scenario.netem.events)
         for (src, dst), spec in sorted(scenario.netem.links.items())
     }
 

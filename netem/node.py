@@ -50,7 +50,7 @@ class RelayNode:
         window is :attr:`t0_ns` once the shell sets it."""
         self.shard = shard
         self.core: RelayCore[Any] = RelayCore(shard_links(scenario, shard, shards))
-        self.t0_ns = 0  # the run's t0, for the stamp window (0: not known yet)
+        self._t0_ns = 0  # the run's t0, for the stamp window (0: not known yet)
         # implausible states are dropped by the fleet's decoder (delayfleet.plausibility):
         # the relay never forwards them
         plaus = Plausibility.for_scenario(scenario)
@@ -72,6 +72,18 @@ class RelayNode:
         }
         self.events = bus.publisher(keys.netem_events(shard), record=True)
         self.next_batch_ns: int | None = None
+
+    @property
+    def t0_ns(self) -> int:
+        """The run's t0 [ns] (0: not known yet)."""
+        return self._t0_ns
+
+    @t0_ns.setter
+    def t0_ns(self, t0_ns: int) -> None:
+        """Set by the driver at the start: the stamp window's lower end, and the instant
+        the scripted network events are placed from."""
+        self._t0_ns = t0_ns
+        self.core.begin(t0_ns)
 
     def take_states(self) -> None:
         """Offer every state that arrived to the core."""

@@ -35,6 +35,7 @@ from delayfleet.scenario.model import (
     Key,
     LinkSpec,
     NetemConfig,
+    NetemEvent,
     Passivity,
     RandomStart,
     choices,
@@ -59,6 +60,7 @@ def _all_keys() -> list[tuple[str, Key, Any]]:
         out += [(f"{section}.{n}", s, t) for n, s, t in key_fields(cls)]
     out += [(f"start.random.{n}", s, t) for n, s, t in key_fields(RandomStart)]
     out += [(f"netem.{n}", s, t) for n, s, t in key_fields(NetemConfig)]
+    out += [(f"netem.event.{n}", s, t) for n, s, t in key_fields(NetemEvent)]
     out += [(f"netem.default.{n}", s, t) for n, s, t in key_fields(LinkSpec)]
     out += [(f"netem.default.jitter.{n}", s, t) for n, s, t in key_fields(JitterSpec)]
     return out
@@ -390,7 +392,8 @@ def test_validate_prints_small_arrays_inline(name: str) -> None:
     # never a lone number on a line; a formation point is a line at most
     assert not [ln for ln in lines if re.fullmatch(r"\s*-?[\d.e+-]+,?", ln)]
     assert "velocities = [[0.0, 0.0]," in result.stdout
-    assert len(lines) < 90
+    events = result.stdout.count("[[netem.event]]")  # eight keys a table
+    assert len(lines) < 90 + 9 * events
     assert parse_scenario(tomllib.loads(result.stdout)) == load_scenario(name)
 
 

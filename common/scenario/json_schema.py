@@ -19,6 +19,7 @@ from delayfleet.scenario.model import (
     Key,
     LinkSpec,
     NetemConfig,
+    NetemEvent,
     RandomStart,
     StartConfig,
     choices,
@@ -96,6 +97,13 @@ def _link(*, override: bool) -> dict[str, Any]:
     return out
 
 
+def _event() -> dict[str, Any]:
+    out = _object(NetemEvent)
+    out["description"] = (NetemEvent.__doc__ or "").split("\n\n")[0].replace("\n", " ")
+    out["not"] = {"required": ["links", "robot"]}
+    return out
+
+
 def scenario_json_schema() -> dict[str, Any]:
     """The JSON Schema of a scenario file (a plain dict, ready for ``json.dumps``)."""
     props: dict[str, Any] = {
@@ -118,6 +126,7 @@ def scenario_json_schema() -> dict[str, Any]:
             **netem["properties"],
             "default": _link(override=False),
             "link": {"type": "array", "items": _link(override=True)},
+            "event": {"type": "array", "items": _event()},
         },
     }
     # the order of the file: run, robot, formation, start, control, world, netem

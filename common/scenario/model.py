@@ -37,6 +37,7 @@ __all__ = [
     "PASSIVITY_MODES",
     "SCHEMA_VERSION",
     "STREAM_LINK_BASE",
+    "STREAM_LINK_EVENTS",
     "STREAM_LINK_MESSAGES",
     "STREAM_START",
     "ControlConfig",
@@ -47,6 +48,7 @@ __all__ = [
     "Key",
     "LinkSpec",
     "NetemConfig",
+    "NetemEvent",
     "RandomStart",
     "RobotConfig",
     "RunConfig",
@@ -78,6 +80,7 @@ JITTER_DISTS: tuple[str, ...] = get_args(JitterDist)
 STREAM_START = 1
 STREAM_LINK_BASE = 2
 STREAM_LINK_MESSAGES = 3
+STREAM_LINK_EVENTS = 4  # the draws of scripted events (their loss and jitter)
 
 # Bounds of the structured keys (the scalar keys carry theirs in their field).
 MAX_ROBOTS = 1000
@@ -555,6 +558,68 @@ class LinkSpec:
 
 SCALE_MAX = 100.0  # the largest netem.scale
 
+_LINK_PAIR = {"type": "array", "prefixItems": [_ROBOT_ID, _ROBOT_ID], "minItems": 2, "maxItems": 2}
+
+
+@dataclass(frozen=True, kw_only=True)
+class NetemEvent:
+    """A scripted network event: for every message *sent* in [at_s, at_s + duration_s)
+    on the links it hits, added delay, extra jitter, loss, or a partition.
+
+    Overlapping events combine: added delays and jitters add up (one draw per event),
+    losses are independent (a message survives only if it survives every event), and a
+    partition loses everything. Scripted amounts are not multiplied by ``netem.scale``.
+    """
+
+    at_s: float = key(lo=0.0, hi=1e6, unit="s", doc="start, seconds after t0 (by sender stamp)")
+    duration_s: float = key(lo=0.0, lo_open=True, hi=1e6, unit="s", doc="how long it lasts")
+    delay_ms: float = key(
+        0.0, lo=0.0, hi=DELAY_MAX_MS, unit="ms", doc="added to the delay of every message"
+    )
+    jitter_ms: float = key(
+        0.0, lo=0.0, hi=DELAY_MAX_MS, unit="ms", doc="extra delay U[0, jitter_ms] per message"
+    )
+    loss: float = key(0.0, lo=0.0, hi=1.0, doc="Bernoulli loss per message, on top of the link's")
+    partition: bool = key(False, doc="every message is lost")
+    links: tuple[tuple[int, int], ...] | None = structured(
+        {"oneOf": [{"const": "all"}, {"type": "array", "items": _LINK_PAIR, "minItems": 1}]},
+        default=None,
+        doc='"all" (the default) or [[from, to], ...]: directed links of the graph',
+    )  # None: every link
+    robot: int | None = structured(
+        _ROBOT_ID, default=None, doc="every link to or from this robot (instead of `links`)"
+    )
+
+    def hits(self, src: int, dst: int) -> bool:
+        """Whether the event acts on the directed link src -> dst."""
+        if self.robot is not None:
+            return self.robot in (src, dst)
+        return self.links is None or (src, dst) in self.links
+
+    def describe(self) -> str:
+        """What it does, in words ("partition", "+200 ms delay, loss 0.5")."""
+        parts = ["partition"] if self.partition else []
+        if self.delay_ms:
+            parts.append(f"+{self.delay_ms:g} ms delay")
+        if self.jitter_ms:
+            parts.append(f"+U[0, {self.jitter_ms:g}] ms jitter")
+        if self.loss:
+            parts.append(f"loss {self.loss:g}")
+        what = ", ".join(parts)
+        if self.robot is not None:
+            return f"{what} of robot {self.robot}"
+        if self.links is None:
+            return f"{what} on every link"
+        return f"{what} on {', '.join(f'{a}->{b}' for a, b in self.links)}"
+
+    def to_toml(self) -> dict[str, Any]:
+        out = scalar_values(self)
+        if self.robot is not None:
+            out["robot"] = self.robot
+        elif self.links is not None:
+            out["links"] = [list(p) for p in self.links]
+        return out
+
 
 @dataclass(frozen=True, kw_only=True)
 class NetemConfig:
@@ -571,6 +636,7 @@ class NetemConfig:
     links: Mapping[tuple[int, int], LinkSpec] = field(
         default_factory=dict
     )  # resolved spec of every directed link
+    events: tuple[NetemEvent, ...] = ()  # the [[netem.event]] tables, in file order
 
 
 # the TOML tables of a scenario whose scalar keys are declared by one class
@@ -614,6 +680,8 @@ class Scenario:
         }
         if links:
             netem["link"] = links
+        if self.netem.events:
+            netem["event"] = [e.to_toml() for e in self.netem.events]
         return {
             "schema": SCHEMA_VERSION,
             "run": scalar_values(self.run),

@@ -35,6 +35,7 @@ from delayfleet.scenario.model import (
     JitterSpec,
     LinkSpec,
     NetemConfig,
+    NetemEvent,
     RandomStart,
     RobotConfig,
     RunConfig,
@@ -448,10 +449,93 @@ def _read_netem(t: Table, formation: FormationConfig, n: int | None) -> NetemCon
             overrides.append(
                 (src, dst, {k2: v for k2, v in entry.items() if k2 not in ("from", "to")})
             )
+    events = _read_events(t, graph_links, n)
     t.finish()
     return NetemConfig(
-        **_or_defaults(NetemConfig, v), default=default, overrides=tuple(overrides), links=links
+        **_or_defaults(NetemConfig, v),
+        default=default,
+        overrides=tuple(overrides),
+        links=links,
+        events=tuple(events),
     )
+
+
+def _read_events(t: Table, graph_links: set[tuple[int, int]], n: int | None) -> list[NetemEvent]:
+    """The ``[[netem.event]]`` tables (see :class:`NetemEvent`)."""
+    raw = t.raw("event")
+    if raw is MISSING:
+        return []
+    if not isinstance(raw, list):
+        t.error("event", f"must be an array of tables ([[netem.event]]), got {typename(raw)}")
+        return []
+    out: list[NetemEvent] = []
+    for k, entry in enumerate(raw):
+        path = t.key(f"event[{k}]")
+        if not isinstance(entry, Mapping):
+            t.issues.append(Issue(path, f"must be a table, got {typename(entry)}"))
+            continue
+        et = Table(entry, path, t.issues)
+        before = len(t.issues)
+        v = et.fields(NetemEvent)
+        robot = _event_robot(et, n)
+        links = _event_links(et, graph_links, n)
+        if et.has("robot") and et.has("links"):
+            et.error("links", "give either links or robot, not both")
+        et.finish()
+        if len(t.issues) > before:
+            continue
+        ev = NetemEvent(**v, links=links, robot=robot)
+        if not (ev.partition or ev.delay_ms or ev.jitter_ms or ev.loss):
+            t.issues.append(
+                Issue(path, "does nothing: give delay_ms, jitter_ms, loss or partition = true")
+            )
+            continue
+        out.append(ev)
+    return out
+
+
+def _event_robot(t: Table, n: int | None) -> int | None:
+    if not t.has("robot"):
+        return None
+    rid = _robot_id(t, "robot")
+    if rid is not None and n is not None and rid >= n:
+        t.error("robot", f"names robot {rid}, but there are {n} robots")
+        return None
+    return rid
+
+
+def _event_links(
+    t: Table, graph_links: set[tuple[int, int]], n: int | None
+) -> tuple[tuple[int, int], ...] | None:
+    raw = t.raw("links")
+    if raw is MISSING or raw == "all":
+        return None
+    if not isinstance(raw, list) or not raw:
+        t.error("links", f'must be "all" or a non-empty array of [from, to], got {raw!r}')
+        return None
+    out: list[tuple[int, int]] = []
+    for k, pair in enumerate(raw):
+        where = t.key(f"links[{k}]")
+        if (
+            not isinstance(pair, list)
+            or len(pair) != 2
+            or not all(isinstance(v, int) and not isinstance(v, bool) for v in pair)
+        ):
+            t.issues.append(Issue(where, f"must be [from, to] robot ids, got {pair!r}"))
+            continue
+        link = (int(pair[0]), int(pair[1]))
+        if n is not None and link not in graph_links:
+            t.issues.append(
+                Issue(
+                    where, f"{link[0]} -> {link[1]} is not a directed link of the formation graph"
+                )
+            )
+            continue
+        if link in out:
+            t.issues.append(Issue(where, f"repeats the link {link[0]} -> {link[1]}"))
+            continue
+        out.append(link)
+    return tuple(out)
 
 
 def _robot_id(t: Table, name: str) -> int | None:

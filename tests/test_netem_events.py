@@ -1,0 +1,218 @@
+"""Scripted network events (``[[netem.event]]``): validation, the link models and relay
+core (the code the simulator and the fleet's relay share), the simulator, the analysis."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from delayfleet.analysis.metrics import event_window
+from delayfleet.analysis.report import analyze_log, format_summary
+from delayfleet.launch.sim import simulate
+from delayfleet.netem.core import RelayCore
+from delayfleet.netem.links import build_links
+from delayfleet.scenario import load_scenario, parse_scenario
+from delayfleet.world.recorder import Recorder
+from tests.conftest import issue_map, issues_of, triangle_data
+
+T0 = 1_000_000_000_000  # an arbitrary t0 [ns]
+MS = 1_000_000
+
+
+def _with_events(*events: dict[str, Any], delay_ms: float = 40.0) -> dict[str, Any]:
+    data = triangle_data()
+    data["netem"] = {"default": {"delay_ms": delay_ms}, "event": list(events)}
+    return data
+
+
+def _relay(*events: dict[str, Any], delay_ms: float = 40.0) -> RelayCore[str]:
+    core: RelayCore[str] = RelayCore(
+        build_links(parse_scenario(_with_events(*events, delay_ms=delay_ms)))
+    )
+    core.begin(T0)
+    return core
+
+
+def _send_every_10ms(core: RelayCore[str], until_ms: int) -> None:
+    for k in range(until_ms // 10):
+        core.offer(0, T0 + k * 10 * MS, f"m{k}")
+
+
+def test_a_partition_loses_every_message_sent_during_it_and_nothing_else() -> None:
+    core = _relay({"at_s": 0.1, "duration_s": 0.05, "robot": 0, "partition": True})
+    _send_every_10ms(core, 300)
+    core.due(T0 + 10**10)
+    events = core.take_events()
+    for src, dst, _seq, sent, sched, _rel in events:
+        during = T0 + 100 * MS <= sent < T0 + 150 * MS
+        assert (sched is None) == during, (src, dst, sent)
+    assert sum(e[4] is None for e in events) == 2 * 5  # two links out of robot 0, 5 messages
+
+
+def test_added_delay_and_jitter_only_inside_the_span_and_only_on_the_links_hit() -> None:
+    core = _relay(
+        {"at_s": 0.1, "duration_s": 0.1, "links": [[0, 1]], "delay_ms": 200.0, "jitter_ms": 5.0},
+        delay_ms=40.0,
+    )
+    _send_every_10ms(core, 400)
+    core.due(T0 + 10**10)
+    for src, dst, _seq, sent, sched, _rel in core.take_events():
+        delay = (sched - sent) / MS
+        during = T0 + 100 * MS <= sent < T0 + 200 * MS
+        if (src, dst) == (0, 1) and during:
+            assert 240.0 <= delay <= 245.0
+        elif (src, dst) == (0, 2) or sent < T0 + 100 * MS:
+            assert delay == 40.0
+        else:  # fifo: after the event, 0 -> 1 drains behind the delayed messages
+            assert delay >= 40.0
+
+
+def test_event_loss_is_bernoulli_and_overlaps_combine() -> None:
+    core = _relay(
+        {"at_s": 0.0, "duration_s": 100.0, "loss": 0.5},
+        {"at_s": 0.0, "duration_s": 100.0, "loss": 0.5, "delay_ms": 10.0},
+        {"at_s": 0.0, "duration_s": 100.0, "delay_ms": 5.0},
+    )
+    _send_every_10ms(core, 40_000)
+    core.due(T0 + 10**12)
+    events = core.take_events()
+    lost = np.array([e[4] is None for e in events])
+    assert lost.mean() == pytest.approx(0.75, abs=0.02)  # 1 - (1 - 0.5)^2
+    delays = {(e[4] - e[3]) / MS for e in events if e[4] is not None}
+    assert min(delays) == 55.0  # the added delays add up: 40 + 10 + 5
+
+
+def test_events_leave_every_other_message_its_draws() -> None:
+    base = triangle_data()
+    base["netem"] = {
+        "default": {
+            "delay_ms": 40.0,
+            "jitter": {"dist": "uniform", "scale_ms": 20.0},
+            "loss": 0.2,
+            "order": "any",
+        }
+    }
+    with_ev = {
+        **base,
+        "netem": {
+            **base["netem"],
+            "event": [{"at_s": 0.1, "duration_s": 0.1, "loss": 0.9, "jitter_ms": 3.0}],
+        },
+    }
+    a = build_links(parse_scenario(base))[(0, 1)]
+    b = build_links(parse_scenario(with_ev))[(0, 1)]
+    b.begin(T0)
+    for k in range(100):
+        sent = T0 + k * 10 * MS
+        fa, fb = a.schedule(sent), b.schedule(sent)
+        if not T0 + 100 * MS <= sent < T0 + 200 * MS:
+            assert fa == fb
+
+
+def test_events_wait_for_t0() -> None:
+    core: RelayCore[str] = RelayCore(
+        build_links(
+            parse_scenario(_with_events({"at_s": 0.0, "duration_s": 1.0, "partition": True}))
+        )
+    )
+    core.offer(0, T0, "before t0 is known")
+    assert core.pending == 2
+
+
+@pytest.mark.parametrize(
+    ("event", "path", "text"),
+    [
+        ({"at_s": 1.0, "duration_s": 1.0}, "netem.event[0]", "does nothing"),
+        ({"duration_s": 1.0, "partition": True}, "netem.event[0].at_s", "required"),
+        (
+            {"at_s": 1.0, "duration_s": 0.0, "partition": True},
+            "netem.event[0].duration_s",
+            "(0, 1000000]",
+        ),
+        ({"at_s": 1.0, "duration_s": 1.0, "loss": 1.5}, "netem.event[0].loss", "[0, 1]"),
+        (
+            {"at_s": 1.0, "duration_s": 1.0, "partition": True, "robot": 3},
+            "netem.event[0].robot",
+            "3 robots",
+        ),
+        (
+            {"at_s": 1.0, "duration_s": 1.0, "partition": True, "robot": 1, "links": [[0, 1]]},
+            "netem.event[0].links",
+            "not both",
+        ),
+        (
+            {"at_s": 1.0, "duration_s": 1.0, "partition": True, "links": [[0, 0]]},
+            "netem.event[0].links[0]",
+            "not a directed link",
+        ),
+        (
+            {"at_s": 1.0, "duration_s": 1.0, "partition": True, "links": "some"},
+            "netem.event[0].links",
+            '"all"',
+        ),
+        (
+            {"at_s": 1.0, "duration_s": 1.0, "partition": True, "kind": "x"},
+            "netem.event[0].kind",
+            "unknown key",
+        ),
+    ],
+)
+def test_bad_events_are_reported_with_their_key(
+    event: dict[str, Any], path: str, text: str
+) -> None:
+    assert text in issue_map(issues_of(_with_events(event)))[path]
+
+
+def test_events_round_trip_through_the_resolved_toml() -> None:
+    sc = parse_scenario(
+        _with_events(
+            {"at_s": 0.2, "duration_s": 0.3, "links": [[1, 0]], "delay_ms": 50.0},
+            {"at_s": 0.5, "duration_s": 0.1, "robot": 2, "partition": True},
+        )
+    )
+    from delayfleet.scenario import read_toml
+
+    assert parse_scenario(read_toml(sc.to_toml(), "x")) == sc
+    assert [e.describe() for e in sc.netem.events] == [
+        "+50 ms delay on 1->0",
+        "partition of robot 2",
+    ]
+
+
+def test_event_window_before_during_after_and_recovery() -> None:
+    t = np.arange(0.0, 10.0, 0.5)
+    err = np.where((t >= 4.0) & (t < 7.0), 0.05, 0.01)  # disturbed from 4 to 7 s
+    w = event_window(t, err, at_s=4.0, duration_s=2.0)
+    assert (w.error_at_start_m, w.before_max_m, w.during_max_m) == (0.01, 0.01, 0.05)
+    assert w.after_max_m == 0.05 and w.time_to_recover_s == 1.0  # back at 7 s, the end is 6 s
+    never = event_window(t, np.where(t >= 4.0, 0.05, 0.01), 4.0, 2.0)
+    assert never.time_to_recover_s is None
+
+
+def test_the_simulator_honours_a_partition_and_the_analysis_lists_it(tmp_path: Path) -> None:
+    sc = load_scenario(
+        "partition",
+        [
+            "run.duration_s=4",
+            "netem.event=[{at_s = 1.0, duration_s = 1.5, robot = 2, partition = true}, {at_s = 2.5, duration_s = 1.0, links = [[0, 1]], delay_ms = 300.0}]",
+            "control.solver=closed_form",
+        ],
+    )
+    path = tmp_path / "p.mcap"
+    with Recorder(path) as rec:
+        simulate(sc, rec)
+    report = analyze_log(path)
+    part, slow = report["network_events"]
+    assert part["links"] == 10 and part["sent"] == 10 * 75 and part["lost"] == part["sent"]
+    assert slow["links"] == 1 and slow["lost"] == 0 and slow["sent"] == 50
+    assert part["during_max_m"] is not None and part["end_s"] == 2.5
+    # the added delay shows in the measured link delays
+    link01 = next(r for r in report["links"] if (r["from"], r["to"]) == (0, 1))
+    assert link01["measured_p99_ms"] == pytest.approx(420.0, abs=1.0)  # 120 ms + 300 ms
+    assert (
+        "network    1-2.5 s partition of robot 2 (10 links, 750 of 750 messages lost)"
+        in format_summary(report)
+    )
