@@ -60,6 +60,7 @@ def test_added_delay_and_jitter_only_inside_the_span_and_only_on_the_links_hit()
     _send_every_10ms(core, 400)
     core.due(T0 + 10**10)
     for src, dst, _seq, sent, sched, _rel in core.take_events():
+        assert sched is not None  # no loss here
         delay = (sched - sent) / MS
         during = T0 + 100 * MS <= sent < T0 + 200 * MS
         if (src, dst) == (0, 1) and during:
