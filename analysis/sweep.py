@@ -273,8 +273,12 @@ def write_sweep_plots(
     x_axis = _x_axis(axes, points)
     if x_axis is not None:
         fig, ax = plt.subplots(figsize=(7, 4.5))
-        for label, pts in _series(points, x_axis).items():
-            xs = [x for x, p in pts if p.p_converge is not None]
+        series = _series(points, x_axis)
+        all_x = [x for pts in series.values() for x, _ in pts]
+        step = 0.008 * ((max(all_x) - min(all_x)) or 1.0)  # side by side, not on top
+        for k, (label, pts) in enumerate(series.items()):
+            dodge = (k - (len(series) - 1) / 2) * step
+            xs = [x + dodge for x, p in pts if p.p_converge is not None]
             ps = [p.p_converge for _, p in pts if p.p_converge is not None]
             lo = [p.p_converge - p.p_converge_ci[0] for _, p in pts if p.p_converge is not None]
             hi = [p.p_converge_ci[1] - p.p_converge for _, p in pts if p.p_converge is not None]
