@@ -80,7 +80,9 @@ def test_robots_on_another_host_over_mutual_tls(
     no_orphans.append(run_id)
     endpoint = f"tls/{HOST_A}:{free_port()}"
     out = tmp_path / "two-hosts.mcap"
-    common = ["--set", "run.duration_s=6", "--set", "control.passivity=qp2"]
+    # a gain 20 times lower than the hexagon's: a machine starved of CPU (odometry ages of
+    # ~100 ms) cannot drive it away, so the run is about the hosts, not the controller
+    common = ["--set", "run.duration_s=6", "--set", "formation.gain=0.05"]
     cmd = [sys.executable, "-m", "delayfleet.launch", "run", "hexagon", *common]
     cmd += ["--out", str(out), "--run-id", run_id, "--listen", endpoint, "--tls", str(certs)]
     for i in REMOTE:

@@ -278,7 +278,12 @@ def test_an_insecure_run_lets_a_forged_command_reach_the_world(
     port = free_port()
     run_id = new_run_id()
     keys = Keys(run_id)
-    sc = short("hexagon", "run.duration_s=4", "control.passivity=speed_clip")
+    sc = short(
+        "hexagon",
+        "run.duration_s=4",
+        "control.passivity=speed_clip",
+        "control.predict_state=true",  # bounded even with late odometry (tests/test_science.py)
+    )
     fleet = Fleet(
         sc, tmp_path / "open.mcap", listen=f"tcp/127.0.0.1:{port}", run_id=run_id, insecure=True
     )
