@@ -23,11 +23,17 @@ in step)::
     timing     tick_late_ms{mean, p50, p99, max} | null, missed_ticks | null,
                odom_age_ms{mean, p50, p99, max} | null
     links      [{from, to, configured_mean_ms, measured_mean_ms, measured_p50_ms,
-                 measured_p99_ms, sent, delivered, lost, offered, unforwarded, source}]
+                 measured_p99_ms, expected_mean_ms, expected_p50_ms, expected_p99_ms,
+                 realized_mean_ms, emulation_error_ms, sent, delivered, lost, offered,
+                 unforwarded, source}]
+               (expected_*: the delays the link's model alone gives, FIFO push-back and the
+               zero clamp included; realized: release - sender stamp at the relay;
+               emulation_error_ms: measured mean - expected mean, null on links that
+               scripted events hit)
                (offered: states the sender published, one per tick; unforwarded: offered
                but never taken by the relay, e.g. after it died; sent >= delivered + lost)
     link_summary  source, count, sent, delivered, lost, offered, unforwarded,
-               max_abs_mean_error_ms
+               max_abs_mean_error_ms, max_abs_emulation_error_ms
     netem      messages, lost, release_error_ms{...} | null (run logs with /netem/events)
     clocks     roles[{role, offset_ms, rtt_ms}], max_abs_offset_ms, max_offset_role,
                max_rtt_ms, warn_above_ms, warning | null (run logs: each role's clock
@@ -58,6 +64,7 @@ from delayfleet.analysis import metrics as M
 from delayfleet.analysis.reader import LogData, read_log
 from delayfleet.channels import RUN_INFO
 from delayfleet.errors import LogError, ScenarioError
+from delayfleet.netem.links import LinkModel, build_links
 from delayfleet.scenario import Scenario, parse_scenario
 
 __all__ = [
@@ -241,7 +248,30 @@ def _timing(log: LogData) -> dict[str, Any]:
     }
 
 
-def _links(log: LogData) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+def _model_delays(sc: Scenario | None, link: tuple[int, int], messages: int | None) -> M.F64 | None:
+    """The delays [ms] the link's model alone gives this run's messages: the same seeded
+    draws, one message per control period, FIFO push-back and the zero clamp included
+    (netem.links.LinkModel.expected_delays_ms); None without a scenario that parses."""
+    if sc is None:
+        return None
+    model = _link_models(sc).get(link)
+    if model is None:
+        return None
+    return model.expected_delays_ms(sc.control.period_ns, max(1, min(messages or 4000, 100_000)))
+
+
+_LINK_MODELS: dict[str, dict[tuple[int, int], LinkModel]] = {}
+
+
+def _link_models(sc: Scenario) -> dict[tuple[int, int], LinkModel]:
+    key = sc.digest()
+    if key not in _LINK_MODELS:
+        _LINK_MODELS.clear()
+        _LINK_MODELS[key] = build_links(sc)
+    return _LINK_MODELS[key]
+
+
+def _links(log: LogData, sc: Scenario | None = None) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     configured: dict[tuple[int, int], dict[str, Any]] = {}
     for link in log.info.get("links") or []:
         if isinstance(link, dict) and isinstance(link.get("from"), int):
@@ -252,6 +282,9 @@ def _links(log: LogData) -> tuple[list[dict[str, Any]], dict[str, Any]]:
             stats[(link["from"], link["to"])] = link
     keys = sorted(set(configured) | set(stats))
     ev = log.link_events
+    evented = {
+        (i, j) for i, j in keys if sc is not None and any(e.hits(i, j) for e in sc.netem.events)
+    }
     rows: list[dict[str, Any]] = []
     for src, dst in keys:
         cfg = configured.get((src, dst), {})
@@ -263,11 +296,31 @@ def _links(log: LogData) -> tuple[list[dict[str, Any]], dict[str, Any]]:
             "measured_mean_ms": None,
             "measured_p50_ms": None,
             "measured_p99_ms": None,
+            "expected_mean_ms": None,
+            "expected_p50_ms": None,
+            "expected_p99_ms": None,
+            "realized_mean_ms": None,
+            "emulation_error_ms": None,
             "sent": st.get("sent"),
             "delivered": st.get("delivered"),
             "lost": st.get("lost"),
             "source": None,
         }
+        model = _model_delays(sc, (src, dst), st.get("sent"))
+        if model is not None and isinstance(st.get("delivered"), int) and model.size > 1:
+            # those still in flight at the end were never measured: in FIFO order the
+            # delivered messages are the first ones sent
+            model = model[: max(1, st["delivered"])]
+        if model is not None and model.size:
+            row.update(
+                expected_mean_ms=float(np.mean(model)),
+                expected_p50_ms=float(np.percentile(model, 50)),
+                expected_p99_ms=float(np.percentile(model, 99)),
+            )
+        if ev is not None:  # what the relay did: release - sender stamp of each message
+            m = (ev.src == src) & (ev.dst == dst) & np.isfinite(ev.released_ns)
+            if np.any(m):
+                row["realized_mean_ms"] = float(np.mean(ev.released_ns[m] - ev.sent_ns[m]) * 1e-6)
         dl = log.deliveries.get(dst)
         if dl is not None:
             dist = M.distribution(dl.delay_ms[dl.src == src])
@@ -305,6 +358,14 @@ def _links(log: LogData) -> tuple[list[dict[str, Any]], dict[str, Any]]:
             row["sent"] = max(row["sent"], done)
             if offered is not None:
                 row["unforwarded"] = max(0, offered - row["sent"])
+        # the emulation's error: measured against what the model itself gives (not
+        # judged on links that scripted events hit: their extra delay is the events')
+        if (
+            isinstance(row["measured_mean_ms"], float)
+            and isinstance(row["expected_mean_ms"], float)
+            and (src, dst) not in evented
+        ):
+            row["emulation_error_ms"] = row["measured_mean_ms"] - row["expected_mean_ms"]
         rows.append(row)
 
     def total(key: str) -> int | None:
@@ -316,6 +377,7 @@ def _links(log: LogData) -> tuple[list[dict[str, Any]], dict[str, Any]]:
         for r in rows
         if isinstance(r["measured_mean_ms"], float) and isinstance(r["configured_mean_ms"], float)
     ]
+    emu = [abs(r["emulation_error_ms"]) for r in rows if isinstance(r["emulation_error_ms"], float)]
     sources = sorted({r["source"] for r in rows if r["source"]})
     summary = {
         "source": "+".join(sources) if sources else None,
@@ -326,6 +388,7 @@ def _links(log: LogData) -> tuple[list[dict[str, Any]], dict[str, Any]]:
         "offered": total("offered"),
         "unforwarded": total("unforwarded"),
         "max_abs_mean_error_ms": max(errs) if errs else None,
+        "max_abs_emulation_error_ms": max(emu) if emu else None,
     }
     return rows, summary
 
@@ -431,7 +494,7 @@ def analyze(log: LogData) -> Report:
     qp = M.qp_metrics(
         [dg.status for dg in log.diag.values()], [dg.solve_time_us for dg in log.diag.values()]
     )
-    links, link_summary = _links(log)
+    links, link_summary = _links(log, sc)
     report: Report = {
         "log": log.source,
         "recovered": log.recovered,
@@ -611,6 +674,15 @@ def format_summary(report: Report) -> str:
             f"worst link |measured - configured| {_num(ls['max_abs_mean_error_ms'], '.2f', ' ms')}"
             f"{lost}"
         )
+        exp = [r["expected_mean_ms"] for r in report["links"] if r["expected_mean_ms"] is not None]
+        if exp and conf and abs(float(np.mean(exp)) - float(np.mean(conf))) > 0.05:
+            # the model itself delays more than its configured mean (FIFO push-back behind
+            # earlier messages, the clamp at zero): say so, and judge the emulation on it
+            lines.append(
+                f"             the model alone gives a mean of {float(np.mean(exp)):.1f} ms "
+                "(FIFO queueing, the clamp at zero); worst link |measured - model| "
+                f"{_num(ls['max_abs_emulation_error_ms'], '.2f', ' ms')}"
+            )
     if tim["tick_late_ms"] is not None or tim["missed_ticks"] is not None:
         late = tim["tick_late_ms"] or {}
         lines.append(

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 from typing import Generic, TypeVar
 
 import numpy as np
+from numpy.typing import NDArray
 
 from delayfleet.scenario import (
     STREAM_LINK_BASE,
@@ -102,6 +103,7 @@ class LinkModel:
         """``scale``: ``netem.scale``, multiplying the base delay and each jitter draw;
         ``events``: the scripted events of the scenario (those that hit this link act)."""
         self.spec = spec
+        self._seed = seed
         self.events = tuple(
             (round(e.at_s * 1e9), round((e.at_s + e.duration_s) * 1e9), e)
             for e in events
@@ -153,6 +155,27 @@ class LinkModel:
         if j.dist == "exponential":
             return float(self._rng.exponential(j.scale_ms))
         return float(j.scale_ms * self._rng.pareto(j.shape))  # Lomax: heavy tail, >= 0
+
+    def expected_delays_ms(self, period_ns: int, messages: int = 4000) -> NDArray[np.float64]:
+        """Delays [ms] the delivered ones of ``messages`` messages get under this link's
+        model alone, including what the model itself causes: the clamp of the total at
+        zero and, with FIFO order, the push-back behind an earlier message still in flight
+        (heavy jitter). Drawn by a twin of this link (same spec, seed and scale, so the
+        same draws as a run's first ``messages`` messages; its own state, this one's is
+        left alone) sending one message every ``period_ns`` (the sender's tick), without
+        scripted events. A constant delay needs no draws. What an emulation adds on top
+        (transport, a late relay) is what the analysis reports as its error."""
+        j = self.spec.jitter
+        if j.dist == "none" or j.scale_ms == 0.0:
+            return np.full(1, self.base_delay_ms)
+        twin = LinkModel(self.spec, self._seed, self.src, self.dst, self.scale)
+        out = []
+        for k in range(messages):
+            sent = k * period_ns
+            release = twin.schedule(sent).release_ns
+            if release is not None:
+                out.append((release - sent) * 1e-6)
+        return np.asarray(out, dtype=np.float64)
 
     def begin(self, t0_ns: int) -> None:
         """The run's t0 [ns]: scripted events are placed relative to it."""

@@ -395,3 +395,57 @@ def test_clamped_normal_jitter_mean_for_small_and_zero_scales() -> None:
     assert half.mean_delay_ms == pytest.approx(0.5 / math.sqrt(2.0 * math.pi), rel=1e-12)
     none = LinkModel(spec(2.0, "normal", 0.0), 0, 0, 1)
     assert none.mean_delay_ms == 2.0
+
+
+def test_expected_delays_are_the_models_own_fifo_and_clamp_included() -> None:
+    period = 20_000_000  # one message per 20 ms tick
+    base = DelaySpec("fixed", (10.0,))
+    # no jitter: one constant delay, no draws
+    const = LinkModel(LinkSpec(base, JitterSpec("none", 0.0, 2.0), 0.0, "fifo"), 1, 0, 1)
+    assert const.expected_delays_ms(period).tolist() == [10.0]
+    # uniform jitter, any order: the analytic mean b + s/2 (no push-back)
+    uni = LinkModel(LinkSpec(base, JitterSpec("uniform", 40.0, 2.0), 0.0, "any"), 1, 0, 1)
+    d = uni.expected_delays_ms(period, 20_000)
+    assert d.mean() == pytest.approx(uni.mean_delay_ms, abs=0.5)  # 40 / sqrt(12 * 20000) ~ 0.08
+    # heavy jitter in FIFO order: a message waits behind an earlier, slower one, so the
+    # model alone delays more than its configured mean (the analysis used to report this
+    # as an emulation error)
+    spec = LinkSpec(base, JitterSpec("exponential", 60.0, 2.0), 0.0, "fifo")
+    fifo = LinkModel(spec, 3, 2, 5)
+    d = fifo.expected_delays_ms(period, 5000)
+    assert d.mean() > fifo.mean_delay_ms + 10.0
+    assert np.all(np.diff(np.arange(d.size) * 20.0 + d) >= -1e-9)  # released in order
+    # the twin draws what the link itself draws for the same messages, and leaves it alone
+    live = LinkModel(spec, 3, 2, 5)
+    got = []
+    for k in range(200):
+        r = live.schedule(k * period).release_ns
+        assert r is not None
+        got.append((r - k * period) * 1e-6)
+    assert fifo.expected_delays_ms(period, 200) == pytest.approx(got, abs=1e-9)
+    assert fifo.schedule(0).release_ns == LinkModel(spec, 3, 2, 5).schedule(0).release_ns
+
+
+def test_the_analysis_judges_the_emulation_against_the_model_not_its_configured_mean() -> None:
+    from delayfleet.analysis.reader import read_stream
+    from delayfleet.analysis.report import analyze
+    from tests.conftest import run_recorded
+
+    sc = hexagon(
+        "run.duration_s=6",
+        "netem.default.jitter.dist=pareto",
+        "netem.default.jitter.scale_ms=20",
+        "netem.default.jitter.shape=2.5",
+    )
+    _, data = run_recorded(sc)
+    import io
+
+    report = analyze(read_stream(io.BytesIO(data)))
+    ls = report["link_summary"]
+    # heavy-tailed jitter in FIFO order: measured - configured is the model's own queueing
+    assert ls["max_abs_mean_error_ms"] > 5.0
+    # the simulator emulates exactly: measured = what the model gives, to the rounding
+    assert ls["max_abs_emulation_error_ms"] < 1e-6
+    row = report["links"][0]
+    assert row["expected_mean_ms"] > row["configured_mean_ms"]
+    assert row["expected_p99_ms"] >= row["expected_p50_ms"]

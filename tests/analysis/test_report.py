@@ -228,6 +228,13 @@ def test_link_stats_are_used_when_there_are_no_deliveries() -> None:
         "offered": 10,  # robot 0's diagnostics: ticks 0..9, one state each
         "unforwarded": 0,
         "source": "link_stats",
+        # from the log's own scenario (no delay on the triangle's links; the link_stats
+        # this test wrote claim 10 ms configured): the model gives exactly 0
+        "expected_mean_ms": 0.0,
+        "expected_p50_ms": 0.0,
+        "expected_p99_ms": 0.0,
+        "realized_mean_ms": None,  # no relay events in this log
+        "emulation_error_ms": 11.0,
     }
     assert r["link_summary"]["max_abs_mean_error_ms"] == pytest.approx(1.0)
 
