@@ -1,9 +1,10 @@
-"""Figures of one log as PNG files (matplotlib, Agg backend chosen when plotting).
+"""Figures of one log as PNG (or PDF, SVG) files (matplotlib, Agg backend chosen when
+plotting). Colours: tab10 / tab20 up to 20 robots or edges, evenly spaced hues beyond.
 
 :func:`write_plots` writes, into a folder:
 
 - ``edges.png``: every edge length |z_i - z_j| [m] over time with the desired d_ij
-  dashed (the paper's Fig. 2 / 3a);
+  dashed (the paper's Fig. 2 / 3a), and beneath it each edge's error on a log scale;
 - ``budget.png``: the passivity budget h_i [J/kg] of every robot (Fig. 3b);
 - ``intervention.png``: |u_t - u_hat| [m/s^2] of every robot, log scale (Fig. 3c);
 - ``energy.png``: H_i peak - H_i(t0) - h0 [J/kg] with the bound 0 (above 0: violated);
@@ -27,7 +28,7 @@ from delayfleet.analysis.report import edges_of, scenario_of
 from delayfleet.errors import DelayfleetError
 from delayfleet.outputs import prepare_dir
 
-__all__ = ["PLOT_NAMES", "write_plots"]
+__all__ = ["PLOT_FORMATS", "PLOT_NAMES", "write_plots"]
 
 PLOT_NAMES = ("edges", "budget", "intervention", "energy", "trajectories")
 _DPI = 110
@@ -45,10 +46,15 @@ def _title(log: LogData, what: str) -> str:
 
 
 def _colours(n: int) -> list[Any]:
+    """n colours that can be told apart: tab10 / tab20 up to 20, beyond that n evenly
+    spaced hues of a perceptually ordered map (no colour is ever repeated)."""
     import matplotlib
 
-    cmap = matplotlib.colormaps["tab10" if n <= 10 else "tab20"]
-    return [cmap(k % cmap.N) for k in range(n)]
+    if n <= 20:
+        cmap = matplotlib.colormaps["tab10" if n <= 10 else "tab20"]
+        return [cmap(k) for k in range(n)]
+    cmap = matplotlib.colormaps["turbo"]
+    return [cmap(0.05 + 0.9 * k / (n - 1)) for k in range(n)]
 
 
 def _robot_legend(fig: Any, log: LogData) -> None:
@@ -75,18 +81,27 @@ def _shade(ax: Any, spans: list[tuple[float, float, str]]) -> None:
         ax.legend(fontsize="small", loc="best")
 
 
-def write_plots(log: LogData, out_dir: str | Path) -> list[Path]:
-    """Write the figures of ``log`` into ``out_dir`` (created); return the PNG paths.
+PLOT_FORMATS = ("png", "pdf", "svg")
+
+
+def write_plots(
+    log: LogData, out_dir: str | Path, *, fmt: str = "png", dpi: int = _DPI
+) -> list[Path]:
+    """Write the figures of ``log`` into ``out_dir`` (created); return their paths.
 
     Parameters
     ----------
     log: a log read by :func:`delayfleet.analysis.reader.read_log`.
     out_dir: destination folder (created); existing files of the same names are replaced.
+    fmt: png, pdf or svg (the vector formats for papers).
+    dpi: dots per inch of the PNG (and of any raster part of a PDF or SVG).
 
     Raises
     ------
     OutputError: ``out_dir`` is a file, or cannot be made or written.
     """
+    if fmt not in PLOT_FORMATS:
+        raise ValueError(f"plot format {fmt!r}: one of {', '.join(PLOT_FORMATS)}")
     import matplotlib
 
     matplotlib.use("Agg", force=True)
@@ -106,18 +121,32 @@ def write_plots(log: LogData, out_dir: str | Path) -> list[Path]:
         if name != "trajectories":  # every other figure has time on its x axis
             for ax in fig.axes:
                 _shade(ax, spans)
-        path = out / f"{name}.png"
-        fig.savefig(path, dpi=_DPI)
+        path = out / f"{name}.{fmt}"
+        fig.savefig(path, dpi=dpi)
         paths.append(path)
 
-    # edges: lengths with the desired lengths dashed
-    fig = Figure(figsize=(8, 4.5), layout="constrained")
-    ax = fig.add_subplot()
+    # edges: lengths with the desired lengths dashed, and beneath them the errors
+    # ||z_i - z_j| - d_ij| on a log scale (convergence is exponential: a straight line)
+    fig = Figure(figsize=(8, 6.5), layout="constrained")
+    ax, err_ax = fig.subplots(2, 1, sharex=True, height_ratios=(3, 2))
     if d.size:
         lengths = M.edge_lengths(truth.z, i, j)
         ecol = _colours(d.size)
         for k in range(d.size):
             ax.plot(t, lengths[:, k], lw=1.0, color=ecol[k], label=f"{i[k]}-{j[k]}")
+            err = np.abs(lengths[:, k] - d[k])
+            err_ax.plot(t, np.where(err > 0, err, np.nan), lw=0.8, color=ecol[k])
+        if np.any(np.isfinite(lengths)):
+            err_ax.set_yscale("log")
+        err_ax.axhline(0.01, color="black", ls=":", lw=0.9)  # the convergence threshold
+        err_ax.text(
+            0.005,
+            0.01,
+            " 1 cm (converged below)",
+            transform=err_ax.get_yaxis_transform(),
+            fontsize=7,
+            va="bottom",
+        )
         for dk in np.unique(np.round(d, 6)):
             ax.axhline(float(dk), color="black", ls="--", lw=0.9)
         if d.size <= 30:
@@ -133,10 +162,12 @@ def write_plots(log: LogData, out_dir: str | Path) -> list[Path]:
         if top > 20.0 * float(d.max()):  # a diverged run: keep the interesting part visible
             top = float(np.percentile(finite, 95.0))
         ax.set_ylim(0.0, 1.05 * max(top, float(d.max())))
-    ax.set_xlabel("time t [s]")
+    err_ax.set_xlabel("time t [s]")
     ax.set_ylabel("edge length |z_i - z_j| [m]")
-    ax.set_title(_title(log, "Edge lengths"))
+    err_ax.set_ylabel("| |z_i - z_j| - d_ij | [m]")
+    ax.set_title(_title(log, "Edge lengths and errors"))
     ax.grid(alpha=0.3)
+    err_ax.grid(alpha=0.3, which="both")
     save(fig, "edges")
 
     # budget h_i

@@ -228,6 +228,15 @@ def analyze_cmd(
         Path | None,
         typer.Option("--plots", help="Write PNG figures (edges, budget, intervention, ...) here."),
     ] = None,
+    plots_format: Annotated[
+        str,
+        typer.Option(
+            "--plots-format", help="Figure file format: png, pdf or svg (vector, for papers)."
+        ),
+    ] = "png",
+    dpi: Annotated[
+        int, typer.Option("--dpi", min=30, max=1200, help="Resolution of PNG figures.")
+    ] = 110,
 ) -> None:
     """Analyse one log: formation error, energy bound, filter and QP, links, timing.
 
@@ -238,6 +247,11 @@ def analyze_cmd(
     from delayfleet.analysis.report import analyze, format_summary, report_json
 
     with errors_to_exit():
+        from delayfleet.analysis.plots import PLOT_FORMATS
+        from delayfleet.errors import OutputError
+
+        if plots_format not in PLOT_FORMATS:
+            raise OutputError(f"--plots-format {plots_format!r}: one of {', '.join(PLOT_FORMATS)}")
         if plots is not None:  # a bad folder is said before the work, not after it
             from delayfleet.outputs import prepare_dir
 
@@ -249,9 +263,11 @@ def analyze_cmd(
         if plots is not None:
             from delayfleet.analysis.plots import write_plots
 
-            paths = write_plots(data, plots)
+            paths = write_plots(data, plots, fmt=plots_format, dpi=dpi)
             report["plots"] = [str(p) for p in paths]
-            err.print(f"plots: {len(paths)} PNG files in {plots}", highlight=False)
+            err.print(
+                f"plots: {len(paths)} {plots_format.upper()} files in {plots}", highlight=False
+            )
         if json_:
             typer.echo(report_json(report))
         else:

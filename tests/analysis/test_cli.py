@@ -116,6 +116,41 @@ def test_analyze_plots_writes_non_empty_pngs(sim_logs: dict[str, Path], tmp_path
         assert img[..., :3].std() > 0.05  # not a blank canvas
 
 
+def test_analyze_plots_in_vector_formats_and_at_a_chosen_dpi(
+    sim_logs: dict[str, Path], tmp_path: Path
+) -> None:
+    import xml.etree.ElementTree as ET
+
+    import matplotlib.image
+
+    svg = tmp_path / "svg"
+    r = analyze_json(str(sim_logs["qp2"]), "--plots", str(svg), "--plots-format", "svg")
+    assert sorted(Path(p).name for p in r["plots"]) == [
+        f"{n}.svg" for n in ("budget", "edges", "energy", "intervention", "trajectories")
+    ]
+    for p in svg.iterdir():
+        assert ET.parse(p).getroot().tag.endswith("svg")
+    pdf = tmp_path / "pdf"
+    analyze_json(str(sim_logs["qp2"]), "--plots", str(pdf), "--plots-format", "pdf")
+    assert all(p.read_bytes()[:5] == b"%PDF-" for p in pdf.iterdir())
+    sizes = {}
+    for dpi in (50, 100):
+        out = tmp_path / f"dpi{dpi}"
+        analyze_json(str(sim_logs["qp2"]), "--plots", str(out), "--dpi", str(dpi))
+        sizes[dpi] = matplotlib.image.imread(out / "edges.png").shape[1]
+    assert sizes[100] == pytest.approx(2 * sizes[50], abs=2)  # the width follows the dpi
+    bad = runner.invoke(app, ["analyze", str(sim_logs["qp2"]), "--plots-format", "gif"])
+    assert bad.exit_code == 2 and "one of png, pdf, svg" in bad.output
+
+
+def test_many_edges_get_colours_that_never_repeat() -> None:
+    from delayfleet.analysis.plots import _colours
+
+    for n in (6, 15, 20, 66):
+        cols = _colours(n)
+        assert len({tuple(round(c, 3) for c in col) for col in cols}) == n
+
+
 def test_compare_json_and_table(sim_logs: dict[str, Path]) -> None:
     logs = [str(sim_logs["qp2"]), str(sim_logs["dtcbf"])]
     res = runner.invoke(app, ["compare", *logs, "--json"])
