@@ -10,7 +10,8 @@ Parquet nulls. Host-clock stamps (``_ns``) are read as float64, so they are exac
 about 0.25 us at today's epoch (the delays derived from them as well).
 
 Tables: ``truth`` (``/world/truth``), ``diagnostics`` (``/robot/<i>/diag``),
-``deliveries`` (``/robot/<i>/delivery``), ``link_events`` (``/netem/events``).
+``commands`` (``/robot/<i>/cmd``, as the world received them), ``deliveries``
+(``/robot/<i>/delivery``), ``link_events`` (``/netem/events``).
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ from delayfleet.outputs import prepare_dir
 __all__ = ["EXPORT_FORMATS", "TABLES", "check_format", "log_tables", "write_tables"]
 
 EXPORT_FORMATS = ("csv", "parquet")
-TABLES = ("truth", "diagnostics", "deliveries", "link_events")
+TABLES = ("truth", "diagnostics", "commands", "deliveries", "link_events")
 
 Columns = dict[str, NDArray[Any]]
 
@@ -82,6 +83,23 @@ def _diagnostics(log: LogData) -> Columns:
     return _concat(parts, names)
 
 
+def _commands(log: LogData) -> Columns:
+    parts = [
+        {
+            "t_s": c.t,
+            "robot": np.full(c.t.shape[0], r),
+            "tick": c.tick,
+            "u_x_m_per_s2": c.u[:, 0],
+            "u_y_m_per_s2": c.u[:, 1],
+            "damping_1_per_s": c.damping,
+            "age_ms": c.age_ms,
+        }
+        for r, c in sorted(log.command_series.items())
+    ]
+    names = ["t_s", "robot", "tick", "u_x_m_per_s2", "u_y_m_per_s2", "damping_1_per_s"]
+    return _concat(parts, [*names, "age_ms"])
+
+
 def _deliveries(log: LogData) -> Columns:
     parts = [
         {"t_s": d.t, "robot": np.full(d.t.shape[0], r), "from": d.src, "delay_ms": d.delay_ms}
@@ -117,6 +135,7 @@ def log_tables(log: LogData) -> dict[str, Columns]:
     return {
         "truth": _truth(log),
         "diagnostics": _diagnostics(log),
+        "commands": _commands(log),
         "deliveries": _deliveries(log),
         "link_events": _link_events(log),
     }

@@ -122,6 +122,24 @@ class Diagnostics:
 
 
 @dataclass(frozen=True)
+class Commands:
+    """``/robot/<i>/cmd`` of one robot: what the world received.
+
+    Attributes
+    ----------
+    t: (K,) run time of receipt [s]; tick: (K,) the agent's tick index.
+    u: (K, 2) input [m/s^2]; damping: (K,) extra damping [1/s].
+    age_ms: (K,) sender stamp to receipt by the world [ms].
+    """
+
+    t: F64
+    tick: I64
+    u: F64
+    damping: F64
+    age_ms: F64
+
+
+@dataclass(frozen=True)
 class Deliveries:
     """``/robot/<i>/delivery`` of one receiving robot, flattened per message.
 
@@ -194,6 +212,7 @@ class LogData:
     link_events: LinkEvents | None = None
     stats: dict[str, dict[str, Any]] = field(default_factory=dict)
     commands: dict[int, int] = field(default_factory=dict)
+    command_series: dict[int, Commands] = field(default_factory=dict)
     topics: dict[str, int] = field(default_factory=dict)
     recovered: bool = False
     recovery_note: str | None = None
@@ -356,6 +375,17 @@ def _diag(recs: list[records.DiagRecord]) -> Diagnostics:
     )
 
 
+def _commands(valid: _Valid, topic: str, robots: int) -> Commands:
+    recs = [r for _, r in valid.of(topic, robots)]
+    return Commands(
+        _f64([_time_key(r) for r in recs]),
+        np.array([r.tick for r in recs], dtype=np.int64),
+        np.array([r.u for r in recs], dtype=np.float64).reshape(len(recs), 2),
+        _f64([r.damping for r in recs]),
+        _f64([r.age_ms for r in recs]),
+    )
+
+
 def _deliveries(valid: _Valid, topic: str, robots: int) -> Deliveries:
     t: list[float] = []
     src: list[int] = []
@@ -427,6 +457,7 @@ def _assemble(raw: _Raw, source: str) -> LogData:
     diag: dict[int, Diagnostics] = {}
     deliveries: dict[int, Deliveries] = {}
     commands: dict[int, int] = {}
+    command_series: dict[int, Commands] = {}
     for topic in list(topics):
         robot = channels.robot_of_topic(topic)
         if robot is None:
@@ -439,6 +470,7 @@ def _assemble(raw: _Raw, source: str) -> LogData:
             deliveries[robot] = _deliveries(valid, topic, n)
         elif topic == channels.cmd_topic(robot):
             commands[robot] = len(valid.of(topic, n))
+            command_series[robot] = _commands(valid, topic, n)
     stats: dict[str, dict[str, Any]] = {}
     for m, r in valid.of(channels.STATS, None):
         if isinstance(m.get("counters"), dict):
@@ -463,6 +495,7 @@ def _assemble(raw: _Raw, source: str) -> LogData:
         link_events=link_events,
         stats=stats,
         commands=dict(sorted(commands.items())),
+        command_series=dict(sorted(command_series.items())),
         topics={k: len(v) for k, v in sorted(topics.items())},
         recovered=raw.recovered,
         recovery_note=raw.note,

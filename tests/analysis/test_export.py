@@ -32,7 +32,9 @@ def test_export_csv_holds_every_record_of_the_log(
     res = runner.invoke(app, ["export", str(src), "--out", str(tmp_path / "tables")])
     assert res.exit_code == 0, res.output
     names = sorted(Path(p).name for p in res.stdout.split())
-    assert names == ["deliveries.csv", "diagnostics.csv", "link_events.csv", "truth.csv"]
+    assert names == [
+        "commands.csv", "deliveries.csv", "diagnostics.csv", "link_events.csv", "truth.csv"
+    ]  # fmt: skip
     log = read_log(src)
     truth = _read_csv(tmp_path / "tables" / "truth.csv")
     assert list(truth) == [
@@ -48,6 +50,14 @@ def test_export_csv_holds_every_record_of_the_log(
     assert np.array_equal(_floats(diag["u_t_x_m_per_s2"])[robot3], log.diag[3].u_t[:, 0])
     assert np.array_equal(_floats(diag["h_j_per_kg"])[robot3], log.diag[3].h)
     assert set(diag["status"]) <= {"inactive", "active", "fallback_closed_form", "infeasible"}
+    cmd = _read_csv(tmp_path / "tables" / "commands.csv")
+    assert list(cmd) == [
+        "t_s", "robot", "tick", "u_x_m_per_s2", "u_y_m_per_s2", "damping_1_per_s", "age_ms"
+    ]  # fmt: skip
+    assert len(cmd["t_s"]) == sum(log.commands.values()) > 0
+    c2 = np.array(cmd["robot"]) == "2"
+    assert np.array_equal(_floats(cmd["u_y_m_per_s2"])[c2], log.command_series[2].u[:, 1])
+    assert [int(x) for x in np.array(cmd["tick"])[c2]] == list(log.command_series[2].tick)
     dl = _read_csv(tmp_path / "tables" / "deliveries.csv")
     assert list(dl) == ["t_s", "robot", "from", "delay_ms"]
     assert np.array_equal(
