@@ -6,6 +6,7 @@ alike (the process shell only feeds it measurements and publishes what it return
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -106,6 +107,7 @@ def diag_record(
     status: str | None = None,
     neighbour_age_ms: dict[int, float] | None = None,
     stale_neighbours: tuple[int, ...] | None = None,
+    neighbour_z: dict[int, tuple[float, float]] | None = None,
     tick_late_ms: float | None = None,
     missed_ticks: int | None = None,
     odom_age_ms: float | None = None,
@@ -113,7 +115,8 @@ def diag_record(
 ) -> DiagRecord:
     """The ``/robot/<i>/diag`` record of one tick (:class:`~delayfleet.records.DiagRecord`):
     the controller's fields, ``status`` (default: the filter's), and what the agent adds
-    (neighbour ages, stale neighbours, timing; None: left out)."""
+    (neighbour ages, stale neighbours, believed neighbour positions, timing; None: left
+    out)."""
     f = out.filter
     return DiagRecord(
         t=t_s,
@@ -132,8 +135,12 @@ def diag_record(
         iterations=f.iterations,
         solve_time_us=f.solve_time_ns * 1e-3,
         neighbours=out.neighbours,
+        intervention=math.hypot(
+            float(f.u_t[0]) - float(out.u_hat[0]), float(f.u_t[1]) - float(out.u_hat[1])
+        ),
         neighbour_age_ms=neighbour_age_ms,
         stale_neighbours=stale_neighbours,
+        neighbour_z=neighbour_z,
         tick_late_ms=tick_late_ms,
         missed_ticks=missed_ticks,
         odom_age_ms=odom_age_ms,

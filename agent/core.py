@@ -227,6 +227,7 @@ class AgentCore:
                 status="numerical_failure" if failed else None,
                 neighbour_age_ms=view.age_ms,
                 stale_neighbours=tuple(view.stale),
+                neighbour_z=view.held_z,
                 tick_late_ms=late * 1e-6,
                 missed_ticks=self.missed,
                 odom_age_ms=age_ns * 1e-6,

@@ -28,6 +28,8 @@ class NeighbourView:
     ids: the M usable neighbour ids.
     age_ms: age (now - sender stamp) of every neighbour heard from so far [ms].
     stale: neighbours not used: never heard from, or older than the timeout.
+    held_z: position [m] of every neighbour heard from so far (its newest state), also of
+        the stale ones: where this robot believes each neighbour is.
     """
 
     z: Arr
@@ -35,6 +37,7 @@ class NeighbourView:
     ids: list[int]
     age_ms: dict[int, float]
     stale: list[int]
+    held_z: dict[int, tuple[float, float]]
 
 
 class NeighbourTable:
@@ -57,6 +60,7 @@ class NeighbourTable:
         ids: list[int] = []
         ages: dict[int, float] = {}
         stale: list[int] = []
+        held_z: dict[int, tuple[float, float]] = {}
         for j, d in self.neighbours:
             held = self._latest.get(j)
             if held is None:
@@ -64,6 +68,7 @@ class NeighbourTable:
                 continue
             age = now_ns - held[0]
             ages[j] = age * 1e-6
+            held_z[j] = (held[1], held[2])
             if age > self.timeout_ns:
                 stale.append(j)
                 continue
@@ -71,4 +76,4 @@ class NeighbourTable:
             ds.append(d)
             ids.append(j)
         z = np.array(zs, dtype=np.float64).reshape(-1, 2)
-        return NeighbourView(z, np.array(ds, dtype=np.float64), ids, ages, stale)
+        return NeighbourView(z, np.array(ds, dtype=np.float64), ids, ages, stale, held_z)

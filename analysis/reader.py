@@ -237,7 +237,8 @@ def _iter_raw(stream: IO[bytes], raw: _Raw) -> Iterator[tuple[str, bytes]]:
             for _schema, channel, message in make_reader(stream).iter_messages(
                 log_time_order=False
             ):
-                yield channel.topic, message.data
+                if channel.message_encoding == "json":  # not the Foxglove scene channels
+                    yield channel.topic, message.data
         except McapError as exc:
             raise LogError(f"corrupt MCAP data ({type(exc).__name__}: {exc})") from exc
         return
@@ -248,7 +249,8 @@ def _iter_raw(stream: IO[bytes], raw: _Raw) -> Iterator[tuple[str, bytes]]:
             log_time_order=False
         ):
             got += 1
-            yield channel.topic, message.data
+            if channel.message_encoding == "json":  # not the Foxglove scene channels
+                yield channel.topic, message.data
     except Exception as exc:  # the cut tail raises EndOfFile, or garbage in a partial record
         kind = type(exc).__name__
         raw.recovered = True

@@ -17,6 +17,7 @@ from delayfleet.records import CHANNEL_RECORDS, Record
 
 __all__ = [
     "DIAG",
+    "EDGE_ERRORS",
     "EVENTS",
     "LINK_STATS",
     "RUN_INFO",
@@ -39,6 +40,7 @@ CMD = "/robot/{i}/cmd"
 LINK_EVENTS = "/netem/events"
 DELIVERY = "/robot/{i}/delivery"
 STATS = "/stats"
+EDGE_ERRORS = "/formation/edge_errors"
 
 SCHEMAS: dict[str, dict[str, Any]] = {name: r.schema() for name, r in CHANNEL_RECORDS.items()}
 """The JSON schema of every record type, by schema name (from :mod:`delayfleet.records`)."""
@@ -49,6 +51,7 @@ _TOPIC_SCHEMA = {
     EVENTS: "delayfleet.Event",
     LINK_STATS: "delayfleet.LinkStats",
     LINK_EVENTS: "delayfleet.LinkEvent",
+    EDGE_ERRORS: "delayfleet.EdgeErrors",
 }
 
 

@@ -117,7 +117,7 @@ class Plausibility:
         v_law = max(v0, u_nom / a) if a > 0 else v0 + u_nom * sc.run.duration_s
         v = MARGIN * max(v_law, math.sqrt(2 * h_max), c.speed_limit)
         ts = c.period_ns * 1e-9
-        phi = -math.expm1(-a * ts) / a if a > 0 else ts
+        phi = -math.expm1(-a * ts) / a if a * ts > 0 else ts  # a * ts may underflow to 0
         ball = max(math.sqrt(2 * h_max), c.speed_limit) / phi
         u = MARGIN * (3 * u_nom + (a + c.alpha + 1 / phi) * v + ball)
         return cls(
@@ -170,6 +170,8 @@ class Plausibility:
     def diag(self, m: DiagMsg, now_ns: int | None, t0_ns: int) -> None:
         self.stamp("diag", m.stamp_ns, now_ns, t0_ns)
         self.input("diag", *m.record.u)
+        for zx, zy in (m.record.neighbour_z or {}).values():
+            self.position("diag neighbour_z", zx, zy)
         # an accepted state is at most future_ns ahead of the clock at the drain, which
         # is at most a tick after its arrival: past_ns covers that
         lo = -(self.future_ns + self.past_ns) * 1e-6

@@ -57,12 +57,14 @@ __all__ = [
     "CommandRecord",
     "DeliveryRecord",
     "DiagRecord",
+    "EdgeErrorsRecord",
     "EventRecord",
     "Kind",
     "LinkEventsRecord",
     "LinkInfo",
     "LinkStat",
     "LinkStatsRecord",
+    "PointMap",
     "Record",
     "RunInfoRecord",
     "StatsRecord",
@@ -328,6 +330,47 @@ class AgeMap(Kind):
             except WireError as exc:
                 raise WireError(f"[{k}]: {exc}") from None
         return out
+
+
+class PointMap(Kind):
+    """{robot id: [x, y]} (JSON object keys: the ids as decimal strings); finite values."""
+
+    missing: Any = None
+
+    def schema(self) -> dict[str, Any]:
+        return {
+            "type": "object",
+            "propertyNames": {"pattern": "^(0|[1-9][0-9]*)$"},
+            "additionalProperties": Vec2().schema(),
+        }
+
+    def encode(self, v: Any) -> Any:
+        if not isinstance(v, Mapping):
+            raise WireError(f"expected a map, got {type(v).__name__}")
+        out = {}
+        for k, p in v.items():
+            if type(k) is not int or k < 0:
+                raise WireError(f"key {k!r}: expected a robot id")
+            out[str(k)] = list(_VEC2.decode(p, None))
+        return out
+
+    def decode(self, v: Any, robots: int | None) -> dict[int, tuple[float, float]]:
+        if not isinstance(v, Mapping) or len(v) > _MAX_MAP:
+            raise WireError("expected a map {robot id: [x, y]}")
+        out: dict[int, tuple[float, float]] = {}
+        for k, p in v.items():
+            if not isinstance(k, str) or not _ID.fullmatch(k):
+                raise WireError(f"key {str(k)[:32]!r}: expected a robot id")
+            j = _int_value(int(k), 0, False, robots, True)
+            assert j is not None
+            try:
+                out[j] = _VEC2.decode(p, robots)
+            except WireError as exc:
+                raise WireError(f"[{k}]: {exc}") from None
+        return out
+
+
+_VEC2 = Vec2()
 
 
 class Counts(Kind):
@@ -634,6 +677,15 @@ class DiagRecord(Record):
     stale_neighbours: tuple[int, ...] | None = spec(
         _ROBOTS, "", "neighbours not used (never heard, or timed out)", default=None
     )
+    intervention: float | None = spec(
+        _num(True), "m/s^2", "|u_t - u_hat|, what the filter changed", default=None
+    )
+    neighbour_z: dict[int, tuple[float, float]] | None = spec(
+        PointMap(),
+        "m",
+        "where this robot believes each neighbour is: its newest state's position {id: [x, y]}",
+        default=None,
+    )
     tick_late_ms: float | None = spec(_num(), "ms", "lateness of the tick", default=None)
     missed_ticks: int | None = spec(Integer(), "", "cumulative missed ticks", default=None)
     odom_age_ms: float | None = spec(
@@ -641,6 +693,20 @@ class DiagRecord(Record):
     )
     prediction_ms: float | None = spec(
         _num(), "ms", "state prediction horizon (0: no prediction)", default=None
+    )
+
+
+@record(
+    "EdgeErrors",
+    "Length error |z_i - z_j| - d_ij of every formation edge [m], from the ground truth, "
+    "at the scene rate (world.scene_hz).",
+)
+class EdgeErrorsRecord(Record):
+    t: float = spec(_num(), "s", _T)
+    src: tuple[int, ...] = spec(_ROBOTS, "", "first robot of each edge (i)", key="i")
+    dst: tuple[int, ...] = spec(_ROBOTS, "", "second robot of each edge (j)", key="j")
+    error_m: tuple[float, ...] = spec(
+        ListOf(_num(True)), "m", "|z_i - z_j| - d_ij per edge (null when not finite)"
     )
 
 
@@ -753,6 +819,7 @@ CHANNEL_RECORDS: dict[str, type[Record]] = {
         LinkEventsRecord,
         DeliveryRecord,
         StatsRecord,
+        EdgeErrorsRecord,
     )
 }
 

@@ -110,8 +110,8 @@ def simulate(
     while True:
         t = min(heap[0][0], end)
         clock.now_ns = t
+        world.record_inputs()  # first: the scene's ghosts are the newest diagnostics before t
         world.step(t)
-        world.record_inputs()
         if world.core.diverged is not None or t >= end:
             break
         due: list[int] = []

@@ -130,6 +130,8 @@ def read_log(data: bytes, topics: list[str] | None = None) -> Log:
     for schema, channel, message in reader.iter_messages(topics=topics):
         assert schema is not None
         schemas[channel.topic] = (schema.name, schema.encoding, channel.message_encoding)
+        if channel.message_encoding != "json":  # the Foxglove scene (tests/test_scene.py)
+            continue
         msg = json.loads(message.data)
         if channel.topic == "/world/truth":
             t.append(msg["t"])

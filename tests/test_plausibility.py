@@ -305,6 +305,9 @@ class ListSink:
     ) -> None:
         self.records.append((topic, msg["counters"] if topic == "/stats" else msg))
 
+    def write_encoded(self, topic: str, schema: Any, data: bytes, log_time_ns: int) -> None:
+        self.records.append((topic, data))
+
 
 def test_world_stats_names_cannot_be_chosen_by_a_sender() -> None:
     s, c, sink = FakeSession(), Counters(), ListSink()

@@ -23,6 +23,7 @@ from delayfleet.records import (
     CommandRecord,
     DeliveryRecord,
     DiagRecord,
+    EdgeErrorsRecord,
     EventRecord,
     LinkEventsRecord,
     LinkInfo,
@@ -55,7 +56,9 @@ DIAG = DiagRecord(
     iterations=4,
     solve_time_us=3.5,
     neighbours=2,
+    intervention=1.25,
     neighbour_age_ms={0: 12.5, 2: 3.0},
+    neighbour_z={0: (0.5, -0.25), 2: (1.0, 2.0)},
     stale_neighbours=(3,),
     tick_late_ms=0.25,
     missed_ticks=1,
@@ -79,6 +82,7 @@ EXAMPLES: list[Record] = [
     ),
     LinkStatsRecord(60.0, (STAT,)),
     StatsRecord(1.0, "world", {"invalid": {"cmd/*": 2}, "steps": 10}),
+    EdgeErrorsRecord(0.5, (0, 1), (1, 2), (0.01, -0.02)),
 ]
 
 
@@ -141,8 +145,10 @@ def _sim_log(*overrides: str) -> dict[str, list[dict[str, Any]]]:
     with Recorder(buf) as rec:
         simulate(hexagon("run.duration_s=1.5", *overrides), rec, t0_ns=10**12)
     out: dict[str, list[dict[str, Any]]] = defaultdict(list)
-    for schema, _channel, message in make_reader(io.BytesIO(buf.getvalue())).iter_messages():
+    for schema, channel, message in make_reader(io.BytesIO(buf.getvalue())).iter_messages():
         assert schema is not None
+        if channel.message_encoding != "json":  # the Foxglove scene (tests/test_scene.py)
+            continue
         out[schema.name].append(json.loads(message.data))
     return out
 

@@ -295,6 +295,8 @@ def test_a_sim_log_has_every_channel_with_delayfleet_schemas() -> None:
     the per-process counters, /stats)."""
     _, data = run_recorded(triangle())
     log = read_log(data)
+    scene = ["/scene/robots", "/scene/edges", "/scene/target"]
+    scene += [f"/scene/ghosts/{i}" for i in range(3)]
     per_robot = {
         f"/robot/{i}/{what}": (f"delayfleet.{schema}", "jsonschema", "json")
         for i in range(3)
@@ -306,7 +308,9 @@ def test_a_sim_log_has_every_channel_with_delayfleet_schemas() -> None:
         "/world/truth": ("delayfleet.Truth", "jsonschema", "json"),
         "/netem/link_stats": ("delayfleet.LinkStats", "jsonschema", "json"),
         "/netem/events": ("delayfleet.LinkEvent", "jsonschema", "json"),
+        "/formation/edge_errors": ("delayfleet.EdgeErrors", "jsonschema", "json"),
         **per_robot,
+        **{t: ("foxglove.SceneUpdate", "protobuf", "protobuf") for t in scene},
     }
     info = log.run_info
     assert info["mode"] == "sim" and info["t0_ns"] == T0

@@ -182,6 +182,9 @@ class _Sink:
     ) -> None:
         self.topics.append(topic)
 
+    def write_encoded(self, topic: str, schema: object, data: bytes, log_time_ns: int) -> None:
+        self.topics.append(topic)
+
 
 def test_a_stop_before_the_first_world_step_ends_the_loop_with_its_reason() -> None:
     sc = parse_scenario(triangle_data())

@@ -10,6 +10,7 @@ with their neighbour deliveries, link events, counters), in the formats of
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from typing import Any, Protocol
 
@@ -20,6 +21,7 @@ from delayfleet.plausibility import Plausibility
 from delayfleet.records import (
     CommandRecord,
     DeliveryRecord,
+    EdgeErrorsRecord,
     EventRecord,
     LinkEventsRecord,
     LinkStat,
@@ -27,6 +29,7 @@ from delayfleet.records import (
     StatsRecord,
 )
 from delayfleet.scenario import Scenario
+from delayfleet.scene_geometry import edge_errors
 from delayfleet.transport import Bus, Received
 from delayfleet.wire import (
     ChildExitMsg,
@@ -38,16 +41,23 @@ from delayfleet.wire import (
     stats_decoder,
 )
 from delayfleet.world.core import WorldCore, WorldEvent, WorldOutput
+from delayfleet.world.recorder import ForeignSchema
+from delayfleet.world.scene import SceneBuilder, scene_schema
 from delayfleet.world.truth import truth_message
 
 __all__ = ["Sink", "WorldNode"]
 
 
 class Sink(Protocol):
-    """Where records go (the MCAP :class:`~delayfleet.world.recorder.Recorder`)."""
+    """Where records go (the MCAP :class:`~delayfleet.world.recorder.Recorder`, or a tee of it
+    and the live view)."""
 
     def write(
         self, topic: str, msg: dict[str, Any], log_time_ns: int, publish_time_ns: int | None = None
+    ) -> None: ...
+
+    def write_encoded(
+        self, topic: str, schema: ForeignSchema, data: bytes, log_time_ns: int
     ) -> None: ...
 
 
@@ -128,6 +138,11 @@ class WorldNode:
             ),
         ]
         self.edges = [(e.i, e.j, e.d) for e in scenario.formation.edges]
+        # the Foxglove scene (delayfleet.world.scene), from the truth records at scene_hz
+        self.scene = SceneBuilder(scenario)
+        self.beliefs: dict[int, dict[int, tuple[float, float]]] = {}  # newest neighbour_z
+        self.scene_frames = 0
+        self.scene_ns = 0  # time spent building and writing them [ns, perf counter]
 
     def begin(self, t0_ns: int) -> None:
         """Start the world at ``t0_ns`` (the fleet learns t0 after its node is declared)."""
@@ -160,9 +175,31 @@ class WorldNode:
             for ts in out.truth:
                 msg = truth_message(self.run_time_s(ts.at_ns), ts.z, ts.x, ts.peak)
                 self.sink.write(channels.TRUTH, msg, ts.at_ns)
+                if self.scene.due(ts.at_ns):
+                    self._scene(ts.at_ns, ts.z, ts.x)
             for e in out.events:
                 self.event(e)
         return out
+
+    def _scene(self, at_ns: int, z: Any, x: Any) -> None:
+        """Write the scene channels and the edge errors of one truth sample."""
+        assert self.sink is not None
+        t_start = time.perf_counter_ns()
+        frame = self.scene.frame(at_ns, z, x, self.beliefs)
+        schema = scene_schema()
+        for topic, data in frame.messages:
+            self.sink.write_encoded(topic, schema, data, at_ns)
+        err = edge_errors(z, self.scene.edges)
+        e = self.scene.edges
+        rec = EdgeErrorsRecord(
+            self.run_time_s(at_ns),
+            tuple(e[:, 0].astype(int).tolist()),
+            tuple(e[:, 1].astype(int).tolist()),
+            tuple(err.tolist()),
+        )
+        self.sink.write(channels.EDGE_ERRORS, rec.to_json(), at_ns)
+        self.scene_frames += 1
+        self.scene_ns += time.perf_counter_ns() - t_start
 
     def record_inputs(self) -> None:
         """Record what the other roles sent since the last call."""
@@ -197,6 +234,9 @@ class WorldNode:
     def _diag(self, r: Received[DiagMsg]) -> None:
         m = r.msg
         self.diag_count += 1
+        believed = m.record.neighbour_z
+        if believed is not None:
+            self.beliefs[m.robot] = believed
         for src, delay in m.deliveries:
             self.tally.on_delivered((src, m.robot), delay)
         if self.sink is None:

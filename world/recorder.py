@@ -13,7 +13,7 @@ import time
 from importlib.metadata import version
 from pathlib import Path
 from types import TracebackType
-from typing import IO, Any
+from typing import IO, Any, Protocol
 
 from mcap.writer import CompressionType, Writer
 
@@ -22,7 +22,18 @@ from delayfleet.netem.links import build_links
 from delayfleet.records import LinkInfo, RunInfoRecord
 from delayfleet.scenario import Scenario
 
-__all__ = ["Recorder", "link_info", "run_info"]
+__all__ = ["Recorder", "link_info", "run_info"]  # and the ForeignSchema protocol
+
+
+class ForeignSchema(Protocol):
+    """A schema defined outside delayfleet (``foxglove.Schema``): name, encoding, data."""
+
+    @property
+    def name(self) -> str: ...
+    @property
+    def encoding(self) -> str: ...
+    @property
+    def data(self) -> bytes: ...
 
 
 class Recorder:
@@ -73,13 +84,37 @@ class Recorder:
         self, topic: str, msg: dict[str, Any], log_time_ns: int, publish_time_ns: int | None = None
     ) -> None:
         """Record one message (``msg`` holds plain Python values)."""
-        cid = self._channel(topic)
+        self._add(self._channel(topic), topic, encode(msg), log_time_ns, publish_time_ns)
+
+    def write_encoded(
+        self, topic: str, schema: ForeignSchema, data: bytes, log_time_ns: int
+    ) -> None:
+        """Record one already encoded message of a schema from outside delayfleet (the
+        Foxglove scene channels: ``schema.encoding`` "protobuf", message encoding the same)."""
+        cid = self._channels.get(topic)
+        if cid is None:
+            sid = self._schemas.get(schema.name)
+            if sid is None:
+                sid = self._writer.register_schema(
+                    name=schema.name, encoding=schema.encoding, data=schema.data
+                )
+                self._schemas[schema.name] = sid
+            cid = self._writer.register_channel(
+                topic=topic, message_encoding=schema.encoding, schema_id=sid
+            )
+            self._channels[topic] = cid
+            self._seq[topic] = 0
+        self._add(cid, topic, data, log_time_ns, None)
+
+    def _add(
+        self, cid: int, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int | None
+    ) -> None:
         seq = self._seq[topic]
         self._seq[topic] = seq + 1
         self._writer.add_message(
             channel_id=cid,
             log_time=log_time_ns,
-            data=encode(msg),
+            data=data,
             publish_time=log_time_ns if publish_time_ns is None else publish_time_ns,
             sequence=seq,
         )

@@ -477,6 +477,15 @@ class WorldConfig:
         unit="s",
         doc="odometry is delivered this long after it is sampled",
     )
+    scene_hz: float = key(
+        25.0,
+        lo=0.1,
+        hi=100_000.0,
+        zero_ok=True,
+        unit="Hz",
+        doc="Foxglove scene channels (`/scene/...`: robots, edges, target, ghosts), taken "
+        "from the ground-truth records (so at most world.record_hz); 0: none",
+    )
 
 
 @dataclass(frozen=True)
