@@ -66,21 +66,25 @@ def robot_colors(n: int) -> Arr:
 def fit_target(points: Arr, z: Arr) -> Arr:
     """The target shape moved onto the robots: the rotation (or reflection, since a
     formation given by distances cannot tell them apart) and translation of ``points``
-    that best match ``z`` in least squares (Kabsch), (N, 2) [m]. Non-finite ``z``: the
-    shape is returned centred at the origin."""
+    that best match ``z`` in least squares, (N, 2) [m]. In the plane the best rotation has
+    a closed form, angle atan2(sum p x q, sum p . q) of the centred shapes; the best
+    reflection is the best rotation of the mirrored shape. Non-finite ``z``: the shape is
+    returned centred at the origin."""
     p = points - points.mean(axis=0)
     if not np.all(np.isfinite(z)):
         return np.asarray(p, dtype=np.float64)
     c = z.mean(axis=0)
     q = z - c
-    u, _s, vt = np.linalg.svd(p.T @ q)
-    best: Arr | None = None
+    best: Arr = p
     cost = np.inf
-    for flip in (1.0, -1.0):  # one is the best rotation, the other the best reflection
-        r = u @ np.diag([1.0, flip]) @ vt
-        fitted = p @ r + c
+    for mirror in (1.0, -1.0):
+        m = p * np.array([1.0, mirror])
+        dot = float(np.sum(m * q))
+        cross = float(np.sum(m[:, 0] * q[:, 1] - m[:, 1] * q[:, 0]))
+        th = np.arctan2(cross, dot)
+        ct, st = np.cos(th), np.sin(th)
+        fitted = m @ np.array([[ct, st], [-st, ct]]) + c
         e = float(np.sum((fitted - z) ** 2))
         if e < cost:
             best, cost = fitted, e
-    assert best is not None
     return np.asarray(best, dtype=np.float64)

@@ -66,7 +66,14 @@ def world_main(
         end = time.time_ns()
         _settle(node)
         role.counters.counts.update(
-            {"steps": node.steps, "late_steps": node.late_steps, "faults": node.core.faults}
+            {
+                "steps": node.steps,
+                "late_steps": node.late_steps,
+                "faults": node.core.faults,
+                # what the Foxglove scene cost the world (wall-clock time in its loop)
+                "scene_frames": node.scene_frames,
+                "scene_us": node.scene_ns // 1000,
+            }
         )
         node.stats_record(role.counters.message("world"), end)
         node.link_stats(end)

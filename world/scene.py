@@ -133,6 +133,14 @@ class SceneBuilder:
         d_min = float(self.edges[:, 2].min()) if len(self.edges) else 1.0
         self.radius_m = 0.08 * d_min  # robot disc
         self.colors = robot_colors(n)
+        # the fixed colours as SDK objects, made once (object creation dominates the cost)
+        self._solid = [_color(c) for c in self.colors]
+        self._faint = [_color(c, 0.35) for c in self.colors]
+        self._line = [_color(c, 0.8) for c in self.colors]
+        self._origin = _pose(0.0, 0.0)
+        self._white = Color(r=1.0, g=1.0, b=1.0, a=1.0)
+        self._grey = Color(r=0.7, g=0.7, b=0.7, a=0.35)
+        self._pairs = [(int(i), int(j)) for i, j, _d in self.edges]
         hz = scenario.world.scene_hz
         self.period_ns: int | None = round(1e9 / hz) if hz > 0 else None
         self.next_ns: int | None = None  # when the next frame is due
@@ -159,42 +167,43 @@ class SceneBuilder:
         beliefs: per observer, where it believes its neighbours are [m].
         """
         ts = _timestamp(at_ns)
+        zl: list[list[float]] = z.tolist()
         msgs = [
-            (ROBOTS, self._robots(ts, z, x)),
-            (EDGES, self._edges(ts, z)),
+            (ROBOTS, self._robots(ts, zl, x.tolist())),
+            (EDGES, self._edges(ts, z, zl)),
             (TARGET, self._target(ts, z)),
         ]
         for i in sorted(beliefs):
             if 0 <= i < self.robots:
-                msgs.append((ghost_topic(i), self._ghosts(ts, i, z, beliefs[i])))
+                msgs.append((ghost_topic(i), self._ghosts(ts, i, zl, beliefs[i])))
         return SceneFrame(at_ns, msgs)
 
     # -- the channels
-    def _robots(self, ts: Timestamp, z: Arr, x: Arr) -> bytes:
+    def _robots(self, ts: Timestamp, z: list[list[float]], x: list[list[float]]) -> bytes:
         r = self.radius_m
         ents = []
         for i in range(self.robots):
-            zx, zy = float(z[i, 0]), float(z[i, 1])
+            zx, zy = z[i]
             if not (math.isfinite(zx) and math.isfinite(zy)):
                 continue
-            c = self.colors[i]
+            c = self._solid[i]
             disc = CylinderPrimitive(
                 pose=_pose(zx, zy),
                 size=Vector3(x=2 * r, y=2 * r, z=0.3 * r),
                 bottom_scale=1.0,
                 top_scale=1.0,
-                color=_color(c),
+                color=c,
             )
             label = TextPrimitive(
                 pose=_pose(zx, zy + 1.6 * r),
                 billboard=True,
                 font_size=14.0,
                 scale_invariant=True,
-                color=Color(r=1.0, g=1.0, b=1.0, a=1.0),
+                color=self._white,
                 text=str(i),
             )
             arrows = []
-            vx, vy = float(x[i, 0]), float(x[i, 1])
+            vx, vy = x[i]
             speed = math.hypot(vx, vy)
             if math.isfinite(speed) and speed > 1e-4:
                 # 1 s of travel, at least a disc radius: the arrow says where it is heading
@@ -206,7 +215,7 @@ class SceneBuilder:
                         shaft_diameter=0.25 * r,
                         head_length=0.3 * length,
                         head_diameter=0.6 * r,
-                        color=_color(c),
+                        color=c,
                     )
                 )
             ents.append(
@@ -221,21 +230,22 @@ class SceneBuilder:
             )
         return SceneUpdate(entities=ents).encode()
 
-    def _edges(self, ts: Timestamp, z: Arr) -> bytes:
+    def _edges(self, ts: Timestamp, z: Arr, zl: list[list[float]]) -> bytes:
         err = edge_errors(z, self.edges)
-        rgb = edge_colors(err, self.edges[:, 2])
+        rgb: list[list[float]] = edge_colors(err, self.edges[:, 2]).tolist()
         pts: list[Point3] = []
         cols: list[Color] = []
-        for k, (i, j, _d) in enumerate(self.edges):
-            a, b = z[int(i)], z[int(j)]
-            if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+        for k, (i, j) in enumerate(self._pairs):
+            (ax, ay), (bx, by) = zl[i], zl[j]
+            if not math.isfinite(ax + ay + bx + by):
                 continue
-            c = _color(rgb[k])
-            pts += [Point3(x=float(a[0]), y=float(a[1])), Point3(x=float(b[0]), y=float(b[1]))]
+            cr, cg, cb = rgb[k]
+            c = Color(r=cr, g=cg, b=cb, a=1.0)
+            pts += [Point3(x=ax, y=ay), Point3(x=bx, y=by)]
             cols += [c, c]
         line = LinePrimitive(
             type=LinePrimitiveLineType.LineList,
-            pose=_pose(0.0, 0.0),
+            pose=self._origin,
             thickness=0.25 * self.radius_m,
             points=pts,
             colors=cols,
@@ -244,12 +254,12 @@ class SceneBuilder:
         return SceneUpdate(entities=[ent]).encode()
 
     def _target(self, ts: Timestamp, z: Arr) -> bytes:
-        t = fit_target(self.points, z)
+        t: list[list[float]] = fit_target(self.points, z).tolist()
         r = self.radius_m
-        grey = Color(r=0.7, g=0.7, b=0.7, a=0.35)
+        grey = self._grey
         discs = [
             CylinderPrimitive(
-                pose=_pose(float(p[0]), float(p[1])),
+                pose=_pose(p[0], p[1]),
                 size=Vector3(x=2.4 * r, y=2.4 * r, z=0.05 * r),
                 bottom_scale=1.0,
                 top_scale=1.0,
@@ -258,12 +268,12 @@ class SceneBuilder:
             for p in t
         ]
         pts: list[Point3] = []
-        for i, j, _d in self.edges:
-            a, b = t[int(i)], t[int(j)]
-            pts += [Point3(x=float(a[0]), y=float(a[1])), Point3(x=float(b[0]), y=float(b[1]))]
+        for i, j in self._pairs:
+            (ax, ay), (bx, by) = t[i], t[j]
+            pts += [Point3(x=ax, y=ay), Point3(x=bx, y=by)]
         line = LinePrimitive(
             type=LinePrimitiveLineType.LineList,
-            pose=_pose(0.0, 0.0),
+            pose=self._origin,
             thickness=0.08 * r,
             points=pts,
             color=grey,
@@ -272,7 +282,11 @@ class SceneBuilder:
         return SceneUpdate(entities=[ent]).encode()
 
     def _ghosts(
-        self, ts: Timestamp, i: int, z: Arr, believed: Mapping[int, tuple[float, float]]
+        self,
+        ts: Timestamp,
+        i: int,
+        z: list[list[float]],
+        believed: Mapping[int, tuple[float, float]],
     ) -> bytes:
         r = self.radius_m
         discs = []
@@ -281,24 +295,24 @@ class SceneBuilder:
             if not 0 <= j < self.robots:
                 continue
             bx, by = believed[j]
-            tx, ty = float(z[j, 0]), float(z[j, 1])
+            tx, ty = z[j]
             discs.append(
                 CylinderPrimitive(
                     pose=_pose(bx, by),
                     size=Vector3(x=1.6 * r, y=1.6 * r, z=0.2 * r),
                     bottom_scale=1.0,
                     top_scale=1.0,
-                    color=_color(self.colors[j], 0.35),
+                    color=self._faint[j],
                 )
             )
             if math.isfinite(tx) and math.isfinite(ty):
                 pts += [Point3(x=bx, y=by), Point3(x=tx, y=ty)]
         line = LinePrimitive(
             type=LinePrimitiveLineType.LineList,
-            pose=_pose(0.0, 0.0),
+            pose=self._origin,
             thickness=0.1 * r,
             points=pts,
-            color=_color(self.colors[i], 0.8),
+            color=self._line[i],
         )
         ent = SceneEntity(
             timestamp=ts, frame_id=FRAME, id=f"ghosts/{i}", cylinders=discs, lines=[line]
