@@ -99,6 +99,9 @@ class Diagnostics:
     tick_late_ms: (K,) lateness of the tick [ms] (run logs; NaN in sim logs).
     missed_ticks: (K,) cumulative missed ticks (run logs; -1 in sim logs).
     odom_age_ms: (K,) age of the odometry the tick used [ms] (run logs; NaN in sim logs).
+    neighbour_z: (K, N, 2) where the robot believed each robot was at the tick [m] (its
+        ``neighbour_z``: the newest state held per neighbour); NaN for itself, for robots
+        that are not its neighbours or not heard from yet, and in logs without the field.
     """
 
     t: F64
@@ -117,6 +120,7 @@ class Diagnostics:
     tick_late_ms: F64
     missed_ticks: I64
     odom_age_ms: F64
+    neighbour_z: F64 = field(default_factory=lambda: np.zeros((0, 0, 2)))
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
@@ -335,7 +339,15 @@ def _truth(valid: _Valid) -> Truth:
     return Truth(t, z, x, energy, peak)
 
 
-def _diag(recs: list[records.DiagRecord]) -> Diagnostics:
+def _beliefs(recs: list[records.DiagRecord], n: int) -> F64:
+    out = np.full((len(recs), n, 2), math.nan)
+    for k, r in enumerate(recs):
+        for j, p in (r.neighbour_z or {}).items():
+            out[k, j] = p
+    return out
+
+
+def _diag(recs: list[records.DiagRecord], n: int) -> Diagnostics:
     c = records.columns(records.DiagRecord, recs)
     return Diagnostics(
         t=c["t"],
@@ -354,6 +366,7 @@ def _diag(recs: list[records.DiagRecord]) -> Diagnostics:
         tick_late_ms=c["tick_late_ms"],
         missed_ticks=c["missed_ticks"],
         odom_age_ms=c["odom_age_ms"],
+        neighbour_z=_beliefs(recs, n),
     )
 
 
@@ -435,7 +448,7 @@ def _assemble(raw: _Raw, source: str) -> LogData:
         if topic == channels.diag_topic(robot):
             recs = [r for _, r in valid.of(topic, n)]
             if recs:
-                diag[robot] = _diag(recs)
+                diag[robot] = _diag(recs, n)
         elif topic == channels.DELIVERY.format(i=robot):
             deliveries[robot] = _deliveries(valid, topic, n)
         elif topic == channels.cmd_topic(robot):

@@ -179,6 +179,13 @@ def analyze_cmd(
         Path | None,
         typer.Option("--plots", help="Write PNG figures (edges, budget, intervention, ...) here."),
     ] = None,
+    movie: Annotated[
+        Path | None,
+        typer.Option("--movie", help="Render a movie (.gif, or .mp4 with ffmpeg) of the run."),
+    ] = None,
+    movie_speed: Annotated[
+        float, typer.Option("--movie-speed", help="Seconds of run per second of movie.")
+    ] = 4.0,
 ) -> None:
     """Analyse one log: formation error, energy bound, filter and QP, links, timing.
 
@@ -189,6 +196,10 @@ def analyze_cmd(
     from delayfleet.analysis.report import analyze, format_summary, report_json
 
     with errors_to_exit():
+        if movie is not None:  # an impossible movie fails before the log is read
+            from delayfleet.analysis.movie import check_movie_path
+
+            check_movie_path(movie)
         data = read_log(log)
         report = analyze(data)
         if data.recovered:
@@ -199,6 +210,12 @@ def analyze_cmd(
             paths = write_plots(data, plots)
             report["plots"] = [str(p) for p in paths]
             err.print(f"plots: {len(paths)} PNG files in {plots}", highlight=False)
+        if movie is not None:
+            from delayfleet.analysis.movie import write_movie
+
+            m = write_movie(data, movie, err, speed=movie_speed)
+            report["movie"] = str(m.path)
+            err.print(f"movie: {m.path}, {m.frames} frames at {m.fps:g} fps", highlight=False)
         if json_:
             typer.echo(report_json(report))
         else:

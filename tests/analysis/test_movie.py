@@ -1,0 +1,84 @@
+"""`delayfleet analyze LOG --movie`: a GIF rendered from a short real simulation log."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image, ImageSequence
+from typer.testing import CliRunner
+
+from delayfleet.analysis.movie import frame_times, render_movie
+from delayfleet.analysis.reader import read_log
+from delayfleet.errors import DelayfleetError
+from delayfleet.launch.cli import app
+from delayfleet.scene_geometry import robot_colors
+
+from .conftest import sim_log
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def short_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return sim_log(tmp_path_factory.mktemp("movie") / "hex.mcap", "run.duration_s=1.5")
+
+
+def test_frame_times_cover_the_run_at_the_speed() -> None:
+    np.testing.assert_allclose(frame_times(2.0, 10.0, 1.0), np.arange(21) * 0.1)
+    assert len(frame_times(60.0, 15.0, 4.0)) == 226  # a 60 s run plays in 15 s
+
+
+def test_the_cli_renders_a_gif_with_one_frame_per_step(short_log: Path, tmp_path: Path) -> None:
+    out = tmp_path / "run.gif"
+    res = runner.invoke(app, ["analyze", str(short_log), "--movie", str(out), "--movie-speed", "1"])
+    assert res.exit_code == 0, res.output
+    assert f"movie: {out}" in res.output
+    with Image.open(out) as im:
+        assert im.format == "GIF" and im.size == (560, 560)
+        frames = [f.convert("RGB") for f in ImageSequence.Iterator(im)]
+    assert len(frames) == len(frame_times(1.5, 15.0, 1.0)) == 23
+    last = np.asarray(frames[-1], dtype=np.float64) / 255.0
+    # every robot is drawn in its own colour in the last frame
+    for c in robot_colors(6):
+        dist = np.abs(last - c).max(axis=2)
+        assert (dist < 0.06).sum() >= 20, c
+
+
+def test_the_frames_show_the_run_as_it_goes(short_log: Path, tmp_path: Path) -> None:
+    done: list[tuple[int, int]] = []
+    res = render_movie(
+        read_log(short_log),
+        tmp_path / "m.gif",
+        fps=4.0,
+        speed=1.0,
+        size_px=200,
+        progress=lambda k, n: done.append((k, n)),
+    )
+    assert res.frames == 7 and res.size == (200, 200)
+    assert done == [(k, 7) for k in range(1, 8)]  # progress after every frame
+    with Image.open(res.path) as im:
+        frames = [np.asarray(f.convert("RGB")) for f in ImageSequence.Iterator(im)]
+    assert len(frames) == 7
+    first, last = frames[0], frames[-1]
+    assert (first != last).any(axis=2).sum() > 100  # the robots moved
+
+
+def test_an_mp4_without_ffmpeg_is_a_clear_error_before_anything(
+    short_log: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(shutil, "which", lambda _name: None)
+    out = tmp_path / "run.mp4"
+    res = runner.invoke(app, ["analyze", str(short_log), "--movie", str(out)])
+    assert res.exit_code == 2
+    assert "needs ffmpeg" in res.output and not out.exists()
+    with pytest.raises(DelayfleetError, match=r"must end in \.gif or \.mp4"):
+        render_movie(read_log(short_log), tmp_path / "run.avi")
+
+
+@pytest.mark.skipif(shutil.which("ffmpeg") is None, reason="ffmpeg is not installed here")
+def test_an_mp4_with_ffmpeg(short_log: Path, tmp_path: Path) -> None:
+    res = render_movie(read_log(short_log), tmp_path / "m.mp4", fps=4.0, speed=1.0, size_px=200)
+    assert res.path.stat().st_size > 1000
