@@ -104,12 +104,27 @@ def schema() -> None:
     out.print(json.dumps(scenario_json_schema(), indent=2), markup=False, highlight=False)
 
 
+LiveOpt = Annotated[
+    bool,
+    typer.Option("--live", help="Serve the run live to Foxglove (WebSocket on 127.0.0.1)."),
+]
+LivePortOpt = Annotated[
+    int, typer.Option("--live-port", help="Port of the live view (0: any free one).")
+]
+
+
 @app.command()
 def sim(
     scenario: ScenarioArg = None,
     set_: SetOpt = None,
     out_path: OutOpt = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress display.")] = False,
+    live: LiveOpt = False,
+    live_port: LivePortOpt = 8765,
+    speed: Annotated[
+        float,
+        typer.Option("--speed", help="With --live: simulated seconds per second (1 = real time)."),
+    ] = 1.0,
 ) -> None:
     """Run a scenario in the deterministic in-process simulator and write an MCAP log."""
     from delayfleet.launch.sim import simulate
@@ -123,7 +138,14 @@ def sim(
             Recorder(path, chunk_size=256 << 10, flush_every_s=1.0) as rec,
             _progress(sc, quiet) as progress,
         ):
-            result = simulate(sc, rec, progress=progress)
+            if live:
+                from delayfleet.launch.live import simulate_live
+
+                result = simulate_live(
+                    sc, rec, port=live_port, speed=speed, progress=progress, announce=err.print
+                )
+            else:
+                result = simulate(sc, rec, progress=progress)
         verdict = f"diverged: {result.diverged}" if result.diverged else "completed"
         err.print(
             f"sim {sc.run.name} ({sc.control.passivity}): {verdict}; {result.end_s:.2f} s simulated "

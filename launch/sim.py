@@ -39,7 +39,7 @@ from delayfleet.keys import Keys
 from delayfleet.netem.node import RelayNode
 from delayfleet.scenario import Scenario
 from delayfleet.transport import MemoryBus, VirtualClock
-from delayfleet.world.node import WorldNode
+from delayfleet.world.node import Sink, WorldNode
 from delayfleet.world.recorder import Recorder
 
 __all__ = ["SimResult", "simulate"]
@@ -77,6 +77,9 @@ def simulate(
     recorder: Recorder | None = None,
     progress: Callable[[float], None] | None = None,
     t0_ns: int | None = None,
+    *,
+    sink: Sink | None = None,
+    pace: Callable[[float], None] | None = None,
 ) -> SimResult:
     """Simulate a scenario; write the log to ``recorder`` if given.
 
@@ -86,6 +89,10 @@ def simulate(
     recorder: where to write the MCAP log (None: run without recording).
     progress: called with the simulated time [s] about every 0.2 s of wall time.
     t0_ns: the log's t0 (host clock, ns); default: now. Metrics do not depend on it.
+    sink: where the world node's records go instead of ``recorder`` (the live view's tee
+        of the recorder and the server, :class:`~delayfleet.launch.live.LiveTee`).
+    pace: called with the simulated time [s] before each instant is simulated (the live
+        view's :class:`~delayfleet.launch.live.Pacer` sleeps there to hold a speed).
     """
     wall0 = time.perf_counter()
     t0 = time.time_ns() if t0_ns is None else t0_ns
@@ -96,7 +103,7 @@ def simulate(
     bus = MemoryBus(clock)
     if recorder is not None:
         recorder.write_run_info(sc, "sim", t0)
-    world = WorldNode(sc, bus, keys, t0, recorder)
+    world = WorldNode(sc, bus, keys, t0, recorder if sink is None else sink)
     relay = RelayNode(sc, bus, keys)
     # without a recorder nobody reads the diagnostics records: they are not built (the
     # deliveries still reach the world's link tally)
@@ -109,6 +116,8 @@ def simulate(
     last_progress = wall0
     while True:
         t = min(heap[0][0], end)
+        if pace is not None:
+            pace((t - t0) * 1e-9)
         clock.now_ns = t
         world.record_inputs()  # first: the scene's ghosts are the newest diagnostics before t
         world.step(t)

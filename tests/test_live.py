@@ -1,0 +1,122 @@
+"""The live view as Foxglove uses it: a WebSocket client speaking the Foxglove WebSocket
+protocol (foxglove-sdk 0.30's server negotiates its current name, foxglove.sdk.v1, and
+refuses foxglove.websocket.v1 alone: a client offers both, as the Foxglove app does) connects to ``simulate_live``'s server during a short simulation, subscribes to a scene
+channel and a JSON channel, decodes what it receives, and the run ends cleanly."""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import struct
+import threading
+from typing import Any
+
+import pytest
+from mcap.records import Schema as McapSchema
+from mcap_protobuf.decoder import DecoderFactory
+from websockets.sync.client import connect
+
+from delayfleet.analysis.reader import read_stream
+from delayfleet.errors import DelayfleetError
+from delayfleet.launch.live import LiveServer, Pacer, simulate_live
+from delayfleet.world.recorder import Recorder
+from tests.conftest import hexagon
+
+SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
+MESSAGE_DATA = 0x01  # binary opcode of a message on a subscription
+
+
+def _client(
+    port: int, topics: list[str], subscribed: threading.Event, got: dict[str, list[Any]]
+) -> None:
+    """Connect, subscribe to ``topics`` once advertised, collect messages until the
+    server closes the connection (the end of the run)."""
+    with connect(f"ws://127.0.0.1:{port}", subprotocols=SUBPROTOCOLS, open_timeout=30) as ws:  # type: ignore[arg-type]
+        assert ws.subprotocol in SUBPROTOCOLS
+        subs: dict[int, tuple[str, Any]] = {}
+        try:
+            for frame in ws:
+                if isinstance(frame, str):
+                    msg = json.loads(frame)
+                    if msg["op"] != "advertise":
+                        continue
+                    wanted = [c for c in msg["channels"] if c["topic"] in topics]
+                    for c in wanted:
+                        sid = len(subs) + 1
+                        subs[sid] = (c["topic"], c)
+                    ws.send(
+                        json.dumps(
+                            {
+                                "op": "subscribe",
+                                "subscriptions": [
+                                    {"id": sid, "channelId": c["id"]}
+                                    for sid, (_t, c) in subs.items()
+                                ],
+                            }
+                        )
+                    )
+                    if len(subs) == len(topics):
+                        subscribed.set()
+                elif frame[0] == MESSAGE_DATA:
+                    sid, log_time = struct.unpack_from("<IQ", frame, 1)
+                    topic, _c = subs[sid]
+                    got.setdefault(topic, []).append((log_time, frame[13:], subs[sid][1]))
+        except Exception:  # the server going away ends the iteration or raises: both fine
+            pass
+
+
+def test_a_client_watches_a_short_sim_live() -> None:
+    sc = hexagon("run.duration_s=2")
+    topics = ["/scene/robots", "/world/truth"]
+    got: dict[str, list[Any]] = {}
+    subscribed = threading.Event()
+    threads: list[threading.Thread] = []
+
+    def on_server(server: LiveServer) -> None:
+        t = threading.Thread(target=_client, args=(server.port, topics, subscribed, got))
+        t.start()
+        threads.append(t)
+        # the simulation starts once the client has subscribed (no race with the run)
+        assert subscribed.wait(30.0), "the client did not subscribe"
+
+    buf = io.BytesIO()
+    with Recorder(buf) as rec:
+        result = simulate_live(sc, rec, port=0, speed=8.0, on_server=on_server)
+    for t in threads:
+        t.join(30.0)
+        assert not t.is_alive(), "the client did not see the server close"
+    assert result.end_s == pytest.approx(2.0) and result.diverged is None
+    # the scene: protobuf foxglove.SceneUpdate, decoded with the advertised schema
+    scene = got["/scene/robots"]
+    assert (
+        len(scene) >= 10
+    )  # 51 frames were sent at 25 Hz; the first ones may precede the subscription
+    _t, _data, ch = scene[0]
+    assert ch["encoding"] == "protobuf" and ch["schemaName"] == "foxglove.SceneUpdate"
+    schema = McapSchema(
+        id=1, name=ch["schemaName"], encoding="protobuf", data=base64.b64decode(ch["schema"])
+    )
+    decode = DecoderFactory().decoder_for("protobuf", schema)
+    assert decode is not None
+    times = [t for t, _d, _c in scene]
+    assert times == sorted(times)
+    for log_time, data, _c in scene:
+        upd = decode(data)
+        assert [e.id for e in upd.entities] == [f"robot/{i}" for i in range(6)]
+        ts = upd.entities[0].timestamp
+        assert ts.seconds * 10**9 + ts.nanos == log_time  # the run's time
+    # a JSON channel carries the very records of the log
+    truth = [json.loads(d) for _t, d, _c in got["/world/truth"]]
+    assert len(truth) >= 40 and all(len(m["z"]) == 6 for m in truth)
+    log = read_stream(io.BytesIO(buf.getvalue()))
+    assert log.truth.t[-1] == pytest.approx(2.0)
+    logged = {round(float(t), 9) for t in log.truth.t}
+    assert {round(m["t"], 9) for m in truth} <= logged
+
+
+def test_the_pacer_holds_the_speed_and_refuses_nonsense() -> None:
+    p = Pacer(1000.0)  # 1 simulated second = 1 ms
+    p(0.05)  # 50 ms simulated: 50 us of wall clock at most to wait
+    with pytest.raises(DelayfleetError, match="--speed"):
+        Pacer(0.0)
