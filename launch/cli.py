@@ -104,6 +104,28 @@ def schema() -> None:
     out.print(json.dumps(scenario_json_schema(), indent=2), markup=False, highlight=False)
 
 
+@app.command()
+def layout(
+    scenario: ScenarioArg = None,
+    set_: SetOpt = None,
+    out_file: Annotated[
+        Path | None, typer.Option("--out", help="Write the layout of SCENARIO to this file.")
+    ] = None,
+) -> None:
+    """Print the path of the Foxglove layout shipped for the hexagon, or (--out) write the
+    layout of a scenario: 3D scene, edge errors, h, |u_t - u_hat|, link delays."""
+    from delayfleet.launch.layout import layout_text, shipped_layout
+
+    with errors_to_exit():
+        if out_file is None and scenario is None and not set_:
+            out.print(str(shipped_layout()), markup=False, highlight=False)
+            return
+        sc = load_scenario(scenario, set_ or [])
+        target = out_file or Path(f"{sc.run.name}-layout.json")
+        target.write_text(layout_text(sc), encoding="utf-8")
+        err.print(f"layout: {target} (Foxglove: Layouts -> Import from file)")
+
+
 LiveOpt = Annotated[
     bool,
     typer.Option("--live", help="Serve the run live to Foxglove (WebSocket on 127.0.0.1)."),

@@ -196,5 +196,5 @@ def live_banner(server: LiveServer) -> str:
     """How to watch: the address to open in Foxglove."""
     return (
         f"live view: ws://{server.host}:{server.port} (Foxglove: Open connection -> "
-        "Foxglove WebSocket; layout: delayfleet layout path)"
+        "Foxglove WebSocket; the layout: `delayfleet layout`)"
     )
