@@ -7,6 +7,7 @@ import io
 import json
 import re
 from pathlib import Path
+from typing import Any
 
 from mcap.reader import make_reader
 from typer.testing import CliRunner
@@ -36,7 +37,7 @@ def test_every_topic_and_field_of_the_layout_is_in_a_log() -> None:
         assert schemas[topic].name == "foxglove.SceneUpdate", topic
     plots = [v for k, v in lay["configById"].items() if k.startswith("Plot!")]
     assert len(plots) == 4
-    first = {}
+    first: dict[str, Any] = {}
     reader = make_reader(io.BytesIO(data))
     for _s, channel, message in reader.iter_messages():
         if channel.message_encoding == "json":
