@@ -25,6 +25,8 @@ ctl/child                  launcher ->  ChildExitMsg: a child process ended badl
                            world
 progress                   world ->     ProgressMsg: for the launcher's display
                            launcher
+live                       world ->     LiveBatchMsg: the records just written, for
+                           launcher     the live view (``run --live``)
 alive/<role>/<digest>      liveliness   a role is subscribed and ready, running the
                                         scenario with this digest
 ========================  ===========  ==========================================
@@ -125,6 +127,10 @@ class Keys:
     @property
     def progress(self) -> str:
         return f"{self.prefix}/progress"
+
+    @property
+    def live(self) -> str:
+        return f"{self.prefix}/live"
 
     def alive(self, role: str, digest: str = "*") -> str:
         """A role's liveliness token: ``alive/<role>/<scenario digest>`` (``*``: any)."""

@@ -16,11 +16,11 @@ What the ACL allows (every key under ``delayfleet/<run-id>/``; see :func:`role_p
 role        puts                                                  subscribes to
 ==========  ====================================================  ==========================================
 agent i     cmd/i, state/i, diag/i, stats/agent/i, alive/agent/i   odom, link/*/i, ctl/*, alive/launcher
-world       odom, progress, stats/world, ctl/stop, alive/world     cmd/*, diag/*, netem/events/*, stats/**,
-                                                                  ctl/*, alive/launcher
+world       odom, progress, live, stats/world, ctl/stop,          cmd/*, diag/*, netem/events/*, stats/**,
+            alive/world                                           ctl/*, alive/launcher
 netem k     link/*/j (j of its shard), netem/events/k,             state/*, ctl/*, alive/launcher
             stats/netem/k, alive/netem/k
-launcher    ctl/*, alive/launcher                                  progress, ctl/stop, stats/**, alive/**
+launcher    ctl/*, alive/launcher                                  progress, live, ctl/stop, stats/**, alive/**
 ==========  ====================================================  ==========================================
 
 (alive/... entries are liveliness tokens and liveliness subscriptions.) The world may put
@@ -152,13 +152,13 @@ def role_permissions(role: str, keys: Keys, robots: int, shards: int) -> Permiss
     if role == "launcher":
         return Permissions(
             put=(ctl,),
-            subscribe=(keys.progress, keys.stop, keys.stats_all),
+            subscribe=(keys.progress, keys.stop, keys.stats_all, keys.live),
             token=(launcher,),
             watch=(keys.alive_all,),
         )
     if role == "world":
         return Permissions(
-            put=(keys.odom, keys.progress, keys.stats("world"), keys.stop),
+            put=(keys.odom, keys.progress, keys.live, keys.stats("world"), keys.stop),
             subscribe=(keys.cmd_all, keys.diag_all, keys.netem_events_all, keys.stats_all, ctl),
             token=(keys.alive("world"),),
             watch=(launcher,),

@@ -31,6 +31,7 @@ __all__ = [
     "Counters",
     "DiagMsg",
     "LinkEventsMsg",
+    "LiveBatchMsg",
     "OdomMsg",
     "ProgressMsg",
     "StartMsg",
@@ -411,6 +412,47 @@ class ProgressMsg:
         del robots
         d = unpack(data, "progress")
         return cls(_float(d, "t"), _int(d, "ticks", 0), _float(d, "worst"), _int(d, "faults", 0))
+
+
+LIVE_KINDS = ("json", "protobuf")
+MAX_LIVE_RECORDS = 4096
+MAX_LIVE_BYTES = 200_000  # a batch is flushed before it grows past this (sessions refuse 256 KiB)
+_LIVE_TOPIC = re.compile(r"/[a-z0-9_/]{1,127}")
+
+
+@dataclass(frozen=True)
+class LiveBatchMsg:
+    """What the world recorded since its previous batch, for the launcher's live view:
+    (topic, message encoding "json" | "protobuf", log_time [ns], the encoded bytes) per
+    record, exactly as written to the log."""
+
+    records: tuple[tuple[str, str, int, bytes], ...]
+
+    def encode(self) -> bytes:
+        return pack({"r": [list(r) for r in self.records]})
+
+    @classmethod
+    def decode(cls, data: bytes, robots: int) -> LiveBatchMsg:
+        del robots
+        d = unpack(data, "live")
+        rows = d.get("r")
+        if not isinstance(rows, list) or len(rows) > MAX_LIVE_RECORDS:
+            raise WireError(f"r: expected a list of at most {MAX_LIVE_RECORDS} records")
+        out = []
+        for row in rows:
+            if not isinstance(row, list) or len(row) != 4:
+                raise WireError("r: expected [topic, encoding, log_time, data] records")
+            topic, kind, at, payload = row
+            if not isinstance(topic, str) or not _LIVE_TOPIC.fullmatch(topic):
+                raise WireError(f"r: bad topic {str(topic)[:64]!r}")
+            if kind not in LIVE_KINDS:
+                raise WireError(f"r: encoding must be one of {LIVE_KINDS}")
+            if isinstance(at, bool) or not isinstance(at, int) or not 0 <= at < _I64:
+                raise WireError("r: log_time must be an integer >= 0 [ns]")
+            if not isinstance(payload, bytes):
+                raise WireError("r: data must be bytes")
+            out.append((topic, str(kind), at, payload))
+        return cls(tuple(out))
 
 
 class Counters:

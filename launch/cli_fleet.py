@@ -145,6 +145,16 @@ def run(
             help="Folder made by `delayfleet certs`: the router listens on tls/ and requires client certificates (mutual TLS).",
         ),
     ] = None,
+    live_view: Annotated[
+        bool,
+        typer.Option(
+            "--live",
+            help="Serve the run live to Foxglove (a WebSocket server on 127.0.0.1, in this launcher process).",
+        ),
+    ] = False,
+    live_port: Annotated[
+        int, typer.Option("--live-port", help="Port of the live view (0: any free one).")
+    ] = 8765,
 ) -> None:
     """Run a scenario as a real fleet: one OS process per robot over Zenoh, a netem relay, a world process."""
     from delayfleet.launch.fleet import ChildFailure, FleetOptions, run_fleet
@@ -190,6 +200,7 @@ def run(
             announce=lambda text: err.print(text, highlight=False, markup=False),
             insecure=insecure,
             tls=tls,
+            live_port=live_port if live_view else None,
         )
         if quiet:
             result = run_fleet(sc, opts)
@@ -257,6 +268,9 @@ def world(
     set_: SetOpt = None,
     credentials: CredentialsOpt = None,
     tls: TlsOpt = None,
+    live: Annotated[
+        bool, typer.Option("--live", help="Also publish the records for the launcher's live view.")
+    ] = False,
 ) -> None:
     """The world process: true dynamics on the wall clock and the MCAP recorder."""
     from delayfleet.world.process import world_main
@@ -264,7 +278,7 @@ def world(
     with errors_to_exit():
         use_security(credentials, tls)
         sc = load_scenario(scenario, set_ or [])
-        raise typer.Exit(world_main(sc, connect, run_id, out_path))
+        raise typer.Exit(world_main(sc, connect, run_id, out_path, live=live))
 
 
 @app.command()

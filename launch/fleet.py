@@ -77,6 +77,11 @@ class FleetOptions:
         its own keys (:mod:`delayfleet.security`).
     tls: a folder made by ``delayfleet certs``: the router listens on ``tls/`` and every
         client must present a certificate signed by its CA (mutual TLS).
+    live_port: serve the live view (:class:`~delayfleet.launch.live.FleetLive`: a Foxglove
+        WebSocket server in this launcher process, fed by the world's ``live`` batches)
+        on 127.0.0.1 at this port (0: a free one); None: no live view.
+    on_live: called with the live server once it listens (its ``port``; ``announce`` gets
+        the address too).
     """
 
     out: Path
@@ -91,6 +96,8 @@ class FleetOptions:
     announce: Callable[[str], None] | None = None
     insecure: bool = False
     tls: Path | None = None
+    live_port: int | None = None
+    on_live: Callable[[Any], None] | None = None
 
 
 @dataclass(frozen=True)
@@ -273,8 +280,17 @@ def run_fleet(scenario: Scenario, opts: FleetOptions) -> FleetResult:
                         )
 
     token = None
+    live = None
     try:
         with _sigterm_as_interrupt():
+            if opts.live_port is not None:
+                from delayfleet.launch.live import FleetLive, live_banner
+
+                live = FleetLive(scenario, opts.live_port, router, keys.live)
+                if opts.announce is not None:
+                    opts.announce(live_banner(live.server))
+                if opts.on_live is not None:
+                    opts.on_live(live.server)
             subs.append(
                 router.liveliness().declare_subscriber(keys.alive_all, on_alive, history=True)
             )
@@ -288,7 +304,14 @@ def run_fleet(scenario: Scenario, opts: FleetOptions) -> FleetResult:
             children.append(
                 _spawn(
                     "world",
-                    ["world", str(scen_path), *common, "--out", str(opts.out)],
+                    [
+                        "world",
+                        str(scen_path),
+                        *common,
+                        "--out",
+                        str(opts.out),
+                        *(["--live"] if live is not None else []),
+                    ],
                     workdir,
                     security,
                     tls,
@@ -385,6 +408,8 @@ def run_fleet(scenario: Scenario, opts: FleetOptions) -> FleetResult:
     finally:
         _shutdown(children, router, keys, stop_reason)
         check_children(running=False)
+        if live is not None:
+            live.close()
         for sub in subs:
             sub.undeclare()
         if token is not None:

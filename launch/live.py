@@ -31,14 +31,24 @@ from foxglove import Channel, Context, Schema, start_server
 
 from delayfleet import channels
 from delayfleet.channels import SCHEMAS, encode, schema_for_topic
-from delayfleet.errors import DelayfleetError
+from delayfleet.errors import DelayfleetError, WireError
 from delayfleet.scenario import Scenario
+from delayfleet.wire import LiveBatchMsg
 from delayfleet.world.recorder import ForeignSchema, Recorder
 
 if TYPE_CHECKING:
     from delayfleet.launch.sim import SimResult
 
-__all__ = ["DEFAULT_PORT", "LiveServer", "LiveTee", "Pacer", "live_banner", "simulate_live"]
+__all__ = [
+    "DEFAULT_PORT",
+    "FleetLive",
+    "LiveServer",
+    "LiveTee",
+    "Pacer",
+    "live_banner",
+    "serve_batch",
+    "simulate_live",
+]
 
 DEFAULT_PORT = 8765  # Foxglove's default for a WebSocket connection
 
@@ -198,3 +208,52 @@ def live_banner(server: LiveServer) -> str:
         f"live view: ws://{server.host}:{server.port} (Foxglove: Open connection -> "
         "Foxglove WebSocket; the layout: `delayfleet layout`)"
     )
+
+
+def serve_batch(server: LiveServer, batch: LiveBatchMsg) -> int:
+    """Log a batch of the world's records on the server; returns how many were served
+    (a record on a topic with no delayfleet or scene schema is skipped)."""
+    from delayfleet.world.scene import scene_schema
+
+    served = 0
+    for topic, kind, at, data in batch.records:
+        try:
+            if kind == "json":
+                server.log_json(topic, data, at)
+            elif topic.startswith("/scene/"):
+                server.log_encoded(topic, scene_schema(), data, at)
+            else:
+                continue
+        except KeyError:  # not a topic of the log (schema_for_topic): nothing to serve
+            continue
+        served += 1
+    return served
+
+
+class FleetLive:
+    """The fleet's live view, in the launcher: the server, and a subscriber on the router
+    session that serves every batch the world puts on the ``live`` key.
+
+    The subscriber's callback runs on a Zenoh thread of the launcher (decode, then one
+    SDK call per record); the world only ever pays its put."""
+
+    def __init__(self, scenario: Scenario, port: int, session: Any, key: str) -> None:
+        self.server = LiveServer(port)
+        self.server.advertise(scenario)
+        self.robots = scenario.robots
+        self.batches = 0
+        self.dropped = 0
+        self._sub = session.declare_subscriber(key, self._on_sample)
+
+    def _on_sample(self, sample: Any) -> None:
+        try:
+            batch = LiveBatchMsg.decode(sample.payload.to_bytes(), self.robots)
+        except WireError:
+            self.dropped += 1
+            return
+        serve_batch(self.server, batch)
+        self.batches += 1
+
+    def close(self) -> None:
+        self._sub.undeclare()
+        self.server.close()

@@ -10,7 +10,8 @@ import io
 import json
 import struct
 import threading
-from typing import Any
+from collections.abc import Callable
+from typing import Any, cast
 
 import pytest
 from mcap.records import Schema as McapSchema
@@ -18,10 +19,15 @@ from mcap_protobuf.decoder import DecoderFactory
 from websockets.sync.client import connect
 
 from delayfleet.analysis.reader import read_stream
-from delayfleet.errors import DelayfleetError
+from delayfleet.errors import DelayfleetError, WireError
+from delayfleet.keys import Keys
 from delayfleet.launch.live import LiveServer, Pacer, simulate_live
+from delayfleet.transport import MemoryBus, VirtualClock
+from delayfleet.wire import LiveBatchMsg, pack
+from delayfleet.world.live import LiveBatcher
 from delayfleet.world.recorder import Recorder
-from tests.conftest import hexagon
+from delayfleet.world.scene import scene_schema
+from tests.conftest import hexagon, read_log
 
 SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
 MESSAGE_DATA = 0x01  # binary opcode of a message on a subscription
@@ -66,6 +72,20 @@ def _client(
             pass
 
 
+def scene_decoder(channel: dict[str, Any]) -> Callable[[bytes], Any]:
+    """The protobuf decoder of an advertised scene channel, from the schema it carries."""
+    assert channel["encoding"] == "protobuf" and channel["schemaName"] == "foxglove.SceneUpdate"
+    schema = McapSchema(
+        id=1,
+        name=channel["schemaName"],
+        encoding="protobuf",
+        data=base64.b64decode(channel["schema"]),
+    )
+    decode = DecoderFactory().decoder_for("protobuf", schema)
+    assert decode is not None
+    return decode
+
+
 def test_a_client_watches_a_short_sim_live() -> None:
     sc = hexagon("run.duration_s=2")
     topics = ["/scene/robots", "/world/truth"]
@@ -92,13 +112,7 @@ def test_a_client_watches_a_short_sim_live() -> None:
     assert (
         len(scene) >= 10
     )  # 51 frames were sent at 25 Hz; the first ones may precede the subscription
-    _t, _data, ch = scene[0]
-    assert ch["encoding"] == "protobuf" and ch["schemaName"] == "foxglove.SceneUpdate"
-    schema = McapSchema(
-        id=1, name=ch["schemaName"], encoding="protobuf", data=base64.b64decode(ch["schema"])
-    )
-    decode = DecoderFactory().decoder_for("protobuf", schema)
-    assert decode is not None
+    decode = scene_decoder(scene[0][2])
     times = [t for t, _d, _c in scene]
     assert times == sorted(times)
     for log_time, data, _c in scene:
@@ -120,3 +134,43 @@ def test_the_pacer_holds_the_speed_and_refuses_nonsense() -> None:
     p(0.05)  # 50 ms simulated: 50 us of wall clock at most to wait
     with pytest.raises(DelayfleetError, match="--speed"):
         Pacer(0.0)
+
+
+def test_live_batches_round_trip_and_bad_ones_are_refused() -> None:
+    m = LiveBatchMsg(
+        (("/scene/robots", "protobuf", 5, b"\x01\x02"), ("/world/truth", "json", 6, b"{}"))
+    )
+    assert LiveBatchMsg.decode(m.encode(), 6) == m
+    for bad in (
+        [["/x", "xml", 1, b""]],
+        [["no-slash", "json", 1, b""]],
+        [["/x", "json", -1, b""]],
+        [["/x", "json", 1, "text"]],
+        [["/x", "json", 1]],
+    ):
+        with pytest.raises(WireError):
+            LiveBatchMsg.decode(pack({"r": bad}), 6)
+
+
+def test_the_world_batches_what_it_records_and_flushes_on_demand() -> None:
+    bus = MemoryBus(VirtualClock(0))
+    keys = Keys("t")
+    # the memory bus passes the message objects themselves
+    sub = bus.subscribe(keys.live, lambda _k, m: cast(LiveBatchMsg, m), topic="live")
+    buf = io.BytesIO()
+    with Recorder(buf) as rec:
+        batcher = LiveBatcher(rec, bus.publisher(keys.live))
+        batcher.write("/events", {"t": 0.0, "kind": "start", "robot": None, "detail": ""}, 7)
+        batcher.write_encoded("/scene/robots", scene_schema(), b"\x0a\x00", 8)
+        assert sub.drain() == []  # nothing leaves before the flush
+        batcher.flush()
+        batcher.flush()  # nothing new: nothing sent
+    (r,) = sub.drain()
+    assert [(t, k, at) for t, k, at, _d in r.msg.records] == [
+        ("/events", "json", 7),
+        ("/scene/robots", "protobuf", 8),
+    ]
+    assert json.loads(r.msg.records[0][3])["kind"] == "start"
+    # the log got the same records
+    got = read_log(buf.getvalue())
+    assert got.events[0]["kind"] == "start"

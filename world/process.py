@@ -23,6 +23,7 @@ from delayfleet.role import Role
 from delayfleet.scenario import Scenario
 from delayfleet.transport import Publisher
 from delayfleet.wire import ProgressMsg, StartMsg
+from delayfleet.world.live import LiveBatcher
 from delayfleet.world.node import WorldNode
 from delayfleet.world.recorder import Recorder
 
@@ -32,19 +33,30 @@ FLUSH_EVERY_S = 0.5
 SETTLE_S = 0.4  # after the end: wait this long for the last diagnostics and counters
 PROGRESS_EVERY_NS = 250_000_000
 STALL_NS = 100_000_000  # a step this long after the previous one is recorded as a stall
+LIVE_EVERY_NS = 50_000_000  # live batches when there is no scene (world.scene_hz = 0)
 
 
 def world_main(
-    scenario: Scenario, connect: str, run_id: str, out: Path, *, start_timeout_s: float = 60.0
+    scenario: Scenario,
+    connect: str,
+    run_id: str,
+    out: Path,
+    *,
+    start_timeout_s: float = 60.0,
+    live: bool = False,
 ) -> int:
-    """Run the world until the end of the run (or a stop); returns the exit code."""
+    """Run the world until the end of the run (or a stop); returns the exit code.
+    ``live``: also put what is recorded on the ``live`` key for the launcher's live view,
+    in batches at the scene rate (:class:`~delayfleet.world.live.LiveBatcher`)."""
     keys = Keys(run_id)
     with (
         Role("world", keys, connect, scenario.robots, digest=scenario.digest()) as role,
         Recorder(out, flush_every_s=FLUSH_EVERY_S) as rec,
         ZenohBus(role.session, role.counters) as bus,
     ):
-        node = WorldNode(scenario, bus, keys, 0, rec, clock=time.time_ns)
+        batcher = LiveBatcher(rec, bus.publisher(keys.live)) if live else None
+        sink = rec if batcher is None else batcher
+        node = WorldNode(scenario, bus, keys, 0, sink, clock=time.time_ns)
         progress = bus.publisher(keys.progress)  # declared before ready(): routed by t0
         role.ready()
         start = role.wait_start(start_timeout_s)
@@ -60,7 +72,7 @@ def world_main(
             f"run of {sc.run.name}, {sc.robots} robots, world at {sc.world.rate_hz:g} Hz",
         )
         if role.sleep_until(t0):
-            reason = _loop(node, role, progress, start)
+            reason = _loop(node, role, progress, start, batcher)
         else:
             reason = role.stop_reason or "stopped"
         end = time.time_ns()
@@ -78,14 +90,25 @@ def world_main(
         node.stats_record(role.counters.message("world"), end)
         node.link_stats(end)
         node.lifecycle(end, "stop", reason)
+        if batcher is not None:
+            batcher.flush()
         progress.put(_progress(node))
     return 0
 
 
-def _loop(node: WorldNode, role: Role, progress: Publisher, start: StartMsg) -> str:
+def _loop(
+    node: WorldNode,
+    role: Role,
+    progress: Publisher,
+    start: StartMsg,
+    live: LiveBatcher | None = None,
+) -> str:
     """Step until the end, a divergence or a stop; returns the stop reason."""
     period = round(1e9 / node.scenario.world.rate_hz)
     next_progress = start.t0_ns
+    scene_hz = node.scenario.world.scene_hz
+    live_period = round(1e9 / scene_hz) if scene_hz > 0 else LIVE_EVERY_NS
+    next_live = start.t0_ns
     k = 0
     while True:
         k += 1
@@ -109,6 +132,9 @@ def _loop(node: WorldNode, role: Role, progress: Publisher, start: StartMsg) -> 
         if now >= next_progress:
             progress.put(_progress(node))
             next_progress += PROGRESS_EVERY_NS
+        if live is not None and now >= next_live:
+            live.flush()
+            next_live = max(next_live + live_period, now)
         if now >= start.end_ns:
             return "end of run"
 

@@ -86,6 +86,12 @@ class Recorder:
         """Record one message (``msg`` holds plain Python values)."""
         self._add(self._channel(topic), topic, encode(msg), log_time_ns, publish_time_ns)
 
+    def write_bytes(
+        self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int | None = None
+    ) -> None:
+        """Record one delayfleet message already JSON-encoded (by ``channels.encode``)."""
+        self._add(self._channel(topic), topic, data, log_time_ns, publish_time_ns)
+
     def write_encoded(
         self, topic: str, schema: ForeignSchema, data: bytes, log_time_ns: int
     ) -> None:
