@@ -14,8 +14,11 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from delayfleet.analysis.reader import read_stream
+from delayfleet.keys import Keys
 from delayfleet.scene_geometry import edge_colors, fit_target
-from delayfleet.world.scene import EDGES, ROBOTS, TARGET, ghost_topic
+from delayfleet.transport import MemoryBus, VirtualClock
+from delayfleet.world.node import WorldNode
+from delayfleet.world.scene import EDGES, ROBOTS, TARGET, SceneBuilder, ghost_topic
 from tests.conftest import edge_errors, hexagon, read_log, run_recorded
 
 N = 6
@@ -186,3 +189,42 @@ def test_scene_off_and_the_analysis_ignores_it(log: bytes) -> None:
     assert got.skipped == {}
     assert not [t for t in got.topics if t.startswith("/scene/")]
     assert got.topics["/formation/edge_errors"] == 51
+
+
+class _ListSink:
+    def __init__(self) -> None:
+        self.encoded: list[tuple[str, bytes, int]] = []
+        self.json: list[str] = []
+
+    def write(
+        self, topic: str, msg: dict[str, Any], log_time_ns: int, publish_time_ns: int | None = None
+    ) -> None:
+        self.json.append(topic)
+
+    def write_encoded(self, topic: str, schema: Any, data: bytes, log_time_ns: int) -> None:
+        self.encoded.append((topic, data, log_time_ns))
+
+
+def test_the_fleet_world_spreads_a_frame_over_its_steps_and_shows_the_same_instant() -> None:
+    sc = hexagon()
+    sink = _ListSink()
+    node = WorldNode(sc, MemoryBus(VirtualClock(0)), Keys("s"), 0, sink)
+    node.spread_scene = True
+    z = np.array(sc.start.positions, dtype=np.float64)
+    x = np.full((N, 2), 0.1)
+    node.beliefs = {0: {1: (0.5, 0.5)}, 3: {2: (0.1, -0.2)}}
+    want = SceneBuilder(sc).frame(40, z, x, node.beliefs).messages
+    node._scene(40, z, x)
+    assert sink.encoded == [] and sink.json == ["/formation/edge_errors"]
+    z += 1.0  # the world moves on before the messages are built: they show t = 40 ns
+    node.beliefs[0][1] = (9.0, 9.0)
+    left = [node.scene_step() for _ in range(len(want))]
+    assert left == list(range(len(want) - 1, -1, -1))  # one message per step
+    assert [(t, d) for t, d, _ns in sink.encoded] == want
+    assert {ns for _t, _d, ns in sink.encoded} == {40}
+    assert node.scene_step() == 0 and node.scene_messages == len(want)
+    # a backlog is drained faster than it grows
+    for k in range(4):
+        node._scene(80 + k, z, x)
+    assert len(node._pending) == 4 * len(want) == 20
+    assert node.scene_step() == 18  # two at once: one more per 16 queued

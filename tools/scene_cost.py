@@ -3,9 +3,11 @@ and the edge-error record, and write them to an in-memory MCAP recorder.
 
     python tools/scene_cost.py [SCENARIO] [--frames K]
 
-Prints the CPU time per frame (thread time: what the world pays, also on a loaded
-machine) and the wall-clock mean, p50 and p99 per frame [us] over K frames (default 2000) of the scenario's
-start positions and full beliefs (every robot believes every neighbour somewhere).
+Prints the CPU time per frame and per scene message (thread time: what the world pays,
+also on a loaded machine; the fleet's world builds one message per step) and the
+wall-clock mean, p50 and p99 per frame [us] over K frames (default 2000) of the
+scenario's start positions and full beliefs (every robot believes every neighbour
+somewhere).
 """
 
 from __future__ import annotations
@@ -47,8 +49,11 @@ def main() -> None:
             costs.append(time.perf_counter_ns() - t)
         cpu_us = (time.thread_time_ns() - cpu0) * 1e-3 / args.frames
     us = np.array(costs) * 1e-3
+    per_msg = cpu_us * args.frames / max(node.scene_messages, 1)
     print(
-        f"CPU time per frame {cpu_us:.0f} us (this thread; at 25 Hz {cpu_us * 25e-4:.2f} % of a core)"
+        f"CPU time per frame {cpu_us:.0f} us (this thread; at 25 Hz {cpu_us * 25e-4:.2f} % of a "
+        f"core), {node.scene_messages // args.frames} scene messages per frame, "
+        f"{per_msg:.0f} us per message (the edge-error record shared out)"
     )
     print(
         f"{args.scenario}: {n} robots, {len(sc.formation.edges)} edges: scene frame mean "

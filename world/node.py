@@ -11,6 +11,7 @@ with their neighbour deliveries, link events, counters), in the formats of
 from __future__ import annotations
 
 import time
+from collections import deque
 from collections.abc import Callable
 from typing import Any, Protocol
 
@@ -142,7 +143,12 @@ class WorldNode:
         self.scene = SceneBuilder(scenario)
         self.beliefs: dict[int, dict[int, tuple[float, float]]] = {}  # newest neighbour_z
         self.scene_frames = 0
+        self.scene_messages = 0
         self.scene_ns = 0  # time spent building and writing them [ns, perf counter]
+        # spread_scene (the fleet): a frame's messages are built one per world step
+        # (scene_step), so that no step is held up by a whole frame; else all at once
+        self.spread_scene = False
+        self._pending: deque[tuple[int, str, Callable[[], bytes]]] = deque()
 
     def begin(self, t0_ns: int) -> None:
         """Start the world at ``t0_ns`` (the fleet learns t0 after its node is declared)."""
@@ -182,13 +188,12 @@ class WorldNode:
         return out
 
     def _scene(self, at_ns: int, z: Any, x: Any) -> None:
-        """Write the scene channels and the edge errors of one truth sample."""
+        """Write (or queue, with spread_scene) the scene channels of one truth sample, and
+        write its edge errors."""
         assert self.sink is not None
         t_start = time.perf_counter_ns()
-        frame = self.scene.frame(at_ns, z, x, self.beliefs)
-        schema = scene_schema()
-        for topic, data in frame.messages:
-            self.sink.write_encoded(topic, schema, data, at_ns)
+        for topic, build in self.scene.parts(at_ns, z, x, self.beliefs):
+            self._pending.append((at_ns, topic, build))
         err = edge_errors(z, self.scene.edges)
         e = self.scene.edges
         rec = EdgeErrorsRecord(
@@ -200,6 +205,24 @@ class WorldNode:
         self.sink.write(channels.EDGE_ERRORS, rec.to_json(), at_ns)
         self.scene_frames += 1
         self.scene_ns += time.perf_counter_ns() - t_start
+        if not self.spread_scene:
+            self.scene_step(len(self._pending))
+
+    def scene_step(self, k: int | None = None) -> int:
+        """Build and write up to ``k`` queued scene messages (default: one, and one more per
+        16 queued, so a starved world does not fall ever further behind); returns how many
+        remain."""
+        if k is None:
+            k = 1 + len(self._pending) // 16
+        assert self.sink is not None or not self._pending
+        schema = scene_schema()
+        for _ in range(min(k, len(self._pending))):
+            t_start = time.perf_counter_ns()
+            at_ns, topic, build = self._pending.popleft()
+            self.sink.write_encoded(topic, schema, build(), at_ns)  # type: ignore[union-attr]
+            self.scene_messages += 1
+            self.scene_ns += time.perf_counter_ns() - t_start
+        return len(self._pending)
 
     def record_inputs(self) -> None:
         """Record what the other roles sent since the last call."""

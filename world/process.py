@@ -57,6 +57,7 @@ def world_main(
         batcher = LiveBatcher(rec, bus.publisher(keys.live)) if live else None
         sink = rec if batcher is None else batcher
         node = WorldNode(scenario, bus, keys, 0, sink, clock=time.time_ns)
+        node.spread_scene = True  # one scene message per step: no step waits for a frame
         progress = bus.publisher(keys.progress)  # declared before ready(): routed by t0
         role.ready()
         start = role.wait_start(start_timeout_s)
@@ -76,6 +77,7 @@ def world_main(
         else:
             reason = role.stop_reason or "stopped"
         end = time.time_ns()
+        node.scene_step(1 << 30)  # the frames still queued
         _settle(node)
         role.counters.counts.update(
             {
@@ -84,6 +86,7 @@ def world_main(
                 "faults": node.core.faults,
                 # what the Foxglove scene cost the world (wall-clock time in its loop)
                 "scene_frames": node.scene_frames,
+                "scene_messages": node.scene_messages,
                 "scene_us": node.scene_ns // 1000,
             }
         )
@@ -126,6 +129,7 @@ def _loop(
         node.advance(now)
         node.steps += 1
         node.record_inputs()
+        node.scene_step()
         if node.core.diverged is not None:
             role.broadcast_stop(f"diverged: {node.core.diverged}")
             return f"diverged: {node.core.diverged}"

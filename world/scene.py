@@ -30,9 +30,9 @@ MCAP log_time) and no lifetime: each update replaces the entities of the same id
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from functools import cache
+from functools import cache, partial
 
 import numpy as np
 from foxglove import Schema
@@ -166,17 +166,29 @@ class SceneBuilder:
         z, x: (N, 2) true positions [m] and velocities [m/s].
         beliefs: per observer, where it believes its neighbours are [m].
         """
+        return SceneFrame(
+            at_ns, [(topic, build()) for topic, build in self.parts(at_ns, z, x, beliefs)]
+        )
+
+    def parts(
+        self, at_ns: int, z: Arr, x: Arr, beliefs: Beliefs
+    ) -> list[tuple[str, Callable[[], bytes]]]:
+        """The messages of :meth:`frame`, each still to be built: (topic, build) in order.
+        The arguments are copied now, so the messages show this instant whenever they are
+        built (the fleet's world builds one per step, to keep each step short)."""
         ts = _timestamp(at_ns)
-        zl: list[list[float]] = z.tolist()
-        msgs = [
-            (ROBOTS, self._robots(ts, zl, x.tolist())),
-            (EDGES, self._edges(ts, z, zl)),
-            (TARGET, self._target(ts, z)),
+        za = np.array(z, dtype=np.float64)
+        zl: list[list[float]] = za.tolist()
+        xl: list[list[float]] = np.asarray(x, dtype=np.float64).tolist()
+        out: list[tuple[str, Callable[[], bytes]]] = [
+            (ROBOTS, partial(self._robots, ts, zl, xl)),
+            (EDGES, partial(self._edges, ts, za, zl)),
+            (TARGET, partial(self._target, ts, za)),
         ]
         for i in sorted(beliefs):
             if 0 <= i < self.robots:
-                msgs.append((ghost_topic(i), self._ghosts(ts, i, zl, beliefs[i])))
-        return SceneFrame(at_ns, msgs)
+                out.append((ghost_topic(i), partial(self._ghosts, ts, i, zl, dict(beliefs[i]))))
+        return out
 
     # -- the channels
     def _robots(self, ts: Timestamp, z: list[list[float]], x: list[list[float]]) -> bytes:
