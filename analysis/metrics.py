@@ -20,11 +20,14 @@ __all__ = [
     "CHANGE_EPS",
     "CONVERGED_TOLERANCE_M",
     "FAILURE_STATUSES",
+    "RECOVERY_TOLERANCE_M",
     "SETTLE_FRACTION",
     "TAIL_FRACTION",
     "Distribution",
     "EnergyMetrics",
+    "EventWindow",
     "FormationMetrics",
+    "ProximityMetrics",
     "QpMetrics",
     "changed_fraction",
     "distribution",
@@ -32,8 +35,10 @@ __all__ = [
     "edge_lengths",
     "energy_excess",
     "energy_metrics",
+    "event_window",
     "formation_metrics",
     "intervention",
+    "proximity_metrics",
     "qp_metrics",
     "tail_start",
     "time_to_converge",
@@ -185,6 +190,99 @@ def formation_metrics(
     return FormationMetrics(final_rms, final_max, tail_max, converged, ttc, diverged)
 
 
+# --------------------------------------------------------------------------- proximity
+
+
+@dataclass(frozen=True)
+class ProximityMetrics:
+    """How close any two robots came, over the ground-truth records.
+
+    Attributes
+    ----------
+    min_distance_m: least |z_i - z_j| over every pair i < j and every record [m]; None
+        without two robots and a finite record.
+    min_distance_t_s: the record time of that minimum [s] (the first, if it repeats).
+    min_distance_pair: [i, j] of that minimum.
+    radius_m: the robots' radius [m], None when the scenario gives none.
+    collisions: contact episodes: for each pair, the number of runs of consecutive
+        records with |z_i - z_j| < 2 r (a pair in contact at the first record counts
+        once; a record where the distance is not finite neither starts nor ends one);
+        None without a radius.
+    collision_pairs: the pairs [i, j] with at least one episode, in order.
+    first_collision_s: the record time at which the first episode begins [s], or None.
+    """
+
+    min_distance_m: float | None
+    min_distance_t_s: float | None
+    min_distance_pair: list[int] | None
+    radius_m: float | None
+    collisions: int | None
+    collision_pairs: list[list[int]] | None
+    first_collision_s: float | None
+
+
+def proximity_metrics(
+    t: F64, z: F64, radius_m: float | None, *, chunk: int = 1 << 22
+) -> ProximityMetrics:
+    """Minimum distance between any two robots, and collisions given a radius.
+
+    Parameters
+    ----------
+    t: (T,) record times [s].
+    z: (T, N, 2) positions [m]; non-finite entries are ignored.
+    radius_m: every robot's radius [m] (a disc); None or 0: no collisions counted.
+    chunk: at most this many pair distances are held at once (memory bound for large N).
+
+    Sampled at the records: a contact shorter than a record period can fall between
+    two records and go unseen.
+    """
+    n = z.shape[1] if z.ndim == 3 else 0
+    radius = radius_m if radius_m else None
+    ii, jj = np.triu_indices(n, k=1)
+    if t.shape[0] == 0 or ii.size == 0:
+        return ProximityMetrics(None, None, None, radius, None, None, None)
+    best = math.inf
+    best_at = (0, 0)
+    # contact[k] of pair k at the previous record, episodes per pair, first episode start
+    prev = np.zeros(ii.size, dtype=bool)
+    episodes = np.zeros(ii.size, dtype=np.int64)
+    first: float | None = None
+    step = max(1, chunk // ii.size)
+    for a in range(0, t.shape[0], step):
+        zc = z[a : a + step]
+        dist = np.linalg.norm(zc[:, ii, :] - zc[:, jj, :], axis=2)  # (t, P) [m]
+        finite = np.where(np.isfinite(dist), dist, np.inf)
+        flat = int(np.argmin(finite))
+        row, k = divmod(flat, ii.size)
+        if finite[row, k] < best:
+            best, best_at = float(finite[row, k]), (a + row, k)
+        if radius is not None:
+            contact = finite < 2.0 * radius
+            if not np.isfinite(dist).all():  # an unknown distance keeps the pair's state
+                known = np.isfinite(dist)
+                for r in range(contact.shape[0]):
+                    before = prev if r == 0 else contact[r - 1]
+                    contact[r] = np.where(known[r], contact[r], before)
+            starts = contact & ~np.vstack([prev[None, :], contact[:-1]])
+            episodes += starts.sum(axis=0)
+            if first is None and starts.any():
+                first = float(t[a + int(np.flatnonzero(starts.any(axis=1))[0])])
+            prev = contact[-1]
+    if not math.isfinite(best):
+        return ProximityMetrics(None, None, None, radius, None, None, None)
+    row, k = best_at
+    pairs = [[int(ii[q]), int(jj[q])] for q in np.flatnonzero(episodes)]
+    return ProximityMetrics(
+        best,
+        float(t[row]),
+        [int(ii[k]), int(jj[k])],
+        radius,
+        None if radius is None else int(episodes.sum()),
+        None if radius is None else pairs,
+        first,
+    )
+
+
 # --------------------------------------------------------------------------- energy
 
 
@@ -329,3 +427,70 @@ def changed_fraction(
             changed += int(np.count_nonzero((intervention(ut, uh) > eps) | (sg > eps)))
         ticks += int(ut.shape[0])
     return changed / ticks if ticks else None
+
+
+# --------------------------------------------------------------------------- network events
+
+RECOVERY_TOLERANCE_M = 1e-3
+"""Recovered: max |e_ij| back within this of its value when the event began [m]."""
+
+
+@dataclass(frozen=True)
+class EventWindow:
+    """The formation around one scripted network event (max |e_ij| over the edges).
+
+    Attributes
+    ----------
+    at_s, end_s: the event's span [s].
+    error_at_start_m: max |e_ij| at the last record before the event [m].
+    before_max_m: max over the span of equal length before it [m].
+    during_max_m: max over the event [m].
+    after_max_m: max over the span of equal length after it [m].
+    time_to_recover_s: from the event's end until max |e_ij| is first back within
+        :data:`RECOVERY_TOLERANCE_M` of ``error_at_start_m`` (0 if it never left; None
+        if not within the run) [s].
+    """
+
+    at_s: float
+    end_s: float
+    error_at_start_m: float | None
+    before_max_m: float | None
+    during_max_m: float | None
+    after_max_m: float | None
+    time_to_recover_s: float | None
+
+
+def event_window(
+    t: F64, err_max: F64, at_s: float, duration_s: float, tol_m: float = RECOVERY_TOLERANCE_M
+) -> EventWindow:
+    """The formation before, during and after an event.
+
+    Parameters
+    ----------
+    t: (T,) record times [s]; err_max: (T,) max |e_ij| over the edges per record [m].
+    at_s, duration_s: the event's span [s].
+    """
+    end = at_s + duration_s
+
+    def peak(lo: float, hi: float) -> float | None:
+        return _nanmax(err_max[(t >= lo) & (t < hi)])
+
+    before_idx = np.flatnonzero(t < at_s)
+    start = float(err_max[before_idx[-1]]) if before_idx.size else None
+    if start is not None and not math.isfinite(start):
+        start = None
+    ttr: float | None = None
+    if start is not None:
+        with np.errstate(invalid="ignore"):
+            back = np.flatnonzero((t >= end) & (err_max <= start + tol_m))
+        if back.size:
+            ttr = max(0.0, float(t[back[0]]) - end)
+    return EventWindow(
+        at_s,
+        end,
+        start,
+        peak(at_s - duration_s, at_s),
+        peak(at_s, end),
+        peak(end, end + duration_s),
+        ttr,
+    )

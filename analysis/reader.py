@@ -16,7 +16,6 @@ Non-finite values are stored as JSON null in the log and come back as NaN.
 from __future__ import annotations
 
 import io
-import json
 import math
 from collections import defaultdict
 from collections.abc import Iterator
@@ -175,6 +174,7 @@ class LogData:
     diag: per robot id, its diagnostics (robots without diag records are absent).
     events: ``/events`` messages in time order.
     link_stats: the last ``/netem/link_stats`` message's ``links`` list, or None.
+    clocks: the ``/run/clocks`` message's ``roles`` (role, offset_ms, rtt_ms), or None.
     deliveries: per receiving robot, its deliveries (empty dict when absent).
     link_events: ``/netem/events`` rows, or None.
     stats: per role, the counters of its last ``/stats`` message (empty when absent).
@@ -203,6 +203,7 @@ class LogData:
     recovery_note: str | None = None
     run_info: records.RunInfoRecord | None = None
     skipped: dict[str, int] = field(default_factory=dict)
+    clocks: list[dict[str, Any]] | None = None
 
     @property
     def scenario(self) -> dict[str, Any]:
@@ -277,7 +278,7 @@ def _decode_all(stream: IO[bytes]) -> _Raw:
     raw = _Raw()
     for topic, data in _iter_raw(stream, raw):
         try:
-            msg = json.loads(data)
+            msg = channels.decode(data)
         except (ValueError, UnicodeDecodeError):
             continue  # a record we cannot decode tells us nothing; the counts say how many
         if isinstance(msg, dict):
@@ -462,6 +463,10 @@ def _assemble(raw: _Raw, source: str) -> LogData:
     if ls and isinstance(ls[-1][0].get("links"), list):
         link_stats = list(ls[-1][0]["links"])
     link_events = _link_events(valid, n) if topics.get(channels.LINK_EVENTS) else None
+    clk = valid.of(channels.CLOCKS, n)
+    clocks = (
+        list(clk[-1][0]["roles"]) if clk and isinstance(clk[-1][0].get("roles"), list) else None
+    )
     return LogData(
         source=source,
         info=infos[0][0],
@@ -478,6 +483,7 @@ def _assemble(raw: _Raw, source: str) -> LogData:
         recovery_note=raw.note,
         run_info=infos[0][1],
         skipped=dict(sorted(valid.skipped.items())),
+        clocks=clocks,
     )
 
 
@@ -514,6 +520,11 @@ def read_log(path: str | Path) -> LogData:
         raise LogError(f"{p}: no such file")
     if not p.is_file():
         raise LogError(f"{p}: not a file")
+    if p.stat().st_size == 0:
+        raise LogError(
+            f"{p}: empty file (0 bytes): nothing was written to it yet "
+            "(a run that is still starting, or one that failed before its first record)"
+        )
     try:
         with open(p, "rb") as f:
             return read_stream(f, str(p))

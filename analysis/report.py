@@ -2,7 +2,9 @@
 
 :func:`analyze_log` reads a log and returns :func:`analyze` of it; :func:`format_summary`
 turns a report into text; :func:`report_json` into one JSON object. Sections (every key
-is always present; a value is null when the log cannot tell, e.g. timing in a sim log)::
+is always present; a value or a whole section is null when the log cannot tell, e.g.
+``stats`` in a sim log; the README's Analysis JSON table lists every key, a test keeps it
+in step)::
 
     log, recovered, recovery_note, skipped ({topic: n}: log records that failed validation
                against their record type and were left out; {} when none)
@@ -10,6 +12,8 @@ is always present; a value is null when the log cannot tell, e.g. timing in a si
                seed, hold, solver, rate_hz, h0, version
     formation  final_rms_error_m, final_max_abs_error_m, tail_max_abs_error_m, converged,
                time_to_converge_s, diverged, diverged_detail
+    proximity  min_distance_m, min_distance_t_s, min_distance_pair, radius_m, collisions,
+               collision_pairs, first_collision_s
     passivity  h0, h_min, energy_excess_max, energy_excess_max_per_robot, bound_held,
                robots_violating, first_violation_s
     qp         solves, failures, status_counts, solve_time_us{mean, p50, p99, max}
@@ -19,12 +23,22 @@ is always present; a value is null when the log cannot tell, e.g. timing in a si
     timing     tick_late_ms{mean, p50, p99, max} | null, missed_ticks | null,
                odom_age_ms{mean, p50, p99, max} | null
     links      [{from, to, configured_mean_ms, measured_mean_ms, measured_p50_ms,
-                 measured_p99_ms, sent, delivered, lost, source}]
-    link_summary  source, count, sent, delivered, lost, max_abs_mean_error_ms
+                 measured_p99_ms, sent, delivered, lost, offered, unforwarded, source}]
+               (offered: states the sender published, one per tick; unforwarded: offered
+               but never taken by the relay, e.g. after it died; sent >= delivered + lost)
+    link_summary  source, count, sent, delivered, lost, offered, unforwarded,
+               max_abs_mean_error_ms
     netem      messages, lost, release_error_ms{...} | null (run logs with /netem/events)
+    clocks     roles[{role, offset_ms, rtt_ms}], max_abs_offset_ms, max_offset_role,
+               max_rtt_ms, warn_above_ms, warning | null (run logs: each role's clock
+               against the launcher's, measured before t0)
     messages   invalid, invalid_by_role, commands
     stats      {role: last counters} | null (run logs: ticks, missed_ticks, late_steps, ...)
     events     counts{kind: n}, faults[...]
+    network_events  [{what, at_s, duration_s, end_s, links, sent, lost, error_at_start_m,
+               before_max_m, during_max_m, after_max_m, time_to_recover_s}]: each scripted
+               [[netem.event]], messages sent on its links during it (null without link
+               events) and max |e_ij| before / during / after it
 
 Units are in the key names (``_m``, ``_s``, ``_ms``, ``_us``); energies are J/kg.
 """
@@ -278,6 +292,19 @@ def _links(log: LogData) -> tuple[list[dict[str, Any]], dict[str, Any]]:
             row["lost"] = int(np.count_nonzero(mask & ev.lost))
             if log.deliveries.get(dst) is None:
                 row["delivered"] = int(np.count_nonzero(mask & np.isfinite(ev.released_ns)))
+        # what the sender offered the relay: one state per tick (the state's tick counter
+        # runs with the diagnostics'), and what the relay never took (a dead relay): sent
+        # is at least what arrived or was dropped by the model, whatever the relay managed
+        # to report before it died
+        dg = log.diag.get(src)
+        offered = int(np.max(dg.tick)) + 1 if dg is not None and len(dg.tick) else None
+        row["offered"] = offered
+        row["unforwarded"] = None
+        if isinstance(row["sent"], int):
+            done = (row["delivered"] or 0) + (row["lost"] or 0)
+            row["sent"] = max(row["sent"], done)
+            if offered is not None:
+                row["unforwarded"] = max(0, offered - row["sent"])
         rows.append(row)
 
     def total(key: str) -> int | None:
@@ -296,9 +323,36 @@ def _links(log: LogData) -> tuple[list[dict[str, Any]], dict[str, Any]]:
         "sent": total("sent"),
         "delivered": total("delivered"),
         "lost": total("lost"),
+        "offered": total("offered"),
+        "unforwarded": total("unforwarded"),
         "max_abs_mean_error_ms": max(errs) if errs else None,
     }
     return rows, summary
+
+
+# Above this a role's clock offset from the launcher's is flagged (launch/fleet.py
+# announces it at start too): delays between hosts are measured from the sender's stamp to
+# the receiver's clock, so the offset adds to them
+CLOCK_WARN_MS = 2.0
+
+
+def _clocks(log: LogData) -> dict[str, Any] | None:
+    rows = [
+        r
+        for r in log.clocks or []
+        if isinstance(r.get("offset_ms"), float | int) and isinstance(r.get("rtt_ms"), float | int)
+    ]
+    if not rows:
+        return None
+    worst = max(rows, key=lambda r: abs(r["offset_ms"]))
+    return {
+        "roles": rows,
+        "max_abs_offset_ms": abs(float(worst["offset_ms"])),
+        "max_offset_role": worst.get("role"),
+        "max_rtt_ms": max(float(r["rtt_ms"]) for r in rows),
+        "warn_above_ms": CLOCK_WARN_MS,
+        "warning": abs(float(worst["offset_ms"])) > CLOCK_WARN_MS,
+    }
 
 
 def _netem(log: LogData) -> dict[str, Any] | None:
@@ -329,6 +383,35 @@ def _messages(log: LogData) -> dict[str, Any]:
     }
 
 
+def _network_events(log: LogData, sc: Scenario, err_max: M.F64) -> list[dict[str, Any]]:
+    out = []
+    links = sc.formation.directed_links()
+    ev = log.link_events
+    for e in sc.netem.events:
+        hit = [k for k in links if e.hits(*k)]
+        win = M.event_window(log.truth.t, err_max, e.at_s, e.duration_s)
+        sent = lost = None
+        if ev is not None:
+            t_sent = (ev.sent_ns - float(log.info.get("t0_ns") or 0)) * 1e-9
+            on = np.zeros(ev.src.shape, dtype=bool)
+            for a, b in hit:
+                on |= (ev.src == a) & (ev.dst == b)
+            during = on & (t_sent >= e.at_s) & (t_sent < e.at_s + e.duration_s)
+            sent = int(np.count_nonzero(during))
+            lost = int(np.count_nonzero(during & ev.lost))
+        out.append(
+            {
+                "what": e.describe(),
+                "duration_s": e.duration_s,
+                "links": len(hit),
+                "sent": sent,
+                "lost": lost,
+                **asdict(win),
+            }
+        )
+    return out
+
+
 def analyze(log: LogData) -> Report:
     """The report of a log that has been read (pure: no I/O). See the module docstring."""
     sc = scenario_of(log)
@@ -336,6 +419,9 @@ def analyze(log: LogData) -> Report:
     events, diverged_detail = _events(log)
     i, j, d = edges_of(sc)
     form = M.formation_metrics(truth.t, truth.z, i, j, d, diverged_detail is not None)
+    err = M.edge_errors(truth.z, i, j, d)
+    with np.errstate(invalid="ignore"):
+        err_max = np.max(np.abs(err), axis=1) if err.size else np.zeros(truth.t.shape)
     h0 = sc.control.h0
     h0f = float(h0)
     energy0 = truth.energy[0] if truth.t.size else np.zeros(truth.robots)
@@ -353,6 +439,7 @@ def analyze(log: LogData) -> Report:
         "skipped": dict(log.skipped),
         "run": _run(log, sc),
         "formation": {**asdict(form), "diverged_detail": diverged_detail},
+        "proximity": asdict(M.proximity_metrics(truth.t, truth.z, sc.robot.radius_m)),
         "passivity": {"h0": h0, **asdict(en)},
         "qp": {
             "solves": qp.solves,
@@ -365,9 +452,11 @@ def analyze(log: LogData) -> Report:
         "links": links,
         "link_summary": link_summary,
         "netem": _netem(log),
+        "clocks": _clocks(log),
         "messages": _messages(log),
         "stats": log.stats or None,
         "events": events,
+        "network_events": _network_events(log, sc, err_max),
     }
     out: Report = _plain(report)
     return out
@@ -411,6 +500,27 @@ def _mm(v: Any) -> str:
     if v is None:
         return "n/a"
     return f"{v * 1e3:.2f} mm" if abs(v) < 1.0 else f"{v:.3g} m"
+
+
+def _proximity_line(px: Mapping[str, Any]) -> str:
+    """``closest    ...``: the minimum distance, and the collisions given a radius."""
+    if px["min_distance_m"] is None:
+        return "  closest    n/a"
+    i, j = px["min_distance_pair"]
+    line = (
+        f"  closest    {_mm(px['min_distance_m'])} between robots {i} and {j} at "
+        f"t = {px['min_distance_t_s']:.2f} s"
+    )
+    if px["radius_m"] is None:
+        return line + "; collisions not counted (no robot.radius_m)"
+    n = px["collisions"]
+    if not n:
+        return line + f"; no collision (radius {_mm(px['radius_m'])})"
+    pairs = ", ".join(f"{a}-{b}" for a, b in px["collision_pairs"])
+    return line + (
+        f"; COLLISIONS: {n} contact episode(s) (distance < 2 x {_mm(px['radius_m'])}) "
+        f"of pair(s) {pairs}, first at t = {px['first_collision_s']:.2f} s"
+    )
 
 
 def _health(report: Report) -> str:
@@ -461,6 +571,7 @@ def format_summary(report: Report) -> str:
         f"  formation  {verdict}; final RMS |e| {_mm(form['final_rms_error_m'])}, "
         f"tail max |e| {_mm(form['tail_max_abs_error_m'])}"
     )
+    lines.append(_proximity_line(report["proximity"]))
     held = pas["bound_held"]
     bound = "n/a" if held is None else ("held" if held else "VIOLATED")
     viol = ""
@@ -487,6 +598,12 @@ def format_summary(report: Report) -> str:
         ]
         meas = [r["measured_mean_ms"] for r in report["links"] if r["measured_mean_ms"] is not None]
         lost = "" if ls["lost"] is None else f", lost {ls['lost']} of {ls['sent']} sent"
+        # a message or so per link is still on its way to the relay when the run ends
+        if (ls["unforwarded"] or 0) > 2 * ls["count"]:
+            lost += (
+                f"; {ls['unforwarded']} of {ls['offered']} offered never forwarded "
+                "(the relay stopped taking messages)"
+            )
         lines.append(
             f"  links      {ls['count']} directed ({ls['source'] or 'no measurement'}): "
             f"mean delay configured {_num(float(np.mean(conf)) if conf else None, '.1f', ' ms')}, "
@@ -515,8 +632,28 @@ def format_summary(report: Report) -> str:
             f"  netem      {net['messages']} messages, {net['lost']} lost; release error "
             f"p50 {_num(rel.get('p50'), '.2f', ' ms')}, p99 {_num(rel.get('p99'), '.2f', ' ms')}"
         )
+    clk = report.get("clocks")
+    if clk is not None:
+        flag = (
+            f"  WARNING: above {clk['warn_above_ms']:g} ms, delays on its links are off by as much"
+            if clk["warning"]
+            else ""
+        )
+        lines.append(
+            f"  clocks     max |offset| from the launcher {clk['max_abs_offset_ms']:.2f} ms "
+            f"({clk['max_offset_role']}), round trips <= {clk['max_rtt_ms']:.2f} ms{flag}"
+        )
     if msg["invalid"] is not None:
         lines.append(f"  messages   invalid (dropped) {msg['invalid']}")
     counts = ", ".join(f"{k} {v}" for k, v in ev["counts"].items()) or "none"
     lines.append(f"  events     {counts}")
+    for ne in report.get("network_events") or []:
+        lost = "" if ne["sent"] is None else f", {ne['lost']} of {ne['sent']} messages lost"
+        rec = ne["time_to_recover_s"]
+        lines.append(
+            f"  network    {ne['at_s']:g}-{ne['end_s']:g} s {ne['what']} ({ne['links']} links{lost}); "
+            f"max |e| before {_mm(ne['before_max_m'])}, during {_mm(ne['during_max_m'])}, "
+            f"after {_mm(ne['after_max_m'])}; "
+            + ("not recovered" if rec is None else f"recovered {rec:.2f} s after")
+        )
     return "\n".join(lines)

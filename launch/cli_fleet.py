@@ -18,14 +18,16 @@ from rich.text import Text
 
 from delayfleet.errors import FleetError
 from delayfleet.launch.cli import (
+    ForceOpt,
     OutOpt,
     ScenarioArg,
     SetOpt,
     _print_summary,
     app,
-    default_log_path,
     err,
     errors_to_exit,
+    released_on_error,
+    reserve_log,
     styled,
 )
 from delayfleet.scenario import load_scenario
@@ -88,11 +90,27 @@ def lower_priority(by: int) -> int:
     return new
 
 
+LINE_EVERY_S = 10.0  # the status line when stderr is not a terminal: one line this often
+
+
+def status_line(parts: list[str], width: int) -> str:
+    """``parts`` joined by two spaces, as many as fit in ``width`` columns, in order (the
+    first ones matter most); the first part alone is cut to ``width`` only when even it
+    does not fit."""
+    line = parts[0][: max(width, 1)] if parts else ""
+    for part in parts[1:]:
+        if len(line) + 2 + len(part) > width:
+            break
+        line += "  " + part
+    return line
+
+
 @app.command()
 def run(
     scenario: ScenarioArg = None,
     set_: SetOpt = None,
     out_path: OutOpt = None,
+    force: ForceOpt = False,
     on_failure: Annotated[
         str,
         typer.Option(
@@ -167,7 +185,11 @@ def run(
         bad = [i for i in (remote or []) if not 0 <= i < sc.robots]
         if bad:
             raise FleetError(f"--remote names robot {bad[0]}, but there are {sc.robots} robots")
-        path = out_path or default_log_path(sc, "run")
+        if tls is not None:  # checked before the log is made
+            from delayfleet.security import TlsFiles
+
+            TlsFiles.of(tls)
+        path = reserve_log(sc, "run", out_path, force)
         if insecure:
             err.print(
                 "WARNING: --insecure: authentication and access control are off; any local "
@@ -177,16 +199,22 @@ def run(
             )
         live: Live | None = None
         t_start = time.monotonic()
+        next_line = [t_start]  # stderr not a terminal: a plain line every LINE_EVERY_S
 
         def progress(p: ProgressMsg, failures: list[ChildFailure]) -> None:
-            if live is None:
-                return
-            line = (
-                f"{sc.run.name} run: {p.t:6.1f}/{sc.run.duration_s:g} s  ticks {p.ticks}  "
-                f"worst edge error {p.worst_edge_error_m * 100:6.2f} cm  faults {p.faults}  "
-                f"dead children {len(failures)}  wall {time.monotonic() - t_start:5.1f} s"
-            )
-            live.update(Text(line))
+            parts = [
+                f"{sc.run.name} run: {p.t:6.1f}/{sc.run.duration_s:g} s",
+                f"worst edge error {p.worst_edge_error_m * 100:6.2f} cm",
+                f"faults {p.faults}",
+                f"dead children {len(failures)}",
+                f"ticks {p.ticks}",
+                f"wall {time.monotonic() - t_start:5.1f} s",
+            ]
+            if live is not None:
+                live.update(Text(status_line(parts, err.width - 1)))
+            elif not quiet and time.monotonic() >= next_line[0]:
+                err.print("  ".join(parts), highlight=False, markup=False)
+                next_line[0] = time.monotonic() + LINE_EVERY_S
 
         opts = FleetOptions(
             out=path,
@@ -202,14 +230,21 @@ def run(
             tls=tls,
             live_port=live_port if live_view else None,
         )
-        if quiet:
-            result = run_fleet(sc, opts)
+        starting = f"{sc.run.name}: starting {sc.robots + shards + 1} processes"
+        if quiet or not err.is_terminal:
+            if not quiet:
+                err.print(starting, highlight=False, markup=False)
+            with released_on_error(path):
+                result = run_fleet(sc, opts)
         else:
-            with Live(
-                Text(f"{sc.run.name}: starting {sc.robots + shards + 1} processes"),
-                console=err,
-                transient=False,
-            ) as live:
+            with (
+                released_on_error(path),
+                Live(
+                    Text(starting),
+                    console=err,
+                    transient=False,
+                ) as live,
+            ):
                 result = run_fleet(sc, opts)
         for f in result.failures:
             err.print(styled("red", f"{f.role} exited with code {f.exit_code}"))
@@ -219,7 +254,7 @@ def run(
             f"run {sc.run.name} ({sc.control.passivity}): {result.stop_reason}; {result.wall_s:.1f} s wall",
             highlight=False,
         )
-        if result.failures:
+        if result.workdir is not None:
             err.print(f"children's stderr kept in {result.workdir}", highlight=False)
         err.print(f"log: {path}", highlight=False)
         _print_summary(path)
@@ -262,9 +297,13 @@ def world(
     scenario: ScenarioArg = None,
     connect: ConnectOpt = "tcp/127.0.0.1:7447",
     run_id: RunIdOpt = "default",
-    out_path: Annotated[Path, typer.Option("--out", "-o", help="MCAP log to write.")] = Path(
-        "logs/world.mcap"
-    ),
+    out_path: Annotated[
+        Path,
+        typer.Option(
+            "--out", "-o", help="MCAP log to write (refused if it exists, unless --force)."
+        ),
+    ] = Path("logs/world.mcap"),
+    force: ForceOpt = False,
     set_: SetOpt = None,
     credentials: CredentialsOpt = None,
     tls: TlsOpt = None,
@@ -273,11 +312,13 @@ def world(
     ] = False,
 ) -> None:
     """The world process: true dynamics on the wall clock and the MCAP recorder."""
+    from delayfleet.outputs import reserve_file
     from delayfleet.world.process import world_main
 
     with errors_to_exit():
         use_security(credentials, tls)
         sc = load_scenario(scenario, set_ or [])
+        reserve_file(out_path, force=force)
         raise typer.Exit(world_main(sc, connect, run_id, out_path, live=live))
 
 

@@ -32,10 +32,19 @@ import zenoh
 from delayfleet.bus import open_router
 from delayfleet.errors import FleetError, StartError, WireError
 from delayfleet.keys import Keys, new_run_id
+from delayfleet.outputs import reserve_file
 from delayfleet.role import LAUNCHER_PID_ENV
 from delayfleet.scenario import Scenario
 from delayfleet.security import CREDENTIALS_ENV, TLS_ENV, RunSecurity, TlsFiles, make_run_security
-from delayfleet.wire import ChildExitMsg, ProgressMsg, StartMsg, StopMsg
+from delayfleet.wire import (
+    ChildExitMsg,
+    ClockPing,
+    ClockPong,
+    ClockReport,
+    ProgressMsg,
+    StartMsg,
+    StopMsg,
+)
 
 __all__ = [
     "EXIT_CODES",
@@ -44,8 +53,11 @@ __all__ = [
     "FleetResult",
     "run_fleet",
     "run_processes",
+    "sweep_work_folders",
 ]
 
+WORK_PREFIX = "delayfleet-"  # work folders: <temp dir>/delayfleet-<run-id>-<random>
+LAUNCHER_FILE = "launcher.pid"  # in a work folder: "<pid> <start time>" of its launcher
 START_MARGIN_S = 1.0  # t0 = ready time + this: every role hears ctl/start and settles first
 STOP_GRACE_S = 4.0  # after ctl/stop, SIGTERM; after as long again, SIGKILL
 
@@ -220,14 +232,40 @@ def run_fleet(scenario: Scenario, opts: FleetOptions) -> FleetResult:
         raise FleetError(f"agent_nice must be in 0..19, got {opts.agent_nice}")
     run_id = opts.run_id or new_run_id()
     keys = Keys(run_id)
-    workdir = Path(tempfile.mkdtemp(prefix=f"delayfleet-{run_id}-"))
-    scen_path = workdir / "scenario.toml"
-    scen_path.write_text(scenario.to_toml())
-    opts.out.parent.mkdir(parents=True, exist_ok=True)
+    # the log is checked (and created) before any child exists: a world that cannot write
+    # its log is never started
+    reserve_file(opts.out, force=True, what="log")
     tls = TlsFiles.of(opts.tls) if opts.tls is not None else None
-    security = (
-        None if opts.insecure else make_run_security(workdir, keys, scenario.robots, opts.shards)
-    )
+    sweep_work_folders()
+    workdir = Path(tempfile.mkdtemp(prefix=f"{WORK_PREFIX}{run_id}-"))
+    try:
+        (workdir / LAUNCHER_FILE).write_text(_launcher_stamp(os.getpid()))
+        scen_path = workdir / "scenario.toml"
+        scen_path.write_text(scenario.to_toml())
+        security = (
+            None
+            if opts.insecure
+            else make_run_security(workdir, keys, scenario.robots, opts.shards)
+        )
+        return _run_in(scenario, opts, run_id, keys, workdir, scen_path, tls, security, wall0)
+    except BaseException as exc:
+        kept = _tidy_work_folder(workdir, keep=True)  # a failed start: keep what explains it
+        if kept is not None and isinstance(exc, FleetError):
+            exc.args = (f"{exc}\nchildren's stderr kept in {kept}",)
+        raise
+
+
+def _run_in(
+    scenario: Scenario,
+    opts: FleetOptions,
+    run_id: str,
+    keys: Keys,
+    workdir: Path,
+    scen_path: Path,
+    tls: TlsFiles | None,
+    security: RunSecurity | None,
+    wall0: float,
+) -> FleetResult:
     router, endpoint = open_router(opts.listen, security=security, tls=tls)
     children: list[_Child] = []
     failures: list[ChildFailure] = []
@@ -239,7 +277,9 @@ def run_fleet(scenario: Scenario, opts: FleetOptions) -> FleetResult:
     subs: list[Any] = []
 
     digest = scenario.digest()
-    mismatched: dict[str, str] = {}  # role -> the digest of the scenario it runs
+    mismatched: dict[
+        str, str
+    ] = {}  # role -> the identity (digest.fingerprint) of the scenario it runs
 
     def on_alive(sample: Any) -> None:
         key = str(sample.key_expr)
@@ -248,9 +288,9 @@ def run_fleet(scenario: Scenario, opts: FleetOptions) -> FleetResult:
             return
         with alive_lock:
             if sample.kind == zenoh.SampleKind.PUT:
-                other = keys.digest_of_alive(key)
-                if other != digest and role != "launcher":
-                    mismatched[role] = str(other)
+                other = str(keys.digest_of_alive(key))
+                if other.partition(".")[0] != digest and role != "launcher":
+                    mismatched[role] = other
                 else:
                     alive.add(role)
             else:
@@ -310,6 +350,7 @@ def run_fleet(scenario: Scenario, opts: FleetOptions) -> FleetResult:
                         *common,
                         "--out",
                         str(opts.out),
+                        "--force",
                         *(["--live"] if live is not None else []),
                     ],
                     workdir,
@@ -369,7 +410,7 @@ def run_fleet(scenario: Scenario, opts: FleetOptions) -> FleetResult:
                     missing = expected - alive
                     wrong = dict(mismatched)
                 if wrong:
-                    raise StartError(_mismatch(wrong, digest))
+                    raise StartError(_mismatch(wrong, scenario))
                 if not missing:
                     break
                 check_children(running=True)
@@ -380,6 +421,15 @@ def run_fleet(scenario: Scenario, opts: FleetOptions) -> FleetResult:
                         f"roles not ready after {opts.ready_timeout_s:g} s: {', '.join(sorted(missing))}"
                     )
                 time.sleep(0.02)
+            clocks = measure_clocks(router, keys, sorted(expected), scenario.robots)
+            router.put(keys.clock_report, ClockReport(tuple(clocks)).encode())
+            for role, offset, rtt in clocks:
+                if abs(offset) > CLOCK_WARN_NS and opts.announce is not None:
+                    opts.announce(
+                        f"warning: the clock of {role} is {offset * 1e-6:+.1f} ms off the "
+                        f"launcher's (+- {rtt * 0.5e-6:.1f} ms): delays measured on its links "
+                        "are off by as much"
+                    )
             t0 = time.time_ns() + int(START_MARGIN_S * 1e9)
             end = t0 + round(scenario.run.duration_s * 1e9)
             start_msg = StartMsg(t0, end).encode()
@@ -421,13 +471,11 @@ def run_fleet(scenario: Scenario, opts: FleetOptions) -> FleetResult:
     if (
         world_child is not None
         and world_child.proc.returncode not in (0, None)
-        and not opts.out.exists()
+        and not _written(opts.out)
     ):
         raise FleetError(_describe("the world failed and wrote no log", failures))
-    kept: Path | None = workdir
-    if not failures:  # the children's stderr is only worth keeping when one failed
-        shutil.rmtree(workdir, ignore_errors=True)
-        kept = None
+    # the children's stderr is only worth keeping when one failed
+    kept = _tidy_work_folder(workdir, keep=bool(failures))
     return FleetResult(
         opts.out, run_id, endpoint, time.monotonic() - wall0, stop_reason, failures, kept
     )
@@ -463,13 +511,79 @@ def _wait(proc: subprocess.Popen[bytes], deadline: float) -> None:
         proc.wait(timeout=max(0.0, deadline - time.monotonic()))
 
 
-def _mismatch(wrong: dict[str, str], digest: str) -> str:
-    roles = ", ".join(f"{r} (scenario digest {d})" for r, d in sorted(wrong.items()))
+CLOCK_PROBES = 5  # round trips per measurement; the shortest one is kept
+CLOCK_PROBE_GAP_S = 0.02
+CLOCK_WAIT_S = 1.0  # for the answers to the last probe
+# Above this a role's clock offset is announced and flagged by the analysis: delays on a
+# link between two hosts are measured from the sender's stamp to the receiver's clock, so
+# an offset adds to them; on one host the measured offset is within the round trip
+CLOCK_WARN_NS = 2_000_000
+
+
+def measure_clocks(
+    session: Any, keys: Keys, roles: list[str], robots: int
+) -> list[tuple[str, int, int]]:
+    """Each role's clock offset from this process's [ns] and the round trip it was
+    measured with [ns]: ``CLOCK_PROBES`` probes on ``ctl/clock``; a role answers each with
+    its own clock on ``clock/<role>``; offset = t_role - (t_sent + t_received) / 2 at the
+    probe with the shortest round trip (NTP's estimate: exact when the two legs take equally
+    long, off by at most half the round trip otherwise). Roles that never answer are left
+    out (they are reported missing by the start-up checks)."""
+    sent: dict[int, int] = {}
+    answers: dict[str, list[tuple[int, int, int]]] = {r: [] for r in roles}  # (t1, t2, t_role)
+    lock = threading.Lock()
+
+    def on_pong(sample: Any) -> None:
+        t2 = time.time_ns()
+        try:
+            pong = ClockPong.decode(sample.payload.to_bytes(), robots)
+        except WireError:
+            return
+        with lock:
+            t1 = sent.get(pong.seq)
+            if t1 is not None and pong.role in answers:
+                answers[pong.role].append((t1, t2, pong.t_ns))
+
+    sub = session.declare_subscriber(keys.clock_all, on_pong)
+    try:
+        for seq in range(CLOCK_PROBES):
+            with lock:
+                sent[seq] = time.time_ns()
+            session.put(keys.clock_ping, ClockPing(seq).encode())
+            time.sleep(CLOCK_PROBE_GAP_S)
+        deadline = time.monotonic() + CLOCK_WAIT_S
+        while time.monotonic() < deadline:
+            with lock:
+                if all(len(a) >= CLOCK_PROBES for a in answers.values()):
+                    break
+            time.sleep(0.01)
+    finally:
+        sub.undeclare()
+    out: list[tuple[str, int, int]] = []
+    with lock:
+        for role, got in answers.items():
+            if got:
+                t1, t2, tr = min(got, key=lambda a: a[1] - a[0])
+                out.append((role, tr - (t1 + t2) // 2, t2 - t1))
+    return out
+
+
+def _mismatch(wrong: dict[str, str], scenario: Scenario) -> str:
+    """Who runs another scenario, and in which keys it differs from the launcher's."""
+    parts = []
+    for role, identity in sorted(wrong.items()):
+        differ = scenario.differing_keys(identity)
+        what = (
+            f"differs in {', '.join(differ)}"
+            if differ
+            else "differs (its keys cannot be compared: another delayfleet version?)"
+        )
+        parts.append(f"{role} (scenario digest {identity.partition('.')[0]}) {what}")
     return (
-        f"refused: {roles} run(s) another scenario than the launcher's (digest {digest}). "
-        "Start every role with the same scenario file and the same --set overrides; "
-        "`delayfleet validate SCENARIO [--set ...]` prints the resolved scenario on each "
-        "host to compare"
+        f"refused: {'; '.join(parts)}: another scenario than the launcher's (digest "
+        f"{scenario.digest()}). Start every role with the same scenario file and the same "
+        "--set overrides; `delayfleet validate SCENARIO [--set ...]` prints the resolved "
+        "scenario on each host to compare"
     )
 
 
@@ -499,3 +613,64 @@ def run_processes(run_id: str) -> dict[int, list[str]]:
         if state != "Z" and run_id in cmd:
             found[int(entry)] = cmd
     return found
+
+
+def _written(path: Path) -> bool:
+    try:
+        return path.stat().st_size > 0
+    except OSError:
+        return False
+
+
+def _tidy_work_folder(workdir: Path, keep: bool) -> Path | None:
+    """Remove the run's work folder, or keep it when ``keep`` and it holds something
+    useful: a child's non-empty ``*.stderr``.
+
+    A kept folder loses its credentials (the run is over: they open nothing any more)
+    and its empty files. Returns the kept folder, or None when it was removed.
+    """
+    if not (keep and any(_written(p) for p in workdir.glob("*.stderr"))):
+        shutil.rmtree(workdir, ignore_errors=True)
+        return None
+    for p in workdir.iterdir():
+        if p.suffix == ".credentials" or p.name in ("users.txt", LAUNCHER_FILE) or not _written(p):
+            with contextlib.suppress(OSError):
+                p.unlink()
+    return workdir
+
+
+def _launcher_stamp(pid: int) -> str:
+    """``"<pid> <start time>"``: a pid with its start time in clock ticks since boot
+    (Linux ``/proc/<pid>/stat``), so a reused pid is not taken for the launcher."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            start = f.read().rsplit(")", 1)[1].split()[19]
+    except (OSError, IndexError):
+        start = "?"
+    return f"{pid} {start}"
+
+
+def sweep_work_folders(tmp: Path | None = None) -> list[Path]:
+    """Remove the work folders of launchers that are gone (``kill -9`` of a launcher
+    leaves its folder behind: nothing of it runs any more to remove it).
+
+    Only folders ``delayfleet-*`` in the temp dir that are this user's and name their
+    launcher (``launcher.pid``) are touched, and only when that process (same pid, same
+    start time) no longer exists. Returns the folders removed.
+    """
+    base = Path(tmp or tempfile.gettempdir())
+    removed: list[Path] = []
+    for d in base.glob(f"{WORK_PREFIX}*"):
+        stamp_file = d / LAUNCHER_FILE
+        try:
+            if d.is_symlink() or d.stat().st_uid != os.getuid():
+                continue
+            stamp = stamp_file.read_text().strip()
+            pid = int(stamp.split()[0])
+        except (OSError, ValueError, IndexError):
+            continue  # not a work folder of this kind, or its launcher is still starting
+        if "?" in stamp or _launcher_stamp(pid) == stamp:
+            continue  # that launcher still runs (or this system cannot tell)
+        shutil.rmtree(d, ignore_errors=True)
+        removed.append(d)
+    return removed

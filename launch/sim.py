@@ -39,6 +39,7 @@ from delayfleet.keys import Keys
 from delayfleet.netem.node import RelayNode
 from delayfleet.scenario import Scenario
 from delayfleet.transport import MemoryBus, VirtualClock
+from delayfleet.world.core import WorldOutput
 from delayfleet.world.node import Sink, WorldNode
 from delayfleet.world.recorder import Recorder
 
@@ -77,6 +78,7 @@ def simulate(
     recorder: Recorder | None = None,
     progress: Callable[[float], None] | None = None,
     t0_ns: int | None = None,
+    observe: Callable[[WorldOutput], None] | None = None,
     *,
     sink: Sink | None = None,
     pace: Callable[[float], None] | None = None,
@@ -89,6 +91,8 @@ def simulate(
     recorder: where to write the MCAP log (None: run without recording).
     progress: called with the simulated time [s] about every 0.2 s of wall time.
     t0_ns: the log's t0 (host clock, ns); default: now. Metrics do not depend on it.
+    observe: called with what the world produced at every step (ground truth on the
+        record grid, events): a sweep computes its metrics from that without a recorder.
     sink: where the world node's records go instead of ``recorder`` (the live view's tee
         of the recorder and the server, :class:`~delayfleet.launch.live.LiveTee`).
     pace: called with the simulated time [s] before each instant is simulated (the live
@@ -105,6 +109,7 @@ def simulate(
         recorder.write_run_info(sc, "sim", t0)
     world = WorldNode(sc, bus, keys, t0, recorder if sink is None else sink)
     relay = RelayNode(sc, bus, keys)
+    relay.t0_ns = t0  # scripted network events are placed from t0
     # without a recorder nobody reads the diagnostics records: they are not built (the
     # deliveries still reach the world's link tally)
     agents = [AgentNode(sc, i, bus, keys, t0, diagnostics=recorder is not None) for i in range(n)]
@@ -120,7 +125,9 @@ def simulate(
             pace((t - t0) * 1e-9)
         clock.now_ns = t
         world.record_inputs()  # first: the scene's ghosts are the newest diagnostics before t
-        world.step(t)
+        out = world.step(t)
+        if observe is not None:
+            observe(out)
         if world.core.diverged is not None or t >= end:
             break
         due: list[int] = []

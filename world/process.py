@@ -14,10 +14,12 @@ MCAP chunks are flushed every :data:`FLUSH_EVERY_S`, so a crash loses at most th
 
 from __future__ import annotations
 
+import sys
 import time
 from pathlib import Path
 
 from delayfleet.bus import ZenohBus
+from delayfleet.errors import LogWriteError
 from delayfleet.keys import Keys
 from delayfleet.role import Role
 from delayfleet.scenario import Scenario
@@ -49,53 +51,79 @@ def world_main(
     ``live``: also put what is recorded on the ``live`` key for the launcher's live view,
     in batches at the scene rate (:class:`~delayfleet.world.live.LiveBatcher`)."""
     keys = Keys(run_id)
+    try:
+        return _world(scenario, connect, keys, out, start_timeout_s, live)
+    except LogWriteError as exc:  # a full disk: one line, no traceback; the run was stopped
+        print(f"world: {exc}; the log keeps what was written before", file=sys.stderr)
+        return 1
+
+
+def _world(
+    scenario: Scenario, connect: str, keys: Keys, out: Path, start_timeout_s: float, live: bool
+) -> int:
     with (
-        Role("world", keys, connect, scenario.robots, digest=scenario.digest()) as role,
+        Role("world", keys, connect, scenario.robots, digest=scenario.identity()) as role,
         Recorder(out, flush_every_s=FLUSH_EVERY_S) as rec,
-        ZenohBus(role.session, role.counters) as bus,
+        ZenohBus(role.session, role.counters, clock=role.clock) as bus,
     ):
-        batcher = LiveBatcher(rec, bus.publisher(keys.live)) if live else None
-        sink = rec if batcher is None else batcher
-        node = WorldNode(scenario, bus, keys, 0, sink, clock=time.time_ns)
-        node.spread_scene = True  # one scene message per step: no step waits for a frame
-        progress = bus.publisher(keys.progress)  # declared before ready(): routed by t0
-        role.ready()
-        start = role.wait_start(start_timeout_s)
-        if start is None:
-            return 0 if role.stopping.is_set() else 3
-        t0 = start.t0_ns
-        rec.write_run_info(scenario, "run", t0)
-        node.begin(t0)
-        sc = scenario
-        node.lifecycle(
-            t0,
-            "start",
-            f"run of {sc.run.name}, {sc.robots} robots, world at {sc.world.rate_hz:g} Hz",
-        )
-        if role.sleep_until(t0):
-            reason = _loop(node, role, progress, start, batcher)
-        else:
-            reason = role.stop_reason or "stopped"
-        end = time.time_ns()
-        node.scene_step(1 << 30)  # the frames still queued
-        _settle(node)
-        role.counters.counts.update(
-            {
-                "steps": node.steps,
-                "late_steps": node.late_steps,
-                "faults": node.core.faults,
-                # what the Foxglove scene cost the world (wall-clock time in its loop)
-                "scene_frames": node.scene_frames,
-                "scene_messages": node.scene_messages,
-                "scene_us": node.scene_ns // 1000,
-            }
-        )
-        node.stats_record(role.counters.message("world"), end)
-        node.link_stats(end)
-        node.lifecycle(end, "stop", reason)
-        if batcher is not None:
-            batcher.flush()
-        progress.put(_progress(node))
+        try:
+            return _recorded(scenario, role, rec, bus, keys, start_timeout_s, live)
+        except LogWriteError as exc:  # stop the others: a run whose log is gone is over
+            role.broadcast_stop(str(exc))
+            raise
+
+
+def _recorded(
+    scenario: Scenario,
+    role: Role,
+    rec: Recorder,
+    bus: ZenohBus,
+    keys: Keys,
+    start_timeout_s: float,
+    live: bool,
+) -> int:
+    batcher = LiveBatcher(rec, bus.publisher(keys.live)) if live else None
+    sink = rec if batcher is None else batcher
+    node = WorldNode(scenario, bus, keys, 0, sink, clock=role.clock)
+    node.spread_scene = True  # one scene message per step: no step waits for a frame
+    progress = bus.publisher(keys.progress)  # declared before ready(): routed by t0
+    role.ready()
+    start = role.wait_start(start_timeout_s)
+    if start is None:
+        return 0 if role.stopping.is_set() else 3
+    t0 = start.t0_ns
+    rec.write_run_info(scenario, "run", t0)
+    node.begin(t0)
+    sc = scenario
+    node.lifecycle(
+        t0,
+        "start",
+        f"run of {sc.run.name}, {sc.robots} robots, world at {sc.world.rate_hz:g} Hz",
+    )
+    if role.sleep_until(t0):
+        reason = _loop(node, role, progress, start, batcher)
+    else:
+        reason = role.stop_reason or "stopped"
+    end = role.clock()
+    node.scene_step(1 << 30)  # the frames still queued
+    _settle(node)
+    role.counters.counts.update(
+        {
+            "steps": node.steps,
+            "late_steps": node.late_steps,
+            "faults": node.core.faults,
+            # what the Foxglove scene cost the world (wall-clock time in its loop)
+            "scene_frames": node.scene_frames,
+            "scene_messages": node.scene_messages,
+            "scene_us": node.scene_ns // 1000,
+        }
+    )
+    node.stats_record(role.counters.message("world"), end)
+    node.link_stats(end)
+    node.lifecycle(end, "stop", reason)
+    if batcher is not None:
+        batcher.flush()
+    progress.put(_progress(node))
     return 0
 
 
@@ -118,7 +146,7 @@ def _loop(
         if not role.sleep_until(min(start.t0_ns + k * period, start.end_ns)):
             return role.stop_reason or "stopped"
         node.receive()  # before the clock is read: every command arrived by now
-        now = min(time.time_ns(), start.end_ns)
+        now = min(role.clock(), start.end_ns)
         gap = now - node.core.t_ns
         if gap > 1.5 * period:
             node.late_steps += 1

@@ -8,6 +8,7 @@ complete chunks the reader recovers).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 from importlib.metadata import version
@@ -18,6 +19,7 @@ from typing import IO, Any, Protocol
 from mcap.writer import CompressionType, Writer
 
 from delayfleet.channels import RUN_INFO, SCHEMAS, encode, schema_for_topic
+from delayfleet.errors import LogWriteError
 from delayfleet.netem.links import build_links
 from delayfleet.records import LinkInfo, RunInfoRecord
 from delayfleet.scenario import Scenario
@@ -64,6 +66,12 @@ class Recorder:
         self._last_flush = time.monotonic_ns()
         self.messages = 0
         self._closed = False
+        self.failed: OSError | None = None  # the write that failed; nothing is written after
+        self._name = str(output) if isinstance(output, str | Path) else "(a stream)"
+
+    def _fail(self, exc: OSError) -> LogWriteError:
+        self.failed = exc
+        return LogWriteError(f"cannot write the log {self._name}: {exc.strerror or exc}")
 
     def _channel(self, topic: str) -> int:
         cid = self._channels.get(topic)
@@ -84,33 +92,43 @@ class Recorder:
         self, topic: str, msg: dict[str, Any], log_time_ns: int, publish_time_ns: int | None = None
     ) -> None:
         """Record one message (``msg`` holds plain Python values)."""
-        self._add(self._channel(topic), topic, encode(msg), log_time_ns, publish_time_ns)
+        self.write_bytes(topic, encode(msg), log_time_ns, publish_time_ns)
 
     def write_bytes(
         self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int | None = None
     ) -> None:
         """Record one delayfleet message already JSON-encoded (by ``channels.encode``)."""
-        self._add(self._channel(topic), topic, data, log_time_ns, publish_time_ns)
+        if self.failed is not None:
+            raise LogWriteError(f"the log {self._name} failed earlier: {self.failed}")
+        try:
+            self._add(self._channel(topic), topic, data, log_time_ns, publish_time_ns)
+        except OSError as exc:  # a chunk reached a full disk: say so once, write no more
+            raise self._fail(exc) from None
 
     def write_encoded(
         self, topic: str, schema: ForeignSchema, data: bytes, log_time_ns: int
     ) -> None:
         """Record one already encoded message of a schema from outside delayfleet (the
         Foxglove scene channels: ``schema.encoding`` "protobuf", message encoding the same)."""
-        cid = self._channels.get(topic)
-        if cid is None:
-            sid = self._schemas.get(schema.name)
-            if sid is None:
-                sid = self._writer.register_schema(
-                    name=schema.name, encoding=schema.encoding, data=schema.data
+        if self.failed is not None:
+            raise LogWriteError(f"the log {self._name} failed earlier: {self.failed}")
+        try:
+            cid = self._channels.get(topic)
+            if cid is None:
+                sid = self._schemas.get(schema.name)
+                if sid is None:
+                    sid = self._writer.register_schema(
+                        name=schema.name, encoding=schema.encoding, data=schema.data
+                    )
+                    self._schemas[schema.name] = sid
+                cid = self._writer.register_channel(
+                    topic=topic, message_encoding=schema.encoding, schema_id=sid
                 )
-                self._schemas[schema.name] = sid
-            cid = self._writer.register_channel(
-                topic=topic, message_encoding=schema.encoding, schema_id=sid
-            )
-            self._channels[topic] = cid
-            self._seq[topic] = 0
-        self._add(cid, topic, data, log_time_ns, None)
+                self._channels[topic] = cid
+                self._seq[topic] = 0
+            self._add(cid, topic, data, log_time_ns, None)
+        except OSError as exc:
+            raise self._fail(exc) from None
 
     def _add(
         self, cid: int, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int | None
@@ -132,8 +150,13 @@ class Recorder:
 
     def flush(self) -> None:
         """Close the open chunk and push it to the OS (bounded loss on a crash)."""
-        self._writer.flush()  # type: ignore[no-untyped-call]
-        self._stream.flush()
+        if self.failed is not None:
+            return
+        try:
+            self._writer.flush()  # type: ignore[no-untyped-call]
+            self._stream.flush()
+        except OSError as exc:
+            raise self._fail(exc) from None
         self._last_flush = time.monotonic_ns()
 
     def metadata(self, name: str, data: dict[str, str]) -> None:
@@ -170,9 +193,16 @@ class Recorder:
         if self._closed:
             return
         self._closed = True
-        self._writer.finish()  # type: ignore[no-untyped-call]
-        if self._owns:
-            self._stream.close()
+        try:
+            if self.failed is None:
+                self._writer.finish()  # type: ignore[no-untyped-call]
+        except OSError as exc:
+            raise self._fail(exc) from None
+        finally:
+            if self._owns:
+                # the buffered tail of a failed log: what is on disk stays
+                with contextlib.suppress(OSError):
+                    self._stream.close()
 
     def __enter__(self) -> Recorder:
         return self

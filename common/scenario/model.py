@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import hashlib
+import json
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -37,6 +38,7 @@ __all__ = [
     "PASSIVITY_MODES",
     "SCHEMA_VERSION",
     "STREAM_LINK_BASE",
+    "STREAM_LINK_EVENTS",
     "STREAM_LINK_MESSAGES",
     "STREAM_START",
     "ControlConfig",
@@ -47,6 +49,7 @@ __all__ = [
     "Key",
     "LinkSpec",
     "NetemConfig",
+    "NetemEvent",
     "RandomStart",
     "RobotConfig",
     "RunConfig",
@@ -78,6 +81,7 @@ JITTER_DISTS: tuple[str, ...] = get_args(JitterDist)
 STREAM_START = 1
 STREAM_LINK_BASE = 2
 STREAM_LINK_MESSAGES = 3
+STREAM_LINK_EVENTS = 4  # the draws of scripted events (their loss and jitter)
 
 # Bounds of the structured keys (the scalar keys carry theirs in their field).
 MAX_ROBOTS = 1000
@@ -293,6 +297,14 @@ class RunConfig:
 @dataclass(frozen=True, kw_only=True)
 class RobotConfig:
     damping: float = key(0.5, lo=0.0, hi=1e3, unit="1/s", doc="a")
+    radius_m: float = key(
+        0.0,
+        lo=0.0,
+        hi=100.0,
+        unit="m",
+        doc="radius of every robot (a disc), for the analysis only: two robots closer than "
+        "2 r are in contact (collisions are counted); 0: not given, no collisions counted",
+    )
 
 
 @dataclass(frozen=True)
@@ -562,13 +574,87 @@ class LinkSpec:
         }
 
 
+SCALE_MAX = 100.0  # the largest netem.scale
+
+_LINK_PAIR = {"type": "array", "prefixItems": [_ROBOT_ID, _ROBOT_ID], "minItems": 2, "maxItems": 2}
+
+
+@dataclass(frozen=True, kw_only=True)
+class NetemEvent:
+    """A scripted network event: for every message *sent* in [at_s, at_s + duration_s)
+    on the links it hits, added delay, extra jitter, loss, or a partition.
+
+    Overlapping events combine: added delays and jitters add up (one draw per event),
+    losses are independent (a message survives only if it survives every event), and a
+    partition loses everything. Scripted amounts are not multiplied by ``netem.scale``.
+    """
+
+    at_s: float = key(lo=0.0, hi=1e6, unit="s", doc="start, seconds after t0 (by sender stamp)")
+    duration_s: float = key(lo=0.0, lo_open=True, hi=1e6, unit="s", doc="how long it lasts")
+    delay_ms: float = key(
+        0.0, lo=0.0, hi=DELAY_MAX_MS, unit="ms", doc="added to the delay of every message"
+    )
+    jitter_ms: float = key(
+        0.0, lo=0.0, hi=DELAY_MAX_MS, unit="ms", doc="extra delay U[0, jitter_ms] per message"
+    )
+    loss: float = key(0.0, lo=0.0, hi=1.0, doc="Bernoulli loss per message, on top of the link's")
+    partition: bool = key(False, doc="every message is lost")
+    links: tuple[tuple[int, int], ...] | None = structured(
+        {"oneOf": [{"const": "all"}, {"type": "array", "items": _LINK_PAIR, "minItems": 1}]},
+        default=None,
+        doc='"all" (the default) or [[from, to], ...]: directed links of the graph',
+    )  # None: every link
+    robot: int | None = structured(
+        _ROBOT_ID, default=None, doc="every link to or from this robot (instead of `links`)"
+    )
+
+    def hits(self, src: int, dst: int) -> bool:
+        """Whether the event acts on the directed link src -> dst."""
+        if self.robot is not None:
+            return self.robot in (src, dst)
+        return self.links is None or (src, dst) in self.links
+
+    def describe(self) -> str:
+        """What it does, in words ("partition", "+200 ms delay, loss 0.5")."""
+        parts = ["partition"] if self.partition else []
+        if self.delay_ms:
+            parts.append(f"+{self.delay_ms:g} ms delay")
+        if self.jitter_ms:
+            parts.append(f"+U[0, {self.jitter_ms:g}] ms jitter")
+        if self.loss:
+            parts.append(f"loss {self.loss:g}")
+        what = ", ".join(parts)
+        if self.robot is not None:
+            return f"{what} of robot {self.robot}"
+        if self.links is None:
+            return f"{what} on every link"
+        return f"{what} on {', '.join(f'{a}->{b}' for a, b in self.links)}"
+
+    def to_toml(self) -> dict[str, Any]:
+        out = scalar_values(self)
+        if self.robot is not None:
+            out["robot"] = self.robot
+        elif self.links is not None:
+            out["links"] = [list(p) for p in self.links]
+        return out
+
+
 @dataclass(frozen=True, kw_only=True)
 class NetemConfig:
+    scale: float = key(
+        1.0,
+        lo=0.0,
+        hi=SCALE_MAX,
+        doc="multiplies every link's base delay and jitter (netem.default and every "
+        "[[netem.link]] override alike), after the draws: one knob for a sweep over the "
+        "delay magnitude; 0 removes every delay",
+    )
     default: LinkSpec = field(default=LinkSpec())
     overrides: tuple[tuple[int, int, Mapping[str, Any]], ...] = ()  # (from, to, raw table)
     links: Mapping[tuple[int, int], LinkSpec] = field(
         default_factory=dict
     )  # resolved spec of every directed link
+    events: tuple[NetemEvent, ...] = ()  # the [[netem.event]] tables, in file order
 
 
 # the TOML tables of a scenario whose scalar keys are declared by one class
@@ -606,9 +692,14 @@ class Scenario:
         links = [
             {"from": src, "to": dst, **_plain(table)} for src, dst, table in self.netem.overrides
         ]
-        netem: dict[str, Any] = {"default": self.netem.default.to_toml()}
+        netem: dict[str, Any] = {
+            **scalar_values(self.netem),
+            "default": self.netem.default.to_toml(),
+        }
         if links:
             netem["link"] = links
+        if self.netem.events:
+            netem["event"] = [e.to_toml() for e in self.netem.events]
         return {
             "schema": SCHEMA_VERSION,
             "run": scalar_values(self.run),
@@ -635,6 +726,51 @@ class Scenario:
         """A short hash of the resolved scenario (16 hex digits): two processes of a run
         that report the same digest run the same scenario, defaults and draws included."""
         return hashlib.sha256(self.to_toml().encode()).hexdigest()[:16]
+
+    def key_paths(self) -> list[str]:
+        """The keys of the resolved scenario, two levels deep (``control.passivity``,
+        ``netem.default``, ``formation.points``), sorted: what :meth:`fingerprint` hashes."""
+        d = self.to_dict()
+        return sorted(
+            f"{section}.{key}" if isinstance(body, dict) else section
+            for section, body in d.items()
+            for key in (body if isinstance(body, dict) else [None])
+        )
+
+    def _values(self) -> dict[str, Any]:
+        d = self.to_dict()
+        return {
+            path: (d[path] if "." not in path else d[path.split(".")[0]][path.split(".", 1)[1]])
+            for path in self.key_paths()
+        }
+
+    def fingerprint(self) -> str:
+        """Two hex digits per key of :meth:`key_paths` (of a hash of its value): compared
+        with another process's, it names the keys whose values differ (a false "same" has
+        a chance of 1 in 256 per key; the full :meth:`digest` decides)."""
+        return "".join(
+            hashlib.sha256(json.dumps(v, sort_keys=True).encode()).hexdigest()[:2]
+            for v in self._values().values()
+        )
+
+    def identity(self) -> str:
+        """``<digest>.<fingerprint>``: what every fleet role announces in its liveliness
+        token, so that the launcher can refuse another scenario and name what differs."""
+        return f"{self.digest()}.{self.fingerprint()}"
+
+    def differing_keys(self, identity: str) -> list[str] | None:
+        """The keys whose values differ from another process's :meth:`identity` ([] when
+        the digests agree), or None when the two cannot be compared key by key (another
+        set of keys: another delayfleet version, or an identity without a fingerprint)."""
+        digest, _, other = identity.partition(".")
+        if digest == self.digest():
+            return []
+        mine, paths = self.fingerprint(), self.key_paths()
+        if len(other) != len(mine):
+            return None
+        return [
+            p for k, p in enumerate(paths) if other[2 * k : 2 * k + 2] != mine[2 * k : 2 * k + 2]
+        ]
 
 
 def _plain(obj: Any) -> Any:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -175,10 +176,14 @@ def test_run_log_extras_are_reported() -> None:
     assert l01["measured_mean_ms"] == pytest.approx(10.0 + 4.5)
     assert l01["measured_p50_ms"] == pytest.approx(14.5)
     assert l01["configured_mean_ms"] == 10.0
-    # without /netem/link_stats the counts come from the relay's events (and deliveries)
-    assert (l01["sent"], l01["lost"], l01["delivered"]) == (4, 1, 10)
-    assert links[(2, 0)]["measured_mean_ms"] == pytest.approx(34.5)
-    assert links[(2, 0)]["sent"] == 0
+    # without /netem/link_stats the counts come from the relay's events (4 sent, 1 lost)
+    # and the deliveries (10): sent is never below delivered + lost (a relay that died
+    # before it reported what it had forwarded)
+    assert (l01["lost"], l01["delivered"]) == (1, 10)
+    assert l01["sent"] == 10 + 1
+    l20 = links[(2, 0)]
+    assert l20["measured_mean_ms"] == pytest.approx(34.5)
+    assert l20["sent"] == l20["delivered"] + l20["lost"] > 0
     assert r["link_summary"]["source"] == "delivery"
     assert r["link_summary"]["max_abs_mean_error_ms"] == pytest.approx(4.5)
     net = r["netem"]
@@ -220,6 +225,8 @@ def test_link_stats_are_used_when_there_are_no_deliveries() -> None:
         "sent": 10,
         "delivered": 8,
         "lost": 1,
+        "offered": 10,  # robot 0's diagnostics: ticks 0..9, one state each
+        "unforwarded": 0,
         "source": "link_stats",
     }
     assert r["link_summary"]["max_abs_mean_error_ms"] == pytest.approx(1.0)
@@ -382,9 +389,10 @@ def test_timing_netem_and_link_summary_totals_of_a_run_log() -> None:
     }
     s = r["link_summary"]
     # six directed links; only link 0 -> 1 had relay events (4 sent, 1 lost); every link
-    # delivered 10 messages to its receiving agent
+    # delivered 10 messages to its receiving agent, so each sent at least 10 (+ 1 lost)
     assert s["count"] == 6
-    assert (s["sent"], s["lost"], s["delivered"]) == (4, 1, 60)
+    assert (s["sent"], s["lost"], s["delivered"]) == (6 * 10 + 1, 1, 60)
+    assert s["offered"] == 6 * 10 and s["unforwarded"] == 0
     links = {(x["from"], x["to"]): x for x in r["links"]}
     assert links[(1, 2)]["measured_p99_ms"] == pytest.approx(
         np.percentile(20.0 + np.arange(10), 99)
@@ -427,3 +435,36 @@ def test_the_report_says_whether_the_run_completed_and_why_not(
         assert got["outcome_detail"]
     if outcome == "failed children":
         assert "agent/3 exited with code -9" in str(got["outcome_detail"])
+
+
+def test_the_report_gives_the_closest_approach_and_counts_collisions_with_a_radius(
+    tmp_path: Path,
+) -> None:
+    from delayfleet.analysis import metrics as M
+    from delayfleet.analysis.reader import read_log
+    from delayfleet.analysis.report import analyze, format_summary
+
+    from .conftest import sim_log
+
+    plain = analyze(read_log(sim_log(tmp_path / "plain.mcap")))
+    px = plain["proximity"]
+    log = read_log(tmp_path / "plain.mcap")
+    z = log.truth.z
+    i, j = px["min_distance_pair"]
+    row = int(np.flatnonzero(log.truth.t == px["min_distance_t_s"])[0])
+    assert float(np.linalg.norm(z[row, i] - z[row, j])) == px["min_distance_m"]
+    every = np.linalg.norm(z[:, :, None, :] - z[:, None, :, :], axis=3)
+    every[:, range(6), range(6)] = np.inf
+    assert px["min_distance_m"] == pytest.approx(float(every.min()), rel=1e-12)
+    assert px["radius_m"] is None and px["collisions"] is None
+    assert "collisions not counted (no robot.radius_m)" in format_summary(plain)
+    # a radius just above half the closest approach: at least that pair collides
+    r = px["min_distance_m"] / 2 * 1.01
+    touched = analyze(read_log(sim_log(tmp_path / "r.mcap", f"robot.radius_m={r}")))
+    tp = touched["proximity"]
+    assert tp["radius_m"] == r and [i, j] in tp["collision_pairs"] and tp["collisions"] >= 1
+    assert tp == M.proximity_metrics(log.truth.t, z, r).__dict__
+    assert "COLLISIONS" in format_summary(touched)
+    small = analyze(read_log(sim_log(tmp_path / "s.mcap", f"robot.radius_m={r / 1.02}")))
+    assert small["proximity"]["collisions"] == 0
+    assert "no collision" in format_summary(small)

@@ -10,6 +10,7 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -26,6 +27,7 @@ from delayfleet.analysis.report import analyze
 from delayfleet.bus import client_config, free_port
 from delayfleet.errors import WireError
 from delayfleet.keys import Keys, new_run_id
+from delayfleet.launch.fleet import sweep_work_folders
 from delayfleet.wire import WIRE_VERSION, ProgressMsg
 from tests.fleet.conftest import Fleet, pid_of, processes_of, short
 
@@ -281,6 +283,11 @@ def test_kill_minus_9_of_the_launcher_leaves_no_orphans(
         while processes_of(run_id) and time.monotonic() < deadline:
             time.sleep(0.1)
         assert processes_of(run_id) == []
+        # its work folder outlives it; the next launcher (here: its sweep) removes it
+        left = list(Path(tempfile.gettempdir()).glob(f"delayfleet-{run_id}-*"))
+        assert len(left) == 1
+        assert left[0] in sweep_work_folders()
+        assert not left[0].exists()
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -376,9 +383,11 @@ def test_kill_minus_9_of_the_world_leaves_a_recoverable_log(
     killed_at = time.time_ns()
     res = fleet.join(60)
     assert ("world", -9) in [(f.role, f.exit_code) for f in res.failures]
-    assert (
-        res.workdir is not None and (res.workdir / "world.stderr").exists()
-    )  # kept for the post-mortem
+    # the work folder is kept for the post-mortem only if a child said something there
+    if res.workdir is not None:
+        kept = list(res.workdir.iterdir())
+        assert kept and all(p.stat().st_size > 0 for p in kept), kept
+        assert not any(p.suffix == ".credentials" for p in kept)
     assert not finished(res.out)
     log = read_log(res.out)
     assert log.recovered and log.recovery_note
@@ -405,18 +414,24 @@ def _stop_for(pid: int, seconds: float) -> None:
         os.kill(pid, signal.SIGCONT)
 
 
-def test_an_agent_stopped_for_three_seconds_rejoins(tmp_path: Path, no_orphans: list[str]) -> None:
-    """SIGSTOP of one agent for 3 s (three times the liveliness lease): it must not take the
-    lease hiccup for a dead launcher. Its robot's input is zeroed meanwhile (fault), and its
+# A role spawned by the launcher survives a stop of any length while the launcher lives
+# (it checks the launcher's pid); one started by hand waits 15 s for the launcher's token
+# (common/role.py). The tests stop a role for the 10 s the README promises at least.
+STALL_S = 10.0
+
+
+def test_an_agent_stopped_for_ten_seconds_rejoins(tmp_path: Path, no_orphans: list[str]) -> None:
+    """SIGSTOP of one agent for 10 s (the documented minimum a role survives; ten times the
+    liveliness lease): it must not take the lease hiccup for a dead launcher. Its robot's input is zeroed meanwhile (fault), and its
     commands resume (recovered) and go on to the end."""
-    sc = short("hexagon", STEADY, "run.duration_s=10", "world.command_timeout_s=0.25")
+    sc = short("hexagon", STEADY, "run.duration_s=16", "world.command_timeout_s=0.25")
     fleet = Fleet(sc, tmp_path / "stop.mcap")
     no_orphans.append(fleet.run_id)
     fleet.start()
     fleet.wait_run_time(2.0)
     pid = pid_of(fleet.run_id, "--id", "3")
     assert pid is not None
-    _stop_for(pid, 3.0)
+    _stop_for(pid, STALL_S)
     res = fleet.join(120)
     assert res.failures == [] and res.stop_reason == "end of run"
     log = read_log(res.out)
@@ -425,24 +440,24 @@ def test_an_agent_stopped_for_three_seconds_rejoins(tmp_path: Path, no_orphans: 
     assert "fault" in kinds and "recovered" in kinds, log.events
     t_fault = next(t for k, t in marks if k == "fault")
     t_back = next(t for k, t in marks if k == "recovered" and t > t_fault)
-    assert t_back - t_fault > 2.0  # the stall, less the timeout, at least
+    assert t_back - t_fault > STALL_S - 1.0  # the stall, less the timeout, at least
     assert log.diag[3].t[-1] > sc.run.duration_s - 1.0  # it kept ticking after the stall
-    assert log.diag[3].missed_ticks[-1] > 100  # and says it missed the slots (3 s at 50 Hz)
+    assert log.diag[3].missed_ticks[-1] > 0.8 * STALL_S * 50  # and counts the slots it missed
 
 
-def test_the_world_stopped_for_three_seconds_carries_on(
+def test_the_world_stopped_for_ten_seconds_carries_on(
     tmp_path: Path, no_orphans: list[str]
 ) -> None:
-    """SIGSTOP of the world for 3 s: the run is not cut short; the world integrates the
+    """SIGSTOP of the world for 10 s: the run is not cut short; the world integrates the
     stalled interval when it resumes and records a stall event."""
-    sc = short("hexagon", STEADY, "run.duration_s=10")
+    sc = short("hexagon", STEADY, "run.duration_s=16")
     fleet = Fleet(sc, tmp_path / "wstop.mcap")
     no_orphans.append(fleet.run_id)
     fleet.start()
     fleet.wait_run_time(2.0)
     pid = pid_of(fleet.run_id, "world")
     assert pid is not None
-    _stop_for(pid, 3.0)
+    _stop_for(pid, STALL_S)
     res = fleet.join(120)
     assert res.failures == [] and res.stop_reason == "end of run"
     log = read_log(res.out)
@@ -635,3 +650,72 @@ def test_a_flood_on_one_key_starves_nothing_and_bounds_memory(
     # cores): RSS 74 MB before, VmHWM 210 MB. Before the limits the probe's 10 MB messages
     # took the world from 86 to 242 MB and nothing bounded it.
     assert hwm_kb < 700 * 1024
+
+
+def test_a_full_disk_stops_the_run_with_one_clear_message(
+    tmp_path: Path, no_orphans: list[str]
+) -> None:
+    """The log's folder is a 256 KiB tmpfs (root only): the world's write fails with ENOSPC
+    a few seconds in. The world stops the run and says why in one line (no traceback), the
+    launcher exits 1 (failed children: README, "Exit codes"), and the log keeps its flushed
+    chunks, which the reader recovers."""
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    mounted = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(disk)], capture_output=True
+    )
+    if os.geteuid() != 0 or mounted.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs here: {mounted.stderr.decode().strip()}")
+    try:
+        run_id = new_run_id()
+        no_orphans.append(run_id)
+        out = disk / "full.mcap"
+        proc = _cli_run(run_id, free_port(), out, 60)
+        try:
+            _, stderr = proc.communicate(timeout=120)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+        text = stderr.decode()
+        assert proc.returncode == 1, text
+        assert "No space left on device" in text
+        assert "Traceback" not in text
+        log = read_log(out)  # recovered from the complete chunks
+        assert log.recovered
+        assert 0.0 < log.truth.t[-1] < 60.0
+        assert processes_of(run_id) == []
+    finally:
+        subprocess.run(["umount", "-l", str(disk)], capture_output=True)
+
+
+def test_kill_minus_9_of_the_relay_counts_what_was_never_forwarded(
+    tmp_path: Path, no_orphans: list[str]
+) -> None:
+    """The relay dies at about 3 s of 8: the log has a child_exit event for it, the agents'
+    states offered after it are counted as never forwarded (not as sent, not as lost), and
+    the counts stay consistent (sent >= delivered + lost; offered = sent + unforwarded)."""
+    fleet = Fleet(short("hexagon", STEADY, "run.duration_s=8"), tmp_path / "relay.mcap")
+    no_orphans.append(fleet.run_id)
+    fleet.start()
+    fleet.wait_run_time(3.0)
+    pid = pid_of(fleet.run_id, "netem")
+    assert pid is not None
+    os.kill(pid, signal.SIGKILL)
+    res = fleet.join(120)
+    assert [(f.role, f.exit_code) for f in res.failures] == [("netem/0", -9)]
+    log = read_log(res.out)
+    exits = [e for e in log.events if e["kind"] == "child_exit"]
+    assert exits and "netem/0" in exits[0]["detail"], log.events
+    report = analyze(log)
+    ls = report["link_summary"]
+    assert ls["sent"] >= ls["delivered"] + ls["lost"]
+    for row in report["links"]:
+        assert row["sent"] >= (row["delivered"] or 0) + (row["lost"] or 0)
+        assert row["offered"] is not None and row["unforwarded"] is not None
+        assert row["offered"] >= row["sent"] - 1  # the state of a tick in flight
+    # robots tick 50 times a second for the ~5 s after the kill, each state offered to
+    # every out-link: at least half of that is counted as never forwarded, whatever the
+    # machine's load (30 directed links x 50 Hz x 5 s = 7500)
+    t_exit = exits[0]["t"]
+    assert ls["unforwarded"] >= 0.5 * 30 * 50 * (8.0 - t_exit)
