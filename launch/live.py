@@ -61,7 +61,12 @@ class LiveServer:
 
     def __init__(self, port: int = DEFAULT_PORT, host: str = "127.0.0.1", name: str = "delayfleet"):
         self.context = Context()
-        self.server = start_server(name=name, host=host, port=port, context=self.context)
+        try:
+            self.server = start_server(name=name, host=host, port=port, context=self.context)
+        except RuntimeError as exc:  # FoxgloveError: e.g. the port is in use
+            raise DelayfleetError(
+                f"--live-port {port}: cannot serve on {host}:{port}: {exc}"
+            ) from None
         self.port = self.server.port
         self.host = host
         self._channels: dict[str, Channel] = {}

@@ -174,3 +174,8 @@ def test_the_world_batches_what_it_records_and_flushes_on_demand() -> None:
     # the log got the same records
     got = read_log(buf.getvalue())
     assert got.events[0]["kind"] == "start"
+
+
+def test_a_port_in_use_is_a_clear_error() -> None:
+    with LiveServer(0) as first, pytest.raises(DelayfleetError, match="--live-port"):
+        LiveServer(first.port)
