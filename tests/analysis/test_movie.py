@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import os
 import shutil
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -82,3 +84,25 @@ def test_an_mp4_without_ffmpeg_is_a_clear_error_before_anything(
 def test_an_mp4_with_ffmpeg(short_log: Path, tmp_path: Path) -> None:
     res = render_movie(read_log(short_log), tmp_path / "m.mp4", fps=4.0, speed=1.0, size_px=200)
     assert res.path.stat().st_size > 1000
+
+
+def test_an_mp4_pipes_every_frame_to_ffmpeg(
+    short_log: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """What delayfleet hands ffmpeg (a stand-in on PATH that counts what it gets): raw
+    RGB frames of the stated size and rate, then the output path."""
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    fake = bin_dir / "ffmpeg"
+    fake.write_text(
+        f"#!{sys.executable}\n"
+        "import sys\n"
+        "n = len(sys.stdin.buffer.read())\n"
+        "open(sys.argv[-1], 'w').write(' '.join(sys.argv[1:-1]) + f'\\nbytes={n}')\n"
+    )
+    fake.chmod(0o755)
+    monkeypatch.setenv("PATH", f"{bin_dir}{os.pathsep}{os.environ.get('PATH', '')}")
+    res = render_movie(read_log(short_log), tmp_path / "m.mp4", fps=4.0, speed=1.0, size_px=200)
+    args, count = res.path.read_text().splitlines()
+    assert "-s 200x200" in args and "-r 4" in args and "-pix_fmt rgb24" in args
+    assert count == f"bytes={res.frames * 200 * 200 * 3}" and res.frames == 7
