@@ -201,6 +201,8 @@ def sim(
     from delayfleet.world.recorder import Recorder
 
     with errors_to_exit():
+        if not live and (speed != 1.0 or live_port != 8765):
+            raise DelayfleetError("--speed and --live-port need --live")
         sc = load_scenario(scenario, set_ or [])
         path = reserve_log(sc, "sim", out_path, force)
         # small chunks flushed every second: an interrupted sim still leaves a readable log

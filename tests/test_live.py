@@ -179,3 +179,12 @@ def test_the_world_batches_what_it_records_and_flushes_on_demand() -> None:
 def test_a_port_in_use_is_a_clear_error() -> None:
     with LiveServer(0) as first, pytest.raises(DelayfleetError, match="--live-port"):
         LiveServer(first.port)
+
+
+def test_speed_without_live_is_refused() -> None:
+    from typer.testing import CliRunner
+
+    from delayfleet.launch.cli import app
+
+    res = CliRunner().invoke(app, ["sim", "--speed", "2", "--set", "run.duration_s=0.1"])
+    assert res.exit_code == 2 and "need --live" in res.output
