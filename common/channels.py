@@ -20,6 +20,7 @@ from delayfleet.records import CHANNEL_RECORDS, Record
 __all__ = [
     "CLOCKS",
     "DIAG",
+    "EDGE_ERRORS",
     "EVENTS",
     "LINK_STATS",
     "RUN_INFO",
@@ -42,6 +43,7 @@ CMD = "/robot/{i}/cmd"
 LINK_EVENTS = "/netem/events"
 DELIVERY = "/robot/{i}/delivery"
 STATS = "/stats"
+EDGE_ERRORS = "/formation/edge_errors"
 CLOCKS = "/run/clocks"
 
 SCHEMAS: dict[str, dict[str, Any]] = {name: r.schema() for name, r in CHANNEL_RECORDS.items()}
@@ -53,6 +55,7 @@ _TOPIC_SCHEMA = {
     EVENTS: "delayfleet.Event",
     LINK_STATS: "delayfleet.LinkStats",
     LINK_EVENTS: "delayfleet.LinkEvent",
+    EDGE_ERRORS: "delayfleet.EdgeErrors",
     CLOCKS: "delayfleet.Clocks",
 }
 

@@ -17,11 +17,11 @@ role        puts                                                  subscribes to
 ==========  ====================================================  ==========================================
 agent i     cmd/i, state/i, diag/i, stats/agent/i, alive/agent/i,  odom, link/*/i, ctl/*, alive/launcher
             clock/agent/i
-world       odom, progress, stats/world, ctl/stop, alive/world,    cmd/*, diag/*, netem/events/*, stats/**,
-            clock/world                                           ctl/*, alive/launcher
+world       odom, progress, live, stats/world, ctl/stop,           cmd/*, diag/*, netem/events/*, stats/**,
+            alive/world, clock/world                              ctl/*, alive/launcher
 netem k     link/*/j (j of its shard), netem/events/k,             state/*, ctl/*, alive/launcher
             stats/netem/k, alive/netem/k, clock/netem/k
-launcher    ctl/*, alive/launcher                                  progress, ctl/stop, stats/**, clock/**,
+launcher    ctl/*, alive/launcher                                  progress, live, ctl/stop, stats/**, clock/**,
                                                                   alive/**
 ==========  ====================================================  ==========================================
 
@@ -154,13 +154,20 @@ def role_permissions(role: str, keys: Keys, robots: int, shards: int) -> Permiss
     if role == "launcher":
         return Permissions(
             put=(ctl,),
-            subscribe=(keys.progress, keys.stop, keys.stats_all, keys.clock_all),
+            subscribe=(keys.progress, keys.stop, keys.stats_all, keys.clock_all, keys.live),
             token=(launcher,),
             watch=(keys.alive_all,),
         )
     if role == "world":
         return Permissions(
-            put=(keys.odom, keys.progress, keys.stats("world"), keys.stop, keys.clock("world")),
+            put=(
+                keys.odom,
+                keys.progress,
+                keys.live,
+                keys.stats("world"),
+                keys.stop,
+                keys.clock("world"),
+            ),
             subscribe=(keys.cmd_all, keys.diag_all, keys.netem_events_all, keys.stats_all, ctl),
             token=(keys.alive("world"),),
             watch=(launcher,),

@@ -152,18 +152,57 @@ def schema() -> None:
 
 
 @app.command()
+def layout(
+    scenario: ScenarioArg = None,
+    set_: SetOpt = None,
+    out_file: Annotated[
+        Path | None, typer.Option("--out", help="Write the layout of SCENARIO to this file.")
+    ] = None,
+) -> None:
+    """Print the path of the Foxglove layout shipped for the hexagon, or (--out) write the
+    layout of a scenario: 3D scene, edge errors, h, |u_t - u_hat|, link delays."""
+    from delayfleet.launch.layout import layout_text, shipped_layout
+
+    with errors_to_exit():
+        if out_file is None and scenario is None and not set_:
+            out.print(str(shipped_layout()), markup=False, highlight=False)
+            return
+        sc = load_scenario(scenario, set_ or [])
+        target = out_file or Path(f"{sc.run.name}-layout.json")
+        target.write_text(layout_text(sc), encoding="utf-8")
+        err.print(f"layout: {target} (Foxglove: Layouts -> Import from file)")
+
+
+LiveOpt = Annotated[
+    bool,
+    typer.Option("--live", help="Serve the run live to Foxglove (WebSocket on 127.0.0.1)."),
+]
+LivePortOpt = Annotated[
+    int, typer.Option("--live-port", help="Port of the live view (0: any free one).")
+]
+
+
+@app.command()
 def sim(
     scenario: ScenarioArg = None,
     set_: SetOpt = None,
     out_path: OutOpt = None,
     force: ForceOpt = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress display.")] = False,
+    live: LiveOpt = False,
+    live_port: LivePortOpt = 8765,
+    speed: Annotated[
+        float,
+        typer.Option("--speed", help="With --live: simulated seconds per second (1 = real time)."),
+    ] = 1.0,
 ) -> None:
     """Run a scenario in the deterministic in-process simulator and write an MCAP log."""
     from delayfleet.launch.sim import simulate
     from delayfleet.world.recorder import Recorder
 
     with errors_to_exit():
+        if not live and (speed != 1.0 or live_port != 8765):
+            raise DelayfleetError("--speed and --live-port need --live")
         sc = load_scenario(scenario, set_ or [])
         path = reserve_log(sc, "sim", out_path, force)
         # small chunks flushed every second: an interrupted sim still leaves a readable log
@@ -172,7 +211,14 @@ def sim(
             Recorder(path, chunk_size=256 << 10, flush_every_s=1.0) as rec,
             _progress(sc, quiet) as progress,
         ):
-            result = simulate(sc, rec, progress=progress)
+            if live:
+                from delayfleet.launch.live import simulate_live
+
+                result = simulate_live(
+                    sc, rec, port=live_port, speed=speed, progress=progress, announce=err.print
+                )
+            else:
+                result = simulate(sc, rec, progress=progress)
         verdict = f"diverged: {result.diverged}" if result.diverged else "completed"
         err.print(
             f"sim {sc.run.name} ({sc.control.passivity}): {verdict}; {result.end_s:.2f} s simulated "
@@ -237,6 +283,13 @@ def analyze_cmd(
     dpi: Annotated[
         int, typer.Option("--dpi", min=30, max=1200, help="Resolution of PNG figures.")
     ] = 110,
+    movie: Annotated[
+        Path | None,
+        typer.Option("--movie", help="Render a movie (.gif, or .mp4 with ffmpeg) of the run."),
+    ] = None,
+    movie_speed: Annotated[
+        float, typer.Option("--movie-speed", help="Seconds of run per second of movie.")
+    ] = 4.0,
 ) -> None:
     """Analyse one log: formation error, energy bound, filter and QP, links, timing.
 
@@ -256,6 +309,10 @@ def analyze_cmd(
             from delayfleet.outputs import prepare_dir
 
             prepare_dir(plots, what="--plots")
+        if movie is not None:  # an impossible movie fails before the log is read
+            from delayfleet.analysis.movie import check_movie_path
+
+            check_movie_path(movie)
         data = read_log(log)
         report = analyze(data)
         if data.recovered:
@@ -268,6 +325,12 @@ def analyze_cmd(
             err.print(
                 f"plots: {len(paths)} {plots_format.upper()} files in {plots}", highlight=False
             )
+        if movie is not None:
+            from delayfleet.analysis.movie import write_movie
+
+            m = write_movie(data, movie, err, speed=movie_speed)
+            report["movie"] = str(m.path)
+            err.print(f"movie: {m.path}, {m.frames} frames at {m.fps:g} fps", highlight=False)
         if json_:
             typer.echo(report_json(report))
         else:

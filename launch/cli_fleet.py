@@ -163,6 +163,16 @@ def run(
             help="Folder made by `delayfleet certs`: the router listens on tls/ and requires client certificates (mutual TLS).",
         ),
     ] = None,
+    live_view: Annotated[
+        bool,
+        typer.Option(
+            "--live",
+            help="Serve the run live to Foxglove (a WebSocket server on 127.0.0.1, in this launcher process).",
+        ),
+    ] = False,
+    live_port: Annotated[
+        int, typer.Option("--live-port", help="Port of the live view (0: any free one).")
+    ] = 8765,
 ) -> None:
     """Run a scenario as a real fleet: one OS process per robot over Zenoh, a netem relay, a world process."""
     from delayfleet.launch.fleet import ChildFailure, FleetOptions, run_fleet
@@ -218,6 +228,7 @@ def run(
             announce=lambda text: err.print(text, highlight=False, markup=False),
             insecure=insecure,
             tls=tls,
+            live_port=live_port if live_view else None,
         )
         starting = f"{sc.run.name}: starting {sc.robots + shards + 1} processes"
         if quiet or not err.is_terminal:
@@ -296,6 +307,9 @@ def world(
     set_: SetOpt = None,
     credentials: CredentialsOpt = None,
     tls: TlsOpt = None,
+    live: Annotated[
+        bool, typer.Option("--live", help="Also publish the records for the launcher's live view.")
+    ] = False,
 ) -> None:
     """The world process: true dynamics on the wall clock and the MCAP recorder."""
     from delayfleet.outputs import reserve_file
@@ -305,7 +319,7 @@ def world(
         use_security(credentials, tls)
         sc = load_scenario(scenario, set_ or [])
         reserve_file(out_path, force=force)
-        raise typer.Exit(world_main(sc, connect, run_id, out_path))
+        raise typer.Exit(world_main(sc, connect, run_id, out_path, live=live))
 
 
 @app.command()

@@ -10,6 +10,8 @@ with their neighbour deliveries, link events, counters), in the formats of
 
 from __future__ import annotations
 
+import time
+from collections import deque
 from collections.abc import Callable
 from typing import Any, Protocol
 
@@ -22,6 +24,7 @@ from delayfleet.records import (
     ClocksRecord,
     CommandRecord,
     DeliveryRecord,
+    EdgeErrorsRecord,
     EventRecord,
     LinkEventsRecord,
     LinkStat,
@@ -29,6 +32,7 @@ from delayfleet.records import (
     StatsRecord,
 )
 from delayfleet.scenario import Scenario
+from delayfleet.scene_geometry import edge_errors
 from delayfleet.transport import Bus, Received
 from delayfleet.wire import (
     ChildExitMsg,
@@ -41,16 +45,23 @@ from delayfleet.wire import (
     stats_decoder,
 )
 from delayfleet.world.core import WorldCore, WorldEvent, WorldOutput
+from delayfleet.world.recorder import ForeignSchema
+from delayfleet.world.scene import SceneBuilder, scene_schema
 from delayfleet.world.truth import truth_message
 
 __all__ = ["Sink", "WorldNode"]
 
 
 class Sink(Protocol):
-    """Where records go (the MCAP :class:`~delayfleet.world.recorder.Recorder`)."""
+    """Where records go (the MCAP :class:`~delayfleet.world.recorder.Recorder`, or a tee of it
+    and the live view)."""
 
     def write(
         self, topic: str, msg: dict[str, Any], log_time_ns: int, publish_time_ns: int | None = None
+    ) -> None: ...
+
+    def write_encoded(
+        self, topic: str, schema: ForeignSchema, data: bytes, log_time_ns: int
     ) -> None: ...
 
 
@@ -137,6 +148,16 @@ class WorldNode:
             ),
         ]
         self.edges = [(e.i, e.j, e.d) for e in scenario.formation.edges]
+        # the Foxglove scene (delayfleet.world.scene), from the truth records at scene_hz
+        self.scene = SceneBuilder(scenario)
+        self.beliefs: dict[int, dict[int, tuple[float, float]]] = {}  # newest neighbour_z
+        self.scene_frames = 0
+        self.scene_messages = 0
+        self.scene_ns = 0  # time spent building and writing them [ns, perf counter]
+        # spread_scene (the fleet): a frame's messages are built one per world step
+        # (scene_step), so that no step is held up by a whole frame; else all at once
+        self.spread_scene = False
+        self._pending: deque[tuple[int, str, Callable[[], bytes]]] = deque()
 
     def begin(self, t0_ns: int) -> None:
         """Start the world at ``t0_ns`` (the fleet learns t0 after its node is declared)."""
@@ -169,9 +190,48 @@ class WorldNode:
             for ts in out.truth:
                 msg = truth_message(self.run_time_s(ts.at_ns), ts.z, ts.x, ts.peak)
                 self.sink.write(channels.TRUTH, msg, ts.at_ns)
+                if self.scene.due(ts.at_ns):
+                    self._scene(ts.at_ns, ts.z, ts.x)
             for e in out.events:
                 self.event(e)
         return out
+
+    def _scene(self, at_ns: int, z: Any, x: Any) -> None:
+        """Write (or queue, with spread_scene) the scene channels of one truth sample, and
+        write its edge errors."""
+        assert self.sink is not None
+        t_start = time.perf_counter_ns()
+        for topic, build in self.scene.parts(at_ns, z, x, self.beliefs):
+            self._pending.append((at_ns, topic, build))
+        err = edge_errors(z, self.scene.edges)
+        e = self.scene.edges
+        rec = EdgeErrorsRecord(
+            self.run_time_s(at_ns),
+            tuple(e[:, 0].astype(int).tolist()),
+            tuple(e[:, 1].astype(int).tolist()),
+            tuple(err.tolist()),
+        )
+        self.sink.write(channels.EDGE_ERRORS, rec.to_json(), at_ns)
+        self.scene_frames += 1
+        self.scene_ns += time.perf_counter_ns() - t_start
+        if not self.spread_scene:
+            self.scene_step(len(self._pending))
+
+    def scene_step(self, k: int | None = None) -> int:
+        """Build and write up to ``k`` queued scene messages (default: one, and one more per
+        16 queued, so a starved world does not fall ever further behind); returns how many
+        remain."""
+        if k is None:
+            k = 1 + len(self._pending) // 16
+        assert self.sink is not None or not self._pending
+        schema = scene_schema()
+        for _ in range(min(k, len(self._pending))):
+            t_start = time.perf_counter_ns()
+            at_ns, topic, build = self._pending.popleft()
+            self.sink.write_encoded(topic, schema, build(), at_ns)  # type: ignore[union-attr]
+            self.scene_messages += 1
+            self.scene_ns += time.perf_counter_ns() - t_start
+        return len(self._pending)
 
     def record_inputs(self) -> None:
         """Record what the other roles sent since the last call."""
@@ -206,6 +266,9 @@ class WorldNode:
     def _diag(self, r: Received[DiagMsg]) -> None:
         m = r.msg
         self.diag_count += 1
+        believed = m.record.neighbour_z
+        if believed is not None:
+            self.beliefs[m.robot] = believed
         for src, delay in m.deliveries:
             self.tally.on_delivered((src, m.robot), delay)
         if self.sink is None:

@@ -14,7 +14,7 @@ import time
 from importlib.metadata import version
 from pathlib import Path
 from types import TracebackType
-from typing import IO, Any
+from typing import IO, Any, Protocol
 
 from mcap.writer import CompressionType, Writer
 
@@ -24,7 +24,18 @@ from delayfleet.netem.links import build_links
 from delayfleet.records import LinkInfo, RunInfoRecord
 from delayfleet.scenario import Scenario
 
-__all__ = ["Recorder", "link_info", "run_info"]
+__all__ = ["Recorder", "link_info", "run_info"]  # and the ForeignSchema protocol
+
+
+class ForeignSchema(Protocol):
+    """A schema defined outside delayfleet (``foxglove.Schema``): name, encoding, data."""
+
+    @property
+    def name(self) -> str: ...
+    @property
+    def encoding(self) -> str: ...
+    @property
+    def data(self) -> bytes: ...
 
 
 class Recorder:
@@ -81,21 +92,56 @@ class Recorder:
         self, topic: str, msg: dict[str, Any], log_time_ns: int, publish_time_ns: int | None = None
     ) -> None:
         """Record one message (``msg`` holds plain Python values)."""
+        self.write_bytes(topic, encode(msg), log_time_ns, publish_time_ns)
+
+    def write_bytes(
+        self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int | None = None
+    ) -> None:
+        """Record one delayfleet message already JSON-encoded (by ``channels.encode``)."""
         if self.failed is not None:
             raise LogWriteError(f"the log {self._name} failed earlier: {self.failed}")
         try:
-            cid = self._channel(topic)
-            seq = self._seq[topic]
-            self._seq[topic] = seq + 1
-            self._writer.add_message(
-                channel_id=cid,
-                log_time=log_time_ns,
-                data=encode(msg),
-                publish_time=log_time_ns if publish_time_ns is None else publish_time_ns,
-                sequence=seq,
-            )
+            self._add(self._channel(topic), topic, data, log_time_ns, publish_time_ns)
         except OSError as exc:  # a chunk reached a full disk: say so once, write no more
             raise self._fail(exc) from None
+
+    def write_encoded(
+        self, topic: str, schema: ForeignSchema, data: bytes, log_time_ns: int
+    ) -> None:
+        """Record one already encoded message of a schema from outside delayfleet (the
+        Foxglove scene channels: ``schema.encoding`` "protobuf", message encoding the same)."""
+        if self.failed is not None:
+            raise LogWriteError(f"the log {self._name} failed earlier: {self.failed}")
+        try:
+            cid = self._channels.get(topic)
+            if cid is None:
+                sid = self._schemas.get(schema.name)
+                if sid is None:
+                    sid = self._writer.register_schema(
+                        name=schema.name, encoding=schema.encoding, data=schema.data
+                    )
+                    self._schemas[schema.name] = sid
+                cid = self._writer.register_channel(
+                    topic=topic, message_encoding=schema.encoding, schema_id=sid
+                )
+                self._channels[topic] = cid
+                self._seq[topic] = 0
+            self._add(cid, topic, data, log_time_ns, None)
+        except OSError as exc:
+            raise self._fail(exc) from None
+
+    def _add(
+        self, cid: int, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int | None
+    ) -> None:
+        seq = self._seq[topic]
+        self._seq[topic] = seq + 1
+        self._writer.add_message(
+            channel_id=cid,
+            log_time=log_time_ns,
+            data=data,
+            publish_time=log_time_ns if publish_time_ns is None else publish_time_ns,
+            sequence=seq,
+        )
         self.messages += 1
         if self._flush_every_ns is not None:
             now = time.monotonic_ns()
