@@ -14,6 +14,7 @@ from numpy.typing import NDArray
 from delayfleet.agent.filters import FilterOutput, solve_passivity
 from delayfleet.agent.law import nominal_input
 from delayfleet.agent.qp import PiqpSolver
+from delayfleet.agent.virtual import UnicycleCommand
 from delayfleet.records import DiagRecord
 from delayfleet.scenario import ControlConfig, Scenario
 
@@ -110,10 +111,11 @@ def diag_record(
     missed_ticks: int | None = None,
     odom_age_ms: float | None = None,
     prediction_ms: float | None = None,
+    unicycle: UnicycleCommand | None = None,
 ) -> DiagRecord:
     """The ``/robot/<i>/diag`` record of one tick (:class:`~delayfleet.records.DiagRecord`):
     the controller's fields, ``status`` (default: the filter's), and what the agent adds
-    (neighbour ages, stale neighbours, timing; None: left out)."""
+    (neighbour ages, stale neighbours, timing, a unicycle's command; None: left out)."""
     f = out.filter
     return DiagRecord(
         t=t_s,
@@ -138,6 +140,10 @@ def diag_record(
         missed_ticks=missed_ticks,
         odom_age_ms=odom_age_ms,
         prediction_ms=prediction_ms,
+        v=None if unicycle is None else unicycle.v,
+        omega=None if unicycle is None else unicycle.omega,
+        saturated=None if unicycle is None else unicycle.saturated,
+        heading_error=None if unicycle is None else unicycle.heading_error,
     )
 
 

@@ -25,6 +25,11 @@ decides) does:
    diagnostics say ``numerical_failure``;
 7. out: the command (stamped with the tick instant), the own state for the emulated
    network, and the tick's diagnostics with the neighbour deliveries since the last tick.
+
+With ``robot.model = "unicycle"`` steps 2 and 5 go through the virtual double integrator
+(:class:`~delayfleet.agent.virtual.VirtualDrive`): the position is the point ahead of the
+axle, the velocity is the virtual one, and the command's ``u`` is the robot's (v [m/s],
+omega [rad/s]); the state published to the neighbours is (point, virtual velocity).
 """
 
 from __future__ import annotations
@@ -39,6 +44,7 @@ from numpy.typing import NDArray
 from delayfleet.agent.controller import Controller, ControlOutput, diag_record, phase_offset_ns
 from delayfleet.agent.filters import FilterOutput
 from delayfleet.agent.neighbours import NeighbourTable
+from delayfleet.agent.virtual import UnicycleCommand, VirtualDrive
 from delayfleet.dynamics import step
 from delayfleet.errors import SolverInputError
 from delayfleet.records import DiagRecord
@@ -81,18 +87,23 @@ NOT_RECORDED = _not_recorded()
 
 @dataclass(frozen=True)
 class Odometry:
-    """One robot's sensed state: position z (2,) [m], velocity x (2,) [m/s], sample stamp [ns]."""
+    """One robot's sensed state: position z (2,) [m], velocity x (2,) [m/s], sample stamp
+    [ns], heading theta [rad] (unicycles; None for the double integrator)."""
 
     stamp_ns: int
     z: Vec
     x: Vec
+    theta: float | None = None
 
     @classmethod
     def of(cls, msg: OdomMsg, robot: int) -> Odometry:
         """Robot ``robot``'s part of a world odometry message."""
         k = 2 * robot
         return cls(
-            msg.stamp_ns, np.array(msg.z[k : k + 2], dtype=np.float64), np.array(msg.x[k : k + 2])
+            msg.stamp_ns,
+            np.array(msg.z[k : k + 2], dtype=np.float64),
+            np.array(msg.x[k : k + 2]),
+            None if msg.theta is None else msg.theta[robot],
         )
 
 
@@ -153,6 +164,9 @@ class AgentCore:
         # older than HISTORY ticks predicts from the oldest one kept.
         self.sent: deque[tuple[int, Vec, float]] = deque(maxlen=HISTORY)
         self.numerical_failures = 0  # ticks whose input was not finite (zero input sent)
+        # unicycles: the virtual double integrator that drives the robot (None: the robot
+        # is the double integrator itself)
+        self.drive = VirtualDrive(scenario, robot) if scenario.robot.unicycle else None
 
     # -- inputs
     @property
@@ -179,13 +193,17 @@ class AgentCore:
         o = self.odometry
         if o is None:
             return None
+        z, x = self._sensed(o)
         return StateMsg(
-            self.robot,
-            self.ticks,
-            now,
-            (float(o.z[0]), float(o.z[1])),
-            (float(o.x[0]), float(o.x[1])),
+            self.robot, self.ticks, now, (float(z[0]), float(z[1])), (float(x[0]), float(x[1]))
         )
+
+    def _sensed(self, o: Odometry) -> tuple[Vec, Vec]:
+        """(position [m], velocity [m/s]) the law sees: the odometry's, or a unicycle's
+        point ahead of the axle and its virtual velocity."""
+        if self.drive is None or o.theta is None:
+            return o.z, o.x
+        return self.drive.point(o.z, o.theta), self.drive.xi
 
     def decide(self, now: int) -> TickOutput | None:
         """Run the tick due at :attr:`next_due_ns` at ``now`` (>= due); None without odometry."""
@@ -204,7 +222,10 @@ class AgentCore:
             return None
         age_ns = max(0, now - o.stamp_ns)
         z, x, horizon_ns = o.z, o.x, 0
-        if self.predict:
+        if self.drive is not None:
+            self.drive.advance(now)
+            z, x = self._sensed(o)
+        elif self.predict:
             horizon_ns = age_ns + self.actuation_ns
             z, x = self._predict(o, now - age_ns, now + self.actuation_ns)
         view = self.table.view(now)
@@ -215,7 +236,14 @@ class AgentCore:
             self.numerical_failures += 1
             out = replace(out, u=np.zeros(2), damping=0.0)
         self.sent.append((now + self.actuation_ns, out.u, out.damping))
-        cmd = CmdMsg(self.robot, self.ticks, now, (float(out.u[0]), float(out.u[1])), out.damping)
+        uni: UnicycleCommand | None = None
+        if self.drive is not None:
+            uni = self.drive.command(o.theta or 0.0, out.u, out.damping)
+            cmd = CmdMsg(self.robot, self.ticks, now, (uni.v, uni.omega), 0.0)
+        else:
+            cmd = CmdMsg(
+                self.robot, self.ticks, now, (float(out.u[0]), float(out.u[1])), out.damping
+            )
         record = (
             NOT_RECORDED
             if not self.diagnostics
@@ -231,6 +259,7 @@ class AgentCore:
                 missed_ticks=self.missed,
                 odom_age_ms=age_ns * 1e-6,
                 prediction_ms=horizon_ns * 1e-6,
+                unicycle=uni,
             )
         )
         diag = DiagMsg(self.robot, now, record, tuple(self.deliveries))

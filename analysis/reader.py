@@ -65,6 +65,8 @@ class Truth:
     x: (T, N, 2) velocities [m/s].
     energy: (T, N) H_i = 1/2 |x_i|^2 at the record [J/kg].
     energy_peak: (T, N) max H_i since the previous record [J/kg] (exact).
+    theta: (T, N) headings [rad] of unicycles (their z is the axle centre, x its
+        velocity), or None (double integrator, or a log without headings).
     """
 
     t: F64
@@ -72,6 +74,7 @@ class Truth:
     x: F64
     energy: F64
     energy_peak: F64
+    theta: F64 | None = None
 
     @property
     def robots(self) -> int:
@@ -98,6 +101,9 @@ class Diagnostics:
     tick_late_ms: (K,) lateness of the tick [ms] (run logs; NaN in sim logs).
     missed_ticks: (K,) cumulative missed ticks (run logs; -1 in sim logs).
     odom_age_ms: (K,) age of the odometry the tick used [ms] (run logs; NaN in sim logs).
+    v, omega: (K,) unicycles' commanded speed [m/s] and turn rate [rad/s] (NaN: absent).
+    saturated: (K,) unicycles: 1 where v or omega was clipped, 0 where not, -1: absent.
+    heading_error: (K,) unicycles: heading vs virtual velocity [rad] (NaN: absent/none).
     """
 
     t: F64
@@ -116,6 +122,10 @@ class Diagnostics:
     tick_late_ms: F64
     missed_ticks: I64
     odom_age_ms: F64
+    v: F64
+    omega: F64
+    saturated: I64
+    heading_error: F64
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
@@ -320,7 +330,9 @@ def _truth(valid: _Valid) -> Truth:
     n = len(recs[0].z)
     keep = []
     for r in recs:
-        if len(r.z) == n and all(len(v) in (0, n) for v in (r.x, r.energy, r.energy_peak)):
+        if len(r.z) == n and all(
+            len(v) in (0, n) for v in (r.x, r.energy, r.energy_peak, r.theta or ())
+        ):
             keep.append(r)
         else:
             valid.skip(channels.TRUTH)
@@ -331,7 +343,10 @@ def _truth(valid: _Valid) -> Truth:
     x = _f64([r.x or nan2 for r in keep], (n, 2)).reshape(k, n, 2)
     energy = _f64([r.energy or (math.nan,) * n for r in keep], (n,)).reshape(k, n)
     peak = _f64([r.energy_peak or (math.nan,) * n for r in keep], (n,)).reshape(k, n)
-    return Truth(t, z, x, energy, peak)
+    theta = None
+    if keep and all(r.theta for r in keep):
+        theta = _f64([r.theta for r in keep], (n,)).reshape(k, n)
+    return Truth(t, z, x, energy, peak, theta)
 
 
 def _diag(recs: list[records.DiagRecord]) -> Diagnostics:
@@ -353,6 +368,12 @@ def _diag(recs: list[records.DiagRecord]) -> Diagnostics:
         tick_late_ms=c["tick_late_ms"],
         missed_ticks=c["missed_ticks"],
         odom_age_ms=c["odom_age_ms"],
+        v=c["v"],
+        omega=c["omega"],
+        saturated=np.array(
+            [-1 if r.saturated is None else int(r.saturated) for r in recs], dtype=np.int64
+        ),
+        heading_error=c["heading_error"],
     )
 
 

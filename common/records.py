@@ -588,7 +588,8 @@ class RunInfoRecord(Record):
 @record(
     "Truth",
     "Ground truth of every robot at record_hz: positions z [m], velocities x [m/s], "
-    "energy H = |x|^2/2 [J/kg], energy_peak = max H since the previous record [J/kg].",
+    "energy H = |x|^2/2 [J/kg], energy_peak = max H since the previous record [J/kg]; "
+    "unicycles: z is the axle centre, x its velocity, theta the heading [rad].",
 )
 class TruthRecord(Record):
     t: float = spec(_num(), "s", _T)
@@ -599,6 +600,9 @@ class TruthRecord(Record):
     energy: tuple[float, ...] = spec(ListOf(_num(True)), "J/kg", "H_i at the record (N)")
     energy_peak: tuple[float, ...] = spec(
         ListOf(_num(True)), "J/kg", "max H_i since the previous record (N)"
+    )
+    theta: tuple[float, ...] | None = spec(
+        ListOf(_num(True)), "rad", "unicycles: heading of every robot (N)", default=None
     )
 
 
@@ -643,6 +647,17 @@ class DiagRecord(Record):
     )
     prediction_ms: float | None = spec(
         _num(), "ms", "state prediction horizon (0: no prediction)", default=None
+    )
+    v: float | None = spec(_num(), "m/s", "unicycles: commanded forward speed", default=None)
+    omega: float | None = spec(_num(), "rad/s", "unicycles: commanded turn rate", default=None)
+    saturated: bool | None = spec(
+        Boolean(), "", "unicycles: v or omega was clipped to its limit", default=None
+    )
+    heading_error: float | None = spec(
+        _num(True),
+        "rad",
+        "unicycles: angle between the heading and the virtual velocity (null when |xi| < 1 mm/s)",
+        default=None,
     )
 
 

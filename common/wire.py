@@ -156,17 +156,26 @@ class StateMsg:
 
 @dataclass(frozen=True)
 class OdomMsg:
-    """True state of every robot at one world step. z, x: flattened (2N,) [m], [m/s]."""
+    """True state of every robot at one world step. z, x: flattened (2N,) [m], [m/s];
+    theta: (N,) headings [rad] of unicycles (None, and absent on the wire, for the double
+    integrator). A unicycle's z is its axle centre and x its velocity v (cos, sin) theta."""
 
     stamp_ns: int
     step: int
     z: tuple[float, ...]
     x: tuple[float, ...]
+    theta: tuple[float, ...] | None = None
 
     def encode(self) -> bytes:
-        return pack(
-            {"stamp_ns": self.stamp_ns, "step": self.step, "z": list(self.z), "x": list(self.x)}
-        )
+        d: dict[str, Any] = {
+            "stamp_ns": self.stamp_ns,
+            "step": self.step,
+            "z": list(self.z),
+            "x": list(self.x),
+        }
+        if self.theta is not None:
+            d["theta"] = list(self.theta)
+        return pack(d)
 
     @classmethod
     def decode(cls, data: bytes, robots: int) -> OdomMsg:
@@ -176,6 +185,7 @@ class OdomMsg:
             _int(d, "step", 0),
             _floats(d, "z", 2 * robots),
             _floats(d, "x", 2 * robots),
+            _floats(d, "theta", robots) if "theta" in d else None,
         )
 
 

@@ -155,6 +155,9 @@ def test_every_field_the_code_writes_is_in_the_schema_and_every_field_is_written
     # the simulator runs the fleet's nodes: every channel of a fleet log but /stats and
     # /run/clocks (the launcher's measurement; tests/fleet/test_fleet_run.py reads it)
     assert set(by_schema) == set(channels.SCHEMAS) - {"delayfleet.Stats", "delayfleet.Clocks"}
+    # the unicycles' fields (headings, their commands) are written by a unicycle run only
+    for name, msgs in _sim_log("robot.model=unicycle").items():
+        by_schema[name].extend(msgs)
     for name, msgs in by_schema.items():
         cls = records.CHANNEL_RECORDS[name]
         validator = jsonschema.Draft202012Validator(cls.schema())

@@ -21,6 +21,11 @@ where something changes or is observed, in time order:
   every ``advance``) and released ``world.odom_latency_s`` after its sample instant;
 - a robot beyond ``run.stop_radius_m`` or a non-finite value stops the world (``diverged``).
 
+With ``robot.model = "unicycle"`` the state is each robot's pose (axle centre z [m],
+heading :attr:`WorldCore.theta` [rad]), a command's ``u`` is the held (v [m/s], omega
+[rad/s]) and the pose moves along the exact arc (:mod:`delayfleet.unicycle`); ``x`` is
+then the axle's velocity v (cos theta, sin theta) [m/s]. Everything else is the same.
+
 At one instant the order is: integrate to it, record and sample, then switch inputs
 (arrivals, staleness, then commands acting), so what is observed at ``t`` is the state
 under the inputs that acted before ``t``.
@@ -35,6 +40,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from delayfleet import unicycle
 from delayfleet.dynamics import step
 from delayfleet.scenario import Scenario
 from delayfleet.wire import CmdMsg, OdomMsg
@@ -60,12 +66,13 @@ class WorldEvent:
 class TruthSample:
     """Every robot's state at one record instant: z, x (N, 2) [m], [m/s] (the arrays are
     the core's and are never modified in place), energy peaks since the previous record
-    (N,) [J/kg]."""
+    (N,) [J/kg], headings theta (N,) [rad] of unicycles (None for the double integrator)."""
 
     at_ns: int
     z: Arr
     x: Arr
     peak: list[float]
+    theta: Arr | None = None
 
 
 @dataclass
@@ -93,6 +100,12 @@ class WorldCore:
         self.t0_ns = t0_ns
         self.t_ns = t0_ns  # the instant z, x hold
         self.z, self.x, self.u, self.extra = initial_state(sc)
+        # unicycles: headings (N,) [rad], at rest at t0 (x is the axle's real velocity);
+        # None for the double integrator (what scene and analysis code test for)
+        self.theta: Arr | None = None
+        if sc.robot.unicycle:
+            self.theta = np.array(sc.start.headings, dtype=np.float64)
+            self.x = np.zeros((self.n, 2))
         self.damping = sc.robot.damping
         self.stop_radius_m = sc.run.stop_radius_m
         self.peak = EnergyPeak(self.x)
@@ -171,8 +184,14 @@ class WorldCore:
         return s if s > self.t_ns else self.t_ns
 
     def _integrate_to(self, at_ns: int, out: WorldOutput) -> None:
-        damping = self.damping + self.extra if self._extra_damping else self.damping
-        self.z, self.x = step(self.z, self.x, self.u, damping, (at_ns - self.t_ns) * 1e-9)
+        dt = (at_ns - self.t_ns) * 1e-9
+        if self.theta is not None:
+            v, omega = self.u[:, 0], self.u[:, 1]
+            self.z, self.theta = unicycle.step(self.z, self.theta, v, omega, dt)
+            self.x = unicycle.velocity(self.theta, v)
+        else:
+            damping = self.damping + self.extra if self._extra_damping else self.damping
+            self.z, self.x = step(self.z, self.x, self.u, damping, dt)
         self.t_ns = at_ns
         self.peak.update(self.x)
         why = divergence(self.z, self.x, self.stop_radius_m)
@@ -182,7 +201,7 @@ class WorldCore:
             out.events.append(WorldEvent(at_ns, "diverged", None, why))
 
     def _truth(self, at_ns: int) -> TruthSample:
-        return TruthSample(at_ns, self.z, self.x, self.peak.take(self.x))
+        return TruthSample(at_ns, self.z, self.x, self.peak.take(self.x), self.theta)
 
     def _observe(self, at_ns: int, out: WorldOutput, *, sample_now: bool) -> None:
         if at_ns >= self.next_record_ns:
@@ -198,7 +217,11 @@ class WorldCore:
         self.samples += 1
         self._odom_out.append(
             OdomMsg(
-                at_ns, self.samples, tuple(self.z.ravel().tolist()), tuple(self.x.ravel().tolist())
+                at_ns,
+                self.samples,
+                tuple(self.z.ravel().tolist()),
+                tuple(self.x.ravel().tolist()),
+                None if self.theta is None else tuple(self.theta.tolist()),
             )
         )
 

@@ -167,7 +167,7 @@ class WorldNode:
             self.odom.put(o)
         if self.sink is not None:
             for ts in out.truth:
-                msg = truth_message(self.run_time_s(ts.at_ns), ts.z, ts.x, ts.peak)
+                msg = truth_message(self.run_time_s(ts.at_ns), ts.z, ts.x, ts.peak, ts.theta)
                 self.sink.write(channels.TRUTH, msg, ts.at_ns)
             for e in out.events:
                 self.event(e)

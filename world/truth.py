@@ -38,15 +38,19 @@ class EnergyPeak:
         return out
 
 
-def truth_message(t_s: float, z: Arr, x: Arr, peak: list[float]) -> dict[str, object]:
+def truth_message(
+    t_s: float, z: Arr, x: Arr, peak: list[float], theta: Arr | None = None
+) -> dict[str, object]:
     """The ``/world/truth`` record (:class:`~delayfleet.records.TruthRecord`) as JSON:
-    z (N, 2) [m], x (N, 2) [m/s], energies [J/kg]; non-finite values become null."""
+    z (N, 2) [m], x (N, 2) [m/s], energies [J/kg], headings (N,) [rad] of unicycles
+    (None: left out); non-finite values become null."""
     rec = TruthRecord(
         t_s,
         tuple(map(tuple, z.tolist())),
         tuple(map(tuple, x.tolist())),
         tuple(energy(x).tolist()),
         tuple(peak),
+        None if theta is None else tuple(theta.tolist()),
     )
     return rec.to_json()
 

@@ -37,6 +37,7 @@ __all__ = [
     "MISSING",
     "PASSIVITY_MODES",
     "SCHEMA_VERSION",
+    "STREAM_HEADING",
     "STREAM_LINK_BASE",
     "STREAM_LINK_EVENTS",
     "STREAM_LINK_MESSAGES",
@@ -72,6 +73,7 @@ Hold = Literal["applied", "split"]
 SolverName = Literal["piqp", "closed_form"]
 Order = Literal["fifo", "any"]
 Phase = Literal["spread", "aligned"]
+RobotModel = Literal["double_integrator", "unicycle"]
 
 # the word lists exist once, as the Literal types; these tuples are derived from them
 PASSIVITY_MODES: tuple[str, ...] = get_args(Passivity)
@@ -82,6 +84,7 @@ STREAM_START = 1
 STREAM_LINK_BASE = 2
 STREAM_LINK_MESSAGES = 3
 STREAM_LINK_EVENTS = 4  # the draws of scripted events (their loss and jitter)
+STREAM_HEADING = 5  # the unicycles' random start headings
 
 # Bounds of the structured keys (the scalar keys carry theirs in their field).
 MAX_ROBOTS = 1000
@@ -305,6 +308,41 @@ class RobotConfig:
         doc="radius of every robot (a disc), for the analysis only: two robots closer than "
         "2 r are in contact (collisions are counted); 0: not given, no collisions counted",
     )
+    model: RobotModel = key(
+        "double_integrator",
+        doc="the robot: the damped double integrator itself, or a differential-drive "
+        "(unicycle) robot driven by a virtual damped double integrator (see below)",
+    )
+    projection_distance_m: float = key(
+        0.05,
+        lo=0.0,
+        lo_open=True,
+        hi=10.0,
+        unit="m",
+        doc="unicycle: the controlled point lies this far ahead of the wheel axle "
+        "(Robotarium `create_si_to_uni_mapping`: 0.05)",
+    )
+    max_speed_m_s: float = key(
+        0.2,
+        lo=0.0,
+        lo_open=True,
+        hi=SPEED_MAX_M_S,
+        unit="m/s",
+        doc="unicycle: |v| is clipped to this (Robotarium `max_linear_velocity`: 0.2)",
+    )
+    max_turn_rate_rad_s: float = key(
+        math.pi,
+        lo=0.0,
+        lo_open=True,
+        hi=1000.0,
+        unit="rad/s",
+        doc="unicycle: |omega| is clipped to this (Robotarium `create_si_to_uni_mapping` "
+        "`angular_velocity_limit`: pi; the robot's own limit, 3.64, is above it)",
+    )
+
+    @property
+    def unicycle(self) -> bool:
+        return self.model == "unicycle"
 
 
 @dataclass(frozen=True)
@@ -396,6 +434,17 @@ class StartConfig:
         {"type": "array", "items": _VELOCITY, "minItems": 2, "maxItems": MAX_ROBOTS},
         doc=f"[[vx, vy], ...] in m/s (|v| <= {SPEED_MAX_M_S:g}); default: at rest",
     )  # (N, 2) [m/s]
+    headings: tuple[float, ...] = structured(
+        {
+            "type": "array",
+            "items": {"type": "number", "minimum": -100.0, "maximum": 100.0},
+            "minItems": 2,
+            "maxItems": MAX_ROBOTS,
+        },
+        doc="unicycle only: start headings [rad], |theta| <= 100; default: drawn uniformly "
+        "in [0, 2 pi) with the run seed",
+        default=(),
+    )  # (N,) [rad] resolved for unicycles, () for the double integrator
     # how the positions were drawn (informational; the draw itself is resolved above)
     random_box: tuple[tuple[float, float], tuple[float, float]] | None = field(
         default=None, compare=False
@@ -488,6 +537,12 @@ class WorldConfig:
         hi=1.0,
         unit="s",
         doc="odometry is delivered this long after it is sampled",
+    )
+    arena: tuple[tuple[float, float], tuple[float, float]] | None = structured(
+        {"type": "array", "items": _POINT, "minItems": 2, "maxItems": 2},
+        doc="[[xmin, ymin], [xmax, ymax]] in m: the arena, for the analysis and the figures "
+        "only (robots are not stopped at its edge); default: none",
+        default=None,
     )
 
 
@@ -703,9 +758,13 @@ class Scenario:
             "start": {
                 "positions": [list(p) for p in self.start.positions],
                 "velocities": [list(v) for v in self.start.velocities],
+                **({"headings": list(self.start.headings)} if self.start.headings else {}),
             },
             "control": scalar_values(self.control),
-            "world": scalar_values(self.world),
+            "world": {
+                **scalar_values(self.world),
+                **({"arena": [list(c) for c in self.world.arena]} if self.world.arena else {}),
+            },
             "netem": netem,
         }
 

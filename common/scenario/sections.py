@@ -27,6 +27,7 @@ from delayfleet.scenario.model import (
     SCHEMA_VERSION,
     SECTIONS,
     SPEED_MAX_M_S,
+    STREAM_HEADING,
     STREAM_START,
     ControlConfig,
     DelaySpec,
@@ -239,10 +240,11 @@ def _connected(n: int, edges: Sequence[Edge]) -> bool:
     return len(seen) == n
 
 
-def _read_start(t: Table, n: int | None, seed: int) -> StartConfig:
+def _read_start(t: Table, n: int | None, seed: int, robot: RobotConfig) -> StartConfig:
     rnd = t.raw("random")
     pos = t.raw("positions")
     vel = t.raw("velocities")
+    headings = _read_headings(t, n, seed, robot)
     positions: list[Point] | None = None
     box = None
     min_sep = None
@@ -291,9 +293,35 @@ def _read_start(t: Table, n: int | None, seed: int) -> StartConfig:
     return StartConfig(
         positions=tuple(positions or ()),
         velocities=tuple(velocities),
+        headings=headings,
         random_box=box,
         min_separation=min_sep,
     )
+
+
+def _read_headings(t: Table, n: int | None, seed: int, robot: RobotConfig) -> tuple[float, ...]:
+    """The unicycles' start headings [rad]: given, or uniform in [0, 2 pi) with the seed
+    (its own stream, so the position draw is the same for either model); () otherwise."""
+    raw = t.raw("headings")
+    if not robot.unicycle:
+        if raw is not MISSING:
+            t.error("headings", 'only for robot.model = "unicycle"')
+        return ()
+    if n is None:
+        return ()
+    if raw is MISSING:
+        rng = np.random.default_rng(np.random.SeedSequence([seed, STREAM_HEADING]))
+        return tuple(float(v) for v in rng.uniform(0.0, 2.0 * math.pi, n))
+    if not isinstance(raw, list) or not all(is_finite_number(v) for v in raw):
+        t.error("headings", f"must be an array of finite numbers (rad), got {raw!r}")
+        return ()
+    if len(raw) != n:
+        t.error("headings", f"has {len(raw)} entries, but there are {n} robots")
+        return ()
+    if not all(abs(float(v)) <= 100.0 for v in raw):
+        t.error("headings", "must have |theta| <= 100 rad")
+        return ()
+    return tuple(float(v) for v in raw)
 
 
 def _random_starts(
@@ -328,8 +356,20 @@ def _read_world(t: Table) -> WorldConfig:
     for name in ("record_hz", "odom_rate_hz"):
         if rate is not None and v[name] is not None and v[name] > rate:
             t.error(name, f"must be <= world.rate_hz ({rate:g}), got {v[name]:g}")
+    arena = None
+    raw = t.raw("arena")
+    if raw is not MISSING:
+        corners = _points(raw, t.key("arena"), t.issues, "[x, y] corners")
+        if corners is not None and len(corners) != 2:
+            t.error("arena", "must be [[xmin, ymin], [xmax, ymax]]")
+        elif corners is not None and not (
+            corners[0][0] < corners[1][0] and corners[0][1] < corners[1][1]
+        ):
+            t.error("arena", "needs xmin < xmax and ymin < ymax")
+        elif corners is not None:
+            arena = (corners[0], corners[1])
     t.finish()
-    return WorldConfig(**_or_defaults(WorldConfig, v))
+    return WorldConfig(**_or_defaults(WorldConfig, v), arena=arena)
 
 
 _DELAY_KINDS = ("uniform", "normal", "choice")
@@ -571,8 +611,12 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
     run = _read_run(top.table("run", required=True))
     robot = _read_robot(top.table("robot"))
     formation, n = _read_formation(top.table("formation", required=True))
-    start = _read_start(top.table("start", required=True), n, run.seed)
+    start = _read_start(top.table("start", required=True), n, run.seed, robot)
     control = _read_control(top.table("control"))
+    if robot.unicycle and control.predict_state:
+        top.table("control").error(
+            "predict_state", 'is not available with robot.model = "unicycle" (yet)'
+        )
     world = _read_world(top.table("world"))
     netem = _read_netem(top.table("netem"), formation, n)
     top.finish(also_valid=[*SECTIONS, "start", "netem"])
