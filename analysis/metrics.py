@@ -15,6 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from delayfleet.unicycle import arena_outside
+
 __all__ = [
     "BOUND_TOLERANCE",
     "CHANGE_EPS",
@@ -29,6 +31,8 @@ __all__ = [
     "FormationMetrics",
     "ProximityMetrics",
     "QpMetrics",
+    "UnicycleMetrics",
+    "arena_metrics",
     "changed_fraction",
     "distribution",
     "edge_errors",
@@ -42,6 +46,8 @@ __all__ = [
     "qp_metrics",
     "tail_start",
     "time_to_converge",
+    "unicycle_metrics",
+    "virtual_energy_metrics",
 ]
 
 F64 = NDArray[np.float64]
@@ -346,6 +352,104 @@ def energy_metrics(
     h_min = float(h_cat.min()) if h_cat.size else None
     held = None if worst is None else worst <= BOUND_TOLERANCE
     return EnergyMetrics(h_min, worst, per_robot, held, violating, first)
+
+
+def virtual_energy_metrics(
+    t: Sequence[F64], energy: Sequence[F64], h0: float, h: Iterable[F64]
+) -> EnergyMetrics:
+    """The bound H_i(t) <= H_i(t0) + h0 on the agents' virtual double integrators (unicycles),
+    from the diagnostics: per robot, its ticks' times t (K,) [s] and virtual energies (K,)
+    [J/kg], H_i(t0) being the first tick's. Exact, not sampled: the virtual system is
+    integrated exactly from tick to tick with a held input, so its |xi| peaks at a tick."""
+    per_robot: list[float | None] = []
+    first: float | None = None
+    violating = 0
+    for tr, er in zip(t, energy, strict=True):
+        if er.size == 0:
+            per_robot.append(None)
+            continue
+        excess = er - er[0] - h0
+        per_robot.append(_nanmax(excess))
+        with np.errstate(invalid="ignore"):
+            over = np.flatnonzero(excess > BOUND_TOLERANCE)
+        if over.size:
+            violating += 1
+            at = float(tr[over[0]])
+            first = at if first is None else min(first, at)
+    finite = [v for v in per_robot if v is not None]
+    worst = max(finite) if finite else None
+    h_all = [_finite(v) for v in h]
+    h_cat = np.concatenate(h_all) if h_all else np.zeros(0)
+    h_min = float(h_cat.min()) if h_cat.size else None
+    held = None if worst is None else worst <= BOUND_TOLERANCE
+    return EnergyMetrics(h_min, worst, per_robot, held, violating, first)
+
+
+@dataclass(frozen=True)
+class UnicycleMetrics:
+    """What the unicycles really did (the energy bound is the virtual system's).
+
+    Attributes
+    ----------
+    projection_distance_m: the controlled point's distance ahead of the axle [m].
+    speed_max_m_s, speed_mean_m_s: the robots' real |v| over the truth records [m/s].
+    turn_rate_max_rad_s: the largest commanded |omega| [rad/s].
+    energy_max: max of the robots' real 1/2 v^2 [J/kg] (at most 1/2 max_speed^2).
+    saturated_fraction: ticks whose (v, omega) was clipped to a limit.
+    heading_error_mean_rad, heading_error_p90_rad: angle between heading and the wanted
+        velocity of the point ahead of the axle, over the ticks that had one [rad].
+    """
+
+    projection_distance_m: float
+    speed_max_m_s: float | None
+    speed_mean_m_s: float | None
+    turn_rate_max_rad_s: float | None
+    energy_max: float | None
+    saturated_fraction: float | None
+    heading_error_mean_rad: float | None
+    heading_error_p90_rad: float | None
+
+
+def unicycle_metrics(
+    x: F64,
+    energy_peak: F64,
+    distance_m: float,
+    omega: Sequence[F64],
+    saturated: Sequence[I64],
+    heading_error: Sequence[F64],
+) -> UnicycleMetrics:
+    """Real speeds from the truth velocities x (T, N, 2) [m/s] and peaks (T, N) [J/kg]; the
+    commands' turn rates, saturation flags (1/0, -1: absent) and heading errors per robot."""
+    speed = _finite(np.hypot(x[..., 0], x[..., 1]))
+    w = _finite(np.abs(np.concatenate(omega))) if omega else np.zeros(0)
+    flags = np.concatenate(saturated) if saturated else np.zeros(0, dtype=np.int64)
+    flags = flags[flags >= 0]
+    err = _finite(np.concatenate(heading_error)) if heading_error else np.zeros(0)
+    return UnicycleMetrics(
+        distance_m,
+        float(speed.max()) if speed.size else None,
+        float(speed.mean()) if speed.size else None,
+        float(w.max()) if w.size else None,
+        _nanmax(energy_peak),
+        float(flags.mean()) if flags.size else None,
+        float(err.mean()) if err.size else None,
+        float(np.percentile(err, 90)) if err.size else None,
+    )
+
+
+def arena_metrics(
+    t: F64, z: F64, arena: tuple[tuple[float, float], tuple[float, float]] | None
+) -> dict[str, float | None]:
+    """``outside_arena_fraction`` (records with some robot z (T, N, 2) [m] outside the arena
+    [[xmin, ymin], [xmax, ymax]] [m]) and ``first_outside_arena_s``; None without an arena."""
+    if arena is None or t.size == 0:
+        return {"outside_arena_fraction": None, "first_outside_arena_s": None}
+    out = np.any(arena_outside(z, arena), axis=1)
+    rows = np.flatnonzero(out)
+    return {
+        "outside_arena_fraction": float(out.mean()),
+        "first_outside_arena_s": float(t[rows[0]]) if rows.size else None,
+    }
 
 
 # --------------------------------------------------------------------------- QP / filter

@@ -54,6 +54,7 @@ from typing import Any
 
 import numpy as np
 
+from delayfleet import unicycle
 from delayfleet.analysis import metrics as M
 from delayfleet.analysis.reader import LogData, read_log
 from delayfleet.channels import RUN_INFO
@@ -418,16 +419,24 @@ def analyze(log: LogData) -> Report:
     truth = log.truth
     events, diverged_detail = _events(log)
     i, j, d = edges_of(sc)
-    form = M.formation_metrics(truth.t, truth.z, i, j, d, diverged_detail is not None)
-    err = M.edge_errors(truth.z, i, j, d)
+    # unicycles: the formation is the points ahead of the axles (what the law controls)
+    pts = truth.z
+    if truth.theta is not None:
+        pts = unicycle.projected(truth.z, truth.theta, sc.robot.projection_distance_m)
+    form = M.formation_metrics(truth.t, pts, i, j, d, diverged_detail is not None)
+    err = M.edge_errors(pts, i, j, d)
     with np.errstate(invalid="ignore"):
         err_max = np.max(np.abs(err), axis=1) if err.size else np.zeros(truth.t.shape)
     h0 = sc.control.h0
     h0f = float(h0)
     energy0 = truth.energy[0] if truth.t.size else np.zeros(truth.robots)
-    en = M.energy_metrics(
-        truth.t, truth.energy_peak, energy0, h0f, [dg.h for dg in log.diag.values()]
-    )
+    diags = list(log.diag.values())
+    if truth.theta is None:
+        en = M.energy_metrics(truth.t, truth.energy_peak, energy0, h0f, [dg.h for dg in diags])
+    else:  # what the filter guarantees: the bound on the virtual double integrators
+        en = M.virtual_energy_metrics(
+            [dg.t for dg in diags], [dg.energy for dg in diags], h0f, [dg.h for dg in diags]
+        )
     qp = M.qp_metrics(
         [dg.status for dg in log.diag.values()], [dg.solve_time_us for dg in log.diag.values()]
     )
@@ -439,8 +448,27 @@ def analyze(log: LogData) -> Report:
         "skipped": dict(log.skipped),
         "run": _run(log, sc),
         "formation": {**asdict(form), "diverged_detail": diverged_detail},
-        "proximity": asdict(M.proximity_metrics(truth.t, truth.z, sc.robot.radius_m)),
-        "passivity": {"h0": h0, **asdict(en)},
+        "proximity": {
+            **asdict(M.proximity_metrics(truth.t, truth.z, sc.robot.radius_m)),
+            **M.arena_metrics(truth.t, truth.z, sc.world.arena),
+        },
+        "passivity": {
+            "h0": h0,
+            "source": "truth" if truth.theta is None else "virtual",
+            **asdict(en),
+        },
+        "unicycle": None
+        if truth.theta is None
+        else asdict(
+            M.unicycle_metrics(
+                truth.x,
+                truth.energy_peak,
+                sc.robot.projection_distance_m,
+                [dg.omega for dg in diags],
+                [dg.saturated for dg in diags],
+                [dg.heading_error for dg in diags],
+            )
+        ),
         "qp": {
             "solves": qp.solves,
             "failures": qp.failures,

@@ -463,7 +463,8 @@ def test_the_report_gives_the_closest_approach_and_counts_collisions_with_a_radi
     touched = analyze(read_log(sim_log(tmp_path / "r.mcap", f"robot.radius_m={r}")))
     tp = touched["proximity"]
     assert tp["radius_m"] == r and [i, j] in tp["collision_pairs"] and tp["collisions"] >= 1
-    assert tp == M.proximity_metrics(log.truth.t, z, r).__dict__
+    no_arena = {"outside_arena_fraction": None, "first_outside_arena_s": None}
+    assert tp == {**M.proximity_metrics(log.truth.t, z, r).__dict__, **no_arena}
     assert "COLLISIONS" in format_summary(touched)
     small = analyze(read_log(sim_log(tmp_path / "s.mcap", f"robot.radius_m={r / 1.02}")))
     assert small["proximity"]["collisions"] == 0
