@@ -1,0 +1,81 @@
+"""The bundled ``robotarium`` scenario in the simulator, over seeds 0, 1, 2 (3 s each).
+
+Expectations, derived before looking at a run:
+
+- every filter: the robots' real speeds never exceed ``robot.max_speed_m_s`` (the world
+  integrates the clipped (v, omega) exactly, and |x| = |v|), so their real energy
+  1/2 v^2 never exceeds 1/2 (0.2 m/s)^2 = 0.02 J/kg, whatever the virtual system does;
+- ``none``: nothing bounds the virtual double integrator; the formation law keeps pushing
+  while the saturated robots lag behind, so the virtual energy runs far past H(t0) + h0
+  (we assert more than 10 h0) while the real robots stay at the limit;
+- ``qp2`` (the paper's filter): at the first tick xi = 0, the constraint is vacuous
+  (alpha h0 > 0), so u = u_hat_0 is held for a period and at the second tick the virtual
+  energy is exactly 1/2 |phi(Ts) u_hat_0|^2, phi(Ts) = (1 - e^{-a Ts}) / a: the bound breaks
+  at the second tick whenever that exceeds h0 for some robot (the sampled-data leak);
+- ``dtcbf`` (ours): the virtual system is exactly what dtcbf assumes (a damped double
+  integrator integrated exactly under a held input from tick to tick), so the virtual
+  bound holds at every tick, hence at every instant.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from delayfleet.analysis.reader import read_log
+from delayfleet.analysis.report import analyze
+from delayfleet.launch.sim import simulate
+from delayfleet.scenario import load_scenario
+from delayfleet.world.recorder import Recorder
+
+SEEDS = (0, 1, 2)
+
+
+def _run(tmp_path: Path, passivity: str, seed: int) -> tuple[dict, object]:  # type: ignore[type-arg]
+    sc = load_scenario(
+        "robotarium",
+        [
+            f"control.passivity={passivity}",
+            f"run.seed={seed}",
+            "run.duration_s=3",
+            "control.solver=closed_form",
+        ],
+    )
+    path = tmp_path / f"{passivity}-{seed}.mcap"
+    with Recorder(path) as rec:
+        simulate(sc, rec, t0_ns=10**12)
+    log = read_log(path)
+    return analyze(log), log
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_robotarium_filters_against_their_expectations(tmp_path: Path, seed: int) -> None:
+    h0 = 0.02
+    for passivity in ("none", "qp2", "dtcbf"):
+        report, log = _run(tmp_path, passivity, seed)
+        uni, pas = report["unicycle"], report["passivity"]
+        assert pas["source"] == "virtual" and not report["formation"]["diverged"]
+        assert uni["speed_max_m_s"] <= 0.2 * (1 + 1e-12)
+        assert uni["energy_max"] <= h0 * (1 + 1e-12)
+        assert uni["turn_rate_max_rad_s"] <= math.pi
+        if passivity == "none":
+            assert pas["energy_excess_max"] > 10 * h0
+            assert uni["saturated_fraction"] > 0
+        elif passivity == "qp2":
+            ts, a = 0.033, 1.0
+            phi = (1 - math.exp(-a * ts)) / a
+            second = []
+            for d in log.diag.values():  # type: ignore[attr-defined]
+                want = 0.5 * float(np.sum((phi * d.u_hat[0]) ** 2))
+                assert d.energy[1] == pytest.approx(want, rel=1e-9, abs=1e-15)
+                second.append(want)
+            if max(second) > h0:  # seed 2; seeds 0 and 1 hear few neighbours at t0
+                assert pas["first_violation_s"] == pytest.approx(ts)
+            # measured on top of the derivation: it leaks within the first ticks in each
+            # of these seeds (second, third and first interval), as in the double integrator
+            assert pas["bound_held"] is False and pas["first_violation_s"] < 0.2
+        else:
+            assert pas["bound_held"] is True and pas["energy_excess_max"] <= 1e-12

@@ -1,0 +1,230 @@
+"""Unicycles: exact arcs against a high-precision reference, the near-identity mapping and
+its inverse, saturation, the agent's virtual double integrator, and the cores with
+``robot.model = "unicycle"``."""
+
+from __future__ import annotations
+
+import math
+from decimal import Decimal, getcontext
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from numpy.typing import NDArray
+
+from delayfleet import unicycle
+from delayfleet.agent.core import AgentCore, Odometry
+from delayfleet.agent.virtual import VirtualDrive
+from delayfleet.dynamics import step as di_step
+from delayfleet.scenario import Scenario, load_scenario
+from delayfleet.wire import CmdMsg, OdomMsg, StateMsg
+from delayfleet.world.core import WorldCore
+
+Arr = NDArray[np.float64]
+getcontext().prec = 60
+
+
+def _dsin(x: Decimal) -> Decimal:
+    """sin in 60-digit Decimal (Taylor series after reduction to |x| <= pi)."""
+    pi = Decimal("3.14159265358979323846264338327950288419716939937510")
+    x = x - 2 * pi * ((x + pi) / (2 * pi)).to_integral_value(rounding="ROUND_FLOOR")
+    term, total, k = x, x, 1
+    while abs(term) > Decimal(10) ** -55:
+        term = -term * x * x / ((2 * k) * (2 * k + 1))
+        total += term
+        k += 1
+    return total
+
+
+def _dcos(x: Decimal) -> Decimal:
+    half_pi = Decimal("1.57079632679489661923132169163975144209858469968755")
+    return _dsin(x + half_pi)
+
+
+def _reference(x: float, y: float, th: float, v: float, w: float, t: float) -> tuple[float, ...]:
+    """The arc in 60-digit arithmetic: v/w (sin(th + w t) - sin th, cos th - cos(th + w t)), or the
+    straight line v t (cos th, sin th) for w = 0."""
+    X, Y, TH, V, W, T = (Decimal(repr(c)) for c in (x, y, th, v, w, t))
+    # below |w t| = 1e-20 the straight line is the arc to O((w t)^2) < 1e-40; above, the
+    # difference of sines loses at most 20 of the 60 digits
+    if abs(W * T) < Decimal("1e-20"):
+        return float(X + V * T * _dcos(TH)), float(Y + V * T * _dsin(TH)), float(TH + W * T)
+    r = V / W
+    return (
+        float(X + r * (_dsin(TH + W * T) - _dsin(TH))),
+        float(Y + r * (_dcos(TH) - _dcos(TH + W * T))),
+        float(TH + W * T),
+    )
+
+
+def _one(x: float, y: float, th: float, v: float, w: float, t: float) -> tuple[float, ...]:
+    z, theta = unicycle.step(np.array([[x, y]]), np.array([th]), np.array([v]), np.array([w]), t)
+    return float(z[0, 0]), float(z[0, 1]), float(theta[0])
+
+
+def test_a_straight_line_is_v_t_along_the_heading() -> None:
+    got = _one(0.3, -0.2, 0.7, 0.2, 0.0, 2.5)
+    assert got == pytest.approx(_reference(0.3, -0.2, 0.7, 0.2, 0.0, 2.5), abs=1e-16)
+    assert got[0] == 0.3 + 0.5 * math.cos(0.7) and got[2] == 0.7
+
+
+def test_a_full_circle_comes_back_and_a_half_circle_is_one_diameter_across() -> None:
+    v, w = 0.2, 0.5  # radius v / w = 0.4 m
+    back = _one(1.0, 2.0, 0.3, v, w, 2 * math.pi / w)
+    assert back[:2] == pytest.approx((1.0, 2.0), abs=1e-15)
+    x, y, th = _one(0.0, 0.0, 0.0, v, w, math.pi / w)  # heading 0, turning left
+    assert (x, y) == pytest.approx((0.0, 2 * v / w), abs=1e-15) and th == pytest.approx(math.pi)
+
+
+@given(
+    th=st.floats(-7.0, 7.0),
+    v=st.floats(-0.3, 0.3),
+    w=st.one_of(st.floats(-4.0, 4.0), st.sampled_from([1e-15, -1e-12, 1e-9, 1e-6, 0.0])),
+    t=st.floats(0.0, 0.1),
+)
+def test_arcs_agree_with_the_60_digit_reference_down_to_the_straight_limit(
+    th: float, v: float, w: float, t: float
+) -> None:
+    got = _one(0.4, -0.6, th, v, w, t)
+    want = _reference(0.4, -0.6, th, v, w, t)
+    # a few ulps of the coordinates (|z| ~ 1 m): the omega -> 0 limit loses nothing; the
+    # heading th + w t is one rounding
+    assert got[:2] == pytest.approx(want[:2], abs=4e-16)
+    assert got[2] == pytest.approx(want[2], abs=2e-15)  # |theta| <= 8: 2 ulps
+
+
+def test_the_arc_solves_the_ode() -> None:
+    # fine RK4 of dx = v cos th, dy = v sin th, dth = w agrees with the closed form
+    z, th, v, w, t, n = np.array([0.1, 0.2]), 1.1, 0.18, 2.7, 0.9, 4000
+    h = t / n
+    s = np.array([z[0], z[1], th])
+
+    def f(s: Arr) -> Arr:
+        return np.array([v * math.cos(s[2]), v * math.sin(s[2]), w])
+
+    for _ in range(n):
+        k1 = f(s)
+        k2 = f(s + h / 2 * k1)
+        k3 = f(s + h / 2 * k2)
+        k4 = f(s + h * k3)
+        s = s + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    assert _one(0.1, 0.2, th, v, w, t) == pytest.approx(tuple(s), abs=1e-12)
+
+
+@given(
+    xi=st.tuples(st.floats(-1.0, 1.0), st.floats(-1.0, 1.0)),
+    th=st.floats(-7.0, 7.0),
+    l=st.floats(0.01, 0.5),
+)
+def test_the_mapping_and_its_inverse(xi: tuple[float, float], th: float, l: float) -> None:
+    x = np.array([xi])
+    theta = np.array([th])
+    v, w = unicycle.si_to_uni(x, theta, l)
+    assert unicycle.uni_to_si(v, w, theta, l) == pytest.approx(x, abs=1e-14)
+    back_v, back_w = unicycle.si_to_uni(unicycle.uni_to_si(v, w, theta, l), theta, l)
+    assert (float(back_v[0]), float(back_w[0])) == pytest.approx(
+        (float(v[0]), float(w[0])), abs=1e-12
+    )
+
+
+def test_the_point_ahead_moves_with_the_mapped_velocity() -> None:
+    # d/dt of p = z + l (cos, sin) under the mapped (v, omega) is xi at t = 0
+    l, th, xi = 0.05, 0.4, np.array([[0.05, -0.12]])
+    v, w = unicycle.si_to_uni(xi, np.array([th]), l)
+    z0 = np.array([[0.2, 0.3]])
+    p0 = unicycle.projected(z0, np.array([th]), l)
+    dt = 1e-6
+    z1, th1 = unicycle.step(z0, np.array([th]), v, w, dt)
+    assert (unicycle.projected(z1, th1, l) - p0) / dt == pytest.approx(xi, abs=1e-6)
+
+
+def test_saturation_clips_each_limit_and_says_so() -> None:
+    v, w, sat = unicycle.saturate(
+        np.array([0.1, 0.5, -0.3, 0.1]), np.array([1.0, 1.0, 0.0, -5.0]), 0.2, math.pi
+    )
+    assert v.tolist() == [0.1, 0.2, -0.2, 0.1]
+    assert w.tolist() == [1.0, 1.0, 0.0, -math.pi]
+    assert sat.tolist() == [False, True, True, True]
+
+
+def test_heading_error() -> None:
+    err = unicycle.heading_error(
+        np.array([0.0, 0.0, math.pi / 2, 3.0]),
+        np.array([[1.0, 0.0], [0.0, 0.5], [0.0, -0.2], [0.0, 0.0]]),
+    )
+    assert err[:3] == pytest.approx([0.0, math.pi / 2, math.pi]) and math.isnan(err[3])
+
+
+# ----------------------------------------------------------------------------- the agent
+
+
+def robotarium(*overrides: str) -> Scenario:
+    return load_scenario("robotarium", list(overrides))
+
+
+def test_the_virtual_velocity_is_the_exact_damped_double_integrator() -> None:
+    sc = robotarium()
+    drive = VirtualDrive(sc, 0)
+    drive.advance(0)
+    u = np.array([0.8, -0.4])
+    cmd = drive.command(0.0, u, 0.0)
+    ts = sc.control.period_ns * 1e-9
+    disp, x_end = di_step(np.zeros((1, 2)), np.zeros((1, 2)), u[None, :], 1.0, ts)
+    mean = disp[0] / ts  # the mean velocity over the period, handed to the robot
+    assert cmd.v == pytest.approx(mean[0]) and cmd.omega == pytest.approx(mean[1] / 0.05)
+    assert not cmd.saturated
+    assert drive.advance(sc.control.period_ns) == pytest.approx(x_end[0], abs=1e-17)
+    # a later tick integrates the whole interval that passed, exactly
+    _, x_late = di_step(np.zeros((1, 2)), x_end, u[None, :], 1.0, 0.5)
+    assert drive.advance(sc.control.period_ns + 500_000_000) == pytest.approx(x_late[0])
+
+
+def test_the_agent_controls_the_point_ahead_and_sends_v_omega_within_limits() -> None:
+    sc = robotarium("control.passivity=none")
+    core = AgentCore(sc, 0, 0)
+    th = 0.3
+    core.on_odometry(Odometry(0, np.array([0.5, 0.1]), np.zeros(2), th))
+    state = core.state(0)
+    assert state is not None
+    assert state.z == pytest.approx((0.5 + 0.05 * math.cos(th), 0.1 + 0.05 * math.sin(th)))
+    assert state.x == (0.0, 0.0)  # the virtual velocity, at rest
+    for j in core.known:  # every neighbour far away: a big nominal input
+        core.on_neighbour(StateMsg(j, 0, 0, (-1.0, -1.0), (0.0, 0.0)), 0)
+    out = core.decide(0)
+    assert out is not None
+    v, w = out.cmd.u
+    assert abs(v) <= 0.2 and abs(w) <= math.pi and out.cmd.damping == 0.0
+    rec = out.diag.record
+    assert rec.v == v and rec.omega == w and rec.saturated is True
+    assert rec.heading_error is not None and 0.0 <= rec.heading_error <= math.pi
+
+
+def test_the_world_moves_a_unicycle_along_the_exact_arc_and_stops_it_when_stale() -> None:
+    sc = robotarium("world.command_timeout_s=0.5")
+    world = WorldCore(sc, 0)
+    assert world.theta is not None
+    z0, th0 = world.z.copy(), world.theta.copy()
+    world.receive(CmdMsg(2, 0, 0, (0.15, 1.2), 0.0), 0)
+    out = world.advance(400_000_000)
+    want_z, want_th = unicycle.step(z0[2:3], th0[2:3], np.array([0.15]), np.array([1.2]), 0.4)
+    assert world.z[2] == pytest.approx(want_z[0], abs=1e-15)
+    assert world.theta[2] == pytest.approx(want_th[0], abs=1e-15)
+    assert world.z[0].tolist() == z0[0].tolist()  # no command: it stays
+    assert out.truth[-1].theta is not None
+    odom = out.odometry[-1]
+    assert odom.theta is not None and OdomMsg.decode(odom.encode(), 6).theta == odom.theta
+    assert math.hypot(*world.x[2]) == pytest.approx(0.15)
+    world.advance(2_000_000_000)  # stale after 0.5 s: zero (v, omega), the robot stops
+    stopped = world.z[2].copy()
+    world.advance(3_000_000_000)
+    assert world.z[2].tolist() == stopped.tolist() and world.stale[2]
+
+
+def test_the_double_integrator_has_no_heading() -> None:
+    sc = load_scenario("hexagon")
+    world = WorldCore(sc, 0)
+    out = world.advance(100_000_000)
+    assert world.theta is None and out.truth[0].theta is None
+    assert out.odometry[0].theta is None
+    assert OdomMsg.decode(out.odometry[0].encode(), 6).theta is None
