@@ -115,14 +115,14 @@ def test_the_arc_solves_the_ode() -> None:
 @given(
     xi=st.tuples(st.floats(-1.0, 1.0), st.floats(-1.0, 1.0)),
     th=st.floats(-7.0, 7.0),
-    l=st.floats(0.01, 0.5),
+    dist=st.floats(0.01, 0.5),
 )
-def test_the_mapping_and_its_inverse(xi: tuple[float, float], th: float, l: float) -> None:
+def test_the_mapping_and_its_inverse(xi: tuple[float, float], th: float, dist: float) -> None:
     x = np.array([xi])
     theta = np.array([th])
-    v, w = unicycle.si_to_uni(x, theta, l)
-    assert unicycle.uni_to_si(v, w, theta, l) == pytest.approx(x, abs=1e-14)
-    back_v, back_w = unicycle.si_to_uni(unicycle.uni_to_si(v, w, theta, l), theta, l)
+    v, w = unicycle.si_to_uni(x, theta, dist)
+    assert unicycle.uni_to_si(v, w, theta, dist) == pytest.approx(x, abs=1e-14)
+    back_v, back_w = unicycle.si_to_uni(unicycle.uni_to_si(v, w, theta, dist), theta, dist)
     assert (float(back_v[0]), float(back_w[0])) == pytest.approx(
         (float(v[0]), float(w[0])), abs=1e-12
     )
@@ -130,13 +130,13 @@ def test_the_mapping_and_its_inverse(xi: tuple[float, float], th: float, l: floa
 
 def test_the_point_ahead_moves_with_the_mapped_velocity() -> None:
     # d/dt of p = z + l (cos, sin) under the mapped (v, omega) is xi at t = 0
-    l, th, xi = 0.05, 0.4, np.array([[0.05, -0.12]])
-    v, w = unicycle.si_to_uni(xi, np.array([th]), l)
+    dist, th, xi = 0.05, 0.4, np.array([[0.05, -0.12]])
+    v, w = unicycle.si_to_uni(xi, np.array([th]), dist)
     z0 = np.array([[0.2, 0.3]])
-    p0 = unicycle.projected(z0, np.array([th]), l)
+    p0 = unicycle.projected(z0, np.array([th]), dist)
     dt = 1e-6
     z1, th1 = unicycle.step(z0, np.array([th]), v, w, dt)
-    assert (unicycle.projected(z1, th1, l) - p0) / dt == pytest.approx(xi, abs=1e-6)
+    assert (unicycle.projected(z1, th1, dist) - p0) / dt == pytest.approx(xi, abs=1e-6)
 
 
 def test_saturation_clips_each_limit_and_says_so() -> None:
