@@ -7,7 +7,9 @@
 - ``budget.png``: the passivity budget h_i [J/kg] of every robot (Fig. 3b);
 - ``intervention.png``: |u_t - u_hat| [m/s^2] of every robot, log scale (Fig. 3c);
 - ``energy.png``: H_i peak - H_i(t0) - h0 [J/kg] with the bound 0 (above 0: violated);
-- ``trajectories.png``: paths in the plane with the start and end formations drawn
+- ``trajectories.png``: paths in the plane with the start and end formations drawn (for
+  unicycles: the axles' paths, a triangle along the heading at start and end, the
+  formation of the points ahead of the axles), and the arena when the scenario sets one
   (Fig. 4).
 
 Nothing is imported or configured at module import; the backend is selected inside
@@ -16,6 +18,7 @@ Nothing is imported or configured at module import; the backend is selected insi
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +29,7 @@ from delayfleet.analysis.reader import LogData
 from delayfleet.analysis.report import edges_of, scenario_of
 from delayfleet.errors import DelayfleetError
 from delayfleet.outputs import prepare_dir
+from delayfleet.unicycle import projected
 
 __all__ = ["PLOT_NAMES", "write_plots"]
 
@@ -75,6 +79,11 @@ def _shade(ax: Any, spans: list[tuple[float, float, str]]) -> None:
         ax.legend(fontsize="small", loc="best")
 
 
+def _distance_m(log: LogData) -> float:
+    """A unicycle's projection distance [m] from the log's scenario."""
+    return float((log.scenario.get("robot") or {}).get("projection_distance_m", 0.05))
+
+
 def write_plots(log: LogData, out_dir: str | Path) -> list[Path]:
     """Write the figures of ``log`` into ``out_dir`` (created); return the PNG paths.
 
@@ -114,7 +123,8 @@ def write_plots(log: LogData, out_dir: str | Path) -> list[Path]:
     fig = Figure(figsize=(8, 4.5), layout="constrained")
     ax = fig.add_subplot()
     if d.size:
-        lengths = M.edge_lengths(truth.z, i, j)
+        pts = truth.z if truth.theta is None else projected(truth.z, truth.theta, _distance_m(log))
+        lengths = M.edge_lengths(pts, i, j)
         ecol = _colours(d.size)
         for k in range(d.size):
             ax.plot(t, lengths[:, k], lw=1.0, color=ecol[k], label=f"{i[k]}-{j[k]}")
@@ -226,19 +236,38 @@ def write_plots(log: LogData, out_dir: str | Path) -> list[Path]:
             (0, {"color": "0.55", "ls": ":", "lw": 0.8}),
             (last, {"color": "0.15", "lw": 0.8}),
         )
+        th = truth.theta
+        # unicycles: the formation is that of the points ahead of the axles
+        pts = z if th is None else projected(z, th, _distance_m(log))
         for k in range(d.size):
             for idx, style in styles:
-                seg = z[idx, [i[k], j[k]], :]
+                seg = pts[idx, [i[k], j[k]], :]
                 ax.plot(seg[:, 0], seg[:, 1], zorder=1, **style)
+
+        def glyph(idx: int, r: int) -> Any:
+            # a robot with a heading: a triangle pointing along it (the paper's Fig. 4)
+            return "o" if th is None else (3, 0, math.degrees(float(th[idx, r])) - 90.0)
+
         for r in range(n):
             path = z[: last + 1, r, :]
             ax.plot(path[:, 0], path[:, 1], lw=1.0, color=colours[r], zorder=2, label=f"robot {r}")
-            ax.plot(*z[0, r], "o", mfc="white", mec=colours[r], ms=7, zorder=3)
-            ax.plot(*z[last, r], "o", color=colours[r], ms=7, zorder=3)
+            ax.plot(*z[0, r], marker=glyph(0, r), mfc="white", mec=colours[r], ms=8, zorder=3)
+            ax.plot(*z[last, r], marker=glyph(last, r), color=colours[r], ms=8, zorder=3)
+        mk = "o" if th is None else "^"
         ax.plot(
-            [], [], "o:", mfc="white", mec="black", color="0.55", label=f"start, t = {t[0]:.1f} s"
+            [],
+            [],
+            mk + ":",
+            mfc="white",
+            mec="black",
+            color="0.55",
+            label=f"start, t = {t[0]:.1f} s",
         )
-        ax.plot([], [], "o-", color="0.15", label=f"end, t = {t[last]:.1f} s")
+        ax.plot([], [], mk + "-", color="0.15", label=f"end, t = {t[last]:.1f} s")
+        arena = (log.scenario.get("world") or {}).get("arena")
+        if arena is not None:
+            (x0, y0), (x1, y1) = arena
+            ax.plot([x0, x1, x1, x0, x0], [y0, y0, y1, y1, y0], color="0.3", lw=1.5, label="arena")
         ax.set_aspect("equal", adjustable="datalim")
         fig.legend(
             fontsize=7,

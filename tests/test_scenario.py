@@ -334,7 +334,7 @@ def test_toml_syntax_error_reports_the_line(tmp_path: Path) -> None:
 def test_missing_file_and_unknown_bundled_name() -> None:
     with pytest.raises(ScenarioError) as info:
         load_scenario("no/such/file.toml")
-    assert "not a bundled scenario (hexagon, paper, partition)" in str(info.value)
+    assert "not a bundled scenario (hexagon, paper, partition, robotarium)" in str(info.value)
 
 
 # ----------------------------------------------------------------------------- --set
@@ -418,7 +418,7 @@ def test_bundled_scenarios_round_trip(name: str) -> None:
 
 
 def test_bundled_names() -> None:
-    assert bundled_scenarios() == ["hexagon", "paper", "partition"]
+    assert bundled_scenarios() == ["hexagon", "paper", "partition", "robotarium"]
     assert load_scenario(None) == load_scenario("hexagon")
 
 
