@@ -117,7 +117,8 @@ class Plausibility:
         v_law = max(v0, u_nom / a) if a > 0 else v0 + u_nom * sc.run.duration_s
         v = MARGIN * max(v_law, math.sqrt(2 * h_max), c.speed_limit)
         ts = c.period_ns * 1e-9
-        phi = -math.expm1(-a * ts) / a if a > 0 else ts
+        # (a t below 1e-12, e.g. a denormal damping: phi = t to 12 digits, and no 0 / 0)
+        phi = -math.expm1(-a * ts) / a if a * ts > 1e-12 else ts
         ball = max(math.sqrt(2 * h_max), c.speed_limit) / phi
         u = MARGIN * (3 * u_nom + (a + c.alpha + 1 / phi) * v + ball)
         return cls(

@@ -299,6 +299,8 @@ def test_any_scenario_inside_the_documented_ranges_runs(
     data["formation"].update(formation)
     data["control"].update(control)
     data["world"].update(world)
+    if data["robot"].get("model") == "unicycle":  # the one model-dependent rule
+        data["control"]["predict_state"] = False
     rate = data["world"]["rate_hz"]
     for k in ("record_hz", "odom_rate_hz"):  # the one cross-key rule of the ranges
         if k in data["world"]:

@@ -70,6 +70,9 @@ def _assignment(k: str, v: Any) -> list[str]:
     one = head + _inline(v)
     if len(one) <= LINE_WIDTH or not isinstance(v, list | tuple):
         return [one]
+    if not any(isinstance(item, list | tuple | Mapping) for item in v):  # numbers: rows of 4
+        rows = [", ".join(_inline(x) for x in v[k : k + 4]) for k in range(0, len(v), 4)]
+        return [f"{head}[", *(f"    {row}," for row in rows), "]"]
     return [f"{head}[", *(f"    {_inline(item)}," for item in v), "]"]
 
 
