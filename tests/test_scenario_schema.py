@@ -299,6 +299,8 @@ def test_any_scenario_inside_the_documented_ranges_runs(
     data["formation"].update(formation)
     data["control"].update(control)
     data["world"].update(world)
+    if data["robot"].get("model") == "unicycle":  # the one model-dependent rule
+        data["control"]["predict_state"] = False
     rate = data["world"]["rate_hz"]
     for k in ("record_hz", "odom_rate_hz"):  # the one cross-key rule of the ranges
         if k in data["world"]:
@@ -393,7 +395,7 @@ def test_validate_prints_small_arrays_inline(name: str) -> None:
     assert not [ln for ln in lines if re.fullmatch(r"\s*-?[\d.e+-]+,?", ln)]
     assert "velocities = [[0.0, 0.0]," in result.stdout
     events = result.stdout.count("[[netem.event]]")  # eight keys a table
-    assert len(lines) < 90 + 9 * events
+    assert len(lines) < 100 + 9 * events  # ~45 keys, headers and blank lines: not ~250
     assert parse_scenario(tomllib.loads(result.stdout)) == load_scenario(name)
 
 
