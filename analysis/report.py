@@ -732,6 +732,16 @@ def format_summary(report: Report) -> str:
             f"  netem      {net['messages']} messages, {net['lost']} lost; release error "
             f"p50 {_num(rel.get('p50'), '.2f', ' ms')}, p99 {_num(rel.get('p99'), '.2f', ' ms')}"
         )
+    uni = report.get("unicycle")
+    if uni is not None:  # the real robots beside the virtual system the bound is about
+        lines.append(
+            f"  unicycle   real speed mean {_num(uni.get('speed_mean_m_s'), '.3f', ' m/s')}, max "
+            f"{_num(uni.get('speed_max_m_s'), '.3f', ' m/s')}; at a limit "
+            f"{_pct(uni.get('saturated_fraction'))} of ticks; heading error mean "
+            f"{_num(uni.get('heading_error_mean_rad'), '.2f', ' rad')}, p90 "
+            f"{_num(uni.get('heading_error_p90_rad'), '.2f', ' rad')} (the energy bound above "
+            "is the virtual double integrator's)"
+        )
     clk = report.get("clocks")
     if clk is not None:
         flag = (

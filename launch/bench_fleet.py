@@ -145,17 +145,27 @@ def _pcts(values: np.ndarray) -> dict[str, float | None]:
     return {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99))}
 
 
-def measure(sc: Scenario, workdir: Path, agent_nice: int = 0) -> dict[str, Any]:
-    """Run one fleet and return its timing figures."""
+def measure(sc: Scenario, workdir: Path, agent_nice: int = 0, live: bool = False) -> dict[str, Any]:
+    """Run one fleet and return its timing figures (``live``: with the live view served
+    by this launcher on a free port, as ``delayfleet run --live`` does)."""
     run_id = new_run_id()
     sampler = _CpuSampler(run_id)
     thread = threading.Thread(target=sampler.run, daemon=True)
     thread.start()
     out = workdir / f"{sc.run.name}-{run_id}.mcap"
     cpu0, wall0 = os.times(), time.monotonic()
+    servers: list[Any] = []  # the live server, when there is one: it says what it served
     try:
         res = run_fleet(
-            sc, FleetOptions(out=out, run_id=run_id, ready_timeout_s=120.0, agent_nice=agent_nice)
+            sc,
+            FleetOptions(
+                out=out,
+                run_id=run_id,
+                ready_timeout_s=120.0,
+                agent_nice=agent_nice,
+                live_port=0 if live else None,
+                on_live=servers.append,
+            ),
         )
     finally:
         sampler._stop.set()
@@ -216,6 +226,9 @@ def measure(sc: Scenario, workdir: Path, agent_nice: int = 0) -> dict[str, Any]:
         },
         "stop": res.stop_reason,
         "wall_s": res.wall_s,
+        "live": live,
+        # proof that the live view ran: messages its server sent (None without --live)
+        "live_messages": int(servers[0].messages) if servers else None,
     }
 
 
@@ -225,6 +238,7 @@ def bench_fleet(
     report: Any = print,
     agent_nice: int = 0,
     floor: bool = True,
+    live: bool = False,
 ) -> list[dict[str, Any]]:
     """Measure the zero-delay floor on the hexagon, then ring fleets of the given sizes."""
     results: list[dict[str, Any]] = []
@@ -234,12 +248,12 @@ def bench_fleet(
                 "hexagon",
                 [f"run.duration_s={duration_s}", "netem.default.delay_ms=0.0", "netem.link=[]"],
             )
-            base = measure(floor_sc, Path(tmp), agent_nice)
+            base = measure(floor_sc, Path(tmp), agent_nice, live)
             base["name"] = "hexagon, zero delay"
             report(base)
             results.append(base)
         for n in sizes:
-            r = measure(ring_scenario(n, duration_s), Path(tmp), agent_nice)
+            r = measure(ring_scenario(n, duration_s), Path(tmp), agent_nice, live)
             r["name"] = f"ring of {n}"
             report(r)
             results.append(r)
@@ -261,6 +275,8 @@ def format_fleet_row(r: dict[str, Any]) -> str:
         f"  relay release error (released - scheduled) p50/p99 {_f(r['relay_release_error_ms']['p50'])}/{_f(r['relay_release_error_ms']['p99'])} ms",
         f"  delivered delay - configured p50/p99 {_f(r['delivery_minus_configured_ms']['p50'])}/{_f(r['delivery_minus_configured_ms']['p99'])} ms",
     ]
+    if r.get("live_messages") is not None:
+        parts.append(f"  live view: {r['live_messages']} messages served")
     for role, c in cpu.items():
         lo, hi = int(c["nice_min"]), int(c["nice_max"])
         nice = f"nice {lo}" if lo == hi else f"nice {lo}..{hi}"

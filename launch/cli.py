@@ -465,6 +465,10 @@ def bench_fleet_cmd(
     no_floor: Annotated[
         bool, typer.Option("--no-floor", help="Skip the zero-delay hexagon run.")
     ] = False,
+    live: Annotated[
+        bool,
+        typer.Option("--live", help="Serve the live view during each run (as `run --live`)."),
+    ] = False,
     json_: JsonOpt = False,
 ) -> None:
     """Real fleets on this machine: tick lateness, solve time, relay error, latency floor, CPU and memory.
@@ -488,6 +492,7 @@ def bench_fleet_cmd(
             report=show,
             agent_nice=agent_nice,
             floor=not no_floor,
+            live=live,
         )
         if json_:
             import json
