@@ -106,8 +106,11 @@ def test_measured_link_delays_match_configuration(tmp_path: Path, no_orphans: li
     assert {"netem/0", "netem/1"} <= set(log.stats)
     assert set(ev.dst[ev.dst % 2 == 0]) == {0, 2, 4} and set(ev.dst[ev.dst % 2 == 1]) == {1, 3, 5}
     released = {r: log.stats[f"netem/{r}"]["released"] for r in (0, 1)}
-    assert released[0] == int(np.sum(~ev.lost & (ev.dst % 2 == 0)))
-    assert released[1] == int(np.sum(~ev.lost & (ev.dst % 2 == 1)))
+    # (a message still waiting when its shard stopped is an event with no release: not
+    # counted as released)
+    done = ~ev.lost & np.isfinite(ev.released_ns)
+    assert released[0] == int(np.sum(done & (ev.dst % 2 == 0)))
+    assert released[1] == int(np.sum(done & (ev.dst % 2 == 1)))
 
 
 def test_dtcbf_with_state_prediction_keeps_the_energy_bound_in_a_fleet(
