@@ -9,22 +9,13 @@ from __future__ import annotations
 import json
 import time
 
+from delayfleet.launch.bench import SIM_VARIANTS
 from delayfleet.launch.sim import simulate
 from delayfleet.scenario import load_scenario
 
-MODES = [
-    ("none", "closed_form"),
-    ("qp1", "piqp"),
-    ("qp1", "closed_form"),
-    ("qp2", "piqp"),
-    ("qp2", "closed_form"),
-    ("dtcbf", "closed_form"),
-    ("speed_clip", "closed_form"),
-]
-
 if __name__ == "__main__":
     out = {}
-    for passivity, solver in MODES:
+    for passivity, solver in SIM_VARIANTS:
         sc = load_scenario(
             "hexagon",
             [f"control.passivity={passivity}", f"control.solver={solver}", "run.duration_s=20"],

@@ -786,22 +786,20 @@ class Scenario:
         that report the same digest run the same scenario, defaults and draws included."""
         return hashlib.sha256(self.to_toml().encode()).hexdigest()[:16]
 
-    def key_paths(self) -> list[str]:
-        """The keys of the resolved scenario, two levels deep (``control.passivity``,
-        ``netem.default``, ``formation.points``), sorted: what :meth:`fingerprint` hashes."""
-        d = self.to_dict()
-        return sorted(
-            f"{section}.{key}" if isinstance(body, dict) else section
-            for section, body in d.items()
-            for key in (body if isinstance(body, dict) else [None])
-        )
+    def _keyed_values(self) -> list[tuple[str, Any]]:
+        """(path, value) of every key of the resolved scenario two levels deep
+        (``control.passivity``, ``netem.default``, ``formation.points``), sorted by path."""
+        pairs: list[tuple[str, Any]] = []
+        for section, body in self.to_dict().items():
+            if isinstance(body, dict):
+                pairs.extend((f"{section}.{key}", value) for key, value in body.items())
+            else:
+                pairs.append((section, body))
+        return sorted(pairs, key=lambda pv: pv[0])
 
-    def _values(self) -> dict[str, Any]:
-        d = self.to_dict()
-        return {
-            path: (d[path] if "." not in path else d[path.split(".")[0]][path.split(".", 1)[1]])
-            for path in self.key_paths()
-        }
+    def key_paths(self) -> list[str]:
+        """The keys :meth:`fingerprint` hashes, in its order."""
+        return [path for path, _ in self._keyed_values()]
 
     def fingerprint(self) -> str:
         """Two hex digits per key of :meth:`key_paths` (of a hash of its value): compared
@@ -809,7 +807,7 @@ class Scenario:
         a chance of 1 in 256 per key; the full :meth:`digest` decides)."""
         return "".join(
             hashlib.sha256(json.dumps(v, sort_keys=True).encode()).hexdigest()[:2]
-            for v in self._values().values()
+            for _, v in self._keyed_values()
         )
 
     def identity(self) -> str:
