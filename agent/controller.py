@@ -19,7 +19,7 @@ from delayfleet.agent.virtual import UnicycleCommand
 from delayfleet.records import DiagRecord
 from delayfleet.scenario import ControlConfig, Scenario
 
-__all__ = ["ControlOutput", "Controller", "diag_message", "diag_record", "phase_offset_ns"]
+__all__ = ["ControlOutput", "Controller", "diag_message", "diag_record"]
 
 Vec = NDArray[np.float64]
 
@@ -158,14 +158,3 @@ def diag_message(robot: int, tick: int, t_s: float, out: ControlOutput) -> dict[
     """The controller's part of the ``/robot/<i>/diag`` record as JSON (see
     :func:`diag_record`)."""
     return diag_record(robot, tick, t_s, out).to_json()
-
-
-def phase_offset_ns(scenario: Scenario, robot: int) -> int:
-    """Tick phase of a robot within its control period [ns].
-
-    ``spread`` (default): robot i ticks i/N of a period after robot 0, so the fleet does not
-    wake all at once (a shared grid costs latency: docs/facts.md); ``aligned``: all at 0.
-    """
-    if scenario.control.phase == "aligned":
-        return 0
-    return (robot * scenario.control.period_ns) // scenario.robots

@@ -41,7 +41,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from delayfleet.agent.controller import Controller, ControlOutput, diag_record, phase_offset_ns
+from delayfleet.agent.controller import Controller, ControlOutput, diag_record
 from delayfleet.agent.filters import FilterOutput
 from delayfleet.agent.neighbours import NeighbourTable
 from delayfleet.agent.virtual import UnicycleCommand, VirtualDrive
@@ -49,6 +49,7 @@ from delayfleet.dynamics import step
 from delayfleet.errors import SolverInputError
 from delayfleet.records import DiagRecord
 from delayfleet.scenario import Scenario
+from delayfleet.schedule import phase_offset_ns
 from delayfleet.wire import CmdMsg, DiagMsg, OdomMsg, StateMsg
 
 __all__ = ["AgentCore", "Odometry", "TickOutput"]
@@ -97,13 +98,16 @@ class Odometry:
 
     @classmethod
     def of(cls, msg: OdomMsg, robot: int) -> Odometry:
-        """Robot ``robot``'s part of a world odometry message."""
-        k = 2 * robot
+        """Robot ``robot``'s part of a world odometry message (every robot's, or its own)."""
+        if msg.robot is not None and msg.robot != robot:
+            raise ValueError(f"odometry of robot {msg.robot} given to robot {robot}")
+        j = robot if msg.robot is None else 0
+        k = 2 * j
         return cls(
             msg.stamp_ns,
             np.array(msg.z[k : k + 2], dtype=np.float64),
             np.array(msg.x[k : k + 2]),
-            None if msg.theta is None else msg.theta[robot],
+            None if msg.theta is None else msg.theta[j],
         )
 
 

@@ -1,7 +1,7 @@
 """The agent's node: the agent core wired to a bus (shared by the agent process and the
 simulator).
 
-Subscriptions: the world's odometry (keep-newest), the neighbour states that the relay
+Subscriptions: the world's odometry (keep-newest; the own ``odom/<i>`` by default), the neighbour states that the relay
 releases on ``link/*/<i>`` (stamped on arrival: their delay is measured). Publishers:
 ``cmd/<i>`` to the world, ``state/<i>`` to the relay, ``diag/<i>`` to the recorder.
 """
@@ -49,10 +49,14 @@ class AgentNode:
         def t0() -> int:
             return self.core.t0_ns
 
+        # the own odometry once per tick (world.odom_rate_hz = 0), else every robot's
+        own = scenario.world.odom_rate_hz == 0
         self.odom = bus.subscribe(
-            keys.odom,
-            bus_decoder(OdomMsg.decode, n, check=plaus.checker(plaus.odom, clock, t0)),
-            topic="odom",
+            keys.odom_of(robot) if own else keys.odom,
+            bus_decoder(
+                OdomMsg.decode, n, keys if own else None, plaus.checker(plaus.odom, clock, t0)
+            ),
+            topic="odom/*" if own else "odom",
             newest=True,
         )
         # link/<src>/<dst>: the message must be src's state

@@ -4,8 +4,10 @@
 ========================  ===========  ==========================================
 key                        from -> to   payload (delayfleet.wire)
 ========================  ===========  ==========================================
-odom                       world ->     OdomMsg: every robot's true state, per step
-                           agents
+odom                       world ->     OdomMsg: every robot's true state, per sample
+                           agents       (with world.odom_rate_hz > 0)
+odom/<i>                   world ->     OdomMsg: robot i's true state, once per tick of
+                           agent i      robot i (world.odom_rate_hz = 0, the default)
 state/<i>                  agent i ->   StateMsg: robot i's position, sender stamp
                            netem
 link/<src>/<dst>           netem ->     StateMsg of src, released after the link
@@ -70,6 +72,13 @@ class Keys:
     @property
     def odom(self) -> str:
         return f"{self.prefix}/odom"
+
+    def odom_of(self, i: int) -> str:
+        return f"{self.prefix}/odom/{i}"
+
+    @property
+    def odom_all(self) -> str:
+        return f"{self.prefix}/odom/*"
 
     def state(self, i: int) -> str:
         return f"{self.prefix}/state/{i}"

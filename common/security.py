@@ -15,9 +15,9 @@ What the ACL allows (every key under ``delayfleet/<run-id>/``; see :func:`role_p
 ==========  ====================================================  ==========================================
 role        puts                                                  subscribes to
 ==========  ====================================================  ==========================================
-agent i     cmd/i, state/i, diag/i, stats/agent/i, alive/agent/i,  odom, link/*/i, ctl/*, alive/launcher
-            clock/agent/i
-world       odom, progress, live, stats/world, ctl/stop,           cmd/*, diag/*, netem/events/*, stats/**,
+agent i     cmd/i, state/i, diag/i, stats/agent/i, alive/agent/i,  odom, odom/i, link/*/i, ctl/*,
+            clock/agent/i                                         alive/launcher
+world       odom, odom/*, progress, live, stats/world, ctl/stop,   cmd/*, diag/*, netem/events/*, stats/**,
             alive/world, clock/world                              ctl/*, alive/launcher
 netem k     link/*/j (j of its shard), netem/events/k,             state/*, ctl/*, alive/launcher
             stats/netem/k, alive/netem/k, clock/netem/k
@@ -162,6 +162,7 @@ def role_permissions(role: str, keys: Keys, robots: int, shards: int) -> Permiss
         return Permissions(
             put=(
                 keys.odom,
+                keys.odom_all,
                 keys.progress,
                 keys.live,
                 keys.stats("world"),
@@ -190,7 +191,7 @@ def role_permissions(role: str, keys: Keys, robots: int, shards: int) -> Permiss
         i = int(index)
         return Permissions(
             put=(keys.cmd(i), keys.state(i), keys.diag(i), keys.stats(role), keys.clock(role)),
-            subscribe=(keys.odom, keys.link_to(i), ctl),
+            subscribe=(keys.odom, keys.odom_of(i), keys.link_to(i), ctl),
             token=(keys.alive(role),),
             watch=(launcher,),
         )

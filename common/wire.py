@@ -157,15 +157,18 @@ class StateMsg:
 
 @dataclass(frozen=True)
 class OdomMsg:
-    """True state of every robot at one world step. z, x: flattened (2N,) [m], [m/s];
-    theta: (N,) headings [rad] of unicycles (None, and absent on the wire, for the double
-    integrator). A unicycle's z is its axle centre and x its velocity v (cos, sin) theta."""
+    """True state at one sample instant: of every robot (``robot`` None, on ``odom``) or of
+    one (on ``odom/<robot>``). z, x: flattened (2N,) or (2,) [m], [m/s]; theta: (N,) or
+    (1,) headings [rad] of unicycles (None, and absent on the wire, for the double
+    integrator). A unicycle's z is its axle centre and x its velocity v (cos, sin) theta.
+    ``step``: the sample's number (all robots) or the index of the tick it is for (one)."""
 
     stamp_ns: int
     step: int
     z: tuple[float, ...]
     x: tuple[float, ...]
     theta: tuple[float, ...] | None = None
+    robot: int | None = None
 
     def encode(self) -> bytes:
         d: dict[str, Any] = {
@@ -176,17 +179,22 @@ class OdomMsg:
         }
         if self.theta is not None:
             d["theta"] = list(self.theta)
+        if self.robot is not None:
+            d["robot"] = self.robot
         return pack(d)
 
     @classmethod
     def decode(cls, data: bytes, robots: int) -> OdomMsg:
         d = unpack(data, "odom")
+        robot = _robot(d, "robot", robots) if "robot" in d else None
+        k = robots if robot is None else 1
         return cls(
             _int(d, "stamp_ns", 0),
             _int(d, "step", 0),
-            _floats(d, "z", 2 * robots),
-            _floats(d, "x", 2 * robots),
-            _floats(d, "theta", robots) if "theta" in d else None,
+            _floats(d, "z", 2 * k),
+            _floats(d, "x", 2 * k),
+            _floats(d, "theta", k) if "theta" in d else None,
+            robot,
         )
 
 

@@ -11,11 +11,12 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from delayfleet.agent.controller import Controller, diag_message, phase_offset_ns
+from delayfleet.agent.controller import Controller, diag_message
 from delayfleet.agent.filters import solve_passivity
 from delayfleet.agent.law import nominal_input
 from delayfleet.dynamics import step
 from delayfleet.scenario import ControlConfig
+from delayfleet.schedule import phase_offset_ns
 from tests.conftest import hexagon
 
 Arr = NDArray[np.float64]

@@ -12,9 +12,16 @@ import pytest
 from delayfleet.agent.core import AgentCore, Odometry
 from delayfleet.agent.law import nominal_input
 from delayfleet.dynamics import step
+from delayfleet.errors import ScenarioError
 from delayfleet.netem.core import RelayCore
 from delayfleet.netem.links import LinkModel
-from delayfleet.scenario import DelaySpec, JitterSpec, LinkSpec, Scenario, parse_scenario
+from delayfleet.scenario import (
+    DelaySpec,
+    JitterSpec,
+    LinkSpec,
+    Scenario,
+    parse_scenario,
+)
 from delayfleet.wire import CmdMsg, OdomMsg, StateMsg
 from delayfleet.world.core import WorldCore, WorldEvent, WorldOutput
 from tests.conftest import triangle_data
@@ -87,6 +94,14 @@ def test_odometry_of_a_world_message_is_the_robots_own_part() -> None:
     assert o.z.tolist() == [-1.0, -0.5] and o.x.tolist() == [0.3, 0.4]
     assert o.z.dtype == np.float64 and o.x.dtype == np.float64
     assert Odometry.of(msg, 2).x.tolist() == [0.5, 0.6]
+
+
+def test_odometry_of_a_robots_own_message_is_that_message_and_no_other_robots() -> None:
+    msg = OdomMsg(T0, 7, (-1.0, -0.5), (0.3, 0.4), None, 1)
+    o = Odometry.of(msg, 1)
+    assert (o.stamp_ns, o.z.tolist(), o.x.tolist()) == (T0, [-1.0, -0.5], [0.3, 0.4])
+    with pytest.raises(ValueError, match="odometry of robot 1 given to robot 2"):
+        Odometry.of(msg, 2)
 
 
 def test_diagnostics_give_each_neighbours_age_and_the_stale_ones() -> None:
@@ -518,10 +533,53 @@ def test_truth_on_the_record_grid_and_odometry_with_rate_and_latency() -> None:
     assert [o.stamp_ns - T0 for o in out2.odometry] == [24 * MS]
 
 
-def test_without_an_odometry_rate_every_advance_samples_once() -> None:
-    _sc, w = world()
-    stamps = [o.stamp_ns - T0 for t in (0, 3, 7) for o in w.advance(T0 + t * MS).odometry]
-    assert stamps == [0, 3 * MS, 7 * MS]
+def _per_tick_samples(w: WorldCore, until_ms: int) -> list[tuple[int | None, int, int]]:
+    out = [w.advance(T0 + t * MS).odometry for t in range(until_ms + 1)]
+    return [(o.robot, o.stamp_ns - T0, o.step) for odom in out for o in odom]
+
+
+def test_without_an_odometry_rate_each_robot_is_sampled_once_at_each_of_its_ticks() -> None:
+    sc, w = world()  # 3 robots at 50 Hz, phases spread: 0, 6.67, 13.33 ms
+    assert sc.world.odom_rate_hz == 0
+    got = _per_tick_samples(w, 45)
+    phase = [0, 6_666_666, 13_333_333]
+    want = sorted(
+        ((i, phase[i] + k * 20 * MS, k) for i in range(3) for k in range(3)),
+        key=lambda r: r[1],
+    )
+    assert got == [r for r in want if r[1] <= 45 * MS]
+    o = w.advance(T0 + 60 * MS).odometry[
+        -1
+    ]  # robot 0 at 60 ms; each carries its robot's state only
+    assert (o.robot, len(o.z), len(o.x)) == (0, 2, 2)
+    assert o.z == tuple(w.z[0].tolist()) and o.x == tuple(w.x[0].tolist())
+
+
+def test_per_tick_odometry_is_sampled_the_lead_before_the_tick_and_never_before_t0() -> None:
+    _sc, w = world(world={"odom_lead_s": 0.002})
+    got = _per_tick_samples(w, 30)
+    # robot 0's first tick is at t0: its sample cannot be earlier than the start
+    assert [(r, t) for r, t, _ in got] == [
+        (0, 0),
+        (1, 4_666_666),
+        (2, 11_333_333),
+        (0, 18 * MS),
+        (1, 24_666_666),
+    ]
+    assert [k for _, _, k in got] == [0, 0, 0, 1, 1]  # the tick each is for
+
+
+def test_the_drivers_floor_under_the_odometry_lead_wins_over_a_smaller_setting() -> None:
+    sc = tri(world={"odom_lead_s": 0.001})
+    assert WorldCore(sc, T0, min_odom_lead_ns=3 * MS).odom_lead_ns == 3 * MS
+    assert WorldCore(sc, T0, min_odom_lead_ns=0).odom_lead_ns == MS
+    late = WorldCore(tri(world={"odom_lead_s": 0.005}), T0, min_odom_lead_ns=3 * MS)
+    assert late.odom_lead_ns == 5 * MS
+
+
+def test_an_odometry_lead_of_a_whole_control_period_is_refused() -> None:
+    with pytest.raises(ScenarioError, match=r"odom_lead_s.*below the control period"):
+        tri(world={"odom_lead_s": 0.02})
 
 
 def test_divergence_in_the_first_step_stops_the_world() -> None:
@@ -592,16 +650,19 @@ def test_with_an_odometry_rate_samples_are_only_on_its_grid() -> None:
     assert [o.stamp_ns - T0 for o in w.advance(T0 + 4 * MS).odometry] == [4 * MS]
 
 
-def test_without_an_odometry_rate_one_advance_over_record_instants_samples_once() -> None:
+def test_without_an_odometry_rate_one_advance_samples_at_the_ticks_only() -> None:
     _sc, w = world()  # records every 10 ms
     w.advance(T0)
     out = w.advance(T0 + 25 * MS)
     assert [t.at_ns - T0 for t in out.truth] == [10 * MS, 20 * MS]
-    assert [o.stamp_ns - T0 for o in out.odometry] == [25 * MS]
+    # not at the record instants, nor at the end of the advance: at each robot's ticks
+    assert [o.stamp_ns - T0 for o in out.odometry] == [6_666_666, 13_333_333, 20 * MS]
 
 
 def test_odometry_numbers_its_samples_and_carries_the_state_at_the_sample() -> None:
-    sc, w = world(start={"velocities": [[0.1, 0.0], [0.0, -0.2], [0.3, 0.4]]})
+    sc, w = world(
+        start={"velocities": [[0.1, 0.0], [0.0, -0.2], [0.3, 0.4]]}, world={"odom_rate_hz": 250.0}
+    )
     outs = [w.advance(T0 + t * MS).odometry for t in (0, 4)]
     (first,), (second,) = outs
     assert (first.step, second.step) == (1, 2) and w.samples == 2

@@ -208,20 +208,22 @@ def _odom_zero() -> Any:
 def test_agent_drops_implausible_odometry_and_keeps_the_last_good_one() -> None:
     clock = Clock(T0 + 1_000_000_000)
     node, s, c = agent(clock)
-    good = OdomMsg(T0 + 100, 1, (0.5,) * (2 * N), (0.0,) * (2 * N))
-    s.push(KEYS.odom, good.encode())
+    good = OdomMsg(T0 + 100, 1, (0.5, 0.5), (0.0, 0.0), None, 1)  # its own, per tick
+    s.push(KEYS.odom_of(1), good.encode())
     node.sense()
     assert node.core.odometry is not None and node.core.odometry.stamp_ns == T0 + 100
     bad = [
-        OdomMsg(T0 + 200, 2, (1e300,) * (2 * N), (0.0,) * (2 * N)),
-        OdomMsg(T0 + 200, 2, (0.5,) * (2 * N), (1e300,) * (2 * N)),
-        OdomMsg(T0 + 10**15, 2, (0.5,) * (2 * N), (0.0,) * (2 * N)),
+        OdomMsg(T0 + 200, 2, (1e300, 0.5), (0.0, 0.0), None, 1),
+        OdomMsg(T0 + 200, 2, (0.5, 0.5), (1e300, 0.0), None, 1),
+        OdomMsg(T0 + 10**15, 2, (0.5, 0.5), (0.0, 0.0), None, 1),
+        OdomMsg(T0 + 200, 2, (0.5, 0.5), (0.0, 0.0), None, 2),  # another robot's
+        OdomMsg(T0 + 200, 2, (0.5,) * (2 * N), (0.0,) * (2 * N)),  # every robot's
     ]
     for m in bad:
-        s.push(KEYS.odom, m.encode())
+        s.push(KEYS.odom_of(1), m.encode())
         node.sense()
     assert node.core.odometry.stamp_ns == T0 + 100
-    assert c.invalid == {"odom": 3}
+    assert c.invalid == {"odom/*": 5}
     out = node.decide(node.core.next_due_ns)
     assert out is not None and all(math.isfinite(v) for v in out.cmd.u)
 

@@ -302,9 +302,12 @@ def test_any_scenario_inside_the_documented_ranges_runs(
     if data["robot"].get("model") == "unicycle":  # the one model-dependent rule
         data["control"]["predict_state"] = False
     rate = data["world"]["rate_hz"]
-    for k in ("record_hz", "odom_rate_hz"):  # the one cross-key rule of the ranges
+    for k in ("record_hz", "odom_rate_hz"):  # the cross-key rules of the ranges
         if k in data["world"]:
             data["world"][k] = min(data["world"][k], rate)
+    period_s = 1.0 / data["control"].get("rate_hz", 50.0)
+    if data["world"].get("odom_lead_s", 0.0) >= period_s:
+        data["world"]["odom_lead_s"] = period_s / 2
     if default["jitter"].get("dist", "none") != "none":
         default["jitter"].setdefault("scale_ms", 1.0)
     data["netem"]["default"] = default

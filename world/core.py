@@ -17,8 +17,12 @@ where something changes or is observed, in time order:
 - ground truth is recorded on the grid ``t0 + k / world.record_hz``, with the energy
   peak since the previous record (exact: with a held input |x| peaks at an end of
   each piece);
-- odometry is sampled on the grid ``t0 + k / world.odom_rate_hz`` (or, with 0, once at
-  every ``advance``) and released ``world.odom_latency_s`` after its sample instant;
+- odometry, released ``world.odom_latency_s`` after its sample instant: with
+  ``world.odom_rate_hz`` > 0 every robot's state on the grid ``t0 + k / odom_rate_hz``
+  (one message); with 0 (the default) each robot's own state once per tick of that robot,
+  sampled the lead (``world.odom_lead_s``, or more if the driver asks: the fleet's world
+  needs time to cross Zenoh) before the tick (:mod:`delayfleet.schedule`), so an agent
+  receives one small message per tick instead of the whole fleet's state every step;
 - a robot beyond ``run.stop_radius_m`` or a non-finite value stops the world (``diverged``).
 
 With ``robot.model = "unicycle"`` the state is each robot's pose (axle centre z [m],
@@ -43,6 +47,7 @@ from numpy.typing import NDArray
 from delayfleet import unicycle
 from delayfleet.dynamics import step
 from delayfleet.scenario import Scenario
+from delayfleet.schedule import phase_offset_ns
 from delayfleet.wire import CmdMsg, OdomMsg
 from delayfleet.world.truth import EnergyPeak, divergence, initial_state
 
@@ -81,7 +86,7 @@ class WorldOutput:
 
     Attributes
     ----------
-    odometry: odometry messages released by ``now`` (sample stamp, every robot's state).
+    odometry: odometry messages released by ``now`` (every robot's, or one robot's each).
     truth: ground-truth samples on the record grid (the ``/world/truth`` records).
     events: faults, recoveries, divergence.
     """
@@ -94,7 +99,9 @@ class WorldOutput:
 class WorldCore:
     """Every robot's true state and the rules that change it."""
 
-    def __init__(self, scenario: Scenario, t0_ns: int) -> None:
+    def __init__(self, scenario: Scenario, t0_ns: int, *, min_odom_lead_ns: int = 0) -> None:
+        """``min_odom_lead_ns``: the driver's floor under ``world.odom_lead_s`` [ns] (the
+        fleet's world samples early enough for the odometry to cross the transport)."""
         sc = scenario
         self.n = sc.robots
         self.t0_ns = t0_ns
@@ -119,6 +126,14 @@ class WorldCore:
         self.next_odom_ns = t0_ns
         self.odom_latency_ns = round(sc.world.odom_latency_s * 1e9)
         self._odom_out: deque[OdomMsg] = deque()  # sampled, not yet released
+        # per-tick odometry (odom_rate_hz = 0): robot i's next sample instant and the tick
+        # it is for; a sample due before t0 is taken at t0 (the start state)
+        self.odom_lead_ns = max(round(sc.world.odom_lead_s * 1e9), min_odom_lead_ns)
+        self.tick_period_ns = sc.control.period_ns
+        self._tick_ns = [t0_ns + phase_offset_ns(sc, i) for i in range(self.n)]
+        self._tick_k = [0] * self.n
+        self._odom_at = [max(t - self.odom_lead_ns, t0_ns) for t in self._tick_ns]
+        self._odom_next = min(self._odom_at) if self.odom_period_ns == 0 else NEVER
         self._arrivals: list[tuple[int, int, CmdMsg]] = []  # (receive time, seq, command)
         self._pending: list[tuple[int, int, int, tuple[float, float], float]] = []  # to act
         self._seq = 0
@@ -162,7 +177,7 @@ class WorldCore:
                 self._integrate_to(at, out)
                 if self.diverged is not None:
                     break
-            self._observe(at, out, sample_now=final and self.odom_period_ns == 0)
+            self._observe(at, out)
             self._switch(at, out)
             if final:
                 break
@@ -173,8 +188,7 @@ class WorldCore:
     def _next_switch(self) -> int | None:
         """The next instant after which something changes or is observed (or None)."""
         cands = [self.next_record_ns]
-        if self.odom_period_ns:
-            cands.append(self.next_odom_ns)
+        cands.append(self.next_odom_ns if self.odom_period_ns else self._odom_next)
         if self._pending:
             cands.append(self._pending[0][0])
         if self._arrivals:
@@ -203,15 +217,42 @@ class WorldCore:
     def _truth(self, at_ns: int) -> TruthSample:
         return TruthSample(at_ns, self.z, self.x, self.peak.take(self.x), self.theta)
 
-    def _observe(self, at_ns: int, out: WorldOutput, *, sample_now: bool) -> None:
+    def _observe(self, at_ns: int, out: WorldOutput) -> None:
         if at_ns >= self.next_record_ns:
             out.truth.append(self._truth(at_ns))
             self.next_record_ns += self.record_period_ns
-        if self.odom_period_ns and at_ns >= self.next_odom_ns:
-            self._sample(at_ns)
-            self.next_odom_ns += self.odom_period_ns
-        elif sample_now:
-            self._sample(at_ns)
+        if self.odom_period_ns:
+            if at_ns >= self.next_odom_ns:
+                self._sample(at_ns)
+                self.next_odom_ns += self.odom_period_ns
+        elif at_ns >= self._odom_next:
+            self._sample_due(at_ns)
+
+    def _sample_due(self, at_ns: int) -> None:
+        """Sample every robot whose per-tick odometry is due at ``at_ns`` (each sample
+        instant is a switch instant of :meth:`advance`: none is ever skipped)."""
+        period, lead = self.tick_period_ns, self.odom_lead_ns
+        for i, due in enumerate(self._odom_at):
+            if due <= at_ns:
+                k = self._tick_k[i]
+                self._sample_robot(at_ns, i, k)
+                self._tick_k[i] = k + 1
+                self._odom_at[i] = self._tick_ns[i] + (k + 1) * period - lead
+        self._odom_next = min(self._odom_at)
+
+    def _sample_robot(self, at_ns: int, i: int, tick: int) -> None:
+        self.samples += 1
+        z, x = self.z[i], self.x[i]
+        self._odom_out.append(
+            OdomMsg(
+                at_ns,
+                tick,
+                (float(z[0]), float(z[1])),
+                (float(x[0]), float(x[1])),
+                None if self.theta is None else (float(self.theta[i]),),
+                i,
+            )
+        )
 
     def _sample(self, at_ns: int) -> None:
         self.samples += 1

@@ -75,6 +75,8 @@ class WorldNode:
     sink: the recorder, or None (nothing is recorded; the link tally is still kept).
     clock: the receiver's clock for the stamp window of the plausibility checks (the
         fleet's ``time.time_ns``; None: stamps are not checked).
+    min_odom_lead_ns: the driver's floor under ``world.odom_lead_s`` [ns]
+        (:class:`~delayfleet.world.core.WorldCore`).
     """
 
     def __init__(
@@ -85,17 +87,26 @@ class WorldNode:
         t0_ns: int,
         sink: Sink | None,
         clock: Callable[[], int] | None = None,
+        *,
+        min_odom_lead_ns: int = 0,
     ) -> None:
         n = scenario.robots
         self.scenario = scenario
-        self.core = WorldCore(scenario, t0_ns)
+        self.min_odom_lead_ns = min_odom_lead_ns
+        self.core = WorldCore(scenario, t0_ns, min_odom_lead_ns=min_odom_lead_ns)
         self.t0_ns = t0_ns
         self.sink = sink
         self.tally = LinkTally(build_links(scenario))
         self.diag_count = 0
         self.steps = 0  # world steps taken by the driver (fleet)
         self.late_steps = 0  # of which more than 1.5 periods after the previous one
+        # every robot's odometry on one key (world.odom_rate_hz > 0), or each robot's own
         self.odom = bus.publisher(keys.odom)
+        self.odom_of = (
+            [bus.publisher(keys.odom_of(i)) for i in range(n)]
+            if scenario.world.odom_rate_hz == 0
+            else []
+        )
         # implausible messages are dropped by the fleet's decoders (delayfleet.plausibility)
         plaus = Plausibility.for_scenario(scenario)
         self.plausibility = plaus
@@ -161,7 +172,7 @@ class WorldNode:
 
     def begin(self, t0_ns: int) -> None:
         """Start the world at ``t0_ns`` (the fleet learns t0 after its node is declared)."""
-        self.core = WorldCore(self.scenario, t0_ns)
+        self.core = WorldCore(self.scenario, t0_ns, min_odom_lead_ns=self.min_odom_lead_ns)
         self.t0_ns = t0_ns
 
     # -- the step
@@ -185,7 +196,7 @@ class WorldNode:
         """Advance the core to ``now_ns``; publish the odometry it released; record."""
         out = self.core.advance(now_ns)
         for o in out.odometry:
-            self.odom.put(o)
+            (self.odom if o.robot is None else self.odom_of[o.robot]).put(o)
         if self.sink is not None:
             for ts in out.truth:
                 msg = truth_message(self.run_time_s(ts.at_ns), ts.z, ts.x, ts.peak, ts.theta)

@@ -36,6 +36,10 @@ SETTLE_S = 0.4  # after the end: wait this long for the last diagnostics and cou
 PROGRESS_EVERY_NS = 250_000_000
 STALL_NS = 100_000_000  # a step this long after the previous one is recorded as a stall
 LIVE_EVERY_NS = 50_000_000  # live batches when there is no scene (world.scene_hz = 0)
+# per-tick odometry is sampled at least this long before the tick it is for [ns]: the
+# world steps every millisecond (a sample instant is published at the first step after
+# it) and one Zenoh hop through the router takes 0.3 to 1 ms on one host (docs/facts.md)
+ODOM_LEAD_NS = 2_000_000
 
 
 def world_main(
@@ -84,7 +88,7 @@ def _recorded(
 ) -> int:
     batcher = LiveBatcher(rec, bus.publisher(keys.live)) if live else None
     sink = rec if batcher is None else batcher
-    node = WorldNode(scenario, bus, keys, 0, sink, clock=role.clock)
+    node = WorldNode(scenario, bus, keys, 0, sink, clock=role.clock, min_odom_lead_ns=ODOM_LEAD_NS)
     node.spread_scene = True  # one scene message per step: no step waits for a frame
     progress = bus.publisher(keys.progress)  # declared before ready(): routed by t0
     role.ready()

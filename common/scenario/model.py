@@ -528,7 +528,8 @@ class WorldConfig:
         hi=100_000.0,
         zero_ok=True,
         unit="Hz",
-        doc="odometry rate; 0: every world step (fleet), at every tick exactly (simulator); "
+        doc="odometry rate: every robot's state on one message at this rate; 0: each robot's "
+        "own odometry once per tick of that robot, sampled `odom_lead_s` before it; "
         "<= world.rate_hz",
     )
     odom_latency_s: float = key(
@@ -537,6 +538,15 @@ class WorldConfig:
         hi=1.0,
         unit="s",
         doc="odometry is delivered this long after it is sampled",
+    )
+    odom_lead_s: float = key(
+        0.0,
+        lo=0.0,
+        hi=1.0,
+        unit="s",
+        doc="with odom_rate_hz = 0: each robot's odometry is sampled this long before each "
+        "of its ticks (the fleet's world at least 2 ms before, the time to cross Zenoh; "
+        "the simulator exactly at the tick unless set); below the control period",
     )
     scene_hz: float = key(
         25.0,

@@ -618,6 +618,12 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
             "predict_state", 'is not available with robot.model = "unicycle" (yet)'
         )
     world = _read_world(top.table("world"))
+    if world.odom_lead_s * 1e9 >= control.period_ns:
+        top.table("world").error(
+            "odom_lead_s",
+            f"must be below the control period ({control.period_ns * 1e-9:g} s), "
+            f"got {world.odom_lead_s:g}",
+        )
     netem = _read_netem(top.table("netem"), formation, n)
     top.finish(also_valid=[*SECTIONS, "start", "netem"])
     if issues:

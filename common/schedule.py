@@ -1,0 +1,23 @@
+"""When each robot ticks: the schedule the agents keep and the world samples odometry for.
+
+Robot i's tick k is due at ``t0 + phase_i + k * control.period`` [ns]. Both the agent core
+(its own ticks) and the world core (odometry sampled for each tick) use this, so it lives
+here rather than in either core.
+"""
+
+from __future__ import annotations
+
+from delayfleet.scenario import Scenario
+
+__all__ = ["phase_offset_ns"]
+
+
+def phase_offset_ns(scenario: Scenario, robot: int) -> int:
+    """Tick phase of a robot within its control period [ns].
+
+    ``spread`` (default): robot i ticks i/N of a period after robot 0, so the fleet does not
+    wake all at once (a shared grid costs latency: docs/facts.md); ``aligned``: all at 0.
+    """
+    if scenario.control.phase == "aligned":
+        return 0
+    return (robot * scenario.control.period_ns) // scenario.robots
