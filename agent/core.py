@@ -34,6 +34,7 @@ omega [rad/s]); the state published to the neighbours is (point, virtual velocit
 
 from __future__ import annotations
 
+import heapq
 import math
 from collections import deque
 from dataclasses import dataclass, replace
@@ -49,7 +50,7 @@ from delayfleet.dynamics import step
 from delayfleet.errors import SolverInputError
 from delayfleet.records import DiagRecord
 from delayfleet.scenario import Scenario
-from delayfleet.schedule import phase_offset_ns
+from delayfleet.schedule import phase_offset_ns, tick_at_or_after
 from delayfleet.wire import CmdMsg, DiagMsg, OdomMsg, StateMsg
 
 __all__ = ["AgentCore", "Odometry", "TickOutput"]
@@ -163,6 +164,9 @@ class AgentCore:
         self.ticks = 0  # ticks that produced a command
         self.missed = 0  # slots skipped because a tick came a whole period late
         self.deliveries: list[tuple[int, float]] = []  # (from, delay_ms) since the last tick
+        # inbox states that arrived ahead of their delivery instant: (instant, seq, state)
+        self._held: list[tuple[int, int, StateMsg]] = []
+        self._held_seq = 0
         # the commands sent, oldest first, as (instant it acts [ns], u [m/s^2], extra damping
         # [1/s]); pruned to those acting at or after the odometry's stamp. Bounded: odometry
         # older than HISTORY ticks predicts from the oldest one kept.
@@ -183,13 +187,39 @@ class AgentCore:
         if self.odometry is None or odom.stamp_ns >= self.odometry.stamp_ns:
             self.odometry = odom
 
-    def on_neighbour(self, msg: StateMsg, arrival_ns: int) -> bool:
-        """A neighbour's state arrived at ``arrival_ns``; False if the sender is no neighbour."""
+    def on_neighbour(self, msg: StateMsg, arrival_ns: int, scheduled_ns: int | None = None) -> bool:
+        """A neighbour's state arrived at ``arrival_ns``; False if the sender is no neighbour.
+
+        ``scheduled_ns``: its emulated delivery instant, when the relay sent it ahead in an
+        inbox batch (``netem.delivery = "tick"``). It then counts as delivered at that
+        instant if it arrived by this robot's first tick at or after it (the tick that
+        would have used a message delivered on its own at that instant), else at its
+        arrival: lateness is measured, never hidden. It is used from then on, never before.
+        """
         if msg.robot not in self.known:
             return False
-        self.table.offer(msg.robot, msg.stamp_ns, msg.z[0], msg.z[1])
-        self.deliveries.append((msg.robot, (arrival_ns - msg.stamp_ns) * 1e-6))
+        delivered = arrival_ns
+        if scheduled_ns is not None:
+            first = self.t0_ns + self.phase_ns
+            on_time = arrival_ns <= tick_at_or_after(first, self.period_ns, scheduled_ns)
+            delivered = scheduled_ns if on_time else arrival_ns
+        if delivered > arrival_ns:  # arrived ahead of its instant: held until then
+            self._held_seq += 1
+            heapq.heappush(self._held, (delivered, self._held_seq, msg))
+        else:
+            self._deliver(msg, delivered)
         return True
+
+    def _deliver(self, msg: StateMsg, delivered_ns: int) -> None:
+        self.table.offer(msg.robot, msg.stamp_ns, msg.z[0], msg.z[1])
+        self.deliveries.append((msg.robot, (delivered_ns - msg.stamp_ns) * 1e-6))
+
+    def _release_held(self, now: int) -> None:
+        """Deliver the states held for an instant that has come."""
+        held = self._held
+        while held and held[0][0] <= now:
+            delivered, _, msg = heapq.heappop(held)
+            self._deliver(msg, delivered)
 
     # -- the tick
     def state(self, now: int) -> StateMsg | None:
@@ -232,6 +262,7 @@ class AgentCore:
         elif self.predict:
             horizon_ns = age_ns + self.actuation_ns
             z, x = self._predict(o, now - age_ns, now + self.actuation_ns)
+        self._release_held(now)
         view = self.table.view(now)
         out = self._control(z, x, view.z, view.d)
         u0, u1 = float(out.u[0]), float(out.u[1])

@@ -2,7 +2,8 @@
 simulator).
 
 Subscriptions: the world's odometry (keep-newest; the own ``odom/<i>`` by default), the neighbour states that the relay
-releases on ``link/*/<i>`` (stamped on arrival: their delay is measured). Publishers:
+releases on ``link/*/<i>`` or, batched per tick, on ``inbox/<i>`` (stamped on arrival:
+their delay is measured). Publishers:
 ``cmd/<i>`` to the world, ``state/<i>`` to the relay, ``diag/<i>`` to the recorder.
 """
 
@@ -15,7 +16,7 @@ from delayfleet.keys import Keys
 from delayfleet.plausibility import Plausibility
 from delayfleet.scenario import Scenario
 from delayfleet.transport import Bus
-from delayfleet.wire import Counters, OdomMsg, StateMsg, bus_decoder
+from delayfleet.wire import Counters, InboxMsg, OdomMsg, StateMsg, bus_decoder
 
 __all__ = ["AgentNode"]
 
@@ -66,6 +67,14 @@ class AgentNode:
             topic="link/*/*",
             stamp_on_arrival=True,
         )
+        # the relay's batch for each tick (netem.delivery = "tick"): one message per tick
+        # instead of one per neighbour state, stamped on arrival like the states
+        self.inbox = bus.subscribe(
+            keys.inbox(robot),
+            bus_decoder(InboxMsg.decode, n, keys, plaus.checker(plaus.inbox, clock, t0)),
+            topic="inbox/*",
+            stamp_on_arrival=True,
+        )
         self.pub_cmd = bus.publisher(keys.cmd(robot))
         self.pub_state = bus.publisher(keys.state(robot))
         self.pub_diag = bus.publisher(keys.diag(robot), record=True)
@@ -86,6 +95,10 @@ class AgentNode:
         for r in self.links.drain():
             if not self.core.on_neighbour(r.msg, r.recv_ns):
                 self.counters.drop("link/*/*")
+        for b in self.inbox.drain():
+            for msg, scheduled_ns in b.msg.states:
+                if not self.core.on_neighbour(msg, b.recv_ns, scheduled_ns):
+                    self.counters.drop("inbox/*")
         out = self.core.decide(now_ns)
         if out is not None:
             self.pub_cmd.put(out.cmd)

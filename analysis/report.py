@@ -65,6 +65,7 @@ from delayfleet.analysis import metrics as M
 from delayfleet.analysis.reader import LogData, read_log
 from delayfleet.channels import RUN_INFO
 from delayfleet.errors import LogError, ScenarioError
+from delayfleet.netem.core import release_targets_ns
 from delayfleet.netem.links import LinkModel, build_links
 from delayfleet.scenario import Scenario, parse_scenario
 
@@ -419,12 +420,27 @@ def _clocks(log: LogData) -> dict[str, Any] | None:
     }
 
 
-def _netem(log: LogData) -> dict[str, Any] | None:
+def relay_error_ms(log: LogData, sc: Scenario) -> M.F64:
+    """Released - when the relay meant to release, per released message [ms]
+    (:func:`~delayfleet.netem.core.release_targets_ns`: the scheduled instant, or the
+    inbox batch's)."""
+    ev = log.link_events
+    if ev is None:
+        return np.zeros(0)
+    ok = np.isfinite(ev.released_ns) & np.isfinite(ev.scheduled_ns) & ~ev.lost
+    mode, t0 = str(log.info.get("mode")), int(log.info.get("t0_ns") or 0)
+    netem = log.scenario.get("netem")
+    if not isinstance(netem, dict) or "delivery" not in netem:
+        mode = "per message"  # a log from before tick batches: every release on its own
+    due = release_targets_ns(sc, mode, t0, ev.dst[ok].astype(np.int64), ev.scheduled_ns[ok])
+    return np.asarray((ev.released_ns[ok] - due) * 1e-6, dtype=np.float64)
+
+
+def _netem(log: LogData, sc: Scenario) -> dict[str, Any] | None:
     ev = log.link_events
     if ev is None:
         return None
-    released = np.isfinite(ev.released_ns) & np.isfinite(ev.scheduled_ns) & ~ev.lost
-    err_ms = (ev.released_ns[released] - ev.scheduled_ns[released]) * 1e-6
+    err_ms = relay_error_ms(log, sc)
     return {
         "messages": int(ev.src.shape[0]),
         "lost": int(np.count_nonzero(ev.lost)),
@@ -542,7 +558,7 @@ def analyze(log: LogData) -> Report:
         "timing": _timing(log),
         "links": links,
         "link_summary": link_summary,
-        "netem": _netem(log),
+        "netem": _netem(log, sc),
         "clocks": _clocks(log),
         "messages": _messages(log),
         "stats": log.stats or None,

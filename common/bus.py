@@ -198,6 +198,7 @@ LIMITS: dict[str, Limits] = {
     "cmd/*": Limits(max_bytes=4096),
     "state/*": Limits(max_bytes=4096),
     "link/*/*": Limits(max_bytes=4096, capacity=4096),
+    "inbox/*": Limits(max_bytes=64 << 10, capacity=1024),
     "diag/*": Limits(max_bytes=64 << 10, capacity=2048, per_drain=64, ring=True),
     "netem/events/*": Limits(max_bytes=256 << 10, capacity=64, per_drain=8, ring=True),
     "stats/*": Limits(max_bytes=16 << 10, capacity=64, per_drain=8, ring=True),

@@ -12,6 +12,9 @@ state/<i>                  agent i ->   StateMsg: robot i's position, sender sta
                            netem
 link/<src>/<dst>           netem ->     StateMsg of src, released after the link
                            agent dst    delay
+inbox/<dst>                netem ->     InboxMsg: the states agent dst uses at one tick,
+                           agent dst    with their delivery instants (netem.delivery
+                                        = "tick", the default)
 cmd/<i>                    agent i ->   CmdMsg: held input u, extra damping
                            world
 diag/<i>                   agent i ->   DiagMsg: one tick's diagnostics + deliveries
@@ -92,6 +95,9 @@ class Keys:
 
     def link_to(self, dst: int) -> str:
         return f"{self.prefix}/link/*/{dst}"
+
+    def inbox(self, dst: int) -> str:
+        return f"{self.prefix}/inbox/{dst}"
 
     def cmd(self, i: int) -> str:
         return f"{self.prefix}/cmd/{i}"

@@ -62,7 +62,7 @@ from typing import Any
 
 from delayfleet.errors import WireError
 from delayfleet.scenario import Scenario
-from delayfleet.wire import CmdMsg, DiagMsg, LinkEventsMsg, OdomMsg, StateMsg
+from delayfleet.wire import CmdMsg, DiagMsg, InboxMsg, LinkEventsMsg, OdomMsg, StateMsg
 
 __all__ = [
     "FUTURE_TOLERANCE_NS",
@@ -156,6 +156,11 @@ class Plausibility:
         self.stamp("state", m.stamp_ns, now_ns, t0_ns)
         self.position("state", *m.z)
         self.velocity("state", *m.x)
+
+    def inbox(self, m: InboxMsg, now_ns: int | None, t0_ns: int) -> None:
+        for st, scheduled_ns in m.states:
+            self.state(st, now_ns, t0_ns)
+            self.stamp("inbox delivery", scheduled_ns, now_ns, t0_ns)
 
     def odom(self, m: OdomMsg, now_ns: int | None, t0_ns: int) -> None:
         self.stamp("odom", m.stamp_ns, now_ns, t0_ns)

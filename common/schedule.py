@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from delayfleet.scenario import Scenario
 
-__all__ = ["phase_offset_ns"]
+__all__ = ["phase_offset_ns", "tick_at_or_after"]
 
 
 def phase_offset_ns(scenario: Scenario, robot: int) -> int:
@@ -21,3 +21,11 @@ def phase_offset_ns(scenario: Scenario, robot: int) -> int:
     if scenario.control.phase == "aligned":
         return 0
     return (robot * scenario.control.period_ns) // scenario.robots
+
+
+def tick_at_or_after(first_ns: int, period_ns: int, at_ns: int) -> int:
+    """The first tick of the grid ``first_ns + k * period_ns`` (k >= 0) at or after
+    ``at_ns`` [ns]."""
+    if at_ns <= first_ns:
+        return first_ns
+    return first_ns - ((first_ns - at_ns) // period_ns) * period_ns

@@ -15,11 +15,11 @@ What the ACL allows (every key under ``delayfleet/<run-id>/``; see :func:`role_p
 ==========  ====================================================  ==========================================
 role        puts                                                  subscribes to
 ==========  ====================================================  ==========================================
-agent i     cmd/i, state/i, diag/i, stats/agent/i, alive/agent/i,  odom, odom/i, link/*/i, ctl/*,
-            clock/agent/i                                         alive/launcher
+agent i     cmd/i, state/i, diag/i, stats/agent/i, alive/agent/i,  odom, odom/i, link/*/i, inbox/i,
+            clock/agent/i                                         ctl/*, alive/launcher
 world       odom, odom/*, progress, live, stats/world, ctl/stop,   cmd/*, diag/*, netem/events/*, stats/**,
             alive/world, clock/world                              ctl/*, alive/launcher
-netem k     link/*/j (j of its shard), netem/events/k,             state/*, ctl/*, alive/launcher
+netem k     link/*/j, inbox/j (j of its shard), netem/events/k,    state/*, ctl/*, alive/launcher
             stats/netem/k, alive/netem/k, clock/netem/k
 launcher    ctl/*, alive/launcher                                  progress, live, ctl/stop, stats/**, clock/**,
                                                                   alive/**
@@ -179,6 +179,7 @@ def role_permissions(role: str, keys: Keys, robots: int, shards: int) -> Permiss
         return Permissions(
             put=(
                 *(keys.link_to(j) for j in range(robots) if j % shards == k),
+                *(keys.inbox(j) for j in range(robots) if j % shards == k),
                 keys.netem_events(k),
                 keys.stats(role),
                 keys.clock(role),
@@ -191,7 +192,7 @@ def role_permissions(role: str, keys: Keys, robots: int, shards: int) -> Permiss
         i = int(index)
         return Permissions(
             put=(keys.cmd(i), keys.state(i), keys.diag(i), keys.stats(role), keys.clock(role)),
-            subscribe=(keys.odom, keys.odom_of(i), keys.link_to(i), ctl),
+            subscribe=(keys.odom, keys.odom_of(i), keys.link_to(i), keys.inbox(i), ctl),
             token=(keys.alive(role),),
             watch=(launcher,),
         )

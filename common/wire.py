@@ -33,6 +33,7 @@ __all__ = [
     "CmdMsg",
     "Counters",
     "DiagMsg",
+    "InboxMsg",
     "LinkEventsMsg",
     "LiveBatchMsg",
     "OdomMsg",
@@ -153,6 +154,59 @@ class StateMsg:
             (z[0], z[1]),
             (x[0], x[1]),
         )
+
+
+MAX_INBOX = 1024  # states in one inbox message (a robot's neighbours' states of one tick)
+
+
+@dataclass(frozen=True)
+class InboxMsg:
+    """The relay's batch for one receiver tick (``netem.delivery = "tick"``): the states
+    of its neighbours, each with its emulated delivery instant ``scheduled_ns`` [ns], in
+    release order. On the wire a state is [robot, tick, stamp_ns, zx, zy, xx, xy,
+    scheduled_ns]."""
+
+    dst: int
+    states: tuple[tuple[StateMsg, int], ...]
+
+    @property
+    def robot(self) -> int:
+        """The receiver (the robot of the key ``inbox/<dst>``)."""
+        return self.dst
+
+    def encode(self) -> bytes:
+        rows = [
+            [m.robot, m.tick, m.stamp_ns, m.z[0], m.z[1], m.x[0], m.x[1], sched]
+            for m, sched in self.states
+        ]
+        return pack({"dst": self.dst, "states": rows})
+
+    @classmethod
+    def decode(cls, data: bytes, robots: int) -> InboxMsg:
+        d = unpack(data, "inbox")
+        dst = _robot(d, "dst", robots)
+        raw = d.get("states")
+        if not isinstance(raw, list) or len(raw) > MAX_INBOX:
+            raise WireError(f"states: expected a list of at most {MAX_INBOX}")
+        out: list[tuple[StateMsg, int]] = []
+        for row in raw:
+            if not isinstance(row, list) or len(row) != 8:
+                raise WireError("states: expected 8-element entries")
+            e = {"robot": row[0], "tick": row[1], "stamp_ns": row[2], "s": row[7]}
+            e["z"], e["x"] = row[3:5], row[5:7]
+            z, x = _floats(e, "z", 2), _floats(e, "x", 2)
+            m = StateMsg(
+                _robot(e, "robot", robots),
+                _int(e, "tick", 0),
+                _int(e, "stamp_ns", 0),
+                (z[0], z[1]),
+                (x[0], x[1]),
+            )
+            sched = _int(e, "s", 0)
+            if sched < m.stamp_ns:
+                raise WireError("states: delivered before it was sent")
+            out.append((m, sched))
+        return cls(dst, tuple(out))
 
 
 @dataclass(frozen=True)

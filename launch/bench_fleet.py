@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from delayfleet.analysis.reader import read_log
+from delayfleet.analysis.report import relay_error_ms
 from delayfleet.keys import new_run_id
 from delayfleet.launch.fleet import FleetOptions, run_fleet, run_processes
 from delayfleet.scenario import Scenario, load_scenario, parse_scenario
@@ -180,11 +181,7 @@ def measure(sc: Scenario, workdir: Path, agent_nice: int = 0, live: bool = False
     )
     missed = sum(int(d.missed_ticks[-1]) for d in log.diag.values() if len(d))
     ticks = int(late.size)
-    ev = log.link_events
-    release_err = np.zeros(0)
-    if ev is not None:
-        ok = ~ev.lost
-        release_err = (ev.released_ns[ok] - ev.scheduled_ns[ok]) * 1e-6
+    release_err = relay_error_ms(log, sc)
     base = {
         (int(lk["from"]), int(lk["to"])): float(lk["configured_mean_ms"])
         for lk in log.info.get("links", [])

@@ -6,40 +6,91 @@ No I/O, no Zenoh, no clock of its own. :class:`RelayCore` holds the seeded
 clock, the simulator at the exact release instants of its virtual clock. Every
 message's fate is kept as a link event (src, dst, seq, sent, scheduled, released; the
 last two None when it was lost) for the recorder.
+
+With :class:`TickBatches` (the fleet's ``netem.delivery = "tick"``) a message is not
+released at its scheduled instant ``s`` but with everything else its receiver will use at
+the same tick: at ``T - lead``, where ``T`` is the receiver's first tick at or after ``s``
+(:meth:`TickBatches.release_ns`). A controller that reads its inbox at its ticks sees the
+same states at the same ticks as with one message at each ``s``, as long as the batch
+arrives before ``T``; the receiver measures that (``delayfleet.agent.core``). One message
+per receiver tick instead of one per state is what lets a fleet of 48 robots run on two
+cores (each received message costs some 50 us of CPU: docs/facts.md).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Generic, TypeVar
 
+import numpy as np
+from numpy.typing import NDArray
+
 from delayfleet.netem.links import DelayLine, LinkModel
+from delayfleet.scenario import Scenario
+from delayfleet.schedule import phase_offset_ns, tick_at_or_after
 from delayfleet.wire import LinkEvent
 
-__all__ = ["RelayCore", "Release"]
+__all__ = ["BATCH_LEAD_NS", "RelayCore", "Release", "TickBatches", "release_targets_ns"]
 
 P = TypeVar("P")
+# the fleet's relay releases a receiver's inbox this long before the tick [ns]: one Zenoh
+# hop through the router takes 0.3 to 1 ms on one host, and the relay polls every 0.5 ms
+BATCH_LEAD_NS = 2_000_000
 
 
 @dataclass(frozen=True, slots=True)
 class Release(Generic[P]):
-    """A message to forward now: on link src -> dst, scheduled for ``scheduled_ns``."""
+    """A message to forward now: on link src -> dst, scheduled for ``scheduled_ns`` (its
+    emulated delivery), released for ``due_ns`` (the same, or its tick batch's instant)."""
 
     src: int
     dst: int
     scheduled_ns: int
     payload: P
+    due_ns: int
+
+
+@dataclass(frozen=True)
+class TickBatches:
+    """Releases grouped by the receiver's ticks (see the module's docstring).
+
+    period_ns: the control period [ns]; phase_ns: each receiver's tick phase [ns]
+    (:func:`delayfleet.schedule.phase_offset_ns`); lead_ns: how long before the tick its
+    batch is released [ns]; t0_ns: the run's t0 (ticks at t0 + phase + k period).
+    """
+
+    period_ns: int
+    phase_ns: dict[int, int]
+    lead_ns: int
+    t0_ns: int = 0
+
+    @classmethod
+    def for_scenario(cls, scenario: Scenario, lead_ns: int, t0_ns: int = 0) -> TickBatches:
+        phases = {i: phase_offset_ns(scenario, i) for i in range(scenario.robots)}
+        return cls(scenario.control.period_ns, phases, lead_ns, t0_ns)
+
+    def tick_ns(self, dst: int, at_ns: int) -> int:
+        """Receiver ``dst``'s first tick at or after ``at_ns`` [ns]."""
+        return tick_at_or_after(self.t0_ns + self.phase_ns[dst], self.period_ns, at_ns)
+
+    def release_ns(self, dst: int, scheduled_ns: int) -> int:
+        """When the batch that carries a message scheduled for ``scheduled_ns`` is due."""
+        return self.tick_ns(dst, scheduled_ns) - self.lead_ns
 
 
 class RelayCore(Generic[P]):
     """The links (src, dst) -> model this relay owns; payloads are forwarded unchanged."""
 
-    def __init__(self, links: dict[tuple[int, int], LinkModel]) -> None:
+    def __init__(
+        self, links: dict[tuple[int, int], LinkModel], batches: TickBatches | None = None
+    ) -> None:
+        """``batches``: release by the receivers' ticks (None: each at its instant)."""
         self.links = links
+        self.batches = batches
         self._by_src: dict[int, list[tuple[int, LinkModel]]] = {}
         for (src, dst), model in links.items():
             self._by_src.setdefault(src, []).append((dst, model))
-        self._line: DelayLine[tuple[int, int, int, int, P]] = DelayLine()
+        self._line: DelayLine[tuple[int, int, int, int, int, P]] = DelayLine()
         self.events: list[LinkEvent] = []
         self.released = 0
 
@@ -47,15 +98,20 @@ class RelayCore(Generic[P]):
         """The run's t0 [ns]: every link places its scripted events relative to it."""
         for model in self.links.values():
             model.begin(t0_ns)
+        if self.batches is not None:
+            self.batches = replace(self.batches, t0_ns=t0_ns)
 
     def offer(self, src: int, sent_ns: int, payload: P) -> None:
         """Robot ``src`` sent ``payload`` stamped ``sent_ns``: schedule it on each link."""
+        batches = self.batches
         for dst, model in self._by_src.get(src, ()):
             fate = model.schedule(sent_ns)
-            if fate.release_ns is None:
+            s = fate.release_ns
+            if s is None:
                 self.events.append((src, dst, fate.seq, sent_ns, None, None))
             else:
-                self._line.push(fate.release_ns, (src, dst, fate.seq, sent_ns, payload))
+                due = s if batches is None else batches.release_ns(dst, s)
+                self._line.push(due, (src, dst, fate.seq, sent_ns, s, payload))
 
     def due(self, now_ns: int, *, on_time: bool = False) -> list[Release[P]]:
         """Every message whose release time has come, in release order.
@@ -64,9 +120,9 @@ class RelayCore(Generic[P]):
         clock, which can deliver each message at that instant).
         """
         out: list[Release[P]] = []
-        for scheduled, (src, dst, seq, sent, payload) in self._line.pop_due(now_ns):
-            out.append(Release(src, dst, scheduled, payload))
-            self.events.append((src, dst, seq, sent, scheduled, scheduled if on_time else now_ns))
+        for due, (src, dst, seq, sent, scheduled, payload) in self._line.pop_due(now_ns):
+            out.append(Release(src, dst, scheduled, payload, due))
+            self.events.append((src, dst, seq, sent, scheduled, due if on_time else now_ns))
         self.released += len(out)
         return out
 
@@ -83,7 +139,7 @@ class RelayCore(Generic[P]):
         """At the end of the run: record every message still waiting as never released
         (scheduled, released None: it was sent and not lost, it never arrived)."""
         left = self._line.pop_due(2**63 - 1)
-        for scheduled, (src, dst, seq, sent, _) in left:
+        for _, (src, dst, seq, sent, scheduled, _) in left:
             self.events.append((src, dst, seq, sent, scheduled, None))
         return len(left)
 
@@ -92,3 +148,22 @@ class RelayCore(Generic[P]):
         batch = tuple(self.events)
         self.events.clear()
         return batch
+
+
+def release_targets_ns(
+    scenario: Scenario,
+    mode: str,
+    t0_ns: int,
+    dst: NDArray[np.int64],
+    scheduled_ns: NDArray[np.float64],
+) -> NDArray[np.float64]:
+    """When the relay meant to release each message (M,) [ns]: its scheduled instant, or in a
+    fleet run (``mode`` "run") with ``netem.delivery = "tick"`` its inbox batch's instant
+    (:class:`TickBatches` with :data:`BATCH_LEAD_NS`). Released - this is the relay's error."""
+    if mode != "run" or scenario.netem.delivery != "tick":
+        return scheduled_ns
+    period = scenario.control.period_ns
+    phase = np.array([phase_offset_ns(scenario, i) for i in range(scenario.robots)])
+    first = (t0_ns + phase[dst]).astype(np.float64)
+    k = np.maximum(0.0, np.ceil((scheduled_ns - first) / period))
+    return np.asarray(first + k * period - BATCH_LEAD_NS, dtype=np.float64)

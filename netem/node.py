@@ -3,7 +3,8 @@ simulator).
 
 It subscribes to every robot's ``state/<i>``, offers each state to the core by its
 sender stamp (so the hop into the relay is absorbed), publishes each release on
-``link/<src>/<dst>`` (the payload unchanged) and sends the link events to the recorder
+``link/<src>/<dst>`` (the payload unchanged) or, batched by the receiver's ticks, on
+``inbox/<dst>`` (``netem.delivery = "tick"``, :class:`~delayfleet.netem.core.TickBatches`) and sends the link events to the recorder
 in batches every :data:`BATCH_NS`.
 """
 
@@ -13,12 +14,12 @@ from collections.abc import Callable
 from typing import Any
 
 from delayfleet.keys import Keys
-from delayfleet.netem.core import RelayCore
+from delayfleet.netem.core import RelayCore, TickBatches
 from delayfleet.netem.links import LinkModel, build_links
 from delayfleet.plausibility import Plausibility
 from delayfleet.scenario import Scenario
 from delayfleet.transport import Bus, Publisher
-from delayfleet.wire import LinkEventsMsg, StateMsg, bus_decoder
+from delayfleet.wire import MAX_INBOX, InboxMsg, LinkEventsMsg, StateMsg, bus_decoder
 
 __all__ = ["BATCH_NS", "MAX_BATCH", "RelayNode", "shard_links"]
 
@@ -44,12 +45,20 @@ class RelayNode:
         shard: int = 0,
         shards: int = 1,
         clock: Callable[[], int] | None = None,
+        *,
+        batch_lead_ns: int | None = None,
     ) -> None:
         """``clock``: the receiver's clock for the stamp window of the plausibility checks
         (the fleet's ``time.time_ns``; None: stamps are not checked); the lower end of the
-        window is :attr:`t0_ns` once the shell sets it."""
+        window is :attr:`t0_ns` once the shell sets it. ``batch_lead_ns``: with
+        ``netem.delivery = "tick"``, release one inbox message per receiver tick, this
+        long before it (the fleet's relay); None: each state on its own link key at its
+        instant (the simulator, and ``netem.delivery = "message"``)."""
         self.shard = shard
-        self.core: RelayCore[Any] = RelayCore(shard_links(scenario, shard, shards))
+        batches = None
+        if batch_lead_ns is not None and scenario.netem.delivery == "tick":
+            batches = TickBatches.for_scenario(scenario, batch_lead_ns)
+        self.core: RelayCore[Any] = RelayCore(shard_links(scenario, shard, shards), batches)
         self._t0_ns = 0  # the run's t0, for the stamp window (0: not known yet)
         # implausible states are dropped by the fleet's decoder (delayfleet.plausibility):
         # the relay never forwards them
@@ -67,9 +76,12 @@ class RelayNode:
         )
         # one declared publisher per link: cheaper per put than resolving the key each
         # time, and declared before the run so the first put does not pay for routing
-        self.links: dict[tuple[int, int], Publisher] = {
-            k: bus.publisher(keys.link(*k)) for k in self.core.links
-        }
+        self.links: dict[tuple[int, int], Publisher] = (
+            {k: bus.publisher(keys.link(*k)) for k in self.core.links} if batches is None else {}
+        )
+        self.inboxes: dict[int, Publisher] = (
+            {} if batches is None else {j: bus.publisher(keys.inbox(j)) for _, j in self.core.links}
+        )
         self.events = bus.publisher(keys.netem_events(shard), record=True)
         self.next_batch_ns: int | None = None
 
@@ -94,9 +106,17 @@ class RelayNode:
         """Publish every message due by ``now_ns``; returns how many. ``on_time``: each
         leaves at its scheduled instant (the simulator's virtual clock can do that)."""
         due = self.core.due(now_ns, on_time=on_time)
-        links = self.links
-        for rel in due:
-            links[(rel.src, rel.dst)].put(rel.payload, rel.scheduled_ns if on_time else None)
+        if self.core.batches is None:
+            links = self.links
+            for rel in due:
+                links[(rel.src, rel.dst)].put(rel.payload, rel.scheduled_ns if on_time else None)
+            return len(due)
+        by_dst: dict[int, list[tuple[Any, int]]] = {}
+        for rel in due:  # in release order, per receiver
+            by_dst.setdefault(rel.dst, []).append((rel.payload, rel.scheduled_ns))
+        for dst, states in by_dst.items():
+            for k in range(0, len(states), MAX_INBOX):
+                self.inboxes[dst].put(InboxMsg(dst, tuple(states[k : k + MAX_INBOX])))
         return len(due)
 
     def step(self, now_ns: int, *, on_time: bool = False) -> int:

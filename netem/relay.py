@@ -15,6 +15,7 @@ import time
 
 from delayfleet.bus import ZenohBus
 from delayfleet.keys import Keys
+from delayfleet.netem.core import BATCH_LEAD_NS
 from delayfleet.netem.node import RelayNode
 from delayfleet.role import Role
 from delayfleet.scenario import Scenario
@@ -40,7 +41,9 @@ def relay_main(
         Role(f"netem/{shard}", keys, connect, scenario.robots, digest=scenario.identity()) as role,
         ZenohBus(role.session, role.counters, clock=role.clock) as bus,
     ):
-        node = RelayNode(scenario, bus, keys, shard, shards, clock=role.clock)
+        node = RelayNode(
+            scenario, bus, keys, shard, shards, clock=role.clock, batch_lead_ns=BATCH_LEAD_NS
+        )
         role.ready()
         start = role.wait_start(start_timeout_s)
         if start is None:

@@ -13,7 +13,7 @@ from delayfleet.agent.core import AgentCore, Odometry
 from delayfleet.agent.law import nominal_input
 from delayfleet.dynamics import step
 from delayfleet.errors import ScenarioError
-from delayfleet.netem.core import RelayCore
+from delayfleet.netem.core import BATCH_LEAD_NS, RelayCore, TickBatches, release_targets_ns
 from delayfleet.netem.links import LinkModel
 from delayfleet.scenario import (
     DelaySpec,
@@ -804,3 +804,93 @@ def test_relay_at_the_end_abandons_whatever_the_schedule() -> None:
     core.offer(0, last, "a")
     assert core.abandon_pending() == 1
     assert core.take_events() == ((0, 1, 0, last, last, None),)
+
+
+# ------------------------------------------------------------ tick batches (netem.delivery)
+
+P20 = 20 * MS  # the triangle's control period
+
+
+def batches(lead_ns: int = 2 * MS) -> TickBatches:
+    """Receivers 0, 1, 2 tick at T0 + 0, 5, 12 ms + k 20 ms."""
+    return TickBatches(P20, {0: 0, 1: 5 * MS, 2: 12 * MS}, lead_ns, T0)
+
+
+def test_a_tick_batch_is_due_the_lead_before_the_receivers_first_tick_at_or_after() -> None:
+    b = batches()
+    assert b.tick_ns(1, T0) == T0 + 5 * MS  # before the first tick: the first tick
+    assert b.tick_ns(1, T0 + 5 * MS) == T0 + 5 * MS  # on a tick: that tick
+    assert b.tick_ns(1, T0 + 5 * MS + 1) == T0 + 25 * MS  # just after: the next
+    assert b.tick_ns(2, T0 + 71 * MS) == T0 + 72 * MS
+    assert b.release_ns(1, T0 + 5 * MS + 1) == T0 + 23 * MS
+    assert b.release_ns(0, T0 - 7 * MS) == T0 - 2 * MS
+    for_sc = TickBatches.for_scenario(tri(), 3 * MS, T0)
+    assert for_sc.phase_ns == {0: 0, 1: 6_666_666, 2: 13_333_333} and for_sc.lead_ns == 3 * MS
+
+
+def test_the_relay_with_tick_batches_releases_by_the_receivers_tick_and_keeps_the_instant() -> None:
+    links = {(0, 1): link(3.0), (2, 1): link(30.0, src=2, dst=1), (0, 2): link(0.0, src=0, dst=2)}
+    core: RelayCore[str] = RelayCore(links, batches())
+    core.begin(T0)
+    core.offer(0, T0 + 1 * MS, "a")  # to 1 at 4 ms (tick 5): due 3 ms; to 2 at 1 ms (tick 12)
+    core.offer(2, T0, "b")  # to 1 at 30 ms: tick 45, due 43 ms
+    assert core.next_release_ns == T0 + 3 * MS
+    assert core.due(T0 + 3 * MS - 1) == []
+    (first,) = core.due(T0 + 3 * MS)
+    assert (first.dst, first.scheduled_ns, first.due_ns) == (1, T0 + 4 * MS, T0 + 3 * MS)
+    rel = core.due(T0 + 50 * MS)  # a late relay: both at once, in due order
+    assert [(r.dst, r.payload, r.due_ns) for r in rel] == [
+        (2, "a", T0 + 10 * MS),
+        (1, "b", T0 + 43 * MS),
+    ]
+    events = core.take_events()  # the link events keep the emulated instant, and when it left
+    assert events[0] == (0, 1, 0, T0 + MS, T0 + 4 * MS, T0 + 3 * MS)
+    assert events[2] == (2, 1, 0, T0, T0 + 30 * MS, T0 + 50 * MS)
+
+
+def test_without_tick_batches_the_due_instant_is_the_scheduled_one() -> None:
+    core: RelayCore[str] = RelayCore({(0, 1): link(7.0)})
+    core.offer(0, T0, "a")
+    (rel,) = core.due(T0 + 7 * MS)
+    assert rel.due_ns == rel.scheduled_ns == T0 + 7 * MS
+
+
+def test_release_targets_follow_the_batches_only_for_a_fleet_run_with_tick_delivery() -> None:
+    sc = tri()
+    dst = np.array([1, 1, 0])
+    sched = np.array([T0 + MS, T0 + 6_666_666, T0 + 20 * MS + 1], dtype=np.float64)
+    got = release_targets_ns(sc, "run", T0, dst, sched)
+    lead = BATCH_LEAD_NS
+    assert got.tolist() == [T0 + 6_666_666 - lead, T0 + 6_666_666 - lead, T0 + 40 * MS - lead]
+    assert release_targets_ns(sc, "sim", T0, dst, sched) is sched
+    per_message = tri(netem={"delivery": "message"})
+    assert release_targets_ns(per_message, "run", T0, dst, sched) is sched
+
+
+def test_an_inbox_state_counts_as_delivered_at_its_instant_when_it_came_by_its_tick() -> None:
+    sc = tri()  # robot 1 ticks at T0 + 6.67 ms + k 20 ms
+    core = AgentCore(sc, 1, T0)
+    core.on_odometry(odom(T0, (0.0, 1.0), (0.0, 0.0)))
+    tick = T0 + 6_666_666
+    early = StateMsg(0, 0, T0, (1.0, 0.0), (0.0, 0.0))
+    assert core.on_neighbour(early, tick - 2 * MS, scheduled_ns=tick - MS)
+    # it arrived 1 ms before its instant: held, not used before it (a late tick of the
+    # previous slot at tick - 1.5 ms must not see it)
+    assert core.deliveries == [] and core.table.view(tick).z.shape[0] == 0
+    on_time = StateMsg(2, 0, T0 + 2 * MS, (-1.0, 0.0), (0.0, 0.0))
+    assert core.on_neighbour(on_time, tick, scheduled_ns=tick - 3 * MS)  # by its tick
+    late = StateMsg(2, 1, T0 + 3 * MS, (-1.0, 0.5), (0.0, 0.0))
+    assert core.on_neighbour(late, tick + 1, scheduled_ns=tick - 3 * MS)  # after its tick
+    out = core.decide(tick + 1)
+    assert out is not None
+    # delivered: at the instant (on time), at the arrival (late), at the instant (held,
+    # given to the table only at the tick)
+    assert [src for src, _ in out.diag.deliveries] == [2, 2, 0]
+    assert [d for _, d in out.diag.deliveries] == pytest.approx(
+        [
+            (tick - 3 * MS - (T0 + 2 * MS)) * 1e-6,
+            (tick + 1 - (T0 + 3 * MS)) * 1e-6,
+            (tick - MS - T0) * 1e-6,
+        ]
+    )
+    assert not core.on_neighbour(StateMsg(1, 0, T0, (0.0, 0.0), (0.0, 0.0)), tick, tick)

@@ -13,11 +13,13 @@ from delayfleet.errors import WireError
 from delayfleet.keys import Keys
 from delayfleet.records import DiagRecord
 from delayfleet.wire import (
+    MAX_INBOX,
     MAX_MESSAGE_BYTES,
     WIRE_VERSION,
     CmdMsg,
     Counters,
     DiagMsg,
+    InboxMsg,
     LinkEventsMsg,
     OdomMsg,
     ProgressMsg,
@@ -55,6 +57,15 @@ DIAG = DiagRecord(
 EXAMPLES: list[Any] = [
     StateMsg(2, 7, 1_700_000_000_000_000_000, (0.5, -1.25), (0.01, 0.0)),
     OdomMsg(123, 9, tuple(float(k) for k in range(2 * N)), tuple(0.1 * k for k in range(2 * N))),
+    OdomMsg(123, 4, (0.5, -1.0), (0.25, 0.0), None, 2),  # one robot's, per tick
+    InboxMsg(
+        1,
+        (
+            (StateMsg(0, 7, 1_000, (0.5, -1.25), (0.01, 0.0)), 1_500),
+            (StateMsg(2, 3, 900, (0.0, 1.0), (0.0, -0.5)), 2_000),
+        ),
+    ),
+    InboxMsg(0, ()),
     CmdMsg(3, 11, 456, (1.5, -2.0), 0.25),
     DiagMsg(1, 789, DIAG, ((0, 12.5), (2, 3.0))),
     LinkEventsMsg(0, ((0, 1, 5, 100, 200, 201), (1, 0, 6, 100, None, None))),
@@ -108,6 +119,27 @@ def test_odom_needs_every_robot_and_finite_values() -> None:
     bad = packed(stamp_ns=1, step=1, z=[0.0] * (2 * N - 1) + [math.nan], x=[0.0] * (2 * N))
     with pytest.raises(WireError, match="finite"):
         OdomMsg.decode(bad, N)
+
+
+def test_inbox_and_per_robot_odometry_reject_garbage() -> None:
+    row = [0, 7, 1_000, 0.5, -1.25, 0.01, 0.0, 1_500]
+    assert InboxMsg.decode(packed(dst=1, states=[row]), N).states[0][1] == 1_500
+    for bad, reason in [
+        (packed(dst=N, states=[row]), "unknown robot"),
+        (packed(dst=1, states=[row[:7]]), "8-element"),
+        (packed(dst=1, states=[[N, *row[1:]]]), "unknown robot"),
+        (packed(dst=1, states=[[*row[:7], 999]]), "delivered before it was sent"),
+        (packed(dst=1, states=[[*row[:3], math.inf, *row[4:]]]), "finite"),
+        (packed(dst=1, states=[row] * (MAX_INBOX + 1)), "at most"),
+        (packed(dst=1, states={}), "list"),
+    ]:
+        with pytest.raises(WireError, match=reason):
+            InboxMsg.decode(bad, N)
+    own = OdomMsg(1, 1, (0.0, 0.0, 0.0, 0.0), (0.0,) * 4, None, 1).encode()
+    with pytest.raises(WireError, match="z"):  # one robot's carries one position
+        OdomMsg.decode(own, N)
+    with pytest.raises(WireError, match="unknown robot"):
+        OdomMsg.decode(OdomMsg(1, 1, (0.0, 0.0), (0.0, 0.0), None, N).encode(), N)
 
 
 def test_cmd_and_diag_and_events_reject_garbage() -> None:

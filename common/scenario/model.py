@@ -73,6 +73,7 @@ Hold = Literal["applied", "split"]
 SolverName = Literal["piqp", "closed_form"]
 Order = Literal["fifo", "any"]
 Phase = Literal["spread", "aligned"]
+Delivery = Literal["tick", "message"]
 RobotModel = Literal["double_integrator", "unicycle"]
 
 # the word lists exist once, as the Literal types; these tuples are derived from them
@@ -713,6 +714,13 @@ class NetemConfig:
         doc="multiplies every link's base delay and jitter (netem.default and every "
         "[[netem.link]] override alike), after the draws: one knob for a sweep over the "
         "delay magnitude; 0 removes every delay",
+    )
+    delivery: Delivery = key(
+        "tick",
+        doc="how the fleet's relay hands states to a robot: tick, one message per tick of "
+        "the receiver, sent 2 ms before it, with every state whose emulated delivery falls "
+        "by that tick; message, each state on its own at its instant on link/<from>/<to>. "
+        "The controller sees the same either way; the simulator delivers each at its instant",
     )
     default: LinkSpec = field(default=LinkSpec())
     overrides: tuple[tuple[int, int, Mapping[str, Any]], ...] = ()  # (from, to, raw table)

@@ -55,6 +55,8 @@ def run_info(
                 },
                 "start": {"positions": TRIANGLE.tolist()},
                 "control": {"passivity": "dtcbf", "h0": h0, "rate_hz": 10.0},
+                # the synthetic link events below are released one by one
+                "netem": {"delivery": "message"},
             }
         ).to_dict(),
         "links": [

@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +14,15 @@ import pytest
 from delayfleet import channels
 from delayfleet.analysis.compare import column_labels, compare_rows
 from delayfleet.analysis.reader import read_stream
-from delayfleet.analysis.report import Report, analyze, format_summary, report_json
+from delayfleet.analysis.report import (
+    Report,
+    analyze,
+    format_summary,
+    relay_error_ms,
+    report_json,
+    scenario_of,
+)
+from delayfleet.netem.core import BATCH_LEAD_NS
 from delayfleet.world.recorder import Recorder
 
 from .conftest import T0_NS, TRIANGLE, diag_msg, run_info, to_bytes, write_triangle
@@ -476,3 +485,20 @@ def test_the_report_gives_the_closest_approach_and_counts_collisions_with_a_radi
     small = analyze(read_log(sim_log(tmp_path / "s.mcap", f"robot.radius_m={r / 1.02}")))
     assert small["proximity"]["collisions"] == 0
     assert "no collision" in format_summary(small)
+
+
+def test_the_relay_error_of_tick_batches_is_measured_against_the_batch_instant() -> None:
+    """Released - when the relay meant to release: the scheduled instant one by one, the
+    receiver's tick minus the lead with tick batches; a log from before batches (no
+    netem.delivery in its scenario) was released one by one."""
+    log = read_stream(io.BytesIO(to_bytes(write_run_log)), "mem.mcap")
+    sc = scenario_of(log)
+    assert relay_error_ms(log, sc).tolist() == pytest.approx([0.5] * 3)
+    batched = replace(sc, netem=replace(sc.netem, delivery="tick"))
+    log.info["scenario"]["netem"]["delivery"] = "tick"
+    # robot 1 ticks at t0 + 33.33 ms + k 100 ms: scheduled at sent + 10 ms, each batch was
+    # due at its tick - 2 ms, released at sent + 10.5 ms: 20.83 ms ahead of it
+    want = 10.5 - (100 / 3 - BATCH_LEAD_NS * 1e-6)
+    assert relay_error_ms(log, batched).tolist() == pytest.approx([want] * 3)
+    del log.info["scenario"]["netem"]["delivery"]
+    assert relay_error_ms(log, batched).tolist() == pytest.approx([0.5] * 3)
