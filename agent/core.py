@@ -167,6 +167,9 @@ class AgentCore:
         # inbox states that arrived ahead of their delivery instant: (instant, seq, state)
         self._held: list[tuple[int, int, StateMsg]] = []
         self._held_seq = 0
+        # inbox states that arrived by the tick that would use them, and those that did not
+        self.inbox_on_time = 0
+        self.inbox_late = 0
         # the commands sent, oldest first, as (instant it acts [ns], u [m/s^2], extra damping
         # [1/s]); pruned to those acting at or after the odometry's stamp. Bounded: odometry
         # older than HISTORY ticks predicts from the oldest one kept.
@@ -203,6 +206,10 @@ class AgentCore:
             first = self.t0_ns + self.phase_ns
             on_time = arrival_ns <= tick_at_or_after(first, self.period_ns, scheduled_ns)
             delivered = scheduled_ns if on_time else arrival_ns
+            if on_time:
+                self.inbox_on_time += 1
+            else:
+                self.inbox_late += 1
         if delivered > arrival_ns:  # arrived ahead of its instant: held until then
             self._held_seq += 1
             heapq.heappush(self._held, (delivered, self._held_seq, msg))

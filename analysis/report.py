@@ -22,6 +22,10 @@ in step)::
                intervention_mean_per_robot, sigma_max, stale_tick_fraction
     timing     tick_late_ms{mean, p50, p99, max} | null, missed_ticks | null,
                odom_age_ms{mean, p50, p99, max} | null
+    fidelity   missed_pct, tick_late_p99_ms, relay_error_p99_ms, delivery_excess_p99_ms
+               (on links without jitter), thresholds{...}, unfaithful_windows, faithful,
+               breaches[text] | null (simulations): whether the fleet was the configured
+               one (delayfleet.fidelity)
     links      [{from, to, configured_mean_ms, measured_mean_ms, measured_p50_ms,
                  measured_p99_ms, expected_mean_ms, expected_p50_ms, expected_p99_ms,
                  realized_mean_ms, emulation_error_ms, sent, delivered, lost, offered,
@@ -34,7 +38,8 @@ in step)::
                but never taken by the relay, e.g. after it died; sent >= delivered + lost)
     link_summary  source, count, sent, delivered, lost, offered, unforwarded,
                max_abs_mean_error_ms, max_abs_emulation_error_ms
-    netem      messages, lost, release_error_ms{...} | null (run logs with /netem/events)
+    netem      messages, lost, release_error_ms{...} (released - due: the scheduled instant,
+               or the tick batch's) | null (run logs with /netem/events)
     clocks     roles[{role, offset_ms, rtt_ms}], max_abs_offset_ms, max_offset_role,
                max_rtt_ms, warn_above_ms, warning | null (run logs: each role's clock
                against the launcher's, measured before t0)
@@ -65,6 +70,13 @@ from delayfleet.analysis import metrics as M
 from delayfleet.analysis.reader import LogData, read_log
 from delayfleet.channels import RUN_INFO
 from delayfleet.errors import LogError, ScenarioError
+from delayfleet.fidelity import (
+    DELIVERY_EXCESS_P99_MS_MAX,
+    MISSED_PCT_MAX,
+    RELAY_ERROR_P99_MS_MAX,
+    TICK_LATE_P99_MS_MAX,
+    breaches,
+)
 from delayfleet.netem.core import release_targets_ns
 from delayfleet.netem.links import LinkModel, build_links
 from delayfleet.scenario import Scenario, parse_scenario
@@ -247,6 +259,50 @@ def _timing(log: LogData) -> dict[str, Any]:
         "tick_late_ms": _dist(late_dist),
         "missed_ticks": sum(missed) if missed else None,
         "odom_age_ms": _dist(age_dist),
+    }
+
+
+def _fidelity(log: LogData, sc: Scenario, timing: dict[str, Any]) -> dict[str, Any] | None:
+    """Whether a fleet run was the configured one (:mod:`delayfleet.fidelity`): over the
+    whole run, and the windows the world judged unfaithful while it ran. None for a
+    simulation (exact by construction)."""
+    if log.info.get("mode") != "run":
+        return None
+    slots = sum(len(d) for d in log.diag.values()) + (timing["missed_ticks"] or 0)
+    missed_pct = 100 * (timing["missed_ticks"] or 0) / slots if slots else None
+    late = (timing["tick_late_ms"] or {}).get("p99")
+    relay = relay_error_ms(log, sc)
+    exact = {}
+    if not sc.netem.events:
+        exact = {
+            k: m.base_delay_ms for k, m in _link_models(sc).items() if m.spec.jitter.dist == "none"
+        }
+    excess = [
+        dl.delay_ms - np.array([exact.get((int(s), dst), np.nan) for s in dl.src])
+        for dst, dl in log.deliveries.items()
+        if dl.src.size
+    ]
+    ex = np.concatenate(excess) if excess else np.zeros(0)
+    ex = ex[np.isfinite(ex)]
+    figures = {
+        "missed_pct": missed_pct,
+        "tick_late_p99_ms": late,
+        "relay_error_p99_ms": float(np.percentile(relay, 99)) if relay.size else None,
+        "delivery_excess_p99_ms": float(np.percentile(ex, 99)) if ex.size else None,
+    }
+    found = breaches(*figures.values())
+    windows = sum(1 for e in log.events if e.get("kind") == "unfaithful")
+    return {
+        **figures,
+        "thresholds": {
+            "missed_pct": MISSED_PCT_MAX,
+            "tick_late_p99_ms": TICK_LATE_P99_MS_MAX,
+            "relay_error_p99_ms": RELAY_ERROR_P99_MS_MAX,
+            "delivery_excess_p99_ms": DELIVERY_EXCESS_P99_MS_MAX,
+        },
+        "unfaithful_windows": windows,
+        "faithful": not found and windows == 0,
+        "breaches": found,
     }
 
 
@@ -520,6 +576,7 @@ def analyze(log: LogData) -> Report:
         [dg.status for dg in log.diag.values()], [dg.solve_time_us for dg in log.diag.values()]
     )
     links, link_summary = _links(log, sc)
+    timing = _timing(log)
     report: Report = {
         "log": log.source,
         "recovered": log.recovered,
@@ -555,7 +612,8 @@ def analyze(log: LogData) -> Report:
             "solve_time_us": _dist(qp.solve_time_us),
         },
         "filter": _filter(log),
-        "timing": _timing(log),
+        "timing": timing,
+        "fidelity": _fidelity(log, sc, timing),
         "links": links,
         "link_summary": link_summary,
         "netem": _netem(log, sc),
@@ -679,6 +737,13 @@ def format_summary(report: Report) -> str:
         f"tail max |e| {_mm(form['tail_max_abs_error_m'])}"
     )
     lines.append(_proximity_line(report["proximity"]))
+    fid = report.get("fidelity")
+    if isinstance(fid, dict) and not fid["faithful"]:
+        why = "; ".join(fid["breaches"]) or "within the thresholds over the whole run"
+        lines.append(
+            f"  WARNING    the fleet was not the configured one: {why}; "
+            f"{fid['unfaithful_windows']} window(s) judged unfaithful while it ran"
+        )
     held = pas["bound_held"]
     bound = "n/a" if held is None else ("held" if held else "VIOLATED")
     viol = ""

@@ -82,6 +82,9 @@ def _int(d: Mapping[str, Any], key: str, lo: int = -_I64, hi: int = _I64 - 1) ->
     return v
 
 
+_NUMBER = (int, float)  # exact types: bool (a subclass of int) is not a number here
+
+
 def _robot(d: Mapping[str, Any], key: str, robots: int) -> int:
     v = _int(d, key, 0, _I64 - 1)
     if v >= robots:
@@ -188,24 +191,26 @@ class InboxMsg:
         raw = d.get("states")
         if not isinstance(raw, list) or len(raw) > MAX_INBOX:
             raise WireError(f"states: expected a list of at most {MAX_INBOX}")
+        # checked field by field like StateMsg.decode, in one tight loop (the agent's hot
+        # path: one inbox per tick)
         out: list[tuple[StateMsg, int]] = []
+        isfinite = math.isfinite
         for row in raw:
-            if not isinstance(row, list) or len(row) != 8:
+            if type(row) is not list or len(row) != 8:
                 raise WireError("states: expected 8-element entries")
-            e = {"robot": row[0], "tick": row[1], "stamp_ns": row[2], "s": row[7]}
-            e["z"], e["x"] = row[3:5], row[5:7]
-            z, x = _floats(e, "z", 2), _floats(e, "x", 2)
-            m = StateMsg(
-                _robot(e, "robot", robots),
-                _int(e, "tick", 0),
-                _int(e, "stamp_ns", 0),
-                (z[0], z[1]),
-                (x[0], x[1]),
-            )
-            sched = _int(e, "s", 0)
-            if sched < m.stamp_ns:
+            robot, tick, stamp, zx, zy, xx, xy, sched = row
+            if type(robot) is not int or not 0 <= robot < robots:
+                raise WireError(f"states: unknown robot {robot!r} (there are {robots})")
+            for v in (tick, stamp, sched):
+                if type(v) is not int or not 0 <= v < _I64:
+                    raise WireError("states: tick and stamps must be non-negative integers")
+            for f in (zx, zy, xx, xy):
+                if type(f) not in _NUMBER or not isfinite(f):
+                    raise WireError("states: z and x must be finite numbers")
+            if sched < stamp:
                 raise WireError("states: delivered before it was sent")
-            out.append((m, sched))
+            st = StateMsg(robot, tick, stamp, (float(zx), float(zy)), (float(xx), float(xy)))
+            out.append((st, sched))
         return cls(dst, tuple(out))
 
 
@@ -529,22 +534,28 @@ class ProgressMsg:
     ticks: int
     worst_edge_error_m: float
     faults: int
+    # why the fleet is not the configured one, in the window just judged ("" if it is)
+    unfaithful: str = ""
 
     def encode(self) -> bytes:
-        return pack(
-            {
-                "t": self.t,
-                "ticks": self.ticks,
-                "worst": self.worst_edge_error_m,
-                "faults": self.faults,
-            }
-        )
+        d: dict[str, Any] = {
+            "t": self.t,
+            "ticks": self.ticks,
+            "worst": self.worst_edge_error_m,
+            "faults": self.faults,
+        }
+        if self.unfaithful:
+            d["unfaithful"] = self.unfaithful
+        return pack(d)
 
     @classmethod
     def decode(cls, data: bytes, robots: int) -> ProgressMsg:
         del robots
         d = unpack(data, "progress")
-        return cls(_float(d, "t"), _int(d, "ticks", 0), _float(d, "worst"), _int(d, "faults", 0))
+        why = _str(d, "unfaithful", 1024) if "unfaithful" in d else ""
+        return cls(
+            _float(d, "t"), _int(d, "ticks", 0), _float(d, "worst"), _int(d, "faults", 0), why
+        )
 
 
 LIVE_KINDS = ("json", "protobuf")

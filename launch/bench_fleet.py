@@ -28,19 +28,23 @@ from delayfleet.keys import new_run_id
 from delayfleet.launch.fleet import FleetOptions, run_fleet, run_processes
 from delayfleet.scenario import Scenario, load_scenario, parse_scenario
 
-__all__ = ["bench_fleet", "ring_scenario"]
+__all__ = ["bench_fleet", "format_summary", "ring_scenario", "summarize"]
 
 _TICK = os.sysconf("SC_CLK_TCK")
 _PAGE = os.sysconf("SC_PAGE_SIZE")
 
 
 def ring_scenario(
-    n: int, duration_s: float, neighbours: int = 3, passivity: str = "qp2"
+    n: int,
+    duration_s: float,
+    neighbours: int = 3,
+    passivity: str = "qp2",
+    rate_hz: float = 50.0,
 ) -> Scenario:
     """N robots on a circle (0.3 m apart), each linked to its ``neighbours`` nearest on each
     side (2 x neighbours links per robot), delays U[0, 100] ms per link, starting within
     0.1 m of their places (a timing benchmark: moderate inputs, no blow-up from far-off
-    random starts)."""
+    random starts), ticking at ``rate_hz``."""
     radius = 0.3 * n / (2 * np.pi)
     pts = [
         [
@@ -62,7 +66,7 @@ def ring_scenario(
             "run": {"name": f"ring{n}", "duration_s": duration_s, "seed": 0},
             "formation": {"gain": 1.0, "points": pts, "edges": [list(e) for e in edges]},
             "start": {"positions": starts},
-            "control": {"passivity": passivity},
+            "control": {"passivity": passivity, "rate_hz": rate_hz},
             "netem": {"default": {"delay_ms": {"uniform": [0.0, 100.0]}}},
         },
         f"<ring of {n}>",
@@ -197,9 +201,21 @@ def measure(sc: Scenario, workdir: Path, agent_nice: int = 0, live: bool = False
         if log.deliveries
         else np.zeros(0)
     )
+    queued = sum(
+        int(c.get("pending_at_stop", 0))
+        for role, c in log.stats.items()
+        if role.startswith("netem")
+    )
+    agents = [c for role, c in log.stats.items() if role.startswith("agent")]
+    on_time = sum(int(c.get("inbox_on_time", 0)) for c in agents)
+    late_in = sum(int(c.get("inbox_late", 0)) for c in agents)
     return {
         "robots": sc.robots,
+        "rate_hz": sc.control.rate_hz,
         "links": len(sc.netem.links),
+        "queued_at_end": queued,
+        # tick batches: states that reached their robot after the tick that should use them
+        "inbox_late_pct": 100 * late_in / (on_time + late_in) if on_time + late_in else None,
         "failures": len(res.failures),
         "ticks": ticks,
         "tick_late_ms": _pcts(late),
@@ -236,25 +252,93 @@ def bench_fleet(
     agent_nice: int = 0,
     floor: bool = True,
     live: bool = False,
+    *,
+    repeat: int = 1,
+    rate_hz: float = 50.0,
 ) -> list[dict[str, Any]]:
-    """Measure the zero-delay floor on the hexagon, then ring fleets of the given sizes."""
+    """Measure the zero-delay floor on the hexagon, then ring fleets of the given sizes at
+    ``rate_hz``; the whole sequence ``repeat`` times (round k of every fleet, then round
+    k + 1: slow drifts of a shared machine hit every fleet alike). Each result carries
+    its ``round``."""
     results: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="delayfleet-bench-") as tmp:
-        if floor:
-            floor_sc = load_scenario(
-                "hexagon",
-                [f"run.duration_s={duration_s}", "netem.default.delay_ms=0.0", "netem.link=[]"],
-            )
-            base = measure(floor_sc, Path(tmp), agent_nice, live)
-            base["name"] = "hexagon, zero delay"
-            report(base)
-            results.append(base)
-        for n in sizes:
-            r = measure(ring_scenario(n, duration_s), Path(tmp), agent_nice, live)
-            r["name"] = f"ring of {n}"
-            report(r)
-            results.append(r)
+        for k in range(repeat):
+            if floor:
+                floor_sc = load_scenario(
+                    "hexagon",
+                    [
+                        f"run.duration_s={duration_s}",
+                        f"control.rate_hz={rate_hz}",
+                        "netem.default.delay_ms=0.0",
+                        "netem.link=[]",
+                    ],
+                )
+                base = measure(floor_sc, Path(tmp), agent_nice, live)
+                base["name"], base["round"] = "hexagon, zero delay", k + 1
+                report(base)
+                results.append(base)
+            for n in sizes:
+                sc = ring_scenario(n, duration_s, rate_hz=rate_hz)
+                r = measure(sc, Path(tmp), agent_nice, live)
+                r["name"], r["round"] = f"ring of {n}", k + 1
+                report(r)
+                results.append(r)
     return results
+
+
+# the figures summarized over repeated runs: (label, path into a result, unit)
+SUMMARY_FIGURES: tuple[tuple[str, tuple[str, ...], str], ...] = (
+    ("tick late p99", ("tick_late_ms", "p99"), "ms"),
+    ("missed ticks", ("missed_pct",), "%"),
+    ("relay error p99", ("relay_release_error_ms", "p99"), "ms"),
+    ("delivered - configured p50", ("delivery_minus_configured_ms", "p50"), "ms"),
+    ("delivered - configured p99", ("delivery_minus_configured_ms", "p99"), "ms"),
+    ("filter p99", ("solve_time_us", "p99"), "us"),
+    ("inbox late", ("inbox_late_pct",), "%"),
+    ("queued at end", ("queued_at_end",), ""),
+)
+
+
+def _figure(r: dict[str, Any], path: tuple[str, ...]) -> float | None:
+    v: Any = r
+    for k in path:
+        v = v.get(k) if isinstance(v, dict) else None
+    return None if v is None else float(v)
+
+
+def summarize(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per fleet (in first-seen order): runs, and per figure of :data:`SUMMARY_FIGURES` the
+    median, min and max over its runs."""
+    names: dict[str, list[dict[str, Any]]] = {}
+    for r in results:
+        names.setdefault(r["name"], []).append(r)
+    out = []
+    for name, runs in names.items():
+        row: dict[str, Any] = {"name": name, "runs": len(runs)}
+        for label, path, _unit in SUMMARY_FIGURES:
+            vals = [v for v in (_figure(r, path) for r in runs) if v is not None]
+            row[label] = (
+                {"median": float(np.median(vals)), "min": min(vals), "max": max(vals)}
+                if vals
+                else None
+            )
+        out.append(row)
+    return out
+
+
+def format_summary(rows: list[dict[str, Any]]) -> str:
+    """The summary as a Markdown table: median (min - max) per figure."""
+    head = ["fleet", "runs", *(f"{lb} [{u}]" if u else lb for lb, _, u in SUMMARY_FIGURES)]
+    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+    for row in rows:
+        cells = [row["name"], str(row["runs"])]
+        for label, _, _ in SUMMARY_FIGURES:
+            v = row[label]
+            cells.append(
+                "-" if v is None else f"{v['median']:.2f} ({v['min']:.2f} - {v['max']:.2f})"
+            )
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def _f(v: Any, digits: int = 2) -> str:
@@ -265,12 +349,13 @@ def format_fleet_row(r: dict[str, Any]) -> str:
     """One result as a block of text lines."""
     cpu = r["cpu"]
     parts = [
-        f"{r['name']}: {r['robots']} robots, {r['links']} links, {r['ticks']} ticks, {r['failures']} failed children; {r['stop']}",
+        f"{r['name']} (round {r.get('round', 1)}): {r['robots']} robots at {_f(r.get('rate_hz'), 0)} Hz, {r['links']} links, {r['ticks']} ticks, {r['failures']} failed children; {r['stop']}; {r.get('queued_at_end', '-')} messages still queued at the relay at the end",
         f"  tick lateness p50/p99 {_f(r['tick_late_ms']['p50'])}/{_f(r['tick_late_ms']['p99'])} ms, "
         f"ticks > 5 ms late {_f(r['late_over_5ms_pct'], 1)} %, missed {r['missed_ticks']} ({_f(r['missed_pct'], 2)} %)",
         f"  filter solve p50/p99 {_f(r['solve_time_us']['p50'], 0)}/{_f(r['solve_time_us']['p99'], 0)} us",
-        f"  relay release error (released - scheduled) p50/p99 {_f(r['relay_release_error_ms']['p50'])}/{_f(r['relay_release_error_ms']['p99'])} ms",
-        f"  delivered delay - configured p50/p99 {_f(r['delivery_minus_configured_ms']['p50'])}/{_f(r['delivery_minus_configured_ms']['p99'])} ms",
+        f"  relay release error (released - due) p50/p99 {_f(r['relay_release_error_ms']['p50'])}/{_f(r['relay_release_error_ms']['p99'])} ms",
+        f"  delivered delay - configured p50/p99 {_f(r['delivery_minus_configured_ms']['p50'])}/{_f(r['delivery_minus_configured_ms']['p99'])} ms; "
+        f"tick batches: {_f(r.get('inbox_late_pct'), 3)} % of states came after the tick that should use them",
     ]
     if r.get("live_messages") is not None:
         parts.append(f"  live view: {r['live_messages']} messages served")

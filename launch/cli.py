@@ -469,6 +469,15 @@ def bench_fleet_cmd(
         bool,
         typer.Option("--live", help="Serve the live view during each run (as `run --live`)."),
     ] = False,
+    repeat: Annotated[
+        int,
+        typer.Option(
+            "--repeat", min=1, help="Rounds of every fleet; the summary gives median and range."
+        ),
+    ] = 1,
+    rate: Annotated[
+        float, typer.Option("--rate", min=1.0, max=1000.0, help="Control rate of every robot [Hz].")
+    ] = 50.0,
     json_: JsonOpt = False,
 ) -> None:
     """Real fleets on this machine: tick lateness, solve time, relay error, latency floor, CPU and memory.
@@ -476,9 +485,15 @@ def bench_fleet_cmd(
     First a zero-delay run of the hexagon (the latency floor from an agent's publish to
     the delivery at its neighbour), then rings of growing size (each robot linked to its 3
     nearest on each side, delays U[0, 100] ms, qp2 on PIQP). Every figure is a
-    distribution from one run; nothing is compared with a fixed threshold.
+    distribution from one run; with --repeat, a closing table gives the median and the
+    range over the rounds. Nothing is compared with a fixed threshold.
     """
-    from delayfleet.launch.bench_fleet import bench_fleet, format_fleet_row
+    from delayfleet.launch.bench_fleet import (
+        bench_fleet,
+        format_fleet_row,
+        format_summary,
+        summarize,
+    )
 
     with errors_to_exit():
 
@@ -493,11 +508,16 @@ def bench_fleet_cmd(
             agent_nice=agent_nice,
             floor=not no_floor,
             live=live,
+            repeat=repeat,
+            rate_hz=rate,
         )
+        summary = summarize(results)
         if json_:
             import json
 
-            typer.echo(json.dumps(results, indent=2))
+            typer.echo(json.dumps({"runs": results, "summary": summary}, indent=2))
+        else:
+            out.print(format_summary(summary), markup=False, highlight=False)
 
 
 def main() -> None:

@@ -226,6 +226,7 @@ def run(
             agent_nice=agent_nice,
             progress=progress,
             announce=lambda text: err.print(text, highlight=False, markup=False),
+            warn=lambda text: err.print(f"WARNING: {text}", highlight=False, markup=False),
             insecure=insecure,
             tls=tls,
             live_port=live_port if live_view else None,

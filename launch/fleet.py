@@ -94,6 +94,9 @@ class FleetOptions:
         on 127.0.0.1 at this port (0: a free one); None: no live view.
     on_live: called with the live server once it listens (its ``port``; ``announce`` gets
         the address too).
+    warn: called with a text each time the world judges the fleet unfaithful (missed
+        ticks, relay error or delivered delay beyond :mod:`delayfleet.fidelity`'s
+        thresholds in a window of the run).
     """
 
     out: Path
@@ -110,6 +113,7 @@ class FleetOptions:
     tls: Path | None = None
     live_port: int | None = None
     on_live: Callable[[Any], None] | None = None
+    warn: Callable[[str], None] | None = None
 
 
 @dataclass(frozen=True)
@@ -272,6 +276,7 @@ def _run_in(
     alive: set[str] = set()
     alive_lock = threading.Lock()
     latest_progress: list[ProgressMsg] = []
+    unfaithful: list[ProgressMsg] = []  # the progress messages that judged it so
     stop_heard: list[str] = []
     stop_reason = "end of run"
     subs: list[Any] = []
@@ -298,7 +303,10 @@ def _run_in(
 
     def on_progress(sample: Any) -> None:
         with contextlib.suppress(WireError):
-            latest_progress[:] = [ProgressMsg.decode(sample.payload.to_bytes(), scenario.robots)]
+            p = ProgressMsg.decode(sample.payload.to_bytes(), scenario.robots)
+            latest_progress[:] = [p]
+            if p.unfaithful:
+                unfaithful.append(p)
 
     def on_stop(sample: Any) -> None:
         with contextlib.suppress(WireError):
@@ -449,6 +457,12 @@ def _run_in(
                     stop_reason = stop_heard[0]
                 if opts.progress is not None and latest_progress:
                     opts.progress(latest_progress[0], failures)
+                while unfaithful:
+                    p = unfaithful.pop(0)
+                    if opts.warn is not None:
+                        opts.warn(
+                            f"at {p.t:.1f} s the fleet is not the configured one: {p.unfaithful}"
+                        )
                 time.sleep(0.05)
             if world.proc.returncode not in (0, None) and stop_reason == "end of run":
                 stop_reason = f"the world exited with code {world.proc.returncode}: run cut short"

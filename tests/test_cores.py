@@ -893,4 +893,5 @@ def test_an_inbox_state_counts_as_delivered_at_its_instant_when_it_came_by_its_t
             (tick - MS - T0) * 1e-6,
         ]
     )
+    assert (core.inbox_on_time, core.inbox_late) == (2, 1)  # counted for the benchmark
     assert not core.on_neighbour(StateMsg(1, 0, T0, (0.0, 0.0), (0.0, 0.0)), tick, tick)

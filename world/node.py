@@ -13,10 +13,13 @@ from __future__ import annotations
 import time
 from collections import deque
 from collections.abc import Callable
+from dataclasses import replace
 from typing import Any, Protocol
 
 from delayfleet import channels
+from delayfleet.fidelity import FidelityMonitor
 from delayfleet.keys import Keys
+from delayfleet.netem.core import BATCH_LEAD_NS, TickBatches
 from delayfleet.netem.links import LinkTally, build_links
 from delayfleet.plausibility import Plausibility
 from delayfleet.records import (
@@ -77,6 +80,9 @@ class WorldNode:
         fleet's ``time.time_ns``; None: stamps are not checked).
     min_odom_lead_ns: the driver's floor under ``world.odom_lead_s`` [ns]
         (:class:`~delayfleet.world.core.WorldCore`).
+    fidelity: judge whether the fleet is still the configured one
+        (:class:`~delayfleet.fidelity.FidelityMonitor`, :meth:`check_fidelity`); the
+        fleet's world does, the simulator (exact by construction) does not.
     """
 
     def __init__(
@@ -89,9 +95,27 @@ class WorldNode:
         clock: Callable[[], int] | None = None,
         *,
         min_odom_lead_ns: int = 0,
+        fidelity: bool = False,
     ) -> None:
         n = scenario.robots
         self.scenario = scenario
+        self.fidelity = FidelityMonitor() if fidelity else None
+        # links whose every message should have exactly the configured delay (no jitter,
+        # no scripted events): delivered - configured is measured on those
+        self.exact_links: dict[tuple[int, int], float] = (
+            {}
+            if scenario.netem.events
+            else {
+                k: m.base_delay_ms
+                for k, m in build_links(scenario).items()
+                if m.spec.jitter.dist == "none"
+            }
+        )
+        self.batches = (
+            TickBatches.for_scenario(scenario, BATCH_LEAD_NS, t0_ns)
+            if scenario.netem.delivery == "tick"
+            else None
+        )
         self.min_odom_lead_ns = min_odom_lead_ns
         self.core = WorldCore(scenario, t0_ns, min_odom_lead_ns=min_odom_lead_ns)
         self.t0_ns = t0_ns
@@ -174,6 +198,8 @@ class WorldNode:
         """Start the world at ``t0_ns`` (the fleet learns t0 after its node is declared)."""
         self.core = WorldCore(self.scenario, t0_ns, min_odom_lead_ns=self.min_odom_lead_ns)
         self.t0_ns = t0_ns
+        if self.batches is not None:
+            self.batches = replace(self.batches, t0_ns=t0_ns)
 
     # -- the step
     def step(self, now_ns: int) -> WorldOutput:
@@ -282,6 +308,16 @@ class WorldNode:
             self.beliefs[m.robot] = believed
         for src, delay in m.deliveries:
             self.tally.on_delivered((src, m.robot), delay)
+        mon = self.fidelity
+        if mon is not None:
+            diag = m.record
+            if diag.tick_late_ms is not None and diag.missed_ticks is not None:
+                mon.tick(m.robot, diag.tick_late_ms, diag.missed_ticks)
+            exact = self.exact_links
+            for src, delay in m.deliveries:
+                configured = exact.get((src, m.robot))
+                if configured is not None:
+                    mon.delivery(delay - configured)
         if self.sink is None:
             return
         # a record from the wire was validated field by field on decoding and is written
@@ -305,6 +341,12 @@ class WorldNode:
         rows = r.msg.events
         for src, dst, _seq, _sent, sched, _rel in rows:
             self.tally.on_sent((src, dst), sched is None)
+        mon, batches = self.fidelity, self.batches
+        if mon is not None:
+            for _src, dst, _seq, _sent, sched, rel in rows:
+                if sched is not None and rel is not None:
+                    due = sched if batches is None else batches.release_ns(dst, sched)
+                    mon.release((rel - due) * 1e-6)
         if rows and self.sink is not None:
             rec = LinkEventsRecord(
                 self.run_time_s(rows[0][3]),
@@ -351,6 +393,20 @@ class WorldNode:
             )
             rec = ClocksRecord(self.run_time_s(r.recv_ns), roles)
             self.sink.write(channels.CLOCKS, rec.to_json(), r.recv_ns)
+
+    def check_fidelity(self, now_ns: int) -> str | None:
+        """At the end of a monitor window: what made the fleet unfaithful in it (recorded
+        as an ``unfaithful`` event), or None (faithful, or no window ended)."""
+        if self.fidelity is None:
+            return None
+        found = self.fidelity.due(now_ns)
+        if not found:
+            return None
+        what = "; ".join(found)
+        self.event(
+            WorldEvent(now_ns, "unfaithful", None, f"the fleet is not the configured one: {what}")
+        )
+        return what
 
     def lifecycle(self, at_ns: int, kind: str, detail: str) -> None:
         """A start or stop event."""

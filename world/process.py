@@ -88,7 +88,16 @@ def _recorded(
 ) -> int:
     batcher = LiveBatcher(rec, bus.publisher(keys.live)) if live else None
     sink = rec if batcher is None else batcher
-    node = WorldNode(scenario, bus, keys, 0, sink, clock=role.clock, min_odom_lead_ns=ODOM_LEAD_NS)
+    node = WorldNode(
+        scenario,
+        bus,
+        keys,
+        0,
+        sink,
+        clock=role.clock,
+        min_odom_lead_ns=ODOM_LEAD_NS,
+        fidelity=True,
+    )
     node.spread_scene = True  # one scene message per step: no step waits for a frame
     progress = bus.publisher(keys.progress)  # declared before ready(): routed by t0
     role.ready()
@@ -165,6 +174,9 @@ def _loop(
         if node.core.diverged is not None:
             role.broadcast_stop(f"diverged: {node.core.diverged}")
             return f"diverged: {node.core.diverged}"
+        unfaithful = node.check_fidelity(now)
+        if unfaithful is not None:  # at once, not at the next progress instant
+            progress.put(_progress(node, unfaithful))
         if now >= next_progress:
             progress.put(_progress(node))
             next_progress += PROGRESS_EVERY_NS
@@ -186,10 +198,11 @@ def _settle(node: WorldNode) -> None:
     node.record_inputs()
 
 
-def _progress(node: WorldNode) -> ProgressMsg:
+def _progress(node: WorldNode, unfaithful: str = "") -> ProgressMsg:
     return ProgressMsg(
         node.run_time_s(node.core.t_ns),
         node.diag_count,
         node.worst_edge_error_m(),
         node.core.faults,
+        unfaithful,
     )

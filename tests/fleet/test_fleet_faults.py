@@ -158,8 +158,10 @@ def _garbage(keys: Keys) -> list[tuple[str, bytes]]:
     out = []
     for key in (
         keys.odom,
+        keys.odom_of(1),
         keys.state(1),
         keys.link(0, 1),
+        keys.inbox(1),
         keys.cmd(1),
         keys.diag(1),
         keys.netem_events(0),
@@ -214,6 +216,7 @@ def test_malformed_messages_on_every_topic(tmp_path: Path, no_orphans: list[str]
     assert np.isfinite(log.truth.z).all() and np.isfinite(log.truth.x).all()
     assert all(np.isfinite(d.u).all() for d in log.diag.values())
     assert invalid["agent/1"].get("link/*/*", 0) >= 3 * 6
+    assert invalid["agent/1"].get("inbox/*", 0) >= 3 * 6
     assert invalid["netem/0"].get("state/*", 0) >= 3 * 6
     for role in ("world", "netem/0", "agent/0"):
         assert invalid[role].get("ctl/start", 0) >= 3 * 6
@@ -427,7 +430,8 @@ def test_an_agent_stopped_for_ten_seconds_rejoins(tmp_path: Path, no_orphans: li
     liveliness lease): it must not take the lease hiccup for a dead launcher. Its robot's input is zeroed meanwhile (fault), and its
     commands resume (recovered) and go on to the end."""
     sc = short("hexagon", STEADY, "run.duration_s=16", "world.command_timeout_s=0.25")
-    fleet = Fleet(sc, tmp_path / "stop.mcap")
+    warnings: list[str] = []
+    fleet = Fleet(sc, tmp_path / "stop.mcap", warn=warnings.append)
     no_orphans.append(fleet.run_id)
     fleet.start()
     fleet.wait_run_time(2.0)
@@ -445,6 +449,15 @@ def test_an_agent_stopped_for_ten_seconds_rejoins(tmp_path: Path, no_orphans: li
     assert t_back - t_fault > STALL_S - 1.0  # the stall, less the timeout, at least
     assert log.diag[3].t[-1] > sc.run.duration_s - 1.0  # it kept ticking after the stall
     assert log.diag[3].missed_ticks[-1] > 0.8 * STALL_S * 50  # and counts the slots it missed
+    # a fleet with a robot that missed 10 s of ticks is not the configured one: the world
+    # said so while it ran (an event, and a warning on the launcher's display), and the
+    # analysis says so
+    unfaithful = [e for e in log.events if e["kind"] == "unfaithful"]
+    assert unfaithful and any("missed" in str(e["detail"]) for e in unfaithful), log.events
+    assert any("not the configured one" in w and "missed" in w for w in warnings), warnings
+    fid = analyze(log)["fidelity"]
+    assert fid["faithful"] is False and fid["unfaithful_windows"] == len(unfaithful)
+    assert fid["missed_pct"] > 0.1 and any("missed" in b for b in fid["breaches"])
 
 
 def test_the_world_stopped_for_ten_seconds_carries_on(
@@ -531,10 +544,14 @@ def test_hostile_values_are_dropped_and_the_run_completes(
                 StateMsg(2, k, now + 2_800_000_000_000_000_000, (0.1, 0.1), (0.0, 0.0)).encode(),
             )
             relay.put(keys.cmd(4), CmdMsg(4, 10**6 + k, now, (1e308, 0.0), 0.0).encode())
-        huge = OdomMsg(time.time_ns(), 10**9, (1e300,) * (2 * n), (0.0,) * (2 * n)).encode()
+        huge = [  # on each robot's own odometry key, which agents read by default
+            OdomMsg(time.time_ns(), 10**9, (1e300, 1e300), (0.0, 0.0), None, i).encode()
+            for i in range(n)
+        ]
         end = time.monotonic() + 0.3
         while time.monotonic() < end:  # 0.3 s of odometry at 1e300, about every ms
-            world.put(keys.odom, huge)
+            for i in range(n):
+                world.put(keys.odom_of(i), huge[i])
             time.sleep(0.001)
     res = fleet.join(120)
     assert res.failures == [] and res.stop_reason == "end of run"
@@ -549,7 +566,7 @@ def test_hostile_values_are_dropped_and_the_run_completes(
     assert invalid["world"].get("cmd/*", 0) >= 5
     # odometry is a keep-newest ring drained at each tick (50 Hz): over 0.3 s of hostile
     # odometry every ~ms, some ticks find it the newest, drop it and keep the last good one
-    assert sum(invalid[f"agent/{i}"].get("odom", 0) for i in range(n)) >= 1
+    assert sum(invalid[f"agent/{i}"].get("odom/*", 0) for i in range(n)) >= 1
     for i in range(n):
         assert log.stats[f"agent/{i}"].get("numerical_failures", 0) == 0
     assert log.stats["agent/1"].get("implausible", 0) >= 10

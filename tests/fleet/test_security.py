@@ -57,6 +57,12 @@ def forged_odom(robots: int) -> bytes:
     return OdomMsg(time.time_ns(), 1, far, tuple(10.0 for _ in range(2 * robots))).encode()
 
 
+def forged_own_odom(robot: int) -> bytes:
+    # the same lie on one robot's own odometry key (odom/<i>, what agents read by default)
+    far = (50.0 + robot, 50.0)
+    return OdomMsg(time.time_ns(), 1, far, (10.0, 10.0), None, robot).encode()
+
+
 def command_ticks(path: Path, robot: int) -> list[int]:
     """Ticks of every command of ``robot`` the world recorded (as it received them)."""
     with open(path, "rb") as f:
@@ -212,7 +218,8 @@ def test_hostile_peer_probes_fail_against_a_default_run(
         digest = sc.identity()  # the right scenario: a fake that counted would start the run
         fakes = [keys.alive(r, digest) for r in ("agent/4", "world2", "netem/9")]
         entities += [hostile.liveliness().declare_token(k) for k in fakes]
-        # probe 3: eavesdropping on keys that are not agent 5's; odom is (positive control)
+        # probe 3: eavesdropping on keys that are not agent 5's; its own odometry is
+        # (positive control)
         spy = {
             "all": f"{keys.prefix}/**",
             "everything": "**",
@@ -220,12 +227,14 @@ def test_hostile_peer_probes_fail_against_a_default_run(
             "state": keys.state_all,
             "diag": keys.diag_all,
             "link to 1": keys.link_to(1),
+            "inbox of 1": keys.inbox(1),
+            "odom of 1": keys.odom_of(1),
             "progress": keys.progress,
             "stats": keys.stats_all,
         }
         for name, key in spy.items():
             entities.append(eavesdropper.declare_subscriber(key, seen.callback(name)))
-        entities.append(control.declare_subscriber(keys.odom, seen.callback("odom")))
+        entities.append(control.declare_subscriber(keys.odom_of(5), seen.callback("odom")))
 
         procs.append(start_agent(workdir, 5, endpoint, run_id, creds[5]))
         seen.wait_for("alive", keys.alive("agent/5", digest), 60)  # long after the fakes
@@ -240,6 +249,8 @@ def test_hostile_peer_probes_fail_against_a_default_run(
         for _ in range(3):
             hostile.put(keys.cmd(1), forged_cmd(1))
             hostile.put(keys.odom, forged_odom(sc.robots))
+            for j in range(sc.robots):
+                hostile.put(keys.odom_of(j), forged_own_odom(j))
             for key in (keys.stop, f"{keys.prefix}/ctl/*", f"{keys.prefix}/**", "delayfleet/**"):
                 hostile.put(key, stop)
             t = fleet.wait_run_time(t + 0.5)  # spread over the run, paced by the run itself

@@ -1,0 +1,119 @@
+"""Is the fleet still the configured one? Thresholds, and a monitor the world runs.
+
+A fleet on a loaded machine can stop being the experiment it was configured as: agents
+miss ticks, the relay releases late, messages queue and arrive later than their links
+say. A result from such a run answers a different question, so the run says so while it
+happens (a ``/events`` record ``unfaithful`` and a warning on the launcher's display) and
+the analysis says so afterwards (``fidelity`` in the report). The thresholds are those
+the project's benchmark holds a 48-robot fleet to (README, "Benchmarks"):
+
+- missed ticks above :data:`MISSED_PCT_MAX` % of the slots;
+- tick lateness p99 above :data:`TICK_LATE_P99_MS_MAX` ms;
+- relay release error (released - due) p99 above :data:`RELAY_ERROR_P99_MS_MAX` ms;
+- delivered - configured delay p99 above :data:`DELIVERY_EXCESS_P99_MS_MAX` ms, on links
+  whose delay is exact (no jitter: there the configured delay is the delay each message
+  should have).
+
+:class:`FidelityMonitor` judges windows of :data:`WINDOW_NS` of run time.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = [
+    "DELIVERY_EXCESS_P99_MS_MAX",
+    "MISSED_PCT_MAX",
+    "RELAY_ERROR_P99_MS_MAX",
+    "TICK_LATE_P99_MS_MAX",
+    "WINDOW_NS",
+    "FidelityMonitor",
+    "breaches",
+]
+
+MISSED_PCT_MAX = 0.1  # [%]
+TICK_LATE_P99_MS_MAX = 5.0  # [ms]
+RELAY_ERROR_P99_MS_MAX = 2.0  # [ms]
+DELIVERY_EXCESS_P99_MS_MAX = 5.0  # [ms]
+WINDOW_NS = 2_000_000_000  # the monitor's window [ns of run time]
+
+
+def _p99(values: list[float]) -> float | None:
+    return float(np.percentile(values, 99)) if values else None
+
+
+def breaches(
+    missed_pct: float | None,
+    tick_late_p99_ms: float | None,
+    relay_error_p99_ms: float | None,
+    delivery_excess_p99_ms: float | None,
+) -> list[str]:
+    """What is beyond its threshold, as short texts (empty: faithful). None: not measured."""
+    out = []
+    if missed_pct is not None and missed_pct > MISSED_PCT_MAX:
+        out.append(f"missed {missed_pct:.2f} % of ticks (> {MISSED_PCT_MAX:g} %)")
+    if tick_late_p99_ms is not None and tick_late_p99_ms > TICK_LATE_P99_MS_MAX:
+        out.append(f"tick lateness p99 {tick_late_p99_ms:.1f} ms (> {TICK_LATE_P99_MS_MAX:g} ms)")
+    if relay_error_p99_ms is not None and relay_error_p99_ms > RELAY_ERROR_P99_MS_MAX:
+        out.append(
+            f"relay release error p99 {relay_error_p99_ms:.1f} ms (> {RELAY_ERROR_P99_MS_MAX:g} ms)"
+        )
+    if delivery_excess_p99_ms is not None and delivery_excess_p99_ms > DELIVERY_EXCESS_P99_MS_MAX:
+        out.append(
+            f"delivered - configured delay p99 {delivery_excess_p99_ms:.1f} ms "
+            f"(> {DELIVERY_EXCESS_P99_MS_MAX:g} ms)"
+        )
+    return out
+
+
+@dataclass
+class FidelityMonitor:
+    """Collects one window of what the world hears, then judges it (:meth:`due`)."""
+
+    window_ns: int = WINDOW_NS
+    next_ns: int | None = None
+    ticks: int = 0
+    missed: int = 0
+    late_ms: list[float] = field(default_factory=list)
+    relay_ms: list[float] = field(default_factory=list)
+    excess_ms: list[float] = field(default_factory=list)
+    _missed_seen: dict[int, int] = field(default_factory=dict)
+    unfaithful_windows: int = 0
+
+    def tick(self, robot: int, late_ms: float, missed_total: int) -> None:
+        """One diagnostics record: its lateness and the robot's cumulative missed ticks."""
+        self.ticks += 1
+        self.late_ms.append(late_ms)
+        self.missed += max(0, missed_total - self._missed_seen.get(robot, 0))
+        self._missed_seen[robot] = max(missed_total, self._missed_seen.get(robot, 0))
+
+    def delivery(self, excess_ms: float) -> None:
+        """A delivery on an exact link: delivered - configured delay [ms]."""
+        self.excess_ms.append(excess_ms)
+
+    def release(self, error_ms: float) -> None:
+        """A release by the relay: released - due [ms]."""
+        self.relay_ms.append(error_ms)
+
+    def due(self, now_ns: int) -> list[str] | None:
+        """At the end of a window (``now_ns``: run clock [ns]): its breaches (empty when
+        faithful), and a new window starts; None before the window's end."""
+        if self.next_ns is None:
+            self.next_ns = now_ns + self.window_ns
+            return None
+        if now_ns < self.next_ns:
+            return None
+        slots = self.ticks + self.missed
+        found = breaches(
+            100 * self.missed / slots if slots else None,
+            _p99(self.late_ms),
+            _p99(self.relay_ms),
+            _p99(self.excess_ms),
+        )
+        self.unfaithful_windows += bool(found)
+        self.ticks = self.missed = 0
+        self.late_ms, self.relay_ms, self.excess_ms = [], [], []
+        self.next_ns = now_ns + self.window_ns
+        return found

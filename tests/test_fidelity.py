@@ -1,0 +1,60 @@
+"""The fidelity thresholds and the world's monitor (delayfleet.fidelity), and the world
+node's ``unfaithful`` events, on the in-memory bus."""
+
+from __future__ import annotations
+
+from delayfleet.fidelity import (
+    DELIVERY_EXCESS_P99_MS_MAX,
+    MISSED_PCT_MAX,
+    RELAY_ERROR_P99_MS_MAX,
+    TICK_LATE_P99_MS_MAX,
+    WINDOW_NS,
+    FidelityMonitor,
+    breaches,
+)
+from delayfleet.wire import ProgressMsg
+
+S = 1_000_000_000
+
+
+def test_each_threshold_is_a_strict_bound_and_unmeasured_figures_pass() -> None:
+    at = (MISSED_PCT_MAX, TICK_LATE_P99_MS_MAX, RELAY_ERROR_P99_MS_MAX, DELIVERY_EXCESS_P99_MS_MAX)
+    assert breaches(*at) == []
+    assert breaches(None, None, None, None) == []
+    for k, name in enumerate(("missed", "tick lateness", "relay release", "delivered")):
+        over = list(at)
+        over[k] = at[k] * 1.01
+        (what,) = breaches(*over)
+        assert what.startswith(name), what
+
+
+def test_the_monitor_judges_each_window_once_and_starts_afresh() -> None:
+    mon = FidelityMonitor()
+    assert mon.due(10 * S) is None  # the first call opens the first window
+    for _ in range(100):
+        mon.tick(0, 0.5, 0)
+        mon.release(0.3)
+        mon.delivery(0.1)
+    assert mon.due(10 * S + WINDOW_NS - 1) is None
+    assert mon.due(10 * S + WINDOW_NS) == []  # faithful
+    mon.tick(1, 0.5, 0)
+    mon.tick(1, 0.5, 3)  # robot 1 missed 3 slots: 3 of 6 (3 ticks + 3 missed)
+    mon.tick(0, 0.5, 0)
+    found = mon.due(10 * S + 2 * WINDOW_NS)
+    assert found is not None
+    (what,) = found
+    assert what.startswith("missed 50.00 % of ticks")
+    mon.tick(1, 0.5, 3)  # cumulative: nothing new missed
+    assert mon.due(10 * S + 3 * WINDOW_NS) == []
+    mon.release(50.0)
+    found = mon.due(10 * S + 4 * WINDOW_NS)
+    assert found is not None and "relay release error p99 50.0 ms" in found[0]
+    assert mon.unfaithful_windows == 2
+
+
+def test_progress_carries_the_warning_only_when_there_is_one() -> None:
+    quiet = ProgressMsg(1.0, 5, 0.01, 0)
+    assert b"unfaithful" not in quiet.encode()
+    assert ProgressMsg.decode(quiet.encode(), 6) == quiet
+    loud = ProgressMsg(1.0, 5, 0.01, 0, "missed 3.00 % of ticks (> 0.1 %)")
+    assert ProgressMsg.decode(loud.encode(), 6) == loud
