@@ -194,17 +194,23 @@ class AgentCore:
         """A neighbour's state arrived at ``arrival_ns``; False if the sender is no neighbour.
 
         ``scheduled_ns``: its emulated delivery instant, when the relay sent it ahead in an
-        inbox batch (``netem.delivery = "tick"``). It then counts as delivered at that
-        instant if it arrived by this robot's first tick at or after it (the tick that
-        would have used a message delivered on its own at that instant), else at its
-        arrival: lateness is measured, never hidden. It is used from then on, never before.
+        inbox batch (``netem.delivery = "tick"``); ``arrival_ns`` is then the instant the
+        inbox was drained, at a tick. The state counts as delivered at its instant if it
+        was drained at the tick that would have used a message delivered on its own at
+        that instant (this robot's first tick at or after it), or held for a later one;
+        drained at a later tick, it came late and counts as delivered at that drain (when
+        it was first used): lateness is measured, never hidden. It is used from the
+        instant it counts as delivered, never before.
         """
         if msg.robot not in self.known:
             return False
         delivered = arrival_ns
         if scheduled_ns is not None:
-            first = self.t0_ns + self.phase_ns
-            on_time = arrival_ns <= tick_at_or_after(first, self.period_ns, scheduled_ns)
+            first, period = self.t0_ns + self.phase_ns, self.period_ns
+            drained = tick_at_or_after(first, period, arrival_ns)  # the tick of the drain
+            if drained > arrival_ns:
+                drained -= period
+            on_time = tick_at_or_after(first, period, scheduled_ns) >= drained
             delivered = scheduled_ns if on_time else arrival_ns
             if on_time:
                 self.inbox_on_time += 1

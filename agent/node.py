@@ -68,12 +68,13 @@ class AgentNode:
             stamp_on_arrival=True,
         )
         # the relay's batch for each tick (netem.delivery = "tick"): one message per tick
-        # instead of one per neighbour state, stamped on arrival like the states
+        # instead of one per neighbour state, drained at the tick (no callback, whose
+        # wake-up and GIL hand-off is the main cost of receiving: docs/facts.md); the
+        # drain instant tells whether a state came by the tick that should use it
         self.inbox = bus.subscribe(
             keys.inbox(robot),
             bus_decoder(InboxMsg.decode, n, keys, plaus.checker(plaus.inbox, clock, t0)),
             topic="inbox/*",
-            stamp_on_arrival=True,
         )
         self.pub_cmd = bus.publisher(keys.cmd(robot))
         self.pub_state = bus.publisher(keys.state(robot))
@@ -89,6 +90,17 @@ class AgentNode:
         state = self.core.state(now_ns)
         if state is not None:
             self.pub_state.put(state)
+
+    def tick(self, now_ns: int) -> TickOutput | None:
+        """A whole tick at once (the fleet's agent): the own state as :meth:`broadcast`
+        would publish it, then :meth:`decide`, then the state, so that the three puts of a
+        tick leave in one burst. (The simulator calls the two halves, so that at one
+        instant every robot publishes before any decides.)"""
+        state = self.core.state(now_ns)
+        out = self.decide(now_ns)
+        if state is not None:
+            self.pub_state.put(state)
+        return out
 
     def decide(self, now_ns: int) -> TickOutput | None:
         """Take the neighbour states that arrived, tick, publish command and diagnostics."""

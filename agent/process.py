@@ -4,7 +4,9 @@ Everything the robot decides is in :class:`~delayfleet.agent.core.AgentCore` (th
 simulator's code); the wiring to the bus is :class:`~delayfleet.agent.node.AgentNode`.
 This shell only connects, gets ready, and then, for every due tick: sleeps until it,
 takes the newest odometry, reads the clock (after the odometry, so the odometry is never
-stamped after the tick's ``now``), ticks, and publishes. It never waits for anyone.
+stamped after the tick's ``now``), ticks, and publishes (command, diagnostics and state in
+one burst: the first put after a pause costs ~200 us of CPU, the next ones ~10 us). It
+never waits for anyone.
 """
 
 from __future__ import annotations
@@ -49,8 +51,7 @@ def agent_main(
                 break
             node.sense()
             now = role.clock()
-            node.broadcast(now)
-            node.decide(now)
+            node.tick(now)
             if time.monotonic() - last_stats > STATS_EVERY_S:
                 _publish_stats(role, node.core)
                 last_stats = time.monotonic()

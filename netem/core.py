@@ -30,12 +30,23 @@ from delayfleet.scenario import Scenario
 from delayfleet.schedule import phase_offset_ns, tick_at_or_after
 from delayfleet.wire import LinkEvent
 
-__all__ = ["BATCH_LEAD_NS", "RelayCore", "Release", "TickBatches", "release_targets_ns"]
+__all__ = [
+    "BATCH_GROUP_NS",
+    "BATCH_LEAD_NS",
+    "RelayCore",
+    "Release",
+    "TickBatches",
+    "release_targets_ns",
+]
 
 P = TypeVar("P")
 # the fleet's relay releases a receiver's inbox this long before the tick [ns]: one Zenoh
-# hop through the router takes 0.3 to 1 ms on one host, and the relay polls every 0.5 ms
-BATCH_LEAD_NS = 2_000_000
+# hop through the router takes 0.3 to 1 ms on one host and the relay polls every 0.5 ms,
+# but on two busy cores the relay itself wakes late: with a 2 ms lead, 8 % of the states
+# of a 6-robot ring came after their tick (release error p90 ~2 ms); more lead costs
+# nothing (a state released ahead of its instant is held by the agent until then)
+BATCH_LEAD_NS = 5_000_000
+BATCH_GROUP_NS = 5_000_000  # ... on a 5 ms grid (TickBatches.group_ns)
 
 
 @dataclass(frozen=True, slots=True)
@@ -63,19 +74,27 @@ class TickBatches:
     phase_ns: dict[int, int]
     lead_ns: int
     t0_ns: int = 0
+    group_ns: int = 0  # release on the grid t0 + k group, at or before tick - lead (0: off)
 
     @classmethod
-    def for_scenario(cls, scenario: Scenario, lead_ns: int, t0_ns: int = 0) -> TickBatches:
+    def for_scenario(
+        cls, scenario: Scenario, lead_ns: int, t0_ns: int = 0, group_ns: int = 0
+    ) -> TickBatches:
         phases = {i: phase_offset_ns(scenario, i) for i in range(scenario.robots)}
-        return cls(scenario.control.period_ns, phases, lead_ns, t0_ns)
+        return cls(scenario.control.period_ns, phases, lead_ns, t0_ns, group_ns)
 
     def tick_ns(self, dst: int, at_ns: int) -> int:
         """Receiver ``dst``'s first tick at or after ``at_ns`` [ns]."""
         return tick_at_or_after(self.t0_ns + self.phase_ns[dst], self.period_ns, at_ns)
 
     def release_ns(self, dst: int, scheduled_ns: int) -> int:
-        """When the batch that carries a message scheduled for ``scheduled_ns`` is due."""
-        return self.tick_ns(dst, scheduled_ns) - self.lead_ns
+        """When the batch that carries a message scheduled for ``scheduled_ns`` is due: the
+        lead before the receiver's tick, on the group grid if there is one (batches of
+        receivers with nearby ticks leave together: cheaper puts, see the world's odometry)."""
+        at = self.tick_ns(dst, scheduled_ns) - self.lead_ns
+        if self.group_ns:
+            at -= (at - self.t0_ns) % self.group_ns
+        return at
 
 
 class RelayCore(Generic[P]):
@@ -159,11 +178,13 @@ def release_targets_ns(
 ) -> NDArray[np.float64]:
     """When the relay meant to release each message (M,) [ns]: its scheduled instant, or in a
     fleet run (``mode`` "run") with ``netem.delivery = "tick"`` its inbox batch's instant
-    (:class:`TickBatches` with :data:`BATCH_LEAD_NS`). Released - this is the relay's error."""
+    (:class:`TickBatches` with :data:`BATCH_LEAD_NS` and :data:`BATCH_GROUP_NS`). Released - this is the relay's error."""
     if mode != "run" or scenario.netem.delivery != "tick":
         return scheduled_ns
     period = scenario.control.period_ns
     phase = np.array([phase_offset_ns(scenario, i) for i in range(scenario.robots)])
     first = (t0_ns + phase[dst]).astype(np.float64)
     k = np.maximum(0.0, np.ceil((scheduled_ns - first) / period))
-    return np.asarray(first + k * period - BATCH_LEAD_NS, dtype=np.float64)
+    at = first + k * period - BATCH_LEAD_NS
+    at -= np.mod(at - t0_ns, BATCH_GROUP_NS)
+    return np.asarray(at, dtype=np.float64)

@@ -47,17 +47,19 @@ class RelayNode:
         clock: Callable[[], int] | None = None,
         *,
         batch_lead_ns: int | None = None,
+        batch_group_ns: int = 0,
     ) -> None:
         """``clock``: the receiver's clock for the stamp window of the plausibility checks
         (the fleet's ``time.time_ns``; None: stamps are not checked); the lower end of the
         window is :attr:`t0_ns` once the shell sets it. ``batch_lead_ns``: with
         ``netem.delivery = "tick"``, release one inbox message per receiver tick, this
-        long before it (the fleet's relay); None: each state on its own link key at its
-        instant (the simulator, and ``netem.delivery = "message"``)."""
+        long before it (the fleet's relay), on a grid of ``batch_group_ns`` if not 0; None:
+        each state on its own link key at its instant (the simulator, and
+        ``netem.delivery = "message"``)."""
         self.shard = shard
         batches = None
         if batch_lead_ns is not None and scenario.netem.delivery == "tick":
-            batches = TickBatches.for_scenario(scenario, batch_lead_ns)
+            batches = TickBatches.for_scenario(scenario, batch_lead_ns, group_ns=batch_group_ns)
         self.core: RelayCore[Any] = RelayCore(shard_links(scenario, shard, shards), batches)
         self._t0_ns = 0  # the run's t0, for the stamp window (0: not known yet)
         # implausible states are dropped by the fleet's decoder (delayfleet.plausibility):

@@ -15,7 +15,7 @@ import time
 
 from delayfleet.bus import ZenohBus
 from delayfleet.keys import Keys
-from delayfleet.netem.core import BATCH_LEAD_NS
+from delayfleet.netem.core import BATCH_GROUP_NS, BATCH_LEAD_NS
 from delayfleet.netem.node import RelayNode
 from delayfleet.role import Role
 from delayfleet.scenario import Scenario
@@ -42,7 +42,14 @@ def relay_main(
         ZenohBus(role.session, role.counters, clock=role.clock) as bus,
     ):
         node = RelayNode(
-            scenario, bus, keys, shard, shards, clock=role.clock, batch_lead_ns=BATCH_LEAD_NS
+            scenario,
+            bus,
+            keys,
+            shard,
+            shards,
+            clock=role.clock,
+            batch_lead_ns=BATCH_LEAD_NS,
+            batch_group_ns=BATCH_GROUP_NS,
         )
         role.ready()
         start = role.wait_start(start_timeout_s)

@@ -13,7 +13,13 @@ from delayfleet.agent.core import AgentCore, Odometry
 from delayfleet.agent.law import nominal_input
 from delayfleet.dynamics import step
 from delayfleet.errors import ScenarioError
-from delayfleet.netem.core import BATCH_LEAD_NS, RelayCore, TickBatches, release_targets_ns
+from delayfleet.netem.core import (
+    BATCH_GROUP_NS,
+    BATCH_LEAD_NS,
+    RelayCore,
+    TickBatches,
+    release_targets_ns,
+)
 from delayfleet.netem.links import LinkModel
 from delayfleet.scenario import (
     DelaySpec,
@@ -555,18 +561,69 @@ def test_without_an_odometry_rate_each_robot_is_sampled_once_at_each_of_its_tick
     assert o.z == tuple(w.z[0].tolist()) and o.x == tuple(w.x[0].tolist())
 
 
-def test_per_tick_odometry_is_sampled_the_lead_before_the_tick_and_never_before_t0() -> None:
-    _sc, w = world(world={"odom_lead_s": 0.002})
-    got = _per_tick_samples(w, 30)
-    # robot 0's first tick is at t0: its sample cannot be earlier than the start
-    assert [(r, t) for r, t, _ in got] == [
-        (0, 0),
-        (1, 4_666_666),
-        (2, 11_333_333),
-        (0, 18 * MS),
-        (1, 24_666_666),
+def _released(w: WorldCore, until_ms: int) -> list[tuple[int, int, int, int]]:
+    """(released at [ms], robot, stamp - T0 [ns], tick) of the per-tick odometry."""
+    return [
+        (t, int(o.robot or 0), o.stamp_ns - T0, o.step)
+        for t in range(until_ms + 1)
+        for o in w.advance(T0 + t * MS).odometry
     ]
-    assert [k for _, _, k in got] == [0, 0, 0, 1, 1]  # the tick each is for
+
+
+def test_per_tick_odometry_leaves_the_lead_before_the_tick_stamped_with_the_tick() -> None:
+    _sc, w = world(world={"odom_lead_s": 0.002})
+    # robot 1's tick 0 at 6.67 ms is computed at 4.67 ms (out at the 5 ms advance), robot
+    # 2's at 11.33 ms; robot 0's first tick is at t0 (never computed before the start)
+    assert _released(w, 30) == [
+        (0, 0, 0, 0),
+        (5, 1, 6_666_666, 0),
+        (12, 2, 13_333_333, 0),
+        (18, 0, 20 * MS, 1),
+        (25, 1, 26_666_666, 1),
+    ]
+
+
+def test_per_tick_odometry_is_the_state_at_the_tick_under_the_inputs_the_world_holds() -> None:
+    _sc, w = world(
+        world={"odom_lead_s": 0.004},
+        start={"velocities": [[0.1, 0.0], [0.0, -0.2], [0.3, 0.4]]},
+        control={"actuation_delay_s": 0.001},
+    )
+    w.advance(T0)
+    w.receive(cmd(1, T0 + 2 * MS, (0.5, -0.25)), T0 + 2 * MS)  # acts at 3 ms
+    w.advance(T0 + 2 * MS + 500_000)  # robot 1's is computed at 2.67 ms, for 6.67 ms
+    (o,) = w.advance(T0 + 3 * MS).odometry
+    assert (o.robot, o.stamp_ns) == (1, T0 + 6_666_666)
+    w.advance(T0 + 6_666_666)  # the truth at the tick, integrated in pieces
+    assert o.z == pytest.approx(tuple(w.z[1].tolist()), rel=1e-12, abs=1e-15)
+    assert o.x == pytest.approx(tuple(w.x[1].tolist()), rel=1e-12, abs=1e-15)
+    assert w.odom_corrections == 0
+
+
+def test_a_command_arriving_after_the_odometry_left_sends_it_again_corrected() -> None:
+    _sc, w = world(world={"odom_lead_s": 0.004}, start={"velocities": [[0.0, 0.0]] * 3})
+    w.advance(T0 + 3 * MS)  # robot 1's odometry for 6.67 ms left at 2.67 ms: at rest
+    w.receive(cmd(1, T0 + 4 * MS, (1.0, 0.0)), T0 + 4 * MS)  # acts at once, before the tick
+    (again,) = [o for o in w.advance(T0 + 4 * MS).odometry if o.robot == 1]
+    assert (again.stamp_ns, again.step, w.odom_corrections) == (T0 + 6_666_666, 0, 1)
+    w.advance(T0 + 6_666_666)
+    assert again.x == pytest.approx(tuple(w.x[1].tolist()), rel=1e-12)
+    assert again.x[0] > 0.0  # the command's effect is in it
+
+
+def test_per_tick_odometry_on_a_group_grid_leaves_in_bursts() -> None:
+    sc = tri()  # ticks at 0, 6.67, 13.33 ms + k 20 ms
+    w = WorldCore(sc, T0, min_odom_lead_ns=5 * MS, odom_group_ns=5 * MS)
+    # tick - 5 ms down to the 5 ms grid: 6.67 -> 0 (with robot 0's first), 13.33 -> 5,
+    # 20 -> 15, 26.67 -> 20, 33.33 -> 25
+    assert [(t, r, st) for t, r, st, _ in _released(w, 26)] == [
+        (0, 0, 0),
+        (0, 1, 6_666_666),
+        (5, 2, 13_333_333),
+        (15, 0, 20 * MS),
+        (20, 1, 26_666_666),
+        (25, 2, 33_333_333),
+    ]
 
 
 def test_the_drivers_floor_under_the_odometry_lead_wins_over_a_smaller_setting() -> None:
@@ -816,6 +873,13 @@ def batches(lead_ns: int = 2 * MS) -> TickBatches:
     return TickBatches(P20, {0: 0, 1: 5 * MS, 2: 12 * MS}, lead_ns, T0)
 
 
+def test_tick_batches_on_a_group_grid_leave_at_its_last_instant_before_tick_minus_lead() -> None:
+    b = TickBatches(P20, {0: 0, 1: 5 * MS, 2: 12 * MS}, 2 * MS, T0, group_ns=5 * MS)
+    assert b.release_ns(1, T0 + MS) == T0  # tick 5 ms - 2 = 3 ms, down to the grid: 0
+    assert b.release_ns(2, T0 + MS) == T0 + 10 * MS  # tick 12 - 2 = 10: on the grid
+    assert b.release_ns(0, T0 + MS) == T0 + 15 * MS  # tick 20 - 2 = 18: down to 15
+
+
 def test_a_tick_batch_is_due_the_lead_before_the_receivers_first_tick_at_or_after() -> None:
     b = batches()
     assert b.tick_ns(1, T0) == T0 + 5 * MS  # before the first tick: the first tick
@@ -860,38 +924,43 @@ def test_release_targets_follow_the_batches_only_for_a_fleet_run_with_tick_deliv
     dst = np.array([1, 1, 0])
     sched = np.array([T0 + MS, T0 + 6_666_666, T0 + 20 * MS + 1], dtype=np.float64)
     got = release_targets_ns(sc, "run", T0, dst, sched)
-    lead = BATCH_LEAD_NS
-    assert got.tolist() == [T0 + 6_666_666 - lead, T0 + 6_666_666 - lead, T0 + 40 * MS - lead]
+    # tick - 5 ms, down to the 5 ms grid: robot 1's 6.67 ms tick -> t0, robot 0's 40 -> 35
+    assert got.tolist() == [T0, T0, T0 + 35 * MS]
+    one_by_one = TickBatches.for_scenario(sc, BATCH_LEAD_NS, T0, BATCH_GROUP_NS)
+    assert got.tolist() == [
+        one_by_one.release_ns(int(j), int(t)) for j, t in zip(dst, sched, strict=True)
+    ]
     assert release_targets_ns(sc, "sim", T0, dst, sched) is sched
     per_message = tri(netem={"delivery": "message"})
     assert release_targets_ns(per_message, "run", T0, dst, sched) is sched
 
 
-def test_an_inbox_state_counts_as_delivered_at_its_instant_when_it_came_by_its_tick() -> None:
+def test_an_inbox_state_counts_as_delivered_at_its_instant_when_drained_at_its_tick() -> None:
     sc = tri()  # robot 1 ticks at T0 + 6.67 ms + k 20 ms
     core = AgentCore(sc, 1, T0)
     core.on_odometry(odom(T0, (0.0, 1.0), (0.0, 0.0)))
     tick = T0 + 6_666_666
+    # drained by a late tick of the previous slot (1.5 ms before this tick): it is for this
+    # tick, its instant is 1 ms ahead: held, not used before it
     early = StateMsg(0, 0, T0, (1.0, 0.0), (0.0, 0.0))
-    assert core.on_neighbour(early, tick - 2 * MS, scheduled_ns=tick - MS)
-    # it arrived 1 ms before its instant: held, not used before it (a late tick of the
-    # previous slot at tick - 1.5 ms must not see it)
-    assert core.deliveries == [] and core.table.view(tick).z.shape[0] == 0
+    assert core.on_neighbour(early, tick - 1_500_000, scheduled_ns=tick - MS)
+    assert core.deliveries == [] and core.table.view(tick - 1_500_000).z.shape[0] == 0
     on_time = StateMsg(2, 0, T0 + 2 * MS, (-1.0, 0.0), (0.0, 0.0))
-    assert core.on_neighbour(on_time, tick, scheduled_ns=tick - 3 * MS)  # by its tick
-    late = StateMsg(2, 1, T0 + 3 * MS, (-1.0, 0.5), (0.0, 0.0))
-    assert core.on_neighbour(late, tick + 1, scheduled_ns=tick - 3 * MS)  # after its tick
+    assert core.on_neighbour(on_time, tick + 1, scheduled_ns=tick - 3 * MS)  # at its tick
     out = core.decide(tick + 1)
     assert out is not None
-    # delivered: at the instant (on time), at the arrival (late), at the instant (held,
-    # given to the table only at the tick)
-    assert [src for src, _ in out.diag.deliveries] == [2, 2, 0]
+    # delivered at their instants: the one drained at its tick, the held one at the tick
+    assert [src for src, _ in out.diag.deliveries] == [2, 0]
     assert [d for _, d in out.diag.deliveries] == pytest.approx(
-        [
-            (tick - 3 * MS - (T0 + 2 * MS)) * 1e-6,
-            (tick + 1 - (T0 + 3 * MS)) * 1e-6,
-            (tick - MS - T0) * 1e-6,
-        ]
+        [(tick - 3 * MS - (T0 + 2 * MS)) * 1e-6, (tick - MS - T0) * 1e-6]
     )
+    # one for this tick that only came by the next: late, delivered when drained
+    late = StateMsg(2, 1, T0 + 3 * MS, (-1.0, 0.5), (0.0, 0.0))
+    nxt = tick + 20 * MS
+    assert core.on_neighbour(late, nxt + 2, scheduled_ns=tick - 3 * MS)
+    out = core.decide(nxt + 2)
+    assert out is not None
+    ((src, delay),) = out.diag.deliveries
+    assert src == 2 and delay == pytest.approx((nxt + 2 - (T0 + 3 * MS)) * 1e-6)
     assert (core.inbox_on_time, core.inbox_late) == (2, 1)  # counted for the benchmark
     assert not core.on_neighbour(StateMsg(1, 0, T0, (0.0, 0.0), (0.0, 0.0)), tick, tick)

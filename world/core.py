@@ -19,10 +19,12 @@ where something changes or is observed, in time order:
   each piece);
 - odometry, released ``world.odom_latency_s`` after its sample instant: with
   ``world.odom_rate_hz`` > 0 every robot's state on the grid ``t0 + k / odom_rate_hz``
-  (one message); with 0 (the default) each robot's own state once per tick of that robot,
-  sampled the lead (``world.odom_lead_s``, or more if the driver asks: the fleet's world
-  needs time to cross Zenoh) before the tick (:mod:`delayfleet.schedule`), so an agent
-  receives one small message per tick instead of the whole fleet's state every step;
+  (one message); with 0 (the default) each robot's own state at each of its ticks
+  (:mod:`delayfleet.schedule`), computed the lead (``world.odom_lead_s``, or more if the
+  driver asks: the fleet's world needs time to cross Zenoh) before the tick, exactly under
+  the inputs the world holds, and sent again if a command of that robot arrives in between
+  (``odom_corrections``): an agent receives one small message per tick instead of the
+  whole fleet's state every step, and it is its state at the tick, as in the simulator;
 - a robot beyond ``run.stop_radius_m`` or a non-finite value stops the world (``diverged``).
 
 With ``robot.model = "unicycle"`` the state is each robot's pose (axle centre z [m],
@@ -99,9 +101,20 @@ class WorldOutput:
 class WorldCore:
     """Every robot's true state and the rules that change it."""
 
-    def __init__(self, scenario: Scenario, t0_ns: int, *, min_odom_lead_ns: int = 0) -> None:
+    def __init__(
+        self,
+        scenario: Scenario,
+        t0_ns: int,
+        *,
+        min_odom_lead_ns: int = 0,
+        odom_group_ns: int = 0,
+    ) -> None:
         """``min_odom_lead_ns``: the driver's floor under ``world.odom_lead_s`` [ns] (the
-        fleet's world samples early enough for the odometry to cross the transport)."""
+        fleet's world computes the odometry early enough for it to cross the transport).
+        ``odom_group_ns``: compute it at the latest instant of the grid t0 + k group at or
+        before tick - lead (0: at tick - lead), so that the odometry of robots with nearby
+        ticks leaves together: the fleet's world, where the first put after a pause costs
+        ~200 us of CPU (waking Zenoh's sender) and the next ones in a burst ~10 us."""
         sc = scenario
         self.n = sc.robots
         self.t0_ns = t0_ns
@@ -125,15 +138,20 @@ class WorldCore:
         self.odom_period_ns = round(1e9 / odom_hz) if odom_hz > 0 else 0
         self.next_odom_ns = t0_ns
         self.odom_latency_ns = round(sc.world.odom_latency_s * 1e9)
-        self._odom_out: deque[OdomMsg] = deque()  # sampled, not yet released
+        # sampled, not yet released: (when it was taken [ns], the message), in that order
+        self._odom_out: deque[tuple[int, OdomMsg]] = deque()
         # per-tick odometry (odom_rate_hz = 0): robot i's next sample instant and the tick
         # it is for; a sample due before t0 is taken at t0 (the start state)
         self.odom_lead_ns = max(round(sc.world.odom_lead_s * 1e9), min_odom_lead_ns)
         self.tick_period_ns = sc.control.period_ns
         self._tick_ns = [t0_ns + phase_offset_ns(sc, i) for i in range(self.n)]
         self._tick_k = [0] * self.n
-        self._odom_at = [max(t - self.odom_lead_ns, t0_ns) for t in self._tick_ns]
+        self.odom_group_ns = odom_group_ns
+        self._odom_at = [self._odom_instant(t) for t in self._tick_ns]
         self._odom_next = min(self._odom_at) if self.odom_period_ns == 0 else NEVER
+        # per robot: (computed at, stamp, tick) of the newest per-tick odometry sent
+        self._predicted: list[tuple[int, int, int] | None] = [None] * self.n
+        self.odom_corrections = 0  # per-tick odometry sent again: a command came in between
         self._arrivals: list[tuple[int, int, CmdMsg]] = []  # (receive time, seq, command)
         self._pending: list[tuple[int, int, int, tuple[float, float], float]] = []  # to act
         self._seq = 0
@@ -164,6 +182,13 @@ class WorldCore:
         act = max(cmd.stamp_ns + self.actuation_ns, recv_ns)
         heapq.heappush(self._pending, (act, self._seq, i, cmd.u, cmd.damping))
         self._seq += 1
+        pred = self._predicted[i]
+        if pred is not None and pred[0] <= recv_ns and recv_ns < pred[1]:
+            # the odometry sent ahead for robot i's tick did not know this command (or the
+            # new deadline): send it again, from now, with what the world now holds
+            self._predicted[i] = None
+            self.odom_corrections += 1
+            self._sample_robot(recv_ns, i, pred[2])
 
     # -- time
     def advance(self, now_ns: int, out: WorldOutput | None = None) -> WorldOutput:
@@ -181,8 +206,8 @@ class WorldCore:
             self._switch(at, out)
             if final:
                 break
-        while self._odom_out and self._odom_out[0].stamp_ns + self.odom_latency_ns <= now_ns:
-            out.odometry.append(self._odom_out.popleft())
+        while self._odom_out and self._odom_out[0][0] + self.odom_latency_ns <= now_ns:
+            out.odometry.append(self._odom_out.popleft()[1])
         return out
 
     def _next_switch(self) -> int | None:
@@ -231,40 +256,91 @@ class WorldCore:
     def _sample_due(self, at_ns: int) -> None:
         """Sample every robot whose per-tick odometry is due at ``at_ns`` (each sample
         instant is a switch instant of :meth:`advance`: none is ever skipped)."""
-        period, lead = self.tick_period_ns, self.odom_lead_ns
+        period = self.tick_period_ns
         for i, due in enumerate(self._odom_at):
             if due <= at_ns:
                 k = self._tick_k[i]
                 self._sample_robot(at_ns, i, k)
                 self._tick_k[i] = k + 1
-                self._odom_at[i] = self._tick_ns[i] + (k + 1) * period - lead
+                self._odom_at[i] = self._odom_instant(self._tick_ns[i] + (k + 1) * period)
         self._odom_next = min(self._odom_at)
 
+    def _odom_instant(self, tick_ns: int) -> int:
+        """When the odometry for a tick at ``tick_ns`` is computed and sent [ns]."""
+        at = tick_ns - self.odom_lead_ns
+        if self.odom_group_ns:
+            at -= (at - self.t0_ns) % self.odom_group_ns
+        return max(at, self.t0_ns)
+
     def _sample_robot(self, at_ns: int, i: int, tick: int) -> None:
+        """Robot ``i``'s odometry for its tick ``tick``: its state at the tick, computed at
+        ``at_ns`` (the lead before it) by integrating exactly under the inputs the world
+        already holds for it (:meth:`_predict`). A command of robot ``i`` that arrives
+        between the two and acts by the tick makes it wrong: :meth:`_arrive` then sends a
+        corrected one (``odom_corrections``)."""
         self.samples += 1
-        z, x = self.z[i], self.x[i]
-        self._odom_out.append(
-            OdomMsg(
-                at_ns,
-                tick,
-                (float(z[0]), float(z[1])),
-                (float(x[0]), float(x[1])),
-                None if self.theta is None else (float(self.theta[i]),),
-                i,
-            )
+        tick_ns = self._tick_ns[i] + tick * self.tick_period_ns
+        stamp = max(tick_ns, at_ns)
+        z, x, th = self._predict(i, at_ns, stamp)
+        self._predicted[i] = (at_ns, stamp, tick)
+        msg = OdomMsg(
+            stamp,
+            tick,
+            (float(z[0]), float(z[1])),
+            (float(x[0]), float(x[1])),
+            None if th is None else (th,),
+            i,
         )
+        self._odom_out.append((at_ns, msg))
+
+    def _predict(self, i: int, at_ns: int, until_ns: int) -> tuple[Arr, Arr, float | None]:
+        """Robot ``i``'s state at ``until_ns`` from its state at ``at_ns`` (= now), under its
+        held input, the commands pending for it (each from the instant it acts) and its
+        staleness deadline, as :meth:`advance` will integrate them (exact)."""
+        z, x = self.z[i : i + 1], self.x[i : i + 1]
+        th = None if self.theta is None else self.theta[i : i + 1]
+        if until_ns <= at_ns:
+            return z[0], x[0], None if th is None else float(th[0])
+        u, extra, stale = self.u[i : i + 1].copy(), float(self.extra[i]), self.stale[i]
+        deadline = self._deadline[i]
+        acts = sorted((a, seq, uu, d) for a, seq, j, uu, d in self._pending if j == i)
+        t = at_ns
+        for when, _, uu, d in [*acts, (until_ns, -1, None, 0.0)]:
+            cut = min(when, until_ns)
+            if not stale and deadline <= cut:  # goes stale first: zero input from then on
+                z, x, th = self._piece(z, x, th, u, extra, (deadline - t) * 1e-9)
+                t, stale, u, extra = deadline, True, np.zeros((1, 2)), 0.0
+            z, x, th = self._piece(z, x, th, u, extra, (cut - t) * 1e-9)
+            t = cut
+            if when > until_ns or uu is None:
+                break
+            if not stale:
+                u, extra = np.array([uu], dtype=np.float64), d
+        return z[0], x[0], None if th is None else float(th[0])
+
+    def _piece(
+        self, z: Arr, x: Arr, th: Arr | None, u: Arr, extra: float, dt: float
+    ) -> tuple[Arr, Arr, Arr | None]:
+        """One robot (arrays of one row) over ``dt`` [s] with ``u`` held."""
+        if dt <= 0:
+            return z, x, th
+        if th is not None:
+            v, omega = u[:, 0], u[:, 1]
+            z, th = unicycle.step(z, th, v, omega, dt)
+            return z, unicycle.velocity(th, v), th
+        z, x = step(z, x, u, float(self.damping) + extra, dt)
+        return z, x, th
 
     def _sample(self, at_ns: int) -> None:
         self.samples += 1
-        self._odom_out.append(
-            OdomMsg(
-                at_ns,
-                self.samples,
-                tuple(self.z.ravel().tolist()),
-                tuple(self.x.ravel().tolist()),
-                None if self.theta is None else tuple(self.theta.tolist()),
-            )
+        msg = OdomMsg(
+            at_ns,
+            self.samples,
+            tuple(self.z.ravel().tolist()),
+            tuple(self.x.ravel().tolist()),
+            None if self.theta is None else tuple(self.theta.tolist()),
         )
+        self._odom_out.append((at_ns, msg))
 
     def _switch(self, at_ns: int, out: WorldOutput) -> None:
         # arrivals first: a command arriving exactly at the timeout is in time

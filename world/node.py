@@ -19,7 +19,7 @@ from typing import Any, Protocol
 from delayfleet import channels
 from delayfleet.fidelity import FidelityMonitor
 from delayfleet.keys import Keys
-from delayfleet.netem.core import BATCH_LEAD_NS, TickBatches
+from delayfleet.netem.core import BATCH_GROUP_NS, BATCH_LEAD_NS, TickBatches
 from delayfleet.netem.links import LinkTally, build_links
 from delayfleet.plausibility import Plausibility
 from delayfleet.records import (
@@ -78,8 +78,8 @@ class WorldNode:
     sink: the recorder, or None (nothing is recorded; the link tally is still kept).
     clock: the receiver's clock for the stamp window of the plausibility checks (the
         fleet's ``time.time_ns``; None: stamps are not checked).
-    min_odom_lead_ns: the driver's floor under ``world.odom_lead_s`` [ns]
-        (:class:`~delayfleet.world.core.WorldCore`).
+    min_odom_lead_ns, odom_group_ns: the driver's floor under ``world.odom_lead_s`` and
+        grouping of the odometry sends [ns] (:class:`~delayfleet.world.core.WorldCore`).
     fidelity: judge whether the fleet is still the configured one
         (:class:`~delayfleet.fidelity.FidelityMonitor`, :meth:`check_fidelity`); the
         fleet's world does, the simulator (exact by construction) does not.
@@ -95,6 +95,7 @@ class WorldNode:
         clock: Callable[[], int] | None = None,
         *,
         min_odom_lead_ns: int = 0,
+        odom_group_ns: int = 0,
         fidelity: bool = False,
     ) -> None:
         n = scenario.robots
@@ -112,12 +113,13 @@ class WorldNode:
             }
         )
         self.batches = (
-            TickBatches.for_scenario(scenario, BATCH_LEAD_NS, t0_ns)
+            TickBatches.for_scenario(scenario, BATCH_LEAD_NS, t0_ns, BATCH_GROUP_NS)
             if scenario.netem.delivery == "tick"
             else None
         )
         self.min_odom_lead_ns = min_odom_lead_ns
-        self.core = WorldCore(scenario, t0_ns, min_odom_lead_ns=min_odom_lead_ns)
+        self.odom_group_ns = odom_group_ns
+        self.core = self._core(t0_ns)
         self.t0_ns = t0_ns
         self.sink = sink
         self.tally = LinkTally(build_links(scenario))
@@ -196,10 +198,18 @@ class WorldNode:
 
     def begin(self, t0_ns: int) -> None:
         """Start the world at ``t0_ns`` (the fleet learns t0 after its node is declared)."""
-        self.core = WorldCore(self.scenario, t0_ns, min_odom_lead_ns=self.min_odom_lead_ns)
+        self.core = self._core(t0_ns)
         self.t0_ns = t0_ns
         if self.batches is not None:
             self.batches = replace(self.batches, t0_ns=t0_ns)
+
+    def _core(self, t0_ns: int) -> WorldCore:
+        return WorldCore(
+            self.scenario,
+            t0_ns,
+            min_odom_lead_ns=self.min_odom_lead_ns,
+            odom_group_ns=self.odom_group_ns,
+        )
 
     # -- the step
     def step(self, now_ns: int) -> WorldOutput:

@@ -36,10 +36,16 @@ SETTLE_S = 0.4  # after the end: wait this long for the last diagnostics and cou
 PROGRESS_EVERY_NS = 250_000_000
 STALL_NS = 100_000_000  # a step this long after the previous one is recorded as a stall
 LIVE_EVERY_NS = 50_000_000  # live batches when there is no scene (world.scene_hz = 0)
-# per-tick odometry is sampled at least this long before the tick it is for [ns]: the
-# world steps every millisecond (a sample instant is published at the first step after
-# it) and one Zenoh hop through the router takes 0.3 to 1 ms on one host (docs/facts.md)
-ODOM_LEAD_NS = 2_000_000
+# per-tick odometry is computed at least this long before the tick it is for [ns], so that
+# it crosses Zenoh in time: the world steps every millisecond (an instant is served at the
+# first step after it), one hop through the router takes 0.3 to 1 ms on one host, and on
+# two busy cores the world itself wakes late (with 2 ms, 6 % of a 6-robot ring's ticks had
+# no odometry for themselves and used the previous tick's). Being the state at the tick
+# (exact under the inputs the world holds), a longer lead costs no freshness.
+ODOM_LEAD_NS = 5_000_000
+# ... and computed on a 5 ms grid, so that it leaves in bursts: a put after a pause costs
+# ~200 us of CPU (it wakes Zenoh's sender thread), each further put of a burst ~10 us
+SEND_GROUP_NS = 5_000_000
 
 
 def world_main(
@@ -96,6 +102,7 @@ def _recorded(
         sink,
         clock=role.clock,
         min_odom_lead_ns=ODOM_LEAD_NS,
+        odom_group_ns=SEND_GROUP_NS,
         fidelity=True,
     )
     node.spread_scene = True  # one scene message per step: no step waits for a frame
@@ -125,6 +132,7 @@ def _recorded(
             "steps": node.steps,
             "late_steps": node.late_steps,
             "faults": node.core.faults,
+            "odom_corrections": node.core.odom_corrections,
             # what the Foxglove scene cost the world (wall-clock time in its loop)
             "scene_frames": node.scene_frames,
             "scene_messages": node.scene_messages,

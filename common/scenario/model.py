@@ -530,8 +530,7 @@ class WorldConfig:
         zero_ok=True,
         unit="Hz",
         doc="odometry rate: every robot's state on one message at this rate; 0: each robot's "
-        "own odometry once per tick of that robot, sampled `odom_lead_s` before it; "
-        "<= world.rate_hz",
+        "own state at each of its ticks, sent `odom_lead_s` before it; <= world.rate_hz",
     )
     odom_latency_s: float = key(
         0.0,
@@ -545,9 +544,10 @@ class WorldConfig:
         lo=0.0,
         hi=1.0,
         unit="s",
-        doc="with odom_rate_hz = 0: each robot's odometry is sampled this long before each "
-        "of its ticks (the fleet's world at least 2 ms before, the time to cross Zenoh; "
-        "the simulator exactly at the tick unless set); below the control period",
+        doc="with odom_rate_hz = 0: each robot's odometry, its state at each of its ticks, is "
+        "computed this long before the tick (exactly, under the inputs the world holds; sent "
+        "again if a command comes in between) and sent then (the fleet's world at least 5 "
+        "ms before, to cross Zenoh in time); below the control period",
     )
     scene_hz: float = key(
         25.0,
@@ -718,7 +718,7 @@ class NetemConfig:
     delivery: Delivery = key(
         "tick",
         doc="how the fleet's relay hands states to a robot: tick, one message per tick of "
-        "the receiver, sent 2 ms before it, with every state whose emulated delivery falls "
+        "the receiver, sent 5 ms before it, with every state whose emulated delivery falls "
         "by that tick; message, each state on its own at its instant on link/<from>/<to>. "
         "The controller sees the same either way; the simulator delivers each at its instant",
     )

@@ -22,7 +22,7 @@ from delayfleet.analysis.report import (
     report_json,
     scenario_of,
 )
-from delayfleet.netem.core import BATCH_LEAD_NS
+from delayfleet.netem.core import BATCH_GROUP_NS, BATCH_LEAD_NS
 from delayfleet.world.recorder import Recorder
 
 from .conftest import T0_NS, TRIANGLE, diag_msg, run_info, to_bytes, write_triangle
@@ -497,8 +497,11 @@ def test_the_relay_error_of_tick_batches_is_measured_against_the_batch_instant()
     batched = replace(sc, netem=replace(sc.netem, delivery="tick"))
     log.info["scenario"]["netem"]["delivery"] = "tick"
     # robot 1 ticks at t0 + 33.33 ms + k 100 ms: scheduled at sent + 10 ms, each batch was
-    # due at its tick - 2 ms, released at sent + 10.5 ms: 20.83 ms ahead of it
-    want = 10.5 - (100 / 3 - BATCH_LEAD_NS * 1e-6)
+    # due at its tick - 5 ms down to the 5 ms grid (25 ms), released at sent + 10.5 ms
+    due_ms = 100 / 3 - BATCH_LEAD_NS * 1e-6
+    due_ms -= due_ms % (BATCH_GROUP_NS * 1e-6)
+    want = 10.5 - due_ms
+    assert want == pytest.approx(-14.5)
     assert relay_error_ms(log, batched).tolist() == pytest.approx([want] * 3)
     del log.info["scenario"]["netem"]["delivery"]
     assert relay_error_ms(log, batched).tolist() == pytest.approx([0.5] * 3)
