@@ -163,6 +163,7 @@ class AgentCore:
         self.slot = 0  # index k of the next due tick
         self.ticks = 0  # ticks that produced a command
         self.missed = 0  # slots skipped because a tick came a whole period late
+        self.blind_ticks = 0  # ticks before any odometry had arrived (no command, no diag)
         self.deliveries: list[tuple[int, float]] = []  # (from, delay_ms) since the last tick
         # inbox states that arrived ahead of their delivery instant: (instant, seq, state)
         self._held: list[tuple[int, int, StateMsg]] = []
@@ -265,7 +266,8 @@ class AgentCore:
             late -= skipped * self.period_ns
         self.slot += 1
         o = self.odometry
-        if o is None:
+        if o is None:  # nothing to act on yet (e.g. the world started late): say so
+            self.blind_ticks += 1
             return None
         age_ns = max(0, now - o.stamp_ns)
         z, x, horizon_ns = o.z, o.x, 0

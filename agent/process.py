@@ -64,6 +64,7 @@ def _publish_stats(role: Role, core: AgentCore) -> None:
         {
             "ticks": core.ticks,
             "missed_ticks": core.missed,
+            "blind_ticks": core.blind_ticks,
             "numerical_failures": core.numerical_failures,
             "inbox_on_time": core.inbox_on_time,
             "inbox_late": core.inbox_late,

@@ -7,11 +7,12 @@ Python session in router mode: no zenohd). Multicast scouting is off everywhere 
 router listens on loopback unless told otherwise, so a run never reaches another host by
 accident.
 
-How ZenohBus receives (docs/facts.md has the measurements): a Python callback per sample
-costs a GIL hand-off (~90 us), so subscriptions are Zenoh FIFO or keep-newest channels
-drained by the role's own loop, with the drain time as the receive time; only where the
-arrival time itself is measured (neighbour states at an agent) a tiny callback stamps
-and stores each sample. Decoding happens at drain time, in the role's thread; a message
+How ZenohBus receives (docs/facts.md has the measurements): every message received
+costs a process 30 to 100 us of CPU, mostly Zenoh's thread waking up, and a Python
+callback adds a GIL hand-off on top; so subscriptions are Zenoh FIFO or keep-newest
+channels drained by the role's own loop, with the drain time as the receive time; only
+where asked (``stamp_on_arrival``) a tiny callback stamps and stores each sample (no
+fleet role does by default). Decoding happens at drain time, in the role's thread; a message
 that fails is dropped and counted under the subscription's topic pattern.
 """
 

@@ -73,6 +73,7 @@ def test_agent_without_odometry_sends_nothing_but_keeps_its_schedule() -> None:
     assert core.state(T0) is None
     assert core.decide(T0) is None
     assert core.ticks == 0 and core.next_due_ns == T0 + sc.control.period_ns
+    assert core.blind_ticks == 1 and core.missed == 0  # counted, and not as missed
 
 
 def test_agent_command_is_stamped_with_the_tick_and_its_state_with_the_odometry() -> None:

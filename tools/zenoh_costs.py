@@ -125,9 +125,10 @@ def main() -> None:
             tx = _child("publish", endpoint, rate, 1, size, SECONDS + 2)
             got = json.loads(rx.communicate()[0])
             tx.communicate()
-            per = 1e6 * got["cpu_s"] / max(1, got["received"])
+            # per message published during the window (a ring keeps only the newest)
+            per = 1e6 * got["cpu_s"] / (rate * SECONDS)
             print(
-                f"  {rate:5d}/s of {size:4d} B, {kind:8s}: {per:6.1f} us ({got['received']} received)"
+                f"  {rate:5d}/s of {size:4d} B, {kind:8s}: {per:6.1f} us ({got['received']} drained)"
             )
     print("put [us of CPU per message, publisher process, 50 wakes/s]")
     sink = router.declare_subscriber("costs/**", zenoh.handlers.RingChannel(1))

@@ -358,12 +358,16 @@ def test_two_runs_at_once_do_not_interfere(tmp_path: Path, no_orphans: list[str]
             # is duration * rate up to the slots at the ends (no odometry yet at the first
             # slot, the last diagnostics arriving after the world's settle time) however
             # loaded the machine; the ticks alone are never more than the slots
+            # (blind: ticks before the first odometry, e.g. when the world's first step came
+            # late on a loaded machine: they send nothing, the agent counts them)
             slots = 5 * rate
+            blind = int(log.stats[f"agent/{i}"].get("blind_ticks", 0))
             assert len(dg) <= slots + 1, (i, len(dg))
-            assert slots - 3 <= len(dg) + int(dg.missed_ticks[-1]) <= slots + 1, (
+            assert slots - 3 <= len(dg) + int(dg.missed_ticks[-1]) + blind <= slots + 1, (
                 i,
                 len(dg),
                 int(dg.missed_ticks[-1]),
+                blind,
             )
         invalid = sum(sum(c.get("invalid", {}).values()) for c in log.stats.values())
         assert invalid == 0
