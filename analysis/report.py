@@ -488,7 +488,9 @@ def relay_error_ms(log: LogData, sc: Scenario) -> M.F64:
     netem = log.scenario.get("netem")
     if not isinstance(netem, dict) or "delivery" not in netem:
         mode = "per message"  # a log from before tick batches: every release on its own
-    due = release_targets_ns(sc, mode, t0, ev.dst[ok].astype(np.int64), ev.scheduled_ns[ok])
+    due = release_targets_ns(
+        sc, mode, t0, ev.dst[ok].astype(np.int64), ev.scheduled_ns[ok], ev.sent_ns[ok]
+    )
     return np.asarray((ev.released_ns[ok] - due) * 1e-6, dtype=np.float64)
 
 

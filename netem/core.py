@@ -129,7 +129,9 @@ class RelayCore(Generic[P]):
             if s is None:
                 self.events.append((src, dst, fate.seq, sent_ns, None, None))
             else:
-                due = s if batches is None else batches.release_ns(dst, s)
+                # a state that reaches the relay after its batch left goes at once: its
+                # due instant is then its sending (the relay cannot release it earlier)
+                due = s if batches is None else max(batches.release_ns(dst, s), sent_ns)
                 self._line.push(due, (src, dst, fate.seq, sent_ns, s, payload))
 
     def due(self, now_ns: int, *, on_time: bool = False) -> list[Release[P]]:
@@ -175,10 +177,12 @@ def release_targets_ns(
     t0_ns: int,
     dst: NDArray[np.int64],
     scheduled_ns: NDArray[np.float64],
+    sent_ns: NDArray[np.float64],
 ) -> NDArray[np.float64]:
     """When the relay meant to release each message (M,) [ns]: its scheduled instant, or in a
     fleet run (``mode`` "run") with ``netem.delivery = "tick"`` its inbox batch's instant
-    (:class:`TickBatches` with :data:`BATCH_LEAD_NS` and :data:`BATCH_GROUP_NS`). Released - this is the relay's error."""
+    (:class:`TickBatches` with :data:`BATCH_LEAD_NS` and :data:`BATCH_GROUP_NS`), or its
+    sender stamp if that is later (a state sent after its batch left goes at once). Released - this is the relay's error."""
     if mode != "run" or scenario.netem.delivery != "tick":
         return scheduled_ns
     period = scenario.control.period_ns
@@ -187,4 +191,4 @@ def release_targets_ns(
     k = np.maximum(0.0, np.ceil((scheduled_ns - first) / period))
     at = first + k * period - BATCH_LEAD_NS
     at -= np.mod(at - t0_ns, BATCH_GROUP_NS)
-    return np.asarray(at, dtype=np.float64)
+    return np.asarray(np.maximum(at, sent_ns), dtype=np.float64)

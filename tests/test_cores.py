@@ -924,16 +924,20 @@ def test_release_targets_follow_the_batches_only_for_a_fleet_run_with_tick_deliv
     sc = tri()
     dst = np.array([1, 1, 0])
     sched = np.array([T0 + MS, T0 + 6_666_666, T0 + 20 * MS + 1], dtype=np.float64)
-    got = release_targets_ns(sc, "run", T0, dst, sched)
+    sent = np.full(3, float(T0 - MS))
+    got = release_targets_ns(sc, "run", T0, dst, sched, sent)
     # tick - 5 ms, down to the 5 ms grid: robot 1's 6.67 ms tick -> t0, robot 0's 40 -> 35
     assert got.tolist() == [T0, T0, T0 + 35 * MS]
     one_by_one = TickBatches.for_scenario(sc, BATCH_LEAD_NS, T0, BATCH_GROUP_NS)
     assert got.tolist() == [
         one_by_one.release_ns(int(j), int(t)) for j, t in zip(dst, sched, strict=True)
     ]
-    assert release_targets_ns(sc, "sim", T0, dst, sched) is sched
+    assert release_targets_ns(sc, "sim", T0, dst, sched, sent) is sched
+    # sent after its batch left: due at its sending
+    late = release_targets_ns(sc, "run", T0, dst[:1], sched[:1], np.array([T0 + 2e6]))
+    assert late.tolist() == [T0 + 2 * MS]
     per_message = tri(netem={"delivery": "message"})
-    assert release_targets_ns(per_message, "run", T0, dst, sched) is sched
+    assert release_targets_ns(per_message, "run", T0, dst, sched, sent) is sched
 
 
 def test_an_inbox_state_counts_as_delivered_at_its_instant_when_drained_at_its_tick() -> None:
@@ -965,3 +969,11 @@ def test_an_inbox_state_counts_as_delivered_at_its_instant_when_drained_at_its_t
     assert src == 2 and delay == pytest.approx((nxt + 2 - (T0 + 3 * MS)) * 1e-6)
     assert (core.inbox_on_time, core.inbox_late) == (2, 1)  # counted for the benchmark
     assert not core.on_neighbour(StateMsg(1, 0, T0, (0.0, 0.0), (0.0, 0.0)), tick, tick)
+
+
+def test_a_state_sent_after_its_batch_left_is_due_at_its_sending() -> None:
+    core: RelayCore[str] = RelayCore({(0, 2): link(0.0, src=0, dst=2)}, batches())
+    core.begin(T0)
+    core.offer(0, T0 + 11 * MS, "late")  # for robot 2's 12 ms tick, whose batch left at 10
+    (rel,) = core.due(T0 + 11 * MS)
+    assert (rel.scheduled_ns, rel.due_ns) == (T0 + 11 * MS, T0 + 11 * MS)

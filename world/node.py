@@ -353,9 +353,9 @@ class WorldNode:
             self.tally.on_sent((src, dst), sched is None)
         mon, batches = self.fidelity, self.batches
         if mon is not None:
-            for _src, dst, _seq, _sent, sched, rel in rows:
+            for _src, dst, _seq, sent, sched, rel in rows:
                 if sched is not None and rel is not None:
-                    due = sched if batches is None else batches.release_ns(dst, sched)
+                    due = sched if batches is None else max(batches.release_ns(dst, sched), sent)
                     mon.release((rel - due) * 1e-6)
         if rows and self.sink is not None:
             rec = LinkEventsRecord(
