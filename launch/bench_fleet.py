@@ -84,6 +84,18 @@ class _ProcSample:
     nice: int  # the process's niceness as sampled (agents: the launcher's + agent_nice)
 
 
+def _cpu_times() -> tuple[int, int]:
+    """(steal, total) jiffies of the whole machine (/proc/stat): the share a hypervisor
+    took from this VM during a run is part of what a run measured."""
+    try:
+        with open("/proc/stat") as f:
+            fields = [int(v) for v in f.readline().split()[1:]]
+    except (OSError, ValueError):
+        return 0, 0
+    steal = fields[7] if len(fields) > 7 else 0
+    return steal, sum(fields[:8])
+
+
 def _role(cmd: list[str]) -> str:
     for name in ("agent", "world", "netem"):
         if name in cmd:
@@ -159,6 +171,7 @@ def measure(sc: Scenario, workdir: Path, agent_nice: int = 0, live: bool = False
     thread.start()
     out = workdir / f"{sc.run.name}-{run_id}.mcap"
     cpu0, wall0 = os.times(), time.monotonic()
+    steal0 = _cpu_times()
     servers: list[Any] = []  # the live server, when there is one: it says what it served
     try:
         res = run_fleet(
@@ -176,6 +189,9 @@ def measure(sc: Scenario, workdir: Path, agent_nice: int = 0, live: bool = False
         sampler._stop.set()
         thread.join()
     cpu1, wall1 = os.times(), time.monotonic()
+    steal1 = _cpu_times()
+    total = steal1[1] - steal0[1]
+    steal_pct = 100 * (steal1[0] - steal0[0]) / total if total > 0 else None
     # this process hosts the router (and the supervisor loop, and the sampler)
     launcher_pct = 100 * ((cpu1.user - cpu0.user) + (cpu1.system - cpu0.system)) / (wall1 - wall0)
     log = read_log(out)
@@ -214,6 +230,8 @@ def measure(sc: Scenario, workdir: Path, agent_nice: int = 0, live: bool = False
         "rate_hz": sc.control.rate_hz,
         "links": len(sc.netem.links),
         "queued_at_end": queued,
+        # of this machine's CPU time during the run, the share its hypervisor took
+        "cpu_stolen_pct": steal_pct,
         # tick batches: states that reached their robot after the tick that should use them
         "inbox_late_pct": 100 * late_in / (on_time + late_in) if on_time + late_in else None,
         "failures": len(res.failures),
@@ -296,6 +314,7 @@ SUMMARY_FIGURES: tuple[tuple[str, tuple[str, ...], str], ...] = (
     ("filter p99", ("solve_time_us", "p99"), "us"),
     ("inbox late", ("inbox_late_pct",), "%"),
     ("queued at end", ("queued_at_end",), ""),
+    ("CPU stolen", ("cpu_stolen_pct",), "%"),
 )
 
 
@@ -349,7 +368,7 @@ def format_fleet_row(r: dict[str, Any]) -> str:
     """One result as a block of text lines."""
     cpu = r["cpu"]
     parts = [
-        f"{r['name']} (round {r.get('round', 1)}): {r['robots']} robots at {_f(r.get('rate_hz'), 0)} Hz, {r['links']} links, {r['ticks']} ticks, {r['failures']} failed children; {r['stop']}; {r.get('queued_at_end', '-')} messages still queued at the relay at the end",
+        f"{r['name']} (round {r.get('round', 1)}): {r['robots']} robots at {_f(r.get('rate_hz'), 0)} Hz, {r['links']} links, {r['ticks']} ticks, {r['failures']} failed children; {r['stop']}; {r.get('queued_at_end', '-')} messages still queued at the relay at the end; CPU stolen by the hypervisor {_f(r.get('cpu_stolen_pct'), 1)} %",
         f"  tick lateness p50/p99 {_f(r['tick_late_ms']['p50'])}/{_f(r['tick_late_ms']['p99'])} ms, "
         f"ticks > 5 ms late {_f(r['late_over_5ms_pct'], 1)} %, missed {r['missed_ticks']} ({_f(r['missed_pct'], 2)} %)",
         f"  filter solve p50/p99 {_f(r['solve_time_us']['p50'], 0)}/{_f(r['solve_time_us']['p99'], 0)} us",
