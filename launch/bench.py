@@ -1,6 +1,7 @@
-"""``delayfleet bench sim``: how fast the simulator and the passivity filters are, here.
+"""``delayfleet bench sim``: how fast the simulator and the passivity filters are, here;
+``delayfleet bench analyze``: what the analysis of a large log costs.
 
-Two measurements, each taken in one run on this machine (a timing figure is a ratio or a
+Two measurements of ``bench sim``, each taken in one run on this machine (a timing figure is a ratio or a
 distribution from one run, never an absolute promise: the machine may be shared):
 
 - simulator speed: simulated seconds per wall-clock second for one scenario (default: the
@@ -10,14 +11,25 @@ distribution from one run, never an absolute promise: the machine may be shared)
   inputs, solved by every filter in turn (problem by problem, so machine noise hits every
   filter alike): p50 / p90 / p99 / max in microseconds of the filter's own
   ``solve_time_ns`` (what the diagnostics log), and the PIQP / closed-form ratio.
+
+``bench analyze`` simulates a ring of robots (the scenario of ``bench fleet``) into a log
+in a temporary folder (or takes a log), then runs ``delayfleet analyze LOG --json`` in a
+child process and reports its wall time, CPU time and peak resident memory.
 """
 
 from __future__ import annotations
 
+import json
 import math
+import os
 import statistics
+import subprocess
+import sys
+import tempfile
+import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
@@ -26,17 +38,23 @@ from delayfleet.agent.filters import passivity_qp, solve_passivity
 from delayfleet.agent.qp import PiqpSolver
 from delayfleet.launch.sim import simulate
 from delayfleet.scenario import Scenario, load_scenario
+from delayfleet.world.recorder import Recorder
 
 __all__ = [
     "SIM_VARIANTS",
     "SOLVERS",
+    "AnalyzeCost",
     "BenchReport",
     "FilterProblem",
     "SimSpeed",
     "SolveTimes",
+    "analyze_cost",
+    "bench_analyze",
     "bench_filters",
     "bench_sim",
     "bench_sim_speed",
+    "build_ring_log",
+    "format_analyze_cost",
     "format_bench",
     "random_problems",
 ]
@@ -341,3 +359,108 @@ def format_bench(report: BenchReport) -> str:
             f"{report.ratio(m, 99):.1f}x at p99"
         )
     return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- bench analyze
+
+
+@dataclass(frozen=True)
+class AnalyzeCost:
+    """What ``delayfleet analyze LOG --json`` cost, run once in a child process.
+
+    Attributes
+    ----------
+    log: the log analysed; log_bytes: its size [bytes].
+    robots, duration_s: the report's ``run.robots`` and ``run.duration_s`` [s].
+    build_wall_s: wall time of the simulation that wrote the log [s], None when given.
+    wall_s: wall time of the child, from its start to its exit [s] (interpreter start and
+        imports included: what a user waits for).
+    cpu_s: the child's CPU time, user + system [s] (less sensitive to a shared machine).
+    peak_rss_mb: the child's peak resident memory (``ru_maxrss``) [MiB].
+    """
+
+    log: str
+    log_bytes: int
+    robots: int
+    duration_s: float
+    build_wall_s: float | None
+    wall_s: float
+    cpu_s: float
+    peak_rss_mb: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def build_ring_log(robots: int, duration_s: float, path: Path) -> float:
+    """Simulate ``ring_scenario(robots, duration_s)`` of ``bench fleet`` into the MCAP log
+    ``path`` (the recorder's defaults, as ``delayfleet run`` writes); returns the wall time
+    [s]. The simulator runs the fleet's own world node, so the log has a fleet's channels at
+    a fleet's rates (truth at ``world.record_hz``, every command, diagnostics record and
+    relay batch), without the ticks a loaded machine misses."""
+    from delayfleet.launch.bench_fleet import ring_scenario
+
+    t0 = time.perf_counter()
+    with Recorder(path) as rec:
+        simulate(ring_scenario(robots, duration_s), rec)
+    return time.perf_counter() - t0
+
+
+def analyze_cost(log: Path, build_wall_s: float | None = None) -> AnalyzeCost:
+    """Run ``delayfleet analyze LOG --json`` in a child process; its figures.
+
+    Raises
+    ------
+    RuntimeError: the analysis failed (its stderr is in the message).
+    """
+    cmd = [sys.executable, "-m", "delayfleet.launch", "analyze", str(log), "--json"]
+    with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
+        t0 = time.perf_counter()
+        child = subprocess.Popen(cmd, stdout=out, stderr=err, stdin=subprocess.DEVNULL)
+        _, status, usage = os.wait4(child.pid, 0)  # the child's own rusage, not the sum
+        wall_s = time.perf_counter() - t0
+        child.returncode = os.waitstatus_to_exitcode(status)
+        if child.returncode != 0:
+            err.seek(0)
+            raise RuntimeError(f"{' '.join(cmd)} failed: {err.read().decode(errors='replace')}")
+        out.seek(0)
+        report = json.loads(out.read())
+    return AnalyzeCost(
+        log=str(log),
+        log_bytes=log.stat().st_size,
+        robots=int(report["run"]["robots"]),
+        duration_s=float(report["run"]["duration_s"]),
+        build_wall_s=build_wall_s,
+        wall_s=wall_s,
+        cpu_s=usage.ru_utime + usage.ru_stime,
+        peak_rss_mb=usage.ru_maxrss / 1024,  # KiB on Linux
+    )
+
+
+def bench_analyze(
+    robots: int = 6, duration_s: float = 60.0, log: Path | None = None, keep: Path | None = None
+) -> AnalyzeCost:
+    """The cost of analysing ``log``, or of a ring log of ``robots`` over ``duration_s`` [s]
+    simulated first into a temporary folder (``keep``: into this path instead, kept)."""
+    if log is not None:
+        return analyze_cost(log)
+    if robots < 2 or duration_s <= 0:
+        raise ValueError(f"need >= 2 robots and a positive duration, got {robots}, {duration_s}")
+    if keep is not None:
+        return analyze_cost(keep, build_ring_log(robots, duration_s, keep))
+    with tempfile.TemporaryDirectory(prefix="delayfleet-bench-") as tmp:
+        path = Path(tmp) / f"ring{robots}-{duration_s:g}s.mcap"
+        return analyze_cost(path, build_ring_log(robots, duration_s, path))
+
+
+def format_analyze_cost(c: AnalyzeCost) -> str:
+    """One line per figure."""
+    built = "" if c.build_wall_s is None else f" (simulated in {c.build_wall_s:.1f} s)"
+    return "\n".join(
+        [
+            f"log: {c.log}, {c.log_bytes / 1e6:.1f} MB, {c.robots} robots, "
+            f"{c.duration_s:.1f} s{built}",
+            f"delayfleet analyze --json: {c.wall_s:.2f} s wall, {c.cpu_s:.2f} s CPU, "
+            f"peak RSS {c.peak_rss_mb:.0f} MiB",
+        ]
+    )

@@ -413,7 +413,8 @@ del _cli_sweep
 
 bench = typer.Typer(
     cls=_Group,
-    help="Measure this machine: simulator speed and filter solve times (bench sim), real fleets (bench fleet).",
+    help="Measure this machine: simulator speed and filter solve times (bench sim), real "
+    "fleets (bench fleet), the analysis of a large log (bench analyze).",
     no_args_is_help=True,
 )
 app.add_typer(bench, name="bench")
@@ -498,6 +499,52 @@ def bench_fleet_cmd(
             import json
 
             typer.echo(json.dumps(results, indent=2))
+
+
+@bench.command("analyze")
+def bench_analyze_cmd(
+    robots: Annotated[
+        int, typer.Option("--robots", "-n", min=2, help="Robots of the simulated ring.")
+    ] = 6,
+    duration: Annotated[
+        float, typer.Option("--duration", min=0.1, help="Simulated seconds of the log.")
+    ] = 60.0,
+    log: Annotated[
+        Path | None,
+        typer.Option("--log", help="Analyse this log instead of simulating one."),
+    ] = None,
+    keep: Annotated[
+        Path | None,
+        typer.Option("--keep", help="Write the simulated log here and keep it (not with --log)."),
+    ] = None,
+    force: ForceOpt = False,
+    json_: JsonOpt = False,
+) -> None:
+    """What `delayfleet analyze LOG --json` costs: wall time, CPU time and peak memory.
+
+    Simulates a ring of ROBOTS (the scenario of `bench fleet`: 6 links per robot, delays
+    U[0, 100] ms, qp2 on PIQP) for DURATION seconds into a temporary log (or --keep FILE),
+    or takes --log FILE, then runs the analysis in a child process and reports its wall
+    seconds, CPU seconds and peak resident memory. One run: figures, not thresholds.
+    """
+    from delayfleet.launch.bench import bench_analyze, format_analyze_cost
+
+    with errors_to_exit():
+        if log is not None and keep is not None:
+            raise DelayfleetError("--keep writes a simulated log: not with --log")
+        if log is not None and not log.is_file():
+            raise LogError(f"{log}: no such file")
+        if keep is not None:
+            from delayfleet.outputs import reserve_file
+
+            reserve_file(keep, force=force, what="--keep")
+        cost = bench_analyze(robots, duration, log=log, keep=keep)
+        if json_:
+            import json
+
+            typer.echo(json.dumps(cost.to_dict(), indent=2))
+        else:
+            out.print(format_analyze_cost(cost), markup=False, highlight=False)
 
 
 def main() -> None:

@@ -175,6 +175,24 @@ def test_bench_sim_text() -> None:
     assert "qp2: PIQP / closed form = " in result.stdout
 
 
+def test_bench_analyze_reports_the_cost_of_analysing_a_tiny_log(tmp_path: Path) -> None:
+    kept = tmp_path / "ring3.mcap"
+    result = _invoke(
+        "bench", "analyze", "-n", "3", "--duration", "0.5", "--keep", str(kept), "--json"
+    )
+    assert result.exit_code == 0, result.output
+    cost = json.loads(result.stdout)
+    assert cost["log"] == str(kept) and cost["log_bytes"] == kept.stat().st_size > 0
+    assert cost["robots"] == 3 and cost["duration_s"] == pytest.approx(0.5)
+    assert cost["build_wall_s"] > 0
+    assert cost["wall_s"] > 0 and cost["cpu_s"] > 0 and cost["peak_rss_mb"] > 0
+    again = _invoke("bench", "analyze", "--log", str(kept))  # an existing log, as text
+    assert again.exit_code == 0, again.output
+    assert "delayfleet analyze --json: " in again.stdout and "peak RSS" in again.stdout
+    assert _invoke("bench", "analyze", "--log", str(kept), "--keep", str(kept)).exit_code == 2
+    assert _invoke("bench", "analyze", "--log", str(tmp_path / "none.mcap")).exit_code == 2
+
+
 def test_bench_rejects_bad_counts() -> None:
     assert _invoke("bench", "sim", "--repeat", "0").exit_code == 2
     with pytest.raises(ValueError, match="problems must be >= 1"):
