@@ -1,11 +1,22 @@
 """Read a delayfleet MCAP log into numpy arrays, recovering what a killed writer left.
 
 :func:`read_log` opens a file; :func:`read_stream` takes any binary stream (tests use
-BytesIO). A finished log is read through its summary. A log whose writer was killed has
-no summary: ``make_reader(...).get_summary()`` fails or returns None, and the reader then
-streams the file with ``NonSeekingReader.iter_messages(log_time_order=False)``, keeping
-every message of every complete chunk until the truncated tail raises; the result says
-so (:attr:`LogData.recovered`, :attr:`LogData.recovery_note`).
+BytesIO). A finished log is read through its summary, chunk after chunk. A log whose
+writer was killed has no summary: ``make_reader(...).get_summary()`` fails or returns
+None, and the reader then streams the file (mcap's ``StreamReader``, the record reader
+of ``NonSeekingReader``), keeping every message of every complete chunk until the
+truncated tail raises; the result says so (:attr:`LogData.recovered`,
+:attr:`LogData.recovery_note`).
+
+The read streams: a message is decoded, and every 512 records of a topic
+(:data:`_BATCH`) are validated at once into typed columns
+(:meth:`~delayfleet.records.Record.decode_columns`, or record by record when a batch has
+a record that does not validate) and the messages are dropped; what is kept is the
+columns of the fields the analysis uses. Robot ids are checked against the fleet size
+once the ground truth has told it (a record naming an unknown robot is skipped, as
+validation against the size would skip it). Memory: the arrays of :class:`LogData`, plus
+a few MB per topic (docs/facts.md, "MCAP", says why chunks are taken apart here rather
+than by ``iter_messages``).
 
 Shapes: T truth records, N robots, K control ticks of one robot, M messages.
 Units: seconds since the run's t0 for every ``t``, metres, m/s, J/kg, milliseconds where a
@@ -15,21 +26,30 @@ Non-finite values are stored as JSON null in the log and come back as NaN.
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import io
 import math
+import struct
 from collections import defaultdict
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
-from mcap.exceptions import InvalidMagic, McapError
-from mcap.reader import NonSeekingReader, make_reader
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import EndOfFile, InvalidMagic, McapError
+from mcap.opcode import Opcode
+from mcap.reader import make_reader
+from mcap.records import Channel, Chunk, Message, Schema
+from mcap.stream_reader import StreamReader, get_chunk_data_stream
+from mcap.summary import Summary
 from numpy.typing import NDArray
 
 from delayfleet import channels, records
 from delayfleet.errors import LogError, WireError
+from delayfleet.records import Column
 
 __all__ = [
     "Deliveries",
@@ -104,9 +124,10 @@ class Diagnostics:
     v, omega: (K,) unicycles' commanded speed [m/s] and turn rate [rad/s] (NaN: absent).
     saturated: (K,) unicycles: 1 where v or omega was clipped, 0 where not, -1: absent.
     heading_error: (K,) unicycles: heading vs virtual velocity [rad] (NaN: absent/none).
-    neighbour_z: (K, N, 2) where the robot believed each robot was at the tick [m] (its
-        ``neighbour_z``: the newest state held per neighbour); NaN for itself, for robots
-        that are not its neighbours or not heard from yet, and in logs without the field.
+    belief_ids: (J,) the robots this robot ever held a state of (its ``neighbour_z`` keys).
+    belief_z: (K, J, 2) where it believed each of them was at the tick [m]; NaN where it
+        held none (see :attr:`neighbour_z`).
+    robots: N, the fleet size.
     """
 
     t: F64
@@ -129,10 +150,23 @@ class Diagnostics:
     omega: F64
     saturated: I64
     heading_error: F64
-    neighbour_z: F64 = field(default_factory=lambda: np.zeros((0, 0, 2)))
+    belief_ids: I64 = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    belief_z: F64 = field(default_factory=lambda: np.zeros((0, 0, 2)))
+    robots: int = 0
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
+
+    @property
+    def neighbour_z(self) -> F64:
+        """(K, N, 2) where the robot believed each robot was at the tick [m] (its
+        ``neighbour_z``: the newest state held per neighbour); NaN for itself, for robots
+        that are not its neighbours or not heard from yet, and in logs without the field.
+        Built on each call from :attr:`belief_z` (K x N x 2 floats: 1 GB for 48 robots over
+        10 minutes, hence not kept)."""
+        out = np.full((self.belief_z.shape[0], self.robots, 2), math.nan)
+        out[:, self.belief_ids] = self.belief_z
+        return out
 
 
 @dataclass(frozen=True)
@@ -246,18 +280,120 @@ class LogData:
 
 # --------------------------------------------------------------------------- raw messages
 
-
-@dataclass
-class _Raw:
-    """Decoded messages per topic, and how the read ended."""
-
-    by_topic: dict[str, list[dict[str, Any]]] = field(default_factory=lambda: defaultdict(list))
-    recovered: bool = False
-    note: str | None = None
+_U16 = struct.Struct("<H")
+_U64 = struct.Struct("<Q")
+_MESSAGE_HEAD = 22
+"""A message record's fields before its data: channel id (2 bytes), sequence (4), log
+time (8), publish time (8) [bytes]."""
 
 
-def _iter_raw(stream: IO[bytes], raw: _Raw) -> Iterator[tuple[str, bytes]]:
-    """(topic, data) of every message; falls back to streaming when there is no summary."""
+class _Messages:
+    """Takes chunks apart into (topic, data) of their messages: what mcap's
+    ``breakup_chunk`` reads, without a record object per message (that object is most of
+    the cost of reading a log), and what ``NonSeekingReader`` checks (every message's
+    channel, every channel's schema). ``topics``: channel id -> topic of a JSON channel,
+    or None (the Foxglove scene channels: counted, not handed on)."""
+
+    def __init__(self, summary: Summary | None = None) -> None:
+        self.topics: dict[int, str | None] = {}
+        self.schemas: set[int] = set()
+        self.count = 0  # messages taken apart (of every channel)
+        if summary is not None:
+            self.schemas.update(summary.schemas)
+            for ch in summary.channels.values():
+                self.channel(ch)
+
+    def channel(self, channel: Channel) -> McapError | None:
+        """Register a channel; the error when its schema is unknown."""
+        if channel.schema_id != 0 and channel.schema_id not in self.schemas:
+            return McapError(f"no schema record found with id {channel.schema_id}")
+        self.topics[channel.id] = channel.topic if channel.message_encoding == "json" else None
+        return None
+
+    def message(self, channel_id: int, data: bytes) -> Iterator[tuple[str, bytes]]:
+        """A message outside chunks."""
+        topic = self.topics.get(channel_id, _UNKNOWN)
+        if topic is _UNKNOWN:
+            raise McapError(f"no channel record found with id {channel_id}")
+        self.count += 1
+        if topic is not None:
+            yield topic, data
+
+    def chunk(self, chunk: Chunk) -> Iterator[tuple[str, bytes]]:
+        """The JSON messages of a chunk, in order, once the whole chunk is read. A bad
+        record raises before any of them (as ``breakup_chunk``); a message of an unknown
+        channel, or a channel of an unknown schema, after those before it."""
+        stream, size = get_chunk_data_stream(chunk)
+        data = stream.read(size)
+        out: list[tuple[str, bytes]] = []
+        topics = self.topics
+        error: McapError | None = None
+        pos = 0
+        while pos < size and error is None:
+            if pos + 9 > size:
+                raise EndOfFile()
+            opcode = data[pos]
+            body = pos + 9
+            pos = body + _U64.unpack_from(data, pos + 1)[0]
+            if pos > size:
+                raise EndOfFile()
+            if opcode == Opcode.MESSAGE:
+                if pos - body < _MESSAGE_HEAD:
+                    raise McapError(f"a message record of {pos - body} bytes")
+                cid = _U16.unpack_from(data, body)[0]
+                topic = topics.get(cid, _UNKNOWN)
+                if topic is _UNKNOWN:
+                    error = McapError(f"no channel record found with id {cid}")
+                    continue
+                self.count += 1
+                if topic is not None:
+                    out.append((topic, data[body + _MESSAGE_HEAD : pos]))
+            elif opcode == Opcode.CHANNEL:
+                error = self.channel(Channel.read(ReadDataStream(io.BytesIO(data[body:pos]))))
+            elif opcode == Opcode.SCHEMA:
+                self.schemas.add(Schema.read(ReadDataStream(io.BytesIO(data[body:pos]))).id)
+        yield from out
+        if error is not None:
+            raise error
+
+
+_UNKNOWN: Any = object()
+
+
+def _summary_messages(stream: IO[bytes], summary: Summary) -> Iterator[tuple[str, bytes]]:
+    """(topic, data) of every JSON message of a finished log, chunk after chunk in the
+    order of its chunk indexes (one chunk in memory at a time; mcap's ``iter_messages``
+    reads every chunk before the first message, docs/facts.md)."""
+    if not summary.chunk_indexes:  # messages outside chunks: as mcap's reader does
+        stream.seek(0)
+        yield from _streamed_messages(stream, _Messages())
+        return
+    messages = _Messages(summary)
+    for index in summary.chunk_indexes:
+        stream.seek(index.chunk_start_offset + 1 + 8)  # past the opcode and the length
+        yield from messages.chunk(Chunk.read(ReadDataStream(stream)))
+
+
+def _streamed_messages(stream: IO[bytes], messages: _Messages) -> Iterator[tuple[str, bytes]]:
+    """(topic, data) of every JSON message, streaming the file's records in order (as
+    ``NonSeekingReader.iter_messages(log_time_order=False)``, with its checks); a chunk's
+    messages come once the whole chunk has been read, so a cut chunk gives none."""
+    for record in StreamReader(stream, emit_chunks=True).records:
+        if isinstance(record, Chunk):
+            yield from messages.chunk(record)
+        elif isinstance(record, Message):
+            yield from messages.message(record.channel_id, record.data)
+        elif isinstance(record, Schema):
+            messages.schemas.add(record.id)
+        elif isinstance(record, Channel):
+            error = messages.channel(record)
+            if error is not None:
+                raise error
+
+
+def _iter_raw(stream: IO[bytes], raw: _Collect) -> Iterator[tuple[str, bytes]]:
+    """(topic, data) of every JSON message; falls back to streaming when there is no
+    summary."""
     summary = None
     why = "no summary section"
     try:
@@ -268,24 +404,16 @@ def _iter_raw(stream: IO[bytes], raw: _Raw) -> Iterator[tuple[str, bytes]]:
     if summary is not None:
         stream.seek(0)
         try:
-            for _schema, channel, message in make_reader(stream).iter_messages(
-                log_time_order=False
-            ):
-                if channel.message_encoding == "json":  # not the Foxglove scene channels
-                    yield channel.topic, message.data
+            yield from _summary_messages(stream, summary)
         except McapError as exc:
             raise LogError(f"corrupt MCAP data ({type(exc).__name__}: {exc})") from exc
         return
     stream.seek(0)
-    got = 0
+    messages = _Messages()
     try:
-        for _schema, channel, message in NonSeekingReader(stream).iter_messages(
-            log_time_order=False
-        ):
-            got += 1
-            if channel.message_encoding == "json":  # not the Foxglove scene channels
-                yield channel.topic, message.data
+        yield from _streamed_messages(stream, messages)
     except Exception as exc:  # the cut tail raises EndOfFile, or garbage in a partial record
+        got = messages.count
         kind = type(exc).__name__
         raw.recovered = True
         raw.note = (
@@ -303,15 +431,231 @@ def _iter_raw(stream: IO[bytes], raw: _Raw) -> Iterator[tuple[str, bytes]]:
     raw.note = f"log has no summary ({why}); read by streaming, nothing lost"
 
 
-def _decode_all(stream: IO[bytes]) -> _Raw:
-    raw = _Raw()
-    for topic, data in _iter_raw(stream, raw):
+# --------------------------------------------------------------------------- columns
+
+_BATCH = 512
+"""Records of one topic validated at once [records]: the messages held per topic while
+its batch fills (a few MB for diagnostics), and a per-batch cost spread over enough
+records."""
+
+
+def _time_keys(t: F64) -> F64:
+    """The sort key of records by their ``t`` (NaN, an absent ``t``: 0)."""
+    return np.where(np.isfinite(t), t, 0.0)
+
+
+def _offsets(lengths: I64) -> I64:
+    """(K,) where each record's entries start in a list column's values."""
+    return np.cumsum(lengths) - lengths
+
+
+def _entries(lengths: I64, rows: I64) -> I64:
+    """The entries (positions in a list column's values) of ``rows``, in their order."""
+    sel = lengths[rows]
+    return np.repeat(_offsets(lengths)[rows] - _offsets(sel), sel) + np.arange(int(sel.sum()))
+
+
+def _take(cols: dict[str, Column], rows: I64) -> dict[str, Column]:
+    """The records ``rows`` (K',) of columns, in that order."""
+    out: dict[str, Column] = {}
+    for name, c in cols.items():
+        if c.lengths is None:
+            out[name] = Column(c.values[rows])
+            continue
+        at = _entries(c.lengths, rows)
+        keys = None if c.keys is None else c.keys[at]
+        out[name] = Column(c.values[at], c.lengths[rows], keys)
+    return out
+
+
+def _concat(parts: list[Column]) -> Column:
+    def cat(arrays: list[Any]) -> Any:
+        return None if arrays[0] is None else np.concatenate(arrays)
+
+    return Column(
+        np.concatenate([p.values for p in parts]),
+        cat([p.lengths for p in parts]),
+        cat([p.keys for p in parts]),
+    )
+
+
+class _Table:
+    """The valid records of one topic as columns of the fields in ``keep``, filled batch
+    by batch as the messages stream by. Robot ids are checked against ``robots()``, the
+    fleet size: a batch waits until it is known (None: not yet)."""
+
+    def __init__(
+        self,
+        topic: str,
+        keep: tuple[str, ...],
+        raw: _Collect,
+        prepare: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
+    ) -> None:
+        self.topic = topic
+        self.cls = channels.record_for_topic(topic)
+        self.keep = ("t", *keep)
+        self.raw = raw
+        self.prepare = prepare
+        self.pending: list[dict[str, Any]] = []
+        self._parts: dict[str, list[Column]] = {name: [] for name in self.keep}
+
+    def flush(self) -> None:
+        """Validate the pending batch into columns, once the fleet size is known."""
+        robots = self.raw.robots
+        if robots is None and self.topic != channels.TRUTH:  # truth names no robot
+            return
+        batch, self.pending = self.pending, []
+        if self.prepare is not None:
+            batch = [self.prepare(m) for m in batch]
+        cols = self.cls.decode_columns(batch, robots, self.keep)
+        if cols is None:  # some record does not validate: one by one
+            recs = []
+            for m in batch:
+                try:
+                    recs.append(self.cls.validate(m, robots, partial=True))
+                except WireError:
+                    self.raw.skip(self.topic)
+            cols = self.cls.record_columns(recs, self.keep)
+        for name, parts in self._parts.items():
+            parts.append(cols[name])
+
+    def rows(self) -> dict[str, Column]:
+        """The valid records, stable by ``t``; the table is emptied."""
+        if self.pending or not self._parts["t"]:
+            self.flush()
+        cols = {name: _concat(parts) for name, parts in self._parts.items()}
+        self._parts = {name: [] for name in self.keep}
+        order = np.argsort(_time_keys(cols["t"].values), kind="stable")
+        if np.any(order != np.arange(order.size)):
+            cols = _take(cols, order)
+        return cols
+
+
+_LINK_EVENT_KEYS = ("from", "to", "seq", "sent_ns", "scheduled_ns", "released_ns", "lost")
+
+
+def _link_event_batch(m: dict[str, Any]) -> dict[str, Any]:
+    """``/netem/events`` as batches: a message of one row becomes a batch of one."""
+    if isinstance(m.get("from"), list):
+        return m
+    return {k: [m[k]] if k in _LINK_EVENT_KEYS and k in m else v for k, v in m.items()}
+
+
+_DIAG_FIELDS = (
+    *("tick", "u_hat", "u_t", "u", "sigma", "h", "energy", "constraint", "status"),
+    *("solve_time_us", "neighbours", "stale_neighbours", "tick_late_ms", "missed_ticks"),
+    *("odom_age_ms", "v", "omega", "saturated", "heading_error", "neighbour_z"),
+)
+_SMALL = (channels.RUN_INFO, channels.EVENTS, channels.STATS, channels.LINK_STATS, channels.CLOCKS)
+"""Topics of a few messages, kept whole and validated at the end."""
+
+
+class _WrongSize(Exception):
+    """The fleet size the batches were checked against was not the log's: read again."""
+
+    def __init__(self, robots: int) -> None:
+        super().__init__(robots)
+        self.robots = robots
+
+
+class _Collect:
+    """What the read keeps of the messages as they stream by: the count per topic, the
+    messages of the small topics, columns of the others; and how the read ended.
+
+    ``robots``: the fleet size robot ids are checked against: given, or that of the first
+    valid truth record in the file (the log's is that of the earliest by ``t``: when the
+    two differ, the log is read again with the right one, :class:`_WrongSize`)."""
+
+    def __init__(self, robots: int | None = None) -> None:
+        self.counts: dict[str, int] = {}
+        self.small: dict[str, list[dict[str, Any]]] = defaultdict(list)
+        self.tables: dict[str, _Table] = {}
+        self.skipped: dict[str, int] = {}
+        self.recovered = False
+        self.note: str | None = None
+        self.robots = robots
+        self._routes: dict[str, list[dict[str, Any]] | None] = {}
+
+    def skip(self, topic: str, k: int = 1) -> None:
+        if k:
+            self.skipped[topic] = self.skipped.get(topic, 0) + k
+
+    def add(self, topic: str, msg: dict[str, Any]) -> None:
+        counts = self.counts
+        counts[topic] = counts.get(topic, 0) + 1
+        if topic not in self._routes:
+            self._routes[topic] = self._route(topic)
+        pending = self._routes[topic]
+        if pending is None:
+            return
+        pending.append(msg)
+        if topic == channels.TRUTH and self.robots is None:
+            self._size_from(msg)
+        if len(pending) >= _BATCH:
+            table = self.tables.get(topic)
+            if table is not None:
+                table.flush()
+                self._routes[topic] = table.pending
+
+    def _size_from(self, msg: dict[str, Any]) -> None:
         try:
-            msg = channels.decode(data)
-        except (ValueError, UnicodeDecodeError):
-            continue  # a record we cannot decode tells us nothing; the counts say how many
-        if isinstance(msg, dict):
-            raw.by_topic[topic].append(msg)
+            self.robots = len(records.TruthRecord.validate(msg, None, partial=True).z)
+        except WireError:
+            return
+        for table in self.tables.values():  # the batches that waited for it
+            if len(table.pending) >= _BATCH:
+                table.flush()
+                self._routes[table.topic] = table.pending
+
+    def _route(self, topic: str) -> list[dict[str, Any]] | None:
+        """Where the messages of ``topic`` go: a small topic's list, a table's batch."""
+        if topic in _SMALL:
+            return self.small[topic]
+        keep: tuple[str, ...] | None = None
+        prepare = None
+        robot = channels.robot_of_topic(topic)
+        if topic == channels.TRUTH:
+            keep = ("z", "x", "energy", "energy_peak", "theta")
+        elif topic == channels.LINK_EVENTS:
+            keep = ("src", "dst", "seq", "sent_ns", "scheduled_ns", "released_ns", "lost")
+            prepare = _link_event_batch
+        elif robot is not None and topic == channels.diag_topic(robot):
+            keep = _DIAG_FIELDS
+        elif robot is not None and topic == channels.DELIVERY.format(i=robot):
+            keep = ("src", "delay_ms")
+        elif robot is not None and topic == channels.cmd_topic(robot):
+            keep = ("tick", "u", "damping", "age_ms")
+        if keep is None:
+            return None  # counted only (edge errors, unknown topics)
+        table = _Table(topic, keep, self, prepare)
+        self.tables[topic] = table
+        return table.pending
+
+
+@contextlib.contextmanager
+def _no_gc() -> Iterator[None]:
+    """The cyclic garbage collector off: decoded messages hold no cycles, and with it on,
+    collections triggered by their allocations took half of the time of a read."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
+
+
+def _decode_all(stream: IO[bytes], robots: int | None = None) -> _Collect:
+    raw = _Collect(robots)
+    decode = channels.decode
+    with _no_gc():
+        for topic, data in _iter_raw(stream, raw):
+            try:
+                msg = decode(data)
+            except (ValueError, UnicodeDecodeError):
+                continue  # a record we cannot decode tells us nothing; the counts say how many
+            if isinstance(msg, dict):
+                raw.add(topic, msg)
     return raw
 
 
@@ -324,23 +668,19 @@ def _time_key(rec: Any) -> float:
 
 
 class _Valid:
-    """The records of the log that pass their record type's validation (partial: absent
-    fields are allowed, wrongly typed ones are not); the others are skipped and counted."""
+    """The records of the small topics that pass their record type's validation (partial:
+    absent fields are allowed, wrongly typed ones are not); the others are skipped and
+    counted."""
 
-    def __init__(self, raw: _Raw) -> None:
-        self.topics = raw.by_topic
-        self.skipped: dict[str, int] = {}
+    def __init__(self, raw: _Collect) -> None:
+        self.topics = raw.small
+        self.skip = raw.skip
 
-    def skip(self, topic: str, k: int = 1) -> None:
-        self.skipped[topic] = self.skipped.get(topic, 0) + k
-
-    def of(
-        self, topic: str, robots: int | None, msgs: list[dict[str, Any]] | None = None
-    ) -> list[tuple[dict[str, Any], Any]]:
+    def of(self, topic: str, robots: int | None) -> list[tuple[dict[str, Any], Any]]:
         """(raw message, record) of every valid message of ``topic``, stable by ``t``."""
         cls = channels.record_for_topic(topic)
         out: list[tuple[dict[str, Any], Any]] = []
-        for m in self.topics.get(topic, []) if msgs is None else msgs:
+        for m in self.topics.get(topic, []):
             try:
                 out.append((m, cls.validate(m, robots, partial=True)))
             except WireError:
@@ -348,165 +688,175 @@ class _Valid:
         return sorted(out, key=lambda p: _time_key(p[1]))
 
 
-def _truth(valid: _Valid) -> Truth:
-    recs: list[records.TruthRecord] = [r for _, r in valid.of(channels.TRUTH, None)]
-    if not recs:
-        raise LogError(f"no valid {channels.TRUTH} records")
-    n = len(recs[0].z)
-    keep = []
-    for r in recs:
-        if len(r.z) == n and all(
-            len(v) in (0, n) for v in (r.x, r.energy, r.energy_peak, r.theta or ())
-        ):
-            keep.append(r)
-        else:
-            valid.skip(channels.TRUTH)
-    k = len(keep)
-    nan2 = ((math.nan, math.nan),) * n
-    t = _f64([r.t for r in keep])
-    z = _f64([r.z for r in keep], (n, 2)).reshape(k, n, 2)
-    x = _f64([r.x or nan2 for r in keep], (n, 2)).reshape(k, n, 2)
-    energy = _f64([r.energy or (math.nan,) * n for r in keep], (n,)).reshape(k, n)
-    peak = _f64([r.energy_peak or (math.nan,) * n for r in keep], (n,)).reshape(k, n)
-    theta = None
-    if keep and all(r.theta for r in keep):
-        theta = _f64([r.theta for r in keep], (n,)).reshape(k, n)
-    return Truth(t, z, x, energy, peak, theta)
-
-
-def _beliefs(recs: list[records.DiagRecord], n: int) -> F64:
-    out = np.full((len(recs), n, 2), math.nan)
-    for k, r in enumerate(recs):
-        for j, p in (r.neighbour_z or {}).items():
-            out[k, j] = p
+def _per_record(c: Column, k: int, tail: tuple[int, ...]) -> F64:
+    """(k, *tail) of a list column whose records have all or none of their entries; NaN
+    for those with none."""
+    if c.lengths is not None and np.all(c.lengths > 0):
+        return c.values.reshape(k, *tail)
+    out = np.full((k, *tail), math.nan)
+    if c.lengths is not None:
+        out[c.lengths > 0] = c.values.reshape(-1, *tail)
     return out
 
 
-def _diag(recs: list[records.DiagRecord], n: int) -> Diagnostics:
-    c = records.columns(records.DiagRecord, recs)
+def _truth(table: _Table, skip: Callable[[str, int], None]) -> Truth:
+    c = table.rows()
+    if not c["t"].values.size:
+        raise LogError(f"no valid {channels.TRUTH} records")
+    lengths = {name: col.lengths for name, col in c.items() if col.lengths is not None}
+    n = int(lengths["z"][0])
+    keep = lengths["z"] == n
+    for name in ("x", "energy", "energy_peak", "theta"):
+        keep &= (lengths[name] == 0) | (lengths[name] == n)
+    if not keep.all():
+        skip(channels.TRUTH, int(np.count_nonzero(~keep)))
+        c = _take(c, np.flatnonzero(keep))
+    k = int(c["t"].values.size)
+    theta = None
+    if k and np.all(c["theta"].lengths > 0):
+        theta = c["theta"].values.reshape(k, n)
+    return Truth(
+        c["t"].values,
+        c["z"].values.reshape(k, n, 2),
+        _per_record(c["x"], k, (n, 2)),
+        _per_record(c["energy"], k, (n,)),
+        _per_record(c["energy_peak"], k, (n,)),
+        theta,
+    )
+
+
+def _beliefs(c: Column, k: int) -> tuple[I64, F64]:
+    """The robots a robot held states of (J,), and its beliefs (k, J, 2) [m] (NaN: none)."""
+    assert c.keys is not None and c.lengths is not None
+    ids = np.unique(c.keys)
+    out = np.full((k, ids.size, 2), math.nan)
+    out[np.repeat(np.arange(k), c.lengths), np.searchsorted(ids, c.keys)] = c.values
+    return ids, out
+
+
+def _diag(c: dict[str, Column], n: int) -> Diagnostics:
+    v = {name: col.values for name, col in c.items()}
+    stale = c["stale_neighbours"].lengths
+    assert stale is not None
+    ids, beliefs = _beliefs(c["neighbour_z"], int(v["t"].size))
     return Diagnostics(
-        t=c["t"],
-        tick=c["tick"],
-        u_hat=c["u_hat"],
-        u_t=c["u_t"],
-        u=c["u"],
-        sigma=c["sigma"],
-        h=c["h"],
-        energy=c["energy"],
-        constraint=c["constraint"],
-        status=c["status"],
-        solve_time_us=c["solve_time_us"],
-        neighbours=c["neighbours"],
-        stale=np.array([len(r.stale_neighbours or ()) for r in recs], dtype=np.int64),
-        tick_late_ms=c["tick_late_ms"],
-        missed_ticks=c["missed_ticks"],
-        odom_age_ms=c["odom_age_ms"],
-        v=c["v"],
-        omega=c["omega"],
-        saturated=np.array(
-            [-1 if r.saturated is None else int(r.saturated) for r in recs], dtype=np.int64
-        ),
-        heading_error=c["heading_error"],
-        neighbour_z=_beliefs(recs, n),
+        t=v["t"],
+        tick=v["tick"],
+        u_hat=v["u_hat"],
+        u_t=v["u_t"],
+        u=v["u"],
+        sigma=v["sigma"],
+        h=v["h"],
+        energy=v["energy"],
+        constraint=v["constraint"],
+        status=v["status"],
+        solve_time_us=v["solve_time_us"],
+        neighbours=v["neighbours"],
+        stale=stale,
+        tick_late_ms=v["tick_late_ms"],
+        missed_ticks=v["missed_ticks"],
+        odom_age_ms=v["odom_age_ms"],
+        v=v["v"],
+        omega=v["omega"],
+        saturated=v["saturated"],
+        heading_error=v["heading_error"],
+        belief_ids=ids,
+        belief_z=beliefs,
+        robots=n,
     )
 
 
-def _commands(valid: _Valid, topic: str, robots: int) -> Commands:
-    recs = [r for _, r in valid.of(topic, robots)]
+def _commands(c: dict[str, Column]) -> Commands:
     return Commands(
-        _f64([_time_key(r) for r in recs]),
-        np.array([r.tick for r in recs], dtype=np.int64),
-        np.array([r.u for r in recs], dtype=np.float64).reshape(len(recs), 2),
-        _f64([r.damping for r in recs]),
-        _f64([r.age_ms for r in recs]),
+        _time_keys(c["t"].values),
+        c["tick"].values,
+        c["u"].values,
+        c["damping"].values,
+        c["age_ms"].values,
     )
 
 
-def _deliveries(valid: _Valid, topic: str, robots: int) -> Deliveries:
-    t: list[float] = []
-    src: list[int] = []
-    delay: list[float] = []
-    for _, r in valid.of(topic, robots):
-        if len(r.src) != len(r.delay_ms):
-            valid.skip(topic)
-            continue
-        t.extend([_time_key(r)] * len(r.src))
-        src.extend(r.src)
-        delay.extend(r.delay_ms)
-    return Deliveries(_f64(t), np.array(src, dtype=np.int64), _f64(delay))
+def _consistent(
+    c: dict[str, Column], names: tuple[str, ...], topic: str, skip: Callable[[str, int], None]
+) -> dict[str, Column]:
+    """The records whose lists ``names`` are all of one length; the others are skipped."""
+    lengths = [c[name].lengths for name in names]
+    same = np.ones(c["t"].values.size, dtype=bool)
+    for ln in lengths[1:]:
+        same &= ln == lengths[0]
+    if same.all():
+        return c
+    skip(topic, int(np.count_nonzero(~same)))
+    return _take(c, np.flatnonzero(same))
 
 
-_LINK_EVENT_KEYS = ("from", "to", "seq", "sent_ns", "scheduled_ns", "released_ns", "lost")
+def _deliveries(c: dict[str, Column], topic: str, skip: Callable[[str, int], None]) -> Deliveries:
+    c = _consistent(c, ("src", "delay_ms"), topic, skip)
+    lengths = c["src"].lengths
+    assert lengths is not None
+    return Deliveries(
+        np.repeat(_time_keys(c["t"].values), lengths), c["src"].values, c["delay_ms"].values
+    )
 
 
-def _link_events(valid: _Valid, robots: int) -> LinkEvents:
+def _link_events(c: dict[str, Column], skip: Callable[[str, int], None]) -> LinkEvents:
     """Rows from ``/netem/events``: batch messages (one list per field, as the world
     records them) or one message per row."""
-    topic = channels.LINK_EVENTS
-    msgs = []
-    for m in valid.topics.get(topic, []):
-        if not isinstance(m.get("from"), list):  # one row per message: a batch of one
-            m = {k: [m[k]] if k in _LINK_EVENT_KEYS and k in m else v for k, v in m.items()}
-        msgs.append(m)
-    rows: list[records.LinkEventsRecord] = []
-    for _, r in valid.of(topic, robots, msgs):
-        cols = (r.src, r.dst, r.seq, r.sent_ns, r.scheduled_ns, r.released_ns, r.lost)
-        if len({len(c) for c in cols}) == 1:
-            rows.append(r)
-        else:
-            valid.skip(topic)
-
-    def ints(attr: str) -> I64:
-        return np.array([v for r in rows for v in getattr(r, attr)], dtype=np.int64)
-
-    def stamps(attr: str) -> F64:
-        return _f64([v for r in rows for v in getattr(r, attr)])
-
+    names = ("src", "dst", "seq", "sent_ns", "scheduled_ns", "released_ns", "lost")
+    c = _consistent(c, names, channels.LINK_EVENTS, skip)
     return LinkEvents(
-        src=ints("src"),
-        dst=ints("dst"),
-        seq=ints("seq"),
-        sent_ns=stamps("sent_ns"),
-        scheduled_ns=stamps("scheduled_ns"),
-        released_ns=stamps("released_ns"),
-        lost=np.array([v for r in rows for v in r.lost], dtype=np.bool_),
+        src=c["src"].values,
+        dst=c["dst"].values,
+        seq=c["seq"].values,
+        sent_ns=c["sent_ns"].values.astype(np.float64),
+        scheduled_ns=c["scheduled_ns"].values,
+        released_ns=c["released_ns"].values,
+        lost=c["lost"].values.astype(np.bool_),
     )
 
 
-def _assemble(raw: _Raw, source: str) -> LogData:
-    topics = raw.by_topic
-    valid = _Valid(raw)
-    lost = " (the log was recovered from a killed writer; it may have been lost)"
-    extra = lost if raw.recovered else ""
-    if not topics.get(channels.RUN_INFO):
-        raise LogError(f"{source}: no {channels.RUN_INFO} message{extra}: not a delayfleet log?")
-    infos = valid.of(channels.RUN_INFO, None)
-    if not infos:
-        raise LogError(f"{source}: the {channels.RUN_INFO} message is not valid")
-    if not topics.get(channels.TRUTH):
-        raise LogError(f"{source}: no {channels.TRUTH} records{extra}")
-    try:
-        truth = _truth(valid)
-    except LogError as exc:
-        raise LogError(f"{source}: {exc}") from None
-    n = truth.robots
+def _robot_tables(
+    raw: _Collect, n: int
+) -> tuple[dict[int, Diagnostics], dict[int, Deliveries], dict[int, Commands]]:
+    """Diagnostics, deliveries and commands per robot (each table emptied as it is used)."""
     diag: dict[int, Diagnostics] = {}
     deliveries: dict[int, Deliveries] = {}
-    commands: dict[int, int] = {}
     command_series: dict[int, Commands] = {}
-    for topic in list(topics):
+    for topic, table in raw.tables.items():
         robot = channels.robot_of_topic(topic)
         if robot is None:
             continue
         if topic == channels.diag_topic(robot):
-            recs = [r for _, r in valid.of(topic, n)]
-            if recs:
-                diag[robot] = _diag(recs, n)
+            c = table.rows()
+            if c["t"].values.size:
+                diag[robot] = _diag(c, n)
         elif topic == channels.DELIVERY.format(i=robot):
-            deliveries[robot] = _deliveries(valid, topic, n)
+            deliveries[robot] = _deliveries(table.rows(), topic, raw.skip)
         elif topic == channels.cmd_topic(robot):
-            commands[robot] = len(valid.of(topic, n))
-            command_series[robot] = _commands(valid, topic, n)
+            command_series[robot] = _commands(table.rows())
+    return diag, deliveries, command_series
+
+
+def _assemble(raw: _Collect, source: str) -> LogData:
+    counts = raw.counts
+    valid = _Valid(raw)
+    lost = " (the log was recovered from a killed writer; it may have been lost)"
+    extra = lost if raw.recovered else ""
+    if not counts.get(channels.RUN_INFO):
+        raise LogError(f"{source}: no {channels.RUN_INFO} message{extra}: not a delayfleet log?")
+    infos = valid.of(channels.RUN_INFO, None)
+    if not infos:
+        raise LogError(f"{source}: the {channels.RUN_INFO} message is not valid")
+    if not counts.get(channels.TRUTH):
+        raise LogError(f"{source}: no {channels.TRUTH} records{extra}")
+    try:
+        truth = _truth(raw.tables[channels.TRUTH], raw.skip)
+    except LogError as exc:
+        raise LogError(f"{source}: {exc}") from None
+    n = truth.robots
+    if raw.robots != n:
+        raise _WrongSize(n)
+    diag, deliveries, command_series = _robot_tables(raw, n)
     stats: dict[str, dict[str, Any]] = {}
     for m, r in valid.of(channels.STATS, None):
         if isinstance(m.get("counters"), dict):
@@ -515,7 +865,9 @@ def _assemble(raw: _Raw, source: str) -> LogData:
     ls = valid.of(channels.LINK_STATS, n)
     if ls and isinstance(ls[-1][0].get("links"), list):
         link_stats = list(ls[-1][0]["links"])
-    link_events = _link_events(valid, n) if topics.get(channels.LINK_EVENTS) else None
+    link_events = None
+    if counts.get(channels.LINK_EVENTS):
+        link_events = _link_events(raw.tables[channels.LINK_EVENTS].rows(), raw.skip)
     clk = valid.of(channels.CLOCKS, n)
     clocks = (
         list(clk[-1][0]["roles"]) if clk and isinstance(clk[-1][0].get("roles"), list) else None
@@ -530,13 +882,13 @@ def _assemble(raw: _Raw, source: str) -> LogData:
         deliveries=dict(sorted(deliveries.items())),
         link_events=link_events,
         stats=stats,
-        commands=dict(sorted(commands.items())),
+        commands={r: len(c.t) for r, c in sorted(command_series.items())},
         command_series=dict(sorted(command_series.items())),
-        topics={k: len(v) for k, v in sorted(topics.items())},
+        topics=dict(sorted(counts.items())),
         recovered=raw.recovered,
         recovery_note=raw.note,
         run_info=infos[0][1],
-        skipped=dict(sorted(valid.skipped.items())),
+        skipped=dict(sorted(raw.skipped.items())),
         clocks=clocks,
     )
 
@@ -550,11 +902,18 @@ def read_stream(stream: IO[bytes], source: str = "<stream>") -> LogData:
     """
     if not stream.seekable():
         stream = io.BytesIO(stream.read())
-    try:
-        raw = _decode_all(stream)
-    except LogError as exc:
-        raise LogError(f"{source}: {exc}") from None
-    return _assemble(raw, source)
+    robots = None
+    while True:
+        stream.seek(0)
+        try:
+            raw = _decode_all(stream, robots)
+        except LogError as exc:
+            raise LogError(f"{source}: {exc}") from None
+        try:
+            return _assemble(raw, source)
+        except _WrongSize as exc:  # at most once: the second read is given the size
+            assert robots is None
+            robots = exc.robots
 
 
 def read_log(path: str | Path) -> LogData:

@@ -249,14 +249,13 @@ def _timing(log: LogData) -> dict[str, Any]:
     }
 
 
-def _model_delays(sc: Scenario | None, link: tuple[int, int], messages: int | None) -> M.F64 | None:
+def _model_delays(
+    sc: Scenario | None, model: LinkModel | None, messages: int | None
+) -> M.F64 | None:
     """The delays [ms] the link's model alone gives this run's messages: the same seeded
     draws, one message per control period, FIFO push-back and the zero clamp included
     (netem.links.LinkModel.expected_delays_ms); None without a scenario that parses."""
-    if sc is None:
-        return None
-    model = _link_models(sc).get(link)
-    if model is None:
+    if sc is None or model is None:
         return None
     return model.expected_delays_ms(sc.control.period_ns, max(1, min(messages or 4000, 100_000)))
 
@@ -265,6 +264,8 @@ _LINK_MODELS: dict[str, dict[tuple[int, int], LinkModel]] = {}
 
 
 def _link_models(sc: Scenario) -> dict[tuple[int, int], LinkModel]:
+    """The scenario's link models (those of the last scenario asked for are kept: compare
+    analyses several logs of one scenario); one digest per call, so once per report."""
     key = sc.digest()
     if key not in _LINK_MODELS:
         _LINK_MODELS.clear()
@@ -286,6 +287,7 @@ def _links(log: LogData, sc: Scenario | None = None) -> tuple[list[dict[str, Any
     evented = {
         (i, j) for i, j in keys if sc is not None and any(e.hits(i, j) for e in sc.netem.events)
     }
+    models = {} if sc is None else _link_models(sc)
     rows: list[dict[str, Any]] = []
     for src, dst in keys:
         cfg = configured.get((src, dst), {})
@@ -307,7 +309,7 @@ def _links(log: LogData, sc: Scenario | None = None) -> tuple[list[dict[str, Any
             "lost": st.get("lost"),
             "source": None,
         }
-        model = _model_delays(sc, (src, dst), st.get("sent"))
+        model = _model_delays(sc, models.get((src, dst)), st.get("sent"))
         if model is not None and isinstance(st.get("delivered"), int) and model.size > 1:
             # those still in flight at the end were never measured: in FIFO order the
             # delivered messages are the first ones sent

@@ -24,6 +24,12 @@ declaration come, per type:
   accepts absent fields, which get their kind's *missing* value (NaN, -1, "", empty), and
   ignores unknown keys; the wire (``partial=False``) requires every required field and
   rejects unknown ones;
+- :meth:`Record.decode_columns`: :meth:`Record.validate` (``partial=True``) of many
+  mappings at once, straight into one :class:`Column` per field (the log reader's fast
+  path: C-level checks of whole columns instead of a Python call per value); it gives up
+  (None) where a value might not validate, and the reader then validates those mappings
+  one by one and takes :meth:`Record.record_columns` of the records that passed: the
+  same columns either way;
 - :func:`columns`: the reader's typed column decoding, numpy arrays per field of a list
   of records (numbers float64, NaN when null or absent; integers int64, -1 when absent;
   strings; 2-vectors (K, 2)).
@@ -41,10 +47,11 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass
 from functools import partial
-from operator import is_not
+from itertools import chain
+from operator import is_not, itemgetter
 from typing import Any, ClassVar, TypeVar, dataclass_transform
 
 import numpy as np
@@ -56,6 +63,7 @@ __all__ = [
     "CHANNEL_RECORDS",
     "ClockOffset",
     "ClocksRecord",
+    "Column",
     "CommandRecord",
     "DeliveryRecord",
     "DiagRecord",
@@ -79,6 +87,45 @@ _I64 = 1 << 63
 _not_none = partial(is_not, None)
 _MAX_LIST = 1 << 20  # no honest list in a record is this long
 _MAX_MAP = 4096
+
+
+# --------------------------------------------------------------------------- columns
+
+I64 = NDArray[np.int64]
+F64 = NDArray[np.float64]
+_NUMBER_TYPES = frozenset({float, int})
+_NULLABLE_NUMBER_TYPES = frozenset({float, int, type(None)})
+_SEQ_TYPES = frozenset({list, tuple})
+
+
+@dataclass(frozen=True)
+class Column:
+    """One field of K records as arrays (:meth:`Record.decode_columns`).
+
+    Attributes
+    ----------
+    values: numbers float64 (NaN: null or absent); integers int64 (-1: absent), nullable
+        integers float64 (NaN: null); strings str; booleans int64 (1, 0; -1: absent);
+        2-vectors (K, 2) float64. Of a list or a map: its entries, those of every record
+        one after the other, (M,) or (M, 2).
+    lengths: (K,) entries of each record's list or map (0: absent or empty), else None.
+    keys: (M,) the robot id of each entry of a map, else None.
+    """
+
+    values: NDArray[Any]
+    lengths: I64 | None = None
+    keys: I64 | None = None
+
+
+_EMPTY = Column(np.zeros(0))
+
+
+def _lengths(values: Sequence[Any]) -> I64:
+    return np.fromiter(map(len, values), dtype=np.int64, count=len(values))
+
+
+def _flat(values: Sequence[Any]) -> list[Any]:
+    return list(chain.from_iterable(values))
 
 
 # --------------------------------------------------------------------------- kinds
@@ -147,6 +194,20 @@ class Kind:
     def decode(self, v: Any, robots: int | None) -> Any:
         raise NotImplementedError
 
+    def decode_column(self, values: Sequence[Any], robots: int | None) -> Column | None:
+        """:meth:`decode` of every value at once, as one column; None when some value may
+        not decode (or the kind has no column): the caller decodes them one by one."""
+        return None
+
+    def check_column(self, values: Sequence[Any], robots: int | None) -> bool:
+        """Whether every value decodes (True only when :meth:`decode_column` would give a
+        column); for fields whose column nobody keeps."""
+        return self.decode_column(values, robots) is not None
+
+    def record_column(self, values: Sequence[Any]) -> Column:
+        """The column of values that :meth:`decode` returned (None: absent)."""
+        return Column(np.array(values, dtype=object))
+
 
 class Number(Kind):
     """A float; nullable: may be non-finite (NaN in the record, null in JSON)."""
@@ -168,6 +229,21 @@ class Number(Kind):
 
     def decode(self, v: Any, robots: int | None) -> float:
         return _num_value(v, self.nullable)
+
+    def decode_column(self, values: Sequence[Any], robots: int | None) -> Column | None:
+        allowed = _NULLABLE_NUMBER_TYPES if self.nullable else _NUMBER_TYPES
+        if not set(map(type, values)) <= allowed:  # bool is not int here: refused, as decode
+            return None
+        try:
+            arr = np.array(values, dtype=np.float64)  # null -> NaN
+        except (OverflowError, ValueError, TypeError):
+            return None
+        if not self.nullable and not np.isfinite(arr).all():
+            return None
+        return Column(arr)
+
+    def record_column(self, values: Sequence[Any]) -> Column:
+        return Column(np.array([math.nan if v is None else v for v in values], dtype=np.float64))
 
 
 class Integer(Kind):
@@ -195,6 +271,29 @@ class Integer(Kind):
     def decode(self, v: Any, robots: int | None) -> int | None:
         return _int_value(v, self.lo, self.nullable, robots, self.robot)
 
+    def decode_column(self, values: Sequence[Any], robots: int | None) -> Column | None:
+        allowed = {int, type(None)} if self.nullable else {int}
+        if not set(map(type, values)) <= allowed:
+            return None
+        try:  # int64 holds [-2^63, 2^63): a Python int beyond raises OverflowError
+            ints = np.array(list(filter(_not_none, values)) if self.nullable else values, np.int64)
+        except OverflowError:
+            return None
+        if ints.size:
+            top = int(ints.max())
+            if int(ints.min()) < self.lo or (self.robot and robots is not None and top >= robots):
+                return None
+        if not self.nullable:
+            return Column(ints)
+        return Column(np.array(values, dtype=np.float64))  # null -> NaN
+
+    def record_column(self, values: Sequence[Any]) -> Column:
+        if self.nullable:
+            return Column(
+                np.array([math.nan if v is None else v for v in values], dtype=np.float64)
+            )
+        return Column(np.array([-1 if v is None else v for v in values], dtype=np.int64))
+
 
 class String(Kind):
     """A string of at most ``max_len`` characters."""
@@ -219,6 +318,17 @@ class String(Kind):
             raise WireError(f"expected a string of at most {self.max_len} characters")
         return v
 
+    def check_column(self, values: Sequence[Any], robots: int | None) -> bool:
+        return set(map(type, values)) <= {str} and max(map(len, values), default=0) <= self.max_len
+
+    def decode_column(self, values: Sequence[Any], robots: int | None) -> Column | None:
+        if not self.check_column(values, robots):
+            return None
+        return Column(np.array(values, dtype=np.str_))
+
+    def record_column(self, values: Sequence[Any]) -> Column:
+        return Column(np.array(["" if v is None else v for v in values], dtype=np.str_))
+
 
 class Vec2(Kind):
     """[x, y] as a tuple of two floats (nullable: each may be non-finite)."""
@@ -241,6 +351,16 @@ class Vec2(Kind):
         if len(s) != 2:
             raise WireError("expected 2 numbers")
         return (_num_value(s[0], self.nullable), _num_value(s[1], self.nullable))
+
+    def decode_column(self, values: Sequence[Any], robots: int | None) -> Column | None:
+        if not set(map(type, values)) <= _SEQ_TYPES or not set(map(len, values)) <= {2}:
+            return None
+        flat = Number(nullable=self.nullable).decode_column(_flat(values), robots)
+        return None if flat is None else Column(flat.values.reshape(len(values), 2))
+
+    def record_column(self, values: Sequence[Any]) -> Column:
+        pairs = [(math.nan, math.nan) if v is None else v for v in values]
+        return Column(np.array(pairs, dtype=np.float64).reshape(len(values), 2))
 
 
 _two = {"minItems": 2, "maxItems": 2}
@@ -278,6 +398,19 @@ class ListOf(Kind):
         dec = self.item.decode
         return tuple(dec(x, robots) for x in _seq(v, "a list"))
 
+    def decode_column(self, values: Sequence[Any], robots: int | None) -> Column | None:
+        if not set(map(type, values)) <= _SEQ_TYPES:
+            return None
+        lengths = _lengths(values)
+        if lengths.size and lengths.max() > _MAX_LIST:
+            return None
+        items = self.item.decode_column(_flat(values), robots)
+        return None if items is None else Column(items.values, lengths)
+
+    def record_column(self, values: Sequence[Any]) -> Column:
+        present = [() if v is None else v for v in values]
+        return Column(self.item.record_column(_flat(present)).values, _lengths(present))
+
 
 class Boolean(Kind):
     """true | false."""
@@ -294,6 +427,52 @@ class Boolean(Kind):
         if not isinstance(v, bool | np.bool_):
             raise WireError(f"expected a boolean, got {type(v).__name__}")
         return bool(v)
+
+    def decode_column(self, values: Sequence[Any], robots: int | None) -> Column | None:
+        if not set(map(type, values)) <= {bool}:
+            return None
+        return Column(np.array(values, dtype=np.int64))
+
+    def record_column(self, values: Sequence[Any]) -> Column:
+        return Column(np.array([-1 if v is None else int(v) for v in values], dtype=np.int64))
+
+
+def _map_column(
+    values: Sequence[Any], robots: int | None, item: Kind, keep: bool = True
+) -> Column | None:
+    """The column of maps {robot id: item} (AgeMap, PointMap), or None (see decode_column):
+    every distinct key is checked once, as decode checks each. ``keep=False``: only
+    checked, an empty column when every map decodes."""
+    if not set(map(type, values)) <= {dict}:
+        return None
+    lengths = _lengths(values)
+    if lengths.size and lengths.max() > _MAX_MAP:
+        return None
+    names = _flat(values)  # the keys, record after record
+    ids: dict[Any, int] = {}
+    for k in set(names):
+        if not isinstance(k, str) or not _ID.fullmatch(k):
+            return None
+        j = int(k)
+        if robots is not None and j >= robots:
+            return None
+        ids[k] = j
+    entries = list(chain.from_iterable(map(dict.values, values)))
+    if not keep:
+        return _EMPTY if item.check_column(entries, robots) else None
+    got = item.decode_column(entries, robots)
+    if got is None:
+        return None
+    keys = np.fromiter(map(ids.__getitem__, names), dtype=np.int64, count=len(names))
+    return Column(got.values, lengths, keys)
+
+
+def _map_record_column(values: Sequence[Any], item: Kind) -> Column:
+    """The column of decoded maps {robot id: item} (None: absent)."""
+    present = [{} if v is None else v for v in values]
+    keys = np.fromiter(chain.from_iterable(present), dtype=np.int64)
+    got = item.record_column(list(chain.from_iterable(map(dict.values, present))))
+    return Column(got.values, _lengths(present), keys)
 
 
 class AgeMap(Kind):
@@ -333,6 +512,15 @@ class AgeMap(Kind):
                 raise WireError(f"[{k}]: {exc}") from None
         return out
 
+    def check_column(self, values: Sequence[Any], robots: int | None) -> bool:
+        return _map_column(values, robots, _NUMBER, keep=False) is not None
+
+    def decode_column(self, values: Sequence[Any], robots: int | None) -> Column | None:
+        return _map_column(values, robots, _NUMBER)
+
+    def record_column(self, values: Sequence[Any]) -> Column:
+        return _map_record_column(values, _NUMBER)
+
 
 class PointMap(Kind):
     """{robot id: [x, y]} (JSON object keys: the ids as decimal strings); finite values."""
@@ -371,8 +559,18 @@ class PointMap(Kind):
                 raise WireError(f"[{k}]: {exc}") from None
         return out
 
+    def check_column(self, values: Sequence[Any], robots: int | None) -> bool:
+        return _map_column(values, robots, _VEC2, keep=False) is not None
+
+    def decode_column(self, values: Sequence[Any], robots: int | None) -> Column | None:
+        return _map_column(values, robots, _VEC2)
+
+    def record_column(self, values: Sequence[Any]) -> Column:
+        return _map_record_column(values, _VEC2)
+
 
 _VEC2 = Vec2()
+_NUMBER = Number()
 
 
 class Counts(Kind):
@@ -572,6 +770,62 @@ class Record:
             except WireError as exc:
                 raise WireError(f"{cls.NAME}.{s.key}: {exc}") from None
         return cls(**values)
+
+    @classmethod
+    def decode_columns(
+        cls, mappings: Sequence[Any], robots: int | None = None, keep: Collection[str] = ()
+    ) -> dict[str, Column] | None:
+        """``validate(m, robots, partial=True)`` of every mapping at once, into one column
+        per field named in ``keep`` (attribute names; every field is checked): the columns
+        :meth:`record_columns` gives of the records; None when some mapping may not
+        validate or the mappings do not all have the same keys (validate them one by one
+        then). Absent fields get their missing value."""
+        k = len(mappings)
+        if k == 0 or set(map(type, mappings)) != {dict}:
+            return None
+        present = _transposed(mappings)
+        if present is None:
+            return None
+        out: dict[str, Column] = {}
+        for name, s in cls._fields:
+            col = present.get(s.key)
+            if col is None or (s.optional and not s.kind.nullable and None in col):
+                if col is not None and col.count(None) != k:  # null here, a value there
+                    return None
+                if name in keep:  # absent from every mapping, or null (None) in every one
+                    out[name] = s.kind.record_column([None if s.optional else s.kind.missing] * k)
+            elif name in keep:
+                got = s.kind.decode_column(col, robots)
+                if got is None:
+                    return None
+                out[name] = got
+            elif not s.kind.check_column(col, robots):
+                return None
+        return out
+
+    @classmethod
+    def record_columns(cls, recs: Sequence[Record], keep: Collection[str]) -> dict[str, Column]:
+        """One column per field named in ``keep`` (attribute names) of records of this type."""
+        return {
+            name: s.kind.record_column([getattr(r, name) for r in recs])
+            for name, s in cls._fields
+            if name in keep
+        }
+
+
+def _transposed(mappings: Sequence[dict[Any, Any]]) -> dict[Any, tuple[Any, ...]] | None:
+    """{key: its value in every mapping} when every mapping has the same keys, else None."""
+    keys = list(mappings[0])
+    if set(map(len, mappings)) != {len(keys)}:
+        return None
+    if not keys:
+        return {}
+    try:  # every mapping has the first one's keys and as many: the same keys
+        if len(keys) == 1:
+            return {keys[0]: tuple(m[keys[0]] for m in mappings)}
+        return dict(zip(keys, zip(*map(itemgetter(*keys), mappings), strict=True), strict=True))
+    except KeyError:
+        return None
 
 
 @dataclass_transform(frozen_default=True, field_specifiers=(spec,))
@@ -872,19 +1126,9 @@ CHANNEL_RECORDS: dict[str, type[Record]] = {
 def columns(cls: type[Record], recs: Sequence[Record]) -> dict[str, NDArray[Any]]:
     """The reader's typed columns of records of one type: per scalar or 2-vector field (by
     attribute name), float64 (NaN: null or absent), int64 (-1: absent), str, or (K, 2)."""
-    out: dict[str, NDArray[Any]] = {}
-    k = len(recs)
-    for name, s in cls._fields:
-        col = s.kind.column
-        if col is None or (isinstance(s.kind, Integer) and s.kind.nullable):
-            continue
-        vals = [getattr(r, name) for r in recs]
-        if col == "f64":
-            out[name] = np.array([math.nan if v is None else v for v in vals], dtype=np.float64)
-        elif col == "i64":
-            out[name] = np.array([-1 if v is None else v for v in vals], dtype=np.int64)
-        elif col == "str":
-            out[name] = np.array(["" if v is None else v for v in vals], dtype=np.str_)
-        else:
-            out[name] = np.array(vals, dtype=np.float64).reshape(k, 2)
-    return out
+    names = [
+        name
+        for name, s in cls._fields
+        if s.kind.column is not None and not (isinstance(s.kind, Integer) and s.kind.nullable)
+    ]
+    return {name: c.values for name, c in cls.record_columns(recs, names).items()}
