@@ -227,6 +227,15 @@ class ProximityMetrics:
     first_collision_s: float | None
 
 
+def _pair_distances(z: F64, ii: I64, jj: I64) -> F64:
+    """|z_i - z_j| of the pairs (ii, jj) (P,) at every record of z (t, N, 2), (t, P) [m]:
+    one component at a time, the sum of squares in the order ``np.linalg.norm`` over the
+    last axis adds them (the same floats, in half the time)."""
+    dx = z[:, ii, 0] - z[:, jj, 0]
+    dy = z[:, ii, 1] - z[:, jj, 1]
+    return np.asarray(np.sqrt(dx * dx + dy * dy), dtype=np.float64)
+
+
 def proximity_metrics(
     t: F64, z: F64, radius_m: float | None, *, chunk: int = 1 << 22
 ) -> ProximityMetrics:
@@ -255,17 +264,17 @@ def proximity_metrics(
     first: float | None = None
     step = max(1, chunk // ii.size)
     for a in range(0, t.shape[0], step):
-        zc = z[a : a + step]
-        dist = np.linalg.norm(zc[:, ii, :] - zc[:, jj, :], axis=2)  # (t, P) [m]
-        finite = np.where(np.isfinite(dist), dist, np.inf)
+        dist = _pair_distances(z[a : a + step], ii, jj)  # (t, P) [m]
+        known = np.isfinite(dist)
+        every = bool(known.all())
+        finite = dist if every else np.where(known, dist, np.inf)
         flat = int(np.argmin(finite))
         row, k = divmod(flat, ii.size)
         if finite[row, k] < best:
             best, best_at = float(finite[row, k]), (a + row, k)
         if radius is not None:
             contact = finite < 2.0 * radius
-            if not np.isfinite(dist).all():  # an unknown distance keeps the pair's state
-                known = np.isfinite(dist)
+            if not every:  # an unknown distance keeps the pair's state
                 for r in range(contact.shape[0]):
                     before = prev if r == 0 else contact[r - 1]
                     contact[r] = np.where(known[r], contact[r], before)
@@ -499,7 +508,8 @@ def qp_metrics(statuses: Sequence[NDArray[np.str_]], solve_time_us: Sequence[F64
     """Filter metrics from per-robot status (K,) and solve-time (K,) [us] arrays."""
     counts: Counter[str] = Counter()
     for s in statuses:
-        counts.update(str(v) for v in s)
+        words, n = np.unique(np.asarray(s), return_counts=True)
+        counts.update(dict(zip(map(str, words), map(int, n), strict=True)))
     solves = sum(counts.values())
     failures = sum(counts[s] for s in FAILURE_STATUSES)
     active = counts["active"] / solves if solves else None

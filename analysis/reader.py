@@ -27,6 +27,7 @@ Non-finite values are stored as JSON null in the log and come back as NaN.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import gc
 import io
 import math
@@ -38,6 +39,7 @@ from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
+import orjson
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import EndOfFile, InvalidMagic, McapError
 from mcap.opcode import Opcode
@@ -281,7 +283,8 @@ class LogData:
 # --------------------------------------------------------------------------- raw messages
 
 _U16 = struct.Struct("<H")
-_U64 = struct.Struct("<Q")
+_HEAD = struct.Struct("<BQ")  # a record's opcode and length [bytes]
+_MESSAGE, _CHANNEL, _SCHEMA = int(Opcode.MESSAGE), int(Opcode.CHANNEL), int(Opcode.SCHEMA)
 _MESSAGE_HEAD = 22
 """A message record's fields before its data: channel id (2 bytes), sequence (4), log
 time (8), publish time (8) [bytes]."""
@@ -322,36 +325,46 @@ class _Messages:
     def chunk(self, chunk: Chunk) -> Iterator[tuple[str, bytes]]:
         """The JSON messages of a chunk, in order, once the whole chunk is read. A bad
         record raises before any of them (as ``breakup_chunk``); a message of an unknown
-        channel, or a channel of an unknown schema, after those before it."""
+        channel, or a channel of an unknown schema, after those before it. A channel id
+        is read once (MCAP: a channel record repeated with its id is the same channel)."""
         stream, size = get_chunk_data_stream(chunk)
         data = stream.read(size)
         out: list[tuple[str, bytes]] = []
+        append = out.append
         topics = self.topics
+        head, channel_of = _HEAD.unpack_from, _U16.unpack_from
         error: McapError | None = None
-        pos = 0
-        while pos < size and error is None:
+        count = pos = 0
+        while pos < size:
             if pos + 9 > size:
                 raise EndOfFile()
-            opcode = data[pos]
+            opcode, length = head(data, pos)
             body = pos + 9
-            pos = body + _U64.unpack_from(data, pos + 1)[0]
+            pos = body + length
             if pos > size:
                 raise EndOfFile()
-            if opcode == Opcode.MESSAGE:
-                if pos - body < _MESSAGE_HEAD:
-                    raise McapError(f"a message record of {pos - body} bytes")
-                cid = _U16.unpack_from(data, body)[0]
-                topic = topics.get(cid, _UNKNOWN)
-                if topic is _UNKNOWN:
-                    error = McapError(f"no channel record found with id {cid}")
-                    continue
-                self.count += 1
-                if topic is not None:
-                    out.append((topic, data[body + _MESSAGE_HEAD : pos]))
-            elif opcode == Opcode.CHANNEL:
-                error = self.channel(Channel.read(ReadDataStream(io.BytesIO(data[body:pos]))))
-            elif opcode == Opcode.SCHEMA:
-                self.schemas.add(Schema.read(ReadDataStream(io.BytesIO(data[body:pos]))).id)
+            if opcode == _MESSAGE:
+                if length < _MESSAGE_HEAD:
+                    raise McapError(f"a message record of {length} bytes")
+                topic = topics.get(channel_of(data, body)[0], _UNKNOWN)
+                if topic is None:  # a scene message
+                    count += 1
+                elif topic is not _UNKNOWN:
+                    count += 1
+                    append((topic, data[body + _MESSAGE_HEAD : pos]))
+                else:
+                    error = McapError(
+                        f"no channel record found with id {channel_of(data, body)[0]}"
+                    )
+                    break
+            elif opcode == _CHANNEL:  # the writer repeats its channels in every chunk
+                if channel_of(data, body)[0] not in topics:
+                    error = self.channel(Channel.read(ReadDataStream(io.BytesIO(data[body:pos]))))
+                    if error is not None:
+                        break
+            elif opcode == _SCHEMA:  # and the schemas: only their ids matter here
+                self.schemas.add(channel_of(data, body)[0])
+        self.count += count
         yield from out
         if error is not None:
             raise error
@@ -456,27 +469,112 @@ def _entries(lengths: I64, rows: I64) -> I64:
 
 
 def _take(cols: dict[str, Column], rows: I64) -> dict[str, Column]:
-    """The records ``rows`` (K',) of columns, in that order."""
-    out: dict[str, Column] = {}
+    """The records ``rows`` (K',) of columns, in that order (in place: each column is
+    replaced as soon as its copy is made, so at most one is held twice)."""
     for name, c in cols.items():
         if c.lengths is None:
-            out[name] = Column(c.values[rows])
+            cols[name] = Column(c.values[rows])
             continue
         at = _entries(c.lengths, rows)
         keys = None if c.keys is None else c.keys[at]
-        out[name] = Column(c.values[at], c.lengths[rows], keys)
-    return out
+        cols[name] = Column(c.values[at], c.lengths[rows], keys)
+    return cols
 
 
-def _concat(parts: list[Column]) -> Column:
-    def cat(arrays: list[Any]) -> Any:
-        return None if arrays[0] is None else np.concatenate(arrays)
+_BLOCK_BYTES = 1 << 20
+"""The blocks a growing column is written into [bytes]: above malloc's mmap threshold (128
+KiB), so each comes from the OS and goes back to it whole. (Columns kept as many small
+batch arrays on the heap held on to that memory after being joined: the peak RSS was
+twice the data.)"""
 
-    return Column(
-        np.concatenate([p.values for p in parts]),
-        cat([p.lengths for p in parts]),
-        cat([p.keys for p in parts]),
-    )
+
+class _Array:
+    """A growing array (a field's values, lengths or keys), written batch after batch
+    into blocks of :data:`_BLOCK_BYTES` (pages not written yet cost no memory), joined by
+    :meth:`join`."""
+
+    def __init__(self) -> None:
+        self._blocks: list[NDArray[Any]] = []
+        self._used = 0  # entries written into the last block
+        self._size = 0  # entries in all
+        self._like: NDArray[Any] | None = None  # dtype and trailing shape
+
+    def add(self, a: NDArray[Any]) -> None:
+        if self._like is None:
+            self._like = a[:0]
+        at = 0
+        while at < len(a):
+            if not self._blocks or self._used == len(self._blocks[-1]):
+                per = max(1, a.itemsize * int(np.prod(a.shape[1:])))
+                self._blocks.append(np.empty((_BLOCK_BYTES // per + 1, *a.shape[1:]), a.dtype))
+                self._used = 0
+            block = self._blocks[-1]
+            n = min(len(a) - at, len(block) - self._used)
+            block[self._used : self._used + n] = a[at : at + n]
+            self._used += n
+            at += n
+        self._size += len(a)
+
+    def join(self) -> NDArray[Any]:
+        """The whole array; the blocks are freed one by one as they are copied."""
+        assert self._like is not None
+        out = np.empty((self._size, *self._like.shape[1:]), self._like.dtype)
+        at = 0
+        blocks, self._blocks = self._blocks, []
+        while blocks:
+            block = blocks.pop(0)
+            n = self._used if not blocks else len(block)
+            out[at : at + n] = block[:n]
+            at += n
+            del block
+        return out
+
+
+class _Strings:
+    """A growing array of strings, kept as codes into the distinct ones (a filter status
+    per tick: a few distinct words)."""
+
+    def __init__(self) -> None:
+        self._words: dict[str, int] = {}
+        self._codes = _Array()
+
+    def add(self, a: NDArray[np.str_]) -> None:
+        distinct, inverse = np.unique(a, return_inverse=True)
+        code = [self._words.setdefault(str(w), len(self._words)) for w in distinct]
+        self._codes.add(np.array(code, dtype=np.int32)[inverse.reshape(-1)])
+
+    def join(self) -> Str:
+        words = np.array(list(self._words), dtype=np.str_)
+        return words[self._codes.join()]
+
+
+class _Growing:
+    """A growing :class:`~delayfleet.records.Column`: its values, lengths and keys
+    (``lengths_only``: the values of a list are checked and dropped)."""
+
+    def __init__(self, lengths_only: bool = False) -> None:
+        self.lengths_only = lengths_only
+        self.values: _Array | _Strings | None = None
+        self.lengths: _Array | None = None
+        self.keys: _Array | None = None
+
+    def add(self, c: Column) -> None:
+        if self.values is None:
+            self.values = _Strings() if c.values.dtype.kind == "U" else _Array()
+            self.lengths = None if c.lengths is None else _Array()
+            self.keys = None if c.keys is None else _Array()
+        if not self.lengths_only:
+            self.values.add(c.values)
+        if self.lengths is not None and c.lengths is not None:
+            self.lengths.add(c.lengths)
+        if self.keys is not None and c.keys is not None:
+            self.keys.add(c.keys)
+
+    def join(self) -> Column:
+        assert self.values is not None
+        values = np.zeros(0) if self.lengths_only else self.values.join()
+        lengths = None if self.lengths is None else self.lengths.join()
+        return Column(values, lengths, None if self.keys is None else self.keys.join())
 
 
 class _Table:
@@ -497,7 +595,7 @@ class _Table:
         self.raw = raw
         self.prepare = prepare
         self.pending: list[dict[str, Any]] = []
-        self._parts: dict[str, list[Column]] = {name: [] for name in self.keep}
+        self._columns = {name: _Growing(name in _LENGTHS_ONLY) for name in self.keep}
 
     def flush(self) -> None:
         """Validate the pending batch into columns, once the fleet size is known."""
@@ -516,15 +614,20 @@ class _Table:
                 except WireError:
                     self.raw.skip(self.topic)
             cols = self.cls.record_columns(recs, self.keep)
-        for name, parts in self._parts.items():
-            parts.append(cols[name])
+        for name, column in self._columns.items():
+            column.add(cols[name])
+        self._flushed = True
+
+    _flushed = False
 
     def rows(self) -> dict[str, Column]:
         """The valid records, stable by ``t``; the table is emptied."""
-        if self.pending or not self._parts["t"]:
+        if self.pending or not self._flushed:
             self.flush()
-        cols = {name: _concat(parts) for name, parts in self._parts.items()}
-        self._parts = {name: [] for name in self.keep}
+        cols: dict[str, Column] = {}
+        columns, self._columns = self._columns, {}
+        for name in list(columns):
+            cols[name] = columns.pop(name).join()
         order = np.argsort(_time_keys(cols["t"].values), kind="stable")
         if np.any(order != np.arange(order.size)):
             cols = _take(cols, order)
@@ -546,6 +649,8 @@ _DIAG_FIELDS = (
     *("solve_time_us", "neighbours", "stale_neighbours", "tick_late_ms", "missed_ticks"),
     *("odom_age_ms", "v", "omega", "saturated", "heading_error", "neighbour_z"),
 )
+_LENGTHS_ONLY = ("stale_neighbours",)
+"""List fields of which the analysis uses only the length."""
 _SMALL = (channels.RUN_INFO, channels.EVENTS, channels.STATS, channels.LINK_STATS, channels.CLOCKS)
 """Topics of a few messages, kept whole and validated at the end."""
 
@@ -574,38 +679,35 @@ class _Collect:
         self.recovered = False
         self.note: str | None = None
         self.robots = robots
-        self._routes: dict[str, list[dict[str, Any]] | None] = {}
+        self.routes: dict[str, list[dict[str, Any]] | None] = {}
 
     def skip(self, topic: str, k: int = 1) -> None:
         if k:
             self.skipped[topic] = self.skipped.get(topic, 0) + k
 
-    def add(self, topic: str, msg: dict[str, Any]) -> None:
-        counts = self.counts
-        counts[topic] = counts.get(topic, 0) + 1
-        if topic not in self._routes:
-            self._routes[topic] = self._route(topic)
-        pending = self._routes[topic]
-        if pending is None:
-            return
-        pending.append(msg)
-        if topic == channels.TRUTH and self.robots is None:
-            self._size_from(msg)
-        if len(pending) >= _BATCH:
-            table = self.tables.get(topic)
-            if table is not None:
-                table.flush()
-                self._routes[topic] = table.pending
+    def full(self, topic: str) -> None:
+        """The batch of ``topic`` is full: a table's is validated (it starts a new one)."""
+        table = self.tables.get(topic)
+        if table is not None:
+            table.flush()
+            self.routes[topic] = table.pending
 
-    def _size_from(self, msg: dict[str, Any]) -> None:
+    def size_from(self, msg: dict[str, Any]) -> None:
+        """The fleet size from a truth record, if it is valid; the batches that waited
+        for it are validated."""
         try:
             self.robots = len(records.TruthRecord.validate(msg, None, partial=True).z)
         except WireError:
             return
-        for table in self.tables.values():  # the batches that waited for it
+        for table in self.tables.values():
             if len(table.pending) >= _BATCH:
-                table.flush()
-                self._routes[table.topic] = table.pending
+                self.full(table.topic)
+
+    def route(self, topic: str) -> list[dict[str, Any]] | None:
+        """Where the messages of ``topic`` go (a small topic's list, a table's batch, or
+        None: counted only), decided at its first message."""
+        self.routes[topic] = self._route(topic)
+        return self.routes[topic]
 
     def _route(self, topic: str) -> list[dict[str, Any]] | None:
         """Where the messages of ``topic`` go: a small topic's list, a table's batch."""
@@ -645,17 +747,40 @@ def _no_gc() -> Iterator[None]:
             gc.enable()
 
 
+def _decode(data: bytes) -> Any:
+    """channels.decode, or _UNKNOWN for what does not decode (it tells nothing: the counts
+    say how many records were read)."""
+    try:
+        return channels.decode(data)
+    except (ValueError, UnicodeDecodeError):
+        return _UNKNOWN
+
+
 def _decode_all(stream: IO[bytes], robots: int | None = None) -> _Collect:
+    """Every JSON message decoded and handed to its topic's batch (the loop of a read:
+    kept lean, a few hundred ns per message beside the JSON decoding)."""
     raw = _Collect(robots)
-    decode = channels.decode
+    counts, routes = raw.counts, raw.routes
+    loads, loads_error = orjson.loads, orjson.JSONDecodeError
+    waiting = robots is None  # for the fleet size, from the first valid truth record
     with _no_gc():
         for topic, data in _iter_raw(stream, raw):
             try:
-                msg = decode(data)
-            except (ValueError, UnicodeDecodeError):
-                continue  # a record we cannot decode tells us nothing; the counts say how many
-            if isinstance(msg, dict):
-                raw.add(topic, msg)
+                msg = loads(data)
+            except loads_error:  # e.g. a NaN literal: through channels.decode
+                msg = _decode(data)
+            if type(msg) is not dict:
+                continue
+            counts[topic] = counts.get(topic, 0) + 1
+            pending = routes[topic] if topic in routes else raw.route(topic)
+            if pending is None:
+                continue
+            pending.append(msg)
+            if waiting and topic == channels.TRUTH:
+                raw.size_from(msg)
+                waiting = raw.robots is None
+            if len(pending) >= _BATCH:
+                raw.full(topic)
     return raw
 
 
@@ -758,7 +883,7 @@ def _diag(c: dict[str, Column], n: int) -> Diagnostics:
         odom_age_ms=v["odom_age_ms"],
         v=v["v"],
         omega=v["omega"],
-        saturated=v["saturated"],
+        saturated=v["saturated"].astype(np.int64),
         heading_error=v["heading_error"],
         belief_ids=ids,
         belief_z=beliefs,
@@ -893,6 +1018,19 @@ def _assemble(raw: _Collect, source: str) -> LogData:
     )
 
 
+_M_MMAP_THRESHOLD = -3  # glibc's mallopt parameter
+_MMAP_THRESHOLD_BYTES = 128 << 10  # glibc's default
+
+
+def _pin_mmap_threshold() -> None:
+    """Keep glibc's mmap threshold at its default (docs/facts.md, "glibc"): freeing a large
+    temporary array raises it, the column blocks then come from the heap, and the heap
+    kept their memory after they were joined (peak RSS twice the data). Where there is no
+    glibc, nothing is done."""
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None).mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD_BYTES)
+
+
 def read_stream(stream: IO[bytes], source: str = "<stream>") -> LogData:
     """Read a delayfleet log from a binary stream (seekable; see :func:`read_log`).
 
@@ -902,6 +1040,7 @@ def read_stream(stream: IO[bytes], source: str = "<stream>") -> LogData:
     """
     if not stream.seekable():
         stream = io.BytesIO(stream.read())
+    _pin_mmap_threshold()
     robots = None
     while True:
         stream.seek(0)

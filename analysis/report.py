@@ -62,7 +62,7 @@ import numpy as np
 
 from delayfleet import unicycle
 from delayfleet.analysis import metrics as M
-from delayfleet.analysis.reader import LogData, read_log
+from delayfleet.analysis.reader import LinkEvents, LogData, read_log
 from delayfleet.channels import RUN_INFO
 from delayfleet.errors import LogError, ScenarioError
 from delayfleet.netem.links import LinkModel, build_links
@@ -273,7 +273,32 @@ def _link_models(sc: Scenario) -> dict[tuple[int, int], LinkModel]:
     return _LINK_MODELS[key]
 
 
-def _links(log: LogData, sc: Scenario | None = None) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+_NO_ROWS = np.zeros(0, dtype=np.int64)
+
+
+def _link_rows(ev: LinkEvents | None) -> dict[tuple[int, int], M.I64]:
+    """Per directed link (from, to), the positions of its rows in ``ev``, in order: one
+    sort of the M rows instead of a mask over all of them for every link."""
+    if ev is None or ev.src.size == 0:
+        return {}
+    width = int(ev.dst.max()) + 1
+    key = ev.src * width + ev.dst
+    if int(key.max()) < 1 << 15:  # numpy's stable sort of 16-bit integers is a radix sort
+        key = key.astype(np.int16)
+    order = np.argsort(key, kind="stable")
+    keys, starts = np.unique(key[order], return_index=True)
+    ends = np.append(starts[1:], order.size)
+    return {
+        (int(k) // width, int(k) % width): order[a:b]
+        for k, a, b in zip(keys, starts, ends, strict=True)
+    }
+
+
+def _links(
+    log: LogData, sc: Scenario | None = None, rows_of: dict[tuple[int, int], M.I64] | None = None
+) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """The per-link rows and their summary; ``rows_of``: :func:`_link_rows` of the log's
+    link events (computed here when not given)."""
     configured: dict[tuple[int, int], dict[str, Any]] = {}
     for link in log.info.get("links") or []:
         if isinstance(link, dict) and isinstance(link.get("from"), int):
@@ -288,6 +313,8 @@ def _links(log: LogData, sc: Scenario | None = None) -> tuple[list[dict[str, Any
         (i, j) for i, j in keys if sc is not None and any(e.hits(i, j) for e in sc.netem.events)
     }
     models = {} if sc is None else _link_models(sc)
+    if rows_of is None:
+        rows_of = _link_rows(ev)
     rows: list[dict[str, Any]] = []
     for src, dst in keys:
         cfg = configured.get((src, dst), {})
@@ -320,10 +347,12 @@ def _links(log: LogData, sc: Scenario | None = None) -> tuple[list[dict[str, Any
                 expected_p50_ms=float(np.percentile(model, 50)),
                 expected_p99_ms=float(np.percentile(model, 99)),
             )
+        at = rows_of.get((src, dst), _NO_ROWS)  # this link's rows of the link events
         if ev is not None:  # what the relay did: release - sender stamp of each message
-            m = (ev.src == src) & (ev.dst == dst) & np.isfinite(ev.released_ns)
+            released, sent = ev.released_ns[at], ev.sent_ns[at]
+            m = np.isfinite(released)
             if np.any(m):
-                row["realized_mean_ms"] = float(np.mean(ev.released_ns[m] - ev.sent_ns[m]) * 1e-6)
+                row["realized_mean_ms"] = float(np.mean(released[m] - sent[m]) * 1e-6)
         dl = log.deliveries.get(dst)
         if dl is not None:
             dist = M.distribution(dl.delay_ms[dl.src == src])
@@ -343,11 +372,10 @@ def _links(log: LogData, sc: Scenario | None = None) -> tuple[list[dict[str, Any
                 source="link_stats",
             )
         if not st and ev is not None:
-            mask = (ev.src == src) & (ev.dst == dst)
-            row["sent"] = int(np.count_nonzero(mask))
-            row["lost"] = int(np.count_nonzero(mask & ev.lost))
+            row["sent"] = int(at.size)
+            row["lost"] = int(np.count_nonzero(ev.lost[at]))
             if log.deliveries.get(dst) is None:
-                row["delivered"] = int(np.count_nonzero(mask & np.isfinite(ev.released_ns)))
+                row["delivered"] = int(np.count_nonzero(np.isfinite(ev.released_ns[at])))
         # what the sender offered the relay: one state per tick (the state's tick counter
         # runs with the diagnostics'), and what the relay never took (a dead relay): sent
         # is at least what arrived or was dropped by the model, whatever the relay managed
@@ -449,7 +477,9 @@ def _messages(log: LogData) -> dict[str, Any]:
     }
 
 
-def _network_events(log: LogData, sc: Scenario, err_max: M.F64) -> list[dict[str, Any]]:
+def _network_events(
+    log: LogData, sc: Scenario, err_max: M.F64, rows_of: dict[tuple[int, int], M.I64]
+) -> list[dict[str, Any]]:
     out = []
     links = sc.formation.directed_links()
     ev = log.link_events
@@ -461,7 +491,7 @@ def _network_events(log: LogData, sc: Scenario, err_max: M.F64) -> list[dict[str
             t_sent = (ev.sent_ns - float(log.info.get("t0_ns") or 0)) * 1e-9
             on = np.zeros(ev.src.shape, dtype=bool)
             for a, b in hit:
-                on |= (ev.src == a) & (ev.dst == b)
+                on[rows_of.get((a, b), _NO_ROWS)] = True
             during = on & (t_sent >= e.at_s) & (t_sent < e.at_s + e.duration_s)
             sent = int(np.count_nonzero(during))
             lost = int(np.count_nonzero(during & ev.lost))
@@ -505,7 +535,8 @@ def analyze(log: LogData) -> Report:
     qp = M.qp_metrics(
         [dg.status for dg in log.diag.values()], [dg.solve_time_us for dg in log.diag.values()]
     )
-    links, link_summary = _links(log, sc)
+    rows_of = _link_rows(log.link_events)
+    links, link_summary = _links(log, sc, rows_of)
     report: Report = {
         "log": log.source,
         "recovered": log.recovered,
@@ -549,7 +580,7 @@ def analyze(log: LogData) -> Report:
         "messages": _messages(log),
         "stats": log.stats or None,
         "events": events,
-        "network_events": _network_events(log, sc, err_max),
+        "network_events": _network_events(log, sc, err_max, rows_of),
     }
     out: Report = _plain(report)
     return out

@@ -105,7 +105,7 @@ class Column:
     Attributes
     ----------
     values: numbers float64 (NaN: null or absent); integers int64 (-1: absent), nullable
-        integers float64 (NaN: null); strings str; booleans int64 (1, 0; -1: absent);
+        integers float64 (NaN: null); strings str; booleans int8 (1, 0; -1: absent);
         2-vectors (K, 2) float64. Of a list or a map: its entries, those of every record
         one after the other, (M,) or (M, 2).
     lengths: (K,) entries of each record's list or map (0: absent or empty), else None.
@@ -272,20 +272,37 @@ class Integer(Kind):
         return _int_value(v, self.lo, self.nullable, robots, self.robot)
 
     def decode_column(self, values: Sequence[Any], robots: int | None) -> Column | None:
-        allowed = {int, type(None)} if self.nullable else {int}
-        if not set(map(type, values)) <= allowed:
+        if self.nullable:  # float64, NaN: null
+            return self._nullable_column(values, robots)
+        if not set(map(type, values)) <= {int}:
             return None
         try:  # int64 holds [-2^63, 2^63): a Python int beyond raises OverflowError
-            ints = np.array(list(filter(_not_none, values)) if self.nullable else values, np.int64)
+            ints = np.array(values, dtype=np.int64)
         except OverflowError:
             return None
-        if ints.size:
-            top = int(ints.max())
-            if int(ints.min()) < self.lo or (self.robot and robots is not None and top >= robots):
-                return None
-        if not self.nullable:
-            return Column(ints)
-        return Column(np.array(values, dtype=np.float64))  # null -> NaN
+        if ints.size and not self._in_range(int(ints.min()), int(ints.max()), robots):
+            return None
+        return Column(ints)
+
+    def _in_range(self, low: float, top: float, robots: int | None) -> bool:
+        if low < self.lo or top >= _I64:
+            return False
+        return not (self.robot and robots is not None and top >= robots)
+
+    def _nullable_column(self, values: Sequence[Any], robots: int | None) -> Column | None:
+        """As float64 (NaN: null), range checked on the floats: exact for the lower bound
+        and robot ids (small), and at 2^63 it only refuses more (a float rounded up to 2^63
+        from just below: those are validated one by one)."""
+        if not set(map(type, values)) <= {int, type(None)} or abs(self.lo) >= 1 << 53:
+            return None
+        try:
+            arr = np.array(values, dtype=np.float64)
+        except OverflowError:
+            return None
+        known = arr[~np.isnan(arr)]
+        if known.size and not self._in_range(float(known.min()), float(known.max()), robots):
+            return None
+        return Column(arr)
 
     def record_column(self, values: Sequence[Any]) -> Column:
         if self.nullable:
@@ -431,10 +448,10 @@ class Boolean(Kind):
     def decode_column(self, values: Sequence[Any], robots: int | None) -> Column | None:
         if not set(map(type, values)) <= {bool}:
             return None
-        return Column(np.array(values, dtype=np.int64))
+        return Column(np.array(values, dtype=np.int8))
 
     def record_column(self, values: Sequence[Any]) -> Column:
-        return Column(np.array([-1 if v is None else int(v) for v in values], dtype=np.int64))
+        return Column(np.array([-1 if v is None else int(v) for v in values], dtype=np.int8))
 
 
 def _map_column(
