@@ -477,7 +477,8 @@ def _take(cols: dict[str, Column], rows: I64) -> dict[str, Column]:
             continue
         at = _entries(c.lengths, rows)
         keys = None if c.keys is None else c.keys[at]
-        cols[name] = Column(c.values[at], c.lengths[rows], keys)
+        values = c.values[at] if len(c.values) else c.values  # empty: lengths only
+        cols[name] = Column(values, c.lengths[rows], keys)
     return cols
 
 
@@ -578,63 +579,105 @@ class _Growing:
 
 
 class _Table:
-    """The valid records of one topic as columns of the fields in ``keep``, filled batch
-    by batch as the messages stream by. Robot ids are checked against ``robots()``, the
-    fleet size: a batch waits until it is known (None: not yet)."""
+    """The valid records of one record type as columns of the fields in ``keep``, with
+    the topic of each (the diagnostics of every robot in one table), filled batch by
+    batch as the messages stream by: a batch holds the messages of the last few chunks,
+    still in the CPU's caches when they are validated. Robot ids are checked against
+    the fleet size (``raw.robots``): a batch waits until it is known (``waits``)."""
 
     def __init__(
         self,
-        topic: str,
+        record: type[records.Record],
         keep: tuple[str, ...],
         raw: _Collect,
         prepare: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
+        waits: bool = True,
     ) -> None:
-        self.topic = topic
-        self.cls = channels.record_for_topic(topic)
+        self.cls = record
         self.keep = ("t", *keep)
         self.raw = raw
         self.prepare = prepare
+        self.waits = waits
+        self.topics: list[str] = []  # by index
         self.pending: list[dict[str, Any]] = []
+        self.owners: list[int] = []  # the topic index of each pending message
         self._columns = {name: _Growing(name in _LENGTHS_ONLY) for name in self.keep}
+        self._owner = _Array()
+        self._flushed = False
+
+    def route(self, topic: str) -> tuple[list[dict[str, Any]], list[int], int, _Table]:
+        """Where a message of ``topic`` goes: (batch, its topics, the topic's index, the
+        table)."""
+        self.topics.append(topic)
+        return self.pending, self.owners, len(self.topics) - 1, self
 
     def flush(self) -> None:
         """Validate the pending batch into columns, once the fleet size is known."""
         robots = self.raw.robots
-        if robots is None and self.topic != channels.TRUTH:  # truth names no robot
+        if robots is None and self.waits:
             return
-        batch, self.pending = self.pending, []
+        batch, owners = list(self.pending), list(self.owners)
+        self.pending.clear()
+        self.owners.clear()
         if self.prepare is not None:
             batch = [self.prepare(m) for m in batch]
         cols = self.cls.decode_columns(batch, robots, self.keep)
         if cols is None:  # some record does not validate: one by one
-            recs = []
-            for m in batch:
+            recs, valid = [], []
+            for m, owner in zip(batch, owners, strict=True):
                 try:
                     recs.append(self.cls.validate(m, robots, partial=True))
+                    valid.append(owner)
                 except WireError:
-                    self.raw.skip(self.topic)
-            cols = self.cls.record_columns(recs, self.keep)
+                    self.raw.skip(self.topics[owner])
+            cols, owners = self.cls.record_columns(recs, self.keep), valid
         for name, column in self._columns.items():
             column.add(cols[name])
+        self._owner.add(np.array(owners, dtype=np.int32))
         self._flushed = True
 
-    _flushed = False
-
-    def rows(self) -> dict[str, Column]:
-        """The valid records, stable by ``t``; the table is emptied."""
+    def rows(self) -> dict[str, dict[str, Column]]:
+        """Per topic, its valid records, stable by ``t``; the table is emptied."""
         if self.pending or not self._flushed:
             self.flush()
         cols: dict[str, Column] = {}
         columns, self._columns = self._columns, {}
         for name in list(columns):
             cols[name] = columns.pop(name).join()
-        order = np.argsort(_time_keys(cols["t"].values), kind="stable")
+        owner = self._owner.join()
+        keys = _time_keys(cols["t"].values)
+        order = (
+            np.lexsort((keys, owner)) if len(self.topics) > 1 else np.argsort(keys, kind="stable")
+        )
         if np.any(order != np.arange(order.size)):
             cols = _take(cols, order)
-        return cols
+            owner = owner[order]
+        ends = {n: np.cumsum(c.lengths) for n, c in cols.items() if c.lengths is not None}
+        bounds = np.searchsorted(owner, np.arange(len(self.topics) + 1))
+        return {
+            topic: _rows(cols, ends, int(bounds[i]), int(bounds[i + 1]))
+            for i, topic in enumerate(self.topics)
+        }
+
+
+def _rows(cols: dict[str, Column], ends: dict[str, I64], a: int, b: int) -> dict[str, Column]:
+    """The records [a, b) of columns (views); ``ends``: per list column, where each
+    record's entries end."""
+    out: dict[str, Column] = {}
+    for name, c in cols.items():
+        if c.lengths is None:
+            out[name] = Column(c.values[a:b])
+            continue
+        lo = int(ends[name][a - 1]) if a else 0
+        hi = int(ends[name][b - 1]) if b else 0
+        keys = None if c.keys is None else c.keys[lo:hi]
+        out[name] = Column(c.values[lo:hi], c.lengths[a:b], keys)
+    return out
 
 
 _LINK_EVENT_KEYS = ("from", "to", "seq", "sent_ns", "scheduled_ns", "released_ns", "lost")
+_LINK_EVENT_FIELDS = ("src", "dst", "seq", "sent_ns", "scheduled_ns", "released_ns", "lost")
+_TRUTH_FIELDS = ("z", "x", "energy", "energy_peak", "theta")
 
 
 def _link_event_batch(m: dict[str, Any]) -> dict[str, Any]:
@@ -663,6 +706,9 @@ class _WrongSize(Exception):
         self.robots = robots
 
 
+_Route = tuple[list[dict[str, Any]], list[int], int, _Table] | list[dict[str, Any]] | None
+
+
 class _Collect:
     """What the read keeps of the messages as they stream by: the count per topic, the
     messages of the small topics, columns of the others; and how the read ended.
@@ -674,23 +720,23 @@ class _Collect:
     def __init__(self, robots: int | None = None) -> None:
         self.counts: dict[str, int] = {}
         self.small: dict[str, list[dict[str, Any]]] = defaultdict(list)
-        self.tables: dict[str, _Table] = {}
         self.skipped: dict[str, int] = {}
         self.recovered = False
         self.note: str | None = None
         self.robots = robots
-        self.routes: dict[str, list[dict[str, Any]] | None] = {}
+        self.routes: dict[str, _Route] = {}
+        self.truth = _Table(records.TruthRecord, _TRUTH_FIELDS, self, waits=False)
+        self.link_events = _Table(
+            records.LinkEventsRecord, _LINK_EVENT_FIELDS, self, _link_event_batch
+        )
+        self.diag = _Table(records.DiagRecord, _DIAG_FIELDS, self)
+        self.deliveries = _Table(records.DeliveryRecord, ("src", "delay_ms"), self)
+        self.commands = _Table(records.CommandRecord, ("tick", "u", "damping", "age_ms"), self)
+        self.tables = (self.truth, self.link_events, self.diag, self.deliveries, self.commands)
 
     def skip(self, topic: str, k: int = 1) -> None:
         if k:
             self.skipped[topic] = self.skipped.get(topic, 0) + k
-
-    def full(self, topic: str) -> None:
-        """The batch of ``topic`` is full: a table's is validated (it starts a new one)."""
-        table = self.tables.get(topic)
-        if table is not None:
-            table.flush()
-            self.routes[topic] = table.pending
 
     def size_from(self, msg: dict[str, Any]) -> None:
         """The fleet size from a truth record, if it is valid; the batches that waited
@@ -699,39 +745,29 @@ class _Collect:
             self.robots = len(records.TruthRecord.validate(msg, None, partial=True).z)
         except WireError:
             return
-        for table in self.tables.values():
+        for table in self.tables:
             if len(table.pending) >= _BATCH:
-                self.full(table.topic)
+                table.flush()
 
-    def route(self, topic: str) -> list[dict[str, Any]] | None:
+    def route(self, topic: str) -> _Route:
         """Where the messages of ``topic`` go (a small topic's list, a table's batch, or
         None: counted only), decided at its first message."""
-        self.routes[topic] = self._route(topic)
-        return self.routes[topic]
-
-    def _route(self, topic: str) -> list[dict[str, Any]] | None:
-        """Where the messages of ``topic`` go: a small topic's list, a table's batch."""
-        if topic in _SMALL:
-            return self.small[topic]
-        keep: tuple[str, ...] | None = None
-        prepare = None
+        route: _Route = None
         robot = channels.robot_of_topic(topic)
-        if topic == channels.TRUTH:
-            keep = ("z", "x", "energy", "energy_peak", "theta")
+        if topic in _SMALL:
+            route = self.small[topic]
+        elif topic == channels.TRUTH:
+            route = self.truth.route(topic)
         elif topic == channels.LINK_EVENTS:
-            keep = ("src", "dst", "seq", "sent_ns", "scheduled_ns", "released_ns", "lost")
-            prepare = _link_event_batch
+            route = self.link_events.route(topic)
         elif robot is not None and topic == channels.diag_topic(robot):
-            keep = _DIAG_FIELDS
+            route = self.diag.route(topic)
         elif robot is not None and topic == channels.DELIVERY.format(i=robot):
-            keep = ("src", "delay_ms")
+            route = self.deliveries.route(topic)
         elif robot is not None and topic == channels.cmd_topic(robot):
-            keep = ("tick", "u", "damping", "age_ms")
-        if keep is None:
-            return None  # counted only (edge errors, unknown topics)
-        table = _Table(topic, keep, self, prepare)
-        self.tables[topic] = table
-        return table.pending
+            route = self.commands.route(topic)
+        self.routes[topic] = route  # None: counted only (edge errors, unknown topics)
+        return route
 
 
 @contextlib.contextmanager
@@ -757,8 +793,8 @@ def _decode(data: bytes) -> Any:
 
 
 def _decode_all(stream: IO[bytes], robots: int | None = None) -> _Collect:
-    """Every JSON message decoded and handed to its topic's batch (the loop of a read:
-    kept lean, a few hundred ns per message beside the JSON decoding)."""
+    """Every JSON message decoded and handed to its record type's batch (the loop of a
+    read: kept lean, a few hundred ns per message beside the JSON decoding)."""
     raw = _Collect(robots)
     counts, routes = raw.counts, raw.routes
     loads, loads_error = orjson.loads, orjson.JSONDecodeError
@@ -772,15 +808,20 @@ def _decode_all(stream: IO[bytes], robots: int | None = None) -> _Collect:
             if type(msg) is not dict:
                 continue
             counts[topic] = counts.get(topic, 0) + 1
-            pending = routes[topic] if topic in routes else raw.route(topic)
-            if pending is None:
+            route = routes[topic] if topic in routes else raw.route(topic)
+            if route is None:
                 continue
+            if type(route) is list:  # a small topic
+                route.append(msg)
+                continue
+            pending, owners, index, table = route
             pending.append(msg)
+            owners.append(index)
             if waiting and topic == channels.TRUTH:
                 raw.size_from(msg)
                 waiting = raw.robots is None
             if len(pending) >= _BATCH:
-                raw.full(topic)
+                table.flush()
     return raw
 
 
@@ -825,7 +866,7 @@ def _per_record(c: Column, k: int, tail: tuple[int, ...]) -> F64:
 
 
 def _truth(table: _Table, skip: Callable[[str, int], None]) -> Truth:
-    c = table.rows()
+    c = table.rows()[channels.TRUTH]
     if not c["t"].values.size:
         raise LogError(f"no valid {channels.TRUTH} records")
     lengths = {name: col.lengths for name, col in c.items() if col.lengths is not None}
@@ -945,21 +986,20 @@ def _robot_tables(
 ) -> tuple[dict[int, Diagnostics], dict[int, Deliveries], dict[int, Commands]]:
     """Diagnostics, deliveries and commands per robot (each table emptied as it is used)."""
     diag: dict[int, Diagnostics] = {}
-    deliveries: dict[int, Deliveries] = {}
-    command_series: dict[int, Commands] = {}
-    for topic, table in raw.tables.items():
-        robot = channels.robot_of_topic(topic)
-        if robot is None:
-            continue
-        if topic == channels.diag_topic(robot):
-            c = table.rows()
-            if c["t"].values.size:
-                diag[robot] = _diag(c, n)
-        elif topic == channels.DELIVERY.format(i=robot):
-            deliveries[robot] = _deliveries(table.rows(), topic, raw.skip)
-        elif topic == channels.cmd_topic(robot):
-            command_series[robot] = _commands(table.rows())
+    for topic, c in raw.diag.rows().items():
+        if c["t"].values.size:
+            diag[_robot(topic)] = _diag(c, n)
+    deliveries = {
+        _robot(topic): _deliveries(c, topic, raw.skip) for topic, c in raw.deliveries.rows().items()
+    }
+    command_series = {_robot(topic): _commands(c) for topic, c in raw.commands.rows().items()}
     return diag, deliveries, command_series
+
+
+def _robot(topic: str) -> int:
+    robot = channels.robot_of_topic(topic)
+    assert robot is not None
+    return robot
 
 
 def _assemble(raw: _Collect, source: str) -> LogData:
@@ -975,7 +1015,7 @@ def _assemble(raw: _Collect, source: str) -> LogData:
     if not counts.get(channels.TRUTH):
         raise LogError(f"{source}: no {channels.TRUTH} records{extra}")
     try:
-        truth = _truth(raw.tables[channels.TRUTH], raw.skip)
+        truth = _truth(raw.truth, raw.skip)
     except LogError as exc:
         raise LogError(f"{source}: {exc}") from None
     n = truth.robots
@@ -992,7 +1032,7 @@ def _assemble(raw: _Collect, source: str) -> LogData:
         link_stats = list(ls[-1][0]["links"])
     link_events = None
     if counts.get(channels.LINK_EVENTS):
-        link_events = _link_events(raw.tables[channels.LINK_EVENTS].rows(), raw.skip)
+        link_events = _link_events(raw.link_events.rows()[channels.LINK_EVENTS], raw.skip)
     clk = valid.of(channels.CLOCKS, n)
     clocks = (
         list(clk[-1][0]["roles"]) if clk and isinstance(clk[-1][0].get("roles"), list) else None
