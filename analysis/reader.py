@@ -545,8 +545,9 @@ class _Strings:
         self._codes.add(np.array(code, dtype=np.int32)[inverse.reshape(-1)])
 
     def join(self) -> Str:
-        words = np.array(list(self._words), dtype=np.str_)
-        return words[self._codes.join()]
+        words: Str = np.array(list(self._words), dtype=np.str_)
+        out: Str = words[self._codes.join()]
+        return out
 
 
 class _Growing:
@@ -811,7 +812,7 @@ def _decode_all(stream: IO[bytes], robots: int | None = None) -> _Collect:
             route = routes[topic] if topic in routes else raw.route(topic)
             if route is None:
                 continue
-            if type(route) is list:  # a small topic
+            if isinstance(route, list):  # a small topic
                 route.append(msg)
                 continue
             pending, owners, index, table = route
@@ -879,7 +880,7 @@ def _truth(table: _Table, skip: Callable[[str, int], None]) -> Truth:
         c = _take(c, np.flatnonzero(keep))
     k = int(c["t"].values.size)
     theta = None
-    if k and np.all(c["theta"].lengths > 0):
+    if k and np.all(lengths["theta"][keep] > 0):
         theta = c["theta"].values.reshape(k, n)
     return Truth(
         c["t"].values,

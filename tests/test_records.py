@@ -9,11 +9,15 @@ import json
 import math
 import re
 from collections import defaultdict
+from dataclasses import fields as dataclasses_fields
 from pathlib import Path
 from typing import Any
 
 import jsonschema
+import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 from mcap.reader import make_reader
 
 from delayfleet import channels, records
@@ -227,3 +231,75 @@ def test_the_readme_log_table_lists_every_field_of_every_record_type() -> None:
                 assert f.key in listed, f"README: {short} does not list `{f.key}`"
                 if f.unit:
                     assert f.unit in rows[short], f"README: {short} does not give the unit {f.unit}"
+
+
+# ----------------------------------------------------------------------------- columns
+
+_ODD = [
+    None, True, False, "x", "", 0, -1, 7, 2**63 - 1, 2**63, 2**64, 1e308, math.nan, math.inf,
+    0.5, [], [1.0], [1.0, 2.0], [1.0, None], [1.0, 2.0, 3.0], [True, 1.0], {}, {"1": 2.0},
+    {"01": 2.0}, {"7": 1.0}, {"1": [0.0, 1.0]}, {"1": [0.0, "y"]}, [0, 2], [0, 9], "a" * 300,
+]  # fmt: skip
+_SCALARS = [None, 0.5, -3.0, 2, 1e-300, math.nan]
+
+
+@given(
+    st.lists(
+        st.tuples(
+            st.sampled_from([f.key for f in DiagRecord.fields()]),
+            st.sampled_from(_ODD),
+            st.booleans(),
+        ),
+        max_size=4,
+    ),
+    st.integers(1, 6),
+)
+def test_columns_of_a_batch_are_what_validating_each_record_gives(
+    changes: list[tuple[str, Any, bool]], k: int
+) -> None:
+    """decode_columns gives the columns of the validated records or gives up (None): never
+    a column of a record that does not validate, never other values."""
+    base = DIAG.to_json()
+    batch = [dict(base, t=0.1 * i) for i in range(k)]
+    for j, (key, value, all_records) in enumerate(changes):
+        for m in batch if all_records else batch[j % k : j % k + 1]:
+            if value is None and key in ("tick_late_ms", "prediction_ms") and j % 2:
+                m.pop(key, None)  # absent, not null
+            else:
+                m[key] = value
+    names = [f.name for f in dataclasses_fields(DiagRecord)]
+    got = DiagRecord.decode_columns(batch, 4, names)
+    try:
+        recs = [DiagRecord.validate(m, 4, partial=True) for m in batch]
+    except WireError:
+        assert got is None
+        return
+    if got is None:
+        return  # given up: the reader validates record by record
+    want = DiagRecord.record_columns(recs, names)
+    for name in names:
+        for part in ("values", "lengths", "keys"):
+            a, b = getattr(got[name], part), getattr(want[name], part)
+            assert (a is None) == (b is None), (name, part)
+            if a is not None:
+                np.testing.assert_array_equal(a, b, err_msg=f"{name}.{part}")
+
+
+@given(st.lists(st.sampled_from(_SCALARS), min_size=1, max_size=6))
+def test_a_nullable_number_column_is_the_records_numbers(values: list[Any]) -> None:
+    batch = [dict(DIAG.to_json(), sigma=v) for v in values]
+    got = DiagRecord.decode_columns(batch, None, ["sigma"])
+    assert got is not None
+    want = [math.nan if v is None else float(v) for v in values]
+    np.testing.assert_array_equal(got["sigma"].values, want)
+
+
+def test_a_batch_of_valid_records_takes_the_columns() -> None:
+    batch = [dict(DIAG.to_json(), t=0.1 * i, tick=i) for i in range(50)]
+    got = DiagRecord.decode_columns(batch, 4, ["tick", "neighbour_z", "status"])
+    assert got is not None and got["tick"].values.tolist() == list(range(50))
+    z = got["neighbour_z"]
+    assert z.lengths is not None and z.lengths.tolist() == [2] * 50
+    assert z.keys is not None and z.keys[:2].tolist() == [0, 2]
+    assert z.values[:2].tolist() == [[0.5, -0.25], [1.0, 2.0]]
+    assert DiagRecord.decode_columns(batch, 3, ["tick"]) is None  # stale robot 3 of 3

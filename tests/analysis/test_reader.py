@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import errno
 import io
 from pathlib import Path
@@ -11,8 +12,9 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from delayfleet import channels
-from delayfleet.analysis.reader import read_log, read_stream
+from delayfleet import channels, records
+from delayfleet.analysis import reader
+from delayfleet.analysis.reader import LogData, read_log, read_stream
 from delayfleet.analysis.report import analyze
 from delayfleet.errors import LogError, LogWriteError
 from delayfleet.launch.sim import simulate
@@ -44,32 +46,42 @@ def test_round_trip_through_the_recorder() -> None:
     assert log.topics[channels.TRUTH] == 11
 
 
-def test_forged_records_with_wrongly_typed_fields_are_skipped_and_counted() -> None:
-    def write(rec: Recorder) -> None:
-        write_triangle(rec)
-        forged = {
-            channels.diag_topic(0): [
-                diag_msg(0, 99, 0.95, stale_neighbours=3),
-                diag_msg(0, 98, 0.96, neighbour_age_ms={"1": "old"}),
-                diag_msg(0, 97, 0.97, h="high"),
-                diag_msg(0, 96, 0.98, u_hat=[1.0]),
-                {**diag_msg(0, 95, 0.99), "tick": -4},
-            ],
-            channels.TRUTH: [{**truth_msg(0.55, TRIANGLE), "x": [[0.0, 0.0]]}],
-            channels.EVENTS: [{"t": 0.5, "kind": ["fault"], "robot": 1, "detail": ""}],
-            channels.DELIVERY.format(i=1): [{"t": 0.5, "robot": 1, "from": [0], "delay_ms": []}],
-            channels.LINK_EVENTS: [{"t": 0.1, "from": "0", "to": 1, "seq": 0}],
-            channels.STATS: [{"t": 1.0, "role": "world", "counters": {"invalid": "many"}}],
-            channels.LINK_STATS: [{"t": 1.0, "links": [{"from": 0, "to": "1"}]}],
-        }
-        for topic, msgs in forged.items():
-            for m in msgs:
-                rec.write(topic, m, T0_NS + 10**9)
+def _write_forged(rec: Recorder) -> None:
+    """The triangle, and records of every analysed topic that fail validation."""
+    write_triangle(rec)
+    forged = {
+        channels.diag_topic(0): [
+            diag_msg(0, 99, 0.95, stale_neighbours=3),
+            diag_msg(0, 98, 0.96, neighbour_age_ms={"1": "old"}),
+            diag_msg(0, 97, 0.97, h="high"),
+            diag_msg(0, 96, 0.98, u_hat=[1.0]),
+            {**diag_msg(0, 95, 0.99), "tick": -4},
+            diag_msg(0, 94, 0.91, stale_neighbours=[3]),  # no robot 3 in a triangle
+            diag_msg(0, 93, 0.92, neighbour_z={"7": [0.0, 0.0]}),
+        ],
+        channels.TRUTH: [{**truth_msg(0.55, TRIANGLE), "x": [[0.0, 0.0]]}],
+        channels.EVENTS: [{"t": 0.5, "kind": ["fault"], "robot": 1, "detail": ""}],
+        channels.DELIVERY.format(i=1): [{"t": 0.5, "robot": 1, "from": [0], "delay_ms": []}],
+        channels.LINK_EVENTS: [{"t": 0.1, "from": "0", "to": 1, "seq": 0}],
+        channels.STATS: [{"t": 1.0, "role": "world", "counters": {"invalid": "many"}}],
+        channels.LINK_STATS: [{"t": 1.0, "links": [{"from": 0, "to": "1"}]}],
+        channels.cmd_topic(2): [
+            {"t": 0.5, "robot": 2, "tick": 1, "u": [0.0, 0.1], "damping": 0.0, "age_ms": 1.5},
+            {"t": 0.6, "robot": 2, "tick": "x", "u": [0.0, 0.1], "damping": 0.0, "age_ms": 1.5},
+        ],
+    }
+    for topic, msgs in forged.items():
+        for m in msgs:
+            rec.write(topic, m, T0_NS + 10**9)
 
-    log = read_stream(io.BytesIO(to_bytes(write)), "forged")
+
+def test_forged_records_with_wrongly_typed_fields_are_skipped_and_counted() -> None:
+    log = read_stream(io.BytesIO(to_bytes(_write_forged)), "forged")
     assert len(log.diag[0]) == 10  # the honest ticks only
+    assert log.commands[2] == 1  # the valid command; the forged one counted once below
     assert log.skipped == {
-        channels.diag_topic(0): 5,
+        channels.cmd_topic(2): 1,
+        channels.diag_topic(0): 7,
         channels.DELIVERY.format(i=1): 1,
         channels.EVENTS: 1,
         channels.LINK_EVENTS: 1,
@@ -81,6 +93,129 @@ def test_forged_records_with_wrongly_typed_fields_are_skipped_and_counted() -> N
     assert r["skipped"] == log.skipped
     assert r["filter"]["stale_tick_fraction"] == 0.0
     assert r["events"]["counts"] == {"start": 1}
+
+
+def _assert_same_log(a: LogData, b: LogData) -> None:
+    """Every field of two reads equal, arrays value for value (NaN equal to NaN)."""
+
+    def same(x: Any, y: Any, where: str) -> None:
+        if isinstance(x, np.ndarray):
+            assert isinstance(y, np.ndarray) and x.dtype == y.dtype, where
+            np.testing.assert_array_equal(x, y, err_msg=where)
+        elif dataclasses.is_dataclass(x) and not isinstance(x, type):
+            for f in dataclasses.fields(x):
+                same(getattr(x, f.name), getattr(y, f.name), f"{where}.{f.name}")
+        elif isinstance(x, dict):
+            assert list(x) == list(y), where
+            for k in x:
+                same(x[k], y[k], f"{where}[{k!r}]")
+        else:
+            assert x == y, where
+
+    same(a, b, "log")
+    for r, d in a.diag.items():  # the beliefs as the movie takes them
+        same(d.neighbour_z, b.diag[r].neighbour_z, f"diag[{r}].neighbour_z")
+
+
+def _record_by_record(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every batch validated one record at a time by Record.validate (the reader's path
+    for a batch with a bad record, and how it read every record before it took columns)."""
+    monkeypatch.setattr(records.Record, "decode_columns", classmethod(lambda *_, **__: None))
+
+
+@pytest.mark.parametrize(
+    "case",
+    ["qp2", "unicycles", "lossy", "forged", "cut"],
+)
+def test_columns_and_record_by_record_validation_read_the_same(
+    case: str, sim_logs: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The fast path (whole columns checked at once) reads exactly what validating every
+    record gives: every array, every count, every skipped record, every report value."""
+    if case == "qp2":
+        data = sim_logs["qp2"].read_bytes()
+    elif case == "forged":
+        data = to_bytes(_write_forged)
+    else:
+        overrides = {
+            "unicycles": ("robotarium", ["run.duration_s=3"]),
+            "lossy": ("hexagon", ["run.duration_s=3", "netem.default.loss=0.2"]),
+            "cut": ("hexagon", ["run.duration_s=4"]),
+        }[case]
+        buf = io.BytesIO()
+        with Recorder(buf, chunk_size=16 << 10) as rec:
+            simulate(load_scenario(*overrides), rec, t0_ns=T0_NS)
+        data = buf.getvalue()
+        if case == "cut":  # a killed writer: the recovered path
+            data = data[: len(data) * 2 // 3]
+    taken: list[bool] = []
+    columns = records.Record.decode_columns.__func__  # type: ignore[attr-defined]
+
+    def spy(cls: type[records.Record], *args: Any, **kwargs: Any) -> Any:
+        out = columns(cls, *args, **kwargs)
+        taken.append(out is not None)
+        return out
+
+    with monkeypatch.context() as m:
+        m.setattr(records.Record, "decode_columns", classmethod(spy))
+        fast = read_stream(io.BytesIO(data), "log")
+    assert any(taken) is (case != "forged")  # the columns were taken (but from a forgery)
+    with monkeypatch.context() as m:
+        _record_by_record(m)
+        slow = read_stream(io.BytesIO(data), "log")
+    _assert_same_log(fast, slow)
+    assert analyze(fast) == analyze(slow)
+    assert fast.recovered is (case == "cut")
+
+
+def test_the_messages_read_are_those_mcap_reads(sim_logs: dict[str, Path]) -> None:
+    """Chunks taken apart by the reader give the messages of mcap's own reader, in order."""
+    data = sim_logs["dtcbf"].read_bytes()
+    got = list(reader._iter_raw(io.BytesIO(data), reader._Collect()))
+    want = [
+        (channel.topic, message.data)
+        for _, channel, message in make_reader(io.BytesIO(data)).iter_messages(log_time_order=False)
+        if channel.message_encoding == "json"
+    ]
+    assert got == want and len(got) > 1000
+    summary = make_reader(io.BytesIO(data)).get_summary()
+    assert summary is not None and summary.statistics is not None
+    counts = read_stream(io.BytesIO(data)).topics
+    by_id = summary.statistics.channel_message_counts
+    for cid, channel in summary.channels.items():
+        if channel.message_encoding == "json":
+            assert counts[channel.topic] == by_id[cid], channel.topic
+
+
+def test_a_fleet_size_told_late_is_read_again_with_the_right_one() -> None:
+    """Robot ids are checked against the size of the first valid truth record in the file;
+    the log's is that of the earliest by t: when that comes later, the log is read again."""
+    square = np.vstack([TRIANGLE, [[1.0, 1.0]]])
+
+    def write(rec: Recorder) -> None:
+        rec.write(channels.RUN_INFO, run_info(), T0_NS)
+        rec.write(channels.TRUTH, truth_msg(0.5, TRIANGLE), T0_NS)  # 3 robots, later in t
+        rec.write(channels.TRUTH, truth_msg(0.0, square), T0_NS)  # 4 robots, the first in t
+        for k in range(600):  # more than a batch, validated while the size was 3
+            rec.write(channels.diag_topic(3), diag_msg(3, k, 0.001 * k), T0_NS)
+
+    log = read_stream(io.BytesIO(to_bytes(write)))
+    assert log.robots == 4
+    assert len(log.diag[3]) == 600  # robot 3 exists: none of its ticks skipped
+    assert log.skipped == {channels.TRUTH: 1}  # the 3-robot record
+
+
+def test_a_batch_of_records_with_different_fields_is_read_record_by_record() -> None:
+    def write(rec: Recorder) -> None:
+        write_triangle(rec, ticks=0)
+        for k in range(20):
+            late = {"tick_late_ms": 0.5 * k} if k % 3 == 0 else {}
+            rec.write(channels.diag_topic(1), diag_msg(1, k, 0.1 * k, **late), T0_NS)
+
+    d = read_stream(io.BytesIO(to_bytes(write))).diag[1]
+    np.testing.assert_array_equal(
+        d.tick_late_ms, [0.5 * k if k % 3 == 0 else np.nan for k in range(20)]
+    )
 
 
 def test_null_values_come_back_as_nan() -> None:
