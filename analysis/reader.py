@@ -8,15 +8,17 @@ of ``NonSeekingReader``), keeping every message of every complete chunk until th
 truncated tail raises; the result says so (:attr:`LogData.recovered`,
 :attr:`LogData.recovery_note`).
 
-The read streams: a message is decoded, and every 512 records of a topic
-(:data:`_BATCH`) are validated at once into typed columns
+The read streams, one chunk at a time: each message is decoded, and every 512 records
+of a record type (:data:`_BATCH`: the diagnostics of every robot together, from the last
+few chunks) are validated at once into typed columns
 (:meth:`~delayfleet.records.Record.decode_columns`, or record by record when a batch has
-a record that does not validate) and the messages are dropped; what is kept is the
-columns of the fields the analysis uses. Robot ids are checked against the fleet size
-once the ground truth has told it (a record naming an unknown robot is skipped, as
-validation against the size would skip it). Memory: the arrays of :class:`LogData`, plus
-a few MB per topic (docs/facts.md, "MCAP", says why chunks are taken apart here rather
-than by ``iter_messages``).
+a record that does not validate, with the same result); the messages are then dropped
+and only the columns of the fields the analysis uses are kept. Robot ids are checked
+against the fleet size, known from the first truth record (the log is read again in the
+rare case that the earliest truth record by time tells another). Memory: the arrays of
+:class:`LogData` plus a few MB (docs/facts.md, "MCAP" and "CPython and glibc", say why
+chunks are taken apart here, the garbage collector is off, and the mmap threshold
+pinned).
 
 Shapes: T truth records, N robots, K control ticks of one robot, M messages.
 Units: seconds since the run's t0 for every ``t``, metres, m/s, J/kg, milliseconds where a
@@ -1064,7 +1066,7 @@ _MMAP_THRESHOLD_BYTES = 128 << 10  # glibc's default
 
 
 def _pin_mmap_threshold() -> None:
-    """Keep glibc's mmap threshold at its default (docs/facts.md, "glibc"): freeing a large
+    """Keep glibc's mmap threshold at its default (docs/facts.md, "CPython and glibc"): freeing a large
     temporary array raises it, the column blocks then come from the heap, and the heap
     kept their memory after they were joined (peak RSS twice the data). Where there is no
     glibc, nothing is done."""
