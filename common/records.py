@@ -295,6 +295,9 @@ class Integer(Kind):
         from just below: those are validated one by one)."""
         if not set(map(type, values)) <= {int, type(None)} or abs(self.lo) >= 1 << 53:
             return None
+        if None not in values:  # all known: through int64, a third faster than from None
+            ints = Integer(lo=self.lo, robot=self.robot).decode_column(values, robots)
+            return None if ints is None else Column(ints.values.astype(np.float64))
         try:
             arr = np.array(values, dtype=np.float64)
         except OverflowError:
@@ -448,7 +451,7 @@ class Boolean(Kind):
     def decode_column(self, values: Sequence[Any], robots: int | None) -> Column | None:
         if not set(map(type, values)) <= {bool}:
             return None
-        return Column(np.array(values, dtype=np.int8))
+        return Column(np.frombuffer(bytes(values), dtype=np.int8))  # 0, 1: 4x np.array
 
     def record_column(self, values: Sequence[Any]) -> Column:
         return Column(np.array([-1 if v is None else int(v) for v in values], dtype=np.int8))
