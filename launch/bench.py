@@ -372,6 +372,9 @@ class AnalyzeCost:
     ----------
     log: the log analysed; log_bytes: its size [bytes].
     robots, duration_s: the report's ``run.robots`` and ``run.duration_s`` [s].
+    ticks: control ticks of all robots (diagnostics records: ``qp.solves``).
+    link_messages: messages through the emulated network (``netem.messages``; None
+        without link events).
     build_wall_s: wall time of the simulation that wrote the log [s], None when given.
     wall_s: wall time of the child, from its start to its exit [s] (interpreter start and
         imports included: what a user waits for).
@@ -383,6 +386,8 @@ class AnalyzeCost:
     log_bytes: int
     robots: int
     duration_s: float
+    ticks: int
+    link_messages: int | None
     build_wall_s: float | None
     wall_s: float
     cpu_s: float
@@ -430,6 +435,8 @@ def analyze_cost(log: Path, build_wall_s: float | None = None) -> AnalyzeCost:
         log_bytes=log.stat().st_size,
         robots=int(report["run"]["robots"]),
         duration_s=float(report["run"]["duration_s"]),
+        ticks=int(report["qp"]["solves"]),
+        link_messages=None if report["netem"] is None else int(report["netem"]["messages"]),
         build_wall_s=build_wall_s,
         wall_s=wall_s,
         cpu_s=usage.ru_utime + usage.ru_stime,
@@ -459,7 +466,7 @@ def format_analyze_cost(c: AnalyzeCost) -> str:
     return "\n".join(
         [
             f"log: {c.log}, {c.log_bytes / 1e6:.1f} MB, {c.robots} robots, "
-            f"{c.duration_s:.1f} s{built}",
+            f"{c.duration_s:.1f} s{built}: {c.ticks} ticks, {c.link_messages} link messages",
             f"delayfleet analyze --json: {c.wall_s:.2f} s wall, {c.cpu_s:.2f} s CPU, "
             f"peak RSS {c.peak_rss_mb:.0f} MiB",
         ]

@@ -184,6 +184,7 @@ def test_bench_analyze_reports_the_cost_of_analysing_a_tiny_log(tmp_path: Path) 
     cost = json.loads(result.stdout)
     assert cost["log"] == str(kept) and cost["log_bytes"] == kept.stat().st_size > 0
     assert cost["robots"] == 3 and cost["duration_s"] == pytest.approx(0.5)
+    assert cost["ticks"] > 0 and cost["link_messages"] > 0
     assert cost["build_wall_s"] > 0
     assert cost["wall_s"] > 0 and cost["cpu_s"] > 0 and cost["peak_rss_mb"] > 0
     again = _invoke("bench", "analyze", "--log", str(kept))  # an existing log, as text
