@@ -237,7 +237,7 @@ def _pair_distances(z: F64, ii: I64, jj: I64) -> F64:
 
 
 def proximity_metrics(
-    t: F64, z: F64, radius_m: float | None, *, chunk: int = 1 << 22
+    t: F64, z: F64, radius_m: float | None, *, chunk: int = 1 << 20
 ) -> ProximityMetrics:
     """Minimum distance between any two robots, and collisions given a radius.
 
@@ -246,7 +246,8 @@ def proximity_metrics(
     t: (T,) record times [s].
     z: (T, N, 2) positions [m]; non-finite entries are ignored.
     radius_m: every robot's radius [m] (a disc); None or 0: no collisions counted.
-    chunk: at most this many pair distances are held at once (memory bound for large N).
+    chunk: at most this many pair distances are held at once (memory bound for large N:
+        about 50 bytes each, with the temporaries).
 
     Sampled at the records: a contact shorter than a record period can fall between
     two records and go unseen.

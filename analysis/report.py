@@ -282,9 +282,11 @@ def _link_rows(ev: LinkEvents | None) -> dict[tuple[int, int], M.I64]:
     if ev is None or ev.src.size == 0:
         return {}
     width = int(ev.dst.max()) + 1
-    key = ev.src * width + ev.dst
-    if int(key.max()) < 1 << 15:  # numpy's stable sort of 16-bit integers is a radix sort
-        key = key.astype(np.int16)
+    small = int(ev.src.max()) * width + width < 1 << 15
+    # 16-bit keys where they fit: numpy's stable sort of those is a radix sort, and the
+    # keys of M rows take 2 M bytes
+    kind = np.int16 if small else np.int64
+    key = ev.src.astype(kind) * kind(width) + ev.dst.astype(kind)
     order = np.argsort(key, kind="stable")
     keys, starts = np.unique(key[order], return_index=True)
     ends = np.append(starts[1:], order.size)
