@@ -59,6 +59,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from delayfleet import unicycle
 from delayfleet.analysis import metrics as M
@@ -285,8 +286,8 @@ def _link_rows(ev: LinkEvents | None) -> dict[tuple[int, int], M.I64]:
     small = int(ev.src.max()) * width + width < 1 << 15
     # 16-bit keys where they fit: numpy's stable sort of those is a radix sort, and the
     # keys of M rows take 2 M bytes
-    kind = np.int16 if small else np.int64
-    key = ev.src.astype(kind) * kind(width) + ev.dst.astype(kind)
+    kind = np.dtype(np.int16 if small else np.int64)
+    key: NDArray[np.integer] = ev.src.astype(kind) * width + ev.dst.astype(kind)
     order = np.argsort(key, kind="stable")
     keys, starts = np.unique(key[order], return_index=True)
     ends = np.append(starts[1:], order.size)
