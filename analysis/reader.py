@@ -496,11 +496,12 @@ class _Array:
     into blocks of :data:`_BLOCK_BYTES` (pages not written yet cost no memory), joined by
     :meth:`join`."""
 
-    def __init__(self) -> None:
+    def __init__(self, store: type[np.integer] | None = None) -> None:
         self._blocks: list[NDArray[Any]] = []
         self._used = 0  # entries written into the last block
         self._size = 0  # entries in all
-        self._like: NDArray[Any] | None = None  # dtype and trailing shape
+        self._like: NDArray[Any] | None = None  # dtype and trailing shape of the array
+        self._store = store  # the blocks' dtype, when narrower (counts, robot ids)
 
     def add(self, a: NDArray[Any]) -> None:
         if self._like is None:
@@ -508,8 +509,9 @@ class _Array:
         at = 0
         while at < len(a):
             if not self._blocks or self._used == len(self._blocks[-1]):
-                per = max(1, a.itemsize * int(np.prod(a.shape[1:])))
-                self._blocks.append(np.empty((_BLOCK_BYTES // per + 1, *a.shape[1:]), a.dtype))
+                dtype = np.dtype(self._store or a.dtype)
+                per = max(1, dtype.itemsize * int(np.prod(a.shape[1:])))
+                self._blocks.append(np.empty((_BLOCK_BYTES // per + 1, *a.shape[1:]), dtype))
                 self._used = 0
             block = self._blocks[-1]
             n = min(len(a) - at, len(block) - self._used)
@@ -554,19 +556,23 @@ class _Strings:
 
 class _Growing:
     """A growing :class:`~delayfleet.records.Column`: its values, lengths and keys
-    (``lengths_only``: the values of a list are checked and dropped)."""
+    (``lengths_only``: the values of a list are checked and dropped). Lengths (at most
+    2^20), map keys and ``ids`` (robot ids: below the fleet size) are held as int32 until
+    joined."""
 
-    def __init__(self, lengths_only: bool = False) -> None:
+    def __init__(self, lengths_only: bool = False, ids: bool = False) -> None:
         self.lengths_only = lengths_only
+        self.ids = ids
         self.values: _Array | _Strings | None = None
         self.lengths: _Array | None = None
         self.keys: _Array | None = None
 
     def add(self, c: Column) -> None:
         if self.values is None:
-            self.values = _Strings() if c.values.dtype.kind == "U" else _Array()
-            self.lengths = None if c.lengths is None else _Array()
-            self.keys = None if c.keys is None else _Array()
+            strings = c.values.dtype.kind == "U"
+            self.values = _Strings() if strings else _Array(np.int32 if self.ids else None)
+            self.lengths = None if c.lengths is None else _Array(np.int32)
+            self.keys = None if c.keys is None else _Array(np.int32)
         if not self.lengths_only:
             self.values.add(c.values)
         if self.lengths is not None and c.lengths is not None:
@@ -604,7 +610,8 @@ class _Table:
         self.topics: list[str] = []  # by index
         self.pending: list[dict[str, Any]] = []
         self.owners: list[int] = []  # the topic index of each pending message
-        self._columns = {name: _Growing(name in _LENGTHS_ONLY) for name in self.keep}
+        ids = record.robot_id_fields()
+        self._columns = {name: _Growing(name in _LENGTHS_ONLY, name in ids) for name in self.keep}
         self._owner = _Array()
         self._flushed = False
 

@@ -824,6 +824,14 @@ class Record:
         return out
 
     @classmethod
+    def robot_id_fields(cls) -> frozenset[str]:
+        """The attributes whose values are robot ids (one, or a list of them)."""
+        kinds = (
+            (name, s.kind.item if isinstance(s.kind, ListOf) else s.kind) for name, s in cls._fields
+        )
+        return frozenset(name for name, k in kinds if isinstance(k, Integer) and k.robot)
+
+    @classmethod
     def record_columns(cls, recs: Sequence[Record], keep: Collection[str]) -> dict[str, Column]:
         """One column per field named in ``keep`` (attribute names) of records of this type."""
         return {

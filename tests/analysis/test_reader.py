@@ -159,7 +159,7 @@ def test_columns_and_record_by_record_validation_read_the_same(
     with monkeypatch.context() as m:
         m.setattr(records.Record, "decode_columns", classmethod(spy))
         fast = read_stream(io.BytesIO(data), "log")
-    assert any(taken) is (case != "forged")  # the columns were taken (but from a forgery)
+    assert any(taken)  # the fast path was taken, and compared below
     with monkeypatch.context() as m:
         _record_by_record(m)
         slow = read_stream(io.BytesIO(data), "log")
