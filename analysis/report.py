@@ -79,7 +79,7 @@ from delayfleet.fidelity import (
     breaches,
 )
 from delayfleet.netem.core import release_targets_ns
-from delayfleet.netem.links import LinkModel, build_links
+from delayfleet.netem.links import LinkModel, build_links, exact_delays_ms
 from delayfleet.scenario import Scenario, parse_scenario
 
 __all__ = [
@@ -273,11 +273,7 @@ def _fidelity(log: LogData, sc: Scenario, timing: dict[str, Any]) -> dict[str, A
     missed_pct = 100 * (timing["missed_ticks"] or 0) / slots if slots else None
     late = (timing["tick_late_ms"] or {}).get("p99")
     relay = relay_error_ms(log, sc)
-    exact = {}
-    if not sc.netem.events:
-        exact = {
-            k: m.base_delay_ms for k, m in _link_models(sc).items() if m.spec.jitter.dist == "none"
-        }
+    exact = exact_delays_ms(sc, _link_models(sc))
     excess = [
         dl.delay_ms - np.array([exact.get((int(s), dst), np.nan) for s in dl.src])
         for dst, dl in log.deliveries.items()

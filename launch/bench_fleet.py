@@ -242,7 +242,7 @@ def measure(sc: Scenario, workdir: Path, agent_nice: int = 0, live: bool = False
         "missed_ticks": missed,
         "missed_pct": 100 * missed / max(1, ticks + missed),
         "solve_time_us": _pcts(solve),
-        "odom_age_ms": _pcts(age[np.isfinite(age)]),
+        "odom_age_ms": _pcts(age),
         "relay_release_error_ms": _pcts(release_err),
         "delivery_minus_configured_ms": _pcts(delivery_excess),
         "delivery_ms": _pcts(delivered),

@@ -83,6 +83,11 @@ class TickBatches:
         phases = {i: phase_offset_ns(scenario, i) for i in range(scenario.robots)}
         return cls(scenario.control.period_ns, phases, lead_ns, t0_ns, group_ns)
 
+    @classmethod
+    def fleet(cls, scenario: Scenario, t0_ns: int = 0) -> TickBatches:
+        """The fleet relay's batches (:data:`BATCH_LEAD_NS` on a :data:`BATCH_GROUP_NS` grid)."""
+        return cls.for_scenario(scenario, BATCH_LEAD_NS, t0_ns, BATCH_GROUP_NS)
+
     def tick_ns(self, dst: int, at_ns: int) -> int:
         """Receiver ``dst``'s first tick at or after ``at_ns`` [ns]."""
         return tick_at_or_after(self.t0_ns + self.phase_ns[dst], self.period_ns, at_ns)
@@ -95,6 +100,26 @@ class TickBatches:
         if self.group_ns:
             at -= (at - self.t0_ns) % self.group_ns
         return at
+
+    def due_ns(self, dst: int, scheduled_ns: int, sent_ns: int) -> int:
+        """When the relay releases it: its batch's instant, or its sending if that is later
+        (a state that reaches the relay after its batch left goes at once)."""
+        return max(self.release_ns(dst, scheduled_ns), sent_ns)
+
+    def due_ns_array(
+        self,
+        dst: NDArray[np.int64],
+        scheduled_ns: NDArray[np.float64],
+        sent_ns: NDArray[np.float64],
+    ) -> NDArray[np.float64]:
+        """:meth:`due_ns` of many messages (M,) [ns] at once (the analysis's)."""
+        phase = np.array([self.phase_ns[i] for i in range(max(self.phase_ns) + 1)])
+        first = (self.t0_ns + phase[dst]).astype(np.float64)
+        k = np.maximum(0.0, np.ceil((scheduled_ns - first) / self.period_ns))
+        at = first + k * self.period_ns - self.lead_ns
+        if self.group_ns:
+            at -= np.mod(at - self.t0_ns, self.group_ns)
+        return np.asarray(np.maximum(at, sent_ns), dtype=np.float64)
 
 
 class RelayCore(Generic[P]):
@@ -129,9 +154,7 @@ class RelayCore(Generic[P]):
             if s is None:
                 self.events.append((src, dst, fate.seq, sent_ns, None, None))
             else:
-                # a state that reaches the relay after its batch left goes at once: its
-                # due instant is then its sending (the relay cannot release it earlier)
-                due = s if batches is None else max(batches.release_ns(dst, s), sent_ns)
+                due = s if batches is None else batches.due_ns(dst, s, sent_ns)
                 self._line.push(due, (src, dst, fate.seq, sent_ns, s, payload))
 
     def due(self, now_ns: int, *, on_time: bool = False) -> list[Release[P]]:
@@ -181,14 +204,8 @@ def release_targets_ns(
 ) -> NDArray[np.float64]:
     """When the relay meant to release each message (M,) [ns]: its scheduled instant, or in a
     fleet run (``mode`` "run") with ``netem.delivery = "tick"`` its inbox batch's instant
-    (:class:`TickBatches` with :data:`BATCH_LEAD_NS` and :data:`BATCH_GROUP_NS`), or its
-    sender stamp if that is later (a state sent after its batch left goes at once). Released - this is the relay's error."""
+    (:meth:`TickBatches.fleet`, :meth:`TickBatches.due_ns`). Released - this is the relay's
+    error."""
     if mode != "run" or scenario.netem.delivery != "tick":
         return scheduled_ns
-    period = scenario.control.period_ns
-    phase = np.array([phase_offset_ns(scenario, i) for i in range(scenario.robots)])
-    first = (t0_ns + phase[dst]).astype(np.float64)
-    k = np.maximum(0.0, np.ceil((scheduled_ns - first) / period))
-    at = first + k * period - BATCH_LEAD_NS
-    at -= np.mod(at - t0_ns, BATCH_GROUP_NS)
-    return np.asarray(np.maximum(at, sent_ns), dtype=np.float64)
+    return TickBatches.fleet(scenario, t0_ns).due_ns_array(dst, scheduled_ns, sent_ns)

@@ -219,6 +219,17 @@ class LinkModel:
         return Scheduled(seq, sent_ns, release)
 
 
+def exact_delays_ms(
+    scenario: Scenario, models: dict[tuple[int, int], LinkModel]
+) -> dict[tuple[int, int], float]:
+    """The links whose every message should have exactly its base delay (no jitter, and no
+    scripted network event in the scenario), with that delay [ms]: on those, delivered -
+    configured measures what the emulation added."""
+    if scenario.netem.events:
+        return {}
+    return {k: m.base_delay_ms for k, m in models.items() if m.spec.jitter.dist == "none"}
+
+
 def build_links(scenario: Scenario) -> dict[tuple[int, int], LinkModel]:
     """A seeded LinkModel for every directed link (src, dst) of the formation graph."""
     seed = scenario.run.seed

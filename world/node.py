@@ -19,8 +19,8 @@ from typing import Any, Protocol
 from delayfleet import channels
 from delayfleet.fidelity import FidelityMonitor
 from delayfleet.keys import Keys
-from delayfleet.netem.core import BATCH_GROUP_NS, BATCH_LEAD_NS, TickBatches
-from delayfleet.netem.links import LinkTally, build_links
+from delayfleet.netem.core import TickBatches
+from delayfleet.netem.links import LinkTally, build_links, exact_delays_ms
 from delayfleet.plausibility import Plausibility
 from delayfleet.records import (
     ClockOffset,
@@ -100,21 +100,14 @@ class WorldNode:
     ) -> None:
         n = scenario.robots
         self.scenario = scenario
+        links = build_links(scenario)
         self.fidelity = FidelityMonitor() if fidelity else None
-        # links whose every message should have exactly the configured delay (no jitter,
-        # no scripted events): delivered - configured is measured on those
-        self.exact_links: dict[tuple[int, int], float] = (
-            {}
-            if scenario.netem.events
-            else {
-                k: m.base_delay_ms
-                for k, m in build_links(scenario).items()
-                if m.spec.jitter.dist == "none"
-            }
-        )
+        # what the monitor compares with (only a fleet's world judges its fidelity): the
+        # exact links' delays, and when the relay's tick batches are due
+        self.exact_links = exact_delays_ms(scenario, links) if fidelity else {}
         self.batches = (
-            TickBatches.for_scenario(scenario, BATCH_LEAD_NS, t0_ns, BATCH_GROUP_NS)
-            if scenario.netem.delivery == "tick"
+            TickBatches.fleet(scenario, t0_ns)
+            if fidelity and scenario.netem.delivery == "tick"
             else None
         )
         self.min_odom_lead_ns = min_odom_lead_ns
@@ -122,7 +115,7 @@ class WorldNode:
         self.core = self._core(t0_ns)
         self.t0_ns = t0_ns
         self.sink = sink
-        self.tally = LinkTally(build_links(scenario))
+        self.tally = LinkTally(links)
         self.diag_count = 0
         self.steps = 0  # world steps taken by the driver (fleet)
         self.late_steps = 0  # of which more than 1.5 periods after the previous one
@@ -355,7 +348,7 @@ class WorldNode:
         if mon is not None:
             for _src, dst, _seq, sent, sched, rel in rows:
                 if sched is not None and rel is not None:
-                    due = sched if batches is None else max(batches.release_ns(dst, sched), sent)
+                    due = sched if batches is None else batches.due_ns(dst, sched, sent)
                     mon.release((rel - due) * 1e-6)
         if rows and self.sink is not None:
             rec = LinkEventsRecord(
