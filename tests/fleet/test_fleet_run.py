@@ -17,7 +17,7 @@ import pytest
 from mcap.reader import make_reader
 
 from delayfleet.analysis.reader import read_log
-from delayfleet.analysis.report import analyze
+from delayfleet.analysis.report import analyze, relay_error_ms, scenario_of
 from tests.fleet.conftest import Fleet, pid_of, short
 
 pytestmark = pytest.mark.timeout(180)
@@ -63,11 +63,12 @@ def test_qp2_fleet_bounded_and_converging_none_fleet_grows(
 
 
 def test_measured_link_delays_match_configuration(tmp_path: Path, no_orphans: list[str]) -> None:
-    """Per directed link, the delay measured from sender stamp to arrival at the agent
-    equals the drawn base delay plus the transport floor.
+    """Per directed link, the delay measured from sender stamp to its first possible use at
+    the agent equals the drawn base delay (tick batches: a state that came by the tick
+    that should use it counts at its instant; one that came late, at its arrival).
 
-    Tolerance: with no jitter, measured - configured = relay release error + one
-    client-router-client hop. On this 2-core machine that floor measured 0.3-0.8 ms at
+    Tolerance: with no jitter, measured - configured is 0 for states on time, and the
+    relay release error plus one client-router-client hop for late ones. On this 2-core machine that floor measured 0.3-0.8 ms at
     the median and under ~3 ms at the mean with other tests running; we allow 5 ms on the
     mean and 3 ms on the median of every link, and require the realized delay to never be
     below the configured one by more than 0.5 ms (the relay never releases early).
@@ -86,11 +87,23 @@ def test_measured_link_delays_match_configuration(tmp_path: Path, no_orphans: li
     # starved of CPU, and then the emulated network is (truthfully) not the configured one;
     # the analysis reports that (netem.release_error_ms). Measure it, and judge the
     # delays only when the relay was on time.
-    gone = ~ev.lost & np.isfinite(ev.released_ns)  # released (not still waiting at the end)
-    error_ms = (ev.released_ns[gone] - ev.scheduled_ns[gone]) * 1e-6
-    p99 = float(np.percentile(error_ms, 99))
-    if p99 > 3.0:
-        pytest.skip(f"relay starved in this run: release error p99 {p99:.1f} ms > 3 ms")
+    # tick batches took effect in the running processes: the states reached the agents
+    # in their inboxes (counted there)
+    agents = [c for role, c in log.stats.items() if role.startswith("agent/")]
+    assert len(agents) == 6 and all(c.get("inbox_on_time", 0) > 100 for c in agents), agents
+    # released - due (the relay's tick batches leave ahead of the states' instants)
+    error_ms = relay_error_ms(log, scenario_of(log))
+    # the relay never releases a state before its batch is due (a batch leaves ahead of
+    # its states' instants; the agent holds each until its instant)
+    assert error_ms.min() > -0.5, "the relay released a message before it was due"
+    # The condition: the states came by the ticks that use them. On a loaded machine the
+    # relay can be starved of CPU past the batches' 5 ms lead, and then the emulated
+    # network is (truthfully) not the configured one; the agents count that (inbox_late),
+    # the analysis reports it. Measure it, and judge the delays only when it held.
+    late = sum(c.get("inbox_late", 0) for c in agents)
+    share = late / (late + sum(c["inbox_on_time"] for c in agents))
+    if share > 0.01:
+        pytest.skip(f"relay starved in this run: {100 * share:.1f} % of states late (> 1 %)")
     for link in links:
         assert link["delivered"] > 100, link
         assert link["lost"] == 0
@@ -99,9 +112,6 @@ def test_measured_link_delays_match_configuration(tmp_path: Path, no_orphans: li
         assert abs(link["measured_p50_ms"] - conf) < 3.0, link
     override = next(lk for lk in links if lk["from"] == 0 and lk["to"] == 1)
     assert override["configured_mean_ms"] == pytest.approx(120.0)
-    out = ~ev.lost & np.isfinite(ev.released_ns)  # (still waiting at the end: never released)
-    early = ev.released_ns[out] - ev.scheduled_ns[out]
-    assert early.min() > -0.5e6, "the relay released a message before its scheduled time"
     # each shard relayed exactly the links whose destination it owns
     assert {"netem/0", "netem/1"} <= set(log.stats)
     assert set(ev.dst[ev.dst % 2 == 0]) == {0, 2, 4} and set(ev.dst[ev.dst % 2 == 1]) == {1, 3, 5}
