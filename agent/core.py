@@ -57,6 +57,10 @@ __all__ = ["AgentCore", "Odometry", "TickOutput"]
 
 Vec = NDArray[np.float64]
 
+# odometry stamped this little after a tick's clock reading is the present (the world's
+# sample raced the agent's clock), not the next tick's, which the world sends at least
+# 5 ms ahead of it [ns]
+CLOCK_RACE_NS = 2_000_000
 HISTORY = 256  # commands kept for the prediction (5 s of ticks at 50 Hz)
 ZERO_INPUT: Vec = np.zeros(2)  # [m/s^2]
 
@@ -159,7 +163,8 @@ class AgentCore:
         # build the per-tick diagnostics record (off only where nothing records it: the
         # simulator without a recorder; the deliveries still go out for the link tally)
         self.diagnostics = diagnostics
-        self.odometry: Odometry | None = None
+        self.odometry: Odometry | None = None  # the one the tick uses
+        self._odoms: list[Odometry] = []  # the newest two, oldest first
         self.slot = 0  # index k of the next due tick
         self.ticks = 0  # ticks that produced a command
         self.missed = 0  # slots skipped because a tick came a whole period late
@@ -187,9 +192,22 @@ class AgentCore:
         return self.t0_ns + self.phase_ns + self.slot * self.period_ns
 
     def on_odometry(self, odom: Odometry) -> None:
-        """Keep the newest odometry (by sample stamp)."""
-        if self.odometry is None or odom.stamp_ns >= self.odometry.stamp_ns:
-            self.odometry = odom
+        """Keep the newest odometry (by sample stamp; one of the same stamp replaces it),
+        and the one before it: the world sends a tick's odometry ahead of the tick, so a
+        tick that comes late may find the next tick's already there, and must not take
+        that future state for the present (:meth:`_sense_at`)."""
+        held = [o for o in self._odoms if o.stamp_ns != odom.stamp_ns]
+        if held and odom.stamp_ns < held[-1].stamp_ns:
+            return  # older than the newest: ignored
+        self._odoms = [*held[-1:], odom]
+        self.odometry = odom
+
+    def _sense_at(self, now: int) -> Odometry | None:
+        """The newest odometry stamped by ``now`` + :data:`CLOCK_RACE_NS` (a sample taken
+        just after the tick read its clock counts as now), else the oldest held."""
+        fit = [o for o in self._odoms if o.stamp_ns <= now + CLOCK_RACE_NS]
+        self.odometry = fit[-1] if fit else (self._odoms[0] if self._odoms else None)
+        return self.odometry
 
     def on_neighbour(self, msg: StateMsg, arrival_ns: int, scheduled_ns: int | None = None) -> bool:
         """A neighbour's state arrived at ``arrival_ns``; False if the sender is no neighbour.
@@ -238,7 +256,7 @@ class AgentCore:
     # -- the tick
     def state(self, now: int) -> StateMsg | None:
         """The own state to publish at this tick (None before the first odometry)."""
-        o = self.odometry
+        o = self._sense_at(now)
         if o is None:
             return None
         z, x = self._sensed(o)
@@ -265,7 +283,7 @@ class AgentCore:
             self.slot += skipped
             late -= skipped * self.period_ns
         self.slot += 1
-        o = self.odometry
+        o = self._sense_at(now)
         if o is None:  # nothing to act on yet (e.g. the world started late): say so
             self.blind_ticks += 1
             return None

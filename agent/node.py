@@ -58,7 +58,8 @@ class AgentNode:
                 OdomMsg.decode, n, keys if own else None, plaus.checker(plaus.odom, clock, t0)
             ),
             topic="odom/*" if own else "odom",
-            newest=True,
+            # the own odometry: the newest two (a late tick may find the next tick's too)
+            newest=not own,
         )
         # link/<src>/<dst>: the message must be src's state
         self.links = bus.subscribe(

@@ -200,6 +200,8 @@ LIMITS: dict[str, Limits] = {
     "state/*": Limits(max_bytes=4096),
     "link/*/*": Limits(max_bytes=4096, capacity=4096),
     "inbox/*": Limits(max_bytes=64 << 10, capacity=1024),
+    # the own odometry, one per tick: the newest two (the agent core picks the one for now)
+    "odom/*": Limits(max_bytes=4096, capacity=2, ring=True),
     "diag/*": Limits(max_bytes=64 << 10, capacity=2048, per_drain=64, ring=True),
     "netem/events/*": Limits(max_bytes=256 << 10, capacity=64, per_drain=8, ring=True),
     "stats/*": Limits(max_bytes=16 << 10, capacity=64, per_drain=8, ring=True),

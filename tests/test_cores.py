@@ -164,7 +164,7 @@ def test_odometry_stamped_after_now_never_integrates_backwards() -> None:
     sc = tri()
     core, _, _ = _held(sc, predict=True)
     now = T0 + sc.control.period_ns
-    core.on_odometry(odom(now + 4 * MS, (0.0, 1.0), (0.05, 0.0)))
+    core.on_odometry(odom(now + MS, (0.0, 1.0), (0.05, 0.0)))
     out = core.decide(now)
     assert out is not None
     assert out.diag.fields["odom_age_ms"] == 0.0
@@ -290,6 +290,18 @@ def test_agent_late_at_the_end_counts_no_slot_after_the_run_as_missed() -> None:
         free.decide(free.next_due_ns)
     free.decide(T0 + 9 * period + 3 * period + 1)
     assert free.missed == 3
+
+
+def test_a_late_tick_uses_its_odometry_not_the_next_ticks_already_there() -> None:
+    core = AgentCore(tri(), 0, T0)
+    core.on_odometry(odom(T0 + 20 * MS, (1.0, 0.0), (0.0, 0.0)))  # for the tick at 20 ms
+    core.on_odometry(odom(T0 + 40 * MS, (2.0, 0.0), (0.0, 0.0)))  # next tick's, sent ahead
+    core.slot = 1
+    state = core.state(T0 + 32 * MS)  # the 20 ms tick, 12 ms late
+    assert state is not None and state.z == (1.0, 0.0)
+    core.decide(T0 + 32 * MS)
+    assert core.odometry is not None and core.odometry.stamp_ns == T0 + 20 * MS
+    assert core.state(T0 + 40 * MS) is not None and core.odometry.stamp_ns == T0 + 40 * MS
 
 
 def test_agent_odometry_of_the_same_stamp_replaces_the_one_held() -> None:
