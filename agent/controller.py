@@ -7,7 +7,6 @@ alike (the process shell only feeds it measurements and publishes what it return
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -18,13 +17,14 @@ from delayfleet.agent.qp import PiqpSolver
 from delayfleet.agent.virtual import UnicycleCommand
 from delayfleet.records import DiagRecord
 from delayfleet.scenario import ControlConfig, Scenario
+from delayfleet.values import value
 
 __all__ = ["ControlOutput", "Controller", "diag_message", "diag_record"]
 
 Vec = NDArray[np.float64]
 
 
-@dataclass(frozen=True)
+@value
 class ControlOutput:
     """Everything one control tick decided.
 

@@ -37,7 +37,7 @@ from __future__ import annotations
 import heapq
 import math
 from collections import deque
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -51,6 +51,7 @@ from delayfleet.errors import SolverInputError
 from delayfleet.records import DiagRecord
 from delayfleet.scenario import Scenario
 from delayfleet.schedule import phase_offset_ns, tick_at_or_after
+from delayfleet.values import value
 from delayfleet.wire import CmdMsg, DiagMsg, OdomMsg, StateMsg
 
 __all__ = ["AgentCore", "Odometry", "TickOutput"]
@@ -91,7 +92,7 @@ def _not_recorded() -> DiagRecord:
 NOT_RECORDED = _not_recorded()
 
 
-@dataclass(frozen=True)
+@value
 class Odometry:
     """One robot's sensed state: position z (2,) [m], velocity x (2,) [m/s], sample stamp
     [ns], heading theta [rad] (unicycles; None for the double integrator)."""
@@ -116,7 +117,7 @@ class Odometry:
         )
 
 
-@dataclass(frozen=True)
+@value
 class TickOutput:
     """What one tick sends: the command to the world and its diagnostics."""
 

@@ -30,13 +30,13 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
 from delayfleet.agent.qp import PiqpSolver, QpProblem
+from delayfleet.values import value
 
 __all__ = [
     "FilterOutput",
@@ -53,7 +53,7 @@ Vec = NDArray[np.float64]
 Status = Literal["ok", "inactive", "active", "fallback_closed_form", "infeasible"]
 
 
-@dataclass(frozen=True)
+@value
 class FilterOutput:
     """What a filter decided for one control tick.
 

@@ -7,17 +7,17 @@ Data older than the timeout is not used, and the agent says so in its diagnostic
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 from numpy.typing import NDArray
+
+from delayfleet.values import value
 
 __all__ = ["NeighbourTable", "NeighbourView"]
 
 Arr = NDArray[np.float64]
 
 
-@dataclass(frozen=True)
+@value
 class NeighbourView:
     """The neighbour data usable at one tick.
 

@@ -23,6 +23,7 @@ import piqp
 from numpy.typing import NDArray
 
 from delayfleet.errors import SolverInputError
+from delayfleet.values import value
 
 __all__ = ["PiqpSolver", "QpProblem", "QpSolution"]
 
@@ -73,7 +74,7 @@ class QpProblem:
             raise SolverInputError("x_l must be finite or -inf")
 
 
-@dataclass(frozen=True)
+@value
 class QpSolution:
     """Result of one solve.
 

@@ -23,7 +23,6 @@ displacement over the period match the virtual system's.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -31,13 +30,14 @@ from numpy.typing import NDArray
 from delayfleet import unicycle
 from delayfleet.dynamics import step
 from delayfleet.scenario import Scenario
+from delayfleet.values import value
 
 __all__ = ["UnicycleCommand", "VirtualDrive"]
 
 Vec = NDArray[np.float64]
 
 
-@dataclass(frozen=True)
+@value
 class UnicycleCommand:
     """One tick's robot command: v [m/s], omega [rad/s], whether either was clipped, and
     the heading error [rad] (heading vs the wanted velocity; NaN below 1 mm/s)."""

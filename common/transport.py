@@ -18,8 +18,9 @@ any number of chunks.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any, Generic, Protocol, TypeVar
+
+from delayfleet.values import value
 
 __all__ = [
     "Bus",
@@ -34,7 +35,7 @@ __all__ = [
 M = TypeVar("M")
 
 
-@dataclass(frozen=True, slots=True)
+@value
 class Received(Generic[M]):
     """One message as a subscription handed it out.
 

@@ -22,6 +22,7 @@ import msgpack
 
 from delayfleet.errors import WireError
 from delayfleet.records import DiagRecord
+from delayfleet.values import value
 
 __all__ = [
     "MAX_MESSAGE_BYTES",
@@ -121,7 +122,7 @@ def _str(d: Mapping[str, Any], key: str, max_len: int = 256) -> str:
     return v
 
 
-@dataclass(frozen=True)
+@value
 class StateMsg:
     """A robot's state as it publishes it (and as the relay forwards it, unchanged).
 
@@ -162,7 +163,7 @@ class StateMsg:
 MAX_INBOX = 1024  # states in one inbox message (a robot's neighbours' states of one tick)
 
 
-@dataclass(frozen=True)
+@value
 class InboxMsg:
     """The relay's batch for one receiver tick (``netem.delivery = "tick"``): the states
     of its neighbours, each with its emulated delivery instant ``scheduled_ns`` [ns], in
@@ -214,7 +215,7 @@ class InboxMsg:
         return cls(dst, tuple(out))
 
 
-@dataclass(frozen=True)
+@value
 class OdomMsg:
     """True state at one sample instant: of every robot (``robot`` None, on ``odom``) or of
     one (on ``odom/<robot>``). z, x: flattened (2N,) or (2,) [m], [m/s]; theta: (N,) or
@@ -257,7 +258,7 @@ class OdomMsg:
         )
 
 
-@dataclass(frozen=True)
+@value
 class CmdMsg:
     """A command: input u [m/s^2] held by the world, extra damping [1/s] applied continuously."""
 
@@ -294,7 +295,7 @@ class CmdMsg:
         )
 
 
-@dataclass(frozen=True)
+@value
 class DiagMsg:
     """One tick's diagnostics (the /robot/<i>/diag record, a
     :class:`~delayfleet.records.DiagRecord`) plus the neighbour deliveries since the

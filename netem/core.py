@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 from delayfleet.netem.links import DelayLine, LinkModel
 from delayfleet.scenario import Scenario
 from delayfleet.schedule import phase_offset_ns, tick_at_or_after
+from delayfleet.values import value
 from delayfleet.wire import LinkEvent
 
 __all__ = [
@@ -49,7 +50,7 @@ BATCH_LEAD_NS = 5_000_000
 BATCH_GROUP_NS = 5_000_000  # ... on a 5 ms grid (TickBatches.group_ns)
 
 
-@dataclass(frozen=True, slots=True)
+@value
 class Release(Generic[P]):
     """A message to forward now: on link src -> dst, scheduled for ``scheduled_ns`` (its
     emulated delivery), released for ``due_ns`` (the same, or its tick batch's instant)."""

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import heapq
 import math
-from dataclasses import dataclass
 from typing import Generic, TypeVar
 
 import numpy as np
@@ -41,13 +40,14 @@ from delayfleet.scenario import (
     NetemEvent,
     Scenario,
 )
+from delayfleet.values import value
 
 __all__ = ["DelayLine", "LinkModel", "LinkTally", "Scheduled", "build_links"]
 
 T = TypeVar("T")
 
 
-@dataclass(frozen=True)
+@value
 class Scheduled:
     """The fate of one message on a link.
 

@@ -50,6 +50,7 @@ from delayfleet import unicycle
 from delayfleet.dynamics import step
 from delayfleet.scenario import Scenario
 from delayfleet.schedule import phase_offset_ns
+from delayfleet.values import value
 from delayfleet.wire import CmdMsg, OdomMsg
 from delayfleet.world.truth import EnergyPeak, divergence, initial_state
 
@@ -59,7 +60,7 @@ Arr = NDArray[np.float64]
 NEVER = 2**63 - 1  # a deadline that never comes [ns]
 
 
-@dataclass(frozen=True)
+@value
 class WorldEvent:
     """A ``/events`` record: at [ns], kind (fault | recovered | diverged), robot, detail."""
 
@@ -69,7 +70,7 @@ class WorldEvent:
     detail: str
 
 
-@dataclass(frozen=True, slots=True)
+@value
 class TruthSample:
     """Every robot's state at one record instant: z, x (N, 2) [m], [m/s] (the arrays are
     the core's and are never modified in place), energy peaks since the previous record
