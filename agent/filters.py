@@ -28,6 +28,7 @@ samples; speed_clip takes r = speed_limit. Both project u_hat onto that ball.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from typing import Literal
@@ -138,26 +139,42 @@ def passivity_qp(
     O(kappa), PIQP's duality-gap test then leaves the constraint slack, and the applied
     input came out wrong by up to ~3e-3 (relative); balanced, < 1e-6 (tests/test_qp.py).
     """
-    xx = float(x @ x)
-    norm = math.hypot(float(x[0]), float(x[1]))
+    x0, x1 = float(x[0]), float(x[1])
+    xx = x0 * x0 + x1 * x1
+    norm = math.hypot(x0, x1)
     scale = 1.0 / norm if norm > 1e-100 else 1.0  # (1/norm must stay finite)
     rhs = np.array([(damping * xx + alpha * h) * scale])
+    P, x_l = _qp_constants(kappa, with_sigma)
     if with_sigma:
         f = 1.0 / math.sqrt(min(kappa, 1.0))
         return QpProblem(
-            P=np.diag([2.0 * f, 2.0 * f, 2.0 * kappa * f]),
-            c=np.array([-2.0 * f * u_hat[0], -2.0 * f * u_hat[1], 0.0]),
-            G=np.array([[x[0] * scale, x[1] * scale, -xx * scale]]),
+            P=P,
+            c=np.array([-2.0 * f * float(u_hat[0]), -2.0 * f * float(u_hat[1]), 0.0]),
+            G=np.array([[x0 * scale, x1 * scale, -xx * scale]]),
             h_u=rhs,
-            x_l=np.array([-np.inf, -np.inf, 0.0]),
+            x_l=x_l,
         )
     return QpProblem(
-        P=np.diag([2.0, 2.0]),
+        P=P,
         c=-2.0 * u_hat,
-        G=np.array([[x[0] * scale, x[1] * scale]]),
+        G=np.array([[x0 * scale, x1 * scale]]),
         h_u=rhs,
-        x_l=np.array([-np.inf, -np.inf]),
+        x_l=x_l,
     )
+
+
+@functools.lru_cache(maxsize=16)
+def _qp_constants(kappa: float, with_sigma: bool) -> tuple[Vec, Vec]:
+    """(P, x_l) of :func:`passivity_qp`, which depend on kappa alone: built once, read-only
+    (PIQP copies its data)."""
+    if with_sigma:
+        f = 1.0 / math.sqrt(min(kappa, 1.0))
+        P, x_l = np.diag([2.0 * f, 2.0 * f, 2.0 * kappa * f]), np.array([-np.inf, -np.inf, 0.0])
+    else:
+        P, x_l = np.diag([2.0, 2.0]), np.array([-np.inf, -np.inf])
+    P.flags.writeable = False
+    x_l.flags.writeable = False
+    return P, x_l
 
 
 def phi(damping: float, t: float) -> float:

@@ -30,8 +30,14 @@ def nominal_input(z_i: Vec, z_neighbours: Vec, d: Vec, gain: float) -> Vec:
     -------
     (2,) nominal input.
     """
-    if z_neighbours.shape[0] == 0:
-        return np.zeros(2)
-    diff = z_neighbours - z_i  # (M, 2)
-    err = np.einsum("ij,ij->i", diff, diff) - d * d  # (M,)
-    return np.asarray(gain * (err @ diff), dtype=np.float64)
+    # on floats: with a handful of neighbours, a dozen numpy calls on tiny arrays cost 6 us
+    # and this 2 us (the sum runs in neighbour order; numpy's matmul may add in another
+    # order, so the two differ in the last bits)
+    zx, zy = float(z_i[0]), float(z_i[1])
+    sx = sy = 0.0
+    for (jx, jy), dj in zip(z_neighbours.tolist(), d.tolist(), strict=True):
+        dx, dy = jx - zx, jy - zy
+        err = (dx * dx + dy * dy) - dj * dj
+        sx += err * dx
+        sy += err * dy
+    return np.array((gain * sx, gain * sy), dtype=np.float64)

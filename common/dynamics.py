@@ -86,4 +86,5 @@ def step(z: Arr, x: Arr, u: Arr, damping: Arr | float, dt: float) -> tuple[Arr, 
 
 def energy(x: Arr) -> Arr:
     """Kinetic energy per unit mass H_i = 1/2 |x_i|^2 [J/kg]; x (N, 2) -> (N,)."""
-    return np.asarray(0.5 * np.einsum("ij,ij->i", x, x), dtype=np.float64)
+    xx = x * x
+    return np.asarray(0.5 * np.add.reduce(xx, 1), dtype=np.float64)  # not einsum: 1 us faster

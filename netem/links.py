@@ -42,6 +42,8 @@ from delayfleet.scenario import (
 )
 from delayfleet.values import value
 
+DRAWS = 512  # random doubles drawn at once per link (even: uniform jitter takes pairs)
+
 __all__ = ["DelayLine", "LinkModel", "LinkTally", "Scheduled", "build_links"]
 
 T = TypeVar("T")
@@ -125,6 +127,15 @@ class LinkModel:
         )
         self._seq = 0
         self._last_release_ns: int | None = None
+        # loss and uniform jitter each take one double of ``_rng`` per message, in that
+        # order: drawn DRAWS at a time (numpy's ``random(k)`` is k successive ``random()``,
+        # and ``uniform(0, s)`` is ``s * random()``), they are the same numbers, without a
+        # numpy call per draw; the other laws draw a variable count and are drawn one by one
+        j = spec.jitter
+        self._pairs = j.dist == "uniform"
+        self._buffered = j.dist == "none" or self._pairs
+        self._draws: list[float] = []
+        self._draw_i = 0
 
     @property
     def mean_delay_ms(self) -> float:
@@ -200,12 +211,29 @@ class LinkModel:
             added += round(extra * 1e6)
         return lost, added
 
+    def _next_draws(self) -> tuple[float, float]:
+        """(loss draw, jitter [ms]) of the next message from the buffered stream."""
+        i = self._draw_i
+        if i >= len(self._draws):
+            self._draws = self._rng.random(DRAWS).tolist()
+            i = 0
+        if self._pairs:
+            self._draw_i = i + 2
+            return self._draws[i], self.spec.jitter.scale_ms * self._draws[i + 1]
+        self._draw_i = i + 1
+        return self._draws[i], 0.0
+
     def schedule(self, sent_ns: int) -> Scheduled:
         """Decide the fate of the next message on this link, sent at ``sent_ns``."""
         seq = self._seq
         self._seq += 1
-        lost = float(self._rng.random()) < self.spec.loss
-        delay_ns = max(0, self.base_delay_ns + round(self.scale * self._jitter_ms() * 1e6))
+        if self._buffered:
+            draw, jitter_ms = self._next_draws()
+            lost = draw < self.spec.loss
+        else:
+            lost = float(self._rng.random()) < self.spec.loss
+            jitter_ms = self._jitter_ms()
+        delay_ns = max(0, self.base_delay_ns + round(self.scale * jitter_ms * 1e6))
         if self.events:
             event_lost, added_ns = self._event_effect(sent_ns)
             lost = lost or event_lost

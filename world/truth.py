@@ -14,6 +14,7 @@ from delayfleet.scenario import Scenario
 __all__ = ["EnergyPeak", "divergence", "initial_state", "truth_message"]
 
 Arr = NDArray[np.float64]
+_INNER = (1.0 - 1e-12) / math.sqrt(2.0)  # a square inside the stop circle, by a margin
 
 
 class EnergyPeak:
@@ -57,11 +58,10 @@ def truth_message(
 
 def divergence(z: Arr, x: Arr, radius_m: float) -> str | None:
     """Why the run must stop (a robot beyond ``radius_m`` or a non-finite value), else None."""
-    # the common case in one pass each: every |z_i|^2 inside the radius (NaN compares
-    # false) and every |x_i|^2 finite; anything else is looked at in detail below
-    if float(np.einsum("ij,ij->", x, x)) < math.inf and float(
-        np.einsum("ij,ij->i", z, z).max()
-    ) < radius_m * radius_m * (1.0 - 1e-12):
+    # the common case in two numpy calls: every coordinate within radius / sqrt(2) (so
+    # every |z_i| inside the radius; NaN compares false) and the sum of x finite (so is
+    # every x); anything else is looked at in detail below
+    if float(np.abs(z).max()) < radius_m * _INNER and math.isfinite(float(x.sum())):
         return None
     if not (np.isfinite(z).all() and np.isfinite(x).all()):
         bad = int(np.flatnonzero(~(np.isfinite(z).all(1) & np.isfinite(x).all(1)))[0])
