@@ -73,7 +73,8 @@ class Controller:
         z_neighbours: (M, 2) latest usable neighbour positions [m].
         d: (M,) desired distances [m].
         """
-        energy = 0.5 * float(x @ x)
+        x0, x1 = float(x[0]), float(x[1])
+        energy = 0.5 * (x0 * x0 + x1 * x1)
         if self.energy0 is None:
             self.energy0 = energy
         c = self.cfg

@@ -297,7 +297,7 @@ class AgentCore:
             horizon_ns = age_ns + self.actuation_ns
             z, x = self._predict(o, now - age_ns, now + self.actuation_ns)
         self._release_held(now)
-        view = self.table.view(now)
+        view = self.table.view(now, detail=self.diagnostics)
         out = self._control(z, x, view.z, view.d)
         u0, u1 = float(out.u[0]), float(out.u[1])
         failed = not (math.isfinite(u0) and math.isfinite(u1) and math.isfinite(out.damping))

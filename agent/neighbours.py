@@ -54,22 +54,27 @@ class NeighbourTable:
         self._latest[j] = (stamp_ns, zx, zy)
         return True
 
-    def view(self, now_ns: int) -> NeighbourView:
+    def view(self, now_ns: int, *, detail: bool = True) -> NeighbourView:
+        """The usable neighbours at ``now_ns``; ``detail``: also the ages and believed
+        positions of all (what only the diagnostics record; empty without)."""
         zs: list[tuple[float, float]] = []
         ds: list[float] = []
         ids: list[int] = []
         ages: dict[int, float] = {}
         stale: list[int] = []
         held_z: dict[int, tuple[float, float]] = {}
+        latest = self._latest
+        timeout = self.timeout_ns
         for j, d in self.neighbours:
-            held = self._latest.get(j)
+            held = latest.get(j)
             if held is None:
                 stale.append(j)
                 continue
             age = now_ns - held[0]
-            ages[j] = age * 1e-6
-            held_z[j] = (held[1], held[2])
-            if age > self.timeout_ns:
+            if detail:
+                ages[j] = age * 1e-6
+                held_z[j] = (held[1], held[2])
+            if age > timeout:
                 stale.append(j)
                 continue
             zs.append((held[1], held[2]))

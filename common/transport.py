@@ -126,14 +126,19 @@ class _MemorySubscription(Generic[M]):
     def __init__(self, clock: VirtualClock, newest: bool) -> None:
         self._clock = clock
         self._newest = newest
-        # in put order; publishers append here directly (the simulator's hot path)
+        # in put order; publishers append here directly (the simulator's hot path), and
+        # keep ``latest_ns`` the latest delivery instant queued
         self.queue: list[Received[M]] = []
+        self.latest_ns = 0
 
     def drain(self) -> list[Received[M]]:
         q = self.queue
         if not q:
             return []
         now = self._clock.now_ns
+        if self.latest_ns <= now:  # everything queued is due (the simulator's case)
+            self.queue = []
+            return q[-1:] if self._newest else q
         due = [r for r in q if r.recv_ns <= now]
         if len(due) == len(q):
             q.clear()
@@ -150,18 +155,19 @@ class _MemoryPublisher:
         self._key = key
         self._generation = -1
         self._latency = 0
-        self._queues: list[list[Received[Any]]] = []
+        self._subs: list[_MemorySubscription[Any]] = []
 
     def put(self, msg: Any, at_ns: int | None = None) -> None:
         bus = self._bus
         if self._generation != bus.generation:  # a subscription came or went: re-route
-            self._latency, subs = bus.route(self._key)
-            self._queues = [sub.queue for sub in subs]
+            self._latency, self._subs = bus.route(self._key)
             self._generation = bus.generation
         sent = bus.clock.now_ns if at_ns is None else at_ns
         r = Received(self._key, msg, sent + self._latency)
-        for q in self._queues:
-            q.append(r)
+        for sub in self._subs:
+            sub.queue.append(r)
+            if r.recv_ns > sub.latest_ns:
+                sub.latest_ns = r.recv_ns
 
 
 class MemoryBus:

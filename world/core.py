@@ -160,6 +160,7 @@ class WorldCore:
         self.stale = [False] * self.n
         # when each robot's input goes stale [ns] (never, once it is stale)
         self._deadline = [t0_ns + self.timeout_ns] * self.n
+        self._first_deadline: int | None = t0_ns + self.timeout_ns  # min(_deadline); None: unknown
         self.faults = 0
         self.samples = 0
         self.diverged: str | None = None
@@ -176,6 +177,8 @@ class WorldCore:
     def _arrive(self, recv_ns: int, cmd: CmdMsg, out: WorldOutput) -> None:
         i = cmd.robot
         self.last_recv_ns[i] = recv_ns
+        if self._deadline[i] == self._first_deadline:
+            self._first_deadline = None
         self._deadline[i] = recv_ns + self.timeout_ns
         if self.stale[i]:
             self.stale[i] = False
@@ -213,15 +216,23 @@ class WorldCore:
 
     def _next_switch(self) -> int | None:
         """The next instant after which something changes or is observed (or None)."""
-        cands = [self.next_record_ns]
-        cands.append(self.next_odom_ns if self.odom_period_ns else self._odom_next)
-        if self._pending:
-            cands.append(self._pending[0][0])
-        if self._arrivals:
-            cands.append(self._arrivals[0][0])
-        cands.append(min(self._deadline))
-        s = min(cands)
+        s = min(
+            self.next_record_ns,
+            self.next_odom_ns if self.odom_period_ns else self._odom_next,
+            self.first_deadline_ns,
+        )
+        if self._pending and self._pending[0][0] < s:
+            s = self._pending[0][0]
+        if self._arrivals and self._arrivals[0][0] < s:
+            s = self._arrivals[0][0]
         return s if s > self.t_ns else self.t_ns
+
+    @property
+    def first_deadline_ns(self) -> int:
+        """The earliest instant a robot's input goes stale [ns] (NEVER: none will)."""
+        if self._first_deadline is None:
+            self._first_deadline = min(self._deadline)
+        return self._first_deadline
 
     def _integrate_to(self, at_ns: int, out: WorldOutput) -> None:
         dt = (at_ns - self.t_ns) * 1e-9
@@ -348,10 +359,11 @@ class WorldCore:
         while self._arrivals and self._arrivals[0][0] <= at_ns:
             recv, _, cmd = heapq.heappop(self._arrivals)
             self._arrive(recv, cmd, out)
-        for i in range(self.n) if at_ns >= min(self._deadline) else ():
+        for i in range(self.n) if at_ns >= self.first_deadline_ns else ():
             if at_ns >= self._deadline[i]:
                 r = self.last_recv_ns[i]
                 self._deadline[i] = NEVER
+                self._first_deadline = None
                 self.stale[i] = True
                 self.faults += 1
                 self.u[i] = 0.0
