@@ -261,8 +261,13 @@ def solve_passivity(
             g = passivity_constraint(x, u_t, sigma, damping, alpha, h)
             # judged on the applied input u_t - sigma x: an interior-point sigma of ~1e-7 on
             # an inactive bound (or a sigma at x = 0) changes nothing the robot receives
-            tol = 1e-6 * (1.0 + float(np.abs(u_hat).max()))
-            moved = bool(np.any(np.abs(u_t - sigma * x - u_hat) > tol))
+            # (on floats: u_hat is finite, PIQP took it)
+            u0, u1 = float(u_hat[0]), float(u_hat[1])
+            tol = 1e-6 * (1.0 + max(abs(u0), abs(u1)))
+            moved = (
+                abs(float(u_t[0]) - sigma * float(x[0]) - u0) > tol
+                or abs(float(u_t[1]) - sigma * float(x[1]) - u1) > tol
+            )
             return FilterOutput(
                 u_t,
                 sigma,

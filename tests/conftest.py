@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import io
 import json
+import os
 from collections import defaultdict
 from dataclasses import dataclass, field
 from typing import Any
@@ -33,6 +34,25 @@ settings.register_profile("thorough", parent=settings.get_profile("delayfleet"),
 settings.load_profile("delayfleet")
 
 Arr = NDArray[np.float64]
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_cmdline_main(config: pytest.Config) -> None:
+    """``-m "not fleet"`` (the fast suite) runs on every core, one test file per worker
+    (pytest-xdist, ``--dist loadfile``: a module's fixtures are built once). Any run that
+    may include fleet tests stays in one process: a fleet test measures wall-clock timing
+    and must not share this machine's two cores with the rest of the suite. An explicit
+    ``-n`` (e.g. ``-n 0``) wins."""
+    opt = config.option
+    if (
+        not hasattr(config, "workerinput")  # not inside a worker (which would spawn more)
+        and "PYTEST_XDIST_WORKER" not in os.environ
+        and getattr(opt, "numprocesses", "absent") is None  # xdist present, -n not given
+        and " ".join((opt.markexpr or "").split()) == "not fleet"
+        and not getattr(opt, "collectonly", False)
+    ):
+        opt.numprocesses = "auto"
+        opt.dist = "loadfile"
 
 
 def pytest_configure(config: pytest.Config) -> None:

@@ -134,10 +134,15 @@ except ImportError:  # the analysis package is optional for the core tests
     _analyze_log = None
 
 
+# these runs are about the science: they leave the Foxglove scene out of their logs (a
+# sixth of a recorded simulation's time; tests/test_scene.py tests it)
+NO_SCENE = ("world.scene_hz=0",)
+
+
 def _make_run(folder: Path, seed: int, mode: str) -> tuple[SimResult, dict[str, Any] | None]:
     """One 60 s run written to ``folder``, and the analysis package's report of it (run
     in a worker process: the nine runs take about a minute of CPU)."""
-    sc = hexagon(f"run.seed={seed}", f"control.passivity={mode}")
+    sc = hexagon(f"run.seed={seed}", f"control.passivity={mode}", *NO_SCENE)
     path = folder / f"hexagon-{mode}-{seed}.mcap"
     with Recorder(path) as rec:
         result = simulate(sc, rec, t0_ns=1_000_000_000)
@@ -160,7 +165,7 @@ class _Runs:
 
     def get(self, seed: int, mode: str) -> tuple[Scenario, SimResult, Log, dict[str, Any]]:
         if (seed, mode) not in self.cache:
-            sc = hexagon(f"run.seed={seed}", f"control.passivity={mode}")
+            sc = hexagon(f"run.seed={seed}", f"control.passivity={mode}", *NO_SCENE)
             result, report = self.futures[(seed, mode)].result()
             path = self.folder / f"hexagon-{mode}-{seed}.mcap"
             log = read_log(path.read_bytes(), topics=["/world/truth", "/events"])
