@@ -84,8 +84,9 @@ def passivity_constraint(
     x: Vec, u_t: Vec, sigma: float, damping: float, alpha: float, h: float
 ) -> float:
     """g = a|x|^2 + sigma|x|^2 - x^T u_t + alpha h  [m^2/s^3]."""
-    xx = float(x @ x)
-    return damping * xx + sigma * xx - float(x @ u_t) + alpha * h
+    x0, x1 = float(x[0]), float(x[1])
+    xx = x0 * x0 + x1 * x1
+    return damping * xx + sigma * xx - (x0 * float(u_t[0]) + x1 * float(u_t[1])) + alpha * h
 
 
 def qp_closed_form(
@@ -104,23 +105,29 @@ def qp_closed_form(
     meets (its h = h0 + H(t0) - H >= -|x|^2 / 2). Should it overflow, the result is
     ``infeasible`` (zero input), never a non-finite input.
     """
-    xx = float(x @ x)
-    g0 = damping * xx + alpha * h - float(x @ u_hat)
+    # on floats (a handful of numpy calls on 2-vectors cost more than the whole filter)
+    x0, x1 = float(x[0]), float(x[1])
+    u0, u1 = float(u_hat[0]), float(u_hat[1])
+    xx = x0 * x0 + x1 * x1
+    g0 = damping * xx + alpha * h - (x0 * u0 + x1 * u1)
     if g0 >= 0.0:
         return u_hat.copy(), 0.0, "inactive"
-    norm = math.hypot(float(x[0]), float(x[1]))
+    norm = math.hypot(x0, x1)
     if norm == 0.0:
         return np.zeros(2), 0.0, "infeasible"
-    e = x / norm
-    with np.errstate(over="ignore", invalid="ignore"):  # an overflow is handled just below
+    e0, e1 = x0 / norm, x1 / norm
+    try:
         if with_sigma:
             sigma = -g0 / (kappa + xx)
-            u_t = u_hat + (g0 / norm) * (kappa / (kappa + xx)) * e
+            k = (g0 / norm) * (kappa / (kappa + xx))
         else:
-            sigma, u_t = 0.0, u_hat + (g0 / norm) * e
-    if not (math.isfinite(sigma) and np.all(np.isfinite(u_t))):
+            sigma, k = 0.0, g0 / norm
+        t0, t1 = u0 + k * e0, u1 + k * e1
+    except (OverflowError, ZeroDivisionError):
         return np.zeros(2), 0.0, "infeasible"
-    return u_t, sigma, "active"
+    if not (math.isfinite(sigma) and math.isfinite(t0) and math.isfinite(t1)):
+        return np.zeros(2), 0.0, "infeasible"
+    return np.array((t0, t1)), sigma, "active"
 
 
 def passivity_qp(
@@ -193,17 +200,20 @@ def held_input_ball(x0: Vec, damping: float, period_s: float, radius: float) -> 
     (the input that brings x(Ts) closest to zero).
     """
     p = phi(damping, period_s)
-    centre = -math.exp(-damping * period_s) / p * x0
+    k = -math.exp(-damping * period_s) / p
+    centre = np.array((k * float(x0[0]), k * float(x0[1])))
     return centre, max(radius, 0.0) / p
 
 
 def project_ball(u: Vec, centre: Vec, radius: float) -> tuple[Vec, bool]:
     """Euclidean projection of u onto the closed ball; returns (point, moved)."""
-    diff = u - centre
-    dist = float(np.hypot(diff[0], diff[1]))
+    c0, c1 = float(centre[0]), float(centre[1])
+    d0, d1 = float(u[0]) - c0, float(u[1]) - c1
+    dist = math.hypot(d0, d1)
     if dist <= radius:
         return u.copy(), False
-    return centre + (radius / dist) * diff, True
+    k = radius / dist
+    return np.array((c0 + k * d0, c1 + k * d1)), True
 
 
 def solve_passivity(
@@ -248,8 +258,10 @@ def solve_passivity(
             r2 = speed_limit * speed_limit
         centre, rho = held_input_ball(x, damping, period_s, math.sqrt(max(r2, 0.0)))
         u, moved = project_ball(u_hat, centre, rho)
-        x_end = math.exp(-damping * period_s) * x + phi(damping, period_s) * u
-        g = r2 - float(x_end @ x_end)
+        decay_x, p = math.exp(-damping * period_s), phi(damping, period_s)
+        e0 = decay_x * float(x[0]) + p * float(u[0])
+        e1 = decay_x * float(x[1]) + p * float(u[1])
+        g = r2 - (e0 * e0 + e1 * e1)
         status: Status = "infeasible" if r2 < 0 else ("active" if moved else "inactive")
         return FilterOutput(u, 0.0, g, status, "closed_form", 0, time.perf_counter_ns() - start)
     with_sigma = mode == "qp2"
