@@ -32,6 +32,7 @@ from typing import Any, Generic, TypeVar
 import zenoh
 
 from delayfleet.errors import FleetError, WireError
+from delayfleet.keys import ROOT
 from delayfleet.plausibility import Implausible
 from delayfleet.security import Credentials, RunSecurity, TlsFiles
 from delayfleet.transport import Publisher, Received, Subscription
@@ -100,6 +101,7 @@ def router_config(
     c = _base("router")
     c.insert_json5("listen/endpoints", json.dumps([listen]))
     c.insert_json5("scouting/gossip/enabled", "false")
+    c.insert_json5("low_pass_filter", json.dumps(size_filters()))
     if security is not None:
         c.insert_json5(
             "transport/auth/usrpwd/dictionary_file", json.dumps(str(security.dictionary))
@@ -173,6 +175,8 @@ class Limits:
     max_bytes: a larger payload is dropped (and counted) before it is copied or decoded.
     capacity: samples the Zenoh channel (or the stamping callback's queue) holds.
     per_drain: samples handed out per drain, the rest wait for the next (None: all).
+    bytes_per_drain: and payload bytes per drain (at least one sample; None: no cap), so
+        that a flood of large messages under ``max_bytes`` costs a drain a bounded copy.
     ring: a full channel drops its oldest sample instead of blocking Zenoh's receive
         thread (a full FIFO stalls every subscription of the session: docs/facts.md).
     """
@@ -180,6 +184,7 @@ class Limits:
     max_bytes: int = MAX_MESSAGE_BYTES
     capacity: int = INBOX
     per_drain: int | None = None
+    bytes_per_drain: int | None = None
     ring: bool = False
 
 
@@ -202,11 +207,36 @@ LIMITS: dict[str, Limits] = {
     "inbox/*": Limits(max_bytes=64 << 10, capacity=1024),
     # the own odometry, one per tick: the newest two (the agent core picks the one for now)
     "odom/*": Limits(max_bytes=4096, capacity=2, ring=True),
-    "diag/*": Limits(max_bytes=64 << 10, capacity=2048, per_drain=64, ring=True),
+    "diag/*": Limits(
+        max_bytes=64 << 10, capacity=2048, per_drain=64, bytes_per_drain=256 << 10, ring=True
+    ),
     "netem/events/*": Limits(max_bytes=256 << 10, capacity=64, per_drain=8, ring=True),
     "stats/*": Limits(max_bytes=16 << 10, capacity=64, per_drain=8, ring=True),
     "stats/**": Limits(max_bytes=16 << 10, capacity=64, per_drain=8, ring=True),
 }
+
+
+def size_filters() -> list[dict[str, Any]]:
+    """The router's ``low_pass_filter`` section: every put on a topic of :data:`LIMITS` larger
+    than that topic's ``max_bytes`` is dropped by the router as it comes in, so a flood of
+    oversized messages on one key reaches no subscriber (it costs the router and the
+    sender, not the roles). The receiving roles check the same limits again before they
+    copy a payload (a peer could bypass a router). Zenoh compares the serialized payload
+    plus attachment (none here) with ``size_limit``; the key expressions cover every run
+    (``delayfleet/*/...``), so the router of a shared deployment filters them all."""
+    by_size: dict[int, list[str]] = {}
+    for topic, lim in LIMITS.items():
+        by_size.setdefault(lim.max_bytes, []).append(f"{ROOT}/*/{topic}")
+    return [
+        {
+            "id": f"size_{size}",
+            "flows": ["ingress"],
+            "messages": ["put"],
+            "key_exprs": sorted(exprs),
+            "size_limit": size,
+        }
+        for size, exprs in sorted(by_size.items())
+    ]
 
 
 def _count(counters: Counters, topic: str, exc: WireError) -> None:
@@ -234,15 +264,22 @@ class _ChannelSubscription(Generic[M]):
         self._counters = counters
         self._max_bytes = limits.max_bytes
         self._per_drain = limits.per_drain if limits.per_drain is not None else -1
+        self._bytes = limits.bytes_per_drain
 
     def drain(self) -> list[Received[M]]:
         out: list[Received[M]] = []
         now = self._clock()
         left = self._per_drain  # -1: no cap
+        budget = self._bytes
         while left != 0 and (sample := self._sub.try_recv()) is not None:
             left -= 1
             payload = sample.payload
-            if len(payload) > self._max_bytes:  # never copied, never decoded
+            size = len(payload)
+            if budget is not None:
+                budget -= size
+                if budget <= 0:
+                    left = 0  # this one, then the rest at the next drain
+            if size > self._max_bytes:  # never copied, never decoded
                 self._counters.drop(self._topic)
                 self._counters.add("oversized")
                 continue

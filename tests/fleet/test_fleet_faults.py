@@ -24,7 +24,7 @@ from mcap.reader import make_reader
 
 from delayfleet.analysis.reader import read_log
 from delayfleet.analysis.report import analyze
-from delayfleet.bus import client_config, free_port
+from delayfleet.bus import LIMITS, client_config, free_port, open_router
 from delayfleet.errors import WireError
 from delayfleet.keys import Keys, new_run_id
 from delayfleet.launch.fleet import sweep_work_folders
@@ -596,13 +596,64 @@ def _vm(pid: int, field: str) -> int:
     return 0
 
 
+def test_the_router_drops_puts_over_each_topics_size_limit() -> None:
+    """The run's router (``low_pass_filter``, delayfleet.bus.size_filters) forwards a put
+    of exactly a topic's limit (LIMITS) and drops one byte more, on every limited topic;
+    unlimited keys (ctl/*) pass up to the transport's maximum."""
+    router, endpoint = open_router()
+    keys = Keys(new_run_id())
+    cases = {
+        keys.cmd(1): LIMITS["cmd/*"].max_bytes,
+        keys.state(2): LIMITS["state/*"].max_bytes,
+        keys.link(0, 1): LIMITS["link/*/*"].max_bytes,
+        keys.odom_of(3): LIMITS["odom/*"].max_bytes,
+        keys.inbox(1): LIMITS["inbox/*"].max_bytes,
+        keys.diag(1): LIMITS["diag/*"].max_bytes,
+        keys.stats("agent/1"): LIMITS["stats/**"].max_bytes,
+        keys.netem_events(0): LIMITS["netem/events/*"].max_bytes,
+    }
+    got: dict[str, list[int]] = {}
+    lock = threading.Lock()
+
+    def heard(sample: zenoh.Sample) -> None:
+        with lock:
+            got.setdefault(str(sample.key_expr), []).append(len(sample.payload.to_bytes()))
+
+    try:
+        with zenoh.open(client_config(endpoint)) as rx, zenoh.open(client_config(endpoint)) as tx:
+            sub = rx.declare_subscriber(f"{keys.prefix}/**", heard)
+            deadline = time.monotonic() + 10.0
+            while keys.stop not in got and time.monotonic() < deadline:  # routes are up
+                tx.put(keys.stop, b"?")
+                time.sleep(0.05)
+            for key, limit in cases.items():
+                tx.put(key, b"x" * (limit + 1))
+                tx.put(key, b"x" * limit)
+                tx.put(key, b".")  # the end of this key's case
+            tx.put(keys.stop, b"x" * (200 << 10))  # a key without a limit of its own
+            deadline = time.monotonic() + 10.0
+            while time.monotonic() < deadline:
+                with lock:
+                    if all(got.get(k, [])[-1:] == [1] for k in cases):
+                        break
+                time.sleep(0.05)
+            time.sleep(0.2)
+            sub.undeclare()  # type: ignore[no-untyped-call]
+    finally:
+        router.close()
+    for key, limit in cases.items():
+        assert got.get(key) == [limit, 1], (key, got.get(key))
+    assert got[keys.stop][-1] == 200 << 10
+
+
 def test_a_flood_on_one_key_starves_nothing_and_bounds_memory(
     tmp_path: Path, no_orphans: list[str]
 ) -> None:
-    """2 s of 200 KiB messages (over the diagnostics limit of 64 KiB, under the transport's
-    256 KiB) as fast as one client can send them (BLOCK: no loss) on diag/1, in the middle
-    of a run: no robot's commands go stale (the world may be late: stall events are
-    allowed and printed), and its peak RSS stays bounded.
+    """2 s of 60 KiB messages of garbage (under the diagnostics limit of 64 KiB, so the
+    router lets them through: larger ones it drops, see the test above) as fast as one
+    client can send them (BLOCK: no loss) on diag/1, in the middle of a run: every one is
+    dropped and counted by the world, no robot's commands go stale (the world may be late:
+    stall events are allowed and printed), and its peak RSS stays bounded.
 
     Condition: the machine must leave the world on time before the flood; if the widest
     gap between two commands the world received in the 2 s before the flood is over
@@ -615,7 +666,7 @@ def test_a_flood_on_one_key_starves_nothing_and_bounds_memory(
     pid = pid_of(fleet.run_id, "world")
     assert pid is not None
     before_kb = _vm(pid, "VmRSS")
-    payload = b"\x00" * (200 << 10)
+    payload = b"\x00" * (LIMITS["diag/*"].max_bytes - 4096)
     sent = 0
     peak_kb = before_kb
     with client_for(fleet, "agent/1") as s:
