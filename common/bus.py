@@ -175,8 +175,6 @@ class Limits:
     max_bytes: a larger payload is dropped (and counted) before it is copied or decoded.
     capacity: samples the Zenoh channel (or the stamping callback's queue) holds.
     per_drain: samples handed out per drain, the rest wait for the next (None: all).
-    bytes_per_drain: and payload bytes per drain (at least one sample; None: no cap), so
-        that a flood of large messages under ``max_bytes`` costs a drain a bounded copy.
     ring: a full channel drops its oldest sample instead of blocking Zenoh's receive
         thread (a full FIFO stalls every subscription of the session: docs/facts.md).
     """
@@ -184,7 +182,6 @@ class Limits:
     max_bytes: int = MAX_MESSAGE_BYTES
     capacity: int = INBOX
     per_drain: int | None = None
-    bytes_per_drain: int | None = None
     ring: bool = False
 
 
@@ -207,9 +204,7 @@ LIMITS: dict[str, Limits] = {
     "inbox/*": Limits(max_bytes=64 << 10, capacity=1024),
     # the own odometry, one per tick: the newest two (the agent core picks the one for now)
     "odom/*": Limits(max_bytes=4096, capacity=2, ring=True),
-    "diag/*": Limits(
-        max_bytes=64 << 10, capacity=2048, per_drain=64, bytes_per_drain=256 << 10, ring=True
-    ),
+    "diag/*": Limits(max_bytes=64 << 10, capacity=2048, per_drain=64, ring=True),
     "netem/events/*": Limits(max_bytes=256 << 10, capacity=64, per_drain=8, ring=True),
     "stats/*": Limits(max_bytes=16 << 10, capacity=64, per_drain=8, ring=True),
     "stats/**": Limits(max_bytes=16 << 10, capacity=64, per_drain=8, ring=True),
@@ -264,22 +259,15 @@ class _ChannelSubscription(Generic[M]):
         self._counters = counters
         self._max_bytes = limits.max_bytes
         self._per_drain = limits.per_drain if limits.per_drain is not None else -1
-        self._bytes = limits.bytes_per_drain
 
     def drain(self) -> list[Received[M]]:
         out: list[Received[M]] = []
         now = self._clock()
         left = self._per_drain  # -1: no cap
-        budget = self._bytes
         while left != 0 and (sample := self._sub.try_recv()) is not None:
             left -= 1
             payload = sample.payload
-            size = len(payload)
-            if budget is not None:
-                budget -= size
-                if budget <= 0:
-                    left = 0  # this one, then the rest at the next drain
-            if size > self._max_bytes:  # never copied, never decoded
+            if len(payload) > self._max_bytes:  # never copied, never decoded
                 self._counters.drop(self._topic)
                 self._counters.add("oversized")
                 continue

@@ -390,27 +390,6 @@ def test_recorded_topics_are_drained_a_bounded_number_per_step_commands_never() 
     assert c.invalid == {"diag/*": 3 * cap}
 
 
-def test_a_flood_of_large_messages_under_the_limit_costs_a_drain_a_bounded_copy() -> None:
-    """diag/*: payloads of 60 KiB (under its 64 KiB limit) are handed out until the drain's
-    byte budget is spent (the sample that spends it included), the rest at the next
-    drains; small honest ones still come 64 at a time."""
-    node, s, c = world(None)
-    budget = LIMITS["diag/*"].bytes_per_drain
-    assert budget == 256 << 10
-    size = 60 << 10
-    for _ in range(10):
-        s.push(KEYS.diag(2), b"\xc1" * size)
-    node.record_inputs()
-    per = -(-budget // size)  # samples until the budget is spent: 5
-    assert c.invalid == {"diag/*": per}
-    node.record_inputs()
-    assert c.invalid == {"diag/*": 2 * per}
-    for _ in range(100):
-        s.push(KEYS.diag(2), b"\xc1 junk")
-    node.record_inputs()
-    assert c.invalid == {"diag/*": 10 + 64}
-
-
 def test_a_stamped_subscription_drops_oversized_samples_in_the_callback() -> None:
     node, s, c = agent(None)
     s.push(KEYS.link(0, 1), state(0, T0) + b"\x00" * 5000)
