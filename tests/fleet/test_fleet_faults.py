@@ -142,6 +142,17 @@ def test_on_failure_abort_stops_the_run(tmp_path: Path, no_orphans: list[str]) -
     assert log.truth.t[-1] < fleet.scenario.run.duration_s
 
 
+HUGE = 100 << 10  # [bytes]
+KINDS = 6  # kinds of garbage per key (_garbage)
+
+
+def _reaching(topic: str) -> int:
+    """How many of the kinds of garbage reach a role subscribed to ``topic``: the router
+    drops the huge one where the topic's limit is smaller (delayfleet.bus.size_filters)."""
+    limit = LIMITS[topic].max_bytes if topic in LIMITS else None
+    return KINDS - (limit is not None and limit < HUGE)
+
+
 def _garbage(keys: Keys) -> list[tuple[str, bytes]]:
     def v(d: dict[str, object]) -> bytes:
         packed: bytes = msgpack.packb({"v": WIRE_VERSION, **d})
@@ -151,8 +162,9 @@ def _garbage(keys: Keys) -> list[tuple[str, bytes]]:
     unknown = v({"robot": 99, "tick": 0, "stamp_ns": 1, "z": [0.0, 0.0], "x": [0.0, 0.0]})
     wrong = v({"robot": "one", "tick": 0, "stamp_ns": 1, "z": [0.0], "x": None})
     # over the per-topic size limits (4 to 64 KiB) and under the transport's (256 KiB, which
-    # refuses larger messages before any role sees them): dropped and counted by the role
-    huge = b"\x00" * (100 << 10)
+    # refuses larger messages before any role sees them): the router drops it on the
+    # topics it limits (no role sees it); on the others the role drops and counts it
+    huge = b"\x00" * HUGE
     junk = b"\xc1\xff not msgpack"
     old = msgpack.packb({"v": 0, "robot": 1})
     out = []
@@ -209,18 +221,18 @@ def test_malformed_messages_on_every_topic(tmp_path: Path, no_orphans: list[str]
     world = invalid["world"]
     # counters are named after the subscription's pattern, never after the sender's key
     for topic in ("cmd/*", "diag/*", "netem/events/*", "stats/**"):
-        assert world.get(topic, 0) >= 3 * 6, (topic, world)
+        assert world.get(topic, 0) >= 3 * _reaching(topic), (topic, world)
     # odom is a keep-newest ring of one drained at each tick: garbage is usually replaced
     # by the next world step (1 ms) before the agent looks, so it may never be counted;
     # what matters is that no garbage state reached a controller
     assert np.isfinite(log.truth.z).all() and np.isfinite(log.truth.x).all()
     assert all(np.isfinite(d.u).all() for d in log.diag.values())
-    assert invalid["agent/1"].get("link/*/*", 0) >= 3 * 6
-    assert invalid["agent/1"].get("inbox/*", 0) >= 3 * 6
-    assert invalid["netem/0"].get("state/*", 0) >= 3 * 6
+    assert invalid["agent/1"].get("link/*/*", 0) >= 3 * _reaching("link/*/*")
+    assert invalid["agent/1"].get("inbox/*", 0) >= 3 * _reaching("inbox/*")
+    assert invalid["netem/0"].get("state/*", 0) >= 3 * _reaching("state/*")
     for role in ("world", "netem/0", "agent/0"):
-        assert invalid[role].get("ctl/start", 0) >= 3 * 6
-        assert invalid[role].get("ctl/stop", 0) >= 3 * 6
+        assert invalid[role].get("ctl/start", 0) >= 3 * KINDS
+        assert invalid[role].get("ctl/stop", 0) >= 3 * KINDS
     report = analyze(log)
     assert report["messages"]["invalid"] >= sum(sum(v.values()) for v in invalid.values())
     assert log.truth.t[-1] == pytest.approx(6.0, abs=0.05)
