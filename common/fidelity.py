@@ -28,8 +28,10 @@ __all__ = [
     "MISSED_PCT_MAX",
     "RELAY_ERROR_P99_MS_MAX",
     "TICK_LATE_P99_MS_MAX",
+    "WARN_EVERY_S",
     "WINDOW_NS",
     "FidelityMonitor",
+    "WarningThrottle",
     "breaches",
 ]
 
@@ -117,3 +119,45 @@ class FidelityMonitor:
         self.late_ms, self.relay_ms, self.excess_ms = [], [], []
         self.next_ns = now_ns + self.window_ns
         return found
+
+
+WARN_EVERY_S = 10.0  # the launcher's warnings about fidelity come at most this often [s]
+
+
+@dataclass
+class WarningThrottle:
+    """The launcher's warnings about unfaithful windows: the first at once, then at most
+    one every ``every_s`` of run time, each saying how many unfaithful windows it stood
+    for; :meth:`flush` at the end says what was held back. (A fleet unfaithful for a
+    minute judged 30 windows: 30 warnings buried the display.)"""
+
+    every_s: float = WARN_EVERY_S
+    last_s: float | None = None  # run time of the last warning [s]
+    held: int = 0  # unfaithful windows since the last warning, not warned of
+    held_text: str = ""  # the newest of them
+    held_t_s: float = 0.0
+
+    def offer(self, t_s: float, what: str) -> str | None:
+        """An unfaithful window that ended at run time ``t_s`` [s]: the warning to show now,
+        or None (held back, counted)."""
+        if self.last_s is not None and t_s - self.last_s < self.every_s:
+            self.held += 1
+            self.held_text, self.held_t_s = what, t_s
+            return None
+        more = self._more()
+        self.last_s, self.held = t_s, 0
+        return f"at {t_s:.1f} s the fleet is not the configured one: {what}{more}"
+
+    def flush(self) -> str | None:
+        """At the end of the run: what was held back since the last warning, or None."""
+        if not self.held:
+            return None
+        text = (
+            f"{self.held} more unfaithful window(s) until {self.held_t_s:.1f} s, the last: "
+            f"{self.held_text} (the analysis lists them all)"
+        )
+        self.held = 0
+        return text
+
+    def _more(self) -> str:
+        return f" ({self.held} more window(s) since the last warning)" if self.held else ""

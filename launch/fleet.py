@@ -31,6 +31,7 @@ import zenoh
 
 from delayfleet.bus import open_router
 from delayfleet.errors import FleetError, StartError, WireError
+from delayfleet.fidelity import WarningThrottle
 from delayfleet.keys import Keys, new_run_id
 from delayfleet.outputs import reserve_file
 from delayfleet.role import LAUNCHER_PID_ENV
@@ -277,6 +278,7 @@ def _run_in(
     alive_lock = threading.Lock()
     latest_progress: list[ProgressMsg] = []
     unfaithful: list[ProgressMsg] = []  # the progress messages that judged it so
+    throttle = WarningThrottle()  # at most one warning every WARN_EVERY_S of run time
     stop_heard: list[str] = []
     stop_reason = "end of run"
     subs: list[Any] = []
@@ -459,10 +461,9 @@ def _run_in(
                     opts.progress(latest_progress[0], failures)
                 while unfaithful:
                     p = unfaithful.pop(0)
-                    if opts.warn is not None:
-                        opts.warn(
-                            f"at {p.t:.1f} s the fleet is not the configured one: {p.unfaithful}"
-                        )
+                    text = throttle.offer(p.t, p.unfaithful)
+                    if opts.warn is not None and text is not None:
+                        opts.warn(text)
                 time.sleep(0.05)
             if world.proc.returncode not in (0, None) and stop_reason == "end of run":
                 stop_reason = f"the world exited with code {world.proc.returncode}: run cut short"
@@ -472,6 +473,11 @@ def _run_in(
     finally:
         _shutdown(children, router, keys, stop_reason)
         check_children(running=False)
+        if opts.warn is not None:  # what the world judged last, and what was held back
+            late = [throttle.offer(p.t, p.unfaithful) for p in unfaithful]
+            for text in [*late, throttle.flush()]:
+                if text is not None:
+                    opts.warn(text)
         if live is not None:
             live.close()
         for sub in subs:

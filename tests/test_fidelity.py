@@ -8,8 +8,10 @@ from delayfleet.fidelity import (
     MISSED_PCT_MAX,
     RELAY_ERROR_P99_MS_MAX,
     TICK_LATE_P99_MS_MAX,
+    WARN_EVERY_S,
     WINDOW_NS,
     FidelityMonitor,
+    WarningThrottle,
     breaches,
 )
 from delayfleet.wire import ProgressMsg
@@ -58,3 +60,20 @@ def test_progress_carries_the_warning_only_when_there_is_one() -> None:
     assert ProgressMsg.decode(quiet.encode(), 6) == quiet
     loud = ProgressMsg(1.0, 5, 0.01, 0, "missed 3.00 % of ticks (> 0.1 %)")
     assert ProgressMsg.decode(loud.encode(), 6) == loud
+
+
+def test_warnings_come_at_most_every_ten_seconds_and_say_what_they_held_back() -> None:
+    th = WarningThrottle()
+    assert th.every_s == WARN_EVERY_S == 10.0
+    first = th.offer(2.0, "missed 5 % of ticks")
+    assert first == "at 2.0 s the fleet is not the configured one: missed 5 % of ticks"
+    assert th.offer(4.0, "a") is None and th.offer(11.9, "b") is None  # 9.9 s after
+    third = th.offer(12.0, "c")  # 10 s after the first: shown, with the two held back
+    assert third is not None and third.endswith(": c (2 more window(s) since the last warning)")
+    assert th.flush() is None  # nothing held back since
+    assert th.offer(14.0, "d") is None
+    end = th.flush()
+    assert end is not None and end.startswith(
+        "1 more unfaithful window(s) until 14.0 s, the last: d"
+    )
+    assert th.flush() is None
