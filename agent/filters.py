@@ -123,7 +123,8 @@ def qp_closed_form(
         else:
             sigma, k = 0.0, g0 / norm
         t0, t1 = u0 + k * e0, u1 + k * e1
-    except (OverflowError, ZeroDivisionError):
+    except ZeroDivisionError:  # kappa + |x|^2 == 0 (kappa 0, |x|^2 underflowed); an
+        # overflow of a float product or quotient is inf (caught just below), never raised
         return np.zeros(2), 0.0, "infeasible"
     if not (math.isfinite(sigma) and math.isfinite(t0) and math.isfinite(t1)):
         return np.zeros(2), 0.0, "infeasible"

@@ -375,6 +375,15 @@ def test_closed_form_whose_sum_overflows_gives_zero_input_without_a_warning(
     assert np.array_equal(u_t, ZERO) and sigma == 0.0
 
 
+def test_closed_form_with_kappa_zero_and_an_underflowed_speed_is_infeasible() -> None:
+    """qp2 with kappa = 0 at |x| = 1e-170, whose square underflows to 0: the weight
+    kappa + |x|^2 is 0, the division is refused, and the result is the infeasible zero
+    input (not a ZeroDivisionError, not a non-finite input)."""
+    x = np.array([1e-170, 0.0])
+    u_t, sigma, status = qp_closed_form(np.array([1.0, 0.0]), x, 0.5, 2.0, -1.0, 0.0, True)
+    assert status == "infeasible" and np.array_equal(u_t, ZERO) and sigma == 0.0
+
+
 def test_projection_leaves_a_point_on_the_sphere_where_it_is() -> None:
     p, moved = project_ball(np.array([3.0, 4.0]), ZERO, 5.0)  # |u| = 5 exactly
     assert not moved and np.array_equal(p, [3.0, 4.0])

@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from delayfleet.netem.links import DelayLine, LinkModel, LinkTally, build_links
+from delayfleet.netem.links import DRAWS, DelayLine, LinkModel, LinkTally, build_links
 from delayfleet.scenario import STREAM_LINK_MESSAGES, DelaySpec, JitterSpec, LinkSpec
 from tests.conftest import hexagon
 
@@ -368,10 +368,12 @@ def test_uniform_and_normal_base_delays_follow_their_parameters() -> None:
 
 def test_messages_take_exactly_their_loss_then_jitter_draws() -> None:
     """The k-th message's delay is base + round(jitter draw in ns), from the link's own
-    message stream: one uniform loss draw, then one jitter draw, per message."""
+    message stream: one uniform loss draw, then one jitter draw, per message (drawn
+    DRAWS at a time by the link: 700 messages take that buffer across three refills)."""
     link = LinkModel(spec(5.0, "uniform", 40.0, loss=0.3), 7, 2, 1)
     rng = np.random.default_rng(np.random.SeedSequence([7, STREAM_LINK_MESSAGES, 2, 1]))
-    for k in range(200):
+    assert 2 * DRAWS < 2 * 700
+    for k in range(700):
         lost = float(rng.random()) < 0.3
         jitter_ns = round(float(rng.uniform(0.0, 40.0)) * 1e6)
         fate = link.schedule(k * 100 * MS)  # far apart: fifo never pushes back
@@ -383,7 +385,7 @@ def test_messages_take_exactly_their_loss_then_jitter_draws() -> None:
 def test_no_jitter_takes_no_draw_whatever_its_scale() -> None:
     link = LinkModel(spec(3.0, "none", 25.0, loss=0.5), 1, 0, 1)
     rng = np.random.default_rng(np.random.SeedSequence([1, STREAM_LINK_MESSAGES, 0, 1]))
-    for k in range(100):
+    for k in range(3 * DRAWS + 7):  # one loss draw each, across refills of the buffer
         fate = link.schedule(k * MS)
         assert fate.lost is (float(rng.random()) < 0.5)
         assert fate.lost or fate.release_ns == k * MS + 3 * MS
