@@ -156,11 +156,9 @@ class LinkModel:
         return self.scale * (self._drawn_base_ms + extra)
 
     def _jitter_ms(self) -> float:
+        """One jitter draw [ms] of the laws that draw a variable count of numbers (none and
+        uniform come from the buffered stream, :meth:`_next_draws`)."""
         j = self.spec.jitter
-        if j.dist == "none":
-            return 0.0
-        if j.dist == "uniform":
-            return float(self._rng.uniform(0.0, j.scale_ms))
         if j.dist == "normal":
             return float(self._rng.normal(0.0, j.scale_ms))
         if j.dist == "exponential":

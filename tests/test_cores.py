@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from delayfleet.agent.core import AgentCore, Odometry
+from delayfleet.agent.core import NOT_RECORDED, AgentCore, Odometry
 from delayfleet.agent.law import nominal_input
 from delayfleet.dynamics import step
 from delayfleet.errors import ScenarioError
@@ -85,6 +85,26 @@ def test_agent_command_is_stamped_with_the_tick_and_its_state_with_the_odometry(
     assert out is not None and out.cmd.stamp_ns == T0 and out.cmd.tick == 0
     assert out.diag.fields["odom_age_ms"] == pytest.approx(3.0)
     assert out.diag.fields["prediction_ms"] == 0.0  # predict_state is off by default
+
+
+def test_a_core_told_to_build_no_diagnostics_sends_a_placeholder_that_cannot_pass_for_one() -> None:
+    """Without a recorder the simulator's agents build no diagnostics record: the tick's
+    message carries the one placeholder, whose status says so and whose every number is
+    NaN or zero, so that nothing could mistake it for a tick's record (its deliveries, which
+    the link tally needs, are still the tick's own)."""
+    core = AgentCore(tri(), 0, T0, diagnostics=False)
+    core.on_odometry(odom(T0, (0.0, 1.0), (0.0, 0.0)))
+    core.on_neighbour(StateMsg(1, 0, T0 - 5 * MS, (-1.0, -0.5), (0.0, 0.0)), T0 - MS)
+    out = core.decide(T0)
+    assert out is not None and out.cmd.tick == 0  # the command is the tick's
+    rec = out.diag.record
+    assert rec is NOT_RECORDED
+    assert rec.status == rec.solver_status == "not_recorded"
+    numbers = [rec.t, *rec.u_hat, *rec.u_t, rec.sigma, *rec.u, rec.h, rec.energy, rec.constraint]
+    assert all(math.isnan(v) for v in numbers), numbers
+    assert (rec.robot, rec.tick, rec.damping, rec.iterations, rec.solve_time_us) == (0, 0, 0, 0, 0)
+    assert rec.neighbours == 0 and rec.neighbour_z is None
+    assert [src for src, _ in out.diag.deliveries] == [1]
 
 
 def test_agent_keeps_the_newest_odometry() -> None:

@@ -221,6 +221,29 @@ def test_the_world_moves_a_unicycle_along_the_exact_arc_and_stops_it_when_stale(
     assert world.z[2].tolist() == stopped.tolist() and world.stale[2]
 
 
+def test_a_unicycles_odometry_computed_ahead_is_its_pose_at_the_tick() -> None:
+    """With world.odom_lead_s > 0 the world computes a robot's odometry before its tick, by
+    integrating the pose along the arc of the (v, omega) it holds and of the command that
+    will act in between: it equals the pose the world then has at the tick (exact up to
+    the rounding of one arc split in two)."""
+    sc = robotarium("world.odom_lead_s=0.01", "control.actuation_delay_s=0.004")
+    world = WorldCore(sc, 0)
+    assert world.theta is not None and world.odom_lead_ns == 10_000_000
+    tick0 = world._tick_ns[2]  # robot 2's first tick (the sample for the next is ahead)
+    world.receive(CmdMsg(2, 0, tick0, (0.15, 1.2), 0.0), tick0)  # acts at tick0 + 4 ms
+    period = sc.control.period_ns
+    tick1 = tick0 + period
+    out = world.advance(tick1 - 1)  # past the sample instant (tick1 - 10 ms), before tick1
+    sent = [o for o in out.odometry if o.robot == 2 and o.stamp_ns == tick1]
+    assert len(sent) == 1 and sent[0].theta is not None
+    world.advance(tick1)
+    assert world.theta is not None
+    assert sent[0].z == pytest.approx(tuple(world.z[2]), abs=1e-14)
+    assert sent[0].theta[0] == pytest.approx(float(world.theta[2]), abs=1e-14)
+    assert sent[0].x == pytest.approx(tuple(world.x[2]), abs=1e-14)
+    assert math.hypot(*sent[0].x) == pytest.approx(0.15)  # moving: the command acted
+
+
 def test_the_double_integrator_has_no_heading() -> None:
     sc = load_scenario("hexagon")
     world = WorldCore(sc, 0)
