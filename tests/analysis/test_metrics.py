@@ -305,3 +305,58 @@ def test_proximity_in_chunks_equals_at_once_and_ignores_non_finite_records() -> 
     assert empty.min_distance_m is None and empty.collisions is None
     one = M.proximity_metrics(t, z[:, :1], 0.1)
     assert one.min_distance_m is None
+
+
+def test_virtual_energy_bound_per_robot_with_the_first_breach_and_the_lowest_budget() -> None:
+    """Robot 0 stays within H(t0) + h0 (exactly at it once), robot 1 exceeds it from its
+    third tick, robot 2 has no ticks; h's minimum over every robot, NaN ignored."""
+    h0 = 0.5
+    t = [np.array([0.0, 0.1, 0.2]), np.array([0.05, 0.15, 0.25, 0.35]), np.zeros(0)]
+    energy = [
+        np.array([1.0, 1.5, 1.2]),  # peak excess exactly 0: held
+        np.array([2.0, 2.1, 2.6, 2.3]),  # 2.6 - 2.0 - 0.5 = 0.1 at t = 0.25
+        np.zeros(0),
+    ]
+    h = [np.array([0.5, 0.2, np.nan]), np.array([-0.3, 0.1]), np.zeros(0)]
+    m = M.virtual_energy_metrics(t, energy, h0, h)
+    assert m.energy_excess_max_per_robot[0] == pytest.approx(0.0, abs=1e-15)
+    assert m.energy_excess_max_per_robot[1] == pytest.approx(0.1)
+    assert m.energy_excess_max_per_robot[2] is None
+    assert m.energy_excess_max == pytest.approx(0.1)
+    assert m.bound_held is False and m.robots_violating == 1
+    assert m.first_violation_s == pytest.approx(0.25)
+    assert m.h_min == pytest.approx(-0.3)
+    held = M.virtual_energy_metrics(t[:1], energy[:1], h0, h[:1])
+    assert held.bound_held is True and held.robots_violating == 0
+    assert held.first_violation_s is None and held.h_min == pytest.approx(0.2)
+    # the earliest breach over robots, not the first robot's
+    late = M.virtual_energy_metrics(
+        [np.array([0.0, 0.9]), np.array([0.0, 0.4])],
+        [np.array([0.0, 1.0]), np.array([0.0, 1.0])],
+        h0,
+        [],
+    )
+    assert late.first_violation_s == pytest.approx(0.4) and late.robots_violating == 2
+    assert late.h_min is None
+    assert M.virtual_energy_metrics([], [], h0, []).energy_excess_max is None
+
+
+def test_unicycle_metrics_of_known_speeds_turns_saturation_and_heading_errors() -> None:
+    x = np.array([[[0.3, 0.4], [0.0, 0.0]], [[0.0, 0.1], [np.nan, 0.0]]])  # speeds .5 0 .1
+    peak = np.array([[0.125, 0.0], [0.005, np.nan]])
+    omega = [np.array([0.5, -2.0]), np.array([1.0])]
+    saturated = [np.array([1, 0, -1]), np.array([0, 0])]  # -1: absent
+    heading = [np.array([0.0, 0.2, np.nan]), np.array([0.4, 0.6, 0.8])]
+    m = M.unicycle_metrics(x, peak, 0.05, omega, saturated, heading)
+    assert m.projection_distance_m == 0.05
+    assert m.speed_max_m_s == pytest.approx(0.5)
+    assert m.speed_mean_m_s == pytest.approx(0.2)  # (0.5 + 0 + 0.1) / 3, NaN left out
+    assert m.turn_rate_max_rad_s == pytest.approx(2.0)  # |omega|
+    assert m.energy_max == pytest.approx(0.125)
+    assert m.saturated_fraction == pytest.approx(0.25)  # 1 of the 4 present
+    assert m.heading_error_mean_rad == pytest.approx(0.4)  # 0, .2, .4, .6, .8
+    assert m.heading_error_p90_rad == pytest.approx(0.72)
+    none = M.unicycle_metrics(np.zeros((0, 2, 2)), np.zeros((0, 2)), 0.05, [], [], [])
+    assert none.speed_max_m_s is None and none.speed_mean_m_s is None
+    assert none.turn_rate_max_rad_s is None and none.saturated_fraction is None
+    assert none.heading_error_mean_rad is None and none.heading_error_p90_rad is None
