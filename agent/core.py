@@ -66,30 +66,27 @@ HISTORY = 256  # commands kept for the prediction (5 s of ticks at 50 Hz)
 ZERO_INPUT: Vec = np.zeros(2)  # [m/s^2]
 
 
-def _not_recorded() -> DiagRecord:
-    """The placeholder record of a core told to build no diagnostics (never written)."""
-    nan = (math.nan, math.nan)
-    return DiagRecord(
-        t=math.nan,
-        robot=0,
-        tick=0,
-        u_hat=nan,
-        u_t=nan,
-        sigma=math.nan,
-        u=nan,
-        damping=0.0,
-        h=math.nan,
-        energy=math.nan,
-        constraint=math.nan,
-        status="not_recorded",
-        solver_status="not_recorded",
-        iterations=0,
-        solve_time_us=0.0,
-        neighbours=0,
-    )
-
-
-NOT_RECORDED = _not_recorded()
+# the placeholder record of a core told to build no diagnostics (never written): its
+# status says so and its numbers are NaN or zero, so that it cannot pass for a tick's record
+_NAN2 = (math.nan, math.nan)
+NOT_RECORDED = DiagRecord(
+    t=math.nan,
+    robot=0,
+    tick=0,
+    u_hat=_NAN2,
+    u_t=_NAN2,
+    sigma=math.nan,
+    u=_NAN2,
+    damping=0.0,
+    h=math.nan,
+    energy=math.nan,
+    constraint=math.nan,
+    status="not_recorded",
+    solver_status="not_recorded",
+    iterations=0,
+    solve_time_us=0.0,
+    neighbours=0,
+)
 
 
 @value
