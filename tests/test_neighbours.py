@@ -40,6 +40,19 @@ def test_views_keep_the_neighbour_order_and_their_distances() -> None:
     assert v.z.dtype == np.float64 and v.d.dtype == np.float64
     assert v.age_ms == {2: 30.0, 4: 20.0}
     assert v.stale == [1]  # never heard from
+    assert v.held_z == {2: (2.0, 2.5), 4: (4.0, 4.5)}  # where this robot believes them
+
+
+def test_a_view_without_detail_has_the_usable_neighbours_only() -> None:
+    """``detail=False`` (no diagnostics to record): the same usable neighbours, stale ones
+    still listed, but no ages and no believed positions."""
+    t = table()
+    t.offer(4, 30 * MS, 4.0, 4.5)
+    full, lean = t.view(50 * MS), t.view(50 * MS, detail=False)
+    assert lean.ids == full.ids == [4] and lean.stale == full.stale == [1, 2]
+    np.testing.assert_array_equal(lean.z, full.z)
+    assert lean.age_ms == {} and lean.held_z == {}
+    assert full.held_z == {4: (4.0, 4.5)}
 
 
 def test_newest_by_stamp_wins_and_equal_stamps_are_not_replaced() -> None:

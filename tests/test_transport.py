@@ -112,6 +112,22 @@ def test_a_subscription_over_keys_of_different_latencies_never_hands_out_early()
     assert [(r.key, r.recv_ns) for r in sub.drain()] == [("slow", 10)]
 
 
+def test_newest_over_keys_of_different_latencies_hands_out_the_newest_due_and_keeps_the_rest() -> (
+    None
+):
+    clock = VirtualClock(0)
+    bus = MemoryBus(clock, latency_ns=lambda key: 10 if key == "slow" else 0)
+    sub = bus.subscribe("*", _never, topic="*", newest=True)
+    bus.publisher("slow").put("s")  # due at 10
+    bus.publisher("fast").put("f1")
+    bus.publisher("fast").put("f2")
+    clock.now_ns = 1
+    assert [r.msg for r in sub.drain()] == ["f2"]  # the newest of those due
+    assert sub.drain() == []
+    clock.now_ns = 10
+    assert [r.msg for r in sub.drain()] == ["s"]  # kept until due
+
+
 def test_a_subscription_declared_later_gets_only_later_puts_and_close_ends_delivery() -> None:
     clock = VirtualClock(0)
     bus = MemoryBus(clock)
