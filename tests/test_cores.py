@@ -74,6 +74,8 @@ def test_agent_without_odometry_sends_nothing_but_keeps_its_schedule() -> None:
     assert core.decide(T0) is None
     assert core.ticks == 0 and core.next_due_ns == T0 + sc.control.period_ns
     assert core.blind_ticks == 1 and core.missed == 0  # counted, and not as missed
+    assert core.decide(core.next_due_ns) is None
+    assert core.blind_ticks == 2  # each blind tick counts
 
 
 def test_agent_command_is_stamped_with_the_tick_and_its_state_with_the_odometry() -> None:

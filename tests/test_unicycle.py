@@ -193,8 +193,15 @@ def test_the_agent_controls_the_point_ahead_and_sends_v_omega_within_limits() ->
         core.on_neighbour(StateMsg(j, 0, 0, (-1.0, -1.0), (0.0, 0.0)), 0)
     out = core.decide(0)
     assert out is not None
+    assert (out.cmd.robot, out.cmd.tick, out.cmd.stamp_ns) == (0, 0, 0)
     v, w = out.cmd.u
     assert abs(v) <= 0.2 and abs(w) <= math.pi and out.cmd.damping == 0.0
+    # the command is the virtual drive's for this heading (not for heading 0 or 1)
+    twin = VirtualDrive(sc, 0)
+    twin.xi = np.zeros(2)
+    twin.advance(0)
+    want = twin.command(th, np.array(out.diag.record.u), 0.0)
+    assert (v, w) == pytest.approx((want.v, want.omega), abs=1e-12)
     rec = out.diag.record
     assert rec.v == v and rec.omega == w and rec.saturated is True
     assert rec.heading_error is not None and 0.0 <= rec.heading_error <= math.pi
@@ -242,6 +249,14 @@ def test_a_unicycles_odometry_computed_ahead_is_its_pose_at_the_tick() -> None:
     assert sent[0].theta[0] == pytest.approx(float(world.theta[2]), abs=1e-14)
     assert sent[0].x == pytest.approx(tuple(world.x[2]), abs=1e-14)
     assert math.hypot(*sent[0].x) == pytest.approx(0.15)  # moving: the command acted
+
+
+def test_a_unicycles_odometry_keeps_its_heading() -> None:
+    msg = OdomMsg(7, 1, (0.0, 1.0, 2.0, 3.0), (0.0, 0.0, 0.0, 0.0), (0.25, -0.5))
+    o = Odometry.of(msg, 1)
+    assert o.theta == -0.5 and o.z.tolist() == [2.0, 3.0] and o.z.dtype == np.float64
+    own = Odometry.of(OdomMsg(7, 1, (2.0, 3.0), (0.0, 0.0), (-0.5,), 1), 1)
+    assert own.theta == -0.5 and own.z.tolist() == [2.0, 3.0]
 
 
 def test_the_double_integrator_has_no_heading() -> None:
