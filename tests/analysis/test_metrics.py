@@ -360,3 +360,20 @@ def test_unicycle_metrics_of_known_speeds_turns_saturation_and_heading_errors() 
     assert none.speed_max_m_s is None and none.speed_mean_m_s is None
     assert none.turn_rate_max_rad_s is None and none.saturated_fraction is None
     assert none.heading_error_mean_rad is None and none.heading_error_p90_rad is None
+
+
+def test_arena_metrics_count_records_with_any_robot_outside_and_the_first() -> None:
+    arena = ((-1.0, -1.0), (1.0, 1.0))
+    t = np.array([0.0, 0.5, 1.0, 1.5])
+    z = np.zeros((4, 3, 2))
+    z[1, 2] = (1.5, 0.0)  # one robot out in record 1
+    z[3, 0] = (0.0, -2.0)  # and another in record 3
+    m = M.arena_metrics(t, z, arena)
+    assert m == {"outside_arena_fraction": 0.5, "first_outside_arena_s": 0.5}
+    inside = M.arena_metrics(t, np.zeros((4, 3, 2)), arena)
+    assert inside == {"outside_arena_fraction": 0.0, "first_outside_arena_s": None}
+    one = M.arena_metrics(t[:1], z[1:2], arena)  # a single record, outside
+    assert one == {"outside_arena_fraction": 1.0, "first_outside_arena_s": 0.0}
+    nothing = {"outside_arena_fraction": None, "first_outside_arena_s": None}
+    assert M.arena_metrics(t, z, None) == nothing
+    assert M.arena_metrics(np.zeros(0), np.zeros((0, 3, 2)), arena) == nothing
