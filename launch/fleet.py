@@ -279,6 +279,19 @@ def _run_in(
     latest_progress: list[ProgressMsg] = []
     unfaithful: list[ProgressMsg] = []  # the progress messages that judged it so
     throttle = WarningThrottle()  # at most one warning every WARN_EVERY_S of run time
+
+    def show_unfaithful(*, final: bool = False) -> None:
+        """Warn of the unfaithful windows judged since the last call (throttled); ``final``:
+        also of what the throttle held back."""
+        while unfaithful:
+            p = unfaithful.pop(0)
+            text = throttle.offer(p.t, p.unfaithful)
+            if opts.warn is not None and text is not None:
+                opts.warn(text)
+        held = throttle.flush() if final else None
+        if opts.warn is not None and held is not None:
+            opts.warn(held)
+
     stop_heard: list[str] = []
     stop_reason = "end of run"
     subs: list[Any] = []
@@ -459,11 +472,7 @@ def _run_in(
                     stop_reason = stop_heard[0]
                 if opts.progress is not None and latest_progress:
                     opts.progress(latest_progress[0], failures)
-                while unfaithful:
-                    p = unfaithful.pop(0)
-                    text = throttle.offer(p.t, p.unfaithful)
-                    if opts.warn is not None and text is not None:
-                        opts.warn(text)
+                show_unfaithful()
                 time.sleep(0.05)
             if world.proc.returncode not in (0, None) and stop_reason == "end of run":
                 stop_reason = f"the world exited with code {world.proc.returncode}: run cut short"
@@ -473,11 +482,7 @@ def _run_in(
     finally:
         _shutdown(children, router, keys, stop_reason)
         check_children(running=False)
-        if opts.warn is not None:  # what the world judged last, and what was held back
-            late = [throttle.offer(p.t, p.unfaithful) for p in unfaithful]
-            for text in [*late, throttle.flush()]:
-                if text is not None:
-                    opts.warn(text)
+        show_unfaithful(final=True)  # what the world judged last, and what was held back
         if live is not None:
             live.close()
         for sub in subs:
