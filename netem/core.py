@@ -79,13 +79,13 @@ class TickBatches:
 
     @classmethod
     def for_scenario(
-        cls, scenario: Scenario, lead_ns: int, t0_ns: int = 0, group_ns: int = 0
+        cls, scenario: Scenario, lead_ns: int, t0_ns: int, group_ns: int = 0
     ) -> TickBatches:
         phases = {i: phase_offset_ns(scenario, i) for i in range(scenario.robots)}
         return cls(scenario.control.period_ns, phases, lead_ns, t0_ns, group_ns)
 
     @classmethod
-    def fleet(cls, scenario: Scenario, t0_ns: int = 0) -> TickBatches:
+    def fleet(cls, scenario: Scenario, t0_ns: int) -> TickBatches:
         """The fleet relay's batches (:data:`BATCH_LEAD_NS` on a :data:`BATCH_GROUP_NS` grid)."""
         return cls.for_scenario(scenario, BATCH_LEAD_NS, t0_ns, BATCH_GROUP_NS)
 

@@ -59,7 +59,8 @@ class RelayNode:
         self.shard = shard
         batches = None
         if batch_lead_ns is not None and scenario.netem.delivery == "tick":
-            batches = TickBatches.for_scenario(scenario, batch_lead_ns, group_ns=batch_group_ns)
+            # t0 is not known yet: RelayCore.begin sets it
+            batches = TickBatches.for_scenario(scenario, batch_lead_ns, 0, batch_group_ns)
         self.core: RelayCore[Any] = RelayCore(shard_links(scenario, shard, shards), batches)
         self._t0_ns = 0  # the run's t0, for the stamp window (0: not known yet)
         # implausible states are dropped by the fleet's decoder (delayfleet.plausibility):

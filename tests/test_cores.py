@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from delayfleet.agent.core import NOT_RECORDED, AgentCore, Odometry
+from delayfleet.agent.core import CLOCK_RACE_NS, NOT_RECORDED, AgentCore, Odometry
 from delayfleet.agent.law import nominal_input
 from delayfleet.dynamics import step
 from delayfleet.errors import ScenarioError
@@ -146,6 +146,8 @@ def test_diagnostics_give_each_neighbours_age_and_the_stale_ones() -> None:
     assert rec.neighbour_age_ms[1] == pytest.approx(60.0)
     assert rec.neighbour_age_ms[2] == pytest.approx(20.0)
     assert rec.stale_neighbours == (1,) and rec.neighbours == 1  # the stale one is left out
+    # where it believes each neighbour is, the stale one too (the scene's ghosts)
+    assert rec.neighbour_z == {1: (-1.0, -0.5), 2: (1.0, -0.4)}
 
 
 def _held(sc: Scenario, predict: bool) -> tuple[AgentCore, np.ndarray, float]:
@@ -213,6 +215,7 @@ def test_agent_ignores_states_of_robots_that_are_not_neighbours_and_measures_del
     ("passivity", "solver"),
     [("none", "piqp"), ("qp2", "piqp"), ("qp1", "closed_form"), ("dtcbf", "piqp")],
 )
+@pytest.mark.filterwarnings("error")  # the overflow is expected: numpy must not warn of it
 def test_a_non_finite_control_output_becomes_zero_input(passivity: str, solver: str) -> None:
     """An implausible neighbour state overflows the law: whatever the filter does with an
     infinite u_hat (PIQP refuses non-finite input), the robot gets zero input."""
@@ -423,6 +426,7 @@ def test_prediction_replays_every_command_sent_since_the_odometry() -> None:
     assert abs(float(x_last[0] @ x_last[0]) - float(x[0] @ x[0])) > 1e-6  # not the old way
 
 
+@pytest.mark.filterwarnings("error")  # the overflow is expected: numpy must not warn of it
 def test_an_overflow_in_one_component_only_is_a_numerical_failure_too() -> None:
     core = AgentCore(tri(control={"passivity": "none", "predict_state": True}), 0, T0)
     core.on_odometry(odom(T0, (0.0, 1.0), (0.0, 0.0)))
@@ -1011,3 +1015,179 @@ def test_a_state_sent_after_its_batch_left_is_due_at_its_sending() -> None:
     core.offer(0, T0 + 11 * MS, "late")  # for robot 2's 12 ms tick, whose batch left at 10
     (rel,) = core.due(T0 + 11 * MS)
     assert (rel.scheduled_ns, rel.due_ns) == (T0 + 11 * MS, T0 + 11 * MS)
+
+
+# ------------------------------------------- boundaries the mutation run found unpinned
+
+
+def test_first_commands_move_every_deadline_one_timeout_on() -> None:
+    # every robot's deadline starts at t0 + timeout; first commands at 10 ms move them all
+    # to 10 ms + timeout (the world's cached earliest deadline must follow them)
+    _sc, w = world(world={"command_timeout_s": 0.05})
+    for i in range(3):
+        w.receive(cmd(i, T0 + 10 * MS, (0.1, 0.0)), T0 + 10 * MS)
+    out = w.advance(T0 + 100 * MS)
+    assert [(e.kind, e.robot, e.at_ns) for e in out.events] == [
+        ("fault", i, T0 + 60 * MS) for i in range(3)
+    ]
+
+
+def test_a_command_arriving_at_the_sample_instant_corrects_it_one_at_the_tick_does_not() -> None:
+    _sc, w = world(world={"odom_lead_s": 0.004}, start={"velocities": [[0.0, 0.0]] * 3})
+    sample = T0 + 2_666_666  # robot 1's odometry for its 6.67 ms tick is computed here
+    w.receive(cmd(1, sample, (1.0, 0.0)), sample)  # at that very instant: after the sample
+    first, again = (o for o in w.advance(T0 + 3 * MS).odometry if o.robot == 1)
+    assert first.x == (0.0, 0.0) and again.x[0] > 0.0 and w.odom_corrections == 1
+    w.receive(cmd(1, T0 + 4 * MS, (0.5, 0.0)), T0 + 4 * MS)  # and another one: counted too
+    (third,) = (o for o in w.advance(T0 + 5 * MS).odometry if o.robot == 1)
+    assert w.odom_corrections == 2
+    tick = T0 + 6_666_666
+    w.receive(cmd(1, tick, (0.0, 0.0)), tick)  # acts at the tick: the state at it is the same
+    assert [o for o in w.advance(tick).odometry if o.robot == 1] == []
+    assert w.odom_corrections == 2
+    assert third.x == pytest.approx(tuple(w.x[1].tolist()), rel=1e-12)
+    assert third.z == pytest.approx(tuple(w.z[1].tolist()), rel=1e-12)
+
+
+def test_per_tick_odometry_predicts_with_a_pending_commands_extra_damping() -> None:
+    _sc, w = world(
+        world={"odom_lead_s": 0.004},
+        start={"velocities": [[0.1, 0.0], [0.0, -0.2], [0.3, 0.4]]},
+        control={"actuation_delay_s": 0.001},
+    )
+    w.advance(T0)
+    w.receive(cmd(1, T0 + 2 * MS, (0.5, -0.25), damping=3.0), T0 + 2 * MS)  # acts at 3 ms
+    (o,) = (o for o in w.advance(T0 + 3 * MS).odometry if o.robot == 1)
+    w.advance(T0 + 6_666_666)
+    assert w.extra[1] == 3.0
+    assert o.x == pytest.approx(tuple(w.x[1].tolist()), rel=1e-12, abs=1e-15)
+    assert o.z == pytest.approx(tuple(w.z[1].tolist()), rel=1e-12, abs=1e-15)
+
+
+T0_OFF = T0 + 1_234_567  # a t0 that is not on a 5 ms grid of the clock
+
+
+def test_tick_batches_lay_their_group_grid_from_t0() -> None:
+    b = TickBatches(P20, {0: 0, 1: 5 * MS, 2: 12 * MS}, 2 * MS, T0_OFF, group_ns=5 * MS)
+    assert b.release_ns(2, T0_OFF + MS) == T0_OFF + 10 * MS
+    assert b.release_ns(0, T0_OFF + MS) == T0_OFF + 15 * MS
+    due = b.due_ns_array(
+        np.array([2, 0]), np.full(2, float(T0_OFF + MS)), np.full(2, float(T0_OFF))
+    )
+    assert due.tolist() == [T0_OFF + 10 * MS, T0_OFF + 15 * MS]
+    sc = tri()
+    dst = np.array([1, 0])
+    sched = np.array([T0_OFF + MS, T0_OFF + 20 * MS + 1], dtype=np.float64)
+    got = release_targets_ns(sc, "run", T0_OFF, dst, sched, np.full(2, float(T0_OFF)))
+    fleet = TickBatches.fleet(sc, T0_OFF)
+    assert got.tolist() == [fleet.release_ns(1, T0_OFF + MS), fleet.release_ns(0, sched[1])]
+    assert got.tolist() == [T0_OFF, T0_OFF + 35 * MS]
+
+
+def test_odometry_keeps_the_two_newest_and_falls_back_to_the_older_of_them() -> None:
+    core = AgentCore(tri(), 0, T0)
+    for k in (1, 2, 3):  # three samples sent ahead, stamped 10, 20, 30 ms
+        core.on_odometry(odom(T0 + k * 10 * MS, (0.0, float(k)), (0.0, 0.0)))
+    o = core._sense_at(T0)  # none is stamped by now: the older of the two kept
+    assert o is not None and o.stamp_ns == T0 + 20 * MS
+    # a sample stamped the clock race after now is the present
+    race = core._sense_at(T0 + 30 * MS - CLOCK_RACE_NS)
+    assert race is not None and race.stamp_ns == T0 + 30 * MS
+    before = core._sense_at(T0 + 30 * MS - CLOCK_RACE_NS - 1)
+    assert before is not None and before.stamp_ns == T0 + 20 * MS
+
+
+def _inbox_core() -> tuple[AgentCore, int, int]:
+    """Robot 1 of the triangle (ticks at T0 + 6.67 ms + k 20 ms), with odometry."""
+    sc = tri()
+    core = AgentCore(sc, 1, T0)
+    core.on_odometry(odom(T0, (0.0, 1.0), (0.0, 0.0)))
+    return core, T0 + 6_666_666, sc.control.period_ns
+
+
+def test_an_inbox_drained_exactly_at_a_tick_is_that_ticks_and_late_for_the_one_before() -> None:
+    core, first, period = _inbox_core()
+    tick2 = first + 2 * period
+    # drained at tick 2 exactly: a state for tick 2 is on time, one for tick 1 came late
+    assert core.on_neighbour(StateMsg(0, 0, T0, (1.0, 0.0), (0.0, 0.0)), tick2, tick2 - MS)
+    assert (core.inbox_on_time, core.inbox_late) == (1, 0)
+    assert core.on_neighbour(StateMsg(2, 0, T0, (-1.0, 0.0), (0.0, 0.0)), tick2, tick2 - period)
+    assert core.on_neighbour(StateMsg(2, 1, T0, (-1.0, 0.0), (0.0, 0.0)), tick2, first + MS)
+    assert (core.inbox_on_time, core.inbox_late) == (1, 2)
+    # late: counted as delivered at the drain; on time: at its instant
+    assert [d for _, d in core.deliveries] == pytest.approx(
+        [(tick2 - MS - T0) * 1e-6, (tick2 - T0) * 1e-6, (tick2 - T0) * 1e-6]
+    )
+
+
+def test_states_held_for_an_instant_wait_for_it_even_two_for_the_same() -> None:
+    core, first, period = _inbox_core()
+    tick1 = first + period
+    drain = first + MS  # a late tick 0 drains the inbox of tick 1, 1 ms after tick 0
+    instant = tick1 - 2 * MS
+    for j in (0, 2):  # two states for the same instant, ahead of it: held
+        core.on_neighbour(StateMsg(j, 0, T0, (float(j), 0.0), (0.0, 0.0)), drain, instant)
+    out = core.decide(drain)  # tick 0, late: before their instant, neither is used
+    assert out is not None and out.diag.deliveries == () and out.diag.record.neighbours == 0
+    core._release_held(instant - 1)
+    assert core.deliveries == []
+    core._release_held(instant)  # at exactly their instant
+    assert [src for src, _ in core.deliveries] == [0, 2]
+
+
+def test_a_late_tick_at_the_end_of_a_phased_robot_counts_only_the_runs_slots() -> None:
+    sc = tri()  # robot 2 ticks at T0 + 13.33 ms + k 20 ms
+    period = sc.control.period_ns
+    phase = 13_333_333
+    end = T0 + phase + 5 * period + period // 2  # slots 0..5 lie in the run
+    core = AgentCore(sc, 2, T0, end_ns=end)
+    core.on_odometry(odom(T0, (0.0, 1.0), (0.0, 0.0)))
+    for _ in range(4):  # slots 0..3 on time
+        assert core.decide(core.next_due_ns) is not None
+    core.decide(T0 + phase + 4 * period + 3 * period)  # slot 4 woken 3 periods late
+    assert core.missed == 1 and core.ticks + core.missed == 6  # ticks slot 5, the last
+    core.decide(core.next_due_ns + 2 * period)  # past the end, late again: nothing missed
+    assert core.missed == 1
+
+
+def test_prediction_integrates_each_replayed_commands_extra_damping() -> None:
+    sc = tri(
+        control={
+            "passivity": "qp2",
+            "hold": "split",
+            "solver": "closed_form",
+            "h0": 0.0,
+            "kappa": 1e-3,
+            "predict_state": True,
+            "actuation_delay_s": 0.002,
+        }
+    )
+    core = AgentCore(sc, 0, T0)
+    period = sc.control.period_ns
+    z0, x0 = np.array([0.0, 1.0]), np.array([0.0, -1.0])
+    core.on_odometry(Odometry(T0, z0, x0))
+    for j, z in ((1, (-1.0, -3.5)), (2, (1.0, -3.4))):
+        core.on_neighbour(StateMsg(j, 0, T0, z, (0.0, 0.0)), T0)
+    sent = []
+    for k in range(2):  # two commands since the odometry, both with extra damping
+        out = core.decide(T0 + k * period)
+        assert out is not None
+        sent.append((np.array(out.cmd.u), out.cmd.damping))
+    assert sent[0][1] > 0.0 and sent[1][1] > 0.0
+    out = core.decide(T0 + 2 * period)
+    assert out is not None
+    a, act = sc.robot.damping, 2 * MS
+    zp, x = step(z0[None], x0[None], np.zeros((1, 2)), a, act * 1e-9)
+    for u, extra in sent:
+        zp, x = step(zp, x, u[None], a + extra, period * 1e-9)
+    assert out.diag.fields["energy"] == pytest.approx(0.5 * float(x[0] @ x[0]), rel=1e-12)
+
+
+@pytest.mark.filterwarnings("error")  # numpy's overflow in the QP's set-up must stay silent
+def test_an_overflowing_own_velocity_sends_zero_input_without_a_warning() -> None:
+    core = AgentCore(tri(control={"passivity": "qp2", "solver": "piqp"}), 0, T0)
+    core.on_odometry(odom(T0, (0.0, 0.0), (1e200, 1e200)))
+    core.on_neighbour(StateMsg(1, 0, T0, (1.0, 1.0), (0.0, 0.0)), T0)
+    out = core.decide(T0)
+    assert out is not None
+    assert out.cmd.u == (0.0, 0.0) and out.diag.fields["status"] == "numerical_failure"

@@ -11,9 +11,22 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from delayfleet.netem.links import DRAWS, DelayLine, LinkModel, LinkTally, build_links
-from delayfleet.scenario import STREAM_LINK_MESSAGES, DelaySpec, JitterSpec, LinkSpec
-from tests.conftest import hexagon
+from delayfleet.netem.links import (
+    DRAWS,
+    DelayLine,
+    LinkModel,
+    LinkTally,
+    build_links,
+    exact_delays_ms,
+)
+from delayfleet.scenario import (
+    STREAM_LINK_MESSAGES,
+    DelaySpec,
+    JitterSpec,
+    LinkSpec,
+    parse_scenario,
+)
+from tests.conftest import hexagon, triangle_data
 
 MS = 1_000_000  # ns
 
@@ -451,3 +464,19 @@ def test_the_analysis_judges_the_emulation_against_the_model_not_its_configured_
     row = report["links"][0]
     assert row["expected_mean_ms"] > row["configured_mean_ms"]
     assert row["expected_p99_ms"] >= row["expected_p50_ms"]
+
+
+def test_exact_delays_are_the_links_without_jitter_and_none_with_events() -> None:
+    data = triangle_data()
+    data["netem"] = {
+        "default": {"delay_ms": 12.0},
+        "link": [
+            {"from": 0, "to": 1, "delay_ms": 30.0, "jitter": {"dist": "uniform", "scale_ms": 4.0}}
+        ],
+    }
+    sc = parse_scenario(data)
+    exact = exact_delays_ms(sc, build_links(sc))
+    assert exact == {k: 12.0 for k in build_links(sc) if k != (0, 1)} and len(exact) == 5
+    data["netem"]["event"] = [{"at_s": 1.0, "duration_s": 1.0, "delay_ms": 5.0}]
+    with_event = parse_scenario(data)
+    assert exact_delays_ms(with_event, build_links(with_event)) == {}

@@ -121,6 +121,8 @@ def test_events_wait_for_t0() -> None:
     )
     core.offer(0, T0, "before t0 is known")
     assert core.pending == 2
+    # and add nothing: released at exactly the link's delay
+    assert [r.scheduled_ns for r in core.due(T0 + 10**10)] == [T0 + 40 * MS] * 2
 
 
 @pytest.mark.parametrize(
@@ -217,3 +219,40 @@ def test_the_simulator_honours_a_partition_and_the_analysis_lists_it(tmp_path: P
         "network    1-2.5 s partition of robot 2 (10 links, 750 of 750 messages lost)"
         in format_summary(report)
     )
+
+
+def _fates(*events: dict[str, Any], n: int = 400) -> list[tuple[int, int | None]]:
+    """(sent, scheduled) of ``n`` messages on link 0 -> 1, one every ms from t0."""
+    data = _with_events(*events)
+    data["netem"]["default"]["order"] = "any"
+    link = build_links(parse_scenario(data))[(0, 1)]
+    link.begin(T0)
+    return [(f.sent_ns, f.release_ns) for f in (link.schedule(T0 + k * MS) for k in range(n))]
+
+
+def test_event_jitter_is_uniform_over_its_whole_span() -> None:
+    fates = _fates({"at_s": 0.0, "duration_s": 10.0, "jitter_ms": 0.5}, n=4000)
+    added = np.array([(r - s) / MS - 40.0 for s, r in fates if r is not None])
+    assert len(added) == 4000  # no loss
+    assert added.min() >= 0.0 and added.max() <= 0.5
+    assert added.min() < 0.01 and added.max() > 0.49  # the whole of [0, 0.5] ms
+    assert added.mean() == pytest.approx(0.25, abs=0.01)  # U[0, 0.5]: mean 0.25 (sd 0.0023)
+
+
+def test_an_event_that_draws_nothing_leaves_the_others_their_draws() -> None:
+    lossy = {"at_s": 0.0, "duration_s": 10.0, "loss": 0.5, "jitter_ms": 2.0}
+    alone = _fates(lossy)
+    # a delay-only event before it draws no random number: the lossy one's fates are the
+    # same, each 3 ms later
+    with_delay = _fates({"at_s": 0.0, "duration_s": 10.0, "delay_ms": 3.0}, lossy)
+    assert [(s, None if r is None else r - 3 * MS) for s, r in with_delay] == alone
+    assert 0 < sum(r is None for _, r in alone) < len(alone)
+
+
+@pytest.mark.parametrize("early_first", [True, False])
+def test_events_act_whatever_their_order_in_the_file(early_first: bool) -> None:
+    early = {"at_s": 0.0, "duration_s": 0.1, "delay_ms": 5.0}
+    late = {"at_s": 0.2, "duration_s": 0.1, "delay_ms": 7.0}
+    fates = _fates(*((early, late) if early_first else (late, early)))
+    added = {s - T0: (r - s) / MS - 40.0 for s, r in fates if r is not None}
+    assert added[50 * MS] == 5.0 and added[250 * MS] == 7.0 and added[150 * MS] == 0.0

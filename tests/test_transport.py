@@ -106,8 +106,9 @@ def test_a_subscription_over_keys_of_different_latencies_never_hands_out_early()
     bus.publisher("slow").put("s")  # due at 10
     clock.now_ns = 1
     bus.publisher("fast").put("f")  # due at 1
+    bus.publisher("fast").put("g")
     clock.now_ns = 2
-    assert [(r.key, r.recv_ns) for r in sub.drain()] == [("fast", 1)]
+    assert [(r.msg, r.recv_ns) for r in sub.drain()] == [("f", 1), ("g", 1)]  # every one due
     clock.now_ns = 10
     assert [(r.key, r.recv_ns) for r in sub.drain()] == [("slow", 10)]
 
@@ -121,8 +122,9 @@ def test_newest_over_keys_of_different_latencies_hands_out_the_newest_due_and_ke
     bus.publisher("slow").put("s")  # due at 10
     bus.publisher("fast").put("f1")
     bus.publisher("fast").put("f2")
+    bus.publisher("fast").put("f3")
     clock.now_ns = 1
-    assert [r.msg for r in sub.drain()] == ["f2"]  # the newest of those due
+    assert [r.msg for r in sub.drain()] == ["f3"]  # the newest of those due
     assert sub.drain() == []
     clock.now_ns = 10
     assert [r.msg for r in sub.drain()] == ["s"]  # kept until due

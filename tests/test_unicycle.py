@@ -20,6 +20,7 @@ from delayfleet.dynamics import step as di_step
 from delayfleet.scenario import Scenario, load_scenario
 from delayfleet.wire import CmdMsg, OdomMsg, StateMsg
 from delayfleet.world.core import WorldCore
+from delayfleet.world.truth import truth_message
 
 Arr = NDArray[np.float64]
 getcontext().prec = 60
@@ -266,3 +267,46 @@ def test_the_double_integrator_has_no_heading() -> None:
     assert world.theta is None and out.truth[0].theta is None
     assert out.odometry[0].theta is None
     assert OdomMsg.decode(out.odometry[0].encode(), 6).theta is None
+
+
+def test_odometry_at_a_rate_and_the_truth_carry_every_unicycles_heading() -> None:
+    sc = robotarium("world.odom_rate_hz=100")
+    world = WorldCore(sc, 0)
+    world.receive(CmdMsg(1, 0, 0, (0.1, 0.8), 0.0), 0)
+    out = world.advance(55_000_000)
+    sample = out.odometry[-1]
+    assert sample.robot is None and sample.stamp_ns == 50_000_000  # every robot's, at 50 ms
+    assert sample.theta is not None and len(sample.theta) == sc.robots
+    world2 = WorldCore(sc, 0)  # the same world, up to the sample instant
+    world2.receive(CmdMsg(1, 0, 0, (0.1, 0.8), 0.0), 0)
+    world2.advance(sample.stamp_ns)
+    assert world2.theta is not None
+    assert sample.theta == tuple(world2.theta.tolist())
+    assert sample.theta[1] != sample.theta[0]  # robot 1 turned
+    rec = truth_message(0.05, world2.z, world2.x, [0.0] * sc.robots, world2.theta)
+    assert rec["theta"] == world2.theta.tolist()
+
+
+@pytest.mark.parametrize("th", [0.0, 0.3])
+def test_the_agents_virtual_velocity_carries_its_commands_from_tick_to_tick(th: float) -> None:
+    sc = robotarium("control.passivity=none")
+    core = AgentCore(sc, 0, 0)
+    period = sc.control.period_ns
+    core.on_odometry(Odometry(0, np.array([0.5, 0.1]), np.zeros(2), th))  # 0: exactly
+    for j in core.known:  # every neighbour near its place: a small input, not clipped
+        core.on_neighbour(StateMsg(j, 0, 0, (0.4, 0.1), (0.0, 0.0)), 0)
+    out = core.decide(0)
+    assert out is not None and out.diag.record.saturated is False
+    u = np.array(out.diag.record.u)
+    twin = VirtualDrive(sc, 0)
+    twin.advance(0)
+    want = twin.command(th, u, 0.0)  # the command for this heading, not another
+    assert out.cmd.u == pytest.approx((want.v, want.omega), abs=1e-12)
+    core.on_odometry(Odometry(period, np.array([0.5, 0.1]), np.zeros(2), th))
+    out = core.decide(period)
+    assert out is not None
+    state = core.state(period)
+    assert state is not None
+    # the virtual velocity now is the double integrator's under the first tick's input
+    _, xi = di_step(np.zeros((1, 2)), np.zeros((1, 2)), u[None, :], twin.damping, period * 1e-9)
+    assert state.x == pytest.approx(tuple(xi[0]), rel=1e-12) and abs(state.x[0]) > 1e-3

@@ -290,7 +290,6 @@ class WorldCore:
         already holds for it (:meth:`_predict`). A command of robot ``i`` that arrives
         between the two and acts by the tick makes it wrong: :meth:`_arrive` then sends a
         corrected one (``odom_corrections``)."""
-        self.samples += 1
         tick_ns = self._tick_ns[i] + tick * self.tick_period_ns
         stamp = max(tick_ns, at_ns)
         z, x, th = self._predict(i, at_ns, stamp)

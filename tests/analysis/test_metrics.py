@@ -377,3 +377,88 @@ def test_arena_metrics_count_records_with_any_robot_outside_and_the_first() -> N
     nothing = {"outside_arena_fraction": None, "first_outside_arena_s": None}
     assert M.arena_metrics(t, z, None) == nothing
     assert M.arena_metrics(np.zeros(0), np.zeros((0, 3, 2)), arena) == nothing
+
+
+# ------------------------------------------- boundaries the mutation run found unpinned
+
+
+def test_time_to_converge_scales_the_tolerance_with_each_edges_length() -> None:
+    t = np.array([0.0, 1.0, 2.0])
+    err = np.array([[0.5, 0.0], [0.15, 0.01], [0.15, 0.01]])  # edge 0 is 3 m long
+    d = np.array([3.0, 0.5])
+    assert M.time_to_converge(t, err, d, fraction=0.05) == 1.0  # 0.15 <= 0.05 * 3
+    assert M.time_to_converge(t, err, np.array([2.9, 0.5]), fraction=0.05) is None
+
+
+def test_proximity_of_a_single_record_and_of_no_known_distance() -> None:
+    z = np.array([[[0.0, 0.0], [0.3, 0.4]]])  # one record, 0.5 m apart
+    one = M.proximity_metrics(np.array([2.0]), z, 0.1)
+    assert (one.min_distance_m, one.min_distance_t_s, one.min_distance_pair) == (0.5, 2.0, [0, 1])
+    assert one.collisions == 0
+    unknown = M.proximity_metrics(np.array([0.0, 1.0]), np.full((2, 2, 2), np.nan), 0.1)
+    assert unknown == M.ProximityMetrics(None, None, None, 0.1, None, None, None)
+    nothing = M.proximity_metrics(np.zeros(0), np.zeros(0), 0.1)
+    assert nothing == M.ProximityMetrics(None, None, None, 0.1, None, None, None)
+
+
+def _pair(distances: list[float]) -> tuple[np.ndarray, np.ndarray]:
+    """Two robots on the x axis at these distances (NaN: robot 1 unknown), t = 0, 1, ..."""
+    z = np.zeros((len(distances), 2, 2))
+    z[:, 1, 0] = distances
+    return np.arange(len(distances), dtype=np.float64), z
+
+
+def test_an_unknown_distance_keeps_the_contact_state_of_the_record_before() -> None:
+    # contact below 2 r = 1 m; the unknown record carries the state of the one before it
+    t, z = _pair([0.5, np.nan, 0.5])  # one episode through the gap
+    assert M.proximity_metrics(t, z, 0.5).collisions == 1
+    t, z = _pair([np.nan, 2.0, 0.5])  # unknown first: not in contact (nothing before)
+    m = M.proximity_metrics(t, z, 0.5)
+    assert (m.collisions, m.first_collision_s) == (1, 2.0)
+
+
+def test_the_minimum_distance_is_its_first_record_in_any_chunking() -> None:
+    t, z = _pair([0.7, 0.3, 0.9, 0.3])
+    for chunk in (1, 2, 1 << 20):
+        m = M.proximity_metrics(t, z, None, chunk=chunk)
+        assert m.min_distance_m == pytest.approx(0.3) and m.min_distance_t_s == 1.0
+
+
+def test_virtual_energy_exactly_at_the_tolerance_holds_and_any_robot_can_come_first() -> None:
+    at_tol = M.virtual_energy_metrics(
+        [np.array([0.0, 1.0])], [np.array([0.0, M.BOUND_TOLERANCE])], 0.0, []
+    )
+    assert at_tol.energy_excess_max == M.BOUND_TOLERANCE
+    assert at_tol.bound_held is True and at_tol.robots_violating == 0
+    # a robot without ticks first, then two that breach: the earliest breach is robot 1's
+    m = M.virtual_energy_metrics(
+        [np.zeros(0), np.array([0.0, 0.3]), np.array([0.0, 0.8])],
+        [np.zeros(0), np.array([0.0, 1.0]), np.array([0.0, 1.0])],
+        0.5,
+        [],
+    )
+    assert m.energy_excess_max_per_robot == [None, 0.5, 0.5]
+    assert (m.robots_violating, m.first_violation_s) == (2, 0.3)
+    with pytest.raises(ValueError, match="zip"):  # per-robot lists of different lengths
+        M.virtual_energy_metrics([np.zeros(1)], [], 0.5, [])
+
+
+def test_event_window_boundaries() -> None:
+    t = np.arange(10, dtype=np.float64)  # event over [4, 6) s; the spans of 2 s around it
+    err = np.array([9.0, 0.1, 0.2, 0.3, 5.0, 4.0, 0.55, 0.4, 0.3, 0.3])
+    w = M.event_window(t, err, 4.0, 2.0, tol_m=0.25)
+    assert w.error_at_start_m == 0.3  # the last record before the event
+    assert w.before_max_m == 0.3  # [2, 4): records 2 and 3
+    assert w.during_max_m == 5.0 and w.after_max_m == 0.55  # [6, 8)
+    # back within 0.3 + 0.25 = 0.55 m (exactly) at the event's end itself: recovered at once
+    assert w.time_to_recover_s == 0.0
+    half = M.event_window(t * 0.25, err, 1.0, 0.5, tol_m=0.1)  # records every 0.25 s
+    assert half.time_to_recover_s == 0.25  # 0.55 at 1.5 s is out, 0.4 at 1.75 s is back
+    first = M.event_window(t, err, 0.0, 2.0)  # nothing before the event
+    assert first.error_at_start_m is None and first.time_to_recover_s is None
+    lost = err.copy()
+    lost[3] = np.nan  # the error at the start is not known: no recovery to measure
+    gone = M.event_window(t, lost, 4.0, 2.0)
+    assert gone.error_at_start_m is None and gone.time_to_recover_s is None
+    # the span before starts at its first instant: a record exactly there counts
+    assert M.event_window(t, err, 2.0, 2.0).before_max_m == 9.0  # [0, 2): record 0
