@@ -1191,3 +1191,24 @@ def test_an_overflowing_own_velocity_sends_zero_input_without_a_warning() -> Non
     out = core.decide(T0)
     assert out is not None
     assert out.cmd.u == (0.0, 0.0) and out.diag.fields["status"] == "numerical_failure"
+
+
+def test_per_tick_odometry_predicts_a_timeout_between_the_sample_and_the_tick() -> None:
+    # robot 1's tick 3 is at 66.67 ms, its odometry computed at 62.67 ms; its only command
+    # (at 14 ms, with extra damping) goes stale at 64 ms, in between: zero input and no
+    # extra damping from then on, as the world then integrates it
+    _sc, w = world(
+        world={"odom_lead_s": 0.004, "command_timeout_s": 0.05},
+        start={"velocities": [[0.1, 0.0], [0.0, -0.2], [0.3, 0.4]]},
+    )
+    w.receive(cmd(1, T0 + 14 * MS, (0.5, -0.25), damping=0.7), T0 + 14 * MS)
+    tick = T0 + 66_666_666
+    w.advance(T0 + 60 * MS)  # the odometry of the earlier ticks
+    (o,) = (o for o in w.advance(T0 + 63 * MS).odometry if o.robot == 1)
+    assert o.stamp_ns == tick and not w.stale[1]
+    out = w.advance(tick)
+    assert [(e.kind, e.robot, e.at_ns) for e in out.events if e.robot == 1] == [
+        ("fault", 1, T0 + 64 * MS)
+    ]
+    assert o.x == pytest.approx(tuple(w.x[1].tolist()), rel=1e-12, abs=1e-15)
+    assert o.z == pytest.approx(tuple(w.z[1].tolist()), rel=1e-12, abs=1e-15)

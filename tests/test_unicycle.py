@@ -310,3 +310,21 @@ def test_the_agents_virtual_velocity_carries_its_commands_from_tick_to_tick(th: 
     # the virtual velocity now is the double integrator's under the first tick's input
     _, xi = di_step(np.zeros((1, 2)), np.zeros((1, 2)), u[None, :], twin.damping, period * 1e-9)
     assert state.x == pytest.approx(tuple(xi[0]), rel=1e-12) and abs(state.x[0]) > 1e-3
+
+
+def test_a_unicycles_odometry_computed_ahead_stops_it_at_a_timeout_in_between() -> None:
+    sc = robotarium("world.odom_lead_s=0.01", "world.command_timeout_s=0.05")
+    world = WorldCore(sc, 0)
+    period = sc.control.period_ns
+    tick0 = world._tick_ns[2]
+    tick = tick0 + 3 * period  # its odometry is computed 10 ms before; the timeout between
+    stamp = tick - 5_000_000 - 50_000_000  # the command goes stale 5 ms before the tick
+    world.receive(CmdMsg(2, 0, stamp, (0.15, 1.2), 0.0), stamp)
+    out = world.advance(tick - 1)
+    (sent,) = (o for o in out.odometry if o.robot == 2 and o.stamp_ns == tick)
+    assert world.stale[2] and sent.theta is not None
+    world.advance(tick)
+    assert world.theta is not None
+    assert sent.z == pytest.approx(tuple(world.z[2]), abs=1e-14)
+    assert sent.theta[0] == pytest.approx(float(world.theta[2]), abs=1e-14)
+    assert sent.x == (0.0, 0.0) == tuple(world.x[2])  # stopped since the timeout
