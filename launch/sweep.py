@@ -48,9 +48,11 @@ __all__ = [
     "RunTask",
     "SweepError",
     "SweepPlan",
+    "TruthObserver",
     "parse_grid",
     "plan_sweep",
     "read_results",
+    "run_metrics",
     "run_one",
     "run_sweep",
     "split_values",
@@ -226,7 +228,7 @@ def plan_sweep(
 # --------------------------------------------------------------------------- one run
 
 
-class _Truth:
+class TruthObserver:
     """Collects the ground truth the world produced (what the report needs, nothing else)."""
 
     def __init__(self) -> None:
@@ -245,7 +247,11 @@ class _Truth:
 
 
 def run_metrics(
-    sc: Scenario, t0_ns: int, truth: _Truth, diverged: bool, link_stats: Sequence[Mapping[str, Any]]
+    sc: Scenario,
+    t0_ns: int,
+    truth: TruthObserver,
+    diverged: bool,
+    link_stats: Sequence[Mapping[str, Any]],
 ) -> dict[str, Any]:
     """The analysis fields of one run from its ground truth (the same functions as
     ``delayfleet analyze``: :mod:`delayfleet.analysis.metrics`)."""
@@ -300,7 +306,7 @@ def run_one(task: RunTask) -> dict[str, Any]:
         data = read_toml(task.scenario_toml, f"<sweep run {task.run_id}>")
         row["scenario"] = json.dumps(data, sort_keys=True)
         sc = parse_scenario(data)
-        truth = _Truth()
+        truth = TruthObserver()
         t0 = time.time_ns()
         if task.log_path is None:
             res = simulate(sc, None, t0_ns=t0, observe=truth)

@@ -13,8 +13,13 @@ bundled hexagon (K6, U[0, 333] ms per directed link, a = 0.5, h0 = 0.02, 60 s):
   rounding (the held input leaks energy over each period). This must stay visible.
 
 Every test here is marked ``science`` (``pytest -m science`` selects them) and runs by
-default. The metrics are computed from the MCAP log twice: by a small local reader and,
-when it is installed, by delayfleet.analysis.report.analyze_log; the two must agree.
+default. Seed 0 of each mode is recorded, and its metrics are computed from the MCAP log
+twice: by a small local reader and, when it is installed, by
+delayfleet.analysis.report.analyze_log; the two must agree. Seeds 1 and 2 run as a sweep
+runs them, without a log (recording doubles a simulation's cost): the local functions take
+the ground truth the world produced, and must agree with the sweep's metrics
+(delayfleet.launch.sweep.run_metrics, which tests/test_sweep.py checks against the
+analysis of a full log).
 """
 
 from __future__ import annotations
@@ -32,6 +37,7 @@ from numpy.typing import NDArray
 
 from delayfleet.dynamics import step
 from delayfleet.launch.sim import SimResult, simulate
+from delayfleet.launch.sweep import TruthObserver, run_metrics
 from delayfleet.scenario import Scenario
 from delayfleet.world.recorder import Recorder
 from tests.conftest import Log, edge_errors, hexagon, read_log, run_recorded
@@ -118,12 +124,14 @@ def test_energy_identity_with_split_hold_and_euler_drift() -> None:
 # ----------------------------------------------------------------------------- hexagon facts
 
 
-def _local_metrics(sc: Scenario, log: Log) -> dict[str, float]:
-    """tail max |e_ij| [m] over the last 20 % of records, and max energy excess [J/kg]."""
-    err = np.abs(edge_errors(sc, log.z))  # (T, E)
-    records = len(log.truth_t)
+def _local_metrics(sc: Scenario, t: Arr, z: Arr, peak: Arr, energy0: Arr) -> dict[str, float]:
+    """tail max |e_ij| [m] over the last 20 % of records, and max energy excess [J/kg],
+    from the record times t (T,) [s], positions z (T, N, 2) [m], energy peaks (T, N) and
+    the energies at t0 (N,) [J/kg]."""
+    err = np.abs(edge_errors(sc, z))  # (T, E)
+    records = len(t)
     tail = err[records - max(1, int(np.ceil(0.2 * records))) :]
-    excess = log.energy_peak - log.energy[0] - sc.control.h0  # (T, N)
+    excess = peak - energy0 - sc.control.h0  # (T, N)
     return {"tail_max_abs_error_m": float(tail.max()), "energy_excess_max": float(excess.max())}
 
 
@@ -139,37 +147,67 @@ except ImportError:  # the analysis package is optional for the core tests
 NO_SCENE = ("world.scene_hz=0",)
 
 
-def _make_run(folder: Path, seed: int, mode: str) -> tuple[SimResult, dict[str, Any] | None]:
-    """One 60 s run written to ``folder``, and the analysis package's report of it (run
-    in a worker process: the nine runs take about a minute of CPU)."""
-    sc = hexagon(f"run.seed={seed}", f"control.passivity={mode}", *NO_SCENE)
-    path = folder / f"hexagon-{mode}-{seed}.mcap"
-    with Recorder(path) as rec:
-        result = simulate(sc, rec, t0_ns=1_000_000_000)
-    return result, (_analyze_log(path) if _analyze_log is not None else None)
+T0_NS = 1_000_000_000
+RECORDED_SEED = 0
+
+
+def _scenario(seed: int, mode: str) -> Scenario:
+    return hexagon(f"run.seed={seed}", f"control.passivity={mode}", *NO_SCENE)
+
+
+def _make_run(folder: Path, seed: int, mode: str) -> tuple[SimResult, dict[str, Any] | None, Any]:
+    """One 60 s run (in a worker process: the nine runs take about half a minute of CPU):
+    recorded to ``folder`` with the analysis package's report of it (seed 0), or observed
+    as a sweep observes it, with the sweep's metrics and the ground truth (T, N) arrays."""
+    sc = _scenario(seed, mode)
+    if seed == RECORDED_SEED:
+        path = folder / f"hexagon-{mode}-{seed}.mcap"
+        with Recorder(path) as rec:
+            result = simulate(sc, rec, t0_ns=T0_NS)
+        return result, (_analyze_log(path) if _analyze_log is not None else None), None
+    truth = TruthObserver()
+    result = simulate(sc, None, t0_ns=T0_NS, observe=truth)
+    m = run_metrics(sc, T0_NS, truth, result.diverged is not None, result.link_stats)
+    report = {
+        "formation": {k: m[k] for k in ("tail_max_abs_error_m", "diverged", "converged")},
+        "passivity": {k: m[k] for k in ("energy_excess_max", "bound_held", "robots_violating")},
+    }
+    assert truth.x0 is not None
+    arrays = (
+        (np.asarray(truth.at_ns, dtype=np.int64) - T0_NS) * 1e-9,
+        np.asarray(truth.z, dtype=np.float64).reshape(-1, sc.robots, 2),
+        np.asarray(truth.peak, dtype=np.float64).reshape(-1, sc.robots),
+        0.5 * np.einsum("ij,ij->i", truth.x0, truth.x0),
+    )
+    return result, report, arrays
 
 
 class _Runs:
     """The nine 60 s runs, made once per test module on all cores (spawned workers: the
-    parent may hold threads from earlier tests, which fork does not copy safely), written
-    to a temporary folder; the tests read them through a local reader."""
+    parent may hold threads from earlier tests, which fork does not copy safely); the
+    recorded ones are written to a temporary folder and read through a local reader."""
 
     def __init__(self, folder: Path, pool: Executor) -> None:
         self.folder = folder
-        self.cache: dict[tuple[int, str], tuple[Scenario, SimResult, Log, dict[str, Any]]] = {}
+        self.cache: dict[tuple[int, str], tuple[Scenario, SimResult, Log | None, dict[str, Any]]]
+        self.cache = {}
         self.futures = {
             (seed, mode): pool.submit(_make_run, folder, seed, mode)
             for mode in ("none", "qp2", "dtcbf")
             for seed in SEEDS
         }
 
-    def get(self, seed: int, mode: str) -> tuple[Scenario, SimResult, Log, dict[str, Any]]:
+    def get(self, seed: int, mode: str) -> tuple[Scenario, SimResult, Log | None, dict[str, Any]]:
+        """(scenario, result, the log if recorded, metrics: local ones and the report)."""
         if (seed, mode) not in self.cache:
-            sc = hexagon(f"run.seed={seed}", f"control.passivity={mode}", *NO_SCENE)
-            result, report = self.futures[(seed, mode)].result()
-            path = self.folder / f"hexagon-{mode}-{seed}.mcap"
-            log = read_log(path.read_bytes(), topics=["/world/truth", "/events"])
-            metrics: dict[str, Any] = _local_metrics(sc, log)
+            sc = _scenario(seed, mode)
+            result, report, arrays = self.futures[(seed, mode)].result()
+            log = None
+            if arrays is None:
+                path = self.folder / f"hexagon-{mode}-{seed}.mcap"
+                log = read_log(path.read_bytes(), topics=["/world/truth", "/events"])
+                arrays = (log.truth_t, log.z, log.energy_peak, log.energy[0])
+            metrics: dict[str, Any] = _local_metrics(sc, *arrays)
             if report is not None:
                 metrics["report"] = report
             self.cache[(seed, mode)] = (sc, result, log, metrics)
@@ -200,7 +238,8 @@ def test_no_filter_diverges(runs: _Runs, seed: int) -> None:
     assert result.diverged is not None, "the nominal law with these delays must blow up"
     assert "from the origin (> 100 m)" in result.diverged
     assert result.end_s < 10.0  # finite-time blow-up, early in the 60 s run
-    assert [e["kind"] for e in log.events] == ["start", "diverged", "stop"]
+    if log is not None:
+        assert [e["kind"] for e in log.events] == ["start", "diverged", "stop"]
     report = metrics.get("report")
     if report is not None:
         assert report["formation"]["diverged"] is True
