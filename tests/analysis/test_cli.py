@@ -133,12 +133,10 @@ def test_analyze_plots_in_vector_formats_and_at_a_chosen_dpi(
     pdf = tmp_path / "pdf"
     analyze_json(str(sim_logs["qp2"]), "--plots", str(pdf), "--plots-format", "pdf")
     assert all(p.read_bytes()[:5] == b"%PDF-" for p in pdf.iterdir())
-    sizes = {}
-    for dpi in (50, 100):
-        out = tmp_path / f"dpi{dpi}"
-        analyze_json(str(sim_logs["qp2"]), "--plots", str(out), "--dpi", str(dpi))
-        sizes[dpi] = matplotlib.image.imread(out / "edges.png").shape[1]
-    assert sizes[100] == pytest.approx(2 * sizes[50], abs=2)  # the width follows the dpi
+    out = tmp_path / "dpi40"
+    analyze_json(str(sim_logs["qp2"]), "--plots", str(out), "--dpi", "40")
+    # the edges figure is 8 x 6.5 inches: 320 x 260 pixels at 40 dpi
+    assert matplotlib.image.imread(out / "edges.png").shape[:2] == (260, 320)
     bad = runner.invoke(app, ["analyze", str(sim_logs["qp2"]), "--plots-format", "gif"])
     assert bad.exit_code == 2 and "one of png, pdf, svg" in bad.output
 

@@ -454,7 +454,7 @@ def test_the_report_says_whether_the_run_completed_and_why_not(
 
 
 def test_the_report_gives_the_closest_approach_and_counts_collisions_with_a_radius(
-    tmp_path: Path,
+    tmp_path: Path, sim_logs: dict[str, Path]
 ) -> None:
     from delayfleet.analysis import metrics as M
     from delayfleet.analysis.reader import read_log
@@ -462,9 +462,9 @@ def test_the_report_gives_the_closest_approach_and_counts_collisions_with_a_radi
 
     from .conftest import sim_log
 
-    plain = analyze(read_log(sim_log(tmp_path / "plain.mcap")))
+    log = read_log(sim_logs["qp2"])  # the bundled hexagon as it is (qp2), 5 s
+    plain = analyze(log)
     px = plain["proximity"]
-    log = read_log(tmp_path / "plain.mcap")
     z = log.truth.z
     i, j = px["min_distance_pair"]
     row = int(np.flatnonzero(log.truth.t == px["min_distance_t_s"])[0])
