@@ -1212,3 +1212,60 @@ def test_per_tick_odometry_predicts_a_timeout_between_the_sample_and_the_tick() 
     ]
     assert o.x == pytest.approx(tuple(w.x[1].tolist()), rel=1e-12, abs=1e-15)
     assert o.z == pytest.approx(tuple(w.z[1].tolist()), rel=1e-12, abs=1e-15)
+
+
+def test_a_deadline_off_every_grid_is_a_switch_instant() -> None:
+    # the command at 3 ms goes stale at 53 ms: on no record, tick or odometry instant; the
+    # robot moves under it until exactly then and is free from then on
+    sc, w = world(world={"command_timeout_s": 0.05, "record_hz": 100.0})
+    w.receive(cmd(0, T0 + 3 * MS, (0.4, 0.0)), T0 + 3 * MS)
+    out = w.advance(T0 + 60 * MS)
+    assert [(e.kind, e.at_ns) for e in out.events if e.robot == 0] == [("fault", T0 + 53 * MS)]
+    a = np.full(3, sc.robot.damping)
+    u = np.zeros((3, 2))
+    z = np.array(sc.start.positions)
+    x = np.zeros((3, 2))
+    z, x = step(z, x, u, a, 0.003)
+    u[0] = (0.4, 0.0)
+    z, x = step(z, x, u, a, 0.05)
+    z, x = step(z, x, np.zeros((3, 2)), a, 0.007)
+    np.testing.assert_allclose(w.x[0], x[0], rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(w.z[0], z[0], rtol=1e-12, atol=1e-15)
+
+
+def test_a_command_acting_later_skips_no_record_or_odometry_before_it() -> None:
+    _sc, w = world(control={"actuation_delay_s": 0.025}, world={"record_hz": 100.0})
+    w.receive(cmd(0, T0, (0.4, 0.0)), T0)  # acts at 25 ms
+    out = w.advance(T0 + 40 * MS)
+    assert [t.at_ns - T0 for t in out.truth] == [k * 10 * MS for k in range(5)]
+    assert [o.stamp_ns - T0 for o in out.odometry if o.robot == 1] == [6_666_666, 26_666_666]
+
+
+def test_without_a_lead_the_odometry_is_computed_at_the_tick_itself() -> None:
+    _sc, w = world()
+    w.advance(T0)
+    assert [o.robot for o in w.advance(T0 + 6_666_665).odometry] == []
+    assert [o.robot for o in w.advance(T0 + 6_666_666).odometry] == [1]
+
+
+def test_per_tick_odometry_lays_its_group_grid_from_t0() -> None:
+    w = WorldCore(tri(), T0_OFF, min_odom_lead_ns=5 * MS, odom_group_ns=5 * MS)
+    got = [
+        (t, o.robot, o.stamp_ns - T0_OFF)
+        for t in range(27)
+        for o in w.advance(T0_OFF + t * MS).odometry
+    ]
+    # the same bursts as on T0's grid (test_per_tick_odometry_on_a_group_grid_leaves_in_bursts)
+    assert got == [
+        (0, 0, 0),
+        (0, 1, 6_666_666),
+        (5, 2, 13_333_333),
+        (15, 0, 20 * MS),
+        (20, 1, 26_666_666),
+        (25, 2, 33_333_333),
+    ]
+
+
+def test_an_odometry_lead_over_half_a_second_is_exact_too() -> None:
+    sc = tri(control={"rate_hz": 1.0}, world={"odom_lead_s": 0.7})
+    assert WorldCore(sc, T0).odom_lead_ns == 700_000_000

@@ -274,6 +274,7 @@ def test_odometry_at_a_rate_and_the_truth_carry_every_unicycles_heading() -> Non
     world = WorldCore(sc, 0)
     world.receive(CmdMsg(1, 0, 0, (0.1, 0.8), 0.0), 0)
     out = world.advance(55_000_000)
+    assert out.truth[0].x.shape == (sc.robots, 2)  # at t0 too: at rest, a 2-vector each
     sample = out.odometry[-1]
     assert sample.robot is None and sample.stamp_ns == 50_000_000  # every robot's, at 50 ms
     assert sample.theta is not None and len(sample.theta) == sc.robots
