@@ -1269,3 +1269,14 @@ def test_per_tick_odometry_lays_its_group_grid_from_t0() -> None:
 def test_an_odometry_lead_over_half_a_second_is_exact_too() -> None:
     sc = tri(control={"rate_hz": 1.0}, world={"odom_lead_s": 0.7})
     assert WorldCore(sc, T0).odom_lead_ns == 700_000_000
+
+
+def test_the_relays_begin_moves_its_tick_batches_to_the_runs_t0() -> None:
+    # the relay's batches are made before t0 is known (at 0); begin puts them on t0's grid
+    sc = tri()
+    core: RelayCore[str] = RelayCore(
+        {(0, 2): link(0.0, src=0, dst=2)}, TickBatches.for_scenario(sc, 2 * MS, 0, 5 * MS)
+    )
+    core.begin(T0_OFF)
+    core.offer(0, T0_OFF + MS, "s")  # for robot 2's tick at 13.33 ms: 11.33, down to 10
+    assert core.next_release_ns == T0_OFF + 10 * MS

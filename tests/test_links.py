@@ -439,6 +439,15 @@ def test_expected_delays_are_the_models_own_fifo_and_clamp_included() -> None:
         got.append((r - k * period) * 1e-6)
     assert fifo.expected_delays_ms(period, 200) == pytest.approx(got, abs=1e-9)
     assert fifo.schedule(0).release_ns == LinkModel(spec, 3, 2, 5).schedule(0).release_ns
+    # a jitter of 1 ms is a jitter (drawn), and the twin has the link's netem.scale
+    one = LinkModel(LinkSpec(base, JitterSpec("uniform", 1.0, 2.0), 0.0, "any"), 1, 0, 1)
+    d = one.expected_delays_ms(period, 2000)
+    assert d.min() >= 10.0 and d.max() <= 11.0 and d.max() - d.min() > 0.9
+    scaled = LinkModel(uni.spec, 1, 0, 1, scale=2.0)
+    assert scaled.expected_delays_ms(period, 300) == pytest.approx(
+        2.0 * uni.expected_delays_ms(period, 300),
+        abs=2e-6,  # release instants are whole ns
+    )
 
 
 def test_the_analysis_judges_the_emulation_against_the_model_not_its_configured_mean() -> None:

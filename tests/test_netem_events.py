@@ -256,3 +256,17 @@ def test_events_act_whatever_their_order_in_the_file(early_first: bool) -> None:
     fates = _fates(*((early, late) if early_first else (late, early)))
     added = {s - T0: (r - s) / MS - 40.0 for s, r in fates if r is not None}
     assert added[50 * MS] == 5.0 and added[250 * MS] == 7.0 and added[150 * MS] == 0.0
+
+
+def test_an_event_spans_from_its_start_to_just_before_its_end_to_the_nanosecond() -> None:
+    data = _with_events({"at_s": 1.0, "duration_s": 1.0, "partition": True})
+    link = build_links(parse_scenario(data))[(0, 1)]
+    link.begin(T0)
+    s = 1_000_000_000
+    fates = {dt: link.schedule(T0 + dt).release_ns for dt in (s - 1, s, 2 * s - 1, 2 * s)}
+    assert [r is None for r in fates.values()] == [False, True, True, False]
+
+
+def test_event_draws_are_the_same_in_every_run_of_a_scenario() -> None:
+    ev = {"at_s": 0.0, "duration_s": 10.0, "loss": 0.3, "jitter_ms": 4.0}
+    assert _fates(ev) == _fates(ev)

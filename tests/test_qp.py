@@ -252,3 +252,18 @@ def test_solution_reports_time_and_iterations() -> None:
     assert sol.found and sol.status == "PIQP_SOLVED"
     assert sol.iterations > 0 and sol.solve_time_ns > 0
     assert sol.x.shape == (3,)
+
+
+@pytest.mark.parametrize("axis", [0, 1])
+def test_qp2_is_active_when_its_sigma_and_its_input_change_balance(axis: int) -> None:
+    """With kappa = |x|^2 the QP's u_t - u_hat and sigma x are equal and opposite halves of
+    what the robot receives: u_t - sigma x - u_hat = -lambda x. The status is judged on that,
+    not on u_t + sigma x - u_hat, which is zero here (x along one axis: in that component)."""
+    x = np.zeros(2)
+    x[axis] = 0.5
+    u_hat = np.array([0.7, 0.7])
+    u_hat[axis] = 3.0  # along x: pumps energy, the filter must act
+    p, c = _both(u_hat, x, 0.5, 1.0, 0.0, 0.25, "qp2")
+    assert c.status == "active" and p.status == "active"
+    assert p.sigma > 0.1  # the damping injection carries half of the change
+    np.testing.assert_allclose(p.u_t - u_hat, -p.sigma * x, atol=1e-6)
