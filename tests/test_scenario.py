@@ -479,3 +479,17 @@ def test_an_identity_names_the_keys_in_which_two_scenarios_differ() -> None:
     assert named is not None and "formation.points" in named
     assert a.differing_keys(b.digest()) is None  # no fingerprint to compare
     assert a.differing_keys(b.digest() + ".00") is None  # another set of keys
+
+
+def test_a_start_beyond_the_stop_radius_is_refused() -> None:
+    data = triangle_data()
+    data["run"]["stop_radius_m"] = 1.0
+    data["start"] = {"positions": [[0.0, 1.0], [-0.6, -0.8], [0.9, 0.5]]}  # |z_2| = 1.03 m
+    with pytest.raises(ScenarioError) as err:
+        parse_scenario(data)
+    assert (
+        "robot 2 starts beyond run.stop_radius_m = 1 m"
+        in issue_map(err.value.issues)["start.positions"]
+    )
+    data["start"] = {"positions": [[0.0, 1.0], [-0.6, -0.8], [0.8, 0.6]]}  # exactly on it
+    parse_scenario(data)

@@ -311,6 +311,8 @@ def test_any_scenario_inside_the_documented_ranges_runs(
     if default["jitter"].get("dist", "none") != "none":
         default["jitter"].setdefault("scale_ms", 1.0)
     data["netem"]["default"] = default
+    # the start rule of run.stop_radius_m: the hexagon starts within 1.75 m of the origin
+    data["run"]["stop_radius_m"] = max(data["run"].get("stop_radius_m", 100.0), 3.0)
     sc = parse_scenario(data)
     assert parse_scenario(tomllib.loads(sc.to_toml())) == sc
     result = simulate(sc)

@@ -294,7 +294,8 @@ class RunConfig:
         lo_open=True,
         hi=1e6,
         unit="m",
-        doc='a robot beyond this, or a non-finite value, stops the run as "diverged"',
+        doc='a robot beyond this, or a non-finite value, stops the run as "diverged"; every '
+        "start must lie within it",
     )
 
 

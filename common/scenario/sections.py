@@ -612,6 +612,17 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
     robot = _read_robot(top.table("robot"))
     formation, n = _read_formation(top.table("formation", required=True))
     start = _read_start(top.table("start", required=True), n, run.seed, robot)
+    far = [
+        i
+        for i, (px, py) in enumerate(start.positions)
+        if not math.hypot(px, py) <= run.stop_radius_m
+    ]
+    if far:  # the world would stop such a run at its first step, as diverged
+        top.table("start").error(
+            "positions" if top.table("start").raw("positions") is not MISSING else "random",
+            f"robot {far[0]} starts beyond run.stop_radius_m = {run.stop_radius_m:g} m "
+            "from the origin (the run would stop at once as diverged)",
+        )
     control = _read_control(top.table("control"))
     if robot.unicycle and control.predict_state:
         top.table("control").error(
