@@ -38,7 +38,14 @@ def _client(
 ) -> None:
     """Connect, subscribe to ``topics`` once advertised, collect messages until the
     server closes the connection (the end of the run)."""
-    with connect(f"ws://127.0.0.1:{port}", subprotocols=SUBPROTOCOLS, open_timeout=30) as ws:  # type: ignore[arg-type]
+    # close_timeout: the server may drop the connection without the closing handshake;
+    # the client then waits that long for it (websockets' default: 10 s)
+    with connect(
+        f"ws://127.0.0.1:{port}",
+        subprotocols=SUBPROTOCOLS,  # type: ignore[arg-type]
+        open_timeout=30,
+        close_timeout=1,
+    ) as ws:
         assert ws.subprotocol in SUBPROTOCOLS
         subs: dict[int, tuple[str, Any]] = {}
         try:
