@@ -10,6 +10,7 @@ keys both honour, shows the same leak and the same fix.
 
 from __future__ import annotations
 
+import functools
 import io
 from typing import Any
 
@@ -29,6 +30,7 @@ FLEET_LATENCIES = (
 )
 
 
+@functools.cache  # the exact run serves two tests
 def _passivity(*overrides: str) -> dict[str, Any]:
     sc = load_scenario("hexagon", ["run.duration_s=8", "control.passivity=dtcbf", *overrides])
     buf = io.BytesIO()
