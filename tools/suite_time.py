@@ -3,7 +3,8 @@
 This machine's speed drifts by up to 1.6x within an hour (zero hypervisor steal), so a
 suite time alone says little: each round prints the CPU time of a fixed pure-Python loop
 (the calibration, measured just before) with the suite's wall and CPU time (children
-included). Usage: ``python tools/suite_time.py [ROUNDS]`` from the repository root.
+included). Usage: ``python tools/suite_time.py [ROUNDS] [--one-process]`` from the
+repository root (``--one-process``: also a run without pytest-xdist, each round).
 """
 
 from __future__ import annotations
@@ -23,12 +24,13 @@ def calibration_s() -> float:
     return time.process_time() - t
 
 
-def suite() -> tuple[float, float, int]:
+def suite(*extra: str) -> tuple[float, float, int]:
     """(wall [s], CPU of the children [s], exit code) of one fast-suite run."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     wall = time.perf_counter()
     rc = subprocess.call(
-        [sys.executable, "-m", "pytest", "-q", "-m", "not fleet"], stdout=subprocess.DEVNULL
+        [sys.executable, "-m", "pytest", "-q", "-m", "not fleet", *extra],
+        stdout=subprocess.DEVNULL,
     )
     wall = time.perf_counter() - wall
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -37,10 +39,16 @@ def suite() -> tuple[float, float, int]:
 
 
 if __name__ == "__main__":
-    rounds = int(sys.argv[1]) if len(sys.argv) > 1 else 3
+    args = [a for a in sys.argv[1:] if a != "--one-process"]
+    rounds = int(args[0]) if args else 3
+    variants: list[tuple[str, tuple[str, ...]]] = [("on every core", ())]
+    if "--one-process" in sys.argv:
+        variants.append(("in one process", ("-p", "no:xdist")))
     for k in range(rounds):
-        cal = calibration_s()
-        wall, cpu, rc = suite()
-        print(
-            f"round {k + 1}: calibration {cal:.3f} s, suite {wall:.1f} s wall, {cpu:.0f} s CPU, exit {rc}"
-        )
+        for what, extra in variants:
+            cal = calibration_s()
+            wall, cpu, rc = suite(*extra)
+            print(
+                f"round {k + 1}: calibration {cal:.3f} s; suite {what}: {wall:.1f} s wall, "
+                f"{cpu:.0f} s CPU, exit {rc}"
+            )
