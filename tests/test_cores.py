@@ -1280,3 +1280,21 @@ def test_the_relays_begin_moves_its_tick_batches_to_the_runs_t0() -> None:
     core.begin(T0_OFF)
     core.offer(0, T0_OFF + MS, "s")  # for robot 2's tick at 13.33 ms: 11.33, down to 10
     assert core.next_release_ns == T0_OFF + 10 * MS
+
+
+def test_per_tick_odometry_ignores_a_command_that_would_act_after_its_timeout() -> None:
+    # actuation 51 ms, timeout 50 ms: the command of 14 ms goes stale at 64 ms, before it
+    # would act at 65 ms; the world never applies it, and the odometry for the 66.67 ms
+    # tick (computed at 62.67 ms) must not either
+    _sc, w = world(
+        world={"odom_lead_s": 0.004, "command_timeout_s": 0.05},
+        start={"velocities": [[0.1, 0.0], [0.0, -0.2], [0.3, 0.4]]},
+        control={"actuation_delay_s": 0.051},
+    )
+    w.receive(cmd(1, T0 + 14 * MS, (0.5, -0.25), damping=0.7), T0 + 14 * MS)
+    w.advance(T0 + 60 * MS)
+    (o,) = (o for o in w.advance(T0 + 63 * MS).odometry if o.robot == 1)
+    w.advance(T0 + 66_666_666)
+    assert w.u[1].tolist() == [0.0, 0.0]  # never acted
+    assert o.z == pytest.approx(tuple(w.z[1].tolist()), rel=1e-12, abs=1e-15)
+    assert o.x == pytest.approx(tuple(w.x[1].tolist()), rel=1e-12, abs=1e-15)

@@ -439,6 +439,11 @@ def test_expected_delays_are_the_models_own_fifo_and_clamp_included() -> None:
         got.append((r - k * period) * 1e-6)
     assert fifo.expected_delays_ms(period, 200) == pytest.approx(got, abs=1e-9)
     assert fifo.schedule(0).release_ns == LinkModel(spec, 3, 2, 5).schedule(0).release_ns
+    # no jitter (dist none, whatever its scale; or a scale of 0): the constant, with no
+    # draws, also on a link that loses everything (no message to draw a delay from)
+    for jit in (JitterSpec("none", 5.0, 2.0), JitterSpec("normal", 0.0, 2.0)):
+        lossy = LinkModel(LinkSpec(base, jit, 1.0, "any"), 1, 0, 1)
+        assert lossy.expected_delays_ms(period).tolist() == [10.0]
     # a jitter of 1 ms is a jitter (drawn), and the twin has the link's netem.scale
     one = LinkModel(LinkSpec(base, JitterSpec("uniform", 1.0, 2.0), 0.0, "any"), 1, 0, 1)
     d = one.expected_delays_ms(period, 2000)

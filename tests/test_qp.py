@@ -267,3 +267,29 @@ def test_qp2_is_active_when_its_sigma_and_its_input_change_balance(axis: int) ->
     assert c.status == "active" and p.status == "active"
     assert p.sigma > 0.1  # the damping injection carries half of the change
     np.testing.assert_allclose(p.u_t - u_hat, -p.sigma * x, atol=1e-6)
+
+
+def test_qp1_reports_a_small_but_real_move_as_active() -> None:
+    # u_hat breaks the passivity constraint by 2.5e-6: the move is 2.5e-6 (PIQP's error
+    # ~1e-8), above the "moved" tolerance 1e-6 (1 + max|u_hat|) = 2e-6
+    p, c = _both(np.array([2.5e-6, 1.0]), np.array([1.0, 0.0]), 0.0, 1.0, 0.0, 1.0, "qp1")
+    assert c.status == "active" and p.status == "active"
+    assert abs(float(p.u_t[0])) < 1e-7
+
+
+def test_piqp_solves_a_badly_scaled_qp2_thanks_to_the_row_scaling() -> None:
+    # |x| spans 1e-10 and 0.1: without the passivity row scaled by 1/|x|, PIQP runs out of
+    # iterations here (measured) and the closed form's answer is used instead
+    for x in (np.array([1e-10, 0.1]), np.array([0.0, 1e-7])):
+        p, c = _both(np.array([0.2, 1.0]), x, 0.5, 1.0, 0.0, 1e-9, "qp2")
+        assert (p.status, p.solver_status) == ("active", "PIQP_SOLVED"), x
+        assert c.status == "active"
+
+
+def test_piqp_at_rest_with_a_budget_below_zero_by_less_than_its_tolerance_is_solved() -> None:
+    # x = 0: the row is left unscaled (scale 1), so it reads 0 <= alpha h, and alpha h =
+    # -6e-10 is within PIQP's absolute tolerance 1e-9 (any other scale at rest would move
+    # that boundary: scaled by 2, PIQP reports this problem infeasible)
+    p, _c = _both(np.array([0.3, -0.2]), np.zeros(2), 0.5, 1.0, -6e-10, 1.0, "qp1")
+    assert (p.status, p.solver_status) == ("inactive", "PIQP_SOLVED")
+    assert p.u_t.tolist() == pytest.approx([0.3, -0.2], abs=1e-9)

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from concurrent.futures import Executor, ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -35,6 +35,7 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
+from delayfleet.analysis.report import analyze_log
 from delayfleet.dynamics import step
 from delayfleet.launch.sim import SimResult, simulate
 from delayfleet.launch.sweep import TruthObserver, run_metrics
@@ -135,13 +136,6 @@ def _local_metrics(sc: Scenario, t: Arr, z: Arr, peak: Arr, energy0: Arr) -> dic
     return {"tail_max_abs_error_m": float(tail.max()), "energy_excess_max": float(excess.max())}
 
 
-_analyze_log: Callable[[Path], dict[str, Any]] | None
-try:
-    from delayfleet.analysis.report import analyze_log as _analyze_log
-except ImportError:  # the analysis package is optional for the core tests
-    _analyze_log = None
-
-
 # these runs are about the science: they leave the Foxglove scene out of their logs (a
 # sixth of a recorded simulation's time; tests/test_scene.py tests it)
 NO_SCENE = ("world.scene_hz=0",)
@@ -164,7 +158,7 @@ def _make_run(folder: Path, seed: int, mode: str) -> tuple[SimResult, dict[str, 
         path = folder / f"hexagon-{mode}-{seed}.mcap"
         with Recorder(path) as rec:
             result = simulate(sc, rec, t0_ns=T0_NS)
-        return result, (_analyze_log(path) if _analyze_log is not None else None), None
+        return result, analyze_log(path), None
     truth = TruthObserver()
     result = simulate(sc, None, t0_ns=T0_NS, observe=truth)
     m = run_metrics(sc, T0_NS, truth, result.diverged is not None, result.link_stats)
@@ -238,10 +232,9 @@ def test_no_filter_diverges(runs: _Runs, seed: int) -> None:
     assert result.diverged is not None, "the nominal law with these delays must blow up"
     assert "from the origin (> 100 m)" in result.diverged
     assert result.end_s < 10.0  # finite-time blow-up, early in the 60 s run
-    if log is not None:
+    if log is not None:  # recorded: the log's events and the analysis of the log say so too
         assert [e["kind"] for e in log.events] == ["start", "diverged", "stop"]
-    report = metrics.get("report")
-    if report is not None:
+        report = metrics["report"]
         assert report["formation"]["diverged"] is True
         assert report["formation"]["converged"] is False
 

@@ -284,8 +284,11 @@ def test_odometry_at_a_rate_and_the_truth_carry_every_unicycles_heading() -> Non
     assert world2.theta is not None
     assert sample.theta == tuple(world2.theta.tolist())
     assert sample.theta[1] != sample.theta[0]  # robot 1 turned
-    rec = truth_message(0.05, world2.z, world2.x, [0.0] * sc.robots, world2.theta)
-    assert rec["theta"] == world2.theta.tolist()
+    # the world's own truth sample at that instant carries the headings, and its record too
+    (ts,) = (ts for ts in out.truth if ts.at_ns == sample.stamp_ns)
+    assert ts.theta is not None and ts.theta.tolist() == list(sample.theta)
+    rec = truth_message(0.05, ts.z, ts.x, list(ts.peak), ts.theta)
+    assert rec["theta"] == list(sample.theta)
 
 
 @pytest.mark.parametrize("th", [0.0, 0.3])
