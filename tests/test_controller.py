@@ -218,3 +218,10 @@ def test_nominal_input_is_the_formation_law_of_the_paper() -> None:
         nominal_input(z_i, np.array([[1.5, 0.0]]), np.array([1.0]), 1.0), [-0.375, 0.0]
     )
     assert np.array_equal(nominal_input(z_i, np.zeros((0, 2)), np.zeros(0), 2.0), np.zeros(2))
+
+
+def test_the_nominal_law_refuses_neighbours_and_lengths_that_do_not_pair() -> None:
+    from delayfleet.agent.law import nominal_input
+
+    with pytest.raises(ValueError, match="zip"):
+        nominal_input(np.zeros(2), np.array([[1.0, 0.0], [0.0, 1.0]]), np.ones(3), 1.0)

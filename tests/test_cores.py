@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from delayfleet.agent.core import CLOCK_RACE_NS, NOT_RECORDED, AgentCore, Odometry
+from delayfleet.agent.core import CLOCK_RACE_NS, HISTORY, NOT_RECORDED, AgentCore, Odometry
 from delayfleet.agent.law import nominal_input
 from delayfleet.dynamics import step
 from delayfleet.errors import ScenarioError
@@ -1298,3 +1298,32 @@ def test_per_tick_odometry_ignores_a_command_that_would_act_after_its_timeout() 
     assert w.u[1].tolist() == [0.0, 0.0]  # never acted
     assert o.z == pytest.approx(tuple(w.z[1].tolist()), rel=1e-12, abs=1e-15)
     assert o.x == pytest.approx(tuple(w.x[1].tolist()), rel=1e-12, abs=1e-15)
+
+
+def test_the_command_history_of_the_prediction_is_bounded() -> None:
+    # odometry that never comes again (a 0.1 Hz rate): the agent keeps the last HISTORY
+    # commands (5 s at 50 Hz), not every one since the odometry
+    sc = tri(control={"passivity": "none", "predict_state": True, "neighbour_timeout_s": 3600.0})
+    core = AgentCore(sc, 0, T0)
+    assert core.odometry is None  # nothing sensed yet
+    core.on_odometry(odom(T0, (0.0, 1.0), (0.0, 0.0)))
+    for j, z in ((1, (-1.0, -3.5)), (2, (1.0, -3.4))):
+        core.on_neighbour(StateMsg(j, 0, T0, z, (0.0, 0.0)), T0)
+    for _ in range(300):
+        assert core.decide(core.next_due_ns) is not None
+    assert len(core.sent) == HISTORY == 256
+
+
+def test_a_unicycle_core_without_a_heading_senses_the_axle_and_a_double_integrator_ignores_one() -> (
+    None
+):
+    from delayfleet.scenario import load_scenario
+
+    uni = AgentCore(load_scenario("robotarium"), 0, 0)
+    uni.on_odometry(Odometry(0, np.array([0.5, 0.1]), np.zeros(2)))  # no heading
+    state = uni.state(0)
+    assert state is not None and state.z == (0.5, 0.1)
+    di = AgentCore(tri(), 0, T0)
+    di.on_odometry(Odometry(T0, np.array([0.0, 1.0]), np.array([0.1, 0.0]), 0.7))
+    state = di.state(T0)
+    assert state is not None and (state.z, state.x) == ((0.0, 1.0), (0.1, 0.0))

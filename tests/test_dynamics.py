@@ -184,3 +184,19 @@ def test_one_shared_damping_is_bit_identical_at_the_series_switches(dt: float) -
         fast = step(z, x, u, 0.5, dt)
         slow = step(z, x, u, np.full(4, 0.5), dt)
         assert np.array_equal(fast[0], slow[0]) and np.array_equal(fast[1], slow[1])
+
+
+@pytest.mark.parametrize(("a", "t"), [(5.0, 2e-7), (50.0, 2e-8), (0.5, 2e-6)])
+def test_one_damping_and_an_array_of_it_agree_bit_for_bit_at_the_series_boundary(
+    a: float, t: float
+) -> None:
+    # a t = 1e-6 exactly: both paths must take the same branch (the closed form there)
+    assert a * t == 1e-6
+    z = np.array([[0.3, -0.2], [1.0, 2.0]])
+    x = np.array([[0.1, 0.4], [-0.7, 0.0]])
+    u = np.array([[1.0, -1.0], [0.25, 0.5]])
+    zs, xs = step(z, x, u, a, t)
+    za, xa = step(z, x, u, np.full(2, a), t)
+    assert zs.tolist() == za.tolist() and xs.tolist() == xa.tolist()
+    em1 = math.expm1(-a * t)
+    assert xs.tolist() == (x * (em1 + 1.0) + u * (-em1 / a)).tolist()

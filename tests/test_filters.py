@@ -503,3 +503,8 @@ def test_piqp_inactive_with_a_large_nominal_input_is_reported_inactive(mode: str
     )
     assert out.status == "inactive"
     assert np.allclose(out.u_t - out.sigma * np.array([0.2, 0.1]), u_hat, rtol=0, atol=1e-6)
+
+
+def test_phi_takes_the_closed_form_from_a_t_of_1e_8_on() -> None:
+    assert phi(2e-7, 0.05) == -math.expm1(-1e-8) / 2e-7  # a t = 1e-8 exactly
+    assert phi(1e-7, 0.05) == 0.05 * (1.0 - 0.5 * 5e-9)  # below: the series

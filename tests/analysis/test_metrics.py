@@ -462,3 +462,9 @@ def test_event_window_boundaries() -> None:
     assert gone.error_at_start_m is None and gone.time_to_recover_s is None
     # the span before starts at its first instant: a record exactly there counts
     assert M.event_window(t, err, 2.0, 2.0).before_max_m == 9.0  # [0, 2): record 0
+
+
+@pytest.mark.filterwarnings("error")  # inf - inf inside: silent, and not counted as changed
+def test_changed_fraction_of_infinite_inputs_warns_of_nothing() -> None:
+    u = [np.array([[np.inf, 0.0], [0.1, 0.0]])]
+    assert M.changed_fraction(u, [u[0].copy()], [np.zeros(2)]) == 0.0
