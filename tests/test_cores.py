@@ -364,10 +364,10 @@ def test_agent_whole_second_actuation_delay_and_neighbour_timeout_are_exact() ->
     assert out.diag.fields["stale_neighbours"] == [2] and out.diag.fields["neighbours"] == 1
 
 
-def test_prediction_integrates_with_the_held_extra_damping() -> None:
-    """qp2 with hold = split holds its sigma as extra damping: the prediction of the next
-    tick integrates with the robot's damping plus that (and none before the first)."""
-    sc = tri(
+def _split_qp2() -> Scenario:
+    """qp2 (closed form) holding its sigma as extra damping (hold = split), with state
+    prediction over a 2 ms actuation delay."""
+    return tri(
         control={
             "passivity": "qp2",
             "hold": "split",
@@ -378,10 +378,21 @@ def test_prediction_integrates_with_the_held_extra_damping() -> None:
             "actuation_delay_s": 0.002,
         }
     )
-    core = AgentCore(sc, 0, T0)
-    core.on_odometry(odom(T0 - 3 * MS, (0.0, 1.0), (0.0, -1.0)))
+
+
+def _far_neighbours(core: AgentCore) -> None:
+    """Robot 0's neighbours 1 and 2, far below it, heard from at T0."""
     for j, z in ((1, (-1.0, -3.5)), (2, (1.0, -3.4))):
         core.on_neighbour(StateMsg(j, 0, T0, z, (0.0, 0.0)), T0)
+
+
+def test_prediction_integrates_with_the_held_extra_damping() -> None:
+    """qp2 with hold = split holds its sigma as extra damping: the prediction of the next
+    tick integrates with the robot's damping plus that (and none before the first)."""
+    sc = _split_qp2()
+    core = AgentCore(sc, 0, T0)
+    core.on_odometry(odom(T0 - 3 * MS, (0.0, 1.0), (0.0, -1.0)))
+    _far_neighbours(core)
     first = core.decide(T0)
     assert first is not None
     x_first = np.exp(-0.5 * 0.005) * -1.0  # no held input, no held damping yet
@@ -407,8 +418,7 @@ def test_prediction_replays_every_command_sent_since_the_odometry() -> None:
     period = sc.control.period_ns
     z0, x0 = np.array([0.0, 1.0]), np.array([0.1, -0.2])
     core.on_odometry(Odometry(T0, z0, x0))
-    for j, z in ((1, (-1.0, -3.5)), (2, (1.0, -3.4))):
-        core.on_neighbour(StateMsg(j, 0, T0, z, (0.0, 0.0)), T0)
+    _far_neighbours(core)
     sent = []
     for k in range(2):
         out = core.decide(T0 + k * period)
@@ -461,6 +471,9 @@ def test_inputs_the_qp_refuses_are_reported_as_such() -> None:
 
 
 # ----------------------------------------------------------------------------- world core
+
+
+MOVING = [[0.1, 0.0], [0.0, -0.2], [0.3, 0.4]]  # start velocities of the triangle [m/s]
 
 
 def world(**sections: dict[str, Any]) -> tuple[Scenario, WorldCore]:
@@ -625,7 +638,7 @@ def test_per_tick_odometry_leaves_the_lead_before_the_tick_stamped_with_the_tick
 def test_per_tick_odometry_is_the_state_at_the_tick_under_the_inputs_the_world_holds() -> None:
     _sc, w = world(
         world={"odom_lead_s": 0.004},
-        start={"velocities": [[0.1, 0.0], [0.0, -0.2], [0.3, 0.4]]},
+        start={"velocities": MOVING},
         control={"actuation_delay_s": 0.001},
     )
     w.advance(T0)
@@ -756,9 +769,7 @@ def test_without_an_odometry_rate_one_advance_samples_at_the_ticks_only() -> Non
 
 
 def test_odometry_numbers_its_samples_and_carries_the_state_at_the_sample() -> None:
-    sc, w = world(
-        start={"velocities": [[0.1, 0.0], [0.0, -0.2], [0.3, 0.4]]}, world={"odom_rate_hz": 250.0}
-    )
+    sc, w = world(start={"velocities": MOVING}, world={"odom_rate_hz": 250.0})
     outs = [w.advance(T0 + t * MS).odometry for t in (0, 4)]
     (first,), (second,) = outs
     assert (first.step, second.step) == (1, 2) and w.samples == 2
@@ -1052,7 +1063,7 @@ def test_a_command_arriving_at_the_sample_instant_corrects_it_one_at_the_tick_do
 def test_per_tick_odometry_predicts_with_a_pending_commands_extra_damping() -> None:
     _sc, w = world(
         world={"odom_lead_s": 0.004},
-        start={"velocities": [[0.1, 0.0], [0.0, -0.2], [0.3, 0.4]]},
+        start={"velocities": MOVING},
         control={"actuation_delay_s": 0.001},
     )
     w.advance(T0)
@@ -1151,23 +1162,12 @@ def test_a_late_tick_at_the_end_of_a_phased_robot_counts_only_the_runs_slots() -
 
 
 def test_prediction_integrates_each_replayed_commands_extra_damping() -> None:
-    sc = tri(
-        control={
-            "passivity": "qp2",
-            "hold": "split",
-            "solver": "closed_form",
-            "h0": 0.0,
-            "kappa": 1e-3,
-            "predict_state": True,
-            "actuation_delay_s": 0.002,
-        }
-    )
+    sc = _split_qp2()
     core = AgentCore(sc, 0, T0)
     period = sc.control.period_ns
     z0, x0 = np.array([0.0, 1.0]), np.array([0.0, -1.0])
     core.on_odometry(Odometry(T0, z0, x0))
-    for j, z in ((1, (-1.0, -3.5)), (2, (1.0, -3.4))):
-        core.on_neighbour(StateMsg(j, 0, T0, z, (0.0, 0.0)), T0)
+    _far_neighbours(core)
     sent = []
     for k in range(2):  # two commands since the odometry, both with extra damping
         out = core.decide(T0 + k * period)
@@ -1199,7 +1199,7 @@ def test_per_tick_odometry_predicts_a_timeout_between_the_sample_and_the_tick() 
     # extra damping from then on, as the world then integrates it
     _sc, w = world(
         world={"odom_lead_s": 0.004, "command_timeout_s": 0.05},
-        start={"velocities": [[0.1, 0.0], [0.0, -0.2], [0.3, 0.4]]},
+        start={"velocities": MOVING},
     )
     w.receive(cmd(1, T0 + 14 * MS, (0.5, -0.25), damping=0.7), T0 + 14 * MS)
     tick = T0 + 66_666_666
@@ -1288,7 +1288,7 @@ def test_per_tick_odometry_ignores_a_command_that_would_act_after_its_timeout() 
     # tick (computed at 62.67 ms) must not either
     _sc, w = world(
         world={"odom_lead_s": 0.004, "command_timeout_s": 0.05},
-        start={"velocities": [[0.1, 0.0], [0.0, -0.2], [0.3, 0.4]]},
+        start={"velocities": MOVING},
         control={"actuation_delay_s": 0.051},
     )
     w.receive(cmd(1, T0 + 14 * MS, (0.5, -0.25), damping=0.7), T0 + 14 * MS)
@@ -1307,8 +1307,7 @@ def test_the_command_history_of_the_prediction_is_bounded() -> None:
     core = AgentCore(sc, 0, T0)
     assert core.odometry is None  # nothing sensed yet
     core.on_odometry(odom(T0, (0.0, 1.0), (0.0, 0.0)))
-    for j, z in ((1, (-1.0, -3.5)), (2, (1.0, -3.4))):
-        core.on_neighbour(StateMsg(j, 0, T0, z, (0.0, 0.0)), T0)
+    _far_neighbours(core)
     for _ in range(300):
         assert core.decide(core.next_due_ns) is not None
     assert len(core.sent) == HISTORY == 256

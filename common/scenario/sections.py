@@ -618,8 +618,9 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
         if not math.hypot(px, py) <= run.stop_radius_m
     ]
     if far:  # the world would stop such a run at its first step, as diverged
-        top.table("start").error(
-            "positions" if top.table("start").raw("positions") is not MISSING else "random",
+        start_t = top.table("start")
+        start_t.error(
+            "positions" if start_t.raw("positions") is not MISSING else "random",
             f"robot {far[0]} starts beyond run.stop_radius_m = {run.stop_radius_m:g} m "
             "from the origin (the run would stop at once as diverged)",
         )
