@@ -400,6 +400,8 @@ class ListOf(Kind):
         return {"type": "array", "items": self.item.schema()}
 
     def encode(self, v: Any) -> Any:
+        if not v and (type(v) is tuple or type(v) is list):  # e.g. no stale neighbour
+            return []
         seq = _seq(v, "a list")
         item = self.item
         # fast paths (C-level checks of the whole list) for the long lists of link events
@@ -412,6 +414,16 @@ class ListOf(Kind):
         ) or (isinstance(item, Boolean) and kinds <= {bool}):
             return list(seq)
         enc = item.encode
+        if isinstance(item, Vec2):  # positions, velocities: Vec2.encode's hot path inlined
+            pairs: list[Any] = []
+            for p in seq:
+                if type(p) is tuple and len(p) == 2:
+                    a, b = p
+                    if type(a) is float and type(b) is float and _finite(a) and _finite(b):
+                        pairs.append([a, b])
+                        continue
+                pairs.append(enc(p))
+            return pairs
         return [enc(x) for x in seq]
 
     def decode(self, v: Any, robots: int | None) -> tuple[Any, ...]:
@@ -508,6 +520,14 @@ class AgeMap(Kind):
         }
 
     def encode(self, v: Any) -> Any:
+        if type(v) is dict:  # the hot path (a tick's record): int keys, finite floats
+            fast = {}
+            for k, ms in v.items():
+                if type(k) is not int or k < 0 or type(ms) is not float or not _finite(ms):
+                    break
+                fast[str(k)] = ms
+            else:
+                return fast
         if not isinstance(v, Mapping):
             raise WireError(f"expected a map, got {type(v).__name__}")
         out = {}
@@ -555,6 +575,17 @@ class PointMap(Kind):
         }
 
     def encode(self, v: Any) -> Any:
+        if type(v) is dict:  # the hot path (a tick's record): int keys, pairs of finite floats
+            fast = {}
+            for k, p in v.items():
+                if type(k) is not int or k < 0 or type(p) is not tuple or len(p) != 2:
+                    break
+                a, b = p
+                if type(a) is not float or type(b) is not float or not (_finite(a) and _finite(b)):
+                    break
+                fast[str(k)] = [a, b]
+            else:
+                return fast
         if not isinstance(v, Mapping):
             raise WireError(f"expected a map, got {type(v).__name__}")
         out = {}

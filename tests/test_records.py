@@ -303,3 +303,37 @@ def test_a_batch_of_valid_records_takes_the_columns() -> None:
     assert z.keys is not None and z.keys[:2].tolist() == [0, 2]
     assert z.values[:2].tolist() == [[0.5, -0.25], [1.0, 2.0]]
     assert DiagRecord.decode_columns(batch, 3, ["tick"]) is None  # stale robot 3 of 3
+
+
+# Kind.encode has hot paths for what the agents and the world build (int robot ids, Python
+# floats, tuples): their results must be the general path's, and anything else (numpy
+# scalars, non-finite values, a bad key) must still go the general way, to the same values
+# or the same error.
+def test_the_hot_paths_of_the_map_and_list_encoders_give_the_general_results() -> None:
+    ListOf, Integer = records.ListOf, records.Integer
+    ages, points, pairs = records.AgeMap(), records.PointMap(), ListOf(records.Vec2(nullable=True))
+    assert ages.encode({1: 2.5, 0: 0.0}) == {"1": 2.5, "0": 0.0}
+    assert ages.encode({1: np.float64(2.5), 2: 3}) == {"1": 2.5, "2": 3.0}  # not the hot path
+    assert ages.encode({}) == {}
+    for bad, what in (({1: math.nan}, "not finite"), ({-1: 1.0}, "robot id"), ([1.0], "a map")):
+        with pytest.raises(WireError, match=what):
+            ages.encode(bad)
+    assert points.encode({3: (1.0, -2.0)}) == {"3": [1.0, -2.0]}
+    assert points.encode({3: [np.float64(1.0), 2]}) == {"3": [1.0, 2.0]}  # not the hot path
+    for bad, what in (
+        ({3: (1.0, math.inf)}, "not finite"),
+        ({3: (1.0,)}, "2 numbers"),
+        ({True: (1.0, 2.0)}, "robot id"),
+    ):
+        with pytest.raises(WireError, match=what):
+            points.encode(bad)
+    assert pairs.encode(((1.0, 2.0), (math.nan, 3.0), [np.float64(4.0), 5])) == [
+        [1.0, 2.0],
+        [None, 3.0],
+        [4.0, 5.0],
+    ]
+    with pytest.raises(WireError, match="3 entries exceed 2"):
+        pairs.encode(((1.0, 2.0, 3.0),))
+    assert ListOf(Integer()).encode(()) == [] and ListOf(Integer()).encode([]) == []
+    with pytest.raises(WireError, match="a list"):
+        ListOf(Integer()).encode("")
