@@ -315,6 +315,7 @@ def test_the_hot_paths_of_the_map_and_list_encoders_give_the_general_results() -
     assert ages.encode({1: 2.5, 0: 0.0}) == {"1": 2.5, "0": 0.0}
     assert ages.encode({1: np.float64(2.5), 2: 3}) == {"1": 2.5, "2": 3.0}  # not the hot path
     assert ages.encode({}) == {}
+    bad: Any
     for bad, what in (({1: math.nan}, "not finite"), ({-1: 1.0}, "robot id"), ([1.0], "a map")):
         with pytest.raises(WireError, match=what):
             ages.encode(bad)
