@@ -103,6 +103,13 @@ def issue_map(issues: list[Issue]) -> dict[str, str]:
     return out
 
 
+# For the many tests about the dynamics, the controller or the analysis: the Foxglove scene
+# (``/scene/...``, ``/formation/edge_errors``) is a third of a recorded simulation's time and
+# nothing reads it but the viewer; tests/test_scene.py, the log-schema tests of test_sim
+# and test_records, and the live view's tests keep it.
+NO_SCENE = "world.scene_hz=0"
+
+
 def hexagon(*overrides: str) -> Scenario:
     """The bundled hexagon scenario with ``--set`` overrides."""
     return load_scenario("hexagon", list(overrides))

@@ -30,6 +30,7 @@ from delayfleet.analysis.report import analyze
 from delayfleet.launch.sim import simulate
 from delayfleet.scenario import load_scenario
 from delayfleet.world.recorder import Recorder
+from tests.conftest import NO_SCENE
 
 SEEDS = (0, 1, 2)
 
@@ -42,6 +43,7 @@ def _run(tmp_path: Path, passivity: str, seed: int) -> tuple[dict, object]:  # t
             f"run.seed={seed}",
             "run.duration_s=3",
             "control.solver=closed_form",
+            NO_SCENE,
         ],
     )
     path = tmp_path / f"{passivity}-{seed}.mcap"

@@ -41,7 +41,7 @@ from delayfleet.launch.sim import SimResult, simulate
 from delayfleet.launch.sweep import TruthObserver, run_metrics
 from delayfleet.scenario import Scenario
 from delayfleet.world.recorder import Recorder
-from tests.conftest import Log, edge_errors, hexagon, read_log, run_recorded
+from tests.conftest import NO_SCENE, Log, edge_errors, hexagon, read_log, run_recorded
 
 pytestmark = pytest.mark.science
 
@@ -69,7 +69,7 @@ def test_energy_identity_with_split_hold_and_euler_drift() -> None:
     control period) on the true trajectory, taken from delayfleet.dynamics.step. Euler
     integration of the same h at the control period drifts, by orders of magnitude more.
     """
-    sc = hexagon("run.duration_s=10", "control.hold=split", "control.phase=aligned")
+    sc = hexagon("run.duration_s=10", "control.hold=split", "control.phase=aligned", NO_SCENE)
     _, data = run_recorded(sc)
     log = read_log(data)
     a = sc.robot.damping
@@ -136,17 +136,12 @@ def _local_metrics(sc: Scenario, t: Arr, z: Arr, peak: Arr, energy0: Arr) -> dic
     return {"tail_max_abs_error_m": float(tail.max()), "energy_excess_max": float(excess.max())}
 
 
-# these runs are about the science: they leave the Foxglove scene out of their logs (a
-# sixth of a recorded simulation's time; tests/test_scene.py tests it)
-NO_SCENE = ("world.scene_hz=0",)
-
-
 T0_NS = 1_000_000_000
 RECORDED_SEED = 0
 
 
 def _scenario(seed: int, mode: str) -> Scenario:
-    return hexagon(f"run.seed={seed}", f"control.passivity={mode}", *NO_SCENE)
+    return hexagon(f"run.seed={seed}", f"control.passivity={mode}", NO_SCENE)
 
 
 def _make_run(folder: Path, seed: int, mode: str) -> tuple[SimResult, dict[str, Any] | None, Any]:
@@ -305,7 +300,9 @@ def test_speed_clip_diverges_on_late_odometry_without_prediction() -> None:
 
 @pytest.mark.parametrize("mode", ["speed_clip", "dtcbf"])
 def test_prediction_replaying_the_commands_sent_survives_late_odometry(mode: str) -> None:
-    sc = hexagon(*LATE_ODOMETRY, f"control.passivity={mode}", "control.predict_state=true")
+    sc = hexagon(
+        *LATE_ODOMETRY, f"control.passivity={mode}", "control.predict_state=true", NO_SCENE
+    )
     result, data = run_recorded(sc)
     assert result.diverged is None and result.end_s == pytest.approx(8.0)
     log = read_log(data, topics=["/world/truth"])

@@ -16,7 +16,7 @@ from delayfleet.agent.neighbours import NeighbourTable
 from delayfleet.launch.sim import simulate
 from delayfleet.scenario import Scenario, load_scenario, parse_scenario
 from delayfleet.world.recorder import Recorder
-from tests.conftest import Log, hexagon, read_log, run_recorded, triangle_data
+from tests.conftest import NO_SCENE, Log, hexagon, read_log, run_recorded, triangle_data
 
 MS = 1_000_000
 T0 = 1_000_000_000
@@ -214,7 +214,7 @@ def test_record_cadence_equals_record_hz(record_hz: float) -> None:
 def test_tick_cadence_equals_rate_hz_per_robot(
     scenario: str, sets: list[str], period_ns: int
 ) -> None:
-    sc = load_scenario(scenario, ["run.duration_s=1.5", "control.passivity=dtcbf", *sets])
+    sc = load_scenario(scenario, ["run.duration_s=1.5", "control.passivity=dtcbf", NO_SCENE, *sets])
     assert sc.control.period_ns == period_ns
     result, data = run_recorded(sc)
     log = read_log(data)
@@ -237,7 +237,7 @@ def test_tick_cadence_equals_rate_hz_per_robot(
 
 @pytest.mark.parametrize("hold", ["applied", "split"])
 def test_hold_modes_send_what_they_say(hold: str) -> None:
-    sc = hexagon("run.duration_s=2", f"control.hold={hold}")
+    sc = hexagon("run.duration_s=2", f"control.hold={hold}", NO_SCENE)
     _, data = run_recorded(sc)
     log = read_log(data)
     rec = {int(v): k for k, v in enumerate(log.truth_log_ns)}

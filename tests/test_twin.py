@@ -21,6 +21,7 @@ from delayfleet.analysis.report import analyze
 from delayfleet.launch.sim import simulate
 from delayfleet.scenario import load_scenario
 from delayfleet.world.recorder import Recorder
+from tests.conftest import NO_SCENE
 
 # what a fleet measures on this machine (README, "What it tells you")
 FLEET_LATENCIES = (
@@ -32,7 +33,9 @@ FLEET_LATENCIES = (
 
 @functools.cache  # the exact run serves two tests
 def _passivity(*overrides: str) -> dict[str, Any]:
-    sc = load_scenario("hexagon", ["run.duration_s=8", "control.passivity=dtcbf", *overrides])
+    sc = load_scenario(
+        "hexagon", ["run.duration_s=8", "control.passivity=dtcbf", NO_SCENE, *overrides]
+    )
     buf = io.BytesIO()
     with Recorder(buf) as rec:
         simulate(sc, rec, t0_ns=1_000_000_000)

@@ -14,6 +14,7 @@ from delayfleet import channels
 from delayfleet.launch.sim import simulate
 from delayfleet.scenario import load_scenario, parse_scenario
 from delayfleet.world.recorder import Recorder
+from tests.conftest import NO_SCENE
 
 T0_NS = 1_000_000_000_000
 
@@ -23,8 +24,9 @@ TRIANGLE_EDGES = [[0, 1, 1.0], [0, 2, 1.0], [1, 2, 1.0]]
 
 
 def sim_log(path: Path, *overrides: str) -> Path:
-    """Simulate the bundled hexagon (5 s unless overridden) into ``path``."""
-    sc = load_scenario(None, ["run.duration_s=5", *overrides])
+    """Simulate the bundled hexagon (5 s unless overridden) into ``path``, without the
+    Foxglove scene (the analysis reads none of it)."""
+    sc = load_scenario(None, ["run.duration_s=5", NO_SCENE, *overrides])
     with Recorder(path) as rec:
         simulate(sc, rec, t0_ns=T0_NS)
     return path

@@ -20,6 +20,7 @@ from delayfleet.errors import LogError, LogWriteError
 from delayfleet.launch.sim import simulate
 from delayfleet.scenario import load_scenario
 from delayfleet.world.recorder import Recorder
+from tests.conftest import NO_SCENE
 
 from .conftest import T0_NS, TRIANGLE, diag_msg, run_info, to_bytes, truth_msg, write_triangle
 
@@ -138,9 +139,9 @@ def test_columns_and_record_by_record_validation_read_the_same(
         data = to_bytes(_write_forged)
     else:
         overrides = {
-            "unicycles": ("robotarium", ["run.duration_s=3"]),
-            "lossy": ("hexagon", ["run.duration_s=3", "netem.default.loss=0.2"]),
-            "cut": ("hexagon", ["run.duration_s=4"]),
+            "unicycles": ("robotarium", ["run.duration_s=3", NO_SCENE]),
+            "lossy": ("hexagon", ["run.duration_s=3", "netem.default.loss=0.2", NO_SCENE]),
+            "cut": ("hexagon", ["run.duration_s=4", NO_SCENE]),
         }[case]
         buf = io.BytesIO()
         with Recorder(buf, chunk_size=16 << 10) as rec:
