@@ -508,7 +508,10 @@ def _clocks(log: LogData) -> dict[str, Any] | None:
 def relay_error_ms(log: LogData, sc: Scenario) -> M.F64:
     """Released - when the relay meant to release, per released message [ms]
     (:func:`~delayfleet.netem.core.release_targets_ns`: the scheduled instant, or the
-    inbox batch's)."""
+    inbox batch's), of the messages due by the run's end (its last ground-truth record):
+    those still in flight when the run ended are released while the roles stop, often a
+    few ms late, which says nothing about the experiment (and the world's 2 s windows
+    never judge them either)."""
     ev = log.link_events
     if ev is None:
         return np.zeros(0)
@@ -520,6 +523,10 @@ def relay_error_ms(log: LogData, sc: Scenario) -> M.F64:
     due = release_targets_ns(
         sc, mode, t0, ev.dst[ok].astype(np.int64), ev.scheduled_ns[ok], ev.sent_ns[ok]
     )
+    t = log.truth.t
+    if t.size:  # the run's end [ns]: t0 + the last record's run time
+        in_run = due <= t0 + float(t[-1]) * 1e9
+        return np.asarray((ev.released_ns[ok][in_run] - due[in_run]) * 1e-6, dtype=np.float64)
     return np.asarray((ev.released_ns[ok] - due) * 1e-6, dtype=np.float64)
 
 

@@ -505,3 +505,32 @@ def test_the_relay_error_of_tick_batches_is_measured_against_the_batch_instant()
     assert relay_error_ms(log, batched).tolist() == pytest.approx([want] * 3)
     del log.info["scenario"]["netem"]["delivery"]
     assert relay_error_ms(log, batched).tolist() == pytest.approx([0.5] * 3)
+
+
+def test_messages_still_in_flight_at_the_end_do_not_count_as_relay_error() -> None:
+    """A message due after the run's end (its last ground-truth record, 1.0 s here) is
+    released while the roles stop: not part of the experiment, not judged; one due by the
+    end is, however late it left."""
+
+    def write(rec: Recorder) -> None:
+        write_run_log(rec)
+        for seq, sched_ms, late_ms in ((4, 1000.0, 7.0), (5, 1000.5, 9.0)):
+            sent = T0_NS + round((sched_ms - 10.0) * 1e6)
+            rec.write(
+                channels.LINK_EVENTS,
+                {
+                    "t": (sched_ms - 10.0) * 1e-3,
+                    "from": 0,
+                    "to": 1,
+                    "seq": seq,
+                    "sent_ns": sent,
+                    "scheduled_ns": sent + 10_000_000,
+                    "released_ns": sent + 10_000_000 + round(late_ms * 1e6),
+                    "lost": False,
+                },
+                sent,
+            )
+
+    log = read_stream(io.BytesIO(to_bytes(write)), "mem.mcap")
+    assert log.truth.t[-1] == pytest.approx(1.0)
+    assert relay_error_ms(log, scenario_of(log)).tolist() == pytest.approx([0.5] * 3 + [7.0])
