@@ -37,6 +37,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from delayfleet.agent.qp import PiqpSolver, QpProblem
+from delayfleet.scenario.model import Passivity
 from delayfleet.values import value
 
 __all__ = [
@@ -218,7 +219,7 @@ def project_ball(u: Vec, centre: Vec, radius: float) -> tuple[Vec, bool]:
 
 
 def solve_passivity(
-    mode: Literal["none", "qp1", "qp2", "dtcbf", "speed_clip"],
+    mode: Passivity,
     u_hat: Vec,
     x: Vec,
     h: float,

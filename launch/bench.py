@@ -30,7 +30,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
@@ -38,6 +38,7 @@ from delayfleet.agent.filters import passivity_qp, solve_passivity
 from delayfleet.agent.qp import PiqpSolver
 from delayfleet.launch.sim import simulate
 from delayfleet.scenario import Scenario, load_scenario
+from delayfleet.scenario.model import Passivity, SolverName
 from delayfleet.world.recorder import Recorder
 
 __all__ = [
@@ -59,8 +60,8 @@ __all__ = [
     "random_problems",
 ]
 
-Mode = Literal["none", "qp1", "qp2", "dtcbf", "speed_clip"]
-Solver = Literal["piqp", "closed_form"]
+Mode = Passivity
+Solver = SolverName
 
 # (passivity, solver) pairs whose simulator speed is measured
 SIM_VARIANTS: tuple[tuple[Mode, Solver], ...] = (
