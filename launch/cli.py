@@ -131,14 +131,45 @@ def released_on_error(path: Path) -> Iterator[None]:
 
 
 @app.command()
-def validate(scenario: ScenarioArg = None, set_: SetOpt = None) -> None:
+def validate(
+    scenario: ScenarioArg = None,
+    set_: SetOpt = None,
+    links: Annotated[
+        bool,
+        typer.Option(
+            "--links",
+            help="Also print every directed link's drawn delay (as TOML comments): what the "
+            "run's seed gives each link, before any message is sent.",
+        ),
+    ] = False,
+) -> None:
     """Check a scenario file and print it fully resolved (every default filled in), or the errors."""
     with errors_to_exit():
         sc = load_scenario(scenario, set_ or [])
         out.print(sc.to_toml(), markup=False, highlight=False, end="")
+        if links:
+            out.print(link_table(sc), markup=False, highlight=False)
         err.print(
             f"ok: {sc.source} is a valid schema-1 scenario ({sc.robots} robots, {len(sc.formation.edges)} edges)"
         )
+
+
+def link_table(sc: Scenario) -> str:
+    """Every directed link's model as drawn for the run's seed, one TOML comment line each:
+    the base delay, the jitter law, the loss and the mean delay a message gets [ms]."""
+    from delayfleet.netem.links import build_links
+
+    lines = [f"# links drawn with run.seed = {sc.run.seed}, netem.scale = {sc.netem.scale:g}:"]
+    for (src, dst), m in build_links(sc).items():
+        j = m.spec.jitter
+        jitter = "no jitter" if j.dist == "none" else f"{j.dist} jitter, scale {j.scale_ms:g} ms"
+        lines.append(
+            f"#   {src} -> {dst}: base {m.base_delay_ms:.2f} ms, {jitter}, loss {m.spec.loss:g}, "
+            f"mean {m.mean_delay_ms:.2f} ms, order {m.spec.order}"
+        )
+    if sc.netem.events:
+        lines.append(f"# and {len(sc.netem.events)} scripted network event(s) ([[netem.event]])")
+    return "\n".join(lines)
 
 
 @app.command()

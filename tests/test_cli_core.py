@@ -44,6 +44,25 @@ def test_validate_bundled_prints_the_resolved_scenario() -> None:
     assert "ok: <bundled paper> is a valid schema-1 scenario (6 robots, 10 edges)" in result.stderr
 
 
+def test_validate_links_prints_every_drawn_link_delay_as_toml_comments() -> None:
+    """What the seed gives each link (the delays a run will emulate), before any run; the
+    output is still the resolved scenario (comments do not change the TOML)."""
+    result = _invoke("validate", "hexagon", "--links", "--set", "netem.scale=2")
+    assert result.exit_code == 0, result.output
+    sc = load_scenario("hexagon", ["netem.scale=2"])
+    assert parse_scenario(tomllib.loads(result.stdout)) == sc
+    rows = [line for line in result.stdout.splitlines() if " -> " in line]
+    models = links.build_links(sc)
+    assert len(rows) == len(models) == 30
+    for line, ((src, dst), m) in zip(rows, models.items(), strict=True):
+        assert line.startswith(f"#   {src} -> {dst}: base {m.base_delay_ms:.2f} ms, no jitter")
+        assert f"mean {m.mean_delay_ms:.2f} ms" in line
+    assert "netem.scale = 2" in result.stdout
+    # the scale doubles every drawn delay
+    plain = links.build_links(load_scenario("hexagon"))
+    assert all(m.base_delay_ms == 2 * plain[k].base_delay_ms for k, m in models.items())
+
+
 def test_validate_a_file_with_overrides(tmp_path: Path) -> None:
     path = tmp_path / "mine.toml"
     path.write_text(hexagon().to_toml(), encoding="utf-8")
