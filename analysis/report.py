@@ -153,7 +153,7 @@ def _run(log: LogData, sc: Scenario) -> dict[str, Any]:
         "passivity": c.passivity,
         "robots": log.robots,
         "edges": len(sc.formation.edges),
-        "duration_s": float(t[-1] - t[0]) if t.size else 0.0,
+        "duration_s": _duration_s(t),
         "configured_duration_s": sc.run.duration_s,
         "seed": sc.run.seed,
         "hold": c.hold,
@@ -163,6 +163,16 @@ def _run(log: LogData, sc: Scenario) -> dict[str, Any]:
         "version": log.info.get("version"),
         **_outcome(log),
     }
+
+
+def _duration_s(t: M.F64) -> float:
+    """From the first truth record to the last [s], through whole nanoseconds: a record's
+    ``t`` is the world's ns since t0 times 1e-9, which is an ulp off (60e9 * 1e-9 is
+    60.00000000000001); rounded to the ns of the log's clock, then divided by 1e9 (one
+    rounding), a 60 s run lasts 60.0 s."""
+    if not t.size:
+        return 0.0
+    return round(float(t[-1] - t[0]) * 1e9) / 1e9
 
 
 def _outcome(log: LogData) -> dict[str, Any]:

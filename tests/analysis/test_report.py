@@ -25,7 +25,7 @@ from delayfleet.analysis.report import (
 from delayfleet.netem.core import BATCH_GROUP_NS, BATCH_LEAD_NS
 from delayfleet.world.recorder import Recorder
 
-from .conftest import T0_NS, TRIANGLE, diag_msg, run_info, to_bytes, write_triangle
+from .conftest import T0_NS, TRIANGLE, diag_msg, run_info, to_bytes, truth_msg, write_triangle
 
 
 def report_of(data: bytes) -> Report:
@@ -505,3 +505,19 @@ def test_the_relay_error_of_tick_batches_is_measured_against_the_batch_instant()
     assert relay_error_ms(log, batched).tolist() == pytest.approx([want] * 3)
     del log.info["scenario"]["netem"]["delivery"]
     assert relay_error_ms(log, batched).tolist() == pytest.approx([0.5] * 3)
+
+
+def write_minute(rec: Recorder) -> None:
+    """The triangle still for 60 s: truth records every 0.1 s, stamped as the world stamps
+    them (world/node.py, run_time_s: ns since t0 times 1e-9)."""
+    write_triangle(rec, records=0)
+    for k in range(601):
+        ns = k * 100_000_000
+        rec.write(channels.TRUTH, truth_msg(ns * 1e-9, TRIANGLE), T0_NS + ns)
+
+
+def test_a_60_s_run_lasts_exactly_60_s() -> None:
+    assert 60_000_000_000 * 1e-9 != 60.0  # the last record's t is an ulp off
+    r = report_of(to_bytes(write_minute))
+    assert r["run"]["duration_s"] == 60.0
+    assert '"duration_s": 60.0,' in report_json(r)
