@@ -76,7 +76,7 @@ ROWS: list[tuple[str, Callable[[Report], str]]] = [
     ("mode", _field("run.mode")),
     ("passivity", _field("run.passivity")),
     ("duration [s]", _field("run.duration_s", ".2f")),
-    ("recovered (killed writer)", _field("recovered")),
+    ("recovered (file cut short)", _field("recovered")),
     ("diverged", _field("formation.diverged")),
     ("converged (tail |e| <= 1 cm)", _field("formation.converged")),
     ("time to converge (5 % of d) [s]", _field("formation.time_to_converge_s", ".2f")),

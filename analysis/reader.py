@@ -1,12 +1,13 @@
-"""Read a delayfleet MCAP log into numpy arrays, recovering what a killed writer left.
+"""Read a delayfleet MCAP log into numpy arrays, recovering what a file cut short holds.
 
 :func:`read_log` opens a file; :func:`read_stream` takes any binary stream (tests use
-BytesIO). A finished log is read through its summary, chunk after chunk. A log whose
-writer was killed has no summary: ``make_reader(...).get_summary()`` fails or returns
-None, and the reader then streams the file (mcap's ``StreamReader``, the record reader
-of ``NonSeekingReader``), keeping every message of every complete chunk until the
-truncated tail raises; the result says so (:attr:`LogData.recovered`,
-:attr:`LogData.recovery_note`).
+BytesIO). A finished log is read through its summary, chunk after chunk. A file that
+ends before its summary (a writer that was killed, or a copy cut short) has none:
+``make_reader(...).get_summary()`` fails or returns None, and the reader then streams the
+file (mcap's ``StreamReader``, the record reader of ``NonSeekingReader``), keeping every
+message of every complete chunk until the truncated tail raises; the result says so
+(:attr:`LogData.recovered`, :attr:`LogData.recovery_note`: how many complete chunks were
+recovered, in words, without the exception's class).
 
 The read streams, one chunk at a time: each message is decoded, and every 512 records
 of a record type (:data:`_BATCH`: the diagnostics of every robot together, from the last
@@ -247,7 +248,8 @@ class LogData:
     commands: per robot, the number of ``/robot/<i>/cmd`` records.
     topics: message count per topic (as read).
     recovered: True if the log had no readable summary and was read by streaming its
-        complete chunks (the writer was killed); messages of the cut tail are lost.
+        complete chunks (the file ends before its summary: a writer that was killed, or a
+        copy cut short); messages of the cut tail are lost.
     recovery_note: what the recovery found, or None.
     run_info: the ``/run/info`` record, typed (:class:`~delayfleet.records.RunInfoRecord`).
     skipped: per topic, the records that failed validation against their record type
@@ -303,6 +305,7 @@ class _Messages:
         self.topics: dict[int, str | None] = {}
         self.schemas: set[int] = set()
         self.count = 0  # messages taken apart (of every channel)
+        self.chunks = 0  # chunks read whole
         if summary is not None:
             self.schemas.update(summary.schemas)
             for ch in summary.channels.values():
@@ -367,6 +370,7 @@ class _Messages:
             elif opcode == _SCHEMA:  # and the schemas: only their ids matter here
                 self.schemas.add(channel_of(data, body)[0])
         self.count += count
+        self.chunks += error is None
         yield from out
         if error is not None:
             raise error
@@ -410,12 +414,11 @@ def _iter_raw(stream: IO[bytes], raw: _Collect) -> Iterator[tuple[str, bytes]]:
     """(topic, data) of every JSON message; falls back to streaming when there is no
     summary."""
     summary = None
-    why = "no summary section"
     try:
         reader = make_reader(stream)
         summary = reader.get_summary()
-    except Exception as exc:  # any failure here means: read it the hard way
-        why = f"summary unreadable: {type(exc).__name__}"
+    except Exception:  # any failure here means: read it the hard way
+        summary = None
     if summary is not None:
         stream.seek(0)
         try:
@@ -428,22 +431,41 @@ def _iter_raw(stream: IO[bytes], raw: _Collect) -> Iterator[tuple[str, bytes]]:
     try:
         yield from _streamed_messages(stream, messages)
     except Exception as exc:  # the cut tail raises EndOfFile, or garbage in a partial record
-        got = messages.count
-        kind = type(exc).__name__
-        raw.recovered = True
-        raw.note = (
-            f"no summary ({why}), the writer was killed: recovered {got} messages from "
-            f"the complete chunks, the truncated tail was dropped ({kind})"
-        )
         if isinstance(exc, InvalidMagic):
             raise LogError(f"not an MCAP file ({exc})") from exc
-        if got == 0:
-            raise LogError(
-                f"no complete MCAP chunk: the writer stopped before its first chunk ({kind})"
-            ) from exc
+        raw.recovered = True
+        raw.note = _recovery_note(messages, exc)
+        if messages.count == 0:
+            raise LogError(f"no complete MCAP chunk: {_nothing(exc)}") from exc
         return
     # streamed to the end without error: a file written without a summary, nothing lost
-    raw.note = f"log has no summary ({why}); read by streaming, nothing lost"
+    raw.note = "the log has no summary section; read by streaming, nothing lost"
+
+
+_CUT_SHORT = "a writer that was killed, or a copy cut short"
+
+
+def _ending(exc: Exception) -> str:
+    """Where a read without the summary stopped, in words: the file's end, or a bad record."""
+    if isinstance(exc, EndOfFile):
+        return f"the file ends before its summary ({_CUT_SHORT})"
+    return f"the file has an unreadable record before its summary ({_CUT_SHORT}?)"
+
+
+def _nothing(exc: Exception) -> str:
+    """Why a read without the summary found no complete chunk, in words."""
+    if isinstance(exc, EndOfFile):
+        return f"the file ends before its first chunk does ({_CUT_SHORT})"
+    return "an unreadable record comes before the end of the first chunk"
+
+
+def _recovery_note(messages: _Messages, exc: Exception) -> str:
+    """What a read without the summary recovered: the complete chunks, and what was lost."""
+    n = messages.chunks
+    got = f"{n} complete chunk{'' if n == 1 else 's'} recovered ({messages.count} messages)"
+    if n == 0:  # messages outside chunks
+        got = f"{messages.count} messages recovered"
+    return f"{_ending(exc)}: {got}; the rest of the file was dropped"
 
 
 # --------------------------------------------------------------------------- columns
@@ -1015,7 +1037,7 @@ def _robot(topic: str) -> int:
 def _assemble(raw: _Collect, source: str) -> LogData:
     counts = raw.counts
     valid = _Valid(raw)
-    lost = " (the log was recovered from a killed writer; it may have been lost)"
+    lost = " (the file was cut short: it may have been in the part that was lost)"
     extra = lost if raw.recovered else ""
     if not counts.get(channels.RUN_INFO):
         raise LogError(f"{source}: no {channels.RUN_INFO} message{extra}: not a delayfleet log?")
@@ -1110,7 +1132,7 @@ def read_log(path: str | Path) -> LogData:
 
     Parameters
     ----------
-    path: the ``.mcap`` file (finished, or left by a killed writer).
+    path: the ``.mcap`` file (finished, or cut short: a killed writer, a partial copy).
 
     Raises
     ------

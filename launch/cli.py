@@ -293,8 +293,8 @@ def analyze_cmd(
 ) -> None:
     """Analyse one log: formation error, energy bound, filter and QP, links, timing.
 
-    A log whose writer was killed (no summary) is read up to its last complete chunk,
-    and the report says so ("recovered").
+    A log that ends before its summary (a writer that was killed, or a copy cut short)
+    is read up to its last complete chunk, and the report says so ("recovered").
     """
     from delayfleet.analysis.reader import read_log
     from delayfleet.analysis.report import analyze, format_summary, report_json

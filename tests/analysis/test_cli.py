@@ -9,6 +9,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
 from typer.testing import CliRunner
 
 from delayfleet.launch.cli import app
@@ -178,7 +180,20 @@ def test_analyze_recovers_a_killed_log(tmp_path: Path) -> None:
     assert 0.0 < r["run"]["duration_s"] < 5.0
     res = runner.invoke(app, ["analyze", str(cut)])
     assert res.exit_code == 0
-    assert "RECOVERED" in res.stdout
+    # the summary at the end of the cut file reads as garbage: mcap's reader raises
+    # RecordLengthLimitExceeded, which is no news to the user
+    with pytest.raises(McapError):
+        make_reader(io.BytesIO(cut.read_bytes())).get_summary()
+    chunks = len(make_reader(io.BytesIO(data)).get_summary().chunk_indexes)  # type: ignore[union-attr]
+    note = r["recovery_note"]
+    ends = "the file ends before its summary (a writer that was killed, or a copy cut short): "
+    assert note.startswith(ends)
+    got = int(note[len(ends) :].split()[0])
+    assert 0 < got < chunks
+    assert f"{got} complete chunks recovered" in note
+    assert f"\n  RECOVERED  {note}\n" in res.stdout
+    assert res.stderr == f"warning: {note}\n"
+    assert "Exceeded" not in res.output and "EndOfFile" not in res.output
 
 
 def test_missing_or_foreign_logs_exit_with_code_2(tmp_path: Path) -> None:

@@ -268,7 +268,13 @@ def test_a_log_cut_in_the_middle_recovers_exactly_its_complete_chunks(tmp_path: 
     whole = read_stream(io.BytesIO(full))
     expected = int(np.count_nonzero(whole.truth.t * 1e9 + T0_NS <= complete_until + 1))
     assert log.recovered is True
-    assert log.recovery_note is not None and "recovered" in log.recovery_note
+    complete = sum(1 for end, _ in ends if end <= cut)
+    messages = sum(log.topics.values())
+    assert log.recovery_note == (
+        "the file ends before its summary (a writer that was killed, or a copy cut short): "
+        f"{complete} complete chunks recovered ({messages} messages); "
+        "the rest of the file was dropped"
+    )
     assert 0 < log.truth.t.size == expected < 400
     np.testing.assert_array_equal(log.truth.z, whole.truth.z[:expected])
     assert len(log.diag[0]) in (expected - 1, expected, expected + 1)
