@@ -15,11 +15,12 @@ from typing import Any
 from rich.table import Table
 from rich.text import Text
 
-from delayfleet.analysis.report import Report
+from delayfleet.analysis.report import Report, simulated
 
 __all__ = [
     "FORMATS",
     "ROWS",
+    "SIMULATOR",
     "column_labels",
     "compare_csv",
     "compare_markdown",
@@ -54,6 +55,16 @@ def _fmt(v: Any, spec: str = ".3g", scale: float = 1.0) -> str:
 
 def _field(path: str, spec: str = ".3g", scale: float = 1.0) -> Callable[[Report], str]:
     return lambda r: _fmt(_g(r, path), spec, scale)
+
+
+SIMULATOR = "n/a (simulator)"
+"""The cell of a figure a simulator log has by construction, not by measurement (its
+virtual clock's tick lateness and missed ticks, its fidelity)."""
+
+
+def _fleet(path: str, spec: str = ".3g") -> Callable[[Report], str]:
+    """A figure only a fleet measures: :data:`SIMULATOR` in a simulator log."""
+    return lambda r: SIMULATOR if simulated(r) else _fmt(_g(r, path), spec)
 
 
 def _mean_measured_delay(r: Report) -> str:
@@ -103,14 +114,15 @@ ROWS: list[tuple[str, Callable[[Report], str]]] = [
     ("mean measured link delay [ms]", _mean_measured_delay),
     ("worst link |meas - conf| mean [ms]", _field("link_summary.max_abs_mean_error_ms", ".2f")),
     ("messages lost / sent", _lost),
-    ("tick lateness p50 [ms]", _field("timing.tick_late_ms.p50", ".2f")),
-    ("tick lateness p99 [ms]", _field("timing.tick_late_ms.p99", ".2f")),
+    ("tick lateness p50 [ms]", _fleet("timing.tick_late_ms.p50", ".2f")),
+    ("tick lateness p99 [ms]", _fleet("timing.tick_late_ms.p99", ".2f")),
     ("odometry age p50 [ms]", _field("timing.odom_age_ms.p50", ".2f")),
     ("odometry age p99 [ms]", _field("timing.odom_age_ms.p99", ".2f")),
-    ("missed ticks", _field("timing.missed_ticks")),
+    ("missed ticks", _fleet("timing.missed_ticks")),
     ("invalid messages", _field("messages.invalid")),
 ]
-"""(row label, cell formatter) of every compared metric; "-" where a log cannot tell."""
+"""(row label, cell formatter) of every compared metric; "-" where a log cannot tell,
+:data:`SIMULATOR` where a simulator log has the figure by construction."""
 
 
 def column_labels(reports: Sequence[Report]) -> list[str]:

@@ -90,6 +90,7 @@ __all__ = [
     "format_summary",
     "report_json",
     "scenario_of",
+    "simulated",
 ]
 
 Report = dict[str, Any]
@@ -745,10 +746,43 @@ def _health(report: Report) -> str:
     return "; ".join(parts)
 
 
+def simulated(report: Report) -> bool:
+    """Whether a report is of a simulator log: its ticks come on a virtual clock, exactly
+    on time (their lateness and missed ticks are 0 by construction, not measured), and
+    its fleet is the configured one by construction (``fidelity`` is null)."""
+    return bool(report["run"].get("mode") == "sim")
+
+
+def _odometry_age(age: Mapping[str, Any]) -> str:
+    return f"odometry age p50 {_num(age.get('p50'), '.2f', ' ms')}, p99 {_num(age.get('p99'), '.2f', ' ms')}"
+
+
+def _timing_line(report: Report) -> str:
+    """The ``timing`` line: the fleet's tick lateness, missed ticks and odometry age; in a
+    simulator log the virtual clock, and the odometry age only where the scenario models
+    one (else exact); '' when the log has no timing to tell."""
+    tim = report["timing"]
+    age = tim["odom_age_ms"]
+    if simulated(report):
+        odometry = ""
+        if age is not None:
+            modelled = _odometry_age(age) + " (as the scenario models it)"
+            odometry = "; " + (modelled if age.get("max") else "odometry exact")
+        return "virtual clock (exact ticks: none late, none missed)" + odometry
+    if tim["tick_late_ms"] is None and tim["missed_ticks"] is None:
+        return ""
+    late = tim["tick_late_ms"] or {}
+    return (
+        f"tick lateness p50 {_num(late.get('p50'), '.2f', ' ms')}, "
+        f"p99 {_num(late.get('p99'), '.2f', ' ms')}; missed ticks {_num(tim['missed_ticks'])}"
+        + (f"; {_odometry_age(age)}" if age else "")
+    )
+
+
 def format_summary(report: Report) -> str:
     """A readable multi-line summary of a report (plain text, no markup)."""
     run, form, pas = report["run"], report["formation"], report["passivity"]
-    qp, flt, tim = report["qp"], report["filter"], report["timing"]
+    qp, flt = report["qp"], report["filter"]
     ls, msg, ev = report["link_summary"], report["messages"], report["events"]
     lines: list[str] = []
     head = (
@@ -836,17 +870,9 @@ def format_summary(report: Report) -> str:
                 "(FIFO queueing, the clamp at zero); worst link |measured - model| "
                 f"{_num(ls['max_abs_emulation_error_ms'], '.2f', ' ms')}"
             )
-    if tim["tick_late_ms"] is not None or tim["missed_ticks"] is not None:
-        late = tim["tick_late_ms"] or {}
-        lines.append(
-            f"  timing     tick lateness p50 {_num(late.get('p50'), '.2f', ' ms')}, "
-            f"p99 {_num(late.get('p99'), '.2f', ' ms')}; missed ticks {_num(tim['missed_ticks'])}"
-            + (
-                f"; odometry age p50 {_num(age.get('p50'), '.2f', ' ms')}, p99 {_num(age.get('p99'), '.2f', ' ms')}"
-                if (age := tim["odom_age_ms"] or {})
-                else ""
-            )
-        )
+    timing = _timing_line(report)
+    if timing:
+        lines.append(f"  timing     {timing}")
     health = _health(report)
     if health:
         lines.append(f"  health     {health}")

@@ -94,6 +94,12 @@ def test_analyze_prints_a_readable_summary(sim_logs: dict[str, Path]) -> None:
     assert "energy bound H_i <= H_i(t0) + h0 held" in out
     assert "9000" not in out and "1500 ticks, 0 failures" in out
     assert "30 directed (delivery)" in out  # measured at the receiving agents, as in a fleet
+    # ticks on a virtual clock are on time by construction: no measured "0.00 ms"
+    assert (
+        "\n  timing     virtual clock (exact ticks: none late, none missed); odometry exact\n"
+        in out
+    )
+    assert "tick lateness" not in out
 
 
 def test_analyze_plots_writes_non_empty_pngs(sim_logs: dict[str, Path], tmp_path: Path) -> None:

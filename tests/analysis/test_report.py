@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from delayfleet import channels
-from delayfleet.analysis.compare import column_labels, compare_rows
+from delayfleet.analysis.compare import SIMULATOR, column_labels, compare_rows
 from delayfleet.analysis.reader import read_stream
 from delayfleet.analysis.report import (
     Report,
@@ -254,7 +254,9 @@ def test_compare_rows_put_one_cell_per_report_and_label_repeats_by_file() -> Non
     rows = dict(compare_rows([a, b, a]))
     assert rows["mode"] == ["sim", "run", "sim"]
     assert rows["converged (tail |e| <= 1 cm)"] == ["yes", "yes", "yes"]
-    assert rows["tick lateness p50 [ms]"] == ["-", "0.55", "-"]
+    # the simulator's ticks are exact by construction: not a measured 0.00
+    assert rows["tick lateness p50 [ms]"] == [SIMULATOR, "0.55", SIMULATOR]
+    assert rows["missed ticks"] == [SIMULATOR, "6", SIMULATOR]
     assert rows["invalid messages"] == ["-", "6", "-"]
     labels = column_labels([a, b, a])
     assert labels[1] == "tri/run/dtcbf"
@@ -521,3 +523,41 @@ def test_a_60_s_run_lasts_exactly_60_s() -> None:
     r = report_of(to_bytes(write_minute))
     assert r["run"]["duration_s"] == 60.0
     assert '"duration_s": 60.0,' in report_json(r)
+
+
+def _timed_sim(odom_age_ms: float) -> bytes:
+    """The triangle simulated: its diagnostics carry the virtual clock's timing fields."""
+
+    def write(rec: Recorder) -> None:
+        write_triangle(rec, ticks=0)
+        for k in range(10):
+            for r in range(3):
+                timing = {"tick_late_ms": 0.0, "missed_ticks": 0, "odom_age_ms": odom_age_ms}
+                msg = diag_msg(r, k, 0.1 * k, **timing)
+                rec.write(channels.diag_topic(r), msg, T0_NS + k * 10**8)
+
+    return to_bytes(write)
+
+
+def _timing_line(r: Report) -> str:
+    return next(line for line in format_summary(r).splitlines() if line.startswith("  timing"))
+
+
+def test_the_timing_of_a_simulator_log_is_its_virtual_clock() -> None:
+    exact = report_of(_timed_sim(0.0))
+    zero = {"mean": 0.0, "p50": 0.0, "p99": 0.0, "max": 0.0}
+    # the JSON keeps the recorded figures
+    assert exact["timing"] == {"tick_late_ms": zero, "missed_ticks": 0, "odom_age_ms": zero}
+    virtual = "  timing     virtual clock (exact ticks: none late, none missed)"
+    assert _timing_line(exact) == virtual + "; odometry exact"
+    modelled = report_of(_timed_sim(20.0))  # world.odom_latency_s / odom_rate_hz
+    assert _timing_line(modelled) == (
+        virtual + "; odometry age p50 20.00 ms, p99 20.00 ms (as the scenario models it)"
+    )
+    # a log without the timing fields: the clock is still virtual, the odometry untold
+    assert _timing_line(report_of(to_bytes(write_triangle))) == virtual
+    fleet = report_of(to_bytes(write_run_log))
+    assert _timing_line(fleet) == (
+        "  timing     tick lateness p50 0.55 ms, p99 1.00 ms; missed ticks 6; "
+        "odometry age p50 1.50 ms, p99 2.50 ms"
+    )
