@@ -733,15 +733,27 @@ def _proximity_line(px: Mapping[str, Any]) -> str:
     )
 
 
+HEALTH_SHOWN_ABOVE = 0.01
+"""The ``health`` line names stale neighbour data above this fraction of the robots'
+ticks, and late world steps above this fraction of the world's steps: one rule for every
+log, simulator or fleet (a simulator log has no ``/stats``, so no world steps)."""
+
+
 def _health(report: Report) -> str:
-    """Stale neighbour data and world lateness, when not negligible (> 1 %), else ''."""
+    """Stale neighbour data and world lateness, when not negligible
+    (> :data:`HEALTH_SHOWN_ABOVE`), else ''."""
     parts = []
     stale = report["filter"].get("stale_tick_fraction")
-    if isinstance(stale, float) and stale > 0.01:
+    if isinstance(stale, float) and stale > HEALTH_SHOWN_ABOVE:
         parts.append(f"stale neighbour data at {stale * 100:.1f} % of ticks")
     world = (report.get("stats") or {}).get("world") or {}
     steps, late = world.get("steps"), world.get("late_steps")
-    if isinstance(steps, int) and isinstance(late, int) and steps and late / steps > 0.01:
+    if (
+        isinstance(steps, int)
+        and isinstance(late, int)
+        and steps
+        and late / steps > HEALTH_SHOWN_ABOVE
+    ):
         parts.append(f"world steps late: {late} of {steps} ({late / steps * 100:.1f} %)")
     return "; ".join(parts)
 

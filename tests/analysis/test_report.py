@@ -15,6 +15,7 @@ from delayfleet import channels
 from delayfleet.analysis.compare import SIMULATOR, column_labels, compare_rows
 from delayfleet.analysis.reader import read_stream
 from delayfleet.analysis.report import (
+    HEALTH_SHOWN_ABOVE,
     Report,
     analyze,
     format_summary,
@@ -561,3 +562,33 @@ def test_the_timing_of_a_simulator_log_is_its_virtual_clock() -> None:
         "  timing     tick lateness p50 0.55 ms, p99 1.00 ms; missed ticks 6; "
         "odometry age p50 1.50 ms, p99 2.50 ms"
     )
+
+
+def _stale(mode: str, stale_ticks: int) -> Report:
+    """The triangle, 64 ticks per robot; robot 0 drops neighbour 1 on its first ticks."""
+
+    def write(rec: Recorder) -> None:
+        write_triangle(rec, ticks=0, mode=mode)
+        for k in range(64):
+            for r in range(3):
+                stale = [1] if r == 0 and k < stale_ticks else []
+                msg = diag_msg(r, k, 0.01 * k, stale_neighbours=stale)
+                rec.write(channels.diag_topic(r), msg, T0_NS + k * 10**7)
+
+    return report_of(to_bytes(write))
+
+
+def _health_line(r: Report) -> str | None:
+    return next((x for x in format_summary(r).splitlines() if x.startswith("  health")), None)
+
+
+@pytest.mark.parametrize("mode", ["sim", "run"])
+def test_stale_neighbour_data_is_shown_above_1_percent_of_ticks_in_every_mode(mode: str) -> None:
+    assert HEALTH_SHOWN_ABOVE == 0.01
+    over = _stale(mode, 3)  # 3 of 192 ticks: 1.5625 %
+    assert over["run"]["mode"] == mode
+    assert over["filter"]["stale_tick_fraction"] == 3 / 192
+    assert _health_line(over) == "  health     stale neighbour data at 1.6 % of ticks"
+    under = _stale(mode, 1)  # 0.52 %
+    assert under["filter"]["stale_tick_fraction"] == 1 / 192
+    assert _health_line(under) is None
