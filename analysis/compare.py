@@ -16,6 +16,7 @@ from rich.table import Table
 from rich.text import Text
 
 from delayfleet.analysis.report import Report, simulated
+from delayfleet.fidelity import WINDOW_NS
 
 __all__ = [
     "FORMATS",
@@ -67,6 +68,15 @@ def _fleet(path: str, spec: str = ".3g") -> Callable[[Report], str]:
     return lambda r: SIMULATOR if simulated(r) else _fmt(_g(r, path), spec)
 
 
+def _outcome(r: Report) -> str:
+    """``complete``, or the outcome and why (the stop reason, the children that died)."""
+    outcome, detail = _g(r, "run.outcome"), _g(r, "run.outcome_detail")
+    if outcome is None or not detail:
+        return _fmt(outcome)
+    detail = " ".join(str(detail).split())
+    return detail if detail.startswith(str(outcome)) else f"{outcome}: {detail}"
+
+
 def _mean_measured_delay(r: Report) -> str:
     vals = [
         x["measured_mean_ms"] for x in r.get("links") or [] if x.get("measured_mean_ms") is not None
@@ -88,6 +98,8 @@ ROWS: list[tuple[str, Callable[[Report], str]]] = [
     ("passivity", _field("run.passivity")),
     ("duration [s]", _field("run.duration_s", ".2f")),
     ("recovered (file cut short)", _field("recovered")),
+    ("outcome (complete, or why not)", _outcome),
+    ("fleet faithful (the configured one)", _fleet("fidelity.faithful")),
     ("diverged", _field("formation.diverged")),
     ("converged (tail |e| <= 1 cm)", _field("formation.converged")),
     ("time to converge (5 % of d) [s]", _field("formation.time_to_converge_s", ".2f")),
@@ -119,6 +131,9 @@ ROWS: list[tuple[str, Callable[[Report], str]]] = [
     ("odometry age p50 [ms]", _field("timing.odom_age_ms.p50", ".2f")),
     ("odometry age p99 [ms]", _field("timing.odom_age_ms.p99", ".2f")),
     ("missed ticks", _fleet("timing.missed_ticks")),
+    (f"unfaithful {WINDOW_NS / 1e9:g} s windows", _fleet("fidelity.unfaithful_windows")),
+    ("relay release error p99 [ms]", _fleet("fidelity.relay_error_p99_ms", ".2f")),
+    ("delivered - configured delay p99 [ms]", _fleet("fidelity.delivery_excess_p99_ms", ".2f")),
     ("invalid messages", _field("messages.invalid")),
 ]
 """(row label, cell formatter) of every compared metric; "-" where a log cannot tell,

@@ -592,3 +592,62 @@ def test_stale_neighbour_data_is_shown_above_1_percent_of_ticks_in_every_mode(mo
     under = _stale(mode, 1)  # 0.52 %
     assert under["filter"]["stale_tick_fraction"] == 1 / 192
     assert _health_line(under) is None
+
+
+def write_unfaithful_run(rec: Recorder) -> None:
+    """The run log above, judged unfaithful in two 2 s windows while it ran, to its end."""
+    write_run_log(rec)
+    for t in (2.0, 4.0):
+        what = {"t": t, "kind": "unfaithful", "robot": None, "detail": "missed 3.20 % of ticks"}
+        rec.write(channels.EVENTS, what, T0_NS + int(t * 1e9))
+    stop = {"t": 5.0, "kind": "stop", "robot": None, "detail": "end of run"}
+    rec.write(channels.EVENTS, stop, T0_NS + 5 * 10**9)
+
+
+def test_compare_shows_the_outcome_and_the_fidelity_of_a_sim_and_a_fleet_log() -> None:
+    sim = report_of(to_bytes(write_triangle))
+    fleet = report_of(to_bytes(write_unfaithful_run))
+    quiet = report_of(to_bytes(lambda rec: write_triangle(rec, mode="run")))  # no timing fields
+    rows = dict(compare_rows([sim, fleet, quiet]))
+    truncated = "truncated: no stop event: the recorder ended before the run did"
+    assert rows["outcome (complete, or why not)"] == [truncated, "complete", truncated]
+    assert rows["fleet faithful (the configured one)"] == [SIMULATOR, "no", "yes"]
+    assert rows["unfaithful 2 s windows"] == [SIMULATOR, "2", "0"]
+    # the report's own figures: 3 releases 0.5 ms late; the triangle's links have no delay
+    # and no jitter, so each delivery's whole delay, 10 (j + 1) + k ms, is excess
+    fid = fleet["fidelity"]
+    assert fid["relay_error_p99_ms"] == pytest.approx(0.5)
+    excess = [10.0 * (j + 1) + k for k in range(10) for r in range(3) for j in range(3) if j != r]
+    assert fid["delivery_excess_p99_ms"] == pytest.approx(np.percentile(excess, 99))
+    assert rows["relay release error p99 [ms]"] == [SIMULATOR, "0.50", "-"]
+    p99 = f"{np.percentile(excess, 99):.2f}"
+    assert rows["delivered - configured delay p99 [ms]"] == [SIMULATOR, p99, "-"]
+    # missed 6 of 36 slots, and the two windows: unfaithful (the summary's WARNING too)
+    assert fid["faithful"] is False and fid["unfaithful_windows"] == 2
+    assert "2 window(s) judged unfaithful" in format_summary(fleet)
+    assert quiet["fidelity"]["faithful"] is True
+
+
+@pytest.mark.parametrize(
+    ("outcome", "detail", "cell"),
+    [
+        ("complete", None, "complete"),
+        ("diverged", "diverged: robot 2 is far", "diverged: robot 2 is far"),
+        (
+            "aborted",
+            "aborted:\n  agent/4 exited with code -9",
+            "aborted: agent/4 exited with code -9",
+        ),
+        (
+            "failed children",
+            "end of run; agent/3 exited",
+            "failed children: end of run; agent/3 exited",
+        ),
+    ],
+)
+def test_the_outcome_cell_says_why_a_run_did_not_complete(
+    outcome: str, detail: str | None, cell: str
+) -> None:
+    r = report_of(to_bytes(write_triangle))
+    r["run"].update(outcome=outcome, outcome_detail=detail)
+    assert dict(compare_rows([r]))["outcome (complete, or why not)"] == [cell]
