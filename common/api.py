@@ -175,7 +175,7 @@ def run_fleet(
 
 
 def read_log(path: str | Path) -> LogData:
-    """Read a delayfleet MCAP log (also one whose writer was killed: ``recovered``).
+    """Read a delayfleet MCAP log (also one cut short, e.g. by a killed writer: ``recovered``).
 
     The result holds the time series as numpy arrays: ``truth`` (``t`` (T,) [s], ``z``
     (T, N, 2) [m], ``x`` (T, N, 2) [m/s], ``energy`` (T, N) [J/kg]...), ``diag`` per
