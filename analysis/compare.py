@@ -15,11 +15,13 @@ from typing import Any
 from rich.table import Table
 from rich.text import Text
 
-from delayfleet.analysis.report import Report
+from delayfleet.analysis.report import Report, simulated
+from delayfleet.fidelity import WINDOW_NS
 
 __all__ = [
     "FORMATS",
     "ROWS",
+    "SIMULATOR",
     "column_labels",
     "compare_csv",
     "compare_markdown",
@@ -56,6 +58,25 @@ def _field(path: str, spec: str = ".3g", scale: float = 1.0) -> Callable[[Report
     return lambda r: _fmt(_g(r, path), spec, scale)
 
 
+SIMULATOR = "n/a (simulator)"
+"""The cell of a figure a simulator log has by construction, not by measurement (its
+virtual clock's tick lateness and missed ticks, its fidelity)."""
+
+
+def _fleet(path: str, spec: str = ".3g") -> Callable[[Report], str]:
+    """A figure only a fleet measures: :data:`SIMULATOR` in a simulator log."""
+    return lambda r: SIMULATOR if simulated(r) else _fmt(_g(r, path), spec)
+
+
+def _outcome(r: Report) -> str:
+    """``complete``, or the outcome and why (the stop reason, the children that died)."""
+    outcome, detail = _g(r, "run.outcome"), _g(r, "run.outcome_detail")
+    if outcome is None or not detail:
+        return _fmt(outcome)
+    detail = " ".join(str(detail).split())
+    return detail if detail.startswith(str(outcome)) else f"{outcome}: {detail}"
+
+
 def _mean_measured_delay(r: Report) -> str:
     vals = [
         x["measured_mean_ms"] for x in r.get("links") or [] if x.get("measured_mean_ms") is not None
@@ -76,7 +97,9 @@ ROWS: list[tuple[str, Callable[[Report], str]]] = [
     ("mode", _field("run.mode")),
     ("passivity", _field("run.passivity")),
     ("duration [s]", _field("run.duration_s", ".2f")),
-    ("recovered (killed writer)", _field("recovered")),
+    ("recovered (file cut short)", _field("recovered")),
+    ("outcome (complete, or why not)", _outcome),
+    ("fleet faithful (the configured one)", _fleet("fidelity.faithful")),
     ("diverged", _field("formation.diverged")),
     ("converged (tail |e| <= 1 cm)", _field("formation.converged")),
     ("time to converge (5 % of d) [s]", _field("formation.time_to_converge_s", ".2f")),
@@ -103,14 +126,18 @@ ROWS: list[tuple[str, Callable[[Report], str]]] = [
     ("mean measured link delay [ms]", _mean_measured_delay),
     ("worst link |meas - conf| mean [ms]", _field("link_summary.max_abs_mean_error_ms", ".2f")),
     ("messages lost / sent", _lost),
-    ("tick lateness p50 [ms]", _field("timing.tick_late_ms.p50", ".2f")),
-    ("tick lateness p99 [ms]", _field("timing.tick_late_ms.p99", ".2f")),
+    ("tick lateness p50 [ms]", _fleet("timing.tick_late_ms.p50", ".2f")),
+    ("tick lateness p99 [ms]", _fleet("timing.tick_late_ms.p99", ".2f")),
     ("odometry age p50 [ms]", _field("timing.odom_age_ms.p50", ".2f")),
     ("odometry age p99 [ms]", _field("timing.odom_age_ms.p99", ".2f")),
-    ("missed ticks", _field("timing.missed_ticks")),
+    ("missed ticks", _fleet("timing.missed_ticks")),
+    (f"unfaithful {WINDOW_NS / 1e9:g} s windows", _fleet("fidelity.unfaithful_windows")),
+    ("relay release error p99 [ms]", _fleet("fidelity.relay_error_p99_ms", ".2f")),
+    ("delivered - configured delay p99 [ms]", _fleet("fidelity.delivery_excess_p99_ms", ".2f")),
     ("invalid messages", _field("messages.invalid")),
 ]
-"""(row label, cell formatter) of every compared metric; "-" where a log cannot tell."""
+"""(row label, cell formatter) of every compared metric; "-" where a log cannot tell,
+:data:`SIMULATOR` where a simulator log has the figure by construction."""
 
 
 def column_labels(reports: Sequence[Report]) -> list[str]:

@@ -90,6 +90,7 @@ __all__ = [
     "format_summary",
     "report_json",
     "scenario_of",
+    "simulated",
 ]
 
 Report = dict[str, Any]
@@ -153,7 +154,7 @@ def _run(log: LogData, sc: Scenario) -> dict[str, Any]:
         "passivity": c.passivity,
         "robots": log.robots,
         "edges": len(sc.formation.edges),
-        "duration_s": float(t[-1] - t[0]) if t.size else 0.0,
+        "duration_s": _duration_s(t),
         "configured_duration_s": sc.run.duration_s,
         "seed": sc.run.seed,
         "hold": c.hold,
@@ -163,6 +164,16 @@ def _run(log: LogData, sc: Scenario) -> dict[str, Any]:
         "version": log.info.get("version"),
         **_outcome(log),
     }
+
+
+def _duration_s(t: M.F64) -> float:
+    """From the first truth record to the last [s], through whole nanoseconds: a record's
+    ``t`` is the world's ns since t0 times 1e-9, which is an ulp off (60e9 * 1e-9 is
+    60.00000000000001); rounded to the ns of the log's clock, then divided by 1e9 (one
+    rounding), a 60 s run lasts 60.0 s."""
+    if not t.size:
+        return 0.0
+    return round(float(t[-1] - t[0]) * 1e9) / 1e9
 
 
 def _outcome(log: LogData) -> dict[str, Any]:
@@ -729,23 +740,68 @@ def _proximity_line(px: Mapping[str, Any]) -> str:
     )
 
 
+HEALTH_SHOWN_ABOVE = 0.01
+"""The ``health`` line names stale neighbour data above this fraction of the robots'
+ticks, and late world steps above this fraction of the world's steps: one rule for every
+log, simulator or fleet (a simulator log has no ``/stats``, so no world steps)."""
+
+
 def _health(report: Report) -> str:
-    """Stale neighbour data and world lateness, when not negligible (> 1 %), else ''."""
+    """Stale neighbour data and world lateness, when not negligible
+    (> :data:`HEALTH_SHOWN_ABOVE`), else ''."""
     parts = []
     stale = report["filter"].get("stale_tick_fraction")
-    if isinstance(stale, float) and stale > 0.01:
+    if isinstance(stale, float) and stale > HEALTH_SHOWN_ABOVE:
         parts.append(f"stale neighbour data at {stale * 100:.1f} % of ticks")
     world = (report.get("stats") or {}).get("world") or {}
     steps, late = world.get("steps"), world.get("late_steps")
-    if isinstance(steps, int) and isinstance(late, int) and steps and late / steps > 0.01:
+    if (
+        isinstance(steps, int)
+        and isinstance(late, int)
+        and steps
+        and late / steps > HEALTH_SHOWN_ABOVE
+    ):
         parts.append(f"world steps late: {late} of {steps} ({late / steps * 100:.1f} %)")
     return "; ".join(parts)
+
+
+def simulated(report: Report) -> bool:
+    """Whether a report is of a simulator log: its ticks come on a virtual clock, exactly
+    on time (their lateness and missed ticks are 0 by construction, not measured), and
+    its fleet is the configured one by construction (``fidelity`` is null)."""
+    return bool(report["run"].get("mode") == "sim")
+
+
+def _odometry_age(age: Mapping[str, Any]) -> str:
+    return f"odometry age p50 {_num(age.get('p50'), '.2f', ' ms')}, p99 {_num(age.get('p99'), '.2f', ' ms')}"
+
+
+def _timing_line(report: Report) -> str:
+    """The ``timing`` line: the fleet's tick lateness, missed ticks and odometry age; in a
+    simulator log the virtual clock, and the odometry age only where the scenario models
+    one (else exact); '' when the log has no timing to tell."""
+    tim = report["timing"]
+    age = tim["odom_age_ms"]
+    if simulated(report):
+        odometry = ""
+        if age is not None:
+            modelled = _odometry_age(age) + " (as the scenario models it)"
+            odometry = "; " + (modelled if age.get("max") else "odometry exact")
+        return "virtual clock (exact ticks: none late, none missed)" + odometry
+    if tim["tick_late_ms"] is None and tim["missed_ticks"] is None:
+        return ""
+    late = tim["tick_late_ms"] or {}
+    return (
+        f"tick lateness p50 {_num(late.get('p50'), '.2f', ' ms')}, "
+        f"p99 {_num(late.get('p99'), '.2f', ' ms')}; missed ticks {_num(tim['missed_ticks'])}"
+        + (f"; {_odometry_age(age)}" if age else "")
+    )
 
 
 def format_summary(report: Report) -> str:
     """A readable multi-line summary of a report (plain text, no markup)."""
     run, form, pas = report["run"], report["formation"], report["passivity"]
-    qp, flt, tim = report["qp"], report["filter"], report["timing"]
+    qp, flt = report["qp"], report["filter"]
     ls, msg, ev = report["link_summary"], report["messages"], report["events"]
     lines: list[str] = []
     head = (
@@ -833,17 +889,9 @@ def format_summary(report: Report) -> str:
                 "(FIFO queueing, the clamp at zero); worst link |measured - model| "
                 f"{_num(ls['max_abs_emulation_error_ms'], '.2f', ' ms')}"
             )
-    if tim["tick_late_ms"] is not None or tim["missed_ticks"] is not None:
-        late = tim["tick_late_ms"] or {}
-        lines.append(
-            f"  timing     tick lateness p50 {_num(late.get('p50'), '.2f', ' ms')}, "
-            f"p99 {_num(late.get('p99'), '.2f', ' ms')}; missed ticks {_num(tim['missed_ticks'])}"
-            + (
-                f"; odometry age p50 {_num(age.get('p50'), '.2f', ' ms')}, p99 {_num(age.get('p99'), '.2f', ' ms')}"
-                if (age := tim["odom_age_ms"] or {})
-                else ""
-            )
-        )
+    timing = _timing_line(report)
+    if timing:
+        lines.append(f"  timing     {timing}")
     health = _health(report)
     if health:
         lines.append(f"  health     {health}")

@@ -12,9 +12,10 @@ import numpy as np
 import pytest
 
 from delayfleet import channels
-from delayfleet.analysis.compare import column_labels, compare_rows
+from delayfleet.analysis.compare import SIMULATOR, column_labels, compare_rows
 from delayfleet.analysis.reader import read_stream
 from delayfleet.analysis.report import (
+    HEALTH_SHOWN_ABOVE,
     Report,
     analyze,
     format_summary,
@@ -25,7 +26,7 @@ from delayfleet.analysis.report import (
 from delayfleet.netem.core import BATCH_GROUP_NS, BATCH_LEAD_NS
 from delayfleet.world.recorder import Recorder
 
-from .conftest import T0_NS, TRIANGLE, diag_msg, run_info, to_bytes, write_triangle
+from .conftest import T0_NS, TRIANGLE, diag_msg, run_info, to_bytes, truth_msg, write_triangle
 
 
 def report_of(data: bytes) -> Report:
@@ -254,7 +255,9 @@ def test_compare_rows_put_one_cell_per_report_and_label_repeats_by_file() -> Non
     rows = dict(compare_rows([a, b, a]))
     assert rows["mode"] == ["sim", "run", "sim"]
     assert rows["converged (tail |e| <= 1 cm)"] == ["yes", "yes", "yes"]
-    assert rows["tick lateness p50 [ms]"] == ["-", "0.55", "-"]
+    # the simulator's ticks are exact by construction: not a measured 0.00
+    assert rows["tick lateness p50 [ms]"] == [SIMULATOR, "0.55", SIMULATOR]
+    assert rows["missed ticks"] == [SIMULATOR, "6", SIMULATOR]
     assert rows["invalid messages"] == ["-", "6", "-"]
     labels = column_labels([a, b, a])
     assert labels[1] == "tri/run/dtcbf"
@@ -534,3 +537,146 @@ def test_messages_still_in_flight_at_the_end_do_not_count_as_relay_error() -> No
     log = read_stream(io.BytesIO(to_bytes(write)), "mem.mcap")
     assert log.truth.t[-1] == pytest.approx(1.0)
     assert relay_error_ms(log, scenario_of(log)).tolist() == pytest.approx([0.5] * 3 + [7.0])
+
+
+def write_minute(rec: Recorder) -> None:
+    """The triangle still for 60 s: truth records every 0.1 s, stamped as the world stamps
+    them (world/node.py, run_time_s: ns since t0 times 1e-9)."""
+    write_triangle(rec, records=0)
+    for k in range(601):
+        ns = k * 100_000_000
+        rec.write(channels.TRUTH, truth_msg(ns * 1e-9, TRIANGLE), T0_NS + ns)
+
+
+def test_a_60_s_run_lasts_exactly_60_s() -> None:
+    assert 60_000_000_000 * 1e-9 != 60.0  # the last record's t is an ulp off
+    r = report_of(to_bytes(write_minute))
+    assert r["run"]["duration_s"] == 60.0
+    assert '"duration_s": 60.0,' in report_json(r)
+
+
+def _timed_sim(odom_age_ms: float) -> bytes:
+    """The triangle simulated: its diagnostics carry the virtual clock's timing fields."""
+
+    def write(rec: Recorder) -> None:
+        write_triangle(rec, ticks=0)
+        for k in range(10):
+            for r in range(3):
+                timing = {"tick_late_ms": 0.0, "missed_ticks": 0, "odom_age_ms": odom_age_ms}
+                msg = diag_msg(r, k, 0.1 * k, **timing)
+                rec.write(channels.diag_topic(r), msg, T0_NS + k * 10**8)
+
+    return to_bytes(write)
+
+
+def _timing_line(r: Report) -> str:
+    return next(line for line in format_summary(r).splitlines() if line.startswith("  timing"))
+
+
+def test_the_timing_of_a_simulator_log_is_its_virtual_clock() -> None:
+    exact = report_of(_timed_sim(0.0))
+    zero = {"mean": 0.0, "p50": 0.0, "p99": 0.0, "max": 0.0}
+    # the JSON keeps the recorded figures
+    assert exact["timing"] == {"tick_late_ms": zero, "missed_ticks": 0, "odom_age_ms": zero}
+    virtual = "  timing     virtual clock (exact ticks: none late, none missed)"
+    assert _timing_line(exact) == virtual + "; odometry exact"
+    modelled = report_of(_timed_sim(20.0))  # world.odom_latency_s / odom_rate_hz
+    assert _timing_line(modelled) == (
+        virtual + "; odometry age p50 20.00 ms, p99 20.00 ms (as the scenario models it)"
+    )
+    # a log without the timing fields: the clock is still virtual, the odometry untold
+    assert _timing_line(report_of(to_bytes(write_triangle))) == virtual
+    fleet = report_of(to_bytes(write_run_log))
+    assert _timing_line(fleet) == (
+        "  timing     tick lateness p50 0.55 ms, p99 1.00 ms; missed ticks 6; "
+        "odometry age p50 1.50 ms, p99 2.50 ms"
+    )
+
+
+def _stale(mode: str, stale_ticks: int) -> Report:
+    """The triangle, 64 ticks per robot; robot 0 drops neighbour 1 on its first ticks."""
+
+    def write(rec: Recorder) -> None:
+        write_triangle(rec, ticks=0, mode=mode)
+        for k in range(64):
+            for r in range(3):
+                stale = [1] if r == 0 and k < stale_ticks else []
+                msg = diag_msg(r, k, 0.01 * k, stale_neighbours=stale)
+                rec.write(channels.diag_topic(r), msg, T0_NS + k * 10**7)
+
+    return report_of(to_bytes(write))
+
+
+def _health_line(r: Report) -> str | None:
+    return next((x for x in format_summary(r).splitlines() if x.startswith("  health")), None)
+
+
+@pytest.mark.parametrize("mode", ["sim", "run"])
+def test_stale_neighbour_data_is_shown_above_1_percent_of_ticks_in_every_mode(mode: str) -> None:
+    assert HEALTH_SHOWN_ABOVE == 0.01
+    over = _stale(mode, 3)  # 3 of 192 ticks: 1.5625 %
+    assert over["run"]["mode"] == mode
+    assert over["filter"]["stale_tick_fraction"] == 3 / 192
+    assert _health_line(over) == "  health     stale neighbour data at 1.6 % of ticks"
+    under = _stale(mode, 1)  # 0.52 %
+    assert under["filter"]["stale_tick_fraction"] == 1 / 192
+    assert _health_line(under) is None
+
+
+def write_unfaithful_run(rec: Recorder) -> None:
+    """The run log above, judged unfaithful in two 2 s windows while it ran, to its end."""
+    write_run_log(rec)
+    for t in (2.0, 4.0):
+        what = {"t": t, "kind": "unfaithful", "robot": None, "detail": "missed 3.20 % of ticks"}
+        rec.write(channels.EVENTS, what, T0_NS + int(t * 1e9))
+    stop = {"t": 5.0, "kind": "stop", "robot": None, "detail": "end of run"}
+    rec.write(channels.EVENTS, stop, T0_NS + 5 * 10**9)
+
+
+def test_compare_shows_the_outcome_and_the_fidelity_of_a_sim_and_a_fleet_log() -> None:
+    sim = report_of(to_bytes(write_triangle))
+    fleet = report_of(to_bytes(write_unfaithful_run))
+    quiet = report_of(to_bytes(lambda rec: write_triangle(rec, mode="run")))  # no timing fields
+    rows = dict(compare_rows([sim, fleet, quiet]))
+    truncated = "truncated: no stop event: the recorder ended before the run did"
+    assert rows["outcome (complete, or why not)"] == [truncated, "complete", truncated]
+    assert rows["fleet faithful (the configured one)"] == [SIMULATOR, "no", "yes"]
+    assert rows["unfaithful 2 s windows"] == [SIMULATOR, "2", "0"]
+    # the report's own figures: 3 releases 0.5 ms late; the triangle's links have no delay
+    # and no jitter, so each delivery's whole delay, 10 (j + 1) + k ms, is excess
+    fid = fleet["fidelity"]
+    assert fid["relay_error_p99_ms"] == pytest.approx(0.5)
+    excess = [10.0 * (j + 1) + k for k in range(10) for r in range(3) for j in range(3) if j != r]
+    assert fid["delivery_excess_p99_ms"] == pytest.approx(np.percentile(excess, 99))
+    assert rows["relay release error p99 [ms]"] == [SIMULATOR, "0.50", "-"]
+    p99 = f"{np.percentile(excess, 99):.2f}"
+    assert rows["delivered - configured delay p99 [ms]"] == [SIMULATOR, p99, "-"]
+    # missed 6 of 36 slots, and the two windows: unfaithful (the summary's WARNING too)
+    assert fid["faithful"] is False and fid["unfaithful_windows"] == 2
+    assert "2 window(s) judged unfaithful" in format_summary(fleet)
+    assert quiet["fidelity"]["faithful"] is True
+
+
+@pytest.mark.parametrize(
+    ("outcome", "detail", "cell"),
+    [
+        ("complete", None, "complete"),
+        ("diverged", "diverged: robot 2 is far", "diverged: robot 2 is far"),
+        (
+            "aborted",
+            "aborted:\n  agent/4 exited with code -9",
+            "aborted: agent/4 exited with code -9",
+        ),
+        (
+            "failed children",
+            "end of run; agent/3 exited",
+            "failed children: end of run; agent/3 exited",
+        ),
+    ],
+)
+def test_the_outcome_cell_says_why_a_run_did_not_complete(
+    outcome: str, detail: str | None, cell: str
+) -> None:
+    r = report_of(to_bytes(write_triangle))
+    r["run"].update(outcome=outcome, outcome_detail=detail)
+    assert dict(compare_rows([r]))["outcome (complete, or why not)"] == [cell]
