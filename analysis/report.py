@@ -837,9 +837,11 @@ def format_summary(report: Report) -> str:
     fid = report.get("fidelity")
     if isinstance(fid, dict) and not fid["faithful"]:
         why = "; ".join(fid["breaches"]) or "within the thresholds over the whole run"
+        cfg = [r["configured_mean_ms"] for r in report["links"] if r["configured_mean_ms"]]
+        scale = f" (for scale: the links' mean delay is {np.mean(cfg):.1f} ms)" if cfg else ""
         lines.append(
             f"  WARNING    the fleet was not the configured one: {why}; "
-            f"{fid['unfaithful_windows']} window(s) judged unfaithful while it ran"
+            f"{fid['unfaithful_windows']} window(s) judged unfaithful while it ran{scale}"
         )
     held = pas["bound_held"]
     bound = "n/a" if held is None else ("held" if held else "VIOLATED")
