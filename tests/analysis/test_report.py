@@ -654,7 +654,7 @@ def test_compare_shows_the_outcome_and_the_fidelity_of_a_sim_and_a_fleet_log() -
     # missed 6 of 36 slots, and the two windows: unfaithful (the summary's WARNING too)
     assert fid["faithful"] is False and fid["unfaithful_windows"] == 2
     assert "2 window(s) judged unfaithful" in format_summary(fleet)
-    assert "for scale" not in format_summary(fleet)  # the triangle's links have no delay
+    assert "(for scale: the links' mean delay is 20.0 ms)" in format_summary(fleet)
     delayed = {**fleet, "links": [{**r, "configured_mean_ms": 100.0} for r in fleet["links"]]}
     assert fleet["links"] and "(for scale: the links' mean delay is 100.0 ms)" in format_summary(
         delayed
