@@ -27,7 +27,13 @@ def sweep_cmd(
         ),
     ] = None,
     seeds: Annotated[
-        int, typer.Option("--seeds", min=1, help="Seeds per grid point (run.seed = 0..N-1).")
+        int,
+        typer.Option(
+            "--seeds",
+            min=1,
+            help="Seeds per grid point: run.seed = S..S+N-1, S the scenario's run.seed "
+            "(0 in the bundled scenarios; --set run.seed=5 --seeds 5: seeds 5..9).",
+        ),
     ] = 1,
     workers: Annotated[
         int | None,

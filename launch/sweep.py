@@ -1,9 +1,10 @@
 """``delayfleet sweep``: every grid point x seed in the simulator, in parallel, resumable.
 
 A sweep is a base scenario, grid axes (``KEY=V1,V2,...``, each value read as TOML like
-``--set``) and a number of seeds (``run.seed`` = 0 .. N - 1). Every combination is
-resolved and validated before anything runs (a bad value is reported with its key, exit
-code 2), and is identified by the digest of its resolved scenario.
+``--set``) and a number of seeds N (``run.seed`` = S .. S + N - 1, S the base scenario's
+own ``run.seed``: 0 in the bundled ones). Every combination is resolved and validated
+before anything runs (a bad value is reported with its key and the option that gave it,
+exit code 2), and is identified by the digest of its resolved scenario.
 
 Runs go to local worker processes (:class:`concurrent.futures.ProcessPoolExecutor`,
 fresh interpreters: ``spawn``, one per core by default) or to an existing Dask
@@ -41,6 +42,7 @@ import numpy as np
 
 from delayfleet.errors import DelayfleetError
 from delayfleet.scenario import Scenario, load_scenario, parse_scenario, read_toml
+from delayfleet.scenario.reader import override_keys
 
 __all__ = [
     "METRIC_COLUMNS",
@@ -100,6 +102,11 @@ class Axis:
 
     key: str
     values: tuple[str, ...]
+
+    @property
+    def spec(self) -> str:
+        """The axis as ``--grid`` takes it: ``KEY=V1,V2,...``."""
+        return f"{self.key}={','.join(self.values)}"
 
 
 @dataclass(frozen=True)
@@ -179,8 +186,8 @@ def parse_grid(specs: Sequence[str]) -> tuple[Axis, ...]:
         key, sep, rest = spec.partition("=")
         key = key.strip()
         values = split_values(rest) if sep else []
-        if not key or not values or any(not v for v in values):
-            raise SweepError(f"--grid needs KEY=V1,V2,... with no empty value, got {spec!r}")
+        if not override_keys([spec]) or not values or any(not v for v in values):
+            raise SweepError(f"--grid needs dotted.KEY=V1,V2,... with no empty value, got {spec!r}")
         if key == "run.seed":
             raise SweepError("run.seed is not a grid axis: use --seeds N")
         if any(a.key == key for a in axes):
@@ -200,27 +207,34 @@ def plan_sweep(
 ) -> SweepPlan:
     """Resolve and validate every run of a sweep (every problem raised before any runs).
 
-    ``overrides`` (``--set``) apply to every run, before the grid values.
+    ``overrides`` (``--set``) apply to every run, before the grid values. The seeds of
+    every point are S .. S + seeds - 1, S the ``run.seed`` of the scenario with the
+    overrides (0 unless ``--set run.seed=S`` or the file says otherwise). A problem is
+    named by the option that caused it: ``--set``, ``--grid KEY=V1,V2`` or ``--seeds``.
     """
     if seeds < 1:
         raise SweepError(f"--seeds must be >= 1, got {seeds}")
     axes = parse_grid(grid)
+    first = load_scenario(scenario, overrides).run.seed
+    labels = {f"{a.key}={v}": f"--grid {a.spec}" for a in axes for v in a.values}
+    labels.update(
+        {f"run.seed={s}": f"--seeds {seeds} (run.seed {s})" for s in range(first, first + seeds)}
+    )
     tasks: list[RunTask] = []
-    seen: dict[str, tuple[int, int]] = {}
-    points = list(itertools.product(*(a.values for a in axes)))
-    for p, values in enumerate(points):
-        point_sets = [f"{a.key}={v}" for a, v in zip(axes, values, strict=True)]
-        for seed in range(seeds):
-            sc = load_scenario(scenario, [*overrides, *point_sets, f"run.seed={seed}"])
+    seen: dict[str, int] = {}
+    for p, values in enumerate(itertools.product(*(a.values for a in axes))):
+        grid_values = {a.key: v for a, v in zip(axes, values, strict=True)}
+        for seed in range(first, first + seeds):
+            sets = [*overrides, *(f"{k}={v}" for k, v in grid_values.items()), f"run.seed={seed}"]
+            sc = load_scenario(scenario, sets, labels=labels)
             digest = sc.digest()
-            if digest in seen:
+            if seen.setdefault(digest, p) != p:
                 raise SweepError(
-                    f"grid points {seen[digest][0]} and {p} resolve to the same scenario "
-                    f"({', '.join(point_sets)}): an axis value has no effect"
+                    f"grid points {seen[digest]} and {p} resolve to the same scenario "
+                    f"({', '.join(f'{k}={v}' for k, v in grid_values.items())}): an axis "
+                    "value has no effect"
                 )
-            seen[digest] = (p, seed)
             log = None if logs_dir is None else str(logs_dir / f"{digest}.mcap")
-            grid_values = {a.key: v for a, v in zip(axes, values, strict=True)}
             tasks.append(RunTask(digest, p, seed, grid_values, sc.to_toml(), log))
     return SweepPlan(scenario or "hexagon", axes, seeds, tuple(tasks))
 

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import io
 import json
 import math
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +27,7 @@ from delayfleet.launch.sweep import (
     CSV_FILE,
     PARQUET_FILE,
     RUNS_FILE,
+    RunTask,
     SweepError,
     parse_grid,
     plan_sweep,
@@ -34,9 +37,15 @@ from delayfleet.launch.sweep import (
     run_sweep,
     split_values,
 )
+from delayfleet.scenario import bundled_scenarios, load_scenario
 from tests.conftest import triangle_data
 
 runner = CliRunner()
+
+
+def in_process(tasks: Sequence[RunTask]) -> Iterator[dict[str, Any]]:
+    """An executor that runs every task here, one after the other (no worker to start)."""
+    return (run_one(t) for t in tasks)
 
 
 @pytest.fixture
@@ -70,6 +79,7 @@ def test_grid_values_split_at_top_level_commas_only(text: str, values: list[str]
     ("spec", "message"),
     [
         (["netem.scale"], "KEY=V1,V2"),
+        (["control passivity=qp2"], "dotted.KEY"),
         (["netem.scale=1,,2"], "no empty value"),
         (["run.seed=1,2"], "--seeds"),
         (["netem.scale=1,1"], "repeats"),
@@ -91,6 +101,53 @@ def test_every_point_and_seed_is_validated_before_anything_runs(tri: str) -> Non
         plan_sweep(tri, ["control.rate_hz=50,abc"], 1)
     with pytest.raises(SweepError, match="no effect"):
         plan_sweep(tri, ["netem.scale=1,1.0"], 1)
+
+
+def test_a_bad_grid_value_is_named_by_the_grid_option_that_gave_it(
+    tri: str, tmp_path: Path
+) -> None:
+    with pytest.raises(ScenarioError) as bad:
+        plan_sweep(tri, ["netem.scale=0.5", "control.pasivity=qp2,dtcbf"], 1)
+    assert str(bad.value).startswith("invalid scenario --grid control.pasivity=qp2,dtcbf:\n")
+    assert [i.message for i in bad.value.issues] == [
+        "unknown key 'pasivity'; did you mean 'passivity'? [--grid control.pasivity=qp2,dtcbf]"
+    ]
+    with pytest.raises(ScenarioError) as bad:
+        plan_sweep(tri, ["netem.scale=1,abc"], 1)
+    assert [i.message for i in bad.value.issues] == [
+        "must be a number, got a string [--grid netem.scale=1,abc]"
+    ]
+    with pytest.raises(ScenarioError, match=r"^invalid scenario --grid control\.passivity\.x=1:"):
+        plan_sweep(tri, ["control.passivity.x=1"], 1)  # not a table
+    # a bad --set is still --set's
+    with pytest.raises(ScenarioError, match=r"(?s)^invalid scenario --set:.*\[--set control"):
+        plan_sweep(tri, ["netem.scale=1"], 1, ["control.rate_hz=abc"])
+    res = runner.invoke(
+        app, ["sweep", tri, "--grid", "control.pasivity=qp2,dtcbf", "--out", str(tmp_path / "s")]
+    )
+    assert res.exit_code == 2
+    assert "[--grid control.pasivity=qp2,dtcbf]" in res.output and "--set" not in res.output
+    assert not (tmp_path / "s").exists()
+
+
+def test_the_seeds_start_at_the_scenarios_own_run_seed(tri: str, tmp_path: Path) -> None:
+    assert {load_scenario(name).run.seed for name in bundled_scenarios()} == {0}
+    assert [t.seed for t in plan_sweep(tri, [], 2).tasks] == [0, 1]
+    later = plan_sweep(tri, ["netem.scale=1"], 2, ["run.seed=3"])
+    assert [t.seed for t in later.tasks] == [3, 4]
+    # the same runs as seeds 3 and 4 of a five-seed sweep: a run is its resolved scenario
+    five = plan_sweep(tri, ["netem.scale=1"], 5)
+    assert [t.run_id for t in later.tasks] == [t.run_id for t in five.tasks[3:]]
+    out = tmp_path / "s"
+    stream = io.StringIO()
+    assert run_sweep(later, out, stream=stream, executor=in_process)["ran"] == 2
+    again = run_sweep(later, out, stream=stream, executor=in_process)
+    assert again == {"total": 2, "skipped": 2, "ran": 0, "failed": 0}
+    rows = read_results(out)[1]
+    assert [r["seed"] for r in rows] == [3, 4]
+    assert [json.loads(r["scenario"])["run"]["seed"] for r in rows] == [3, 4]
+    with pytest.raises(ScenarioError, match=r"\[--seeds 2 \(run\.seed 9223372036854775808\)\]"):
+        plan_sweep(tri, [], 2, [f"run.seed={2**63 - 1}"])  # the last seed is out of range
 
 
 # ----------------------------------------------------------------------------- Wilson

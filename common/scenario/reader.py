@@ -24,6 +24,7 @@ __all__ = [
     "Table",
     "apply_overrides",
     "override_keys",
+    "override_source",
     "read_toml",
     "typename",
     "unknown_key_message",
@@ -200,20 +201,33 @@ def override_keys(overrides: Sequence[str]) -> list[tuple[str, str]]:
     return out
 
 
-def apply_overrides(data: dict[str, Any], overrides: Sequence[str]) -> dict[str, Any]:
+def override_source(labels: Sequence[str]) -> str:
+    """The source of an error that overrides caused, from the labels of the overrides it
+    names: ``--set`` for ``--set`` ones, else each label (``--grid netem.scale=1,abc``)."""
+    names = dict.fromkeys("--set" if b.startswith("--set ") else b for b in labels)
+    return " and ".join(names) or "--set"
+
+
+def apply_overrides(
+    data: dict[str, Any], overrides: Sequence[str], labels: Mapping[str, str] | None = None
+) -> dict[str, Any]:
     """Apply ``dotted.key=value`` overrides to a raw scenario dict (a deep copy is returned).
 
     The value is read as a TOML value (``3``, ``2.5``, ``true``, ``[0, 1]``,
     ``{ uniform = [0, 100] }``, ``"text"``); anything that is not valid TOML is taken as a
     bare string (``control.passivity=dtcbf``). Types are then checked by the schema.
+    ``labels``: how a message names an override, by its text (default ``--set <text>``).
     """
     out: dict[str, Any] = _deepcopy(data)
     issues: list[Issue] = []
+    blamed: list[str] = []
     for text in overrides:
+        label = (labels or {}).get(text, f"--set {text}")
         key, sep, value = text.partition("=")
         key = key.strip()
         if not sep or not key or not _DOTTED.fullmatch(key):
             issues.append(Issue(key or text, f"--set needs dotted.key=value, got {text!r}"))
+            blamed.append(f"--set {text}")
             continue
         parsed: Any
         try:
@@ -231,15 +245,16 @@ def apply_overrides(data: dict[str, Any], overrides: Sequence[str]) -> dict[str,
                 issues.append(
                     Issue(
                         ".".join(parts[: k + 1]),
-                        f"is not a table; cannot set a key inside it (--set {text})",
+                        f"is not a table; cannot set a key inside it ({label})",
                     )
                 )
+                blamed.append(label)
                 break
             node = nxt
         else:
             node[parts[-1]] = parsed
     if issues:
-        raise ScenarioError(issues, "--set")
+        raise ScenarioError(issues, override_source(blamed))
     return out
 
 

@@ -52,6 +52,7 @@ from delayfleet.scenario.reader import (
     Table,
     apply_overrides,
     override_keys,
+    override_source,
     read_toml,
     typename,
     unknown_key_message,
@@ -652,7 +653,12 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
     )
 
 
-def load_scenario(path: str | Path | None = None, overrides: Sequence[str] = ()) -> Scenario:
+def load_scenario(
+    path: str | Path | None = None,
+    overrides: Sequence[str] = (),
+    *,
+    labels: Mapping[str, str] | None = None,
+) -> Scenario:
     """Read, override, validate and resolve a scenario file.
 
     Parameters
@@ -664,22 +670,29 @@ def load_scenario(path: str | Path | None = None, overrides: Sequence[str] = ())
         ``dotted.key=value`` strings, applied before validation. An issue with a key an
         override set names that override (``--set control.rate_hz=abc``); if every issue
         does, the error's source is ``--set`` rather than the file.
+    labels:
+        How to name an override in those messages, by its text, when it did not come
+        from ``--set``: ``{"netem.scale=abc": "--grid netem.scale=1,abc"}`` (the error's
+        source is then that label). Default for every override: ``--set <text>``.
     """
+    named = {t: (labels or {}).get(t, f"--set {t}") for t in overrides}
     text, source = _scenario_text(path)
     data = read_toml(text, source)
-    data = apply_overrides(data, overrides)
+    data = apply_overrides(data, overrides, named)
     try:
         return parse_scenario(data, source)
     except ScenarioError as exc:
-        raise _blame_overrides(exc, overrides) from None
+        raise _blame_overrides(exc, overrides, named) from None
 
 
-def _blame_overrides(exc: ScenarioError, overrides: Sequence[str]) -> ScenarioError:
+def _blame_overrides(
+    exc: ScenarioError, overrides: Sequence[str], named: Mapping[str, str]
+) -> ScenarioError:
     keys = override_keys(overrides)
     if not keys:
         return exc
     issues = []
-    blamed = 0
+    blamed: list[str] = []
     for issue in exc.issues:
         # the last override of a key wins, so it is the one to name
         text = next(
@@ -693,9 +706,11 @@ def _blame_overrides(exc: ScenarioError, overrides: Sequence[str]) -> ScenarioEr
         if text is None:
             issues.append(issue)
             continue
-        blamed += 1
-        issues.append(Issue(issue.path, f"{issue.message} [--set {text}]", issue.line))
-    return ScenarioError(issues, "--set" if blamed == len(issues) else exc.source)
+        blamed.append(named[text])
+        issues.append(Issue(issue.path, f"{issue.message} [{named[text]}]", issue.line))
+    return ScenarioError(
+        issues, override_source(blamed) if len(blamed) == len(issues) else exc.source
+    )
 
 
 def _scenario_text(path: str | Path | None) -> tuple[str, str]:
