@@ -7,8 +7,10 @@ averaged in.
 
 Per grid point: the probability of convergence and of divergence with Wilson 95 %
 score intervals, the median time to converge (over the runs that converged), the energy
-excess (median and max over runs; <= 0: the bound held) and the share of runs that kept
-the bound. The delay margin of a filter is the largest ``netem.scale`` of the grid up to
+excess (median and max over runs; <= 0: the bound held), the share of runs that kept
+the bound, the median of the runs' minimum distance between two robots [m] and, when
+the runs counted collisions (``robot.radius_m``), the probability of a collision (a run
+with at least one contact episode) with its Wilson interval. The delay margin of a filter is the largest ``netem.scale`` of the grid up to
 which the convergence probability stays >= :data:`MARGIN_LEVEL` at every scale.
 """
 
@@ -62,7 +64,11 @@ def wilson_interval(k: int, n: int, z: float = Z95) -> tuple[float, float]:
 
 @dataclass(frozen=True)
 class PointSummary:
-    """One grid point over its seeds (probabilities of the runs that completed, ``runs``)."""
+    """One grid point over its seeds (probabilities of the runs that completed, ``runs``).
+
+    The collision fields are over the ``collision_runs`` of them that counted collisions
+    (``robot.radius_m`` set): ``collided`` (None when none did) runs had a contact.
+    """
 
     values: dict[str, str]
     runs: int
@@ -78,6 +84,11 @@ class PointSummary:
     energy_excess_max: float | None
     kept_bound: int
     share_kept_bound: float | None
+    median_min_distance_m: float | None
+    collision_runs: int
+    collided: int | None
+    p_collision: float | None
+    p_collision_ci: tuple[float, float]
 
 
 def summarize(axes: Sequence[str], rows: Sequence[Mapping[str, Any]]) -> list[PointSummary]:
@@ -111,9 +122,25 @@ def summarize(axes: Sequence[str], rows: Sequence[Mapping[str, Any]]) -> list[Po
                 energy_excess_max=max(excess) if excess else None,
                 kept_bound=kept,
                 share_kept_bound=kept / n if n else None,
+                **_proximity(ok),
             )
         )
     return out
+
+
+def _proximity(ok: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """The median min distance [m] of completed runs, and how many of those that counted
+    collisions had one (a table written before these columns has neither: None)."""
+    dist = [r["min_distance_m"] for r in ok if r.get("min_distance_m") is not None]
+    counted = [r["collisions"] for r in ok if r.get("collisions") is not None]
+    hit = sum(1 for c in counted if c > 0)
+    return {
+        "median_min_distance_m": statistics.median(dist) if dist else None,
+        "collision_runs": len(counted),
+        "collided": hit if counted else None,
+        "p_collision": hit / len(counted) if counted else None,
+        "p_collision_ci": wilson_interval(hit, len(counted)),
+    }
 
 
 def _number(text: str) -> float | None:
@@ -201,7 +228,9 @@ def _p(p: float | None, ci: tuple[float, float]) -> str:
 
 
 def format_sweep_report(axes: Sequence[str], points: Sequence[PointSummary]) -> str:
-    """A Markdown table (one row per grid point) and the delay margins."""
+    """A Markdown table (one row per grid point) and the delay margins. The P(collision)
+    column is there when some run counted collisions (``robot.radius_m``)."""
+    collisions = any(p.collided is not None for p in points)
     head = [
         *axes,
         "runs",
@@ -211,6 +240,8 @@ def format_sweep_report(axes: Sequence[str], points: Sequence[PointSummary]) -> 
         "median time to converge [s]",
         "energy excess median / max [J/kg]",
         "kept the bound",
+        "median min distance [m]",
+        *(["P(collision) [95 % CI]"] if collisions else []),
     ]
     lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
     for p in points:
@@ -223,6 +254,8 @@ def format_sweep_report(axes: Sequence[str], points: Sequence[PointSummary]) -> 
             _g(p.median_time_to_converge_s, ".2f"),
             f"{_g(p.energy_excess_median)} / {_g(p.energy_excess_max)}",
             "-" if p.share_kept_bound is None else f"{p.kept_bound}/{p.runs}",
+            _g(p.median_min_distance_m),
+            *([_p(p.p_collision, p.p_collision_ci)] if collisions else []),
         ]
         lines.append("| " + " | ".join(cells) + " |")
     margins = delay_margins(axes, points)

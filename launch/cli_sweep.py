@@ -119,7 +119,8 @@ def sweep_report_cmd(
     ] = False,
 ) -> None:
     """The report of a sweep: per grid point P(converge) and P(diverge) with Wilson 95 %
-    intervals, median time to converge, energy excess, the share that kept the bound; the
-    delay margin of each filter; delay_margin.png and (two-axis grids) heatmap.png."""
+    intervals, median time to converge, energy excess, the share that kept the bound, the
+    median min distance and (with robot.radius_m) P(collision); the delay margin of each
+    filter; delay_margin.png and (two-axis grids) heatmap.png."""
     with errors_to_exit():
         _report(folder, None if no_plots else (plots or folder), json_=json_)

@@ -78,6 +78,14 @@ METRIC_COLUMNS: dict[str, type] = {
     "robots_violating": int,
     "first_violation_s": float,
     "mean_link_delay_ms": float,
+    # proximity, as ``delayfleet analyze`` reports it (lists are JSON text in the CSV)
+    "min_distance_m": float,
+    "min_distance_t_s": float,
+    "min_distance_pair": list,
+    "radius_m": float,
+    "collisions": int,
+    "collision_pairs": list,
+    "first_collision_s": float,
     "ticks": int,
     "wall_s": float,
 }
@@ -268,7 +276,11 @@ def run_metrics(
     link_stats: Sequence[Mapping[str, Any]],
 ) -> dict[str, Any]:
     """The analysis fields of one run from its ground truth (the same functions as
-    ``delayfleet analyze``: :mod:`delayfleet.analysis.metrics`)."""
+    ``delayfleet analyze``: :mod:`delayfleet.analysis.metrics`): its formation, passivity
+    and proximity fields (min distance [m], its pair and time [s]; with ``robot.radius_m``
+    the collisions), and the links' mean delay [ms]."""
+    from dataclasses import asdict
+
     from delayfleet.analysis import metrics as M
     from delayfleet.analysis.report import edges_of
     from delayfleet.dynamics import energy
@@ -298,6 +310,7 @@ def run_metrics(
         "robots_violating": en.robots_violating,
         "first_violation_s": en.first_violation_s,
         "mean_link_delay_ms": sum(m * w for m, w in delays) / weight if weight else None,
+        **asdict(M.proximity_metrics(t, z, sc.robot.radius_m)),
     }
 
 
@@ -464,7 +477,7 @@ def write_table(out: Path, plan: SweepPlan, rows: Mapping[str, Mapping[str, Any]
         w = csv.writer(f)
         w.writerow(cols)
         for r in ordered:
-            w.writerow(["" if r.get(c) is None else r.get(c) for c in cols])
+            w.writerow([_text(r.get(c)) for c in cols])
     written = [path]
     try:
         import pyarrow as pa
@@ -477,9 +490,18 @@ def write_table(out: Path, plan: SweepPlan, rows: Mapping[str, Mapping[str, Any]
     return written
 
 
+def _text(v: Any) -> Any:
+    """A CSV cell: None empty, a list as JSON (``[0, 2]``), anything else as is."""
+    if v is None:
+        return ""
+    return json.dumps(v) if isinstance(v, list) else v
+
+
 def _cell(text: str, tp: type) -> Any:
     if text == "":
         return "" if tp is str else None
+    if tp is list:
+        return json.loads(text)
     if tp is bool:
         return text == "True"
     if tp is int:

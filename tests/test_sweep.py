@@ -42,6 +42,17 @@ from tests.conftest import triangle_data
 
 runner = CliRunner()
 
+PROXIMITY = (
+    "min_distance_m",
+    "min_distance_t_s",
+    "min_distance_pair",
+    "radius_m",
+    "collisions",
+    "collision_pairs",
+    "first_collision_s",
+)
+"""The proximity fields of a row: those of the analysis JSON's ``proximity``."""
+
 
 def in_process(tasks: Sequence[RunTask]) -> Iterator[dict[str, Any]]:
     """An executor that runs every task here, one after the other (no worker to start)."""
@@ -187,6 +198,8 @@ def _row(passivity: str, scale: str, converged: bool, **extra: Any) -> dict[str,
         "bound_held": extra.pop("bound_held", True),
         "time_to_converge_s": extra.pop("ttc", 10.0 if converged else None),
         "energy_excess_max": extra.pop("excess", -1e-7),
+        "min_distance_m": extra.pop("dist", None),
+        "collisions": extra.pop("collisions", None),
     }
 
 
@@ -206,6 +219,29 @@ def test_summary_counts_intervals_medians_and_failures() -> None:
     assert p.median_time_to_converge_s == 12.0
     assert p.energy_excess_median == pytest.approx(0.2) and p.energy_excess_max == 5.0
     assert p.share_kept_bound == 0.25
+
+
+def test_summary_of_proximity_median_distance_and_collision_probability() -> None:
+    axes = ["control.passivity", "netem.scale"]
+    rows = [
+        _row("qp2", "1", True, dist=0.5, collisions=0),
+        _row("qp2", "1", True, dist=0.2, collisions=2),
+        _row("qp2", "1", True, dist=0.9, collisions=0),
+        _row("qp2", "1", False, status="failed", dist=0.01, collisions=1),
+        _row("qp2", "2", True, dist=0.4),  # no robot.radius_m: collisions not counted
+        {k: v for k, v in _row("qp2", "3", True).items() if k not in PROXIMITY},  # older table
+    ]
+    one, two, three = summarize(axes, rows)
+    assert one.median_min_distance_m == 0.5  # the failed run is not in it
+    assert (one.collision_runs, one.collided) == (3, 1)
+    assert one.p_collision == pytest.approx(1 / 3)
+    assert one.p_collision_ci == wilson_interval(1, 3)
+    assert two.median_min_distance_m == 0.4 and two.collided is None and two.p_collision is None
+    assert three.median_min_distance_m is None and three.collision_runs == 0
+    text = format_sweep_report(axes, [one, two, three])
+    assert "median min distance [m] | P(collision) [95 % CI] |" in text
+    assert "| 0.5 | 0.33 [0.06, 0.79] |" in text and "| 0.4 | - |" in text
+    assert "P(collision)" not in format_sweep_report(axes, [two, three])
 
 
 def _points(curves: dict[str, list[float]], scales: list[str]) -> list[PointSummary]:
@@ -239,7 +275,10 @@ def test_delay_margin_is_the_largest_scale_up_to_which_convergence_stays_high() 
 def test_a_run_without_a_recorder_gives_the_analysis_of_its_full_log(
     tri: str, tmp_path: Path
 ) -> None:
-    plan = plan_sweep(tri, ["control.passivity=qp2"], 1, logs_dir=tmp_path / "logs")
+    # a radius the robots come closer than twice: contacts, counted by both
+    plan = plan_sweep(
+        tri, ["control.passivity=qp2"], 1, ["robot.radius_m=0.8"], logs_dir=tmp_path / "logs"
+    )
     row = run_one(plan.tasks[0])
     bare = run_one(type(plan.tasks[0])(**{**plan.tasks[0].__dict__, "log_path": None}))
     assert row["status"] == "ok", row["error"]
@@ -254,6 +293,16 @@ def test_a_run_without_a_recorder_gives_the_analysis_of_its_full_log(
         assert row[key] == report["formation"][key] == bare[key], key
     for key in ("energy_excess_max", "bound_held", "robots_violating", "first_violation_s"):
         assert row[key] == report["passivity"][key] == bare[key], key
+    for key in PROXIMITY:
+        assert row[key] == report["proximity"][key] == bare[key], key
+    assert row["collisions"] > 0 and row["min_distance_m"] < 1.6 and row["radius_m"] == 0.8
+    # the table keeps them: the pairs as lists, the counts as ints
+    run_sweep(plan, tmp_path / "s", stream=io.StringIO(), executor=lambda ts: iter([row]))
+    (back,) = read_results(tmp_path / "s")[1]
+    assert {k: back[k] for k in PROXIMITY} == {k: row[k] for k in PROXIMITY}
+    pq = pytest.importorskip("pyarrow.parquet")
+    (table,) = pq.read_table(tmp_path / "s" / PARQUET_FILE).to_pylist()
+    assert {k: table[k] for k in PROXIMITY} == {k: row[k] for k in PROXIMITY}
     links = [r for r in report["links"] if r["delivered"]]
     weighted = sum(r["measured_mean_ms"] * r["delivered"] for r in links)
     mean = weighted / sum(r["delivered"] for r in links)
