@@ -360,7 +360,8 @@ def certs(
             help="Another name or IP address of the launcher's host for the router certificate (repeatable; localhost and 127.0.0.1 are always in it).",
         ),
     ] = None,
-    days: Annotated[int, typer.Option("--days", min=1, help="Validity [days].")] = 365,
+    # help is rich markup: "\\[" is a literal bracket ("[days]" alone would be a style tag)
+    days: Annotated[int, typer.Option("--days", min=1, help="Validity \\[days].")] = 365,
 ) -> None:
     """TLS files for `run --tls` / `agent --tls`: a CA, a router and a client certificate."""
     from delayfleet.security import make_certs

@@ -43,8 +43,9 @@ def sweep_cmd(
         str | None,
         typer.Option(
             "--scheduler",
+            # rich markup: "\\[" is a literal bracket ("[sweep]" alone would be a style tag)
             help="Address of an existing Dask distributed scheduler (tcp://host:8786) to run "
-            "on instead of local processes (pip install 'delayfleet[sweep]').",
+            "on instead of local processes (pip install 'delayfleet\\[sweep]').",
         ),
     ] = None,
     out_dir: Annotated[
@@ -68,9 +69,17 @@ def sweep_cmd(
         plan = plan_sweep(
             scenario, grid or [], seeds, set_ or [], out_dir / "logs" if keep_logs else None
         )
-        where = f"Dask scheduler {scheduler}" if scheduler else f"{workers or 'all'} local workers"
+        where = (
+            f"Dask scheduler {scheduler}"
+            if scheduler
+            else _count(workers, "local worker")
+            if workers
+            else "all local workers"
+        )
+        points = len(plan.tasks) // seeds
         err.print(
-            f"sweep: {len(plan.tasks)} runs ({len(plan.tasks) // seeds} points x {seeds} seeds) on {where}"
+            f"sweep: {_count(len(plan.tasks), 'run')} ({_count(points, 'point')} x "
+            f"{_count(seeds, 'seed')}) on {where}"
         )
         try:
             counts = run_sweep(plan, out_dir, workers=workers, scheduler=scheduler)
@@ -84,6 +93,11 @@ def sweep_cmd(
         _report(out_dir, out_dir, json_=False)
         if counts["failed"]:
             raise typer.Exit(1)
+
+
+def _count(n: int, noun: str) -> str:
+    """``1 seed``, ``2 seeds``."""
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
 
 
 def _report(folder: Path, plots: Path | None, *, json_: bool) -> None:

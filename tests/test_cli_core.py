@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import typer
 from mcap.reader import make_reader
+from rich.text import Text
 from typer.testing import CliRunner
 
 from delayfleet import api, dynamics
@@ -232,6 +233,24 @@ def test_help_shows_no_type_on_plain_flags(command: tuple[str, ...]) -> None:
     assert result.exit_code == 0, result.output
     assert "--help" in result.stdout
     assert "<bool>" not in result.stdout
+
+
+def _help_texts(cmd: Any, path: tuple[str, ...] = ()) -> Iterator[tuple[str, str]]:
+    """(where, text) of the help of a command, of each of its parameters, and so on down."""
+    yield " ".join(path) or "delayfleet", cmd.help or ""
+    for param in cmd.params:
+        yield f"{' '.join(path)} {param.name}", getattr(param, "help", None) or ""
+    for name, sub in sorted(getattr(cmd, "commands", {}).items()):
+        yield from _help_texts(sub, (*path, name))
+
+
+def test_no_help_text_loses_a_bracket_to_rich_markup() -> None:
+    """Help is rich markup: ``[sweep]`` or ``[days]`` is a style tag, and vanishes unless
+    written ``\\[sweep]``."""
+    texts = dict(_help_texts(typer.main.get_group(app)))
+    assert "delayfleet\\[sweep]" in texts["sweep scheduler"]  # the walk reaches options
+    for where, text in texts.items():
+        assert Text.from_markup(text).plain == text.replace("\\[", "["), where
 
 
 PUBLIC_MODULES = [

@@ -161,6 +161,13 @@ def test_the_seeds_start_at_the_scenarios_own_run_seed(tri: str, tmp_path: Path)
         plan_sweep(tri, [], 2, [f"run.seed={2**63 - 1}"])  # the last seed is out of range
 
 
+def test_sweep_help_names_the_extra_to_install() -> None:
+    res = runner.invoke(app, ["sweep", "--help"], env={"COLUMNS": "300"})
+    assert res.exit_code == 0, res.output
+    assert "(pip install 'delayfleet[sweep]')" in res.stdout
+    assert "run.seed = S..S+N-1" in res.stdout
+
+
 # ----------------------------------------------------------------------------- Wilson
 
 
@@ -415,6 +422,7 @@ def test_sweep_and_sweep_report_commands(tri: str, tmp_path: Path) -> None:
         ],
     )
     assert res.exit_code == 0, res.output
+    assert "sweep: 4 runs (4 points x 1 seed) on 2 local workers" in res.output
     assert "delay margin" in res.output and (out / CSV_FILE).exists()
     for name in ("delay_margin.png", "heatmap.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
