@@ -17,9 +17,11 @@ recorder; ``--keep-logs`` also writes each run's full MCAP log.
 The sweep folder holds ``sweep.json`` (the plan: every run's digest), ``runs.jsonl``
 (one line per finished run, appended as it finishes: an interrupted sweep loses at most
 the runs in flight) and the results table, ``results.csv`` (always) and
-``results.parquet`` (when pyarrow is installed), rewritten at the end. Started again
-with the same arguments and folder, a sweep skips every run already done (a failed run
-is tried again); a folder that holds another sweep is refused.
+``results.parquet`` (when pyarrow is installed), rewritten at the end. Nothing is
+written before the first run finishes: a sweep that fails to start (no Dask, an
+unreachable scheduler) leaves no folder behind. Started again with the same arguments
+and folder, a sweep skips every run already done (a failed run is tried again); a folder
+that holds another sweep is refused.
 """
 
 from __future__ import annotations
@@ -431,21 +433,46 @@ def run_dask(tasks: Sequence[RunTask], address: str) -> Iterator[dict[str, Any]]
 
 
 def _check_folder(out: Path, plan: SweepPlan) -> None:
-    out.mkdir(parents=True, exist_ok=True)
+    """Refuse a folder that holds another sweep (writes nothing: see :class:`_RunsLog`)."""
+    if out.exists() and not out.is_dir():
+        raise SweepError(f"{out} is not a folder: give --out a folder for the sweep")
     path = out / PLAN_FILE
-    mine = plan.to_json()
-    if path.exists():
-        try:
-            theirs = json.loads(path.read_text(encoding="utf-8"))
-        except (OSError, ValueError) as exc:
-            raise SweepError(f"{path}: not a sweep plan ({exc})") from None
-        if theirs.get("runs") != mine["runs"]:
-            raise SweepError(
-                f"{out} holds another sweep (other scenario, grid or seeds): "
-                "give another --out, or the same arguments to resume it"
-            )
-    else:
-        path.write_text(json.dumps(mine, indent=1) + "\n", encoding="utf-8")
+    if not path.exists():
+        return
+    try:
+        theirs = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise SweepError(f"{path}: not a sweep plan ({exc})") from None
+    if not isinstance(theirs, dict) or theirs.get("runs") != plan.to_json()["runs"]:
+        raise SweepError(
+            f"{out} holds another sweep (other scenario, grid or seeds): "
+            "give another --out, or the same arguments to resume it"
+        )
+
+
+class _RunsLog:
+    """``runs.jsonl``, opened at the first row: a sweep that fails before any run ends
+    (no Dask, an unreachable scheduler) leaves no folder, plan or table behind. The plan
+    (``sweep.json``) is written with that first row, if the folder has none yet."""
+
+    def __init__(self, out: Path, plan: SweepPlan) -> None:
+        self.out = out
+        self.plan = plan
+        self._file: TextIO | None = None
+
+    def append(self, row: Mapping[str, Any]) -> None:
+        if self._file is None:
+            self.out.mkdir(parents=True, exist_ok=True)
+            path = self.out / PLAN_FILE
+            if not path.exists():
+                path.write_text(json.dumps(self.plan.to_json(), indent=1) + "\n", "utf-8")
+            self._file = open(self.out / RUNS_FILE, "a", encoding="utf-8")  # noqa: SIM115
+        self._file.write(json.dumps(row, allow_nan=False, default=_json_default) + "\n")
+        self._file.flush()
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
 
 
 def read_rows(out: Path) -> dict[str, dict[str, Any]]:
@@ -614,18 +641,19 @@ def run_sweep(
     if skipped:
         stream.write(f"sweep: {skipped} of {len(plan.tasks)} runs already done in {out}\n")
     failed = 0
+    log = _RunsLog(out, plan)
     try:
-        with open(out / RUNS_FILE, "a", encoding="utf-8") as log:
-            for row in executor(todo):
-                log.write(json.dumps(row, allow_nan=False, default=_json_default) + "\n")
-                log.flush()
-                rows[row["run_id"]] = row
-                ok = row["status"] == "ok"
-                failed += 0 if ok else 1
-                progress.update(ok)
+        for row in executor(todo):
+            log.append(row)
+            rows[row["run_id"]] = row
+            ok = row["status"] == "ok"
+            failed += 0 if ok else 1
+            progress.update(ok)
         progress.finish()
     finally:
-        write_table(out, plan, rows)
+        log.close()
+        if rows:  # nothing ran and nothing was done before: no table
+            write_table(out, plan, rows)
     return {"total": len(plan.tasks), "skipped": skipped, "ran": progress.fresh, "failed": failed}
 
 

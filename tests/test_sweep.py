@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import json
 import math
+import sys
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -159,6 +160,39 @@ def test_the_seeds_start_at_the_scenarios_own_run_seed(tri: str, tmp_path: Path)
     assert [json.loads(r["scenario"])["run"]["seed"] for r in rows] == [3, 4]
     with pytest.raises(ScenarioError, match=r"\[--seeds 2 \(run\.seed 9223372036854775808\)\]"):
         plan_sweep(tri, [], 2, [f"run.seed={2**63 - 1}"])  # the last seed is out of range
+
+
+def test_a_sweep_that_fails_before_any_run_leaves_nothing_behind(
+    tri: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    plan = plan_sweep(tri, [], 1)
+    out = tmp_path / "s"
+
+    def unreachable(tasks: Sequence[RunTask]) -> Iterator[dict[str, Any]]:
+        raise SweepError("cannot reach the Dask scheduler")
+        yield {}  # a generator, like run_dask: it fails at the first row asked for
+
+    with pytest.raises(SweepError, match="cannot reach"):
+        run_sweep(plan, out, stream=io.StringIO(), executor=unreachable)
+    assert not out.exists()
+    monkeypatch.setitem(sys.modules, "dask.distributed", None)  # dask not installed
+    res = runner.invoke(app, ["sweep", tri, "--scheduler", "tcp://127.0.0.1:1", "--out", str(out)])
+    assert res.exit_code == 2, res.output
+    assert "sweep: 1 run (1 point x 1 seed) on Dask scheduler tcp://127.0.0.1:1" in res.output
+    assert res.output.count("error:") == 1
+    assert (
+        "error: --scheduler needs dask.distributed: pip install 'delayfleet[sweep]'" in res.output
+    )
+    assert not out.exists()
+    # a folder that holds part of the sweep keeps what it had, and it resumes
+    two = plan_sweep(tri, [], 2)
+    assert run_sweep(two, out, stream=io.StringIO(), executor=in_process, limit=1)["ran"] == 1
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert set(before) >= {"sweep.json", RUNS_FILE, CSV_FILE}
+    with pytest.raises(SweepError, match="cannot reach"):
+        run_sweep(two, out, stream=io.StringIO(), executor=unreachable)
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert run_sweep(two, out, stream=io.StringIO(), executor=in_process)["skipped"] == 1
 
 
 def test_sweep_help_names_the_extra_to_install() -> None:
