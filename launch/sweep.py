@@ -1,9 +1,10 @@
 """``delayfleet sweep``: every grid point x seed in the simulator, in parallel, resumable.
 
 A sweep is a base scenario, grid axes (``KEY=V1,V2,...``, each value read as TOML like
-``--set``) and a number of seeds (``run.seed`` = 0 .. N - 1). Every combination is
-resolved and validated before anything runs (a bad value is reported with its key, exit
-code 2), and is identified by the digest of its resolved scenario.
+``--set``) and a number of seeds N (``run.seed`` = S .. S + N - 1, S the base scenario's
+own ``run.seed``: 0 in the bundled ones). Every combination is resolved and validated
+before anything runs (a bad value is reported with its key and the option that gave it,
+exit code 2), and is identified by the digest of its resolved scenario.
 
 Runs go to local worker processes (:class:`concurrent.futures.ProcessPoolExecutor`,
 fresh interpreters: ``spawn``, one per core by default) or to an existing Dask
@@ -16,9 +17,11 @@ recorder; ``--keep-logs`` also writes each run's full MCAP log.
 The sweep folder holds ``sweep.json`` (the plan: every run's digest), ``runs.jsonl``
 (one line per finished run, appended as it finishes: an interrupted sweep loses at most
 the runs in flight) and the results table, ``results.csv`` (always) and
-``results.parquet`` (when pyarrow is installed), rewritten at the end. Started again
-with the same arguments and folder, a sweep skips every run already done (a failed run
-is tried again); a folder that holds another sweep is refused.
+``results.parquet`` (when pyarrow is installed), rewritten at the end. Nothing is
+written before the first run finishes: a sweep that fails to start (no Dask, an
+unreachable scheduler) leaves no folder behind. Started again with the same arguments
+and folder, a sweep skips every run already done (a failed run is tried again); a folder
+that holds another sweep is refused.
 """
 
 from __future__ import annotations
@@ -41,6 +44,7 @@ import numpy as np
 
 from delayfleet.errors import DelayfleetError
 from delayfleet.scenario import Scenario, load_scenario, parse_scenario, read_toml
+from delayfleet.scenario.reader import override_keys
 
 __all__ = [
     "METRIC_COLUMNS",
@@ -76,6 +80,14 @@ METRIC_COLUMNS: dict[str, type] = {
     "robots_violating": int,
     "first_violation_s": float,
     "mean_link_delay_ms": float,
+    # proximity, as ``delayfleet analyze`` reports it (lists are JSON text in the CSV)
+    "min_distance_m": float,
+    "min_distance_t_s": float,
+    "min_distance_pair": list,
+    "radius_m": float,
+    "collisions": int,
+    "collision_pairs": list,
+    "first_collision_s": float,
     "ticks": int,
     "wall_s": float,
 }
@@ -100,6 +112,11 @@ class Axis:
 
     key: str
     values: tuple[str, ...]
+
+    @property
+    def spec(self) -> str:
+        """The axis as ``--grid`` takes it: ``KEY=V1,V2,...``."""
+        return f"{self.key}={','.join(self.values)}"
 
 
 @dataclass(frozen=True)
@@ -179,8 +196,8 @@ def parse_grid(specs: Sequence[str]) -> tuple[Axis, ...]:
         key, sep, rest = spec.partition("=")
         key = key.strip()
         values = split_values(rest) if sep else []
-        if not key or not values or any(not v for v in values):
-            raise SweepError(f"--grid needs KEY=V1,V2,... with no empty value, got {spec!r}")
+        if not override_keys([spec]) or not values or any(not v for v in values):
+            raise SweepError(f"--grid needs dotted.KEY=V1,V2,... with no empty value, got {spec!r}")
         if key == "run.seed":
             raise SweepError("run.seed is not a grid axis: use --seeds N")
         if any(a.key == key for a in axes):
@@ -200,27 +217,34 @@ def plan_sweep(
 ) -> SweepPlan:
     """Resolve and validate every run of a sweep (every problem raised before any runs).
 
-    ``overrides`` (``--set``) apply to every run, before the grid values.
+    ``overrides`` (``--set``) apply to every run, before the grid values. The seeds of
+    every point are S .. S + seeds - 1, S the ``run.seed`` of the scenario with the
+    overrides (0 unless ``--set run.seed=S`` or the file says otherwise). A problem is
+    named by the option that caused it: ``--set``, ``--grid KEY=V1,V2`` or ``--seeds``.
     """
     if seeds < 1:
         raise SweepError(f"--seeds must be >= 1, got {seeds}")
     axes = parse_grid(grid)
+    first = load_scenario(scenario, overrides).run.seed
+    labels = {f"{a.key}={v}": f"--grid {a.spec}" for a in axes for v in a.values}
+    labels.update(
+        {f"run.seed={s}": f"--seeds {seeds} (run.seed {s})" for s in range(first, first + seeds)}
+    )
     tasks: list[RunTask] = []
-    seen: dict[str, tuple[int, int]] = {}
-    points = list(itertools.product(*(a.values for a in axes)))
-    for p, values in enumerate(points):
-        point_sets = [f"{a.key}={v}" for a, v in zip(axes, values, strict=True)]
-        for seed in range(seeds):
-            sc = load_scenario(scenario, [*overrides, *point_sets, f"run.seed={seed}"])
+    seen: dict[str, int] = {}
+    for p, values in enumerate(itertools.product(*(a.values for a in axes))):
+        grid_values = {a.key: v for a, v in zip(axes, values, strict=True)}
+        for seed in range(first, first + seeds):
+            sets = [*overrides, *(f"{k}={v}" for k, v in grid_values.items()), f"run.seed={seed}"]
+            sc = load_scenario(scenario, sets, labels=labels)
             digest = sc.digest()
-            if digest in seen:
+            if seen.setdefault(digest, p) != p:
                 raise SweepError(
-                    f"grid points {seen[digest][0]} and {p} resolve to the same scenario "
-                    f"({', '.join(point_sets)}): an axis value has no effect"
+                    f"grid points {seen[digest]} and {p} resolve to the same scenario "
+                    f"({', '.join(f'{k}={v}' for k, v in grid_values.items())}): an axis "
+                    "value has no effect"
                 )
-            seen[digest] = (p, seed)
             log = None if logs_dir is None else str(logs_dir / f"{digest}.mcap")
-            grid_values = {a.key: v for a, v in zip(axes, values, strict=True)}
             tasks.append(RunTask(digest, p, seed, grid_values, sc.to_toml(), log))
     return SweepPlan(scenario or "hexagon", axes, seeds, tuple(tasks))
 
@@ -254,7 +278,11 @@ def run_metrics(
     link_stats: Sequence[Mapping[str, Any]],
 ) -> dict[str, Any]:
     """The analysis fields of one run from its ground truth (the same functions as
-    ``delayfleet analyze``: :mod:`delayfleet.analysis.metrics`)."""
+    ``delayfleet analyze``: :mod:`delayfleet.analysis.metrics`): its formation, passivity
+    and proximity fields (min distance [m], its pair and time [s]; with ``robot.radius_m``
+    the collisions), and the links' mean delay [ms]."""
+    from dataclasses import asdict
+
     from delayfleet.analysis import metrics as M
     from delayfleet.analysis.report import edges_of
     from delayfleet.dynamics import energy
@@ -284,6 +312,7 @@ def run_metrics(
         "robots_violating": en.robots_violating,
         "first_violation_s": en.first_violation_s,
         "mean_link_delay_ms": sum(m * w for m, w in delays) / weight if weight else None,
+        **asdict(M.proximity_metrics(t, z, sc.robot.radius_m)),
     }
 
 
@@ -404,21 +433,46 @@ def run_dask(tasks: Sequence[RunTask], address: str) -> Iterator[dict[str, Any]]
 
 
 def _check_folder(out: Path, plan: SweepPlan) -> None:
-    out.mkdir(parents=True, exist_ok=True)
+    """Refuse a folder that holds another sweep (writes nothing: see :class:`_RunsLog`)."""
+    if out.exists() and not out.is_dir():
+        raise SweepError(f"{out} is not a folder: give --out a folder for the sweep")
     path = out / PLAN_FILE
-    mine = plan.to_json()
-    if path.exists():
-        try:
-            theirs = json.loads(path.read_text(encoding="utf-8"))
-        except (OSError, ValueError) as exc:
-            raise SweepError(f"{path}: not a sweep plan ({exc})") from None
-        if theirs.get("runs") != mine["runs"]:
-            raise SweepError(
-                f"{out} holds another sweep (other scenario, grid or seeds): "
-                "give another --out, or the same arguments to resume it"
-            )
-    else:
-        path.write_text(json.dumps(mine, indent=1) + "\n", encoding="utf-8")
+    if not path.exists():
+        return
+    try:
+        theirs = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise SweepError(f"{path}: not a sweep plan ({exc})") from None
+    if not isinstance(theirs, dict) or theirs.get("runs") != plan.to_json()["runs"]:
+        raise SweepError(
+            f"{out} holds another sweep (other scenario, grid or seeds): "
+            "give another --out, or the same arguments to resume it"
+        )
+
+
+class _RunsLog:
+    """``runs.jsonl``, opened at the first row: a sweep that fails before any run ends
+    (no Dask, an unreachable scheduler) leaves no folder, plan or table behind. The plan
+    (``sweep.json``) is written with that first row, if the folder has none yet."""
+
+    def __init__(self, out: Path, plan: SweepPlan) -> None:
+        self.out = out
+        self.plan = plan
+        self._file: TextIO | None = None
+
+    def append(self, row: Mapping[str, Any]) -> None:
+        if self._file is None:
+            self.out.mkdir(parents=True, exist_ok=True)
+            path = self.out / PLAN_FILE
+            if not path.exists():
+                path.write_text(json.dumps(self.plan.to_json(), indent=1) + "\n", "utf-8")
+            self._file = open(self.out / RUNS_FILE, "a", encoding="utf-8")  # noqa: SIM115
+        self._file.write(json.dumps(row, allow_nan=False, default=_json_default) + "\n")
+        self._file.flush()
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
 
 
 def read_rows(out: Path) -> dict[str, dict[str, Any]]:
@@ -450,7 +504,7 @@ def write_table(out: Path, plan: SweepPlan, rows: Mapping[str, Mapping[str, Any]
         w = csv.writer(f)
         w.writerow(cols)
         for r in ordered:
-            w.writerow(["" if r.get(c) is None else r.get(c) for c in cols])
+            w.writerow([_text(r.get(c)) for c in cols])
     written = [path]
     try:
         import pyarrow as pa
@@ -463,9 +517,18 @@ def write_table(out: Path, plan: SweepPlan, rows: Mapping[str, Mapping[str, Any]
     return written
 
 
+def _text(v: Any) -> Any:
+    """A CSV cell: None empty, a list as JSON (``[0, 2]``), anything else as is."""
+    if v is None:
+        return ""
+    return json.dumps(v) if isinstance(v, list) else v
+
+
 def _cell(text: str, tp: type) -> Any:
     if text == "":
         return "" if tp is str else None
+    if tp is list:
+        return json.loads(text)
     if tp is bool:
         return text == "True"
     if tp is int:
@@ -578,18 +641,19 @@ def run_sweep(
     if skipped:
         stream.write(f"sweep: {skipped} of {len(plan.tasks)} runs already done in {out}\n")
     failed = 0
+    log = _RunsLog(out, plan)
     try:
-        with open(out / RUNS_FILE, "a", encoding="utf-8") as log:
-            for row in executor(todo):
-                log.write(json.dumps(row, allow_nan=False, default=_json_default) + "\n")
-                log.flush()
-                rows[row["run_id"]] = row
-                ok = row["status"] == "ok"
-                failed += 0 if ok else 1
-                progress.update(ok)
+        for row in executor(todo):
+            log.append(row)
+            rows[row["run_id"]] = row
+            ok = row["status"] == "ok"
+            failed += 0 if ok else 1
+            progress.update(ok)
         progress.finish()
     finally:
-        write_table(out, plan, rows)
+        log.close()
+        if rows:  # nothing ran and nothing was done before: no table
+            write_table(out, plan, rows)
     return {"total": len(plan.tasks), "skipped": skipped, "ran": progress.fresh, "failed": failed}
 
 

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import io
 import json
 import math
+import sys
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +28,7 @@ from delayfleet.launch.sweep import (
     CSV_FILE,
     PARQUET_FILE,
     RUNS_FILE,
+    RunTask,
     SweepError,
     parse_grid,
     plan_sweep,
@@ -34,9 +38,26 @@ from delayfleet.launch.sweep import (
     run_sweep,
     split_values,
 )
+from delayfleet.scenario import bundled_scenarios, load_scenario
 from tests.conftest import triangle_data
 
 runner = CliRunner()
+
+PROXIMITY = (
+    "min_distance_m",
+    "min_distance_t_s",
+    "min_distance_pair",
+    "radius_m",
+    "collisions",
+    "collision_pairs",
+    "first_collision_s",
+)
+"""The proximity fields of a row: those of the analysis JSON's ``proximity``."""
+
+
+def in_process(tasks: Sequence[RunTask]) -> Iterator[dict[str, Any]]:
+    """An executor that runs every task here, one after the other (no worker to start)."""
+    return (run_one(t) for t in tasks)
 
 
 @pytest.fixture
@@ -70,6 +91,7 @@ def test_grid_values_split_at_top_level_commas_only(text: str, values: list[str]
     ("spec", "message"),
     [
         (["netem.scale"], "KEY=V1,V2"),
+        (["control passivity=qp2"], "dotted.KEY"),
         (["netem.scale=1,,2"], "no empty value"),
         (["run.seed=1,2"], "--seeds"),
         (["netem.scale=1,1"], "repeats"),
@@ -91,6 +113,93 @@ def test_every_point_and_seed_is_validated_before_anything_runs(tri: str) -> Non
         plan_sweep(tri, ["control.rate_hz=50,abc"], 1)
     with pytest.raises(SweepError, match="no effect"):
         plan_sweep(tri, ["netem.scale=1,1.0"], 1)
+
+
+def test_a_bad_grid_value_is_named_by_the_grid_option_that_gave_it(
+    tri: str, tmp_path: Path
+) -> None:
+    with pytest.raises(ScenarioError) as bad:
+        plan_sweep(tri, ["netem.scale=0.5", "control.pasivity=qp2,dtcbf"], 1)
+    assert str(bad.value).startswith("invalid scenario --grid control.pasivity=qp2,dtcbf:\n")
+    assert [i.message for i in bad.value.issues] == [
+        "unknown key 'pasivity'; did you mean 'passivity'? [--grid control.pasivity=qp2,dtcbf]"
+    ]
+    with pytest.raises(ScenarioError) as bad:
+        plan_sweep(tri, ["netem.scale=1,abc"], 1)
+    assert [i.message for i in bad.value.issues] == [
+        "must be a number, got a string [--grid netem.scale=1,abc]"
+    ]
+    with pytest.raises(ScenarioError, match=r"^invalid scenario --grid control\.passivity\.x=1:"):
+        plan_sweep(tri, ["control.passivity.x=1"], 1)  # not a table
+    # a bad --set is still --set's
+    with pytest.raises(ScenarioError, match=r"(?s)^invalid scenario --set:.*\[--set control"):
+        plan_sweep(tri, ["netem.scale=1"], 1, ["control.rate_hz=abc"])
+    res = runner.invoke(
+        app, ["sweep", tri, "--grid", "control.pasivity=qp2,dtcbf", "--out", str(tmp_path / "s")]
+    )
+    assert res.exit_code == 2
+    assert "[--grid control.pasivity=qp2,dtcbf]" in res.output and "--set" not in res.output
+    assert not (tmp_path / "s").exists()
+
+
+def test_the_seeds_start_at_the_scenarios_own_run_seed(tri: str, tmp_path: Path) -> None:
+    assert {load_scenario(name).run.seed for name in bundled_scenarios()} == {0}
+    assert [t.seed for t in plan_sweep(tri, [], 2).tasks] == [0, 1]
+    later = plan_sweep(tri, ["netem.scale=1"], 2, ["run.seed=3"])
+    assert [t.seed for t in later.tasks] == [3, 4]
+    # the same runs as seeds 3 and 4 of a five-seed sweep: a run is its resolved scenario
+    five = plan_sweep(tri, ["netem.scale=1"], 5)
+    assert [t.run_id for t in later.tasks] == [t.run_id for t in five.tasks[3:]]
+    out = tmp_path / "s"
+    stream = io.StringIO()
+    assert run_sweep(later, out, stream=stream, executor=in_process)["ran"] == 2
+    again = run_sweep(later, out, stream=stream, executor=in_process)
+    assert again == {"total": 2, "skipped": 2, "ran": 0, "failed": 0}
+    rows = read_results(out)[1]
+    assert [r["seed"] for r in rows] == [3, 4]
+    assert [json.loads(r["scenario"])["run"]["seed"] for r in rows] == [3, 4]
+    with pytest.raises(ScenarioError, match=r"\[--seeds 2 \(run\.seed 9223372036854775808\)\]"):
+        plan_sweep(tri, [], 2, [f"run.seed={2**63 - 1}"])  # the last seed is out of range
+
+
+def test_a_sweep_that_fails_before_any_run_leaves_nothing_behind(
+    tri: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    plan = plan_sweep(tri, [], 1)
+    out = tmp_path / "s"
+
+    def unreachable(tasks: Sequence[RunTask]) -> Iterator[dict[str, Any]]:
+        raise SweepError("cannot reach the Dask scheduler")
+        yield {}  # a generator, like run_dask: it fails at the first row asked for
+
+    with pytest.raises(SweepError, match="cannot reach"):
+        run_sweep(plan, out, stream=io.StringIO(), executor=unreachable)
+    assert not out.exists()
+    monkeypatch.setitem(sys.modules, "dask.distributed", None)  # dask not installed
+    res = runner.invoke(app, ["sweep", tri, "--scheduler", "tcp://127.0.0.1:1", "--out", str(out)])
+    assert res.exit_code == 2, res.output
+    assert "sweep: 1 run (1 point x 1 seed) on Dask scheduler tcp://127.0.0.1:1" in res.output
+    assert res.output.count("error:") == 1
+    assert (
+        "error: --scheduler needs dask.distributed: pip install 'delayfleet[sweep]'" in res.output
+    )
+    assert not out.exists()
+    # a folder that holds part of the sweep keeps what it had, and it resumes
+    two = plan_sweep(tri, [], 2)
+    assert run_sweep(two, out, stream=io.StringIO(), executor=in_process, limit=1)["ran"] == 1
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert set(before) >= {"sweep.json", RUNS_FILE, CSV_FILE}
+    with pytest.raises(SweepError, match="cannot reach"):
+        run_sweep(two, out, stream=io.StringIO(), executor=unreachable)
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert run_sweep(two, out, stream=io.StringIO(), executor=in_process)["skipped"] == 1
+
+
+def test_sweep_help_names_the_extra_to_install() -> None:
+    res = runner.invoke(app, ["sweep", "--help"], env={"COLUMNS": "300"})
+    assert res.exit_code == 0, res.output
+    assert "(pip install 'delayfleet[sweep]')" in res.stdout
+    assert "run.seed = S..S+N-1" in res.stdout
 
 
 # ----------------------------------------------------------------------------- Wilson
@@ -130,6 +239,8 @@ def _row(passivity: str, scale: str, converged: bool, **extra: Any) -> dict[str,
         "bound_held": extra.pop("bound_held", True),
         "time_to_converge_s": extra.pop("ttc", 10.0 if converged else None),
         "energy_excess_max": extra.pop("excess", -1e-7),
+        "min_distance_m": extra.pop("dist", None),
+        "collisions": extra.pop("collisions", None),
     }
 
 
@@ -149,6 +260,29 @@ def test_summary_counts_intervals_medians_and_failures() -> None:
     assert p.median_time_to_converge_s == 12.0
     assert p.energy_excess_median == pytest.approx(0.2) and p.energy_excess_max == 5.0
     assert p.share_kept_bound == 0.25
+
+
+def test_summary_of_proximity_median_distance_and_collision_probability() -> None:
+    axes = ["control.passivity", "netem.scale"]
+    rows = [
+        _row("qp2", "1", True, dist=0.5, collisions=0),
+        _row("qp2", "1", True, dist=0.2, collisions=2),
+        _row("qp2", "1", True, dist=0.9, collisions=0),
+        _row("qp2", "1", False, status="failed", dist=0.01, collisions=1),
+        _row("qp2", "2", True, dist=0.4),  # no robot.radius_m: collisions not counted
+        {k: v for k, v in _row("qp2", "3", True).items() if k not in PROXIMITY},  # older table
+    ]
+    one, two, three = summarize(axes, rows)
+    assert one.median_min_distance_m == 0.5  # the failed run is not in it
+    assert (one.collision_runs, one.collided) == (3, 1)
+    assert one.p_collision == pytest.approx(1 / 3)
+    assert one.p_collision_ci == wilson_interval(1, 3)
+    assert two.median_min_distance_m == 0.4 and two.collided is None and two.p_collision is None
+    assert three.median_min_distance_m is None and three.collision_runs == 0
+    text = format_sweep_report(axes, [one, two, three])
+    assert "median min distance [m] | P(collision) [95 % CI] |" in text
+    assert "| 0.5 | 0.33 [0.06, 0.79] |" in text and "| 0.4 | - |" in text
+    assert "P(collision)" not in format_sweep_report(axes, [two, three])
 
 
 def _points(curves: dict[str, list[float]], scales: list[str]) -> list[PointSummary]:
@@ -182,7 +316,10 @@ def test_delay_margin_is_the_largest_scale_up_to_which_convergence_stays_high() 
 def test_a_run_without_a_recorder_gives_the_analysis_of_its_full_log(
     tri: str, tmp_path: Path
 ) -> None:
-    plan = plan_sweep(tri, ["control.passivity=qp2"], 1, logs_dir=tmp_path / "logs")
+    # a radius the robots come closer than twice: contacts, counted by both
+    plan = plan_sweep(
+        tri, ["control.passivity=qp2"], 1, ["robot.radius_m=0.8"], logs_dir=tmp_path / "logs"
+    )
     row = run_one(plan.tasks[0])
     bare = run_one(type(plan.tasks[0])(**{**plan.tasks[0].__dict__, "log_path": None}))
     assert row["status"] == "ok", row["error"]
@@ -197,6 +334,16 @@ def test_a_run_without_a_recorder_gives_the_analysis_of_its_full_log(
         assert row[key] == report["formation"][key] == bare[key], key
     for key in ("energy_excess_max", "bound_held", "robots_violating", "first_violation_s"):
         assert row[key] == report["passivity"][key] == bare[key], key
+    for key in PROXIMITY:
+        assert row[key] == report["proximity"][key] == bare[key], key
+    assert row["collisions"] > 0 and row["min_distance_m"] < 1.6 and row["radius_m"] == 0.8
+    # the table keeps them: the pairs as lists, the counts as ints
+    run_sweep(plan, tmp_path / "s", stream=io.StringIO(), executor=lambda ts: iter([row]))
+    (back,) = read_results(tmp_path / "s")[1]
+    assert {k: back[k] for k in PROXIMITY} == {k: row[k] for k in PROXIMITY}
+    pq = pytest.importorskip("pyarrow.parquet")
+    (table,) = pq.read_table(tmp_path / "s" / PARQUET_FILE).to_pylist()
+    assert {k: table[k] for k in PROXIMITY} == {k: row[k] for k in PROXIMITY}
     links = [r for r in report["links"] if r["delivered"]]
     weighted = sum(r["measured_mean_ms"] * r["delivered"] for r in links)
     mean = weighted / sum(r["delivered"] for r in links)
@@ -309,6 +456,7 @@ def test_sweep_and_sweep_report_commands(tri: str, tmp_path: Path) -> None:
         ],
     )
     assert res.exit_code == 0, res.output
+    assert "sweep: 4 runs (4 points x 1 seed) on 2 local workers" in res.output
     assert "delay margin" in res.output and (out / CSV_FILE).exists()
     for name in ("delay_margin.png", "heatmap.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
