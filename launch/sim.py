@@ -34,6 +34,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from delayfleet.agent.core import TickOutput
 from delayfleet.agent.node import AgentNode
 from delayfleet.keys import Keys
 from delayfleet.netem.node import RelayNode
@@ -82,6 +83,7 @@ def simulate(
     *,
     sink: Sink | None = None,
     pace: Callable[[float], None] | None = None,
+    on_tick: Callable[[TickOutput], None] | None = None,
 ) -> SimResult:
     """Simulate a scenario; write the log to ``recorder`` if given.
 
@@ -97,6 +99,9 @@ def simulate(
         of the recorder and the server, :class:`~delayfleet.launch.live.LiveTee`).
     pace: called with the simulated time [s] before each instant is simulated (the live
         view's :class:`~delayfleet.launch.live.Pacer` sleeps there to hold a speed).
+    on_tick: called with every tick's output (command and diagnostics, which are then
+        built even without a recorder): a sweep of unicycles takes the virtual energies
+        from there.
     """
     wall0 = time.perf_counter()
     t0 = time.time_ns() if t0_ns is None else t0_ns
@@ -112,7 +117,8 @@ def simulate(
     relay.t0_ns = t0  # scripted network events are placed from t0
     # without a recorder nobody reads the diagnostics records: they are not built (the
     # deliveries still reach the world's link tally)
-    agents = [AgentNode(sc, i, bus, keys, t0, diagnostics=recorder is not None) for i in range(n)]
+    diagnostics = recorder is not None or on_tick is not None
+    agents = [AgentNode(sc, i, bus, keys, t0, diagnostics=diagnostics) for i in range(n)]
     world.lifecycle(t0, "start", f"sim of {sc.run.name}, {n} robots")
     end = t0 + round(sc.run.duration_s * 1e9)
     heap = [(a.core.next_due_ns, i) for i, a in enumerate(agents)]
@@ -138,8 +144,11 @@ def simulate(
             agents[i].broadcast(t)
         relay.step(t, on_time=True)  # each message leaves at its exact scheduled instant
         for i in due:
-            if agents[i].decide(t) is not None:
+            tick = agents[i].decide(t)
+            if tick is not None:
                 ticks += 1
+                if on_tick is not None:
+                    on_tick(tick)
             heapq.heappush(heap, (agents[i].core.next_due_ns, i))
         if progress is not None:
             now = time.perf_counter()

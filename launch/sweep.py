@@ -253,13 +253,18 @@ def plan_sweep(
 
 
 class TruthObserver:
-    """Collects the ground truth the world produced (what the report needs, nothing else)."""
+    """Collects the ground truth the world produced (what the report needs, nothing else);
+    with unicycles also, from :meth:`tick` (``simulate(on_tick=...)``), each tick's virtual
+    energy and budget, which the bound is about."""
 
     def __init__(self) -> None:
         self.at_ns: list[int] = []
         self.z: list[np.ndarray] = []
+        self.theta: list[np.ndarray] = []
         self.peak: list[list[float]] = []
         self.x0: np.ndarray | None = None
+        # per robot: (run time [s], virtual energy [J/kg], budget h [J/kg]) of each tick
+        self.ticks: dict[int, list[tuple[float, float, float]]] = {}
 
     def __call__(self, out: Any) -> None:
         for ts in out.truth:
@@ -268,6 +273,13 @@ class TruthObserver:
             self.at_ns.append(ts.at_ns)
             self.z.append(ts.z)
             self.peak.append(ts.peak)
+            if ts.theta is not None:
+                self.theta.append(ts.theta)
+
+    def tick(self, out: Any) -> None:
+        """One tick's output (its diagnostics record: robot, t, energy, h)."""
+        r = out.diag.record
+        self.ticks.setdefault(r.robot, []).append((r.t, r.energy, r.h))
 
 
 def run_metrics(
@@ -283,6 +295,7 @@ def run_metrics(
     the collisions), and the links' mean delay [ms]."""
     from dataclasses import asdict
 
+    from delayfleet import unicycle
     from delayfleet.analysis import metrics as M
     from delayfleet.analysis.report import edges_of
     from delayfleet.dynamics import energy
@@ -292,9 +305,26 @@ def run_metrics(
     z = np.asarray(truth.z, dtype=np.float64).reshape(-1, n, 2)
     peak = np.asarray(truth.peak, dtype=np.float64).reshape(-1, n)
     i, j, d = edges_of(sc)
-    form = M.formation_metrics(t, z, i, j, d, diverged)
-    e0 = energy(truth.x0) if truth.x0 is not None else np.zeros(n)
-    en = M.energy_metrics(t, peak, np.asarray(e0, dtype=np.float64), float(sc.control.h0), [])
+    # unicycles, as the analysis: the formation of the points ahead of the axles, and the
+    # bound on the virtual double integrators (from the ticks)
+    pts = z
+    if truth.theta:
+        theta = np.asarray(truth.theta, dtype=np.float64).reshape(-1, n)
+        pts = unicycle.projected(z, theta, sc.robot.projection_distance_m)
+    form = M.formation_metrics(t, pts, i, j, d, diverged)
+    if truth.theta:
+        per_robot = [
+            np.array(truth.ticks.get(r, []), dtype=np.float64).reshape(-1, 3) for r in range(n)
+        ]
+        en = M.virtual_energy_metrics(
+            [a[:, 0] for a in per_robot],
+            [a[:, 1] for a in per_robot],
+            float(sc.control.h0),
+            [a[:, 2] for a in per_robot],
+        )
+    else:
+        e0 = energy(truth.x0) if truth.x0 is not None else np.zeros(n)
+        en = M.energy_metrics(t, peak, np.asarray(e0, dtype=np.float64), float(sc.control.h0), [])
     delays = [
         (float(r["measured_mean_ms"]), int(r["delivered"]))
         for r in link_stats
@@ -337,12 +367,13 @@ def run_one(task: RunTask) -> dict[str, Any]:
         sc = parse_scenario(data)
         truth = TruthObserver()
         t0 = time.time_ns()
+        ticks = truth.tick if sc.robot.model == "unicycle" else None
         if task.log_path is None:
-            res = simulate(sc, None, t0_ns=t0, observe=truth)
+            res = simulate(sc, None, t0_ns=t0, observe=truth, on_tick=ticks)
         else:
             Path(task.log_path).parent.mkdir(parents=True, exist_ok=True)
             with Recorder(task.log_path) as rec:
-                res = simulate(sc, rec, t0_ns=t0, observe=truth)
+                res = simulate(sc, rec, t0_ns=t0, observe=truth, on_tick=ticks)
         row.update(run_metrics(sc, t0, truth, res.diverged is not None, res.link_stats))
         row.update(end_s=res.end_s, ticks=res.ticks)
     except Exception as exc:  # a failed run is a result of the sweep, not its end

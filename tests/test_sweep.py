@@ -351,6 +351,32 @@ def test_a_run_without_a_recorder_gives_the_analysis_of_its_full_log(
     assert bare["log"] == "" and json.loads(bare["scenario"])["run"]["seed"] == 0
 
 
+def test_a_unicycle_run_without_a_recorder_gives_the_analysis_of_its_full_log(
+    tmp_path: Path,
+) -> None:
+    """The paper's robots as the analysis judges them: the formation of the points ahead of
+    the axles, and the bound on the virtual double integrators (from every tick's virtual
+    energy), not the raw positions and the robots' own kinetic energy."""
+    plan = plan_sweep(
+        "robotarium", ["control.passivity=qp2,dtcbf"], 1, ["run.duration_s=4"],
+        logs_dir=tmp_path / "logs",
+    )  # fmt: skip
+    keys = ("converged", "time_to_converge_s", "final_rms_error_m", "tail_max_abs_error_m")
+    energy = ("energy_excess_max", "bound_held", "robots_violating", "first_violation_s")
+    for task in plan.tasks:
+        row = run_one(task)
+        bare = run_one(type(task)(**{**task.__dict__, "log_path": None}))
+        assert row["status"] == bare["status"] == "ok", (row["error"], bare["error"])
+        report = analyze_log(row["log"])
+        assert report["passivity"]["source"] == "virtual"
+        for key in keys:
+            assert row[key] == report["formation"][key] == bare[key], key
+        for key in energy:
+            assert row[key] == report["passivity"][key] == bare[key], key
+    # qp2 leaks on the virtual integrators too: the rows are not trivially equal
+    assert {r["bound_held"] for r in map(run_one, plan.tasks)} == {True, False}
+
+
 def test_local_sweep_end_to_end_then_resumed_after_an_interruption(
     tri: str, tmp_path: Path
 ) -> None:
