@@ -363,6 +363,7 @@ def test_a_unicycle_run_without_a_recorder_gives_the_analysis_of_its_full_log(
     )  # fmt: skip
     keys = ("converged", "time_to_converge_s", "final_rms_error_m", "tail_max_abs_error_m")
     energy = ("energy_excess_max", "bound_held", "robots_violating", "first_violation_s")
+    held = set()
     for task in plan.tasks:
         row = run_one(task)
         bare = run_one(type(task)(**{**task.__dict__, "log_path": None}))
@@ -373,8 +374,8 @@ def test_a_unicycle_run_without_a_recorder_gives_the_analysis_of_its_full_log(
             assert row[key] == report["formation"][key] == bare[key], key
         for key in energy:
             assert row[key] == report["passivity"][key] == bare[key], key
-    # qp2 leaks on the virtual integrators too: the rows are not trivially equal
-    assert {r["bound_held"] for r in map(run_one, plan.tasks)} == {True, False}
+        held.add(row["bound_held"])
+    assert held == {True, False}  # qp2 leaks on the virtual integrators: not trivially equal
 
 
 def test_local_sweep_end_to_end_then_resumed_after_an_interruption(
