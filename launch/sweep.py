@@ -225,8 +225,11 @@ def plan_sweep(
     if seeds < 1:
         raise SweepError(f"--seeds must be >= 1, got {seeds}")
     axes = parse_grid(grid)
-    first = load_scenario(scenario, overrides).run.seed
     labels = {f"{a.key}={v}": f"--grid {a.spec}" for a in axes for v in a.values}
+    # S from the first grid point (run.seed is no axis: the same at every point); not from
+    # the --set overrides alone, which may be valid only with a grid value applied
+    point0 = [f"{a.key}={a.values[0]}" for a in axes]
+    first = load_scenario(scenario, [*overrides, *point0], labels=labels).run.seed
     labels.update(
         {f"run.seed={s}": f"--seeds {seeds} (run.seed {s})" for s in range(first, first + seeds)}
     )
@@ -357,6 +360,7 @@ def run_one(task: RunTask) -> dict[str, Any]:
         "seed": task.seed,
         "status": "ok",
         "error": "",
+        "metrics": METRICS_VERSION,
         **{f"grid.{k}": v for k, v in task.grid.items()},
     }
     wall0 = time.perf_counter()
@@ -506,6 +510,12 @@ class _RunsLog:
             self._file.close()
 
 
+# What a row's metrics mean; a row of another version (an older release's, e.g. before the
+# proximity fields, or before unicycles were judged on their virtual integrators) is not
+# done: a resumed sweep runs it again rather than mix two definitions in one table
+METRICS_VERSION = 2
+
+
 def read_rows(out: Path) -> dict[str, dict[str, Any]]:
     """The newest row of every run in ``runs.jsonl`` (a line cut by an interrupt is skipped)."""
     rows: dict[str, dict[str, Any]] = {}
@@ -653,7 +663,8 @@ def run_sweep(
     stream = stream or sys.stderr
     _check_folder(out, plan)
     rows = read_rows(out)
-    todo = [t for t in plan.tasks if rows.get(t.run_id, {}).get("status") != "ok"]
+    todo = [t for t in plan.tasks if not _done(rows.get(t.run_id))]
+    older = sum(1 for t in todo if rows.get(t.run_id, {}).get("status") == "ok")
     skipped = len(plan.tasks) - len(todo)
     if limit is not None:
         todo = todo[:limit]
@@ -671,6 +682,11 @@ def run_sweep(
     progress = Progress(len(plan.tasks), skipped, stream)
     if skipped:
         stream.write(f"sweep: {skipped} of {len(plan.tasks)} runs already done in {out}\n")
+    if older:
+        stream.write(
+            f"sweep: {older} run(s) done by an older release, whose metrics meant something "
+            "else, run again\n"
+        )
     failed = 0
     log = _RunsLog(out, plan)
     try:
@@ -686,6 +702,11 @@ def run_sweep(
         if rows:  # nothing ran and nothing was done before: no table
             write_table(out, plan, rows)
     return {"total": len(plan.tasks), "skipped": skipped, "ran": progress.fresh, "failed": failed}
+
+
+def _done(row: dict[str, Any] | None) -> bool:
+    """A run is done when it succeeded with this release's metrics (:data:`METRICS_VERSION`)."""
+    return row is not None and row.get("status") == "ok" and row.get("metrics") == METRICS_VERSION
 
 
 def _json_default(v: Any) -> Any:

@@ -26,6 +26,7 @@ from delayfleet.errors import ScenarioError
 from delayfleet.launch.cli import app
 from delayfleet.launch.sweep import (
     CSV_FILE,
+    METRICS_VERSION,
     PARQUET_FILE,
     RUNS_FILE,
     RunTask,
@@ -33,6 +34,7 @@ from delayfleet.launch.sweep import (
     parse_grid,
     plan_sweep,
     read_results,
+    read_rows,
     run_local,
     run_one,
     run_sweep,
@@ -349,6 +351,42 @@ def test_a_run_without_a_recorder_gives_the_analysis_of_its_full_log(
     mean = weighted / sum(r["delivered"] for r in links)
     assert row["mean_link_delay_ms"] == pytest.approx(mean, rel=1e-9)
     assert bare["log"] == "" and json.loads(bare["scenario"])["run"]["seed"] == 0
+
+
+def test_a_row_of_an_older_release_is_run_again_on_resume(tri: str, tmp_path: Path) -> None:
+    """A row whose metrics are of another version (no "metrics": before the proximity
+    fields) is not done: resuming runs it again rather than mix two definitions."""
+    plan = plan_sweep(tri, ["control.passivity=none,dtcbf"], 1)
+    out = tmp_path / "s"
+
+    def fake(ts: Sequence[RunTask]) -> Iterator[dict[str, Any]]:
+        got.append([t.run_id for t in ts])
+        for t in ts:
+            yield {"run_id": t.run_id, "point": t.point, "seed": t.seed, "status": "ok",
+                   "error": "", "metrics": METRICS_VERSION}  # fmt: skip
+
+    got: list[list[str]] = []
+    run_sweep(plan, out, stream=io.StringIO(), executor=fake)
+    lines = (out / RUNS_FILE).read_text().splitlines()
+    old = json.loads(lines[0])
+    del old["metrics"]
+    (out / RUNS_FILE).write_text("\n".join([json.dumps(old), *lines[1:]]) + "\n")
+    stream = io.StringIO()
+    counts = run_sweep(plan, out, stream=stream, executor=fake)
+    assert got[1] == [old["run_id"]] and counts["skipped"] == 1
+    assert "1 run(s) done by an older release" in stream.getvalue()
+    assert all(r["metrics"] == METRICS_VERSION for r in read_rows(out).values())
+
+
+def test_a_set_valid_only_with_the_grid_values_applied_plans() -> None:
+    """--set world.record_hz=1500 is valid only with world.rate_hz >= 1500, which every grid
+    point sets: the sweep plans (the base scenario alone is never judged)."""
+    plan = plan_sweep(
+        "hexagon", ["world.rate_hz=2000,4000"], 2, ["world.record_hz=1500", "run.seed=7"]
+    )
+    assert [(t.point, t.seed) for t in plan.tasks] == [(0, 7), (0, 8), (1, 7), (1, 8)]
+    with pytest.raises(ScenarioError, match=r"must be <= world.rate_hz"):
+        plan_sweep("hexagon", ["world.rate_hz=1000,4000"], 1, ["world.record_hz=1500"])
 
 
 def test_a_unicycle_run_without_a_recorder_gives_the_analysis_of_its_full_log(
