@@ -309,7 +309,10 @@ def _fidelity(log: LogData, sc: Scenario, timing: dict[str, Any]) -> dict[str, A
             "delivery_excess_p99_ms": DELIVERY_EXCESS_P99_MS_MAX,
         },
         "unfaithful_windows": windows,
-        "faithful": not found and windows == 0,
+        # nothing measured (no timing, no releases, no deliveries, no window): cannot tell
+        "faithful": None
+        if all(v is None for v in figures.values()) and windows == 0
+        else not found and windows == 0,
         "breaches": found,
     }
 
@@ -519,10 +522,10 @@ def _clocks(log: LogData) -> dict[str, Any] | None:
 def relay_error_ms(log: LogData, sc: Scenario) -> M.F64:
     """Released - when the relay meant to release, per released message [ms]
     (:func:`~delayfleet.netem.core.release_targets_ns`: the scheduled instant, or the
-    inbox batch's), of the messages due by the run's end (its last ground-truth record):
-    those still in flight when the run ended are released while the roles stop, often a
-    few ms late, which says nothing about the experiment (and the world's 2 s windows
-    never judge them either)."""
+    inbox batch's), of the messages due by the run's end (:func:`run_end_ns`): those still
+    in flight when the run ended are released while the roles stop, often a few ms late,
+    which says nothing about the experiment (and the world's 2 s windows never judge them
+    either). All of them when the end is not known."""
     ev = log.link_events
     if ev is None:
         return np.zeros(0)
@@ -534,11 +537,32 @@ def relay_error_ms(log: LogData, sc: Scenario) -> M.F64:
     due = release_targets_ns(
         sc, mode, t0, ev.dst[ok].astype(np.int64), ev.scheduled_ns[ok], ev.sent_ns[ok]
     )
+    err = np.asarray((ev.released_ns[ok] - due) * 1e-6, dtype=np.float64)
+    end = run_end_ns(log)
+    return err if end is None else err[due <= end]
+
+
+def _configured_means_ms(report: Report) -> list[float]:
+    """Every link's configured mean delay [ms] that the report knows (0 ms included)."""
+    return [r["configured_mean_ms"] for r in report["links"] if r["configured_mean_ms"] is not None]
+
+
+def run_end_ns(log: LogData) -> int | None:
+    """When the run ended [ns, host clock]: its last ``stop`` event (the world's last step:
+    the end, a divergence, a stop), else its last ground-truth record (a log cut short);
+    None without t0 or either."""
+    t0 = log.info.get("t0_ns")
+    if not isinstance(t0, int) or t0 <= 0:
+        return None
+    stops = [
+        e["t"]
+        for e in log.events
+        if e.get("kind") == "stop" and isinstance(e.get("t"), float | int)
+    ]
+    if stops:
+        return t0 + round(float(stops[-1]) * 1e9)
     t = log.truth.t
-    if t.size:  # the run's end [ns]: t0 + the last record's run time
-        in_run = due <= t0 + float(t[-1]) * 1e9
-        return np.asarray((ev.released_ns[ok][in_run] - due[in_run]) * 1e-6, dtype=np.float64)
-    return np.asarray((ev.released_ns[ok] - due) * 1e-6, dtype=np.float64)
+    return t0 + round(float(t[-1]) * 1e9) if t.size else None
 
 
 def _netem(log: LogData, sc: Scenario) -> dict[str, Any] | None:
@@ -835,9 +859,9 @@ def format_summary(report: Report) -> str:
     )
     lines.append(_proximity_line(report["proximity"]))
     fid = report.get("fidelity")
-    if isinstance(fid, dict) and not fid["faithful"]:
+    if isinstance(fid, dict) and fid["faithful"] is False:
         why = "; ".join(fid["breaches"]) or "within the thresholds over the whole run"
-        cfg = [r["configured_mean_ms"] for r in report["links"] if r["configured_mean_ms"]]
+        cfg = _configured_means_ms(report)
         scale = f" (for scale: the links' mean delay is {np.mean(cfg):.1f} ms)" if cfg else ""
         lines.append(
             f"  WARNING    the fleet was not the configured one: {why}; "
@@ -864,9 +888,7 @@ def format_summary(report: Report) -> str:
         f"solve p50 {_num(st.get('p50'), '.1f')} us, p99 {_num(st.get('p99'), '.1f')} us"
     )
     if ls["count"]:
-        conf = [
-            r["configured_mean_ms"] for r in report["links"] if r["configured_mean_ms"] is not None
-        ]
+        conf = _configured_means_ms(report)
         meas = [r["measured_mean_ms"] for r in report["links"] if r["measured_mean_ms"] is not None]
         lost = "" if ls["lost"] is None else f", lost {ls['lost']} of {ls['sent']} sent"
         # a message or so per link is still on its way to the relay when the run ends

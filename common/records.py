@@ -400,7 +400,7 @@ class ListOf(Kind):
         return {"type": "array", "items": self.item.schema()}
 
     def encode(self, v: Any) -> Any:
-        if not v and (type(v) is tuple or type(v) is list):  # e.g. no stale neighbour
+        if (type(v) is tuple or type(v) is list) and not v:  # e.g. no stale neighbour
             return []
         seq = _seq(v, "a list")
         item = self.item

@@ -156,13 +156,18 @@ def validate(
 
 def link_table(sc: Scenario) -> str:
     """Every directed link's model as drawn for the run's seed, one TOML comment line each:
-    the base delay, the jitter law, the loss and the mean delay a message gets [ms]."""
+    the base delay and the jitter scale (both after ``netem.scale``), the loss, and the
+    model's mean delay [ms] (before any FIFO push-back behind an earlier message)."""
     from delayfleet.netem.links import build_links
 
     lines = [f"# links drawn with run.seed = {sc.run.seed}, netem.scale = {sc.netem.scale:g}:"]
     for (src, dst), m in build_links(sc).items():
         j = m.spec.jitter
-        jitter = "no jitter" if j.dist == "none" else f"{j.dist} jitter, scale {j.scale_ms:g} ms"
+        jitter = (
+            "no jitter"
+            if j.dist == "none"
+            else f"{j.dist} jitter, scale {m.scale * j.scale_ms:g} ms (after netem.scale)"
+        )
         lines.append(
             f"#   {src} -> {dst}: base {m.base_delay_ms:.2f} ms, {jitter}, loss {m.spec.loss:g}, "
             f"mean {m.mean_delay_ms:.2f} ms, order {m.spec.order}"

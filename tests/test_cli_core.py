@@ -62,6 +62,11 @@ def test_validate_links_prints_every_drawn_link_delay_as_toml_comments() -> None
     # the scale doubles every drawn delay
     plain = links.build_links(load_scenario("hexagon"))
     assert all(m.base_delay_ms == 2 * plain[k].base_delay_ms for k, m in models.items())
+    # and the jitter: shown as it acts
+    sets = ["netem.scale=2", "netem.default.jitter.dist=normal", "netem.default.jitter.scale_ms=10"]
+    jittery = _invoke("validate", "hexagon", "--links", *(a for s in sets for a in ("--set", s)))
+    assert jittery.exit_code == 0, jittery.output
+    assert "normal jitter, scale 20 ms (after netem.scale)" in jittery.stdout
 
 
 def test_validate_a_file_with_overrides(tmp_path: Path) -> None:

@@ -338,3 +338,6 @@ def test_the_hot_paths_of_the_map_and_list_encoders_give_the_general_results() -
     assert ListOf(Integer()).encode(()) == [] and ListOf(Integer()).encode([]) == []
     with pytest.raises(WireError, match="a list"):
         ListOf(Integer()).encode("")
+    for array in (np.zeros(0), np.zeros(2)):  # the general path's error, not numpy's
+        with pytest.raises(WireError, match="expected a list, got ndarray"):
+            ListOf(Integer()).encode(array)

@@ -536,7 +536,14 @@ def test_messages_still_in_flight_at_the_end_do_not_count_as_relay_error() -> No
 
     log = read_stream(io.BytesIO(to_bytes(write)), "mem.mcap")
     assert log.truth.t[-1] == pytest.approx(1.0)
-    assert relay_error_ms(log, scenario_of(log)).tolist() == pytest.approx([0.5] * 3 + [7.0])
+    sc = scenario_of(log)
+    assert relay_error_ms(log, sc).tolist() == pytest.approx([0.5] * 3 + [7.0])
+    # a run stopped (or diverged) at 0.995 s ended there, whatever its records say
+    log.events.append({"t": 0.995, "kind": "stop", "robot": None, "detail": "stopped"})
+    assert relay_error_ms(log, sc).tolist() == pytest.approx([0.5] * 3)
+    # without t0 the end is not known: every release is judged
+    del log.info["t0_ns"]
+    assert relay_error_ms(log, sc).tolist() == pytest.approx([0.5] * 3 + [7.0, 9.0])
 
 
 def write_minute(rec: Recorder) -> None:
@@ -685,3 +692,15 @@ def test_the_outcome_cell_says_why_a_run_did_not_complete(
     r = report_of(to_bytes(write_triangle))
     r["run"].update(outcome=outcome, outcome_detail=detail)
     assert dict(compare_rows([r]))["outcome (complete, or why not)"] == [cell]
+
+
+def test_a_fleet_log_that_measured_nothing_is_neither_faithful_nor_unfaithful() -> None:
+    """No tick, no release, no delivery, no window: the fidelity cannot be told (null, and
+    compare's '-'), never 'faithful'."""
+    log = read_stream(
+        io.BytesIO(to_bytes(lambda rec: write_triangle(rec, ticks=0, mode="run"))), "m"
+    )
+    r = analyze(log)
+    assert r["fidelity"]["faithful"] is None and r["fidelity"]["breaches"] == []
+    assert "WARNING" not in format_summary(r)
+    assert dict(compare_rows([r]))["fleet faithful (the configured one)"] == ["-"]
