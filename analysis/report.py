@@ -623,16 +623,22 @@ def _network_events(
     return out
 
 
+def formation_points(sc: Scenario, z: M.F64, theta: M.F64 | None) -> M.F64:
+    """What the formation is judged on, (T, N, 2) [m]: the positions z, or with unicycles
+    (headings theta (T, N) [rad]) the points ahead of the axles, which the law controls.
+    The analysis and the sweep's metrics (delayfleet.launch.sweep) both judge these."""
+    if theta is None:
+        return z
+    return unicycle.projected(z, theta, sc.robot.projection_distance_m)
+
+
 def analyze(log: LogData) -> Report:
     """The report of a log that has been read (pure: no I/O). See the module docstring."""
     sc = scenario_of(log)
     truth = log.truth
     events, diverged_detail = _events(log)
     i, j, d = edges_of(sc)
-    # unicycles: the formation is the points ahead of the axles (what the law controls)
-    pts = truth.z
-    if truth.theta is not None:
-        pts = unicycle.projected(truth.z, truth.theta, sc.robot.projection_distance_m)
+    pts = formation_points(sc, truth.z, truth.theta)
     form = M.formation_metrics(truth.t, pts, i, j, d, diverged_detail is not None)
     err = M.edge_errors(pts, i, j, d)
     with np.errstate(invalid="ignore"):

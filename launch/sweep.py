@@ -298,9 +298,8 @@ def run_metrics(
     the collisions), and the links' mean delay [ms]."""
     from dataclasses import asdict
 
-    from delayfleet import unicycle
     from delayfleet.analysis import metrics as M
-    from delayfleet.analysis.report import edges_of
+    from delayfleet.analysis.report import edges_of, formation_points
     from delayfleet.dynamics import energy
 
     n = sc.robots
@@ -310,11 +309,8 @@ def run_metrics(
     i, j, d = edges_of(sc)
     # unicycles, as the analysis: the formation of the points ahead of the axles, and the
     # bound on the virtual double integrators (from the ticks)
-    pts = z
-    if truth.theta:
-        theta = np.asarray(truth.theta, dtype=np.float64).reshape(-1, n)
-        pts = unicycle.projected(z, theta, sc.robot.projection_distance_m)
-    form = M.formation_metrics(t, pts, i, j, d, diverged)
+    theta = np.asarray(truth.theta, dtype=np.float64).reshape(-1, n) if truth.theta else None
+    form = M.formation_metrics(t, formation_points(sc, z, theta), i, j, d, diverged)
     if truth.theta:
         per_robot = [
             np.array(truth.ticks.get(r, []), dtype=np.float64).reshape(-1, 3) for r in range(n)
