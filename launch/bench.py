@@ -165,6 +165,62 @@ class FilterProblem:
 
 
 @dataclass(frozen=True)
+class SweepThroughput:
+    """Runs of one variant on K local worker processes, as ``delayfleet sweep`` runs them
+    (its executor, :func:`~delayfleet.launch.sweep.run_local`: spawned interpreters, their
+    start-up included).
+
+    Attributes
+    ----------
+    workers: K, the processes asked for; processes: how many distinct ones ran a run.
+    runs: runs (seeds 0 .. runs - 1); simulated_s: their simulated time, all together [s].
+    wall_s: from the first submission to the last row [s].
+    """
+
+    workers: int
+    processes: int
+    runs: int
+    simulated_s: float
+    wall_s: float
+
+    @property
+    def throughput(self) -> float:
+        """Simulated seconds per wall second, over all workers."""
+        return self.simulated_s / self.wall_s if self.wall_s > 0 else math.inf
+
+
+THROUGHPUT_VARIANT: tuple[Mode, Solver] = ("dtcbf", "closed_form")
+
+
+def bench_sweep_throughput(
+    scenario: str | None,
+    overrides: Sequence[str],
+    runs: int,
+    workers: Sequence[int],
+    variant: tuple[Mode, Solver] = THROUGHPUT_VARIANT,
+) -> list[SweepThroughput]:
+    """The sweep's throughput with each worker count: ``runs`` runs of the scenario (its
+    seeds 0 .. runs - 1) under ``variant`` (passivity, solver)."""
+    from delayfleet.launch.sweep import plan_sweep, run_local
+
+    mode, solver = variant
+    sets = [*overrides, f"control.passivity={mode}", f"control.solver={solver}"]
+    plan = plan_sweep(scenario, [], runs, sets)
+    out = []
+    for k in workers:
+        wall = time.perf_counter()
+        rows = list(run_local(plan.tasks, k))
+        wall = time.perf_counter() - wall
+        failed = [r["error"] for r in rows if r["status"] != "ok"]
+        if failed:
+            raise RuntimeError(f"a benchmark run failed: {failed[0]}")
+        simulated = sum(float(r["end_s"]) for r in rows)
+        pids = {r["worker_pid"] for r in rows}
+        out.append(SweepThroughput(k, len(pids), len(rows), simulated, wall))
+    return out
+
+
+@dataclass(frozen=True)
 class BenchReport:
     """Everything ``bench sim`` measured."""
 
@@ -173,6 +229,13 @@ class BenchReport:
     speeds: list[SimSpeed]
     solve_times: list[SolveTimes]
     problems: int
+    sweep: list[SweepThroughput] = field(default_factory=list)
+
+    def single_run(self, variant: tuple[str, str] = THROUGHPUT_VARIANT) -> float | None:
+        """The one-run speed of ``variant`` in this process (simulated s per wall s)."""
+        return next(
+            (s.realtime_factor for s in self.speeds if (s.passivity, s.solver) == variant), None
+        )
 
     def ratio(self, mode: str, q: float = 50) -> float:
         """PIQP / closed form solve-time ratio of qp1 or qp2 at percentile ``q``."""
@@ -197,6 +260,12 @@ class BenchReport:
                 for s in self.speeds
             ],
             "problems": self.problems,
+            "sweep": {
+                "passivity": THROUGHPUT_VARIANT[0],
+                "solver": THROUGHPUT_VARIANT[1],
+                "single_run_realtime_factor": self.single_run(),
+                "by_workers": [{**asdict(t), "throughput": t.throughput} for t in self.sweep],
+            },
             "solve_time_us": {
                 s.label: {
                     "p50": s.p50,
@@ -310,6 +379,8 @@ def bench_sim(
     repeat: int = 1,
     problems: int = 2000,
     seed: int = 0,
+    sweep_runs: int = 0,
+    workers: Sequence[int] = (),
 ) -> BenchReport:
     """Run both measurements of ``delayfleet bench sim``.
 
@@ -319,13 +390,15 @@ def bench_sim(
     repeat: simulator runs per variant (the median wall time is reported).
     problems: size of the random filter problem set.
     seed: seed of the problem set.
+    sweep_runs: runs of the sweep throughput, with each count of ``workers`` (0: none).
     """
     if problems < 1:
         raise ValueError(f"problems must be >= 1, got {problems}")
     sc = load_scenario(scenario, list(overrides))
     speeds = bench_sim_speed(sc, repeat=repeat)
     solve_times = bench_filters(sc, random_problems(sc, problems, seed))
-    return BenchReport(sc.source, repeat, speeds, solve_times, problems)
+    sweep = bench_sweep_throughput(scenario, overrides, sweep_runs, workers) if sweep_runs else []
+    return BenchReport(sc.source, repeat, speeds, solve_times, problems, sweep)
 
 
 def format_bench(report: BenchReport) -> str:
@@ -359,7 +432,30 @@ def format_bench(report: BenchReport) -> str:
             f"  {m}: PIQP / closed form = {report.ratio(m):.1f}x at p50, "
             f"{report.ratio(m, 99):.1f}x at p99"
         )
+    if report.sweep:
+        lines += ["", *_format_sweep(report)]
     return "\n".join(lines)
+
+
+def _format_sweep(report: BenchReport) -> list[str]:
+    mode, solver = THROUGHPUT_VARIANT
+    one = report.single_run()
+    t0 = report.sweep[0]
+    lines = [
+        f"sweep throughput: {mode} {solver.replace('_', ' ')}, {t0.runs} runs (seeds 0-"
+        f"{t0.runs - 1}) on local worker processes as `delayfleet sweep` runs them (spawn: "
+        "start-up included); one run in this process: "
+        + ("-" if one is None else f"{one:.1f} sim s / wall s"),
+        f"  {'workers':>7} {'processes':>9} {'wall':>8} {'sim s / wall s':>15} "
+        f"{'per worker':>10} {'/ one run':>9}",
+    ]
+    for t in report.sweep:
+        ratio = "-" if one is None else f"{t.throughput / one:.2f}"
+        lines.append(
+            f"  {t.workers:>7} {t.processes:>9} {t.wall_s:>7.2f}s {t.throughput:>15.1f} "
+            f"{t.throughput / t.workers:>10.1f} {ratio:>9}"
+        )
+    return lines
 
 
 # --------------------------------------------------------------------------- bench analyze

@@ -467,18 +467,47 @@ def bench_sim_cmd(
         int, typer.Option("--problems", min=1, help="Random filter problems to time.")
     ] = 2000,
     seed: Annotated[int, typer.Option("--seed", min=0, help="Seed of the problem set.")] = 0,
+    sweep_runs: Annotated[
+        int,
+        typer.Option(
+            "--sweep-runs",
+            min=0,
+            help="Runs of the sweep throughput (dtcbf, closed form) with 1 and with --workers "
+            "local worker processes; 0: not measured.",
+        ),
+    ] = 4,
+    workers: Annotated[
+        int | None,
+        typer.Option(
+            "--workers", min=1, help="Worker processes of the sweep throughput [all cores]."
+        ),
+    ] = None,
     json_: JsonOpt = False,
 ) -> None:
-    """Simulator speed per passivity mode, and filter solve times (PIQP vs closed forms).
+    """Simulator speed per passivity mode, filter solve times (PIQP vs closed forms), and
+    the sweep's throughput.
 
     Prints simulated seconds per wall-clock second of the scenario (default: hexagon) for
-    every passivity mode, and p50/p90/p99/max solve times in microseconds of qp1/qp2 on
-    PIQP and in closed form, and of dtcbf, on one random problem set, with the ratio.
+    every passivity mode, p50/p90/p99/max solve times in microseconds of qp1/qp2 on PIQP and
+    in closed form, and of dtcbf, on one random problem set, with the ratio; and the
+    simulated seconds per wall second of --sweep-runs runs over 1 and K worker processes
+    (as `delayfleet sweep` runs them), next to the one-run figure.
     """
+    import os
+
     from delayfleet.launch.bench import bench_sim, format_bench
 
+    k = workers or len(os.sched_getaffinity(0))
     with errors_to_exit():
-        report = bench_sim(scenario, set_ or [], repeat=repeat, problems=problems, seed=seed)
+        report = bench_sim(
+            scenario,
+            set_ or [],
+            repeat=repeat,
+            problems=problems,
+            seed=seed,
+            sweep_runs=sweep_runs,
+            workers=sorted({1, k}),
+        )
         if json_:
             import json
 

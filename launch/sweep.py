@@ -383,6 +383,7 @@ def run_one(task: RunTask) -> dict[str, Any]:
             row[k] = None
     row["wall_s"] = time.perf_counter() - wall0
     row["log"] = task.log_path or ""
+    row["worker_pid"] = os.getpid()  # which process ran it (bench sim counts them)
     return row
 
 

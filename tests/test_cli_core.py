@@ -173,9 +173,26 @@ def test_sim_reports_divergence(tmp_path: Path) -> None:
 
 
 def test_bench_sim_json() -> None:
-    result = _invoke("bench", "sim", "--set", "run.duration_s=0.5", "--problems", "30", "--json")
+    result = _invoke(
+        "bench", "sim", "--set", "run.duration_s=0.5", "--problems", "30",
+        "--sweep-runs", "2", "--workers", "2", "--json",
+    )  # fmt: skip
     assert result.exit_code == 0, result.output
     report = json.loads(result.stdout)
+    # the sweep's throughput: 2 runs of 0.5 s with 1 and with 2 worker processes, as the
+    # sweep runs them (each run's row names the process that ran it)
+    sweep = report["sweep"]
+    assert (sweep["passivity"], sweep["solver"]) == bench.THROUGHPUT_VARIANT
+    one = next(
+        s for s in report["sim"] if (s["passivity"], s["solver"]) == bench.THROUGHPUT_VARIANT
+    )
+    assert sweep["single_run_realtime_factor"] == one["realtime_factor"]
+    by = sweep["by_workers"]
+    assert [t["workers"] for t in by] == [1, 2] and all(t["runs"] == 2 for t in by)
+    assert by[0]["processes"] == 1 and 1 <= by[1]["processes"] <= 2
+    for t in by:
+        assert t["simulated_s"] == pytest.approx(1.0)
+        assert t["throughput"] == pytest.approx(t["simulated_s"] / t["wall_s"])
     assert [(s["passivity"], s["solver"]) for s in report["sim"]] == [
         (m, s) for m, s in bench.SIM_VARIANTS
     ]
@@ -194,9 +211,13 @@ def test_bench_sim_json() -> None:
 
 
 def test_bench_sim_text() -> None:
-    result = _invoke("bench", "sim", "paper", "--set", "run.duration_s=0.3", "--problems", "10")
+    result = _invoke(
+        "bench", "sim", "paper", "--set", "run.duration_s=0.3", "--problems", "10",
+        "--sweep-runs", "0",
+    )  # fmt: skip
     assert result.exit_code == 0, result.output
     assert "simulator speed: <bundled paper>" in result.stdout
+    assert "sweep throughput" not in result.stdout  # --sweep-runs 0: not measured
     assert "qp2: PIQP / closed form = " in result.stdout
 
 
@@ -368,3 +389,24 @@ def test_user_text_is_printed_literally_never_as_markup() -> None:
     assert res.exit_code == 2, res.output
     assert "[/bold]x[ms]" in res.output
     assert "MarkupError" not in res.output and "Traceback" not in res.output
+
+
+def test_the_sweep_throughput_table_gives_per_worker_and_the_ratio_to_one_run() -> None:
+    speeds = [bench.SimSpeed("dtcbf", "closed_form", 60.0, (2.0,), 18000, None)]
+    sweep = [
+        bench.SweepThroughput(1, 1, 4, 240.0, 10.0),
+        bench.SweepThroughput(2, 2, 4, 240.0, 5.0),
+    ]
+    times = [
+        bench.SolveTimes(f"{m} {b}", np.array([1.0, 2.0]))
+        for m in ("qp1", "qp2")
+        for b in ("piqp", "closed form")
+    ]
+    text = bench.format_bench(bench.BenchReport("<x>", 1, speeds, times, 2, sweep))
+    assert "4 runs (seeds 0-3)" in text and "one run in this process: 30.0 sim s / wall s" in text
+    rows = [line.split() for line in text.splitlines()[-2:]]
+    # workers, processes, wall, sim s / wall s, per worker, / one run
+    assert rows == [
+        ["1", "1", "10.00s", "24.0", "24.0", "0.80"],
+        ["2", "2", "5.00s", "48.0", "24.0", "1.60"],
+    ]
