@@ -75,7 +75,10 @@ def si_to_uni(xi: Arr, theta: Arr, distance_m: float) -> tuple[Arr, Arr]:
     (N, 2) [m/s] at headings theta (N,) [rad] (the mapping, before any saturation)."""
     c, s = np.cos(theta), np.sin(theta)
     v = c * xi[:, 0] + s * xi[:, 1]
-    omega = (-s * xi[:, 0] + c * xi[:, 1]) / distance_m
+    # a projection distance near the smallest the schema allows (anything > 0) can make
+    # omega overflow to +-inf: the exact limit, which saturate() then clips to the turn rate
+    with np.errstate(over="ignore"):
+        omega = (-s * xi[:, 0] + c * xi[:, 1]) / distance_m
     return v, omega
 
 

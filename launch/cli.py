@@ -479,7 +479,7 @@ def bench_sim_cmd(
     workers: Annotated[
         int | None,
         typer.Option(
-            "--workers", min=1, help="Worker processes of the sweep throughput [all cores]."
+            "--workers", min=1, help="Worker processes of the sweep throughput \\[all cores]."
         ),
     ] = None,
     json_: JsonOpt = False,

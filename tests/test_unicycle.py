@@ -332,3 +332,24 @@ def test_a_unicycles_odometry_computed_ahead_stops_it_at_a_timeout_in_between() 
     assert sent.z == pytest.approx(tuple(world.z[2]), abs=1e-14)
     assert sent.theta[0] == pytest.approx(float(world.theta[2]), abs=1e-14)
     assert sent.x == (0.0, 0.0) == tuple(world.x[2])  # stopped since the timeout
+
+
+def test_the_smallest_projection_distance_runs_and_turns_at_the_limit() -> None:
+    """projection_distance_m may be any positive number: at 5e-324 m the mapping's omega
+    overflows to +-inf, which is its exact limit, clipped to the turn rate (found by the
+    schema's property test; the overflow warning was an error)."""
+    import warnings
+
+    from delayfleet.launch.sim import simulate
+    from delayfleet.scenario import load_scenario
+
+    sc = load_scenario(
+        "hexagon",
+        ["robot.model=unicycle", "robot.projection_distance_m=5e-324", "run.duration_s=0.5"],
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        result = simulate(sc)
+    assert result.diverged is None and result.ticks > 0
+    v, w = unicycle.si_to_uni(np.array([[0.0, 1.0]]), np.array([0.0]), 5e-324)
+    assert v.tolist() == [0.0] and w.tolist() == [np.inf]
