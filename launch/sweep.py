@@ -465,7 +465,9 @@ def run_dask(tasks: Sequence[RunTask], address: str) -> Iterator[dict[str, Any]]
 
 
 def _check_folder(out: Path, plan: SweepPlan) -> None:
-    """Refuse a folder that holds another sweep (writes nothing: see :class:`_RunsLog`)."""
+    """Refuse a folder that holds another sweep (writes nothing: see :class:`_RunsLog`).
+    A plan that holds every run of the folder's (more seeds, more grid values) extends it:
+    the runs done stay done, the new ones run, and the plan is the larger one from then on."""
     if out.exists() and not out.is_dir():
         raise SweepError(f"{out} is not a folder: give --out a folder for the sweep")
     path = out / PLAN_FILE
@@ -475,11 +477,22 @@ def _check_folder(out: Path, plan: SweepPlan) -> None:
         theirs = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError) as exc:
         raise SweepError(f"{path}: not a sweep plan ({exc})") from None
-    if not isinstance(theirs, dict) or theirs.get("runs") != plan.to_json()["runs"]:
+    runs = theirs.get("runs") if isinstance(theirs, dict) else None
+    if not isinstance(runs, list):
+        raise SweepError(f"{path}: not a sweep plan (no list of runs)")
+    ours = {t.run_id for t in plan.tasks}
+    if set(runs) <= ours:
+        return  # the same sweep, or one that extends it
+    if ours < set(runs):
         raise SweepError(
-            f"{out} holds another sweep (other scenario, grid or seeds): "
-            "give another --out, or the same arguments to resume it"
+            f"{out} holds a larger sweep ({len(runs)} runs, this one {len(ours)}): give its "
+            "arguments (e.g. its --seeds) to resume it, or another --out"
         )
+    raise SweepError(
+        f"{out} holds another sweep (other scenario, grid or seeds): "
+        "give another --out, the same arguments to resume it, or more seeds or grid values "
+        "to extend it"
+    )
 
 
 class _RunsLog:
@@ -496,8 +509,10 @@ class _RunsLog:
         if self._file is None:
             self.out.mkdir(parents=True, exist_ok=True)
             path = self.out / PLAN_FILE
-            if not path.exists():
-                path.write_text(json.dumps(self.plan.to_json(), indent=1) + "\n", "utf-8")
+            doc = self.plan.to_json()
+            # none yet, or a smaller one that this plan extends (_check_folder)
+            if not path.exists() or json.loads(path.read_text("utf-8"))["runs"] != doc["runs"]:
+                path.write_text(json.dumps(doc, indent=1) + "\n", "utf-8")
             self._file = open(self.out / RUNS_FILE, "a", encoding="utf-8")  # noqa: SIM115
         self._file.write(json.dumps(row, allow_nan=False, default=_json_default) + "\n")
         self._file.flush()
@@ -534,9 +549,15 @@ def columns_of(plan_axes: Iterable[str]) -> list[str]:
 
 
 def write_table(out: Path, plan: SweepPlan, rows: Mapping[str, Mapping[str, Any]]) -> list[Path]:
-    """``results.csv`` (and ``results.parquet`` with pyarrow): one row per run, plan order."""
+    """``results.csv`` (and ``results.parquet`` with pyarrow): one row per run, plan order,
+    each with its point and grid values as this plan names them (a row made by a smaller
+    plan that this one extends may have had another point index, or fewer axes)."""
     cols = columns_of(a.key for a in plan.axes)
-    ordered = [rows[t.run_id] for t in plan.tasks if t.run_id in rows]
+    ordered = [
+        {**rows[t.run_id], "point": t.point, **{f"grid.{k}": v for k, v in t.grid.items()}}
+        for t in plan.tasks
+        if t.run_id in rows
+    ]
     path = out / CSV_FILE
     with open(path, "w", newline="", encoding="utf-8") as f:
         w = csv.writer(f)

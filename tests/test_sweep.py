@@ -378,6 +378,40 @@ def test_a_row_of_an_older_release_is_run_again_on_resume(tri: str, tmp_path: Pa
     assert all(r["metrics"] == METRICS_VERSION for r in read_rows(out).values())
 
 
+def test_more_seeds_or_grid_values_extend_a_sweep_in_its_folder(tri: str, tmp_path: Path) -> None:
+    """--seeds 2 then --seeds 3 (and a third grid value) in the same folder: only the new
+    runs run, the plan grows; the smaller plan is then refused with the reason."""
+    out = tmp_path / "s"
+    ran: list[str] = []
+
+    def fake(ts: Sequence[RunTask]) -> Iterator[dict[str, Any]]:
+        for t in ts:
+            ran.append(t.run_id)
+            yield {"run_id": t.run_id, "point": t.point, "seed": t.seed, "status": "ok",
+                   "error": "", "metrics": METRICS_VERSION}  # fmt: skip
+
+    small = plan_sweep(tri, ["control.passivity=none,dtcbf"], 2)
+    run_sweep(small, out, stream=io.StringIO(), executor=fake)
+    big = plan_sweep(tri, ["control.passivity=none,dtcbf,qp2"], 3)
+    ran.clear()
+    counts = run_sweep(big, out, stream=io.StringIO(), executor=fake)
+    assert counts == {"total": 9, "skipped": 4, "ran": 5, "failed": 0}
+    assert set(ran) == {t.run_id for t in big.tasks} - {t.run_id for t in small.tasks}
+    assert json.loads((out / "sweep.json").read_text())["runs"] == [t.run_id for t in big.tasks]
+    assert [r["run_id"] for r in read_results(out)[1]] == [t.run_id for t in big.tasks]
+    # an axis at its default value leaves every scenario as it was: the same runs, which the
+    # table then names with that axis too
+    wide = plan_sweep(tri, ["control.passivity=none,dtcbf,qp2", "netem.scale=1"], 3)
+    ran.clear()
+    assert run_sweep(wide, out, stream=io.StringIO(), executor=fake)["ran"] == 0
+    axes, rows = read_results(out)
+    assert axes == ["control.passivity", "netem.scale"]
+    assert {r["grid.netem.scale"] for r in rows} == {"1"}
+    assert [r["point"] for r in rows] == [t.point for t in wide.tasks]
+    with pytest.raises(SweepError, match=r"holds a larger sweep \(9 runs, this one 4\)"):
+        run_sweep(small, out, stream=io.StringIO(), executor=fake)
+
+
 def test_a_set_valid_only_with_the_grid_values_applied_plans() -> None:
     """--set world.record_hz=1500 is valid only with world.rate_hz >= 1500, which every grid
     point sets: the sweep plans (the base scenario alone is never judged)."""
