@@ -417,8 +417,8 @@ def _iter_raw(stream: IO[bytes], raw: _Collect) -> Iterator[tuple[str, bytes]]:
     try:
         reader = make_reader(stream)
         summary = reader.get_summary()
-    except Exception:  # any failure here means: read it the hard way
-        summary = None
+    except Exception:  # any failure here means: read it the hard way (summary stays None)
+        pass
     if summary is not None:
         stream.seek(0)
         try:

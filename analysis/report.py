@@ -274,16 +274,18 @@ def _timing(log: LogData) -> dict[str, Any]:
     }
 
 
-def _fidelity(log: LogData, sc: Scenario, timing: dict[str, Any]) -> dict[str, Any] | None:
+def _fidelity(
+    log: LogData, sc: Scenario, timing: dict[str, Any], relay: M.F64
+) -> dict[str, Any] | None:
     """Whether a fleet run was the configured one (:mod:`delayfleet.fidelity`): over the
-    whole run, and the windows the world judged unfaithful while it ran. None for a
-    simulation (exact by construction)."""
+    whole run, and the windows the world judged unfaithful while it ran (``relay``: the
+    relay's release errors [ms], :func:`relay_error_ms`). None for a simulation (exact by
+    construction)."""
     if log.info.get("mode") != "run":
         return None
     slots = sum(len(d) for d in log.diag.values()) + (timing["missed_ticks"] or 0)
     missed_pct = 100 * (timing["missed_ticks"] or 0) / slots if slots else None
     late = (timing["tick_late_ms"] or {}).get("p99")
-    relay = relay_error_ms(log, sc)
     exact = exact_delays_ms(sc, _link_models(sc))
     excess = [
         dl.delay_ms - np.array([exact.get((int(s), dst), np.nan) for s in dl.src])
@@ -565,11 +567,10 @@ def run_end_ns(log: LogData) -> int | None:
     return t0 + round(float(t[-1]) * 1e9) if t.size else None
 
 
-def _netem(log: LogData, sc: Scenario) -> dict[str, Any] | None:
+def _netem(log: LogData, err_ms: M.F64) -> dict[str, Any] | None:
     ev = log.link_events
     if ev is None:
         return None
-    err_ms = relay_error_ms(log, sc)
     return {
         "messages": int(ev.src.shape[0]),
         "lost": int(np.count_nonzero(ev.lost)),
@@ -659,6 +660,7 @@ def analyze(log: LogData) -> Report:
     rows_of = _link_rows(log.link_events)
     links, link_summary = _links(log, sc, rows_of)
     timing = _timing(log)
+    relay = relay_error_ms(log, sc)  # the fidelity's figure and the netem section's
     report: Report = {
         "log": log.source,
         "recovered": log.recovered,
@@ -695,10 +697,10 @@ def analyze(log: LogData) -> Report:
         },
         "filter": _filter(log),
         "timing": timing,
-        "fidelity": _fidelity(log, sc, timing),
+        "fidelity": _fidelity(log, sc, timing, relay),
         "links": links,
         "link_summary": link_summary,
-        "netem": _netem(log, sc),
+        "netem": _netem(log, relay),
         "clocks": _clocks(log),
         "messages": _messages(log),
         "stats": log.stats or None,

@@ -663,19 +663,24 @@ def test_a_command_arriving_after_the_odometry_left_sends_it_again_corrected() -
     assert again.x[0] > 0.0  # the command's effect is in it
 
 
+# (ms after t0 it leaves, robot, its tick's stamp - t0 [ns]) of the triangle's per-tick
+# odometry with a 5 ms lead on a 5 ms grid, over 26 ms
+GROUP_BURSTS = [
+    (0, 0, 0),
+    (0, 1, 6_666_666),
+    (5, 2, 13_333_333),
+    (15, 0, 20 * MS),
+    (20, 1, 26_666_666),
+    (25, 2, 33_333_333),
+]
+
+
 def test_per_tick_odometry_on_a_group_grid_leaves_in_bursts() -> None:
     sc = tri()  # ticks at 0, 6.67, 13.33 ms + k 20 ms
     w = WorldCore(sc, T0, min_odom_lead_ns=5 * MS, odom_group_ns=5 * MS)
     # tick - 5 ms down to the 5 ms grid: 6.67 -> 0 (with robot 0's first), 13.33 -> 5,
     # 20 -> 15, 26.67 -> 20, 33.33 -> 25
-    assert [(t, r, st) for t, r, st, _ in _released(w, 26)] == [
-        (0, 0, 0),
-        (0, 1, 6_666_666),
-        (5, 2, 13_333_333),
-        (15, 0, 20 * MS),
-        (20, 1, 26_666_666),
-        (25, 2, 33_333_333),
-    ]
+    assert [(t, r, st) for t, r, st, _ in _released(w, 26)] == GROUP_BURSTS
 
 
 def test_the_drivers_floor_under_the_odometry_lead_wins_over_a_smaller_setting() -> None:
@@ -1255,15 +1260,7 @@ def test_per_tick_odometry_lays_its_group_grid_from_t0() -> None:
         for t in range(27)
         for o in w.advance(T0_OFF + t * MS).odometry
     ]
-    # the same bursts as on T0's grid (test_per_tick_odometry_on_a_group_grid_leaves_in_bursts)
-    assert got == [
-        (0, 0, 0),
-        (0, 1, 6_666_666),
-        (5, 2, 13_333_333),
-        (15, 0, 20 * MS),
-        (20, 1, 26_666_666),
-        (25, 2, 33_333_333),
-    ]
+    assert got == GROUP_BURSTS  # the same bursts as on T0's grid
 
 
 def test_an_odometry_lead_over_half_a_second_is_exact_too() -> None:
