@@ -343,3 +343,12 @@ def test_the_log_carries_the_resolved_scenario_as_attachment_and_metadata() -> N
         and meta.metadata["mode"] == "sim"
         and meta.metadata["name"] == "hexagon"
     )
+
+
+def test_no_scene_leaves_the_scene_and_the_edge_errors_out_of_the_log() -> None:
+    """tests/conftest.NO_SCENE takes effect: the tests that use it record no Foxglove scene
+    (and test_log_schemas above still sees every scene channel with the default)."""
+    log = read_log(run_recorded(hexagon("run.duration_s=0.5", NO_SCENE))[1])
+    assert log.schemas and not [t for t in log.schemas if t.startswith(("/scene/", "/formation/"))]
+    with_scene = read_log(run_recorded(hexagon("run.duration_s=0.5"))[1])
+    assert "/scene/robots" in with_scene.schemas and "/formation/edge_errors" in with_scene.schemas
