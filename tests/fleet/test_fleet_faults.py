@@ -704,11 +704,16 @@ def test_a_flood_on_one_key_starves_nothing_and_bounds_memory(
     # the widest gap between two commands of one robot as the world received them, over
     # the flood (50 Hz: 20 ms when nothing interferes)
     assert t_start is not None
-    gaps = []
+    gaps = []  # between two receipts at the world [s]
+    sent_gaps = []  # between two sendings by the agent (its stamps) [s]
+    transit = []  # each command's receipt - its stamp [s]
+    t0_ns = int(log.info["t0_ns"])
     for i in range(fleet.scenario.robots):
-        t = np.array([t for t, _ in commands_of(res.out, i)])
-        t = t[(t > t_start) & (t < t_start + 2.5)]
-        gaps.append(float(np.diff(t).max()))
+        c = [(t, (s - t0_ns) * 1e-9) for t, s in commands_of(res.out, i)]
+        recv, stamps = np.array([p for p in c if t_start < p[0] < t_start + 2.5]).T
+        gaps.append(float(np.diff(recv).max()))
+        sent_gaps.append(float(np.diff(stamps).max()))
+        transit.append(float((recv - stamps).max()))
     print(
         f"flood: {sent} messages of {len(payload)} B in 2 s ({sent * len(payload) / 2e6:.0f} MB/s); "
         f"world RSS {before_kb / 1024:.0f} MB before, peak sampled {peak_kb / 1024:.0f} MB, "
@@ -738,11 +743,25 @@ def test_a_flood_on_one_key_starves_nothing_and_bounds_memory(
         and t_start <= e["t"] <= t_start + 2.5
         and float(e["detail"].split(" ms ")[0].split()[-1]) * 1e-3 >= timeout
     ]
+    # An agent (niced) that the flood's CPU starved sends late itself: its own stamps show
+    # the gap, which is not the transport's doing. Measured in CI on a machine at half its
+    # speed: agent 1 sent nothing for 204 ms, and its commands then took 104 ms more to
+    # arrive, a 250 ms fault. So staleness is judged only when every agent kept sending
+    # (stamp gaps under half the timeout); the transport's own share, each command's
+    # transit from its stamp to the world, is judged whenever the machine was calm before.
+    print(
+        f"flood: widest gap between sendings {max(sent_gaps) * 1e3:.1f} ms, "
+        f"longest transit {max(transit) * 1e3:.1f} ms"
+    )
     if max(calm) <= 0.1 and not starved:
-        # what must hold: no robot's commands went stale (no fault: every gap under
-        # world.command_timeout_s) and nothing diverged
-        assert faults == [], faults
-        assert max(gaps) < timeout
+        assert max(transit) < timeout  # no command held up by the flood for a timeout
+        if max(sent_gaps) < timeout / 2:
+            # what must hold: no robot's commands went stale (no fault: every gap under
+            # world.command_timeout_s) and nothing diverged
+            assert faults == [], faults
+            assert max(gaps) < timeout
+        else:
+            print("flood: not judged for staleness (an agent was starved of CPU itself)")
     else:
         print(f"flood: not judged for staleness (calm gap {max(calm):.3f} s, stalls {starved})")
     # The bound: the diagnostics ring full of maximal messages, capacity (2048) x
