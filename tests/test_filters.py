@@ -191,6 +191,16 @@ def _x_at(x0: Arr, u: Arr, a: float, t: float) -> Arr:
     return np.asarray(x[0], dtype=np.float64)
 
 
+def _x_along(x0: Arr, u: Arr, a: float, ts: float, k: int) -> Arr:
+    """x(t) [m/s] at k instants evenly spread over [0, ts] [s], (k, 2), computed here
+    independently of the world's integrator (which test_dynamics checks) and all at once:
+    x(t) = e^{-a t} x0 + phi(t) u, phi(t) = (1 - e^{-a t}) / a (t when a = 0)."""
+    t = np.linspace(0.0, ts, k)
+    em1 = np.expm1(-a * t)
+    p = t if a == 0.0 else -em1 / a
+    return np.asarray((em1 + 1.0)[:, None] * x0 + p[:, None] * u, dtype=np.float64)
+
+
 def _ball(x0: Arr, a: float, ts: float, r: float) -> tuple[Arr, float]:
     """Inputs u with |e^{-a Ts} x0 + phi u| <= r, computed here independently: (centre, radius)."""
     p = ts if a == 0.0 else -math.expm1(-a * ts) / a
@@ -214,9 +224,8 @@ def _check_projection(
     radii[:16] = rho  # boundary points
     vs = centre + radii[:, None] * np.stack([np.cos(angles), np.sin(angles)], axis=1)
     best = float(np.hypot(*(u - u_hat)))
-    for v in vs:
-        assert float(np.hypot(*(v - u_hat))) >= best - tol
-        assert float((u_hat - u) @ (v - u)) <= tol * (1.0 + best)
+    assert np.all(np.hypot(*(vs - u_hat).T) >= best - tol)  # no point of the ball is closer
+    assert np.all((vs - u) @ (u_hat - u) <= tol * (1.0 + best))
 
 
 @given(
@@ -256,9 +265,8 @@ def test_dtcbf_is_the_projection_and_keeps_the_bound_over_the_period(
     # the exact held-input trajectory: H(t) <= H_max at every instant of the period
     x_end = _x_at(x0, out.u_t, a, ts)
     assert out.constraint == pytest.approx(r2 - float(x_end @ x_end), abs=1e-12 * (1 + r2))
-    for t in np.linspace(0.0, ts, 201):
-        xt = _x_at(x0, out.u_t, a, float(t))
-        assert 0.5 * float(xt @ xt) <= energy_max * (1 + 1e-12) + 1e-15
+    xt = _x_along(x0, out.u_t, a, ts, 201)
+    assert np.all(0.5 * np.einsum("ij,ij->i", xt, xt) <= energy_max * (1 + 1e-12) + 1e-15)
 
 
 @given(
@@ -290,8 +298,8 @@ def test_speed_clip_is_the_projection_and_keeps_the_limit_over_the_period(
     speed0 = float(np.hypot(*x0))
     bound = max(speed0, limit)  # starting above the limit, the speed only comes down
     assert float(np.hypot(*_x_at(x0, out.u_t, a, ts))) <= limit * (1 + 1e-12) + 1e-15
-    for t in np.linspace(0.0, ts, 201):
-        assert float(np.hypot(*_x_at(x0, out.u_t, a, float(t)))) <= bound * (1 + 1e-12) + 1e-15
+    speeds = np.hypot(*_x_along(x0, out.u_t, a, ts, 201).T)
+    assert np.all(speeds <= bound * (1 + 1e-12) + 1e-15)
 
 
 @given(
@@ -306,8 +314,7 @@ def test_held_input_speed_peaks_at_an_end_of_the_period(
     """The convexity argument of agent/filters.py (and world/truth.py's exact peaks):
     x(t) runs along the segment from x0 towards u/a, so max |x(t)| = max(|x0|, |x(Ts)|)."""
     ends = max(float(np.hypot(*x0)), float(np.hypot(*_x_at(x0, u, a, ts))))
-    for t in np.linspace(0.0, ts, 101):
-        assert float(np.hypot(*_x_at(x0, u, a, float(t)))) <= ends * (1 + 1e-12)
+    assert np.all(np.hypot(*_x_along(x0, u, a, ts, 101).T) <= ends * (1 + 1e-12))
 
 
 def test_dtcbf_with_no_admissible_input_brings_the_speed_to_zero() -> None:

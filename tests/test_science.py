@@ -13,10 +13,11 @@ bundled hexagon (K6, U[0, 333] ms per directed link, a = 0.5, h0 = 0.02, 60 s):
   rounding (the held input leaks energy over each period). This must stay visible.
 
 Every test here is marked ``science`` (``pytest -m science`` selects them) and runs by
-default. Seed 0 of each mode is recorded, and its metrics are computed from the MCAP log
-twice: by a small local reader and, when it is installed, by
-delayfleet.analysis.report.analyze_log; the two must agree. Seeds 1 and 2 run as a sweep
-runs them, without a log (recording doubles a simulation's cost): the local functions take
+default. Seed 0 of "none" and of "dtcbf" is recorded, and its metrics are computed from the
+MCAP log twice: by a small local reader and, when it is installed, by
+delayfleet.analysis.report.analyze_log; the two must agree (the analysis of qp2's leak on a
+log is pinned by tests/analysis/test_cli.py). The other runs go as a sweep runs
+them, without a log (recording doubles a simulation's cost): the local functions take
 the ground truth the world produced, and must agree with the sweep's metrics
 (delayfleet.launch.sweep.run_metrics, which tests/test_sweep.py checks against the
 analysis of a full log).
@@ -137,19 +138,24 @@ def _local_metrics(sc: Scenario, t: Arr, z: Arr, peak: Arr, energy0: Arr) -> dic
 
 
 T0_NS = 1_000_000_000
-RECORDED_SEED = 0
+RECORDED = {(0, "none"), (0, "dtcbf")}  # (seed, mode) of the runs written to a log
 
 
 def _scenario(seed: int, mode: str) -> Scenario:
-    return hexagon(f"run.seed={seed}", f"control.passivity={mode}", NO_SCENE)
+    """The bundled hexagon under ``mode``. Seed 0 runs it as shipped (qp2 on PIQP); the
+    other seeds solve qp2's QP in closed form, a third faster: test_qp.py pins the two
+    solvers together, and on these runs they agree to 1e-10 J/kg in the energy excess and
+    1e-9 m in the tail error (measured on seeds 0, 1, 2)."""
+    solver = () if seed == 0 else ("control.solver=closed_form",)
+    return hexagon(f"run.seed={seed}", f"control.passivity={mode}", NO_SCENE, *solver)
 
 
 def _make_run(folder: Path, seed: int, mode: str) -> tuple[SimResult, dict[str, Any] | None, Any]:
     """One 60 s run (in a worker process: the nine runs take about half a minute of CPU):
-    recorded to ``folder`` with the analysis package's report of it (seed 0), or observed
+    recorded to ``folder`` with the analysis package's report of it (RECORDED), or observed
     as a sweep observes it, with the sweep's metrics and the ground truth (T, N) arrays."""
     sc = _scenario(seed, mode)
-    if seed == RECORDED_SEED:
+    if (seed, mode) in RECORDED:
         path = folder / f"hexagon-{mode}-{seed}.mcap"
         with Recorder(path) as rec:
             result = simulate(sc, rec, t0_ns=T0_NS)

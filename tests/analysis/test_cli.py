@@ -102,49 +102,46 @@ def test_analyze_prints_a_readable_summary(sim_logs: dict[str, Path]) -> None:
     assert "tick lateness" not in out
 
 
-def test_analyze_plots_writes_non_empty_pngs(sim_logs: dict[str, Path], tmp_path: Path) -> None:
+# The figures' sizes in analysis/plots.py [inches]: a PNG is that times the dpi asked.
+FIGURE_INCHES = {
+    "budget": (8, 4),
+    "edges": (8, 6.5),
+    "energy": (8, 4),
+    "intervention": (8, 4),
+    "trajectories": (8, 6),
+}
+
+
+def test_analyze_plots_writes_non_empty_pngs_at_the_dpi_asked(
+    sim_logs: dict[str, Path], tmp_path: Path
+) -> None:
     import matplotlib.image
 
     out = tmp_path / "figs"
-    r = analyze_json(str(sim_logs["qp2"]), "--plots", str(out))
+    r = analyze_json(str(sim_logs["qp2"]), "--plots", str(out), "--dpi", "50")
     names = sorted(p.name for p in out.iterdir())
-    assert names == [
-        "budget.png",
-        "edges.png",
-        "energy.png",
-        "intervention.png",
-        "trajectories.png",
-    ]
+    assert names == [f"{n}.png" for n in sorted(FIGURE_INCHES)]
     assert sorted(Path(p).name for p in r["plots"]) == names
-    for name in names:
-        data = (out / name).read_bytes()
+    for name, (w, h) in FIGURE_INCHES.items():
+        data = (out / f"{name}.png").read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n"
-        img = matplotlib.image.imread(out / name)
-        assert img.shape[0] > 300 and img.shape[1] > 500
+        img = matplotlib.image.imread(out / f"{name}.png")
+        assert img.shape[:2] == (round(h * 50), round(w * 50)), name
         assert img[..., :3].std() > 0.05  # not a blank canvas
 
 
-def test_analyze_plots_in_vector_formats_and_at_a_chosen_dpi(
-    sim_logs: dict[str, Path], tmp_path: Path
-) -> None:
+def test_analyze_plots_in_vector_formats(sim_logs: dict[str, Path], tmp_path: Path) -> None:
     import xml.etree.ElementTree as ET
-
-    import matplotlib.image
 
     svg = tmp_path / "svg"
     r = analyze_json(str(sim_logs["qp2"]), "--plots", str(svg), "--plots-format", "svg")
-    assert sorted(Path(p).name for p in r["plots"]) == [
-        f"{n}.svg" for n in ("budget", "edges", "energy", "intervention", "trajectories")
-    ]
+    assert sorted(Path(p).name for p in r["plots"]) == [f"{n}.svg" for n in sorted(FIGURE_INCHES)]
     for p in svg.iterdir():
         assert ET.parse(p).getroot().tag.endswith("svg")
     pdf = tmp_path / "pdf"
     analyze_json(str(sim_logs["qp2"]), "--plots", str(pdf), "--plots-format", "pdf")
-    assert all(p.read_bytes()[:5] == b"%PDF-" for p in pdf.iterdir())
-    out = tmp_path / "dpi40"
-    analyze_json(str(sim_logs["qp2"]), "--plots", str(out), "--dpi", "40")
-    # the edges figure is 8 x 6.5 inches: 320 x 260 pixels at 40 dpi
-    assert matplotlib.image.imread(out / "edges.png").shape[:2] == (260, 320)
+    pdfs = list(pdf.iterdir())
+    assert len(pdfs) == len(FIGURE_INCHES) and all(p.read_bytes()[:5] == b"%PDF-" for p in pdfs)
     bad = runner.invoke(app, ["analyze", str(sim_logs["qp2"]), "--plots-format", "gif"])
     assert bad.exit_code == 2 and "one of png, pdf, svg" in bad.output
 
