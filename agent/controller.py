@@ -137,6 +137,7 @@ def diag_record(
         solver_status=f.solver_status,
         iterations=f.iterations,
         solve_time_us=f.solve_time_ns * 1e-3,
+        solve_cpu_us=f.solve_cpu_ns * 1e-3,
         neighbours=out.neighbours,
         intervention=math.hypot(
             float(f.u_t[0]) - float(out.u_hat[0]), float(f.u_t[1]) - float(out.u_hat[1])

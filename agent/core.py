@@ -366,7 +366,7 @@ class AgentCore:
                 return self.controller.step(z, x, zn, d)
             except SolverInputError:
                 nan = np.full(2, math.nan)
-                f = FilterOutput(nan, math.nan, math.nan, "infeasible", "invalid_input", 0, 0)
+                f = FilterOutput(nan, math.nan, math.nan, "infeasible", "invalid_input", 0, 0, 0)
                 e = 0.5 * float(x @ x)
                 return ControlOutput(nan, nan, math.nan, math.nan, e, f, int(zn.shape[0]))
 

@@ -70,6 +70,9 @@ class FilterOutput:
     solver_status: backend status (PIQP status name, or ``closed_form``).
     iterations: PIQP iterations (0 for closed forms).
     solve_time_ns: wall time spent in the filter [ns].
+    solve_cpu_ns: CPU time the calling thread spent in the filter [ns]
+        (``time.thread_time_ns``): the wall time less any wait for a core. In a fleet the
+        two differ by preemption; both exceed a tight loop's when the caches are cold.
     """
 
     u_t: Vec
@@ -79,6 +82,7 @@ class FilterOutput:
     solver_status: str
     iterations: int
     solve_time_ns: int
+    solve_cpu_ns: int
 
 
 def passivity_constraint(
@@ -246,11 +250,18 @@ def solve_passivity(
     speed_limit: [m/s] (speed_clip).
     solver: PIQP backend for qp1/qp2, or None for their closed forms.
     """
-    start = time.perf_counter_ns()
+    start, cpu = time.perf_counter_ns(), time.thread_time_ns()
     if mode == "none":
         g = passivity_constraint(x, u_hat, 0.0, damping, alpha, h)
         return FilterOutput(
-            u_hat.copy(), 0.0, g, "inactive", "none", 0, time.perf_counter_ns() - start
+            u_hat.copy(),
+            0.0,
+            g,
+            "inactive",
+            "none",
+            0,
+            time.perf_counter_ns() - start,
+            time.thread_time_ns() - cpu,
         )
     if mode in ("dtcbf", "speed_clip"):
         if mode == "dtcbf":
@@ -265,7 +276,16 @@ def solve_passivity(
         e1 = decay_x * float(x[1]) + p * float(u[1])
         g = r2 - (e0 * e0 + e1 * e1)
         status: Status = "infeasible" if r2 < 0 else ("active" if moved else "inactive")
-        return FilterOutput(u, 0.0, g, status, "closed_form", 0, time.perf_counter_ns() - start)
+        return FilterOutput(
+            u,
+            0.0,
+            g,
+            status,
+            "closed_form",
+            0,
+            time.perf_counter_ns() - start,
+            time.thread_time_ns() - cpu,
+        )
     with_sigma = mode == "qp2"
     if solver is not None:
         sol = solver.solve(passivity_qp(u_hat, x, damping, alpha, h, kappa, with_sigma))
@@ -290,14 +310,31 @@ def solve_passivity(
                 sol.status,
                 sol.iterations,
                 time.perf_counter_ns() - start,
+                time.thread_time_ns() - cpu,
             )
         # PIQP failed: the closed form is exact for this problem; use it and say so.
         u_t, sigma, cf_status = qp_closed_form(u_hat, x, damping, alpha, h, kappa, with_sigma)
         g = passivity_constraint(x, u_t, sigma, damping, alpha, h)
         status = "infeasible" if cf_status == "infeasible" else "fallback_closed_form"
         return FilterOutput(
-            u_t, sigma, g, status, sol.status, sol.iterations, time.perf_counter_ns() - start
+            u_t,
+            sigma,
+            g,
+            status,
+            sol.status,
+            sol.iterations,
+            time.perf_counter_ns() - start,
+            time.thread_time_ns() - cpu,
         )
     u_t, sigma, status = qp_closed_form(u_hat, x, damping, alpha, h, kappa, with_sigma)
     g = passivity_constraint(x, u_t, sigma, damping, alpha, h)
-    return FilterOutput(u_t, sigma, g, status, "closed_form", 0, time.perf_counter_ns() - start)
+    return FilterOutput(
+        u_t,
+        sigma,
+        g,
+        status,
+        "closed_form",
+        0,
+        time.perf_counter_ns() - start,
+        time.thread_time_ns() - cpu,
+    )

@@ -122,6 +122,8 @@ ROWS: list[tuple[str, Callable[[Report], str]]] = [
     ("mean |u_t - u_hat| [m/s^2]", _field("filter.intervention_mean", ".3g")),
     ("solve time p50 [us]", _field("qp.solve_time_us.p50", ".1f")),
     ("solve time p99 [us]", _field("qp.solve_time_us.p99", ".1f")),
+    ("solve CPU p50 [us]", _field("qp.solve_cpu_us.p50", ".1f")),
+    ("solve CPU p99 [us]", _field("qp.solve_cpu_us.p99", ".1f")),
     ("link delay source", _field("link_summary.source")),
     ("mean measured link delay [ms]", _mean_measured_delay),
     ("worst link |meas - conf| mean [ms]", _field("link_summary.max_abs_mean_error_ms", ".2f")),

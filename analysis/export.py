@@ -72,6 +72,7 @@ def _diagnostics(log: LogData) -> Columns:
             "constraint": dg.constraint,
             "status": dg.status,
             "solve_time_us": dg.solve_time_us,
+            "solve_cpu_us": dg.solve_cpu_us,
             "neighbours": dg.neighbours,
             "stale_neighbours": dg.stale,
             "tick_late_ms": dg.tick_late_ms,

@@ -496,6 +496,8 @@ class QpMetrics:
     status_counts: ticks per status.
     active_fraction: share of ticks where the filter changed u_hat (status ``active``).
     solve_time_us: distribution of the time spent in the filter [us].
+    solve_cpu_us: distribution of the CPU time the agents' threads spent in it [us] (the
+        time less any wait for a core; empty for logs that do not record it).
     """
 
     solves: int
@@ -503,10 +505,16 @@ class QpMetrics:
     status_counts: dict[str, int]
     active_fraction: float | None
     solve_time_us: Distribution
+    solve_cpu_us: Distribution
 
 
-def qp_metrics(statuses: Sequence[NDArray[np.str_]], solve_time_us: Sequence[F64]) -> QpMetrics:
-    """Filter metrics from per-robot status (K,) and solve-time (K,) [us] arrays."""
+def qp_metrics(
+    statuses: Sequence[NDArray[np.str_]],
+    solve_time_us: Sequence[F64],
+    solve_cpu_us: Sequence[F64] = (),
+) -> QpMetrics:
+    """Filter metrics from per-robot status (K,), solve-time (K,) [us] and solve CPU time
+    (K,) [us] arrays (NaN where not recorded)."""
     counts: Counter[str] = Counter()
     for s in statuses:
         words, n = np.unique(np.asarray(s), return_counts=True)
@@ -515,7 +523,15 @@ def qp_metrics(statuses: Sequence[NDArray[np.str_]], solve_time_us: Sequence[F64
     failures = sum(counts[s] for s in FAILURE_STATUSES)
     active = counts["active"] / solves if solves else None
     times = np.concatenate(list(solve_time_us)) if solve_time_us else np.zeros(0)
-    return QpMetrics(solves, failures, dict(sorted(counts.items())), active, distribution(times))
+    cpu = np.concatenate(list(solve_cpu_us)) if solve_cpu_us else np.zeros(0)
+    return QpMetrics(
+        solves,
+        failures,
+        dict(sorted(counts.items())),
+        active,
+        distribution(times),
+        distribution(cpu),
+    )
 
 
 def intervention(u_t: F64, u_hat: F64) -> F64:

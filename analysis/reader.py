@@ -121,6 +121,8 @@ class Diagnostics:
     constraint: (K,) filter constraint value at the solution.
     status: (K,) filter status (inactive | active | fallback_closed_form | infeasible).
     solve_time_us: (K,) time in the filter [us].
+    solve_cpu_us: (K,) CPU time of the agent's thread in the filter [us] (NaN: logs of
+        releases before it was recorded).
     neighbours: (K,) neighbours whose data entered u_hat.
     stale: (K,) neighbours listed as stale at the tick.
     tick_late_ms: (K,) lateness of the tick [ms] (run logs; NaN in sim logs).
@@ -146,6 +148,7 @@ class Diagnostics:
     constraint: F64
     status: Str
     solve_time_us: F64
+    solve_cpu_us: F64
     neighbours: I64
     stale: I64
     tick_late_ms: F64
@@ -721,7 +724,8 @@ def _link_event_batch(m: dict[str, Any]) -> dict[str, Any]:
 
 _DIAG_FIELDS = (
     *("tick", "u_hat", "u_t", "u", "sigma", "h", "energy", "constraint", "status"),
-    *("solve_time_us", "neighbours", "stale_neighbours", "tick_late_ms", "missed_ticks"),
+    *("solve_time_us", "solve_cpu_us", "neighbours", "stale_neighbours", "tick_late_ms"),
+    "missed_ticks",
     *("odom_age_ms", "v", "omega", "saturated", "heading_error", "neighbour_z"),
 )
 _LENGTHS_ONLY = ("stale_neighbours",)
@@ -949,6 +953,7 @@ def _diag(c: dict[str, Column], n: int) -> Diagnostics:
         constraint=v["constraint"],
         status=v["status"],
         solve_time_us=v["solve_time_us"],
+        solve_cpu_us=v["solve_cpu_us"],
         neighbours=v["neighbours"],
         stale=stale,
         tick_late_ms=v["tick_late_ms"],

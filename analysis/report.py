@@ -16,7 +16,8 @@ in step)::
                collision_pairs, first_collision_s
     passivity  h0, h_min, energy_excess_max, energy_excess_max_per_robot, bound_held,
                robots_violating, first_violation_s
-    qp         solves, failures, status_counts, solve_time_us{mean, p50, p99, max}
+    qp         solves, failures, status_counts, solve_time_us and solve_cpu_us
+               {mean, p50, p99, max} (null when not recorded)
     filter     active_fraction (status "active"), changed_fraction (|u_t - u_hat| or
                sigma > 1e-6), intervention_mean, intervention_max,
                intervention_mean_per_robot, sigma_max, stale_tick_fraction
@@ -655,7 +656,9 @@ def analyze(log: LogData) -> Report:
             [dg.t for dg in diags], [dg.energy for dg in diags], h0f, [dg.h for dg in diags]
         )
     qp = M.qp_metrics(
-        [dg.status for dg in log.diag.values()], [dg.solve_time_us for dg in log.diag.values()]
+        [dg.status for dg in diags],
+        [dg.solve_time_us for dg in diags],
+        [dg.solve_cpu_us for dg in diags],
     )
     rows_of = _link_rows(log.link_events)
     links, link_summary = _links(log, sc, rows_of)
@@ -694,6 +697,7 @@ def analyze(log: LogData) -> Report:
             "failures": qp.failures,
             "status_counts": qp.status_counts,
             "solve_time_us": _dist(qp.solve_time_us),
+            "solve_cpu_us": _dist(qp.solve_cpu_us),
         },
         "filter": _filter(log),
         "timing": timing,
@@ -889,11 +893,18 @@ def format_summary(report: Report) -> str:
         f"h_min {_num(pas['h_min'], '.3g')} J/kg, h0 {_num(pas['h0'], 'g')} J/kg"
     )
     st = qp["solve_time_us"] or {}
+    cpu = qp.get("solve_cpu_us")
+    cpu_text = (
+        ""
+        if not cpu
+        else f" (CPU p50 {_num(cpu.get('p50'), '.1f')} us, p99 {_num(cpu.get('p99'), '.1f')} us)"
+    )
     lines.append(
         f"  filter     {qp['solves']} ticks, {qp['failures']} failures, status active "
         f"{_pct(flt['active_fraction'])} (changed u by > 1e-6: {_pct(flt['changed_fraction'])}); "
         f"mean |u_t - u_hat| {_num(flt['intervention_mean'], '.3g')} m/s^2; "
         f"solve p50 {_num(st.get('p50'), '.1f')} us, p99 {_num(st.get('p99'), '.1f')} us"
+        f"{cpu_text}"
     )
     if ls["count"]:
         conf = _configured_means_ms(report)

@@ -965,7 +965,7 @@ class TruthRecord(Record):
 @record(
     "Diagnostics",
     "One control tick of one robot: inputs u_hat, u_t, u [m/s^2], damping sigma and "
-    "damping [1/s], budget h and energy [J/kg], filter status, solve time [us], neighbour "
+    "damping [1/s], budget h and energy [J/kg], filter status, solve time and CPU [us], neighbour "
     "ages [ms]; timing (tick_late_ms, odom_age_ms, prediction_ms [ms], missed_ticks) is 0 "
     "in the simulator (virtual clock).",
 )
@@ -990,6 +990,12 @@ class DiagRecord(Record):
     iterations: int = spec(Integer(), "", "solver iterations")
     solve_time_us: float = spec(_num(), "us", "time in the filter")
     neighbours: int = spec(Integer(), "", "neighbours whose data entered u_hat")
+    solve_cpu_us: float | None = spec(
+        _num(),
+        "us",
+        "CPU time of the agent's thread in the filter (the time in it less any wait for a core)",
+        default=None,
+    )
     neighbour_age_ms: dict[int, float] | None = spec(
         AgeMap(), "ms", "age of each neighbour's newest state {id: ms}", default=None
     )

@@ -199,6 +199,9 @@ def measure(sc: Scenario, workdir: Path, agent_nice: int = 0, live: bool = False
     solve = (
         np.concatenate([d.solve_time_us for d in log.diag.values()]) if log.diag else np.zeros(0)
     )
+    solve_cpu = (
+        np.concatenate([d.solve_cpu_us for d in log.diag.values()]) if log.diag else np.zeros(0)
+    )
     age = np.concatenate([d.odom_age_ms for d in log.diag.values()]) if log.diag else np.zeros(0)
     missed = sum(int(d.missed_ticks[-1]) for d in log.diag.values() if len(d))
     ticks = int(late.size)
@@ -242,6 +245,8 @@ def measure(sc: Scenario, workdir: Path, agent_nice: int = 0, live: bool = False
         "missed_ticks": missed,
         "missed_pct": 100 * missed / max(1, ticks + missed),
         "solve_time_us": _pcts(solve),
+        # the agents' threads' CPU time in the filter: the wall time less any wait for a core
+        "solve_cpu_us": _pcts(solve_cpu),
         "odom_age_ms": _pcts(age),
         "relay_release_error_ms": _pcts(release_err),
         "delivery_minus_configured_ms": _pcts(delivery_excess),
@@ -314,6 +319,7 @@ SUMMARY_FIGURES: tuple[tuple[str, tuple[str, ...], str], ...] = (
     ("delivered - configured p50", ("delivery_minus_configured_ms", "p50"), "ms"),
     ("delivered - configured p99", ("delivery_minus_configured_ms", "p99"), "ms"),
     ("filter p99", ("solve_time_us", "p99"), "us"),
+    ("filter CPU p99", ("solve_cpu_us", "p99"), "us"),
     ("odometry age p99", ("odom_age_ms", "p99"), "ms"),
     ("inbox late", ("inbox_late_pct",), "%"),
     ("queued at end", ("queued_at_end",), ""),
@@ -374,7 +380,8 @@ def format_fleet_row(r: dict[str, Any]) -> str:
         f"{r['name']} (round {r.get('round', 1)}): {r['robots']} robots at {_f(r.get('rate_hz'), 0)} Hz, {r['links']} links, {r['ticks']} ticks, {r['failures']} failed children; {r['stop']}; {r.get('queued_at_end', '-')} messages still queued at the relay at the end; CPU stolen by the hypervisor {_f(r.get('cpu_stolen_pct'), 1)} %",
         f"  tick lateness p50/p99 {_f(r['tick_late_ms']['p50'])}/{_f(r['tick_late_ms']['p99'])} ms, "
         f"ticks > 5 ms late {_f(r['late_over_5ms_pct'], 1)} %, missed {r['missed_ticks']} ({_f(r['missed_pct'], 2)} %)",
-        f"  filter solve p50/p99 {_f(r['solve_time_us']['p50'], 0)}/{_f(r['solve_time_us']['p99'], 0)} us; "
+        f"  filter solve p50/p99 {_f(r['solve_time_us']['p50'], 0)}/{_f(r['solve_time_us']['p99'], 0)} us "
+        f"(CPU p50/p99 {_f((r.get('solve_cpu_us') or {}).get('p50'), 0)}/{_f((r.get('solve_cpu_us') or {}).get('p99'), 0)} us); "
         f"odometry age at the tick p50/p99 {_f((r.get('odom_age_ms') or {}).get('p50'))}/{_f((r.get('odom_age_ms') or {}).get('p99'))} ms",
         f"  relay release error (released - due) p50/p99 {_f(r['relay_release_error_ms']['p50'])}/{_f(r['relay_release_error_ms']['p99'])} ms",
         f"  delivered delay - configured p50/p99 {_f(r['delivery_minus_configured_ms']['p50'])}/{_f(r['delivery_minus_configured_ms']['p99'])} ms; "

@@ -103,6 +103,11 @@ def issue_map(issues: list[Issue]) -> dict[str, str]:
     return out
 
 
+# Diagnostics fields measured on the machine (wall and CPU time in the filter): they differ
+# between two runs of the same scenario and seed, every other field must not.
+MEASURED_DIAG = ("solve_time_us", "solve_cpu_us")
+
+
 # For the many tests about the dynamics, the controller or the analysis: the Foxglove scene
 # (``/scene/...``, ``/formation/edge_errors``) is a third of a recorded simulation's time and
 # nothing reads it but the viewer; tests/test_scene.py, the log-schema tests of test_sim

@@ -186,6 +186,7 @@ def test_diag_message_carries_every_field_of_the_tick() -> None:
         "solver_status": "closed_form",
         "iterations": 0,
         "solve_time_us": f.solve_time_ns * 1e-3,
+        "solve_cpu_us": f.solve_cpu_ns * 1e-3,
         "neighbours": 1,
         "intervention": pytest.approx(float(np.hypot(*(f.u_t - out.u_hat)))),
     }

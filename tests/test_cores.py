@@ -30,7 +30,7 @@ from delayfleet.scenario import (
 )
 from delayfleet.wire import CmdMsg, OdomMsg, StateMsg
 from delayfleet.world.core import WorldCore, WorldEvent, WorldOutput
-from tests.conftest import triangle_data
+from tests.conftest import MEASURED_DIAG, triangle_data
 
 MS = 1_000_000
 T0 = 5_000_000_000
@@ -243,7 +243,7 @@ def test_same_inputs_give_the_same_outputs() -> None:
             core.on_neighbour(StateMsg(0, k, t - 40 * MS, (0.0, 0.3 * k), (0.0, 0.0)), t - MS)
             out = core.decide(t)
             assert out is not None
-            f = {k2: v for k2, v in out.diag.fields.items() if k2 != "solve_time_us"}
+            f = {k2: v for k2, v in out.diag.fields.items() if k2 not in MEASURED_DIAG}
             outs.append((out.cmd, f))
         return outs
 
@@ -465,7 +465,7 @@ def test_inputs_the_qp_refuses_are_reported_as_such() -> None:
     assert out is not None
     f = out.diag.fields
     assert f["status"] == "numerical_failure" and f["solver_status"] == "invalid_input"
-    assert f["iterations"] == 0 and f["solve_time_us"] == 0.0
+    assert f["iterations"] == 0 and f["solve_time_us"] == f["solve_cpu_us"] == 0.0
     assert f["energy"] == pytest.approx(0.125, rel=1e-12)  # |x|^2 / 2 at the tick
     assert f["neighbours"] == 1  # robot 2 was never heard from
 

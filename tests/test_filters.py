@@ -21,7 +21,7 @@ from delayfleet.agent.filters import (
     qp_closed_form,
     solve_passivity,
 )
-from delayfleet.agent.qp import PiqpSolver
+from delayfleet.agent.qp import PiqpSolver, QpProblem, QpSolution
 from delayfleet.dynamics import step
 
 Arr = NDArray[np.float64]
@@ -442,10 +442,10 @@ def test_ball_filters_report_their_closed_form_and_no_iterations(mode: str) -> N
     assert (out.solver_status, out.iterations, out.sigma) == ("closed_form", 0, 0.0)
 
 
-def _filter(mode: str, solver: PiqpSolver | None) -> tuple[FilterOutput, int]:
-    """An active problem (u_hat speeds the robot up, no budget); the output and the time
-    the call took [ns]."""
-    before = time.perf_counter_ns()
+def _filter(mode: str, solver: PiqpSolver | None) -> tuple[FilterOutput, int, int]:
+    """An active problem (u_hat speeds the robot up, no budget); the output, the time the
+    call took and the thread's CPU time in it [ns]."""
+    before, cpu = time.perf_counter_ns(), time.thread_time_ns()
     out = solve_passivity(
         mode,  # type: ignore[arg-type]
         np.array([3.0, 1.0]),
@@ -459,7 +459,7 @@ def _filter(mode: str, solver: PiqpSolver | None) -> tuple[FilterOutput, int]:
         speed_limit=0.2,
         solver=solver,
     )
-    return out, time.perf_counter_ns() - before
+    return out, time.perf_counter_ns() - before, time.thread_time_ns() - cpu
 
 
 @pytest.mark.parametrize(
@@ -478,12 +478,28 @@ def _filter(mode: str, solver: PiqpSolver | None) -> tuple[FilterOutput, int]:
 def test_every_filter_reports_the_time_spent_in_the_call(
     mode: str, solver: PiqpSolver | None
 ) -> None:
-    out, elapsed = _filter(mode, solver)
+    out, elapsed, cpu = _filter(mode, solver)
     assert 0 <= out.solve_time_ns <= elapsed
+    assert 0 <= out.solve_cpu_ns <= cpu
+
+
+class _WaitingSolver(PiqpSolver):
+    """PIQP after a 30 ms wait, as a solve preempted by other processes would be."""
+
+    def solve(self, problem: QpProblem) -> QpSolution:
+        time.sleep(0.03)
+        return super().solve(problem)
+
+
+def test_the_filters_cpu_time_leaves_out_the_wait_for_a_core() -> None:
+    out, _, _ = _filter("qp2", _WaitingSolver())
+    assert out.status == "active"
+    assert out.solve_time_ns >= 30_000_000  # the wall time holds the wait ...
+    assert out.solve_cpu_ns < 15_000_000  # ... the CPU time only what was computed
 
 
 def test_the_fallback_reports_its_constraint_and_piqps_iterations() -> None:
-    out, _ = _filter("qp2", PiqpSolver(max_iter=1))
+    out, _, _ = _filter("qp2", PiqpSolver(max_iter=1))
     assert out.status == "fallback_closed_form" and out.iterations == 1
     x = np.array([0.2, 0.1])
     g = passivity_constraint(x, out.u_t, out.sigma, 0.5, 2.0, 0.0)

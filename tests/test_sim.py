@@ -16,7 +16,15 @@ from delayfleet.agent.neighbours import NeighbourTable
 from delayfleet.launch.sim import simulate
 from delayfleet.scenario import Scenario, load_scenario, parse_scenario
 from delayfleet.world.recorder import Recorder
-from tests.conftest import NO_SCENE, Log, hexagon, read_log, run_recorded, triangle_data
+from tests.conftest import (
+    MEASURED_DIAG,
+    NO_SCENE,
+    Log,
+    hexagon,
+    read_log,
+    run_recorded,
+    triangle_data,
+)
 
 MS = 1_000_000
 T0 = 1_000_000_000
@@ -30,9 +38,9 @@ def triangle(**sections: dict[str, Any]) -> Scenario:
 
 
 def _diag_values(log: Log) -> dict[int, list[dict[str, Any]]]:
-    """Diagnostics without the wall-clock solve time."""
+    """Diagnostics without the solve times measured on the machine."""
     return {
-        i: [{k: v for k, v in m.items() if k != "solve_time_us"} | {"_log": t} for t, m in d]
+        i: [{k: v for k, v in m.items() if k not in MEASURED_DIAG} | {"_log": t} for t, m in d]
         for i, d in log.diag.items()
     }
 

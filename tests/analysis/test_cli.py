@@ -61,6 +61,8 @@ def test_analyze_json_of_a_real_sim(sim_logs: dict[str, Path], passivity: str) -
     assert qp["solves"] == 6 * 250  # 50 Hz for 5 s, six robots
     assert qp["failures"] == 0
     assert 0 < qp["solve_time_us"]["p50"] <= qp["solve_time_us"]["p99"]
+    # the thread's CPU time in the filter: measured on every tick, positive
+    assert qp["solve_cpu_us"]["p50"] > 0 and qp["solve_cpu_us"]["mean"] > 0
     pas = r["passivity"]
     assert pas["h0"] == 0.02
     if passivity == "dtcbf":  # the sampled-data-exact filter keeps the bound ...

@@ -68,6 +68,7 @@ def test_a_triangle_at_its_target_reports_zero_error_and_convergence() -> None:
     assert q["failures"] == 0
     assert q["status_counts"] == {"active": 15, "inactive": 15}
     assert q["solve_time_us"]["p50"] == pytest.approx(5.5)
+    assert q["solve_cpu_us"] is None  # these records carry no CPU time (as older logs)
     flt = r["filter"]
     assert flt["active_fraction"] == 0.5
     assert flt["intervention_mean"] == pytest.approx(2.5)  # |(3, 4)| on every other tick
