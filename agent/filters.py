@@ -71,8 +71,8 @@ class FilterOutput:
     iterations: PIQP iterations (0 for closed forms).
     solve_time_ns: wall time spent in the filter [ns].
     solve_cpu_ns: CPU time the calling thread spent in the filter [ns]
-        (``time.thread_time_ns``): the wall time less any wait for a core. In a fleet the
-        two differ by preemption; both exceed a tight loop's when the caches are cold.
+        (``time.thread_time_ns``): the wall time less any time off the CPU (preemption,
+        waits for the GIL or a page). Both exceed a tight loop's when the caches are cold.
     """
 
     u_t: Vec
@@ -250,7 +250,8 @@ def solve_passivity(
     speed_limit: [m/s] (speed_clip).
     solver: PIQP backend for qp1/qp2, or None for their closed forms.
     """
-    start, cpu = time.perf_counter_ns(), time.thread_time_ns()
+    cpu = time.thread_time_ns()  # first: the wall time leaves out this slower call
+    start = time.perf_counter_ns()
     if mode == "none":
         g = passivity_constraint(x, u_hat, 0.0, damping, alpha, h)
         return FilterOutput(

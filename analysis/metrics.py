@@ -497,7 +497,7 @@ class QpMetrics:
     active_fraction: share of ticks where the filter changed u_hat (status ``active``).
     solve_time_us: distribution of the time spent in the filter [us].
     solve_cpu_us: distribution of the CPU time the agents' threads spent in it [us] (the
-        time less any wait for a core; empty for logs that do not record it).
+        time less any time off the CPU; empty for logs that do not record it).
     """
 
     solves: int

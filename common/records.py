@@ -993,7 +993,7 @@ class DiagRecord(Record):
     solve_cpu_us: float | None = spec(
         _num(),
         "us",
-        "CPU time of the agent's thread in the filter (the time in it less any wait for a core)",
+        "CPU time of the agent's thread in the filter (the time in it less any time off the CPU)",
         default=None,
     )
     neighbour_age_ms: dict[int, float] | None = spec(

@@ -245,7 +245,7 @@ def measure(sc: Scenario, workdir: Path, agent_nice: int = 0, live: bool = False
         "missed_ticks": missed,
         "missed_pct": 100 * missed / max(1, ticks + missed),
         "solve_time_us": _pcts(solve),
-        # the agents' threads' CPU time in the filter: the wall time less any wait for a core
+        # the agents' threads' CPU time in the filter: the wall time less any time off the CPU
         "solve_cpu_us": _pcts(solve_cpu),
         "odom_age_ms": _pcts(age),
         "relay_release_error_ms": _pcts(release_err),

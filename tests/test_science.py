@@ -1,7 +1,8 @@
 """The science: the energy identity, and the planning facts on scenarios/hexagon.toml.
 
 Reproduced here (the facts established while planning this project), on seeds 0, 1, 2 of the
-bundled hexagon (K6, U[0, 333] ms per directed link, a = 0.5, h0 = 0.02, 60 s):
+bundled hexagon (K6, U[0, 333] ms per directed link, a = 0.5, h0 = 0.02, 60 s; qp2's QP
+solved by PIQP on seed 0 as shipped, in closed form on seeds 1 and 2):
 
 - without a filter ("none") the nominal law diverges (finite-time blow-up);
 - the paper's filter (qp2) and this project's sampled-data filter (dtcbf) both reach the
@@ -217,7 +218,8 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> Iterator[_Runs]:
 
 
 def _agree(metrics: dict[str, Any], key: str, section: str) -> float:
-    """The local value; the analysis package's must agree with it when present."""
+    """The local value; the report's must agree with it when present (the analysis of the
+    log for a recorded run, the sweep's metrics for one that was only observed)."""
     value = float(metrics[key])
     report = metrics.get("report")
     if report is not None:

@@ -49,6 +49,7 @@ def test_export_csv_holds_every_record_of_the_log(
     robot3 = np.array(diag["robot"]) == "3"
     assert np.array_equal(_floats(diag["u_t_x_m_per_s2"])[robot3], log.diag[3].u_t[:, 0])
     assert np.array_equal(_floats(diag["h_j_per_kg"])[robot3], log.diag[3].h)
+    assert np.array_equal(_floats(diag["solve_cpu_us"])[robot3], log.diag[3].solve_cpu_us)
     assert set(diag["status"]) <= {"inactive", "active", "fallback_closed_form", "infeasible"}
     cmd = _read_csv(tmp_path / "tables" / "commands.csv")
     assert list(cmd) == [

@@ -327,6 +327,8 @@ def write_moving_triangle(rec: Recorder) -> None:
                 u_t=u_t,
                 h=0.02 - 0.005 * r - 0.001 * k,
                 solve_time_us=float(10 * r + k + 1),
+                # robot 2 records no CPU time, as an agent of an older release would not
+                **({} if r == 2 else {"solve_cpu_us": float(5 * r + k + 1)}),
             )
             rec.write(channels.diag_topic(r), msg, T0_NS + k * 100_000_000)
     rec.write(
@@ -372,6 +374,15 @@ def test_every_formation_passivity_qp_and_filter_field_of_a_moving_triangle() ->
     assert st["p50"] == pytest.approx(np.percentile(times, 50))
     assert st["p99"] == pytest.approx(np.percentile(times, 99))
     assert st["max"] == 24.0
+    cpu = [5.0 * rr + k + 1 for rr in range(2) for k in range(4)]  # robots 0 and 1 only
+    assert q["solve_cpu_us"] == {
+        "mean": pytest.approx(np.mean(cpu)),
+        "p50": pytest.approx(np.percentile(cpu, 50)),
+        "p99": pytest.approx(np.percentile(cpu, 99)),
+        "max": 9.0,
+    }
+    text = format_summary(r)
+    assert "solve p50 12.5 us, p99 23.9 us (CPU p50 5.0 us, p99 8.9 us)" in text
     flt = r["filter"]
     assert flt["active_fraction"] == pytest.approx(4 / 12)
     # changed: robot 0 ticks 1, 2, 3 (sigma, u_t, sigma), robot 1 ticks 0, 1 (sigma),
