@@ -437,9 +437,10 @@ def _iter_raw(stream: IO[bytes], raw: _Collect) -> Iterator[tuple[str, bytes]]:
         if isinstance(exc, InvalidMagic):
             raise LogError(f"not an MCAP file ({exc})") from exc
         raw.recovered = True
-        raw.note = _recovery_note(messages, exc)
+        cut = _cut_short(exc, stream)
+        raw.note = _recovery_note(messages, cut)
         if messages.count == 0:
-            raise LogError(f"no complete MCAP chunk: {_nothing(exc)}") from exc
+            raise LogError(f"no complete MCAP chunk: {_nothing(cut)}") from exc
         return
     # streamed to the end without error: a file written without a summary, nothing lost
     raw.note = "the log has no summary section; read by streaming, nothing lost"
@@ -448,27 +449,40 @@ def _iter_raw(stream: IO[bytes], raw: _Collect) -> Iterator[tuple[str, bytes]]:
 _CUT_SHORT = "a writer that was killed, or a copy cut short"
 
 
-def _ending(exc: Exception) -> str:
-    """Where a read without the summary stopped, in words: the file's end, or a bad record."""
+def _cut_short(exc: Exception, stream: IO[bytes]) -> bool:
+    """Whether a read without the summary stopped because the file ended: mcap raises
+    EndOfFile, or, when the end falls inside a record's fixed-size field, struct.error
+    ("unpack requires a buffer of 8 bytes"; about one cut position in eight of a
+    simulator log's tail) with nothing left to read."""
     if isinstance(exc, EndOfFile):
+        return True
+    try:
+        return isinstance(exc, struct.error) and stream.read(1) == b""
+    except (OSError, ValueError):
+        return False
+
+
+def _ending(cut: bool) -> str:
+    """Where a read without the summary stopped, in words: the file's end, or a bad record."""
+    if cut:
         return f"the file ends before its summary ({_CUT_SHORT})"
     return f"the file has an unreadable record before its summary ({_CUT_SHORT}?)"
 
 
-def _nothing(exc: Exception) -> str:
+def _nothing(cut: bool) -> str:
     """Why a read without the summary found no complete chunk, in words."""
-    if isinstance(exc, EndOfFile):
+    if cut:
         return f"the file ends before its first chunk does ({_CUT_SHORT})"
     return "an unreadable record comes before the end of the first chunk"
 
 
-def _recovery_note(messages: _Messages, exc: Exception) -> str:
+def _recovery_note(messages: _Messages, cut: bool) -> str:
     """What a read without the summary recovered: the complete chunks, and what was lost."""
     n = messages.chunks
     got = f"{n} complete chunk{'' if n == 1 else 's'} recovered ({messages.count} messages)"
     if n == 0:  # messages outside chunks
         got = f"{messages.count} messages recovered"
-    return f"{_ending(exc)}: {got}; the rest of the file was dropped"
+    return f"{_ending(cut)}: {got}; the rest of the file was dropped"
 
 
 # --------------------------------------------------------------------------- columns

@@ -284,6 +284,23 @@ def test_a_log_cut_in_the_middle_recovers_exactly_its_complete_chunks(tmp_path: 
     assert report["recovery_note"] == log.recovery_note
 
 
+def test_a_cut_anywhere_in_the_record_after_a_chunk_reads_as_the_files_end() -> None:
+    """Cut inside the opcode or the 8-byte length of the record after a chunk (its message
+    index), mcap's stream reader raises struct.error instead of EndOfFile; the file still
+    just ends there (one cut in eight of a simulator log's tail fell so, and was reported
+    as an unreadable record)."""
+    full = to_bytes(_long_log, chunk_size=4096)
+    end, _ = _chunk_ends(full)[3]
+    notes = set()
+    for cut in range(end, end + 10):  # the next record's opcode (1 byte) and length (8)
+        log = read_stream(io.BytesIO(full[:cut]))
+        assert log.recovered is True and log.recovery_note is not None
+        notes.add(log.recovery_note.split(":")[0])
+    assert notes == {
+        "the file ends before its summary (a writer that was killed, or a copy cut short)"
+    }
+
+
 def test_a_writer_that_never_finished_loses_only_its_open_chunk() -> None:
     buf = io.BytesIO()
     rec = Recorder(buf, chunk_size=4096)
