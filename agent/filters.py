@@ -252,18 +252,39 @@ def solve_passivity(
     """
     cpu = time.thread_time_ns()  # first: the wall time leaves out this slower call
     start = time.perf_counter_ns()
+    u_t, sigma, g, status, solver_status, iterations = _decide(
+        mode, u_hat, x, h, damping, alpha, kappa, period_s, energy_max, speed_limit, solver
+    )
+    return FilterOutput(
+        u_t,
+        sigma,
+        g,
+        status,
+        solver_status,
+        iterations,
+        time.perf_counter_ns() - start,
+        time.thread_time_ns() - cpu,
+    )
+
+
+def _decide(
+    mode: Passivity,
+    u_hat: Vec,
+    x: Vec,
+    h: float,
+    damping: float,
+    alpha: float,
+    kappa: float,
+    period_s: float,
+    energy_max: float,
+    speed_limit: float,
+    solver: PiqpSolver | None,
+) -> tuple[Vec, float, float, Status, str, int]:
+    """:func:`solve_passivity`'s decision, untimed: (u_t, sigma, constraint, status,
+    solver status, iterations)."""
     if mode == "none":
         g = passivity_constraint(x, u_hat, 0.0, damping, alpha, h)
-        return FilterOutput(
-            u_hat.copy(),
-            0.0,
-            g,
-            "inactive",
-            "none",
-            0,
-            time.perf_counter_ns() - start,
-            time.thread_time_ns() - cpu,
-        )
+        return (u_hat.copy(), 0.0, g, "inactive", "none", 0)
     if mode in ("dtcbf", "speed_clip"):
         if mode == "dtcbf":
             decay = math.exp(-alpha * period_s)
@@ -277,16 +298,7 @@ def solve_passivity(
         e1 = decay_x * float(x[1]) + p * float(u[1])
         g = r2 - (e0 * e0 + e1 * e1)
         status: Status = "infeasible" if r2 < 0 else ("active" if moved else "inactive")
-        return FilterOutput(
-            u,
-            0.0,
-            g,
-            status,
-            "closed_form",
-            0,
-            time.perf_counter_ns() - start,
-            time.thread_time_ns() - cpu,
-        )
+        return (u, 0.0, g, status, "closed_form", 0)
     with_sigma = mode == "qp2"
     if solver is not None:
         sol = solver.solve(passivity_qp(u_hat, x, damping, alpha, h, kappa, with_sigma))
@@ -303,39 +315,12 @@ def solve_passivity(
                 abs(float(u_t[0]) - sigma * float(x[0]) - u0) > tol
                 or abs(float(u_t[1]) - sigma * float(x[1]) - u1) > tol
             )
-            return FilterOutput(
-                u_t,
-                sigma,
-                g,
-                "active" if moved else "inactive",
-                sol.status,
-                sol.iterations,
-                time.perf_counter_ns() - start,
-                time.thread_time_ns() - cpu,
-            )
+            return (u_t, sigma, g, "active" if moved else "inactive", sol.status, sol.iterations)
         # PIQP failed: the closed form is exact for this problem; use it and say so.
         u_t, sigma, cf_status = qp_closed_form(u_hat, x, damping, alpha, h, kappa, with_sigma)
         g = passivity_constraint(x, u_t, sigma, damping, alpha, h)
         status = "infeasible" if cf_status == "infeasible" else "fallback_closed_form"
-        return FilterOutput(
-            u_t,
-            sigma,
-            g,
-            status,
-            sol.status,
-            sol.iterations,
-            time.perf_counter_ns() - start,
-            time.thread_time_ns() - cpu,
-        )
+        return (u_t, sigma, g, status, sol.status, sol.iterations)
     u_t, sigma, status = qp_closed_form(u_hat, x, damping, alpha, h, kappa, with_sigma)
     g = passivity_constraint(x, u_t, sigma, damping, alpha, h)
-    return FilterOutput(
-        u_t,
-        sigma,
-        g,
-        status,
-        "closed_form",
-        0,
-        time.perf_counter_ns() - start,
-        time.thread_time_ns() - cpu,
-    )
+    return (u_t, sigma, g, status, "closed_form", 0)

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from delayfleet.analysis.reader import read_log
+from delayfleet.analysis.reader import LogData, read_log
 from delayfleet.analysis.report import relay_error_ms
 from delayfleet.keys import new_run_id
 from delayfleet.launch.fleet import FleetOptions, run_fleet, run_processes
@@ -162,6 +162,13 @@ def _pcts(values: np.ndarray) -> dict[str, float | None]:
     return {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99))}
 
 
+def _every_robot(log: LogData, name: str) -> np.ndarray:
+    """One diagnostics column (K,) of every robot, concatenated (empty without diagnostics)."""
+    return (
+        np.concatenate([getattr(d, name) for d in log.diag.values()]) if log.diag else np.zeros(0)
+    )
+
+
 def measure(sc: Scenario, workdir: Path, agent_nice: int = 0, live: bool = False) -> dict[str, Any]:
     """Run one fleet and return its timing figures (``live``: with the live view served
     by this launcher on a free port, as ``delayfleet run --live`` does)."""
@@ -195,14 +202,10 @@ def measure(sc: Scenario, workdir: Path, agent_nice: int = 0, live: bool = False
     # this process hosts the router (and the supervisor loop, and the sampler)
     launcher_pct = 100 * ((cpu1.user - cpu0.user) + (cpu1.system - cpu0.system)) / (wall1 - wall0)
     log = read_log(out)
-    late = np.concatenate([d.tick_late_ms for d in log.diag.values()]) if log.diag else np.zeros(0)
-    solve = (
-        np.concatenate([d.solve_time_us for d in log.diag.values()]) if log.diag else np.zeros(0)
+    late, solve, solve_cpu, age = (
+        _every_robot(log, name)
+        for name in ("tick_late_ms", "solve_time_us", "solve_cpu_us", "odom_age_ms")
     )
-    solve_cpu = (
-        np.concatenate([d.solve_cpu_us for d in log.diag.values()]) if log.diag else np.zeros(0)
-    )
-    age = np.concatenate([d.odom_age_ms for d in log.diag.values()]) if log.diag else np.zeros(0)
     missed = sum(int(d.missed_ticks[-1]) for d in log.diag.values() if len(d))
     ticks = int(late.size)
     release_err = relay_error_ms(log, sc)
