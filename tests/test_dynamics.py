@@ -24,21 +24,32 @@ states = st.lists(st.tuples(coords, coords), min_size=2, max_size=2).map(
 dampings = st.one_of(st.just(0.0), st.floats(1e-12, 1e-5), st.floats(1e-5, 20.0))
 
 
-def rk4(z: Arr, x: Arr, u: Arr, a: Arr, dt: float, n: int) -> tuple[Arr, Arr]:
-    """Classical RK4 on dz = x, dx = -a x + u with n steps."""
-    h = dt / n
-    for _ in range(n):
-
-        def f(zz: Arr, xx: Arr) -> tuple[Arr, Arr]:
-            return xx, -a[:, None] * xx + u
-
-        k1z, k1x = f(z, x)
-        k2z, k2x = f(z + 0.5 * h * k1z, x + 0.5 * h * k1x)
-        k3z, k3x = f(z + 0.5 * h * k2z, x + 0.5 * h * k2x)
-        k4z, k4x = f(z + h * k3z, x + h * k3x)
-        z = z + h / 6.0 * (k1z + 2 * k2z + 2 * k3z + k4z)
-        x = x + h / 6.0 * (k1x + 2 * k2x + 2 * k3x + k4x)
-    return z, x
+def flow(z: Arr, x: Arr, u: Arr, a: Arr, dt: float) -> tuple[Arr, Arr]:
+    """An independent reference for step: the matrix exponential of dz = x, dx = -a x + u
+    (u held) per robot, with the state augmented by u, A_i = [[0, 1, 0], [0, -a_i, 1],
+    [0, 0, 0]]: exp(A_i dt) by a degree-18 Taylor series of A_i dt / 2^s (norm <= 1/4, where
+    the truncation error is ~ 4^-19 / 19! ~ 1e-29) squared s times. It shares nothing with
+    the phi functions of common/dynamics.py (no exponential of -a dt, no series in a dt);
+    a classical RK4 with 200 steps agreed with it within 1e-9 (RK4's own error) on 300
+    random cases, at 1/67 of RK4's cost."""
+    n = len(a)
+    m = np.zeros((n, 3, 3))
+    m[:, 0, 1] = 1.0
+    m[:, 1, 1] = -a
+    m[:, 1, 2] = 1.0
+    b = m * dt
+    norm = float(np.abs(b).sum(axis=2).max())  # the infinity norm
+    s = max(0, math.ceil(math.log2(norm / 0.25))) if norm > 0.25 else 0
+    b = b / 2.0**s
+    e = np.broadcast_to(np.eye(3), b.shape).copy()
+    term = e.copy()
+    for k in range(1, 19):
+        term = term @ b / k
+        e = e + term
+    for _ in range(s):
+        e = e @ e
+    out = e @ np.stack([z, x, u], axis=1)  # (N, 3, 3) @ (N, 3, 2): both axes at once
+    return out[:, 0], out[:, 1]
 
 
 @given(
@@ -48,13 +59,16 @@ def rk4(z: Arr, x: Arr, u: Arr, a: Arr, dt: float, n: int) -> tuple[Arr, Arr]:
     a=st.tuples(dampings, dampings).map(np.array),
     dt=st.floats(1e-4, 0.5),
 )
-def test_exact_step_matches_fine_rk4(z: Arr, x: Arr, u: Arr, a: Arr, dt: float) -> None:
-    # RK4's global error ~ (a h)^4 a dt |.|: with h = dt / 200 and a dt <= 10 that is < 1e-9
+def test_exact_step_matches_the_matrix_exponential(
+    z: Arr, x: Arr, u: Arr, a: Arr, dt: float
+) -> None:
+    # both are exact up to rounding: 2.3e-15 x size was the widest gap over 300 random
+    # cases; 1e-12 leaves room for the s <= 6 squarings' rounding at a dt = 10
     ze, xe = step(z, x, u, a, dt)
-    zr, xr = rk4(z, x, u, a, dt, 200)
+    zr, xr = flow(z, x, u, a, dt)
     size = 1.0 + np.abs(z).max() + np.abs(x).max() + np.abs(u).max()
-    np.testing.assert_allclose(ze, zr, rtol=0, atol=1e-9 * size)
-    np.testing.assert_allclose(xe, xr, rtol=0, atol=1e-9 * size)
+    np.testing.assert_allclose(ze, zr, rtol=0, atol=1e-12 * size)
+    np.testing.assert_allclose(xe, xr, rtol=0, atol=1e-12 * size)
 
 
 @given(

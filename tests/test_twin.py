@@ -11,16 +11,15 @@ keys both honour, shows the same leak and the same fix.
 from __future__ import annotations
 
 import functools
-import io
 from typing import Any
 
+import numpy as np
 import pytest
 
-from delayfleet.analysis.reader import read_stream
-from delayfleet.analysis.report import analyze
+from delayfleet.agent.core import TickOutput
 from delayfleet.launch.sim import simulate
+from delayfleet.launch.sweep import TruthObserver, run_metrics
 from delayfleet.scenario import load_scenario
-from delayfleet.world.recorder import Recorder
 from tests.conftest import NO_SCENE
 
 # what a fleet measures on this machine (README, "What it tells you")
@@ -29,20 +28,35 @@ FLEET_LATENCIES = (
     "world.odom_latency_s=0.0005",  # transport to the agent
     "control.actuation_delay_s=0.001",  # a command acts 1 ms after its tick
 )
+T0_NS = 1_000_000_000
 
 
 @functools.cache  # the exact run serves two tests
 def _passivity(*overrides: str) -> dict[str, Any]:
+    """The passivity fields of an 8 s dtcbf run on the hexagon, and the p50 of its
+    odometry's age at the ticks [ms]. The run goes as a sweep runs it, without a log (a
+    third of the cost): the sweep's metrics are the analysis's own functions, and
+    tests/test_sweep.py pins them to the analysis of the full log; how the analysis reads
+    odom_age_ms from a log is tested in tests/analysis/test_report.py."""
     sc = load_scenario(
         "hexagon", ["run.duration_s=8", "control.passivity=dtcbf", NO_SCENE, *overrides]
     )
-    buf = io.BytesIO()
-    with Recorder(buf) as rec:
-        simulate(sc, rec, t0_ns=1_000_000_000)
-    buf.seek(0)
-    report = analyze(read_stream(buf))
-    assert isinstance(report["passivity"], dict) and isinstance(report["timing"], dict)
-    return {**report["passivity"], "odom_age_ms": report["timing"]["odom_age_ms"]}
+    ages: list[float] = []
+
+    def on_tick(tick: TickOutput) -> None:
+        age = tick.diag.record.odom_age_ms
+        assert age is not None
+        ages.append(age)
+
+    truth = TruthObserver()
+    result = simulate(sc, None, t0_ns=T0_NS, observe=truth, on_tick=on_tick)
+    assert result.diverged is None
+    m = run_metrics(sc, T0_NS, truth, False, result.link_stats)
+    return {
+        "energy_excess_max": m["energy_excess_max"],
+        "bound_held": m["bound_held"],
+        "odom_age_ms": float(np.percentile(ages, 50)),
+    }
 
 
 def test_the_twin_shows_the_fleets_dtcbf_leak_and_its_fix() -> None:
@@ -50,8 +64,7 @@ def test_the_twin_shows_the_fleets_dtcbf_leak_and_its_fix() -> None:
     assert exact["energy_excess_max"] <= 1e-12  # the simulator's default: exact sensing
 
     late = _passivity(*FLEET_LATENCIES)
-    age = late["odom_age_ms"]
-    assert isinstance(age, dict) and age["p50"] == pytest.approx(1.0, abs=0.01)
+    assert late["odom_age_ms"] == pytest.approx(1.0, abs=0.01)
     assert late["bound_held"] is False
     assert 1e-8 < late["energy_excess_max"] < 1e-4  # small, as in the fleet (~1e-6 J/kg)
 
