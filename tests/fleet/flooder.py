@@ -1,0 +1,49 @@
+"""A flooder for the fleet's flood tests: its own process (and session), as an outside peer.
+
+``python -m tests.fleet.flooder ENDPOINT KEY BYTES SECONDS RATE`` opens a client session to
+the run's router, declares a BLOCK publisher on KEY, prints ``ready``, waits for a line on
+stdin, then puts BYTES of zeros on KEY for SECONDS, at most RATE puts per second (0: as
+fast as it can), and prints how many it put, over how long [s] and its own CPU time [s]. Started with its own session, it has its own
+scheduling group (Linux autogroup), as another user's process would.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import zenoh
+
+from delayfleet.bus import client_config
+
+
+def main(argv: list[str]) -> int:
+    endpoint, key, size, seconds, rate = (
+        argv[0],
+        argv[1],
+        int(argv[2]),
+        float(argv[3]),
+        float(argv[4]),
+    )
+    payload = b"\x00" * size
+    with zenoh.open(client_config(endpoint)) as session:
+        pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+        print("ready", flush=True)
+        sys.stdin.readline()
+        sent = 0
+        t0 = time.monotonic()
+        end = t0 + seconds
+        while (now := time.monotonic()) < end:
+            if rate > 0 and sent >= rate * (now - t0):  # ahead of the pace: wait a little
+                time.sleep(0.0005)
+                continue
+            pub.put(payload)
+            sent += 1
+        elapsed = time.monotonic() - t0
+        pub.undeclare()  # type: ignore[no-untyped-call]
+    print(sent, elapsed, time.process_time(), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))

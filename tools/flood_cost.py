@@ -1,0 +1,193 @@
+"""What a flood on one key costs a running fleet, next to what a busy loop costs it.
+
+Usage (from the repository root): ``python tools/flood_cost.py [ROUNDS]`` (default 2).
+
+Each round runs four 8 s fleets of the hexagon (formation gain 0.05, insecure, so that an
+outside client may publish: the fleet tests' setting), one per variant, in turn:
+
+- ``calm``: nothing is injected;
+- ``paced``: 100 MB/s of 60 KiB garbage on ``diag/1`` (under that topic's size limit, so
+  the router passes it to the world, which drops and counts it): what a gigabit link
+  carries, i.e. the most a flood from another host can bring;
+- ``unbounded``: the same as fast as the flooder can send (a flooder on this host);
+- ``hogs``: no flood, two busy loops (one per core of this machine).
+
+Every injection lasts 2 s, from run time 2 s, by a process in a session of its own (so its
+own Linux autogroup, as another user's process). For each run it prints the injection's
+rate, each process kind's CPU share and run-queue wait (summed over its threads, from
+/proc/<pid>/schedstat) over those 2 s, and the widest gap between two commands of any
+robot at the world in the 1.8 s before and during the injection (50 Hz: 20 ms when
+nothing interferes); at the end the median and range per variant.
+"""
+
+from __future__ import annotations
+
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from delayfleet.analysis.reader import read_log
+from delayfleet.bus import LIMITS
+from delayfleet.keys import Keys, new_run_id
+from delayfleet.launch.fleet import run_processes
+from tests.fleet.conftest import Fleet, short
+from tests.fleet.test_fleet_faults import _widest_gaps
+
+VARIANTS = ("calm", "paced", "unbounded", "hogs")
+PACE_BYTES_PER_S = 100e6
+HOG = "import time\nend = time.monotonic() + 2.0\nwhile time.monotonic() < end: pass"
+TICK = os.sysconf("SC_CLK_TCK")
+
+
+def _kind(cmd: list[str]) -> str:
+    for k in ("world", "netem", "agent"):
+        if k in cmd:
+            return {"netem": "relay"}.get(k, k)
+    return "other"
+
+
+def _cpu_s(pid: int) -> float:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / TICK
+    except FileNotFoundError:
+        return 0.0
+
+
+def _wait_s(pid: int) -> float:
+    total = 0
+    try:
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            with open(f"/proc/{pid}/task/{tid}/schedstat") as f:
+                total += int(f.read().split()[1])
+    except FileNotFoundError:
+        pass
+    return total * 1e-9
+
+
+def one_run(variant: str, folder: Path) -> dict[str, float]:
+    run_id = new_run_id()
+    port = _free_port()
+    fleet = Fleet(
+        short("hexagon", "run.duration_s=8", "formation.gain=0.05"),
+        folder / f"{variant}-{run_id}.mcap",
+        listen=f"tcp/127.0.0.1:{port}",
+        run_id=run_id,
+        insecure=True,
+    )
+    keys = Keys(run_id)
+    size = LIMITS["diag/*"].max_bytes - 4096
+    rate = {"paced": PACE_BYTES_PER_S / size, "unbounded": 0.0}.get(variant)
+    fleet.start()
+    fleet.wait_run_time(1.0)
+    kinds = {pid: _kind(cmd) for pid, cmd in run_processes(run_id).items()}
+    kinds[os.getpid()] = "launcher"  # the router runs in the launcher (this process)
+    injected: list[subprocess.Popen[str]] = []
+    if rate is not None:
+        injected.append(
+            subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "tests.fleet.flooder",
+                    f"tcp/127.0.0.1:{port}",
+                    keys.diag(1),
+                    str(size),
+                    "2.0",
+                    str(rate),
+                ],
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                text=True,
+                start_new_session=True,
+            )
+        )
+        assert injected[0].stdout is not None and injected[0].stdout.readline().strip() == "ready"
+    fleet.wait_run_time(2.0)
+    cpu0 = {p: _cpu_s(p) for p in kinds}
+    wait0 = {p: _wait_s(p) for p in kinds}
+    wall0 = time.monotonic()
+    t_start = fleet.run_time()
+    mb_s = 0.0
+    injector_cpu = 200.0 if variant == "hogs" else 0.0  # two busy loops
+    if variant == "hogs":
+        hogs = [
+            subprocess.Popen([sys.executable, "-c", HOG], start_new_session=True) for _ in range(2)
+        ]
+        for h in hogs:
+            h.wait()
+    elif injected:
+        fl = injected[0]
+        assert fl.stdin is not None and fl.stdout is not None
+        fl.stdin.write("go\n")
+        fl.stdin.flush()
+        sent, elapsed, flooder_cpu = fl.stdout.readline().split()
+        mb_s = int(sent) * size / float(elapsed) / 1e6
+        injector_cpu = 100 * float(flooder_cpu) / float(elapsed)  # start-up included
+        fl.wait(10)
+        fl.stdin.close()
+        fl.stdout.close()
+    else:
+        time.sleep(2.0)
+    wall = time.monotonic() - wall0
+    cpu = {p: _cpu_s(p) - cpu0[p] for p in kinds}
+    wait = {p: _wait_s(p) - wait0[p] for p in kinds}
+    t_end = fleet.run_time()
+    res = fleet.join(120)
+    assert t_start is not None and t_end is not None
+    log = read_log(res.out)
+    n = fleet.scenario.robots
+    t0_ns = int(log.info["t0_ns"])
+    before = max(_widest_gaps(res.out, n, t0_ns, t_start - 1.8, t_start))
+    during = max(_widest_gaps(res.out, n, t0_ns, t_start, t_end + 0.1))
+    out: dict[str, float] = {
+        "MB/s": mb_s,
+        "injector CPU %": injector_cpu,
+        "gap before [ms]": before * 1e3,
+        "gap during [ms]": during * 1e3,
+    }
+    for k in ("world", "relay", "agent", "launcher"):
+        out[f"{k} CPU %"] = 100 * sum(v for p, v in cpu.items() if kinds[p] == k) / wall
+        out[f"{k} wait ms/s"] = 1e3 * sum(v for p, v in wait.items() if kinds[p] == k) / wall
+    res.out.unlink()
+    return out
+
+
+def _free_port() -> int:
+    from delayfleet.bus import free_port
+
+    return free_port()
+
+
+def main(argv: list[str]) -> int:
+    rounds = int(argv[0]) if argv else 2
+    rows: dict[str, list[dict[str, float]]] = {v: [] for v in VARIANTS}
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in range(rounds):
+            for v in VARIANTS:
+                row = one_run(v, Path(tmp))
+                rows[v].append(row)
+                print(
+                    f"round {r + 1} {v:9s} " + ", ".join(f"{k} {x:.0f}" for k, x in row.items()),
+                    flush=True,
+                )
+    print("\nmedian (min - max) over the rounds")
+    for v in VARIANTS:
+        keys = rows[v][0].keys()
+        cells = []
+        for k in keys:
+            xs = [row[k] for row in rows[v]]
+            cells.append(f"{k} {statistics.median(xs):.0f} ({min(xs):.0f} - {max(xs):.0f})")
+        print(f"{v:9s} " + ", ".join(cells))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))
