@@ -74,6 +74,9 @@ def use_security(credentials: Path | None, tls: Path | None) -> None:
         os.environ[TLS_ENV] = str(TlsFiles.of(tls, router=False).ca.parent)
 
 
+AUTOGROUP = Path("/proc/self/autogroup")
+
+
 def lower_priority(by: int) -> int:
     """Add ``by`` to this process's niceness, in every thread; returns the new niceness.
 
@@ -81,12 +84,26 @@ def lower_priority(by: int) -> int:
     Threads started later inherit it, but threads already running keep theirs (numpy's
     OpenBLAS starts a worker thread at import, before any command runs), so each thread
     listed in /proc/self/task is set too (lowering one's own priority needs no privilege).
+
+    With autogroup scheduling (``/proc/sys/kernel/sched_autogroup_enabled`` = 1, the
+    default of most distributions and of this machine) the CPU is shared fairly between
+    sessions first, and a thread's niceness only counts against the threads of its own
+    session: the launcher starts every role in a session of its own, so a niced agent
+    would get exactly the share of an un-niced world (``python tools/nice_share.py``: a
+    busy loop niced by 10 in its own session made 0.94 to 1.03 times the iterations of two
+    plain ones, 0.11 to 0.22 in a shared session). A process that leads its own session
+    therefore also sets its session's niceness (``/proc/self/autogroup``; no privilege
+    needed to lower it), which brought the same loop to 0.14 to 0.16. One started by hand in a terminal's session leaves that
+    session's niceness alone (it would lower the shell's priority too).
     """
     new = os.nice(by)
     with contextlib.suppress(OSError):  # no /proc: the calling thread's niceness only
         for tid in os.listdir("/proc/self/task"):
             with contextlib.suppress(OSError, ValueError):  # a thread that just ended
                 os.setpriority(os.PRIO_PROCESS, int(tid), new)
+    if os.getsid(0) == os.getpid():
+        with contextlib.suppress(OSError):  # no autogroup support: nothing to do
+            AUTOGROUP.write_text(str(new))
     return new
 
 

@@ -1,6 +1,7 @@
 """What a flood on one key costs a running fleet, next to what a busy loop costs it.
 
-Usage (from the repository root): ``python tools/flood_cost.py [ROUNDS]`` (default 2).
+Usage (from the repository root): ``python tools/flood_cost.py [ROUNDS] [VARIANT...]``
+(default: 2 rounds of every variant).
 
 Each round runs four 8 s fleets of the hexagon (formation gain 0.05, insecure, so that an
 outside client may publish: the fleet tests' setting), one per variant, in turn:
@@ -10,7 +11,10 @@ outside client may publish: the fleet tests' setting), one per variant, in turn:
   the router passes it to the world, which drops and counts it): what a gigabit link
   carries, i.e. the most a flood from another host can bring;
 - ``unbounded``: the same as fast as the flooder can send (a flooder on this host);
-- ``hogs``: no flood, two busy loops (one per core of this machine).
+- ``hogs``: no flood, two busy loops (one per core of this machine);
+- ``ratelimited`` (only when named): ``unbounded`` with the router limiting ``diag/*`` to
+  1000 puts per second per link (Zenoh's ``downsampling``, added to the router's
+  configuration for that run only: delayfleet does not set it).
 
 Every injection lasts 2 s, from run time 2 s, by a process in a session of its own (so its
 own Linux autogroup, as another user's process). For each run it prints the injection's
@@ -22,6 +26,7 @@ nothing interferes); at the end the median and range per variant.
 
 from __future__ import annotations
 
+import json
 import os
 import statistics
 import subprocess
@@ -29,17 +34,21 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from delayfleet import bus
 from delayfleet.analysis.reader import read_log
 from delayfleet.bus import LIMITS
-from delayfleet.keys import Keys, new_run_id
+from delayfleet.keys import ROOT, Keys, new_run_id
 from delayfleet.launch.fleet import run_processes
 from tests.fleet.conftest import Fleet, short
 from tests.fleet.test_fleet_faults import _widest_gaps
 
 VARIANTS = ("calm", "paced", "unbounded", "hogs")
+EXTRA = ("ratelimited",)
+DOWNSAMPLE_HZ = 1000.0
 PACE_BYTES_PER_S = 100e6
 HOG = "import time\nend = time.monotonic() + 2.0\nwhile time.monotonic() < end: pass"
 TICK = os.sysconf("SC_CLK_TCK")
@@ -84,7 +93,10 @@ def one_run(variant: str, folder: Path) -> dict[str, float]:
     )
     keys = Keys(run_id)
     size = LIMITS["diag/*"].max_bytes - 4096
-    rate = {"paced": PACE_BYTES_PER_S / size, "unbounded": 0.0}.get(variant)
+    rate = {"paced": PACE_BYTES_PER_S / size, "unbounded": 0.0, "ratelimited": 0.0}.get(variant)
+    bus.router_config = (
+        _downsampling(ORIGINAL_CONFIG) if variant == "ratelimited" else ORIGINAL_CONFIG
+    )
     fleet.start()
     fleet.wait_run_time(1.0)
     kinds = {pid: _kind(cmd) for pid, cmd in run_processes(run_id).items()}
@@ -130,7 +142,7 @@ def one_run(variant: str, folder: Path) -> dict[str, float]:
         fl.stdin.flush()
         sent, elapsed, flooder_cpu = fl.stdout.readline().split()
         mb_s = int(sent) * size / float(elapsed) / 1e6
-        injector_cpu = 100 * float(flooder_cpu) / float(elapsed)  # start-up included
+        injector_cpu = 100 * float(flooder_cpu) / float(elapsed)
         fl.wait(10)
         fl.stdin.close()
         fl.stdout.close()
@@ -160,6 +172,22 @@ def one_run(variant: str, folder: Path) -> dict[str, float]:
     return out
 
 
+ORIGINAL_CONFIG = bus.router_config
+
+
+def _downsampling(make: Any) -> Any:
+    """``router_config`` that also limits puts on ``diag/*`` to DOWNSAMPLE_HZ per link."""
+
+    def config(*args: Any, **kwargs: Any) -> Any:
+        c = make(*args, **kwargs)
+        rule = {"key_expr": f"{ROOT}/*/diag/*", "freq": DOWNSAMPLE_HZ}
+        item = {"id": "diag", "flows": ["ingress"], "messages": ["put"], "rules": [rule]}
+        c.insert_json5("downsampling", json.dumps([item]))
+        return c
+
+    return config
+
+
 def _free_port() -> int:
     from delayfleet.bus import free_port
 
@@ -168,10 +196,17 @@ def _free_port() -> int:
 
 def main(argv: list[str]) -> int:
     rounds = int(argv[0]) if argv else 2
-    rows: dict[str, list[dict[str, float]]] = {v: [] for v in VARIANTS}
+    variants = tuple(argv[1:]) or VARIANTS
+    unknown = set(variants) - set(VARIANTS + EXTRA)
+    if unknown:
+        print(
+            f"unknown variant(s) {sorted(unknown)}; choose from {VARIANTS + EXTRA}", file=sys.stderr
+        )
+        return 2
+    rows: dict[str, list[dict[str, float]]] = {v: [] for v in variants}
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(rounds):
-            for v in VARIANTS:
+            for v in variants:
                 row = one_run(v, Path(tmp))
                 rows[v].append(row)
                 print(
@@ -179,7 +214,7 @@ def main(argv: list[str]) -> int:
                     flush=True,
                 )
     print("\nmedian (min - max) over the rounds")
-    for v in VARIANTS:
+    for v in variants:
         keys = rows[v][0].keys()
         cells = []
         for k in keys:

@@ -3,7 +3,8 @@
 ``python -m tests.fleet.flooder ENDPOINT KEY BYTES SECONDS RATE`` opens a client session to
 the run's router, declares a BLOCK publisher on KEY, prints ``ready``, waits for a line on
 stdin, then puts BYTES of zeros on KEY for SECONDS, at most RATE puts per second (0: as
-fast as it can), and prints how many it put, over how long [s] and its own CPU time [s]. Started with its own session, it has its own
+fast as it can), and prints how many it put, over how long [s] and the CPU time [s] it used
+meanwhile. Started with its own session, it has its own
 scheduling group (Linux autogroup), as another user's process would.
 """
 
@@ -31,6 +32,7 @@ def main(argv: list[str]) -> int:
         print("ready", flush=True)
         sys.stdin.readline()
         sent = 0
+        cpu0 = time.process_time()
         t0 = time.monotonic()
         end = t0 + seconds
         while (now := time.monotonic()) < end:
@@ -41,7 +43,7 @@ def main(argv: list[str]) -> int:
             sent += 1
         elapsed = time.monotonic() - t0
         pub.undeclare()  # type: ignore[no-untyped-call]
-    print(sent, elapsed, time.process_time(), flush=True)
+    print(sent, elapsed, time.process_time() - cpu0, flush=True)
     return 0
 
 

@@ -196,9 +196,28 @@ def _niceness_of_threads(pid: int) -> set[int]:
     return found
 
 
+def _autogroup_nice(pid: int) -> int | None:
+    """The niceness of the session (autogroup) of ``pid``, None without autogroups."""
+    try:
+        with open(f"/proc/{pid}/autogroup") as f:
+            return int(f.read().split()[-1])  # "/autogroup-123 nice 7"
+    except (OSError, ValueError):
+        return None
+
+
+def _autogroups_on() -> bool:
+    try:
+        with open("/proc/sys/kernel/sched_autogroup_enabled") as f:
+            return f.read().strip() == "1"
+    except OSError:
+        return False
+
+
 def test_agent_nice_reaches_the_agents_only(tmp_path: Path, no_orphans: list[str]) -> None:
     """agent_nice = 7: every thread of every agent runs at the launcher's niceness + 7
-    (capped at 19), the world and the relay at the launcher's own."""
+    (capped at 19), the world and the relay at the launcher's own; with autogroup
+    scheduling (where niceness counts only within a session, and every role has a session
+    of its own) each agent's session has that niceness too, the others' keep 0."""
     fleet = Fleet(short("hexagon", "run.duration_s=4"), tmp_path / "nice.mcap", agent_nice=7)
     no_orphans.append(fleet.run_id)
     base = os.getpriority(os.PRIO_PROCESS, 0)  # what the children inherit
@@ -206,6 +225,7 @@ def test_agent_nice_reaches_the_agents_only(tmp_path: Path, no_orphans: list[str
     # after t0 every role is past its start-up (an agent renices itself before it connects)
     fleet.wait_run_time(0.5)
     seen: dict[str, set[int]] = {}
+    sessions: dict[str, int | None] = {}
     for role, args in [
         ("world", ("world",)),
         ("netem/0", ("netem",)),
@@ -214,6 +234,7 @@ def test_agent_nice_reaches_the_agents_only(tmp_path: Path, no_orphans: list[str
         pid = pid_of(fleet.run_id, *args)
         assert pid is not None, role
         seen[role] = _niceness_of_threads(pid)
+        sessions[role] = _autogroup_nice(pid)
     res = fleet.join(120)
     assert res.failures == []
     expected_agent = min(19, base + 7)
@@ -222,6 +243,12 @@ def test_agent_nice_reaches_the_agents_only(tmp_path: Path, no_orphans: list[str
         "netem/0": {base},
         **{f"agent/{i}": {expected_agent} for i in range(6)},
     }
+    if _autogroups_on():
+        assert sessions == {
+            "world": 0,
+            "netem/0": 0,
+            **{f"agent/{i}": expected_agent for i in range(6)},
+        }
 
 
 def test_a_robot_with_another_scenario_is_refused(tmp_path: Path, no_orphans: list[str]) -> None:
