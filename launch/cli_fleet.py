@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import contextlib
 import os
+import random
+import threading
 import time
 from pathlib import Path
 from typing import Annotated, Literal, cast
@@ -75,6 +77,11 @@ def use_security(credentials: Path | None, tls: Path | None) -> None:
 
 
 AUTOGROUP = Path("/proc/self/autogroup")
+# Without CAP_SYS_ADMIN the kernel lets one autogroup niceness change through per 100 ms,
+# machine-wide, and refuses the others with EAGAIN (measured: of six agents starting
+# together as an ordinary user, four were refused): a refused change is retried.
+SESSION_RETRY_S = (0.1, 0.25)  # the wait before each retry: uniform in this range [s]
+SESSION_RETRY_FOR_S = 60.0  # then give up (a machine that busy: the process niceness stays)
 
 
 def lower_priority(by: int) -> int:
@@ -92,9 +99,10 @@ def lower_priority(by: int) -> int:
     would get exactly the share of an un-niced world (``python tools/nice_share.py``: a
     busy loop niced by 10 in its own session made 0.94 to 1.03 times the iterations of two
     plain ones, 0.11 to 0.22 in a shared session). A process that leads its own session
-    therefore also sets its session's niceness (``/proc/self/autogroup``; no privilege
-    needed to lower it), which brought the same loop to 0.14 to 0.16. One started by hand in a terminal's session leaves that
-    session's niceness alone (it would lower the shell's priority too).
+    therefore also adds ``by`` to its session's niceness (:func:`lower_session_priority`),
+    which brought the same loop to 0.14 to 0.16. One started by hand in a terminal's
+    session leaves that session's niceness alone (it would lower the shell's priority
+    too): its niceness then orders it only against that session's other processes.
     """
     new = os.nice(by)
     with contextlib.suppress(OSError):  # no /proc: the calling thread's niceness only
@@ -102,9 +110,46 @@ def lower_priority(by: int) -> int:
             with contextlib.suppress(OSError, ValueError):  # a thread that just ended
                 os.setpriority(os.PRIO_PROCESS, int(tid), new)
     if os.getsid(0) == os.getpid():
-        with contextlib.suppress(OSError):  # no autogroup support: nothing to do
-            AUTOGROUP.write_text(str(new))
+        lower_session_priority(by)
     return new
+
+
+def lower_session_priority(
+    by: int,
+    path: Path = AUTOGROUP,
+    *,
+    retry_s: tuple[float, float] = SESSION_RETRY_S,
+    give_up_s: float = SESSION_RETRY_FOR_S,
+) -> threading.Thread | None:
+    """Add ``by`` to the niceness of this process's session (autogroup ``path``, whose
+    text reads ``/autogroup-N nice K``), capped at 19. Returns None when that is done or
+    cannot be (no autogroups: nothing to do), else the daemon thread that retries a change
+    the kernel's rate limit refused (EAGAIN) until it goes through or ``give_up_s``."""
+
+    def attempt() -> bool:
+        """True when done, or when there is nothing to do; False: retry."""
+        try:
+            current = int(path.read_text().split()[-1])
+            path.write_text(str(min(19, current + by)))
+        except BlockingIOError:
+            return False
+        except (OSError, ValueError, IndexError):  # no autogroup support (or not ours)
+            pass
+        return True
+
+    if attempt():
+        return None
+
+    def retry() -> None:
+        deadline = time.monotonic() + give_up_s
+        while time.monotonic() < deadline:
+            time.sleep(random.uniform(*retry_s))
+            if attempt():
+                return
+
+    thread = threading.Thread(target=retry, name="session-niceness", daemon=True)
+    thread.start()
+    return thread
 
 
 LINE_EVERY_S = 10.0  # the status line when stderr is not a terminal: one line this often

@@ -14,13 +14,17 @@ outside client may publish: the fleet tests' setting), one per variant, in turn:
 - ``hogs``: no flood, two busy loops (one per core of this machine);
 - ``ratelimited`` (only when named): ``unbounded`` with the router limiting ``diag/*`` to
   1000 puts per second per link (Zenoh's ``downsampling``, added to the router's
-  configuration for that run only: delayfleet does not set it).
+  configuration for that run only: delayfleet does not set it);
+- ``prioritized`` (only when named): ``unbounded`` with the router raising the priority of
+  commands (real time) and fresh states (interactive high) as they come in (Zenoh's
+  ``qos/network`` overwrite, for that run only: delayfleet does not set it either).
 
 Every injection lasts 2 s, from run time 2 s, by a process in a session of its own (so its
 own Linux autogroup, as another user's process). For each run it prints the injection's
 rate, each process kind's CPU share and run-queue wait (summed over its threads, from
 /proc/<pid>/schedstat) over those 2 s, and the widest gap between two commands of any
-robot at the world in the 1.8 s before and during the injection (50 Hz: 20 ms when
+robot at the world in the 1.5 s before and during the injection (its span from the
+flooder's own clock, or this process's) (50 Hz: 20 ms when
 nothing interferes); at the end the median and range per variant.
 """
 
@@ -28,6 +32,7 @@ from __future__ import annotations
 
 import json
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -47,7 +52,7 @@ from tests.fleet.conftest import Fleet, short
 from tests.fleet.test_fleet_faults import _widest_gaps
 
 VARIANTS = ("calm", "paced", "unbounded", "hogs")
-EXTRA = ("ratelimited",)
+EXTRA = ("ratelimited", "prioritized")
 DOWNSAMPLE_HZ = 1000.0
 PACE_BYTES_PER_S = 100e6
 HOG = "import time\nend = time.monotonic() + 2.0\nwhile time.monotonic() < end: pass"
@@ -93,10 +98,10 @@ def one_run(variant: str, folder: Path) -> dict[str, float]:
     )
     keys = Keys(run_id)
     size = LIMITS["diag/*"].max_bytes - 4096
-    rate = {"paced": PACE_BYTES_PER_S / size, "unbounded": 0.0, "ratelimited": 0.0}.get(variant)
-    bus.router_config = (
-        _downsampling(ORIGINAL_CONFIG) if variant == "ratelimited" else ORIGINAL_CONFIG
-    )
+    unpaced = {"unbounded", "ratelimited", "prioritized"}
+    rate = PACE_BYTES_PER_S / size if variant == "paced" else 0.0 if variant in unpaced else None
+    extra = {"ratelimited": _downsampling, "prioritized": _priorities}.get(variant)
+    bus.router_config = extra(ORIGINAL_CONFIG) if extra is not None else ORIGINAL_CONFIG
     fleet.start()
     fleet.wait_run_time(1.0)
     kinds = {pid: _kind(cmd) for pid, cmd in run_processes(run_id).items()}
@@ -126,39 +131,47 @@ def one_run(variant: str, folder: Path) -> dict[str, float]:
     cpu0 = {p: _cpu_s(p) for p in kinds}
     wait0 = {p: _wait_s(p) for p in kinds}
     wall0 = time.monotonic()
-    t_start = fleet.run_time()
+    first_ns = time.time_ns()  # the injection's span (host clock), unless the flooder says
     mb_s = 0.0
-    injector_cpu = 200.0 if variant == "hogs" else 0.0  # two busy loops
+    injector_cpu = 0.0
     if variant == "hogs":
+        children0 = resource.getrusage(resource.RUSAGE_CHILDREN)
         hogs = [
             subprocess.Popen([sys.executable, "-c", HOG], start_new_session=True) for _ in range(2)
         ]
         for h in hogs:
             h.wait()
+        children1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        used = (children1.ru_utime - children0.ru_utime) + (children1.ru_stime - children0.ru_stime)
+        injector_cpu = 100 * used / (time.monotonic() - wall0)
+        last_ns = time.time_ns()
     elif injected:
         fl = injected[0]
         assert fl.stdin is not None and fl.stdout is not None
         fl.stdin.write("go\n")
         fl.stdin.flush()
-        sent, elapsed, flooder_cpu = fl.stdout.readline().split()
+        sent, elapsed, flooder_cpu, first, last = fl.stdout.readline().split()
         mb_s = int(sent) * size / float(elapsed) / 1e6
         injector_cpu = 100 * float(flooder_cpu) / float(elapsed)
+        first_ns, last_ns = int(first), int(last)
         fl.wait(10)
         fl.stdin.close()
         fl.stdout.close()
     else:
         time.sleep(2.0)
+        last_ns = time.time_ns()
     wall = time.monotonic() - wall0
     cpu = {p: _cpu_s(p) - cpu0[p] for p in kinds}
     wait = {p: _wait_s(p) - wait0[p] for p in kinds}
-    t_end = fleet.run_time()
     res = fleet.join(120)
-    assert t_start is not None and t_end is not None
+    if res.failures:
+        raise SystemExit(f"{variant}: the fleet had failed children: {res.failures}")
     log = read_log(res.out)
     n = fleet.scenario.robots
     t0_ns = int(log.info["t0_ns"])
-    before = max(_widest_gaps(res.out, n, t0_ns, t_start - 1.8, t_start))
-    during = max(_widest_gaps(res.out, n, t0_ns, t_start, t_end + 0.1))
+    start, end = (first_ns - t0_ns) * 1e-9, (last_ns - t0_ns) * 1e-9
+    before = max(_widest_gaps(res.out, n, start - 1.5, start))
+    during = max(_widest_gaps(res.out, n, start, end + 0.05))
     out: dict[str, float] = {
         "MB/s": mb_s,
         "injector CPU %": injector_cpu,
@@ -173,6 +186,25 @@ def one_run(variant: str, folder: Path) -> dict[str, float]:
 
 
 ORIGINAL_CONFIG = bus.router_config
+
+
+def _priorities(make: Any) -> Any:
+    """``router_config`` that also raises the priority of commands (real time) and of the
+    fresh states (interactive high) as they come in (Zenoh's ``qos/network`` overwrite)."""
+
+    def config(*args: Any, **kwargs: Any) -> Any:
+        c = make(*args, **kwargs)
+        fresh = [f"{ROOT}/*/{t}" for t in ("state/*", "link/*/*", "inbox/*", "odom", "odom/*")]
+        rules = [
+            {"id": "cmd", "messages": ["put"], "flows": ["ingress"],
+             "key_exprs": [f"{ROOT}/*/cmd/*"], "overwrite": {"priority": "real_time"}},
+            {"id": "fresh", "messages": ["put"], "flows": ["ingress"], "key_exprs": fresh,
+             "overwrite": {"priority": "interactive_high"}},
+        ]  # fmt: skip
+        c.insert_json5("qos/network", json.dumps(rules))
+        return c
+
+    return config
 
 
 def _downsampling(make: Any) -> Any:

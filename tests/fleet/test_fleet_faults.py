@@ -772,10 +772,10 @@ def test_a_flood_on_one_key_starves_nothing_and_bounds_memory(
     assert hwm_kb < 700 * 1024
 
 
-def _widest_gaps(out: Path, robots: int, t0_ns: int, lo: float, hi: float) -> list[float]:
+def _widest_gaps(out: Path, robots: int, lo: float, hi: float) -> list[float]:
     """Per robot, the widest gap [s] between two of its commands as the world received
-    them, over the receipts in (lo, hi) [s since t0] (t0_ns unused: receipts are in t)."""
-    del t0_ns
+    them, over the receipts in (lo, hi) [s since t0]; inf for a robot with fewer than two
+    there (its commands stopped)."""
     widest = []
     for i in range(robots):
         t = np.array([t for t, _ in commands_of(out, i)])
@@ -785,35 +785,39 @@ def _widest_gaps(out: Path, robots: int, t0_ns: int, lo: float, hi: float) -> li
 
 
 def _cpu_times() -> tuple[int, int]:
-    """(idle, total) jiffies of every CPU of the machine so far (/proc/stat)."""
+    """(idle, total) jiffies of every CPU of the machine so far (/proc/stat: user, nice,
+    system, idle, iowait, irq, softirq, steal; guest time is already in user and nice)."""
     with open("/proc/stat") as f:
-        fields = [int(v) for v in f.readline().split()[1:]]
+        fields = [int(v) for v in f.readline().split()[1:9]]
     return fields[3] + fields[4], sum(fields)  # idle + iowait
 
 
 # what a gigabit link carries: a flood from another host cannot arrive faster than this
 GIGABIT_BYTES_PER_S = 125e6
 FLOOD_PACE_BYTES_PER_S = 0.8 * GIGABIT_BYTES_PER_S  # 100 MB/s
-# Receiving it costs CPU: on this 2-core machine the flooder ~18 % of a core, the router
-# (in the launcher) ~25 % and the world ~13 % more than calm. Judged only when the machine
-# had that to spare: at least this share of all its CPUs idle in the second before.
+# Receiving it costs CPU: on this 2-core machine (tools/flood_cost.py) the flooder ~17 % of
+# a core, the launcher (its router) ~17 % and the world ~18 % more than calm. Judged only
+# when the machine had that to spare: at least this share of all its CPUs idle in the
+# second before.
 IDLE_TO_JUDGE = 0.30
 
 
-def test_a_network_rate_flood_on_one_key_delays_no_command_by_more_than_a_few_ms(
+def test_a_network_rate_flood_on_one_key_widens_no_command_gap_by_more_than_20_ms(
     tmp_path: Path, no_orphans: list[str]
 ) -> None:
     """A flood at the rate a gigabit link can carry (100 MB/s of 60 KiB diagnostics, under
     that topic's size limit, so the router lets them through to the world, which drops and
     counts them) from a peer in a process and session of its own, for 2 s mid-run: the
-    widest gap between two commands of any robot at the world grows by at most 20 ms over
-    the calm windows before and after it (measured: 24 to 38 ms against 20 to 28 ms calm
-    at 50 Hz, i.e. a few ms).
+    widest gap between two commands of any robot at the world grows by at most 20 ms (one
+    control period) over the calm windows before and after it (README, "Does a flood on
+    one key starve the others?", gives what was seen). The windows come from the flooder's
+    own clock (when its first and last puts went), not from the run's progress, which
+    ticks every 0.25 s.
 
-    Condition: a machine calm enough to tell (the widest gap in both calm windows is at
-    most 40 ms) and a flooder that kept its pace (>= 80 MB/s); otherwise only the drops
-    are judged. A flooder on the same host that sends as fast as it can is not this case:
-    it takes the CPU as a busy loop would (README, "Hostile values and floods").
+    Condition: a machine calm enough to tell: at least IDLE_TO_JUDGE of its CPU idle in the
+    second before, and the widest gap in both calm windows at most 40 ms; otherwise the
+    test is skipped, after the drops are judged. A flooder on the same host that sends as
+    fast as it can is not this case (README).
     """
     fleet, keys = _hostile_fleet(tmp_path, "paced-flood", 8)
     no_orphans.append(fleet.run_id)
@@ -834,23 +838,22 @@ def test_a_network_rate_flood_on_one_key_delays_no_command_by_more_than_a_few_ms
         idle0, total0 = _cpu_times()
         fleet.wait_run_time(2.0)
         idle1, total1 = _cpu_times()
-        t_start = fleet.run_time()
         flooder.stdin.write("go\n")
         flooder.stdin.flush()
-        sent_s, elapsed_s, _ = flooder.stdout.readline().split()
-        t_end = fleet.run_time()
+        sent_s, elapsed_s, _, first_ns, last_ns = flooder.stdout.readline().split()
     sent, elapsed = int(sent_s), float(elapsed_s)
     res = fleet.join(120)
     assert res.failures == [] and res.stop_reason == "end of run"
-    assert t_start is not None and t_end is not None
     log = read_log(res.out)
     n = fleet.scenario.robots
     dropped = log.stats["world"]["invalid"].get("diag/*", 0)
+    assert sent > 100  # it was a flood
     assert dropped >= 0.9 * sent  # the flood reached the world, which dropped it
     t0_ns = int(log.info["t0_ns"])
-    before = _widest_gaps(res.out, n, t0_ns, t_start - 1.8, t_start)
-    during = _widest_gaps(res.out, n, t0_ns, t_start, t_end + 0.1)
-    after = _widest_gaps(res.out, n, t0_ns, t_end + 0.5, t_end + 2.3)
+    start, end = (int(first_ns) - t0_ns) * 1e-9, (int(last_ns) - t0_ns) * 1e-9
+    before = _widest_gaps(res.out, n, start - 1.5, start)
+    during = _widest_gaps(res.out, n, start, end + 0.05)  # + the last put's way to the world
+    after = _widest_gaps(res.out, n, end + 0.5, end + 2.0)
     pace = sent * size / elapsed
     calm = max(before + after)
     idle = (idle1 - idle0) / max(total1 - total0, 1)  # of the machine, in the second before
@@ -859,10 +862,12 @@ def test_a_network_rate_flood_on_one_key_delays_no_command_by_more_than_a_few_ms
         f"{calm * 1e3:.1f} ms calm, {max(during) * 1e3:.1f} ms during the flood; "
         f"world dropped {dropped}; machine idle {100 * idle:.0f} % in the second before"
     )
-    if idle >= IDLE_TO_JUDGE and calm <= 0.040 and pace >= 0.8 * FLOOD_PACE_BYTES_PER_S:
-        assert max(during) <= calm + 0.020, (before, during, after)
-    else:
-        print("paced flood: not judged (a loaded machine, or the flooder fell behind its pace)")
+    if idle < IDLE_TO_JUDGE or calm > 0.040:
+        pytest.skip(
+            f"not judged: {100 * idle:.0f} % of the CPU idle before the flood (needs "
+            f"{100 * IDLE_TO_JUDGE:.0f} %), widest calm gap {calm * 1e3:.1f} ms (needs <= 40)"
+        )
+    assert max(during) <= calm + 0.020, (before, during, after)
 
 
 def test_a_full_disk_stops_the_run_with_one_clear_message(
