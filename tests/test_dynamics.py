@@ -71,6 +71,21 @@ def test_exact_step_matches_the_matrix_exponential(
     np.testing.assert_allclose(xe, xr, rtol=0, atol=1e-12 * size)
 
 
+@given(a=dampings, dt=st.floats(1e-6, 0.5))
+def test_step_coefficients_match_the_matrix_exponential(a: float, dt: float) -> None:
+    """Each coefficient of the step (e^{-a dt}, phi1, phi2), read off step with unit
+    states and inputs, equals the reference's to 1e-12 relative: the size-scaled test
+    above could not see a relative error in phi2 where dt is small (phi2 ~ dt^2 / 2)."""
+    zero, unit = np.zeros((1, 2)), np.array([[1.0, 0.0]])
+    damping = np.array([a])
+    phi2, phi1 = step(zero, zero, unit, damping, dt)  # z = phi2 u, x = phi1 u
+    phi1_z, decay = step(zero, unit, zero, damping, dt)  # z = phi1 x, x = e^{-a dt} x
+    ref_phi2, ref_phi1 = flow(zero, zero, unit, damping, dt)
+    ref_phi1_z, ref_decay = flow(zero, unit, zero, damping, dt)
+    for got, want in ((phi2, ref_phi2), (phi1, ref_phi1), (phi1_z, ref_phi1_z), (decay, ref_decay)):
+        np.testing.assert_allclose(got[0, 0], want[0, 0], rtol=1e-12, atol=0)
+
+
 @given(
     z=states,
     x=states,

@@ -75,7 +75,7 @@ def test_the_twin_shows_the_fleets_dtcbf_leak_and_its_fix() -> None:
 
 def test_with_zero_latencies_prediction_changes_nothing() -> None:
     """At the defaults the odometry is exact and commands act at their tick: the predicted
-    state is the measured one, so the run is the same."""
+    state is the measured one, so the energy excess is the same to the last bit."""
     plain = _passivity()
     predicted = _passivity("control.predict_state=true")
     assert plain["energy_excess_max"] == predicted["energy_excess_max"]

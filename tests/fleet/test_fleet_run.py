@@ -201,7 +201,7 @@ def _autogroup_nice(pid: int) -> int | None:
     try:
         with open(f"/proc/{pid}/autogroup") as f:
             return int(f.read().split()[-1])  # "/autogroup-123 nice 7"
-    except (OSError, ValueError):
+    except (OSError, ValueError, IndexError):
         return None
 
 
