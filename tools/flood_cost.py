@@ -21,8 +21,9 @@ outside client may publish: the fleet tests' setting), one per variant, in turn:
 
 Every injection lasts 2 s, from run time 2 s, by a process in a session of its own (so its
 own Linux autogroup, as another user's process). For each run it prints the injection's
-rate, each process kind's CPU share and run-queue wait (summed over its threads, from
-/proc/<pid>/schedstat) over those 2 s, and the widest gap between two commands of any
+rate, each process kind's CPU share and (but for the launcher, whose threads come and
+go) run-queue wait (summed over its threads, from /proc/<pid>/task/*/schedstat) over
+those 2 s, and the widest gap between two commands of any
 robot at the world in the 1.5 s before and during the injection (its span from the
 flooder's own clock, or this process's) (50 Hz: 20 ms when
 nothing interferes); at the end the median and range per variant.
@@ -180,7 +181,8 @@ def one_run(variant: str, folder: Path) -> dict[str, float]:
     }
     for k in ("world", "relay", "agent", "launcher"):
         out[f"{k} CPU %"] = 100 * sum(v for p, v in cpu.items() if kinds[p] == k) / wall
-        out[f"{k} wait ms/s"] = 1e3 * sum(v for p, v in wait.items() if kinds[p] == k) / wall
+        if k != "launcher":  # its threads come and go (a sum over the live ones is no total)
+            out[f"{k} wait ms/s"] = 1e3 * sum(v for p, v in wait.items() if kinds[p] == k) / wall
     res.out.unlink()
     return out
 
