@@ -91,46 +91,58 @@ def lower_priority(by: int) -> int:
     Threads started later inherit it, but threads already running keep theirs (numpy's
     OpenBLAS starts a worker thread at import, before any command runs), so each thread
     listed in /proc/self/task is set too (lowering one's own priority needs no privilege).
-
-    With autogroup scheduling (``/proc/sys/kernel/sched_autogroup_enabled`` = 1, the
-    default of most distributions and of this machine) the CPU is shared fairly between
-    sessions first, and a thread's niceness only counts against the threads of its own
-    session: the launcher starts every role in a session of its own, so a niced agent
-    would get exactly the share of an un-niced world (``python tools/nice_share.py``: a
-    busy loop niced by 10 in its own session made 0.94 to 1.03 times the iterations of two
-    plain ones, 0.11 to 0.22 in a shared session). A process that leads its own session
-    therefore also adds ``by`` to its session's niceness (:func:`lower_session_priority`),
-    which brought the same loop to 0.14 to 0.16. One started by hand in a terminal's
-    session leaves that session's niceness alone (it would lower the shell's priority
-    too): its niceness then orders it only against that session's other processes.
+    The session's niceness follows (:func:`inherit_niceness`).
     """
     new = os.nice(by)
     with contextlib.suppress(OSError):  # no /proc: the calling thread's niceness only
         for tid in os.listdir("/proc/self/task"):
             with contextlib.suppress(OSError, ValueError):  # a thread that just ended
                 os.setpriority(os.PRIO_PROCESS, int(tid), new)
-    if os.getsid(0) == os.getpid():
-        lower_session_priority(by)
+    inherit_niceness()
     return new
 
 
-def lower_session_priority(
-    by: int,
+def inherit_niceness() -> threading.Thread | None:
+    """Give this process's session the niceness of this process, if it leads the session.
+
+    With autogroup scheduling (``/proc/sys/kernel/sched_autogroup_enabled`` = 1, the
+    default of most distributions and of this machine) the CPU is shared fairly between
+    sessions first, and a thread's niceness only counts against the threads of its own
+    session. The launcher starts every role in a session of its own, which starts at
+    niceness 0: a niced agent would get exactly the share of an un-niced world
+    (``python tools/nice_share.py``: a busy loop niced by 10 in its own session made 0.94
+    to 1.03 times the iterations of two plain ones, 0.11 to 0.22 in a shared session), and
+    ``nice delayfleet run`` would nice nothing. So every role that leads its own session
+    raises its session's niceness to its own (the launcher's, plus ``--nice`` for an
+    agent): the same loop then made 0.14 to 0.16. A process started by hand in a
+    terminal's session leaves that session alone (it would lower the shell's priority
+    too): its niceness then orders it only against that session's other processes.
+    Returns what :func:`raise_session_niceness` returns (None: nothing left to do)."""
+    if os.getsid(0) != os.getpid():
+        return None
+    return raise_session_niceness(os.getpriority(os.PRIO_PROCESS, 0))
+
+
+def raise_session_niceness(
+    target: int,
     path: Path = AUTOGROUP,
     *,
     retry_s: tuple[float, float] = SESSION_RETRY_S,
     give_up_s: float = SESSION_RETRY_FOR_S,
 ) -> threading.Thread | None:
-    """Add ``by`` to the niceness of this process's session (autogroup ``path``, whose
-    text reads ``/autogroup-N nice K``), capped at 19. Returns None when that is done or
-    cannot be (no autogroups: nothing to do), else the daemon thread that retries a change
-    the kernel's rate limit refused (EAGAIN) until it goes through or ``give_up_s``."""
+    """Raise the niceness of this process's session (autogroup ``path``, whose text reads
+    ``/autogroup-N nice K``) to ``target`` (at most 19; never lowered: that would raise
+    its priority). Returns None when that is done or cannot be (no autogroups: nothing to
+    do), else the daemon thread that retries a change the kernel's rate limit refused
+    (EAGAIN) until it goes through or ``give_up_s`` passes."""
 
     def attempt() -> bool:
         """True when done, or when there is nothing to do; False: retry."""
         try:
             current = int(path.read_text().split()[-1])
-            path.write_text(str(min(19, current + by)))
+            wanted = min(19, target)
+            if wanted > current:
+                path.write_text(str(wanted))
         except BlockingIOError:
             return False
         except (OSError, ValueError, IndexError):  # no autogroup support (or not ours)
@@ -351,7 +363,9 @@ def agent(
         if not 0 <= robot < sc.robots:
             raise FleetError(f"--id {robot}: there are {sc.robots} robots (ids 0..{sc.robots - 1})")
         if nice:
-            lower_priority(nice)
+            lower_priority(nice)  # and the session's (inherit_niceness)
+        else:
+            inherit_niceness()  # the launcher's, where sessions are scheduled apart
         raise typer.Exit(agent_main(sc, robot, connect, run_id))
 
 
@@ -382,6 +396,7 @@ def world(
         use_security(credentials, tls)
         sc = load_scenario(scenario, set_ or [])
         reserve_file(out_path, force=force)
+        inherit_niceness()  # the launcher's, where sessions are scheduled apart
         raise typer.Exit(world_main(sc, connect, run_id, out_path, live=live))
 
 
@@ -409,6 +424,7 @@ def netem(
         if shard >= shards:
             raise FleetError(f"--shard {shard} must be < --shards {shards}")
         sc = load_scenario(scenario, set_ or [])
+        inherit_niceness()  # the launcher's, where sessions are scheduled apart
         raise typer.Exit(relay_main(sc, connect, run_id, shard, shards))
 
 

@@ -1,13 +1,13 @@
-"""The session niceness of ``--agent-nice`` (launch/cli_fleet.py): added to what the
-session has, capped, retried while the kernel's rate limit refuses it, harmless without
-autogroups. (The fleet test test_agent_nice_reaches_the_agents_only reads the result in
+"""The session niceness of the roles and of ``--agent-nice`` (launch/cli_fleet.py): raised
+to the process's, capped, never lowered, retried while the kernel's rate limit refuses
+it, harmless without autogroups. (The fleet test test_agent_nice_reaches_the_agents_only reads the result in
 running agents; tests/fleet/test_priority.py starts agents as an ordinary user would.)"""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from delayfleet.launch.cli_fleet import lower_session_priority
+from delayfleet.launch.cli_fleet import raise_session_niceness
 
 
 class _Autogroup:
@@ -30,17 +30,19 @@ class _Autogroup:
         return len(text)
 
 
-def test_the_session_niceness_is_added_to_what_the_session_has_and_capped() -> None:
+def test_the_session_niceness_is_raised_to_the_target_capped_and_never_lowered() -> None:
     group = _Autogroup(3)
-    assert lower_session_priority(7, group) is None  # type: ignore[arg-type]
-    assert group.nice == 10
-    assert lower_session_priority(15, group) is None  # type: ignore[arg-type]
+    assert raise_session_niceness(7, group) is None  # type: ignore[arg-type]
+    assert group.nice == 7
+    assert raise_session_niceness(25, group) is None  # type: ignore[arg-type]
     assert group.nice == 19
+    assert raise_session_niceness(5, group) is None  # type: ignore[arg-type]
+    assert group.nice == 19 and group.writes == ["7", "19"]  # lowering it: not attempted
 
 
 def test_a_change_the_rate_limit_refuses_is_retried_until_it_goes_through() -> None:
     group = _Autogroup(0, refusals=3)
-    thread = lower_session_priority(7, group, retry_s=(0.001, 0.002), give_up_s=5.0)  # type: ignore[arg-type]
+    thread = raise_session_niceness(7, group, retry_s=(0.001, 0.002), give_up_s=5.0)  # type: ignore[arg-type]
     assert thread is not None  # refused at once: a thread retries
     thread.join(5.0)
     assert not thread.is_alive()
@@ -49,15 +51,15 @@ def test_a_change_the_rate_limit_refuses_is_retried_until_it_goes_through() -> N
 
 def test_the_retries_end_when_it_gives_up() -> None:
     group = _Autogroup(0, refusals=10**9)
-    thread = lower_session_priority(7, group, retry_s=(0.001, 0.002), give_up_s=0.05)  # type: ignore[arg-type]
+    thread = raise_session_niceness(7, group, retry_s=(0.001, 0.002), give_up_s=0.05)  # type: ignore[arg-type]
     assert thread is not None
     thread.join(5.0)
     assert not thread.is_alive() and group.nice == 0
 
 
 def test_without_autogroups_nothing_happens(tmp_path: Path) -> None:
-    assert lower_session_priority(7, tmp_path / "absent") is None
+    assert raise_session_niceness(7, tmp_path / "absent") is None
     empty = tmp_path / "empty"
     empty.write_text("")
-    assert lower_session_priority(7, empty) is None
+    assert raise_session_niceness(7, empty) is None
     assert empty.read_text() == ""

@@ -19,7 +19,8 @@ outside client may publish: the fleet tests' setting), one per variant, in turn:
   commands (real time) and fresh states (interactive high) as they come in (Zenoh's
   ``qos/network`` overwrite, for that run only: delayfleet does not set it either).
 
-Every injection lasts 2 s, from run time 2 s, by a process in a session of its own (so its
+Every injection lasts 2 s, from run time 3 s (the first second or two has wider
+command gaps of its own), by a process in a session of its own (so its
 own Linux autogroup, as another user's process). For each run it prints the injection's
 rate, each process kind's CPU share and (but for the launcher, whose threads come and
 go) run-queue wait (summed over its threads, from /proc/<pid>/task/*/schedstat) over
@@ -104,7 +105,7 @@ def one_run(variant: str, folder: Path) -> dict[str, float]:
     extra = {"ratelimited": _downsampling, "prioritized": _priorities}.get(variant)
     bus.router_config = extra(ORIGINAL_CONFIG) if extra is not None else ORIGINAL_CONFIG
     fleet.start()
-    fleet.wait_run_time(1.0)
+    fleet.wait_run_time(2.0)
     kinds = {pid: _kind(cmd) for pid, cmd in run_processes(run_id).items()}
     kinds[os.getpid()] = "launcher"  # the router runs in the launcher (this process)
     injected: list[subprocess.Popen[str]] = []
@@ -128,7 +129,7 @@ def one_run(variant: str, folder: Path) -> dict[str, float]:
             )
         )
         assert injected[0].stdout is not None and injected[0].stdout.readline().strip() == "ready"
-    fleet.wait_run_time(2.0)
+    fleet.wait_run_time(3.0)  # the first second or two has wider gaps of its own
     cpu0 = {p: _cpu_s(p) for p in kinds}
     wait0 = {p: _wait_s(p) for p in kinds}
     wall0 = time.monotonic()

@@ -807,7 +807,8 @@ def test_a_network_rate_flood_on_one_key_widens_no_command_gap_by_more_than_20_m
 ) -> None:
     """A flood at the rate a gigabit link can carry (100 MB/s of 60 KiB diagnostics, under
     that topic's size limit, so the router lets them through to the world, which drops and
-    counts them) from a peer in a process and session of its own, for 2 s mid-run: the
+    counts them) from a peer in a process and session of its own, for 2 s from run time
+    3 s: the
     widest gap between two commands of any robot at the world grows by at most 20 ms (one
     control period) over the calm windows before and after it (README, "Does a flood on
     one key starve the others?", gives what was seen). The windows come from the flooder's
@@ -834,9 +835,10 @@ def test_a_network_rate_flood_on_one_key_widens_no_command_gap_by_more_than_20_m
     ) as flooder:  # fmt: skip
         assert flooder.stdin is not None and flooder.stdout is not None
         assert flooder.stdout.readline().strip() == "ready"
-        fleet.wait_run_time(1.0)
-        idle0, total0 = _cpu_times()
+        # from run time 3 s: the first second or two has wider gaps of its own (start-up)
         fleet.wait_run_time(2.0)
+        idle0, total0 = _cpu_times()
+        fleet.wait_run_time(3.0)
         idle1, total1 = _cpu_times()
         flooder.stdin.write("go\n")
         flooder.stdin.flush()

@@ -217,7 +217,7 @@ def test_agent_nice_reaches_the_agents_only(tmp_path: Path, no_orphans: list[str
     """agent_nice = 7: every thread of every agent runs at the launcher's niceness + 7
     (capped at 19), the world and the relay at the launcher's own; with autogroup
     scheduling (where niceness counts only within a session, and every role has a session
-    of its own) each agent's session has that niceness too, the others' keep 0."""
+    of its own) each role's session has its role's niceness too."""
     fleet = Fleet(short("hexagon", "run.duration_s=4"), tmp_path / "nice.mcap", agent_nice=7)
     no_orphans.append(fleet.run_id)
     base = os.getpriority(os.PRIO_PROCESS, 0)  # what the children inherit
@@ -245,8 +245,8 @@ def test_agent_nice_reaches_the_agents_only(tmp_path: Path, no_orphans: list[str
     }
     if _autogroups_on():
         assert sessions == {
-            "world": 0,
-            "netem/0": 0,
+            "world": base,
+            "netem/0": base,
             **{f"agent/{i}": expected_agent for i in range(6)},
         }
 
