@@ -3,7 +3,7 @@
 Usage (from the repository root): ``python tools/flood_cost.py [ROUNDS] [VARIANT...]``
 (default: 2 rounds of every variant).
 
-Each round runs four 8 s fleets of the hexagon (formation gain 0.05, insecure, so that an
+Each round runs four 10 s fleets of the hexagon (formation gain 0.05, insecure, so that an
 outside client may publish: the fleet tests' setting), one per variant, in turn:
 
 - ``calm``: nothing is injected;
@@ -19,15 +19,15 @@ outside client may publish: the fleet tests' setting), one per variant, in turn:
   commands (real time) and fresh states (interactive high) as they come in (Zenoh's
   ``qos/network`` overwrite, for that run only: delayfleet does not set it either).
 
-Every injection lasts 2 s, from run time 3 s (the first second or two has wider
-command gaps of its own), by a process in a session of its own (so its
-own Linux autogroup, as another user's process). For each run it prints the injection's
-rate, each process kind's CPU share and (but for the launcher, whose threads come and
-go) run-queue wait (summed over its threads, from /proc/<pid>/task/*/schedstat) over
-those 2 s, and the widest gap between two commands of any
-robot at the world in the 1.5 s before and during the injection (its span from the
-flooder's own clock, or this process's) (50 Hz: 20 ms when
-nothing interferes); at the end the median and range per variant.
+Every injection lasts 2 s, from run time 4 s (the first seconds have wider command gaps
+of their own), by a process in a session of its own (so its own Linux autogroup, as
+another user's process would have). For each run it prints the injection's rate and CPU
+share; the 99th percentile and the widest of the gaps between consecutive commands of
+every robot at the world (50 Hz: 20 ms when nothing interferes), in the 1.5 s before and
+during the injection (its span from the flooder's own clock, or this process's); and
+each process kind's CPU share and (but for the launcher, whose threads come and go)
+run-queue wait, summed over its threads (/proc/<pid>/task/*/schedstat), over those 2 s.
+At the end: the median and range per variant.
 """
 
 from __future__ import annotations
@@ -51,7 +51,7 @@ from delayfleet.bus import LIMITS
 from delayfleet.keys import ROOT, Keys, new_run_id
 from delayfleet.launch.fleet import run_processes
 from tests.fleet.conftest import Fleet, short
-from tests.fleet.test_fleet_faults import _widest_gaps
+from tests.fleet.test_fleet_faults import _p99_gap, _widest_gaps
 
 VARIANTS = ("calm", "paced", "unbounded", "hogs")
 EXTRA = ("ratelimited", "prioritized")
@@ -92,7 +92,7 @@ def one_run(variant: str, folder: Path) -> dict[str, float]:
     run_id = new_run_id()
     port = _free_port()
     fleet = Fleet(
-        short("hexagon", "run.duration_s=8", "formation.gain=0.05"),
+        short("hexagon", "run.duration_s=10", "formation.gain=0.05"),
         folder / f"{variant}-{run_id}.mcap",
         listen=f"tcp/127.0.0.1:{port}",
         run_id=run_id,
@@ -105,11 +105,8 @@ def one_run(variant: str, folder: Path) -> dict[str, float]:
     extra = {"ratelimited": _downsampling, "prioritized": _priorities}.get(variant)
     bus.router_config = extra(ORIGINAL_CONFIG) if extra is not None else ORIGINAL_CONFIG
     fleet.start()
-    fleet.wait_run_time(2.0)
-    kinds = {pid: _kind(cmd) for pid, cmd in run_processes(run_id).items()}
-    kinds[os.getpid()] = "launcher"  # the router runs in the launcher (this process)
     injected: list[subprocess.Popen[str]] = []
-    if rate is not None:
+    if rate is not None:  # started (and importing) during start-up, as the fleet test does
         injected.append(
             subprocess.Popen(
                 [
@@ -128,8 +125,12 @@ def one_run(variant: str, folder: Path) -> dict[str, float]:
                 start_new_session=True,
             )
         )
+    if injected:
         assert injected[0].stdout is not None and injected[0].stdout.readline().strip() == "ready"
-    fleet.wait_run_time(3.0)  # the first second or two has wider gaps of its own
+    fleet.wait_run_time(3.0)
+    kinds = {pid: _kind(cmd) for pid, cmd in run_processes(run_id).items()}
+    kinds[os.getpid()] = "launcher"  # the router runs in the launcher (this process)
+    fleet.wait_run_time(4.0)  # the first seconds have wider command gaps of their own
     cpu0 = {p: _cpu_s(p) for p in kinds}
     wait0 = {p: _wait_s(p) for p in kinds}
     wall0 = time.monotonic()
@@ -174,11 +175,15 @@ def one_run(variant: str, folder: Path) -> dict[str, float]:
     start, end = (first_ns - t0_ns) * 1e-9, (last_ns - t0_ns) * 1e-9
     before = max(_widest_gaps(res.out, n, start - 1.5, start))
     during = max(_widest_gaps(res.out, n, start, end + 0.05))
+    p99_before = _p99_gap(res.out, n, start - 1.5, start)
+    p99_during = _p99_gap(res.out, n, start, end + 0.05)
     out: dict[str, float] = {
         "MB/s": mb_s,
         "injector CPU %": injector_cpu,
-        "gap before [ms]": before * 1e3,
-        "gap during [ms]": during * 1e3,
+        "p99 gap before [ms]": p99_before * 1e3,
+        "p99 gap during [ms]": p99_during * 1e3,
+        "widest gap before [ms]": before * 1e3,
+        "widest gap during [ms]": during * 1e3,
     }
     for k in ("world", "relay", "agent", "launcher"):
         out[f"{k} CPU %"] = 100 * sum(v for p, v in cpu.items() if kinds[p] == k) / wall

@@ -21,6 +21,7 @@ import pytest
 import zenoh
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
+from numpy.typing import NDArray
 
 from delayfleet.analysis.reader import read_log
 from delayfleet.analysis.report import analyze
@@ -772,16 +773,29 @@ def test_a_flood_on_one_key_starves_nothing_and_bounds_memory(
     assert hwm_kb < 700 * 1024
 
 
-def _widest_gaps(out: Path, robots: int, lo: float, hi: float) -> list[float]:
-    """Per robot, the widest gap [s] between two of its commands as the world received
-    them, over the receipts in (lo, hi) [s since t0]; inf for a robot with fewer than two
-    there (its commands stopped)."""
-    widest = []
+def _command_gaps(out: Path, robots: int, lo: float, hi: float) -> list[NDArray[np.float64]]:
+    """Per robot, the gaps [s] between its consecutive commands as the world received
+    them, over the receipts in (lo, hi) [s since t0]; [inf] for a robot with fewer than
+    two there (its commands stopped)."""
+    gaps = []
     for i in range(robots):
         t = np.array([t for t, _ in commands_of(out, i)])
         t = t[(t > lo) & (t < hi)]
-        widest.append(float(np.diff(t).max()) if t.size > 1 else math.inf)
-    return widest
+        gaps.append(np.diff(t) if t.size > 1 else np.array([math.inf]))
+    return gaps
+
+
+def _widest_gaps(out: Path, robots: int, lo: float, hi: float) -> list[float]:
+    """Per robot, the widest gap [s] between two of its commands at the world in (lo, hi)
+    [s since t0] (inf: fewer than two there)."""
+    return [float(g.max()) for g in _command_gaps(out, robots, lo, hi)]
+
+
+def _p99_gap(out: Path, robots: int, lo: float, hi: float) -> float:
+    """The 99th percentile [s] of every robot's gaps between commands at the world in
+    (lo, hi): 600 gaps in 2 s of a 6-robot fleet at 50 Hz, so one late step alone does not
+    move it, and a starved transport, which delays many, does."""
+    return float(np.percentile(np.concatenate(_command_gaps(out, robots, lo, hi)), 99))
 
 
 def _cpu_times() -> tuple[int, int]:
@@ -802,25 +816,24 @@ FLOOD_PACE_BYTES_PER_S = 0.8 * GIGABIT_BYTES_PER_S  # 100 MB/s
 IDLE_TO_JUDGE = 0.30
 
 
-def test_a_network_rate_flood_on_one_key_widens_no_command_gap_by_more_than_20_ms(
+def test_a_network_rate_flood_on_one_key_widens_the_command_gaps_by_under_20_ms(
     tmp_path: Path, no_orphans: list[str]
 ) -> None:
     """A flood at the rate a gigabit link can carry (100 MB/s of 60 KiB diagnostics, under
     that topic's size limit, so the router lets them through to the world, which drops and
     counts them) from a peer in a process and session of its own, for 2 s from run time
-    3 s: the
-    widest gap between two commands of any robot at the world grows by at most 20 ms (one
-    control period) over the calm windows before and after it (README, "Does a flood on
+    4 s: the 99th percentile of the gaps between the commands of every robot at the world
+    grows by at most 20 ms (one control period) over the calm windows before and after it (README, "Does a flood on
     one key starve the others?", gives what was seen). The windows come from the flooder's
     own clock (when its first and last puts went), not from the run's progress, which
     ticks every 0.25 s.
 
     Condition: a machine calm enough to tell: at least IDLE_TO_JUDGE of its CPU idle in the
-    second before, and the widest gap in both calm windows at most 40 ms; otherwise the
+    second before, and the p99 gap in both calm windows at most 30 ms; otherwise the
     test is skipped, after the drops are judged. A flooder on the same host that sends as
     fast as it can is not this case (README).
     """
-    fleet, keys = _hostile_fleet(tmp_path, "paced-flood", 8)
+    fleet, keys = _hostile_fleet(tmp_path, "paced-flood", 10)
     no_orphans.append(fleet.run_id)
     size = LIMITS["diag/*"].max_bytes - 4096
     rate = FLOOD_PACE_BYTES_PER_S / size  # puts per second
@@ -835,10 +848,10 @@ def test_a_network_rate_flood_on_one_key_widens_no_command_gap_by_more_than_20_m
     ) as flooder:  # fmt: skip
         assert flooder.stdin is not None and flooder.stdout is not None
         assert flooder.stdout.readline().strip() == "ready"
-        # from run time 3 s: the first second or two has wider gaps of its own (start-up)
-        fleet.wait_run_time(2.0)
-        idle0, total0 = _cpu_times()
+        # from run time 4 s: the first seconds have wider gaps of their own (start-up)
         fleet.wait_run_time(3.0)
+        idle0, total0 = _cpu_times()
+        fleet.wait_run_time(4.0)
         idle1, total1 = _cpu_times()
         flooder.stdin.write("go\n")
         flooder.stdin.flush()
@@ -853,23 +866,28 @@ def test_a_network_rate_flood_on_one_key_widens_no_command_gap_by_more_than_20_m
     assert dropped >= 0.9 * sent  # the flood reached the world, which dropped it
     t0_ns = int(log.info["t0_ns"])
     start, end = (int(first_ns) - t0_ns) * 1e-9, (int(last_ns) - t0_ns) * 1e-9
-    before = _widest_gaps(res.out, n, start - 1.5, start)
-    during = _widest_gaps(res.out, n, start, end + 0.05)  # + the last put's way to the world
-    after = _widest_gaps(res.out, n, end + 0.5, end + 2.0)
+    windows = {  # [s since t0]: 1.5 s before, the flood (+ its last put's way), 1.5 s after
+        "before": (start - 1.5, start),
+        "during": (start, end + 0.05),
+        "after": (end + 0.5, end + 2.0),
+    }
+    p99 = {k: _p99_gap(res.out, n, lo, hi) for k, (lo, hi) in windows.items()}
+    widest = {k: max(_widest_gaps(res.out, n, lo, hi)) for k, (lo, hi) in windows.items()}
     pace = sent * size / elapsed
-    calm = max(before + after)
+    calm = max(p99["before"], p99["after"])
     idle = (idle1 - idle0) / max(total1 - total0, 1)  # of the machine, in the second before
     print(
-        f"paced flood: {sent} puts of {size} B, {pace / 1e6:.0f} MB/s; widest command gap "
-        f"{calm * 1e3:.1f} ms calm, {max(during) * 1e3:.1f} ms during the flood; "
-        f"world dropped {dropped}; machine idle {100 * idle:.0f} % in the second before"
+        f"paced flood: {sent} puts of {size} B, {pace / 1e6:.0f} MB/s; command gaps p99 "
+        f"{calm * 1e3:.1f} ms calm, {p99['during'] * 1e3:.1f} ms during the flood (widest "
+        f"{max(widest['before'], widest['after']) * 1e3:.1f} and {widest['during'] * 1e3:.1f} "
+        f"ms); world dropped {dropped}; machine idle {100 * idle:.0f} % in the second before"
     )
-    if idle < IDLE_TO_JUDGE or calm > 0.040:
+    if idle < IDLE_TO_JUDGE or calm > 0.030:
         pytest.skip(
             f"not judged: {100 * idle:.0f} % of the CPU idle before the flood (needs "
-            f"{100 * IDLE_TO_JUDGE:.0f} %), widest calm gap {calm * 1e3:.1f} ms (needs <= 40)"
+            f"{100 * IDLE_TO_JUDGE:.0f} %), calm p99 gap {calm * 1e3:.1f} ms (needs <= 30)"
         )
-    assert max(during) <= calm + 0.020, (before, during, after)
+    assert p99["during"] <= calm + 0.020, (p99, widest)
 
 
 def test_a_full_disk_stops_the_run_with_one_clear_message(
