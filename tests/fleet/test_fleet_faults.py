@@ -816,15 +816,16 @@ FLOOD_PACE_BYTES_PER_S = 0.8 * GIGABIT_BYTES_PER_S  # 100 MB/s
 IDLE_TO_JUDGE = 0.30
 
 
-def test_a_network_rate_flood_on_one_key_widens_the_command_gaps_by_under_20_ms(
+def test_a_network_rate_flood_on_one_key_widens_the_command_gaps_by_under_10_ms(
     tmp_path: Path, no_orphans: list[str]
 ) -> None:
     """A flood at the rate a gigabit link can carry (100 MB/s of 60 KiB diagnostics, under
     that topic's size limit, so the router lets them through to the world, which drops and
     counts them) from a peer in a process and session of its own, for 2 s from run time
     4 s: the 99th percentile of the gaps between the commands of every robot at the world
-    grows by at most 20 ms (one control period) over the calm windows before and after it (README, "Does a flood on
-    one key starve the others?", gives what was seen). The windows come from the flooder's
+    grows by at most 10 ms (half a control period) over the calm windows before and after
+    it (README, "Does a flood on one key starve the others?", gives what was seen). The
+    windows come from the flooder's
     own clock (when its first and last puts went), not from the run's progress, which
     ticks every 0.25 s.
 
@@ -887,7 +888,7 @@ def test_a_network_rate_flood_on_one_key_widens_the_command_gaps_by_under_20_ms(
             f"not judged: {100 * idle:.0f} % of the CPU idle before the flood (needs "
             f"{100 * IDLE_TO_JUDGE:.0f} %), calm p99 gap {calm * 1e3:.1f} ms (needs <= 30)"
         )
-    assert p99["during"] <= calm + 0.020, (p99, widest)
+    assert p99["during"] <= calm + 0.010, (p99, widest)
 
 
 def test_a_full_disk_stops_the_run_with_one_clear_message(
