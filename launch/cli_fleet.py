@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import os
 import random
+import sys
 import threading
 import time
 from pathlib import Path
@@ -102,7 +103,7 @@ def lower_priority(by: int) -> int:
     return new
 
 
-def inherit_niceness() -> threading.Thread | None:
+def inherit_niceness(path: Path = AUTOGROUP) -> threading.Thread | None:
     """Give this process's session the niceness of this process, if it leads the session.
 
     With autogroup scheduling (``/proc/sys/kernel/sched_autogroup_enabled`` = 1, the
@@ -117,10 +118,16 @@ def inherit_niceness() -> threading.Thread | None:
     agent): the same loop then made 0.14 to 0.16. A process started by hand in a
     terminal's session leaves that session alone (it would lower the shell's priority
     too): its niceness then orders it only against that session's other processes.
+    The launcher itself (and the router in it) stays in the caller's session.
     Returns what :func:`raise_session_niceness` returns (None: nothing left to do)."""
-    if os.getsid(0) != os.getpid():
+    if not hasattr(os, "getsid") or os.getsid(0) != os.getpid():  # no sessions, or not ours
         return None
-    return raise_session_niceness(os.getpriority(os.PRIO_PROCESS, 0))
+    return raise_session_niceness(os.getpriority(os.PRIO_PROCESS, 0), path)
+
+
+def _say(text: str) -> None:
+    """One line on stderr (a role's stderr is the launcher's log of it)."""
+    print(f"delayfleet: {text}", file=sys.stderr, flush=True)
 
 
 def raise_session_niceness(
@@ -145,8 +152,10 @@ def raise_session_niceness(
                 path.write_text(str(wanted))
         except BlockingIOError:
             return False
-        except (OSError, ValueError, IndexError):  # no autogroup support (or not ours)
+        except (FileNotFoundError, ValueError, IndexError):  # no autogroup (support): no-op
             pass
+        except OSError as exc:  # refused
+            _say(f"cannot set this session's niceness to {target} ({path}): {exc}")
         return True
 
     if attempt():
@@ -158,6 +167,7 @@ def raise_session_niceness(
             time.sleep(random.uniform(*retry_s))
             if attempt():
                 return
+        _say(f"gave up setting this session's niceness to {target} after {give_up_s:g} s")
 
     thread = threading.Thread(target=retry, name="session-niceness", daemon=True)
     thread.start()

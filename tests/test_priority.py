@@ -5,9 +5,12 @@ running agents; tests/fleet/test_priority.py starts agents as an ordinary user w
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
-from delayfleet.launch.cli_fleet import raise_session_niceness
+import pytest
+
+from delayfleet.launch.cli_fleet import inherit_niceness, raise_session_niceness
 
 
 class _Autogroup:
@@ -23,6 +26,8 @@ class _Autogroup:
 
     def write_text(self, text: str) -> int:
         self.writes.append(text)
+        if self.refusals < 0:
+            raise PermissionError(13, "Permission denied")
         if self.refusals > 0:
             self.refusals -= 1
             raise BlockingIOError(11, "Resource temporarily unavailable")
@@ -63,3 +68,26 @@ def test_without_autogroups_nothing_happens(tmp_path: Path) -> None:
     empty.write_text("")
     assert raise_session_niceness(7, empty) is None
     assert empty.read_text() == ""
+
+
+def test_a_refusal_other_than_the_rate_limit_is_said_once(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    group = _Autogroup(0, refusals=-1)
+    assert raise_session_niceness(7, group) is None  # type: ignore[arg-type]
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "cannot set this session's niceness to 7" in err
+
+
+def test_a_session_leader_gives_its_session_its_own_niceness(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    own = os.getpriority(os.PRIO_PROCESS, 0)
+    group = _Autogroup(own - 1)  # below the process's: raised to it
+    monkeypatch.setattr(os, "getsid", lambda pid: os.getpid())
+    assert inherit_niceness(group) is None  # type: ignore[arg-type]
+    assert group.nice == min(19, own)
+    monkeypatch.setattr(os, "getsid", lambda pid: os.getpid() + 1)  # not a leader
+    other = _Autogroup(own - 1)
+    assert inherit_niceness(other) is None  # type: ignore[arg-type]
+    assert other.writes == []

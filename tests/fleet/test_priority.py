@@ -1,7 +1,8 @@
 """``--agent-nice`` for an ordinary user: the session niceness survives the kernel's rate
 limit (one autogroup change per 100 ms machine-wide without CAP_SYS_ADMIN), which a
 fleet test run as root never meets. Six processes in sessions of their own, stripped of
-every capability, each lower their priority by 7 at once, as six agents of a fleet do."""
+every capability, each lower their priority by 7 at once, as six agents of a fleet do: every session ends
+at its process's niceness."""
 
 from __future__ import annotations
 
@@ -14,17 +15,18 @@ from pathlib import Path
 import pytest
 
 CHILD = """
-import time
+import os, time
 from delayfleet.launch.cli_fleet import lower_priority
 lower_priority(7)
+want = min(19, os.getpriority(os.PRIO_PROCESS, 0))  # this test's niceness + 7
 deadline = time.monotonic() + 20.0
 while True:
     with open("/proc/self/autogroup") as f:
         nice = int(f.read().split()[-1])
-    if nice == 7 or time.monotonic() > deadline:
+    if nice == want or time.monotonic() > deadline:
         break
     time.sleep(0.05)
-print(nice)
+print(nice, want)
 """
 
 
@@ -56,5 +58,6 @@ def test_six_agents_without_privileges_all_get_their_session_niced() -> None:
     for p in procs:
         out, err = p.communicate(timeout=60)
         assert p.returncode == 0, err
-        results.append(int(out))
-    assert results == [7] * 6
+        got, want = map(int, out.split())
+        results.append((got, want))
+    assert [got for got, _ in results] == [want for _, want in results], results
