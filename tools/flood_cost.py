@@ -47,10 +47,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from delayfleet import bus
 from delayfleet.analysis.reader import read_log
-from delayfleet.bus import LIMITS
+from delayfleet.bus import LIMITS, free_port
 from delayfleet.keys import ROOT, Keys, new_run_id
 from delayfleet.launch.fleet import run_processes
 from tests.fleet.conftest import Fleet, short
+from tests.fleet.flooder import spawn as spawn_flooder
 from tests.fleet.test_fleet_faults import _p99_gap, _widest_gaps
 
 VARIANTS = ("calm", "paced", "unbounded", "hogs")
@@ -90,7 +91,7 @@ def _wait_s(pid: int) -> float:
 
 def one_run(variant: str, folder: Path) -> dict[str, float]:
     run_id = new_run_id()
-    port = _free_port()
+    port = free_port()
     fleet = Fleet(
         short("hexagon", "run.duration_s=10", "formation.gain=0.05"),
         folder / f"{variant}-{run_id}.mcap",
@@ -107,26 +108,7 @@ def one_run(variant: str, folder: Path) -> dict[str, float]:
     fleet.start()
     injected: list[subprocess.Popen[str]] = []
     if rate is not None:  # started (and importing) during start-up, as the fleet test does
-        injected.append(
-            subprocess.Popen(
-                [
-                    sys.executable,
-                    "-m",
-                    "tests.fleet.flooder",
-                    f"tcp/127.0.0.1:{port}",
-                    keys.diag(1),
-                    str(size),
-                    "2.0",
-                    str(rate),
-                ],
-                stdin=subprocess.PIPE,
-                stdout=subprocess.PIPE,
-                text=True,
-                start_new_session=True,
-            )
-        )
-    if injected:
-        assert injected[0].stdout is not None and injected[0].stdout.readline().strip() == "ready"
+        injected.append(spawn_flooder(f"tcp/127.0.0.1:{port}", keys.diag(1), size, 2.0, rate))
     fleet.wait_run_time(3.0)
     kinds = {pid: _kind(cmd) for pid, cmd in run_processes(run_id).items()}
     kinds[os.getpid()] = "launcher"  # the router runs in the launcher (this process)
@@ -226,12 +208,6 @@ def _downsampling(make: Any) -> Any:
         return c
 
     return config
-
-
-def _free_port() -> int:
-    from delayfleet.bus import free_port
-
-    return free_port()
 
 
 def main(argv: list[str]) -> int:

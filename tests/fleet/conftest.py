@@ -37,6 +37,15 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
             item.add_marker(pytest.mark.fleet)
 
 
+def autogroups_on() -> bool:
+    """Whether the kernel schedules by session (``sched_autogroup_enabled`` = 1)."""
+    try:
+        with open("/proc/sys/kernel/sched_autogroup_enabled") as f:
+            return f.read().strip() == "1"
+    except OSError:
+        return False
+
+
 def processes_of(run_id: str) -> list[int]:
     """PIDs of live processes whose command line names this run id."""
     return sorted(run_processes(run_id))

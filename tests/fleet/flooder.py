@@ -10,12 +10,27 @@ scheduling group (Linux autogroup), as another user's process would.
 
 from __future__ import annotations
 
+import subprocess
 import sys
 import time
+from pathlib import Path
 
 import zenoh
 
 from delayfleet.bus import client_config
+
+
+def spawn(endpoint: str, key: str, size: int, seconds: float, rate: float) -> subprocess.Popen[str]:
+    """Start a flooder (its own process and session) and wait for its ``ready``; write a
+    line to its stdin to start it, then read its one line of figures (see above)."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tests.fleet.flooder", endpoint, key, str(size), str(seconds),
+         str(rate)],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, start_new_session=True,
+        cwd=Path(__file__).parents[2],
+    )  # fmt: skip
+    assert proc.stdout is not None and proc.stdout.readline().strip() == "ready"
+    return proc
 
 
 def main(argv: list[str]) -> int:

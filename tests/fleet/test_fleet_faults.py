@@ -31,6 +31,7 @@ from delayfleet.keys import Keys, new_run_id
 from delayfleet.launch.fleet import sweep_work_folders
 from delayfleet.wire import WIRE_VERSION, ProgressMsg
 from tests.fleet.conftest import Fleet, pid_of, processes_of, short
+from tests.fleet.flooder import spawn as spawn_flooder
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -845,14 +846,8 @@ def test_a_network_rate_flood_on_one_key_widens_the_command_gaps_by_a_few_ms(
     listen = fleet.options.listen
     assert listen is not None
     fleet.start()
-    with subprocess.Popen(
-        [sys.executable, "-m", "tests.fleet.flooder", listen, keys.diag(1), str(size), "2.0",
-         str(rate)],
-        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, start_new_session=True,
-        cwd=Path(__file__).parents[2],
-    ) as flooder:  # fmt: skip
+    with spawn_flooder(listen, keys.diag(1), size, 2.0, rate) as flooder:
         assert flooder.stdin is not None and flooder.stdout is not None
-        assert flooder.stdout.readline().strip() == "ready"
         fleet.wait_run_time(4.0)
         # the machine's idle share over the second before the flood (a measurement
         # interval, not a wait for the run: the run has reached 4 s above)

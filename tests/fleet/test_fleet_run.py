@@ -18,7 +18,7 @@ from mcap.reader import make_reader
 
 from delayfleet.analysis.reader import read_log
 from delayfleet.analysis.report import analyze, relay_error_ms, scenario_of
-from tests.fleet.conftest import Fleet, pid_of, short
+from tests.fleet.conftest import Fleet, autogroups_on, pid_of, short
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -205,14 +205,6 @@ def _autogroup_nice(pid: int) -> int | None:
         return None
 
 
-def _autogroups_on() -> bool:
-    try:
-        with open("/proc/sys/kernel/sched_autogroup_enabled") as f:
-            return f.read().strip() == "1"
-    except OSError:
-        return False
-
-
 def test_agent_nice_reaches_the_agents_only(tmp_path: Path, no_orphans: list[str]) -> None:
     """agent_nice = 7: every thread of every agent runs at the launcher's niceness + 7
     (capped at 19), the world and the relay at the launcher's own; with autogroup
@@ -243,7 +235,7 @@ def test_agent_nice_reaches_the_agents_only(tmp_path: Path, no_orphans: list[str
         "netem/0": {base},
         **{f"agent/{i}": {expected_agent} for i in range(6)},
     }
-    if _autogroups_on():
+    if autogroups_on():
         assert sessions == {
             "world": base,
             "netem/0": base,

@@ -14,6 +14,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.fleet.conftest import autogroups_on
+
 CHILD = """
 import os, time
 from delayfleet.launch.cli_fleet import lower_priority
@@ -30,17 +32,9 @@ print(nice, want)
 """
 
 
-def _autogroups_on() -> bool:
-    try:
-        with open("/proc/sys/kernel/sched_autogroup_enabled") as f:
-            return f.read().strip() == "1"
-    except OSError:
-        return False
-
-
 def test_six_agents_without_privileges_all_get_their_session_niced() -> None:
     setpriv = shutil.which("setpriv")
-    if not _autogroups_on() or setpriv is None or os.geteuid() != 0:
+    if not autogroups_on() or setpriv is None or os.geteuid() != 0:
         pytest.skip("needs autogroup scheduling, setpriv and root (to drop every capability)")
     strip = [setpriv, "--inh-caps=-all", "--bounding-set=-all", "--"]
     procs = [
