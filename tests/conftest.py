@@ -7,15 +7,17 @@ package.
 
 from __future__ import annotations
 
+import functools
 import io
-import json
 import os
 from collections import defaultdict
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import orjson
 import pytest
+import typer.testing
 from hypothesis import HealthCheck, settings
 from mcap.reader import make_reader
 from numpy.typing import NDArray
@@ -24,6 +26,12 @@ from delayfleet.errors import Issue, ScenarioError
 from delayfleet.launch.sim import SimResult, simulate
 from delayfleet.scenario import Scenario, load_scenario, parse_scenario
 from delayfleet.world.recorder import Recorder
+
+# typer's CliRunner.invoke builds the click command from the Typer app on every call
+# (about 35 ms for delayfleet's commands; the suite invokes the CLI some hundred times):
+# build it once per app, as the `delayfleet` executable does once per process. A click
+# command is stateless between invocations (each main() call makes its own context).
+typer.testing._get_command = functools.cache(typer.testing._get_command)  # type: ignore[attr-defined]
 
 # Two cores shared with other work: wall-clock deadlines would make property tests flaky.
 settings.register_profile(
@@ -159,12 +167,17 @@ def read_log(data: bytes, topics: list[str] | None = None) -> Log:
     events: list[dict[str, Any]] = []
     run_info: dict[str, Any] = {}
     schemas: dict[str, tuple[str, str, str]] = {}
-    for schema, channel, message in reader.iter_messages(topics=topics):
+    # in file order, then stably by log time: the order of mcap's log_time_order=True
+    # (ties in file order), without its heap of Python objects (a third of the reading)
+    messages = sorted(
+        reader.iter_messages(topics=topics, log_time_order=False), key=lambda m: m[2].log_time
+    )
+    for schema, channel, message in messages:
         assert schema is not None
         schemas[channel.topic] = (schema.name, schema.encoding, channel.message_encoding)
         if channel.message_encoding != "json":  # the Foxglove scene (tests/test_scene.py)
             continue
-        msg = json.loads(message.data)
+        msg = orjson.loads(message.data)
         if channel.topic == "/world/truth":
             t.append(msg["t"])
             log_ns.append(message.log_time)

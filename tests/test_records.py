@@ -160,6 +160,17 @@ def _sim_log(*overrides: str) -> dict[str, list[dict[str, Any]]]:
     return out
 
 
+def _json_shape(v: Any) -> Any:
+    """The JSON types of a value, recursively (keys and types of a map, the set of its
+    items' shapes and the length of a list): two values of one shape take the same paths
+    through a JSON Schema validator."""
+    if isinstance(v, dict):
+        return tuple(sorted((k, _json_shape(x)) for k, x in v.items()))
+    if isinstance(v, list):
+        return ("list", len(v), frozenset(map(_json_shape, v)))
+    return type(v).__name__
+
+
 def test_every_field_the_code_writes_is_in_the_schema_and_every_field_is_written() -> None:
     by_schema = _sim_log("netem.default.loss=0.2")
     # the simulator runs the fleet's nodes: every channel of a fleet log but /stats and
@@ -172,9 +183,13 @@ def test_every_field_the_code_writes_is_in_the_schema_and_every_field_is_written
         cls = records.CHANNEL_RECORDS[name]
         validator = jsonschema.Draft202012Validator(cls.schema())
         written: set[str] = set()
+        shapes: set[Any] = set()
         for m in msgs:
-            validator.validate(m)  # additionalProperties: false
-            cls.validate(m, 6)  # strict: every required field, nothing else
+            shape = _json_shape(m)
+            if shape not in shapes:  # the JSON Schema: once per shape (most of the test's time)
+                validator.validate(m)  # additionalProperties: false
+                shapes.add(shape)
+            cls.validate(m, 6)  # strict, every value: required fields, ranges, nothing else
             written |= set(m)
         assert written == {f.key for f in cls.fields()}, name
     diag = by_schema["delayfleet.Diagnostics"][0]

@@ -14,11 +14,11 @@ solved by PIQP on seed 0 as shipped, in closed form on seeds 1 and 2):
   rounding (the held input leaks energy over each period). This must stay visible.
 
 Every test here is marked ``science`` (``pytest -m science`` selects them) and runs by
-default. Seed 0 of "none" and of "dtcbf" is recorded, and its metrics are computed from the
-MCAP log twice: by a small local reader and, when it is installed, by
-delayfleet.analysis.report.analyze_log; the two must agree (the analysis of qp2's leak on a
-log is pinned by tests/analysis/test_cli.py). The other runs go as a sweep runs
-them, without a log (recording doubles a simulation's cost): the local functions take
+default. Seed 0 of "none" is recorded, and its metrics are computed from the MCAP log
+twice: by a small local reader and by delayfleet.analysis.report.analyze_log; the two must
+agree (the analysis of qp2's leak and of dtcbf's kept bound on a log are pinned by
+tests/analysis/test_cli.py, on 5 s logs). The other runs go as a sweep runs
+them, without a log (recording triples a simulation's cost): the local functions take
 the ground truth the world produced, and must agree with the sweep's metrics
 (delayfleet.launch.sweep.run_metrics, which tests/test_sweep.py checks against the
 analysis of a full log).
@@ -139,7 +139,7 @@ def _local_metrics(sc: Scenario, t: Arr, z: Arr, peak: Arr, energy0: Arr) -> dic
 
 
 T0_NS = 1_000_000_000
-RECORDED = {(0, "none"), (0, "dtcbf")}  # (seed, mode) of the runs written to a log
+RECORDED = {(0, "none")}  # (seed, mode) of the runs written to a log
 
 
 def _scenario(seed: int, mode: str) -> Scenario:
