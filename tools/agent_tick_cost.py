@@ -15,7 +15,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from delayfleet.agent.core import Odometry
+from delayfleet.agent.core import Odometry, TickOutput
 from delayfleet.agent.node import AgentNode
 from delayfleet.bus import ZenohBus
 from delayfleet.keys import Keys
@@ -83,7 +83,7 @@ def main() -> None:
     )
     _cost("decode and check the odometry", lambda: dec_odom(keys.odom_of(1), odom))
 
-    def tick() -> object:
+    def tick() -> TickOutput | None:
         for m, at in states:
             core.on_neighbour(m, now, at)
         return core.decide(core.next_due_ns)

@@ -24,6 +24,7 @@ import sys
 import threading
 import time
 from collections import deque
+from typing import Any
 
 import zenoh
 
@@ -48,8 +49,10 @@ def _cpu_s() -> float:
 def _receive(endpoint: str, kind: str) -> None:
     s = zenoh.open(_config("client", endpoint))
     count = [0]
+    sub: Any  # zenoh.Subscriber of a callback or of a channel handler
     if kind == "callback":
-        lock, q = threading.Lock(), deque()
+        lock = threading.Lock()
+        q: deque[tuple[bytes, int]] = deque()
 
         def on_sample(sample: object) -> None:
             at = time.time_ns()
@@ -63,7 +66,7 @@ def _receive(endpoint: str, kind: str) -> None:
                 count[0] += len(q)
                 q.clear()
     else:
-        handler = (
+        handler: Any = (
             zenoh.handlers.RingChannel(1) if kind == "ring" else zenoh.handlers.FifoChannel(1 << 16)
         )
         sub = s.declare_subscriber("costs/**", handler)
@@ -80,7 +83,7 @@ def _receive(endpoint: str, kind: str) -> None:
         drain()
     print(json.dumps({"cpu_s": _cpu_s() - c0, "received": count[0]}))
     sub.undeclare()
-    s.close()
+    s.close()  # type: ignore[no-untyped-call]
 
 
 def _publish(endpoint: str, rate: float, burst: int, size: int, seconds: float) -> None:
@@ -99,7 +102,7 @@ def _publish(endpoint: str, rate: float, burst: int, size: int, seconds: float) 
             p.put(data)
             n += 1
     print(json.dumps({"cpu_s": _cpu_s() - c0, "sent": n}))
-    s.close()
+    s.close()  # type: ignore[no-untyped-call]
 
 
 def _child(*args: object) -> subprocess.Popen[str]:
@@ -136,8 +139,8 @@ def main() -> None:
         tx = _child("publish", endpoint, 50, burst, 200, SECONDS)
         got = json.loads(tx.communicate()[0])
         print(f"  {burst:2d} per wake: {1e6 * got['cpu_s'] / got['sent']:6.1f} us")
-    sink.undeclare()
-    router.close()
+    sink.undeclare()  # type: ignore[no-untyped-call]
+    router.close()  # type: ignore[no-untyped-call]
 
 
 if __name__ == "__main__":
