@@ -113,14 +113,24 @@ class TickBatches:
         scheduled_ns: NDArray[np.float64],
         sent_ns: NDArray[np.float64],
     ) -> NDArray[np.float64]:
-        """:meth:`due_ns` of many messages (M,) [ns] at once (the analysis's)."""
-        phase = np.array([self.phase_ns[i] for i in range(max(self.phase_ns) + 1)])
-        first = (self.t0_ns + phase[dst]).astype(np.float64)
-        k = np.maximum(0.0, np.ceil((scheduled_ns - first) / self.period_ns))
+        """:meth:`due_ns` of many messages (M,) [ns] at once (the analysis's).
+
+        The instants come as float64 (the log's columns), which at a host clock's ~1.8e18 ns
+        hold steps of 256 ns: the tick and grid arithmetic (a ceiling, a remainder) runs on
+        int64 offsets from t0, as :meth:`due_ns` does on ints. (Done in float64 on the
+        absolute instants it put some receivers' batches a whole 5 ms grid step early.)
+        """
+        phase = np.array([self.phase_ns[i] for i in range(max(self.phase_ns) + 1)], np.int64)
+        t0 = float(self.t0_ns)
+        # a difference of two floats within a factor of 2 is exact (Sterbenz): only the
+        # rounding of the instants themselves (<= 128 ns) is left
+        rel = np.rint(np.asarray(scheduled_ns, np.float64) - t0).astype(np.int64)
+        first = phase[np.asarray(dst, np.int64)]
+        k = np.maximum(0, -((first - rel) // self.period_ns))  # ceil((rel - first) / period)
         at = first + k * self.period_ns - self.lead_ns
         if self.group_ns:
-            at -= np.mod(at - self.t0_ns, self.group_ns)
-        return np.asarray(np.maximum(at, sent_ns), dtype=np.float64)
+            at -= at % self.group_ns  # floor modulo on ints, as Python's % in release_ns
+        return np.asarray(np.maximum(at.astype(np.float64) + t0, sent_ns), dtype=np.float64)
 
 
 class RelayCore(Generic[P]):

@@ -30,7 +30,7 @@ from delayfleet.scenario import (
 )
 from delayfleet.wire import CmdMsg, OdomMsg, StateMsg
 from delayfleet.world.core import WorldCore, WorldEvent, WorldOutput
-from tests.conftest import MEASURED_DIAG, triangle_data
+from tests.conftest import MEASURED_DIAG, hexagon, triangle_data
 
 MS = 1_000_000
 T0 = 5_000_000_000
@@ -1081,6 +1081,25 @@ def test_per_tick_odometry_predicts_with_a_pending_commands_extra_damping() -> N
 
 
 T0_OFF = T0 + 1_234_567  # a t0 that is not on a 5 ms grid of the clock
+
+
+def test_the_analysis_due_instants_agree_with_the_relays_at_a_host_clocks_magnitude() -> None:
+    """At a host clock's ~1.8e18 ns a float64 holds 256 ns steps: the analysis's vectorized
+    due instants (from the log's float columns) must still equal the relay's integer ones,
+    up to that rounding. (In float64 on the absolute instants, 10 of 120 random (t0,
+    receiver) pairs put a batch a whole 5 ms grid step early: a faithful fleet run read as
+    relay error p99 5.4 ms.)"""
+    rng = np.random.default_rng(7)
+    sc = hexagon()
+    for _ in range(20):
+        t0 = 1_765_000_000_000_000_000 + int(rng.integers(0, 10**12))
+        fleet = TickBatches.fleet(sc, t0)
+        dst = rng.integers(0, 6, 400)
+        sched = t0 + rng.integers(0, 60 * 10**9, 400)
+        sent = sched - rng.integers(0, 300 * MS, 400)
+        want = [fleet.due_ns(int(d), int(a), int(b)) for d, a, b in zip(dst, sched, sent)]
+        got = fleet.due_ns_array(dst, sched.astype(np.float64), sent.astype(np.float64))
+        assert np.abs(got - np.array(want, dtype=np.float64)).max() <= 512
 
 
 def test_tick_batches_lay_their_group_grid_from_t0() -> None:
