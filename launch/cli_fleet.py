@@ -341,8 +341,11 @@ def run(
         )
         if result.workdir is not None:
             err.print(f"children's stderr kept in {result.workdir}", highlight=False)
-        err.print(f"log: {path}", highlight=False)
-        _print_summary(path)
+        if path.exists():
+            err.print(f"log: {path}", highlight=False)
+            _print_summary(path)
+        else:  # stopped before t0: the world removed the file it had reserved (no run in it)
+            err.print("no log: the run was stopped before it started", highlight=False)
         if result.exit_code:  # README, "Exit codes"
             err.print(f"outcome: {result.outcome} (exit code {result.exit_code})", highlight=False)
             raise typer.Exit(result.exit_code)

@@ -497,6 +497,7 @@ def _run_in(
         world_child is not None
         and world_child.proc.returncode not in (0, None)
         and not _written(opts.out)
+        and not stop_reason.startswith("interrupted")  # stopped by the user: no failure
     ):
         raise FleetError(_describe("the world failed and wrote no log", failures))
     # the children's stderr is only worth keeping when one failed

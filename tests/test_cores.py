@@ -1097,7 +1097,9 @@ def test_the_analysis_due_instants_agree_with_the_relays_at_a_host_clocks_magnit
         dst = rng.integers(0, 6, 400)
         sched = t0 + rng.integers(0, 60 * 10**9, 400)
         sent = sched - rng.integers(0, 300 * MS, 400)
-        want = [fleet.due_ns(int(d), int(a), int(b)) for d, a, b in zip(dst, sched, sent)]
+        want = [
+            fleet.due_ns(int(d), int(a), int(b)) for d, a, b in zip(dst, sched, sent, strict=True)
+        ]
         got = fleet.due_ns_array(dst, sched.astype(np.float64), sent.astype(np.float64))
         assert np.abs(got - np.array(want, dtype=np.float64)).max() <= 512
 

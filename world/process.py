@@ -14,6 +14,7 @@ MCAP chunks are flushed every :data:`FLUSH_EVERY_S`, so a crash loses at most th
 
 from __future__ import annotations
 
+import contextlib
 import sys
 import time
 from pathlib import Path
@@ -77,10 +78,15 @@ def _world(
         ZenohBus(role.session, role.counters, clock=role.clock) as bus,
     ):
         try:
-            return _recorded(scenario, role, rec, bus, keys, start_timeout_s, live)
+            code = _recorded(scenario, role, rec, bus, keys, start_timeout_s, live)
         except LogWriteError as exc:  # stop the others: a run whose log is gone is over
             role.broadcast_stop(str(exc))
             raise
+        started = rec.messages > 0  # /run/info is the first record, written at the start
+    if not started:  # stopped (or never started) before t0: the file holds no run
+        with contextlib.suppress(OSError):
+            out.unlink()
+    return code
 
 
 def _recorded(

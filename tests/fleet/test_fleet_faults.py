@@ -341,6 +341,47 @@ def test_sigint_leaves_a_finished_log(tmp_path: Path, no_orphans: list[str]) -> 
     assert processes_of(run_id) == []
 
 
+def test_sigint_during_start_up_exits_130_and_leaves_no_log(
+    tmp_path: Path, no_orphans: list[str]
+) -> None:
+    """Ctrl-C while the roles start (on what the run says: the world's liveliness token,
+    declared once its recorder is open, before any t0): exit code 130, and the log the
+    world had opened holds no run, so it is removed (it once stayed behind as 306 bytes
+    without /run/info, and the launcher exited 2 failing to summarise it). Should the run
+    have passed t0 by the time the signal lands, its log must be a finished one instead."""
+    run_id = new_run_id()
+    keys = Keys(run_id)
+    port = free_port()
+    no_orphans.append(run_id)
+    out = tmp_path / "early.mcap"
+    proc = _cli_run(run_id, port, out, 60)
+    world_alive = threading.Event()
+
+    def on_alive(sample: zenoh.Sample) -> None:
+        if keys.role_of_alive(str(sample.key_expr)) == "world":
+            world_alive.set()
+
+    try:
+        with connect(port, timeout_s=90) as s:
+            sub = s.liveliness().declare_subscriber(keys.alive_all, on_alive, history=True)
+            assert world_alive.wait(90), "the world never became ready"
+            proc.send_signal(signal.SIGINT)
+            sub.undeclare()  # type: ignore[no-untyped-call]
+        _, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 130, stderr.decode()
+    if out.exists():  # the signal came after t0 (a slow machine): then a finished log
+        assert finished(out), stderr.decode()
+        assert any(e["kind"] == "stop" for e in read_log(out).events)
+    else:
+        assert b"no log: the run was stopped before it started" in stderr
+    assert b"Traceback" not in stderr
+    assert processes_of(run_id) == []
+
+
 def test_two_runs_at_once_do_not_interfere(tmp_path: Path, no_orphans: list[str]) -> None:
     hexagon = Fleet(short("hexagon", STEADY, "run.duration_s=5"), tmp_path / "a.mcap")
     triangle = Fleet(
