@@ -187,13 +187,16 @@ def _outcome(log: LogData) -> dict[str, Any]:
     """
     stops = [str(e.get("detail", "")) for e in log.events if e.get("kind") == "stop"]
     dead = [str(e.get("detail", "")) for e in log.events if e.get("kind") == "child_exit"]
+    # the fleet's world stops with "diverged: <why>", the simulator with <why> itself
+    # (the detail of its "diverged" event): one outcome either way
+    why_diverged = {str(e.get("detail", "")) for e in log.events if e.get("kind") == "diverged"}
     if not stops:
         why = "no stop event: the recorder ended before the run did"
         return {"completed": False, "outcome": "truncated", "outcome_detail": why}
     detail = stops[-1]
     if detail == "end of run":
         kind = "failed children" if dead else "complete"
-    elif detail.startswith("diverged"):
+    elif detail.startswith("diverged") or detail in why_diverged:
         kind = "diverged"
     elif "interrupted" in detail or "signal" in detail:
         kind = "interrupted"

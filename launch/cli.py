@@ -233,7 +233,7 @@ def sim(
     ] = 1.0,
 ) -> None:
     """Run a scenario in the deterministic in-process simulator and write an MCAP log."""
-    from delayfleet.launch.sim import simulate
+    from delayfleet.launch.sim import SimInterrupted, simulate
     from delayfleet.world.recorder import Recorder
 
     with errors_to_exit():
@@ -241,27 +241,40 @@ def sim(
             raise DelayfleetError("--speed and --live-port need --live")
         sc = load_scenario(scenario, set_ or [])
         path = reserve_log(sc, "sim", out_path, force)
-        # small chunks flushed every second: an interrupted sim still leaves a readable log
+        interrupted = False
+        # small chunks flushed every second: even a killed sim leaves a readable log; a
+        # Ctrl-C finishes it as an end of run does, with a stop event that says so
         with (
             released_on_error(path),
             Recorder(path, chunk_size=256 << 10, flush_every_s=1.0) as rec,
             _progress(sc, quiet) as progress,
         ):
-            if live:
-                from delayfleet.launch.live import simulate_live
+            try:
+                if live:
+                    from delayfleet.launch.live import simulate_live
 
-                result = simulate_live(
-                    sc, rec, port=live_port, speed=speed, progress=progress, announce=err.print
-                )
-            else:
-                result = simulate(sc, rec, progress=progress)
-        verdict = f"diverged: {result.diverged}" if result.diverged else "completed"
+                    result = simulate_live(
+                        sc, rec, port=live_port, speed=speed, progress=progress, announce=err.print
+                    )
+                else:
+                    result = simulate(sc, rec, progress=progress)
+            except SimInterrupted as stop:
+                result, interrupted = stop.result, True
+        verdict = (
+            "interrupted (SIGINT)"
+            if interrupted
+            else f"diverged: {result.diverged}"
+            if result.diverged
+            else "completed"
+        )
         err.print(
             f"sim {sc.run.name} ({sc.control.passivity}): {verdict}; {result.end_s:.2f} s simulated "
             f"in {result.wall_s:.2f} s ({result.realtime_factor:.1f}x real time), {result.ticks} ticks"
         )
         err.print(f"log: {path}")
         _print_summary(path)
+        if interrupted:  # README, "Exit codes"
+            raise typer.Exit(130)
 
 
 def _print_summary(path: Path) -> None:

@@ -44,7 +44,7 @@ from delayfleet.world.core import WorldOutput
 from delayfleet.world.node import Sink, WorldNode
 from delayfleet.world.recorder import Recorder
 
-__all__ = ["SimResult", "simulate"]
+__all__ = ["SimInterrupted", "SimResult", "simulate"]
 
 SIM_RUN_ID = "sim"
 
@@ -72,6 +72,16 @@ class SimResult:
     def realtime_factor(self) -> float:
         """Simulated seconds per wall-clock second."""
         return self.end_s / self.wall_s if self.wall_s > 0 else float("inf")
+
+
+class SimInterrupted(KeyboardInterrupt):
+    """Ctrl-C (KeyboardInterrupt) during :func:`simulate`: raised once the log was finished
+    as a run's end is (link events, statistics, a ``stop`` event "interrupted (SIGINT)");
+    ``result`` says how far it got."""
+
+    def __init__(self, result: SimResult) -> None:
+        super().__init__(f"interrupted at {result.end_s:.2f} s simulated")
+        self.result = result
 
 
 def simulate(
@@ -121,10 +131,46 @@ def simulate(
     agents = [AgentNode(sc, i, bus, keys, t0, diagnostics=diagnostics) for i in range(n)]
     world.lifecycle(t0, "start", f"sim of {sc.run.name}, {n} robots")
     end = t0 + round(sc.run.duration_s * 1e9)
+    ticks = [0]  # control ticks over all robots, counted by _run (also when interrupted)
+    interrupted = False
+    try:
+        _run(clock, world, relay, agents, t0, end, ticks, progress, observe, pace, on_tick)
+    except KeyboardInterrupt:  # finish the log as at an end, then say so
+        interrupted = True
+    relay.flush_events(final=True)
+    world.record_inputs()
+    t_end = world.core.t_ns
+    stats = world.link_stats(t_end)
+    reason = "interrupted (SIGINT)" if interrupted else world.core.diverged or "end of run"
+    world.lifecycle(t_end, "stop", reason)
+    if progress is not None:
+        progress((t_end - t0) * 1e-9)
+    result = SimResult(
+        (t_end - t0) * 1e-9, world.core.diverged, ticks[0], time.perf_counter() - wall0, stats
+    )
+    if interrupted:
+        raise SimInterrupted(result)
+    return result
+
+
+def _run(
+    clock: VirtualClock,
+    world: WorldNode,
+    relay: RelayNode,
+    agents: list[AgentNode],
+    t0: int,
+    end: int,
+    ticks: list[int],
+    progress: Callable[[float], None] | None,
+    observe: Callable[[WorldOutput], None] | None,
+    pace: Callable[[float], None] | None,
+    on_tick: Callable[[TickOutput], None] | None,
+) -> None:
+    """The instants from t0 to the end (or a divergence), in the order of the module's
+    docstring; counts the control ticks in ``ticks[0]``."""
     heap = [(a.core.next_due_ns, i) for i, a in enumerate(agents)]
     heapq.heapify(heap)
-    ticks = 0
-    last_progress = wall0
+    last_progress = time.perf_counter()
     while True:
         t = min(heap[0][0], end)
         if pace is not None:
@@ -146,7 +192,7 @@ def simulate(
         for i in due:
             tick = agents[i].decide(t)
             if tick is not None:
-                ticks += 1
+                ticks[0] += 1
                 if on_tick is not None:
                     on_tick(tick)
             heapq.heappush(heap, (agents[i].core.next_due_ns, i))
@@ -155,13 +201,3 @@ def simulate(
             if now - last_progress > 0.2:
                 progress((t - t0) * 1e-9)
                 last_progress = now
-    relay.flush_events(final=True)
-    world.record_inputs()
-    t_end = world.core.t_ns
-    stats = world.link_stats(t_end)
-    world.lifecycle(t_end, "stop", world.core.diverged or "end of run")
-    if progress is not None:
-        progress((t_end - t0) * 1e-9)
-    return SimResult(
-        (t_end - t0) * 1e-9, world.core.diverged, ticks, time.perf_counter() - wall0, stats
-    )

@@ -172,6 +172,34 @@ def test_sim_reports_divergence(tmp_path: Path) -> None:
 # ----------------------------------------------------------------------------- bench
 
 
+def test_ctrl_c_finishes_the_sims_log_as_interrupted_and_exits_130(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A KeyboardInterrupt inside the simulation (here: from its pace hook at 1 s, where a
+    Ctrl-C lands) finishes the log with a stop event that says so; the command prints how
+    far it got and the summary, and exits 130 (it once exited 130 silently, and the log
+    read as truncated)."""
+    real = sim.simulate
+
+    def stopped_at_1s(*args: Any, **kwargs: Any) -> Any:
+        def pace(t_s: float) -> None:
+            if t_s >= 1.0:
+                raise KeyboardInterrupt
+
+        return real(*args, **kwargs, pace=pace)
+
+    monkeypatch.setattr(sim, "simulate", stopped_at_1s)
+    out = tmp_path / "int.mcap"
+    result = _invoke("sim", "-o", str(out), "-q")
+    assert result.exit_code == 130, result.output
+    assert "sim hexagon (qp2): interrupted (SIGINT); 1.00 s simulated" in result.stderr
+    assert "OUTCOME    INTERRUPTED: interrupted (SIGINT)" in result.stdout
+    from delayfleet.analysis.report import analyze_log
+
+    run = analyze_log(out)["run"]
+    assert (run["outcome"], run["completed"]) == ("interrupted", False)
+
+
 def test_bench_sim_json() -> None:
     result = _invoke(
         "bench", "sim", "--set", "run.duration_s=0.5", "--problems", "30",

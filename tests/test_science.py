@@ -240,6 +240,7 @@ def test_no_filter_diverges(runs: _Runs, seed: int) -> None:
         report = metrics["report"]
         assert report["formation"]["diverged"] is True
         assert report["formation"]["converged"] is False
+        assert (report["run"]["outcome"], report["run"]["completed"]) == ("diverged", True)
 
 
 @pytest.mark.parametrize("seed", SEEDS)

@@ -439,6 +439,11 @@ def test_timing_netem_and_link_summary_totals_of_a_run_log() -> None:
             True,
             "diverged",
         ),
+        (  # the simulator's stop names the divergence itself
+            [("diverged", None, "robot 2 is far"), ("stop", None, "robot 2 is far")],
+            True,
+            "diverged",
+        ),
         (
             [("child_exit", 3, "agent/3 exited with code -9"), ("stop", None, "end of run")],
             False,
