@@ -63,6 +63,13 @@ def check_movie_path(path: str | Path) -> str | None:
     path = Path(path)
     if path.suffix.lower() not in FORMATS:
         raise DelayfleetError(f"--movie {path}: the file must end in .gif or .mp4")
+    if path.is_dir():
+        raise DelayfleetError(f"--movie {path} is a folder; give a file name ending in .gif")
+    for p in path.parents:  # the nearest existing ancestor must be a folder
+        if p.exists():
+            if not p.is_dir():
+                raise DelayfleetError(f"--movie {path}: {p} is a file, not a folder")
+            break
     if path.suffix.lower() == ".gif":
         return None
     exe = shutil.which("ffmpeg")

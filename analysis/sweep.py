@@ -300,8 +300,9 @@ def write_sweep_plots(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    from delayfleet.outputs import prepare_dir
+
+    out = prepare_dir(out_dir, what="--plots")
     written: list[Path] = []
     x_axis = _x_axis(axes, points)
     if x_axis is not None:

@@ -23,7 +23,7 @@ from pathlib import Path
 
 from delayfleet.errors import OutputError
 
-__all__ = ["prepare_dir", "release_if_empty", "reserve_default_log", "reserve_file"]
+__all__ = ["check_dir", "prepare_dir", "release_if_empty", "reserve_default_log", "reserve_file"]
 
 
 def _why(exc: OSError) -> str:
@@ -98,6 +98,27 @@ def release_if_empty(path: Path) -> None:
     with contextlib.suppress(OSError):
         if path.is_file() and path.stat().st_size == 0:
             path.unlink()
+
+
+def check_dir(path: str | Path, *, what: str) -> Path:
+    """Check, without creating anything, that the folder ``path`` can be made or written
+    into (for work that creates it only once it has something to put there).
+
+    Raises
+    ------
+    OutputError: ``path`` or its nearest existing ancestor is a file, or that ancestor
+    cannot be written into.
+    """
+    p = Path(path)
+    for q in (p, *p.parents):  # the nearest existing one
+        if q.exists():
+            if not q.is_dir():
+                where = f"{p} is a file" if q == p else f"{p}: {q} is a file, not a folder"
+                raise OutputError(f"{what} {where}; give a folder (it is created if missing)")
+            if not os.access(q, os.W_OK | os.X_OK):
+                raise OutputError(f"{what} {p}: cannot write into {q}: permission denied")
+            break
+    return p
 
 
 def prepare_dir(path: str | Path, *, what: str) -> Path:

@@ -192,8 +192,12 @@ def layout(
     scenario: ScenarioArg = None,
     set_: SetOpt = None,
     out_file: Annotated[
-        Path | None, typer.Option("--out", help="Write the layout of SCENARIO to this file.")
+        Path | None,
+        typer.Option(
+            "--out", help="Write the layout of SCENARIO to this file (refused if it exists)."
+        ),
     ] = None,
+    force: ForceOpt = False,
 ) -> None:
     """Print the path of the Foxglove layout shipped for the hexagon, or (--out) write the
     layout of a scenario: 3D scene, edge errors, h, |u_t - u_hat|, link delays."""
@@ -203,8 +207,10 @@ def layout(
         if out_file is None and scenario is None and not set_:
             out.print(str(shipped_layout()), markup=False, highlight=False)
             return
+        from delayfleet.outputs import reserve_file
+
         sc = load_scenario(scenario, set_ or [])
-        target = out_file or Path(f"{sc.run.name}-layout.json")
+        target = reserve_file(out_file or Path(f"{sc.run.name}-layout.json"), force=force)
         target.write_text(layout_text(sc), encoding="utf-8")
         err.print(f"layout: {target} (Foxglove: Layouts -> Import from file)")
 

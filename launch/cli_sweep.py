@@ -64,11 +64,13 @@ def sweep_cmd(
     prints the report (`delayfleet sweep-report OUT`).
     """
     from delayfleet.launch.sweep import plan_sweep, run_sweep
+    from delayfleet.outputs import check_dir
 
     with errors_to_exit():
         plan = plan_sweep(
             scenario, grid or [], seeds, set_ or [], out_dir / "logs" if keep_logs else None
         )
+        check_dir(out_dir, what="--out")  # before the plan is announced (run_sweep checks too)
         where = (
             f"Dask scheduler {scheduler}"
             if scheduler
@@ -108,7 +110,10 @@ def _report(folder: Path, plots: Path | None, *, json_: bool) -> None:
         write_sweep_plots,
     )
     from delayfleet.launch.sweep import read_results
+    from delayfleet.outputs import check_dir
 
+    if plots is not None:  # before the table: one message, nothing half done
+        check_dir(plots, what="--plots")
     axes, rows = read_results(folder)
     points = summarize(axes, rows)
     if json_:

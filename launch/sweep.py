@@ -43,6 +43,7 @@ from typing import Any, TextIO
 import numpy as np
 
 from delayfleet.errors import DelayfleetError
+from delayfleet.outputs import check_dir
 from delayfleet.scenario import Scenario, load_scenario, parse_scenario, read_toml
 from delayfleet.scenario.reader import override_keys
 
@@ -443,6 +444,8 @@ def run_dask(tasks: Sequence[RunTask], address: str) -> Iterator[dict[str, Any]]
         return
     try:
         client = Client(address, timeout=10)  # type: ignore[no-untyped-call]
+    except ValueError as exc:  # e.g. "missing port number in address 'foo'"
+        raise SweepError(f"--scheduler {address}: {exc} (e.g. tcp://127.0.0.1:8786)") from None
     except OSError as exc:
         raise SweepError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
     with client:
@@ -679,6 +682,7 @@ def run_sweep(
     counts: total, skipped (done before), ran, failed.
     """
     stream = stream or sys.stderr
+    check_dir(out, what="--out")  # before any run: a folder that cannot be made fails now
     _check_folder(out, plan)
     rows = read_rows(out)
     todo = [t for t in plan.tasks if not _done(rows.get(t.run_id))]

@@ -12,6 +12,7 @@ import threading
 from pathlib import Path
 
 import pytest
+import tomli_w
 from typer.testing import CliRunner
 
 from delayfleet.errors import OutputError
@@ -20,6 +21,7 @@ from delayfleet.launch.cli import app
 from delayfleet.launch.fleet import FleetOptions, run_fleet, sweep_work_folders
 from delayfleet.outputs import prepare_dir, release_if_empty, reserve_default_log, reserve_file
 from delayfleet.scenario import load_scenario
+from tests.conftest import triangle_data
 
 runner = CliRunner()
 SHORT = ["--set", "run.duration_s=0.5", "-q"]
@@ -95,6 +97,40 @@ def test_plots_into_an_existing_file_is_one_message_before_the_analysis(tmp_path
     # the log does not even exist: the folder is checked first
     msg = _fails_cleanly("analyze", str(tmp_path / "missing.mcap"), "--plots", str(f))
     assert msg == f"error: --plots {f} is a file; give a folder (it is created if missing)"
+
+
+def test_every_other_output_path_is_one_message_before_any_work(tmp_path: Path) -> None:
+    """layout, --movie, sweep --out and sweep-report --plots under a file, into a folder or
+    over an existing file: one line and exit code 2 before anything is computed or
+    replaced (each once raised a traceback, some after the work; layout overwrote files)."""
+    afile = tmp_path / "a.toml"
+    afile.write_text("keep me")
+    assert _fails_cleanly("layout", "hexagon", "--out", str(afile)) == (
+        f"error: --out {afile} exists; pass --force to overwrite it, or choose another name"
+    )
+    assert afile.read_text() == "keep me"
+    assert "is a file, not a folder" in _fails_cleanly(
+        "layout", "hexagon", "--out", str(afile / "l.json")
+    )
+    assert "is a folder" in _fails_cleanly("layout", "hexagon", "--out", str(tmp_path))
+    forced = runner.invoke(app, ["layout", "hexagon", "--out", str(afile), "--force"])
+    assert forced.exit_code == 0 and afile.read_text().startswith("{")
+    log = tmp_path / "missing.mcap"  # the movie's path is judged before the log is read
+    assert "is a file, not a folder" in _fails_cleanly(
+        "analyze", str(log), "--movie", str(afile / "m.gif")
+    )
+    tri = tmp_path / "tri.toml"
+    tri.write_text(tomli_w.dumps(triangle_data()))
+    assert "is a file, not a folder" in _fails_cleanly(
+        "sweep", str(tri), "--seeds", "1", "--out", str(afile / "sub")
+    )
+    bad = runner.invoke(  # announced, then refused on connecting: no traceback
+        app, ["sweep", str(tri), "--seeds", "1", "--scheduler", "foo", "--out", str(tmp_path / "s")]
+    )
+    assert bad.exit_code == 2 and "Traceback" not in bad.output
+    assert bad.stderr.strip().splitlines()[-1].startswith("error: --scheduler foo: ")
+    assert not (tmp_path / "s").exists()
+    assert "is a file" in _fails_cleanly("sweep-report", str(tmp_path), "--plots", str(afile))
 
 
 def test_an_empty_log_says_so(tmp_path: Path) -> None:
