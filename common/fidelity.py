@@ -57,14 +57,14 @@ def breaches(
     if missed_pct is not None and missed_pct > MISSED_PCT_MAX:
         out.append(f"missed {missed_pct:.2f} % of ticks (> {MISSED_PCT_MAX:g} %)")
     if tick_late_p99_ms is not None and tick_late_p99_ms > TICK_LATE_P99_MS_MAX:
-        out.append(f"tick lateness p99 {tick_late_p99_ms:.1f} ms (> {TICK_LATE_P99_MS_MAX:g} ms)")
+        out.append(f"tick lateness p99 {tick_late_p99_ms:.2f} ms (> {TICK_LATE_P99_MS_MAX:g} ms)")
     if relay_error_p99_ms is not None and relay_error_p99_ms > RELAY_ERROR_P99_MS_MAX:
         out.append(
-            f"relay release error p99 {relay_error_p99_ms:.1f} ms (> {RELAY_ERROR_P99_MS_MAX:g} ms)"
+            f"relay release error p99 {relay_error_p99_ms:.2f} ms (> {RELAY_ERROR_P99_MS_MAX:g} ms)"
         )
     if delivery_excess_p99_ms is not None and delivery_excess_p99_ms > DELIVERY_EXCESS_P99_MS_MAX:
         out.append(
-            f"delivered - configured delay p99 {delivery_excess_p99_ms:.1f} ms "
+            f"delivered - configured delay p99 {delivery_excess_p99_ms:.2f} ms "
             f"(> {DELIVERY_EXCESS_P99_MS_MAX:g} ms)"
         )
     return out

@@ -327,7 +327,10 @@ def analyze_cmd(
     json_: JsonOpt = False,
     plots: Annotated[
         Path | None,
-        typer.Option("--plots", help="Write PNG figures (edges, budget, intervention, ...) here."),
+        typer.Option(
+            "--plots",
+            help="Write the figures (edges, budget, intervention, ...) into this folder, as PNG or --plots-format.",
+        ),
     ] = None,
     plots_format: Annotated[
         str,
@@ -440,7 +443,7 @@ def export_cmd(
         str, typer.Option("--format", "-f", help="csv, or parquet (needs pyarrow).")
     ] = "csv",
 ) -> None:
-    """Write a log's time series as tables: truth, diagnostics, deliveries, link_events.
+    """Write a log's time series as tables: truth, diagnostics, commands, deliveries, link_events.
 
     One row per record and robot (or message), units in the column names (t_s, z_x_m,
     u_t_x_m_per_s2, delay_ms, ...), ready for pandas or polars.

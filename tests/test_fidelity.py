@@ -50,7 +50,7 @@ def test_the_monitor_judges_each_window_once_and_starts_afresh() -> None:
     assert mon.due(10 * S + 3 * WINDOW_NS) == []
     mon.release(50.0)
     found = mon.due(10 * S + 4 * WINDOW_NS)
-    assert found is not None and "relay release error p99 50.0 ms" in found[0]
+    assert found is not None and "relay release error p99 50.00 ms" in found[0]
     assert mon.unfaithful_windows == 2
 
 
