@@ -18,11 +18,12 @@ from __future__ import annotations
 
 import math
 import statistics
-import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
+
+from delayfleet.scenario import override_value
 
 __all__ = [
     "MARGIN_LEVEL",
@@ -145,10 +146,7 @@ def _proximity(ok: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
 
 def _number(text: str) -> float | None:
     """A grid value as a number, if it is one (TOML, like ``--set``)."""
-    try:
-        v = tomllib.loads(f"v = {text}")["v"]
-    except tomllib.TOMLDecodeError:
-        return None
+    v = override_value(text)
     return float(v) if isinstance(v, int | float) and not isinstance(v, bool) else None
 
 
@@ -278,10 +276,13 @@ def format_sweep_report(axes: Sequence[str], points: Sequence[PointSummary]) -> 
 
 
 def report_dict(axes: Sequence[str], points: Sequence[PointSummary]) -> dict[str, Any]:
-    """The report as plain JSON-ready data."""
+    """The report as plain JSON-ready data (grid values typed: 0.5, not "0.5")."""
     return {
         "axes": list(axes),
-        "points": [asdict(p) for p in points],
+        "points": [
+            {**asdict(p), "values": {k: override_value(v) for k, v in p.values.items()}}
+            for p in points
+        ],
         "margin_level": MARGIN_LEVEL,
         "delay_margins": [asdict(m) for m in delay_margins(axes, points)],
     }

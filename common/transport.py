@@ -29,6 +29,7 @@ __all__ = [
     "Received",
     "Subscription",
     "VirtualClock",
+    "endpoint_problem",
     "key_matches",
 ]
 
@@ -113,6 +114,31 @@ def _match(e: list[str], k: list[str]) -> bool:
     if not k:
         return False
     return (e[0] == "*" or e[0] == k[0]) and _match(e[1:], k[1:])
+
+
+IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+"""Zenoh link protocols whose address is HOST:PORT."""
+OTHER_PROTOCOLS = ("unixsock-stream", "unixpipe", "vsock", "serial")
+
+
+def endpoint_problem(endpoint: str) -> str | None:
+    """What is wrong with a Zenoh endpoint ``<protocol>/<address>[?meta][#config]``
+    (None: nothing), checked before any process starts (Zenoh's own message names paths
+    inside its Rust sources)."""
+    protocol, sep, rest = endpoint.partition("/")
+    address = rest.split("?", 1)[0].split("#", 1)[0]
+    example = "e.g. tcp/127.0.0.1:7447"
+    if not sep or not protocol or not address:
+        return f"{endpoint!r} is not <protocol>/<address> ({example})"
+    if protocol not in IP_PROTOCOLS + OTHER_PROTOCOLS:
+        known = ", ".join(IP_PROTOCOLS + OTHER_PROTOCOLS)
+        return f"{endpoint!r}: unknown protocol {protocol!r} (one of {known})"
+    if protocol in OTHER_PROTOCOLS:
+        return None
+    host, colon, port = address.rpartition(":")
+    if not colon or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+        return f"{endpoint!r}: the address must be HOST:PORT with a port 0-65535 ({example})"
+    return None
 
 
 class VirtualClock:

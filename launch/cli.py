@@ -22,16 +22,45 @@ from delayfleet.scenario import Scenario, bundled_scenarios, load_scenario
 __all__ = ["app", "main"]
 
 
+def reflow(text: str) -> str:
+    """A docstring's paragraphs each on one line (rich help keeps a docstring's line
+    breaks, so a paragraph wrapped at 88 columns in the source broke mid-sentence in a
+    terminal of any other width); list items (``- ``) keep their own lines."""
+    paragraphs = []
+    for para in text.split("\n\n"):
+        lines: list[str] = []
+        for line in para.strip().splitlines():
+            line = line.strip()
+            if lines and not line.startswith("- "):
+                lines[-1] += " " + line
+            else:
+                lines.append(line)
+        paragraphs.append("\n".join(lines))
+    return "\n\n".join(paragraphs)
+
+
 class _Group(TyperGroup):
-    """Help without a type on plain flags: ``--quiet``, not ``--quiet <bool>``."""
+    """Help without a type on plain flags (``--quiet``, not ``--quiet <bool>``), and each
+    paragraph of a command's help reflowed to the terminal (:func:`reflow`)."""
 
     def get_command(self, ctx: click.Context, cmd_name: str) -> click.Command | None:
         cmd = super().get_command(ctx, cmd_name)
         if cmd is not None:
-            for p in cmd.get_params(ctx):  # the --help option too
-                if isinstance(p, TyperOption) and p.is_bool_flag and p.metavar is None:
-                    p.metavar = ""
+            if cmd.help:
+                cmd.help = reflow(cmd.help)
+            _plain_flags(cmd.get_params(ctx))
         return cmd
+
+    def get_params(self, ctx: click.Context) -> list[click.Parameter]:
+        return _plain_flags(super().get_params(ctx))  # the group's own --help
+
+
+def _plain_flags(params: list[click.Parameter]) -> list[click.Parameter]:
+    """No metavar on boolean flags (the --help option too)."""
+    for p in params:
+        if isinstance(p, TyperOption) and p.is_bool_flag and p.metavar is None:
+            p.metavar = ""
+    return params
 
 
 app = typer.Typer(

@@ -34,11 +34,21 @@ from delayfleet.launch.cli import (
     styled,
 )
 from delayfleet.scenario import load_scenario
+from delayfleet.transport import endpoint_problem
+
+
+def _endpoint(value: str | None) -> str | None:
+    """A --listen or --connect endpoint, refused before anything starts if malformed."""
+    if value is not None and (problem := endpoint_problem(value)) is not None:
+        raise typer.BadParameter(problem)
+    return value
+
 
 ConnectOpt = Annotated[
     str,
     typer.Option(
         "--connect",
+        callback=_endpoint,
         help="Router endpoint to connect to, e.g. tcp/127.0.0.1:7447 (printed by `delayfleet run`).",
     ),
 ]
@@ -210,6 +220,7 @@ def run(
         str | None,
         typer.Option(
             "--listen",
+            callback=_endpoint,
             help="Router endpoint (default: a free port on 127.0.0.1). Use tcp/0.0.0.0:PORT to accept other hosts.",
         ),
     ] = None,

@@ -149,12 +149,14 @@ class SweepPlan:
     axes: tuple[Axis, ...]
     seeds: int
     tasks: tuple[RunTask, ...]
+    overrides: tuple[str, ...] = ()  # --set, applied to every run
 
     def to_json(self) -> dict[str, Any]:
         return {
             "source": self.source,
             "axes": [{"key": a.key, "values": list(a.values)} for a in self.axes],
             "seeds": self.seeds,
+            "set": list(self.overrides),
             "runs": [t.run_id for t in self.tasks],
         }
 
@@ -250,7 +252,7 @@ def plan_sweep(
                 )
             log = None if logs_dir is None else str(logs_dir / f"{digest}.mcap")
             tasks.append(RunTask(digest, p, seed, grid_values, sc.to_toml(), log))
-    return SweepPlan(scenario or "hexagon", axes, seeds, tuple(tasks))
+    return SweepPlan(scenario or "hexagon", axes, seeds, tuple(tasks), tuple(overrides))
 
 
 # --------------------------------------------------------------------------- one run
@@ -492,10 +494,40 @@ def _check_folder(out: Path, plan: SweepPlan) -> None:
             "arguments (e.g. its --seeds) to resume it, or another --out"
         )
     raise SweepError(
-        f"{out} holds another sweep (other scenario, grid or seeds): "
+        f"{out} holds another sweep ({_differences(theirs, plan)}): "
         "give another --out, the same arguments to resume it, or more seeds or grid values "
         "to extend it"
     )
+
+
+def _differences(theirs: Mapping[str, Any], plan: SweepPlan) -> str:
+    """What tells the folder's plan (its ``sweep.json``) from this one, as options."""
+    ours = plan.to_json()
+    out: list[str] = []
+    if theirs.get("source") != ours["source"]:
+        out.append(f"scenario {theirs.get('source')} there, {ours['source']} here")
+
+    def grids(doc: Mapping[str, Any]) -> str:
+        axes = doc.get("axes") or []
+        specs = [f"{a.get('key')}={','.join(map(str, a.get('values', [])))}" for a in axes]
+        return " ".join(f"--grid {g}" for g in specs) or "no --grid"
+
+    if grids(theirs) != grids(ours):
+        out.append(f"{grids(theirs)} there, {grids(ours)} here")
+    if theirs.get("seeds") != ours["seeds"]:
+        out.append(f"--seeds {theirs.get('seeds')} there, {ours['seeds']} here")
+
+    def sets(doc: Mapping[str, Any]) -> str:
+        return " ".join(f"--set {o}" for o in doc["set"]) or "no --set"
+
+    if "set" not in theirs:  # a plan of an older release: its --set is not known
+        if not out:
+            out.append("another resolved scenario: a --set or the scenario file differs")
+    elif theirs["set"] != ours["set"]:
+        out.append(f"{sets(theirs)} there, {sets(ours)} here")
+    if not out:
+        out.append("the same options, another resolved scenario: the scenario file changed")
+    return "; ".join(out)
 
 
 class _RunsLog:

@@ -110,7 +110,45 @@ def test_validate_unknown_set_key_and_missing_file() -> None:
     assert "run.seed: must be an integer, got a string" in result.stderr
     result = _invoke("validate", "does/not/exist.toml")
     assert result.exit_code == 2
-    assert "no such file, and not a bundled scenario" in result.stderr
+    assert "<file>: no such file\n" in result.stderr  # a path: no list of bundled names
+    result = _invoke("validate", "hexgon")
+    assert result.exit_code == 2
+    assert "no such file, and not a bundled scenario (hexagon, paper" in result.stderr
+
+
+def test_validate_a_folder_names_the_scenario_files_in_it(tmp_path: Path) -> None:
+    result = _invoke("validate", str(tmp_path))
+    assert result.exit_code == 2
+    assert "<file>: a folder, not a scenario file\n" in result.stderr
+    (tmp_path / "mine.toml").write_text("schema = 1\n", encoding="utf-8")
+    result = _invoke("validate", str(tmp_path))
+    assert "a folder, not a scenario file (scenario files in it: mine.toml)" in result.stderr
+
+
+@pytest.mark.parametrize(
+    ("endpoint", "problem"),
+    [
+        ("bogus", "'bogus' is not <protocol>/<address>"),
+        ("tcp/127.0.0.1", "the address must be HOST:PORT"),
+        ("tcp/127.0.0.1:65536", "the address must be HOST:PORT with a port 0-65535"),
+        ("tpc/127.0.0.1:7447", "unknown protocol 'tpc' (one of tcp, udp, tls"),
+        ("tcp/127.0.0.1:7447", None),
+        ("tls/[::1]:7447#iface=lo", None),
+        ("unixsock-stream//tmp/zenoh.sock", None),
+    ],
+)
+def test_endpoints_are_checked_before_anything_starts(endpoint: str, problem: str | None) -> None:
+    from delayfleet.transport import endpoint_problem
+
+    found = endpoint_problem(endpoint)
+    assert (found is None) if problem is None else (found is not None and problem in found)
+    if problem is None:
+        return
+    for args in (["run", "--listen", endpoint], ["agent", "--connect", endpoint]):
+        result = runner.invoke(app, args, env={"COLUMNS": "200"})
+        assert result.exit_code == 2, result.output
+        assert problem in result.output and "starting" not in result.output
+        assert "zenoh" not in result.output.lower()  # not Zenoh's own message
 
 
 # ----------------------------------------------------------------------------- sim
@@ -306,6 +344,37 @@ def test_help_shows_no_type_on_plain_flags(command: tuple[str, ...]) -> None:
     assert result.exit_code == 0, result.output
     assert "--help" in result.stdout
     assert "<bool>" not in result.stdout
+
+
+def test_the_root_help_shows_no_type_on_its_flag() -> None:
+    result = runner.invoke(app, ["--help"], env={"COLUMNS": "200"})
+    assert result.exit_code == 0 and "--help" in result.stdout
+    assert "<bool>" not in result.stdout
+
+
+@pytest.mark.parametrize("command", ALL_COMMANDS, ids=" ".join)
+def test_each_paragraph_of_a_commands_help_is_one_line_in_a_wide_terminal(
+    command: tuple[str, ...],
+) -> None:
+    """Rich keeps a docstring's line breaks: a paragraph wrapped in the source would break
+    mid-sentence at any other width. Here every paragraph must come out whole."""
+    cmd: Any = typer.main.get_group(app)
+    for name in command:
+        cmd = cmd.commands[name]
+    paragraphs = [" ".join(p.split()) for p in (cmd.help or "").split("\n\n") if p.strip()]
+    assert paragraphs, command
+    result = runner.invoke(app, [*command, "--help"], env={"COLUMNS": "2000"})
+    assert result.exit_code == 0, result.output
+    lines = {line.strip() for line in result.stdout.splitlines()}
+    for para in paragraphs:
+        assert para in lines, (command, para)
+
+
+def test_reflow_joins_the_lines_of_a_paragraph_and_keeps_list_items() -> None:
+    from delayfleet.launch.cli import reflow
+
+    text = "First line\n  goes on.\n\nItems:\n- one\n  more\n- two"
+    assert reflow(text) == "First line goes on.\n\nItems:\n- one more\n- two"
 
 
 def _help_texts(cmd: Any, path: tuple[str, ...] = ()) -> Iterator[tuple[str, str]]:

@@ -334,6 +334,9 @@ def test_toml_syntax_error_reports_the_line(tmp_path: Path) -> None:
 def test_missing_file_and_unknown_bundled_name() -> None:
     with pytest.raises(ScenarioError) as info:
         load_scenario("no/such/file.toml")
+    assert [i.message for i in info.value.issues] == ["no such file"]  # a path, not a name
+    with pytest.raises(ScenarioError) as info:
+        load_scenario("hexgon")
     assert "not a bundled scenario (hexagon, paper, partition, robotarium)" in str(info.value)
 
 

@@ -217,6 +217,14 @@ def test_set_errors_name_the_override_and_not_the_file(tmp_path: Path) -> None:
     )
 
 
+def test_an_unknown_section_made_by_an_override_names_the_override() -> None:
+    with pytest.raises(ScenarioError) as info:
+        load_scenario("hexagon", ["bogus.key=1"])
+    (issue,) = info.value.issues
+    assert issue.path == "bogus" and issue.message.endswith("[--set bogus.key=1]")
+    assert info.value.source == "--set"
+
+
 def test_the_last_override_of_a_key_is_the_one_named() -> None:
     with pytest.raises(ScenarioError) as info:
         load_scenario("hexagon", ["control.rate_hz=5", "control.rate_hz=abc"])

@@ -487,9 +487,18 @@ def test_local_sweep_end_to_end_then_resumed_after_an_interruption(
     table = pq.read_table(out / PARQUET_FILE).to_pylist()
     assert [r["run_id"] for r in table] == [r["run_id"] for r in rows]
     assert [r["converged"] for r in table] == [r["converged"] for r in rows]
-    # another sweep in the same folder is refused
-    with pytest.raises(SweepError, match="another sweep"):
+    # another sweep in the same folder is refused, naming what differs
+    with pytest.raises(SweepError) as info:
         run_sweep(plan_sweep(tri, ["control.passivity=none"], 2), out)
+    assert (
+        "holds another sweep (--grid control.passivity=none,dtcbf --grid netem.scale=0.5,2 "
+        "there, --grid control.passivity=none here): " in str(info.value)
+    )
+    other = plan_sweep(tri, plan_grid := [a.spec for a in plan.axes], 2, ["run.duration_s=0.5"])
+    assert plan_grid == ["control.passivity=none,dtcbf", "netem.scale=0.5,2"]
+    with pytest.raises(SweepError) as info:
+        run_sweep(other, out)
+    assert "(no --set there, --set run.duration_s=0.5 here)" in str(info.value)
 
 
 def test_a_failed_run_is_a_row_and_is_retried_on_resume(tri: str, tmp_path: Path) -> None:
@@ -562,9 +571,9 @@ def test_sweep_and_sweep_report_commands(tri: str, tmp_path: Path) -> None:
     res = runner.invoke(app, ["sweep-report", str(out), "--json", "--no-plots"])
     assert res.exit_code == 0, res.output
     report = json.loads(res.output)
-    assert report["points"][0]["values"] == {
+    assert report["points"][0]["values"] == {  # typed as the scenario reads them
         "control.passivity": "none",
-        "netem.scale": "0.5",
+        "netem.scale": 0.5,
     }
     assert all(p["runs"] == 1 for p in report["points"])
     assert not math.isnan(report["points"][0]["p_converge_ci"][1])

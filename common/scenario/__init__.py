@@ -69,7 +69,7 @@ from delayfleet.scenario.model import (
     StartConfig,
     WorldConfig,
 )
-from delayfleet.scenario.reader import apply_overrides, read_toml
+from delayfleet.scenario.reader import apply_overrides, override_value, read_toml
 from delayfleet.scenario.sections import (
     bundled_scenario,
     bundled_scenarios,
@@ -111,6 +111,7 @@ __all__ = [
     "bundled_scenario",
     "bundled_scenarios",
     "load_scenario",
+    "override_value",
     "parse_scenario",
     "read_toml",
     "scenario_json_schema",

@@ -25,6 +25,7 @@ __all__ = [
     "apply_overrides",
     "override_keys",
     "override_source",
+    "override_value",
     "read_toml",
     "typename",
     "unknown_key_message",
@@ -208,6 +209,15 @@ def override_source(labels: Sequence[str]) -> str:
     return " and ".join(names) or "--set"
 
 
+def override_value(text: str) -> Any:
+    """An override's (or a grid value's) text as the scenario reads it: a TOML value,
+    else a bare string (``0.5`` -> 0.5, ``qp2`` -> "qp2", ``[0, 1]`` -> [0, 1])."""
+    try:
+        return tomllib.loads(f"v = {text.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text.strip()
+
+
 def apply_overrides(
     data: dict[str, Any], overrides: Sequence[str], labels: Mapping[str, str] | None = None
 ) -> dict[str, Any]:
@@ -229,11 +239,7 @@ def apply_overrides(
             issues.append(Issue(key or text, f"--set needs dotted.key=value, got {text!r}"))
             blamed.append(f"--set {text}")
             continue
-        parsed: Any
-        try:
-            parsed = tomllib.loads(f"v = {value.strip()}")["v"]
-        except tomllib.TOMLDecodeError:
-            parsed = value.strip()
+        parsed = override_value(value)
         parts = key.split(".")
         node: Any = out
         for k, part in enumerate(parts[:-1]):

@@ -699,7 +699,10 @@ def _blame_overrides(
             (
                 t
                 for k, t in reversed(keys)
-                if issue.path == k or issue.path.startswith((f"{k}.", f"{k}["))
+                if issue.path == k
+                or issue.path.startswith((f"{k}.", f"{k}["))
+                # --set bogus.key=1 makes the section: its "unknown key" is the override's
+                or (issue.message.startswith("unknown key") and k.startswith(f"{issue.path}."))
             ),
             None,
         )
@@ -725,10 +728,15 @@ def _scenario_text(path: str | Path | None) -> tuple[str, str]:
     name = str(path)
     if name in bundled_scenarios():
         return bundled_scenario(name), f"<bundled {name}>"
-    raise ScenarioError(
-        [Issue("", f"no such file, and not a bundled scenario ({', '.join(bundled_scenarios())})")],
-        str(path),
-    )
+    if p.is_dir():
+        tomls = sorted(f.name for f in p.glob("*.toml"))
+        inside = f" (scenario files in it: {', '.join(tomls)})" if tomls else ""
+        raise ScenarioError([Issue("", f"a folder, not a scenario file{inside}")], str(path))
+    if p.suffix == ".toml" or len(p.parts) > 1:  # meant as a file
+        what = "no such file"
+    else:
+        what = f"no such file, and not a bundled scenario ({', '.join(bundled_scenarios())})"
+    raise ScenarioError([Issue("", what)], str(path))
 
 
 def bundled_scenarios() -> list[str]:
