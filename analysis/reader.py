@@ -124,7 +124,9 @@ class Diagnostics:
     solve_cpu_us: (K,) CPU time of the agent's thread in the filter [us] (NaN: logs of
         releases before it was recorded).
     neighbours: (K,) neighbours whose data entered u_hat.
-    stale: (K,) neighbours listed as stale at the tick.
+    stale: (K,) neighbours listed as stale at the tick (never heard, or timed out).
+    heard: (K,) neighbours heard from by the tick (held a state of: its ``neighbour_z``
+        entries; 0 in every tick of a log without them).
     tick_late_ms: (K,) lateness of the tick [ms] (run logs; NaN in sim logs).
     missed_ticks: (K,) cumulative missed ticks (run logs; -1 in sim logs).
     odom_age_ms: (K,) age of the odometry the tick used [ms] (run logs; NaN in sim logs).
@@ -151,6 +153,7 @@ class Diagnostics:
     solve_cpu_us: F64
     neighbours: I64
     stale: I64
+    heard: I64
     tick_late_ms: F64
     missed_ticks: I64
     odom_age_ms: F64
@@ -953,6 +956,8 @@ def _beliefs(c: Column, k: int) -> tuple[I64, F64]:
 def _diag(c: dict[str, Column], n: int) -> Diagnostics:
     v = {name: col.values for name, col in c.items()}
     stale = c["stale_neighbours"].lengths
+    heard = c["neighbour_z"].lengths
+    assert heard is not None
     assert stale is not None
     ids, beliefs = _beliefs(c["neighbour_z"], int(v["t"].size))
     return Diagnostics(
@@ -970,6 +975,7 @@ def _diag(c: dict[str, Column], n: int) -> Diagnostics:
         solve_cpu_us=v["solve_cpu_us"],
         neighbours=v["neighbours"],
         stale=stale,
+        heard=heard,
         tick_late_ms=v["tick_late_ms"],
         missed_ticks=v["missed_ticks"],
         odom_age_ms=v["odom_age_ms"],

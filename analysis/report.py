@@ -20,7 +20,8 @@ in step)::
                {mean, p50, p99, max} (null when not recorded)
     filter     active_fraction (status "active"), changed_fraction (|u_t - u_hat| or
                sigma > 1e-6), intervention_mean, intervention_max,
-               intervention_mean_per_robot, sigma_max, stale_tick_fraction
+               intervention_mean_per_robot, sigma_max, stale_tick_fraction (a neighbour's
+               data timed out), unheard_tick_fraction (a neighbour not heard yet)
     timing     tick_late_ms{mean, p50, p99, max} | null, missed_ticks | null,
                odom_age_ms{mean, p50, p99, max} | null
     fidelity   missed_pct, tick_late_p99_ms, relay_error_p99_ms, delivery_excess_p99_ms
@@ -69,7 +70,7 @@ from numpy.typing import NDArray
 
 from delayfleet import unicycle
 from delayfleet.analysis import metrics as M
-from delayfleet.analysis.reader import LinkEvents, LogData, read_log
+from delayfleet.analysis.reader import Diagnostics, LinkEvents, LogData, read_log
 from delayfleet.channels import RUN_INFO
 from delayfleet.errors import LogError, ScenarioError
 from delayfleet.fidelity import (
@@ -232,6 +233,7 @@ def _filter(log: LogData) -> dict[str, Any]:
     all_iv: list[M.F64] = []
     sigma_max: float | None = None
     stale = 0
+    not_heard = 0
     ticks = 0
     for r in range(log.robots):
         dg = log.diag.get(r)
@@ -244,7 +246,9 @@ def _filter(log: LogData) -> dict[str, Any]:
         s = M.distribution(dg.sigma).max
         if s is not None:
             sigma_max = s if sigma_max is None else max(sigma_max, s)
-        stale += int(np.count_nonzero(dg.stale > 0))
+        timed_out, unheard = _stale_kinds(dg)
+        stale += int(np.count_nonzero(timed_out))
+        not_heard += int(np.count_nonzero(unheard))
         ticks += len(dg)
     overall = M.distribution(np.concatenate(all_iv) if all_iv else np.zeros(0))
     qp = M.qp_metrics([d.status for d in log.diag.values()], [])
@@ -260,7 +264,20 @@ def _filter(log: LogData) -> dict[str, Any]:
         "intervention_mean_per_robot": per_robot,
         "sigma_max": sigma_max,
         "stale_tick_fraction": stale / ticks if ticks else None,
+        "unheard_tick_fraction": not_heard / ticks if ticks else None,
     }
+
+
+def _stale_kinds(dg: Diagnostics) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """Per tick: a neighbour's data dropped as timed out (heard, then older than
+    ``control.neighbour_timeout_s``), and a neighbour not heard from yet (at the start,
+    a link's first state takes that link's delay). Held but unused neighbours are the timed
+    out ones; the rest of the stale ones were never heard. A log without the believed
+    positions (``neighbour_z``) cannot tell them apart: every stale tick counts as timed out."""
+    if not dg.heard.any():
+        return dg.stale > 0, np.zeros(len(dg), dtype=np.bool_)
+    timed_out = dg.heard - dg.neighbours
+    return timed_out > 0, dg.stale - timed_out > 0
 
 
 def _timing(log: LogData) -> dict[str, Any]:
@@ -780,8 +797,8 @@ def _proximity_line(px: Mapping[str, Any]) -> str:
 
 
 HEALTH_SHOWN_ABOVE = 0.01
-"""The ``health`` line names stale neighbour data above this fraction of the robots'
-ticks, and late world steps above this fraction of the world's steps: one rule for every
+"""The ``health`` line names stale neighbour data (timed out) and neighbours not heard yet
+(from the start, or the whole run) above this fraction of the robots' ticks, and late world steps above this fraction of the world's steps: one rule for every
 log, simulator or fleet (a simulator log has no ``/stats``, so no world steps)."""
 
 
@@ -792,6 +809,9 @@ def _health(report: Report) -> str:
     stale = report["filter"].get("stale_tick_fraction")
     if isinstance(stale, float) and stale > HEALTH_SHOWN_ABOVE:
         parts.append(f"stale neighbour data at {stale * 100:.1f} % of ticks")
+    unheard = report["filter"].get("unheard_tick_fraction")
+    if isinstance(unheard, float) and unheard > HEALTH_SHOWN_ABOVE:
+        parts.append(f"a neighbour not heard yet at {unheard * 100:.1f} % of ticks")
     world = (report.get("stats") or {}).get("world") or {}
     steps, late = world.get("steps"), world.get("late_steps")
     if (

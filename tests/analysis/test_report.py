@@ -647,6 +647,36 @@ def test_stale_neighbour_data_is_shown_above_1_percent_of_ticks_in_every_mode(mo
     assert _health_line(under) is None
 
 
+def test_a_neighbour_not_heard_yet_is_told_apart_from_a_timed_out_one() -> None:
+    """Robot 0 of the triangle (neighbours 1, 2): ticks 0-1 before it heard 2 (1 held and
+    used), ticks 2-4 with 1 held but timed out, then both used; the log's believed
+    positions say which neighbours were held."""
+
+    def write(rec: Recorder) -> None:
+        write_triangle(rec, ticks=0)
+        for k in range(10):
+            for r in range(3):
+                held, used, stale = {1: [0.0, 0.0], 2: [1.0, 0.0]}, 2, []
+                if r == 0 and k < 2:
+                    held, used, stale = {1: [0.0, 0.0]}, 1, [2]
+                elif r == 0 and k < 5:
+                    used, stale = 1, [1]
+                msg = diag_msg(r, k, 0.1 * k, neighbours=used, stale_neighbours=stale)
+                rec.write(channels.diag_topic(r), {**msg, "neighbour_z": held}, T0_NS + k * 10**8)
+
+    flt = report_of(to_bytes(write))["filter"]
+    assert flt["stale_tick_fraction"] == 3 / 30
+    assert flt["unheard_tick_fraction"] == 2 / 30
+    # without the believed positions every stale tick counts as timed out
+    assert _stale("sim", 3)["filter"]["unheard_tick_fraction"] == 0.0
+
+
+def test_the_health_line_names_neighbours_not_heard_yet() -> None:
+    r = report_of(to_bytes(write_triangle))
+    r["filter"]["unheard_tick_fraction"] = 0.031
+    assert _health_line(r) == "  health     a neighbour not heard yet at 3.1 % of ticks"
+
+
 def write_unfaithful_run(rec: Recorder) -> None:
     """The run log above, judged unfaithful in two 2 s windows while it ran, to its end."""
     write_run_log(rec)
