@@ -60,7 +60,11 @@ def wilson_interval(k: int, n: int, z: float = Z95) -> tuple[float, float]:
     denom = 1.0 + z2 / n
     centre = (p + z2 / (2 * n)) / denom
     half = z * math.sqrt(p * (1.0 - p) / n + z2 / (4.0 * n * n)) / denom
-    return (max(0.0, centre - half), min(1.0, centre + half))
+    # exact at the ends (the formula gives 5.6e-17 for 0/3 and 1 - 1.1e-16 for 10/10), and
+    # never an interval that leaves out its own estimate by a rounding
+    lo = 0.0 if k == 0 else min(p, max(0.0, centre - half))
+    hi = 1.0 if k == n else max(p, min(1.0, centre + half))
+    return (lo, hi)
 
 
 @dataclass(frozen=True)
@@ -315,8 +319,17 @@ def write_sweep_plots(
             dodge = (k - (len(series) - 1) / 2) * step
             xs = [x + dodge for x, p in pts if p.p_converge is not None]
             ps = [p.p_converge for _, p in pts if p.p_converge is not None]
-            lo = [p.p_converge - p.p_converge_ci[0] for _, p in pts if p.p_converge is not None]
-            hi = [p.p_converge_ci[1] - p.p_converge for _, p in pts if p.p_converge is not None]
+            # error bars are lengths: never below 0 (an interval holds its estimate)
+            lo = [
+                max(0.0, p.p_converge - p.p_converge_ci[0])
+                for _, p in pts
+                if p.p_converge is not None
+            ]
+            hi = [
+                max(0.0, p.p_converge_ci[1] - p.p_converge)
+                for _, p in pts
+                if p.p_converge is not None
+            ]
             ax.errorbar(xs, ps, yerr=[lo, hi], marker="o", capsize=4, label=label)
         ax.axhline(MARGIN_LEVEL, color="grey", linestyle="--", linewidth=1)
         ax.text(ax.get_xlim()[0], MARGIN_LEVEL, f" {MARGIN_LEVEL:g}", va="bottom", color="grey")

@@ -148,13 +148,18 @@ def reserve_log(scenario: Scenario, mode: str, out: Path | None, force: bool) ->
 
 
 @contextlib.contextmanager
-def released_on_error(path: Path) -> Iterator[None]:
-    """Remove the reserved log again if the command fails before writing to it."""
+def released_on_error(path: Path, recorded: Callable[[], int] | None = None) -> Iterator[None]:
+    """Remove the reserved log again if the command fails before writing to it: while it
+    is empty, or (``recorded``: how many messages its recorder took) while no message was
+    recorded, although the recorder's closing wrote the MCAP header and footer."""
     from delayfleet.outputs import release_if_empty
 
     try:
         yield
     except BaseException:
+        if recorded is not None and recorded() == 0:
+            with contextlib.suppress(OSError):
+                path.unlink()
         release_if_empty(path)
         raise
 
@@ -249,7 +254,8 @@ LiveOpt = Annotated[
     typer.Option("--live", help="Serve the run live to Foxglove (WebSocket on 127.0.0.1)."),
 ]
 LivePortOpt = Annotated[
-    int, typer.Option("--live-port", help="Port of the live view (0: any free one).")
+    int,
+    typer.Option("--live-port", min=0, max=65535, help="Port of the live view (0: any free one)."),
 ]
 
 
@@ -279,9 +285,11 @@ def sim(
         interrupted = False
         # small chunks flushed every second: even a killed sim leaves a readable log; a
         # Ctrl-C finishes it as an end of run does, with a stop event that says so
+        with released_on_error(path):
+            rec = Recorder(path, chunk_size=256 << 10, flush_every_s=1.0)
         with (
-            released_on_error(path),
-            Recorder(path, chunk_size=256 << 10, flush_every_s=1.0) as rec,
+            released_on_error(path, lambda: rec.messages),
+            rec,
             _progress(sc, quiet) as progress,
         ):
             try:

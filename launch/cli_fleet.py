@@ -20,6 +20,7 @@ from rich.live import Live
 from rich.text import Text
 
 from delayfleet.errors import FleetError
+from delayfleet.keys import valid_run_id
 from delayfleet.launch.cli import (
     ForceOpt,
     OutOpt,
@@ -44,6 +45,15 @@ def _endpoint(value: str | None) -> str | None:
     return value
 
 
+def _run_id(value: str | None) -> str | None:
+    """A --run-id, refused before anything starts unless a valid key segment."""
+    if value is not None and not valid_run_id(value):
+        raise typer.BadParameter(
+            f"{value!r}: letters, digits, '_' and '-' only, 1 to 64 of them (a Zenoh key segment)"
+        )
+    return value
+
+
 ConnectOpt = Annotated[
     str,
     typer.Option(
@@ -55,7 +65,9 @@ ConnectOpt = Annotated[
 RunIdOpt = Annotated[
     str,
     typer.Option(
-        "--run-id", help="Run id: the key prefix delayfleet/<run-id>/ shared by every role."
+        "--run-id",
+        callback=_run_id,
+        help="Run id: the key prefix delayfleet/<run-id>/ shared by every role.",
     ),
 ]
 CredentialsOpt = Annotated[
@@ -232,7 +244,8 @@ def run(
         ),
     ] = None,
     run_id: Annotated[
-        str | None, typer.Option("--run-id", help="Fixed run id (default: random).")
+        str | None,
+        typer.Option("--run-id", callback=_run_id, help="Fixed run id (default: random)."),
     ] = None,
     agent_nice: Annotated[
         int,
@@ -266,7 +279,10 @@ def run(
         ),
     ] = False,
     live_port: Annotated[
-        int, typer.Option("--live-port", help="Port of the live view (0: any free one).")
+        int,
+        typer.Option(
+            "--live-port", min=0, max=65535, help="Port of the live view (0: any free one)."
+        ),
     ] = 8765,
 ) -> None:
     """Run a scenario as a real fleet: one OS process per robot over Zenoh, a netem relay, a world process."""

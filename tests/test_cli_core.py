@@ -151,6 +151,40 @@ def test_endpoints_are_checked_before_anything_starts(endpoint: str, problem: st
         assert "zenoh" not in result.output.lower()  # not Zenoh's own message
 
 
+@pytest.mark.parametrize("run_id", ["lab 1", "a/b*c", "", "x" * 65])
+def test_a_bad_run_id_is_one_message_before_anything_starts(run_id: str) -> None:
+    for args in (["run", "--run-id", run_id], ["agent", "--run-id", run_id]):
+        result = runner.invoke(app, args, env={"COLUMNS": "200"})
+        assert result.exit_code == 2, result.output
+        assert "letters, digits, '_' and '-' only" in result.output
+        assert "starting" not in result.output and "Traceback" not in result.output
+
+
+@pytest.mark.parametrize("port", ["99999", "-1", "65536"])
+def test_a_live_port_out_of_range_is_one_message_and_leaves_no_log(
+    port: str, tmp_path: Path
+) -> None:
+    log = tmp_path / "lp.mcap"
+    for cmd in (["sim", "--out", str(log)], ["run", "--out", str(log)]):
+        result = runner.invoke(app, [*cmd, "--live", "--live-port", port])
+        assert result.exit_code == 2, result.output
+        assert "--live-port" in result.output and not log.exists()
+
+
+def test_a_live_port_in_use_leaves_no_log(tmp_path: Path) -> None:
+    import socket
+
+    log = tmp_path / "lp.mcap"
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = str(taken.getsockname()[1])
+        result = _invoke("sim", "--live", "--live-port", port, "--out", str(log))
+    assert result.exit_code == 2, result.output
+    assert f"--live-port {port}: cannot serve on 127.0.0.1:{port}" in result.stderr
+    assert not log.exists()  # was a 306-byte log without a message
+
+
 # ----------------------------------------------------------------------------- sim
 
 

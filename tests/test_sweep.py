@@ -222,6 +222,27 @@ def test_wilson_interval_matches_known_values(k: int, n: int, lo: float, hi: flo
     assert got == pytest.approx((lo, hi), abs=5e-5)
 
 
+def test_wilson_interval_holds_its_estimate_and_is_exact_at_the_ends() -> None:
+    """The formula's roundings gave 5.6e-17 for 0/3 and 1 - 1.1e-16 for 10/10: negative
+    error bars that crashed the delay-margin figure."""
+    for n in range(1, 121):
+        for k in range(n + 1):
+            lo, hi = wilson_interval(k, n)
+            assert 0.0 <= lo <= k / n <= hi <= 1.0, (k, n)
+        assert wilson_interval(0, n)[0] == 0.0 and wilson_interval(n, n)[1] == 1.0
+
+
+def test_the_delay_margin_figure_of_all_or_none_converging(tmp_path: Path) -> None:
+    from delayfleet.analysis.sweep import write_sweep_plots
+
+    axes = ["control.passivity", "netem.scale"]
+    rows = [_row("dtcbf", "0.5", True) for _ in range(10)]
+    rows += [_row("qp2", "2", False) for _ in range(3)] + [_row("qp2", "0.5", True)]
+    rows += [_row("dtcbf", "2", True)]
+    paths = write_sweep_plots(axes, summarize(axes, rows), tmp_path)
+    assert {p.name for p in paths} == {"delay_margin.png", "heatmap.png"}
+
+
 def test_wilson_interval_without_runs_and_with_bad_counts() -> None:
     assert wilson_interval(0, 0) == (0.0, 1.0)
     with pytest.raises(ValueError):
