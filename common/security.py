@@ -38,9 +38,11 @@ client for a certificate signed by the CA (mutual TLS), on top of the passwords.
 
 from __future__ import annotations
 
+import contextlib
 import ipaddress
 import json
 import os
+import re
 import secrets
 import shutil
 import stat
@@ -314,6 +316,11 @@ class TlsFiles:
         """The files in ``folder`` (FleetError if one is missing; with ``router`` False only
         the CA certificate and the client's files are needed: a remote host's copy)."""
         folder = folder.resolve()
+        if not folder.is_dir():
+            what = "is a file, not" if folder.exists() else "does not exist: it must be"
+            raise FleetError(
+                f"TLS folder {folder} {what} a folder made by `delayfleet certs {folder}`"
+            )
         files = cls(
             folder / "ca.pem",
             folder / "router.pem",
@@ -358,16 +365,59 @@ def _san(hosts: list[str]) -> str:
     return ",".join(names)
 
 
+_DNS_LABEL = re.compile(r"(?!-)[A-Za-z0-9-]{1,63}(?<!-)")
+
+
+def host_problem(host: str) -> str | None:
+    """Why ``host`` cannot be a name in a certificate (None: an IP address or a DNS name
+    of letters, digits and '-' in dot-separated labels)."""
+    try:
+        ipaddress.ip_address(host)
+        return None
+    except ValueError:
+        pass
+    labels = host.removesuffix(".").split(".")
+    if len(host) > 253 or not all(_DNS_LABEL.fullmatch(label) for label in labels):
+        return (
+            f"--host {host!r} is neither an IP address nor a DNS name (letters, digits and "
+            "'-' in labels separated by dots)"
+        )
+    return None
+
+
 def make_certs(folder: Path, hosts: list[str] | None = None, days: int = 365) -> TlsFiles:
     """A CA, a router certificate for localhost, 127.0.0.1 and ``hosts``, and a client
     certificate, all signed by the CA (EC P-256), in ``folder`` (created 0700; keys 0600).
 
-    Refuses to overwrite an existing CA. The CA's private key stays in the folder
-    (``ca.key``): keep it, or delete it once the certificates are made."""
-    folder.mkdir(mode=0o700, parents=True, exist_ok=True)
-    os.chmod(folder, 0o700)
+    Refuses to overwrite an existing CA, a ``folder`` that is a file, and a host that is
+    neither an IP address nor a DNS name. A failure leaves nothing behind that it made.
+    The CA's private key stays in the folder (``ca.key``): keep it, or delete it once the
+    certificates are made."""
+    for h in hosts or []:
+        if (problem := host_problem(h)) is not None:
+            raise FleetError(problem)
+    if folder.exists() and not folder.is_dir():
+        raise FleetError(f"{folder} is a file: give `delayfleet certs` a folder to create")
     if (folder / "ca.pem").exists():
         raise FleetError(f"{folder / 'ca.pem'} exists: use another folder or remove it")
+    made = not folder.exists()
+    before = set(folder.iterdir()) if not made else set()
+    try:
+        folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+        os.chmod(folder, 0o700)
+        _write_certs(folder, hosts or [], days)
+    except BaseException:
+        if made:
+            shutil.rmtree(folder, ignore_errors=True)
+        else:
+            for p in set(folder.iterdir()) - before:
+                with contextlib.suppress(OSError):
+                    p.unlink()
+        raise
+    return TlsFiles.of(folder)
+
+
+def _write_certs(folder: Path, hosts: list[str], days: int) -> None:
     key = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes"]
     old_umask = os.umask(0o077)  # every file openssl writes: owner only
     try:
@@ -403,4 +453,3 @@ def make_certs(folder: Path, hosts: list[str] | None = None, days: int = 365) ->
     for p in folder.iterdir():
         if p.is_file():
             os.chmod(p, 0o600 if p.suffix == ".key" else 0o644)
-    return TlsFiles.of(folder)
