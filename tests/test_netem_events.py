@@ -25,6 +25,9 @@ MS = 1_000_000
 def _with_events(*events: dict[str, Any], delay_ms: float = 40.0) -> dict[str, Any]:
     data = triangle_data()
     data["netem"] = {"default": {"delay_ms": delay_ms}, "event": list(events)}
+    # long enough for every event to happen (one that starts after the end is refused)
+    ends = [float(e.get("at_s", 0.0)) + float(e.get("duration_s", 0.0)) for e in events]
+    data["run"]["duration_s"] = max([float(data["run"]["duration_s"]), *ends])
     return data
 
 
@@ -167,6 +170,18 @@ def test_bad_events_are_reported_with_their_key(
     event: dict[str, Any], path: str, text: str
 ) -> None:
     assert text in issue_map(issues_of(_with_events(event)))[path]
+
+
+def test_an_event_after_the_run_is_refused_with_the_run_length() -> None:
+    data = triangle_data()  # a run of 1 s
+    assert data["run"]["duration_s"] == 1.0
+    data["netem"] = {"event": [{"at_s": 1.0, "duration_s": 1.0, "partition": True}]}
+    assert issue_map(issues_of(data)) == {
+        "netem.event[0].at_s": "starts at 1 s, at or after the run's end "
+        "(run.duration_s = 1 s): it would never happen"
+    }
+    data["netem"]["event"][0]["at_s"] = 0.999  # starts inside, ends after: fine
+    assert parse_scenario(data).netem.events[0].at_s == 0.999
 
 
 def test_events_round_trip_through_the_resolved_toml() -> None:

@@ -217,6 +217,16 @@ def test_set_errors_name_the_override_and_not_the_file(tmp_path: Path) -> None:
     )
 
 
+def test_an_override_of_one_entry_of_an_array_says_to_give_the_whole_array() -> None:
+    with pytest.raises(ScenarioError) as info:
+        load_scenario("hexagon", ["netem.link.0.delay_ms=5"])
+    (issue,) = info.value.issues
+    assert issue.message.startswith("--set cannot pick entry 0 of an array (netem.link")
+    assert "--set 'netem.link=[{ ... }, { ... }]'" in issue.message
+    sc = load_scenario("hexagon", ["netem.link=[{ from = 0, to = 1, delay_ms = 5.0 }]"])
+    assert sc.netem.links[(0, 1)].delay.values == (5.0,)  # the bundled 120 ms replaced
+
+
 def test_an_unknown_section_made_by_an_override_names_the_override() -> None:
     with pytest.raises(ScenarioError) as info:
         load_scenario("hexagon", ["bogus.key=1"])

@@ -192,6 +192,19 @@ def read_toml(text: str, source: str) -> dict[str, Any]:
 _DOTTED = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*")
 
 
+def _malformed(text: str, key: str, sep: str) -> str:
+    """The message for an override that is not ``dotted.key=value``."""
+    parts = key.split(".")
+    index = next((k for k, p in enumerate(parts) if p.isdigit()), None)
+    if sep and index is not None and index > 0 and _DOTTED.fullmatch(".".join(parts[:index])):
+        array = ".".join(parts[:index])
+        return (
+            f"--set cannot pick entry {parts[index]} of an array ({array}, e.g. [[{array}]]): "
+            f"give the whole array, e.g. --set '{array}=[{{ ... }}, {{ ... }}]', got {text!r}"
+        )
+    return f"--set needs dotted.key=value, got {text!r}"
+
+
 def override_keys(overrides: Sequence[str]) -> list[tuple[str, str]]:
     """(dotted key, the whole override text) of every well-formed override."""
     out = []
@@ -236,7 +249,7 @@ def apply_overrides(
         key, sep, value = text.partition("=")
         key = key.strip()
         if not sep or not key or not _DOTTED.fullmatch(key):
-            issues.append(Issue(key or text, f"--set needs dotted.key=value, got {text!r}"))
+            issues.append(Issue(key or text, _malformed(text, key, sep)))
             blamed.append(f"--set {text}")
             continue
         parsed = override_value(value)
