@@ -31,7 +31,7 @@ in step)::
     links      [{from, to, configured_mean_ms, measured_mean_ms, measured_p50_ms,
                  measured_p99_ms, expected_mean_ms, expected_p50_ms, expected_p99_ms,
                  realized_mean_ms, emulation_error_ms, sent, delivered, lost, offered,
-                 unforwarded, source}]
+                 unforwarded, source, hit_by_events}]
                (expected_*: the delays the link's model alone gives, FIFO push-back and the
                zero clamp included; realized: release - sender stamp at the relay;
                emulation_error_ms: measured mean - expected mean, null on links that
@@ -39,7 +39,8 @@ in step)::
                (offered: states the sender published, one per tick; unforwarded: offered
                but never taken by the relay, e.g. after it died; sent >= delivered + lost)
     link_summary  source, count, sent, delivered, lost, offered, unforwarded,
-               max_abs_mean_error_ms, max_abs_emulation_error_ms
+               max_abs_mean_error_ms, max_abs_emulation_error_ms (both over the links
+               no scripted event hits), hit_by_events (how many links events hit)
     netem      messages, lost, release_error_ms{...} (released - due: the scheduled instant,
                or the tick batch's) | null (run logs with /netem/events)
     clocks     roles[{role, offset_ms, rtt_ms}], max_abs_offset_ms, max_offset_role,
@@ -428,6 +429,9 @@ def _links(
             "delivered": st.get("delivered"),
             "lost": st.get("lost"),
             "source": None,
+            # its delays include scripted events': not compared with the configured or
+            # the model's (the events' lines judge them)
+            "hit_by_events": (src, dst) in evented,
         }
         model = _model_delays(sc, models.get((src, dst)), st.get("sent"))
         if model is not None and isinstance(st.get("delivered"), int) and model.size > 1:
@@ -499,7 +503,9 @@ def _links(
     errs = [
         abs(r["measured_mean_ms"] - r["configured_mean_ms"])
         for r in rows
-        if isinstance(r["measured_mean_ms"], float) and isinstance(r["configured_mean_ms"], float)
+        if isinstance(r["measured_mean_ms"], float)
+        and isinstance(r["configured_mean_ms"], float)
+        and not r["hit_by_events"]
     ]
     emu = [abs(r["emulation_error_ms"]) for r in rows if isinstance(r["emulation_error_ms"], float)]
     sources = sorted({r["source"] for r in rows if r["source"]})
@@ -513,6 +519,7 @@ def _links(
         "unforwarded": total("unforwarded"),
         "max_abs_mean_error_ms": max(errs) if errs else None,
         "max_abs_emulation_error_ms": max(emu) if emu else None,
+        "hit_by_events": sum(1 for r in rows if r["hit_by_events"]),
     }
     return rows, summary
 
@@ -954,6 +961,12 @@ def format_summary(report: Report) -> str:
                 f"             the model alone gives a mean of {float(np.mean(exp)):.1f} ms "
                 "(FIFO queueing, the clamp at zero); worst link |measured - model| "
                 f"{_num(ls['max_abs_emulation_error_ms'], '.2f', ' ms')}"
+            )
+        if ls.get("hit_by_events"):
+            lines.append(
+                f"             the worst-link figures leave out the {ls['hit_by_events']} "
+                "link(s) that scripted events hit (their delays include the events': see "
+                "network)"
             )
     timing = _timing_line(report)
     if timing:

@@ -249,11 +249,14 @@ def exact_delays_ms(
     scenario: Scenario, models: dict[tuple[int, int], LinkModel]
 ) -> dict[tuple[int, int], float]:
     """The links whose every message should have exactly its base delay (no jitter, and no
-    scripted network event in the scenario), with that delay [ms]: on those, delivered -
+    scripted network event that hits them), with that delay [ms]: on those, delivered -
     configured measures what the emulation added."""
-    if scenario.netem.events:
-        return {}
-    return {k: m.base_delay_ms for k, m in models.items() if m.spec.jitter.dist == "none"}
+    events = scenario.netem.events
+    return {
+        k: m.base_delay_ms
+        for k, m in models.items()
+        if m.spec.jitter.dist == "none" and not any(e.hits(*k) for e in events)
+    }
 
 
 def build_links(scenario: Scenario) -> dict[tuple[int, int], LinkModel]:

@@ -480,7 +480,7 @@ def test_the_analysis_judges_the_emulation_against_the_model_not_its_configured_
     assert row["expected_p99_ms"] >= row["expected_p50_ms"]
 
 
-def test_exact_delays_are_the_links_without_jitter_and_none_with_events() -> None:
+def test_exact_delays_are_the_links_without_jitter_or_events() -> None:
     data = triangle_data()
     data["netem"] = {
         "default": {"delay_ms": 12.0},
@@ -491,6 +491,10 @@ def test_exact_delays_are_the_links_without_jitter_and_none_with_events() -> Non
     sc = parse_scenario(data)
     exact = exact_delays_ms(sc, build_links(sc))
     assert exact == {k: 12.0 for k in build_links(sc) if k != (0, 1)} and len(exact) == 5
+    data["run"]["duration_s"] = 3.0
+    data["netem"]["event"] = [{"at_s": 1.0, "duration_s": 1.0, "delay_ms": 5.0, "robot": 2}]
+    one_robot = parse_scenario(data)  # every link to or from robot 2
+    assert exact_delays_ms(one_robot, build_links(one_robot)) == {(1, 0): 12.0}
     data["netem"]["event"] = [{"at_s": 1.0, "duration_s": 1.0, "delay_ms": 5.0}]
-    with_event = parse_scenario(data)
-    assert exact_delays_ms(with_event, build_links(with_event)) == {}
+    every_link = parse_scenario(data)
+    assert exact_delays_ms(every_link, build_links(every_link)) == {}

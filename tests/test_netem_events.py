@@ -234,6 +234,13 @@ def test_the_simulator_honours_a_partition_and_the_analysis_lists_it(tmp_path: P
         "network    1-2.5 s partition of robot 2 (10 links, 750 of 750 messages lost)"
         in format_summary(report)
     )
+    # the worst-link figures judge only the links no event hits (0 -> 1's 300 ms spike is
+    # the event's, not an emulation error), and say so
+    hit = {(r["from"], r["to"]) for r in report["links"] if r["hit_by_events"]}
+    assert len(hit) == 11 and (0, 1) in hit
+    assert report["link_summary"]["hit_by_events"] == 11
+    assert report["link_summary"]["max_abs_mean_error_ms"] < 1e-5  # ns rounding, not 300 ms
+    assert "leave out the 11 link(s) that scripted events hit" in format_summary(report)
 
 
 def _fates(*events: dict[str, Any], n: int = 400) -> list[tuple[int, int | None]]:

@@ -246,6 +246,7 @@ def test_link_stats_are_used_when_there_are_no_deliveries() -> None:
         "expected_p99_ms": 0.0,
         "realized_mean_ms": None,  # no relay events in this log
         "emulation_error_ms": 11.0,
+        "hit_by_events": False,
     }
     assert r["link_summary"]["max_abs_mean_error_ms"] == pytest.approx(1.0)
 
