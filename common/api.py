@@ -103,10 +103,13 @@ def simulate(
         path = None
     else:
         path = reserve_file(out, force=force, what="out")
+        rec: Recorder | None = None
         try:
             with Recorder(path, chunk_size=256 << 10, flush_every_s=1.0) as rec:
                 res = _simulate(scenario, rec)
         except BaseException:
+            if rec is not None and rec.messages == 0:  # closed: a header and no message
+                path.unlink(missing_ok=True)
             release_if_empty(path)
             raise
     return {

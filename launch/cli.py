@@ -456,6 +456,8 @@ def compare_cmd(
     with errors_to_exit():
         if fmt not in FORMATS:
             raise LogError(f"--format must be one of {', '.join(FORMATS)}; got {fmt!r}")
+        if json_ and fmt not in ("table", "json"):
+            raise LogError(f"--json and --format {fmt} contradict each other: give one")
         if len(logs) < 2:
             raise LogError(f"compare needs two or more logs, got {len(logs)} (use analyze for one)")
         reports = [analyze_log(p) for p in logs]
@@ -661,7 +663,9 @@ def bench_analyze_cmd(
         Path | None,
         typer.Option("--keep", help="Write the simulated log here and keep it (not with --log)."),
     ] = None,
-    force: ForceOpt = False,
+    force: Annotated[
+        bool, typer.Option("--force", help="Overwrite the --keep file if it exists.")
+    ] = False,
     json_: JsonOpt = False,
 ) -> None:
     """What `delayfleet analyze LOG --json` costs: wall time, CPU time and peak memory.

@@ -146,7 +146,12 @@ def simulate(
     if progress is not None:
         progress((t_end - t0) * 1e-9)
     result = SimResult(
-        (t_end - t0) * 1e-9, world.core.diverged, ticks[0], time.perf_counter() - wall0, stats
+        # ns / 1e9 is the correctly rounded seconds (30 s, not * 1e-9's 30.000000000000004)
+        (t_end - t0) / 1e9,
+        world.core.diverged,
+        ticks[0],
+        time.perf_counter() - wall0,
+        stats,
     )
     if interrupted:
         raise SimInterrupted(result)

@@ -103,6 +103,25 @@ def test_validate_a_toml_syntax_error_names_the_line(tmp_path: Path) -> None:
     assert "(line 3): TOML syntax error" in result.stderr
 
 
+def test_a_bare_word_value_is_told_to_take_quotes(tmp_path: Path) -> None:
+    path = tmp_path / "bare.toml"
+    path.write_text("schema = 1\n[control]\npassivity = dtcbf  # mine\n", encoding="utf-8")
+    result = _invoke("validate", str(path))
+    assert result.exit_code == 2
+    assert "(line 3): TOML syntax error: Invalid value (column 13); strings need quotes: " in (
+        result.stderr
+    )
+    assert 'passivity = "dtcbf"' in result.stderr
+    path.write_text("schema = 1\n[control]\nalpha = 2.0.0\n", encoding="utf-8")
+    assert "strings need quotes" not in _invoke("validate", str(path)).stderr
+
+
+def test_compare_refuses_json_with_another_format() -> None:
+    result = _invoke("compare", "a.mcap", "b.mcap", "--json", "--format", "csv")
+    assert result.exit_code == 2
+    assert "--json and --format csv contradict each other" in result.stderr
+
+
 def test_validate_unknown_set_key_and_missing_file() -> None:
     result = _invoke("validate", "hexagon", "--set", "control.bogus=1", "--set", "run.seed=x")
     assert result.exit_code == 2

@@ -186,7 +186,19 @@ def read_toml(text: str, source: str) -> dict[str, Any]:
         reason = re.sub(r"\s*\(at line \d+, column \d+\)", "", msg)
         if m:
             reason = f"{reason} (column {m.group(2)})"
+        if line is not None and reason.startswith("Invalid value"):
+            reason += _bare_word_hint(text.splitlines()[line - 1 : line])
         raise ScenarioError([Issue("", f"TOML syntax error: {reason}", line)], source) from None
+
+
+def _bare_word_hint(lines: list[str]) -> str:
+    """'; strings need quotes: passivity = "dtcbf"' for a line ``passivity = dtcbf``."""
+    m = re.fullmatch(
+        r"\s*([A-Za-z0-9_.-]+)\s*=\s*([A-Za-z_][A-Za-z0-9_.-]*)\s*(#.*)?", "".join(lines)
+    )
+    if m is None or m.group(2) in ("true", "false", "inf", "nan"):
+        return ""
+    return f'; strings need quotes: {m.group(1)} = "{m.group(2)}"'
 
 
 _DOTTED = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*")
