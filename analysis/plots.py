@@ -75,12 +75,26 @@ def _event_spans(log: LogData) -> list[tuple[float, float, str]]:
     return [(e.at_s, e.at_s + e.duration_s, e.describe()) for e in sc.netem.events]
 
 
-def _shade(ax: Any, spans: list[tuple[float, float, str]]) -> None:
-    """Shade each network event's span (labelled once, in the legend if there is one)."""
+def _shade(ax: Any, spans: list[tuple[float, float, str]], *, name: bool = False) -> None:
+    """Shade each network event's span (labelled once, in the legend if there is one);
+    ``name``: also write what each one is at its start, inside the top of the axes (the
+    figures whose legend is the figure's, not the axes', would not say it otherwise)."""
     for k, (a, b, what) in enumerate(spans):
         ax.axvspan(
             a, b, color="tab:red", alpha=0.12, lw=0, label=f"network: {what}" if k < 3 else None
         )
+        if name:
+            ax.text(
+                a,
+                0.98,
+                f" {what}",
+                transform=ax.get_xaxis_transform(),  # x in data, y in axes fractions
+                ha="left",
+                va="top",
+                fontsize=7,
+                color="tab:red",
+                clip_on=True,
+            )
     if spans and ax.get_legend() is not None:
         ax.legend(fontsize="small", loc="best")
 
@@ -128,8 +142,8 @@ def write_plots(
 
     def save(fig: Any, name: str) -> None:
         if name != "trajectories":  # every other figure has time on its x axis
-            for ax in fig.axes:
-                _shade(ax, spans)
+            for k, ax in enumerate(fig.axes):
+                _shade(ax, spans, name=k == 0)
         path = out / f"{name}.{fmt}"
         fig.savefig(path, dpi=dpi)
         paths.append(path)

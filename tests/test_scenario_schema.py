@@ -217,6 +217,13 @@ def test_set_errors_name_the_override_and_not_the_file(tmp_path: Path) -> None:
     )
 
 
+def test_an_integer_out_of_range_is_shown_as_written() -> None:
+    with pytest.raises(ScenarioError) as info:
+        load_scenario("hexagon", ["run.seed=99999999999999999999"])
+    (issue,) = info.value.issues
+    assert "got 99999999999999999999 (allowed:" in issue.message
+
+
 def test_an_override_of_one_entry_of_an_array_says_to_give_the_whole_array() -> None:
     with pytest.raises(ScenarioError) as info:
         load_scenario("hexagon", ["netem.link.0.delay_ms=5"])

@@ -139,10 +139,11 @@ class Table:
             bad = f"must be <= {fmt(spec.hi)}"
         if not bad:
             return True
+        got = str(v) if isinstance(v, int) else f"{v:g}"  # an integer as written, not 1e+20
         if spec.zero_ok:
-            self.error(name, f"must be {spec.range_text()}, got {v:g}")
+            self.error(name, f"must be {spec.range_text()}, got {got}")
         else:
-            self.error(name, f"{bad}, got {v:g} (allowed: {spec.range_text()})")
+            self.error(name, f"{bad}, got {got} (allowed: {spec.range_text()})")
         return False
 
     def fields(self, cls: type, defaults: Mapping[str, Any] | None = None) -> dict[str, Any]:
