@@ -186,6 +186,16 @@ def validate(
         err.print(
             f"ok: {sc.source} is a valid schema-1 scenario ({sc.robots} robots, {len(sc.formation.edges)} edges)"
         )
+        warn_about(sc)
+
+
+def warn_about(sc: Scenario) -> None:
+    """Print what makes a valid scenario unable to do what it seems to ask
+    (:mod:`delayfleet.scenario.advice`), one ``warning:`` line each on stderr."""
+    from delayfleet.scenario.advice import formation_warnings
+
+    for text in formation_warnings(sc.formation):
+        err.print(styled("yellow", "warning: ", text))
 
 
 def link_table(sc: Scenario) -> str:
@@ -281,6 +291,7 @@ def sim(
         if not live and (speed != 1.0 or live_port != 8765):
             raise DelayfleetError("--speed and --live-port need --live")
         sc = load_scenario(scenario, set_ or [])
+        warn_about(sc)
         path = reserve_log(sc, "sim", out_path, force)
         interrupted = False
         # small chunks flushed every second: even a killed sim leaves a readable log; a

@@ -33,6 +33,7 @@ from delayfleet.launch.cli import (
     released_on_error,
     reserve_log,
     styled,
+    warn_about,
 )
 from delayfleet.scenario import load_scenario
 from delayfleet.transport import endpoint_problem
@@ -293,6 +294,7 @@ def run(
         if on_failure not in ("continue", "abort"):
             raise FleetError(f"--on-failure must be continue or abort, got {on_failure!r}")
         sc = load_scenario(scenario, set_ or [])
+        warn_about(sc)
         bad = [i for i in (remote or []) if not 0 <= i < sc.robots]
         if bad:
             raise FleetError(f"--remote names robot {bad[0]}, but there are {sc.robots} robots")

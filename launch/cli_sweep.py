@@ -12,7 +12,16 @@ from typing import Annotated
 
 import typer
 
-from delayfleet.launch.cli import ScenarioArg, SetOpt, app, err, errors_to_exit, out
+from delayfleet.launch.cli import (
+    ScenarioArg,
+    SetOpt,
+    app,
+    err,
+    errors_to_exit,
+    out,
+    warn_about,
+)
+from delayfleet.scenario import parse_scenario, read_toml
 
 
 @app.command("sweep")
@@ -71,6 +80,8 @@ def sweep_cmd(
             scenario, grid or [], seeds, set_ or [], out_dir / "logs" if keep_logs else None
         )
         check_dir(out_dir, what="--out")  # before the plan is announced (run_sweep checks too)
+        if plan.tasks:  # the first run's formation (a grid over the formation is rare)
+            warn_about(parse_scenario(read_toml(plan.tasks[0].scenario_toml, "sweep")))
         where = (
             f"Dask scheduler {scheduler}"
             if scheduler

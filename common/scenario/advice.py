@@ -1,0 +1,103 @@
+"""Warnings about scenarios that are valid but cannot do what they seem to ask.
+
+A warning never refuses a scenario (a resolved scenario read back from a log must parse
+as it did when it ran); the commands that start work print them (``validate``, ``sim``,
+``run``, ``sweep``).
+
+The formation: ``formation.edges`` may give each edge its own distance ``[i, j, d]``. Points
+always have the distances between them, so only given distances can ask for a shape no
+placement of the robots in the plane has. Two checks, both exact conditions:
+
+- a triangle of the graph whose sides break the triangle inequality (d_ij > d_ik + d_kj);
+- a complete graph whose squared distances are not those of points in the plane: the
+  Gram matrix of classical scaling, B = -1/2 J D^2 J (J the centring matrix), of points in
+  the plane is positive semi-definite of rank <= 2, so a third eigenvalue, or a negative
+  one, beyond rounding says no planar placement exists (e.g. four robots all 1 m apart: a
+  tetrahedron).
+
+The formation law then settles where the errors balance, never at zero error: "converged"
+(tail max |e_ij| <= 1 cm) cannot be reached. Given distances are in metres as written;
+the tolerance (relative 1e-3 of the largest side or eigenvalue) lets distances rounded to
+a tenth of a millimetre pass.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from delayfleet.scenario.model import FormationConfig
+
+__all__ = ["TRIANGLES_CHECKED_UP_TO", "formation_warnings"]
+
+RELATIVE_TOLERANCE = 1e-3
+TRIANGLES_CHECKED_UP_TO = 200
+"""Robots up to which every triangle of a graph that is not complete is checked (beyond,
+only complete graphs are, by classical scaling)."""
+
+
+def formation_warnings(formation: FormationConfig) -> list[str]:
+    """What makes the formation's given distances unreachable in the plane ([] if nothing)."""
+    n = formation.robots
+    points = np.asarray(formation.points, dtype=np.float64).reshape(-1, 2)
+    given = [
+        e
+        for e in formation.edges
+        if not np.isclose(e.d, float(np.hypot(*(points[e.i] - points[e.j]))), rtol=1e-9, atol=0)
+    ]
+    if not given or n < 3:
+        return []
+    d = np.full((n, n), np.nan)
+    for e in formation.edges:
+        d[e.i, e.j] = d[e.j, e.i] = e.d
+    np.fill_diagonal(d, 0.0)
+    triangle = _broken_triangle(d) if n <= TRIANGLES_CHECKED_UP_TO else None
+    if triangle is not None:
+        sides = ", ".join(f"{a}-{b} = {dist:g} m" for a, b, dist in triangle)
+        return [
+            f"formation.edges: the distances {sides} break the triangle inequality (the "
+            "longest is more than the sum of the others): no placement of the robots "
+            "has them, and the formation cannot converge (the errors settle where they balance)"
+        ]
+    if not np.isnan(d).any() and n >= 4:
+        eig = _scaling_eigenvalues(d)
+        scale = max(abs(float(eig[0])), 1e-300)
+        if (
+            float(eig[2]) > RELATIVE_TOLERANCE * scale
+            or float(eig[-1]) < -RELATIVE_TOLERANCE * scale
+        ):
+            return [
+                "formation.edges: no placement of the robots in the plane has these distances "
+                f"(classical scaling: eigenvalues {', '.join(f'{v:.3g}' for v in eig[:3])}, ..., "
+                f"{float(eig[-1]):.3g} m^2; a planar shape has at most two non-zero, none "
+                "negative), and the formation cannot converge"
+            ]
+    return []
+
+
+def _broken_triangle(
+    d: NDArray[np.float64],
+) -> tuple[tuple[int, int, float], tuple[int, int, float], tuple[int, int, float]] | None:
+    """The first triangle of the graph (edges where ``d`` is not NaN) whose longest side
+    exceeds the sum of the two others beyond the tolerance: its sides, longest first."""
+    n = d.shape[0]
+    adj = [set(np.flatnonzero(~np.isnan(d[i])).tolist()) - {i} for i in range(n)]
+    for i in range(n):
+        for j in sorted(x for x in adj[i] if x > i):
+            for k in sorted(x for x in adj[i] & adj[j] if x > j):
+                sides = sorted(
+                    [(i, j, float(d[i, j])), (j, k, float(d[j, k])), (i, k, float(d[i, k]))],
+                    key=lambda s: -s[2],
+                )
+                longest, a, b = sides
+                if longest[2] - (a[2] + b[2]) > RELATIVE_TOLERANCE * longest[2]:
+                    return longest, a, b
+    return None
+
+
+def _scaling_eigenvalues(d: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Eigenvalues of B = -1/2 J D^2 J, largest first [m^2]."""
+    n = d.shape[0]
+    j = np.eye(n) - np.full((n, n), 1.0 / n)
+    b = -0.5 * j @ (d * d) @ j
+    return np.sort(np.linalg.eigvalsh(b))[::-1]

@@ -1,0 +1,83 @@
+"""Warnings about valid scenarios whose formation no placement of the robots has."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from delayfleet.launch.cli import app
+from delayfleet.scenario import bundled_scenarios, load_scenario, parse_scenario
+from delayfleet.scenario.advice import formation_warnings
+
+runner = CliRunner()
+
+
+def _formation(points: list[list[float]], edges: Any) -> Any:
+    data = {
+        "run": {"name": "f", "duration_s": 1.0},
+        "formation": {"points": points, "edges": edges},
+        "start": {"positions": points},
+    }
+    return parse_scenario(data).formation
+
+
+SQUARE = [[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 1.0]]
+
+
+@pytest.mark.parametrize("name", bundled_scenarios())
+def test_the_bundled_formations_are_reachable(name: str) -> None:
+    assert formation_warnings(load_scenario(name).formation) == []
+
+
+def test_distances_that_break_the_triangle_inequality_are_named() -> None:
+    (text,) = formation_warnings(
+        _formation([[0, 0], [1, 0], [2, 0]], [[0, 1, 1.0], [1, 2, 1.0], [0, 2, 3.0]])
+    )
+    assert text.startswith("formation.edges: the distances 0-2 = 3 m, 0-1 = 1 m, 1-2 = 1 m break")
+    # a degenerate triangle (collinear) is reachable, and so are distances rounded to 0.1 mm
+    assert (
+        formation_warnings(_formation([[0, 0], [1, 0], [0, 1]], [[0, 1], [1, 2, 2.0], [0, 2, 1.0]]))
+        == []
+    )
+    assert formation_warnings(_formation([[0, 0], [1, 0], [2, 0]], [[0, 1], [1, 2], [0, 2]])) == []
+    assert (
+        formation_warnings(
+            _formation([[0, 0], [1, 0], [2, 0]], [[0, 1, 1.0], [1, 2, 1.0], [0, 2, 2.0001]])
+        )
+        == []
+    )
+
+
+def test_four_robots_all_one_metre_apart_need_three_dimensions() -> None:
+    edges = [[a, b, 1.0] for a in range(4) for b in range(a + 1, 4)]
+    (text,) = formation_warnings(_formation(SQUARE, edges))
+    assert "no placement of the robots in the plane has these distances" in text
+    # every triangle of it is equilateral: only classical scaling sees it
+    assert "triangle" not in text
+
+
+def test_given_distances_of_a_planar_shape_pass() -> None:
+    diagonal = float(np.sqrt(2.0))
+    edges = [[0, 1, 1.0], [1, 3, 1.0], [3, 2, 1.0], [2, 0, 1.0], [0, 3, 1.4142], [1, 2, diagonal]]
+    assert formation_warnings(_formation(SQUARE, edges)) == []
+    # points of another shape with the square's distances given: reachable (a square)
+    assert formation_warnings(_formation([[0, 0], [3, 0], [0, 2], [5, 5]], edges)) == []
+
+
+def test_validate_and_sim_print_the_warning_and_still_run(tmp_path: Any) -> None:
+    path = tmp_path / "tet.toml"
+    path.write_text(
+        "schema = 1\n[run]\nname = 'tet'\nduration_s = 0.2\n[formation]\n"
+        "points = [[0, 0], [1, 0], [0, 1], [1, 1]]\n"
+        "edges = [[0, 1, 1.0], [0, 2, 1.0], [0, 3, 1.0], [1, 2, 1.0], [1, 3, 1.0], [2, 3, 1.0]]\n"
+        "[start]\npositions = [[0, 0], [1, 0], [0, 1], [1, 1]]\n",
+        encoding="utf-8",
+    )
+    result = runner.invoke(app, ["validate", str(path)])
+    assert result.exit_code == 0
+    assert "warning: formation.edges: no placement of the robots in the plane" in result.stderr
+    result = runner.invoke(app, ["sim", str(path), "--out", str(tmp_path / "t.mcap")])
+    assert result.exit_code == 0 and "warning: formation.edges" in result.stderr
