@@ -259,6 +259,14 @@ def exact_delays_ms(
     }
 
 
+def clamped_base_links(models: dict[tuple[int, int], LinkModel]) -> list[tuple[int, int]]:
+    """The links whose normal base delay was drawn below zero and clamped to 0 ms (their
+    mean delay is then not the configured mean)."""
+    return [
+        k for k, m in models.items() if m.spec.delay.kind == "normal" and m.base_delay_ms == 0.0
+    ]
+
+
 def build_links(scenario: Scenario) -> dict[tuple[int, int], LinkModel]:
     """A seeded LinkModel for every directed link (src, dst) of the formation graph."""
     seed = scenario.run.seed

@@ -81,3 +81,20 @@ def test_validate_and_sim_print_the_warning_and_still_run(tmp_path: Any) -> None
     assert "warning: formation.edges: no placement of the robots in the plane" in result.stderr
     result = runner.invoke(app, ["sim", str(path), "--out", str(tmp_path / "t.mcap")])
     assert result.exit_code == 0 and "warning: formation.edges" in result.stderr
+
+
+def test_links_whose_normal_base_delay_was_clamped_to_zero_are_warned_about() -> None:
+    from delayfleet.netem.links import build_links, clamped_base_links
+
+    sc = load_scenario("hexagon", ["netem.default.delay_ms={ normal = [10.0, 100.0] }"])
+    models = build_links(sc)
+    clamped = clamped_base_links(models)
+    assert clamped and all(models[k].base_delay_ms == 0.0 for k in clamped)
+    assert len(clamped) < len(models)  # the others drew above zero
+    result = runner.invoke(
+        app, ["validate", "hexagon", "--set", "netem.default.delay_ms={ normal = [10.0, 100.0] }"]
+    )
+    assert f"warning: netem: {len(clamped)} of {len(models)} links drew a normal base" in (
+        result.stderr
+    )
+    assert clamped_base_links(build_links(load_scenario("hexagon"))) == []
