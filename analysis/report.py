@@ -49,7 +49,7 @@ in step)::
     messages   invalid, invalid_by_role, commands
     stats      {role: last counters} | null (run logs: ticks, missed_ticks, late_steps, ...)
     events     counts{kind: n}, faults[...]
-    network_events  [{what, at_s, duration_s, end_s, links, sent, lost, error_at_start_m,
+    network_events  [{what, happened, at_s, duration_s, end_s, links, sent, lost, error_at_start_m,
                before_max_m, during_max_m, after_max_m, time_to_recover_s}]: each scripted
                [[netem.event]], messages sent on its links during it (null without link
                events) and max |e_ij| before / during / after it
@@ -642,6 +642,9 @@ def _network_events(
         out.append(
             {
                 "what": e.describe(),
+                # False: it starts at or after the end of the log's ground truth (e.g. a run
+                # made shorter by --set run.duration_s): it never happened
+                "happened": bool(log.truth.t.size) and e.at_s < float(log.truth.t[-1]),
                 "duration_s": e.duration_s,
                 "links": len(hit),
                 "sent": sent,
@@ -1009,6 +1012,12 @@ def format_summary(report: Report) -> str:
     for ne in report.get("network_events") or []:
         lost = "" if ne["sent"] is None else f", {ne['lost']} of {ne['sent']} messages lost"
         rec = ne["time_to_recover_s"]
+        if not ne.get("happened", True):
+            lines.append(
+                f"  network    {ne['at_s']:g}-{ne['end_s']:g} s {ne['what']}: did not happen "
+                "(it starts after the run's end)"
+            )
+            continue
         lines.append(
             f"  network    {ne['at_s']:g}-{ne['end_s']:g} s {ne['what']} ({ne['links']} links{lost}); "
             f"max |e| before {_mm(ne['before_max_m'])}, during {_mm(ne['during_max_m'])}, "

@@ -193,9 +193,9 @@ def warn_about(sc: Scenario) -> None:
     """Print what makes a valid scenario unable to do what it seems to ask
     (:mod:`delayfleet.scenario.advice`), one ``warning:`` line each on stderr."""
     from delayfleet.netem.links import build_links, clamped_base_links
-    from delayfleet.scenario.advice import formation_warnings
+    from delayfleet.scenario.advice import warnings_of
 
-    texts = formation_warnings(sc.formation)
+    texts = warnings_of(sc)
     normal = any(spec.delay.kind == "normal" for spec in sc.netem.links.values())
     models = build_links(sc) if normal else {}  # the draws only where one can be clamped
     clamped = clamped_base_links(models)

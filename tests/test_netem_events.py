@@ -25,9 +25,6 @@ MS = 1_000_000
 def _with_events(*events: dict[str, Any], delay_ms: float = 40.0) -> dict[str, Any]:
     data = triangle_data()
     data["netem"] = {"default": {"delay_ms": delay_ms}, "event": list(events)}
-    # long enough for every event to happen (one that starts after the end is refused)
-    ends = [float(e.get("at_s", 0.0)) + float(e.get("duration_s", 0.0)) for e in events]
-    data["run"]["duration_s"] = max([float(data["run"]["duration_s"]), *ends])
     return data
 
 
@@ -172,16 +169,28 @@ def test_bad_events_are_reported_with_their_key(
     assert text in issue_map(issues_of(_with_events(event)))[path]
 
 
-def test_an_event_after_the_run_is_refused_with_the_run_length() -> None:
-    data = triangle_data()  # a run of 1 s
-    assert data["run"]["duration_s"] == 1.0
-    data["netem"] = {"event": [{"at_s": 1.0, "duration_s": 1.0, "partition": True}]}
-    assert issue_map(issues_of(data)) == {
-        "netem.event[0].at_s": "starts at 1 s, at or after the run's end "
-        "(run.duration_s = 1 s): it would never happen"
-    }
-    data["netem"]["event"][0]["at_s"] = 0.999  # starts inside, ends after: fine
-    assert parse_scenario(data).netem.events[0].at_s == 0.999
+def test_an_event_after_the_run_is_a_warning_and_the_analysis_says_it_did_not_happen(
+    tmp_path: Path,
+) -> None:
+    """Not refused: a log's resolved scenario must parse as it ran (e.g. the partition
+    scenario run for 10 s with --set run.duration_s=10, its event at 30 s)."""
+    from delayfleet.scenario.advice import event_warnings
+
+    sc = load_scenario("partition", ["run.duration_s=2", "control.solver=closed_form"])
+    assert event_warnings(sc) == [
+        "netem.event[0] starts at 30 s, at or after the run's end (run.duration_s = 2 s): "
+        "it never happens"
+    ]
+    assert event_warnings(load_scenario("partition")) == []
+    path = tmp_path / "short.mcap"
+    with Recorder(path) as rec:
+        simulate(sc, rec)
+    report = analyze_log(path)
+    (ne,) = report["network_events"]
+    assert ne["happened"] is False
+    assert "30-34 s partition of robot 2: did not happen (it starts after the run's end)" in (
+        format_summary(report)
+    )
 
 
 def test_events_round_trip_through_the_resolved_toml() -> None:

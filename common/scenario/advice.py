@@ -1,4 +1,5 @@
-"""Warnings about scenarios that are valid but cannot do what they seem to ask.
+"""Warnings about scenarios that are valid but cannot do what they seem to ask: a
+formation no placement of the robots has, a scripted network event after the run's end.
 
 A warning never refuses a scenario (a resolved scenario read back from a log must parse
 as it did when it ran); the commands that start work print them (``validate``, ``sim``,
@@ -26,14 +27,31 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from delayfleet.scenario.model import FormationConfig
+from delayfleet.scenario.model import FormationConfig, Scenario
 
-__all__ = ["TRIANGLES_CHECKED_UP_TO", "formation_warnings"]
+__all__ = ["TRIANGLES_CHECKED_UP_TO", "event_warnings", "formation_warnings", "warnings_of"]
 
 RELATIVE_TOLERANCE = 1e-3
 TRIANGLES_CHECKED_UP_TO = 200
 """Robots up to which every triangle of a graph that is not complete is checked (beyond,
 only complete graphs are, by classical scaling)."""
+
+
+def warnings_of(scenario: Scenario) -> list[str]:
+    """Every warning about ``scenario`` (the formation's, then the events')."""
+    return [*formation_warnings(scenario.formation), *event_warnings(scenario)]
+
+
+def event_warnings(scenario: Scenario) -> list[str]:
+    """Scripted network events that start at or after the run's end: they never happen
+    (e.g. ``--set run.duration_s=10`` on a scenario whose event is at 30 s)."""
+    end = scenario.run.duration_s
+    return [
+        f"netem.event[{k}] starts at {e.at_s:g} s, at or after the run's end "
+        f"(run.duration_s = {end:g} s): it never happens"
+        for k, e in enumerate(scenario.netem.events)
+        if e.at_s >= end
+    ]
 
 
 def formation_warnings(formation: FormationConfig) -> list[str]:

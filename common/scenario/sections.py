@@ -638,15 +638,6 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scena
             f"got {world.odom_lead_s:g}",
         )
     netem = _read_netem(top.table("netem"), formation, n)
-    for k, ev in enumerate(netem.events):
-        if ev.at_s >= run.duration_s:  # validated and resolved, but would never happen
-            issues.append(
-                Issue(
-                    f"netem.event[{k}].at_s",
-                    f"starts at {ev.at_s:g} s, at or after the run's end (run.duration_s = "
-                    f"{run.duration_s:g} s): it would never happen",
-                )
-            )
     top.finish(also_valid=[*SECTIONS, "start", "netem"])
     if issues:
         raise ScenarioError(issues, source)
