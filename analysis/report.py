@@ -21,7 +21,8 @@ in step)::
     filter     active_fraction (status "active"), changed_fraction (|u_t - u_hat| or
                sigma > 1e-6), intervention_mean, intervention_max,
                intervention_mean_per_robot, sigma_max, stale_tick_fraction (a neighbour's
-               data timed out), unheard_tick_fraction (a neighbour not heard yet)
+               data timed out), unheard_tick_fraction (a neighbour not heard yet, after the start-up: the
+               slowest incoming link's mean delay and two control periods)
     timing     tick_late_ms{mean, p50, p99, max} | null, missed_ticks | null,
                odom_age_ms{mean, p50, p99, max} | null
     fidelity   missed_pct, tick_late_p99_ms, relay_error_p99_ms, delivery_excess_p99_ms
@@ -229,13 +230,17 @@ def _events(log: LogData) -> tuple[dict[str, Any], str | None]:
     return {"counts": dict(sorted(counts.items())), "faults": faults}, diverged
 
 
-def _filter(log: LogData) -> dict[str, Any]:
+def _filter(log: LogData, sc: Scenario) -> dict[str, Any]:
     per_robot: list[float | None] = []
     all_iv: list[M.F64] = []
     sigma_max: float | None = None
     stale = 0
     not_heard = 0
     ticks = 0
+    # whether this log records the believed positions at all (a robot that never heard
+    # anyone has none in any tick, in a log that records them for the others)
+    beliefs = any(d.heard.any() for d in log.diag.values())
+    grace = _first_state_due_s(sc)
     for r in range(log.robots):
         dg = log.diag.get(r)
         if dg is None or len(dg) == 0:
@@ -247,7 +252,8 @@ def _filter(log: LogData) -> dict[str, Any]:
         s = M.distribution(dg.sigma).max
         if s is not None:
             sigma_max = s if sigma_max is None else max(sigma_max, s)
-        timed_out, unheard = _stale_kinds(dg)
+        timed_out, unheard = _stale_kinds(dg, beliefs)
+        unheard &= dg.t > grace.get(r, 0.0)  # not at the start, while first states travel
         stale += int(np.count_nonzero(timed_out))
         not_heard += int(np.count_nonzero(unheard))
         ticks += len(dg)
@@ -269,13 +275,26 @@ def _filter(log: LogData) -> dict[str, Any]:
     }
 
 
-def _stale_kinds(dg: Diagnostics) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+def _first_state_due_s(sc: Scenario) -> dict[int, float]:
+    """Per robot, when every neighbour's first state should have arrived [s after t0]: the
+    slowest incoming link's mean delay (as drawn for the run's seed, after netem.scale)
+    plus two control periods (the sender's first tick, and the receiver's tick that uses
+    it). Before it, a neighbour not heard yet is the start-up, not a fault."""
+    period = sc.control.period_ns * 1e-9
+    slowest: dict[int, float] = {}
+    for (_, dst), model in _link_models(sc).items():
+        slowest[dst] = max(slowest.get(dst, 0.0), model.mean_delay_ms * 1e-3)
+    return {r: d + 2 * period for r, d in slowest.items()}
+
+
+def _stale_kinds(dg: Diagnostics, beliefs: bool) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
     """Per tick: a neighbour's data dropped as timed out (heard, then older than
     ``control.neighbour_timeout_s``), and a neighbour not heard from yet (at the start,
     a link's first state takes that link's delay). Held but unused neighbours are the timed
     out ones; the rest of the stale ones were never heard. A log without the believed
-    positions (``neighbour_z``) cannot tell them apart: every stale tick counts as timed out."""
-    if not dg.heard.any():
+    positions (``neighbour_z``: ``beliefs`` False, no robot of it has any) cannot tell them
+    apart: every stale tick counts as timed out."""
+    if not beliefs:
         return dg.stale > 0, np.zeros(len(dg), dtype=np.bool_)
     timed_out = dg.heard - dg.neighbours
     return timed_out > 0, dg.stale - timed_out > 0
@@ -729,7 +748,7 @@ def analyze(log: LogData) -> Report:
             "solve_time_us": _dist(qp.solve_time_us),
             "solve_cpu_us": _dist(qp.solve_cpu_us),
         },
-        "filter": _filter(log),
+        "filter": _filter(log, sc),
         "timing": timing,
         "fidelity": _fidelity(log, sc, timing, relay),
         "links": links,

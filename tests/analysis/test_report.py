@@ -649,18 +649,19 @@ def test_stale_neighbour_data_is_shown_above_1_percent_of_ticks_in_every_mode(mo
 
 
 def test_a_neighbour_not_heard_yet_is_told_apart_from_a_timed_out_one() -> None:
-    """Robot 0 of the triangle (neighbours 1, 2): ticks 0-1 before it heard 2 (1 held and
-    used), ticks 2-4 with 1 held but timed out, then both used; the log's believed
-    positions say which neighbours were held."""
+    """Robot 0 of the triangle (neighbours 1, 2; no delay, 10 Hz: every first state is due
+    by 0.2 s): ticks 0-4 before it heard 2 (1 held and used; ticks 0-2 are the start-up),
+    ticks 5-7 with 1 held but timed out, then both used; the log's believed positions say
+    which neighbours were held."""
 
     def write(rec: Recorder) -> None:
         write_triangle(rec, ticks=0)
         for k in range(10):
             for r in range(3):
                 held, used, stale = {1: [0.0, 0.0], 2: [1.0, 0.0]}, 2, []
-                if r == 0 and k < 2:
+                if r == 0 and k < 5:
                     held, used, stale = {1: [0.0, 0.0]}, 1, [2]
-                elif r == 0 and k < 5:
+                elif r == 0 and k < 8:
                     used, stale = 1, [1]
                 msg = diag_msg(r, k, 0.1 * k, neighbours=used, stale_neighbours=stale)
                 rec.write(channels.diag_topic(r), {**msg, "neighbour_z": held}, T0_NS + k * 10**8)
@@ -668,6 +669,19 @@ def test_a_neighbour_not_heard_yet_is_told_apart_from_a_timed_out_one() -> None:
     flt = report_of(to_bytes(write))["filter"]
     assert flt["stale_tick_fraction"] == 3 / 30
     assert flt["unheard_tick_fraction"] == 2 / 30
+
+    def deaf(rec: Recorder) -> None:  # robot 0 never hears anyone (a partition from t0)
+        write_triangle(rec, ticks=0)
+        for k in range(10):
+            for r in range(3):
+                msg = diag_msg(r, k, 0.1 * k)
+                held = {1: [0.0, 0.0], 2: [1.0, 0.0]}
+                if r == 0:
+                    msg, held = {**msg, "neighbours": 0, "stale_neighbours": [1, 2]}, {}
+                rec.write(channels.diag_topic(r), {**msg, "neighbour_z": held}, T0_NS + k * 10**8)
+
+    flt = report_of(to_bytes(deaf))["filter"]
+    assert (flt["stale_tick_fraction"], flt["unheard_tick_fraction"]) == (0.0, 7 / 30)
     # without the believed positions every stale tick counts as timed out
     assert _stale("sim", 3)["filter"]["unheard_tick_fraction"] == 0.0
 
