@@ -365,6 +365,8 @@ def _san(hosts: list[str]) -> str:
     return ",".join(names)
 
 
+CERT_FILES = ("ca.key", "ca.pem", "ca.srl", "router.key", "router.pem", "client.key", "client.pem")
+"""The files ``delayfleet certs`` writes into its folder."""
 _DNS_LABEL = re.compile(r"(?!-)[A-Za-z0-9-]{1,63}(?<!-)")
 
 
@@ -372,16 +374,23 @@ def host_problem(host: str) -> str | None:
     """Why ``host`` cannot be a name in a certificate (None: an IP address or a DNS name
     of letters, digits and '-' in dot-separated labels)."""
     try:
-        ipaddress.ip_address(host)
-        return None
+        ip = ipaddress.ip_address(host)
     except ValueError:
         pass
-    labels = host.removesuffix(".").split(".")
+    else:
+        if isinstance(ip, ipaddress.IPv6Address) and ip.scope_id is not None:
+            return f"--host {host!r}: a scoped IPv6 address (%zone) cannot be in a certificate"
+        return None
+    labels = host.split(".")
+    if labels[0] == "*" and len(labels) > 2:  # a wildcard name: *.lab.example
+        labels = labels[1:]
     if len(host) > 253 or not all(_DNS_LABEL.fullmatch(label) for label in labels):
         return (
             f"--host {host!r} is neither an IP address nor a DNS name (letters, digits and "
-            "'-' in labels separated by dots)"
+            "'-' in labels separated by dots, no trailing dot; *.NAME for a wildcard)"
         )
+    if all(label.isdigit() for label in labels):
+        return f"--host {host!r} looks like a mistyped IP address (all its labels are numbers)"
     return None
 
 
@@ -400,20 +409,29 @@ def make_certs(folder: Path, hosts: list[str] | None = None, days: int = 365) ->
         raise FleetError(f"{folder} is a file: give `delayfleet certs` a folder to create")
     if (folder / "ca.pem").exists():
         raise FleetError(f"{folder / 'ca.pem'} exists: use another folder or remove it")
-    made = not folder.exists()
-    before = set(folder.iterdir()) if not made else set()
+    # the topmost folder this call makes (None: ``folder`` exists), to remove on failure
+    top = next((p for p in reversed((folder, *folder.parents)) if not p.exists()), None)
+    mode = None if top is not None else stat.S_IMODE(folder.stat().st_mode)
+    ours = [folder / name for name in CERT_FILES]
+    existed = {p for p in ours if p.exists()}
     try:
         folder.mkdir(mode=0o700, parents=True, exist_ok=True)
         os.chmod(folder, 0o700)
         _write_certs(folder, hosts or [], days)
     except BaseException:
-        if made:
-            shutil.rmtree(folder, ignore_errors=True)
-        else:
-            for p in set(folder.iterdir()) - before:
-                with contextlib.suppress(OSError):
-                    p.unlink()
+        if top is not None:
+            shutil.rmtree(top, ignore_errors=True)
+        else:  # only what it wrote; the folder's own mode back
+            for p in ours:
+                if p not in existed:
+                    with contextlib.suppress(OSError):
+                        p.unlink()
+            with contextlib.suppress(OSError):
+                os.chmod(folder, mode or 0o700)
         raise
+    for p in ours:  # its own files only: keys private, certificates readable
+        if p.is_file():
+            os.chmod(p, 0o600 if p.suffix == ".key" else 0o644)
     return TlsFiles.of(folder)
 
 
@@ -450,6 +468,3 @@ def _write_certs(folder: Path, hosts: list[str], days: int) -> None:
                 )  # fmt: skip
     finally:
         os.umask(old_umask)
-    for p in folder.iterdir():
-        if p.is_file():
-            os.chmod(p, 0o600 if p.suffix == ".key" else 0o644)

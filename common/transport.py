@@ -136,8 +136,10 @@ def endpoint_problem(endpoint: str) -> str | None:
     if protocol in OTHER_PROTOCOLS:
         return None
     host, colon, port = address.rpartition(":")
-    if not colon or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
-        return f"{endpoint!r}: the address must be HOST:PORT with a port 0-65535 ({example})"
+    if not colon or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+        return f"{endpoint!r}: the address must be HOST:PORT with a port 1-65535 ({example})"
+    if ":" in host and not (host.startswith("[") and host.endswith("]")):
+        return f"{endpoint!r}: an IPv6 host goes in brackets (e.g. {protocol}/[::1]:{port})"
     return None
 
 

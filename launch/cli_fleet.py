@@ -298,11 +298,8 @@ def run(
         bad = [i for i in (remote or []) if not 0 <= i < sc.robots]
         if bad:
             raise FleetError(f"--remote names robot {bad[0]}, but there are {sc.robots} robots")
-        if tls is not None and insecure:
-            raise FleetError(
-                "--tls and --insecure contradict each other (--insecure turns authentication "
-                "and access control off): give one of them"
-            )
+        if tls is not None and insecure:  # FleetOptions refuses it too; before the log here
+            FleetOptions(Path(), tls=tls, insecure=insecure)
         if tls is not None:  # checked before the log is made
             from delayfleet.security import TlsFiles
 

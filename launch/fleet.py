@@ -116,6 +116,13 @@ class FleetOptions:
     on_live: Callable[[Any], None] | None = None
     warn: Callable[[str], None] | None = None
 
+    def __post_init__(self) -> None:
+        if self.tls is not None and self.insecure:
+            raise FleetError(
+                "--tls and --insecure contradict each other (--insecure turns authentication "
+                "and access control off): give one of them"
+            )
+
 
 @dataclass(frozen=True)
 class ChildFailure:

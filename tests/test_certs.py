@@ -24,7 +24,11 @@ needs_openssl = pytest.mark.skipif(shutil.which("openssl") is None, reason="no o
         ("robot-1.lab", True),
         ("198.51.100.7", True),
         ("2001:db8::1", True),
-        ("fleet.example.", True),
+        ("*.lab.example", True),
+        ("fleet.example.", False),
+        ("fe80::1%eth0", False),
+        ("300.1.1.1", False),
+        ("*.example", False),
         ("", False),
         ("bad host", False),
         ("a,DNS:evil.com", False),
@@ -72,9 +76,18 @@ def test_a_failure_half_way_leaves_nothing_behind(
     with pytest.raises(FleetError, match="simulated"):
         make_certs(kept)
     assert [p.name for p in kept.iterdir()] == ["notes.txt"]  # only what it made is gone
+    deep = tmp_path / "a" / "b" / "c"
+    calls.clear()
+    with pytest.raises(FleetError, match="simulated"):
+        make_certs(deep)
+    assert not (tmp_path / "a").exists()  # every folder it made
     monkeypatch.setattr(security, "_openssl", real)
+    (kept / "run.sh").write_text("#!/bin/sh\n")
+    (kept / "run.sh").chmod(0o755)
     files: Any = make_certs(kept, ["robot-1.lab"])  # and a retry then works
     assert files.ca.exists() and files.router_cert.exists()
+    assert (kept / "run.sh").stat().st_mode & 0o777 == 0o755  # not the user's files
+    assert files.router_key.stat().st_mode & 0o777 == 0o600
 
 
 def test_run_refuses_tls_with_insecure_and_a_tls_folder_that_is_not_one(tmp_path: Path) -> None:
@@ -88,3 +101,10 @@ def test_run_refuses_tls_with_insecure_and_a_tls_folder_that_is_not_one(tmp_path
     result = runner.invoke(app, ["run", "--tls", str(tmp_path / "f"), "--out", str(log)])
     assert result.exit_code == 2 and "f is a file, not a folder" in result.stderr
     assert not log.exists()
+
+
+def test_the_fleet_options_refuse_tls_with_insecure(tmp_path: Path) -> None:
+    from delayfleet.launch.fleet import FleetOptions
+
+    with pytest.raises(FleetError, match="--tls and --insecure contradict each other"):
+        FleetOptions(tmp_path / "r.mcap", tls=tmp_path, insecure=True)

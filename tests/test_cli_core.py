@@ -149,7 +149,9 @@ def test_validate_a_folder_names_the_scenario_files_in_it(tmp_path: Path) -> Non
     [
         ("bogus", "'bogus' is not <protocol>/<address>"),
         ("tcp/127.0.0.1", "the address must be HOST:PORT"),
-        ("tcp/127.0.0.1:65536", "the address must be HOST:PORT with a port 0-65535"),
+        ("tcp/127.0.0.1:65536", "the address must be HOST:PORT with a port 1-65535"),
+        ("tcp/127.0.0.1:0", "with a port 1-65535"),  # agents could not connect to it
+        ("tcp/::1:7447", "an IPv6 host goes in brackets (e.g. tcp/[::1]:7447)"),
         ("tpc/127.0.0.1:7447", "unknown protocol 'tpc' (one of tcp, udp, tls"),
         ("tcp/127.0.0.1:7447", None),
         ("tls/[::1]:7447#iface=lo", None),

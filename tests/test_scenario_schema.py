@@ -228,8 +228,17 @@ def test_an_override_of_one_entry_of_an_array_says_to_give_the_whole_array() -> 
     with pytest.raises(ScenarioError) as info:
         load_scenario("hexagon", ["netem.link.0.delay_ms=5"])
     (issue,) = info.value.issues
-    assert issue.message.startswith("--set cannot pick entry 0 of an array (netem.link")
+    assert issue.message.startswith("--set cannot pick entry 0 of the array of tables netem.link")
     assert "--set 'netem.link=[{ ... }, { ... }]'" in issue.message
+    with pytest.raises(ScenarioError) as info:  # an array of numbers
+        load_scenario("hexagon", ["netem.default.delay_ms.uniform.1=200"])
+    assert info.value.issues[0].message.startswith(
+        "--set cannot pick entry 1 of the array netem.default.delay_ms.uniform: give the whole "
+        "array, e.g. --set 'netem.default.delay_ms.uniform=[...]'"
+    )
+    with pytest.raises(ScenarioError) as info:  # no array there at all
+        load_scenario("hexagon", ["control.1=3"])
+    assert info.value.issues[0].message == "--set needs dotted.key=value, got 'control.1=3'"
     sc = load_scenario("hexagon", ["netem.link=[{ from = 0, to = 1, delay_ms = 5.0 }]"])
     assert sc.netem.links[(0, 1)].delay.values == (5.0,)  # the bundled 120 ms replaced
 

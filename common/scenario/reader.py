@@ -205,16 +205,28 @@ def _bare_word_hint(lines: list[str]) -> str:
 _DOTTED = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*")
 
 
-def _malformed(text: str, key: str, sep: str) -> str:
-    """The message for an override that is not ``dotted.key=value``."""
+def _malformed(text: str, key: str, sep: str, data: Mapping[str, Any]) -> str:
+    """The message for an override that is not ``dotted.key=value``; one that picks an
+    entry of an array the scenario holds (``netem.link.0.delay_ms``) is told to give the
+    whole array."""
     parts = key.split(".")
     index = next((k for k, p in enumerate(parts) if p.isdigit()), None)
     if sep and index is not None and index > 0 and _DOTTED.fullmatch(".".join(parts[:index])):
         array = ".".join(parts[:index])
-        return (
-            f"--set cannot pick entry {parts[index]} of an array ({array}, e.g. [[{array}]]): "
-            f"give the whole array, e.g. --set '{array}=[{{ ... }}, {{ ... }}]', got {text!r}"
-        )
+        node: Any = data
+        for part in parts[:index]:
+            node = node.get(part) if isinstance(node, Mapping) else None
+        if isinstance(node, list) and node and all(isinstance(v, Mapping) for v in node):
+            return (
+                f"--set cannot pick entry {parts[index]} of the array of tables {array} "
+                f"([[{array}]]): give the whole array, e.g. --set "
+                f"'{array}=[{{ ... }}, {{ ... }}]', got {text!r}"
+            )
+        if isinstance(node, list):
+            return (
+                f"--set cannot pick entry {parts[index]} of the array {array}: give the whole "
+                f"array, e.g. --set '{array}=[...]', got {text!r}"
+            )
     return f"--set needs dotted.key=value, got {text!r}"
 
 
@@ -262,7 +274,7 @@ def apply_overrides(
         key, sep, value = text.partition("=")
         key = key.strip()
         if not sep or not key or not _DOTTED.fullmatch(key):
-            issues.append(Issue(key or text, _malformed(text, key, sep)))
+            issues.append(Issue(key or text, _malformed(text, key, sep, out)))
             blamed.append(f"--set {text}")
             continue
         parsed = override_value(value)
