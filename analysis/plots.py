@@ -83,7 +83,7 @@ def _shade(ax: Any, spans: list[tuple[float, float, str]], *, name: bool = False
         ax.axvspan(
             a, b, color="tab:red", alpha=0.12, lw=0, label=f"network: {what}" if k < 3 else None
         )
-        if name:
+        if name and k < 6:  # beyond, the names would crowd the top of the axes
             ax.text(
                 a,
                 0.98,

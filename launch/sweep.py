@@ -508,8 +508,8 @@ def _differences(theirs: Mapping[str, Any], plan: SweepPlan) -> str:
         out.append(f"scenario {theirs.get('source')} there, {ours['source']} here")
 
     def grids(doc: Mapping[str, Any]) -> str:
-        axes = doc.get("axes") or []
-        specs = [f"{a.get('key')}={','.join(map(str, a.get('values', [])))}" for a in axes]
+        axes = [a for a in doc.get("axes") or [] if isinstance(a, Mapping)]  # a hand edit
+        specs = [f"{a.get('key')}={','.join(map(str, a.get('values') or []))}" for a in axes]
         return " ".join(f"--grid {g}" for g in specs) or "no --grid"
 
     if grids(theirs) != grids(ours):
@@ -520,7 +520,7 @@ def _differences(theirs: Mapping[str, Any], plan: SweepPlan) -> str:
     def sets(doc: Mapping[str, Any]) -> str:
         return " ".join(f"--set {o}" for o in doc["set"]) or "no --set"
 
-    if "set" not in theirs:  # a plan of an older release: its --set is not known
+    if not isinstance(theirs.get("set"), list):  # an older release's plan: --set not known
         if not out:
             out.append("another resolved scenario: a --set or the scenario file differs")
     elif theirs["set"] != ours["set"]:

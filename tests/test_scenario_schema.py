@@ -222,6 +222,9 @@ def test_an_integer_out_of_range_is_shown_as_written() -> None:
         load_scenario("hexagon", ["run.seed=99999999999999999999"])
     (issue,) = info.value.issues
     assert "got 99999999999999999999 (allowed:" in issue.message
+    with pytest.raises(ScenarioError) as info:
+        load_scenario("hexagon", ["run.duration_s=1000000.4"])
+    assert "got 1000000.4 (allowed:" in info.value.issues[0].message  # not 1e+06
 
 
 def test_an_override_of_one_entry_of_an_array_says_to_give_the_whole_array() -> None:

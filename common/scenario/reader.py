@@ -139,7 +139,8 @@ class Table:
             bad = f"must be <= {fmt(spec.hi)}"
         if not bad:
             return True
-        got = str(v) if isinstance(v, int) else f"{v:g}"  # an integer as written, not 1e+20
+        # as written: an integer whole (not 1e+20), a float to its 15 digits (not 1e+06)
+        got = str(v) if isinstance(v, int) else f"{v:.15g}"
         if spec.zero_ok:
             self.error(name, f"must be {spec.range_text()}, got {got}")
         else:
@@ -199,6 +200,8 @@ def _bare_word_hint(lines: list[str]) -> str:
     )
     if m is None or m.group(2) in ("true", "false", "inf", "nan"):
         return ""
+    if m.group(2) in ("True", "False"):
+        return f"; TOML booleans are lower case: {m.group(1)} = {m.group(2).lower()}"
     return f'; strings need quotes: {m.group(1)} = "{m.group(2)}"'
 
 
