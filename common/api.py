@@ -28,7 +28,7 @@ from delayfleet.analysis.reader import LogData
 from delayfleet.errors import DelayfleetError, LogError
 from delayfleet.outputs import release_if_empty, reserve_file
 from delayfleet.scenario import Scenario, load_scenario, parse_scenario
-from delayfleet.scenario.reader import apply_overrides
+from delayfleet.scenario.reader import apply_overrides, override_keys
 
 __all__ = [
     "analyze",
@@ -66,16 +66,29 @@ def load(scenario: str | Path | None = None, overrides: Sequence[str] = ()) -> S
 
 
 def override(scenario: Scenario, overrides: Sequence[str]) -> Scenario:
-    """A copy of ``scenario`` with ``"dotted.key=value"`` overrides applied and validated.
-
-    The starts of the result are those of ``scenario`` (already drawn), unless an
-    override sets them.
+    """A copy of ``scenario`` with ``"dotted.key=value"`` overrides applied and validated,
+    as :func:`load` of its source with these overrides added would give it: random starts
+    (``start.random``) and drawn unicycle headings are drawn again, with the result's seed
+    and fleet size (``run.seed=3`` gives seed 3's starts, not the old seed's; the same seed
+    gives the same draw), unless an override sets them.
 
     Raises
     ------
     ScenarioError: an override names an unknown key or gives a bad value.
     """
     data = tomllib.loads(scenario.to_toml())
+    keys = {k for k, _ in override_keys(list(overrides))}
+
+    def sets(name: str) -> bool:
+        return any(k == name or k.startswith(f"{name}.") for k in keys)
+
+    start = data["start"]
+    box, sep = scenario.start.random_box, scenario.start.min_separation
+    if box is not None and not sets("start.positions") and not sets("start.random"):
+        del start["positions"]
+        start["random"] = {"box": [list(box[0]), list(box[1])], "min_separation": sep}
+    if scenario.start.headings_drawn and not sets("start.headings"):
+        start.pop("headings", None)
     return parse_scenario(apply_overrides(data, list(overrides)), f"{scenario.source} --set")
 
 

@@ -79,3 +79,20 @@ def test_every_public_function_is_typed_and_documented() -> None:
         for p in sig.parameters.values():
             assert p.annotation is not inspect.Parameter.empty, (name, p.name)
             assert p.kind is not inspect.Parameter.VAR_KEYWORD, (name, p.name)
+
+
+@pytest.mark.parametrize("name", ["hexagon", "robotarium"])
+def test_override_draws_the_starts_again_as_load_would(name: str) -> None:
+    """A seed study loads once and overrides run.seed: each seed must get its own starts
+    (and unicycle headings), those `sim --set run.seed=N` gives, not the first seed's."""
+    base = api.load(name, ["run.duration_s=10"])
+    for seed in (1, 3):
+        got = api.override(base, [f"run.seed={seed}"])
+        want = api.load(name, ["run.duration_s=10", f"run.seed={seed}"])
+        assert got.start == want.start and got.start.positions != base.start.positions
+        if name == "robotarium":
+            assert got.start.headings == want.start.headings != base.start.headings
+    same = api.override(base, ["control.passivity=dtcbf"])  # the same seed: the same draw
+    assert same.start == base.start
+    fixed = api.override(base, ["start.positions=" + str([[k, 0.0] for k in range(6)])])
+    assert fixed.start.positions[5] == (5.0, 0.0) and fixed.start.random_box is None

@@ -113,9 +113,10 @@ def test_a_bare_word_value_is_told_to_take_quotes(tmp_path: Path) -> None:
     )
     assert 'passivity = "dtcbf"' in result.stderr
     path.write_text("schema = 1\n[control]\npredict_state = True\n", encoding="utf-8")
-    assert "TOML booleans are lower case: predict_state = true" in _invoke(
-        "validate", str(path)
-    ).stderr
+    assert (
+        "TOML booleans are lower case: predict_state = true"
+        in _invoke("validate", str(path)).stderr
+    )
     path.write_text("schema = 1\n[control]\nalpha = 2.0.0\n", encoding="utf-8")
     assert "strings need quotes" not in _invoke("validate", str(path)).stderr
 

@@ -452,6 +452,7 @@ class StartConfig:
         default=None, compare=False
     )
     min_separation: float | None = field(default=None, compare=False)
+    headings_drawn: bool = field(default=False, compare=False)  # not given: drawn with the seed
 
 
 @dataclass(frozen=True, kw_only=True)

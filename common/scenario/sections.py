@@ -295,6 +295,7 @@ def _read_start(t: Table, n: int | None, seed: int, robot: RobotConfig) -> Start
         positions=tuple(positions or ()),
         velocities=tuple(velocities),
         headings=headings,
+        headings_drawn=bool(headings) and t.raw("headings") is MISSING,
         random_box=box,
         min_separation=min_sep,
     )
