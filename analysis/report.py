@@ -342,6 +342,12 @@ def _fidelity(
         "delivery_excess_p99_ms": float(np.percentile(ex, 99)) if ex.size else None,
     }
     found = breaches(*figures.values())
+    # a fleet that exchanged no state at all is no emulation of the configured network
+    # (e.g. no relay ran): its delays cannot breach a threshold, so say it here
+    delivered = sum(int(dl.src.size) for dl in log.deliveries.values())
+    offered = sum(len(d) for d in log.diag.values())
+    if sc.formation.edges and offered and not delivered and log.link_events is None:
+        found.append(f"no neighbour state was delivered ({offered} ticks sent theirs)")
     windows = sum(1 for e in log.events if e.get("kind") == "unfaithful")
     return {
         **figures,

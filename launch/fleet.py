@@ -117,6 +117,10 @@ class FleetOptions:
     warn: Callable[[str], None] | None = None
 
     def __post_init__(self) -> None:
+        if self.on_failure not in ("continue", "abort"):
+            raise FleetError(f"on_failure must be continue or abort, got {self.on_failure!r}")
+        if self.shards < 1:
+            raise FleetError(f"shards must be >= 1 (netem relay processes), got {self.shards}")
         if self.tls is not None and self.insecure:
             raise FleetError(
                 "--tls and --insecure contradict each other (--insecure turns authentication "

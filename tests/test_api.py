@@ -7,12 +7,13 @@ import csv
 import io
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
 from delayfleet import api
-from delayfleet.errors import LogError, OutputError, ScenarioError
+from delayfleet.errors import FleetError, LogError, OutputError, ScenarioError
 
 
 def test_load_override_simulate_read_analyze_compare(tmp_path: Path) -> None:
@@ -96,3 +97,21 @@ def test_override_draws_the_starts_again_as_load_would(name: str) -> None:
     assert same.start == base.start
     fixed = api.override(base, ["start.positions=" + str([[k, 0.0] for k in range(6)])])
     assert fixed.start.positions[5] == (5.0, 0.0) and fixed.start.random_box is None
+
+
+def test_the_fleet_options_refuse_tls_with_insecure(tmp_path: Path) -> None:
+    from delayfleet.launch.fleet import FleetOptions
+
+    with pytest.raises(FleetError, match="--tls and --insecure contradict each other"):
+        FleetOptions(tmp_path / "r.mcap", tls=tmp_path, insecure=True)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "text"),
+    [({"shards": 0}, "shards must be >= 1"), ({"on_failure": "explode"}, "on_failure must be")],
+)
+def test_the_fleet_options_refuse_what_the_cli_refuses(kwargs: Any, text: str) -> None:
+    from delayfleet.launch.fleet import FleetOptions
+
+    with pytest.raises(FleetError, match=text):
+        FleetOptions(Path("r.mcap"), **kwargs)

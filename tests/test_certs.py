@@ -101,10 +101,3 @@ def test_run_refuses_tls_with_insecure_and_a_tls_folder_that_is_not_one(tmp_path
     result = runner.invoke(app, ["run", "--tls", str(tmp_path / "f"), "--out", str(log)])
     assert result.exit_code == 2 and "f is a file, not a folder" in result.stderr
     assert not log.exists()
-
-
-def test_the_fleet_options_refuse_tls_with_insecure(tmp_path: Path) -> None:
-    from delayfleet.launch.fleet import FleetOptions
-
-    with pytest.raises(FleetError, match="--tls and --insecure contradict each other"):
-        FleetOptions(tmp_path / "r.mcap", tls=tmp_path, insecure=True)

@@ -705,11 +705,12 @@ def write_unfaithful_run(rec: Recorder) -> None:
 def test_compare_shows_the_outcome_and_the_fidelity_of_a_sim_and_a_fleet_log() -> None:
     sim = report_of(to_bytes(write_triangle))
     fleet = report_of(to_bytes(write_unfaithful_run))
-    quiet = report_of(to_bytes(lambda rec: write_triangle(rec, mode="run")))  # no timing fields
+    # no timing fields, and no state delivered (no relay ran): not the configured network
+    quiet = report_of(to_bytes(lambda rec: write_triangle(rec, mode="run")))
     rows = dict(compare_rows([sim, fleet, quiet]))
     truncated = "truncated: no stop event: the recorder ended before the run did"
     assert rows["outcome (complete, or why not)"] == [truncated, "complete", truncated]
-    assert rows["fleet faithful (the configured one)"] == [SIMULATOR, "no", "yes"]
+    assert rows["fleet faithful (the configured one)"] == [SIMULATOR, "no", "no"]
     assert rows["unfaithful 2 s windows"] == [SIMULATOR, "2", "0"]
     # the report's own figures: 3 releases 0.5 ms late; the triangle's links have no delay
     # and no jitter, so each delivery's whole delay, 10 (j + 1) + k ms, is excess
@@ -728,7 +729,10 @@ def test_compare_shows_the_outcome_and_the_fidelity_of_a_sim_and_a_fleet_log() -
     assert fleet["links"] and "(for scale: the links' mean delay is 100.0 ms)" in format_summary(
         delayed
     )
-    assert quiet["fidelity"]["faithful"] is True
+    assert quiet["fidelity"]["faithful"] is False
+    assert quiet["fidelity"]["breaches"] == [
+        "no neighbour state was delivered (30 ticks sent theirs)"
+    ]
 
 
 @pytest.mark.parametrize(
