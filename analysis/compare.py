@@ -96,6 +96,9 @@ def _lost(r: Report) -> str:
 ROWS: list[tuple[str, Callable[[Report], str]]] = [
     ("mode", _field("run.mode")),
     ("passivity", _field("run.passivity")),
+    ("seed", _field("run.seed")),
+    ("netem.scale", _field("run.netem_scale", "g")),
+    ("scenario digest (same: one scenario)", _field("run.scenario_digest")),
     ("duration [s]", _field("run.duration_s", ".2f")),
     ("recovered (file cut short)", _field("recovered")),
     ("outcome (complete, or why not)", _outcome),

@@ -119,7 +119,8 @@ class Diagnostics:
     h: (K,) passivity budget [J/kg].
     energy: (K,) H at the tick [J/kg].
     constraint: (K,) filter constraint value at the solution.
-    status: (K,) filter status (inactive | active | fallback_closed_form | infeasible).
+    status: (K,) filter status (inactive | active | fallback_closed_form | infeasible |
+        numerical_failure).
     solve_time_us: (K,) time in the filter [us].
     solve_cpu_us: (K,) CPU time of the agent's thread in the filter [us] (NaN: logs of
         releases before it was recorded).
@@ -127,9 +128,11 @@ class Diagnostics:
     stale: (K,) neighbours listed as stale at the tick (never heard, or timed out).
     heard: (K,) neighbours heard from by the tick (held a state of: its ``neighbour_z``
         entries; 0 in every tick of a log without them).
-    tick_late_ms: (K,) lateness of the tick [ms] (run logs; NaN in sim logs).
-    missed_ticks: (K,) cumulative missed ticks (run logs; -1 in sim logs).
-    odom_age_ms: (K,) age of the odometry the tick used [ms] (run logs; NaN in sim logs).
+    tick_late_ms: (K,) lateness of the tick [ms] (0 on the simulator's virtual clock; NaN:
+        not recorded).
+    missed_ticks: (K,) cumulative missed ticks (0 on the virtual clock; -1: not recorded).
+    odom_age_ms: (K,) age of the odometry the tick used [ms] (0 in the simulator unless
+        world.odom_latency_s or world.odom_rate_hz say otherwise; NaN: not recorded).
     v, omega: (K,) unicycles' commanded speed [m/s] and turn rate [rad/s] (NaN: absent).
     saturated: (K,) unicycles: 1 where v or omega was clipped, 0 where not, -1: absent.
     heading_error: (K,) unicycles: heading vs virtual velocity [rad] (NaN: absent/none).

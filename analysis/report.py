@@ -9,7 +9,8 @@ in step)::
     log, recovered, recovery_note, skipped ({topic: n}: log records that failed validation
                against their record type and were left out; {} when none)
     run        name, mode, passivity, robots, edges, duration_s, configured_duration_s,
-               seed, hold, solver, rate_hz, h0, version
+               seed, netem_scale, scenario_digest (of the resolved scenario), hold, solver,
+               rate_hz, h0, version
     formation  final_rms_error_m, final_max_abs_error_m, tail_max_abs_error_m, converged,
                time_to_converge_s, diverged, diverged_detail
     proximity  min_distance_m, min_distance_t_s, min_distance_pair, radius_m, collisions,
@@ -161,6 +162,9 @@ def _run(log: LogData, sc: Scenario) -> dict[str, Any]:
         "duration_s": _duration_s(t),
         "configured_duration_s": sc.run.duration_s,
         "seed": sc.run.seed,
+        "netem_scale": sc.netem.scale,
+        # the resolved scenario's digest: two logs of one scenario (and seed) share it
+        "scenario_digest": sc.digest(),
         "hold": c.hold,
         "solver": c.solver,
         "rate_hz": c.rate_hz,

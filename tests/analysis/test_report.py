@@ -44,6 +44,8 @@ def test_a_triangle_at_its_target_reports_zero_error_and_convergence() -> None:
         "duration_s": pytest.approx(1.0),
         "configured_duration_s": 1.0,
         "seed": 7,
+        "netem_scale": 1.0,
+        "scenario_digest": scenario_of(read_stream(io.BytesIO(to_bytes(write_triangle)))).digest(),
         "hold": "applied",  # defaults of the typed scenario, which the log's scenario resolves to
         "solver": "piqp",
         "rate_hz": 10.0,
@@ -711,6 +713,9 @@ def test_compare_shows_the_outcome_and_the_fidelity_of_a_sim_and_a_fleet_log() -
     truncated = "truncated: no stop event: the recorder ended before the run did"
     assert rows["outcome (complete, or why not)"] == [truncated, "complete", truncated]
     assert rows["fleet faithful (the configured one)"] == [SIMULATOR, "no", "no"]
+    assert rows["seed"] == ["7"] * 3 and rows["netem.scale"] == ["1"] * 3
+    digests = rows["scenario digest (same: one scenario)"]
+    assert digests[0] == sim["run"]["scenario_digest"] and len(digests[0]) == 16
     assert rows["unfaithful 2 s windows"] == [SIMULATOR, "2", "0"]
     # the report's own figures: 3 releases 0.5 ms late; the triangle's links have no delay
     # and no jitter, so each delivery's whole delay, 10 (j + 1) + k ms, is excess
