@@ -316,7 +316,7 @@ class AgentCore:
             else diag_record(
                 self.robot,
                 self.ticks,
-                (now - self.t0_ns) * 1e-9,
+                (now - self.t0_ns) / 1e9,  # correctly rounded, as the world's record times
                 out,
                 status="numerical_failure" if failed else None,
                 neighbour_age_ms=view.age_ms,

@@ -306,7 +306,7 @@ def run_metrics(
     from delayfleet.dynamics import energy
 
     n = sc.robots
-    t = ((np.asarray(truth.at_ns, dtype=np.int64) - t0_ns) * 1e-9).astype(np.float64)
+    t = (np.asarray(truth.at_ns, dtype=np.int64) - t0_ns) / 1e9  # as the records: correctly rounded
     z = np.asarray(truth.z, dtype=np.float64).reshape(-1, n, 2)
     peak = np.asarray(truth.peak, dtype=np.float64).reshape(-1, n)
     i, j, d = edges_of(sc)

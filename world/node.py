@@ -281,8 +281,9 @@ class WorldNode:
 
     # -- records
     def run_time_s(self, at_ns: int) -> float:
-        """Seconds since t0."""
-        return (at_ns - self.t0_ns) * 1e-9
+        """Seconds since t0 (ns / 1e9: correctly rounded, 5.51 and not * 1e-9's
+        5.510000000000001, in every record and in what the analysis derives from them)."""
+        return (at_ns - self.t0_ns) / 1e9
 
     def event(self, e: WorldEvent) -> None:
         if self.sink is not None:
