@@ -319,6 +319,12 @@ def _timing(log: LogData) -> dict[str, Any]:
     }
 
 
+ODOM_AGE_EXCESS_P99_MS_MAX = 5.0
+"""[ms] The analysis's fifth fidelity threshold (not the world's live monitor): the 99th
+percentile of the odometry's age beyond what the scenario configures. A stalled world
+sends a tick's odometry late and the tick uses the previous one, a period old."""
+
+
 def _fidelity(
     log: LogData, sc: Scenario, timing: dict[str, Any], relay: M.F64
 ) -> dict[str, Any] | None:
@@ -346,6 +352,18 @@ def _fidelity(
         "delivery_excess_p99_ms": float(np.percentile(ex, 99)) if ex.size else None,
     }
     found = breaches(*figures.values())
+    # odometry older than the scenario says (its latency, plus a sample period when it is
+    # sampled at a rate): a tick that used the previous tick's odometry (a stalled world)
+    w = sc.world
+    expected_ms = 1e3 * (w.odom_latency_s + (1.0 / w.odom_rate_hz if w.odom_rate_hz else 0.0))
+    ages = [dg.odom_age_ms[np.isfinite(dg.odom_age_ms)] for dg in log.diag.values()]
+    age = np.concatenate(ages) if ages else np.zeros(0)
+    odom_excess = float(np.percentile(age, 99)) - expected_ms if age.size else None
+    if odom_excess is not None and odom_excess > ODOM_AGE_EXCESS_P99_MS_MAX:
+        found.append(
+            f"odometry age p99 {odom_excess + expected_ms:.2f} ms, {odom_excess:.2f} ms more "
+            f"than configured (> {ODOM_AGE_EXCESS_P99_MS_MAX:g} ms): ticks used older states"
+        )
     # a fleet that exchanged no state at all is no emulation of the configured network
     # (e.g. no relay ran): its delays cannot breach a threshold, so say it here
     delivered = sum(int(dl.src.size) for dl in log.deliveries.values())
@@ -355,11 +373,13 @@ def _fidelity(
     windows = sum(1 for e in log.events if e.get("kind") == "unfaithful")
     return {
         **figures,
+        "odom_age_excess_p99_ms": odom_excess,
         "thresholds": {
             "missed_pct": MISSED_PCT_MAX,
             "tick_late_p99_ms": TICK_LATE_P99_MS_MAX,
             "relay_error_p99_ms": RELAY_ERROR_P99_MS_MAX,
             "delivery_excess_p99_ms": DELIVERY_EXCESS_P99_MS_MAX,
+            "odom_age_excess_p99_ms": ODOM_AGE_EXCESS_P99_MS_MAX,
         },
         "unfaithful_windows": windows,
         # nothing measured (no timing, no releases, no deliveries, no window): cannot tell

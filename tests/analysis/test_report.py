@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import json
 import math
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -775,3 +776,28 @@ def test_a_fleet_log_that_measured_nothing_is_neither_faithful_nor_unfaithful() 
     assert r["fidelity"]["faithful"] is None and r["fidelity"]["breaches"] == []
     assert "WARNING" not in format_summary(r)
     assert dict(compare_rows([r]))["fleet faithful (the configured one)"] == ["-"]
+
+
+def test_odometry_older_than_configured_makes_a_fleet_unfaithful() -> None:
+    """A stalled world sends a tick's odometry late and the tick uses the previous one, a
+    period old (20 ms at 50 Hz): judged against the scenario's own odometry latency."""
+
+    def write(ages: list[float]) -> Callable[[Recorder], None]:
+        def w(rec: Recorder) -> None:
+            write_triangle(rec, ticks=0, mode="run")
+            for k, age in enumerate(ages):
+                for r in range(3):
+                    msg = diag_msg(r, k, 0.1 * k, odom_age_ms=age, tick_late_ms=0.1)
+                    rec.write(channels.diag_topic(r), msg, T0_NS + k * 10**8)
+
+        return w
+
+    fresh = report_of(to_bytes(write([0.3] * 10)))["fidelity"]
+    assert fresh["odom_age_excess_p99_ms"] == pytest.approx(0.3)
+    assert not any("odometry age" in b for b in fresh["breaches"])
+    stale = report_of(to_bytes(write([0.3] * 8 + [20.3] * 2)))["fidelity"]
+    assert stale["odom_age_excess_p99_ms"] == pytest.approx(20.3)
+    assert stale["faithful"] is False
+    assert "odometry age p99 20.30 ms, 20.30 ms more than configured (> 5 ms)" in " ".join(
+        stale["breaches"]
+    )
