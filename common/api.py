@@ -44,7 +44,25 @@ Report = dict[str, Any]
 LogLike = str | Path | LogData
 
 
-def load(scenario: str | Path | None = None, overrides: Sequence[str] = ()) -> Scenario:
+def _overrides(overrides: str | Sequence[str]) -> list[str]:
+    """The overrides as a list: one string is one override (not its characters)."""
+    if isinstance(overrides, str):
+        return [overrides]
+    if not all(isinstance(o, str) for o in overrides):
+        raise TypeError(f"overrides are 'dotted.key=value' strings, got {list(overrides)!r}")
+    return list(overrides)
+
+
+def _scenario(scenario: object) -> Scenario:
+    if not isinstance(scenario, Scenario):
+        raise TypeError(
+            f"expected a Scenario (from delayfleet.api.load or override), got "
+            f"{type(scenario).__name__}"
+        )
+    return scenario
+
+
+def load(scenario: str | Path | None = None, overrides: str | Sequence[str] = ()) -> Scenario:
     """Read, override and validate a scenario.
 
     Parameters
@@ -52,7 +70,7 @@ def load(scenario: str | Path | None = None, overrides: Sequence[str] = ()) -> S
     scenario: a TOML file, a bundled name (``"hexagon"``, ``"paper"``), or None for
         the default (``hexagon``).
     overrides: ``"dotted.key=value"`` strings, as ``--set`` takes them (the value is
-        read as TOML; a bare word is a string).
+        read as TOML; a bare word is a string); one string is one override.
 
     Returns
     -------
@@ -62,10 +80,10 @@ def load(scenario: str | Path | None = None, overrides: Sequence[str] = ()) -> S
     ------
     ScenarioError: every problem found, each with its key path.
     """
-    return load_scenario(scenario, list(overrides))
+    return load_scenario(scenario, _overrides(overrides))
 
 
-def override(scenario: Scenario, overrides: Sequence[str]) -> Scenario:
+def override(scenario: Scenario, overrides: str | Sequence[str]) -> Scenario:
     """A copy of ``scenario`` with ``"dotted.key=value"`` overrides applied and validated,
     as :func:`load` of its source with these overrides added would give it: random starts
     (``start.random``) and drawn unicycle headings are drawn again, with the result's seed
@@ -76,8 +94,9 @@ def override(scenario: Scenario, overrides: Sequence[str]) -> Scenario:
     ------
     ScenarioError: an override names an unknown key or gives a bad value.
     """
+    scenario, overrides = _scenario(scenario), _overrides(overrides)
     data = tomllib.loads(scenario.to_toml())
-    keys = {k for k, _ in override_keys(list(overrides))}
+    keys = {k for k, _ in override_keys(overrides)}
 
     def sets(name: str) -> bool:
         return any(k == name or k.startswith(f"{name}.") for k in keys)
@@ -89,7 +108,7 @@ def override(scenario: Scenario, overrides: Sequence[str]) -> Scenario:
         start["random"] = {"box": [list(box[0]), list(box[1])], "min_separation": sep}
     if scenario.start.headings_drawn and not sets("start.headings"):
         start.pop("headings", None)
-    return parse_scenario(apply_overrides(data, list(overrides)), f"{scenario.source} --set")
+    return parse_scenario(apply_overrides(data, overrides), f"{scenario.source} --set")
 
 
 def simulate(
@@ -111,6 +130,7 @@ def simulate(
     from delayfleet.launch.sim import simulate as _simulate
     from delayfleet.world.recorder import Recorder
 
+    scenario = _scenario(scenario)
     if out is None:
         res = _simulate(scenario)
         path = None
@@ -168,8 +188,11 @@ def run_fleet(
     from delayfleet.launch.fleet import FleetOptions
     from delayfleet.launch.fleet import run_fleet as _run_fleet
 
+    scenario = _scenario(scenario)
+    # the options are checked (FleetError) before the log is reserved
+    opts = FleetOptions(out=Path(out), on_failure=on_failure, shards=shards, insecure=insecure)
     path = reserve_file(out, force=force, what="out")
-    opts = FleetOptions(out=path, on_failure=on_failure, shards=shards, insecure=insecure)
+    opts.out = path
     try:
         res = _run_fleet(scenario, opts)
     except BaseException:
@@ -215,6 +238,8 @@ def analyze(log: LogLike) -> Report:
     """
     from delayfleet.analysis.report import analyze as _analyze
 
+    if not isinstance(log, LogData | str | Path):
+        raise TypeError(f"expected a log path or read_log()'s result, got {type(log).__name__}")
     return _analyze(log if isinstance(log, LogData) else read_log(log))
 
 
@@ -237,8 +262,13 @@ def compare(
     )
     from delayfleet.analysis.report import report_json
 
+    if isinstance(logs, str | Path):
+        raise TypeError("compare takes a list of two or more logs, got one path")
     if len(logs) < 2:
         raise LogError(f"compare needs two or more logs, got {len(logs)}")
+    bad = [x for x in logs if isinstance(x, dict) and not isinstance(x.get("run"), dict)]
+    if bad:
+        raise TypeError("a dict given to compare must be a report of analyze (with 'run')")
     reports = [x if isinstance(x, dict) else analyze(x) for x in logs]
     if fmt == "rows":
         return [("metric", column_labels(reports)), *compare_rows(reports)]

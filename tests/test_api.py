@@ -115,3 +115,20 @@ def test_the_fleet_options_refuse_what_the_cli_refuses(kwargs: Any, text: str) -
 
     with pytest.raises(FleetError, match=text):
         FleetOptions(Path("r.mcap"), **kwargs)
+
+
+def test_the_api_says_what_it_expects(tmp_path: Path) -> None:
+    sc = api.load("hexagon", "run.duration_s=5")  # one string is one override
+    assert sc.run.duration_s == 5.0
+    assert api.override(sc, "control.passivity=dtcbf").control.passivity == "dtcbf"
+    with pytest.raises(TypeError, match="expected a Scenario"):
+        api.simulate({"a": 1})  # type: ignore[arg-type]
+    with pytest.raises(TypeError, match="expected a log path"):
+        api.analyze({"x": 1})  # type: ignore[arg-type]
+    with pytest.raises(TypeError, match="a list of two or more logs"):
+        api.compare("x.mcap")
+    with pytest.raises(TypeError, match="a report of analyze"):
+        api.compare([{"a": 1}, {"b": 2}])
+    with pytest.raises(FleetError, match="shards must be >= 1"):
+        api.run_fleet(sc, tmp_path / "f.mcap", shards=0)
+    assert not (tmp_path / "f.mcap").exists()  # refused before the log was reserved
