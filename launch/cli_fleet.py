@@ -39,6 +39,14 @@ from delayfleet.scenario import load_scenario
 from delayfleet.transport import endpoint_problem
 
 
+def _realtime(priority: int) -> None:
+    """A role's --realtime: SCHED_RR before its Zenoh session starts any thread."""
+    if priority:
+        from delayfleet.launch.realtime import set_realtime
+
+        set_realtime(priority)
+
+
 def _endpoint(value: str | None) -> str | None:
     """A --listen or --connect endpoint, refused before anything starts if malformed."""
     if value is not None and (problem := endpoint_problem(value)) is not None:
@@ -53,6 +61,17 @@ def _run_id(value: str | None) -> str | None:
             f"{value!r}: letters, digits, '_' and '-' only, 1 to 64 of them (a Zenoh key segment)"
         )
     return value
+
+
+RealtimeOpt = Annotated[
+    int,
+    typer.Option(
+        "--realtime",
+        min=0,
+        max=99,
+        help="Run under SCHED_RR at this priority (1-99; 0: not real time). Set by `delayfleet run --realtime`.",
+    ),
+]
 
 
 ConnectOpt = Annotated[
@@ -272,6 +291,13 @@ def run(
             help="Folder made by `delayfleet certs`: the router listens on tls/ and requires client certificates (mutual TLS).",
         ),
     ] = None,
+    realtime: Annotated[
+        bool,
+        typer.Option(
+            "--realtime",
+            help="Run every role and the router under SCHED_RR (world and relays above the agents), ahead of every normal process: a flood from this host then takes only the CPU the fleet leaves. Needs CAP_SYS_NICE (root) or an rtprio limit.",
+        ),
+    ] = False,
     live_view: Annotated[
         bool,
         typer.Option(
@@ -344,6 +370,7 @@ def run(
             warn=lambda text: err.print(f"WARNING: {text}", highlight=False, markup=False),
             insecure=insecure,
             tls=tls,
+            realtime=realtime,
             live_port=live_port if live_view else None,
         )
         starting = f"{sc.run.name}: starting {sc.robots + shards + 1} processes"
@@ -397,11 +424,13 @@ def agent(
     ] = 0,
     credentials: CredentialsOpt = None,
     tls: TlsOpt = None,
+    realtime: RealtimeOpt = 0,
 ) -> None:
     """One robot's agent process (normally started by `delayfleet run`; start it by hand on another host)."""
     from delayfleet.agent.process import agent_main
 
     with errors_to_exit():
+        _realtime(realtime)
         use_security(credentials, tls)
         sc = load_scenario(scenario, set_ or [])
         if not 0 <= robot < sc.robots:
@@ -431,12 +460,14 @@ def world(
     live: Annotated[
         bool, typer.Option("--live", help="Also publish the records for the launcher's live view.")
     ] = False,
+    realtime: RealtimeOpt = 0,
 ) -> None:
     """The world process: true dynamics on the wall clock and the MCAP recorder."""
     from delayfleet.outputs import reserve_file
     from delayfleet.world.process import world_main
 
     with errors_to_exit():
+        _realtime(realtime)
         use_security(credentials, tls)
         sc = load_scenario(scenario, set_ or [])
         reserve_file(out_path, force=force)
@@ -459,11 +490,13 @@ def netem(
     set_: SetOpt = None,
     credentials: CredentialsOpt = None,
     tls: TlsOpt = None,
+    realtime: RealtimeOpt = 0,
 ) -> None:
     """One netem relay shard: the emulated network between the agents."""
     from delayfleet.netem.relay import relay_main
 
     with errors_to_exit():
+        _realtime(realtime)
         use_security(credentials, tls)
         if shard >= shards:
             raise FleetError(f"--shard {shard} must be < --shards {shards}")

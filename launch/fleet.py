@@ -33,6 +33,7 @@ from delayfleet.bus import open_router
 from delayfleet.errors import FleetError, StartError, WireError
 from delayfleet.fidelity import WarningThrottle
 from delayfleet.keys import Keys, new_run_id
+from delayfleet.launch.realtime import AGENT_PRIORITY, WORLD_PRIORITY, set_normal, set_realtime
 from delayfleet.outputs import reserve_file
 from delayfleet.role import LAUNCHER_PID_ENV
 from delayfleet.scenario import Scenario
@@ -90,6 +91,9 @@ class FleetOptions:
         its own keys (:mod:`delayfleet.security`).
     tls: a folder made by ``delayfleet certs``: the router listens on ``tls/`` and every
         client must present a certificate signed by its CA (mutual TLS).
+    realtime: the router (this process's threads, for the run) and every local role
+        under SCHED_RR, the world and relays above the agents
+        (:mod:`delayfleet.launch.realtime`).
     live_port: serve the live view (:class:`~delayfleet.launch.live.FleetLive`: a Foxglove
         WebSocket server in this launcher process, fed by the world's ``live`` batches)
         on 127.0.0.1 at this port (0: a free one); None: no live view.
@@ -112,6 +116,7 @@ class FleetOptions:
     announce: Callable[[str], None] | None = None
     insecure: bool = False
     tls: Path | None = None
+    realtime: bool = False
     live_port: int | None = None
     on_live: Callable[[Any], None] | None = None
     warn: Callable[[str], None] | None = None
@@ -282,6 +287,28 @@ def _run_in(
     security: RunSecurity | None,
     wall0: float,
 ) -> FleetResult:
+    if opts.realtime:  # before the router's threads start: they inherit it
+        set_realtime(WORLD_PRIORITY)
+    try:
+        return _run_with_router(
+            scenario, opts, run_id, keys, workdir, scen_path, tls, security, wall0
+        )
+    finally:
+        if opts.realtime:
+            set_normal()
+
+
+def _run_with_router(
+    scenario: Scenario,
+    opts: FleetOptions,
+    run_id: str,
+    keys: Keys,
+    workdir: Path,
+    scen_path: Path,
+    tls: TlsFiles | None,
+    security: RunSecurity | None,
+    wall0: float,
+) -> FleetResult:
     router, endpoint = open_router(opts.listen, security=security, tls=tls)
     children: list[_Child] = []
     failures: list[ChildFailure] = []
@@ -375,6 +402,8 @@ def _run_in(
             # the agent adds this niceness to its own (os.nice): agents end up at the
             # launcher's niceness + agent_nice, the world and the relays stay at the launcher's
             nice = ["--nice", str(opts.agent_nice)] if opts.agent_nice else []
+            rt_world = ["--realtime", str(WORLD_PRIORITY)] if opts.realtime else []
+            rt_agent = ["--realtime", str(AGENT_PRIORITY)] if opts.realtime else []
             children.append(
                 _spawn(
                     "world",
@@ -386,6 +415,7 @@ def _run_in(
                         str(opts.out),
                         "--force",
                         *(["--live"] if live is not None else []),
+                        *rt_world,
                     ],
                     workdir,
                     security,
@@ -404,6 +434,7 @@ def _run_in(
                             str(k),
                             "--shards",
                             str(opts.shards),
+                            *rt_world,
                         ],
                         workdir,
                         security,
@@ -415,7 +446,7 @@ def _run_in(
                     children.append(
                         _spawn(
                             f"agent/{i}",
-                            ["agent", str(scen_path), "--id", str(i), *common, *nice],
+                            ["agent", str(scen_path), "--id", str(i), *common, *nice, *rt_agent],
                             workdir,
                             security,
                             tls,

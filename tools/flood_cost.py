@@ -17,7 +17,10 @@ outside client may publish: the fleet tests' setting), one per variant, in turn:
   configuration for that run only: delayfleet does not set it);
 - ``prioritized`` (only when named): ``unbounded`` with the router raising the priority of
   commands (real time) and fresh states (interactive high) as they come in (Zenoh's
-  ``qos/network`` overwrite, for that run only: delayfleet does not set it either).
+  ``qos/network`` overwrite, for that run only: delayfleet does not set it either);
+- ``realtime`` (only when named): ``unbounded`` against a fleet run with ``realtime``
+  (``delayfleet run --realtime``: every role and the router under SCHED_RR; needs root);
+- ``calm-rt`` (only when named): ``calm`` with ``realtime``.
 
 Every injection lasts 2 s, from run time 4 s (the first seconds have wider command gaps
 of their own), by a process in a session of its own (so its own Linux autogroup, as
@@ -55,7 +58,8 @@ from tests.fleet.flooder import spawn as spawn_flooder
 from tests.fleet.test_fleet_faults import _p99_gap, _widest_gaps
 
 VARIANTS = ("calm", "paced", "unbounded", "hogs")
-EXTRA = ("ratelimited", "prioritized")
+REALTIME = ("realtime", "calm-rt")  # the fleet run with --realtime (delayfleet.launch.realtime)
+EXTRA = ("ratelimited", "prioritized", "realtime", "calm-rt")
 DOWNSAMPLE_HZ = 1000.0
 PACE_BYTES_PER_S = 100e6
 HOG = "import time\nend = time.monotonic() + 2.0\nwhile time.monotonic() < end: pass"
@@ -98,10 +102,11 @@ def one_run(variant: str, folder: Path) -> dict[str, float]:
         listen=f"tcp/127.0.0.1:{port}",
         run_id=run_id,
         insecure=True,
+        realtime=variant in REALTIME,
     )
     keys = Keys(run_id)
     size = LIMITS["diag/*"].max_bytes - 4096
-    unpaced = {"unbounded", "ratelimited", "prioritized"}
+    unpaced = {"unbounded", "ratelimited", "prioritized", "realtime"}
     rate = PACE_BYTES_PER_S / size if variant == "paced" else 0.0 if variant in unpaced else None
     extra = {"ratelimited": _downsampling, "prioritized": _priorities}.get(variant)
     bus.router_config = extra(ORIGINAL_CONFIG) if extra is not None else ORIGINAL_CONFIG

@@ -243,6 +243,56 @@ def test_agent_nice_reaches_the_agents_only(tmp_path: Path, no_orphans: list[str
         }
 
 
+def _may_use_realtime() -> bool:
+    import resource
+
+    return os.geteuid() == 0 or resource.getrlimit(resource.RLIMIT_RTPRIO)[0] >= 20
+
+
+def _policies_of_threads(pid: int) -> set[tuple[str, int]]:
+    from delayfleet.launch.realtime import policy_of
+
+    out = set()
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        with contextlib.suppress(OSError):
+            out.add(policy_of(int(tid)))
+    return out
+
+
+@pytest.mark.skipif(not _may_use_realtime(), reason="SCHED_RR needs root or an rtprio limit")
+def test_realtime_puts_every_role_and_the_router_under_sched_rr(
+    tmp_path: Path, no_orphans: list[str]
+) -> None:
+    """realtime: every thread of the world and the relay at SCHED_RR 20, of every agent at
+    10, the launcher's (the router's) at 20 while the run lasts; after it, the launcher's
+    process (here the test's) has no real-time thread left."""
+    from delayfleet.launch.realtime import AGENT_PRIORITY, WORLD_PRIORITY
+
+    fleet = Fleet(short("hexagon", "run.duration_s=3"), tmp_path / "rt.mcap", realtime=True)
+    no_orphans.append(fleet.run_id)
+    fleet.start()
+    fleet.wait_run_time(0.5)
+    seen = {
+        role: _policies_of_threads(pid)
+        for role, args in [
+            ("world", ("world",)),
+            ("netem/0", ("netem",)),
+            *[(f"agent/{i}", ("--id", str(i))) for i in range(6)],
+        ]
+        if (pid := pid_of(fleet.run_id, *args)) is not None
+    }
+    launcher = _policies_of_threads(os.getpid())
+    res = fleet.join(120)
+    assert res.failures == [] and res.outcome == "complete"
+    assert seen == {
+        "world": {("rr", WORLD_PRIORITY)},
+        "netem/0": {("rr", WORLD_PRIORITY)},
+        **{f"agent/{i}": {("rr", AGENT_PRIORITY)} for i in range(6)},
+    }
+    assert ("rr", WORLD_PRIORITY) in launcher  # the router's threads
+    assert all(p == "other" for p, _ in _policies_of_threads(os.getpid()))
+
+
 def test_a_robot_with_another_scenario_is_refused(tmp_path: Path, no_orphans: list[str]) -> None:
     """Every role's liveliness token carries the digest of its resolved scenario: a remote
     robot started with another filter is refused, and the error names it."""
