@@ -564,7 +564,9 @@ def client_for(fleet: Fleet, role: str) -> zenoh.Session:
     return connect(int(listen.rsplit(":", 1)[1]))
 
 
-def _hostile_fleet(tmp_path: Path, name: str, duration_s: int) -> tuple[Fleet, Keys]:
+def _hostile_fleet(
+    tmp_path: Path, name: str, duration_s: int, **extra: object
+) -> tuple[Fleet, Keys]:
     run_id = new_run_id()
     fleet = Fleet(
         # a gain 20 times lower than the hexagon's: on a machine loaded enough to age
@@ -576,6 +578,7 @@ def _hostile_fleet(tmp_path: Path, name: str, duration_s: int) -> tuple[Fleet, K
         listen=f"tcp/127.0.0.1:{free_port()}",
         run_id=run_id,
         **_secure_opts(),
+        **extra,
     )
     return fleet, Keys(run_id)
 
@@ -939,6 +942,65 @@ def test_a_network_rate_flood_on_one_key_widens_the_command_gaps_by_a_few_ms(
     drift = min(0.010, abs(p99["after"] - p99["before"]))
     assert p99["during"] <= p99["before"] + 0.010 + drift, (p99, widest)
     assert widest["during"] < fleet.scenario.world.command_timeout_s, widest
+
+
+def _may_use_realtime() -> bool:
+    import resource
+
+    return os.geteuid() == 0 or resource.getrlimit(resource.RLIMIT_RTPRIO)[0] >= 20
+
+
+@pytest.mark.skipif(not _may_use_realtime(), reason="--realtime needs root or an rtprio limit")
+def test_with_realtime_an_unpaced_flood_from_this_host_starves_nobody(
+    tmp_path: Path, no_orphans: list[str]
+) -> None:
+    """The flooder on the fleet's own host, as fast as it can send (60 KiB diagnostics on
+    diag/1, 2 s from run time 5 s), against a fleet run with realtime (every role and the
+    router under SCHED_RR): the fleet's threads run before any normal process, so the
+    flood gets only the CPU the fleet leaves. The 99th percentile of every robot's command
+    gaps at the world grows by at most 3 ms over the calm window before the flood, and the
+    widest gap of any robot stays within 10 ms of a control period (20 ms). Measured with
+    tools/flood_cost.py (3 rounds): p99 21 ms, widest 22 to 23 ms during the flood, against
+    48 and 88 ms for the same flood without realtime. No load condition: real-time threads
+    come before the machine's other (normal) work, whatever it is."""
+    fleet, keys = _hostile_fleet(tmp_path, "rt-flood", 12, realtime=True)
+    no_orphans.append(fleet.run_id)
+    size = LIMITS["diag/*"].max_bytes - 4096
+    listen = fleet.options.listen
+    assert listen is not None
+    fleet.start()
+    with spawn_flooder(listen, keys.diag(1), size, 2.0, 0.0) as flooder:  # 0.0: unpaced
+        assert flooder.stdin is not None and flooder.stdout is not None
+        fleet.wait_run_time(5.0)
+        flooder.stdin.write("go\n")
+        flooder.stdin.flush()
+        sent_s, elapsed_s, _, first_ns, last_ns = flooder.stdout.readline().split()
+    res = fleet.join(120)
+    assert res.failures == [] and res.stop_reason == "end of run"
+    sent = int(sent_s)
+    log = read_log(res.out)
+    assert sent > 100 and log.stats["world"]["invalid"].get("diag/*", 0) >= 0.9 * sent
+    n = fleet.scenario.robots
+    t0_ns = int(log.info["t0_ns"])
+    start, end = (int(first_ns) - t0_ns) * 1e-9, (int(last_ns) - t0_ns) * 1e-9
+    span = end + 0.05 - start
+    before = (
+        _p99_gap(res.out, n, start - span, start),
+        max(_widest_gaps(res.out, n, start - span, start)),
+    )
+    during = (
+        _p99_gap(res.out, n, start, start + span),
+        max(_widest_gaps(res.out, n, start, start + span)),
+    )
+    print(
+        f"unpaced flood against a real-time fleet: {sent} puts of {size} B, "
+        f"{sent * size / float(elapsed_s) / 1e6:.0f} MB/s; command gaps p99 "
+        f"{before[0] * 1e3:.1f} ms before, {during[0] * 1e3:.1f} during (widest "
+        f"{before[1] * 1e3:.1f}, {during[1] * 1e3:.1f} ms)"
+    )
+    period = fleet.scenario.control.period_ns * 1e-9
+    assert during[0] <= before[0] + 0.003, (before, during)
+    assert during[1] <= period + 0.010, (before, during)
 
 
 def test_a_full_disk_stops_the_run_with_one_clear_message(
