@@ -287,7 +287,10 @@ def _first_state_due_s(sc: Scenario) -> dict[int, float]:
     period = sc.control.period_ns * 1e-9
     slowest: dict[int, float] = {}
     for (_, dst), model in _link_models(sc).items():
-        slowest[dst] = max(slowest.get(dst, 0.0), model.mean_delay_ms * 1e-3)
+        mean = model.mean_delay_ms  # infinite for a Pareto tail index <= 1
+        if not math.isfinite(mean):
+            mean = model.base_delay_ms + 10.0 * model.scale * model.spec.jitter.scale_ms
+        slowest[dst] = max(slowest.get(dst, 0.0), mean * 1e-3)
     return {r: d + 2 * period for r, d in slowest.items()}
 
 
@@ -384,7 +387,10 @@ def _fidelity(
         "unfaithful_windows": windows,
         # nothing measured (no timing, no releases, no deliveries, no window): cannot tell
         "faithful": None
-        if all(v is None for v in figures.values()) and windows == 0
+        if all(v is None for v in figures.values())
+        and odom_excess is None
+        and not found
+        and windows == 0
         else not found and windows == 0,
         "breaches": found,
     }

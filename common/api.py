@@ -19,8 +19,9 @@ files (README, "Log format").
 
 from __future__ import annotations
 
+import math
 import tomllib
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -44,13 +45,14 @@ Report = dict[str, Any]
 LogLike = str | Path | LogData
 
 
-def _overrides(overrides: str | Sequence[str]) -> list[str]:
+def _overrides(overrides: str | Iterable[str]) -> list[str]:
     """The overrides as a list: one string is one override (not its characters)."""
     if isinstance(overrides, str):
         return [overrides]
-    if not all(isinstance(o, str) for o in overrides):
-        raise TypeError(f"overrides are 'dotted.key=value' strings, got {list(overrides)!r}")
-    return list(overrides)
+    out = list(overrides)  # first: a generator is read once
+    if not all(isinstance(o, str) for o in out):
+        raise TypeError(f"overrides are 'dotted.key=value' strings, got {out!r}")
+    return out
 
 
 def _scenario(scenario: object) -> Scenario:
@@ -62,7 +64,7 @@ def _scenario(scenario: object) -> Scenario:
     return scenario
 
 
-def load(scenario: str | Path | None = None, overrides: str | Sequence[str] = ()) -> Scenario:
+def load(scenario: str | Path | None = None, overrides: str | Iterable[str] = ()) -> Scenario:
     """Read, override and validate a scenario.
 
     Parameters
@@ -83,7 +85,7 @@ def load(scenario: str | Path | None = None, overrides: str | Sequence[str] = ()
     return load_scenario(scenario, _overrides(overrides))
 
 
-def override(scenario: Scenario, overrides: str | Sequence[str]) -> Scenario:
+def override(scenario: Scenario, overrides: str | Iterable[str]) -> Scenario:
     """A copy of ``scenario`` with ``"dotted.key=value"`` overrides applied and validated,
     as :func:`load` of its source with these overrides added would give it: random starts
     (``start.random``) and drawn unicycle headings are drawn again, with the result's seed
@@ -103,12 +105,38 @@ def override(scenario: Scenario, overrides: str | Sequence[str]) -> Scenario:
 
     start = data["start"]
     box, sep = scenario.start.random_box, scenario.start.min_separation
-    if box is not None and not sets("start.positions") and not sets("start.random"):
+    if box is not None and not sets("start.positions"):  # drawn: drawn again
         del start["positions"]
         start["random"] = {"box": [list(box[0]), list(box[1])], "min_separation": sep}
     if scenario.start.headings_drawn and not sets("start.headings"):
         start.pop("headings", None)
+    if sets("formation.points"):
+        _points_changed(data, scenario, sets("formation.edges"), sets("start.velocities"))
     return parse_scenario(apply_overrides(data, overrides), f"{scenario.source} --set")
+
+
+def _points_changed(
+    data: dict[str, Any], scenario: Scenario, edges: bool, velocities: bool
+) -> None:
+    """Before an override of ``formation.points``: the resolved edges carry the old shape's
+    distances, so a derived one (its distance that of the old points) loses it (the new
+    points give it), and a complete graph stays complete whatever the number of robots;
+    velocities all at rest stay at rest for any number of robots."""
+    f = scenario.formation
+    pts = f.points
+    if not edges:
+        n = len(pts)
+        if len(f.edges) == n * (n - 1) // 2 and all(
+            e.d == math.dist(pts[e.i], pts[e.j]) for e in f.edges
+        ):
+            data["formation"]["edges"] = "complete"
+        else:
+            data["formation"]["edges"] = [
+                [e.i, e.j] if e.d == math.dist(pts[e.i], pts[e.j]) else [e.i, e.j, e.d]
+                for e in f.edges
+            ]
+    if not velocities and all(v == (0.0, 0.0) for v in scenario.start.velocities):
+        data["start"].pop("velocities", None)
 
 
 def simulate(
@@ -162,6 +190,7 @@ def run_fleet(
     on_failure: Literal["continue", "abort"] = "continue",
     shards: int = 1,
     insecure: bool = False,
+    realtime: bool = False,
 ) -> dict[str, Any]:
     """Run ``scenario`` as a real fleet (one process per robot over Zenoh, on loopback),
     as ``delayfleet run`` does; returns when every process has ended.
@@ -173,6 +202,8 @@ def run_fleet(
     on_failure: when a child dies, ``"continue"`` or ``"abort"`` the run.
     shards: netem relay processes.
     insecure: no authentication and no access control (README, "Faults and security").
+    realtime: every role and the router under SCHED_RR (``run --realtime``; needs
+        CAP_SYS_NICE): a flood from this host then takes only the CPU the fleet leaves.
 
     Returns
     -------
@@ -183,6 +214,8 @@ def run_fleet(
     Raises
     ------
     OutputError: ``out`` cannot be written (before any process starts).
+    FleetError: an option is out of range (shards, on_failure) or not allowed here
+        (realtime without CAP_SYS_NICE), before the log is reserved.
     StartError: the fleet could not start.
     """
     from delayfleet.launch.fleet import FleetOptions
@@ -190,7 +223,9 @@ def run_fleet(
 
     scenario = _scenario(scenario)
     # the options are checked (FleetError) before the log is reserved
-    opts = FleetOptions(out=Path(out), on_failure=on_failure, shards=shards, insecure=insecure)
+    opts = FleetOptions(
+        out=Path(out), on_failure=on_failure, shards=shards, insecure=insecure, realtime=realtime
+    )
     path = reserve_file(out, force=force, what="out")
     opts.out = path
     try:

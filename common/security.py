@@ -407,8 +407,11 @@ def make_certs(folder: Path, hosts: list[str] | None = None, days: int = 365) ->
             raise FleetError(problem)
     if folder.exists() and not folder.is_dir():
         raise FleetError(f"{folder} is a file: give `delayfleet certs` a folder to create")
-    if (folder / "ca.pem").exists():
-        raise FleetError(f"{folder / 'ca.pem'} exists: use another folder or remove it")
+    existing = [name for name in CERT_FILES if (folder / name).exists()]
+    if existing:
+        raise FleetError(
+            f"{folder} already holds {', '.join(existing)}: use another folder or remove them"
+        )
     # the topmost folder this call makes (None: ``folder`` exists), to remove on failure
     top = next((p for p in reversed((folder, *folder.parents)) if not p.exists()), None)
     mode = None if top is not None else stat.S_IMODE(folder.stat().st_mode)

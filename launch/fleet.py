@@ -33,7 +33,13 @@ from delayfleet.bus import open_router
 from delayfleet.errors import FleetError, StartError, WireError
 from delayfleet.fidelity import WarningThrottle
 from delayfleet.keys import Keys, new_run_id
-from delayfleet.launch.realtime import AGENT_PRIORITY, WORLD_PRIORITY, set_normal, set_realtime
+from delayfleet.launch.realtime import (
+    AGENT_PRIORITY,
+    WORLD_PRIORITY,
+    Raised,
+    raise_native_threads,
+    realtime_problem,
+)
 from delayfleet.outputs import reserve_file
 from delayfleet.role import LAUNCHER_PID_ENV
 from delayfleet.scenario import Scenario
@@ -122,6 +128,13 @@ class FleetOptions:
     warn: Callable[[str], None] | None = None
 
     def __post_init__(self) -> None:
+        if self.realtime and self.agent_nice:
+            raise FleetError(
+                "--agent-nice orders nothing among real-time threads (--realtime already "
+                "puts the agents below the world and the relays): give one of them"
+            )
+        if self.realtime and (problem := realtime_problem(WORLD_PRIORITY)) is not None:
+            raise FleetError(problem)  # before anything is made
         if self.on_failure not in ("continue", "abort"):
             raise FleetError(f"on_failure must be continue or abort, got {self.on_failure!r}")
         if self.shards < 1:
@@ -287,15 +300,14 @@ def _run_in(
     security: RunSecurity | None,
     wall0: float,
 ) -> FleetResult:
-    if opts.realtime:  # before the router's threads start: they inherit it
-        set_realtime(WORLD_PRIORITY)
+    raised: list[Raised] = []  # the router's threads, raised by _run_with_router
     try:
         return _run_with_router(
-            scenario, opts, run_id, keys, workdir, scen_path, tls, security, wall0
+            scenario, opts, run_id, keys, workdir, scen_path, tls, security, wall0, raised
         )
     finally:
-        if opts.realtime:
-            set_normal()
+        for r in raised:  # as they were (a caller's process is left as it was)
+            r.restore()
 
 
 def _run_with_router(
@@ -308,8 +320,11 @@ def _run_with_router(
     tls: TlsFiles | None,
     security: RunSecurity | None,
     wall0: float,
+    raised: list[Raised],
 ) -> FleetResult:
     router, endpoint = open_router(opts.listen, security=security, tls=tls)
+    if opts.realtime:  # the router's threads (Zenoh's, started by the open), not ours
+        raised.append(raise_native_threads(WORLD_PRIORITY))
     children: list[_Child] = []
     failures: list[ChildFailure] = []
     alive: set[str] = set()
@@ -468,6 +483,8 @@ def _run_with_router(
                         how += f" --credentials {cred.name}"
                     if tls is not None:
                         how += " --tls CERTS_DIR"
+                    if opts.realtime:  # as the local agents are (where its host allows it)
+                        how += f" --realtime {AGENT_PRIORITY}"
                     opts.announce(f"waiting for remote robot {i}: {how}")
             deadline = time.monotonic() + opts.ready_timeout_s
             while True:

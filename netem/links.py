@@ -76,7 +76,7 @@ def _draw_base_ms(spec: LinkSpec, rng: np.random.Generator) -> float:
     if d.kind == "uniform":
         return float(rng.uniform(d.values[0], d.values[1]))
     if d.kind == "normal":
-        return max(0.0, float(rng.normal(d.values[0], d.values[1])))
+        return float(rng.normal(d.values[0], d.values[1]))  # the caller clamps at 0
     return float(d.values[int(rng.integers(len(d.values)))])
 
 
@@ -119,7 +119,9 @@ class LinkModel:
         self.dst = dst
         self.scale = scale
         base_rng = np.random.default_rng(np.random.SeedSequence([seed, STREAM_LINK_BASE, src, dst]))
-        self._drawn_base_ms = _draw_base_ms(spec, base_rng)  # before the scale [ms]
+        raw = _draw_base_ms(spec, base_rng)  # before the scale and the clamp [ms]
+        self.base_clamped = raw < 0.0  # a normal draw below zero, clamped to 0 ms
+        self._drawn_base_ms = max(0.0, raw)
         self.base_delay_ms = scale * self._drawn_base_ms
         self.base_delay_ns = round(self.base_delay_ms * 1e6)
         self._rng = np.random.default_rng(
@@ -262,9 +264,7 @@ def exact_delays_ms(
 def clamped_base_links(models: dict[tuple[int, int], LinkModel]) -> list[tuple[int, int]]:
     """The links whose normal base delay was drawn below zero and clamped to 0 ms (their
     mean delay is then not the configured mean)."""
-    return [
-        k for k, m in models.items() if m.spec.delay.kind == "normal" and m.base_delay_ms == 0.0
-    ]
+    return [k for k, m in models.items() if m.base_clamped]
 
 
 def build_links(scenario: Scenario) -> dict[tuple[int, int], LinkModel]:

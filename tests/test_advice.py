@@ -98,3 +98,11 @@ def test_links_whose_normal_base_delay_was_clamped_to_zero_are_warned_about() ->
         result.stderr
     )
     assert clamped_base_links(build_links(load_scenario("hexagon"))) == []
+
+
+def test_a_zero_scale_is_no_clamped_draw() -> None:
+    """netem.scale = 0 removes every delay: the normal draws were not clamped."""
+    from delayfleet.netem.links import build_links, clamped_base_links
+
+    sets = ["netem.default.delay_ms={ normal = [50.0, 10.0] }", "netem.scale=0"]
+    assert clamped_base_links(build_links(load_scenario("hexagon", sets))) == []

@@ -132,3 +132,18 @@ def test_the_api_says_what_it_expects(tmp_path: Path) -> None:
     with pytest.raises(FleetError, match="shards must be >= 1"):
         api.run_fleet(sc, tmp_path / "f.mcap", shards=0)
     assert not (tmp_path / "f.mcap").exists()  # refused before the log was reserved
+
+
+def test_overrides_may_come_from_a_generator() -> None:
+    sc = api.load("hexagon", (f"run.{k}={v}" for k, v in (("seed", 4), ("duration_s", 2.0))))
+    assert (sc.run.seed, sc.run.duration_s) == (4, 2.0)
+
+
+def test_override_rebuilds_what_load_would_for_starts_and_points() -> None:
+    base = api.load("hexagon")
+    sep = "start.random.min_separation=0.3"
+    assert api.override(base, [sep]).start == api.load("hexagon", [sep]).start
+    square = "formation.points=[[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 1.0]]"
+    got, want = api.override(base, [square]), api.load("hexagon", [square])
+    assert got.formation == want.formation and got.start == want.start
+    assert {e.d for e in got.formation.edges} == {1.0, 2.0**0.5}  # the new shape's

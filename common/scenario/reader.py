@@ -208,6 +208,10 @@ def _bare_word_hint(lines: list[str]) -> str:
 _DOTTED = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*")
 
 
+TABLE_ARRAYS = ("netem.link", "netem.event")
+"""The scenario's arrays of tables ([[netem.link]], [[netem.event]])."""
+
+
 def _malformed(text: str, key: str, sep: str, data: Mapping[str, Any]) -> str:
     """The message for an override that is not ``dotted.key=value``; one that picks an
     entry of an array the scenario holds (``netem.link.0.delay_ms``) is told to give the
@@ -219,7 +223,8 @@ def _malformed(text: str, key: str, sep: str, data: Mapping[str, Any]) -> str:
         node: Any = data
         for part in parts[:index]:
             node = node.get(part) if isinstance(node, Mapping) else None
-        if isinstance(node, list) and node and all(isinstance(v, Mapping) for v in node):
+        tables = isinstance(node, list) and node and all(isinstance(v, Mapping) for v in node)
+        if tables or (node is None and array in TABLE_ARRAYS):
             return (
                 f"--set cannot pick entry {parts[index]} of the array of tables {array} "
                 f"([[{array}]]): give the whole array, e.g. --set "

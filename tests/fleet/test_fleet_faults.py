@@ -945,9 +945,9 @@ def test_a_network_rate_flood_on_one_key_widens_the_command_gaps_by_a_few_ms(
 
 
 def _may_use_realtime() -> bool:
-    import resource
+    from delayfleet.launch.realtime import WORLD_PRIORITY, realtime_problem
 
-    return os.geteuid() == 0 or resource.getrlimit(resource.RLIMIT_RTPRIO)[0] >= 20
+    return realtime_problem(WORLD_PRIORITY) is None
 
 
 @pytest.mark.skipif(not _may_use_realtime(), reason="--realtime needs root or an rtprio limit")
@@ -959,10 +959,11 @@ def test_with_realtime_an_unpaced_flood_from_this_host_starves_nobody(
     router under SCHED_RR): the fleet's threads run before any normal process, so the
     flood gets only the CPU the fleet leaves. The 99th percentile of every robot's command
     gaps at the world grows by at most 3 ms over the calm window before the flood, and the
-    widest gap of any robot stays within 10 ms of a control period (20 ms). Measured with
-    tools/flood_cost.py (3 rounds): p99 21 ms, widest 22 to 23 ms during the flood, against
-    48 and 88 ms for the same flood without realtime. No load condition: real-time threads
-    come before the machine's other (normal) work, whatever it is."""
+    widest gap of any robot stays within 10 ms of a control period (20 ms). README, "Does
+    a flood on one key starve the others?", gives what tools/flood_cost.py measured. No
+    load condition on the machine's normal work: real-time threads come before it,
+    whatever it is (not before another real-time process's, e.g. another session's
+    real-time fleet: none runs beside this suite)."""
     fleet, keys = _hostile_fleet(tmp_path, "rt-flood", 12, realtime=True)
     no_orphans.append(fleet.run_id)
     size = LIMITS["diag/*"].max_bytes - 4096
@@ -971,6 +972,9 @@ def test_with_realtime_an_unpaced_flood_from_this_host_starves_nobody(
     fleet.start()
     with spawn_flooder(listen, keys.diag(1), size, 2.0, 0.0) as flooder:  # 0.0: unpaced
         assert flooder.stdin is not None and flooder.stdout is not None
+        from delayfleet.launch.realtime import policy_of
+
+        assert policy_of(flooder.pid) == ("other", 0)  # a normal process floods
         fleet.wait_run_time(5.0)
         flooder.stdin.write("go\n")
         flooder.stdin.flush()

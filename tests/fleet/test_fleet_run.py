@@ -244,36 +244,47 @@ def test_agent_nice_reaches_the_agents_only(tmp_path: Path, no_orphans: list[str
 
 
 def _may_use_realtime() -> bool:
-    import resource
+    from delayfleet.launch.realtime import WORLD_PRIORITY, realtime_problem
 
-    return os.geteuid() == 0 or resource.getrlimit(resource.RLIMIT_RTPRIO)[0] >= 20
+    return realtime_problem(WORLD_PRIORITY) is None
 
 
-def _policies_of_threads(pid: int) -> set[tuple[str, int]]:
+def _policies(pid: int, *, native: bool | None = None) -> set[tuple[str, int]]:
+    """The scheduling policies of a process's threads (``native``: only the threads a
+    library named, or only those named after the process: Python's)."""
     from delayfleet.launch.realtime import policy_of
 
+    own = Path(f"/proc/{pid}/comm").read_text().strip()
     out = set()
     for tid in os.listdir(f"/proc/{pid}/task"):
         with contextlib.suppress(OSError):
-            out.add(policy_of(int(tid)))
+            name = Path(f"/proc/{pid}/task/{tid}/comm").read_text().strip()
+            if native is None or (name != own) == native:
+                out.add(policy_of(int(tid)))
     return out
 
 
-@pytest.mark.skipif(not _may_use_realtime(), reason="SCHED_RR needs root or an rtprio limit")
+@pytest.mark.skipif(
+    not _may_use_realtime(), reason="SCHED_RR needs CAP_SYS_NICE or an rtprio limit"
+)
 def test_realtime_puts_every_role_and_the_router_under_sched_rr(
     tmp_path: Path, no_orphans: list[str]
 ) -> None:
     """realtime: every thread of the world and the relay at SCHED_RR 20, of every agent at
-    10, the launcher's (the router's) at 20 while the run lasts; after it, the launcher's
-    process (here the test's) has no real-time thread left."""
+    10 (each role starts normal and sets its own: the launcher never raises the thread
+    that spawns them), the launcher's router threads (Zenoh's, native) at 20 while the run
+    lasts and as they were after it; the launcher's Python threads (here the test's own)
+    are never touched."""
     from delayfleet.launch.realtime import AGENT_PRIORITY, WORLD_PRIORITY
 
+    python_before = _policies(os.getpid(), native=False)
+    assert python_before == {("other", 0)}
     fleet = Fleet(short("hexagon", "run.duration_s=3"), tmp_path / "rt.mcap", realtime=True)
     no_orphans.append(fleet.run_id)
     fleet.start()
     fleet.wait_run_time(0.5)
     seen = {
-        role: _policies_of_threads(pid)
+        role: _policies(pid)
         for role, args in [
             ("world", ("world",)),
             ("netem/0", ("netem",)),
@@ -281,7 +292,8 @@ def test_realtime_puts_every_role_and_the_router_under_sched_rr(
         ]
         if (pid := pid_of(fleet.run_id, *args)) is not None
     }
-    launcher = _policies_of_threads(os.getpid())
+    router = _policies(os.getpid(), native=True)
+    python_during = _policies(os.getpid(), native=False)
     res = fleet.join(120)
     assert res.failures == [] and res.outcome == "complete"
     assert seen == {
@@ -289,8 +301,17 @@ def test_realtime_puts_every_role_and_the_router_under_sched_rr(
         "netem/0": {("rr", WORLD_PRIORITY)},
         **{f"agent/{i}": {("rr", AGENT_PRIORITY)} for i in range(6)},
     }
-    assert ("rr", WORLD_PRIORITY) in launcher  # the router's threads
-    assert all(p == "other" for p, _ in _policies_of_threads(os.getpid()))
+    assert router == {("rr", WORLD_PRIORITY)}
+    assert python_during == python_before  # the test's threads (and a flooder it forks)
+    assert _policies(os.getpid()) == {("other", 0)}  # every thread as it was
+
+
+def test_realtime_with_agent_nice_is_refused() -> None:
+    from delayfleet.errors import FleetError
+    from delayfleet.launch.fleet import FleetOptions
+
+    with pytest.raises(FleetError, match="--agent-nice orders nothing among real-time"):
+        FleetOptions(Path("x.mcap"), realtime=True, agent_nice=5)
 
 
 def test_a_robot_with_another_scenario_is_refused(tmp_path: Path, no_orphans: list[str]) -> None:
