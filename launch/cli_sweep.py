@@ -19,9 +19,8 @@ from delayfleet.launch.cli import (
     err,
     errors_to_exit,
     out,
-    warn_about,
+    styled,
 )
-from delayfleet.scenario import parse_scenario, read_toml
 
 
 @app.command("sweep")
@@ -80,8 +79,8 @@ def sweep_cmd(
             scenario, grid or [], seeds, set_ or [], out_dir / "logs" if keep_logs else None
         )
         check_dir(out_dir, what="--out")  # before the plan is announced (run_sweep checks too)
-        if plan.tasks:  # the first run's formation (a grid over the formation is rare)
-            warn_about(parse_scenario(read_toml(plan.tasks[0].scenario_toml, "sweep")))
+        for text in plan.warnings:  # every grid point's, each once
+            err.print(styled("yellow", "warning: ", text))
         where = (
             f"Dask scheduler {scheduler}"
             if scheduler

@@ -45,6 +45,7 @@ import numpy as np
 from delayfleet.errors import DelayfleetError
 from delayfleet.outputs import check_dir
 from delayfleet.scenario import Scenario, load_scenario, parse_scenario, read_toml
+from delayfleet.scenario.advice import warnings_of
 from delayfleet.scenario.reader import override_keys
 
 __all__ = [
@@ -150,6 +151,9 @@ class SweepPlan:
     seeds: int
     tasks: tuple[RunTask, ...]
     overrides: tuple[str, ...] = ()  # --set, applied to every run
+    # what delayfleet.scenario.advice says of its points (each once): formations no
+    # placement has, events after a run's end
+    warnings: tuple[str, ...] = ()
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -237,6 +241,7 @@ def plan_sweep(
         {f"run.seed={s}": f"--seeds {seeds} (run.seed {s})" for s in range(first, first + seeds)}
     )
     tasks: list[RunTask] = []
+    warnings: dict[str, None] = {}  # every point's, once each, in order
     seen: dict[str, int] = {}
     for p, values in enumerate(itertools.product(*(a.values for a in axes))):
         grid_values = {a.key: v for a, v in zip(axes, values, strict=True)}
@@ -252,7 +257,11 @@ def plan_sweep(
                 )
             log = None if logs_dir is None else str(logs_dir / f"{digest}.mcap")
             tasks.append(RunTask(digest, p, seed, grid_values, sc.to_toml(), log))
-    return SweepPlan(scenario or "hexagon", axes, seeds, tuple(tasks), tuple(overrides))
+            if seed == first:  # the warnings depend on the point, not on the seed
+                warnings.update(dict.fromkeys(warnings_of(sc)))
+    return SweepPlan(
+        scenario or "hexagon", axes, seeds, tuple(tasks), tuple(overrides), tuple(warnings)
+    )
 
 
 # --------------------------------------------------------------------------- one run

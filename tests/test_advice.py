@@ -106,3 +106,20 @@ def test_a_zero_scale_is_no_clamped_draw() -> None:
 
     sets = ["netem.default.delay_ms={ normal = [50.0, 10.0] }", "netem.scale=0"]
     assert clamped_base_links(build_links(load_scenario("hexagon", sets))) == []
+
+
+def test_a_sweep_warns_once_of_every_point_whose_event_never_happens(tmp_path: Any) -> None:
+    from delayfleet.launch.sweep import plan_sweep
+
+    plan = plan_sweep("partition", ["run.duration_s=10,60"], 2)
+    assert plan.warnings == (
+        "netem.event[0] starts at 30 s, at or after the run's end (run.duration_s = 10 s): "
+        "it never happens",
+    )  # the 10 s point only, once for its two seeds
+    result = runner.invoke(
+        app,
+        ["sweep", "partition", "--grid", "run.duration_s=0.5", "--seeds", "1",
+         "--out", str(tmp_path / "s")],
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    assert result.stderr.count("warning: netem.event[0] starts at 30 s") == 1
