@@ -272,6 +272,7 @@ def run_fleet(scenario: Scenario, opts: FleetOptions) -> FleetResult:
     tls = TlsFiles.of(opts.tls) if opts.tls is not None else None
     sweep_work_folders()
     workdir = Path(tempfile.mkdtemp(prefix=f"{WORK_PREFIX}{run_id}-"))
+    raised: list[Raised] = []  # the router's threads, raised by _run_in (realtime)
     try:
         (workdir / LAUNCHER_FILE).write_text(_launcher_stamp(os.getpid()))
         scen_path = workdir / "scenario.toml"
@@ -281,36 +282,20 @@ def run_fleet(scenario: Scenario, opts: FleetOptions) -> FleetResult:
             if opts.insecure
             else make_run_security(workdir, keys, scenario.robots, opts.shards)
         )
-        return _run_in(scenario, opts, run_id, keys, workdir, scen_path, tls, security, wall0)
+        return _run_in(
+            scenario, opts, run_id, keys, workdir, scen_path, tls, security, wall0, raised
+        )
     except BaseException as exc:
         kept = _tidy_work_folder(workdir, keep=True)  # a failed start: keep what explains it
         if kept is not None and isinstance(exc, FleetError):
             exc.args = (f"{exc}\nchildren's stderr kept in {kept}",)
         raise
-
-
-def _run_in(
-    scenario: Scenario,
-    opts: FleetOptions,
-    run_id: str,
-    keys: Keys,
-    workdir: Path,
-    scen_path: Path,
-    tls: TlsFiles | None,
-    security: RunSecurity | None,
-    wall0: float,
-) -> FleetResult:
-    raised: list[Raised] = []  # the router's threads, raised by _run_with_router
-    try:
-        return _run_with_router(
-            scenario, opts, run_id, keys, workdir, scen_path, tls, security, wall0, raised
-        )
     finally:
         for r in raised:  # as they were (a caller's process is left as it was)
             r.restore()
 
 
-def _run_with_router(
+def _run_in(
     scenario: Scenario,
     opts: FleetOptions,
     run_id: str,

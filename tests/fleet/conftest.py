@@ -183,3 +183,11 @@ def no_orphans() -> Iterator[list[str]]:
     yield runs
     left = {r: processes_of(r) for r in runs}
     assert not any(left.values()), f"orphan processes after the test: {left}"
+
+
+def may_use_realtime() -> bool:
+    """Whether this process may run threads under SCHED_RR at the fleet's priority (the
+    probe `delayfleet run --realtime` makes: root in a container may lack CAP_SYS_NICE)."""
+    from delayfleet.launch.realtime import WORLD_PRIORITY, realtime_problem
+
+    return realtime_problem(WORLD_PRIORITY) is None

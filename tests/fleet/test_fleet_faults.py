@@ -30,7 +30,7 @@ from delayfleet.errors import WireError
 from delayfleet.keys import Keys, new_run_id
 from delayfleet.launch.fleet import sweep_work_folders
 from delayfleet.wire import WIRE_VERSION, ProgressMsg
-from tests.fleet.conftest import Fleet, pid_of, processes_of, short
+from tests.fleet.conftest import Fleet, may_use_realtime, pid_of, processes_of, short
 from tests.fleet.flooder import spawn as spawn_flooder
 
 pytestmark = pytest.mark.timeout(180)
@@ -944,13 +944,7 @@ def test_a_network_rate_flood_on_one_key_widens_the_command_gaps_by_a_few_ms(
     assert widest["during"] < fleet.scenario.world.command_timeout_s, widest
 
 
-def _may_use_realtime() -> bool:
-    from delayfleet.launch.realtime import WORLD_PRIORITY, realtime_problem
-
-    return realtime_problem(WORLD_PRIORITY) is None
-
-
-@pytest.mark.skipif(not _may_use_realtime(), reason="--realtime needs root or an rtprio limit")
+@pytest.mark.skipif(not may_use_realtime(), reason="--realtime needs root or an rtprio limit")
 def test_with_realtime_an_unpaced_flood_from_this_host_starves_nobody(
     tmp_path: Path, no_orphans: list[str]
 ) -> None:

@@ -18,7 +18,7 @@ from mcap.reader import make_reader
 
 from delayfleet.analysis.reader import read_log
 from delayfleet.analysis.report import analyze, relay_error_ms, scenario_of
-from tests.fleet.conftest import Fleet, autogroups_on, pid_of, short
+from tests.fleet.conftest import Fleet, autogroups_on, may_use_realtime, pid_of, short
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -243,12 +243,6 @@ def test_agent_nice_reaches_the_agents_only(tmp_path: Path, no_orphans: list[str
         }
 
 
-def _may_use_realtime() -> bool:
-    from delayfleet.launch.realtime import WORLD_PRIORITY, realtime_problem
-
-    return realtime_problem(WORLD_PRIORITY) is None
-
-
 def _policies(pid: int, *, native: bool | None = None) -> set[tuple[str, int]]:
     """The scheduling policies of a process's threads (``native``: only the threads a
     library named, or only those named after the process: Python's)."""
@@ -264,9 +258,7 @@ def _policies(pid: int, *, native: bool | None = None) -> set[tuple[str, int]]:
     return out
 
 
-@pytest.mark.skipif(
-    not _may_use_realtime(), reason="SCHED_RR needs CAP_SYS_NICE or an rtprio limit"
-)
+@pytest.mark.skipif(not may_use_realtime(), reason="SCHED_RR needs CAP_SYS_NICE or an rtprio limit")
 def test_realtime_puts_every_role_and_the_router_under_sched_rr(
     tmp_path: Path, no_orphans: list[str]
 ) -> None:
