@@ -187,16 +187,21 @@ class Margin:
     """The delay margin of one series (a filter, and any other axis values).
 
     margin: the largest scale up to which P(converge) >= the level at every scale of the
-        grid, or None when it is below the level already at the smallest scale.
+        grid that has a completed run, or None when it is below the level already at the
+        smallest such scale (or no scale has a completed run).
     reached: False when P(converge) never fell below the level (the margin is at least
         the largest scale swept).
     first_below: the smallest scale where it fell below, and P(converge) there.
+    no_data: the scales up to ``first_below`` (all, when it never fell below) at which
+        every run failed: no evidence either way, so they neither end nor extend the
+        margin (a failed run is never counted as one that did not converge).
     """
 
     series: str
     margin: float | None
     reached: bool
     first_below: tuple[float, float] | None
+    no_data: tuple[float, ...] = ()
 
 
 def delay_margins(
@@ -209,12 +214,16 @@ def delay_margins(
     for label, pts in _series(points, SCALE_KEY).items():
         margin: float | None = None
         below: tuple[float, float] | None = None
+        no_data: list[float] = []
         for x, p in pts:
-            if p.p_converge is None or p.p_converge < level:
-                below = (x, p.p_converge if p.p_converge is not None else math.nan)
+            if p.p_converge is None:  # every run at this scale failed
+                no_data.append(x)
+                continue
+            if p.p_converge < level:
+                below = (x, p.p_converge)
                 break
             margin = x
-        out.append(Margin(label, margin, below is not None, below))
+        out.append(Margin(label, margin, below is not None, below, tuple(no_data)))
     return out
 
 
@@ -265,7 +274,9 @@ def format_sweep_report(axes: Sequence[str], points: Sequence[PointSummary]) -> 
         lines.append("")
         lines.append(f"delay margin (largest {SCALE_KEY} with P(converge) >= {MARGIN_LEVEL:g}):")
         for m in margins:
-            if m.margin is None:
+            if m.margin is None and m.first_below is None:
+                text = "unknown (no completed run at any scale)"
+            elif m.margin is None:
                 assert m.first_below is not None
                 text = f"none (P(converge) = {m.first_below[1]:.2f} at the smallest scale)"
             elif not m.reached:
@@ -275,6 +286,8 @@ def format_sweep_report(axes: Sequence[str], points: Sequence[PointSummary]) -> 
                 text = (
                     f"{m.margin:g} (P(converge) = {m.first_below[1]:.2f} at {m.first_below[0]:g})"
                 )
+            if m.no_data:
+                text += "; every run failed at " + ", ".join(f"{x:g}" for x in m.no_data)
             lines.append(f"  {m.series}: {text}")
     return "\n".join(lines)
 

@@ -19,6 +19,7 @@ from delayfleet.analysis.sweep import (
     PointSummary,
     delay_margins,
     format_sweep_report,
+    report_dict,
     summarize,
     wilson_interval,
 )
@@ -331,6 +332,26 @@ def test_delay_margin_is_the_largest_scale_up_to_which_convergence_stays_high() 
     assert "a: 1 (P(converge) = 0.60 at 1.5)" in text
     assert "c: >= 2 (never below 0.9 in the grid)" in text
     assert delay_margins(["control.passivity"], points[:1]) == []
+
+
+def test_a_scale_where_every_run_failed_neither_ends_nor_extends_the_margin() -> None:
+    """A failed run is no evidence of non-convergence: a scale where all failed is skipped
+    (and named), and the report stays JSON (no NaN)."""
+    axes = ["control.passivity", "netem.scale"]
+    rows = [_row("a", "0.5", True)] * 3 + [_row("a", "1", False, status="failed")] * 3
+    rows += [_row("a", "2", True)] * 3 + [_row("b", "1", False, status="failed")] * 2
+    points = summarize(axes, rows)
+    margins = {m.series: m for m in delay_margins(axes, points)}
+    assert (margins["a"].margin, margins["a"].reached, margins["a"].no_data) == (2.0, False, (1.0,))
+    assert (margins["b"].margin, margins["b"].first_below, margins["b"].no_data) == (
+        None,
+        None,
+        (1.0,),
+    )
+    text = format_sweep_report(axes, points)
+    assert "a: >= 2 (never below 0.9 in the grid); every run failed at 1" in text
+    assert "b: unknown (no completed run at any scale); every run failed at 1" in text
+    json.dumps(report_dict(axes, points), allow_nan=False)  # as sweep-report --json does
 
 
 # ----------------------------------------------------------------------------- end to end
