@@ -572,22 +572,36 @@ class EventWindow:
 
     Attributes
     ----------
-    at_s, end_s: the event's span [s].
-    error_at_start_m: max |e_ij| at the last record before the event [m].
+    at_s, end_s: the event's span [s], on the relay's nanosecond grid (``round(at_s *
+        1e9)``, ``round((at_s + duration_s) * 1e9)``): a record at the end instant itself is
+        after the event, as a message sent then is outside it.
+    error_at_start_m: max |e_ij| at the last record at or before the event's start [m]
+        (the state is continuous: the record at the start instant is still undisturbed).
+    settled_at_start: whether the formation had converged then (``error_at_start_m`` <=
+        :data:`CONVERGED_TOLERANCE_M`); None if that error is not known.
     before_max_m: max over the span of equal length before it [m].
     during_max_m: max over the event [m].
     after_max_m: max over the span of equal length after it [m].
-    time_to_recover_s: from the event's end until max |e_ij| is first back within
-        :data:`RECOVERY_TOLERANCE_M` of ``error_at_start_m`` (0 if it never left; None
-        if not within the run) [s].
+    ended: the event ended within the log's records (False: still on at the run's end;
+        then nothing is after it, and there is no recovery to measure).
+    time_to_recover_s: from the event's end until max |e_ij| is back within the reference
+        [s]: ``error_at_start_m`` + :data:`RECOVERY_TOLERANCE_M` when the formation was
+        settled at the start; :data:`CONVERGED_TOLERANCE_M` when it was not (it was still
+        converging: "recovered" then means "converged", and a formation that had been
+        closing in when the event began is not called recovered merely because its error
+        was smaller at the end than at the start). 0 when the last record at or before
+        the end is already within it (it never left, or came back during the event);
+        None when it is never back within the run, or the reference is not known.
     """
 
     at_s: float
     end_s: float
     error_at_start_m: float | None
+    settled_at_start: bool | None
     before_max_m: float | None
     during_max_m: float | None
     after_max_m: float | None
+    ended: bool
     time_to_recover_s: float | None
 
 
@@ -598,30 +612,42 @@ def event_window(
 
     Parameters
     ----------
-    t: (T,) record times [s]; err_max: (T,) max |e_ij| over the edges per record [m].
-    at_s, duration_s: the event's span [s].
+    t: (T,) record times [s] (since t0, ns / 1e9); err_max: (T,) max |e_ij| over the
+        edges per record [m].
+    at_s, duration_s: the event's span [s], as the scenario gives it.
     """
-    end = at_s + duration_s
+    # the relay's instants (delayfleet.netem.links), as record times are: ns / 1e9, both
+    # correctly rounded, so these comparisons are those of the integer nanoseconds
+    at = round(at_s * 1e9) / 1e9
+    end = round((at_s + duration_s) * 1e9) / 1e9
+    span = end - at
 
     def peak(lo: float, hi: float) -> float | None:
         return _nanmax(err_max[(t >= lo) & (t < hi)])
 
-    before_idx = np.flatnonzero(t < at_s)
-    start = float(err_max[before_idx[-1]]) if before_idx.size else None
+    upto = np.flatnonzero(t <= at)
+    start = float(err_max[upto[-1]]) if upto.size else None
     if start is not None and not math.isfinite(start):
         start = None
+    settled = None if start is None else start <= CONVERGED_TOLERANCE_M
+    ended = bool(t.size) and end <= float(t[-1])
     ttr: float | None = None
-    if start is not None:
+    if start is not None and ended:
+        ref = start + tol_m if settled else CONVERGED_TOLERANCE_M
+        last = np.flatnonzero(t <= end)  # the record at (or last before) the end first
         with np.errstate(invalid="ignore"):
-            back = np.flatnonzero((t >= end) & (err_max <= start + tol_m))
+            within = err_max <= ref
+        back = np.flatnonzero(within & (np.arange(t.size) >= last[-1]))
         if back.size:
             ttr = max(0.0, float(t[back[0]]) - end)
     return EventWindow(
-        at_s,
+        at,
         end,
         start,
-        peak(at_s - duration_s, at_s),
-        peak(at_s, end),
-        peak(end, end + duration_s),
+        settled,
+        peak(at - span, at),
+        peak(at, end),
+        peak(end, end + span) if ended else None,
+        ended,
         ttr,
     )

@@ -225,14 +225,17 @@ class LinkEvents:
     Attributes
     ----------
     src, dst, seq: (M,) link and per-link sequence number.
-    sent_ns, scheduled_ns, released_ns: (M,) stamps [ns] (float; NaN when absent).
+    sent_ns: (M,) send stamps [ns] (integers, as the relay wrote them: a float64 of a
+        host-clock stamp ~1.8e18 ns would be off by up to 128 ns, enough to put a message
+        sent at a scripted event's boundary on the wrong side of it).
+    scheduled_ns, released_ns: (M,) stamps [ns] (float; NaN when absent).
     lost: (M,) lost by the link model.
     """
 
     src: I64
     dst: I64
     seq: I64
-    sent_ns: F64
+    sent_ns: I64
     scheduled_ns: F64
     released_ns: F64
     lost: NDArray[np.bool_]
@@ -1034,7 +1037,7 @@ def _link_events(c: dict[str, Column], skip: Callable[[str, int], None]) -> Link
         src=c["src"].values,
         dst=c["dst"].values,
         seq=c["seq"].values,
-        sent_ns=c["sent_ns"].values.astype(np.float64),
+        sent_ns=c["sent_ns"].values.astype(np.int64),
         scheduled_ns=c["scheduled_ns"].values,
         released_ns=c["released_ns"].values,
         lost=c["lost"].values.astype(np.bool_),

@@ -52,9 +52,10 @@ in step)::
     stats      {role: last counters} | null (run logs: ticks, missed_ticks, late_steps, ...)
     events     counts{kind: n}, faults[...]
     network_events  [{what, happened, at_s, duration_s, end_s, links, sent, lost, error_at_start_m,
-               before_max_m, during_max_m, after_max_m, time_to_recover_s}]: each scripted
-               [[netem.event]], messages sent on its links during it (null without link
-               events) and max |e_ij| before / during / after it
+               settled_at_start, before_max_m, during_max_m, after_max_m, ended,
+               time_to_recover_s}]: each scripted [[netem.event]], messages sent on its
+               links during it (null without link events) and max |e_ij| before / during /
+               after it (delayfleet.analysis.metrics.EventWindow)
 
 Units are in the key names (``_m``, ``_s``, ``_ms``, ``_us``); energies are J/kg.
 """
@@ -687,11 +688,13 @@ def _network_events(
         win = M.event_window(log.truth.t, err_max, e.at_s, e.duration_s)
         sent = lost = None
         if ev is not None:
-            t_sent = (ev.sent_ns - float(log.info.get("t0_ns") or 0)) * 1e-9
+            # in integer ns from t0, as the relay decides which messages an event hits
+            rel_ns = ev.sent_ns - int(log.info.get("t0_ns") or 0)
+            lo, hi = round(e.at_s * 1e9), round((e.at_s + e.duration_s) * 1e9)
             on = np.zeros(ev.src.shape, dtype=bool)
             for a, b in hit:
                 on[rows_of.get((a, b), _NO_ROWS)] = True
-            during = on & (t_sent >= e.at_s) & (t_sent < e.at_s + e.duration_s)
+            during = on & (rel_ns >= lo) & (rel_ns < hi)
             sent = int(np.count_nonzero(during))
             lost = int(np.count_nonzero(during & ev.lost))
         out.append(
@@ -1073,10 +1076,17 @@ def format_summary(report: Report) -> str:
                 "(it starts after the run's end)"
             )
             continue
+        if not ne.get("ended", True):
+            outcome = "still on at the run's end"
+        elif ne.get("settled_at_start") is False:  # still converging when it began
+            outcome = "not settled before it; " + (
+                "not converged by the run's end" if rec is None else f"converged {rec:.2f} s after"
+            )
+        else:
+            outcome = "not recovered" if rec is None else f"recovered {rec:.2f} s after"
         lines.append(
             f"  network    {ne['at_s']:g}-{ne['end_s']:g} s {ne['what']} ({ne['links']} links{lost}); "
             f"max |e| before {_mm(ne['before_max_m'])}, during {_mm(ne['during_max_m'])}, "
-            f"after {_mm(ne['after_max_m'])}; "
-            + ("not recovered" if rec is None else f"recovered {rec:.2f} s after")
+            f"after {_mm(ne['after_max_m'])}; {outcome}"
         )
     return "\n".join(lines)

@@ -111,7 +111,7 @@ class TickBatches:
         self,
         dst: NDArray[np.int64],
         scheduled_ns: NDArray[np.float64],
-        sent_ns: NDArray[np.float64],
+        sent_ns: NDArray[np.int64],
     ) -> NDArray[np.float64]:
         """:meth:`due_ns` of many messages (M,) [ns] at once (the analysis's).
 
@@ -211,7 +211,7 @@ def release_targets_ns(
     t0_ns: int,
     dst: NDArray[np.int64],
     scheduled_ns: NDArray[np.float64],
-    sent_ns: NDArray[np.float64],
+    sent_ns: NDArray[np.int64],
 ) -> NDArray[np.float64]:
     """When the relay meant to release each message (M,) [ns]: its scheduled instant, or in a
     fleet run (``mode`` "run") with ``netem.delivery = "tick"`` its inbox batch's instant

@@ -211,11 +211,11 @@ def test_events_round_trip_through_the_resolved_toml() -> None:
 
 def test_event_window_before_during_after_and_recovery() -> None:
     t = np.arange(0.0, 10.0, 0.5)
-    err = np.where((t >= 4.0) & (t < 7.0), 0.05, 0.01)  # disturbed from 4 to 7 s
+    err = np.where((t > 4.0) & (t < 7.0), 0.05, 0.005)  # disturbed after 4 s until 7 s
     w = event_window(t, err, at_s=4.0, duration_s=2.0)
-    assert (w.error_at_start_m, w.before_max_m, w.during_max_m) == (0.01, 0.01, 0.05)
+    assert (w.error_at_start_m, w.before_max_m, w.during_max_m) == (0.005, 0.005, 0.05)
     assert w.after_max_m == 0.05 and w.time_to_recover_s == 1.0  # back at 7 s, the end is 6 s
-    never = event_window(t, np.where(t >= 4.0, 0.05, 0.01), 4.0, 2.0)
+    never = event_window(t, np.where(t > 4.0, 0.05, 0.005), 4.0, 2.0)
     assert never.time_to_recover_s is None
 
 

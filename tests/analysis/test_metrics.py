@@ -445,23 +445,68 @@ def test_virtual_energy_exactly_at_the_tolerance_holds_and_any_robot_can_come_fi
 
 def test_event_window_boundaries() -> None:
     t = np.arange(10, dtype=np.float64)  # event over [4, 6) s; the spans of 2 s around it
-    err = np.array([9.0, 0.1, 0.2, 0.3, 5.0, 4.0, 0.55, 0.4, 0.3, 0.3])
+    err = np.array([9.0, 0.1, 0.2, 0.3, 0.3, 5.0, 0.55, 0.4, 0.3, 0.3])
     w = M.event_window(t, err, 4.0, 2.0, tol_m=0.25)
-    assert w.error_at_start_m == 0.3  # the last record before the event
+    assert w.error_at_start_m == 0.3  # the record at the start instant: still undisturbed
+    assert w.settled_at_start is False  # 0.3 m > the 1 cm of converged
     assert w.before_max_m == 0.3  # [2, 4): records 2 and 3
     assert w.during_max_m == 5.0 and w.after_max_m == 0.55  # [6, 8)
-    # back within 0.3 + 0.25 = 0.55 m (exactly) at the event's end itself: recovered at once
-    assert w.time_to_recover_s == 0.0
-    half = M.event_window(t * 0.25, err, 1.0, 0.5, tol_m=0.1)  # records every 0.25 s
-    assert half.time_to_recover_s == 0.25  # 0.55 at 1.5 s is out, 0.4 at 1.75 s is back
-    first = M.event_window(t, err, 0.0, 2.0)  # nothing before the event
-    assert first.error_at_start_m is None and first.time_to_recover_s is None
-    lost = err.copy()
-    lost[3] = np.nan  # the error at the start is not known: no recovery to measure
-    gone = M.event_window(t, lost, 4.0, 2.0)
-    assert gone.error_at_start_m is None and gone.time_to_recover_s is None
+    assert w.ended is True
+    # not settled: "recovered" is "converged" (1 cm), never reached here
+    assert w.time_to_recover_s is None
+    settled = np.array([0.09, 0.001, 0.002, 0.003, 0.003, 0.05, 0.0055, 0.0035, 0.003, 0.003])
+    # 3 mm at the start; within 3 + 3 mm at the end (6 s) itself: recovered at once
+    assert M.event_window(t, settled, 4.0, 2.0, tol_m=0.003).time_to_recover_s == 0.0
+    half = M.event_window(t * 0.25, settled, 1.0, 0.5, tol_m=0.001)  # records every 0.25 s
+    assert half.time_to_recover_s == 0.25  # 5.5 mm at 1.5 s is out, 3.5 mm at 1.75 s back
     # the span before starts at its first instant: a record exactly there counts
     assert M.event_window(t, err, 2.0, 2.0).before_max_m == 9.0  # [0, 2): record 0
+    lost = err.copy()
+    lost[4] = np.nan  # the error at the start is not known: no recovery to measure
+    gone = M.event_window(t, lost, 4.0, 2.0)
+    assert gone.error_at_start_m is None and gone.settled_at_start is None
+    assert gone.time_to_recover_s is None
+
+
+def test_an_event_at_t0_has_the_first_record_as_its_start() -> None:
+    t = np.arange(10, dtype=np.float64)
+    err = np.array([0.004, 0.3, 0.2, 0.004, 0.004, 0.004, 0.004, 0.004, 0.004, 0.004])
+    w = M.event_window(t, err, 0.0, 2.0)
+    assert (w.error_at_start_m, w.settled_at_start) == (0.004, True)
+    assert w.before_max_m is None  # nothing before t0
+    assert w.time_to_recover_s == 1.0  # 0.2 m at the end (2 s), back at 3 s
+
+
+def test_an_event_still_on_at_the_end_has_no_after_and_no_recovery() -> None:
+    t = np.arange(10, dtype=np.float64)
+    w = M.event_window(t, np.full(10, 0.002), 8.0, 5.0)
+    assert w.ended is False and w.after_max_m is None and w.time_to_recover_s is None
+    assert w.during_max_m == 0.002
+    at_end = M.event_window(t, np.full(10, 0.002), 8.0, 1.0)  # ends at the last record
+    assert at_end.ended is True and at_end.time_to_recover_s == 0.0
+
+
+def test_a_formation_still_converging_is_not_called_recovered_by_its_smaller_error() -> None:
+    t = np.arange(0.0, 12.0, 0.5)
+    err = np.maximum(0.0, 1.0 - t / 8.0)  # closing in from 1 m, converged at 8 s
+    w = M.event_window(t, err, 3.0, 1.0)
+    assert w.error_at_start_m == 0.625 and w.settled_at_start is False
+    # at the end (4 s) 0.5 m < 0.625 m, yet it converges (<= 1 cm) only at 8 s
+    assert w.time_to_recover_s == 4.0
+
+
+def test_event_bounds_are_the_relays_nanoseconds() -> None:
+    """0.1 + 0.2 s ends at 0.3 s (the relay's round((at + duration) * 1e9) ns), not at
+    0.30000000000000004; and a formation that never left recovers in 0 s, not in a
+    record period."""
+    t = np.array([k / 100 for k in range(100)])  # 100 Hz records, ns / 1e9 as the world's
+    err = np.full(100, 0.002)
+    err[30] = 0.5  # the record at 0.3 s exactly: after the event
+    w = M.event_window(t, err, 0.1, 0.2)
+    assert w.end_s == 0.3 and w.during_max_m == 0.002 and w.after_max_m == 0.5
+    t30 = np.array([round(k * 1e9 / 30) / 1e9 for k in range(300)])  # 30 Hz records
+    flat = M.event_window(t30, np.full(300, 0.002), 5.0, 1.0)
+    assert flat.time_to_recover_s == 0.0
 
 
 @pytest.mark.filterwarnings("error")  # inf - inf inside: silent, and not counted as changed
