@@ -361,6 +361,8 @@ def energy_metrics(
     h_cat = np.concatenate(h_all) if h_all else np.zeros(0)
     h_min = float(h_cat.min()) if h_cat.size else None
     held = None if worst is None else worst <= BOUND_TOLERANCE
+    if held and len(finite) < len(per_robot):
+        held = None  # a robot without ticks: its bound is not known (a breach is, though)
     return EnergyMetrics(h_min, worst, per_robot, held, violating, first)
 
 
@@ -370,7 +372,9 @@ def virtual_energy_metrics(
     """The bound H_i(t) <= H_i(t0) + h0 on the agents' virtual double integrators (unicycles),
     from the diagnostics: per robot, its ticks' times t (K,) [s] and virtual energies (K,)
     [J/kg], H_i(t0) being the first tick's. Exact, not sampled: the virtual system is
-    integrated exactly from tick to tick with a held input, so its |xi| peaks at a tick."""
+    integrated exactly from tick to tick with a held input, so its |xi| peaks at a tick.
+    A robot without ticks gets None; the bound then held only if another robot breached
+    it (False), else it is not known (None)."""
     per_robot: list[float | None] = []
     first: float | None = None
     violating = 0
@@ -392,6 +396,8 @@ def virtual_energy_metrics(
     h_cat = np.concatenate(h_all) if h_all else np.zeros(0)
     h_min = float(h_cat.min()) if h_cat.size else None
     held = None if worst is None else worst <= BOUND_TOLERANCE
+    if held and len(finite) < len(per_robot):
+        held = None  # a robot without ticks: its bound is not known (a breach is, though)
     return EnergyMetrics(h_min, worst, per_robot, held, violating, first)
 
 

@@ -177,7 +177,8 @@ def _run(log: LogData, sc: Scenario) -> dict[str, Any]:
 
 def _duration_s(t: M.F64) -> float:
     """From the first truth record to the last [s], through whole nanoseconds: a record's
-    ``t`` is the world's ns since t0 times 1e-9, which is an ulp off (60e9 * 1e-9 is
+    ``t`` is the world's ns since t0 / 1e9 (correctly rounded), but a difference of two
+    such need not be (logs written before that used ns * 1e-9, an ulp off: 60e9 * 1e-9 is
     60.00000000000001); rounded to the ns of the log's clock, then divided by 1e9 (one
     rounding), a 60 s run lasts 60.0 s."""
     if not t.size:
@@ -311,8 +312,9 @@ def _stale_kinds(dg: Diagnostics, beliefs: bool) -> tuple[NDArray[np.bool_], NDA
 def _timing(log: LogData) -> dict[str, Any]:
     late = [d.tick_late_ms for d in log.diag.values()]
     late_dist = M.distribution(np.concatenate(late) if late else np.zeros(0))
+    # missed_ticks counts up; -1 marks a record without the field (which may be the last)
     missed = [
-        int(d.missed_ticks[-1]) for d in log.diag.values() if len(d) and d.missed_ticks.max() >= 0
+        int(d.missed_ticks.max()) for d in log.diag.values() if len(d) and d.missed_ticks.max() >= 0
     ]
     ages = [d.odom_age_ms for d in log.diag.values()]
     age_dist = M.distribution(np.concatenate(ages) if ages else np.zeros(0))
@@ -740,8 +742,14 @@ def analyze(log: LogData) -> Report:
     if truth.theta is None:
         en = M.energy_metrics(truth.t, truth.energy_peak, energy0, h0f, [dg.h for dg in diags])
     else:  # what the filter guarantees: the bound on the virtual double integrators
+        # one entry per robot, in robot order: a robot without diagnostics is a None there
+        per = [log.diag.get(r) for r in range(log.robots)]
+        none = np.zeros(0)
         en = M.virtual_energy_metrics(
-            [dg.t for dg in diags], [dg.energy for dg in diags], h0f, [dg.h for dg in diags]
+            [none if dg is None else dg.t for dg in per],
+            [none if dg is None else dg.energy for dg in per],
+            h0f,
+            [dg.h for dg in diags],
         )
     qp = M.qp_metrics(
         [dg.status for dg in diags],

@@ -81,3 +81,17 @@ def test_robotarium_filters_against_their_expectations(tmp_path: Path, seed: int
             assert pas["bound_held"] is False and pas["first_violation_s"] < 0.2
         else:
             assert pas["bound_held"] is True and pas["energy_excess_max"] <= 1e-12
+
+
+def test_a_unicycle_without_diagnostics_keeps_every_other_robots_place(tmp_path: Path) -> None:
+    """The per-robot energy excesses are in robot order with a None for a robot without
+    diagnostics (not shifted onto its neighbours' places), and a bound no robot breached
+    is not known to hold while one robot's is unknown."""
+    full, log = _run(tmp_path, "dtcbf", 0)
+    per = full["passivity"]["energy_excess_max_per_robot"]
+    assert len(per) == 6 and all(v is not None for v in per)
+    assert full["passivity"]["bound_held"] is True
+    del log.diag[0]  # type: ignore[attr-defined]
+    cut = analyze(log)  # type: ignore[arg-type]
+    assert cut["passivity"]["energy_excess_max_per_robot"] == [None, *per[1:]]
+    assert cut["passivity"]["bound_held"] is None

@@ -107,8 +107,9 @@ def test_a_diverged_event_makes_the_run_diverged() -> None:
     assert "DIVERGED (robot 2 is far)" in format_summary(r)
 
 
-def write_run_log(rec: Recorder) -> None:
-    """The triangle as a distributed run: lateness, deliveries, relay events, counters."""
+def write_run_log(rec: Recorder, *, last_without_missed: bool = False) -> None:
+    """The triangle as a distributed run: lateness, deliveries, relay events, counters
+    (``last_without_missed``: every robot's last diagnostics lack ``missed_ticks``)."""
     write_triangle(rec, ticks=0, mode="run")
     for k in range(10):
         for r in range(3):
@@ -127,6 +128,8 @@ def write_run_log(rec: Recorder) -> None:
                 "missed_ticks": k // 5 + r,  # cumulative: robot r ends with 1 + r
                 "odom_age_ms": 0.5 + r,  # robots 0, 1, 2: 0.5, 1.5, 2.5 ms
             }
+            if last_without_missed and k == 9:
+                del msg["missed_ticks"]
             rec.write(channels.diag_topic(r), msg, T0_NS + k * 10**8)
             # robot r hears every other robot j with a delay of 10 (j + 1) + k ms
             src = [j for j in range(3) if j != r]
@@ -178,6 +181,9 @@ def test_run_log_extras_are_reported() -> None:
     assert late["p50"] == pytest.approx(0.55)
     assert late["max"] == pytest.approx(1.0)
     assert r["timing"]["missed_ticks"] == 1 + 2 + 3
+    # a last record without the field (read as -1) leaves the count the records have
+    cut = report_of(to_bytes(lambda rec: write_run_log(rec, last_without_missed=True)))
+    assert cut["timing"]["missed_ticks"] == 1 + 2 + 3
     age = r["timing"]["odom_age_ms"]
     assert age["p50"] == pytest.approx(1.5) and age["max"] == pytest.approx(2.5)
     assert r["messages"]["invalid"] == 3 + 3
