@@ -61,8 +61,9 @@ SETTLE_FRACTION = 0.05
 """time_to_converge: from when every |e_ij| <= 5 % of d_ij holds to the end."""
 BOUND_TOLERANCE = 1e-12
 """Energy bound held: H_i(t) - H_i(t0) - h0 <= this [J/kg] (float rounding only)."""
-FAILURE_STATUSES = ("fallback_closed_form", "infeasible")
-"""Filter statuses that count as a QP failure."""
+FAILURE_STATUSES = ("fallback_closed_form", "infeasible", "numerical_failure")
+"""Filter statuses that count as a failure: the QP fell back or was infeasible, or the
+controller's output was not finite (the agent then sent zero input)."""
 CHANGE_EPS = 1e-6
 """A tick changed the input if |u_t - u_hat| > this [m/s^2] or sigma > this [1/s]: above
 the interior-point residue of PIQP (~1e-9), which the filter status counts as active."""

@@ -145,19 +145,20 @@ def test_distribution_ignores_non_finite_values() -> None:
     assert M.distribution([]) == M.Distribution(0, None, None, None, None)
 
 
-def test_qp_metrics_count_fallbacks_and_infeasible_as_failures() -> None:
+def test_qp_metrics_count_fallbacks_infeasible_and_numerical_failures_as_failures() -> None:
     s0 = np.array(["inactive", "active", "fallback_closed_form"])
-    s1 = np.array(["infeasible", "active"])
-    m = M.qp_metrics([s0, s1], [np.array([1.0, 2.0, 3.0]), np.array([4.0, 100.0])])
-    assert m.solves == 5
-    assert m.failures == 2
+    s1 = np.array(["infeasible", "active", "numerical_failure"])  # the last sent zero input
+    m = M.qp_metrics([s0, s1], [np.array([1.0, 2.0, 3.0]), np.array([4.0, 100.0, 5.0])])
+    assert m.solves == 6
+    assert m.failures == 3
     assert m.status_counts == {
         "active": 2,
         "fallback_closed_form": 1,
         "inactive": 1,
         "infeasible": 1,
+        "numerical_failure": 1,
     }
-    assert m.active_fraction == pytest.approx(0.4)
+    assert m.active_fraction == pytest.approx(2 / 6)
     assert m.solve_time_us.p50 == 3.0
     assert m.solve_time_us.max == 100.0
     empty = M.qp_metrics([], [])
