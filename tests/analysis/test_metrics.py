@@ -148,7 +148,7 @@ def test_distribution_ignores_non_finite_values() -> None:
 def test_qp_metrics_count_fallbacks_infeasible_and_numerical_failures_as_failures() -> None:
     s0 = np.array(["inactive", "active", "fallback_closed_form"])
     s1 = np.array(["infeasible", "active", "numerical_failure"])  # the last sent zero input
-    m = M.qp_metrics([s0, s1], [np.array([1.0, 2.0, 3.0]), np.array([4.0, 100.0, 5.0])])
+    m = M.qp_metrics([s0, s1], [np.array([1.0, 2.0, 3.0]), np.array([4.0, 100.0, 3.0])])
     assert m.solves == 6
     assert m.failures == 3
     assert m.status_counts == {
