@@ -78,6 +78,8 @@ def _outcome(r: Report) -> str:
 
 
 def _mean_measured_delay(r: Report) -> str:
+    """The mean of the links' measured means (each link counts once; a sweep's
+    ``mean_link_delay_ms`` weighs each delivered message instead)."""
     vals = [
         x["measured_mean_ms"] for x in r.get("links") or [] if x.get("measured_mean_ms") is not None
     ]
