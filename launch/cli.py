@@ -298,16 +298,17 @@ def sim(
     ] = 1.0,
 ) -> None:
     """Run a scenario in the deterministic in-process simulator and write an MCAP log."""
+    from delayfleet.launch.signals import sigterm_as_interrupt
     from delayfleet.launch.sim import SimInterrupted, simulate
     from delayfleet.world.recorder import Recorder
 
-    with errors_to_exit():
+    with errors_to_exit(), sigterm_as_interrupt():
         if not live and (speed != 1.0 or live_port != 8765):
             raise DelayfleetError("--speed and --live-port need --live")
         sc = load_scenario(scenario, set_ or [])
         warn_about(sc)
         path = reserve_log(sc, "sim", out_path, force)
-        interrupted = False
+        interrupted: str | None = None  # the signal's name
         # small chunks flushed every second: even a killed sim leaves a readable log; a
         # Ctrl-C finishes it as an end of run does, with a stop event that says so
         with released_on_error(path):
@@ -327,9 +328,9 @@ def sim(
                 else:
                     result = simulate(sc, rec, progress=progress)
             except SimInterrupted as stop:
-                result, interrupted = stop.result, True
+                result, interrupted = stop.result, stop.signal
         verdict = (
-            "interrupted (SIGINT)"
+            f"interrupted ({interrupted})"
             if interrupted
             else f"diverged: {result.diverged}"
             if result.diverged

@@ -71,6 +71,7 @@ def sweep_cmd(
     done. Writes OUT/results.csv (and results.parquet when pyarrow is installed), then
     prints the report (`delayfleet sweep-report OUT`).
     """
+    from delayfleet.launch.signals import interrupt_name, sigterm_as_interrupt
     from delayfleet.launch.sweep import plan_sweep, run_sweep
     from delayfleet.outputs import check_dir
 
@@ -94,9 +95,13 @@ def sweep_cmd(
             f"{_count(seeds, 'seed')}) on {where}"
         )
         try:
-            counts = run_sweep(plan, out_dir, workers=workers, scheduler=scheduler)
-        except KeyboardInterrupt:
-            err.print(f"sweep interrupted: what finished is in {out_dir} (run again to resume)")
+            with sigterm_as_interrupt():  # timeout(1), batch schedulers: as Ctrl-C
+                counts = run_sweep(plan, out_dir, workers=workers, scheduler=scheduler)
+        except KeyboardInterrupt as exc:
+            err.print(
+                f"sweep interrupted ({interrupt_name(exc)}): what finished is in {out_dir} "
+                "(run again to resume)"
+            )
             raise typer.Exit(130) from None
         err.print(
             f"sweep: {counts['ran']} ran, {counts['skipped']} already done, "

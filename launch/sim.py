@@ -37,6 +37,7 @@ from dataclasses import dataclass, field
 from delayfleet.agent.core import TickOutput
 from delayfleet.agent.node import AgentNode
 from delayfleet.keys import Keys
+from delayfleet.launch.signals import interrupt_name
 from delayfleet.netem.node import RelayNode
 from delayfleet.scenario import Scenario
 from delayfleet.transport import MemoryBus, VirtualClock
@@ -75,13 +76,15 @@ class SimResult:
 
 
 class SimInterrupted(KeyboardInterrupt):
-    """Ctrl-C (KeyboardInterrupt) during :func:`simulate`: raised once the log was finished
-    as a run's end is (link events, statistics, a ``stop`` event "interrupted (SIGINT)");
-    ``result`` says how far it got."""
+    """Ctrl-C (KeyboardInterrupt) during :func:`simulate`, or SIGTERM inside
+    :func:`~delayfleet.launch.signals.sigterm_as_interrupt`: raised once the log was
+    finished as a run's end is (link events, statistics, a ``stop`` event "interrupted
+    (SIGINT)" or "(SIGTERM)"); ``result`` says how far it got, ``signal`` which one."""
 
-    def __init__(self, result: SimResult) -> None:
+    def __init__(self, result: SimResult, signal: str = "SIGINT") -> None:
         super().__init__(f"interrupted at {result.end_s:.2f} s simulated")
         self.result = result
+        self.signal = signal
 
 
 def simulate(
@@ -132,16 +135,16 @@ def simulate(
     world.lifecycle(t0, "start", f"sim of {sc.run.name}, {n} robots")
     end = t0 + round(sc.run.duration_s * 1e9)
     ticks = [0]  # control ticks over all robots, counted by _run (also when interrupted)
-    interrupted = False
+    interrupted: str | None = None  # the signal's name
     try:
         _run(clock, world, relay, agents, t0, end, ticks, progress, observe, pace, on_tick)
-    except KeyboardInterrupt:  # finish the log as at an end, then say so
-        interrupted = True
+    except KeyboardInterrupt as exc:  # finish the log as at an end, then say so
+        interrupted = interrupt_name(exc)
     relay.flush_events(final=True)
     world.record_inputs()
     t_end = world.core.t_ns
     stats = world.link_stats(t_end)
-    reason = "interrupted (SIGINT)" if interrupted else world.core.diverged or "end of run"
+    reason = f"interrupted ({interrupted})" if interrupted else world.core.diverged or "end of run"
     world.lifecycle(t_end, "stop", reason)
     if progress is not None:
         progress((t_end - t0) * 1e-9)
@@ -154,7 +157,7 @@ def simulate(
         stats,
     )
     if interrupted:
-        raise SimInterrupted(result)
+        raise SimInterrupted(result, interrupted)
     return result
 
 

@@ -26,12 +26,15 @@ that holds another sweep is refused.
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import ctypes
 import itertools
 import json
 import math
 import multiprocessing
 import os
+import signal
 import sys
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
@@ -415,12 +418,35 @@ def _failed(task: RunTask, exc: BaseException) -> dict[str, Any]:
     }
 
 
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """A local worker's initializer: on Linux the kernel sends it SIGTERM when the sweep's
+    process dies, even by SIGKILL (prctl PR_SET_PDEATHSIG; the worker was spawned by
+    the thread that submits the runs, which lives as long as the sweep's loop). A parent
+    already gone before that took effect: exit at once."""
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+    if os.getppid() != parent_pid:
+        os._exit(1)
+
+
 def run_local(tasks: Sequence[RunTask], workers: int) -> Iterator[dict[str, Any]]:
-    """Rows as runs finish, on ``workers`` local processes (fresh interpreters: spawn)."""
+    """Rows as runs finish, on ``workers`` local processes (fresh interpreters: spawn).
+
+    No worker outlives the sweep: an interrupt (Ctrl-C, or SIGTERM under
+    :func:`~delayfleet.launch.signals.sigterm_as_interrupt`) or the consumer's leaving
+    the loop terminates the workers' runs in flight, and a sweep process killed outright
+    takes its workers with it (:func:`_die_with_parent`)."""
     if not tasks:
         return
     ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+    with ProcessPoolExecutor(
+        max_workers=workers, mp_context=ctx, initializer=_die_with_parent, initargs=(os.getpid(),)
+    ) as pool:
         pending: dict[Future[dict[str, Any]], RunTask] = {}
         todo = iter(tasks)
         try:
@@ -438,9 +464,12 @@ def run_local(tasks: Sequence[RunTask], workers: int) -> Iterator[dict[str, Any]
                     nxt = next(todo, None)
                     if nxt is not None:
                         pending[pool.submit(run_one, nxt)] = nxt
-        finally:
+        except BaseException:  # KeyboardInterrupt, GeneratorExit: stop the runs in flight
             for fut in pending:
                 fut.cancel()
+            for proc in list(pool._processes.values()):
+                proc.terminate()
+            raise
 
 
 def run_dask(tasks: Sequence[RunTask], address: str) -> Iterator[dict[str, Any]]:

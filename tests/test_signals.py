@@ -1,0 +1,162 @@
+"""SIGTERM (``timeout``, batch schedulers, ``kill``) ends ``sim`` and ``sweep`` as Ctrl-C
+does, and a sweep killed outright takes its worker processes with it. Real processes:
+the command as a user runs it, signalled once it is at work (the log has grown; the
+workers exist), every wait bounded."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+
+from delayfleet.analysis.report import analyze_log
+
+pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+
+WAIT_S = 120.0  # bound of every wait: generous for a loaded 2-core machine
+
+
+def _cli(*args: str) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "delayfleet.launch", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,  # its own group: the test can clean up whatever is left
+    )
+
+
+def _until(what: str, ok: Callable[[], bool], proc: subprocess.Popen[str] | None = None) -> None:
+    """Wait for ``ok``, at most WAIT_S; fail at once if ``proc`` ended meanwhile."""
+    end = time.monotonic() + WAIT_S
+    while not ok():
+        if proc is not None and proc.poll() is not None:
+            raise AssertionError(f"ended ({proc.returncode}) before {what}: {proc.communicate()}")
+        if time.monotonic() > end:
+            raise AssertionError(f"not within {WAIT_S:g} s: {what}")
+        time.sleep(0.05)
+
+
+def _children(pid: int) -> list[int]:
+    """The processes whose parent is ``pid`` (a scan of /proc)."""
+    out = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            stat = Path(f"/proc/{entry}/stat").read_text()
+        except OSError:
+            continue
+        ppid = int(stat.rsplit(")", 1)[1].split()[1])  # the field after the state
+        if ppid == pid:
+            out.append(int(entry))
+    return out
+
+
+def _workers(pid: int) -> list[int]:
+    """A sweep's local workers: its spawned children, not multiprocessing's tracker."""
+    found = []
+    for c in _children(pid):
+        try:
+            cmd = Path(f"/proc/{c}/cmdline").read_bytes()
+        except OSError:
+            continue
+        if b"multiprocessing" in cmd and b"resource_tracker" not in cmd:
+            found.append(c)
+    return found
+
+
+def _cpu_s(pid: int) -> float:
+    """CPU time used by ``pid`` (user + system) [s]; 0 once it is gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _at_work(p: subprocess.Popen[str]) -> list[int]:
+    """Wait until the sweep's two workers have each used 2 s of CPU (past the interpreter's
+    start and the imports, about 1 s: inside a run) and return them."""
+    _until("two workers", lambda: len(_workers(p.pid)) == 2, p)
+    workers = _workers(p.pid)
+    _until("both workers at work", lambda: all(_cpu_s(w) >= 2.0 for w in workers), p)
+    return workers
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"  # a zombie has ended (its parent has not reaped it yet)
+
+
+@pytest.fixture
+def procs() -> Iterator[list[subprocess.Popen[str]]]:
+    """Started commands; whatever is left of their groups is killed at the end."""
+    started: list[subprocess.Popen[str]] = []
+    yield started
+    for p in started:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(p.pid, signal.SIGKILL)
+        p.communicate(timeout=WAIT_S)  # reaps it and closes its pipes
+
+
+def test_sigterm_finishes_the_sims_log_as_interrupted(
+    tmp_path: Path, procs: list[subprocess.Popen[str]]
+) -> None:
+    out = tmp_path / "term.mcap"
+    p = _cli("sim", "--set", "run.duration_s=3600", "-o", str(out), "-q")
+    procs.append(p)
+    # the log is flushed every second: once it has grown after its first write (the run's
+    # information), the sim is at work
+    _until("the sim's log is written", lambda: out.exists() and out.stat().st_size > 0, p)
+    first = out.stat().st_size
+    _until("the sim's log grows", lambda: out.stat().st_size > first, p)
+    p.send_signal(signal.SIGTERM)
+    _, stderr = p.communicate(timeout=WAIT_S)
+    assert p.returncode == 130, stderr
+    assert "interrupted (SIGTERM)" in stderr
+    run = analyze_log(out)["run"]
+    assert (run["outcome"], run["completed"]) == ("interrupted", False)
+
+
+def _sweep(out: Path) -> subprocess.Popen[str]:
+    return _cli(
+        "sweep", "hexagon", "--grid", "netem.scale=1,2", "--seeds", "2", "--workers", "2",
+        "--set", "run.duration_s=3600", "--out", str(out),
+    )  # fmt: skip
+
+
+def test_sigterm_stops_a_sweep_and_its_workers(
+    tmp_path: Path, procs: list[subprocess.Popen[str]]
+) -> None:
+    p = _sweep(tmp_path / "sw")
+    procs.append(p)
+    workers = _at_work(p)
+    p.send_signal(signal.SIGTERM)
+    _, stderr = p.communicate(timeout=WAIT_S)
+    assert p.returncode == 130, stderr
+    assert "sweep interrupted (SIGTERM)" in stderr and "run again to resume" in stderr
+    _until("no worker left", lambda: not any(_alive(w) for w in workers))
+
+
+def test_a_sweep_killed_outright_takes_its_workers_with_it(
+    tmp_path: Path, procs: list[subprocess.Popen[str]]
+) -> None:
+    """SIGKILL cannot be handled: the workers end because the kernel tells them their
+    parent died (PR_SET_PDEATHSIG), not because anyone stops them."""
+    p = _sweep(tmp_path / "sw")
+    procs.append(p)
+    workers = _at_work(p)
+    os.kill(p.pid, signal.SIGKILL)  # the process alone, not its group
+    p.communicate(timeout=WAIT_S)
+    _until("no worker left", lambda: not any(_alive(w) for w in workers))
