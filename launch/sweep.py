@@ -235,6 +235,13 @@ def plan_sweep(
     if seeds < 1:
         raise SweepError(f"--seeds must be >= 1, got {seeds}")
     axes = parse_grid(grid)
+    for key, text in override_keys(overrides):
+        for a in axes:  # the grid's values come after --set: they would win at every point
+            if key == a.key or key.startswith(a.key + "."):
+                raise SweepError(
+                    f"--set {text} and --grid {a.spec}: the grid sets {a.key} at every point, "
+                    "so this --set would have no effect; drop one of them"
+                )
     labels = {f"{a.key}={v}": f"--grid {a.spec}" for a in axes for v in a.values}
     # S from the first grid point (run.seed is no axis: the same at every point); not from
     # the --set overrides alone, which may be valid only with a grid value applied
@@ -568,6 +575,12 @@ def _differences(theirs: Mapping[str, Any], plan: SweepPlan) -> str:
     return "; ".join(out)
 
 
+def _ends_with_newline(path: Path) -> bool:
+    with open(path, "rb") as f:
+        f.seek(-1, os.SEEK_END)
+        return f.read(1) == b"\n"
+
+
 class _RunsLog:
     """``runs.jsonl``, opened at the first row: a sweep that fails before any run ends
     (no Dask, an unreachable scheduler) leaves no folder, plan or table behind. The plan
@@ -578,15 +591,27 @@ class _RunsLog:
         self.plan = plan
         self._file: TextIO | None = None
 
+    def write_plan(self) -> None:
+        """``sweep.json``: written when there is none yet, or it is a smaller one that this
+        plan extends (:func:`_check_folder`), or the same runs under other axes (e.g. a
+        one-value axis added, all runs done already): the report follows the newest
+        command's plan."""
+        self.out.mkdir(parents=True, exist_ok=True)
+        path = self.out / PLAN_FILE
+        doc = self.plan.to_json()
+        if not path.exists() or json.loads(path.read_text("utf-8")) != doc:
+            path.write_text(json.dumps(doc, indent=1) + "\n", "utf-8")
+
     def append(self, row: Mapping[str, Any]) -> None:
         if self._file is None:
-            self.out.mkdir(parents=True, exist_ok=True)
-            path = self.out / PLAN_FILE
-            doc = self.plan.to_json()
-            # none yet, or a smaller one that this plan extends (_check_folder)
-            if not path.exists() or json.loads(path.read_text("utf-8"))["runs"] != doc["runs"]:
-                path.write_text(json.dumps(doc, indent=1) + "\n", "utf-8")
-            self._file = open(self.out / RUNS_FILE, "a", encoding="utf-8")  # noqa: SIM115
+            self.write_plan()
+            runs = self.out / RUNS_FILE
+            # a line cut by a kill mid-write has no newline: end it first, or this row
+            # would be glued onto it (and lost with it)
+            cut = runs.exists() and runs.stat().st_size > 0 and not _ends_with_newline(runs)
+            self._file = open(runs, "a", encoding="utf-8")  # noqa: SIM115
+            if cut:
+                self._file.write("\n")
         self._file.write(json.dumps(row, allow_nan=False, default=_json_default) + "\n")
         self._file.flush()
 
@@ -792,6 +817,7 @@ def run_sweep(
     finally:
         log.close()
         if rows:  # nothing ran and nothing was done before: no table
+            log.write_plan()
             write_table(out, plan, rows)
     return {"total": len(plan.tasks), "skipped": skipped, "ran": progress.fresh, "failed": failed}
 

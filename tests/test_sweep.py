@@ -448,10 +448,47 @@ def test_more_seeds_or_grid_values_extend_a_sweep_in_its_folder(tri: str, tmp_pa
     assert run_sweep(wide, out, stream=io.StringIO(), executor=fake)["ran"] == 0
     axes, rows = read_results(out)
     assert axes == ["control.passivity", "netem.scale"]
+    # the plan too, though nothing ran: a later sweep-report reads the same two axes
+    plan_axes = json.loads((out / "sweep.json").read_text())["axes"]
+    assert [a["key"] for a in plan_axes] == ["control.passivity", "netem.scale"]
     assert {r["grid.netem.scale"] for r in rows} == {"1"}
     assert [r["point"] for r in rows] == [t.point for t in wide.tasks]
     with pytest.raises(SweepError, match=r"holds a larger sweep \(9 runs, this one 4\)"):
         run_sweep(small, out, stream=io.StringIO(), executor=fake)
+
+
+def test_a_line_cut_by_a_kill_costs_only_its_own_run(tri: str, tmp_path: Path) -> None:
+    """A kill mid-write leaves runs.jsonl without its last newline: the next row starts a
+    line of its own (it was glued onto the cut one and lost with it, so the next resume ran
+    that run again)."""
+    plan = plan_sweep(tri, ["control.passivity=none,dtcbf,qp2"], 1)
+    out = tmp_path / "s"
+
+    def fake(ts: Sequence[RunTask]) -> Iterator[dict[str, Any]]:
+        for t in ts:
+            yield {"run_id": t.run_id, "point": t.point, "seed": t.seed, "status": "ok",
+                   "error": "", "metrics": METRICS_VERSION}  # fmt: skip
+
+    run_sweep(plan, out, stream=io.StringIO(), executor=fake, limit=2)
+    text = (out / RUNS_FILE).read_text()
+    (out / RUNS_FILE).write_text(text[:-20])  # the second row cut, newline and all
+    counts = run_sweep(plan, out, stream=io.StringIO(), executor=fake)
+    assert counts["skipped"] == 1 and counts["ran"] == 2  # the cut one and the third
+    assert set(read_rows(out)) == {t.run_id for t in plan.tasks}
+    again = run_sweep(plan, out, stream=io.StringIO(), executor=fake)
+    assert (again["skipped"], again["ran"]) == (3, 0)
+
+
+def test_a_set_the_grid_overrides_at_every_point_is_refused() -> None:
+    with pytest.raises(SweepError, match=r"--set netem.scale=3 and --grid netem.scale=1,2"):
+        plan_sweep("hexagon", ["netem.scale=1,2"], 1, ["netem.scale=3"])
+    with pytest.raises(SweepError, match=r"the grid sets netem.default at every point"):
+        plan_sweep("hexagon", ["netem.default={ delay_ms = 5.0 }"], 1, ["netem.default.delay_ms=9"])
+    # a --set table whose one field the grid varies is a base for the grid: planned
+    plan = plan_sweep(
+        "hexagon", ["netem.default.delay_ms=0,10"], 1, ["netem.default={ delay_ms = 5.0 }"]
+    )
+    assert len(plan.tasks) == 2
 
 
 def test_a_set_valid_only_with_the_grid_values_applied_plans() -> None:
