@@ -570,7 +570,7 @@ def changed_fraction(
 # --------------------------------------------------------------------------- network events
 
 RECOVERY_TOLERANCE_M = 1e-3
-"""Recovered: max |e_ij| back within this of its value when the event began [m]."""
+"""Recovered: max |e_ij| back within this of its envelope before the event [m]."""
 
 
 @dataclass(frozen=True)
@@ -584,21 +584,22 @@ class EventWindow:
         after the event, as a message sent then is outside it.
     error_at_start_m: max |e_ij| at the last record at or before the event's start [m]
         (the state is continuous: the record at the start instant is still undisturbed).
-    settled_at_start: whether the formation had converged then (``error_at_start_m`` <=
-        :data:`CONVERGED_TOLERANCE_M`); None if that error is not known.
-    before_max_m: max over the span of equal length before it [m].
+    settled_at_start: whether the formation had converged before it: its envelope (below)
+        within :data:`CONVERGED_TOLERANCE_M`; None if that is not known.
+    before_max_m: max over the span of equal length before it [m] (None: no record there,
+        e.g. an event at t0).
     during_max_m: max over the event [m].
     after_max_m: max over the span of equal length after it [m].
     ended: the event ended within the log's records (False: still on at the run's end;
         then nothing is after it, and there is no recovery to measure).
-    time_to_recover_s: from the event's end until max |e_ij| is back within the reference
-        [s]: ``error_at_start_m`` + :data:`RECOVERY_TOLERANCE_M` when the formation was
-        settled at the start; :data:`CONVERGED_TOLERANCE_M` when it was not (it was still
-        converging: "recovered" then means "converged", and a formation that had been
-        closing in when the event began is not called recovered merely because its error
-        was smaller at the end than at the start). 0 when the last record at or before
-        the end is already within it (it never left, or came back during the event);
-        None when it is never back within the run, or the reference is not known.
+    time_to_recover_s: from the event's end until max |e_ij| is back within the envelope
+        it had before the event (``before_max_m``, or ``error_at_start_m`` without a span
+        before it) + :data:`RECOVERY_TOLERANCE_M`, and stays there up to the next event or
+        the last record [s]: against the envelope, not one instant's value, so that a
+        formation still swinging or closing in is judged by where it was, not by the phase
+        the event happened to catch. 0 when it is within from the last record at or before
+        the end on; None when it is not back for good within the run, or nothing was known
+        before the event.
     """
 
     at_s: float
@@ -613,7 +614,12 @@ class EventWindow:
 
 
 def event_window(
-    t: F64, err_max: F64, at_s: float, duration_s: float, tol_m: float = RECOVERY_TOLERANCE_M
+    t: F64,
+    err_max: F64,
+    at_s: float,
+    duration_s: float,
+    tol_m: float = RECOVERY_TOLERANCE_M,
+    until_s: float | None = None,
 ) -> EventWindow:
     """The formation before, during and after an event.
 
@@ -622,6 +628,8 @@ def event_window(
     t: (T,) record times [s] (since t0, ns / 1e9); err_max: (T,) max |e_ij| over the
         edges per record [m].
     at_s, duration_s: the event's span [s], as the scenario gives it.
+    until_s: where the recovery must have held up to (the next event's start) [s]; None:
+        to the last record.
     """
     # the relay's instants (delayfleet.netem.links), as record times are: ns / 1e9, both
     # correctly rounded, so these comparisons are those of the integer nanoseconds
@@ -636,23 +644,26 @@ def event_window(
     start = float(err_max[upto[-1]]) if upto.size else None
     if start is not None and not math.isfinite(start):
         start = None
-    settled = None if start is None else start <= CONVERGED_TOLERANCE_M
+    before = peak(at - span, at)
+    envelope = before if before is not None and math.isfinite(before) else start
+    settled = None if envelope is None else envelope <= CONVERGED_TOLERANCE_M
     ended = bool(t.size) and end <= float(t[-1])
     ttr: float | None = None
-    if start is not None and ended:
-        ref = start + tol_m if settled else CONVERGED_TOLERANCE_M
-        last = np.flatnonzero(t <= end)  # the record at (or last before) the end first
+    if envelope is not None and ended:
+        hold = np.ones(t.size, dtype=bool) if until_s is None else t < until_s
         with np.errstate(invalid="ignore"):
-            within = err_max <= ref
-        back = np.flatnonzero(within & (np.arange(t.size) >= last[-1]))
-        if back.size:
-            ttr = max(0.0, float(t[back[0]]) - end)
+            out = ~(err_max <= envelope + tol_m) & hold  # out of it (NaN counts as out)
+        first = int(np.flatnonzero(t <= end)[-1])  # the record at (or last before) the end
+        outs = np.flatnonzero(out[first:])
+        k = first if outs.size == 0 else first + int(outs[-1]) + 1
+        if k < t.size and (until_s is None or t[k] < until_s):
+            ttr = max(0.0, float(t[k]) - end)
     return EventWindow(
         at,
         end,
         start,
         settled,
-        peak(at - span, at),
+        before,
         peak(at, end),
         peak(end, end + span) if ended else None,
         ended,

@@ -687,7 +687,10 @@ def _network_events(
     ev = log.link_events
     for e in sc.netem.events:
         hit = [k for k in links if e.hits(*k)]
-        win = M.event_window(log.truth.t, err_max, e.at_s, e.duration_s)
+        later = [x.at_s for x in sc.netem.events if x.at_s >= e.at_s + e.duration_s]
+        win = M.event_window(
+            log.truth.t, err_max, e.at_s, e.duration_s, until_s=min(later) if later else None
+        )
         sent = lost = None
         if ev is not None:
             # in integer ns from t0, as the relay decides which messages an event hits
@@ -1086,12 +1089,14 @@ def format_summary(report: Report) -> str:
             continue
         if not ne.get("ended", True):
             outcome = "still on at the run's end"
-        elif ne.get("settled_at_start") is False:  # still converging when it began
-            outcome = "not settled before it; " + (
-                "not converged by the run's end" if rec is None else f"converged {rec:.2f} s after"
-            )
         else:
-            outcome = "not recovered" if rec is None else f"recovered {rec:.2f} s after"
+            outcome = (
+                "not back for good"
+                if rec is None
+                else f"back within its envelope {rec:.2f} s after"
+            )
+            if ne.get("settled_at_start") is False:  # still converging or swinging before it
+                outcome = f"not settled before it (max |e| above 1 cm); {outcome}"
         lines.append(
             f"  network    {ne['at_s']:g}-{ne['end_s']:g} s {ne['what']} ({ne['links']} links{lost}); "
             f"max |e| before {_mm(ne['before_max_m'])}, during {_mm(ne['during_max_m'])}, "

@@ -453,8 +453,10 @@ def test_event_window_boundaries() -> None:
     assert w.before_max_m == 0.3  # [2, 4): records 2 and 3
     assert w.during_max_m == 5.0 and w.after_max_m == 0.55  # [6, 8)
     assert w.ended is True
-    # not settled: "recovered" is "converged" (1 cm), never reached here
-    assert w.time_to_recover_s is None
+    # within the envelope before + 0.25 = 0.55 m (exactly) from the end itself on: at once
+    assert w.time_to_recover_s == 0.0
+    # with the default 1 mm, back from 8 s on (0.55 and 0.4 m are out)
+    assert M.event_window(t, err, 4.0, 2.0).time_to_recover_s == 2.0
     settled = np.array([0.09, 0.001, 0.002, 0.003, 0.003, 0.05, 0.0055, 0.0035, 0.003, 0.003])
     # 3 mm at the start; within 3 + 3 mm at the end (6 s) itself: recovered at once
     assert M.event_window(t, settled, 4.0, 2.0, tol_m=0.003).time_to_recover_s == 0.0
@@ -463,7 +465,7 @@ def test_event_window_boundaries() -> None:
     # the span before starts at its first instant: a record exactly there counts
     assert M.event_window(t, err, 2.0, 2.0).before_max_m == 9.0  # [0, 2): record 0
     lost = err.copy()
-    lost[4] = np.nan  # the error at the start is not known: no recovery to measure
+    lost[2:5] = np.nan  # nothing known before the event: no recovery to measure
     gone = M.event_window(t, lost, 4.0, 2.0)
     assert gone.error_at_start_m is None and gone.settled_at_start is None
     assert gone.time_to_recover_s is None
@@ -487,13 +489,34 @@ def test_an_event_still_on_at_the_end_has_no_after_and_no_recovery() -> None:
     assert at_end.ended is True and at_end.time_to_recover_s == 0.0
 
 
-def test_a_formation_still_converging_is_not_called_recovered_by_its_smaller_error() -> None:
+def test_a_formation_still_converging_is_judged_against_its_envelope_before() -> None:
     t = np.arange(0.0, 12.0, 0.5)
     err = np.maximum(0.0, 1.0 - t / 8.0)  # closing in from 1 m, converged at 8 s
     w = M.event_window(t, err, 3.0, 1.0)
     assert w.error_at_start_m == 0.625 and w.settled_at_start is False
-    # at the end (4 s) 0.5 m < 0.625 m, yet it converges (<= 1 cm) only at 8 s
-    assert w.time_to_recover_s == 4.0
+    assert w.before_max_m == 0.75 and w.time_to_recover_s == 0.0  # never above it after
+    hit = err + np.where((t > 3.0) & (t < 5.5), 1.0, 0.0)  # thrown back until 5.5 s
+    assert M.event_window(t, hit, 3.0, 1.0).time_to_recover_s == 1.5
+
+
+def test_recovery_does_not_depend_on_the_phase_of_a_swinging_formation() -> None:
+    """A formation swinging between 3 and 12 mm, an event that changes nothing: recovered
+    at once whatever phase the event starts in (against one instant's error, the time to
+    recover followed the swing: 0.57, 1.00, 1.11, 0.00 s for starts 0.5 s apart)."""
+    t = np.arange(0, 6000) / 100  # 100 Hz records
+    err = 0.0075 + 0.0045 * np.sin(2 * np.pi * t / 1.3)
+    for at in (29.5, 30.0, 30.5, 31.0):
+        w = M.event_window(t, err, at, 4.0)
+        assert w.settled_at_start is False  # its envelope is above 1 cm
+        assert w.time_to_recover_s == 0.0, at
+
+
+def test_recovery_must_hold_only_up_to_the_next_event() -> None:
+    t = np.arange(10, dtype=np.float64)
+    err = np.array([0.002, 0.002, 0.002, 0.2, 0.002, 0.002, 0.3, 0.3, 0.3, 0.3])
+    assert M.event_window(t, err, 2.0, 1.0).time_to_recover_s is None  # out again at 6 s
+    w = M.event_window(t, err, 2.0, 1.0, until_s=6.0)  # the next event starts at 6 s
+    assert w.time_to_recover_s == 1.0
 
 
 def test_event_bounds_are_the_relays_nanoseconds() -> None:
