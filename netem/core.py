@@ -193,7 +193,7 @@ class RelayCore(Generic[P]):
     def abandon_pending(self) -> int:
         """At the end of the run: record every message still waiting as never released
         (scheduled, released None: it was sent and not lost, it never arrived)."""
-        left = self._line.pop_due(2**63 - 1)
+        left = self._line.pop_all()
         for _, (src, dst, seq, sent, scheduled, _) in left:
             self.events.append((src, dst, seq, sent, scheduled, None))
         return len(left)

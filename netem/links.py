@@ -43,6 +43,12 @@ from delayfleet.scenario import (
 from delayfleet.values import value
 
 DRAWS = 512  # random doubles drawn at once per link (even: uniform jitter takes pairs)
+# A message's delay is capped at 2e6 s, twice the longest run (run.duration_s <= 1e6 s):
+# one delayed longer is never delivered within any run just the same, and its release
+# stamp stays an int64 (and a msgpack integer) on a host clock of ~1.8e18 ns. A heavy
+# pareto tail can draw far more (shape 1.01, scale 60 s, netem.scale 100: ~4e19 ns,
+# past 2^63, once in about a million messages).
+MAX_DELAY_NS = 2 * 10**15
 
 __all__ = ["DelayLine", "LinkModel", "LinkTally", "Scheduled", "build_links"]
 
@@ -240,7 +246,7 @@ class LinkModel:
             delay_ns += added_ns
         if lost:
             return Scheduled(seq, sent_ns, None)
-        release = sent_ns + delay_ns
+        release = sent_ns + min(delay_ns, MAX_DELAY_NS)
         if self.spec.order == "fifo" and self._last_release_ns is not None:
             release = max(release, self._last_release_ns)
         self._last_release_ns = release
@@ -293,6 +299,12 @@ class DelayLine(Generic[T]):
 
     def next_release_ns(self) -> int | None:
         return self._heap[0][0] if self._heap else None
+
+    def pop_all(self) -> list[tuple[int, T]]:
+        """Every (release_ns, item) still waiting, in release order."""
+        out = [(release, item) for release, _, item in sorted(self._heap)]
+        self._heap.clear()
+        return out
 
     def pop_due(self, now_ns: int) -> list[tuple[int, T]]:
         """Every (release_ns, item) with release_ns <= now_ns, in release order."""

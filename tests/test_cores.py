@@ -910,6 +910,24 @@ def test_relay_ignores_a_sender_it_owns_no_link_of() -> None:
     assert list(core.links) == [(0, 1)]  # the relay node declares a publisher per link
 
 
+def test_a_delay_beyond_any_run_is_capped_and_still_recorded_at_the_end() -> None:
+    """A heavy pareto tail can draw a delay past 2^63 ns (shape 1.01, scale 60 s, netem.scale
+    100: ~4e19 ns): capped at MAX_DELAY_NS (twice the longest run), its release stamp stays
+    an int64, and at the end it is recorded as never released like any other (it vanished
+    from the link events, and under fifo took every later message of its link along)."""
+    from delayfleet.netem.links import MAX_DELAY_NS
+
+    core: RelayCore[str] = RelayCore({(0, 1): link(4e13)})  # 4e13 ms = 4e19 ns
+    core.offer(0, T0, "a")
+    core.offer(0, T0 + MS, "b")  # capped too
+    assert core.next_release_ns == T0 + MAX_DELAY_NS < 2**63
+    assert core.abandon_pending() == 2
+    assert core.take_events() == (
+        (0, 1, 0, T0, T0 + MAX_DELAY_NS, None),
+        (0, 1, 1, T0 + MS, T0 + MS + MAX_DELAY_NS, None),
+    )
+
+
 def test_relay_at_the_end_abandons_whatever_the_schedule() -> None:
     core: RelayCore[str] = RelayCore({(0, 1): link(0.0)})
     last = 2**63 - 1  # the latest int64 instant
