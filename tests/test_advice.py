@@ -9,8 +9,8 @@ import pytest
 from typer.testing import CliRunner
 
 from delayfleet.launch.cli import app
-from delayfleet.scenario import bundled_scenarios, load_scenario, parse_scenario
-from delayfleet.scenario.advice import formation_warnings
+from delayfleet.scenario import bundled_scenarios, load_scenario, parse_scenario, read_toml
+from delayfleet.scenario.advice import formation_warnings, warnings_of
 
 runner = CliRunner()
 
@@ -123,3 +123,56 @@ def test_a_sweep_warns_once_of_every_point_whose_event_never_happens(tmp_path: A
     )  # fmt: skip
     assert result.exit_code == 0, result.output
     assert result.stderr.count("warning: netem.event[0] starts at 30 s") == 1
+
+
+def test_a_links_jitter_table_widens_the_defaults_law_instead_of_turning_it_off() -> None:
+    """[[netem.link]] jitter = { scale_ms = 20 } over a normal default: a normal law of
+    20 ms on that link (it read as dist = "none": the override removed the jitter it was
+    meant to widen); fields it leaves out come from the default's, as a link's others do."""
+    sc = load_scenario(
+        "hexagon",
+        [
+            'netem.default.jitter={ dist = "normal", scale_ms = 5.0 }',
+            "netem.link=[{ from = 0, to = 1, jitter = { scale_ms = 20.0 } }, "
+            '{ from = 1, to = 0, jitter = { dist = "pareto", shape = 3.0 } }]',
+        ],
+    )
+    links = sc.netem.links
+    assert (links[(0, 1)].jitter.dist, links[(0, 1)].jitter.scale_ms) == ("normal", 20.0)
+    assert (links[(1, 0)].jitter.dist, links[(1, 0)].jitter.scale_ms) == ("pareto", 5.0)
+    assert links[(2, 0)].jitter.scale_ms == 5.0
+    assert parse_scenario(read_toml(sc.to_toml(), "x")) == sc  # as a log holds it
+    assert warnings_of(sc) == []
+
+
+def test_jitter_settings_that_do_nothing_are_warned_about() -> None:
+    sc = load_scenario("hexagon", ["netem.default.jitter.scale_ms=20"])
+    assert warnings_of(sc) == [
+        'netem.default.jitter: scale_ms = 20 ms with dist = "none" draws no jitter '
+        "(give dist: uniform, normal, exponential or pareto)"
+    ]
+    shaped = load_scenario(
+        "hexagon",
+        ['netem.link=[{ from = 0, to = 1, jitter = { dist = "uniform", scale_ms = 5.0, '
+         "shape = 3.0 } }]"],
+    )  # fmt: skip
+    assert warnings_of(shaped) == [
+        'netem.link 0->1 jitter: shape = 3 is pareto\'s tail index; dist = "uniform" ignores it'
+    ]
+
+
+def test_events_that_outlast_the_run_or_round_to_nothing_are_warned_about() -> None:
+    base = ["run.duration_s=60"]
+    late = load_scenario(
+        "hexagon", [*base, "netem.event=[{ at_s = 55.0, duration_s = 10.0, partition = true }]"]
+    )
+    assert warnings_of(late) == [
+        "netem.event[0] ends at 65 s, after the run's end (run.duration_s = 60 s): still on "
+        "when the run ends, no recovery to measure"
+    ]
+    tiny = load_scenario(
+        "hexagon", [*base, "netem.event=[{ at_s = 1.5, duration_s = 1e-10, loss = 1.0 }]"]
+    )
+    assert warnings_of(tiny) == [
+        "netem.event[0] lasts 1e-10 s, less than the relay's 1 ns: it hits no message"
+    ]

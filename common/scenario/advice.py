@@ -27,9 +27,15 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from delayfleet.scenario.model import FormationConfig, Scenario
+from delayfleet.scenario.model import FormationConfig, JitterSpec, Scenario
 
-__all__ = ["TRIANGLES_CHECKED_UP_TO", "event_warnings", "formation_warnings", "warnings_of"]
+__all__ = [
+    "TRIANGLES_CHECKED_UP_TO",
+    "event_warnings",
+    "formation_warnings",
+    "jitter_warnings",
+    "warnings_of",
+]
 
 RELATIVE_TOLERANCE = 1e-3
 TRIANGLES_CHECKED_UP_TO = 200
@@ -38,20 +44,66 @@ only complete graphs are, by classical scaling)."""
 
 
 def warnings_of(scenario: Scenario) -> list[str]:
-    """Every warning about ``scenario`` (the formation's, then the events')."""
-    return [*formation_warnings(scenario.formation), *event_warnings(scenario)]
+    """Every warning about ``scenario`` (the formation's, the jitter's, the events')."""
+    return [
+        *formation_warnings(scenario.formation),
+        *jitter_warnings(scenario),
+        *event_warnings(scenario),
+    ]
+
+
+def jitter_warnings(scenario: Scenario) -> list[str]:
+    """Jitter settings that do nothing: a ``scale_ms`` with ``dist = "none"`` (no jitter is
+    drawn: a dist was forgotten), a ``shape`` with a law other than pareto (the tail index
+    of pareto alone)."""
+    net = scenario.netem
+    specs = [("netem.default.jitter", net.default.jitter)]
+    specs += [
+        (f"netem.link {a}->{b} jitter", net.links[(a, b)].jitter)
+        for a, b, raw in net.overrides
+        if "jitter" in raw and (a, b) in net.links
+    ]
+    out = []
+    default_shape = JitterSpec().shape
+    for where, j in specs:
+        if j.dist == "none" and j.scale_ms > 0.0:
+            out.append(
+                f'{where}: scale_ms = {j.scale_ms:g} ms with dist = "none" draws no jitter '
+                "(give dist: uniform, normal, exponential or pareto)"
+            )
+        elif j.dist != "pareto" and j.shape != default_shape:
+            out.append(
+                f'{where}: shape = {j.shape:g} is pareto\'s tail index; dist = "{j.dist}" '
+                "ignores it"
+            )
+    return out
 
 
 def event_warnings(scenario: Scenario) -> list[str]:
     """Scripted network events that start at or after the run's end: they never happen
-    (e.g. ``--set run.duration_s=10`` on a scenario whose event is at 30 s)."""
+    (e.g. ``--set run.duration_s=10`` on a scenario whose event is at 30 s); that end
+    after it: still on when the run ends, so no recovery can be measured; that last less
+    than the relay's nanosecond (its span rounds to nothing): they hit no message."""
     end = scenario.run.duration_s
-    return [
-        f"netem.event[{k}] starts at {e.at_s:g} s, at or after the run's end "
-        f"(run.duration_s = {end:g} s): it never happens"
-        for k, e in enumerate(scenario.netem.events)
-        if e.at_s >= end
-    ]
+    out = []
+    for k, e in enumerate(scenario.netem.events):
+        if e.at_s >= end:
+            out.append(
+                f"netem.event[{k}] starts at {e.at_s:g} s, at or after the run's end "
+                f"(run.duration_s = {end:g} s): it never happens"
+            )
+        elif round((e.at_s + e.duration_s) * 1e9) <= round(e.at_s * 1e9):
+            out.append(
+                f"netem.event[{k}] lasts {e.duration_s:g} s, less than the relay's 1 ns: "
+                "it hits no message"
+            )
+        elif e.at_s + e.duration_s > end:
+            out.append(
+                f"netem.event[{k}] ends at {e.at_s + e.duration_s:g} s, after the run's end "
+                f"(run.duration_s = {end:g} s): still on when the run ends, no recovery to "
+                "measure"
+            )
+    return out
 
 
 def formation_warnings(formation: FormationConfig) -> list[str]:

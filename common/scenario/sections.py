@@ -420,9 +420,13 @@ def _read_delay(value: Any, path: str, issues: list[Issue]) -> DelaySpec | None:
     return DelaySpec(kind, vals)
 
 
-def _read_jitter(t: Table) -> JitterSpec:
-    v = t.fields(JitterSpec)
-    if v["dist"] not in ("none", None) and not t.has("scale_ms"):
+def _read_jitter(t: Table, base: JitterSpec | None = None) -> JitterSpec:
+    """A jitter table; what it leaves out comes from ``base`` (a [[netem.link]] override's
+    from netem.default's jitter: ``jitter = { scale_ms = 20.0 }`` widens the default's
+    law, it does not turn it off), or the defaults."""
+    v = t.fields(JitterSpec, scalar_values(base) if base is not None else None)
+    inherited = base is not None and base.dist != "none"  # its scale_ms is a real one
+    if v["dist"] not in ("none", None) and not t.has("scale_ms") and not inherited:
         t.error("scale_ms", f"is required for dist = {v['dist']!r}")
     t.finish()
     return JitterSpec(**_or_defaults(JitterSpec, v))
@@ -436,7 +440,7 @@ def _read_link_fields(t: Table, base: LinkSpec | None) -> LinkSpec:
     if raw_delay is not MISSING:
         delay = _read_delay(raw_delay, t.key("delay_ms"), t.issues) or delay
     if t.has("jitter") or base is None:
-        jitter = _read_jitter(t.table("jitter"))
+        jitter = _read_jitter(t.table("jitter"), None if base is None else base.jitter)
     else:
         t.raw("jitter")
         jitter = base.jitter
