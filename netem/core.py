@@ -117,13 +117,18 @@ class TickBatches:
 
         The instants come as float64 (the log's columns), which at a host clock's ~1.8e18 ns
         hold steps of 256 ns: the tick and grid arithmetic (a ceiling, a remainder) runs on
-        int64 offsets from t0, as :meth:`due_ns` does on ints. (Done in float64 on the
+        int64 offsets from t0, as :meth:`due_ns` does on ints; it agrees with
+        :meth:`due_ns` except for an instant within that rounding of a tick (below). (Done in float64 on the
         absolute instants it put some receivers' batches a whole 5 ms grid step early.)
         """
         phase = np.array([self.phase_ns[i] for i in range(max(self.phase_ns) + 1)], np.int64)
         t0 = float(self.t0_ns)
         # a difference of two floats within a factor of 2 is exact (Sterbenz): only the
-        # rounding of the instants themselves (<= 128 ns) is left
+        # rounding of the instants themselves is left, <= 128 ns each (256 ns steps at
+        # ~1.8e18): a message scheduled within that of a receiver's tick can land on the
+        # wrong side of it and be put a period off. The relay's own due_ns (ints) and the
+        # world's monitor never are; a fleet's wall-clock sender stamps make an exact
+        # coincidence rare (int64 columns for these stamps would remove it: not done)
         rel = np.rint(np.asarray(scheduled_ns, np.float64) - t0).astype(np.int64)
         first = phase[np.asarray(dst, np.int64)]
         k = np.maximum(0, -((first - rel) // self.period_ns))  # ceil((rel - first) / period)
