@@ -4,8 +4,8 @@ process use this very code, so the same scenario and seed give the same delays i
 Per directed link src -> dst (a message from robot ``src`` to robot ``dst``):
 
 - a base delay [ms]: a number, or drawn once per link from the scenario's distribution
-  with the stream ``SeedSequence([seed, STREAM_LINK_BASE, src, dst])``;
-- per message, from ``SeedSequence([seed, STREAM_LINK_MESSAGES, src, dst])``, in message
+  with the stream ``SeedSequence(seed_entropy(seed, STREAM_LINK_BASE, src, dst))``;
+- per message, from ``SeedSequence(seed_entropy(seed, STREAM_LINK_MESSAGES, src, dst))``, in message
   order: a loss draw (Bernoulli ``loss``) and a jitter draw, both taken for every
   message so the k-th message of a link always sees the same draws;
 - ``netem.scale``: the base delay and every jitter draw are multiplied by it (after the
@@ -14,7 +14,7 @@ Per directed link src -> dst (a message from robot ``src`` to robot ``dst``):
   message whose sender stamp falls in [t0 + at_s, t0 + at_s + duration_s) on a link the
   event hits gets its added delay and an extra U[0, jitter_ms] draw, may be lost (loss)
   or is lost (partition); the event draws come from their own stream
-  ``SeedSequence([seed, STREAM_LINK_EVENTS, src, dst])``, so a scenario with events
+  ``SeedSequence(seed_entropy(seed, STREAM_LINK_EVENTS, src, dst))``, so a scenario with events
   gives every other message the draws it has without them. Events need the run's t0
   (:meth:`LinkModel.begin`); before it they are not applied;
 - ordering: ``fifo`` never releases a message before an earlier one of the same link
@@ -39,6 +39,7 @@ from delayfleet.scenario import (
     LinkSpec,
     NetemEvent,
     Scenario,
+    seed_entropy,
 )
 from delayfleet.values import value
 
@@ -118,20 +119,22 @@ class LinkModel:
             if e.hits(src, dst)
         )  # (start, end) [ns after t0], event
         self._event_rng = np.random.default_rng(
-            np.random.SeedSequence([seed, STREAM_LINK_EVENTS, src, dst])
+            np.random.SeedSequence(seed_entropy(seed, STREAM_LINK_EVENTS, src, dst))
         )
         self.t0_ns: int | None = None
         self.src = src
         self.dst = dst
         self.scale = scale
-        base_rng = np.random.default_rng(np.random.SeedSequence([seed, STREAM_LINK_BASE, src, dst]))
+        base_rng = np.random.default_rng(
+            np.random.SeedSequence(seed_entropy(seed, STREAM_LINK_BASE, src, dst))
+        )
         raw = _draw_base_ms(spec, base_rng)  # before the scale and the clamp [ms]
         self.base_clamped = raw < 0.0  # a normal draw below zero, clamped to 0 ms
         self._drawn_base_ms = max(0.0, raw)
         self.base_delay_ms = scale * self._drawn_base_ms
         self.base_delay_ns = round(self.base_delay_ms * 1e6)
         self._rng = np.random.default_rng(
-            np.random.SeedSequence([seed, STREAM_LINK_MESSAGES, src, dst])
+            np.random.SeedSequence(seed_entropy(seed, STREAM_LINK_MESSAGES, src, dst))
         )
         self._seq = 0
         self._last_release_ns: int | None = None

@@ -498,3 +498,25 @@ def test_exact_delays_are_the_links_without_jitter_or_events() -> None:
     data["netem"]["event"] = [{"at_s": 1.0, "duration_s": 1.0, "delay_ms": 5.0}]
     every_link = parse_scenario(data)
     assert exact_delays_ms(every_link, build_links(every_link)) == {}
+
+
+def test_a_seed_of_2_to_the_32_or_more_shares_no_stream_with_a_smaller_one() -> None:
+    """numpy splits a seed >= 2^32 into 32-bit words and drops trailing zero words, so
+    [7 + 3 * 2^32, STREAM_START] was [7, 3, 1, 0]: seed 7's messages on link 1 -> 0. Seeds
+    below 2^32 keep their entropy lists (every draw they gave)."""
+    from delayfleet.scenario import STREAM_LINK_MESSAGES, STREAM_START, seed_entropy
+
+    def state(words: list[int]) -> list[int]:
+        return np.random.SeedSequence(words).generate_state(4).tolist()
+
+    assert seed_entropy(7, STREAM_START) == [7, STREAM_START]
+    wide = state(seed_entropy(7 + 3 * 2**32, STREAM_START))
+    assert wide != state(seed_entropy(7, 3, 1, 0)) and STREAM_LINK_MESSAGES == 3
+    big = 2**63 - 1
+    lists = {
+        tuple(state(seed_entropy(s, k, *link)))
+        for s in (0, 7, 2**32 - 1, 2**32, 7 + 3 * 2**32, big)
+        for k in (1, 2, 3, 4, 5)
+        for link in ((), (0, 1), (1, 0), (3, 0))
+    }
+    assert len(lists) == 6 * 5 * 4  # every one distinct

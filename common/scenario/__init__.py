@@ -68,6 +68,7 @@ from delayfleet.scenario.model import (
     SolverName,
     StartConfig,
     WorldConfig,
+    seed_entropy,
 )
 from delayfleet.scenario.reader import apply_overrides, override_value, read_toml
 from delayfleet.scenario.sections import (
@@ -115,4 +116,5 @@ __all__ = [
     "parse_scenario",
     "read_toml",
     "scenario_json_schema",
+    "seed_entropy",
 ]

@@ -86,6 +86,20 @@ STREAM_LINK_BASE = 2
 STREAM_LINK_MESSAGES = 3
 STREAM_LINK_EVENTS = 4  # the draws of scripted events (their loss and jitter)
 STREAM_HEADING = 5  # the unicycles' random start headings
+SEED_WIDE = 0x5EED  # the last entropy word of a seed >= 2^32 (see seed_entropy)
+
+
+def seed_entropy(seed: int, stream: int, *rest: int) -> list[int]:
+    """The SeedSequence entropy of one stream of a run seed: ``[seed, stream, *rest]``
+    (``rest``: a link's src, dst). numpy splits an integer >= 2^32 into 32-bit words, low
+    first, and a trailing zero word counts as none, so seed 7 + 3 * 2^32's stream 1 was
+    seed 7's stream 3 of link 1 -> 0. A seed >= 2^32 is written as its two words and
+    ends with SEED_WIDE (above every robot id): no two (seed, stream, link) share a list.
+    Seeds below 2^32 keep their lists (and every draw they ever gave)."""
+    if seed < 2**32:
+        return [seed, stream, *rest]
+    return [seed & 0xFFFFFFFF, seed >> 32, stream, *rest, SEED_WIDE]
+
 
 # Bounds of the structured keys (the scalar keys carry theirs in their field).
 MAX_ROBOTS = 1000

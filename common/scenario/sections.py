@@ -47,6 +47,7 @@ from delayfleet.scenario.model import (
     is_finite_number,
     key_of,
     scalar_values,
+    seed_entropy,
 )
 from delayfleet.scenario.reader import (
     Table,
@@ -312,7 +313,7 @@ def _read_headings(t: Table, n: int | None, seed: int, robot: RobotConfig) -> tu
     if n is None:
         return ()
     if raw is MISSING:
-        rng = np.random.default_rng(np.random.SeedSequence([seed, STREAM_HEADING]))
+        rng = np.random.default_rng(np.random.SeedSequence(seed_entropy(seed, STREAM_HEADING)))
         return tuple(float(v) for v in rng.uniform(0.0, 2.0 * math.pi, n))
     if not isinstance(raw, list) or not all(is_finite_number(v) for v in raw):
         t.error("headings", f"must be an array of finite numbers (rad), got {raw!r}")
@@ -330,7 +331,7 @@ def _random_starts(
     n: int, box: tuple[Point, Point], min_sep: float, seed: int
 ) -> list[Point] | None:
     """Uniform starts in the box with pairwise distance >= min_sep (rejection sampling)."""
-    rng = np.random.default_rng(np.random.SeedSequence([seed, STREAM_START]))
+    rng = np.random.default_rng(np.random.SeedSequence(seed_entropy(seed, STREAM_START)))
     lo = np.array(box[0])
     hi = np.array(box[1])
     for _attempt in range(200):
