@@ -6,7 +6,8 @@ Pure except :func:`write_sweep_plots` (which writes PNGs). A row is one run of
 averaged in.
 
 Per grid point: the probability of convergence and of divergence with Wilson 95 %
-score intervals, the median time to converge (over the runs that converged), the energy
+score intervals, the median time to converge (over the runs that came within 5 % of every
+d_ij to their end), the energy
 excess (median and max over runs; <= 0: the bound held), the share of runs that kept
 the bound, the median of the runs' minimum distance between two robots [m] and, when
 the runs counted collisions (``robot.radius_m``), the probability of a collision (a run
@@ -23,6 +24,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from delayfleet.analysis.metrics import CONVERGED_TOLERANCE_M, TAIL_FRACTION
 from delayfleet.scenario import override_value
 
 __all__ = [
@@ -73,12 +75,20 @@ class PointSummary:
 
     The collision fields are over the ``collision_runs`` of them that counted collisions
     (``robot.radius_m`` set): ``collided`` (None when none did) runs had a contact.
+
+    ``median_time_to_converge_s`` is over the runs that came within 5 % of every d_ij to
+    their end (``time_to_converge_s``), converged (1 cm over the last 20 %) or not;
+    ``settled_not_converged`` of them did not converge: within 5 % but above 1 cm in the
+    tail, which a longer run may still turn into convergence. ``run_lengths_s``: the
+    lengths of the runs that did not diverge (``end_s``), which the judgement depends on.
     """
 
     values: dict[str, str]
     runs: int
     failed: int
     converged: int
+    settled_not_converged: int
+    run_lengths_s: tuple[float, ...]
     p_converge: float | None
     p_converge_ci: tuple[float, float]
     diverged: int
@@ -108,8 +118,13 @@ def summarize(axes: Sequence[str], rows: Sequence[Mapping[str, Any]]) -> list[Po
         conv = sum(1 for r in ok if r["converged"])
         div = sum(1 for r in ok if r["diverged"])
         kept = sum(1 for r in ok if r["bound_held"])
-        ttc = [r["time_to_converge_s"] for r in ok if r["converged"]]
-        ttc = [v for v in ttc if v is not None]
+        ttc = [r["time_to_converge_s"] for r in ok if r.get("time_to_converge_s") is not None]
+        settled = sum(
+            1 for r in ok if r.get("time_to_converge_s") is not None and not r["converged"]
+        )
+        lengths = sorted(
+            {round(float(r["end_s"]), 9) for r in ok if not r["diverged"] and r.get("end_s")}
+        )
         excess = [r["energy_excess_max"] for r in ok if r["energy_excess_max"] is not None]
         out.append(
             PointSummary(
@@ -117,6 +132,8 @@ def summarize(axes: Sequence[str], rows: Sequence[Mapping[str, Any]]) -> list[Po
                 runs=n,
                 failed=len(rs) - n,
                 converged=conv,
+                settled_not_converged=settled,
+                run_lengths_s=tuple(lengths),
                 p_converge=conv / n if n else None,
                 p_converge_ci=wilson_interval(conv, n),
                 diverged=div,
@@ -248,7 +265,7 @@ def format_sweep_report(axes: Sequence[str], points: Sequence[PointSummary]) -> 
         "failed",
         "P(converge) [95 % CI]",
         "P(diverge) [95 % CI]",
-        "median time to converge [s]",
+        "median time to converge (5 % of d) [s]",
         "energy excess median / max [J/kg]",
         "kept the bound",
         "median min distance [m]",
@@ -269,6 +286,7 @@ def format_sweep_report(axes: Sequence[str], points: Sequence[PointSummary]) -> 
             *([_p(p.p_collision, p.p_collision_ci)] if collisions else []),
         ]
         lines.append("| " + " | ".join(cells) + " |")
+    lines.extend(_judgement(points))
     margins = delay_margins(axes, points)
     if margins:
         lines.append("")
@@ -290,6 +308,29 @@ def format_sweep_report(axes: Sequence[str], points: Sequence[PointSummary]) -> 
                 text += "; every run failed at " + ", ".join(f"{x:g}" for x in m.no_data)
             lines.append(f"  {m.series}: {text}")
     return "\n".join(lines)
+
+
+def _judgement(points: Sequence[PointSummary]) -> list[str]:
+    """What "converged" was judged on (the runs' length), and a note when runs came within
+    5 % of d without converging: the probabilities, and the delay margins with them, then
+    depend on how long the runs were."""
+    lengths = sorted({x for p in points for x in p.run_lengths_s})
+    if not lengths:
+        return []
+    shown = ", ".join(f"{x:g}" for x in lengths[:6]) + (", ..." if len(lengths) > 6 else "")
+    out = [
+        "",
+        f"converged: every |e_ij| <= {CONVERGED_TOLERANCE_M * 100:g} cm over the last "
+        f"{TAIL_FRACTION:.0%} of each run; runs of {shown} s",
+    ]
+    late = sum(p.settled_not_converged for p in points)
+    if late:
+        out.append(
+            f"note: {late} run(s) came within 5 % of every d_ij to their end without "
+            "converging: longer runs (run.duration_s) may converge, and the probabilities "
+            "and delay margins move with the run length"
+        )
+    return out
 
 
 def report_dict(axes: Sequence[str], points: Sequence[PointSummary]) -> dict[str, Any]:
