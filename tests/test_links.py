@@ -507,7 +507,7 @@ def test_a_seed_of_2_to_the_32_or_more_shares_no_stream_with_a_smaller_one() -> 
     from delayfleet.scenario import STREAM_LINK_MESSAGES, STREAM_START, seed_entropy
 
     def state(words: list[int]) -> list[int]:
-        return np.random.SeedSequence(words).generate_state(4).tolist()
+        return [int(x) for x in np.random.SeedSequence(words).generate_state(4)]
 
     assert seed_entropy(7, STREAM_START) == [7, STREAM_START]
     wide = state(seed_entropy(7 + 3 * 2**32, STREAM_START))
