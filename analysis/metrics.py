@@ -42,6 +42,7 @@ __all__ = [
     "event_window",
     "formation_metrics",
     "intervention",
+    "max_abs_edge_error",
     "proximity_metrics",
     "qp_metrics",
     "tail_start",
@@ -102,6 +103,16 @@ def edge_lengths(z: F64, i: I64, j: I64) -> F64:
 def edge_errors(z: F64, i: I64, j: I64, d: F64) -> F64:
     """e_ij = |z_i - z_j| - d_ij, (T, E) [m]; see :func:`edge_lengths`, d: (E,) [m]."""
     return edge_lengths(z, i, j) - d[np.newaxis, :]
+
+
+def max_abs_edge_error(z: F64, i: I64, j: I64, d: F64) -> F64:
+    """max_ij |e_ij| per record, (T,) [m] (NaN where a position is; zeros without edges):
+    what the scripted events' windows are judged on."""
+    err = edge_errors(z, i, j, d)
+    if not err.size:
+        return np.zeros(z.shape[0])
+    with np.errstate(invalid="ignore"):
+        return np.asarray(np.max(np.abs(err), axis=1), dtype=np.float64)
 
 
 def tail_start(records: int, fraction: float = TAIL_FRACTION) -> int:

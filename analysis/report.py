@@ -735,9 +735,7 @@ def analyze(log: LogData) -> Report:
     i, j, d = edges_of(sc)
     pts = formation_points(sc, truth.z, truth.theta)
     form = M.formation_metrics(truth.t, pts, i, j, d, diverged_detail is not None)
-    err = M.edge_errors(pts, i, j, d)
-    with np.errstate(invalid="ignore"):
-        err_max = np.max(np.abs(err), axis=1) if err.size else np.zeros(truth.t.shape)
+    err_max = M.max_abs_edge_error(pts, i, j, d)
     h0 = sc.control.h0
     h0f = float(h0)
     energy0 = truth.energy[0] if truth.t.size else np.zeros(truth.robots)

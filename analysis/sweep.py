@@ -104,6 +104,16 @@ class PointSummary:
     collided: int | None
     p_collision: float | None
     p_collision_ci: tuple[float, float]
+    recovered: tuple[int, ...] = ()
+    median_time_to_recover_s: tuple[float | None, ...] = ()
+
+
+def _events_of(rows: Sequence[Mapping[str, Any]]) -> int:
+    """How many scripted events the rows have columns for (``event<k>.time_to_recover_s``)."""
+    k = 0
+    while any(f"event{k}.time_to_recover_s" in r for r in rows):
+        k += 1
+    return k
 
 
 def summarize(axes: Sequence[str], rows: Sequence[Mapping[str, Any]]) -> list[PointSummary]:
@@ -112,8 +122,13 @@ def summarize(axes: Sequence[str], rows: Sequence[Mapping[str, Any]]) -> list[Po
     for r in rows:
         groups.setdefault(tuple(str(r[f"grid.{a}"]) for a in axes), []).append(r)
     out = []
+    events = _events_of(rows)
     for key, rs in groups.items():
         ok = [r for r in rs if r["status"] == "ok"]
+        back = [
+            [v for r in ok if (v := r.get(f"event{k}.time_to_recover_s")) is not None]
+            for k in range(events)
+        ]
         n = len(ok)
         conv = sum(1 for r in ok if r["converged"])
         div = sum(1 for r in ok if r["diverged"])
@@ -145,6 +160,8 @@ def summarize(axes: Sequence[str], rows: Sequence[Mapping[str, Any]]) -> list[Po
                 kept_bound=kept,
                 share_kept_bound=kept / n if n else None,
                 **_proximity(ok),
+                recovered=tuple(len(b) for b in back),
+                median_time_to_recover_s=tuple(statistics.median(b) if b else None for b in back),
             )
         )
     return out
@@ -259,6 +276,7 @@ def format_sweep_report(axes: Sequence[str], points: Sequence[PointSummary]) -> 
     """A Markdown table (one row per grid point) and the delay margins. The P(collision)
     column is there when some run counted collisions (``robot.radius_m``)."""
     collisions = any(p.collided is not None for p in points)
+    events = max((len(p.recovered) for p in points), default=0)
     head = [
         *axes,
         "runs",
@@ -270,6 +288,7 @@ def format_sweep_report(axes: Sequence[str], points: Sequence[PointSummary]) -> 
         "kept the bound",
         "median min distance [m]",
         *(["P(collision) [95 % CI]"] if collisions else []),
+        *(f"event {k}: median time to recover [s] (back / runs)" for k in range(events)),
     ]
     lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
     for p in points:
@@ -284,6 +303,10 @@ def format_sweep_report(axes: Sequence[str], points: Sequence[PointSummary]) -> 
             "-" if p.share_kept_bound is None else f"{p.kept_bound}/{p.runs}",
             _g(p.median_min_distance_m),
             *([_p(p.p_collision, p.p_collision_ci)] if collisions else []),
+            *(
+                f"{_g(p.median_time_to_recover_s[k], '.2f')} ({p.recovered[k]}/{p.runs})"
+                for k in range(min(events, len(p.recovered)))
+            ),
         ]
         lines.append("| " + " | ".join(cells) + " |")
     lines.extend(_judgement(points))

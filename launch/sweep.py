@@ -34,6 +34,7 @@ import json
 import math
 import multiprocessing
 import os
+import re
 import signal
 import sys
 import time
@@ -65,6 +66,7 @@ __all__ = [
     "run_one",
     "run_sweep",
     "split_values",
+    "write_table",
 ]
 
 PLAN_FILE = "sweep.json"
@@ -352,6 +354,7 @@ def run_metrics(
         if r.get("measured_mean_ms") is not None
     ]
     weight = sum(w for _, w in delays)
+    pts = formation_points(sc, z, theta)
     return {
         "diverged": form.diverged,
         "converged": form.converged,
@@ -364,7 +367,36 @@ def run_metrics(
         "first_violation_s": en.first_violation_s,
         "mean_link_delay_ms": sum(m * w for m, w in delays) / weight if weight else None,
         **asdict(M.proximity_metrics(t, z, sc.robot.radius_m)),
+        **event_columns(sc, t, M.max_abs_edge_error(pts, i, j, d)),
     }
+
+
+EVENT_FIELDS: dict[str, type] = {
+    "during_max_m": float,
+    "after_max_m": float,
+    "time_to_recover_s": float,
+}
+"""Per scripted network event k, the row's ``event<k>.<field>`` columns (as ``delayfleet
+analyze``'s ``network_events[k]``)."""
+EVENT_COLUMN = re.compile(r"event(\d+)\.([a-z_]+)")
+
+
+def event_columns(sc: Scenario, t: Any, err_max: Any) -> dict[str, Any]:
+    """The ``event<k>.*`` fields of one run: each scripted event's window, by the same
+    function as the analysis (:func:`delayfleet.analysis.metrics.event_window`)."""
+    from dataclasses import asdict
+
+    from delayfleet.analysis import metrics as M
+
+    out: dict[str, Any] = {}
+    events = sc.netem.events
+    for k, e in enumerate(events):
+        later = [x.at_s for x in events if x.at_s >= e.at_s + e.duration_s]
+        w = asdict(
+            M.event_window(t, err_max, e.at_s, e.duration_s, until_s=min(later, default=None))
+        )
+        out.update({f"event{k}.{f}": w[f] for f in EVENT_FIELDS})
+    return out
 
 
 def run_one(task: RunTask) -> dict[str, Any]:
@@ -623,7 +655,7 @@ class _RunsLog:
 # What a row's metrics mean; a row of another version (an older release's, e.g. before the
 # proximity fields, or before unicycles were judged on their virtual integrators) is not
 # done: a resumed sweep runs it again rather than mix two definitions in one table
-METRICS_VERSION = 2
+METRICS_VERSION = 3
 
 
 def read_rows(out: Path) -> dict[str, dict[str, Any]]:
@@ -642,15 +674,24 @@ def read_rows(out: Path) -> dict[str, dict[str, Any]]:
     return rows
 
 
-def columns_of(plan_axes: Iterable[str]) -> list[str]:
-    return [*HEAD_COLUMNS, *(f"grid.{k}" for k in plan_axes), *METRIC_COLUMNS, *TAIL_COLUMNS]
+def columns_of(plan_axes: Iterable[str], events: int = 0) -> list[str]:
+    """The table's columns: head, grid values, metrics, ``events`` scripted events' columns
+    (the most any run has: a grid over netem.event may vary it), tail."""
+    ev = [f"event{k}.{f}" for k in range(events) for f in EVENT_FIELDS]
+    return [*HEAD_COLUMNS, *(f"grid.{k}" for k in plan_axes), *METRIC_COLUMNS, *ev, *TAIL_COLUMNS]
+
+
+def _events_in(rows: Iterable[Mapping[str, Any]]) -> int:
+    """How many scripted events the rows' columns cover (1 + the largest k)."""
+    ks = [int(m.group(1)) for r in rows for c in r if (m := EVENT_COLUMN.fullmatch(c))]
+    return 1 + max(ks) if ks else 0
 
 
 def write_table(out: Path, plan: SweepPlan, rows: Mapping[str, Mapping[str, Any]]) -> list[Path]:
     """``results.csv`` (and ``results.parquet`` with pyarrow): one row per run, plan order,
     each with its point and grid values as this plan names them (a row made by a smaller
     plan that this one extends may have had another point index, or fewer axes)."""
-    cols = columns_of(a.key for a in plan.axes)
+    cols = columns_of((a.key for a in plan.axes), _events_in(rows.values()))
     ordered = [
         {**rows[t.run_id], "point": t.point, **{f"grid.{k}": v for k, v in t.grid.items()}}
         for t in plan.tasks
@@ -706,6 +747,10 @@ def read_results(out: Path) -> tuple[list[str], list[dict[str, Any]]]:
     except (OSError, StopIteration) as exc:
         raise SweepError(f"{path}: no sweep results here ({exc})") from None
     types = {**HEAD_COLUMNS, **METRIC_COLUMNS, **TAIL_COLUMNS}
+    for c in header:
+        m = EVENT_COLUMN.fullmatch(c)
+        if m:
+            types[c] = EVENT_FIELDS.get(m.group(2), str)
     axes = [c[5:] for c in header if c.startswith("grid.")]
     rows = [
         {c: _cell(v, types.get(c, str)) for c, v in zip(header, line, strict=True)} for line in body

@@ -40,6 +40,7 @@ from delayfleet.launch.sweep import (
     run_one,
     run_sweep,
     split_values,
+    write_table,
 )
 from delayfleet.scenario import bundled_scenarios, load_scenario
 from tests.conftest import triangle_data
@@ -549,6 +550,42 @@ def test_a_unicycle_run_without_a_recorder_gives_the_analysis_of_its_full_log(
             assert row[key] == report["passivity"][key] == bare[key], key
         held.add(row["bound_held"])
     assert held == {True, False}  # qp2 leaks on the virtual integrators: not trivially equal
+
+
+def test_a_sweep_over_a_scripted_event_gives_its_window_as_the_analysis_does(
+    tmp_path: Path,
+) -> None:
+    """Each scripted event's during / after / time to recover is a column of the row
+    (``event<k>.<field>``), equal to the analysis of the run's full log, typed when the
+    table is read back: a partition can be compared across filters and seeds."""
+    ev = "netem.event=[{ at_s = 2.0, duration_s = 1.0, robot = 2, partition = true }]"
+    plan = plan_sweep(
+        "hexagon", ["control.passivity=qp2,dtcbf"], 1,
+        ["run.duration_s=5", "control.solver=closed_form", ev], logs_dir=tmp_path / "logs",
+    )  # fmt: skip
+    rows = {}
+    for task in plan.tasks:
+        row = run_one(task)
+        assert row["status"] == "ok", row["error"]
+        (net,) = analyze_log(row["log"])["network_events"]
+        for f in ("during_max_m", "after_max_m", "time_to_recover_s"):
+            assert row[f"event0.{f}"] == net[f], f
+        rows[task.run_id] = row
+    assert any(r["event0.time_to_recover_s"] is not None for r in rows.values())
+    out = tmp_path / "s"
+    out.mkdir()
+    write_table(out, plan, rows)
+    _, back = read_results(out)
+    for r in back:
+        assert r["event0.during_max_m"] == rows[r["run_id"]]["event0.during_max_m"]
+        assert isinstance(r["event0.during_max_m"], float)
+    points = summarize(["control.passivity"], back)
+    for pt, r in zip(points, back, strict=True):  # one seed: the median is the run's
+        assert pt.median_time_to_recover_s == (r["event0.time_to_recover_s"],)
+        assert pt.recovered == (0 if r["event0.time_to_recover_s"] is None else 1,)
+    assert "event 0: median time to recover [s] (back / runs) |" in format_sweep_report(
+        ["control.passivity"], points
+    )
 
 
 def test_local_sweep_end_to_end_then_resumed_after_an_interruption(
