@@ -86,6 +86,21 @@ def _mean_measured_delay(r: Report) -> str:
     return _fmt(sum(vals) / len(vals), ".1f") if vals else "-"
 
 
+def _recovery(r: Report) -> str:
+    """Each scripted network event's time to recover [s], in scenario order ("; ")."""
+    evs = r.get("network_events") or []
+    cells = []
+    for e in evs:
+        ttr = e.get("time_to_recover_s")
+        if not e.get("happened", True):
+            cells.append("did not happen")
+        elif not e.get("ended", True):
+            cells.append("still on at the end")
+        else:
+            cells.append("not back" if ttr is None else _fmt(ttr, ".2f"))
+    return "; ".join(cells) if cells else "-"
+
+
 def _failures(r: Report) -> str:
     return f"{_fmt(_g(r, 'qp.failures'))} / {_fmt(_g(r, 'qp.solves'))}"
 
@@ -133,6 +148,7 @@ ROWS: list[tuple[str, Callable[[Report], str]]] = [
     ("mean measured link delay [ms]", _mean_measured_delay),
     ("worst link |meas - conf| mean [ms]", _field("link_summary.max_abs_mean_error_ms", ".2f")),
     ("messages lost / sent", _lost),
+    ("scripted events: time to recover [s]", _recovery),
     ("tick lateness p50 [ms]", _fleet("timing.tick_late_ms.p50", ".2f")),
     ("tick lateness p99 [ms]", _fleet("timing.tick_late_ms.p99", ".2f")),
     ("odometry age p50 [ms]", _field("timing.odom_age_ms.p50", ".2f")),

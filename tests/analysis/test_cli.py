@@ -317,3 +317,19 @@ def test_the_summary_is_whole_when_stdout_is_not_a_terminal(sim_logs: dict[str, 
     want = format_summary(analyze_log(sim_logs["qp2"]))
     assert max(len(line) for line in want.splitlines()) > 40
     assert res.stdout == want + "\n"
+
+
+def test_compare_has_each_scripted_events_time_to_recover() -> None:
+    from delayfleet.analysis.compare import ROWS
+
+    cell = dict(ROWS)["scripted events: time to recover [s]"]
+    events = [
+        {"happened": True, "ended": True, "time_to_recover_s": 0.61},
+        {"happened": True, "ended": True, "time_to_recover_s": None},
+        {"happened": True, "ended": False, "time_to_recover_s": None},
+        {"happened": False, "ended": False, "time_to_recover_s": None},
+    ]
+    assert cell({"network_events": events}) == (
+        "0.61; not back; still on at the end; did not happen"
+    )
+    assert cell({"network_events": []}) == "-"
