@@ -12,6 +12,7 @@ from typing import Annotated
 
 import typer
 
+from delayfleet.errors import DelayfleetError
 from delayfleet.launch.cli import (
     ScenarioArg,
     SetOpt,
@@ -124,12 +125,16 @@ def _report(folder: Path, plots: Path | None, *, json_: bool) -> None:
         summarize,
         write_sweep_plots,
     )
-    from delayfleet.launch.sweep import read_results
+    from delayfleet.launch.sweep import missing_runs, read_results
     from delayfleet.outputs import check_dir
 
+    if folder.exists() and not folder.is_dir():
+        raise DelayfleetError(f"{folder} is a file: give the sweep's folder (sweep --out)")
     if plots is not None:  # before the table: one message, nothing half done
         check_dir(plots, what="--plots")
     axes, rows = read_results(folder)
+    for text in missing_runs(folder, rows):
+        err.print(styled("yellow", "warning: ", text))
     points = summarize(axes, rows)
     if json_:
         typer.echo(json.dumps(report_dict(axes, points), indent=2, allow_nan=False))

@@ -736,8 +736,38 @@ def _cell(text: str, tp: type) -> Any:
     return text
 
 
+def missing_runs(out: Path, rows: Sequence[Mapping[str, Any]]) -> list[str]:
+    """What the table lacks against the folder's plan (``sweep.json``): planned runs with
+    no row (not run yet, or a table cut short), and lines of the table that could not be
+    read; [] when it is whole (or there is no plan to check against)."""
+    out_texts = []
+    try:
+        plan = json.loads((Path(out) / PLAN_FILE).read_text(encoding="utf-8"))
+        planned = [str(r) for r in plan["runs"]]
+    except (OSError, ValueError, KeyError, TypeError):
+        planned = []
+    have = {r.get("run_id") for r in rows}
+    gone = [r for r in planned if r not in have]
+    if gone:
+        out_texts.append(
+            f"{len(gone)} of {len(planned)} planned runs have no row in the table (not run "
+            "yet, or the table was cut short): run the sweep again with its arguments to "
+            "complete it"
+        )
+    try:
+        with open(Path(out) / CSV_FILE, newline="", encoding="utf-8") as f:
+            lines = list(csv.reader(f))
+    except OSError:
+        lines = []
+    bad = sum(1 for line in lines[1:] if len(line) != len(lines[0]))
+    if bad:
+        out_texts.append(f"{bad} line(s) of {CSV_FILE} could not be read and were left out")
+    return out_texts
+
+
 def read_results(out: Path) -> tuple[list[str], list[dict[str, Any]]]:
-    """The grid axes and the rows of ``results.csv`` in ``out``, typed."""
+    """The grid axes and the rows of ``results.csv`` in ``out``, typed. A line with the
+    wrong number of cells (a table cut short) is left out (:func:`missing_runs` says so)."""
     path = Path(out) / CSV_FILE
     try:
         with open(path, newline="", encoding="utf-8") as f:
@@ -753,7 +783,9 @@ def read_results(out: Path) -> tuple[list[str], list[dict[str, Any]]]:
             types[c] = EVENT_FIELDS.get(m.group(2), str)
     axes = [c[5:] for c in header if c.startswith("grid.")]
     rows = [
-        {c: _cell(v, types.get(c, str)) for c, v in zip(header, line, strict=True)} for line in body
+        {c: _cell(v, types.get(c, str)) for c, v in zip(header, line, strict=True)}
+        for line in body
+        if len(line) == len(header)
     ]
     return axes, rows
 

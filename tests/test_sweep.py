@@ -717,3 +717,30 @@ def test_sweep_and_sweep_report_commands(tri: str, tmp_path: Path) -> None:
     assert not math.isnan(report["points"][0]["p_converge_ci"][1])
     bad = runner.invoke(app, ["sweep-report", str(tmp_path / "nothing")])
     assert bad.exit_code == 2 and "no sweep results" in bad.output
+
+
+def test_sweep_report_says_what_the_table_lacks_against_the_plan(tri: str, tmp_path: Path) -> None:
+    """A table cut short (or a sweep stopped half way) is reported as such, not as the
+    whole sweep: the planned runs without a row and the unreadable lines are counted; a
+    file given for the folder is one message that names the folder."""
+    plan = plan_sweep(tri, ["control.passivity=none,dtcbf,qp2"], 2)
+    out = tmp_path / "s"
+
+    def fake(ts: Sequence[RunTask]) -> Iterator[dict[str, Any]]:
+        for t in ts:
+            yield {"run_id": t.run_id, "point": t.point, "seed": t.seed, "status": "ok",
+                   "error": "", "metrics": METRICS_VERSION, "converged": True,
+                   "diverged": False, "bound_held": True, "end_s": 1.0,
+                   **{f"grid.{k}": v for k, v in t.grid.items()}}  # fmt: skip
+
+    run_sweep(plan, out, stream=io.StringIO(), executor=fake, limit=4)
+    res = runner.invoke(app, ["sweep-report", str(out), "--no-plots"])
+    assert res.exit_code == 0, res.output
+    assert "warning: 2 of 6 planned runs have no row in the table" in res.output
+    text = (out / CSV_FILE).read_text()
+    (out / CSV_FILE).write_text(text[: len(text) - 40])  # the last line cut
+    res = runner.invoke(app, ["sweep-report", str(out), "--no-plots"])
+    assert "1 line(s) of results.csv could not be read" in res.output
+    assert "warning: 3 of 6 planned runs have no row" in res.output
+    res = runner.invoke(app, ["sweep-report", str(out / CSV_FILE)])
+    assert res.exit_code == 2 and "is a file: give the sweep's folder" in res.output
