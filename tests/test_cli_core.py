@@ -138,6 +138,9 @@ def test_validate_unknown_set_key_and_missing_file() -> None:
     result = _invoke("validate", "hexgon")
     assert result.exit_code == 2
     assert "no such file, and not a bundled scenario (hexagon, paper" in result.stderr
+    result = _invoke("validate", "hexagon.toml")  # the bundled name written as a file
+    assert result.exit_code == 2
+    assert "the bundled scenario is named 'hexagon' (without .toml)" in result.stderr
 
 
 def test_validate_a_folder_names_the_scenario_files_in_it(tmp_path: Path) -> None:

@@ -738,7 +738,9 @@ def _scenario_text(path: str | Path | None) -> tuple[str, str]:
         tomls = sorted(f.name for f in p.glob("*.toml"))
         inside = f" (scenario files in it: {', '.join(tomls)})" if tomls else ""
         raise ScenarioError([Issue("", f"a folder, not a scenario file{inside}")], str(path))
-    if p.suffix == ".toml" or len(p.parts) > 1:  # meant as a file
+    if p.suffix == ".toml" and len(p.parts) == 1 and p.stem in bundled_scenarios():
+        what = f"no such file here; the bundled scenario is named {p.stem!r} (without .toml)"
+    elif p.suffix == ".toml" or len(p.parts) > 1:  # meant as a file
         what = "no such file"
     else:
         what = f"no such file, and not a bundled scenario ({', '.join(bundled_scenarios())})"
