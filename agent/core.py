@@ -275,7 +275,8 @@ class AgentCore:
         if late >= self.period_ns:  # fell behind: skip the slots that are gone, say so
             skipped = late // self.period_ns
             if self.end_ns is not None:  # the slot ticked now is at most the run's last one
-                last = (self.end_ns - self.t0_ns - self.phase_ns) // self.period_ns
+                # (the last before the end: a run's ticks lie in [t0, end), as the simulator's)
+                last = (self.end_ns - 1 - self.t0_ns - self.phase_ns) // self.period_ns
                 skipped = max(0, min(skipped, last - self.slot))
             self.missed += skipped
             self.slot += skipped

@@ -47,9 +47,11 @@ def agent_main(
         last_stats = time.monotonic()
         while not role.stopping.is_set():
             due = node.core.next_due_ns
-            if due > start.end_ns or not role.sleep_until(due):
+            if due >= start.end_ns or not role.sleep_until(due):  # ticks in [t0, end)
                 break
             node.sense()
+            if node.core.odometry is None:
+                _await_first_odometry(role, node, due)
             now = role.clock()
             node.tick(now)
             if time.monotonic() - last_stats > STATS_EVERY_S:
@@ -57,6 +59,22 @@ def agent_main(
                 last_stats = time.monotonic()
         _publish_stats(role, node.core)
     return 0
+
+
+FIRST_ODOMETRY_WAIT_NS = 5_000_000
+"""How long a tick with no odometry yet waits for the world's first [ns]: the world sends
+each tick's odometry ahead of it, except for ticks at t0 itself, whose odometry it can send
+no earlier than t0 (it starts then): robot 0 (phase 0) always ticked blind at t0, 0.3 ms
+before its odometry came, and sent its first command a period late."""
+
+
+def _await_first_odometry(role: Role, node: AgentNode, due_ns: int) -> None:
+    """Before the first odometry: wait for it up to FIRST_ODOMETRY_WAIT_NS past the tick
+    (the tick is then that much late, and says so in tick_late_ms), else tick blind."""
+    deadline = due_ns + FIRST_ODOMETRY_WAIT_NS
+    while node.core.odometry is None and role.clock() < deadline and not role.stopping.is_set():
+        time.sleep(0.0001)
+        node.sense()
 
 
 def _publish_stats(role: Role, core: AgentCore) -> None:

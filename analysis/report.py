@@ -24,7 +24,8 @@ in step)::
                intervention_mean_per_robot, sigma_max, stale_tick_fraction (a neighbour's
                data timed out), unheard_tick_fraction (a neighbour not heard yet, after the start-up: the
                slowest incoming link's mean delay and two control periods)
-    timing     tick_late_ms{mean, p50, p99, max} | null, missed_ticks | null,
+    timing     tick_late_ms{mean, p50, p99, max} | null, missed_ticks | null, blind_ticks | null
+               (ticks before the first odometry, from the agents' counters),
                odom_age_ms{mean, p50, p99, max} | null
     fidelity   missed_pct, tick_late_p99_ms, relay_error_p99_ms, delivery_excess_p99_ms
                (on links without jitter), thresholds{...}, unfaithful_windows, faithful,
@@ -318,9 +319,17 @@ def _timing(log: LogData) -> dict[str, Any]:
     ]
     ages = [d.odom_age_ms for d in log.diag.values()]
     age_dist = M.distribution(np.concatenate(ages) if ages else np.zeros(0))
+    # ticks with no odometry yet send nothing and leave no diagnostics: only the agents'
+    # counters know them
+    blind = [
+        int(c["blind_ticks"])
+        for role, c in log.stats.items()
+        if role.startswith("agent/") and isinstance(c.get("blind_ticks"), int | float)
+    ]
     return {
         "tick_late_ms": _dist(late_dist),
         "missed_ticks": sum(missed) if missed else None,
+        "blind_ticks": sum(blind) if blind else None,
         "odom_age_ms": _dist(age_dist),
     }
 
@@ -930,6 +939,7 @@ def _timing_line(report: Report) -> str:
     return (
         f"tick lateness p50 {_num(late.get('p50'), '.2f', ' ms')}, "
         f"p99 {_num(late.get('p99'), '.2f', ' ms')}; missed ticks {_num(tim['missed_ticks'])}"
+        + (f", blind ticks {tim['blind_ticks']}" if tim.get("blind_ticks") else "")
         + (f"; {_odometry_age(age)}" if age else "")
     )
 

@@ -297,7 +297,7 @@ def test_agent_late_at_the_end_counts_no_slot_after_the_run_as_missed() -> None:
     # agent that woke 3 periods late at the end once reported 252 of 250)
     sc = tri()
     period = sc.control.period_ns
-    end = T0 + 10 * period  # slots 0..10 of robot 0 (phase 0) lie in [T0, end]
+    end = T0 + 10 * period + 1  # slots 0..10 of robot 0 (phase 0) lie in [T0, end)
     core = AgentCore(sc, 0, T0, end_ns=end)
     core.on_odometry(odom(T0, (0.0, 1.0), (0.0, 0.0)))
     for _ in range(9):  # slots 0..8 on time
@@ -1188,6 +1188,21 @@ def test_states_held_for_an_instant_wait_for_it_even_two_for_the_same() -> None:
     assert core.deliveries == []
     core._release_held(instant)  # at exactly their instant
     assert [src for src, _ in core.deliveries] == [0, 2]
+
+
+def test_a_slot_at_the_end_instant_itself_is_not_the_runs() -> None:
+    """A run's ticks lie in [t0, end), as the simulator's (which stops at the end before
+    any agent ticks): a robot whose slot falls on the end instant does not tick it (a
+    fleet's robot 0 ticked once at 10.0014 s of a 10 s run, the simulator's never)."""
+    sc = tri()
+    period = sc.control.period_ns
+    end = T0 + 10 * period  # robot 0's slot 10 is the end instant itself
+    core = AgentCore(sc, 0, T0, end_ns=end)
+    core.on_odometry(odom(T0, (0.0, 1.0), (0.0, 0.0)))
+    for _ in range(8):  # slots 0..7 on time
+        assert core.decide(core.next_due_ns) is not None
+    core.decide(T0 + 8 * period + 3 * period)  # slot 8 woken 3 periods late: ticks 9, the last
+    assert core.missed == 1 and core.ticks + core.missed == 10
 
 
 def test_a_late_tick_at_the_end_of_a_phased_robot_counts_only_the_runs_slots() -> None:

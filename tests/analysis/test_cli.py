@@ -84,7 +84,12 @@ def test_analyze_json_of_a_real_sim(sim_logs: dict[str, Path], passivity: str) -
         assert link["sent"] - 17 <= link["delivered"] <= link["sent"]  # <= 333 ms in flight
     # the simulator's ticks come exactly on time, with exact odometry (the defaults)
     zero = {"mean": 0.0, "p50": 0.0, "p99": 0.0, "max": 0.0}
-    assert r["timing"] == {"tick_late_ms": zero, "missed_ticks": 0, "odom_age_ms": zero}
+    assert r["timing"] == {
+        "tick_late_ms": zero,
+        "missed_ticks": 0,
+        "blind_ticks": None,
+        "odom_age_ms": zero,
+    }
     assert r["recovered"] is False
 
 

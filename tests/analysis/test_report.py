@@ -77,7 +77,12 @@ def test_a_triangle_at_its_target_reports_zero_error_and_convergence() -> None:
     assert flt["intervention_mean"] == pytest.approx(2.5)  # |(3, 4)| on every other tick
     assert flt["intervention_mean_per_robot"] == pytest.approx([2.5, 2.5, 2.5])
     # a sim log has no timing, no relay events, no counters
-    assert r["timing"] == {"tick_late_ms": None, "missed_ticks": None, "odom_age_ms": None}
+    assert r["timing"] == {
+        "tick_late_ms": None,
+        "missed_ticks": None,
+        "blind_ticks": None,
+        "odom_age_ms": None,
+    }
     assert r["netem"] is None
     assert r["messages"] == {"invalid": None, "invalid_by_role": None, "commands": None}
     assert r["stats"] is None
@@ -171,6 +176,11 @@ def write_run_log(rec: Recorder, *, last_without_missed: bool = False) -> None:
         {"t": 1.0, "role": "world", "counters": {"invalid": {"cmd": 2, "diag": 1}, "steps": 10}},
         T0_NS + 10**9,
     )
+    rec.write(  # robot 1's first tick came before any odometry: it sent nothing
+        channels.STATS,
+        {"t": 1.0, "role": "agent/1", "counters": {"ticks": 10, "blind_ticks": 1}},
+        T0_NS + 10**9,
+    )
     rec.write(channels.cmd_topic(0), {"t": 0.0, "robot": 0, "tick": 0, "u": [0.0, 0.0]}, T0_NS)
 
 
@@ -181,6 +191,8 @@ def test_run_log_extras_are_reported() -> None:
     assert late["p50"] == pytest.approx(0.55)
     assert late["max"] == pytest.approx(1.0)
     assert r["timing"]["missed_ticks"] == 1 + 2 + 3
+    assert r["timing"]["blind_ticks"] == 1  # from the agents' counters alone
+    assert "missed ticks 6, blind ticks 1" in format_summary(r)
     # a last record without the field (read as -1) leaves the count the records have
     cut = report_of(to_bytes(lambda rec: write_run_log(rec, last_without_missed=True)))
     assert cut["timing"]["missed_ticks"] == 1 + 2 + 3
@@ -611,7 +623,12 @@ def test_the_timing_of_a_simulator_log_is_its_virtual_clock() -> None:
     exact = report_of(_timed_sim(0.0))
     zero = {"mean": 0.0, "p50": 0.0, "p99": 0.0, "max": 0.0}
     # the JSON keeps the recorded figures
-    assert exact["timing"] == {"tick_late_ms": zero, "missed_ticks": 0, "odom_age_ms": zero}
+    assert exact["timing"] == {
+        "tick_late_ms": zero,
+        "missed_ticks": 0,
+        "blind_ticks": None,
+        "odom_age_ms": zero,
+    }
     virtual = "  timing     virtual clock (exact ticks: none late, none missed)"
     assert _timing_line(exact) == virtual + "; odometry exact"
     modelled = report_of(_timed_sim(20.0))  # world.odom_latency_s / odom_rate_hz
@@ -622,7 +639,7 @@ def test_the_timing_of_a_simulator_log_is_its_virtual_clock() -> None:
     assert _timing_line(report_of(to_bytes(write_triangle))) == virtual
     fleet = report_of(to_bytes(write_run_log))
     assert _timing_line(fleet) == (
-        "  timing     tick lateness p50 0.55 ms, p99 1.00 ms; missed ticks 6; "
+        "  timing     tick lateness p50 0.55 ms, p99 1.00 ms; missed ticks 6, blind ticks 1; "
         "odometry age p50 1.50 ms, p99 2.50 ms"
     )
 
