@@ -40,6 +40,7 @@ __all__ = [
     "energy_excess",
     "energy_metrics",
     "event_window",
+    "event_windows",
     "formation_metrics",
     "intervention",
     "max_abs_edge_error",
@@ -624,6 +625,37 @@ class EventWindow:
     time_to_recover_s: float | None
 
 
+def event_windows(
+    t: F64,
+    err_max: F64,
+    spans: Sequence[tuple[float, float]],
+    duration_s: float,
+    record_period_s: float,
+) -> list[EventWindow]:
+    """:func:`event_window` of every scripted event, spans (at_s, duration_s) in scenario
+    order: each one's recovery must hold up to the next event that starts at or after its
+    end (on the relay's ns grid: 0.1 + 0.2 s ends where an event at 0.3 s starts), and a
+    run that reached its scheduled end (its last record within a record period of
+    ``duration_s``) ends at ``duration_s``. The analysis and the sweep both use it."""
+    ends = [round((a + d) * 1e9) for a, d in spans]
+    starts = [round(a * 1e9) for a, _ in spans]
+    reached = bool(t.size) and float(t[-1]) >= duration_s - record_period_s
+    out = []
+    for (a, d), end in zip(spans, ends, strict=True):
+        later = [s for s in starts if s >= end]
+        out.append(
+            event_window(
+                t,
+                err_max,
+                a,
+                d,
+                until_s=min(later) / 1e9 if later else None,
+                run_end_s=duration_s if reached else None,
+            )
+        )
+    return out
+
+
 def event_window(
     t: F64,
     err_max: F64,
@@ -631,6 +663,7 @@ def event_window(
     duration_s: float,
     tol_m: float = RECOVERY_TOLERANCE_M,
     until_s: float | None = None,
+    run_end_s: float | None = None,
 ) -> EventWindow:
     """The formation before, during and after an event.
 
@@ -639,8 +672,10 @@ def event_window(
     t: (T,) record times [s] (since t0, ns / 1e9); err_max: (T,) max |e_ij| over the
         edges per record [m].
     at_s, duration_s: the event's span [s], as the scenario gives it.
-    until_s: where the recovery must have held up to (the next event's start) [s]; None:
-        to the last record.
+    until_s: where the recovery must have held up to (the next event's start, whose own
+        instant is still undisturbed) [s]; None: to the last record.
+    run_end_s: the run's end [s], which an event ending there (or before) has ended by
+        even when the last record came a little earlier; None: the last record's time.
     """
     # the relay's instants (delayfleet.netem.links), as record times are: ns / 1e9, both
     # correctly rounded, so these comparisons are those of the integer nanoseconds
@@ -658,16 +693,17 @@ def event_window(
     before = peak(at - span, at)
     envelope = before if before is not None and math.isfinite(before) else start
     settled = None if envelope is None else envelope <= CONVERGED_TOLERANCE_M
-    ended = bool(t.size) and end <= float(t[-1])
+    last_t = float(t[-1]) if t.size else -math.inf
+    ended = bool(t.size) and end <= (last_t if run_end_s is None else max(run_end_s, last_t))
     ttr: float | None = None
     if envelope is not None and ended:
-        hold = np.ones(t.size, dtype=bool) if until_s is None else t < until_s
+        hold = np.ones(t.size, dtype=bool) if until_s is None else t <= until_s
         with np.errstate(invalid="ignore"):
             out = ~(err_max <= envelope + tol_m) & hold  # out of it (NaN counts as out)
         first = int(np.flatnonzero(t <= end)[-1])  # the record at (or last before) the end
         outs = np.flatnonzero(out[first:])
         k = first if outs.size == 0 else first + int(outs[-1]) + 1
-        if k < t.size and (until_s is None or t[k] < until_s):
+        if k < t.size and (until_s is None or t[k] <= until_s):
             ttr = max(0.0, float(t[k]) - end)
     return EventWindow(
         at,

@@ -694,12 +694,15 @@ def _network_events(
     out = []
     links = sc.formation.directed_links()
     ev = log.link_events
-    for e in sc.netem.events:
+    windows = M.event_windows(
+        log.truth.t,
+        err_max,
+        [(e.at_s, e.duration_s) for e in sc.netem.events],
+        sc.run.duration_s,
+        1.0 / sc.world.record_hz,
+    )
+    for e, win in zip(sc.netem.events, windows, strict=True):
         hit = [k for k in links if e.hits(*k)]
-        later = [x.at_s for x in sc.netem.events if x.at_s >= e.at_s + e.duration_s]
-        win = M.event_window(
-            log.truth.t, err_max, e.at_s, e.duration_s, until_s=min(later) if later else None
-        )
         sent = lost = None
         if ev is not None:
             # in integer ns from t0, as the relay decides which messages an event hits
@@ -716,7 +719,7 @@ def _network_events(
                 "what": e.describe(),
                 # False: it starts at or after the end of the log's ground truth (e.g. a run
                 # made shorter by --set run.duration_s): it never happened
-                "happened": bool(log.truth.t.size) and e.at_s < float(log.truth.t[-1]),
+                "happened": bool(log.truth.t.size) and win.at_s < float(log.truth.t[-1]),
                 "duration_s": e.duration_s,
                 "links": len(hit),
                 "sent": sent,

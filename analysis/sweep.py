@@ -76,6 +76,10 @@ class PointSummary:
     The collision fields are over the ``collision_runs`` of them that counted collisions
     (``robot.radius_m`` set): ``collided`` (None when none did) runs had a contact.
 
+    Per scripted event k (the table's ``event<k>.*`` columns): ``event_ended`` runs in which
+    it ended within the run, ``recovered`` of them back within their envelope, and the
+    median of those times (``median_time_to_recover_s``).
+
     ``median_time_to_converge_s`` is over the runs that came within 5 % of every d_ij to
     their end (``time_to_converge_s``), converged (1 cm over the last 20 %) or not;
     ``settled_not_converged`` of them did not converge: within 5 % but above 1 cm in the
@@ -106,6 +110,7 @@ class PointSummary:
     p_collision_ci: tuple[float, float]
     recovered: tuple[int, ...] = ()
     median_time_to_recover_s: tuple[float | None, ...] = ()
+    event_ended: tuple[int, ...] = ()
 
 
 def _events_of(rows: Sequence[Mapping[str, Any]]) -> int:
@@ -125,9 +130,12 @@ def summarize(axes: Sequence[str], rows: Sequence[Mapping[str, Any]]) -> list[Po
     events = _events_of(rows)
     for key, rs in groups.items():
         ok = [r for r in rs if r["status"] == "ok"]
+        # per event: the runs in which it ended (not still on at the end, not missing from
+        # this point's scenario), and the times to recover of those back within the run
+        ended = [[r for r in ok if r.get(f"event{k}.ended")] for k in range(events)]
         back = [
-            [v for r in ok if (v := r.get(f"event{k}.time_to_recover_s")) is not None]
-            for k in range(events)
+            [v for r in e if (v := r.get(f"event{k}.time_to_recover_s")) is not None]
+            for k, e in enumerate(ended)
         ]
         n = len(ok)
         conv = sum(1 for r in ok if r["converged"])
@@ -161,6 +169,7 @@ def summarize(axes: Sequence[str], rows: Sequence[Mapping[str, Any]]) -> list[Po
                 share_kept_bound=kept / n if n else None,
                 **_proximity(ok),
                 recovered=tuple(len(b) for b in back),
+                event_ended=tuple(len(e) for e in ended),
                 median_time_to_recover_s=tuple(statistics.median(b) if b else None for b in back),
             )
         )
@@ -288,7 +297,7 @@ def format_sweep_report(axes: Sequence[str], points: Sequence[PointSummary]) -> 
         "kept the bound",
         "median min distance [m]",
         *(["P(collision) [95 % CI]"] if collisions else []),
-        *(f"event {k}: median time to recover [s] (back / runs)" for k in range(events)),
+        *(f"event {k}: median time to recover [s] (back / ended)" for k in range(events)),
     ]
     lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
     for p in points:
@@ -304,7 +313,10 @@ def format_sweep_report(axes: Sequence[str], points: Sequence[PointSummary]) -> 
             _g(p.median_min_distance_m),
             *([_p(p.p_collision, p.p_collision_ci)] if collisions else []),
             *(
-                f"{_g(p.median_time_to_recover_s[k], '.2f')} ({p.recovered[k]}/{p.runs})"
+                "n/a"
+                if not p.event_ended[k]
+                else f"{_g(p.median_time_to_recover_s[k], '.2f')} "
+                f"({p.recovered[k]}/{p.event_ended[k]})"
                 for k in range(min(events, len(p.recovered)))
             ),
         ]

@@ -372,6 +372,7 @@ def run_metrics(
 
 
 EVENT_FIELDS: dict[str, type] = {
+    "ended": bool,
     "during_max_m": float,
     "after_max_m": float,
     "time_to_recover_s": float,
@@ -389,13 +390,16 @@ def event_columns(sc: Scenario, t: Any, err_max: Any) -> dict[str, Any]:
     from delayfleet.analysis import metrics as M
 
     out: dict[str, Any] = {}
-    events = sc.netem.events
-    for k, e in enumerate(events):
-        later = [x.at_s for x in events if x.at_s >= e.at_s + e.duration_s]
-        w = asdict(
-            M.event_window(t, err_max, e.at_s, e.duration_s, until_s=min(later, default=None))
-        )
-        out.update({f"event{k}.{f}": w[f] for f in EVENT_FIELDS})
+    windows = M.event_windows(
+        t,
+        err_max,
+        [(e.at_s, e.duration_s) for e in sc.netem.events],
+        sc.run.duration_s,
+        1.0 / sc.world.record_hz,
+    )
+    for k, w in enumerate(windows):
+        fields = asdict(w)
+        out.update({f"event{k}.{f}": fields[f] for f in EVENT_FIELDS})
     return out
 
 

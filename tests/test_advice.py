@@ -170,6 +170,11 @@ def test_events_that_outlast_the_run_or_round_to_nothing_are_warned_about() -> N
         "netem.event[0] ends at 65 s, after the run's end (run.duration_s = 60 s): still on "
         "when the run ends, no recovery to measure"
     ]
+    at_end = load_scenario(  # 0.1 + 0.2 ends at the run's 0.3 s on the ns grid: no warning
+        "hexagon",
+        ["run.duration_s=0.3", "netem.event=[{ at_s = 0.1, duration_s = 0.2, loss = 1.0 }]"],
+    )
+    assert warnings_of(at_end) == []
     tiny = load_scenario(
         "hexagon", [*base, "netem.event=[{ at_s = 1.5, duration_s = 1e-10, loss = 1.0 }]"]
     )

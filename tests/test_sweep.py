@@ -568,7 +568,7 @@ def test_a_sweep_over_a_scripted_event_gives_its_window_as_the_analysis_does(
         row = run_one(task)
         assert row["status"] == "ok", row["error"]
         (net,) = analyze_log(row["log"])["network_events"]
-        for f in ("during_max_m", "after_max_m", "time_to_recover_s"):
+        for f in ("ended", "during_max_m", "after_max_m", "time_to_recover_s"):
             assert row[f"event0.{f}"] == net[f], f
         rows[task.run_id] = row
     assert any(r["event0.time_to_recover_s"] is not None for r in rows.values())
@@ -583,7 +583,8 @@ def test_a_sweep_over_a_scripted_event_gives_its_window_as_the_analysis_does(
     for pt, r in zip(points, back, strict=True):  # one seed: the median is the run's
         assert pt.median_time_to_recover_s == (r["event0.time_to_recover_s"],)
         assert pt.recovered == (0 if r["event0.time_to_recover_s"] is None else 1,)
-    assert "event 0: median time to recover [s] (back / runs) |" in format_sweep_report(
+        assert pt.event_ended == (1,) and r["event0.ended"] is True
+    assert "event 0: median time to recover [s] (back / ended) |" in format_sweep_report(
         ["control.passivity"], points
     )
 

@@ -85,9 +85,10 @@ def event_warnings(scenario: Scenario) -> list[str]:
     after it: still on when the run ends, so no recovery can be measured; that last less
     than the relay's nanosecond (its span rounds to nothing): they hit no message."""
     end = scenario.run.duration_s
+    end_ns = round(end * 1e9)  # on the relay's grid, as the analysis compares them
     out = []
     for k, e in enumerate(scenario.netem.events):
-        if e.at_s >= end:
+        if round(e.at_s * 1e9) >= end_ns:
             out.append(
                 f"netem.event[{k}] starts at {e.at_s:g} s, at or after the run's end "
                 f"(run.duration_s = {end:g} s): it never happens"
@@ -97,7 +98,7 @@ def event_warnings(scenario: Scenario) -> list[str]:
                 f"netem.event[{k}] lasts {e.duration_s:g} s, less than the relay's 1 ns: "
                 "it hits no message"
             )
-        elif e.at_s + e.duration_s > end:
+        elif round((e.at_s + e.duration_s) * 1e9) > end_ns:
             out.append(
                 f"netem.event[{k}] ends at {e.at_s + e.duration_s:g} s, after the run's end "
                 f"(run.duration_s = {end:g} s): still on when the run ends, no recovery to "

@@ -513,10 +513,37 @@ def test_recovery_does_not_depend_on_the_phase_of_a_swinging_formation() -> None
 
 def test_recovery_must_hold_only_up_to_the_next_event() -> None:
     t = np.arange(10, dtype=np.float64)
-    err = np.array([0.002, 0.002, 0.002, 0.2, 0.002, 0.002, 0.3, 0.3, 0.3, 0.3])
-    assert M.event_window(t, err, 2.0, 1.0).time_to_recover_s is None  # out again at 6 s
+    # the next event (from 6 s) disturbs it after its own start instant
+    err = np.array([0.002, 0.002, 0.002, 0.2, 0.002, 0.002, 0.002, 0.3, 0.3, 0.3])
+    assert M.event_window(t, err, 2.0, 1.0).time_to_recover_s is None  # out again at 7 s
     w = M.event_window(t, err, 2.0, 1.0, until_s=6.0)  # the next event starts at 6 s
     assert w.time_to_recover_s == 1.0
+
+
+def test_back_to_back_events_each_recover_up_to_the_next_on_the_ns_grid() -> None:
+    """A (0.1 s + 0.2 s) ends where B (0.3 s) starts: on the relay's grid, not in floats
+    (0.30000000000000004). A's recovery holds up to B's start, whose own instant is still
+    undisturbed: a formation that never left is back at once, and B's disturbance is not
+    charged to A."""
+    t = np.array([k / 100 for k in range(100)])  # 100 Hz records, ns / 1e9
+    err = np.full(100, 0.005)
+    err[(t > 0.3) & (t < 0.6)] = 0.5  # only during B
+    a, b = M.event_windows(t, err, [(0.1, 0.2), (0.3, 0.3)], 1.0, 0.01)
+    assert a.time_to_recover_s == 0.0
+    assert b.during_max_m == 0.5 and b.time_to_recover_s == 0.0  # back at 0.6 s exactly
+    # exactly adjacent as floats too (0.1 + 0.25 = 0.35): the same
+    err2 = np.full(100, 0.005)
+    err2[(t > 0.35) & (t < 0.6)] = 0.5  # only during B
+    a2, _ = M.event_windows(t, err2, [(0.1, 0.25), (0.35, 0.2)], 1.0, 0.01)
+    assert a2.time_to_recover_s == 0.0
+
+
+def test_an_event_ending_at_the_runs_end_has_ended_though_the_last_record_came_earlier() -> None:
+    t = np.arange(0, 101) / 100  # records to 1.00 s of a 1.005 s run
+    (w,) = M.event_windows(t, np.full(101, 0.002), [(0.5, 0.505)], 1.005, 0.01)
+    assert w.ended is True and w.time_to_recover_s == 0.0 and w.after_max_m is None
+    cut = M.event_windows(t[:60], np.full(60, 0.002), [(0.5, 0.505)], 1.005, 0.01)
+    assert cut[0].ended is False  # a run cut short (diverged, interrupted) at 0.59 s
 
 
 def test_event_bounds_are_the_relays_nanoseconds() -> None:
