@@ -11,6 +11,7 @@ from typer.testing import CliRunner
 from delayfleet.launch.cli import app
 from delayfleet.scenario import bundled_scenarios, load_scenario, parse_scenario, read_toml
 from delayfleet.scenario.advice import formation_warnings, warnings_of
+from delayfleet.scenario.model import JitterSpec
 
 runner = CliRunner()
 
@@ -128,21 +129,33 @@ def test_a_sweep_warns_once_of_every_point_whose_event_never_happens(tmp_path: A
 def test_a_links_jitter_table_widens_the_defaults_law_instead_of_turning_it_off() -> None:
     """[[netem.link]] jitter = { scale_ms = 20 } over a normal default: a normal law of
     20 ms on that link (it read as dist = "none": the override removed the jitter it was
-    meant to widen); fields it leaves out come from the default's, as a link's others do."""
+    meant to widen). A table that names its dist is a law of its own, as before."""
     sc = load_scenario(
         "hexagon",
         [
             'netem.default.jitter={ dist = "normal", scale_ms = 5.0 }',
             "netem.link=[{ from = 0, to = 1, jitter = { scale_ms = 20.0 } }, "
-            '{ from = 1, to = 0, jitter = { dist = "pareto", shape = 3.0 } }]',
+            '{ from = 1, to = 0, jitter = { dist = "pareto", scale_ms = 4.0, shape = 3.0 } }, '
+            '{ from = 2, to = 0, jitter = { dist = "none" } }]',
         ],
     )
     links = sc.netem.links
     assert (links[(0, 1)].jitter.dist, links[(0, 1)].jitter.scale_ms) == ("normal", 20.0)
-    assert (links[(1, 0)].jitter.dist, links[(1, 0)].jitter.scale_ms) == ("pareto", 5.0)
-    assert links[(2, 0)].jitter.scale_ms == 5.0
+    assert (links[(1, 0)].jitter.dist, links[(1, 0)].jitter.scale_ms) == ("pareto", 4.0)
+    assert links[(2, 0)].jitter == JitterSpec()  # turned off on that link: no warning
+    assert links[(2, 1)].jitter.scale_ms == 5.0
     assert parse_scenario(read_toml(sc.to_toml(), "x")) == sc  # as a log holds it
+    # a log holds each override's jitter in full: its meaning never depends on this rule
+    assert 'jitter = { dist = "normal", scale_ms = 20.0, shape = 2.0 }' in sc.to_toml()
     assert warnings_of(sc) == []
+    own = load_scenario(  # a pareto default's shape is not carried into a uniform link
+        "hexagon",
+        [
+            'netem.default.jitter={ dist = "pareto", scale_ms = 5.0, shape = 1.5 }',
+            'netem.link=[{ from = 0, to = 1, jitter = { dist = "uniform", scale_ms = 5.0 } }]',
+        ],
+    )
+    assert own.netem.links[(0, 1)].jitter.shape == 2.0 and warnings_of(own) == []
 
 
 def test_jitter_settings_that_do_nothing_are_warned_about() -> None:

@@ -57,14 +57,14 @@ def jitter_warnings(scenario: Scenario) -> list[str]:
     drawn: a dist was forgotten), a ``shape`` with a law other than pareto (the tail index
     of pareto alone)."""
     net = scenario.netem
+    default_shape = JitterSpec().shape
     specs = [("netem.default.jitter", net.default.jitter)]
-    specs += [
+    specs += [  # an override's own law (one that names no dist adjusts the default's)
         (f"netem.link {a}->{b} jitter", net.links[(a, b)].jitter)
         for a, b, raw in net.overrides
-        if "jitter" in raw and (a, b) in net.links
+        if "jitter" in raw and (a, b) in net.links and net.links[(a, b)].jitter != specs[0][1]
     ]
     out = []
-    default_shape = JitterSpec().shape
     for where, j in specs:
         if j.dist == "none" and j.scale_ms > 0.0:
             out.append(

@@ -422,9 +422,12 @@ def _read_delay(value: Any, path: str, issues: list[Issue]) -> DelaySpec | None:
 
 
 def _read_jitter(t: Table, base: JitterSpec | None = None) -> JitterSpec:
-    """A jitter table; what it leaves out comes from ``base`` (a [[netem.link]] override's
-    from netem.default's jitter: ``jitter = { scale_ms = 20.0 }`` widens the default's
-    law, it does not turn it off), or the defaults."""
+    """A jitter table. One that names its ``dist`` is a law of its own (what it leaves out
+    takes the defaults); one that does not adjusts ``base``'s, a [[netem.link]] override's
+    netem.default jitter (``jitter = { scale_ms = 20.0 }`` widens the default's law on that
+    link; it used to read as dist = "none" and turn the link's jitter off)."""
+    if t.has("dist"):
+        base = None
     v = t.fields(JitterSpec, scalar_values(base) if base is not None else None)
     inherited = base is not None and base.dist != "none"  # its scale_ms is a real one
     if v["dist"] not in ("none", None) and not t.has("scale_ms") and not inherited:
@@ -493,9 +496,10 @@ def _read_netem(t: Table, formation: FormationConfig, n: int | None) -> NetemCon
                 continue
             seen.add((src, dst))
             links[(src, dst)] = spec
-            overrides.append(
-                (src, dst, {k2: v for k2, v in entry.items() if k2 not in ("from", "to")})
-            )
+            table = {k2: v for k2, v in entry.items() if k2 not in ("from", "to")}
+            if "jitter" in table:  # kept resolved in full (see Scenario.to_dict)
+                table["jitter"] = spec.jitter.to_toml()
+            overrides.append((src, dst, table))
     events = _read_events(t, graph_links, n)
     t.finish()
     return NetemConfig(
