@@ -12,6 +12,7 @@ never waits for anyone.
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import numpy as np
 
@@ -68,10 +69,12 @@ no earlier than t0 (it starts then): robot 0 (phase 0) always ticked blind at t0
 before its odometry came, and sent its first command a period late."""
 
 
-def _await_first_odometry(role: Role, node: AgentNode, due_ns: int) -> None:
-    """Before the first odometry: wait for it up to FIRST_ODOMETRY_WAIT_NS past the tick
-    (the tick is then that much late, and says so in tick_late_ms), else tick blind."""
-    deadline = due_ns + FIRST_ODOMETRY_WAIT_NS
+def _await_first_odometry(role: Any, node: AgentNode, due_ns: int) -> None:
+    """Before the first odometry: wait for it up to FIRST_ODOMETRY_WAIT_NS past the tick,
+    and less than half a period (so the wait never costs the next slot), then tick: late
+    by the wait (its tick_late_ms says so), or blind if none came. ``role``: its
+    ``clock()`` and ``stopping`` (a :class:`~delayfleet.role.Role`)."""
+    deadline = due_ns + min(FIRST_ODOMETRY_WAIT_NS, node.core.period_ns // 2)
     while node.core.odometry is None and role.clock() < deadline and not role.stopping.is_set():
         time.sleep(0.0001)
         node.sense()

@@ -1377,3 +1377,51 @@ def test_a_unicycle_core_without_a_heading_senses_the_axle_and_a_double_integrat
     di.on_odometry(Odometry(T0, np.array([0.0, 1.0]), np.array([0.1, 0.0]), 0.7))
     state = di.state(T0)
     assert state is not None and (state.z, state.x) == ((0.0, 1.0), (0.1, 0.0))
+
+
+class _Clock:
+    """A role's clock that moves 0.5 ms at every read, and its stop flag."""
+
+    def __init__(self, now: int) -> None:
+        import threading
+
+        self.now = now
+        self.stopping = threading.Event()
+
+    def clock(self) -> int:
+        self.now += 500_000
+        return self.now
+
+
+class _Node:
+    """An agent node whose odometry arrives once the clock reaches ``arrive_ns``."""
+
+    def __init__(self, role: _Clock, arrive_ns: int | None) -> None:
+        self.core = AgentCore(tri(), 0, T0)
+        self.role, self.arrive_ns = role, arrive_ns
+
+    def sense(self) -> None:
+        if self.arrive_ns is not None and self.role.now >= self.arrive_ns:
+            self.core.on_odometry(odom(self.arrive_ns, (0.0, 1.0), (0.0, 0.0)))
+
+
+def test_the_first_tick_waits_a_little_for_the_worlds_first_odometry() -> None:
+    """The world can send the odometry of a tick at t0 no earlier than t0: robot 0 ticked
+    blind there and sent its first command a period late. Its first tick now waits for it
+    (up to 5 ms and under half a period), and ticks blind only if none comes."""
+    from delayfleet.agent.process import _await_first_odometry
+
+    role = _Clock(T0)
+    node = _Node(role, T0 + 2 * MS)
+    _await_first_odometry(role, node, T0)  # type: ignore[arg-type]
+    assert node.core.odometry is not None and role.now < T0 + 5 * MS
+    out = node.core.decide(role.clock())
+    assert out is not None and node.core.blind_ticks == 0
+    never = _Node(_Clock(T0), None)
+    _await_first_odometry(never.role, never, T0)  # type: ignore[arg-type]
+    assert never.core.odometry is None
+    assert T0 + 5 * MS <= never.role.now <= T0 + 6 * MS  # gave up after 5 ms (20 ms period)
+    fast = _Node(_Clock(T0), None)
+    fast.core.period_ns = 4 * MS  # a 250 Hz agent: at most half a period
+    _await_first_odometry(fast.role, fast, T0)  # type: ignore[arg-type]
+    assert fast.role.now <= T0 + 2 * MS + 500_000
