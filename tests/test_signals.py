@@ -129,17 +129,47 @@ def test_sigterm_finishes_the_sims_log_as_interrupted(
     assert (run["outcome"], run["completed"]) == ("interrupted", False)
 
 
-def _sweep(out: Path) -> subprocess.Popen[str]:
-    return _cli(
-        "sweep", "hexagon", "--grid", "netem.scale=1,2", "--seeds", "2", "--workers", "2",
-        "--set", "run.duration_s=3600", "--out", str(out),
-    )  # fmt: skip
+def no_parent_watch(parent_pid: int) -> None:
+    """A worker initializer that does not ask the kernel to signal the worker when its
+    parent dies (what :func:`delayfleet.launch.sweep._die_with_parent` does)."""
+    del parent_pid
+
+
+# the CLI with the workers' parent-death signal off: only the sweep's own stopping of its
+# workers can end them (the workers unpickle the initializer by name, from this module)
+_WITHOUT_PARENT_WATCH = (
+    "import sys\n"
+    "import delayfleet.launch.sweep as sweep\n"
+    "from tests.test_signals import no_parent_watch\n"
+    "sweep._die_with_parent = no_parent_watch\n"
+    "from delayfleet.launch.cli import main\n"
+    "sys.argv = ['delayfleet', *sys.argv[1:]]\n"
+    "main()\n"
+)
+
+_SWEEP = ("sweep", "hexagon", "--grid", "netem.scale=1,2", "--seeds", "2", "--workers", "2",
+          "--set", "run.duration_s=3600")  # fmt: skip
+
+
+def _sweep(out: Path, *, parent_watch: bool = True) -> subprocess.Popen[str]:
+    if parent_watch:
+        return _cli(*_SWEEP, "--out", str(out))
+    return subprocess.Popen(
+        [sys.executable, "-c", _WITHOUT_PARENT_WATCH, *_SWEEP, "--out", str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+        cwd=Path(__file__).resolve().parent.parent,  # where ``tests`` imports from
+    )
 
 
 def test_sigterm_stops_a_sweep_and_its_workers(
     tmp_path: Path, procs: list[subprocess.Popen[str]]
 ) -> None:
-    p = _sweep(tmp_path / "sw")
+    """The sweep stops its workers' runs itself: here without the parent-death signal,
+    which would end them anyway once the sweep's process is gone."""
+    p = _sweep(tmp_path / "sw", parent_watch=False)
     procs.append(p)
     workers = _at_work(p)
     p.send_signal(signal.SIGTERM)
