@@ -324,8 +324,18 @@ def run(
         bad = [i for i in (remote or []) if not 0 <= i < sc.robots]
         if bad:
             raise FleetError(f"--remote names robot {bad[0]}, but there are {sc.robots} robots")
-        if tls is not None and insecure:  # FleetOptions refuses it too; before the log here
-            FleetOptions(Path(), tls=tls, insecure=insecure)
+        # every combination FleetOptions refuses, refused before the log is made (a refusal
+        # after it left an empty log that the next try's --out then refused)
+        FleetOptions(
+            Path(),
+            on_failure=cast(Literal["continue", "abort"], on_failure),
+            shards=shards,
+            listen=listen,
+            agent_nice=agent_nice,
+            insecure=insecure,
+            tls=tls,
+            realtime=realtime,
+        )
         if tls is not None:  # checked before the log is made
             from delayfleet.security import TlsFiles
 
@@ -373,7 +383,10 @@ def run(
             realtime=realtime,
             live_port=live_port if live_view else None,
         )
-        starting = f"{sc.run.name}: starting {sc.robots + shards + 1} processes"
+        local = sc.robots - len(set(remote or [])) + shards + 1
+        starting = f"{sc.run.name}: starting {local} processes" + (
+            f" (and waiting for {len(set(remote or []))} remote robot(s))" if remote else ""
+        )
         if quiet or not err.is_terminal:
             if not quiet:
                 err.print(starting, highlight=False, markup=False)

@@ -144,6 +144,8 @@ class FleetOptions:
                 "--tls and --insecure contradict each other (--insecure turns authentication "
                 "and access control off): give one of them"
             )
+        if self.tls is not None and self.listen is not None and not self.listen.startswith("tls/"):
+            raise FleetError(f"with TLS the router listens on a tls/ endpoint, got {self.listen}")
 
 
 @dataclass(frozen=True)

@@ -76,6 +76,18 @@ def test_run_out_a_folder_or_existing_fails_before_any_process(tmp_path: Path) -
     assert set(Path(tempfile.gettempdir()).glob("delayfleet-*")) <= before  # no work folder
 
 
+def test_a_refused_option_combination_leaves_no_log_and_starts_nothing(tmp_path: Path) -> None:
+    """Refused before the log is reserved (one line, nothing printed before it): an empty
+    log once stayed behind, and the same command then failed on its --out."""
+    out = tmp_path / "x.mcap"
+    for args, why in (
+        (("--agent-nice", "5", "--realtime"), "--agent-nice orders nothing"),
+        (("--tls", str(tmp_path / "certs"), "--listen", "tcp/127.0.0.1:7448"), "tls/ endpoint"),
+    ):
+        assert why in _fails_cleanly("run", *SHORT, *args, "--out", str(out))
+        assert not out.exists()
+
+
 def test_run_fleet_never_starts_children_that_cannot_write_their_log(tmp_path: Path) -> None:
     sc = load_scenario(None, ["run.duration_s=0.5"])
     before = set(Path(tempfile.gettempdir()).glob("delayfleet-*"))
