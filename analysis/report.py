@@ -584,11 +584,40 @@ def _links(
         "lost": total("lost"),
         "offered": total("offered"),
         "unforwarded": total("unforwarded"),
+        "unrecorded": _unrecorded_releases(log),
         "max_abs_mean_error_ms": max(errs) if errs else None,
         "max_abs_emulation_error_ms": max(emu) if emu else None,
         "hit_by_events": sum(1 for r in rows if r["hit_by_events"]),
     }
     return rows, summary
+
+
+def _unrecorded_releases(log: LogData) -> int | None:
+    """Releases the relays counted (their ``released`` counters, at their stop) beyond the
+    link events the log holds with a release: link events the world never recorded (it
+    was stalled, or died), not messages the relay failed to forward. None without the
+    counters or the link events."""
+    counts = [
+        int(c["released"])
+        for role, c in log.stats.items()
+        if role.startswith("netem/") and isinstance(c.get("released"), int | float)
+    ]
+    ev = log.link_events
+    if not counts or ev is None:
+        return None
+    return max(0, sum(counts) - int(np.count_nonzero(np.isfinite(ev.released_ns))))
+
+
+def _unrecorded_ticks(log: LogData) -> int | None:
+    """Ticks the agents counted (their ``ticks`` counters) beyond the diagnostics records
+    the log holds: records the world never wrote (it was stalled, or died first), which no
+    statistic of the analysis sees. None without the counters."""
+    missing = [
+        max(0, int(c["ticks"]) - (len(d) if (d := log.diag.get(int(role[6:]))) is not None else 0))
+        for role, c in log.stats.items()
+        if role.startswith("agent/") and role[6:].isdigit() and isinstance(c.get("ticks"), int)
+    ]
+    return sum(missing) if missing else None
 
 
 # Above this a role's clock offset from the launcher's is flagged (launch/fleet.py
@@ -685,6 +714,7 @@ def _messages(log: LogData) -> dict[str, Any]:
         "invalid": sum(invalid_by_role.values()) if log.stats else None,
         "invalid_by_role": dict(sorted(invalid_by_role.items())) if log.stats else None,
         "commands": sum(log.commands.values()) if log.commands else None,
+        "unrecorded_ticks": _unrecorded_ticks(log),
     }
 
 
@@ -1024,10 +1054,27 @@ def format_summary(report: Report) -> str:
         meas = [r["measured_mean_ms"] for r in report["links"] if r["measured_mean_ms"] is not None]
         lost = "" if ls["lost"] is None else f", lost {ls['lost']} of {ls['sent']} sent"
         # a message or so per link is still on its way to the relay when the run ends
+        unrecorded = ls.get("unrecorded") or 0
         if (ls["unforwarded"] or 0) > 2 * ls["count"]:
+            if unrecorded > ls["unforwarded"] // 2:  # the relay did forward them
+                lost += (
+                    f"; {unrecorded} releases the relay counted are not in the log (the world "
+                    "did not record them, e.g. while it was stalled): sent and lost are short"
+                )
+            else:
+                lost += (
+                    f"; {ls['unforwarded']} of {ls['offered']} offered never forwarded "
+                    "(the relay stopped taking messages)"
+                )
+        undelivered = (
+            None
+            if ls["sent"] is None or ls["delivered"] is None or ls["lost"] is None
+            else ls["sent"] - ls["delivered"] - ls["lost"]
+        )
+        if undelivered is not None and undelivered > 2 * ls["count"]:
             lost += (
-                f"; {ls['unforwarded']} of {ls['offered']} offered never forwarded "
-                "(the relay stopped taking messages)"
+                f"; {undelivered} sent and not lost never delivered (their receiver did not "
+                "take them: stalled, or gone)"
             )
         lines.append(
             f"  links      {ls['count']} directed ({ls['source'] or 'no measurement'}): "
@@ -1087,6 +1134,13 @@ def format_summary(report: Report) -> str:
         )
     if msg["invalid"] is not None:
         lines.append(f"  messages   invalid (dropped) {msg['invalid']}")
+    gone = msg.get("unrecorded_ticks") or 0
+    if gone > 2 * report["run"]["robots"]:  # a tick or so each may end after the world
+        lines.append(
+            f"  WARNING    {gone} ticks the agents counted have no diagnostics in the log (the "
+            "world did not record them, e.g. while it was stalled): the filter figures and "
+            "the timing leave them out"
+        )
     counts = ", ".join(f"{k} {v}" for k, v in ev["counts"].items()) or "none"
     lines.append(f"  events     {counts}")
     for ne in report.get("network_events") or []:

@@ -84,7 +84,12 @@ def test_a_triangle_at_its_target_reports_zero_error_and_convergence() -> None:
         "odom_age_ms": None,
     }
     assert r["netem"] is None
-    assert r["messages"] == {"invalid": None, "invalid_by_role": None, "commands": None}
+    assert r["messages"] == {
+        "invalid": None,
+        "invalid_by_role": None,
+        "commands": None,
+        "unrecorded_ticks": None,
+    }
     assert r["stats"] is None
     assert r["recovered"] is False
     # links known only from /run/info: configured, nothing measured
@@ -824,3 +829,30 @@ def test_odometry_older_than_configured_makes_a_fleet_unfaithful() -> None:
     assert "odometry age p99 20.30 ms, 20.30 ms more than configured (> 5 ms)" in " ".join(
         stale["breaches"]
     )
+
+
+def test_records_the_world_never_wrote_are_told_apart_from_the_relays_and_agents_work() -> None:
+    """A world stalled for seconds misses records while the others go on: the agents'
+    tick counters and the relay's release counter say how many, and the summary names the
+    gap instead of blaming the relay (a new user's 3 s world stall read as 'the relay
+    stopped taking messages', and 3600 ticks as 2697 without a word)."""
+
+    def stalled(rec: Recorder) -> None:
+        write_run_log(rec)
+        for role, counters in (
+            ("agent/1", {"ticks": 40, "blind_ticks": 0}),  # 30 more than its 10 records
+            ("netem/0", {"released": 50}),  # 47 more than the 3 releases logged
+        ):
+            rec.write(channels.STATS, {"t": 2.0, "role": role, "counters": counters},
+                      T0_NS + 2 * 10**9)  # fmt: skip
+
+    r = report_of(to_bytes(stalled))
+    assert r["messages"]["unrecorded_ticks"] == 30
+    assert r["link_summary"]["unrecorded"] == 47
+    text = format_summary(r)
+    assert "WARNING    30 ticks the agents counted have no diagnostics in the log" in text
+    whole = report_of(to_bytes(write_run_log))
+    assert (
+        whole["messages"]["unrecorded_ticks"] == 0 and whole["link_summary"]["unrecorded"] is None
+    )
+    assert "have no diagnostics in the log" not in format_summary(whole)
