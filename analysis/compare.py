@@ -97,7 +97,9 @@ def _recovery(r: Report) -> str:
         elif not e.get("ended", True):
             cells.append("still on at the end")
         else:
-            cells.append("not back" if ttr is None else _fmt(ttr, ".2f"))
+            cell = "not back" if ttr is None else _fmt(ttr, ".2f")
+            # against an envelope it had not settled into: the caveat the analysis gives
+            cells.append(cell + (" (not settled)" if e.get("settled_at_start") is False else ""))
     return "; ".join(cells) if cells else "-"
 
 

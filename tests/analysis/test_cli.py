@@ -329,12 +329,13 @@ def test_compare_has_each_scripted_events_time_to_recover() -> None:
 
     cell = dict(ROWS)["scripted events: time to recover [s]"]
     events = [
-        {"happened": True, "ended": True, "time_to_recover_s": 0.61},
+        {"happened": True, "ended": True, "time_to_recover_s": 0.61, "settled_at_start": True},
+        {"happened": True, "ended": True, "time_to_recover_s": 0.0, "settled_at_start": False},
         {"happened": True, "ended": True, "time_to_recover_s": None},
         {"happened": True, "ended": False, "time_to_recover_s": None},
         {"happened": False, "ended": False, "time_to_recover_s": None},
     ]
     assert cell({"network_events": events}) == (
-        "0.61; not back; still on at the end; did not happen"
+        "0.61; 0.00 (not settled); not back; still on at the end; did not happen"
     )
     assert cell({"network_events": []}) == "-"
