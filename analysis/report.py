@@ -214,8 +214,9 @@ def _outcome(log: LogData) -> dict[str, Any]:
         kind = "aborted"
     else:
         kind = "stopped"
-    if dead:
-        detail = f"{detail}; " + "; ".join(dead)
+    told = [d for d in dead if d not in detail]  # an abort's stop already names its deaths
+    if told:
+        detail = f"{detail}; " + "; ".join(told)
     return {
         "completed": kind in ("complete", "diverged"),
         "outcome": kind,

@@ -511,7 +511,10 @@ def _run_in(
                 n_fail = len(failures)
                 check_children(running=time.time_ns() < end)
                 if len(failures) > n_fail and opts.on_failure == "abort":
-                    stop_reason = _describe("aborted", failures[n_fail:])
+                    # one line (the CLI prints each failure's stderr tail on its own)
+                    stop_reason = "aborted: " + "; ".join(
+                        f"{f.role} exited with code {f.exit_code}" for f in failures[n_fail:]
+                    )
                     router.put(keys.stop, StopMsg(stop_reason).encode())
                     break
                 if stop_heard and stop_reason == "end of run":
