@@ -457,6 +457,23 @@ def test_timing_netem_and_link_summary_totals_of_a_run_log() -> None:
     )
 
 
+def test_an_aborts_detail_names_its_death_once() -> None:
+    """The stop of an abort names the child that died, and so does its child_exit event:
+    the outcome said it twice ("... -9; agent/3 exited with code -9")."""
+    from delayfleet.analysis.reader import LogData
+    from delayfleet.analysis.report import _outcome
+
+    log = LogData.__new__(LogData)
+    log.events = [
+        {"t": 1.0, "kind": "child_exit", "robot": 3, "detail": "agent/3 exited with code -9"},
+        {"t": 1.1, "kind": "stop", "robot": None,
+         "detail": "stop requested: aborted: agent/3 exited with code -9"},
+    ]  # fmt: skip
+    got = _outcome(log)
+    assert got["outcome"] == "aborted"
+    assert got["outcome_detail"] == "stop requested: aborted: agent/3 exited with code -9"
+
+
 @pytest.mark.parametrize(
     ("events", "completed", "outcome"),
     [
@@ -482,23 +499,6 @@ def test_timing_netem_and_link_summary_totals_of_a_run_log() -> None:
         ([("start", None, "run")], False, "truncated"),
     ],
 )
-def test_an_aborts_detail_names_its_death_once() -> None:
-    """The stop of an abort names the child that died, and so does its child_exit event:
-    the outcome said it twice ("... -9; agent/3 exited with code -9")."""
-    from delayfleet.analysis.reader import LogData
-    from delayfleet.analysis.report import _outcome
-
-    log = LogData.__new__(LogData)
-    log.events = [
-        {"t": 1.0, "kind": "child_exit", "robot": 3, "detail": "agent/3 exited with code -9"},
-        {"t": 1.1, "kind": "stop", "robot": None,
-         "detail": "stop requested: aborted: agent/3 exited with code -9"},
-    ]  # fmt: skip
-    got = _outcome(log)
-    assert got["outcome"] == "aborted"
-    assert got["outcome_detail"] == "stop requested: aborted: agent/3 exited with code -9"
-
-
 def test_the_report_says_whether_the_run_completed_and_why_not(
     events: list[tuple[str, int | None, str]], completed: bool, outcome: str
 ) -> None:
