@@ -11,6 +11,7 @@ never waits for anyone.
 
 from __future__ import annotations
 
+import sys
 import time
 from typing import Any
 
@@ -42,8 +43,12 @@ def agent_main(
         node = AgentNode(scenario, robot, bus, keys, 0, role.counters, clock=role.clock)
         role.ready()
         start = role.wait_start(start_timeout_s)
-        if start is None:
-            return 0 if role.stopping.is_set() else 3
+        if start is None:  # stopped before the run started: say why (a remote robot that the
+            # launcher refused, e.g. for another scenario, once exited 0 without a word)
+            why = role.stop_reason or f"no start within {start_timeout_s:g} s"
+            print(f"agent/{robot}: the run did not start: {why}", file=sys.stderr)
+            # 0: the launcher stopped the run (Ctrl-C while starting); 3: refused, or no start
+            return 0 if role.stopping.is_set() and "refused:" not in why else 3
         node.core.t0_ns, node.core.end_ns = start.t0_ns, start.end_ns
         last_stats = time.monotonic()
         while not role.stopping.is_set():

@@ -460,9 +460,16 @@ def _run_in(
                 | {f"agent/{i}" for i in range(scenario.robots)}
             )
             if opts.remote_agents and opts.announce:
+                # the resolved scenario (every --set applied): the remote robot must run
+                # exactly it, and the launcher alone knows the overrides it was given
+                opts.announce(
+                    f"this run's resolved scenario (every --set applied): {scen_path}; copy it "
+                    "to each remote robot's host"
+                )
                 for i in sorted(opts.remote_agents):
                     how = (
-                        f"delayfleet agent SCENARIO --id {i} --connect {endpoint} --run-id {run_id}"
+                        f"delayfleet agent {scen_path.name} --id {i} --connect {endpoint} "
+                        f"--run-id {run_id}"
                     )
                     if security is not None:
                         cred = security.files[f"agent/{i}"]
@@ -528,6 +535,9 @@ def _run_in(
     except _Interrupted as sig:
         stop_reason = f"interrupted ({sig})"
         router.put(keys.stop, StopMsg(stop_reason).encode())
+    except StartError as exc:  # every role, a remote one too, is told why (_shutdown)
+        stop_reason = f"not started: {exc}"
+        raise
     finally:
         _shutdown(children, router, keys, stop_reason)
         check_children(running=False)

@@ -327,10 +327,16 @@ def test_a_robot_with_another_scenario_is_refused(tmp_path: Path, no_orphans: li
     cmd += ["--connect", f"tcp/127.0.0.1:{port}", "--run-id", fleet.run_id]
     for o in (*overrides, "control.passivity=qp2"):  # the last one differs
         cmd += ["--set", o]
-    stray = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    stray = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         with pytest.raises(StartError, match="agent/5") as info:
             fleet.join(120)
+        # the refused robot says so where it runs, and does not exit 0 (it did, silently)
+        _, said = stray.communicate(timeout=60)
+        assert stray.returncode == 3, said
+        assert (
+            "agent/5: the run did not start: stop requested: not started: refused: agent/5" in said
+        )
         assert "another scenario" in str(info.value)
         assert "agent/5 (scenario digest " in str(info.value)
         assert "differs in control.passivity:" in str(info.value)  # the one key, named
