@@ -531,7 +531,10 @@ def _run_in(
                 show_unfaithful()
                 time.sleep(0.05)
             if world.proc.returncode not in (0, None) and stop_reason == "end of run":
-                stop_reason = f"the world exited with code {world.proc.returncode}: run cut short"
+                # the run cannot go on without it, whatever --on-failure says: aborted
+                stop_reason = (
+                    f"aborted: the world exited with code {world.proc.returncode}: run cut short"
+                )
     except _Interrupted as sig:
         stop_reason = f"interrupted ({sig})"
         router.put(keys.stop, StopMsg(stop_reason).encode())

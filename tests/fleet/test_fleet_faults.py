@@ -447,6 +447,8 @@ def test_kill_minus_9_of_the_world_leaves_a_recoverable_log(
     killed_at = time.time_ns()
     res = fleet.join(60)
     assert ("world", -9) in [(f.role, f.exit_code) for f in res.failures]
+    # the run stopped with it: aborted (exit code 3), not "ran on with failed children"
+    assert res.outcome == "aborted" and res.exit_code == 3, res.stop_reason
     # the work folder is kept for the post-mortem only if a child said something there
     if res.workdir is not None:
         kept = list(res.workdir.iterdir())
