@@ -518,7 +518,10 @@ def export_cmd(
 
     with errors_to_exit():
         check_format(fmt)
-        paths = write_tables(read_log(log), out_dir, fmt)  # the folder checked first
+        data = read_log(log)
+        if data.recovered:  # a log cut short: the tables hold what was recovered, say so
+            err.print(styled("yellow", "warning: ", str(data.recovery_note)))
+        paths = write_tables(data, out_dir, fmt)  # the folder checked first
         for p in paths:
             typer.echo(str(p))
 

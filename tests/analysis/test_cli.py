@@ -204,6 +204,9 @@ def test_analyze_recovers_a_killed_log(tmp_path: Path) -> None:
     assert f"\n  RECOVERED  {note}\n" in res.stdout
     assert res.stderr == f"warning: {note}\n"
     assert "Exceeded" not in res.output and "EndOfFile" not in res.output
+    # export says so too: its tables hold what was recovered
+    res = runner.invoke(app, ["export", str(cut), "--out", str(tmp_path / "tables")])
+    assert res.exit_code == 0 and res.stderr == f"warning: {note}\n"
 
 
 def test_missing_or_foreign_logs_exit_with_code_2(tmp_path: Path) -> None:
