@@ -298,52 +298,62 @@ def sim(
     ] = 1.0,
 ) -> None:
     """Run a scenario in the deterministic in-process simulator and write an MCAP log."""
-    from delayfleet.launch.signals import sigterm_as_interrupt
+    from delayfleet.launch.signals import interrupt_name, sigterm_as_interrupt
     from delayfleet.launch.sim import SimInterrupted, simulate
     from delayfleet.world.recorder import Recorder
 
-    with errors_to_exit(), sigterm_as_interrupt():
-        if not live and (speed != 1.0 or live_port != 8765):
-            raise DelayfleetError("--speed and --live-port need --live")
-        sc = load_scenario(scenario, set_ or [])
-        warn_about(sc)
-        path = reserve_log(sc, "sim", out_path, force)
-        interrupted: str | None = None  # the signal's name
-        # small chunks flushed every second: even a killed sim leaves a readable log; a
-        # Ctrl-C finishes it as an end of run does, with a stop event that says so
-        with released_on_error(path):
-            rec = Recorder(path, chunk_size=256 << 10, flush_every_s=1.0)
-        with (
-            released_on_error(path, lambda: rec.messages),
-            rec,
-            _progress(sc, quiet) as progress,
-        ):
-            try:
-                if live:
-                    from delayfleet.launch.live import simulate_live
+    try:
+        with errors_to_exit(), sigterm_as_interrupt():
+            if not live and (speed != 1.0 or live_port != 8765):
+                raise DelayfleetError("--speed and --live-port need --live")
+            sc = load_scenario(scenario, set_ or [])
+            warn_about(sc)
+            path = reserve_log(sc, "sim", out_path, force)
+            interrupted: str | None = None  # the signal's name
+            # small chunks flushed every second: even a killed sim leaves a readable log; a
+            # Ctrl-C finishes it as an end of run does, with a stop event that says so
+            with released_on_error(path):
+                rec = Recorder(path, chunk_size=256 << 10, flush_every_s=1.0)
+            with (
+                released_on_error(path, lambda: rec.messages),
+                rec,
+                _progress(sc, quiet) as progress,
+            ):
+                try:
+                    if live:
+                        from delayfleet.launch.live import simulate_live
 
-                    result = simulate_live(
-                        sc, rec, port=live_port, speed=speed, progress=progress, announce=err.print
-                    )
-                else:
-                    result = simulate(sc, rec, progress=progress)
-            except SimInterrupted as stop:
-                result, interrupted = stop.result, stop.signal
-        verdict = (
-            f"interrupted ({interrupted})"
-            if interrupted
-            else f"diverged: {result.diverged}"
-            if result.diverged
-            else "completed"
-        )
-        err.print(
-            f"sim {sc.run.name} ({sc.control.passivity}): {verdict}; {result.end_s:.2f} s simulated "
-            f"in {result.wall_s:.2f} s ({result.realtime_factor:.1f}x real time), {result.ticks} ticks"
-        )
-        err.print(f"log: {path}")
-        _print_summary(path)
-        if interrupted:  # README, "Exit codes"
-            raise typer.Exit(130)
+                        result = simulate_live(
+                            sc,
+                            rec,
+                            port=live_port,
+                            speed=speed,
+                            progress=progress,
+                            announce=err.print,
+                        )
+                    else:
+                        result = simulate(sc, rec, progress=progress)
+                except SimInterrupted as stop:
+                    result, interrupted = stop.result, stop.signal
+            verdict = (
+                f"interrupted ({interrupted})"
+                if interrupted
+                else f"diverged: {result.diverged}"
+                if result.diverged
+                else "completed"
+            )
+            err.print(
+                f"sim {sc.run.name} ({sc.control.passivity}): {verdict}; {result.end_s:.2f} s simulated "
+                f"in {result.wall_s:.2f} s ({result.realtime_factor:.1f}x real time), {result.ticks} ticks"
+            )
+            err.print(f"log: {path}")
+            _print_summary(path)
+            if interrupted:  # README, "Exit codes"
+                raise typer.Exit(130)
+    except KeyboardInterrupt as exc:  # outside the simulation itself (which finishes its
+        # log and reports on its own): while loading, or printing the summary
+        err.print(f"sim interrupted ({interrupt_name(exc)})")
+        raise typer.Exit(130) from None
 
 
 def _print_summary(path: Path) -> None:

@@ -33,8 +33,8 @@ def sigterm_as_interrupt() -> Iterator[None]:
     old = signal.signal(signal.SIGTERM, handler)
     try:
         yield
-    finally:
-        signal.signal(signal.SIGTERM, old)
+    finally:  # None: a handler not installed from Python; the default is the nearest
+        signal.signal(signal.SIGTERM, old if old is not None else signal.SIG_DFL)
 
 
 def interrupt_name(exc: KeyboardInterrupt) -> str:
