@@ -360,6 +360,9 @@ def energy_metrics(
     t: (T,) record times [s].
     energy_peak: (T, N) [J/kg]; energy0: (N,) [J/kg]; h0: [J/kg].
     h: per robot, (K,) budgets h from the diagnostics [J/kg].
+
+    A robot whose energy excess is never finite gets None, and the bound then held only
+    if another robot breached it (False), else it is not known (None).
     """
     excess = energy_excess(energy_peak, energy0, h0)
     per_robot = [_nanmax(excess[:, r]) for r in range(excess.shape[1])]
@@ -375,7 +378,7 @@ def energy_metrics(
     h_min = float(h_cat.min()) if h_cat.size else None
     held = None if worst is None else worst <= BOUND_TOLERANCE
     if held and len(finite) < len(per_robot):
-        held = None  # a robot without ticks: its bound is not known (a breach is, though)
+        held = None  # a robot whose energy was never finite: its bound is not known
     return EnergyMetrics(h_min, worst, per_robot, held, violating, first)
 
 
