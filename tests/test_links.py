@@ -510,6 +510,7 @@ def test_a_seed_of_2_to_the_32_or_more_shares_no_stream_with_a_smaller_one() -> 
         return [int(x) for x in np.random.SeedSequence(words).generate_state(4)]
 
     assert seed_entropy(7, STREAM_START) == [7, STREAM_START]
+    assert seed_entropy(2**32 - 1, STREAM_LINK_MESSAGES, 1, 0) == [2**32 - 1, 3, 1, 0]
     wide = state(seed_entropy(7 + 3 * 2**32, STREAM_START))
     assert wide != state(seed_entropy(7, 3, 1, 0)) and STREAM_LINK_MESSAGES == 3
     big = 2**63 - 1
