@@ -14,8 +14,9 @@ import signal
 import threading
 from collections.abc import Iterator
 from types import FrameType
+from typing import Any
 
-__all__ = ["interrupt_name", "sigterm_as_interrupt"]
+__all__ = ["DeferredInterrupt", "interrupt_name", "sigterm_as_interrupt"]
 
 
 @contextlib.contextmanager
@@ -42,3 +43,40 @@ def interrupt_name(exc: KeyboardInterrupt) -> str:
     "SIGINT" (Ctrl-C)."""
     first = exc.args[0] if exc.args else None
     return first if isinstance(first, str) and first.startswith("SIG") else "SIGINT"
+
+
+class DeferredInterrupt:
+    """While active (in the main thread; elsewhere a no-op), SIGINT and SIGTERM are noted
+    instead of raised, and :meth:`check` raises ``KeyboardInterrupt(name)`` where the
+    caller calls it: at a point where its state is whole. Python raises KeyboardInterrupt
+    between any two bytecodes, so a Ctrl-C could land inside the MCAP writer's write of a
+    record and leave "a message record of 0 bytes" that no reader gets past (a SIGTERM
+    test caught it). A second signal before the check raises at once: a run that never
+    reaches a check can still be stopped."""
+
+    def __init__(self, *, enabled: bool = True) -> None:
+        self.signal: str | None = None
+        self.enabled = enabled
+        self._old: dict[int, Any] = {}
+
+    def __enter__(self) -> DeferredInterrupt:
+        if self.enabled and threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._note)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old if old is not None else signal.SIG_DFL)
+        self._old.clear()
+
+    def _note(self, signum: int, frame: FrameType | None) -> None:
+        del frame
+        if self.signal is not None:  # the second one: at once
+            raise KeyboardInterrupt(signal.Signals(signum).name)
+        self.signal = signal.Signals(signum).name
+
+    def check(self) -> None:
+        """Raise the noted interrupt, if any."""
+        if self.signal is not None:
+            raise KeyboardInterrupt(self.signal)

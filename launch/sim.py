@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 from delayfleet.agent.core import TickOutput
 from delayfleet.agent.node import AgentNode
 from delayfleet.keys import Keys
-from delayfleet.launch.signals import interrupt_name
+from delayfleet.launch.signals import DeferredInterrupt, interrupt_name
 from delayfleet.netem.node import RelayNode
 from delayfleet.scenario import Scenario
 from delayfleet.transport import MemoryBus, VirtualClock
@@ -97,6 +97,7 @@ def simulate(
     sink: Sink | None = None,
     pace: Callable[[float], None] | None = None,
     on_tick: Callable[[TickOutput], None] | None = None,
+    defer_signals: bool = True,
 ) -> SimResult:
     """Simulate a scenario; write the log to ``recorder`` if given.
 
@@ -115,6 +116,9 @@ def simulate(
     on_tick: called with every tick's output (command and diagnostics, which are then
         built even without a recorder): a sweep of unicycles takes the virtual energies
         from there.
+    defer_signals: take SIGINT / SIGTERM between two instants (in the main thread), so
+        that an interrupt never cuts a record's write; False: as Python raises them (a
+        sweep's worker, which its sweep terminates at once).
     """
     wall0 = time.perf_counter()
     t0 = time.time_ns() if t0_ns is None else t0_ns
@@ -137,7 +141,12 @@ def simulate(
     ticks = [0]  # control ticks over all robots, counted by _run (also when interrupted)
     interrupted: str | None = None  # the signal's name
     try:
-        _run(clock, world, relay, agents, t0, end, ticks, progress, observe, pace, on_tick)
+        # a signal is taken between two instants, never inside a record's write
+        with DeferredInterrupt(enabled=defer_signals) as signals:
+            _run(
+                clock, world, relay, agents, t0, end, ticks, progress, observe, pace, on_tick,
+                signals,
+            )  # fmt: skip
     except KeyboardInterrupt as exc:  # finish the log as at an end, then say so
         interrupted = interrupt_name(exc)
     relay.flush_events(final=True)
@@ -173,13 +182,17 @@ def _run(
     observe: Callable[[WorldOutput], None] | None,
     pace: Callable[[float], None] | None,
     on_tick: Callable[[TickOutput], None] | None,
+    signals: DeferredInterrupt,
 ) -> None:
     """The instants from t0 to the end (or a divergence), in the order of the module's
-    docstring; counts the control ticks in ``ticks[0]``."""
+    docstring; counts the control ticks in ``ticks[0]``; raises a signal ``signals``
+    noted (KeyboardInterrupt) before an instant."""
     heap = [(a.core.next_due_ns, i) for i, a in enumerate(agents)]
     heapq.heapify(heap)
     last_progress = time.perf_counter()
     while True:
+        if signals.signal is not None:
+            signals.check()
         t = min(heap[0][0], end)
         if pace is not None:
             pace((t - t0) * 1e-9)

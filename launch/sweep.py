@@ -427,11 +427,11 @@ def run_one(task: RunTask) -> dict[str, Any]:
         t0 = time.time_ns()
         ticks = truth.tick if sc.robot.model == "unicycle" else None
         if task.log_path is None:
-            res = simulate(sc, None, t0_ns=t0, observe=truth, on_tick=ticks)
+            res = simulate(sc, None, t0_ns=t0, observe=truth, on_tick=ticks, defer_signals=False)
         else:
             Path(task.log_path).parent.mkdir(parents=True, exist_ok=True)
             with Recorder(task.log_path) as rec:
-                res = simulate(sc, rec, t0_ns=t0, observe=truth, on_tick=ticks)
+                res = simulate(sc, rec, t0_ns=t0, observe=truth, on_tick=ticks, defer_signals=False)
         row.update(run_metrics(sc, t0, truth, res.diverged is not None, res.link_stats))
         row.update(end_s=res.end_s, ticks=res.ticks)
     except Exception as exc:  # a failed run is a result of the sweep, not its end

@@ -6,6 +6,7 @@ workers exist), every wait bounded."""
 from __future__ import annotations
 
 import contextlib
+import io
 import os
 import signal
 import subprocess
@@ -13,6 +14,7 @@ import sys
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -190,3 +192,46 @@ def test_a_sweep_killed_outright_takes_its_workers_with_it(
     os.kill(p.pid, signal.SIGKILL)  # the process alone, not its group
     p.communicate(timeout=WAIT_S)
     _until("no worker left", lambda: not any(_alive(w) for w in workers))
+
+
+class _TornStream(io.BytesIO):
+    """A log stream that is interrupted (SIGINT to this process) half way through one of
+    its writes, as a Ctrl-C can land anywhere."""
+
+    def __init__(self, at_write: int) -> None:
+        super().__init__()
+        self.writes = 0
+        self.at_write = at_write
+        self.torn = 0  # the size of the write torn [bytes]
+        self.completed = False  # its second half written after the signal
+
+    def write(self, b: Any) -> int:
+        self.writes += 1
+        data = bytes(b)
+        if self.torn or self.writes < self.at_write or len(data) < 100:  # a chunk's, at least
+            return super().write(data)
+        self.torn = len(data)
+        n = super().write(data[: len(data) // 2])
+        os.kill(os.getpid(), signal.SIGINT)  # Python would raise right here, mid-record
+        n += super().write(data[len(data) // 2 :])
+        self.completed = True
+        return n
+
+
+def test_an_interrupt_inside_a_records_write_leaves_a_whole_log() -> None:
+    """simulate takes SIGINT / SIGTERM between two instants (delayfleet.launch.signals.
+    DeferredInterrupt): a Ctrl-C that lands in the middle of the MCAP writer's write
+    once left 'a message record of 0 bytes' that the analysis could not get past."""
+    from delayfleet.analysis.reader import read_stream
+    from delayfleet.launch.sim import SimInterrupted, simulate
+    from delayfleet.scenario import load_scenario
+    from delayfleet.world.recorder import Recorder
+
+    sc = load_scenario(None, ["run.duration_s=30"])
+    stream = _TornStream(at_write=40)
+    with pytest.raises(SimInterrupted) as stop, Recorder(stream, chunk_size=1 << 12) as rec:
+        simulate(sc, rec, t0_ns=10**18)
+    assert stream.torn > 100 and 0 < stop.value.result.end_s < 30
+    assert stream.completed  # the signal did not cut the write: it was taken after it
+    log = read_stream(io.BytesIO(stream.getvalue()))
+    assert not log.recovered and log.events[-1]["detail"] == "interrupted (SIGINT)"
