@@ -586,11 +586,25 @@ def _links(
         "offered": total("offered"),
         "unforwarded": total("unforwarded"),
         "unrecorded": _unrecorded_releases(log),
+        "released": _released_by_the_end(log),
         "max_abs_mean_error_ms": max(errs) if errs else None,
         "max_abs_emulation_error_ms": max(emu) if emu else None,
         "hit_by_events": sum(1 for r in rows if r["hit_by_events"]),
     }
     return rows, summary
+
+
+def _released_by_the_end(log: LogData) -> int | None:
+    """Link events released by the run's end (:func:`run_end_ns`; all without it): the
+    relay goes on releasing what falls due while the roles stop, which no agent takes.
+    None without link events."""
+    ev = log.link_events
+    if ev is None:
+        return None
+    end = run_end_ns(log)
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(ev.released_ns) & (True if end is None else ev.released_ns <= end)
+    return int(np.count_nonzero(ok))
 
 
 def _unrecorded_releases(log: LogData) -> int | None:
@@ -1067,15 +1081,14 @@ def format_summary(report: Report) -> str:
                     f"; {ls['unforwarded']} of {ls['offered']} offered never forwarded "
                     "(the relay stopped taking messages)"
                 )
-        undelivered = (
-            None
-            if ls["sent"] is None or ls["delivered"] is None or ls["lost"] is None
-            else ls["sent"] - ls["delivered"] - ls["lost"]
-        )
+        # released by the relay and never taken by the receiving agent (a state still in
+        # flight at the end is not released yet: it does not count)
+        released, delivered = ls.get("released"), ls["delivered"]
+        undelivered = None if released is None or delivered is None else released - delivered
         if undelivered is not None and undelivered > 2 * ls["count"]:
             lost += (
-                f"; {undelivered} sent and not lost never delivered (their receiver did not "
-                "take them: stalled, or gone)"
+                f"; {undelivered} released and never delivered (their receiver did not take "
+                "them: stalled, or gone)"
             )
         lines.append(
             f"  links      {ls['count']} directed ({ls['source'] or 'no measurement'}): "

@@ -873,3 +873,20 @@ def test_records_the_world_never_wrote_are_told_apart_from_the_relays_and_agents
         whole["messages"]["unrecorded_ticks"] == 0 and whole["link_summary"]["unrecorded"] is None
     )
     assert "have no diagnostics in the log" not in format_summary(whole)
+
+
+def test_releases_after_the_runs_end_are_not_states_a_robot_failed_to_take() -> None:
+    """The relay goes on releasing what falls due while the roles stop (its linger): those
+    are not 'released and never delivered' (a normal fleet run read ~7 per link so)."""
+    r = report_of(to_bytes(write_run_log))
+    assert r["link_summary"]["released"] == 3  # link 0 -> 1: 3 of its 4 messages released
+
+    def stopped_early(rec: Recorder) -> None:
+        write_run_log(rec)
+        rec.write(  # the run's end at 0.15 s: the release at 0.21 s came after it
+            channels.EVENTS,
+            {"t": 0.15, "kind": "stop", "robot": None, "detail": "end of run"},
+            T0_NS + 150_000_000,
+        )
+
+    assert report_of(to_bytes(stopped_early))["link_summary"]["released"] == 2
