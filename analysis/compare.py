@@ -12,6 +12,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from rich.table import Table
 from rich.text import Text
 
@@ -103,6 +104,32 @@ def _recovery(r: Report) -> str:
     return "; ".join(cells) if cells else "-"
 
 
+def trajectory_gap(ref: Any, other: Any) -> dict[str, Any] | None:
+    """How far ``other``'s robots went from ``ref``'s, two logs of one scenario (their
+    :class:`~delayfleet.analysis.reader.Truth`): max over the record times both have (to
+    the microsecond) of max_i |z_i - z_i^ref| [m], and when [s]. None without a common
+    record. A simulator log against a fleet run of the same scenario and seed: what real
+    asynchrony moved the robots by (a fleet's first commands act a little later)."""
+    a = {round(float(t) * 1e6): k for k, t in enumerate(ref.t)}
+    pairs = [(a[key], j) for j, t in enumerate(other.t) if (key := round(float(t) * 1e6)) in a]
+    if not pairs or ref.z.shape[1:] != other.z.shape[1:]:
+        return None
+    ia, ib = (np.array(x, dtype=np.int64) for x in zip(*pairs, strict=True))
+    with np.errstate(invalid="ignore"):
+        gap = np.max(np.hypot(*(other.z[ib] - ref.z[ia]).transpose(2, 0, 1)), axis=1)
+    if not np.isfinite(gap).any():
+        return None
+    k = int(np.nanargmax(gap))
+    return {"max_m": float(gap[k]), "at_s": float(ref.t[ia[k]]), "records": len(pairs)}
+
+
+def _gap(r: Report) -> str:
+    g = r.get("trajectory_vs_first")
+    if g is None:
+        return "-"
+    return f"{_fmt(g['max_m'], '.3g', 1e3)} at {_fmt(g['at_s'], '.2f')} s"
+
+
 def _failures(r: Report) -> str:
     return f"{_fmt(_g(r, 'qp.failures'))} / {_fmt(_g(r, 'qp.solves'))}"
 
@@ -118,6 +145,7 @@ ROWS: list[tuple[str, Callable[[Report], str]]] = [
     ("seed", _field("run.seed")),
     ("netem.scale", _field("run.netem_scale", "g")),
     ("scenario digest (same: one scenario)", _field("run.scenario_digest")),
+    ("max |z - z of the first log| [mm] (same scenario)", _gap),
     ("duration [s]", _field("run.duration_s", ".2f")),
     ("recovered (file cut short)", _field("recovered")),
     ("outcome (complete, or why not)", _outcome),

@@ -486,8 +486,15 @@ def compare_cmd(
     ] = "table",
 ) -> None:
     """Compare logs side by side (e.g. passivity none / qp2 / dtcbf / speed_clip, or sim vs run)."""
-    from delayfleet.analysis.compare import FORMATS, compare_csv, compare_markdown, compare_table
-    from delayfleet.analysis.report import analyze_log, report_json
+    from delayfleet.analysis.compare import (
+        FORMATS,
+        compare_csv,
+        compare_markdown,
+        compare_table,
+        trajectory_gap,
+    )
+    from delayfleet.analysis.reader import read_log
+    from delayfleet.analysis.report import analyze, report_json
 
     with errors_to_exit():
         if fmt not in FORMATS:
@@ -496,7 +503,13 @@ def compare_cmd(
             raise LogError(f"--json and --format {fmt} contradict each other: give one")
         if len(logs) < 2:
             raise LogError(f"compare needs two or more logs, got {len(logs)} (use analyze for one)")
-        reports = [analyze_log(p) for p in logs]
+        datas = [read_log(p) for p in logs]
+        reports = [analyze(d) for d in datas]
+        # logs of the first one's scenario: how far their robots went from its robots
+        first = reports[0]["run"].get("scenario_digest")
+        for d, r in zip(datas[1:], reports[1:], strict=True):
+            if first is not None and r["run"].get("scenario_digest") == first:
+                r["trajectory_vs_first"] = trajectory_gap(datas[0].truth, d.truth)
         if json_ or fmt == "json":
             typer.echo(report_json(reports))
         elif fmt == "markdown":

@@ -8,6 +8,7 @@ import re
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
@@ -342,3 +343,27 @@ def test_compare_has_each_scripted_events_time_to_recover() -> None:
         "0.61; 0.00 (not settled); not back; still on at the end; did not happen"
     )
     assert cell({"network_events": []}) == "-"
+
+
+def test_compare_says_how_far_the_robots_went_from_the_first_logs(
+    sim_logs: dict[str, Path],
+) -> None:
+    """Logs of the first one's scenario get the largest distance of their robots from its
+    robots over the record times both have (a fleet run against the simulator); logs of
+    another scenario get none."""
+    from types import SimpleNamespace
+
+    from delayfleet.analysis.compare import trajectory_gap
+
+    t = np.array([0.0, 0.1, 0.2, 0.3])
+    z = np.zeros((4, 2, 2))
+    moved = z.copy()
+    moved[2, 1] = (0.003, 0.004)  # robot 1, 5 mm off at 0.2 s
+    ref, other = SimpleNamespace(t=t, z=z), SimpleNamespace(t=t[1:], z=moved[1:])
+    assert trajectory_gap(ref, other) == {"max_m": 0.005, "at_s": 0.2, "records": 3}
+    assert trajectory_gap(ref, SimpleNamespace(t=t + 0.05, z=z)) is None  # no common time
+    qp2, dtcbf = str(sim_logs["qp2"]), str(sim_logs["dtcbf"])
+    res = runner.invoke(app, ["compare", qp2, qp2, dtcbf, "-f", "markdown"])
+    assert res.exit_code == 0, res.output
+    row = next(line for line in res.stdout.splitlines() if "of the first log" in line)
+    assert row.endswith("| - | 0 at 0.00 s | - |")  # itself: 0; another scenario: none
