@@ -145,8 +145,23 @@ def test_a_links_jitter_table_widens_the_defaults_law_instead_of_turning_it_off(
     assert links[(2, 0)].jitter == JitterSpec()  # turned off on that link: no warning
     assert links[(2, 1)].jitter.scale_ms == 5.0
     assert parse_scenario(read_toml(sc.to_toml(), "x")) == sc  # as a log holds it
-    # a log holds each override's jitter in full: its meaning never depends on this rule
-    assert 'jitter = { dist = "normal", scale_ms = 20.0, shape = 2.0 }' in sc.to_toml()
+    # api.override re-reads a link's table against a changed default, as load does
+    from delayfleet import api
+
+    changed = ['netem.default.jitter.dist="uniform"']
+    assert (
+        api.override(sc, changed).netem.links
+        == load_scenario(
+            "hexagon",
+            [
+                'netem.default.jitter={ dist = "normal", scale_ms = 5.0 }',
+                "netem.link=[{ from = 0, to = 1, jitter = { scale_ms = 20.0 } }, "
+                '{ from = 1, to = 0, jitter = { dist = "pareto", scale_ms = 4.0, shape = 3.0 } }, '
+                '{ from = 2, to = 0, jitter = { dist = "none" } }]',
+                *changed,
+            ],
+        ).netem.links
+    )
     assert warnings_of(sc) == []
     own = load_scenario(  # a pareto default's shape is not carried into a uniform link
         "hexagon",

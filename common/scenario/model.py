@@ -778,9 +778,6 @@ class Scenario:
 
         Start positions are written out explicitly (the random draw is resolved).
         """
-        # an override's jitter table is held resolved in full (the reader fills it): its
-        # meaning never depends on the rule that fills what a table leaves out (a table
-        # without dist meant "none" before it inherited the default's)
         links = [
             {"from": src, "to": dst, **_plain(table)} for src, dst, table in self.netem.overrides
         ]

@@ -496,10 +496,10 @@ def _read_netem(t: Table, formation: FormationConfig, n: int | None) -> NetemCon
                 continue
             seen.add((src, dst))
             links[(src, dst)] = spec
-            table = {k2: v for k2, v in entry.items() if k2 not in ("from", "to")}
-            if "jitter" in table:  # kept resolved in full (see Scenario.to_dict)
-                table["jitter"] = spec.jitter.to_toml()
-            overrides.append((src, dst, table))
+            # the table as written: api.override re-reads it against a changed default
+            overrides.append(
+                (src, dst, {k2: v for k2, v in entry.items() if k2 not in ("from", "to")})
+            )
     events = _read_events(t, graph_links, n)
     t.finish()
     return NetemConfig(
