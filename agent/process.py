@@ -47,8 +47,10 @@ def agent_main(
             # launcher refused, e.g. for another scenario, once exited 0 without a word)
             why = role.stop_reason or f"no start within {start_timeout_s:g} s"
             print(f"agent/{robot}: the run did not start: {why}", file=sys.stderr)
-            # 0: the launcher stopped the run (Ctrl-C while starting); 3: refused, or no start
-            return 0 if role.stopping.is_set() and "refused:" not in why else 3
+            # 3: this robot refused (it is named), or no start; 0: the launcher stopped the
+            # run (Ctrl-C while starting, or another role refused)
+            refused = "refused:" in why and f"agent/{robot} (scenario digest" in why
+            return 0 if role.stopping.is_set() and not refused else 3
         node.core.t0_ns, node.core.end_ns = start.t0_ns, start.end_ns
         last_stats = time.monotonic()
         while not role.stopping.is_set():

@@ -538,8 +538,10 @@ def _run_in(
     except _Interrupted as sig:
         stop_reason = f"interrupted ({sig})"
         router.put(keys.stop, StopMsg(stop_reason).encode())
-    except StartError as exc:  # every role, a remote one too, is told why (_shutdown)
-        stop_reason = f"not started: {exc}"
+    except StartError as exc:  # every role, a remote one too, is told why (_shutdown):
+        # in one line within StopMsg's 1024 characters (a longer one is dropped as invalid)
+        first = str(exc).splitlines()[0] if str(exc) else "start failed"
+        stop_reason = f"not started: {first}"[:1000]
         raise
     finally:
         _shutdown(children, router, keys, stop_reason)

@@ -31,11 +31,22 @@ def sigterm_as_interrupt() -> Iterator[None]:
         del frame
         raise KeyboardInterrupt(signal.Signals(signum).name)
 
+    if signal.getsignal(signal.SIGTERM) is signal.SIG_IGN:  # ignored on purpose: stays so
+        yield
+        return
     old = signal.signal(signal.SIGTERM, handler)
     try:
         yield
-    finally:  # None: a handler not installed from Python; the default is the nearest
-        signal.signal(signal.SIGTERM, old if old is not None else signal.SIG_DFL)
+    finally:
+        signal.signal(signal.SIGTERM, _restorable(signal.SIGTERM, old))
+
+
+def _restorable(sig: int, old: Any) -> Any:
+    """``old`` as signal.signal takes it back: None (a handler installed outside Python)
+    becomes Python's own default (KeyboardInterrupt for SIGINT, the default action else)."""
+    if old is not None:
+        return old
+    return signal.default_int_handler if sig == signal.SIGINT else signal.SIG_DFL
 
 
 def interrupt_name(exc: KeyboardInterrupt) -> str:
@@ -55,28 +66,36 @@ class DeferredInterrupt:
     reaches a check can still be stopped."""
 
     def __init__(self, *, enabled: bool = True) -> None:
-        self.signal: str | None = None
+        self.signal: str | None = None  # the first one noted, by name
+        self.pending: str | None = None  # noted and not yet raised by check()
         self.enabled = enabled
         self._old: dict[int, Any] = {}
+        self._exiting = False
 
     def __enter__(self) -> DeferredInterrupt:
         if self.enabled and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
-                self._old[sig] = signal.signal(sig, self._note)
+                if signal.getsignal(sig) is not signal.SIG_IGN:  # an ignored one stays so
+                    self._old[sig] = signal.signal(sig, self._note)
         return self
 
     def __exit__(self, *exc: object) -> None:
+        self._exiting = True  # a signal between the two restores is only noted
         for sig, old in self._old.items():
-            signal.signal(sig, old if old is not None else signal.SIG_DFL)
+            signal.signal(sig, _restorable(sig, old))
         self._old.clear()
 
     def _note(self, signum: int, frame: FrameType | None) -> None:
         del frame
-        if self.signal is not None:  # the second one: at once
-            raise KeyboardInterrupt(signal.Signals(signum).name)
-        self.signal = signal.Signals(signum).name
+        name = signal.Signals(signum).name
+        if self.pending is not None and not self._exiting:  # a second before any check
+            raise KeyboardInterrupt(name)
+        self.pending = name
+        self.signal = self.signal or name
 
     def check(self) -> None:
-        """Raise the noted interrupt, if any."""
-        if self.signal is not None:
-            raise KeyboardInterrupt(self.signal)
+        """Raise the noted interrupt, if one is pending (a signal after that is noted
+        again: a double Ctrl-C does not cut the writes that finish the log)."""
+        if self.pending is not None:
+            name, self.pending = self.pending, None
+            raise KeyboardInterrupt(name)

@@ -140,21 +140,25 @@ def simulate(
     end = t0 + round(sc.run.duration_s * 1e9)
     ticks = [0]  # control ticks over all robots, counted by _run (also when interrupted)
     interrupted: str | None = None  # the signal's name
-    try:
-        # a signal is taken between two instants, never inside a record's write
-        with DeferredInterrupt(enabled=defer_signals) as signals:
+    # a signal is taken between two instants, never inside a record's write; through the
+    # log's finishing writes too (one noted there, or in the last instant, is not lost)
+    with DeferredInterrupt(enabled=defer_signals) as signals:
+        try:
             _run(
                 clock, world, relay, agents, t0, end, ticks, progress, observe, pace, on_tick,
                 signals,
             )  # fmt: skip
-    except KeyboardInterrupt as exc:  # finish the log as at an end, then say so
-        interrupted = interrupt_name(exc)
-    relay.flush_events(final=True)
-    world.record_inputs()
-    t_end = world.core.t_ns
-    stats = world.link_stats(t_end)
-    reason = f"interrupted ({interrupted})" if interrupted else world.core.diverged or "end of run"
-    world.lifecycle(t_end, "stop", reason)
+        except KeyboardInterrupt as exc:  # finish the log as at an end, then say so
+            interrupted = interrupt_name(exc)
+        relay.flush_events(final=True)
+        world.record_inputs()
+        interrupted = interrupted or signals.signal
+        t_end = world.core.t_ns
+        stats = world.link_stats(t_end)
+        reason = (
+            f"interrupted ({interrupted})" if interrupted else world.core.diverged or "end of run"
+        )
+        world.lifecycle(t_end, "stop", reason)
     if progress is not None:
         progress((t_end - t0) * 1e-9)
     result = SimResult(
@@ -191,7 +195,7 @@ def _run(
     heapq.heapify(heap)
     last_progress = time.perf_counter()
     while True:
-        if signals.signal is not None:
+        if signals.pending is not None:
             signals.check()
         t = min(heap[0][0], end)
         if pace is not None:

@@ -235,3 +235,36 @@ def test_an_interrupt_inside_a_records_write_leaves_a_whole_log() -> None:
     assert stream.completed  # the signal did not cut the write: it was taken after it
     log = read_stream(io.BytesIO(stream.getvalue()))
     assert not log.recovered and log.events[-1]["detail"] == "interrupted (SIGINT)"
+
+
+def test_a_signal_in_the_last_instant_is_not_lost() -> None:
+    """Noted in the run's last instant (no check follows it), it still ends the run as
+    interrupted: the log said 'end of run' and the command exited 0."""
+    from delayfleet.launch.sim import SimInterrupted, simulate
+    from delayfleet.scenario import load_scenario
+
+    sc = load_scenario(None, ["run.duration_s=0.5"])
+
+    def pace(t_s: float) -> None:
+        if t_s >= sc.run.duration_s:  # the last instant
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    with pytest.raises(SimInterrupted) as stop:
+        simulate(sc, None, pace=pace)
+    assert stop.value.signal == "SIGTERM" and stop.value.result.end_s == 0.5
+
+
+def test_an_ignored_sigint_stays_ignored() -> None:
+    """A process started with SIGINT ignored (a background job of a script) is not made
+    interruptible by the simulation's deferral."""
+    from delayfleet.launch.signals import DeferredInterrupt
+
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        with DeferredInterrupt() as d:
+            # ignored at the kernel: discarded; were a handler installed, Python would run
+            # it at the next call (__exit__), before the assertion
+            os.kill(os.getpid(), signal.SIGINT)
+        assert d.signal is None and signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, old)
