@@ -298,7 +298,11 @@ def sim(
     ] = 1.0,
 ) -> None:
     """Run a scenario in the deterministic in-process simulator and write an MCAP log."""
-    from delayfleet.launch.signals import interrupt_name, sigterm_as_interrupt
+    from delayfleet.launch.signals import (
+        DeferredInterrupt,
+        interrupt_name,
+        sigterm_as_interrupt,
+    )
     from delayfleet.launch.sim import SimInterrupted, simulate
     from delayfleet.world.recorder import Recorder
 
@@ -315,6 +319,7 @@ def sim(
             with released_on_error(path):
                 rec = Recorder(path, chunk_size=256 << 10, flush_every_s=1.0)
             with (
+                DeferredInterrupt() as closing,  # the log's footer is written whole too
                 released_on_error(path, lambda: rec.messages),
                 rec,
                 _progress(sc, quiet) as progress,
@@ -335,6 +340,7 @@ def sim(
                         result = simulate(sc, rec, progress=progress)
                 except SimInterrupted as stop:
                     result, interrupted = stop.result, stop.signal
+            interrupted = interrupted or closing.signal  # one while the log was closed
             verdict = (
                 f"interrupted ({interrupted})"
                 if interrupted
