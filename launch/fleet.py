@@ -183,7 +183,9 @@ class FleetResult:
         """complete, failed children, aborted or interrupted (see :data:`EXIT_CODES`)."""
         if self.stop_reason.startswith("interrupted"):
             return "interrupted"
-        if self.stop_reason.startswith("aborted"):
+        # the world's death ends the run whatever --on-failure says (and whether its own
+        # last word, e.g. a full disk, or the launcher's notice of its exit came first)
+        if self.stop_reason.startswith("aborted") or any(f.role == "world" for f in self.failures):
             return "aborted"
         return "failed children" if self.failures else "complete"
 

@@ -1008,8 +1008,8 @@ def test_a_full_disk_stops_the_run_with_one_clear_message(
 ) -> None:
     """The log's folder is a 256 KiB tmpfs (root only): the world's write fails with ENOSPC
     a few seconds in. The world stops the run and says why in one line (no traceback), the
-    launcher exits 1 (failed children: README, "Exit codes"), and the log keeps its flushed
-    chunks, which the reader recovers."""
+    launcher exits 3 (aborted: the run cannot go on without its world; README, "Exit
+    codes"), and the log keeps its flushed chunks, which the reader recovers."""
     disk = tmp_path / "disk"
     disk.mkdir()
     mounted = subprocess.run(
@@ -1029,7 +1029,7 @@ def test_a_full_disk_stops_the_run_with_one_clear_message(
                 proc.kill()
                 proc.communicate()
         text = stderr.decode()
-        assert proc.returncode == 1, text
+        assert proc.returncode == 3, text
         assert "No space left on device" in text
         assert "Traceback" not in text
         log = read_log(out)  # recovered from the complete chunks
