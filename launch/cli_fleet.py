@@ -313,7 +313,7 @@ def run(
     ] = 8765,
 ) -> None:
     """Run a scenario as a real fleet: one OS process per robot over Zenoh, a netem relay, a world process."""
-    from delayfleet.launch.fleet import ChildFailure, FleetOptions, run_fleet
+    from delayfleet.launch.fleet import ChildFailure, FleetOptions, run_fleet, shards_problem
     from delayfleet.wire import ProgressMsg
 
     with errors_to_exit():
@@ -336,6 +336,8 @@ def run(
             tls=tls,
             realtime=realtime,
         )
+        if (problem := shards_problem(sc, shards)) is not None:
+            raise FleetError(problem)
         if tls is not None:  # checked before the log is made
             from delayfleet.security import TlsFiles
 

@@ -263,11 +263,24 @@ def _spawn(
     return _Child(role, proc, stderr_path)
 
 
+def shards_problem(scenario: Scenario, shards: int) -> str | None:
+    """Why ``shards`` relays do not fit ``scenario`` (links are split by destination, so
+    a relay beyond one per robot would own no link), else None."""
+    if shards > scenario.robots:
+        return (
+            f"--shards {shards} exceeds the {scenario.robots} robots: links are split among "
+            "the relays by destination, so at most one relay per robot has any"
+        )
+    return None
+
+
 def run_fleet(scenario: Scenario, opts: FleetOptions) -> FleetResult:
     """Run the scenario as a distributed fleet; returns when every child has ended."""
     wall0 = time.monotonic()
     if not 0 <= opts.agent_nice <= 19:
         raise FleetError(f"agent_nice must be in 0..19, got {opts.agent_nice}")
+    if (problem := shards_problem(scenario, opts.shards)) is not None:
+        raise FleetError(problem)
     run_id = opts.run_id or new_run_id()
     keys = Keys(run_id)
     # the log is checked (and created) before any child exists: a world that cannot write

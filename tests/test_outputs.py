@@ -83,6 +83,7 @@ def test_a_refused_option_combination_leaves_no_log_and_starts_nothing(tmp_path:
     for args, why in (
         (("--agent-nice", "5", "--realtime"), "--agent-nice orders nothing"),
         (("--tls", str(tmp_path / "certs"), "--listen", "tcp/127.0.0.1:7448"), "tls/ endpoint"),
+        (("--shards", "7"), "--shards 7 exceeds the 6 robots"),  # SHORT: the hexagon
     ):
         assert why in _fails_cleanly("run", *SHORT, *args, "--out", str(out))
         assert not out.exists()
