@@ -18,8 +18,9 @@ which the convergence probability stays >= :data:`MARGIN_LEVEL` at every scale.
 from __future__ import annotations
 
 import math
+import re
 import statistics
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -113,12 +114,14 @@ class PointSummary:
     event_ended: tuple[int, ...] = ()
 
 
-def _events_of(rows: Sequence[Mapping[str, Any]]) -> int:
-    """How many scripted events the rows have columns for (``event<k>.time_to_recover_s``)."""
-    k = 0
-    while any(f"event{k}.time_to_recover_s" in r for r in rows):
-        k += 1
-    return k
+EVENT_COLUMN = re.compile(r"event(\d+)\.([a-z_]+)")
+"""A row's column of scripted event k (``event<k>.<field>``, launch/sweep.py's)."""
+
+
+def events_in(rows: Iterable[Mapping[str, Any]]) -> int:
+    """How many scripted events the rows' columns cover (1 + the largest k)."""
+    ks = [int(m.group(1)) for r in rows for c in r if (m := EVENT_COLUMN.fullmatch(c))]
+    return 1 + max(ks) if ks else 0
 
 
 def summarize(axes: Sequence[str], rows: Sequence[Mapping[str, Any]]) -> list[PointSummary]:
@@ -127,7 +130,7 @@ def summarize(axes: Sequence[str], rows: Sequence[Mapping[str, Any]]) -> list[Po
     for r in rows:
         groups.setdefault(tuple(str(r[f"grid.{a}"]) for a in axes), []).append(r)
     out = []
-    events = _events_of(rows)
+    events = events_in(rows)
     for key, rs in groups.items():
         ok = [r for r in rs if r["status"] == "ok"]
         # per event: the runs in which it ended (not still on at the end, not missing from

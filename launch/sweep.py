@@ -34,7 +34,6 @@ import json
 import math
 import multiprocessing
 import os
-import re
 import signal
 import sys
 import time
@@ -46,6 +45,7 @@ from typing import Any, TextIO
 
 import numpy as np
 
+from delayfleet.analysis.sweep import EVENT_COLUMN, events_in
 from delayfleet.errors import DelayfleetError
 from delayfleet.outputs import check_dir
 from delayfleet.scenario import Scenario, load_scenario, parse_scenario, read_toml
@@ -379,7 +379,6 @@ EVENT_FIELDS: dict[str, type] = {
 }
 """Per scripted network event k, the row's ``event<k>.<field>`` columns (as ``delayfleet
 analyze``'s ``network_events[k]``)."""
-EVENT_COLUMN = re.compile(r"event(\d+)\.([a-z_]+)")
 
 
 def event_columns(sc: Scenario, t: Any, err_max: Any) -> dict[str, Any]:
@@ -685,17 +684,11 @@ def columns_of(plan_axes: Iterable[str], events: int = 0) -> list[str]:
     return [*HEAD_COLUMNS, *(f"grid.{k}" for k in plan_axes), *METRIC_COLUMNS, *ev, *TAIL_COLUMNS]
 
 
-def _events_in(rows: Iterable[Mapping[str, Any]]) -> int:
-    """How many scripted events the rows' columns cover (1 + the largest k)."""
-    ks = [int(m.group(1)) for r in rows for c in r if (m := EVENT_COLUMN.fullmatch(c))]
-    return 1 + max(ks) if ks else 0
-
-
 def write_table(out: Path, plan: SweepPlan, rows: Mapping[str, Mapping[str, Any]]) -> list[Path]:
     """``results.csv`` (and ``results.parquet`` with pyarrow): one row per run, plan order,
     each with its point and grid values as this plan names them (a row made by a smaller
     plan that this one extends may have had another point index, or fewer axes)."""
-    cols = columns_of((a.key for a in plan.axes), _events_in(rows.values()))
+    cols = columns_of((a.key for a in plan.axes), events_in(rows.values()))
     ordered = [
         {**rows[t.run_id], "point": t.point, **{f"grid.{k}": v for k, v in t.grid.items()}}
         for t in plan.tasks
