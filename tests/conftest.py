@@ -11,6 +11,7 @@ import errno
 import functools
 import io
 import os
+import sys
 from collections import defaultdict
 from dataclasses import dataclass, field
 from typing import Any
@@ -62,6 +63,25 @@ def pytest_cmdline_main(config: pytest.Config) -> None:
     ):
         opt.numprocesses = "auto"
         opt.dist = "loadfile"
+
+
+# Where PYTHONDONTWRITEBYTECODE is set (this machine's image sets it), pytest cannot cache
+# the test modules it rewrites for its assertion messages, and every process rewrites all
+# of them from source at collection: 6.4 s of CPU per process here, the fast suite's two
+# workers and any later run alike (2.7 s with the cache). The cache is written while the
+# test modules are collected (to tests/**/__pycache__, ignored by git) and the setting is
+# restored afterwards, so nothing a test runs or starts writes bytecode it would not.
+_DONT_WRITE_BYTECODE = sys.dont_write_bytecode
+
+
+def pytest_collectstart(collector: pytest.Collector) -> None:
+    del collector
+    sys.dont_write_bytecode = False
+
+
+def pytest_collection_finish(session: pytest.Session) -> None:
+    del session
+    sys.dont_write_bytecode = _DONT_WRITE_BYTECODE
 
 
 def pytest_configure(config: pytest.Config) -> None:
