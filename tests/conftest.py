@@ -63,6 +63,7 @@ def pytest_cmdline_main(config: pytest.Config) -> None:
     ):
         opt.numprocesses = "auto"
         opt.dist = "loadfile"
+        opt.loadscopereorder = False  # files go out longest first (below), not by test count
 
 
 # Where PYTHONDONTWRITEBYTECODE is set (this machine's image sets it), pytest cannot cache
@@ -82,6 +83,46 @@ def pytest_collectstart(collector: pytest.Collector) -> None:
 def pytest_collection_finish(session: pytest.Session) -> None:
     del session
     sys.dont_write_bytecode = _DONT_WRITE_BYTECODE
+
+
+# The fast suite's files go to its workers longest first, by what each file's tests took
+# the last time they ran (pytest's cache; a test never timed counts as UNTIMED_S): the
+# small ones then fill in at the end, and no worker is left with one long file while the
+# other has finished (xdist's own order, by test count, sent the two longest files last).
+SECONDS_KEY = "delayfleet/test_seconds"
+UNTIMED_S = 1.0
+_seconds: dict[str, float] = defaultdict(float)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    if not hasattr(config, "workerinput"):
+        return  # in one process the order stays as written
+    cache = getattr(config, "cache", None)
+    seconds: dict[str, float] = cache.get(SECONDS_KEY, {}) if cache is not None else {}
+    weight: dict[str, float] = defaultdict(float)
+    first: dict[str, int] = {}
+    for k, item in enumerate(items):
+        file = item.nodeid.partition("::")[0]
+        weight[file] += seconds.get(item.nodeid, UNTIMED_S)
+        first.setdefault(file, k)
+    order = {id(item): k for k, item in enumerate(items)}
+    items.sort(key=lambda it: (-weight[f := it.nodeid.partition("::")[0]], first[f], order[id(it)]))
+
+
+def pytest_runtest_logreport(report: pytest.TestReport) -> None:
+    _seconds[report.nodeid] += report.duration  # setup, call and teardown
+
+
+def pytest_sessionfinish(session: pytest.Session) -> None:
+    config = session.config
+    cache = getattr(config, "cache", None)
+    if hasattr(config, "workerinput") or cache is None or not _seconds:
+        return  # a worker's reports reach the controller, which keeps them
+    seconds = cache.get(SECONDS_KEY, {})
+    if len(seconds) > 20_000:  # tests renamed many times over: start afresh
+        seconds = {}
+    seconds.update(_seconds)
+    cache.set(SECONDS_KEY, seconds)
 
 
 def pytest_configure(config: pytest.Config) -> None:
