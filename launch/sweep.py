@@ -30,7 +30,6 @@ import contextlib
 import csv
 import ctypes
 import dataclasses
-import functools
 import hashlib
 import itertools
 import json
@@ -529,11 +528,15 @@ def _failed(task: RunTask, exc: BaseException) -> dict[str, Any]:
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
-def _die_with_parent(parent_pid: int) -> None:
+def _die_with_parent(parent_pid: int, known: tuple[Stamp, str] | None = None) -> None:
     """A local worker's initializer: on Linux the kernel sends it SIGTERM when the sweep's
     process dies, even by SIGKILL (prctl PR_SET_PDEATHSIG; the worker was spawned by
     the thread that submits the runs, which lives as long as the sweep's loop). A parent
-    already gone before that took effect: exit at once."""
+    already gone before that took effect: exit at once. ``known``: the sweep's own
+    (:func:`known_digest`), taken as this worker's when its files have the same stamps
+    (the same trust as :func:`source_digest`'s cache, across the spawn)."""
+    if known is not None:
+        _DIGESTS.setdefault(*known)
     if sys.platform.startswith("linux"):
         with contextlib.suppress(OSError, AttributeError):
             libc = ctypes.CDLL(None, use_errno=True)
@@ -554,7 +557,10 @@ def run_local(tasks: Sequence[RunTask], workers: int) -> Iterator[dict[str, Any]
         return
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(
-        max_workers=workers, mp_context=ctx, initializer=_die_with_parent, initargs=(os.getpid(),)
+        max_workers=workers,
+        mp_context=ctx,
+        initializer=_die_with_parent,
+        initargs=(os.getpid(), known_digest()),
     ) as pool:
         pending: dict[Future[dict[str, Any]], RunTask] = {}
         todo = iter(tasks)
@@ -1084,13 +1090,40 @@ def source_digest() -> str:
     are now: what a new worker process runs. A sweep judges its rows against it: a row made
     by other code (a filter of one's own edited since, another release, another numpy) is
     not done. Cached by the files' sizes and times of change (an edit is seen)."""
-    files = sorted(_result_files())
-    stamp = []
-    for label, path in files:
-        st = path.stat()
-        stamp.append((label, str(path), st.st_size, st.st_mtime_ns))
+    return _digest_for(_stamp())
+
+
+def _digest_for(stamp: Stamp) -> str:
     with _DIGEST_LOCK:
-        return _digest_of(tuple(stamp))
+        digest = _DIGESTS.get(stamp)
+        if digest is None:
+            if len(_DIGESTS) >= 8:
+                _DIGESTS.clear()
+            digest = _DIGESTS[stamp] = _digest_of(stamp)
+        return digest
+
+
+Stamp = tuple[tuple[str, str, int, int], ...]  # (label, path, size [B], mtime [ns]) per file
+
+
+def _stamp() -> Stamp:
+    """What :func:`source_digest` is cached by: each covered file's size and time of change."""
+    out = []
+    for label, path in sorted(_result_files()):
+        st = path.stat()
+        out.append((label, str(path), st.st_size, st.st_mtime_ns))
+    return tuple(out)
+
+
+# source digests by the stamps of the files they were taken from; a local worker starts
+# with its sweep's (hashing the files costs a fresh interpreter 0.3 to 0.5 s of CPU)
+_DIGESTS: dict[Stamp, str] = {}
+
+
+def known_digest() -> tuple[Stamp, str]:
+    """(stamps, digest) of the files as they are now, for :func:`_die_with_parent`."""
+    stamp = _stamp()
+    return stamp, _digest_for(stamp)
 
 
 def code_digest() -> str:
@@ -1129,8 +1162,7 @@ def _import_result_modules() -> None:
 _DIGEST_LOCK = threading.Lock()
 
 
-@functools.lru_cache(maxsize=8)
-def _digest_of(stamp: tuple[tuple[str, str, int, int], ...]) -> str:
+def _digest_of(stamp: Stamp) -> str:
     import platform
     from importlib import metadata
 

@@ -131,10 +131,10 @@ def test_sigterm_finishes_the_sims_log_as_interrupted(
     assert (run["outcome"], run["completed"]) == ("interrupted", False)
 
 
-def no_parent_watch(parent_pid: int) -> None:
+def no_parent_watch(parent_pid: int, known: object = None) -> None:
     """A worker initializer that does not ask the kernel to signal the worker when its
     parent dies (what :func:`delayfleet.launch.sweep._die_with_parent` does)."""
-    del parent_pid
+    del parent_pid, known
 
 
 # the CLI with the workers' parent-death signal off: only the sweep's own stopping of its

@@ -553,6 +553,29 @@ def test_the_code_digest_follows_the_source_a_run_comes_from(
     assert len(sweep.source_digest()) == 16
 
 
+def test_a_local_worker_takes_its_sweeps_digest_for_files_with_the_same_stamps(
+    tri: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A spawned worker does not hash the files again (0.3 to 0.5 s of CPU each): it takes
+    the digest its sweep passed with the files' stamps (here a made-up one, which only the
+    passing can put in its rows); a file whose stamp differs is hashed again."""
+    import delayfleet.launch.sweep as sweep
+
+    stamp, digest = sweep.known_digest()
+    assert digest == sweep.source_digest()
+    made_up = "feedfacefeedface"
+    monkeypatch.setattr(sweep, "known_digest", lambda: (stamp, made_up))
+    plan = plan_sweep(tri, ["netem.scale=1"], 1)
+    (row,) = run_local(plan.tasks, 1)
+    assert (row["status"], row["code"]) == ("ok", made_up)
+    monkeypatch.setattr(sweep, "_DIGESTS", {stamp: made_up})
+    assert sweep.source_digest() == made_up  # this process's cache, by the same stamps
+    label, path = stamp[0][:2]
+    changed = ((label, path, -1, 0), *stamp[1:])  # another size and time for one file
+    monkeypatch.setattr(sweep, "_stamp", lambda: changed)
+    assert sweep.source_digest() == digest  # hashed again: the real one
+
+
 def test_a_process_code_digest_is_taken_with_every_module_it_covers_imported() -> None:
     """A worker's digest is of the code it runs: every covered module is imported before it
     is taken (the analysis' report was imported lazily, at a run's end: an edit during a
