@@ -309,9 +309,9 @@ def test_event_draws_are_the_same_in_every_run_of_a_scenario() -> None:
 
 
 def test_an_event_that_never_happens_hits_no_link(tmp_path: Path) -> None:
-    """partition's cut starts at 30 s: in a 20 s run it never happens, and no link counts
+    """partition's cut starts at 30 s: in a 3 s run it never happens, and no link counts
     as hit by it (the summary said the worst-link figures left out its 10 links)."""
-    sc = load_scenario("partition", ["run.duration_s=20", "world.record_hz=10"])
+    sc = load_scenario("partition", ["run.duration_s=3", "world.record_hz=10"])
     path = tmp_path / "short.mcap"
     with Recorder(path) as rec:
         simulate(sc, rec)
