@@ -75,21 +75,13 @@ def _workers(pid: int) -> list[int]:
     return found
 
 
-def _cpu_s(pid: int) -> float:
-    """CPU time used by ``pid`` (user + system) [s]; 0 once it is gone."""
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except OSError:
-        return 0.0
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
-def _at_work(p: subprocess.Popen[str]) -> list[int]:
-    """Wait until the sweep's two workers have each used 2 s of CPU (past the interpreter's
-    start and the imports, about 1 s: inside a run) and return them."""
+def _at_work(p: subprocess.Popen[str], out: Path) -> list[int]:
+    """Wait until the sweep (run with --keep-logs into ``out``) has two workers and both
+    are inside a run (each run's log, ``.part`` while it runs, exists); return them."""
     _until("two workers", lambda: len(_workers(p.pid)) == 2, p)
     workers = _workers(p.pid)
-    _until("both workers at work", lambda: all(_cpu_s(w) >= 2.0 for w in workers), p)
+    logs = out / "logs"
+    _until("both workers in a run", lambda: len(list(logs.glob("*.mcap.part"))) == 2, p)
     return workers
 
 
@@ -174,9 +166,8 @@ def test_sigterm_stops_a_sweep_and_its_workers(
     stopped (--keep-logs) are removed: no half run is left to be taken for a whole one."""
     p = _sweep(tmp_path / "sw", "--keep-logs", parent_watch=False)
     procs.append(p)
-    workers = _at_work(p)
+    workers = _at_work(p, tmp_path / "sw")  # the two runs in flight write their logs
     logs = tmp_path / "sw" / "logs"
-    assert len(list(logs.glob("*.mcap.part"))) == 2  # the two runs in flight write theirs
     p.send_signal(signal.SIGTERM)
     _, stderr = p.communicate(timeout=WAIT_S)
     assert p.returncode == 130, stderr
@@ -190,9 +181,9 @@ def test_a_sweep_killed_outright_takes_its_workers_with_it(
 ) -> None:
     """SIGKILL cannot be handled: the workers end because the kernel tells them their
     parent died (PR_SET_PDEATHSIG), not because anyone stops them."""
-    p = _sweep(tmp_path / "sw")
+    p = _sweep(tmp_path / "sw", "--keep-logs")
     procs.append(p)
-    workers = _at_work(p)
+    workers = _at_work(p, tmp_path / "sw")
     os.kill(p.pid, signal.SIGKILL)  # the process alone, not its group
     p.communicate(timeout=WAIT_S)
     _until("no worker left", lambda: not any(_alive(w) for w in workers))
