@@ -21,10 +21,10 @@ from delayfleet.agent.core import AgentCore, Odometry
 from delayfleet.agent.node import AgentNode
 from delayfleet.bus import ZenohBus
 from delayfleet.keys import Keys
-from delayfleet.role import Role
+from delayfleet.role import NOT_READY, Role
 from delayfleet.scenario import Scenario
 
-__all__ = ["agent_main"]
+__all__ = ["agent_main", "not_started"]
 
 STATS_EVERY_S = 1.0
 
@@ -46,11 +46,9 @@ def agent_main(
         if start is None:  # stopped before the run started: say why (a remote robot that the
             # launcher refused, e.g. for another scenario, once exited 0 without a word)
             why = role.stop_reason or f"no start within {start_timeout_s:g} s"
-            print(f"agent/{robot}: the run did not start: {why}", file=sys.stderr)
-            # 3: this robot refused (it is named), or no start; 0: the launcher stopped the
-            # run (Ctrl-C while starting, or another role refused)
-            refused = "refused:" in why and f"agent/{robot} (scenario digest" in why
-            return 0 if role.stopping.is_set() and not refused else 3
+            code, text = not_started(robot, why, stopped=role.stopping.is_set())
+            print(text, file=sys.stderr)
+            return code
         node.core.begin(start.t0_ns, start.end_ns)
         last_stats = time.monotonic()
         while not role.stopping.is_set():
@@ -67,6 +65,28 @@ def agent_main(
                 last_stats = time.monotonic()
         _publish_stats(role, node.core)
     return 0
+
+
+def not_started(robot: int, why: str, *, stopped: bool) -> tuple[int, str]:
+    """(exit code, message) of robot ``robot`` whose run did not start, for ``why`` (the
+    launcher's stop reason, or no start in time; ``stopped``: the launcher's stop came).
+
+    3 when the start failed because of this robot: refused (another scenario), or never
+    heard ready by the launcher (a remote robot with another robot's credentials: the
+    router drops what it sends, and it once waited the launcher's 60 s, then exited 0); or
+    when no start came at all. 0 when the launcher stopped the run for another reason
+    (Ctrl-C while starting, another role refused or not ready)."""
+    name = f"agent/{robot}"
+    text = f"{name}: the run did not start: {why}"
+    refused = "refused:" in why and f"{name} (scenario digest" in why
+    _, _, listed = why.partition(NOT_READY)
+    unheard = name in listed.partition(": ")[2].split(", ")
+    if unheard:
+        text += (
+            f"\n{name}: the launcher never heard this robot: check that --credentials is this "
+            f"robot's (agent-{robot}.credentials), --connect the launcher's router, and --run-id"
+        )
+    return (0 if stopped and not refused and not unheard else 3), text
 
 
 FIRST_ODOMETRY_WAIT_NS = 5_000_000

@@ -36,11 +36,25 @@ from delayfleet.keys import Keys
 from delayfleet.security import credentials_from_env, tls_from_env
 from delayfleet.wire import ClockPing, ClockPong, Counters, StartMsg, StopMsg
 
-__all__ = ["LAUNCHER_GRACE_S", "LAUNCHER_PID_ENV", "WATCH_S", "Role"]
+__all__ = [
+    "LAUNCHER_GRACE_S",
+    "LAUNCHER_PID_ENV",
+    "NOT_READY",
+    "WATCH_S",
+    "Role",
+    "not_ready_reason",
+]
 
 LAUNCHER_PID_ENV = "DELAYFLEET_LAUNCHER_PID"
 LAUNCHER_GRACE_S = 15.0  # a launcher token absent this long (no pid to check): it is gone
 WATCH_S = 0.25  # how often the launcher's presence is checked [s]
+NOT_READY = "roles not ready after "
+
+
+def not_ready_reason(timeout_s: float, missing: set[str]) -> str:
+    """The launcher's reason for a start that failed on roles it never heard ready (each
+    role reads its own name in it: :func:`delayfleet.agent.process.not_started`)."""
+    return f"{NOT_READY}{timeout_s:g} s: {', '.join(sorted(missing))}"
 
 
 def _pid_alive(pid: int) -> bool:

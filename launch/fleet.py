@@ -40,7 +40,7 @@ from delayfleet.launch.realtime import (
     realtime_problem,
 )
 from delayfleet.outputs import reserve_file
-from delayfleet.role import LAUNCHER_PID_ENV
+from delayfleet.role import LAUNCHER_PID_ENV, not_ready_reason
 from delayfleet.scenario import Scenario
 from delayfleet.security import CREDENTIALS_ENV, TLS_ENV, RunSecurity, TlsFiles, make_run_security
 from delayfleet.wire import (
@@ -510,9 +510,7 @@ def _run_in(
                 if failures:
                     raise StartError(_describe("a role died while starting", failures))
                 if time.monotonic() > deadline:
-                    raise StartError(
-                        f"roles not ready after {opts.ready_timeout_s:g} s: {', '.join(sorted(missing))}"
-                    )
+                    raise StartError(not_ready_reason(opts.ready_timeout_s, missing))
                 time.sleep(0.02)
             clocks = measure_clocks(router, keys, sorted(expected), scenario.robots)
             router.put(keys.clock_report, ClockReport(tuple(clocks)).encode())

@@ -1561,3 +1561,26 @@ def test_a_hung_agents_last_command_before_its_end_acts_only_until_the_end() -> 
     assert marks == [("fault", 250 * MS), ("recovered", 301 * MS), ("fault", 302 * MS)]
     assert "its agent's process ended" in out.events[-1].detail
     assert w.u[0].tolist() == [0.0, 0.0]  # zeroed again
+
+
+def test_a_robot_the_launcher_never_heard_exits_3_and_says_what_to_check() -> None:
+    """A remote robot started with another robot's credentials: the router drops what it
+    sends, the launcher stops the run on the roles it never heard ready, and the robot
+    exited 0 after the launcher's 60 s, as if the launcher had stopped for another reason."""
+    from delayfleet.agent.process import not_started
+    from delayfleet.role import not_ready_reason
+
+    why = f"stop requested: not started: {not_ready_reason(60.0, {'agent/2', 'agent/12'})}"
+    code, text = not_started(2, why, stopped=True)
+    assert code == 3 and text.startswith(f"agent/2: the run did not start: {why}\n")
+    assert "--credentials is this robot's (agent-2.credentials)" in text
+    for other in (1, 12 // 10):  # agent/1 is not agent/12, nor listed: another role's fault
+        assert not_started(other, why, stopped=True) == (
+            0,
+            f"agent/{other}: the run did not start: {why}",
+        )
+    assert not_started(12, why, stopped=True)[0] == 3
+    refused = "stop requested: not started: refused: agent/5 (scenario digest 1234 ...)"
+    assert not_started(5, refused, stopped=True)[0] == 3
+    assert not_started(4, refused, stopped=True)[0] == 0
+    assert not_started(4, "no start within 60 s", stopped=False)[0] == 3
