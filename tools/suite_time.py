@@ -1,10 +1,23 @@
 """Time the fast suite (``python -m pytest -m "not fleet"``) next to the machine's speed.
 
-This machine's speed drifts by up to 1.6x within an hour (zero hypervisor steal), so a
+This machine's speed drifts by up to 1.8x within an hour (zero hypervisor steal), so a
 suite time alone says little: each round prints the CPU time of a fixed pure-Python loop
 (the calibration, measured just before) with the suite's wall and CPU time (children
-included). Usage: ``python tools/suite_time.py [ROUNDS] [--one-process]`` from the
-repository root (``--one-process``: also a run without pytest-xdist, each round).
+included).
+
+Usage, from the repository root::
+
+    python tools/suite_time.py [ROUNDS] [--one-process] [--against DIR=PYTHON]
+
+``--one-process``: also a run without pytest-xdist, each round. ``--against``: also the
+suite of another checkout DIR run by its own interpreter PYTHON, alternating with this
+one in every round (an A/B in one session; the two rounds of one variant are its A/A).
+The other checkout needs its own install, since the package maps to its checkout::
+
+    git worktree add /tmp/before <commit>
+    python -m venv --system-site-packages /tmp/before-env
+    /tmp/before-env/bin/pip install --no-deps -e /tmp/before
+    python tools/suite_time.py 3 --against /tmp/before=/tmp/before-env/bin/python
 """
 
 from __future__ import annotations
@@ -24,13 +37,14 @@ def calibration_s() -> float:
     return time.process_time() - t
 
 
-def suite(*extra: str) -> tuple[float, float, int]:
+def suite(*extra: str, python: str = sys.executable, cwd: str = ".") -> tuple[float, float, int]:
     """(wall [s], CPU of the children [s], exit code) of one fast-suite run."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     wall = time.perf_counter()
     rc = subprocess.call(
-        [sys.executable, "-m", "pytest", "-q", "-m", "not fleet", *extra],
+        [python, "-m", "pytest", "-q", "-m", "not fleet", *extra],
         stdout=subprocess.DEVNULL,
+        cwd=cwd,
     )
     wall = time.perf_counter() - wall
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -38,17 +52,30 @@ def suite(*extra: str) -> tuple[float, float, int]:
     return wall, cpu, rc
 
 
-if __name__ == "__main__":
-    args = [a for a in sys.argv[1:] if a != "--one-process"]
-    rounds = int(args[0]) if args else 3
-    variants: list[tuple[str, tuple[str, ...]]] = [("on every core", ())]
-    if "--one-process" in sys.argv:
-        variants.append(("in one process", ("-p", "no:xdist")))
+def main(argv: list[str]) -> None:
+    rounds = 3
+    variants: list[tuple[str, tuple[str, ...], str, str]] = [
+        ("on every core", (), sys.executable, ".")
+    ]
+    it = iter(argv)
+    for a in it:
+        if a == "--one-process":
+            variants.append(("in one process", ("-p", "no:xdist"), sys.executable, "."))
+        elif a == "--against":
+            folder, _, python = next(it).partition("=")
+            variants.append((f"of {folder}", (), python or sys.executable, folder))
+        else:
+            rounds = int(a)
     for k in range(rounds):
-        for what, extra in variants:
+        for what, extra, python, cwd in variants:
             cal = calibration_s()
-            wall, cpu, rc = suite(*extra)
+            wall, cpu, rc = suite(*extra, python=python, cwd=cwd)
             print(
                 f"round {k + 1}: calibration {cal:.3f} s; suite {what}: {wall:.1f} s wall, "
-                f"{cpu:.0f} s CPU, exit {rc}"
+                f"{cpu:.0f} s CPU, exit {rc}",
+                flush=True,
             )
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
