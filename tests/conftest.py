@@ -11,6 +11,7 @@ import errno
 import functools
 import io
 import os
+import signal
 import sys
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -126,6 +127,12 @@ def pytest_sessionfinish(session: pytest.Session) -> None:
 
 
 def pytest_configure(config: pytest.Config) -> None:
+    # A suite started in the background of a non-interactive shell (`cmd &`, nohup) inherits
+    # SIGINT ignored, which the code rightly leaves ignored: the tests of what Ctrl-C does
+    # (in this process and in the commands they start) would then see nothing. They are
+    # about a user who can press it: Python's own handler, as in a terminal.
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     config.addinivalue_line(
         "markers",
         "science: reproduces the planning facts on the bundled scenarios (runs by default; "
