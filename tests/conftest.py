@@ -98,8 +98,7 @@ _seconds: dict[str, float] = defaultdict(float)
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     if not hasattr(config, "workerinput"):
         return  # in one process the order stays as written
-    cache = getattr(config, "cache", None)
-    seconds: dict[str, float] = cache.get(SECONDS_KEY, {}) if cache is not None else {}
+    seconds: dict[str, float] = config.workerinput.get(SECONDS_KEY, {})
     weight: dict[str, float] = defaultdict(float)
     first: dict[str, int] = {}
     for k, item in enumerate(items):
@@ -108,6 +107,20 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         first.setdefault(file, k)
     order = {id(item): k for k, item in enumerate(items)}
     items.sort(key=lambda it: (-weight[f := it.nodeid.partition("::")[0]], first[f], order[id(it)]))
+
+
+@functools.cache
+def _last_seconds(config: pytest.Config) -> dict[str, float]:
+    cache = getattr(config, "cache", None)
+    return dict(cache.get(SECONDS_KEY, {})) if cache is not None else {}
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_configure_node(node: Any) -> None:
+    """(pytest-xdist's controller, for each worker.) The figures the workers order by, read
+    once for all: another run writing the cache meanwhile cannot make two workers collect
+    in different orders (which xdist refuses to run)."""
+    node.workerinput[SECONDS_KEY] = _last_seconds(node.config)
 
 
 def pytest_runtest_logreport(report: pytest.TestReport) -> None:
