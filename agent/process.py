@@ -11,6 +11,7 @@ never waits for anyone.
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from typing import Any
@@ -21,7 +22,7 @@ from delayfleet.agent.core import AgentCore, Odometry
 from delayfleet.agent.node import AgentNode
 from delayfleet.bus import ZenohBus
 from delayfleet.keys import Keys
-from delayfleet.role import NOT_READY, Role
+from delayfleet.role import LAUNCHER_PID_ENV, Role, not_ready_roles
 from delayfleet.scenario import Scenario
 
 __all__ = ["agent_main", "not_started"]
@@ -46,7 +47,9 @@ def agent_main(
         if start is None:  # stopped before the run started: say why (a remote robot that the
             # launcher refused, e.g. for another scenario, once exited 0 without a word)
             why = role.stop_reason or f"no start within {start_timeout_s:g} s"
-            code, text = not_started(robot, why, stopped=role.stopping.is_set())
+            # a robot the launcher started (not a remote one) has its pid
+            remote = LAUNCHER_PID_ENV not in os.environ
+            code, text = not_started(robot, why, stopped=role.stopping.is_set(), remote=remote)
             print(text, file=sys.stderr)
             return code
         node.core.begin(start.t0_ns, start.end_ns)
@@ -67,25 +70,31 @@ def agent_main(
     return 0
 
 
-def not_started(robot: int, why: str, *, stopped: bool) -> tuple[int, str]:
+def not_started(robot: int, why: str, *, stopped: bool, remote: bool) -> tuple[int, str]:
     """(exit code, message) of robot ``robot`` whose run did not start, for ``why`` (the
-    launcher's stop reason, or no start in time; ``stopped``: the launcher's stop came).
+    launcher's stop reason, or no start in time; ``stopped``: the launcher's stop came;
+    ``remote``: started by hand, not by the launcher).
 
-    3 when the start failed because of this robot: refused (another scenario), or never
-    heard ready by the launcher (a remote robot with another robot's credentials: the
-    router drops what it sends, and it once waited the launcher's 60 s, then exited 0); or
-    when no start came at all. 0 when the launcher stopped the run for another reason
-    (Ctrl-C while starting, another role refused or not ready)."""
+    3 when the start failed because of this robot: refused (another scenario), or, for a
+    remote robot, never heard ready by the launcher (started with another robot's
+    credentials, the router drops what it sends: it once waited the launcher's 60 s, then
+    exited 0); or when no start came at all. 0 when the launcher stopped the run for
+    another reason (Ctrl-C while starting, another role refused or not ready), and for a
+    robot the launcher started itself (a slow start is the launcher's failure to report,
+    not this process's). A robot that hears the stop is on the launcher's router and run:
+    only its credentials can be wrong."""
     name = f"agent/{robot}"
     text = f"{name}: the run did not start: {why}"
     refused = "refused:" in why and f"{name} (scenario digest" in why
-    _, _, listed = why.partition(NOT_READY)
-    unheard = name in listed.partition(": ")[2].split(", ")
+    unheard_roles, all_named = not_ready_roles(why)
+    unheard = remote and name in unheard_roles
     if unheard:
         text += (
-            f"\n{name}: the launcher never heard this robot: check that --credentials is this "
-            f"robot's (agent-{robot}.credentials), --connect the launcher's router, and --run-id"
+            f"\n{name}: the launcher never heard this robot, though this robot hears the "
+            f"launcher: check that --credentials is this robot's (agent-{robot}.credentials)"
         )
+    elif remote and not all_named:
+        text += f"\n{name}: the launcher's list of roles it never heard was cut: this may be one"
     return (0 if stopped and not refused and not unheard else 3), text
 
 

@@ -39,22 +39,42 @@ from delayfleet.wire import ClockPing, ClockPong, Counters, StartMsg, StopMsg
 __all__ = [
     "LAUNCHER_GRACE_S",
     "LAUNCHER_PID_ENV",
-    "NOT_READY",
     "WATCH_S",
     "Role",
     "not_ready_reason",
+    "not_ready_roles",
 ]
 
 LAUNCHER_PID_ENV = "DELAYFLEET_LAUNCHER_PID"
 LAUNCHER_GRACE_S = 15.0  # a launcher token absent this long (no pid to check): it is gone
 WATCH_S = 0.25  # how often the launcher's presence is checked [s]
-NOT_READY = "roles not ready after "
+_NOT_READY = "roles not ready after "
+_NOT_READY_CHARS = 800  # the names listed at most: the stop's reason is cut at 1000
 
 
 def not_ready_reason(timeout_s: float, missing: set[str]) -> str:
-    """The launcher's reason for a start that failed on roles it never heard ready (each
-    role reads its own name in it: :func:`delayfleet.agent.process.not_started`)."""
-    return f"{NOT_READY}{timeout_s:g} s: {', '.join(sorted(missing))}"
+    """The launcher's reason for a start that failed on roles it never heard ready, which
+    every role reads (:func:`not_ready_roles`): "roles not ready after 60 s: agent/2,
+    agent/4", whole names only, and "and N more" after as many as fit."""
+    names = sorted(missing)
+    shown: list[str] = []
+    for name in names:
+        if sum(len(s) + 2 for s in shown) + len(name) > _NOT_READY_CHARS:
+            break
+        shown.append(name)
+    more = len(names) - len(shown)
+    tail = f" and {more} more" if more else ""
+    return f"{_NOT_READY}{timeout_s:g} s: {', '.join(shown)}{tail}"
+
+
+def not_ready_roles(reason: str) -> tuple[set[str], bool]:
+    """The roles a stop's ``reason`` names as never heard ready (:func:`not_ready_reason`),
+    and whether it names them all (False: "and N more" were left out)."""
+    _, found, listed = reason.partition(_NOT_READY)
+    if not found:
+        return set(), True
+    names, more, _ = listed.partition(": ")[2].partition(" and ")
+    return set(names.split(", ")), not more
 
 
 def _pid_alive(pid: int) -> bool:

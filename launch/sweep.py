@@ -1103,12 +1103,15 @@ def _digest_for(stamp: Stamp) -> str:
         return digest
 
 
-Stamp = tuple[tuple[str, str, int, int], ...]  # (label, path, size [B], mtime [ns]) per file
+# ("versions", the versions, 0, 0), then (label, path, size [B], mtime [ns]) per file
+Stamp = tuple[tuple[str, str, int, int], ...]
 
 
 def _stamp() -> Stamp:
-    """What :func:`source_digest` is cached by: each covered file's size and time of change."""
-    out = []
+    """What :func:`source_digest` is cached by: the versions it covers (an upgrade of numpy
+    while a sweep runs reaches the workers spawned after it) and each covered file's size
+    and time of change."""
+    out = [("versions", _versions(), 0, 0)]
     for label, path in sorted(_result_files()):
         st = path.stat()
         out.append((label, str(path), st.st_size, st.st_mtime_ns))
@@ -1162,20 +1165,25 @@ def _import_result_modules() -> None:
 _DIGEST_LOCK = threading.Lock()
 
 
-def _digest_of(stamp: Stamp) -> str:
+def _versions() -> str:
+    """Python's, numpy's and PIQP's versions, which decide a run's numbers too."""
     import platform
     from importlib import metadata
 
-    h = hashlib.sha256()
+    out = []
     for name in ("numpy", "piqp"):
         try:
-            h.update(f"{name} {metadata.version(name)}".encode())
+            out.append(f"{name} {metadata.version(name)}")
         except metadata.PackageNotFoundError:
-            h.update(f"{name} -".encode())
-    h.update(platform.python_version().encode())
+            out.append(f"{name} -")
+    return "; ".join([*out, f"python {platform.python_version()}"])
+
+
+def _digest_of(stamp: Stamp) -> str:
+    h = hashlib.sha256()
     for label, path, _, _ in stamp:
         h.update(label.encode())
-        h.update(_source_key(Path(path).read_bytes()))
+        h.update(path.encode() if label == "versions" else _source_key(Path(path).read_bytes()))
     return h.hexdigest()[:16]
 
 

@@ -70,8 +70,9 @@ def pytest_cmdline_main(config: pytest.Config) -> None:
 # Where PYTHONDONTWRITEBYTECODE is set (this machine's image sets it), pytest cannot cache
 # the test modules it rewrites for its assertion messages, and every process rewrites all
 # of them from source at collection: 6.4 s of CPU per process here, the fast suite's two
-# workers and any later run alike (2.7 s with the cache). The cache is written while the
-# test modules are collected (to tests/**/__pycache__, ignored by git) and the setting is
+# workers and any later run alike (2.7 s with the cache). Bytecode is written while the
+# test modules are collected (theirs, and that of every module first imported meanwhile:
+# delayfleet's, beside its sources; __pycache__ is ignored by git) and the setting is
 # restored afterwards, so nothing a test runs or starts writes bytecode it would not.
 _DONT_WRITE_BYTECODE = sys.dont_write_bytecode
 
@@ -140,8 +141,8 @@ def pytest_sessionfinish(session: pytest.Session) -> None:
 
 
 def pytest_configure(config: pytest.Config) -> None:
-    # A suite started in the background of a non-interactive shell (`cmd &`, nohup) inherits
-    # SIGINT ignored, which the code rightly leaves ignored: the tests of what Ctrl-C does
+    # A suite started in the background by a shell without job control (`cmd &` in a
+    # script) inherits SIGINT ignored, which the code rightly leaves ignored: the tests of what Ctrl-C does
     # (in this process and in the commands they start) would then see nothing. They are
     # about a user who can press it: Python's own handler, as in a terminal.
     if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:

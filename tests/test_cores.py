@@ -1566,21 +1566,40 @@ def test_a_hung_agents_last_command_before_its_end_acts_only_until_the_end() -> 
 def test_a_robot_the_launcher_never_heard_exits_3_and_says_what_to_check() -> None:
     """A remote robot started with another robot's credentials: the router drops what it
     sends, the launcher stops the run on the roles it never heard ready, and the robot
-    exited 0 after the launcher's 60 s, as if the launcher had stopped for another reason."""
+    exited 0 after the launcher's 60 s, as if the launcher had stopped for another reason.
+    A robot the launcher started itself leaves the failure to the launcher (exit 0)."""
     from delayfleet.agent.process import not_started
-    from delayfleet.role import not_ready_reason
+    from delayfleet.role import not_ready_reason, not_ready_roles
 
     why = f"stop requested: not started: {not_ready_reason(60.0, {'agent/2', 'agent/12'})}"
-    code, text = not_started(2, why, stopped=True)
+    code, text = not_started(2, why, stopped=True, remote=True)
     assert code == 3 and text.startswith(f"agent/2: the run did not start: {why}\n")
-    assert "--credentials is this robot's (agent-2.credentials)" in text
-    for other in (1, 12 // 10):  # agent/1 is not agent/12, nor listed: another role's fault
-        assert not_started(other, why, stopped=True) == (
+    assert text.endswith("check that --credentials is this robot's (agent-2.credentials)")
+    assert not_started(12, why, stopped=True, remote=True)[0] == 3
+    for other in (1, 21):  # agent/1 is not agent/12, nor listed: another role's fault
+        assert not_started(other, why, stopped=True, remote=True) == (
             0,
             f"agent/{other}: the run did not start: {why}",
         )
-    assert not_started(12, why, stopped=True)[0] == 3
+    assert not_started(2, why, stopped=True, remote=False) == (
+        0,
+        f"agent/2: the run did not start: {why}",
+    )
     refused = "stop requested: not started: refused: agent/5 (scenario digest 1234 ...)"
-    assert not_started(5, refused, stopped=True)[0] == 3
-    assert not_started(4, refused, stopped=True)[0] == 0
-    assert not_started(4, "no start within 60 s", stopped=False)[0] == 3
+    assert not_started(5, refused, stopped=True, remote=True)[0] == 3
+    assert not_started(4, refused, stopped=True, remote=True)[0] == 0
+    assert not_started(4, "no start within 60 s", stopped=False, remote=True)[0] == 3
+    # 986 robots unheard: whole names up to 800 characters, then how many more; the stop's
+    # reason, cut at 1000 characters, then cuts no name (agent/1 inside agent/181 was read)
+    many = {f"agent/{i}" for i in range(14, 1000)}
+    cut = not_ready_reason(60.0, many)
+    assert len(f"not started: {cut}") < 1000
+    named, whole = not_ready_roles(cut)
+    assert not whole and named < many and len(named) > 70
+    assert cut.endswith(f" and {len(many) - len(named)} more")
+    reason = f"stop requested: not started: {cut}"
+    assert not_started(1, reason, stopped=True, remote=True)[0] == 0
+    left_out = sorted(many - named)[0]
+    code, text = not_started(int(left_out[6:]), reason, stopped=True, remote=True)
+    assert code == 0 and text.endswith("list of roles it never heard was cut: this may be one")
+    assert not_ready_roles("stop requested: end of run") == (set(), True)

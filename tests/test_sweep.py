@@ -570,8 +570,9 @@ def test_a_local_worker_takes_its_sweeps_digest_for_files_with_the_same_stamps(
     assert (row["status"], row["code"]) == ("ok", made_up)
     monkeypatch.setattr(sweep, "_DIGESTS", {stamp: made_up})
     assert sweep.source_digest() == made_up  # this process's cache, by the same stamps
-    label, path = stamp[0][:2]
-    changed = ((label, path, -1, 0), *stamp[1:])  # another size and time for one file
+    assert stamp[0][0] == "versions" and "numpy " in stamp[0][1]
+    label, path = stamp[1][:2]
+    changed = (stamp[0], (label, path, -1, 0), *stamp[2:])  # another size and time for a file
     monkeypatch.setattr(sweep, "_stamp", lambda: changed)
     assert sweep.source_digest() == digest  # hashed again: the real one
 

@@ -16,7 +16,7 @@ The other checkout needs its own install, since the package maps to its checkout
 
     git worktree add /tmp/before <commit>
     python -m venv --system-site-packages /tmp/before-env
-    /tmp/before-env/bin/pip install --no-deps -e /tmp/before
+    /tmp/before-env/bin/pip install --no-deps --no-build-isolation -e /tmp/before
     python tools/suite_time.py 3 --against /tmp/before=/tmp/before-env/bin/python
 """
 
@@ -62,7 +62,9 @@ def main(argv: list[str]) -> None:
         if a == "--one-process":
             variants.append(("in one process", ("-p", "no:xdist"), sys.executable, "."))
         elif a == "--against":
-            folder, _, python = next(it).partition("=")
+            folder, _, python = next(it, "").partition("=")
+            if not folder:
+                raise SystemExit("--against DIR=PYTHON: the other checkout and its interpreter")
             variants.append((f"of {folder}", (), python or sys.executable, folder))
         else:
             rounds = int(a)
