@@ -6,6 +6,7 @@ Registered on the app of :mod:`delayfleet.launch.cli` (imported at its end).
 
 from __future__ import annotations
 
+import contextlib
 import json
 from pathlib import Path
 from typing import Annotated
@@ -22,6 +23,15 @@ from delayfleet.launch.cli import (
     out,
     styled,
 )
+
+
+def _remove_empty(folders: list[Path]) -> None:
+    """Remove each of ``folders`` (innermost first) that is empty: the folders a sweep
+    made, whose workers' logs of runs cut short were removed (a first run's log folder
+    appears before any run finished)."""
+    for d in folders:
+        with contextlib.suppress(OSError):  # not empty (or never made): kept
+            d.rmdir()
 
 
 @app.command("sweep")
@@ -73,7 +83,7 @@ def sweep_cmd(
     prints the report (`delayfleet sweep-report OUT`).
     """
     from delayfleet.launch.signals import interrupt_name, sigterm_as_interrupt
-    from delayfleet.launch.sweep import plan_sweep, run_sweep
+    from delayfleet.launch.sweep import RUNS_FILE, plan_sweep, run_sweep
     from delayfleet.outputs import check_dir
 
     with errors_to_exit():
@@ -95,14 +105,22 @@ def sweep_cmd(
             f"sweep: {_count(len(plan.tasks), 'run')} ({_count(points, 'point')} x "
             f"{_count(seeds, 'seed')}) on {where}"
         )
+        made = [d for d in (out_dir / "logs", out_dir) if not d.exists()]  # by this sweep
         try:
             with sigterm_as_interrupt():  # timeout(1), batch schedulers: as Ctrl-C
                 counts = run_sweep(plan, out_dir, workers=workers, scheduler=scheduler)
         except KeyboardInterrupt as exc:
-            err.print(
-                f"sweep interrupted ({interrupt_name(exc)}): what finished is in {out_dir} "
-                "(run again to resume)"
-            )
+            _remove_empty(made)
+            if not (out_dir / RUNS_FILE).exists():  # no run finished, now or before
+                err.print(
+                    f"sweep interrupted ({interrupt_name(exc)}) before any run finished: "
+                    "nothing was kept"
+                )
+            else:
+                err.print(
+                    f"sweep interrupted ({interrupt_name(exc)}): what finished is in "
+                    f"{out_dir} (run again to resume)"
+                )
             raise typer.Exit(130) from None
         err.print(
             f"sweep: {counts['ran']} ran, {counts['skipped']} already done, "

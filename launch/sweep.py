@@ -580,16 +580,22 @@ def run_local(tasks: Sequence[RunTask], workers: int) -> Iterator[dict[str, Any]
                     if nxt is not None:
                         pending[pool.submit(run_one, nxt)] = nxt
         except BaseException:  # KeyboardInterrupt, GeneratorExit: stop the runs in flight
-            for fut in pending:
-                fut.cancel()
-            procs = list(pool._processes.values())
-            for proc in procs:
-                proc.terminate()
-            for proc in procs:
-                proc.join(5.0)
-            for task in pending.values():  # their logs were cut: none of half a run stays
-                if task.log_path is not None:  # (an earlier attempt's whole log stays)
-                    Path(f"{task.log_path}{PART_SUFFIX}").unlink(missing_ok=True)
+            # not cut by a second signal (timeout(1) sends its to the process and its group,
+            # a user presses Ctrl-C twice): one during the join left the runs' logs behind.
+            # The futures are not cancelled: the pool, broken by the terminations, fails
+            # them all (Python 3.11 then raised InvalidStateError on each cancelled one, a
+            # traceback from its thread), and no worker is left to start another run.
+            from delayfleet.launch.signals import signals_held
+
+            with signals_held():
+                procs = list(pool._processes.values())
+                for proc in procs:
+                    proc.terminate()
+                for proc in procs:
+                    proc.join(5.0)
+                for task in pending.values():  # their logs were cut: none of half a run
+                    if task.log_path is not None:  # stays (an earlier attempt's whole log does)
+                        Path(f"{task.log_path}{PART_SUFFIX}").unlink(missing_ok=True)
             raise
 
 

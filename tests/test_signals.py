@@ -171,9 +171,9 @@ def test_sigterm_stops_a_sweep_and_its_workers(
     p.send_signal(signal.SIGTERM)
     _, stderr = p.communicate(timeout=WAIT_S)
     assert p.returncode == 130, stderr
-    assert "sweep interrupted (SIGTERM)" in stderr and "run again to resume" in stderr
+    assert "sweep interrupted (SIGTERM) before any run finished: nothing was kept" in stderr
     _until("no worker left", lambda: not any(_alive(w) for w in workers))
-    assert list(logs.iterdir()) == []  # neither a part nor a log
+    assert not logs.parent.exists()  # neither a part nor a log, nor the folders they were in
 
 
 def test_a_sweep_killed_outright_takes_its_workers_with_it(
@@ -263,3 +263,41 @@ def test_an_ignored_sigint_stays_ignored() -> None:
         assert d.signal is None and signal.getsignal(signal.SIGINT) is signal.SIG_IGN
     finally:
         signal.signal(signal.SIGINT, old)
+
+
+def test_a_second_interrupt_while_a_sweep_stops_its_runs_cuts_nothing_short(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """timeout(1) signals the sweep and its process group (so the sweep hears it twice),
+    and a user may press Ctrl-C twice: a second interrupt while the workers were being
+    joined cut the stopping short and left the runs' half-written logs (a trial found
+    two .mcap.part files after `timeout -s INT 3 delayfleet sweep ... --keep-logs`).
+    Here the second comes, for certain, during each join."""
+    import threading
+    from multiprocessing.context import SpawnProcess
+
+    from delayfleet.launch.sweep import plan_sweep, run_local
+
+    logs = tmp_path / "logs"
+    plan = plan_sweep("hexagon", ["netem.scale=1,2"], 1, ["run.duration_s=3600"], logs)
+    real_join = SpawnProcess.join
+    joins: list[int] = []
+
+    def interrupted_join(self: SpawnProcess, timeout: float | None = None) -> None:
+        joins.append(self.pid or 0)
+        os.kill(os.getpid(), signal.SIGINT)  # the second Ctrl-C, now
+        real_join(self, timeout)
+
+    def first_ctrl_c() -> None:
+        deadline = time.monotonic() + WAIT_S
+        while len(list(logs.glob("*.mcap.part"))) < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)  # both workers inside a run (bounded)
+        monkeypatch.setattr(SpawnProcess, "join", interrupted_join)
+        os.kill(os.getpid(), signal.SIGINT)
+
+    rows = run_local(plan.tasks, 2)
+    threading.Thread(target=first_ctrl_c, daemon=True).start()
+    with pytest.raises(KeyboardInterrupt):
+        next(rows)
+    assert len(joins) >= 2  # each worker's join was interrupted
+    assert list(logs.iterdir()) == []  # no half run is left

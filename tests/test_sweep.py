@@ -1023,3 +1023,43 @@ def test_a_run_whose_code_raises_keeps_its_whole_log_and_a_real_interrupt_is_rai
         run_one(task)
     assert not Path(f"{task.log_path}.part").exists()
     assert analyze_log(row["log"])["run"]["outcome"] == "failed"  # the earlier log stays
+
+
+def test_an_interrupted_sweep_says_what_it_kept(
+    tri: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Ctrl-C after a run finished: what finished is kept, to resume; before any finished:
+    nothing is kept, and the folders the sweep made (its log folder appeared with the
+    first run's log) are gone, where it once pointed at a folder holding an empty logs/;
+    a folder the user made stays."""
+    import delayfleet.launch.sweep as sweep
+
+    def interrupted_after(n: int) -> Any:
+        def local(tasks: Sequence[RunTask], workers: int) -> Iterator[dict[str, Any]]:
+            del workers
+            Path(tasks[0].log_path or tmp_path).parent.mkdir(parents=True, exist_ok=True)
+            yield from (run_one(t) for t in tasks[:n])
+            raise KeyboardInterrupt
+
+        return local
+
+    args = ["sweep", tri, "--grid", "netem.scale=0.5,1", "--seeds", "1", "--keep-logs"]
+    monkeypatch.setattr(sweep, "run_local", interrupted_after(1))
+    kept = tmp_path / "kept"
+    res = runner.invoke(app, [*args, "--out", str(kept)])
+    assert res.exit_code == 130
+    assert f"sweep interrupted (SIGINT): what finished is in {kept} (run again to resume)" in (
+        " ".join(res.output.split())
+    )
+    assert len(read_results(kept)[1]) == 1 and len(list((kept / "logs").iterdir())) == 1
+    monkeypatch.setattr(sweep, "run_local", interrupted_after(0))
+    none = tmp_path / "none"
+    res = runner.invoke(app, [*args, "--out", str(none)])
+    assert res.exit_code == 130
+    assert "sweep interrupted (SIGINT) before any run finished: nothing was kept" in res.output
+    assert not none.exists()
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    res = runner.invoke(app, [*args, "--out", str(mine)])
+    assert res.exit_code == 130 and "nothing was kept" in res.output
+    assert mine.is_dir() and list(mine.iterdir()) == []
