@@ -377,8 +377,9 @@ def format_sweep_report(axes: Sequence[str], points: Sequence[PointSummary]) -> 
 def _judgement(points: Sequence[PointSummary]) -> list[str]:
     """What "converged" was judged on (the runs' length); notes of the failed runs (left
     out of every figure: their first error), of runs whose filter failed at some ticks,
-    and of runs within 5 % of d without converging (the probabilities, and the delay
-    margins with them, then depend on how long the runs were)."""
+    of runs that neither diverged nor came near the shape, and of runs within 5 % of d
+    without converging (the probabilities, and the delay margins with them, then depend
+    on how long the runs were)."""
     lengths = sorted({x for p in points for x in p.run_lengths_s})
     out = [""]
     if lengths:
@@ -400,6 +401,14 @@ def _judgement(points: Sequence[PointSummary]) -> list[str]:
         out.append(
             f"note: in {flawed} run(s) the filter failed at some ticks (fell back, infeasible, "
             "or non-finite: zero input sent then); column filter_failures of results.csv"
+        )
+    far = sum(p.runs - p.converged - p.settled_not_converged - p.diverged for p in points)
+    if far:
+        out.append(
+            f"note: {far} run(s) neither diverged nor came within 5 % of every d_ij over the "
+            f"last {TAIL_FRACTION:.0%}: still far from the shape at their end (too short a run "
+            "for the delays, or a filter that holds the formation off it); they count as not "
+            "converged, in the probabilities and the delay margins alike"
         )
     late = sum(p.settled_not_converged for p in points)
     if late:

@@ -297,7 +297,7 @@ def test_the_report_says_what_convergence_was_judged_on_and_when_runs_were_too_s
     """A run that stayed within 5 % of d over its tail without converging (1 cm over the tail) is
     in the median time to converge, is counted, and the report says the verdict depends on
     the run's length (a new user's margins moved from 0.5 to 1 between 30 s and 40 s runs
-    without a word)."""
+    without a word); so is a run that neither diverged nor came near the shape."""
     axes = ["control.passivity", "netem.scale"]
     rows = [
         {**_row("qp2", "1", True, ttc=20.0), "end_s": 40.0},
@@ -311,6 +311,9 @@ def test_the_report_says_what_convergence_was_judged_on_and_when_runs_were_too_s
     text = format_sweep_report(axes, [p])
     assert "converged: every |e_ij| <= 1 cm over the last 20% of each run; runs of 40 s" in text
     assert "note: 1 run(s) stayed within 5 % of every d_ij over the last 20% without conv" in text
+    # the third: bounded, never near the shape (a 20 s hexagon run with every filter: each
+    # margin read "none", as for the nominal law, which diverged, without a word)
+    assert "note: 1 run(s) neither diverged nor came within 5 % of every d_ij" in text
     (q,) = summarize(axes, rows[:1])
     assert "note:" not in format_sweep_report(axes, [q])
 
