@@ -52,7 +52,7 @@ import numpy as np
 
 from delayfleet.analysis.sweep import EVENT_COLUMN, events_in
 from delayfleet.api import scenario_warnings
-from delayfleet.errors import DelayfleetError
+from delayfleet.errors import DelayfleetError, Issue, ScenarioError
 from delayfleet.outputs import check_dir
 from delayfleet.scenario import Scenario, load_scenario, parse_scenario, read_toml
 from delayfleet.scenario.reader import override_keys
@@ -259,7 +259,23 @@ def plan_sweep(
     # S from the first grid point (run.seed is no axis: the same at every point); not from
     # the --set overrides alone, which may be valid only with a grid value applied
     point0 = [f"{a.key}={a.values[0]}" for a in axes]
-    first = load_scenario(scenario, [*overrides, *point0], labels=labels).run.seed
+    # every point's problems, each once, raised together (one bad axis at a time, as a
+    # trial found, took three runs of the command to see three mistakes)
+    problems: dict[str, Issue] = {}
+    source = "<scenario>"
+
+    def load(sets: list[str]) -> Scenario | None:
+        nonlocal source
+        try:
+            return load_scenario(scenario, sets, labels=labels)
+        except ScenarioError as exc:
+            source = exc.source
+            for issue in exc.issues:
+                problems.setdefault(str(issue), issue)
+            return None
+
+    base = load([*overrides, *point0])
+    first = 0 if base is None else base.run.seed
     labels.update(
         {f"run.seed={s}": f"--seeds {seeds} (run.seed {s})" for s in range(first, first + seeds)}
     )
@@ -270,7 +286,9 @@ def plan_sweep(
         grid_values = {a.key: v for a, v in zip(axes, values, strict=True)}
         for seed in range(first, first + seeds):
             sets = [*overrides, *(f"{k}={v}" for k, v in grid_values.items()), f"run.seed={seed}"]
-            sc = load_scenario(scenario, sets, labels=labels)
+            sc = load(sets)
+            if sc is None:
+                break  # this point's problems are known (its other seeds add none)
             digest = sc.digest()
             if seen.setdefault(digest, p) != p:
                 raise SweepError(
@@ -282,6 +300,8 @@ def plan_sweep(
             tasks.append(RunTask(digest, p, seed, grid_values, sc.to_toml(), log))
             if seed == first:  # the warnings depend on the point, not on the seed
                 warnings.update(dict.fromkeys(scenario_warnings(sc)))
+    if problems:
+        raise ScenarioError(list(problems.values()), source)
     return SweepPlan(
         scenario or "hexagon", axes, seeds, tuple(tasks), tuple(overrides), tuple(warnings)
     )

@@ -139,6 +139,14 @@ def test_a_bad_grid_value_is_named_by_the_grid_option_that_gave_it(
     assert [i.message for i in bad.value.issues] == [
         "must be a number, got a string [--grid netem.scale=1,abc]"
     ]
+    # every axis' problems at once (one at a time took a trial three runs to see three)
+    with pytest.raises(ScenarioError) as bad:
+        plan_sweep(tri, ["control.passivity=qp2,dtcbff", "netem.scale=0.5,-1"], 2)
+    assert sorted(i.message for i in bad.value.issues) == [
+        "must be >= 0, got -1 (allowed: in [0, 100]) [--grid netem.scale=0.5,-1]",
+        'must be one of none, qp1, qp2, dtcbf, speed_clip; got "dtcbff" '
+        "[--grid control.passivity=qp2,dtcbff]",
+    ]
     with pytest.raises(ScenarioError, match=r"^invalid scenario --grid control\.passivity\.x=1:"):
         plan_sweep(tri, ["control.passivity.x=1"], 1)  # not a table
     # a bad --set is still --set's
