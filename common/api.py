@@ -27,10 +27,11 @@ from pathlib import Path
 from typing import Any, Literal
 
 from delayfleet.analysis.reader import LogData
-from delayfleet.errors import DelayfleetError, LogError, ScenarioWarning
+from delayfleet.errors import DelayfleetError, LogError, ScenarioError, ScenarioWarning
 from delayfleet.outputs import release_if_empty, reserve_file
 from delayfleet.scenario import Scenario, load_scenario, parse_scenario
 from delayfleet.scenario.reader import apply_overrides, override_keys
+from delayfleet.scenario.sections import blame_overrides
 
 __all__ = [
     "analyze",
@@ -140,7 +141,12 @@ def override(scenario: Scenario, overrides: str | Iterable[str]) -> Scenario:
         start.pop("headings", None)
     if sets("formation.points"):
         _points_changed(data, scenario, sets("formation.edges"), sets("start.velocities"))
-    return _warned(parse_scenario(apply_overrides(data, overrides), f"{scenario.source} --set"))
+    named = {t: f"--set {t}" for t in overrides}
+    try:
+        resolved = parse_scenario(apply_overrides(data, overrides, named), scenario.source)
+    except ScenarioError as exc:  # named by the override that gave it, as load names it
+        raise blame_overrides(exc, overrides, named) from None
+    return _warned(resolved)
 
 
 def _points_changed(

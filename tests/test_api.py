@@ -61,6 +61,17 @@ def test_api_errors_are_the_documented_ones(tmp_path: Path) -> None:
         api.load(None, ["control.pasivity=qp2"])
     with pytest.raises(ScenarioError, match=r"robot\.radius_m: must be >= 0"):
         api.override(api.load(), ["robot.radius_m=-1"])
+    # named by the override that gave it, as load and the CLI name it (a trial's override
+    # error did not say which of its overrides was wrong)
+    sets = ["run.duration_s=abc", "run.seed=1"]
+    with pytest.raises(ScenarioError) as by_load:
+        api.load(None, sets)
+    with pytest.raises(ScenarioError) as by_override:
+        api.override(api.load(), sets)
+    assert [str(i) for i in by_override.value.issues] == [str(i) for i in by_load.value.issues]
+    assert [str(i) for i in by_load.value.issues] == [
+        "run.duration_s: must be a number, got a string [--set run.duration_s=abc]"
+    ]
     with pytest.raises(OutputError, match="is a folder"):
         api.run_fleet(api.load(), tmp_path)  # refused before any process starts
     with pytest.raises(LogError, match="no such file"):

@@ -722,7 +722,7 @@ def load_scenario(
     try:
         return parse_scenario(data, source)
     except ScenarioError as exc:
-        raise _blame_overrides(_with_lines(exc, text, overrides), overrides, named) from None
+        raise blame_overrides(_with_lines(exc, text, overrides), overrides, named) from None
 
 
 def _with_lines(exc: ScenarioError, text: str, overrides: Sequence[str]) -> ScenarioError:
@@ -745,9 +745,12 @@ def _with_lines(exc: ScenarioError, text: str, overrides: Sequence[str]) -> Scen
     return ScenarioError(issues, exc.source)
 
 
-def _blame_overrides(
+def blame_overrides(
     exc: ScenarioError, overrides: Sequence[str], named: Mapping[str, str]
 ) -> ScenarioError:
+    """``exc`` with each issue of a key an override set tagged with that override's name
+    (``named``, by its text: ``[--set run.duration_s=abc]``), and the source the overrides
+    when they caused every issue (:func:`load_scenario`, :func:`delayfleet.api.override`)."""
     keys = override_keys(overrides)
     if not keys:
         return exc
