@@ -149,7 +149,7 @@ ROWS: list[tuple[str, Callable[[Report], str]]] = [
     ("passivity", _field("run.passivity")),
     ("seed", _field("run.seed")),
     ("netem.scale", _field("run.netem_scale", "g")),
-    ("scenario digest (same: one scenario)", _field("run.scenario_digest")),
+    ("scenario digest (equal digests: one scenario)", _field("run.scenario_digest")),
     ("max |z - z of the first log| [mm] (same scenario)", _gap),
     ("duration [s]", _field("run.duration_s", ".2f")),
     ("recovered (file cut short)", _field("recovered")),

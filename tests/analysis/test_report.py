@@ -799,7 +799,7 @@ def test_compare_shows_the_outcome_and_the_fidelity_of_a_sim_and_a_fleet_log() -
     assert rows["outcome (complete, or why not)"] == [truncated, "complete", truncated]
     assert rows["fleet faithful (the configured one)"] == [SIMULATOR, "no", "no"]
     assert rows["seed"] == ["7"] * 3 and rows["netem.scale"] == ["1"] * 3
-    digests = rows["scenario digest (same: one scenario)"]
+    digests = rows["scenario digest (equal digests: one scenario)"]
     assert digests[0] == sim["run"]["scenario_digest"] and len(digests[0]) == 16
     assert rows["unfaithful 2 s windows"] == [SIMULATOR, "2", "0"]
     # the report's own figures: 3 releases 0.5 ms late; the triangle's links have no delay
