@@ -93,12 +93,18 @@ def unknown_key_message(name: str, valid: Sequence[str]) -> str:
 
 
 class Table:
-    """A view of one TOML table that records every key it reads and every issue it finds."""
+    """A view of one TOML table that records every key it reads and every issue it finds.
 
-    def __init__(self, data: Mapping[str, Any], path: str, issues: list[Issue]) -> None:
+    ``absent``: the table is missing or is no table, which is already reported (a reader
+    then adds no issue that only follows from that, such as a key it would need)."""
+
+    def __init__(
+        self, data: Mapping[str, Any], path: str, issues: list[Issue], *, absent: bool = False
+    ) -> None:
         self.data = data
         self.path = path
         self.issues = issues
+        self.absent = absent
         self.seen: list[str] = []
 
     def key(self, name: str) -> str:
@@ -191,14 +197,16 @@ class Table:
 
     def table(self, name: str, *, required: bool = False) -> Table:
         value = self.raw(name)
+        absent = False
         if value is MISSING:
             if required:
                 self.error(name, "is required")
+                absent = True
             value = {}
         elif not isinstance(value, Mapping):
             self.error(name, f"must be a table, got {typename(value)}")
-            value = {}
-        return Table(value, self.key(name), self.issues)
+            value, absent = {}, True
+        return Table(value, self.key(name), self.issues, absent=absent)
 
     def finish(self, also_valid: Sequence[str] = ()) -> None:
         """Report every key that was present but never read (unknown keys are errors)."""
