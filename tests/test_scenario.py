@@ -176,10 +176,8 @@ def test_jitter_needs_a_scale() -> None:
 
 def test_missing_required_sections() -> None:
     issues = issue_map(issues_of({"schema": 1}))
-    assert issues["run"] == "is required"
-    assert issues["formation"] == "is required"
-    assert issues["start"] == "is required"
-    assert issues["run.duration_s"] == "is required"
+    # each missing section once; nothing that only follows from it (run.duration_s)
+    assert issues == {"run": "is required", "formation": "is required", "start": "is required"}
 
 
 def test_wrong_schema_version() -> None:

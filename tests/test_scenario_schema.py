@@ -142,20 +142,21 @@ def test_one_bad_points_key_gives_one_issue(points: Any, path: str, message: str
     assert message in issues[0].message
 
 
-@pytest.mark.parametrize(("start", "message"), [(None, "is required"), (3, "must be a table")])
-def test_a_missing_start_section_gives_one_issue(start: Any, message: str) -> None:
+@pytest.mark.parametrize("section", ["run", "formation", "start"])
+@pytest.mark.parametrize(("value", "message"), [(None, "is required"), (3, "must be a table")])
+def test_a_missing_section_gives_one_issue(section: str, value: Any, message: str) -> None:
     """A trial's scenario without [start] read "start: is required" and then "start.
     positions: give exactly one of start.random or start.positions" (what an empty one
-    gets), for one cause."""
+    gets), for one cause; without [run], "run.duration_s: is required" too."""
     data = triangle_data()
-    if start is None:
-        del data["start"]
+    if value is None:
+        del data[section]
     else:
-        data["start"] = start
+        data[section] = value
     issues = issues_of(data)
-    assert [i.path for i in issues] == ["start"] and message in issues[0].message
+    assert [i.path for i in issues] == [section] and message in issues[0].message
     data["start"] = {}  # there, but empty: what it needs is said
-    assert [i.path for i in issues_of(data)] == ["start.positions"]
+    assert [i.path for i in issues_of(data)][-1:] == ["start.positions"]
 
 
 def _bad_scenarios() -> list[dict[str, Any]]:

@@ -95,8 +95,9 @@ def unknown_key_message(name: str, valid: Sequence[str]) -> str:
 class Table:
     """A view of one TOML table that records every key it reads and every issue it finds.
 
-    ``absent``: the table is missing or is no table, which is already reported (a reader
-    then adds no issue that only follows from that, such as a key it would need)."""
+    ``absent``: the table is missing or is no table, which is already reported: every
+    issue found in it (a key it would need, a choice it would make) only follows from
+    that, and is not reported again; nor is any in a table inside it."""
 
     def __init__(
         self, data: Mapping[str, Any], path: str, issues: list[Issue], *, absent: bool = False
@@ -111,7 +112,8 @@ class Table:
         return f"{self.path}.{name}" if self.path else name
 
     def error(self, name: str, message: str) -> None:
-        self.issues.append(Issue(self.key(name), message))
+        if not self.absent:  # (one missing [run] once read "run.duration_s: is required" too)
+            self.issues.append(Issue(self.key(name), message))
 
     def raw(self, name: str) -> Any:
         if name not in self.seen:
@@ -206,7 +208,7 @@ class Table:
         elif not isinstance(value, Mapping):
             self.error(name, f"must be a table, got {typename(value)}")
             value, absent = {}, True
-        return Table(value, self.key(name), self.issues, absent=absent)
+        return Table(value, self.key(name), self.issues, absent=absent or self.absent)
 
     def finish(self, also_valid: Sequence[str] = ()) -> None:
         """Report every key that was present but never read (unknown keys are errors)."""

@@ -258,9 +258,7 @@ def _read_start(t: Table, n: int | None, seed: int, robot: RobotConfig) -> Start
     positions: list[Point] | None = None
     box = None
     min_sep = None
-    if t.absent:
-        pass  # a missing [start] is said: nothing more follows from it
-    elif (rnd is MISSING) == (pos is MISSING):
+    if (rnd is MISSING) == (pos is MISSING):
         t.error(
             "random" if rnd is not MISSING else "positions",
             "give exactly one of start.random or start.positions",
