@@ -93,7 +93,8 @@ def not_started(robot: int, why: str, *, stopped: bool, remote: bool) -> tuple[i
             f"\n{name}: the launcher never heard this robot, though this robot hears the "
             f"launcher: check that --credentials is this robot's (agent-{robot}.credentials)"
         )
-    elif remote and not all_named:
+    elif remote and not all_named and name > max(unheard_roles, default=""):  # in the cut
+        # tail (names are listed in sorted order: one before the last listed was heard)
         text += f"\n{name}: the launcher's list of roles it never heard was cut: this may be one"
     return (0 if stopped and not refused and not unheard else 3), text
 

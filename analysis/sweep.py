@@ -405,10 +405,10 @@ def _judgement(points: Sequence[PointSummary]) -> list[str]:
     far = sum(p.runs - p.converged - p.settled_not_converged - p.diverged for p in points)
     if far:
         out.append(
-            f"note: {far} run(s) neither diverged nor came within 5 % of every d_ij over the "
-            f"last {TAIL_FRACTION:.0%}: still far from the shape at their end (too short a run "
-            "for the delays, or a filter that holds the formation off it); they count as not "
-            "converged, in the probabilities and the delay margins alike"
+            f"note: {far} run(s) neither diverged nor stayed within 5 % of every d_ij over the "
+            f"last {TAIL_FRACTION:.0%}: not at the shape at their end, or not for long (too "
+            "short a run for the delays, or a filter that holds the formation off it); they "
+            "count as not converged, in the probabilities and the delay margins alike"
         )
     late = sum(p.settled_not_converged for p in points)
     if late:

@@ -143,7 +143,9 @@ def override(scenario: Scenario, overrides: str | Iterable[str]) -> Scenario:
         _points_changed(data, scenario, sets("formation.edges"), sets("start.velocities"))
     named = {t: f"--set {t}" for t in overrides}
     try:
-        resolved = parse_scenario(apply_overrides(data, overrides, named), scenario.source)
+        resolved = parse_scenario(
+            apply_overrides(data, overrides, named), f"{scenario.source} --set"
+        )
     except ScenarioError as exc:  # named by the override that gave it, as load names it
         raise blame_overrides(exc, overrides, named) from None
     return _warned(resolved)

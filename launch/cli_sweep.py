@@ -83,7 +83,7 @@ def sweep_cmd(
     prints the report (`delayfleet sweep-report OUT`).
     """
     from delayfleet.launch.signals import interrupt_name, sigterm_as_interrupt
-    from delayfleet.launch.sweep import RUNS_FILE, plan_sweep, run_sweep
+    from delayfleet.launch.sweep import plan_sweep, run_sweep
     from delayfleet.outputs import check_dir
 
     with errors_to_exit():
@@ -105,13 +105,15 @@ def sweep_cmd(
             f"sweep: {_count(len(plan.tasks), 'run')} ({_count(points, 'point')} x "
             f"{_count(seeds, 'seed')}) on {where}"
         )
-        made = [d for d in (out_dir / "logs", out_dir) if not d.exists()]  # by this sweep
+        # by this sweep: its folder and the ones above it that it makes, innermost first
+        made = [d for d in (out_dir / "logs", out_dir, *out_dir.parents) if not d.exists()]
         try:
             with sigterm_as_interrupt():  # timeout(1), batch schedulers: as Ctrl-C
                 counts = run_sweep(plan, out_dir, workers=workers, scheduler=scheduler)
         except KeyboardInterrupt as exc:
             _remove_empty(made)
-            if not (out_dir / RUNS_FILE).exists():  # no run finished, now or before
+            if not out_dir.exists() or not any(out_dir.iterdir()):  # no run finished, nor
+                # one before (a resumed sweep's folder holds its rows), nor kept a log
                 err.print(
                     f"sweep interrupted ({interrupt_name(exc)}) before any run finished: "
                     "nothing was kept"

@@ -53,6 +53,7 @@ import numpy as np
 from delayfleet.analysis.sweep import EVENT_COLUMN, events_in
 from delayfleet.api import scenario_warnings
 from delayfleet.errors import DelayfleetError, Issue, ScenarioError
+from delayfleet.launch.signals import signals_held
 from delayfleet.outputs import check_dir
 from delayfleet.scenario import Scenario, load_scenario, parse_scenario, read_toml
 from delayfleet.scenario.reader import override_keys
@@ -259,36 +260,22 @@ def plan_sweep(
     # S from the first grid point (run.seed is no axis: the same at every point); not from
     # the --set overrides alone, which may be valid only with a grid value applied
     point0 = [f"{a.key}={a.values[0]}" for a in axes]
-    # every point's problems, each once, raised together (one bad axis at a time, as a
-    # trial found, took three runs of the command to see three mistakes)
-    problems: dict[str, Issue] = {}
-    source = "<scenario>"
-
-    def load(sets: list[str]) -> Scenario | None:
-        nonlocal source
-        try:
-            return load_scenario(scenario, sets, labels=labels)
-        except ScenarioError as exc:
-            source = exc.source
-            for issue in exc.issues:
-                problems.setdefault(str(issue), issue)
-            return None
-
-    base = load([*overrides, *point0])
-    first = 0 if base is None else base.run.seed
+    points = [
+        {a.key: v for a, v in zip(axes, values, strict=True)}
+        for values in itertools.product(*(a.values for a in axes))
+    ]
+    _check_points(scenario, overrides, points, labels)
+    first = load_scenario(scenario, [*overrides, *point0], labels=labels).run.seed
     labels.update(
         {f"run.seed={s}": f"--seeds {seeds} (run.seed {s})" for s in range(first, first + seeds)}
     )
     tasks: list[RunTask] = []
     warnings: dict[str, None] = {}  # every point's, once each, in order
     seen: dict[str, int] = {}
-    for p, values in enumerate(itertools.product(*(a.values for a in axes))):
-        grid_values = {a.key: v for a, v in zip(axes, values, strict=True)}
+    for p, grid_values in enumerate(points):
         for seed in range(first, first + seeds):
             sets = [*overrides, *(f"{k}={v}" for k, v in grid_values.items()), f"run.seed={seed}"]
-            sc = load(sets)
-            if sc is None:
-                break  # this point's problems are known (its other seeds add none)
+            sc = load_scenario(scenario, sets, labels=labels)
             digest = sc.digest()
             if seen.setdefault(digest, p) != p:
                 raise SweepError(
@@ -300,11 +287,36 @@ def plan_sweep(
             tasks.append(RunTask(digest, p, seed, grid_values, sc.to_toml(), log))
             if seed == first:  # the warnings depend on the point, not on the seed
                 warnings.update(dict.fromkeys(scenario_warnings(sc)))
-    if problems:
-        raise ScenarioError(list(problems.values()), source)
     return SweepPlan(
         scenario or "hexagon", axes, seeds, tuple(tasks), tuple(overrides), tuple(warnings)
     )
+
+
+def _check_points(
+    scenario: str | None,
+    overrides: Sequence[str],
+    points: Sequence[Mapping[str, str]],
+    labels: Mapping[str, str],
+) -> None:
+    """Raise every grid point's scenario problems together, each once (one bad axis at a
+    time, as a trial found, took three runs of the command to see three mistakes); each
+    point at the seed its file and ``--set`` give it, before anything depends on one. The
+    error's source is the file if any problem is the file's, else every option named."""
+    problems: dict[str, Issue] = {}
+    sources: dict[str, None] = {}
+    for grid_values in points:
+        try:
+            load_scenario(
+                scenario, [*overrides, *(f"{k}={v}" for k, v in grid_values.items())], labels=labels
+            )
+        except ScenarioError as exc:
+            sources[exc.source] = None
+            for issue in exc.issues:
+                problems.setdefault(str(issue), issue)
+    if problems:
+        files = [s for s in sources if not s.startswith("--")]  # options' sources do
+        named = dict.fromkeys(part for s in sources for part in s.split(" and "))
+        raise ScenarioError(list(problems.values()), files[0] if files else " and ".join(named))
 
 
 # --------------------------------------------------------------------------- one run
@@ -566,7 +578,7 @@ def _die_with_parent(parent_pid: int, known: tuple[Stamp, str] | None = None) ->
     code_digest()  # the code this worker runs, imported now, and its digest (see there)
 
 
-def run_local(tasks: Sequence[RunTask], workers: int) -> Iterator[dict[str, Any]]:
+def run_local(tasks: Sequence[RunTask], workers: int) -> Generator[dict[str, Any], None, None]:
     """Rows as runs finish, on ``workers`` local processes (fresh interpreters: spawn).
 
     No worker outlives the sweep: an interrupt (Ctrl-C, or SIGTERM under
@@ -585,7 +597,7 @@ def run_local(tasks: Sequence[RunTask], workers: int) -> Iterator[dict[str, Any]
         pending: dict[Future[dict[str, Any]], RunTask] = {}
         todo = iter(tasks)
         try:
-            # at most two runs queued per worker: an interrupt leaves little to cancel
+            # at most two runs queued per worker: an interrupt leaves little queued
             for task in itertools.islice(todo, 2 * workers):
                 pending[pool.submit(run_one, task)] = task
             while pending:
@@ -599,15 +611,13 @@ def run_local(tasks: Sequence[RunTask], workers: int) -> Iterator[dict[str, Any]
                     nxt = next(todo, None)
                     if nxt is not None:
                         pending[pool.submit(run_one, nxt)] = nxt
-        except BaseException:  # KeyboardInterrupt, GeneratorExit: stop the runs in flight
+        except BaseException as exc:  # KeyboardInterrupt, GeneratorExit: stop the runs
             # not cut by a second signal (timeout(1) sends its to the process and its group,
             # a user presses Ctrl-C twice): one during the join left the runs' logs behind.
             # The futures are not cancelled: the pool, broken by the terminations, fails
             # them all (Python 3.11 then raised InvalidStateError on each cancelled one, a
             # traceback from its thread), and no worker is left to start another run.
-            from delayfleet.launch.signals import signals_held
-
-            with signals_held():
+            with signals_held() as noted:
                 procs = list(pool._processes.values())
                 for proc in procs:
                     proc.terminate()
@@ -616,6 +626,8 @@ def run_local(tasks: Sequence[RunTask], workers: int) -> Iterator[dict[str, Any]
                 for task in pending.values():  # their logs were cut: none of half a run
                     if task.log_path is not None:  # stays (an earlier attempt's whole log does)
                         Path(f"{task.log_path}{PART_SUFFIX}").unlink(missing_ok=True)
+            if noted and not isinstance(exc, KeyboardInterrupt):  # held while stopping for
+                raise KeyboardInterrupt(noted[0]) from exc  # another reason: not lost
             raise
 
 

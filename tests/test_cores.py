@@ -1598,7 +1598,11 @@ def test_a_robot_the_launcher_never_heard_exits_3_and_says_what_to_check() -> No
     assert not whole and named < many and len(named) > 70
     assert cut.endswith(f" and {len(many) - len(named)} more")
     reason = f"stop requested: not started: {cut}"
-    assert not_started(1, reason, stopped=True, remote=True)[0] == 0
+    # agent/1 sorts before the last name listed: heard, so no word of the cut list
+    assert not_started(1, reason, stopped=True, remote=True) == (
+        0,
+        f"agent/1: the run did not start: {reason}",
+    )
     left_out = sorted(many - named)[0]
     code, text = not_started(int(left_out[6:]), reason, stopped=True, remote=True)
     assert code == 0 and text.endswith("list of roles it never heard was cut: this may be one")

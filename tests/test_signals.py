@@ -284,8 +284,9 @@ def test_a_second_interrupt_while_a_sweep_stops_its_runs_cuts_nothing_short(
     joins: list[int] = []
 
     def interrupted_join(self: SpawnProcess, timeout: float | None = None) -> None:
-        joins.append(self.pid or 0)
-        os.kill(os.getpid(), signal.SIGINT)  # the second Ctrl-C, now
+        if threading.current_thread() is threading.main_thread():  # the sweep's, not the
+            joins.append(self.pid or 0)  # pool's own thread joining its broken workers
+            os.kill(os.getpid(), signal.SIGINT)  # the second Ctrl-C, now
         real_join(self, timeout)
 
     def first_ctrl_c() -> None:
@@ -299,5 +300,20 @@ def test_a_second_interrupt_while_a_sweep_stops_its_runs_cuts_nothing_short(
     threading.Thread(target=first_ctrl_c, daemon=True).start()
     with pytest.raises(KeyboardInterrupt):
         next(rows)
-    assert len(joins) >= 2  # each worker's join was interrupted
+    monkeypatch.undo()
+    assert len(joins) == 2  # each worker's join by the sweep was interrupted
     assert list(logs.iterdir()) == []  # no half run is left
+    # stopping for another reason (the consumer left the loop): a Ctrl-C held meanwhile is
+    # raised once the stopping is done, not lost
+    joins.clear()
+    mixed = plan_sweep("hexagon", ["run.duration_s=0.2,3600"], 1, [], logs)
+    rows = run_local(mixed.tasks, 1)
+    assert next(rows)["status"] == "ok"  # the short run; the long one starts on the worker
+    deadline = time.monotonic() + WAIT_S
+    while not list(logs.glob("*.mcap.part")) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    monkeypatch.setattr(SpawnProcess, "join", interrupted_join)
+    with pytest.raises(KeyboardInterrupt):
+        rows.close()
+    monkeypatch.undo()
+    assert len(joins) == 1 and not list(logs.glob("*.mcap.part"))

@@ -139,7 +139,16 @@ def test_a_bad_grid_value_is_named_by_the_grid_option_that_gave_it(
     assert [i.message for i in bad.value.issues] == [
         "must be a number, got a string [--grid netem.scale=1,abc]"
     ]
-    # every axis' problems at once (one at a time took a trial three runs to see three)
+    # every axis' problems at once (one at a time took a trial three runs to see three),
+    # the error naming both options (a review: it named the last point's alone), before
+    # a value without effect (1 and 1.0) is refused
+    with pytest.raises(ScenarioError) as bad:
+        plan_sweep(tri, ["control.passivity=dtcbff,qp2", "netem.scale=-1,0.5"], 2)
+    assert str(bad.value).startswith(
+        "invalid scenario --grid control.passivity=dtcbff,qp2 and --grid netem.scale=-1,0.5:\n"
+    )
+    with pytest.raises(ScenarioError, match="got -1"):
+        plan_sweep(tri, ["netem.scale=1,1.0,-1"], 1)
     with pytest.raises(ScenarioError) as bad:
         plan_sweep(tri, ["control.passivity=qp2,dtcbff", "netem.scale=0.5,-1"], 2)
     assert sorted(i.message for i in bad.value.issues) == [
@@ -321,7 +330,7 @@ def test_the_report_says_what_convergence_was_judged_on_and_when_runs_were_too_s
     assert "note: 1 run(s) stayed within 5 % of every d_ij over the last 20% without conv" in text
     # the third: bounded, never near the shape (a 20 s hexagon run with every filter: each
     # margin read "none", as for the nominal law, which diverged, without a word)
-    assert "note: 1 run(s) neither diverged nor came within 5 % of every d_ij" in text
+    assert "note: 1 run(s) neither diverged nor stayed within 5 % of every d_ij" in text
     (q,) = summarize(axes, rows[:1])
     assert "note:" not in format_sweep_report(axes, [q])
 
