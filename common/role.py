@@ -58,10 +58,12 @@ def not_ready_reason(timeout_s: float, missing: set[str]) -> str:
     agent/4", whole names only, and "and N more" after as many as fit."""
     names = sorted(missing)
     shown: list[str] = []
+    width = 0  # of the names shown, each with its ", "
     for name in names:
-        if sum(len(s) + 2 for s in shown) + len(name) > _NOT_READY_CHARS:
+        if width + len(name) > _NOT_READY_CHARS:
             break
         shown.append(name)
+        width += len(name) + 2
     more = len(names) - len(shown)
     tail = f" and {more} more" if more else ""
     return f"{_NOT_READY}{timeout_s:g} s: {', '.join(shown)}{tail}"

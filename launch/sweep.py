@@ -257,25 +257,25 @@ def plan_sweep(
                     "so this --set would have no effect; drop one of them"
                 )
     labels = {f"{a.key}={v}": f"--grid {a.spec}" for a in axes for v in a.values}
-    # S from the first grid point (run.seed is no axis: the same at every point); not from
-    # the --set overrides alone, which may be valid only with a grid value applied
-    point0 = [f"{a.key}={a.values[0]}" for a in axes]
     points = [
         {a.key: v for a, v in zip(axes, values, strict=True)}
         for values in itertools.product(*(a.values for a in axes))
     ]
-    _check_points(scenario, overrides, points, labels)
-    first = load_scenario(scenario, [*overrides, *point0], labels=labels).run.seed
+    checked = _check_points(scenario, overrides, points, labels)
+    # S from the first grid point (run.seed is no axis: the same at every point); not from
+    # the --set overrides alone, which may be valid only with a grid value applied
+    first = checked[0].run.seed
     labels.update(
         {f"run.seed={s}": f"--seeds {seeds} (run.seed {s})" for s in range(first, first + seeds)}
     )
     tasks: list[RunTask] = []
     warnings: dict[str, None] = {}  # every point's, once each, in order
     seen: dict[str, int] = {}
-    for p, grid_values in enumerate(points):
+    for p, (grid_values, own) in enumerate(zip(points, checked, strict=True)):
         for seed in range(first, first + seeds):
             sets = [*overrides, *(f"{k}={v}" for k, v in grid_values.items()), f"run.seed={seed}"]
-            sc = load_scenario(scenario, sets, labels=labels)
+            # the point as checked, at its own seed; the other seeds are loaded
+            sc = own if own.run.seed == seed else load_scenario(scenario, sets, labels=labels)
             digest = sc.digest()
             if seen.setdefault(digest, p) != p:
                 raise SweepError(
@@ -297,17 +297,23 @@ def _check_points(
     overrides: Sequence[str],
     points: Sequence[Mapping[str, str]],
     labels: Mapping[str, str],
-) -> None:
-    """Raise every grid point's scenario problems together, each once (one bad axis at a
-    time, as a trial found, took three runs of the command to see three mistakes); each
-    point at the seed its file and ``--set`` give it, before anything depends on one. The
-    error's source is the file if any problem is the file's, else every option named."""
+) -> list[Scenario]:
+    """Every grid point's scenario, at the seed its file and ``--set`` give it; or every
+    point's problems raised together, each once (one bad axis at a time, as a trial found,
+    took three runs of the command to see three mistakes), before anything depends on a
+    seed. The error's source is the file if any problem is the file's, else every option
+    named."""
     problems: dict[str, Issue] = {}
     sources: dict[str, None] = {}
+    out: list[Scenario] = []
     for grid_values in points:
         try:
-            load_scenario(
-                scenario, [*overrides, *(f"{k}={v}" for k, v in grid_values.items())], labels=labels
+            out.append(
+                load_scenario(
+                    scenario,
+                    [*overrides, *(f"{k}={v}" for k, v in grid_values.items())],
+                    labels=labels,
+                )
             )
         except ScenarioError as exc:
             sources[exc.source] = None
@@ -317,6 +323,7 @@ def _check_points(
         files = [s for s in sources if not s.startswith("--")]  # options' sources do
         named = dict.fromkeys(part for s in sources for part in s.split(" and "))
         raise ScenarioError(list(problems.values()), files[0] if files else " and ".join(named))
+    return out
 
 
 # --------------------------------------------------------------------------- one run

@@ -106,8 +106,8 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         file = item.nodeid.partition("::")[0]
         weight[file] += seconds.get(item.nodeid, UNTIMED_S)
         first.setdefault(file, k)
-    order = {id(item): k for k, item in enumerate(items)}
-    items.sort(key=lambda it: (-weight[f := it.nodeid.partition("::")[0]], first[f], order[id(it)]))
+    # stable: a file's tests keep their order
+    items.sort(key=lambda it: (-weight[f := it.nodeid.partition("::")[0]], first[f]))
 
 
 @functools.cache
@@ -142,9 +142,10 @@ def pytest_sessionfinish(session: pytest.Session) -> None:
 
 def pytest_configure(config: pytest.Config) -> None:
     # A suite started in the background by a shell without job control (`cmd &` in a
-    # script) inherits SIGINT ignored, which the code rightly leaves ignored: the tests of what Ctrl-C does
-    # (in this process and in the commands they start) would then see nothing. They are
-    # about a user who can press it: Python's own handler, as in a terminal.
+    # script) inherits SIGINT ignored, which the code rightly leaves ignored: the tests of
+    # what Ctrl-C does (in this process and in the commands they start) would then see
+    # nothing. They are about a user who can press it: Python's own handler, as in a
+    # terminal.
     if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
         signal.signal(signal.SIGINT, signal.default_int_handler)
     config.addinivalue_line(
