@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from delayfleet.scenario import Scenario
 
-__all__ = ["phase_offset_ns", "tick_at_or_after"]
+__all__ = ["phase_offset_ns", "tick_at_or_after", "ticks_due"]
 
 
 def phase_offset_ns(scenario: Scenario, robot: int) -> int:
@@ -29,3 +29,16 @@ def tick_at_or_after(first_ns: int, period_ns: int, at_ns: int) -> int:
     if at_ns <= first_ns:
         return first_ns
     return first_ns - ((first_ns - at_ns) // period_ns) * period_ns
+
+
+def ticks_due(scenario: Scenario, run_time_ns: int) -> int:
+    """Ticks the whole fleet has due from t0 through ``run_time_ns`` after it (each robot's
+    tick 0 at its phase, then one per period): what a fleet missing no tick has made."""
+    if run_time_ns < 0:
+        return 0
+    period = scenario.control.period_ns
+    return sum(
+        (run_time_ns - phase) // period + 1
+        for i in range(scenario.robots)
+        if (phase := phase_offset_ns(scenario, i)) <= run_time_ns
+    )

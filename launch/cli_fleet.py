@@ -13,7 +13,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Annotated, Literal, cast
+from typing import TYPE_CHECKING, Annotated, Literal, cast
 
 import typer
 from rich.live import Live
@@ -35,8 +35,12 @@ from delayfleet.launch.cli import (
     styled,
     warn_about,
 )
-from delayfleet.scenario import load_scenario
+from delayfleet.scenario import Scenario, load_scenario
+from delayfleet.schedule import ticks_due
 from delayfleet.transport import endpoint_problem
+
+if TYPE_CHECKING:
+    from delayfleet.wire import ProgressMsg
 
 
 def _realtime(priority: int) -> None:
@@ -231,6 +235,21 @@ def status_line(parts: list[str], width: int) -> str:
     return line
 
 
+def progress_parts(sc: Scenario, p: ProgressMsg, dead: int, wall_s: float) -> list[str]:
+    """The live status line's parts, most important first: the run time [s], the worst edge
+    error, faults, dead children, the ticks the world heard of against those due by then
+    (a fleet that misses ticks falls behind them), and the wall time [s]."""
+    due = ticks_due(sc, round(p.t * 1e9))
+    return [
+        f"{sc.run.name} run: {p.t:6.1f}/{sc.run.duration_s:g} s",
+        f"worst edge error {p.worst_edge_error_m * 100:6.2f} cm",
+        f"faults {p.faults}",
+        f"dead children {dead}",
+        f"ticks {p.ticks} of {due} due",
+        f"wall {wall_s:5.1f} s",
+    ]
+
+
 @app.command()
 def run(
     scenario: ScenarioArg = None,
@@ -318,7 +337,6 @@ def run(
     """Run a scenario as a real fleet: one OS process per robot over Zenoh, a netem relay, a world process."""
     from delayfleet.launch.fleet import ChildFailure, FleetOptions, run_fleet, shards_problem
     from delayfleet.launch.signals import interrupt_name
-    from delayfleet.wire import ProgressMsg
 
     with errors_to_exit():
         if on_failure not in ("continue", "abort"):
@@ -359,14 +377,7 @@ def run(
         next_line = [t_start]  # stderr not a terminal: a plain line every LINE_EVERY_S
 
         def progress(p: ProgressMsg, failures: list[ChildFailure]) -> None:
-            parts = [
-                f"{sc.run.name} run: {p.t:6.1f}/{sc.run.duration_s:g} s",
-                f"worst edge error {p.worst_edge_error_m * 100:6.2f} cm",
-                f"faults {p.faults}",
-                f"dead children {len(failures)}",
-                f"ticks {p.ticks}",
-                f"wall {time.monotonic() - t_start:5.1f} s",
-            ]
+            parts = progress_parts(sc, p, len(failures), time.monotonic() - t_start)
             if live is not None:
                 live.update(Text(status_line(parts, err.width - 1)))
             elif not quiet and time.monotonic() >= next_line[0]:

@@ -15,8 +15,9 @@ from delayfleet.agent.controller import Controller, diag_message
 from delayfleet.agent.filters import solve_passivity
 from delayfleet.agent.law import nominal_input
 from delayfleet.dynamics import step
+from delayfleet.launch.sim import simulate
 from delayfleet.scenario import ControlConfig
-from delayfleet.schedule import phase_offset_ns
+from delayfleet.schedule import phase_offset_ns, ticks_due
 from tests.conftest import hexagon
 
 Arr = NDArray[np.float64]
@@ -201,6 +202,21 @@ def test_phase_offsets_spread_over_the_period_or_aligned() -> None:
     assert phase_offset_ns(sc, 5) == 16_666_666  # floor, not round
     aligned = hexagon("control.phase=aligned")
     assert [phase_offset_ns(aligned, i) for i in range(6)] == [0] * 6
+
+
+def test_ticks_due_counts_every_robots_ticks_through_an_instant() -> None:
+    sc = hexagon()  # robot i's tick k at i * 20 ms / 6 + k * 20 ms
+    assert ticks_due(sc, -1) == 0
+    assert ticks_due(sc, 0) == 1  # robot 0's tick 0 only
+    assert ticks_due(sc, 3_333_332) == 1
+    assert ticks_due(sc, 3_333_333) == 2  # robot 1's phase
+    assert ticks_due(sc, 19_999_999) == 6
+    assert ticks_due(sc, 20_000_000) == 7  # robot 0's tick 1
+    assert ticks_due(hexagon("control.phase=aligned"), 20_000_000) == 12
+    # what the simulator ticks over a run (its ticks are those before the end)
+    short = hexagon("run.duration_s=0.5", "control.solver=closed_form")
+    ticks = simulate(short).ticks
+    assert ticks == ticks_due(short, 500_000_000 - 1) == 150
 
 
 def test_nominal_input_is_the_formation_law_of_the_paper() -> None:

@@ -318,6 +318,22 @@ def test_the_status_line_fits_the_width_and_keeps_the_first_parts() -> None:
     assert all(len(status_line(parts, w)) <= w for w in range(1, 120))
 
 
+def test_the_status_line_shows_the_ticks_heard_against_those_due() -> None:
+    from delayfleet.launch.cli_fleet import progress_parts
+    from delayfleet.wire import ProgressMsg
+
+    sc = load_scenario("hexagon")  # 6 robots at 50 Hz: 300 ticks due per second, 1 at t0
+    parts = progress_parts(sc, ProgressMsg(12.0, 3590, 0.012, 1), 0, 13.04)
+    assert parts == [
+        "hexagon run:   12.0/60 s",
+        "worst edge error   1.20 cm",
+        "faults 1",
+        "dead children 0",
+        "ticks 3590 of 3601 due",
+        "wall  13.0 s",
+    ]
+
+
 def test_the_summary_is_whole_when_stdout_is_not_a_terminal(sim_logs: dict[str, Path]) -> None:
     from delayfleet.analysis.report import analyze_log, format_summary
 
