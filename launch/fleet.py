@@ -39,6 +39,7 @@ from delayfleet.launch.realtime import (
     raise_native_threads,
     realtime_problem,
 )
+from delayfleet.launch.signals import SignalsOnce
 from delayfleet.outputs import reserve_file
 from delayfleet.role import LAUNCHER_PID_ENV, not_ready_reason
 from delayfleet.scenario import Scenario
@@ -221,13 +222,12 @@ class _Interrupted(Exception):
     pass
 
 
-def _sigterm_as_interrupt() -> contextlib.AbstractContextManager[None]:
-    """SIGTERM and SIGINT raise _Interrupted while the launcher runs its fleet, even if
-    SIGINT was ignored when it started (a launcher started in a shell's background, or by
-    a harness that ignores SIGINT, must still stop its fleet on kill -INT)."""
-    from delayfleet.launch.signals import signals_raise
-
-    return signals_raise(_Interrupted, (signal.SIGTERM, signal.SIGINT), keep_ignored=False)
+def _signals_once() -> SignalsOnce:
+    """The first SIGTERM or SIGINT raises _Interrupted while the launcher runs its fleet,
+    even if SIGINT was ignored when it started (a launcher started in a shell's background,
+    or by a harness that ignores SIGINT, must still stop its fleet on kill -INT); any later
+    one until the fleet is stopped is held (:meth:`SignalsOnce.held` around the stopping)."""
+    return SignalsOnce(_Interrupted, (signal.SIGTERM, signal.SIGINT), keep_ignored=False)
 
 
 def _spawn(
@@ -401,8 +401,10 @@ def _run_in(
 
     token = None
     live = None
-    try:
-        with _sigterm_as_interrupt():
+    # the first Ctrl-C or SIGTERM interrupts; any later one, until the fleet is stopped, is
+    # held (one in the gap before the stopping began could cut it short)
+    with _signals_once() as once:
+        try:
             if opts.live_port is not None:
                 from delayfleet.launch.live import FleetLive, live_banner
 
@@ -550,32 +552,30 @@ def _run_in(
                 stop_reason = (
                     f"aborted: the world exited with code {world.proc.returncode}: run cut short"
                 )
-    except _Interrupted as sig:
-        stop_reason = f"interrupted ({sig})"
-        router.put(keys.stop, StopMsg(stop_reason).encode())
-    except StartError as exc:  # every role, a remote one too, is told why (_shutdown):
-        # in one line within StopMsg's 1024 characters (a longer one is dropped as invalid)
-        first = str(exc).splitlines()[0] if str(exc) else "start failed"
-        stop_reason = f"not started: {first}"[:1000]
-        raise
-    finally:
-        from delayfleet.launch.signals import signals_held
-
-        # a second Ctrl-C must not cut the stop short: the children are waited for (or
-        # killed) and the router closed whatever arrives meanwhile (bounded: the graces)
-        with signals_held():
-            with alive_lock:
-                ready = set(ever_alive)
-            _shutdown(children, router, keys, stop_reason, ready)
-            check_children(running=False)
-            show_unfaithful(final=True)  # what the world judged last, and what was held back
-            if live is not None:
-                live.close()
-            for sub in subs:
-                sub.undeclare()
-            if token is not None:
-                token.undeclare()
-            router.close()
+        except _Interrupted as sig:
+            stop_reason = f"interrupted ({sig})"
+            router.put(keys.stop, StopMsg(stop_reason).encode())
+        except StartError as exc:  # every role, a remote one too, is told why (_shutdown):
+            # in one line within StopMsg's 1024 characters (a longer one is dropped as invalid)
+            first = str(exc).splitlines()[0] if str(exc) else "start failed"
+            stop_reason = f"not started: {first}"[:1000]
+            raise
+        finally:
+            # a second Ctrl-C must not cut the stop short: the children are waited for (or
+            # killed) and the router closed whatever arrives meanwhile (bounded: the graces)
+            with once.held():
+                with alive_lock:
+                    ready = set(ever_alive)
+                _shutdown(children, router, keys, stop_reason, ready)
+                check_children(running=False)
+                show_unfaithful(final=True)  # what the world judged last, and what was held back
+                if live is not None:
+                    live.close()
+                for sub in subs:
+                    sub.undeclare()
+                if token is not None:
+                    token.undeclare()
+                router.close()
     if opts.progress is not None and latest_progress:
         opts.progress(latest_progress[0], failures)
     world_child = children[0] if children else None

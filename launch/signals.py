@@ -10,6 +10,7 @@ the code that finishes a log or stops the workers on Ctrl-C runs for it too.
 from __future__ import annotations
 
 import contextlib
+import os
 import signal
 import threading
 from collections.abc import Callable, Iterator
@@ -18,8 +19,8 @@ from typing import Any
 
 __all__ = [
     "DeferredInterrupt",
+    "SignalsOnce",
     "interrupt_name",
-    "signals_held",
     "signals_raise",
     "sigterm_as_interrupt",
 ]
@@ -82,17 +83,76 @@ def signals_raise(
         yield
 
 
-@contextlib.contextmanager
-def signals_held(
-    sigs: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM),
-) -> Iterator[list[str]]:
-    """While the block runs, each of ``sigs`` is only noted (its name appended to the list
-    the block gets), in the main thread (elsewhere a no-op): for work that ends things and
-    must not be cut, such as a launcher stopping its children after a first Ctrl-C (a
-    second one left them unwaited for). A signal ignored when it starts stays ignored."""
-    noted: list[str] = []
-    with _handled(sigs, noted.append, keep_ignored=True):
-        yield noted
+class SignalsOnce:
+    """While active (in the main thread; elsewhere a no-op), the first of ``sigs`` acts:
+    it raises ``make(name)``, or without ``make`` does what its handler did before (Ctrl-C
+    raises KeyboardInterrupt, a SIGTERM at its default ends the process). Every later one
+    until the block ends, and every one inside :meth:`held`, is only noted (``noted``, by
+    name). For a stop that must not be cut by a second signal anywhere between the first
+    and its end: timeout(1) signals a process and then its group about 100 us apart, and
+    when the holding began only in the handler of the first, a sweep lost its whole
+    cleanup to that gap about once in seven tries (a workers' pool left running, a
+    half-written log). A signal ignored when the block starts stays ignored if
+    ``keep_ignored``."""
+
+    def __init__(
+        self,
+        make: Callable[[str], BaseException] | None = None,
+        sigs: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM),
+        *,
+        keep_ignored: bool = True,
+    ) -> None:
+        self.noted: list[str] = []
+        self.fired = False  # the first one raised: every later one is noted
+        self._make = make
+        self._sigs = sigs
+        self._keep_ignored = keep_ignored
+        self._holding = 0
+        self._old: dict[signal.Signals, Any] = {}
+
+    def __enter__(self) -> SignalsOnce:
+        if threading.current_thread() is threading.main_thread():
+            for sig in self._sigs:
+                if self._keep_ignored and signal.getsignal(sig) is signal.SIG_IGN:
+                    continue  # ignored on purpose: stays so
+                self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._holding += 1  # a signal between two restores is only noted
+        for sig, old in self._old.items():
+            signal.signal(sig, _restorable(sig, old))
+        self._old.clear()
+        self._holding -= 1
+
+    @contextlib.contextmanager
+    def held(self) -> Iterator[list[str]]:
+        """While the block runs, every signal is only noted (the first one too)."""
+        self._holding += 1
+        try:
+            yield self.noted
+        finally:
+            self._holding -= 1
+
+    def _handle(self, signum: int, frame: FrameType | None) -> None:
+        sig = signal.Signals(signum)
+        if self.fired or self._holding:
+            self.noted.append(sig.name)
+            return
+        if self._make is not None:
+            self.fired = True
+            raise self._make(sig.name)
+        before = _restorable(sig, self._old.get(sig))
+        if callable(before):
+            try:
+                before(signum, frame)  # Python's own SIGINT handler raises KeyboardInterrupt
+            except BaseException:
+                self.fired = True
+                raise
+            return
+        if before is signal.SIG_DFL:  # its default action (SIGTERM: the process ends)
+            signal.signal(sig, signal.SIG_DFL)
+            os.kill(os.getpid(), signum)
 
 
 def _restorable(sig: int, old: Any) -> Any:

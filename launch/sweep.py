@@ -53,7 +53,7 @@ import numpy as np
 from delayfleet.analysis.sweep import EVENT_COLUMN, events_in
 from delayfleet.api import scenario_warnings
 from delayfleet.errors import DelayfleetError, Issue, ScenarioError
-from delayfleet.launch.signals import signals_held
+from delayfleet.launch.signals import SignalsOnce
 from delayfleet.outputs import check_dir
 from delayfleet.scenario import Scenario, load_scenario, parse_scenario, read_toml
 from delayfleet.scenario.reader import override_keys
@@ -595,12 +595,16 @@ def run_local(tasks: Sequence[RunTask], workers: int) -> Generator[dict[str, Any
     if not tasks:
         return
     ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(
-        max_workers=workers,
-        mp_context=ctx,
-        initializer=_die_with_parent,
-        initargs=(os.getpid(), known_digest()),
-    ) as pool:
+    # the first signal interrupts; any later one, until the runs are stopped, is held
+    with (
+        SignalsOnce() as once,
+        ProcessPoolExecutor(
+            max_workers=workers,
+            mp_context=ctx,
+            initializer=_die_with_parent,
+            initargs=(os.getpid(), known_digest()),
+        ) as pool,
+    ):
         pending: dict[Future[dict[str, Any]], RunTask] = {}
         todo = iter(tasks)
         try:
@@ -624,7 +628,7 @@ def run_local(tasks: Sequence[RunTask], workers: int) -> Generator[dict[str, Any
             # The futures are not cancelled: the pool, broken by the terminations, fails
             # them all (Python 3.11 then raised InvalidStateError on each cancelled one, a
             # traceback from its thread), and no worker is left to start another run.
-            with signals_held() as noted:
+            with once.held() as noted:
                 procs = list(pool._processes.values())
                 for proc in procs:
                     proc.terminate()
@@ -1065,8 +1069,9 @@ def run_sweep(
     said: set[object] = set()  # the errors shown (each distinct one, and the first three)
     strangers = 0  # rows made by other code than ours (a cluster's other install)
     log = _RunsLog(out, plan)
+    results = executor(todo)
     try:
-        for row in executor(todo):
+        for row in results:
             log.append(row)
             rows[row["run_id"]] = row
             ok = row["status"] == "ok"
@@ -1089,10 +1094,17 @@ def run_sweep(
                 "worker, or they run again each time the sweep is resumed\n"
             )
     finally:
-        log.close()
-        if rows:  # nothing ran and nothing was done before: no table
-            log.write_plan()
-            write_table(out, plan, rows)
+        # stopped now, not whenever the garbage collector finalizes it: a signal held while
+        # it stops its runs is raised here (a finalizer would print it and lose it)
+        close = getattr(results, "close", None)
+        try:
+            if close is not None:
+                close()
+        finally:
+            log.close()
+            if rows:  # nothing ran and nothing was done before: no table
+                log.write_plan()
+                write_table(out, plan, rows)
     return {"total": len(plan.tasks), "skipped": skipped, "ran": progress.fresh, "failed": failed}
 
 

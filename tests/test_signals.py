@@ -19,6 +19,7 @@ from typing import Any
 import pytest
 
 from delayfleet.analysis.report import analyze_log
+from delayfleet.launch.signals import interrupt_name
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 
@@ -317,3 +318,153 @@ def test_a_second_interrupt_while_a_sweep_stops_its_runs_cuts_nothing_short(
         rows.close()
     monkeypatch.undo()
     assert len(joins) == 1 and not list(logs.glob("*.mcap.part"))
+
+
+# ----------------------------------------------------------------------------- SignalsOnce
+
+
+def _both_at_once(*sigs: signal.Signals) -> None:
+    """Deliver ``sigs`` to this process as one burst: blocked, sent, then unblocked, so
+    that Python runs their handlers back to back (a raising one leaves the rest for the
+    very next bytecodes: the gap two signals 100 us apart fall into)."""
+    signal.pthread_sigmask(signal.SIG_BLOCK, set(sigs))
+    try:
+        for sig in sigs:
+            os.kill(os.getpid(), sig)
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, set(sigs))
+
+
+def test_signals_once_lets_the_first_act_and_holds_every_later_one() -> None:
+    from delayfleet.launch.signals import SignalsOnce, sigterm_as_interrupt
+
+    before = signal.getsignal(signal.SIGINT)
+    with sigterm_as_interrupt(), SignalsOnce() as once:
+        with pytest.raises(KeyboardInterrupt) as first:  # Python's own: what it did before
+            _both_at_once(signal.SIGINT, signal.SIGTERM)
+        assert interrupt_name(first.value) == "SIGINT"
+        os.kill(os.getpid(), signal.SIGINT)  # later ones: noted
+        # (Python runs the SIGTERM left pending by the raise at its next signal check)
+        assert sorted(once.noted) == ["SIGINT", "SIGTERM"] and once.fired
+    assert signal.getsignal(signal.SIGINT) is before  # restored
+    # held(): even a first one is only noted
+    with SignalsOnce() as once, once.held() as noted:
+        os.kill(os.getpid(), signal.SIGINT)
+        assert noted == ["SIGINT"] and not once.fired
+    # with make: the first raises what it makes, an ignored one stays ignored by default
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        with SignalsOnce(RuntimeError) as once:
+            assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+            with pytest.raises(RuntimeError, match="SIGTERM"):
+                os.kill(os.getpid(), signal.SIGTERM)
+        # taken over: it raises
+        with (
+            SignalsOnce(RuntimeError, keep_ignored=False),
+            pytest.raises(RuntimeError, match="SIGINT"),
+        ):
+            os.kill(os.getpid(), signal.SIGINT)
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
+def test_signals_once_keeps_a_default_sigterm_deadly() -> None:
+    """A SIGTERM at its default action (no sigterm_as_interrupt: a program of the user's
+    calling the API) still ends the process at once, as without SignalsOnce."""
+    code = (
+        "import os, signal, time\n"
+        "from delayfleet.launch.signals import SignalsOnce\n"
+        "with SignalsOnce():\n"
+        "    os.kill(os.getpid(), signal.SIGTERM)\n"
+        "    time.sleep(5)\n"
+        "print('survived')\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.returncode == -signal.SIGTERM and "survived" not in done.stdout
+
+
+def _runs_in_flight(logs: Path, n: int) -> None:
+    """Until ``n`` runs write their logs (bounded)."""
+    deadline = time.monotonic() + WAIT_S
+    while len(list(logs.glob("*.mcap.part"))) < n and time.monotonic() < deadline:
+        time.sleep(0.05)
+
+
+@pytest.mark.timeout(300)  # without the fix: the pool waits for an hour's run
+def test_two_signals_in_one_burst_leave_a_sweeps_stopping_whole(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The second of two signals ~100 us apart (timeout(1): the process, then its group)
+    came in the bytecodes between the first's KeyboardInterrupt and the holding of the
+    stopping, and cut it: the workers' join skipped, a half-written log left (a review
+    reproduced it twice in fourteen tries). Here both come in one burst, for certain."""
+    from concurrent import futures
+
+    from delayfleet.launch import sweep
+    from delayfleet.launch.signals import sigterm_as_interrupt
+
+    logs = tmp_path / "logs"
+    plan = sweep.plan_sweep("hexagon", ["netem.scale=1,2"], 1, ["run.duration_s=3600"], logs)
+
+    def burst_wait(fs: Any, timeout: float | None = None, return_when: str = "") -> Any:
+        _runs_in_flight(logs, 2)
+        _both_at_once(signal.SIGINT, signal.SIGTERM)
+        return futures.wait(fs, timeout, return_when)  # not reached
+
+    monkeypatch.setattr(sweep, "wait", burst_wait)
+    procs: list[Any] = []
+
+    class Pool(futures.ProcessPoolExecutor):
+        def submit(self, *args: Any, **kw: Any) -> Any:
+            fut = super().submit(*args, **kw)
+            procs[:] = list(self._processes.values())
+            return fut
+
+    monkeypatch.setattr(sweep, "ProcessPoolExecutor", Pool)
+    with sigterm_as_interrupt(), pytest.raises(KeyboardInterrupt) as stop:
+        next(sweep.run_local(plan.tasks, 2))
+    assert interrupt_name(stop.value) == "SIGINT"
+    assert len(procs) == 2 and all(p.exitcode is not None for p in procs)  # stopped, joined
+    assert list(logs.iterdir()) == []  # no half run is left
+
+
+@pytest.mark.timeout(300)  # without the fix: the pool waits for an hour's run
+def test_a_signal_held_while_a_failed_sweep_stops_its_runs_is_raised(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The sweep's loop fails (its table's disk is full) while a run is in flight, and a
+    Ctrl-C comes while the runs are stopped: it was held, then raised in the generator's
+    finalizer, which Python prints ('Exception ignored in') and drops."""
+    import threading
+    from multiprocessing.context import SpawnProcess
+
+    from delayfleet.launch import sweep
+
+    logs = tmp_path / "logs"
+    real_append = sweep._RunsLog.append
+
+    def full_disk(self: Any, row: dict[str, Any]) -> None:
+        real_append(self, row)
+        _runs_in_flight(logs, 1)  # the long run has begun on the worker
+        raise OSError(28, "No space left on device")
+
+    real_join = SpawnProcess.join
+
+    def interrupted_join(self: SpawnProcess, timeout: float | None = None) -> None:
+        if threading.current_thread() is threading.main_thread():
+            os.kill(os.getpid(), signal.SIGINT)
+        real_join(self, timeout)
+
+    monkeypatch.setattr(sweep._RunsLog, "append", full_disk)
+    monkeypatch.setattr(SpawnProcess, "join", interrupted_join)
+    unraisable: list[Any] = []
+    monkeypatch.setattr(sys, "unraisablehook", unraisable.append)
+    with pytest.raises(KeyboardInterrupt) as stop:
+        plan = sweep.plan_sweep("hexagon", ["run.duration_s=0.2,3600"], 1, [], logs)
+        sweep.run_sweep(plan, tmp_path / "out", workers=1, stream=io.StringIO())
+    told: BaseException | None = stop.value
+    while told is not None and not isinstance(told, OSError):
+        told = told.__context__
+    assert told is not None  # the failure stays told (GeneratorExit's context)
+    assert unraisable == [] and not list(logs.glob("*.mcap.part"))

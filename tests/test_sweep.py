@@ -588,11 +588,15 @@ def test_a_local_worker_takes_its_sweeps_digest_for_files_with_the_same_stamps(
     plan = plan_sweep(tri, ["netem.scale=1"], 1)
     (row,) = run_local(plan.tasks, 1)
     assert (row["status"], row["code"]) == ("ok", made_up)
-    monkeypatch.setattr(sweep, "_DIGESTS", {stamp: made_up})
-    assert sweep.source_digest() == made_up  # this process's cache, by the same stamps
     assert stamp[0][0] == "versions" and "numpy " in stamp[0][1]
     label, path = stamp[1][:2]
     changed = (stamp[0], (label, path, -1, 0), *stamp[2:])  # another size and time for a file
+    # passed with stamps that are not its files' (a file edited since): the worker hashes
+    monkeypatch.setattr(sweep, "known_digest", lambda: (changed, made_up))
+    (row,) = run_local(plan.tasks, 1)
+    assert (row["status"], row["code"]) == ("ok", digest)
+    monkeypatch.setattr(sweep, "_DIGESTS", {stamp: made_up})
+    assert sweep.source_digest() == made_up  # this process's cache, by the same stamps
     monkeypatch.setattr(sweep, "_stamp", lambda: changed)
     assert sweep.source_digest() == digest  # hashed again: the real one
 
