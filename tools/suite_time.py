@@ -22,6 +22,8 @@ The other checkout needs its own install, since the package maps to its checkout
 
 from __future__ import annotations
 
+import argparse
+import os
 import resource
 import subprocess
 import sys
@@ -53,21 +55,30 @@ def suite(*extra: str, python: str = sys.executable, cwd: str = ".") -> tuple[fl
 
 
 def main(argv: list[str]) -> None:
-    rounds = 3
+    parser = argparse.ArgumentParser(description="the fast suite's wall and CPU time")
+    parser.add_argument("rounds", nargs="?", type=int, default=3, help="rounds (default 3)")
+    parser.add_argument("--one-process", action="store_true", help="also without xdist")
+    parser.add_argument(
+        "--against",
+        action="append",
+        default=[],
+        metavar="DIR=PYTHON",
+        help="also another checkout, with its interpreter (default this one)",
+    )
+    args = parser.parse_args(argv)
+    rounds = args.rounds
     variants: list[tuple[str, tuple[str, ...], str, str]] = [
         ("on every core", (), sys.executable, ".")
     ]
-    it = iter(argv)
-    for a in it:
-        if a == "--one-process":
-            variants.append(("in one process", ("-p", "no:xdist"), sys.executable, "."))
-        elif a == "--against":
-            folder, _, python = next(it, "").partition("=")
-            if not folder:
-                raise SystemExit("--against DIR=PYTHON: the other checkout and its interpreter")
-            variants.append((f"of {folder}", (), python or sys.executable, folder))
-        else:
-            rounds = int(a)
+    if args.one_process:
+        variants.append(("in one process", ("-p", "no:xdist"), sys.executable, "."))
+    for against in args.against:
+        folder, _, python = against.partition("=")
+        if not folder:
+            parser.error("--against DIR=PYTHON: the other checkout and its interpreter")
+        # absolute: the suite runs in DIR (abspath, not resolve: a venv's python is a link)
+        python = os.path.abspath(python) if os.sep in python else python or sys.executable
+        variants.append((f"of {folder}", (), python, os.path.abspath(folder)))
     for k in range(rounds):
         for what, extra, python, cwd in variants:
             cal = calibration_s()
