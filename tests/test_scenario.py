@@ -215,6 +215,18 @@ def test_malformed_edges() -> None:
     assert "integer robot ids" in issues["formation.edges[1]"]
 
 
+@pytest.mark.parametrize("bad", [[0, 1, -0.3], [0, 1, "0.3"], [0, 1, 0.3, 3], [1, 0, 0.0]])
+def test_an_edge_with_a_bad_distance_is_its_only_issue(bad: list[Any]) -> None:
+    """Its robots stay linked for the checks of the graph: a path 0-1-2 whose first edge
+    has a bad distance is not also 'disconnected', and a link override on 0 -> 1 is not
+    also 'not neighbours' (a trial got both, for one mistake)."""
+    data = triangle_data()
+    data["formation"]["edges"] = [bad, [1, 2]]
+    data["netem"]["link"] = [{"from": 0, "to": 1, "delay_ms": 5.0}]
+    issues = issue_map(issues_of(data))
+    assert list(issues) == ["formation.edges[0]"], issues
+
+
 def test_disconnected_graph() -> None:
     data = triangle_data()
     data["formation"]["points"] = [[0, 0], [1, 0], [0, 1], [1, 1]]

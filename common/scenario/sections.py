@@ -174,19 +174,22 @@ def _read_formation(t: Table) -> tuple[FormationConfig, int | None]:
 
 
 def _read_edges(t: Table, spec: list[Any], points: list[Point] | None) -> list[Edge]:
+    """The edges. One whose robots are valid but whose rest is not (its distance, its
+    length) is reported and kept with a NaN distance, in a formation that is then never
+    used (the scenario fails): the checks of the graph (connected, links between
+    neighbours) still see its robots linked, and report no error of their own for it."""
     n = len(points) if points is not None else None
     edges: list[Edge] = []
     seen: set[tuple[int, int]] = set()
     for k, e in enumerate(spec):
         key = t.key(f"edges[{k}]")
-        if (
-            not isinstance(e, list)
-            or len(e) not in (2, 3)
-            or not all(isinstance(v, int) and not isinstance(v, bool) for v in e[:2])
+        form = f"must be [i, j] or [i, j, d] with integer robot ids, got {shown(e)}"
+        if not (
+            isinstance(e, list)
+            and len(e) >= 2
+            and all(isinstance(v, int) and not isinstance(v, bool) for v in e[:2])
         ):
-            t.issues.append(
-                Issue(key, f"must be [i, j] or [i, j, d] with integer robot ids, got {shown(e)}")
-            )
+            t.issues.append(Issue(key, form))
             continue
         i, j = int(e[0]), int(e[1])
         if min(i, j) < 0:
@@ -208,27 +211,40 @@ def _read_edges(t: Table, spec: list[Any], points: list[Point] | None) -> list[E
             t.issues.append(Issue(key, f"duplicates the edge {pair[0]}-{pair[1]}"))
             continue
         seen.add(pair)
-        if len(e) == 3:
-            d = e[2]
-            if not is_finite_number(d) or not 0 < float(d) <= DISTANCE_MAX_M:
-                t.issues.append(
-                    Issue(
-                        key,
-                        f"desired distance must be a finite number > 0 and <= "
-                        f"{fmt(DISTANCE_MAX_M)} m, got {shown(d)}",
-                    )
-                )
-                continue
-            dist = float(d)
-        elif points is not None:
-            dist = _dist(points[i], points[j])
-            if dist <= 0:
-                t.issues.append(Issue(key, f"robots {i} and {j} have the same target point"))
-                continue
-        else:
-            continue  # no points to measure d_ij from (already reported)
-        edges.append(Edge(pair[0], pair[1], dist))
+        dist = _edge_distance(t, key, e, points)
+        if dist is not None or points is not None:
+            edges.append(Edge(pair[0], pair[1], math.nan if dist is None else dist))
     return edges
+
+
+def _edge_distance(t: Table, key: str, e: list[Any], points: list[Point] | None) -> float | None:
+    """An edge's desired distance d_ij [m]: its third entry, else its target points'
+    distance; None after reporting why there is none (none either without points)."""
+    if len(e) > 3:
+        t.issues.append(
+            Issue(key, f"must be [i, j] or [i, j, d] with integer robot ids, got {shown(e)}")
+        )
+        return None
+    i, j = int(e[0]), int(e[1])
+    if len(e) == 3:
+        d = e[2]
+        if not is_finite_number(d) or not 0 < float(d) <= DISTANCE_MAX_M:
+            t.issues.append(
+                Issue(
+                    key,
+                    f"desired distance must be a finite number > 0 and <= "
+                    f"{fmt(DISTANCE_MAX_M)} m, got {shown(d)}",
+                )
+            )
+            return None
+        return float(d)
+    if points is None:
+        return None  # no points to measure d_ij from (already reported)
+    dist = _dist(points[i], points[j])
+    if dist <= 0:
+        t.issues.append(Issue(key, f"robots {i} and {j} have the same target point"))
+        return None
+    return dist
 
 
 def _dist(p: Point, q: Point) -> float:
