@@ -239,13 +239,15 @@ def layout(
     out_file: Annotated[
         Path | None,
         typer.Option(
-            "--out", help="Write the layout of SCENARIO to this file (refused if it exists)."
+            "--out",
+            help="Where to write the layout of SCENARIO (default: <run.name>-layout.json in "
+            "this folder; refused if it exists).",
         ),
     ] = None,
     force: ForceOpt = False,
 ) -> None:
-    """Print the path of the Foxglove layout shipped for the hexagon, or (--out) write the
-    layout of a scenario: 3D scene, edge errors, h, |u_t - u_hat|, link delays."""
+    """Print the path of the Foxglove layout shipped for the hexagon; with a SCENARIO (or
+    --set), write its layout: 3D scene, edge errors, h, |u_t - u_hat|, link delays."""
     from delayfleet.launch.layout import layout_text, shipped_layout
 
     with errors_to_exit():
@@ -255,7 +257,11 @@ def layout(
         from delayfleet.outputs import reserve_file
 
         sc = load_scenario(scenario, set_ or [])
-        target = reserve_file(out_file or Path(f"{sc.run.name}-layout.json"), force=force)
+        target = reserve_file(
+            out_file or Path(f"{sc.run.name}-layout.json"),
+            force=force,
+            what="--out" if out_file is not None else "the layout file (default --out)",
+        )
         target.write_text(layout_text(sc), encoding="utf-8")
         err.print(f"layout: {target} (Foxglove: Layouts -> Import from file)")
 

@@ -410,7 +410,7 @@ def _run_in(
 
                 live = FleetLive(scenario, opts.live_port, router, keys.live)
                 if opts.announce is not None:
-                    opts.announce(live_banner(live.server))
+                    opts.announce(live_banner(live.server, scenario))
                 if opts.on_live is not None:
                     opts.on_live(live.server)
             subs.append(

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import math
+import shlex
 import time
 from collections.abc import Callable
 from types import TracebackType
@@ -200,19 +201,34 @@ def simulate_live(
     with LiveServer(port) as server:
         server.advertise(scenario)
         if announce is not None:
-            announce(live_banner(server))
+            announce(live_banner(server, scenario))
         if on_server is not None:
             on_server(server)
         pacer.wall0 = time.perf_counter()
         return simulate(scenario, recorder, progress, sink=LiveTee(recorder, server), pace=pacer)
 
 
-def live_banner(server: LiveServer) -> str:
-    """How to watch: the address to open in Foxglove."""
+def live_banner(server: LiveServer, scenario: Scenario) -> str:
+    """How to watch: the address to open in Foxglove, and how to get the layout of this
+    scenario's robots and edges (the shipped one is the hexagon's)."""
     return (
         f"live view: ws://{server.host}:{server.port} (Foxglove: Open connection -> "
-        "Foxglove WebSocket; the layout: `delayfleet layout`)"
+        f"Foxglove WebSocket; the layout: {layout_command(scenario)})"
     )
+
+
+def layout_command(scenario: Scenario) -> str:
+    """The command that gives the Foxglove layout of ``scenario``: the shipped file's path
+    when that is its layout, else one that writes its own (a layout made for other robots
+    and edges plots ones that do not exist)."""
+    from delayfleet.launch.layout import layout_text, shipped_layout
+
+    if layout_text(scenario) == shipped_layout().read_text(encoding="utf-8"):
+        return "`delayfleet layout`"
+    src = scenario.source
+    arg = src[len("<bundled ") : -1] if src.startswith("<bundled ") else shlex.quote(src)
+    name = shlex.quote(f"{scenario.run.name}-layout.json")
+    return f"`delayfleet layout {arg} --out {name}` (with the run's --set options, if any)"
 
 
 def serve_batch(server: LiveServer, batch: LiveBatchMsg) -> int:

@@ -8,6 +8,7 @@ from __future__ import annotations
 import base64
 import io
 import json
+import pathlib
 import struct
 import threading
 from collections.abc import Callable
@@ -195,3 +196,33 @@ def test_speed_without_live_is_refused() -> None:
 
     res = CliRunner().invoke(app, ["sim", "--speed", "2", "--set", "run.duration_s=0.1"])
     assert res.exit_code == 2 and "need --live" in res.output
+
+
+def test_the_banner_names_the_layout_of_the_scenario_it_serves(
+    tmp_path: pathlib.Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The shipped layout is the hexagon's: for other robots and edges the banner gives the
+    command that writes theirs (a trial's 4 robots got `delayfleet layout`, whose plots
+    name robots and edges that do not exist), and that command writes the right one."""
+    import shlex
+
+    from typer.testing import CliRunner
+
+    from delayfleet.launch.cli import app
+    from delayfleet.launch.layout import layout_text
+    from delayfleet.launch.live import layout_command
+    from delayfleet.scenario import bundled_scenario, load_scenario
+
+    assert layout_command(hexagon("control.rate_hz=20")) == "`delayfleet layout`"
+    cmd = layout_command(load_scenario("paper"))
+    assert cmd.startswith("`delayfleet layout paper --out paper-layout.json`"), cmd
+    own = tmp_path / "my scenario.toml"  # a path a shell must quote
+    own.write_text(bundled_scenario("paper"), encoding="utf-8")
+    cmd = layout_command(load_scenario(own))
+    args = shlex.split(cmd.split("`")[1])
+    assert args == ["delayfleet", "layout", str(own), "--out", "paper-layout.json"]
+    monkeypatch.chdir(tmp_path)
+    res = CliRunner().invoke(app, args[1:])
+    assert res.exit_code == 0, res.output
+    written = (tmp_path / "paper-layout.json").read_text(encoding="utf-8")
+    assert written == layout_text(load_scenario(own)) != layout_text(hexagon())
