@@ -209,3 +209,22 @@ def test_events_that_outlast_the_run_or_round_to_nothing_are_warned_about() -> N
     assert warnings_of(tiny) == [
         "netem.event[0] lasts 1e-10 s, less than the relay's 1 ns: it hits no message"
     ]
+
+
+def test_a_unicycles_key_on_a_double_integrator_is_warned_about() -> None:
+    quiet = load_scenario("hexagon")
+    assert not [w for w in warnings_of(quiet) if w.startswith("robot.")]
+    capped = load_scenario("hexagon", ["robot.max_speed_m_s=0.1", "robot.max_turn_rate_rad_s=2"])
+    said = [w for w in warnings_of(capped) if w.startswith("robot.")]
+    assert said == [
+        'robot.max_speed_m_s = 0.1 does nothing with robot.model = "double_integrator" (it '
+        'is for robot.model = "unicycle" only)',
+        'robot.max_turn_rate_rad_s = 2 does nothing with robot.model = "double_integrator" '
+        '(it is for robot.model = "unicycle" only)',
+    ]
+    unicycles = load_scenario("robotarium", ["robot.max_speed_m_s=0.1"])
+    assert not [w for w in warnings_of(unicycles) if w.startswith("robot.")]
+    res = runner.invoke(app, ["validate", "hexagon", "--set", "robot.projection_distance_m=0.1"])
+    assert res.exit_code == 0 and "warning: robot.projection_distance_m = 0.1 does nothing" in (
+        res.output
+    )

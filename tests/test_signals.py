@@ -342,10 +342,15 @@ def test_signals_once_lets_the_first_act_and_holds_every_later_one() -> None:
     with sigterm_as_interrupt(), SignalsOnce() as once:
         with pytest.raises(KeyboardInterrupt) as first:  # Python's own: what it did before
             _both_at_once(signal.SIGINT, signal.SIGTERM)
-        assert interrupt_name(first.value) == "SIGINT"
+        # (which one comes first is the kernel's choice: either thread may take either)
+        other = {"SIGINT": "SIGTERM", "SIGTERM": "SIGINT"}[interrupt_name(first.value)]
         os.kill(os.getpid(), signal.SIGINT)  # later ones: noted
-        # (Python runs the SIGTERM left pending by the raise at its next signal check)
-        assert sorted(once.noted) == ["SIGINT", "SIGTERM"] and once.fired
+        # the SIGTERM of the burst, left pending by the raise, is run at one of Python's
+        # later signal checks (sleep makes them; bounded)
+        deadline = time.monotonic() + 10.0
+        while len(once.noted) < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert sorted(once.noted) == sorted([other, "SIGINT"]) and once.fired
     assert signal.getsignal(signal.SIGINT) is before  # restored
     # held(): even a first one is only noted
     with SignalsOnce() as once, once.held() as noted:
@@ -424,7 +429,7 @@ def test_two_signals_in_one_burst_leave_a_sweeps_stopping_whole(
     monkeypatch.setattr(sweep, "ProcessPoolExecutor", Pool)
     with sigterm_as_interrupt(), pytest.raises(KeyboardInterrupt) as stop:
         next(sweep.run_local(plan.tasks, 2))
-    assert interrupt_name(stop.value) == "SIGINT"
+    assert interrupt_name(stop.value) in ("SIGINT", "SIGTERM")  # the first of the two
     assert len(procs) == 2 and all(p.exitcode is not None for p in procs)  # stopped, joined
     assert list(logs.iterdir()) == []  # no half run is left
 

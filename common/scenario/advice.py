@@ -29,13 +29,14 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-from delayfleet.scenario.model import FormationConfig, JitterSpec, Scenario
+from delayfleet.scenario.model import FormationConfig, JitterSpec, RobotConfig, Scenario, key_of
 
 __all__ = [
     "TRIANGLES_CHECKED_UP_TO",
     "event_warnings",
     "formation_warnings",
     "jitter_warnings",
+    "robot_warnings",
     "start_warnings",
     "warnings_of",
 ]
@@ -50,10 +51,29 @@ def warnings_of(scenario: Scenario) -> list[str]:
     """Every warning about ``scenario`` (the formation's, the starts', the jitter's, the
     events')."""
     return [
+        *robot_warnings(scenario.robot),
         *formation_warnings(scenario.formation),
         *start_warnings(scenario),
         *jitter_warnings(scenario),
         *event_warnings(scenario),
+    ]
+
+
+UNICYCLE_ONLY = ("projection_distance_m", "max_speed_m_s", "max_turn_rate_rad_s")
+"""The robot's keys that only a unicycle has (a double integrator's speed is not clipped)."""
+
+
+def robot_warnings(robot: RobotConfig) -> list[str]:
+    """A unicycle's key set off its default for another model: it does nothing there (a
+    trial 'capped' a double integrator's speed and saw nothing change, and no word of why).
+    A warning, not an error: a resolved scenario lists every key, and it must read back."""
+    if robot.unicycle:
+        return []
+    return [
+        f'robot.{name} = {getattr(robot, name):g} does nothing with robot.model = "{robot.model}" '
+        '(it is for robot.model = "unicycle" only)'
+        for name in UNICYCLE_ONLY
+        if getattr(robot, name) != key_of(RobotConfig, name).default
     ]
 
 
