@@ -329,8 +329,8 @@ def _both_at_once(*sigs: signal.Signals) -> None:
     very next bytecodes: the gap two signals 100 us apart fall into)."""
     signal.pthread_sigmask(signal.SIG_BLOCK, set(sigs))
     try:
-        for sig in sigs:
-            os.kill(os.getpid(), sig)
+        for sig in sigs:  # to this (the main) thread: no other thread takes one meanwhile
+            signal.raise_signal(sig)
     finally:
         signal.pthread_sigmask(signal.SIG_UNBLOCK, set(sigs))
 
@@ -342,19 +342,18 @@ def test_signals_once_lets_the_first_act_and_holds_every_later_one() -> None:
     with sigterm_as_interrupt(), SignalsOnce() as once:
         with pytest.raises(KeyboardInterrupt) as first:  # Python's own: what it did before
             _both_at_once(signal.SIGINT, signal.SIGTERM)
-        # (which one comes first is the kernel's choice: either thread may take either)
-        other = {"SIGINT": "SIGTERM", "SIGTERM": "SIGINT"}[interrupt_name(first.value)]
-        os.kill(os.getpid(), signal.SIGINT)  # later ones: noted
+        assert interrupt_name(first.value) == "SIGINT"  # Python runs them in number order
+        signal.raise_signal(signal.SIGINT)  # later ones: noted
         # the SIGTERM of the burst, left pending by the raise, is run at one of Python's
         # later signal checks (sleep makes them; bounded)
         deadline = time.monotonic() + 10.0
         while len(once.noted) < 2 and time.monotonic() < deadline:
             time.sleep(0.01)
-        assert sorted(once.noted) == sorted([other, "SIGINT"]) and once.fired
+        assert sorted(once.noted) == ["SIGINT", "SIGTERM"] and once.fired
     assert signal.getsignal(signal.SIGINT) is before  # restored
     # held(): even a first one is only noted
     with SignalsOnce() as once, once.held() as noted:
-        os.kill(os.getpid(), signal.SIGINT)
+        signal.raise_signal(signal.SIGINT)
         assert noted == ["SIGINT"] and not once.fired
     # with make: the first raises what it makes, an ignored one stays ignored by default
     old = signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -362,13 +361,13 @@ def test_signals_once_lets_the_first_act_and_holds_every_later_one() -> None:
         with SignalsOnce(RuntimeError) as once:
             assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
             with pytest.raises(RuntimeError, match="SIGTERM"):
-                os.kill(os.getpid(), signal.SIGTERM)
+                signal.raise_signal(signal.SIGTERM)
         # taken over: it raises
         with (
             SignalsOnce(RuntimeError, keep_ignored=False),
             pytest.raises(RuntimeError, match="SIGINT"),
         ):
-            os.kill(os.getpid(), signal.SIGINT)
+            signal.raise_signal(signal.SIGINT)
         assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
     finally:
         signal.signal(signal.SIGINT, old)
