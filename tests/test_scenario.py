@@ -249,7 +249,7 @@ def test_netem_link_on_a_non_edge_and_unknown_robot_and_duplicate() -> None:
     issues = issue_map(issues_of(data))
     assert issues == {
         "netem.link[0]": "robots 0 and 2 are not neighbours in the formation graph",
-        "netem.link[1]": "names robot 9, but there are 3 robots",
+        "netem.link[1].to": "names robot 9, but there are 3 robots (ids 0..2)",
         "netem.link[3]": "duplicates the override of link 1 -> 2",
     }
 

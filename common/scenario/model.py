@@ -328,7 +328,8 @@ class RobotConfig:
     model: RobotModel = key(
         "double_integrator",
         doc="the robot: the damped double integrator itself, or a differential-drive "
-        "(unicycle) robot driven by a virtual damped double integrator (see below)",
+        "(unicycle) robot driven by a virtual damped double integrator (its keys: "
+        "projection_distance_m, max_speed_m_s, max_turn_rate_rad_s)",
     )
     projection_distance_m: float = key(
         0.05,
@@ -482,7 +483,12 @@ class ControlConfig:
     alpha: float = key(2.0, lo=0.0, lo_open=True, hi=1e6, unit="1/s", doc="gamma(h) = alpha h")
     kappa: float = key(1.0, lo=1e-12, hi=1e12, doc="weight of sigma^2 in qp2")
     h0: float = key(0.02, lo=0.0, hi=1e6, unit="J/kg", doc="initial energy budget")
-    hold: Hold = key("applied", doc="see above")
+    hold: Hold = key(
+        "applied",
+        doc="how qp2's damping sigma acts: folded into the held input (applied: -sigma "
+        "x(t_k), held over the period) or by the world on the velocity (split: -sigma x(t), "
+        "continuously, as the paper's integral has it)",
+    )
     solver: SolverName = key("piqp", doc="for qp1/qp2")
     speed_limit: float = key(
         0.2, lo=0.0, lo_open=True, hi=SPEED_MAX_M_S, unit="m/s", doc="for speed_clip"

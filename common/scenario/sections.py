@@ -247,6 +247,10 @@ def _edge_distance(t: Table, key: str, e: list[Any], points: list[Point] | None)
     return dist
 
 
+def _entries(k: int) -> str:
+    return f"{k} entry" if k == 1 else f"{k} entries"
+
+
 def _dist(p: Point, q: Point) -> float:
     return math.hypot(p[0] - q[0], p[1] - q[1])
 
@@ -282,7 +286,7 @@ def _read_start(t: Table, n: int | None, seed: int, robot: RobotConfig) -> Start
     elif pos is not MISSING:
         positions = _points(pos, t.key("positions"), t.issues, "[x, y] positions")
         if positions is not None and n is not None and len(positions) != n:
-            t.error("positions", f"has {len(positions)} entries, but there are {n} robots")
+            t.error("positions", f"has {_entries(len(positions))}, but there are {n} robots")
             positions = None
     else:
         r = t.table("random")
@@ -312,7 +316,7 @@ def _read_start(t: Table, n: int | None, seed: int, robot: RobotConfig) -> Start
         got = _points(vel, t.key("velocities"), t.issues, "[vx, vy] velocities", SPEED_MAX_M_S)
         if got is not None and n is not None:
             if len(got) != n:
-                t.error("velocities", f"has {len(got)} entries, but there are {n} robots")
+                t.error("velocities", f"has {_entries(len(got))}, but there are {n} robots")
             else:
                 velocities = got
     t.finish()
@@ -345,7 +349,7 @@ def _read_headings(t: Table, n: int | None, seed: int, robot: RobotConfig) -> tu
         t.error("headings", f"must be an array of finite numbers (rad), got {shown(raw)}")
         return ()
     if len(raw) != n:
-        t.error("headings", f"has {len(raw)} entries, but there are {n} robots")
+        t.error("headings", f"has {_entries(len(raw))}, but there are {n} robots")
         return ()
     far = [(k, float(v)) for k, v in enumerate(raw) if not abs(float(v)) <= HEADING_MAX_RAD]
     for k, v in far:
@@ -529,7 +533,11 @@ def _read_netem(t: Table, formation: FormationConfig, n: int | None) -> NetemCon
                 continue
             if src >= n or dst >= n:
                 t.issues.append(
-                    Issue(path, f"names robot {max(src, dst)}, but there are {n} robots")
+                    Issue(
+                        lt.key("to" if dst >= n else "from"),
+                        f"names robot {dst if dst >= n else src}, but there are {n} "
+                        f"robots (ids 0..{n - 1})",
+                    )
                 )
                 continue
             if (src, dst) not in graph_links:
@@ -596,7 +604,7 @@ def _event_robot(t: Table, n: int | None) -> int | None:
         return None
     rid = _robot_id(t, "robot")
     if rid is not None and n is not None and rid >= n:
-        t.error("robot", f"names robot {rid}, but there are {n} robots")
+        t.error("robot", f"names robot {rid}, but there are {n} robots (ids 0..{n - 1})")
         return None
     return rid
 
