@@ -47,7 +47,8 @@ def _title(log: LogData, what: str) -> str:
     note = " (recovered)" if log.recovered else ""
     if any(e.get("kind") == "diverged" for e in log.events):
         note += " DIVERGED"
-    return f"{what}: {name}, {mode}, passivity={passivity}{note}"
+    # two lines: one ran past the axes into the legend beside them (energy, unicycles)
+    return f"{what}\n{name}, {mode}, passivity={passivity}{note}"
 
 
 def _colours(n: int) -> list[Any]:
