@@ -522,6 +522,9 @@ def test_a_row_made_by_other_code_is_run_again_and_said(tri: str, tmp_path: Path
     assert "other code" not in res.output
 
 
+FILES_EDITED = {"delayfleet.agent/filters.py", "delayfleet.world/core.py", "delayfleet.launch.sim"}
+
+
 def test_the_code_digest_follows_the_source_a_run_comes_from(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -542,24 +545,28 @@ def test_the_code_digest_follows_the_source_a_run_comes_from(
         "delayfleet.launch.sim",
     } <= labels
     assert not any("cli" in label or label.endswith("/process.py") for label in labels)
+    # the edits on copies of three of the files (each digest hashes all it covers: 0.3 s)
+    some = [(label, path) for label, path in files if label in FILES_EDITED]
+    monkeypatch.setattr(sweep, "_result_files", lambda: some)
+    base = sweep.source_digest()
     folder = tmp_path / "src"
     folder.mkdir()
     copies = []
-    for label, path in files:
+    for label, path in some:
         copy = folder / label.replace("/", "_")
         copy.write_bytes(path.read_bytes())
         copies.append((label, copy))
     monkeypatch.setattr(sweep, "_result_files", lambda: copies)
-    assert sweep.source_digest() == here  # the same source, elsewhere
+    assert sweep.source_digest() == base  # the same source, elsewhere
     filters = next(c for label, c in copies if label == "delayfleet.agent/filters.py")
     text = filters.read_text()
     filters.write_text(text.replace('"""', '"""Edited. ', 1) + "\n# a comment\n")
-    assert sweep.source_digest() == here  # a docstring and a comment: the same code
+    assert sweep.source_digest() == base  # a docstring and a comment: the same code
     filters.write_text(text + "\nEDITED = 1\n")
-    assert sweep.source_digest() != here
+    assert sweep.source_digest() != base
     assert sweep.code_digest() == here  # this process still runs the code it imported
     filters.write_text(text)
-    assert sweep.source_digest() == here
+    assert sweep.source_digest() == base
     monkeypatch.undo()
     pkg = tmp_path / "lib" / "mypkg"  # a package with an editor's lock file in it
     pkg.mkdir(parents=True)
