@@ -556,6 +556,7 @@ def _run_in(
             stop_reason = f"interrupted ({sig})"
             router.put(keys.stop, StopMsg(stop_reason).encode())
         except StartError as exc:  # every role, a remote one too, is told why (_shutdown):
+            once.stopping = True  # first, a plain store (see SignalsOnce): the error is raised
             # in one line within StopMsg's 1024 characters (a longer one is dropped as invalid)
             first = str(exc).splitlines()[0] if str(exc) else "start failed"
             stop_reason = f"not started: {first}"[:1000]
@@ -563,19 +564,19 @@ def _run_in(
         finally:
             # a second Ctrl-C must not cut the stop short: the children are waited for (or
             # killed) and the router closed whatever arrives meanwhile (bounded: the graces)
-            with once.held():
-                with alive_lock:
-                    ready = set(ever_alive)
-                _shutdown(children, router, keys, stop_reason, ready)
-                check_children(running=False)
-                show_unfaithful(final=True)  # what the world judged last, and what was held back
-                if live is not None:
-                    live.close()
-                for sub in subs:
-                    sub.undeclare()
-                if token is not None:
-                    token.undeclare()
-                router.close()
+            once.stopping = True  # first, a plain store (see SignalsOnce)
+            with alive_lock:
+                ready = set(ever_alive)
+            _shutdown(children, router, keys, stop_reason, ready)
+            check_children(running=False)
+            show_unfaithful(final=True)  # what the world judged last, and what was held back
+            if live is not None:
+                live.close()
+            for sub in subs:
+                sub.undeclare()
+            if token is not None:
+                token.undeclare()
+            router.close()
     if opts.progress is not None and latest_progress:
         opts.progress(latest_progress[0], failures)
     world_child = children[0] if children else None

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import shlex
 import time
 from collections.abc import Callable
@@ -226,7 +227,10 @@ def layout_command(scenario: Scenario) -> str:
     if layout_text(scenario) == shipped_layout().read_text(encoding="utf-8"):
         return "`delayfleet layout`"
     src = scenario.source
-    arg = src[len("<bundled ") : -1] if src.startswith("<bundled ") else shlex.quote(src)
+    while src.endswith(" --set"):  # what api.override adds: the file it came from
+        src = src[: -len(" --set")]
+    bundled = re.fullmatch(r"<bundled (\w+)>", src)
+    arg = bundled.group(1) if bundled else shlex.quote(src)
     name = shlex.quote(f"{scenario.run.name}-layout.json")
     return f"`delayfleet layout {arg} --out {name}` (with the run's --set options, if any)"
 

@@ -84,16 +84,26 @@ def signals_raise(
 
 
 class SignalsOnce:
-    """While active (in the main thread; elsewhere a no-op), the first of ``sigs`` acts:
-    it raises ``make(name)``, or without ``make`` does what its handler did before (Ctrl-C
-    raises KeyboardInterrupt, a SIGTERM at its default ends the process). Every later one
-    until the block ends, and every one inside :meth:`held`, is only noted (``noted``, by
-    name). For a stop that must not be cut by a second signal anywhere between the first
-    and its end: timeout(1) signals a process and then its group about 100 us apart, and
-    when the holding began only in the handler of the first, a sweep lost its whole
-    cleanup to that gap about once in seven tries (a workers' pool left running, a
-    half-written log). A signal ignored when the block starts stays ignored if
-    ``keep_ignored``."""
+    """While active (entered in the main thread; elsewhere a no-op), the first of ``sigs``
+    acts: it raises ``make(name)``, or without ``make`` does what its handler did before
+    (Ctrl-C raises KeyboardInterrupt, a SIGTERM at its default ends the process). Every
+    later one until the block ends is only noted (``noted``, by name), and so is every one
+    once ``stopping`` is set. For a stop that must not be cut by a second signal anywhere
+    between the first and its end: timeout(1) signals a process and then its group about
+    100 us apart, and when the holding began only in the handler of the first, a sweep
+    lost its whole cleanup to that gap about once in seven tries (a workers' pool left
+    running, a half-written log). A signal ignored when the block starts stays ignored if
+    ``keep_ignored``.
+
+    Set ``stopping = True`` as the very first statement of a stop that no signal began
+    (an ``except`` or ``finally``): a plain store, where Python runs no pending handler,
+    unlike the start of any function call (a context manager's ``__enter__`` included).
+    While ``passing`` is set (a plain store too), a signal acts as its old handler would,
+    and nothing is noted: a generator sets it around each ``yield``, where the consumer's
+    code runs, which may catch a first KeyboardInterrupt and go on (an interactive prompt
+    does). With ``redeliver``, the first signal noted during a stop that no signal began
+    is sent again once the old handlers are back, so that it acts then (held, not lost).
+    """
 
     def __init__(
         self,
@@ -101,14 +111,18 @@ class SignalsOnce:
         sigs: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM),
         *,
         keep_ignored: bool = True,
+        redeliver: bool = False,
     ) -> None:
         self.noted: list[str] = []
         self.fired = False  # the first one raised: every later one is noted
+        self._redeliver = redeliver
+        self.stopping = False  # set by the stop itself: every one is noted (see above)
+        self.passing = False  # set around a yield: every one acts as it did before
         self._make = make
         self._sigs = sigs
         self._keep_ignored = keep_ignored
-        self._holding = 0
         self._old: dict[signal.Signals, Any] = {}
+        self._done = False  # exited: every signal goes to the handler it replaced
 
     def __enter__(self) -> SignalsOnce:
         if threading.current_thread() is threading.main_thread():
@@ -119,27 +133,29 @@ class SignalsOnce:
         return self
 
     def __exit__(self, *exc: object) -> None:
-        self._holding += 1  # a signal between two restores is only noted
-        for sig, old in self._old.items():
-            signal.signal(sig, _restorable(sig, old))
-        self._old.clear()
-        self._holding -= 1
-
-    @contextlib.contextmanager
-    def held(self) -> Iterator[list[str]]:
-        """While the block runs, every signal is only noted (the first one too)."""
-        self._holding += 1
+        self._done = True  # from now on every signal acts as its old handler would
+        if threading.current_thread() is not threading.main_thread():
+            return  # (a generator closed elsewhere): the handlers stay, passing them on
+        sigs = set(self._old)
+        # blocked while they are restored: one arriving between two restores is taken by
+        # its restored handler afterwards, not noted and dropped
+        signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
         try:
-            yield self.noted
-        finally:
-            self._holding -= 1
+            for sig, old in self._old.items():
+                if signal.getsignal(sig) == self._handle:  # not if another block has since
+                    signal.signal(sig, _restorable(sig, old))  # put back its own (LIFO)
+        finally:  # (_old is kept: a block that saved _handle may put it back, to pass on)
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, sigs)
+        if self._redeliver and self.noted and not self.fired:
+            signal.raise_signal(signal.Signals[self.noted[0]])  # to the handler now in place
 
     def _handle(self, signum: int, frame: FrameType | None) -> None:
         sig = signal.Signals(signum)
-        if self.fired or self._holding:
+        acting = not self._done and not self.passing  # else: only as the old handler would
+        if not self._done and (self.fired or self.stopping):
             self.noted.append(sig.name)
             return
-        if self._make is not None:
+        if self._make is not None and acting:
             self.fired = True
             raise self._make(sig.name)
         before = _restorable(sig, self._old.get(sig))
@@ -147,7 +163,7 @@ class SignalsOnce:
             try:
                 before(signum, frame)  # Python's own SIGINT handler raises KeyboardInterrupt
             except BaseException:
-                self.fired = True
+                self.fired = acting
                 raise
             return
         if before is signal.SIG_DFL:  # its default action (SIGTERM: the process ends)

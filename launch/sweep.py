@@ -597,7 +597,7 @@ def run_local(tasks: Sequence[RunTask], workers: int) -> Generator[dict[str, Any
     ctx = multiprocessing.get_context("spawn")
     # the first signal interrupts; any later one, until the runs are stopped, is held
     with (
-        SignalsOnce() as once,
+        SignalsOnce(redeliver=True) as once,
         ProcessPoolExecutor(
             max_workers=workers,
             mp_context=ctx,
@@ -616,30 +616,31 @@ def run_local(tasks: Sequence[RunTask], workers: int) -> Generator[dict[str, Any
                 for fut in done:
                     task = pending.pop(fut)
                     try:
-                        yield fut.result()
+                        row = fut.result()
                     except Exception as exc:  # a worker process died (BrokenProcessPool)
-                        yield _failed(task, exc)
+                        row = _failed(task, exc)
+                    once.passing = True  # the consumer's code runs: its signals as before
+                    yield row
+                    once.passing = False
                     nxt = next(todo, None)
                     if nxt is not None:
                         pending[pool.submit(run_one, nxt)] = nxt
-        except BaseException as exc:  # KeyboardInterrupt, GeneratorExit: stop the runs
+        except BaseException:  # KeyboardInterrupt, GeneratorExit: stop the runs
+            once.stopping, once.passing = True, False  # first, plain stores (SignalsOnce)
             # not cut by a second signal (timeout(1) sends its to the process and its group,
             # a user presses Ctrl-C twice): one during the join left the runs' logs behind.
             # The futures are not cancelled: the pool, broken by the terminations, fails
             # them all (Python 3.11 then raised InvalidStateError on each cancelled one, a
             # traceback from its thread), and no worker is left to start another run.
-            with once.held() as noted:
-                procs = list(pool._processes.values())
-                for proc in procs:
-                    proc.terminate()
-                for proc in procs:
-                    proc.join(5.0)
-                for task in pending.values():  # their logs were cut: none of half a run
-                    if task.log_path is not None:  # stays (an earlier attempt's whole log does)
-                        Path(f"{task.log_path}{PART_SUFFIX}").unlink(missing_ok=True)
-            if noted and not isinstance(exc, KeyboardInterrupt):  # held while stopping for
-                raise KeyboardInterrupt(noted[0]) from exc  # another reason: not lost
-            raise
+            procs = list(pool._processes.values())
+            for proc in procs:
+                proc.terminate()
+            for proc in procs:
+                proc.join(5.0)
+            for task in pending.values():  # their logs were cut: none of half a run stays
+                if task.log_path is not None:  # (an earlier attempt's whole log does)
+                    Path(f"{task.log_path}{PART_SUFFIX}").unlink(missing_ok=True)
+            raise  # (a signal held while stopping for another reason acts at once's exit)
 
 
 def run_dask(tasks: Sequence[RunTask], address: str) -> Generator[dict[str, Any], None, None]:

@@ -208,6 +208,7 @@ def test_the_banner_names_the_layout_of_the_scenario_it_serves(
 
     from typer.testing import CliRunner
 
+    from delayfleet import api
     from delayfleet.launch.cli import app
     from delayfleet.launch.layout import layout_text
     from delayfleet.launch.live import layout_command
@@ -216,6 +217,10 @@ def test_the_banner_names_the_layout_of_the_scenario_it_serves(
     assert layout_command(hexagon("control.rate_hz=20")) == "`delayfleet layout`"
     cmd = layout_command(load_scenario("paper"))
     assert cmd.startswith("`delayfleet layout paper --out paper-layout.json`"), cmd
+    overridden = api.override(
+        api.override(load_scenario("paper"), "formation.gain=2"), "run.seed=3"
+    )
+    assert layout_command(overridden) == cmd  # its source: "<bundled paper> --set --set"
     own = tmp_path / "my scenario.toml"  # a path a shell must quote
     own.write_text(bundled_scenario("paper"), encoding="utf-8")
     cmd = layout_command(load_scenario(own))

@@ -287,7 +287,7 @@ def test_a_second_interrupt_while_a_sweep_stops_its_runs_cuts_nothing_short(
     def interrupted_join(self: SpawnProcess, timeout: float | None = None) -> None:
         if threading.current_thread() is threading.main_thread():  # the sweep's, not the
             joins.append(self.pid or 0)  # pool's own thread joining its broken workers
-            os.kill(os.getpid(), signal.SIGINT)  # the second Ctrl-C, now
+            signal.raise_signal(signal.SIGINT)  # the second Ctrl-C, now
         real_join(self, timeout)
 
     def first_ctrl_c() -> None:
@@ -351,10 +351,22 @@ def test_signals_once_lets_the_first_act_and_holds_every_later_one() -> None:
             time.sleep(0.01)
         assert sorted(once.noted) == ["SIGINT", "SIGTERM"] and once.fired
     assert signal.getsignal(signal.SIGINT) is before  # restored
-    # held(): even a first one is only noted
-    with SignalsOnce() as once, once.held() as noted:
+    # stopping: even a first one is only noted; dropped at the end, or sent again then
+    with SignalsOnce() as once:
+        once.stopping = True
         signal.raise_signal(signal.SIGINT)
-        assert noted == ["SIGINT"] and not once.fired
+        assert once.noted == ["SIGINT"] and not once.fired
+    with pytest.raises(KeyboardInterrupt), SignalsOnce(redeliver=True) as once:
+        once.stopping = True
+        signal.raise_signal(signal.SIGINT)
+        assert once.noted == ["SIGINT"]
+    # passing: each acts as it did before, none is held
+    with SignalsOnce() as once:
+        once.passing = True
+        for _ in range(2):
+            with pytest.raises(KeyboardInterrupt):
+                signal.raise_signal(signal.SIGINT)
+        assert not once.fired and once.noted == []
     # with make: the first raises what it makes, an ignored one stays ignored by default
     old = signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
@@ -371,6 +383,36 @@ def test_signals_once_lets_the_first_act_and_holds_every_later_one() -> None:
         assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
     finally:
         signal.signal(signal.SIGINT, old)
+
+
+def test_signals_once_left_out_of_order_or_from_another_thread_harms_no_handler() -> None:
+    """A block exited after an outer one restored its own handler leaves that one (it put
+    back what it saved over it); a block exited in another thread (a generator closed
+    there) cannot restore: its handler stays and passes every signal on as the old did."""
+    import threading
+
+    from delayfleet.launch.signals import SignalsOnce, sigterm_as_interrupt
+
+    inner = SignalsOnce()
+    with sigterm_as_interrupt():
+        inner.__enter__()
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the outer's, restored
+    inner.__exit__(None, None, None)
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # not the dead outer's back
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    elsewhere = SignalsOnce()
+    elsewhere.__enter__()
+    try:
+        closer = threading.Thread(target=elsewhere.__exit__, args=(None, None, None))
+        closer.start()
+        closer.join()
+        for _ in range(2):  # each acts, as Python's own did
+            with pytest.raises(KeyboardInterrupt):
+                signal.raise_signal(signal.SIGINT)
+        assert elsewhere.noted == []
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 def test_signals_once_keeps_a_default_sigterm_deadly() -> None:
@@ -457,7 +499,7 @@ def test_a_signal_held_while_a_failed_sweep_stops_its_runs_is_raised(
 
     def interrupted_join(self: SpawnProcess, timeout: float | None = None) -> None:
         if threading.current_thread() is threading.main_thread():
-            os.kill(os.getpid(), signal.SIGINT)
+            signal.raise_signal(signal.SIGINT)
         real_join(self, timeout)
 
     monkeypatch.setattr(sweep._RunsLog, "append", full_disk)
@@ -472,3 +514,25 @@ def test_a_signal_held_while_a_failed_sweep_stops_its_runs_is_raised(
         told = told.__context__
     assert told is not None  # the failure stays told (GeneratorExit's context)
     assert unraisable == [] and not list(logs.glob("*.mcap.part"))
+
+
+@pytest.mark.timeout(300)
+def test_a_first_ctrl_c_the_sweeps_consumer_catches_leaves_the_next_ones_acting(
+    tmp_path: Path,
+) -> None:
+    """A Ctrl-C in the consumer's code (between two rows) that the consumer catches and
+    keeps the generator (an interactive prompt does) left every later SIGINT and SIGTERM
+    noted and ignored while the generator lived."""
+    from delayfleet.launch import sweep
+
+    logs = tmp_path / "logs"
+    plan = sweep.plan_sweep("hexagon", ["run.duration_s=0.2,3600"], 1, [], logs)
+    rows = sweep.run_local(plan.tasks, 1)
+    try:
+        assert next(rows)["status"] == "ok"
+        for _ in range(2):  # each one acts in the consumer's code
+            with pytest.raises(KeyboardInterrupt):
+                signal.raise_signal(signal.SIGINT)
+    finally:
+        rows.close()
+    assert not list(logs.glob("*.mcap.part"))

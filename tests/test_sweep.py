@@ -547,6 +547,7 @@ def test_the_code_digest_follows_the_source_a_run_comes_from(
     assert not any("cli" in label or label.endswith("/process.py") for label in labels)
     # the edits on copies of three of the files (each digest hashes all it covers: 0.3 s)
     some = [(label, path) for label, path in files if label in FILES_EDITED]
+    assert len(some) == len(FILES_EDITED)
     monkeypatch.setattr(sweep, "_result_files", lambda: some)
     base = sweep.source_digest()
     folder = tmp_path / "src"
