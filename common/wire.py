@@ -440,20 +440,45 @@ class StartMsg:
 
 @dataclass(frozen=True)
 class ChildExitMsg:
-    """The launcher saw a child process end badly: its role, exit code, when [ns]."""
+    """The launcher saw a child process end badly: its role, exit code, when [ns]; or (exit
+    code None) lost a remote role: its liveliness token gone for ``lost_s`` [s] (its
+    process is not the launcher's to see: its host, process or network is gone)."""
 
     role: str
-    exit_code: int
+    exit_code: int | None
     at_ns: int
+    lost_s: float | None = None
+
+    def __post_init__(self) -> None:
+        if (self.exit_code is None) == (self.lost_s is None):
+            raise ValueError("a child exit has an exit code, or (a remote role lost) lost_s")
+
+    @property
+    def what(self) -> str:
+        """``exited with code N`` or ``was lost (no liveliness for S s)``."""
+        if self.exit_code is not None:
+            return f"exited with code {self.exit_code}"
+        return f"was lost (no liveliness for {self.lost_s:g} s)"
 
     def encode(self) -> bytes:
-        return pack({"role": self.role, "exit_code": self.exit_code, "at_ns": self.at_ns})
+        d: dict[str, Any] = {"role": self.role, "at_ns": self.at_ns}
+        if self.exit_code is not None:
+            d["exit_code"] = self.exit_code
+        else:
+            d["lost_s"] = self.lost_s
+        return pack(d)
 
     @classmethod
     def decode(cls, data: bytes, robots: int) -> ChildExitMsg:
         del robots
         d = unpack(data, "child exit")
-        return cls(_str(d, "role", 64), _int(d, "exit_code", -255, 255), _int(d, "at_ns", 0))
+        role, at_ns = _str(d, "role", 64), _int(d, "at_ns", 0)
+        if "lost_s" in d and "exit_code" not in d:
+            lost = _float(d, "lost_s")
+            if not 0.0 <= lost <= 1e6:
+                raise WireError(f"lost_s: {lost} out of range [0, 1e6]")
+            return cls(role, None, at_ns, lost)
+        return cls(role, _int(d, "exit_code", -255, 255), at_ns)
 
 
 @dataclass(frozen=True)

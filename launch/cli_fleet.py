@@ -433,7 +433,7 @@ def run(
                 )
             raise typer.Exit(130) from None
         for f in result.failures:
-            err.print(styled("red", f"{f.role} exited with code {f.exit_code}"))
+            err.print(styled("red", f"{f.role} {f.what}"))
             for line in f.stderr_tail.splitlines():
                 err.print(f"    | {line}", highlight=False, markup=False)
         err.print(

@@ -41,7 +41,7 @@ from delayfleet.launch.realtime import (
 )
 from delayfleet.launch.signals import SignalsOnce
 from delayfleet.outputs import reserve_file
-from delayfleet.role import LAUNCHER_PID_ENV, not_ready_reason
+from delayfleet.role import LAUNCHER_GRACE_S, LAUNCHER_PID_ENV, not_ready_reason
 from delayfleet.scenario import Scenario
 from delayfleet.security import CREDENTIALS_ENV, TLS_ENV, RunSecurity, TlsFiles, make_run_security
 from delayfleet.wire import (
@@ -68,6 +68,10 @@ WORK_PREFIX = "delayfleet-"  # work folders: <temp dir>/delayfleet-<run-id>-<ran
 LAUNCHER_FILE = "launcher.pid"  # in a work folder: "<pid> <start time>" of its launcher
 START_MARGIN_S = 1.0  # t0 = ready time + this: every role hears ctl/start and settles first
 STOP_GRACE_S = 4.0  # after ctl/stop, SIGTERM; after as long again, SIGKILL
+REMOTE_GRACE_S = LAUNCHER_GRACE_S
+"""A remote agent's liveliness token gone this long during the run [s]: it is lost (the
+grace an agent gives its launcher's token, :data:`~delayfleet.role.LAUNCHER_GRACE_S`: a
+stall or a lease hiccup shorter than this is survived on both sides)."""
 
 
 @dataclass
@@ -84,6 +88,10 @@ class FleetOptions:
     run_id: key prefix id (default: random).
     remote_agents: robot ids started elsewhere (``delayfleet agent ... --connect``).
     ready_timeout_s: how long to wait for every role's liveliness token [s].
+    remote_grace_s: a remote agent whose liveliness token has been gone this long during
+        the run is lost [s] (a child failure, a ``child_exit`` event): the launcher cannot
+        see its process, and a shorter absence is a stall it survives (default
+        :data:`REMOTE_GRACE_S`).
     agent_nice: niceness added to agent processes, so that when the machine saturates the
         world (the physics) and the relay (the network) keep their clocks and the agents
         are the ones that run late: late agents are the asynchrony under study, a late
@@ -117,6 +125,7 @@ class FleetOptions:
     run_id: str | None = None
     remote_agents: frozenset[int] = frozenset()
     ready_timeout_s: float = 60.0
+    remote_grace_s: float = REMOTE_GRACE_S
     agent_nice: int = 0
     progress: Callable[[ProgressMsg, list[ChildFailure]], None] | None = None
     announce: Callable[[str], None] | None = None
@@ -156,11 +165,20 @@ class FleetOptions:
 
 @dataclass(frozen=True)
 class ChildFailure:
-    """A child that ended badly: its role, exit code and the tail of its stderr."""
+    """A child that ended badly: its role, exit code and the tail of its stderr; or (exit
+    code None) a remote role lost: no liveliness for ``lost_s`` [s]."""
 
     role: str
-    exit_code: int
+    exit_code: int | None
     stderr_tail: str
+    lost_s: float | None = None
+
+    @property
+    def what(self) -> str:
+        """``exited with code N``, or ``was lost (no liveliness for S s)``."""
+        if self.exit_code is not None:
+            return f"exited with code {self.exit_code}"
+        return f"was lost (no liveliness for {self.lost_s:g} s)"
 
 
 # How a run ended, and the exit code ``delayfleet run`` gives it (documented in the README;
@@ -168,7 +186,7 @@ class ChildFailure:
 EXIT_CODES: dict[str, int] = {
     "complete": 0,  # ran to its end (or stopped on divergence, a result), every child fine
     "failed children": 1,  # ran on with --on-failure continue while children died
-    "aborted": 3,  # a child died and --on-failure abort stopped the run
+    "aborted": 3,  # a child died and --on-failure abort stopped the run, or a stop request
     "start failed": 4,  # a role died while starting or was not ready in time
     "interrupted": 130,  # Ctrl-C or SIGTERM on the launcher
 }
@@ -192,6 +210,10 @@ class FleetResult:
         # the world's death ends the run whatever --on-failure says (and whether its own
         # last word, e.g. a full disk, or the launcher's notice of its exit came first)
         if self.stop_reason.startswith("aborted") or any(f.role == "world" for f in self.failures):
+            return "aborted"
+        # stopped before its end by a stop request that was neither its end nor the world's
+        # divergence (only the roles may send one; with --insecure, anyone): cut short
+        if self.stop_reason != "end of run" and not self.stop_reason.startswith("diverged"):
             return "aborted"
         return "failed children" if self.failures else "complete"
 
@@ -355,6 +377,10 @@ def _run_in(
         str, str
     ] = {}  # role -> the identity (digest.fingerprint) of the scenario it runs
 
+    remote_roles = {f"agent/{i}" for i in opts.remote_agents}
+    gone_since: dict[str, tuple[float, int]] = {}  # remote role -> its token's loss (mono, ns)
+    lost: set[str] = set()  # remote roles counted as lost (once each)
+
     def on_alive(sample: Any) -> None:
         key = str(sample.key_expr)
         role = keys.role_of_alive(key)
@@ -368,8 +394,27 @@ def _run_in(
                 else:
                     alive.add(role)
                     ever_alive.add(role)
+                    gone_since.pop(role, None)
             else:
                 alive.discard(role)
+                if role in remote_roles:
+                    gone_since.setdefault(role, (time.monotonic(), time.time_ns()))
+
+    def check_remote() -> None:
+        """A remote agent gone longer than the grace is a failed child (once)."""
+        now = time.monotonic()
+        with alive_lock:
+            gone = [
+                (role, at_ns)
+                for role, (since, at_ns) in gone_since.items()
+                if role not in lost and now - since > opts.remote_grace_s
+            ]
+            lost.update(role for role, _ in gone)
+        for role, at_ns in gone:
+            failures.append(ChildFailure(role, None, "", lost_s=opts.remote_grace_s))
+            with contextlib.suppress(zenoh.ZError):
+                msg = ChildExitMsg(role, None, at_ns, lost_s=opts.remote_grace_s)
+                router.put(keys.child_exit, msg.encode())
 
     def on_progress(sample: Any) -> None:
         with contextlib.suppress(WireError):
@@ -534,10 +579,12 @@ def _run_in(
                     next_start = time.monotonic() + 0.5
                 n_fail = len(failures)
                 check_children(running=time.time_ns() < end)
+                if time.time_ns() < end:
+                    check_remote()
                 if len(failures) > n_fail and opts.on_failure == "abort":
                     # one line (the CLI prints each failure's stderr tail on its own)
                     stop_reason = "aborted: " + "; ".join(
-                        f"{f.role} exited with code {f.exit_code}" for f in failures[n_fail:]
+                        f"{f.role} {f.what}" for f in failures[n_fail:]
                     )
                     router.put(keys.stop, StopMsg(stop_reason).encode())
                     break
@@ -723,7 +770,7 @@ def _mismatch(wrong: dict[str, str], scenario: Scenario) -> str:
 def _describe(what: str, failures: list[ChildFailure]) -> str:
     parts = [what + ":"]
     for f in failures:
-        parts.append(f"  {f.role} exited with code {f.exit_code}")
+        parts.append(f"  {f.role} {f.what}")
         if f.stderr_tail:
             parts.extend("    | " + line for line in f.stderr_tail.splitlines())
     return "\n".join(parts)

@@ -390,11 +390,15 @@ class WorldNode:
         robot = None
         if m.role.startswith("agent/") and m.role[6:].isdigit():
             robot = int(m.role[6:])
-        what = f"{m.role} exited with code {m.exit_code}"
-        self.event(WorldEvent(m.at_ns, "child_exit", robot, what))
+        self.event(WorldEvent(m.at_ns, "child_exit", robot, f"{m.role} {m.what}"))
         if robot is not None and 0 <= robot < self.core.n:  # nothing more will come from it
             # the analysis tells these faults by this text (analysis.report.AGENT_ENDED)
-            self.core.expire(robot, m.at_ns, f"its agent's process ended, code {m.exit_code}")
+            why = (
+                f"its agent's process ended, code {m.exit_code}"
+                if m.exit_code is not None
+                else f"its remote agent was lost: no liveliness for {m.lost_s:g} s"
+            )
+            self.core.expire(robot, m.at_ns, why)
 
     def _clocks(self, r: Received[ClockReport]) -> None:
         if self.sink is not None:

@@ -160,6 +160,53 @@ def test_kill_minus_9_of_one_agent(tmp_path: Path, no_orphans: list[str]) -> Non
         assert log.diag[i].t[-1] > t_fault
 
 
+def test_a_remote_robot_lost_mid_run_is_a_failed_child(
+    tmp_path: Path, no_orphans: list[str]
+) -> None:
+    """A remote agent is not the launcher's process: when it dies (its host, its process
+    or the network lost) only its liveliness token goes. Gone longer than the grace (here
+    2 s, FleetOptions.remote_grace_s; REMOTE_GRACE_S = 15 s by default), it is a failed
+    child, as a local agent's death is: exit code 1, a child_exit event (a trial's remote
+    robot killed mid-run left exit 0, 'complete', 'dead children 0')."""
+    from delayfleet.launch.fleet import ChildFailure
+
+    overrides = (STEADY, "run.duration_s=9")
+    port = free_port()
+    fleet = Fleet(
+        short("hexagon", *overrides),
+        tmp_path / "lost.mcap",
+        listen=f"tcp/127.0.0.1:{port}",
+        remote_agents=frozenset({5}),
+        insecure=True,
+        remote_grace_s=2.0,
+    )
+    no_orphans.append(fleet.run_id)
+    fleet.start()
+    cmd = [sys.executable, "-m", "delayfleet.launch", "agent", "hexagon", "--id", "5"]
+    cmd += ["--connect", f"tcp/127.0.0.1:{port}", "--run-id", fleet.run_id]
+    for o in overrides:
+        cmd += ["--set", o]
+    remote = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        fleet.wait_run_time(1.5)
+        remote.kill()  # the other host is gone, at once
+        remote.wait(30)
+        res = fleet.join(120)
+    finally:
+        if remote.poll() is None:
+            remote.kill()
+            remote.wait()
+    assert res.failures == [ChildFailure("agent/5", None, "", lost_s=2.0)]
+    assert (res.outcome, res.exit_code) == ("failed children", 1), res.stop_reason
+    assert res.stop_reason == "end of run"  # --on-failure continue: the run went on
+    log = read_log(res.out)
+    (lost,) = [e for e in log.events if e["kind"] == "child_exit"]
+    assert (lost["robot"], lost["detail"]) == (5, "agent/5 was lost (no liveliness for 2 s)")
+    assert 1.5 <= lost["t"] <= 9.0  # stamped when its token went (the kill, ~1.5 s)
+    report = analyze(log)
+    assert report["run"]["outcome"] == "failed children"
+
+
 def test_on_failure_abort_stops_the_run(tmp_path: Path, no_orphans: list[str]) -> None:
     fleet = Fleet(
         short("hexagon", STEADY, "run.duration_s=30"), tmp_path / "abort.mcap", on_failure="abort"

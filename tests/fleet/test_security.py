@@ -305,9 +305,14 @@ def test_an_insecure_run_lets_a_forged_command_reach_the_world(
         for _ in range(3):
             s.put(keys.cmd(1), forged_cmd(1))
             t = fleet.wait_run_time(t + 0.3)
-    res = fleet.join(120)
+        s.put(keys.stop, StopMsg(FORGED).encode())  # and a stop: the run is cut short
+        res = fleet.join(120)
     assert res.failures == []
     assert MARK_TICK in command_ticks(res.out, 1)
+    # cut short by a stop no role sent: aborted (exit 3), not 'complete' (a trial's exit 0)
+    assert FORGED in res.stop_reason
+    assert (res.outcome, res.exit_code) == ("aborted", 3)
+    assert analyze(read_log(res.out))["run"]["outcome"] == "stopped"
 
 
 def test_each_role_puts_and_hears_only_its_own_keys(tmp_path: Path) -> None:
