@@ -530,10 +530,16 @@ def _run_in(
                     f"this run's resolved scenario (every --set applied): {scen_path}; copy it "
                     "to each remote robot's host"
                 )
+                remote_endpoint = _remote_endpoint(opts.listen, endpoint)
+                if remote_endpoint != endpoint:
+                    opts.announce(
+                        f"HOST below: an address of this machine that the robot's host "
+                        f"reaches (the router listens on every address: {opts.listen})"
+                    )
                 for i in sorted(opts.remote_agents):
                     how = (
-                        f"delayfleet agent {scen_path.name} --id {i} --connect {endpoint} "
-                        f"--run-id {run_id}"
+                        f"delayfleet agent {scen_path.name} --id {i} --connect "
+                        f"{remote_endpoint} --run-id {run_id}"
                     )
                     if security is not None:
                         cred = security.files[f"agent/{i}"]
@@ -639,6 +645,16 @@ def _run_in(
     return FleetResult(
         opts.out, run_id, endpoint, time.monotonic() - wall0, stop_reason, failures, kept
     )
+
+
+def _remote_endpoint(listen: str | None, endpoint: str) -> str:
+    """The endpoint a robot on another host connects to: the one listened on, with HOST
+    for a wildcard address (0.0.0.0 or [::]: every address of this machine, none of which
+    the launcher can know the robot's host reaches; 127.0.0.1, what local roles use, is
+    never it)."""
+    if listen is None:
+        return endpoint
+    return listen.replace("0.0.0.0", "HOST").replace("[::]", "HOST")
 
 
 NOT_READY_GRACE_S = 0.5

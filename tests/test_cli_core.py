@@ -577,3 +577,18 @@ def test_the_sweep_throughput_table_gives_per_worker_and_the_ratio_to_one_run() 
         ["1", "1", "10.00s", "24.0", "24.0", "0.80"],
         ["2", "2", "5.00s", "48.0", "24.0", "1.60"],
     ]
+
+
+def test_the_command_for_a_remote_robot_names_an_address_it_can_reach() -> None:
+    """With the router on every address (0.0.0.0, [::]) the command printed for a remote
+    robot says HOST (a trial ran it as printed, with 127.0.0.1, from another host: 'cannot
+    connect'); an address given is kept; without --listen, local roles' endpoint."""
+    from delayfleet.launch.fleet import _remote_endpoint
+
+    local = "tls/127.0.0.1:7447"
+    assert _remote_endpoint("tls/0.0.0.0:7447", local) == "tls/HOST:7447"
+    assert _remote_endpoint("tcp/[::]:7447", "tcp/[::1]:7447") == "tcp/HOST:7447"
+    assert _remote_endpoint("tls/198.51.100.1:7447", "tls/198.51.100.1:7447") == (
+        "tls/198.51.100.1:7447"
+    )
+    assert _remote_endpoint(None, "tcp/127.0.0.1:40001") == "tcp/127.0.0.1:40001"
