@@ -19,6 +19,7 @@ that fails is dropped and counted under the subscription's topic pattern.
 from __future__ import annotations
 
 import json
+import re
 import socket
 import threading
 import time
@@ -46,6 +47,7 @@ __all__ = [
     "free_port",
     "open_router",
     "router_config",
+    "zenoh_error_text",
 ]
 
 M = TypeVar("M")
@@ -151,7 +153,17 @@ def open_router(
             return zenoh.open(config), _connectable(endpoint)
         except zenoh.ZError as exc:
             last = exc
-    raise FleetError(f"cannot open the Zenoh router on {listen or 'a loopback port'}: {last}")
+    what = zenoh_error_text(last) if last is not None else "?"
+    raise FleetError(f"cannot open the Zenoh router on {listen or 'a loopback port'}: {what}")
+
+
+_RUST_SOURCE = re.compile(r"\s+at /\S+\.rs:\d+\.?$")
+
+
+def zenoh_error_text(exc: BaseException) -> str:
+    """A Zenoh error's text without the Rust source location it ends with ("at
+    /root/.cargo/git/checkouts/zenoh-.../orchestrator.rs:447.": nothing a user can act on)."""
+    return _RUST_SOURCE.sub("", str(exc).strip())
 
 
 def _connectable(endpoint: str) -> str:

@@ -30,7 +30,7 @@ from typing import Any
 
 import zenoh
 
-from delayfleet.bus import RECORD, client_config
+from delayfleet.bus import RECORD, client_config, zenoh_error_text
 from delayfleet.errors import FleetError, WireError
 from delayfleet.keys import Keys
 from delayfleet.security import credentials_from_env, tls_from_env
@@ -46,6 +46,34 @@ __all__ = [
 ]
 
 LAUNCHER_PID_ENV = "DELAYFLEET_LAUNCHER_PID"
+
+
+def connect_hint(endpoint: str, credentials: bool, tls: bool) -> str:
+    """What to check when a role cannot connect to its router. A secure router refuses a
+    client without its credentials, with a stale run's, or with another CA's certificates
+    with the same error as an address nobody listens on, so every likely cause is named:
+    the endpoint's scheme against --tls first (certain), then the rest."""
+    scheme = endpoint.partition("/")[0]
+    if scheme == "tls" and not tls:
+        return "a tls/ endpoint needs --tls CERTS_DIR, with the launcher's ca.pem, client.pem and client.key"
+    if scheme != "tls" and tls:
+        return f"--tls was given but the endpoint is {scheme}/: connect to the tls/ one the launcher printed"
+    creds = (
+        "the --credentials file is this run's (a new one each run: an earlier run's, or one "
+        "from before the launcher started, is refused)"
+        if credentials
+        else "the run is secure by default: give the --credentials file the launcher printed "
+        "for this robot"
+    )
+    certs = (
+        "; the certificates are from the launcher's `delayfleet certs` and the router's "
+        "names this address (certs --host)"
+        if tls
+        else "; a run over TLS listens on a tls/ endpoint (and needs --tls)"
+    )
+    return f"check that the launcher is running and listens at {endpoint}; {creds}{certs}"
+
+
 LAUNCHER_GRACE_S = 15.0  # a launcher token absent this long (no pid to check): it is gone
 WATCH_S = 0.25  # how often the launcher's presence is checked [s]
 _NOT_READY = "roles not ready after "
@@ -159,17 +187,12 @@ class Role:
             )
             self.session = zenoh.open(config)
         except zenoh.ZError as exc:
-            # a secure router refuses a client without its credentials (or with another
-            # CA's certificates) with the same error as an address nobody listens on
-            creds = credentials_from_env() is not None
-            hint = (
-                "" if creds
-                else " (is the launcher's run secure? then give the --credentials file it "
-                "printed for this robot; over TLS also --tls with the launcher's ca.pem, "
-                "client.pem and client.key)"
-            )  # fmt: skip
+            hint = connect_hint(
+                self.connect, credentials_from_env() is not None, tls_from_env() is not None
+            )
             raise FleetError(
-                f"{self.name}: cannot connect to the router at {self.connect}: {exc}{hint}"
+                f"{self.name}: cannot connect to the router at {self.connect}: "
+                f"{zenoh_error_text(exc)} ({hint})"
             ) from None
         self.subscribe(self.keys.start, self._on_start)
         self.subscribe(self.keys.stop, self._on_stop)

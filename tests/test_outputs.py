@@ -297,6 +297,29 @@ def test_a_role_that_cannot_reach_its_router_says_why_it_may_be_refused(
     assert "--credentials" in str(info.value) and "--tls" in str(info.value)
 
 
+def test_a_refused_connection_names_what_to_check_for_each_setting() -> None:
+    """Zenoh says the same for a wrong password, a stale run's credentials, another CA's
+    certificates and an address nobody listens on (a trial got the bare error for each,
+    ending in a Rust source path): the hint names the scheme's mismatch with --tls when
+    there is one, else every other cause."""
+    from delayfleet.bus import zenoh_error_text
+    from delayfleet.role import connect_hint
+
+    assert "needs --tls" in connect_hint("tls/h:7447", credentials=True, tls=False)
+    assert "endpoint is tcp/" in connect_hint("tcp/h:7447", credentials=True, tls=True)
+    both = connect_hint("tls/h:7447", credentials=True, tls=True)
+    assert "listens at tls/h:7447" in both and "this run's" in both and "certs --host" in both
+    bare = connect_hint("tcp/h:7447", credentials=False, tls=False)
+    assert "give the --credentials file" in bare and "--tls" in bare
+    raw = (
+        "Unable to connect to any of [Single(tls/198.51.100.1:7447)]!  at /root/.cargo/git/"
+        "checkouts/zenoh-cc237f2570fab813/3b6d773/io/zenoh-transport/src/orchestrator.rs:447."
+    )
+    assert zenoh_error_text(Exception(raw)) == (
+        "Unable to connect to any of [Single(tls/198.51.100.1:7447)]!"
+    )
+
+
 def test_run_help_states_the_launchers_wait_for_ready_roles() -> None:
     """`run --help` says how long the launcher waits for every role (remote ones too): the
     figure is FleetOptions' own (a trial's remote robot waited 60 s unexplained)."""
