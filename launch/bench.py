@@ -418,7 +418,7 @@ def format_bench(report: BenchReport) -> str:
     lines.append("")
     lines.append(
         f"filter solve time [us], {report.problems} random problems, each solved by every "
-        "filter in turn (solve_time_ns as logged)"
+        "filter in turn (the diagnostics' solve_time_us)"
     )
     lines.append(f"  {'filter':<18} {'p50':>7} {'p90':>7} {'p99':>7} {'max':>8}  statuses")
     for t in report.solve_times:

@@ -237,9 +237,9 @@ def status_line(parts: list[str], width: int) -> str:
 
 def progress_parts(sc: Scenario, p: ProgressMsg, dead: int, wall_s: float) -> list[str]:
     """The live status line's parts, most important first: the run time [s], the worst edge
-    error, faults, dead children, the ticks the world heard of against those due by then
-    (a fleet that misses ticks falls behind them), and the wall time [s]."""
-    due = ticks_due(sc, round(p.t * 1e9))
+    error, faults, dead children, the ticks the world heard of against those due before
+    then (a fleet that misses ticks falls behind them; 0 of 0 at t0), and the wall time [s]."""
+    due = ticks_due(sc, round(p.t * 1e9) - 1)
     return [
         f"{sc.run.name} run: {p.t:6.1f}/{sc.run.duration_s:g} s",
         f"worst edge error {p.worst_edge_error_m * 100:6.2f} cm",

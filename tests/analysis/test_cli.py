@@ -322,14 +322,15 @@ def test_the_status_line_shows_the_ticks_heard_against_those_due() -> None:
     from delayfleet.launch.cli_fleet import progress_parts
     from delayfleet.wire import ProgressMsg
 
-    sc = load_scenario("hexagon")  # 6 robots at 50 Hz: 300 ticks due per second, 1 at t0
+    sc = load_scenario("hexagon")  # 6 robots at 50 Hz: 300 ticks due per second
+    assert progress_parts(sc, ProgressMsg(0.0, 0, 0.0, 0), 0, 1.0)[4] == "ticks 0 of 0 due"
     parts = progress_parts(sc, ProgressMsg(12.0, 3590, 0.012, 1), 0, 13.04)
     assert parts == [
         "hexagon run:   12.0/60 s",
         "worst edge error   1.20 cm",
         "faults 1",
         "dead children 0",
-        "ticks 3590 of 3601 due",
+        "ticks 3590 of 3600 due",  # those before 12.0 s
         "wall  13.0 s",
     ]
 
