@@ -230,6 +230,7 @@ class BenchReport:
     solve_times: list[SolveTimes]
     problems: int
     sweep: list[SweepThroughput] = field(default_factory=list)
+    calibration_s: tuple[float, ...] = ()  # machine_speed_s() before and after [s of CPU]
 
     def single_run(self, variant: tuple[str, str] = THROUGHPUT_VARIANT) -> float | None:
         """The one-run speed of ``variant`` in this process (simulated s per wall s)."""
@@ -260,6 +261,7 @@ class BenchReport:
                 for s in self.speeds
             ],
             "problems": self.problems,
+            "calibration_s": list(self.calibration_s),
             "sweep": {
                 "passivity": THROUGHPUT_VARIANT[0],
                 "solver": THROUGHPUT_VARIANT[1],
@@ -395,15 +397,37 @@ def bench_sim(
     if problems < 1:
         raise ValueError(f"problems must be >= 1, got {problems}")
     sc = load_scenario(scenario, list(overrides))
+    before = machine_speed_s()
     speeds = bench_sim_speed(sc, repeat=repeat)
     solve_times = bench_filters(sc, random_problems(sc, problems, seed))
     sweep = bench_sweep_throughput(scenario, overrides, sweep_runs, workers) if sweep_runs else []
-    return BenchReport(sc.source, repeat, speeds, solve_times, problems, sweep)
+    calibration = (before, machine_speed_s())
+    return BenchReport(sc.source, repeat, speeds, solve_times, problems, sweep, calibration)
+
+
+def machine_speed_s() -> float:
+    """CPU seconds of 3 million integer multiply-adds in the interpreter: how fast this
+    machine runs Python now (a shared or throttled machine drifts by 2x or more; 0.19 to
+    0.25 s on the 2-core machine the README's figures come from, when it was quiet)."""
+    t = time.process_time()
+    acc = 0
+    for i in range(3_000_000):
+        acc += i * i
+    return time.process_time() - t
 
 
 def format_bench(report: BenchReport) -> str:
     """The report as plain-text tables."""
-    lines = [
+    lines = []
+    if report.calibration_s:
+        shown = " and ".join(f"{c:.2f}" for c in report.calibration_s)
+        lines += [
+            f"machine speed: a pure-Python loop took {shown} s of CPU before and after (0.19 "
+            "to 0.25 s where the README's figures were measured, when quiet: a larger figure "
+            "means a slower machine, not slower code)",
+            "",
+        ]
+    lines += [
         f"simulator speed: {report.scenario}, no recorder, median of {report.repeat} run(s)",
         f"  {'passivity':<11} {'solver':<12} {'simulated':>10} {'wall':>8} {'sim s / wall s':>15} "
         f"{'us / tick':>10}  outcome",

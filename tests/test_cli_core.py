@@ -315,6 +315,8 @@ def test_bench_sim_json() -> None:
     )  # fmt: skip
     assert result.exit_code == 0, result.output
     report = json.loads(result.stdout)
+    # the machine's speed, before and after: CPU seconds of a fixed loop, never 0
+    assert len(report["calibration_s"]) == 2 and all(c > 0.01 for c in report["calibration_s"])
     # the sweep's throughput: 2 runs of 0.5 s with 1 and with 2 worker processes, as the
     # sweep runs them (each run's row names the process that ran it)
     sweep = report["sweep"]

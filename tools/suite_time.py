@@ -29,14 +29,7 @@ import subprocess
 import sys
 import time
 
-
-def calibration_s() -> float:
-    """CPU seconds of 3 million integer multiply-adds in the interpreter."""
-    t = time.process_time()
-    s = 0
-    for i in range(3_000_000):
-        s += i * i
-    return time.process_time() - t
+from delayfleet.launch.bench import machine_speed_s
 
 
 def suite(*extra: str, python: str = sys.executable, cwd: str = ".") -> tuple[float, float, int]:
@@ -81,7 +74,7 @@ def main(argv: list[str]) -> None:
         variants.append((f"of {folder}", (), python, os.path.abspath(folder)))
     for k in range(rounds):
         for what, extra, python, cwd in variants:
-            cal = calibration_s()
+            cal = machine_speed_s()
             wall, cpu, rc = suite(*extra, python=python, cwd=cwd)
             print(
                 f"round {k + 1}: calibration {cal:.3f} s; suite {what}: {wall:.1f} s wall, "
