@@ -759,7 +759,13 @@ def relay_error_ms(log: LogData, sc: Scenario) -> M.F64:
     if not isinstance(netem, dict) or "delivery" not in netem:
         mode = "per message"  # a log from before tick batches: every release on its own
     due = release_targets_ns(
-        sc, mode, t0, ev.dst[ok].astype(np.int64), ev.scheduled_ns[ok], ev.sent_ns[ok]
+        sc,
+        mode,
+        t0,
+        ev.dst[ok].astype(np.int64),
+        ev.scheduled_ns[ok],
+        ev.sent_ns[ok],
+        ev.released_ns[ok],
     )
     err = np.asarray((ev.released_ns[ok] - due) * 1e-6, dtype=np.float64)
     end = run_end_ns(log)

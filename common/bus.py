@@ -157,7 +157,7 @@ def open_router(
     raise FleetError(f"cannot open the Zenoh router on {listen or 'a loopback port'}: {what}")
 
 
-_RUST_SOURCE = re.compile(r"\s+at /\S+\.rs:\d+\.?$")
+_RUST_SOURCE = re.compile(r"\s+at /\S+?\.rs:\d+\.?(?=[\])]|$)")
 
 
 def zenoh_error_text(exc: BaseException) -> str:
@@ -168,7 +168,24 @@ def zenoh_error_text(exc: BaseException) -> str:
 
 def _connectable(endpoint: str) -> str:
     """The endpoint local clients should connect to (0.0.0.0 -> 127.0.0.1)."""
-    return endpoint.replace("0.0.0.0", "127.0.0.1").replace("[::]", "[::1]")
+    return with_host(endpoint, {"0.0.0.0": "127.0.0.1", "[::]": "[::1]"})
+
+
+WILDCARD_HOSTS = ("0.0.0.0", "[::]", "[::0]", "[0:0:0:0:0:0:0:0]")
+"""The addresses a router listens on for every address of the machine."""
+
+
+def with_host(endpoint: str, hosts: dict[str, str]) -> str:
+    """``endpoint`` (``scheme/host:port``) with its whole host replaced by ``hosts[host]``
+    when it is one of them (``tcp/10.0.0.0:7447`` is not 0.0.0.0: a substring replace made
+    it ``tcp/1127.0.0.1:7447``)."""
+    scheme, sep, rest = endpoint.partition("/")
+    host, colon, port = rest.rpartition(":")
+    if not sep or not colon:
+        return endpoint
+    if host in WILDCARD_HOSTS and "[::]" in hosts and host.startswith("["):
+        host = "[::]"  # every spelling of the IPv6 wildcard
+    return f"{scheme}/{hosts.get(host, host)}:{port}"
 
 
 class _ZenohPublisher:

@@ -230,7 +230,7 @@ class BenchReport:
     solve_times: list[SolveTimes]
     problems: int
     sweep: list[SweepThroughput] = field(default_factory=list)
-    calibration_s: tuple[float, ...] = ()  # machine_speed_s() before and after [s of CPU]
+    calibration_s: tuple[tuple[float, float], ...] = ()  # machine_speed_s(), before, after
 
     def single_run(self, variant: tuple[str, str] = THROUGHPUT_VARIANT) -> float | None:
         """The one-run speed of ``variant`` in this process (simulated s per wall s)."""
@@ -261,7 +261,7 @@ class BenchReport:
                 for s in self.speeds
             ],
             "problems": self.problems,
-            "calibration_s": list(self.calibration_s),
+            "calibration_s": [{"cpu": c, "wall": w} for c, w in self.calibration_s],
             "sweep": {
                 "passivity": THROUGHPUT_VARIANT[0],
                 "solver": THROUGHPUT_VARIANT[1],
@@ -405,26 +405,29 @@ def bench_sim(
     return BenchReport(sc.source, repeat, speeds, solve_times, problems, sweep, calibration)
 
 
-def machine_speed_s() -> float:
-    """CPU seconds of 3 million integer multiply-adds in the interpreter: how fast this
-    machine runs Python now (a shared or throttled machine drifts by 2x or more; 0.19 to
-    0.25 s on the 2-core machine the README's figures come from, when it was quiet)."""
-    t = time.process_time()
+def machine_speed_s() -> tuple[float, float]:
+    """(CPU, wall) seconds of 3 million integer multiply-adds in the interpreter: how fast
+    this machine runs Python now. CPU time shows a slow core (a throttled or oversubscribed
+    host: 0.19 to 0.25 s on the 2-core machine the README's figures come from, when it was
+    quiet); wall time beyond it, the share of a core other work takes (every figure of
+    the benchmark is wall time)."""
+    t, w = time.process_time(), time.perf_counter()
     acc = 0
     for i in range(3_000_000):
         acc += i * i
-    return time.process_time() - t
+    return time.process_time() - t, time.perf_counter() - w
 
 
 def format_bench(report: BenchReport) -> str:
     """The report as plain-text tables."""
     lines = []
     if report.calibration_s:
-        shown = " and ".join(f"{c:.2f}" for c in report.calibration_s)
+        shown = " and ".join(f"{c:.2f} s of CPU in {w:.2f} s" for c, w in report.calibration_s)
         lines += [
-            f"machine speed: a pure-Python loop took {shown} s of CPU before and after (0.19 "
-            "to 0.25 s where the README's figures were measured, when quiet: a larger figure "
-            "means a slower machine, not slower code)",
+            f"machine speed: a pure-Python loop took {shown}, before and after (0.19 to 0.25 "
+            "s of CPU where the README's figures were measured, when quiet; more CPU: a "
+            "slower core; more wall than CPU: other work shares it; either way a slower "
+            "machine, not slower code)",
             "",
         ]
     lines += [

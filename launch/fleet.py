@@ -28,7 +28,7 @@ from typing import Any, Literal
 
 import zenoh
 
-from delayfleet.bus import open_router
+from delayfleet.bus import open_router, with_host
 from delayfleet.errors import FleetError, StartError, WireError
 from delayfleet.fidelity import WarningThrottle
 from delayfleet.keys import Keys, new_run_id
@@ -161,6 +161,57 @@ class FleetOptions:
                 f"--listen {self.listen} needs --tls DIR, the certificates the router serves "
                 "(make them with `delayfleet certs DIR`)"
             )
+
+
+END_MARGIN_NS = 2_000_000_000
+"""A remote agent's token gone this long before the run's end [ns] and not back is lost
+(one gone later may be its agent leaving at the end, on a clock up to a few ms off)."""
+WORLD_EARLY_NS = 1_000_000_000
+"""A world that exits this long before the run's end without a stop request left it [ns]."""
+
+
+class Tokens:
+    """The liveliness tokens each role holds with the run's scenario digest, and when each
+    remote role (``remote``) last lost its last one: a role is gone only when it holds
+    none (a second token under its key, e.g. a stray agent with a stale scenario, that
+    goes does not make the role gone). Times are wall-clock ns (the run's ``end`` is)."""
+
+    def __init__(self, remote: set[str]) -> None:
+        self.remote = remote
+        self.held: dict[str, set[str]] = {}
+        self.gone_since: dict[str, int] = {}  # remote role -> when it lost its last token
+        self.counted: set[str] = set()  # remote roles reported lost (once each)
+
+    def put(self, role: str, key: str, now_ns: int) -> None:
+        del now_ns
+        self.held.setdefault(role, set()).add(key)
+        self.gone_since.pop(role, None)
+
+    def delete(self, role: str, key: str, now_ns: int) -> bool:
+        """Forget ``key``; whether ``role`` still holds a token of the run."""
+        keys = self.held.get(role, set())
+        if key not in keys:
+            return bool(keys)  # not one of the run's (another digest): changes nothing
+        keys.discard(key)
+        if not keys and role in self.remote:
+            self.gone_since.setdefault(role, now_ns)
+        return bool(keys)
+
+    def lost(
+        self, now_ns: int, grace_s: float, before_ns: int | None = None
+    ) -> list[tuple[str, int, float]]:
+        """(role, when it went [ns], how long it has been gone [s]) of each remote role not
+        yet reported that has been gone longer than ``grace_s`` (or, with ``before_ns``,
+        since before that instant, however long), each once."""
+        out = []
+        for role, since in sorted(self.gone_since.items()):
+            if role in self.counted:
+                continue
+            gone_s = round((now_ns - since) / 1e9, 1)
+            if gone_s > grace_s or (before_ns is not None and since < before_ns):
+                self.counted.add(role)
+                out.append((role, since, gone_s))
+        return out
 
 
 @dataclass(frozen=True)
@@ -377,9 +428,7 @@ def _run_in(
         str, str
     ] = {}  # role -> the identity (digest.fingerprint) of the scenario it runs
 
-    remote_roles = {f"agent/{i}" for i in opts.remote_agents}
-    gone_since: dict[str, tuple[float, int]] = {}  # remote role -> its token's loss (mono, ns)
-    lost: set[str] = set()  # remote roles counted as lost (once each)
+    tokens = Tokens({f"agent/{i}" for i in opts.remote_agents})
 
     def on_alive(sample: Any) -> None:
         key = str(sample.key_expr)
@@ -392,29 +441,24 @@ def _run_in(
                 if other.partition(".")[0] != digest and role != "launcher":
                     mismatched[role] = other
                 else:
+                    tokens.put(role, key, time.time_ns())
                     alive.add(role)
                     ever_alive.add(role)
-                    gone_since.pop(role, None)
-            else:
+            elif not tokens.delete(role, key, time.time_ns()):  # its last token of the run
                 alive.discard(role)
-                if role in remote_roles:
-                    gone_since.setdefault(role, (time.monotonic(), time.time_ns()))
+
+    def report_lost(found: list[tuple[str, int, float]]) -> None:
+        for role, at_ns, lost_s in found:
+            failures.append(ChildFailure(role, None, "", lost_s=lost_s))
+            with contextlib.suppress(zenoh.ZError):
+                msg = ChildExitMsg(role, None, at_ns, lost_s=lost_s)
+                router.put(keys.child_exit, msg.encode())
 
     def check_remote() -> None:
         """A remote agent gone longer than the grace is a failed child (once)."""
-        now = time.monotonic()
         with alive_lock:
-            gone = [
-                (role, at_ns)
-                for role, (since, at_ns) in gone_since.items()
-                if role not in lost and now - since > opts.remote_grace_s
-            ]
-            lost.update(role for role, _ in gone)
-        for role, at_ns in gone:
-            failures.append(ChildFailure(role, None, "", lost_s=opts.remote_grace_s))
-            with contextlib.suppress(zenoh.ZError):
-                msg = ChildExitMsg(role, None, at_ns, lost_s=opts.remote_grace_s)
-                router.put(keys.child_exit, msg.encode())
+            found = tokens.lost(time.time_ns(), opts.remote_grace_s)
+        report_lost(found)
 
     def on_progress(sample: Any) -> None:
         with contextlib.suppress(WireError):
@@ -605,6 +649,13 @@ def _run_in(
                 stop_reason = (
                     f"aborted: the world exited with code {world.proc.returncode}: run cut short"
                 )
+            elif stop_reason == "end of run" and time.time_ns() < end - WORLD_EARLY_NS:
+                # it left the run before its end, and nobody said why (its SIGTERM, say)
+                left_s = (end - time.time_ns()) / 1e9
+                stop_reason = f"aborted: the world left {left_s:.1f} s before the run's end"
+            with alive_lock:  # gone in the run's last grace, and not back by its end
+                found = tokens.lost(end, opts.remote_grace_s, before_ns=end - END_MARGIN_NS)
+            report_lost(found)
         except _Interrupted as sig:
             stop_reason = f"interrupted ({sig})"
             router.put(keys.stop, StopMsg(stop_reason).encode())
@@ -654,7 +705,7 @@ def _remote_endpoint(listen: str | None, endpoint: str) -> str:
     never it)."""
     if listen is None:
         return endpoint
-    return listen.replace("0.0.0.0", "HOST").replace("[::]", "HOST")
+    return with_host(listen, {"0.0.0.0": "HOST", "[::]": "HOST"})
 
 
 NOT_READY_GRACE_S = 0.5

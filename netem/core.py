@@ -20,7 +20,7 @@ cores (each received message costs some 50 us of CPU: docs/facts.md).
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Generic, TypeVar
+from typing import Any, Generic, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -60,6 +60,11 @@ class Release(Generic[P]):
     scheduled_ns: int
     payload: P
     due_ns: int
+
+
+FLOAT_ROUNDING_NS = 512
+"""Twice the float64 rounding of a host-clock instant near 1.8e18 ns (steps of 256 ns): an
+instant read from the log within this of a tick may lie on either side of it."""
 
 
 @dataclass(frozen=True)
@@ -112,6 +117,7 @@ class TickBatches:
         dst: NDArray[np.int64],
         scheduled_ns: NDArray[np.float64],
         sent_ns: NDArray[np.int64],
+        released_ns: NDArray[np.float64] | None = None,
     ) -> NDArray[np.float64]:
         """:meth:`due_ns` of many messages (M,) [ns] at once (the analysis's).
 
@@ -128,10 +134,35 @@ class TickBatches:
         # ~1.8e18): a message scheduled within that of a receiver's tick can land on the
         # wrong side of it and be put a period off. The relay's own due_ns (ints) and the
         # world's monitor never are; a fleet's wall-clock sender stamps make an exact
-        # coincidence rare (int64 columns for these stamps would remove it: not done)
+        # coincidence rare, though not negligible: a 256 ns window in a 20 ms period is
+        # 1.3e-5 of the messages, about one run in ten of ~9000 (a CI run's relay "released
+        # a message 19 ms before it was due"). Given ``released_ns``, such a message takes
+        # the batch of the two whose instant its release is nearer: the log cannot tell
+        # them apart, the relay's ints could (int64 columns would remove it: not done)
         rel = np.rint(np.asarray(scheduled_ns, np.float64) - t0).astype(np.int64)
         first = phase[np.asarray(dst, np.int64)]
         k = np.maximum(0, -((first - rel) // self.period_ns))  # ceil((rel - first) / period)
+        due = self._batch_at(first, k, t0, sent_ns)
+        if released_ns is None:
+            return due
+        off = rel - (first + k * self.period_ns)  # in (-period, 0]: its tick at or after rel
+        # just before its tick: it may have been just after it (the next tick's batch);
+        # just after the tick before: it may have been on it (that tick's batch)
+        maybe_next = off > -FLOAT_ROUNDING_NS
+        maybe_previous = (-off > self.period_ns - FLOAT_ROUNDING_NS) & (k > 0)
+        released = np.asarray(released_ns, np.float64)
+        for near, other in ((maybe_next, k + 1), (maybe_previous, k - 1)):
+            if near.any():
+                alt = self._batch_at(first, other, t0, sent_ns)
+                use = near & (np.abs(released - alt) < np.abs(released - due))
+                due = np.where(use, alt, due)
+        return due
+
+    def _batch_at(
+        self, first: NDArray[np.int64], k: NDArray[np.int64], t0: float, sent_ns: Any
+    ) -> NDArray[np.float64]:
+        """The batch instants of ticks ``first + k period`` (from t0) [ns, host clock], or
+        the sendings if later."""
         at = first + k * self.period_ns - self.lead_ns
         if self.group_ns:
             at -= at % self.group_ns  # floor modulo on ints, as Python's % in release_ns
@@ -217,11 +248,14 @@ def release_targets_ns(
     dst: NDArray[np.int64],
     scheduled_ns: NDArray[np.float64],
     sent_ns: NDArray[np.int64],
+    released_ns: NDArray[np.float64] | None = None,
 ) -> NDArray[np.float64]:
     """When the relay meant to release each message (M,) [ns]: its scheduled instant, or in a
     fleet run (``mode`` "run") with ``netem.delivery = "tick"`` its inbox batch's instant
     (:meth:`TickBatches.fleet`, :meth:`TickBatches.due_ns`). Released - this is the relay's
-    error."""
+    error. ``released_ns``: when each was released, which settles the batch of one
+    scheduled within the log's float rounding of a tick (:meth:`TickBatches.due_ns_array`)."""
     if mode != "run" or scenario.netem.delivery != "tick":
         return scheduled_ns
-    return TickBatches.fleet(scenario, t0_ns).due_ns_array(dst, scheduled_ns, sent_ns)
+    batches = TickBatches.fleet(scenario, t0_ns)
+    return batches.due_ns_array(dst, scheduled_ns, sent_ns, released_ns)

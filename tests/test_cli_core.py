@@ -316,7 +316,8 @@ def test_bench_sim_json() -> None:
     assert result.exit_code == 0, result.output
     report = json.loads(result.stdout)
     # the machine's speed, before and after: CPU seconds of a fixed loop, never 0
-    assert len(report["calibration_s"]) == 2 and all(c > 0.01 for c in report["calibration_s"])
+    cal = report["calibration_s"]
+    assert len(cal) == 2 and all(0.01 < c["cpu"] <= c["wall"] + 0.01 for c in cal), cal
     # the sweep's throughput: 2 runs of 0.5 s with 1 and with 2 worker processes, as the
     # sweep runs them (each run's row names the process that ran it)
     sweep = report["sweep"]
@@ -594,3 +595,38 @@ def test_the_command_for_a_remote_robot_names_an_address_it_can_reach() -> None:
         "tls/198.51.100.1:7447"
     )
     assert _remote_endpoint(None, "tcp/127.0.0.1:40001") == "tcp/127.0.0.1:40001"
+    # the whole host, not a substring of it; every spelling of the IPv6 wildcard
+    assert _remote_endpoint("tcp/10.0.0.0:7447", "tcp/10.0.0.0:7447") == "tcp/10.0.0.0:7447"
+    assert _remote_endpoint("tcp/[::0]:7447", "x") == "tcp/HOST:7447"
+    from delayfleet.bus import with_host
+
+    loopback = {"0.0.0.0": "127.0.0.1", "[::]": "[::1]"}
+    assert with_host("tcp/10.0.0.0:7447", loopback) == "tcp/10.0.0.0:7447"  # was 1127.0.0.1
+    assert with_host("tls/0.0.0.0:7447", loopback) == "tls/127.0.0.1:7447"
+    assert with_host("tcp/[0:0:0:0:0:0:0:0]:7447", loopback) == "tcp/[::1]:7447"
+
+
+def test_a_remote_role_is_lost_when_its_last_token_of_the_run_is_gone_long_enough() -> None:
+    """Per token, not per role: a stray second token under agent/5 that goes leaves the
+    real one alive (a review got robot 5 declared lost that way); a token back within the
+    grace is a stall survived; one gone in the run's last grace and not back by its end is
+    lost too (it could never be counted before the end); each loss once."""
+    from delayfleet.launch.fleet import Tokens
+
+    s = 1_000_000_000
+    t = Tokens({"agent/5", "agent/4"})
+    t.put("agent/5", "alive/agent/5/good", 0)
+    t.put("agent/4", "alive/agent/4/good", 0)
+    assert t.delete("agent/5", "alive/agent/5/stray", 1 * s)  # not one it holds: still alive
+    assert t.lost(30 * s, 2.0) == []
+    assert not t.delete("agent/5", "alive/agent/5/good", 10 * s)  # its last: gone from 10 s
+    assert t.lost(11 * s, 2.0) == []  # within the grace
+    t.put("agent/5", "alive/agent/5/good", 11 * s)  # back: a stall
+    assert t.lost(20 * s, 2.0) == []
+    t.delete("agent/5", "alive/agent/5/good", 20 * s)
+    assert t.lost(22 * s + 100_000_000, 2.0) == [("agent/5", 20 * s, 2.1)]
+    assert t.lost(40 * s, 2.0) == []  # once
+    t.delete("agent/4", "alive/agent/4/good", 29 * s)  # in the last grace of a 30 s run
+    assert t.lost(30 * s, 2.0) == []
+    assert t.lost(30 * s, 2.0, before_ns=28 * s) == []  # at the end, as its agent leaves
+    assert t.lost(30 * s, 2.0, before_ns=29_500_000_000) == [("agent/4", 29 * s, 1.0)]

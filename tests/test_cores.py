@@ -1171,6 +1171,34 @@ def test_the_analysis_due_instants_agree_with_the_relays_at_a_host_clocks_magnit
         assert np.abs(got - np.array(want, dtype=np.float64)).max() <= 512
 
 
+def test_a_state_scheduled_within_the_logs_rounding_of_a_tick_takes_the_batch_it_left_in() -> None:
+    """At ~1.8e18 ns a float64 instant holds steps of 256 ns: a state scheduled that close
+    to its receiver's tick can read as being on the other side of it, a period off (a CI
+    run's relay "released a message 19 ms before it was due": about one fleet run in ten).
+    Given the release instants, such a state takes the batch its release is nearer."""
+    sc = hexagon()
+    t0 = 1_765_000_000_000_000_123
+    fleet = TickBatches.fleet(sc, t0)
+    tick = fleet.tick_ns(3, t0 + 10**9)  # a tick of robot 3
+    flipped = []
+    for off in range(-300, 301):
+        sched = tick + off
+        true = fleet.due_ns(3, sched, sched - 50 * MS)
+        read = fleet.due_ns_array(
+            np.array([3]), np.array([float(sched)]), np.array([float(sched - 50 * MS)])
+        )
+        if abs(read[0] - true) > 10 * MS:  # a period off, from the rounding alone
+            fixed = fleet.due_ns_array(
+                np.array([3]),
+                np.array([float(sched)]),
+                np.array([float(sched - 50 * MS)]),
+                released_ns=np.array([float(true + 200_000)]),  # released 0.2 ms late
+            )
+            assert abs(fixed[0] - true) <= 512
+            flipped.append(off)
+    assert flipped and all(abs(off) <= 256 for off in flipped)  # the rounding's reach only
+
+
 def test_tick_batches_lay_their_group_grid_from_t0() -> None:
     b = TickBatches(P20, {0: 0, 1: 5 * MS, 2: 12 * MS}, 2 * MS, T0_OFF, group_ns=5 * MS)
     assert b.release_ns(2, T0_OFF + MS) == T0_OFF + 10 * MS

@@ -112,3 +112,10 @@ def test_the_launchers_word_of_an_agents_exit_zeroes_its_robot_then() -> None:
     assert kinds == [("child_exit", 1, 0.012), ("fault", 1, 0.012)]
     assert world.core.stale[1] and world.core.u[1].tolist() == [0.0, 0.0]
     assert not world.core.stale[0]
+    # a role that only looks like an agent's ("agent/²": str.isdigit() is True, int()
+    # refuses it) is recorded for no robot, and the world goes on (it died of it)
+    clock.now_ns = T0 + 22 * MS
+    bus.publisher(KEYS.child_exit).put(ChildExitMsg("agent/\u00b2", 1, T0 + 22 * MS))
+    world.record_inputs()
+    world.step(T0 + 30 * MS)
+    assert [(e["kind"], e["robot"]) for e in sink.events][-1] == ("child_exit", None)

@@ -318,6 +318,16 @@ def test_a_refused_connection_names_what_to_check_for_each_setting() -> None:
     assert zenoh_error_text(Exception(raw)) == (
         "Unable to connect to any of [Single(tls/198.51.100.1:7447)]!"
     )
+    # the router's: the location inside brackets (a review found it left there)
+    bound = (
+        "Can not create a new TCP listener bound to 127.0.0.1:47275: [127.0.0.1:47275: "
+        "Address already in use (os error 98) at /root/.cargo/git/checkouts/zenoh-cc237f25"
+        "70fab813/3b6d773/io/zenoh-links/zenoh-link-tcp/src/unicast.rs:61.]"
+    )
+    assert zenoh_error_text(Exception(bound)) == (
+        "Can not create a new TCP listener bound to 127.0.0.1:47275: [127.0.0.1:47275: "
+        "Address already in use (os error 98)]"
+    )
 
 
 def test_run_help_states_the_launchers_wait_for_ready_roles() -> None:

@@ -74,7 +74,7 @@ def main(argv: list[str]) -> None:
         variants.append((f"of {folder}", (), python, os.path.abspath(folder)))
     for k in range(rounds):
         for what, extra, python, cwd in variants:
-            cal = machine_speed_s()
+            cal, _ = machine_speed_s()
             wall, cpu, rc = suite(*extra, python=python, cwd=cwd)
             print(
                 f"round {k + 1}: calibration {cal:.3f} s; suite {what}: {wall:.1f} s wall, "

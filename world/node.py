@@ -10,6 +10,7 @@ with their neighbour deliveries, link events, counters), in the formats of
 
 from __future__ import annotations
 
+import re
 import time
 from collections import deque
 from collections.abc import Callable
@@ -388,8 +389,8 @@ class WorldNode:
     def _child_exit(self, r: Received[ChildExitMsg]) -> None:
         m = r.msg
         robot = None
-        if m.role.startswith("agent/") and m.role[6:].isdigit():
-            robot = int(m.role[6:])
+        if (agent := re.fullmatch(r"agent/([0-9]{1,6})", m.role)) is not None:
+            robot = int(agent.group(1))  # (isdigit() took "agent/²", which int() refuses)
         self.event(WorldEvent(m.at_ns, "child_exit", robot, f"{m.role} {m.what}"))
         if robot is not None and 0 <= robot < self.core.n:  # nothing more will come from it
             # the analysis tells these faults by this text (analysis.report.AGENT_ENDED)

@@ -168,8 +168,6 @@ def test_a_remote_robot_lost_mid_run_is_a_failed_child(
     2 s, FleetOptions.remote_grace_s; REMOTE_GRACE_S = 15 s by default), it is a failed
     child, as a local agent's death is: exit code 1, a child_exit event (a trial's remote
     robot killed mid-run left exit 0, 'complete', 'dead children 0')."""
-    from delayfleet.launch.fleet import ChildFailure
-
     overrides = (STEADY, "run.duration_s=9")
     port = free_port()
     fleet = Fleet(
@@ -196,12 +194,16 @@ def test_a_remote_robot_lost_mid_run_is_a_failed_child(
         if remote.poll() is None:
             remote.kill()
             remote.wait()
-    assert res.failures == [ChildFailure("agent/5", None, "", lost_s=2.0)]
+    ((role, code, lost_s),) = [(f.role, f.exit_code, f.lost_s) for f in res.failures]
+    assert (role, code) == ("agent/5", None) and lost_s is not None and lost_s > 2.0
     assert (res.outcome, res.exit_code) == ("failed children", 1), res.stop_reason
     assert res.stop_reason == "end of run"  # --on-failure continue: the run went on
     log = read_log(res.out)
     (lost,) = [e for e in log.events if e["kind"] == "child_exit"]
-    assert (lost["robot"], lost["detail"]) == (5, "agent/5 was lost (no liveliness for 2 s)")
+    assert (lost["robot"], lost["detail"]) == (
+        5,
+        f"agent/5 was lost (no liveliness for {lost_s:g} s)",
+    )
     assert 1.5 <= lost["t"] <= 9.0  # stamped when its token went (the kill, ~1.5 s)
     report = analyze(log)
     assert report["run"]["outcome"] == "failed children"
@@ -561,6 +563,24 @@ def test_two_runs_at_once_do_not_interfere(tmp_path: Path, no_orphans: list[str]
                 for _, ch, m in make_reader(f).iter_messages(topics=["/run/info"])
             )
         assert info["scenario"]["run"]["name"] == ("hexagon" if robots == 6 else "triangle")
+
+
+def test_a_world_that_leaves_before_the_end_aborts_the_run(
+    tmp_path: Path, no_orphans: list[str]
+) -> None:
+    """A SIGTERM to the world alone: it finishes its log and exits 0, with nobody's stop
+    request. That was 'end of run', exit 0 (a review, by enumerating the stop reasons):
+    the run was cut short, so it is aborted, exit 3."""
+    fleet = Fleet(short("hexagon", STEADY, "run.duration_s=8"), tmp_path / "left.mcap")
+    no_orphans.append(fleet.run_id)
+    fleet.start()
+    fleet.wait_run_time(2.0)
+    pid = pid_of(fleet.run_id, "world")
+    assert pid is not None
+    os.kill(pid, signal.SIGTERM)
+    res = fleet.join(60)
+    assert (res.outcome, res.exit_code) == ("aborted", 3), (res.stop_reason, res.failures)
+    assert finished(res.out)  # its own log is whole: the world stopped as asked
 
 
 def test_kill_minus_9_of_the_world_leaves_a_recoverable_log(
