@@ -279,6 +279,10 @@ def _events(log: LogData, robots: int) -> tuple[dict[str, Any], str | None]:
             if kind == "fault":
                 ended = AGENT_ENDED in str(e.get("detail", ""))
                 zeroed_since.setdefault(robot, (float(t), ended))
+            elif kind == "child_exit" and robot in zeroed_since:
+                # the launcher's word came after its command timeout zeroed it (a remote
+                # robot lost: 15 s after): the whole span is its agent's end, not lateness
+                zeroed_since[robot] = (zeroed_since[robot][0], True)
             elif kind == "recovered" and robot in zeroed_since:
                 since, ended = zeroed_since.pop(robot)
                 zeroed_s += float(t) - since

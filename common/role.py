@@ -53,7 +53,9 @@ def connect_hint(endpoint: str, credentials: bool, tls: bool) -> str:
     client without its credentials, with a stale run's, or with another CA's certificates
     with the same error as an address nobody listens on, so every likely cause is named:
     the endpoint's scheme against --tls first (certain), then the rest."""
-    scheme = endpoint.partition("/")[0]
+    scheme, _, address = endpoint.partition("/")
+    if address.startswith("HOST:"):
+        return "HOST is a placeholder: put an address of the launcher's machine there"
     if scheme == "tls" and not tls:
         return "a tls/ endpoint needs --tls CERTS_DIR, with the launcher's ca.pem, client.pem and client.key"
     if scheme != "tls" and tls:
@@ -63,11 +65,11 @@ def connect_hint(endpoint: str, credentials: bool, tls: bool) -> str:
         "from before the launcher started, is refused)"
         if credentials
         else "the run is secure by default: give the --credentials file the launcher printed "
-        "for this robot"
+        "for this role"
     )
     certs = (
         "; the certificates are from the launcher's `delayfleet certs` and the router's "
-        "names this address (certs --host)"
+        "certificate names this address (certs --host)"
         if tls
         else "; a run over TLS listens on a tls/ endpoint (and needs --tls)"
     )

@@ -309,6 +309,7 @@ def test_a_refused_connection_names_what_to_check_for_each_setting() -> None:
     assert "endpoint is tcp/" in connect_hint("tcp/h:7447", credentials=True, tls=True)
     both = connect_hint("tls/h:7447", credentials=True, tls=True)
     assert "listens at tls/h:7447" in both and "this run's" in both and "certs --host" in both
+    assert "placeholder" in connect_hint("tls/HOST:7447", credentials=True, tls=True)
     bare = connect_hint("tcp/h:7447", credentials=False, tls=False)
     assert "give the --credentials file" in bare and "--tls" in bare
     raw = (

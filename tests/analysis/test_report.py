@@ -958,6 +958,12 @@ def test_zeroed_time_runs_from_each_fault_to_its_robots_recovery_or_the_end() ->
     out, _ = _events(log, 2)  # type: ignore[arg-type]
     assert out["zeroed_after_exit_robot_s"] == pytest.approx(1.0)  # robot 0 from 3 s on
     assert out["counts"] == {"fault": 3, "recovered": 3, "stall": 1}
+    # the word of its end after the timeout's fault (a remote robot lost: 15 s later) makes
+    # the span its agent's end too
+    ev[-1].pop("detail")
+    ev.append({"kind": "child_exit", "robot": 0, "t": 3.5, "detail": "agent/0 was lost"})
+    out, _ = _events(log, 2)  # type: ignore[arg-type]
+    assert out["zeroed_after_exit_robot_s"] == pytest.approx(1.0)
 
 
 def test_an_unfaithful_fleet_is_said_with_its_late_tick_batched_states() -> None:
