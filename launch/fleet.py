@@ -168,6 +168,9 @@ END_MARGIN_NS = 2_000_000_000
 (one gone later may be its agent leaving at the end, on a clock up to a few ms off)."""
 WORLD_EARLY_NS = 1_000_000_000
 """A world that exits this long before the run's end without a stop request left it [ns]."""
+STOP_HEARD_WAIT_S = 0.5
+"""How long a world that left early is given for its stop request (a divergence, put just
+before it exited) to reach the launcher [s]."""
 
 
 class Tokens:
@@ -420,6 +423,7 @@ def _run_in(
             opts.warn(held)
 
     stop_heard: list[str] = []
+    stop_heard_ns: list[int] = []  # when each was heard (host clock)
     stop_reason = "end of run"
     subs: list[Any] = []
 
@@ -470,6 +474,7 @@ def _run_in(
     def on_stop(sample: Any) -> None:
         with contextlib.suppress(WireError):
             stop_heard.append(StopMsg.decode(sample.payload.to_bytes(), scenario.robots).reason)
+            stop_heard_ns.append(time.time_ns())
 
     def check_children(running: bool) -> None:
         for c in children:
@@ -644,17 +649,30 @@ def _run_in(
                     opts.progress(latest_progress[0], failures)
                 show_unfaithful()
                 time.sleep(0.05)
+            left_ns = time.time_ns()  # the world's exit, seen
+            # a stop the world put just before it exited may still be on its way here
+            hear_by = time.monotonic() + STOP_HEARD_WAIT_S
+            while stop_reason == "end of run" and not stop_heard and time.monotonic() < hear_by:
+                if left_ns >= end - WORLD_EARLY_NS:
+                    break  # it left at the end: nothing to wait for
+                time.sleep(0.01)
+            if stop_heard and stop_reason == "end of run":
+                stop_reason = stop_heard[0]
             if world.proc.returncode not in (0, None) and stop_reason == "end of run":
                 # the run cannot go on without it, whatever --on-failure says: aborted
                 stop_reason = (
                     f"aborted: the world exited with code {world.proc.returncode}: run cut short"
                 )
-            elif stop_reason == "end of run" and time.time_ns() < end - WORLD_EARLY_NS:
+            elif stop_reason == "end of run" and left_ns < end - WORLD_EARLY_NS:
                 # it left the run before its end, and nobody said why (its SIGTERM, say)
-                left_s = (end - time.time_ns()) / 1e9
-                stop_reason = f"aborted: the world left {left_s:.1f} s before the run's end"
-            with alive_lock:  # gone in the run's last grace, and not back by its end
-                found = tokens.lost(end, opts.remote_grace_s, before_ns=end - END_MARGIN_NS)
+                stop_reason = (
+                    f"aborted: the world left {(end - left_ns) / 1e9:.1f} s before the run's end"
+                )
+            # gone before the run's last END_MARGIN_NS (its end, or a stop: the agents leave
+            # when they hear it) and not back: lost, even within the last grace
+            ended = min([end, left_ns, *stop_heard_ns[:1]])
+            with alive_lock:
+                found = tokens.lost(ended, opts.remote_grace_s, before_ns=ended - END_MARGIN_NS)
             report_lost(found)
         except _Interrupted as sig:
             stop_reason = f"interrupted ({sig})"

@@ -60,6 +60,11 @@ def test_qp2_fleet_bounded_and_converging_none_fleet_grows(
     # seed tried (tests/test_science.py: seeds 0, 1, 2, stopped at 100 m within 10 s)
     assert report["formation"]["diverged"] or rms[-1] > 10 * rms[0]
     assert rms[-1] > rms[t < 1.0].mean()
+    # a divergence is a result: exit 0, whether the world's stop or its exit reached the
+    # launcher first (the world leaves early then, and that alone would be an abort)
+    if report["formation"]["diverged"]:
+        assert res.stop_reason.startswith("diverged"), res.stop_reason
+    assert (res.outcome, res.exit_code) == ("complete", 0), res.stop_reason
 
 
 def test_measured_link_delays_match_configuration(tmp_path: Path, no_orphans: list[str]) -> None:
