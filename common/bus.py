@@ -183,7 +183,7 @@ def with_host(endpoint: str, hosts: dict[str, str]) -> str:
     host, colon, port = rest.rpartition(":")
     if not sep or not colon:
         return endpoint
-    if host in WILDCARD_HOSTS and "[::]" in hosts and host.startswith("["):
+    if host in WILDCARD_HOSTS and host.startswith("["):
         host = "[::]"  # every spelling of the IPv6 wildcard
     return f"{scheme}/{hosts.get(host, host)}:{port}"
 

@@ -44,6 +44,7 @@ __all__ = [
     "StatsMsg",
     "StopMsg",
     "bus_decoder",
+    "child_exit_text",
     "stats_decoder",
 ]
 
@@ -438,6 +439,14 @@ class StartMsg:
         return cls(t0, end)
 
 
+def child_exit_text(exit_code: int | None, lost_s: float | None) -> str:
+    """How a child ended: ``exited with code N``, or (exit code None: a remote role) ``was
+    lost (no liveliness for S s)``; the launcher's message and the log's event say it so."""
+    if exit_code is not None:
+        return f"exited with code {exit_code}"
+    return f"was lost (no liveliness for {lost_s:g} s)"
+
+
 @dataclass(frozen=True)
 class ChildExitMsg:
     """The launcher saw a child process end badly: its role, exit code, when [ns]; or (exit
@@ -455,10 +464,7 @@ class ChildExitMsg:
 
     @property
     def what(self) -> str:
-        """``exited with code N`` or ``was lost (no liveliness for S s)``."""
-        if self.exit_code is not None:
-            return f"exited with code {self.exit_code}"
-        return f"was lost (no liveliness for {self.lost_s:g} s)"
+        return child_exit_text(self.exit_code, self.lost_s)
 
     def encode(self) -> bytes:
         d: dict[str, Any] = {"role": self.role, "at_ns": self.at_ns}

@@ -52,6 +52,7 @@ from delayfleet.wire import (
     ProgressMsg,
     StartMsg,
     StopMsg,
+    child_exit_text,
 )
 
 __all__ = [
@@ -185,8 +186,7 @@ class Tokens:
         self.gone_since: dict[str, int] = {}  # remote role -> when it lost its last token
         self.counted: set[str] = set()  # remote roles reported lost (once each)
 
-    def put(self, role: str, key: str, now_ns: int) -> None:
-        del now_ns
+    def put(self, role: str, key: str) -> None:
         self.held.setdefault(role, set()).add(key)
         self.gone_since.pop(role, None)
 
@@ -229,10 +229,7 @@ class ChildFailure:
 
     @property
     def what(self) -> str:
-        """``exited with code N``, or ``was lost (no liveliness for S s)``."""
-        if self.exit_code is not None:
-            return f"exited with code {self.exit_code}"
-        return f"was lost (no liveliness for {self.lost_s:g} s)"
+        return child_exit_text(self.exit_code, self.lost_s)
 
 
 # How a run ended, and the exit code ``delayfleet run`` gives it (documented in the README;
@@ -445,7 +442,7 @@ def _run_in(
                 if other.partition(".")[0] != digest and role != "launcher":
                     mismatched[role] = other
                 else:
-                    tokens.put(role, key, time.time_ns())
+                    tokens.put(role, key)
                     alive.add(role)
                     ever_alive.add(role)
             elif not tokens.delete(role, key, time.time_ns()):  # its last token of the run

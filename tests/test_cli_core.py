@@ -615,13 +615,13 @@ def test_a_remote_role_is_lost_when_its_last_token_of_the_run_is_gone_long_enoug
 
     s = 1_000_000_000
     t = Tokens({"agent/5", "agent/4"})
-    t.put("agent/5", "alive/agent/5/good", 0)
-    t.put("agent/4", "alive/agent/4/good", 0)
+    t.put("agent/5", "alive/agent/5/good")
+    t.put("agent/4", "alive/agent/4/good")
     assert t.delete("agent/5", "alive/agent/5/stray", 1 * s)  # not one it holds: still alive
     assert t.lost(30 * s, 2.0) == []
     assert not t.delete("agent/5", "alive/agent/5/good", 10 * s)  # its last: gone from 10 s
     assert t.lost(11 * s, 2.0) == []  # within the grace
-    t.put("agent/5", "alive/agent/5/good", 11 * s)  # back: a stall
+    t.put("agent/5", "alive/agent/5/good")  # back: a stall
     assert t.lost(20 * s, 2.0) == []
     t.delete("agent/5", "alive/agent/5/good", 20 * s)
     assert t.lost(22 * s + 100_000_000, 2.0) == [("agent/5", 20 * s, 2.1)]

@@ -4,11 +4,13 @@ that no process of the run survives it."""
 
 from __future__ import annotations
 
+import os
 import shutil
+import sys
 import tempfile
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -57,6 +59,26 @@ def pid_of(run_id: str, *args: str) -> int | None:
         if any(cmd[k : k + len(args)] == list(args) for k in range(len(cmd))):
             return pid
     return None
+
+
+def signal_role_at(fleet: Fleet, t_s: float, sig: int, *args: str) -> int:
+    """Once the run has reached ``t_s`` of run time, send ``sig`` to its process whose
+    command line holds ``args`` (``"world"``, ``"netem"``, ``"--id", "2"``); its PID."""
+    fleet.wait_run_time(t_s)
+    pid = pid_of(fleet.run_id, *args)
+    assert pid is not None, args
+    os.kill(pid, sig)
+    return pid
+
+
+def remote_agent_cmd(run_id: str, port: int, robot: int, overrides: Sequence[str]) -> list[str]:
+    """The command a user runs on another host for robot ``robot`` of the hexagon run
+    ``run_id`` on loopback ``port`` (insecure: no credentials), with the run's ``--set``."""
+    cmd = [sys.executable, "-m", "delayfleet.launch", "agent", "hexagon", "--id", str(robot)]
+    cmd += ["--connect", f"tcp/127.0.0.1:{port}", "--run-id", run_id]
+    for o in overrides:
+        cmd += ["--set", o]
+    return cmd
 
 
 def short(name: str = "hexagon", *overrides: str) -> Scenario:

@@ -31,7 +31,15 @@ from delayfleet.errors import WireError
 from delayfleet.keys import Keys, new_run_id
 from delayfleet.launch.fleet import sweep_work_folders
 from delayfleet.wire import WIRE_VERSION, ProgressMsg
-from tests.fleet.conftest import Fleet, may_use_realtime, pid_of, processes_of, short
+from tests.fleet.conftest import (
+    Fleet,
+    may_use_realtime,
+    pid_of,
+    processes_of,
+    remote_agent_cmd,
+    short,
+    signal_role_at,
+)
 from tests.fleet.flooder import spawn as spawn_flooder
 
 pytestmark = pytest.mark.timeout(180)
@@ -180,10 +188,7 @@ def test_a_remote_robot_lost_mid_run_is_a_failed_child(
     )
     no_orphans.append(fleet.run_id)
     fleet.start()
-    cmd = [sys.executable, "-m", "delayfleet.launch", "agent", "hexagon", "--id", "5"]
-    cmd += ["--connect", f"tcp/127.0.0.1:{port}", "--run-id", fleet.run_id]
-    for o in overrides:
-        cmd += ["--set", o]
+    cmd = remote_agent_cmd(fleet.run_id, port, 5, overrides)
     remote = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         fleet.wait_run_time(1.5)
@@ -574,10 +579,7 @@ def test_a_world_that_leaves_before_the_end_aborts_the_run(
     fleet = Fleet(short("hexagon", STEADY, "run.duration_s=8"), tmp_path / "left.mcap")
     no_orphans.append(fleet.run_id)
     fleet.start()
-    fleet.wait_run_time(2.0)
-    pid = pid_of(fleet.run_id, "world")
-    assert pid is not None
-    os.kill(pid, signal.SIGTERM)
+    signal_role_at(fleet, 2.0, signal.SIGTERM, "world")
     res = fleet.join(60)
     assert (res.outcome, res.exit_code) == ("aborted", 3), (res.stop_reason, res.failures)
     assert finished(res.out)  # its own log is whole: the world stopped as asked
@@ -1260,10 +1262,7 @@ def test_kill_minus_9_of_the_relay_counts_what_was_never_forwarded(
     fleet = Fleet(short("hexagon", STEADY, "run.duration_s=8"), tmp_path / "relay.mcap")
     no_orphans.append(fleet.run_id)
     fleet.start()
-    fleet.wait_run_time(3.0)
-    pid = pid_of(fleet.run_id, "netem")
-    assert pid is not None
-    os.kill(pid, signal.SIGKILL)
+    signal_role_at(fleet, 3.0, signal.SIGKILL, "netem")
     res = fleet.join(120)
     assert [(f.role, f.exit_code) for f in res.failures] == [("netem/0", -9)]
     log = read_log(res.out)

@@ -7,7 +7,6 @@ import contextlib
 import json
 import os
 import subprocess
-import sys
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -18,7 +17,14 @@ from mcap.reader import make_reader
 
 from delayfleet.analysis.reader import read_log
 from delayfleet.analysis.report import analyze, relay_error_ms, scenario_of
-from tests.fleet.conftest import Fleet, autogroups_on, may_use_realtime, pid_of, short
+from tests.fleet.conftest import (
+    Fleet,
+    autogroups_on,
+    may_use_realtime,
+    pid_of,
+    remote_agent_cmd,
+    short,
+)
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -328,10 +334,8 @@ def test_a_robot_with_another_scenario_is_refused(tmp_path: Path, no_orphans: li
     )
     no_orphans.append(fleet.run_id)
     fleet.start()
-    cmd = [sys.executable, "-m", "delayfleet.launch", "agent", "hexagon", "--id", "5"]
-    cmd += ["--connect", f"tcp/127.0.0.1:{port}", "--run-id", fleet.run_id]
-    for o in (*overrides, "control.passivity=qp2"):  # the last one differs
-        cmd += ["--set", o]
+    # the last override differs
+    cmd = remote_agent_cmd(fleet.run_id, port, 5, (*overrides, "control.passivity=qp2"))
     stray = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         with pytest.raises(StartError, match="agent/5") as info:
