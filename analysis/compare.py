@@ -123,6 +123,18 @@ def trajectory_gap(ref: Any, other: Any) -> dict[str, Any] | None:
     return {"max_m": float(gap[k]), "at_s": float(ref.t[ia[k]]), "records": len(pairs)}
 
 
+def add_trajectory_gaps(truths: Sequence[Any], reports: Sequence[Report]) -> None:
+    """Give every report after the first, of a log of the first one's scenario, its
+    ``trajectory_vs_first`` (:func:`trajectory_gap`); ``truths``: each log's
+    :class:`~delayfleet.analysis.reader.Truth`, None where only a report is known."""
+    first = reports[0]["run"].get("scenario_digest") if reports else None
+    if first is None or truths[0] is None:
+        return
+    for truth, r in zip(truths[1:], reports[1:], strict=True):
+        if truth is not None and r["run"].get("scenario_digest") == first:
+            r["trajectory_vs_first"] = trajectory_gap(truths[0], truth)
+
+
 def _gap(r: Report) -> str:
     g = r.get("trajectory_vs_first")
     if g is None:

@@ -254,6 +254,9 @@ class LogData:
     events: ``/events`` messages in time order.
     link_stats: the last ``/netem/link_stats`` message's ``links`` list, or None.
     clocks: the ``/run/clocks`` message's ``roles`` (role, offset_ms, rtt_ms), or None.
+    beliefs_recorded: whether any diagnostics record holds ``neighbour_z`` (the believed
+        neighbour positions; empty where a robot has heard nobody yet): without it, a stale
+        neighbour cannot be told as never heard or timed out.
     deliveries: per receiving robot, its deliveries (empty dict when absent).
     link_events: ``/netem/events`` rows, or None.
     stats: per role, the counters of its last ``/stats`` message (empty when absent).
@@ -288,6 +291,7 @@ class LogData:
     run_info: records.RunInfoRecord | None = None
     skipped: dict[str, int] = field(default_factory=dict)
     clocks: list[dict[str, Any]] | None = None
+    beliefs_recorded: bool = True
 
     @property
     def scenario(self) -> dict[str, Any]:
@@ -652,8 +656,13 @@ class _Table:
         raw: _Collect,
         prepare: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
         waits: bool = True,
+        seen: str | None = None,
     ) -> None:
+        """``seen``: a key whose presence in any record :attr:`seen_any` says (a field
+        that is present but empty in every record is not the same as one never written)."""
         self.cls = record
+        self.seen = seen
+        self.seen_any = False
         self.keep = ("t", *keep)
         self.raw = raw
         self.prepare = prepare
@@ -680,6 +689,9 @@ class _Table:
         batch, owners = list(self.pending), list(self.owners)
         self.pending.clear()
         self.owners.clear()
+        if self.seen is not None and not self.seen_any:  # stops at the first that has it
+            key = self.seen
+            self.seen_any = any(key in m for m in batch)
         if self.prepare is not None:
             batch = [self.prepare(m) for m in batch]
         cols = self.cls.decode_columns(batch, robots, self.keep)
@@ -791,7 +803,7 @@ class _Collect:
         self.link_events = _Table(
             records.LinkEventsRecord, _LINK_EVENT_FIELDS, self, _link_event_batch
         )
-        self.diag = _Table(records.DiagRecord, _DIAG_FIELDS, self)
+        self.diag = _Table(records.DiagRecord, _DIAG_FIELDS, self, seen="neighbour_z")
         self.deliveries = _Table(records.DeliveryRecord, ("src", "delay_ms"), self)
         self.commands = _Table(records.CommandRecord, ("tick", "u", "damping", "age_ms"), self)
         self.tables = (self.truth, self.link_events, self.diag, self.deliveries, self.commands)
@@ -1121,6 +1133,7 @@ def _assemble(raw: _Collect, source: str) -> LogData:
         run_info=infos[0][1],
         skipped=dict(sorted(raw.skipped.items())),
         clocks=clocks,
+        beliefs_recorded=raw.diag.seen_any,
     )
 
 

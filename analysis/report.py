@@ -311,8 +311,8 @@ def _filter(log: LogData, sc: Scenario) -> dict[str, Any]:
     not_heard = 0
     ticks = 0
     # whether this log records the believed positions at all (a robot that never heard
-    # anyone has none in any tick, in a log that records them for the others)
-    beliefs = any(d.heard.any() for d in log.diag.values())
+    # anyone has none in any tick; in a short run, nobody may have heard anyone)
+    beliefs = log.beliefs_recorded or any(d.heard.any() for d in log.diag.values())
     grace = _first_state_due_s(sc)
     for r in range(log.robots):
         dg = log.diag.get(r)
@@ -496,14 +496,18 @@ def _fidelity(
 
 
 def _model_delays(
-    sc: Scenario | None, model: LinkModel | None, messages: int | None
+    sc: Scenario | None, model: LinkModel | None, messages: int | None, delivered: Any = None
 ) -> M.F64 | None:
     """The delays [ms] the link's model alone gives this run's messages: the same seeded
     draws, one message per control period, FIFO push-back and the zero clamp included
-    (netem.links.LinkModel.expected_delays_ms); None without a scenario that parses."""
+    (netem.links.LinkModel.expected_delays_ms), of the first ``delivered`` to arrive if
+    that is a count (those still in flight at the end were never measured); None without
+    a scenario that parses."""
     if sc is None or model is None:
         return None
-    return model.expected_delays_ms(sc.control.period_ns, max(1, min(messages or 4000, 100_000)))
+    keep = max(1, delivered) if isinstance(delivered, int) else None
+    n = max(1, min(messages or 4000, 100_000))
+    return model.expected_delays_ms(sc.control.period_ns, n, keep)
 
 
 _LINK_MODELS: dict[str, dict[tuple[int, int], LinkModel]] = {}
@@ -588,11 +592,7 @@ def _links(
             # the model's (the events' lines judge them)
             "hit_by_events": (src, dst) in evented,
         }
-        model = _model_delays(sc, models.get((src, dst)), st.get("sent"))
-        if model is not None and isinstance(st.get("delivered"), int) and model.size > 1:
-            # those still in flight at the end were never measured: in FIFO order the
-            # delivered messages are the first ones sent
-            model = model[: max(1, st["delivered"])]
+        model = _model_delays(sc, models.get((src, dst)), st.get("sent"), st.get("delivered"))
         if model is not None and model.size:
             row.update(
                 expected_mean_ms=float(np.mean(model)),
@@ -1227,11 +1227,13 @@ def format_summary(report: Report) -> str:
         )
         exp = [r["expected_mean_ms"] for r in report["links"] if r["expected_mean_ms"] is not None]
         if exp and conf and abs(float(np.mean(exp)) - float(np.mean(conf))) > 0.05:
-            # the model itself delays more than its configured mean (FIFO push-back behind
-            # earlier messages, the clamp at zero): say so, and judge the emulation on it
+            # the model itself delays otherwise than its configured mean (FIFO push-back
+            # behind earlier messages, the clamp at zero, and without FIFO the long delays
+            # left in flight at the end): say so, and judge the emulation on it
             lines.append(
                 f"             the model alone gives a mean of {float(np.mean(exp)):.1f} ms "
-                "(FIFO queueing, the clamp at zero); worst link |measured - model| "
+                "(FIFO queueing, the clamp at zero, those left in flight at the end); "
+                "worst link |measured - model| "
                 f"{_num(ls['max_abs_emulation_error_ms'], '.2f', ' ms')}"
             )
         if ls.get("hit_by_events"):

@@ -321,7 +321,9 @@ def compare(
 
     Parameters
     ----------
-    logs: two or more paths, logs read by :func:`read_log`, or reports of :func:`analyze`.
+    logs: two or more paths, logs read by :func:`read_log`, or reports of :func:`analyze`
+        (a report alone holds no trajectory: the row of how far each log's robots went
+        from the first log's is filled only between logs).
     fmt: ``"rows"``: a list of (metric, [one cell per log]) with a first row
         ("metric", [column labels]), each cell the text the table shows (``"0.918"``,
         ``"yes"``, ``"-"``; the numbers themselves are in :func:`analyze`'s reports);
@@ -329,6 +331,7 @@ def compare(
         ``"markdown"`` here).
     """
     from delayfleet.analysis.compare import (
+        add_trajectory_gaps,
         column_labels,
         compare_csv,
         compare_markdown,
@@ -343,7 +346,20 @@ def compare(
     bad = [x for x in logs if isinstance(x, dict) and not isinstance(x.get("run"), dict)]
     if bad:
         raise TypeError("a dict given to compare must be a report of analyze (with 'run')")
-    reports = [x if isinstance(x, dict) else analyze(x) for x in logs]
+    datas: list[LogData | None] = []
+    reports: list[Report] = []
+    for x in logs:
+        if isinstance(x, dict):
+            datas.append(None)
+            reports.append(x)
+            continue
+        if not isinstance(x, LogData | str | Path):
+            raise TypeError(f"expected a log path, read_log()'s result or a report, got {x!r}")
+        data = x if isinstance(x, LogData) else read_log(x)
+        datas.append(data)
+        reports.append(analyze(data))
+    # as the command: logs of the first one's scenario, how far their robots went from its
+    add_trajectory_gaps([None if d is None else d.truth for d in datas], reports)
     if fmt == "rows":
         return [("metric", column_labels(reports)), *compare_rows(reports)]
     if fmt == "markdown":

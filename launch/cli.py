@@ -496,10 +496,10 @@ def compare_cmd(
     """Compare logs side by side (e.g. passivity none / qp2 / dtcbf / speed_clip, or sim vs run)."""
     from delayfleet.analysis.compare import (
         FORMATS,
+        add_trajectory_gaps,
         compare_csv,
         compare_markdown,
         compare_table,
-        trajectory_gap,
     )
     from delayfleet.analysis.reader import read_log
     from delayfleet.analysis.report import analyze, report_json
@@ -514,10 +514,7 @@ def compare_cmd(
         datas = [read_log(p) for p in logs]
         reports = [analyze(d) for d in datas]
         # logs of the first one's scenario: how far their robots went from its robots
-        first = reports[0]["run"].get("scenario_digest")
-        for d, r in zip(datas[1:], reports[1:], strict=True):
-            if first is not None and r["run"].get("scenario_digest") == first:
-                r["trajectory_vs_first"] = trajectory_gap(datas[0].truth, d.truth)
+        add_trajectory_gaps([d.truth for d in datas], reports)
         if json_ or fmt == "json":
             typer.echo(report_json(reports))
         elif fmt == "markdown":

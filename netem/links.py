@@ -176,7 +176,9 @@ class LinkModel:
             return float(self._rng.exponential(j.scale_ms))
         return float(j.scale_ms * self._rng.pareto(j.shape))  # Lomax: heavy tail, >= 0
 
-    def expected_delays_ms(self, period_ns: int, messages: int = 4000) -> NDArray[np.float64]:
+    def expected_delays_ms(
+        self, period_ns: int, messages: int = 4000, delivered: int | None = None
+    ) -> NDArray[np.float64]:
         """Delays [ms] the delivered ones of ``messages`` messages get under this link's
         model alone, including what the model itself causes: the clamp of the total at
         zero and, with FIFO order, the push-back behind an earlier message still in flight
@@ -184,18 +186,25 @@ class LinkModel:
         same draws as a run's first ``messages`` messages; its own state, this one's is
         left alone) sending one message every ``period_ns`` (the sender's tick), without
         scripted events. A constant delay needs no draws. What an emulation adds on top
-        (transport, a late relay) is what the analysis reports as its error."""
+        (transport, a late relay) is what the analysis reports as its error.
+
+        ``delivered``: only the first that many to arrive, in the order of their release
+        (a run's end leaves the rest in flight, never measured): with FIFO order the first
+        ones sent, with ``order = "any"`` not (the long delays are the ones left)."""
         j = self.spec.jitter
         if j.dist == "none" or j.scale_ms == 0.0:
             return np.full(1, self.base_delay_ms)
         twin = LinkModel(self.spec, self._seed, self.src, self.dst, self.scale)
-        out = []
+        out: list[tuple[int, float]] = []  # (release [ns], delay [ms]) in send order
         for k in range(messages):
             sent = k * period_ns
             release = twin.schedule(sent).release_ns
             if release is not None:
-                out.append((release - sent) * 1e-6)
-        return np.asarray(out, dtype=np.float64)
+                out.append((release, (release - sent) * 1e-6))
+        if delivered is not None and delivered < len(out):
+            # the first to arrive (a stable sort: ties in send order, as the relay's heap)
+            out = sorted(out, key=lambda r: r[0])[: max(0, delivered)]
+        return np.asarray([d for _, d in out], dtype=np.float64)
 
     def begin(self, t0_ns: int) -> None:
         """The run's t0 [ns]: scripted events are placed relative to it."""

@@ -54,6 +54,13 @@ def test_load_override_simulate_read_analyze_compare(tmp_path: Path) -> None:
     assert [r["run"]["passivity"] for r in json.loads(js)] == ["dtcbf", "qp2"]
     md = api.compare([a["log"], b["log"]], "markdown")
     assert isinstance(md, str) and md.startswith("| metric | hexagon/sim/dtcbf | hexagon/sim/qp2 |")
+    # logs of one scenario: how far the second's robots went from the first's, as the
+    # command says (a report alone holds no trajectory)
+    again = api.simulate(sc, tmp_path / "again.mcap")
+    same = dict(api.compare([a["log"], again["log"]])[1:])  # type: ignore[arg-type]
+    gap = next(k for k in same if k.startswith("max |z - z of the first log|"))
+    assert same[gap] == ["-", "0 at 0.00 s"]
+    assert dict(api.compare([report, again["log"]])[1:])[gap] == ["-", "-"]  # type: ignore[arg-type]
 
 
 def test_api_errors_are_the_documented_ones(tmp_path: Path) -> None:

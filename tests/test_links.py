@@ -453,6 +453,15 @@ def test_expected_delays_are_the_models_own_fifo_and_clamp_included() -> None:
         2.0 * uni.expected_delays_ms(period, 300),
         abs=2e-6,  # release instants are whole ns
     )
+    # the first ones delivered are the first to arrive: in FIFO order the first sent, in
+    # any order not (a short delay sent later overtakes a long one)
+    assert fifo.expected_delays_ms(period, 200, 150).tolist() == got[:150]
+    heavy = LinkModel(LinkSpec(base, JitterSpec("exponential", 100.0, 2.0), 0.0, "any"), 3, 0, 1)
+    every = heavy.expected_delays_ms(period, 300)
+    arrival = np.arange(300) * 20.0 + every
+    first = heavy.expected_delays_ms(period, 300, 250)
+    assert sorted(first.tolist()) == sorted(every[np.argsort(arrival, kind="stable")][:250])
+    assert first.tolist() != every[:250].tolist()  # not the first ones sent
 
 
 def test_the_analysis_judges_the_emulation_against_the_model_not_its_configured_mean() -> None:
@@ -478,6 +487,31 @@ def test_the_analysis_judges_the_emulation_against_the_model_not_its_configured_
     row = report["links"][0]
     assert row["expected_mean_ms"] > row["configured_mean_ms"]
     assert row["expected_p99_ms"] >= row["expected_p50_ms"]
+
+
+def test_without_fifo_the_emulation_is_judged_on_the_states_delivered_by_the_end() -> None:
+    """With ``order = "any"`` the states left in flight at the end are the long delays, not
+    the last ones sent: the model's first to arrive are compared, and the exact simulator
+    shows no emulation error (the first ones sent gave up to 9 ms)."""
+    from delayfleet.analysis.reader import read_stream
+    from delayfleet.analysis.report import analyze, format_summary
+    from tests.conftest import run_recorded
+
+    sc = hexagon(
+        "run.duration_s=3",
+        "netem.default.jitter.dist=exponential",
+        "netem.default.jitter.scale_ms=100",
+        "netem.default.order=any",
+        "control.solver=closed_form",
+    )
+    _, data = run_recorded(sc)
+    import io
+
+    report = analyze(read_stream(io.BytesIO(data)))
+    rows = [r for r in report["links"] if r["expected_mean_ms"] is not None]
+    assert rows and all(r["delivered"] < r["sent"] for r in rows)  # some left in flight
+    assert report["link_summary"]["max_abs_emulation_error_ms"] < 1e-6
+    assert "worst link |measured - model| 0.00 ms" in format_summary(report)
 
 
 def test_exact_delays_are_the_links_without_jitter_or_events() -> None:

@@ -769,6 +769,19 @@ def test_a_neighbour_not_heard_yet_is_told_apart_from_a_timed_out_one() -> None:
 
     flt = report_of(to_bytes(deaf))["filter"]
     assert (flt["stale_tick_fraction"], flt["unheard_tick_fraction"]) == (0.0, 7 / 30)
+
+    def all_deaf(rec: Recorder) -> None:  # nobody hears anyone (delays beyond the run)
+        write_triangle(rec, ticks=0)
+        for k in range(10):
+            for r in range(3):
+                msg = {**diag_msg(r, k, 0.1 * k), "neighbours": 0, "stale_neighbours": [1, 2]}
+                if r > 0:
+                    msg["stale_neighbours"] = [j for j in range(3) if j != r]
+                rec.write(channels.diag_topic(r), {**msg, "neighbour_z": {}}, T0_NS + k * 10**8)
+
+    # the believed positions are recorded, empty: never heard, none timed out
+    flt = report_of(to_bytes(all_deaf))["filter"]
+    assert (flt["stale_tick_fraction"], flt["unheard_tick_fraction"]) == (0.0, 21 / 30)
     # without the believed positions every stale tick counts as timed out
     assert _stale("sim", 3)["filter"]["unheard_tick_fraction"] == 0.0
 
