@@ -76,6 +76,14 @@ def _concat(parts: list[Columns], names: list[str]) -> Columns:
     return {k: np.concatenate([p[k] for p in parts]) for k in names}
 
 
+def _absent_as_none(v: NDArray[np.int64]) -> NDArray[Any]:
+    """An integer column whose -1 marks a record without the field: as is without any, else
+    objects with None there (an empty cell, a Parquet null)."""
+    if not np.any(v < 0):
+        return v
+    return np.array([None if k < 0 else k for k in v.tolist()], dtype=object)
+
+
 def _diagnostics(log: LogData) -> Columns:
     parts: list[Columns] = []
     for r, dg in sorted(log.diag.items()):
@@ -94,7 +102,7 @@ def _diagnostics(log: LogData) -> Columns:
             "neighbours": dg.neighbours,
             "stale_neighbours": dg.stale,
             "tick_late_ms": dg.tick_late_ms,
-            "missed_ticks": dg.missed_ticks,
+            "missed_ticks": _absent_as_none(dg.missed_ticks),
             "odom_age_ms": dg.odom_age_ms,
         }
         if _unicycles(log):  # what the robot was sent, beside the virtual system's input

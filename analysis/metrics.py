@@ -536,7 +536,8 @@ class QpMetrics:
     Attributes
     ----------
     solves: filter calls (diagnostic records).
-    failures: ticks with status ``fallback_closed_form`` or ``infeasible``.
+    failures: ticks with status ``fallback_closed_form``, ``infeasible`` or
+        ``numerical_failure`` (:data:`~delayfleet.records.FAILURE_STATUSES`).
     status_counts: ticks per status.
     active_fraction: share of ticks where the filter changed u_hat (status ``active``).
     solve_time_us: distribution of the time spent in the filter [us].
@@ -656,15 +657,18 @@ def event_windows(
     spans: Sequence[tuple[float, float]],
     duration_s: float,
     record_period_s: float,
+    stopped_early: bool = False,
 ) -> list[EventWindow]:
     """:func:`event_window` of every scripted event, spans (at_s, duration_s) in scenario
     order: each one's recovery must hold up to the next event that starts at or after its
     end (on the relay's ns grid: 0.1 + 0.2 s ends where an event at 0.3 s starts), and a
     run that reached its scheduled end (its last record within a record period of
-    ``duration_s``) ends at ``duration_s``. The analysis and the sweep both use it."""
+    ``duration_s``) ends at ``duration_s``, unless it ``stopped_early`` (diverged: it
+    ends at its last record, however near its end that was). The analysis and the sweep
+    both use it."""
     ends = [round((a + d) * 1e9) for a, d in spans]
     starts = [round(a * 1e9) for a, _ in spans]
-    reached = bool(t.size) and float(t[-1]) >= duration_s - record_period_s
+    reached = bool(t.size) and float(t[-1]) >= duration_s - record_period_s and not stopped_early
     out = []
     for (a, d), end in zip(spans, ends, strict=True):
         later = [s for s in starts if s >= end]

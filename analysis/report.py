@@ -40,7 +40,8 @@ in step)::
                emulation_error_ms: measured mean - expected mean, null on links that
                scripted events hit)
                (offered: states the sender published, one per tick; unforwarded: offered
-               but never taken by the relay, e.g. after it died; sent >= delivered + lost)
+               but never taken by the relay, e.g. after it died, in a log cut short of
+               the states sent long enough before its end; sent >= delivered + lost)
     link_summary  source, count, sent, delivered, lost, offered, unforwarded,
                max_abs_mean_error_ms, max_abs_emulation_error_ms (both over the links
                no scripted event hits), hit_by_events (how many links events hit)
@@ -90,6 +91,7 @@ from delayfleet.fidelity import (
 )
 from delayfleet.netem.core import release_targets_ns
 from delayfleet.netem.links import LinkModel, build_links, exact_delays_ms
+from delayfleet.netem.node import BATCH_NS
 from delayfleet.scenario import Scenario, parse_scenario
 
 __all__ = [
@@ -356,16 +358,18 @@ def _filter(log: LogData, sc: Scenario) -> dict[str, Any]:
 def _first_state_due_s(sc: Scenario) -> dict[int, float]:
     """Per robot, when every neighbour's first state should have arrived [s after t0]: the
     slowest incoming link's mean delay (as drawn for the run's seed, after netem.scale)
+    plus ``world.odom_latency_s`` (a sender's first state waits for its first odometry)
     plus two control periods (the sender's first tick, and the receiver's tick that uses
     it). Before it, a neighbour not heard yet is the start-up, not a fault."""
     period = sc.control.period_ns * 1e-9
+    first_odometry = sc.world.odom_latency_s
     slowest: dict[int, float] = {}
     for (_, dst), model in _link_models(sc).items():
         mean = model.mean_delay_ms  # infinite for a Pareto tail index <= 1
         if not math.isfinite(mean):
             mean = model.base_delay_ms + 10.0 * model.scale * model.spec.jitter.scale_ms
         slowest[dst] = max(slowest.get(dst, 0.0), mean * 1e-3)
-    return {r: d + 2 * period for r, d in slowest.items()}
+    return {r: d + first_odometry + 2 * period for r, d in slowest.items()}
 
 
 def _stale_kinds(dg: Diagnostics, beliefs: bool) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
@@ -495,6 +499,10 @@ def _fidelity(
     }
 
 
+EVENT_BATCH_S = BATCH_NS * 1e-9
+"""[s] A relay sends its link events to the recorder this often (netem.node.BATCH_NS)."""
+
+
 def _model_delays(
     sc: Scenario | None, model: LinkModel | None, messages: int | None, delivered: Any = None
 ) -> M.F64 | None:
@@ -568,6 +576,8 @@ def _links(
     models = {} if sc is None else _link_models(sc)
     if rows_of is None:
         rows_of = _link_rows(ev)
+    truncated = not any(e.get("kind") == "stop" for e in log.events)
+    period_s = 0.0 if sc is None else sc.control.period_ns * 1e-9
     rows: list[dict[str, Any]] = []
     for src, dst in keys:
         cfg = configured.get((src, dst), {})
@@ -639,8 +649,22 @@ def _links(
         if isinstance(row["sent"], int):
             done = (row["delivered"] or 0) + (row["lost"] or 0)
             row["sent"] = max(row["sent"], done)
-            if offered is not None:
-                row["unforwarded"] = max(0, offered - row["sent"])
+            settled = offered
+            if truncated and dg is not None and offered is not None:
+                # a log cut short (no stop event) ends with states still in flight, whose
+                # link events were never written: only those sent long enough before its
+                # end to be released (the link's longest delay) and recorded (the relay's
+                # event batch, a period) count
+                longest = float(np.max(model)) if model is not None and model.size else None
+                if longest is None and isinstance(row["configured_mean_ms"], float):
+                    longest = row["configured_mean_ms"]
+                settled = None
+                if longest is not None:
+                    cutoff = end_s - longest * 1e-3 - EVENT_BATCH_S - 2 * period_s
+                    before = dg.tick[dg.t <= cutoff]
+                    settled = int(np.max(before)) + 1 if before.size else 0
+            if settled is not None:
+                row["unforwarded"] = max(0, settled - row["sent"])
         # the emulation's error: measured against what the model itself gives (not
         # judged on links that scripted events hit: their extra delay is the events')
         if (
@@ -838,6 +862,7 @@ def _network_events(
         [(e.at_s, e.duration_s) for e in sc.netem.events],
         sc.run.duration_s,
         1.0 / sc.world.record_hz,
+        stopped_early=any(e.get("kind") == "diverged" for e in log.events),
     )
     for e, win in zip(sc.netem.events, windows, strict=True):
         hit = [k for k in links if e.hits(*k)]

@@ -352,13 +352,17 @@ def format_sweep_report(axes: Sequence[str], points: Sequence[PointSummary]) -> 
     margins = delay_margins(axes, points)
     if margins:
         lines.append("")
-        lines.append(f"delay margin (largest {SCALE_KEY} with P(converge) >= {MARGIN_LEVEL:g}):")
+        lines.append(
+            f"delay margin (largest {SCALE_KEY} up to which P(converge) stays >= {MARGIN_LEVEL:g}):"
+        )
         for m in margins:
             if m.margin is None and m.first_below is None:
                 text = "unknown (no completed run at any scale)"
             elif m.margin is None:
                 assert m.first_below is not None
-                text = f"none (P(converge) = {m.first_below[1]:.2f} at the smallest scale)"
+                at, prob = m.first_below
+                smallest = "the smallest scale" + (" with a completed run" if m.no_data else "")
+                text = f"none (P(converge) = {prob:.2f} at {at:g}, {smallest})"
             elif not m.reached:
                 text = f">= {m.margin:g} (never below {MARGIN_LEVEL:g} in the grid)"
             else:

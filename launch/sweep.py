@@ -417,7 +417,7 @@ def run_metrics(
         "first_violation_s": en.first_violation_s,
         "mean_link_delay_ms": sum(m * w for m, w in delays) / weight if weight else None,
         **asdict(M.proximity_metrics(t, z, sc.robot.radius_m)),
-        **event_columns(sc, t, M.max_abs_edge_error(pts, i, j, d)),
+        **event_columns(sc, t, M.max_abs_edge_error(pts, i, j, d), diverged),
     }
 
 
@@ -431,9 +431,10 @@ EVENT_FIELDS: dict[str, type] = {
 analyze``'s ``network_events[k]``)."""
 
 
-def event_columns(sc: Scenario, t: Any, err_max: Any) -> dict[str, Any]:
+def event_columns(sc: Scenario, t: Any, err_max: Any, diverged: bool = False) -> dict[str, Any]:
     """The ``event<k>.*`` fields of one run: each scripted event's window, by the same
-    function as the analysis (:func:`delayfleet.analysis.metrics.event_window`)."""
+    function as the analysis (:func:`delayfleet.analysis.metrics.event_window`); a run
+    that ``diverged`` ends at its last record."""
     from dataclasses import asdict
 
     from delayfleet.analysis import metrics as M
@@ -445,6 +446,7 @@ def event_columns(sc: Scenario, t: Any, err_max: Any) -> dict[str, Any]:
         [(e.at_s, e.duration_s) for e in sc.netem.events],
         sc.run.duration_s,
         1.0 / sc.world.record_hz,
+        stopped_early=diverged,
     )
     for k, w in enumerate(windows):
         fields = asdict(w)

@@ -378,8 +378,19 @@ def test_delay_margin_is_the_largest_scale_up_to_which_convergence_stays_high() 
     assert margins["b"].margin is None  # below the level at the smallest scale already
     assert margins["c"].margin == 2.0 and not margins["c"].reached
     text = format_sweep_report(["control.passivity", "netem.scale"], points)
-    assert "a: 1 (P(converge) = 0.60 at 1.5)" in text
+    assert "a: 1 (P(converge) = 0.60 at 1.5)" in text  # not 2, where it is 0.9 again
+    assert "up to which P(converge) stays >= 0.9" in text
+    assert "b: none (P(converge) = 0.80 at 0.5, the smallest scale)" in text
     assert "c: >= 2 (never below 0.9 in the grid)" in text
+    # every run failed at the smallest scale: the figure is of the next one, said so
+    rows = [_row("d", "0.5", False, status="failed")] * 3 + [_row("d", "1", False)] * 3
+    text = format_sweep_report(
+        ["control.passivity", "netem.scale"], summarize(["control.passivity", "netem.scale"], rows)
+    )
+    assert (
+        "d: none (P(converge) = 0.00 at 1, the smallest scale with a completed run); "
+        "every run failed at 0.5"
+    ) in text
     assert delay_margins(["control.passivity"], points[:1]) == []
 
 

@@ -11,6 +11,7 @@ from typer.testing import CliRunner
 
 from delayfleet.analysis.reader import read_log
 from delayfleet.launch.cli import app
+from delayfleet.world.recorder import Recorder
 
 from .conftest import sim_log
 
@@ -140,3 +141,35 @@ def test_a_unicycle_export_holds_its_headings_points_and_what_the_robots_were_se
     assert diag["saturated"][rows].tolist() == [bool(k) for k in d0.saturated]
     assert "u_x_m_per_s2" not in cmds and "v_m_per_s" in cmds and "omega_rad_per_s" in cmds
     assert float(np.max(np.abs(cmds["v_m_per_s"]))) <= 0.2 + 1e-12  # speeds, clipped
+
+
+def test_a_missing_count_is_an_empty_cell_not_minus_one(tmp_path: Path) -> None:
+    """The reader marks a record without ``missed_ticks`` by -1: the table leaves the cell
+    empty, as every missing value (robot 1's records have it, robot 0's do not)."""
+    from delayfleet import channels
+
+    from .conftest import T0_NS, diag_msg, to_bytes, write_triangle
+
+    def write(rec: Recorder) -> None:
+        write_triangle(rec, ticks=0)
+        for k in range(3):
+            rec.write(channels.diag_topic(0), diag_msg(0, k, 0.1 * k), T0_NS + k * 10**8)
+            msg = diag_msg(1, k, 0.1 * k, missed_ticks=k)
+            rec.write(channels.diag_topic(1), msg, T0_NS + k * 10**8)
+
+    src = tmp_path / "log.mcap"
+    src.write_bytes(to_bytes(write))
+    res = runner.invoke(app, ["export", str(src), "--out", str(tmp_path / "tables")])
+    assert res.exit_code == 0, res.output
+    diag = _read_csv(tmp_path / "tables" / "diagnostics.csv")
+    assert list(zip(diag["robot"], diag["missed_ticks"], strict=True)) == [
+        ("0", ""), ("0", ""), ("0", ""), ("1", "0"), ("1", "1"), ("1", "2")
+    ]  # fmt: skip
+    if importlib.util.find_spec("pyarrow") is not None:  # a Parquet null, the column int64
+        import pyarrow.parquet as pq
+
+        out = tmp_path / "parquet"
+        res = runner.invoke(app, ["export", str(src), "--out", str(out), "--format", "parquet"])
+        assert res.exit_code == 0, res.output
+        col = pq.read_table(out / "diagnostics.parquet").column("missed_ticks")
+        assert str(col.type) == "int64" and col.to_pylist() == [None, None, None, 0, 1, 2]

@@ -570,6 +570,10 @@ def test_an_event_ending_at_the_runs_end_has_ended_though_the_last_record_came_e
     assert w.ended is True and w.time_to_recover_s == 0.0 and w.after_max_m is None
     cut = M.event_windows(t[:60], np.full(60, 0.002), [(0.5, 0.505)], 1.005, 0.01)
     assert cut[0].ended is False  # a run cut short (diverged, interrupted) at 0.59 s
+    # a run that diverged within a record period of its end stopped there: an event that
+    # would have ended after its last record never ended
+    (early,) = M.event_windows(t, np.full(101, 0.002), [(0.5, 0.505)], 1.005, 0.01, True)
+    assert early.ended is False and early.time_to_recover_s is None
 
 
 def test_event_bounds_are_the_relays_nanoseconds() -> None:

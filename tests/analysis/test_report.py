@@ -1053,3 +1053,34 @@ def test_the_analysis_stall_threshold_is_the_worlds() -> None:
     from delayfleet.world.process import STALL_NS
 
     assert STALL_MS * 1e6 == STALL_NS
+
+
+def test_a_log_cut_short_blames_no_relay_for_the_states_in_flight() -> None:
+    """The simulator's relay is exact; cut, its log ends with states in flight (up to the
+    links' 333 ms) whose link events were never written: only the states sent long enough
+    before the end count, and none of them is unforwarded (it said "251 of 2405 offered
+    never forwarded (the relay stopped taking messages)")."""
+    from tests.conftest import hexagon, run_recorded
+
+    _, data = run_recorded(hexagon("run.duration_s=3", "control.solver=closed_form"))
+    whole = report_of(data)
+    assert whole["link_summary"]["unforwarded"] == 0
+    cut = report_of(data[: len(data) // 2])
+    assert cut["run"]["outcome"] == "truncated"
+    ls = cut["link_summary"]
+    assert ls["offered"] > ls["sent"] + 2 * ls["count"]  # states in flight at the cut
+    assert ls["unforwarded"] == 0
+    assert all(r["unforwarded"] == 0 for r in cut["links"])
+    assert "never forwarded" not in format_summary(cut)
+
+
+def test_a_senders_first_odometry_is_part_of_the_start_up() -> None:
+    """With world.odom_latency_s a sender's first state waits for its first odometry: its
+    neighbours not heard before then are the start-up, not a fault (2 s at 0.1 s said "a
+    neighbour not heard yet at 3.9 % of ticks" of an exact simulation)."""
+    from tests.conftest import hexagon, run_recorded
+
+    sets = ("run.duration_s=2", "control.solver=closed_form", "world.odom_latency_s=0.1")
+    report = report_of(run_recorded(hexagon(*sets))[1])
+    assert report["filter"]["unheard_tick_fraction"] == 0.0
+    assert _health_line(report) is None
