@@ -48,7 +48,7 @@ from mcap.exceptions import EndOfFile, InvalidMagic, McapError
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, Message, Schema
-from mcap.stream_reader import StreamReader, get_chunk_data_stream
+from mcap.stream_reader import CRCValidationError, StreamReader, get_chunk_data_stream
 from mcap.summary import Summary
 from numpy.typing import NDArray
 
@@ -351,7 +351,14 @@ class _Messages:
         record raises before any of them (as ``breakup_chunk``); a message of an unknown
         channel, or a channel of an unknown schema, after those before it. A channel id
         is read once (MCAP: a channel record repeated with its id is the same channel)."""
-        stream, size = get_chunk_data_stream(chunk)
+        try:  # the chunk's CRC checked: a flipped bit can decompress and parse, as lies
+            stream, size = get_chunk_data_stream(chunk, validate_crc=True)
+        except CRCValidationError as exc:
+            raise DamagedChunk(f"its CRC does not match ({exc})") from exc
+        except McapError:
+            raise
+        except Exception as exc:  # zstandard's or lz4's own error on corrupt data
+            raise DamagedChunk(f"it does not decompress ({type(exc).__name__}: {exc})") from exc
         data = stream.read(size)
         out: list[tuple[str, bytes]] = []
         append = out.append
@@ -398,27 +405,53 @@ class _Messages:
 _UNKNOWN: Any = object()
 
 
-def _summary_messages(stream: IO[bytes], summary: Summary) -> Iterator[tuple[str, bytes]]:
+class DamagedChunk(McapError):
+    """A chunk whose data is corrupt (its CRC does not match, or it does not decompress):
+    none of its messages can be trusted."""
+
+
+def _summary_messages(
+    stream: IO[bytes], summary: Summary, damaged: list[str] | None = None
+) -> Iterator[tuple[str, bytes]]:
     """(topic, data) of every JSON message of a finished log, chunk after chunk in the
     order of its chunk indexes (one chunk in memory at a time; mcap's ``iter_messages``
-    reads every chunk before the first message, docs/facts.md)."""
+    reads every chunk before the first message, docs/facts.md). A damaged chunk
+    (:class:`DamagedChunk`) is left out whole and said in ``damaged`` (one text per
+    chunk); without that list it raises."""
     if not summary.chunk_indexes:  # messages outside chunks: as mcap's reader does
         stream.seek(0)
         yield from _streamed_messages(stream, _Messages())
         return
     messages = _Messages(summary)
-    for index in summary.chunk_indexes:
+    for k, index in enumerate(summary.chunk_indexes):
         stream.seek(index.chunk_start_offset + 1 + 8)  # past the opcode and the length
-        yield from messages.chunk(Chunk.read(ReadDataStream(stream)))
+        try:
+            yield from messages.chunk(Chunk.read(ReadDataStream(stream)))
+        except DamagedChunk as exc:  # raised before any of its messages is handed on
+            if damaged is None:
+                raise
+            t0, t1 = index.message_start_time, index.message_end_time
+            damaged.append(f"chunk {k + 1} (log times {t0} to {t1} ns): {exc}")
 
 
-def _streamed_messages(stream: IO[bytes], messages: _Messages) -> Iterator[tuple[str, bytes]]:
+def _streamed_messages(
+    stream: IO[bytes], messages: _Messages, damaged: list[str] | None = None
+) -> Iterator[tuple[str, bytes]]:
     """(topic, data) of every JSON message, streaming the file's records in order (as
     ``NonSeekingReader.iter_messages(log_time_order=False)``, with its checks); a chunk's
-    messages come once the whole chunk has been read, so a cut chunk gives none."""
+    messages come once the whole chunk has been read, so a cut chunk gives none. A
+    damaged chunk is left out and said in ``damaged`` (without that list it raises)."""
+    k = 0
     for record in StreamReader(stream, emit_chunks=True).records:
         if isinstance(record, Chunk):
-            yield from messages.chunk(record)
+            k += 1
+            try:
+                yield from messages.chunk(record)
+            except DamagedChunk as exc:
+                if damaged is None:
+                    raise
+                t0, t1 = record.message_start_time, record.message_end_time
+                damaged.append(f"chunk {k} (log times {t0} to {t1} ns): {exc}")
         elif isinstance(record, Message):
             yield from messages.message(record.channel_id, record.data)
         elif isinstance(record, Schema):
@@ -438,28 +471,49 @@ def _iter_raw(stream: IO[bytes], raw: _Collect) -> Iterator[tuple[str, bytes]]:
         summary = reader.get_summary()
     except Exception:  # any failure here means: read it the hard way (summary stays None)
         pass
+    damaged: list[str] = []
     if summary is not None:
         stream.seek(0)
         try:
-            yield from _summary_messages(stream, summary)
+            yield from _summary_messages(stream, summary, damaged)
         except McapError as exc:
             raise LogError(f"corrupt MCAP data ({type(exc).__name__}: {exc})") from exc
+        if damaged:  # read without them, and said (a recovered log)
+            raw.recovered = True
+            raw.note = _damaged_note(damaged, len(summary.chunk_indexes))
         return
     stream.seek(0)
     messages = _Messages()
     try:
-        yield from _streamed_messages(stream, messages)
+        yield from _streamed_messages(stream, messages, damaged)
     except Exception as exc:  # the cut tail raises EndOfFile, or garbage in a partial record
         if isinstance(exc, InvalidMagic):
             raise LogError(f"not an MCAP file ({exc})") from exc
         raw.recovered = True
         cut = _cut_short(exc, stream)
         raw.note = _recovery_note(messages, cut)
+        if damaged:
+            raw.note += "; " + _damaged_note(damaged, None)
         if messages.count == 0:
             raise LogError(f"no complete MCAP chunk: {_nothing(cut)}") from exc
         return
+    if damaged:
+        raw.recovered = True
+        raw.note = _damaged_note(damaged, None)
+        return
     # streamed to the end without error: a file written without a summary, nothing lost
     raw.note = "the log has no summary section; read by streaming, nothing lost"
+
+
+def _damaged_note(damaged: list[str], total: int | None) -> str:
+    """What was left out of a log with damaged chunks (``total``: its chunks, if known)."""
+    n = len(damaged)
+    of = "" if total is None else f" of {total}"
+    return (
+        f"{n}{of} chunk{'' if n == 1 and total is None else 's'} damaged and left out with every message in "
+        f"{'it' if n == 1 else 'them'} (the analysis has a gap there): {damaged[0]}"
+        + ("; ..." if n > 1 else "")
+    )
 
 
 _CUT_SHORT = "a writer that was killed, or a copy cut short"

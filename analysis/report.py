@@ -1140,6 +1140,14 @@ def format_summary(report: Report) -> str:
     lines.append(f"  log        {report['log']}")
     if report["recovered"]:
         lines.append(f"  RECOVERED  {report['recovery_note']}")
+    skipped = report.get("skipped") or {}
+    if skipped:  # records that failed validation are left out of every figure: say so
+        n = sum(skipped.values())
+        where = ", ".join(f"{topic} {k}" for topic, k in sorted(skipped.items())[:4])
+        more = ", ..." if len(skipped) > 4 else ""
+        lines.append(
+            f"  SKIPPED    {n} invalid record{'' if n == 1 else 's'} left out ({where}{more})"
+        )
     if run.get("outcome") not in (None, "complete", "diverged"):
         detail = " ".join(str(run.get("outcome_detail") or "").split())
         lines.append(f"  OUTCOME    {str(run['outcome']).upper()}: {detail}")

@@ -15,7 +15,7 @@ from mcap.reader import make_reader
 from delayfleet import channels, records
 from delayfleet.analysis import reader
 from delayfleet.analysis.reader import LogData, read_log, read_stream
-from delayfleet.analysis.report import analyze
+from delayfleet.analysis.report import analyze, format_summary
 from delayfleet.errors import LogError, LogWriteError
 from delayfleet.launch.sim import SimFailed, simulate
 from delayfleet.scenario import load_scenario
@@ -92,6 +92,12 @@ def test_forged_records_with_wrongly_typed_fields_are_skipped_and_counted() -> N
     }
     r = analyze(log)
     assert r["skipped"] == log.skipped
+    # and the summary says so (the figures leave them out)
+    line = next(x for x in format_summary(r).splitlines() if x.startswith("  SKIPPED"))
+    assert line == (
+        "  SKIPPED    14 invalid records left out (/events 1, /netem/events 1, "
+        "/netem/link_stats 1, /robot/0/diag 7, ...)"
+    )
     assert r["filter"]["stale_tick_fraction"] == 0.0
     assert r["events"]["counts"] == {"start": 1}
 
@@ -361,3 +367,46 @@ def test_a_full_disk_is_one_log_write_error_and_the_written_chunks_stay_readable
     data = read_stream(io.BytesIO(stream.getvalue()))
     assert data.recovered
     assert 0.0 < data.truth.t[-1] < 20.0
+
+
+def _damage(data: bytes, chunk: int, how: str) -> bytes:
+    """``data`` with chunk ``chunk`` damaged: one bit flipped in the middle of its data
+    ("bit", which zstd may still decompress), or its compressed data's start zeroed
+    ("zero", which it cannot)."""
+    idx = make_reader(io.BytesIO(data)).get_summary().chunk_indexes  # type: ignore[union-attr]
+    ci = idx[chunk]
+    out = bytearray(data)
+    if how == "bit":
+        out[ci.chunk_start_offset + ci.chunk_length // 2] ^= 0x10
+    else:  # past the record's opcode, length and the chunk's fixed fields
+        start = ci.chunk_start_offset + 1 + 8 + 8 + 8 + 8 + 4 + 4 + len("zstd") + 8
+        out[start : start + 32] = bytes(32)
+    return bytes(out)
+
+
+def test_a_damaged_chunk_is_left_out_and_said_never_read_as_data(tmp_path: Path) -> None:
+    """A flipped bit can still decompress and parse into different numbers (a trial's
+    turned a kept energy bound into "VIOLATED by 4.4e21 J/kg", silently); corrupt data
+    raised zstandard's own error. The chunk's CRC is checked: a damaged chunk is left out
+    whole, and the log reads as recovered, saying which."""
+    full = to_bytes(_long_log, chunk_size=4096)
+    whole = read_stream(io.BytesIO(full))
+    chunks = len(_chunk_ends(full))
+    for k, how in [(chunks // 2, "bit"), (chunks // 3, "bit"), (chunks // 2, "zero")]:
+        path = tmp_path / f"damaged-{k}-{how}.mcap"
+        path.write_bytes(_damage(full, k, how))
+        log = read_log(path)
+        assert log.recovered is True
+        assert log.recovery_note is not None
+        assert log.recovery_note.startswith(f"1 of {chunks} chunks damaged and left out")
+        why = "does not decompress" if how == "zero" else "CRC does not match"
+        assert f"chunk {k + 1} (log times" in log.recovery_note and why in log.recovery_note
+        assert 0 < log.truth.t.size < whole.truth.t.size  # that chunk's records, and no more
+        kept = np.isin(whole.truth.t, log.truth.t)
+        np.testing.assert_array_equal(log.truth.z, whole.truth.z[kept])
+        assert "RECOVERED  1 of" in format_summary(analyze(log))
+    # without the summary (read by streaming), the same
+    cut = _damage(full, chunks // 2, "bit")[: len(full) - 10]
+    log = read_stream(io.BytesIO(cut))
+    assert log.recovered is True and log.recovery_note is not None
+    assert "chunk damaged and left out" in log.recovery_note
