@@ -198,6 +198,19 @@ def simulate(
         # after a failure, what failed may fail again: its finishing writes are tried, and
         # the stop event saying why is written whatever they do (both managers reusable)
         guard = contextlib.suppress(Exception) if failure is not None else contextlib.nullcontext()
+        if failure is None:  # the state where the run ended, in a record (and observed)
+            t_last = world.core.t_ns
+            try:
+                last = world.finish()
+            except Exception as exc:
+                failure = _RoleFailure("the world", t_last, exc)
+            else:
+                if observe is not None:
+                    try:
+                        observe(last)
+                    except Exception as exc:
+                        failure = _RoleFailure("the observer (observe=)", t_last, exc)
+            guard = contextlib.suppress(Exception) if failure is not None else guard
         with guard:
             relay.flush_events(final=True)
         with guard:

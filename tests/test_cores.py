@@ -502,6 +502,25 @@ def test_world_integrates_a_held_command_exactly_from_its_act_instant() -> None:
     np.testing.assert_allclose(w.x, x2, rtol=0, atol=1e-15)
 
 
+def test_the_run_ends_in_a_record_with_the_energy_peak_since_the_last() -> None:
+    """A record grid that does not divide the run (1 Hz, 2.5 s): finish records the end,
+    with the peak since the grid's last record; nothing when the end is on the grid, or
+    when a divergence was recorded already."""
+    _sc, w = world(world={"record_hz": 1.0, "command_timeout_s": 10.0})
+    for i in range(3):  # pushed along, faster and faster: the peak is at the end
+        w.receive(cmd(i, T0, (0.4, 0.0)), T0)
+    out = w.advance(T0 + 2500 * MS)
+    assert [t.at_ns for t in out.truth] == [T0, T0 + 1000 * MS, T0 + 2000 * MS]
+    end = w.finish().truth
+    assert [t.at_ns for t in end] == [T0 + 2500 * MS]
+    np.testing.assert_array_equal(end[0].peak, 0.5 * np.einsum("ij,ij->i", w.x, w.x))
+    assert np.all(end[0].peak > out.truth[-1].peak)  # past the last grid record's
+    assert w.finish().truth == []  # taken: not twice
+    _sc, on_grid = world(world={"record_hz": 1.0})
+    assert [t.at_ns for t in on_grid.advance(T0 + 2000 * MS).truth][-1] == T0 + 2000 * MS
+    assert on_grid.finish().truth == []
+
+
 def test_a_command_cannot_act_before_it_arrives() -> None:
     _sc, w = world()  # actuation delay 0: acts at max(stamp, arrival)
     w.advance(T0 + 10 * MS)

@@ -208,9 +208,12 @@ def test_record_cadence_equals_record_hz(record_hz: float) -> None:
     _, data = run_recorded(sc)
     log = read_log(data)
     period = round(1e9 / record_hz)
-    assert np.all(np.diff(log.truth_log_ns) == period)
-    assert log.truth_log_ns[0] == T0
-    assert len(log.truth_t) == int(2e9 // period) + 1
+    # the grid from t0, then the run's end if the grid does not fall on it (30 Hz: 20 ns
+    # after the grid's last instant), so that no part of the run is in no record
+    grid = T0 + period * np.arange(int(2e9 // period) + 1)
+    end = [] if grid[-1] == T0 + 2 * 10**9 else [T0 + 2 * 10**9]
+    assert log.truth_log_ns.tolist() == [*grid.tolist(), *end]
+    assert bool(end) == (record_hz == 30.0)
     np.testing.assert_allclose(log.truth_t, (log.truth_log_ns - T0) * 1e-9)
 
 

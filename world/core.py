@@ -14,7 +14,8 @@ where something changes or is observed, in time order:
 - a robot whose newest command was received ``world.command_timeout_s`` ago (or that
   has had none since t0 for that long) gets zero input from then on, with a ``fault``
   event; a command arriving again gives a ``recovered`` event;
-- ground truth is recorded on the grid ``t0 + k / world.record_hz``, with the energy
+- ground truth is recorded on the grid ``t0 + k / world.record_hz``, and at the run's
+  end when the grid does not fall on it (:meth:`WorldCore.finish`), with the energy
   peak since the previous record (exact: with a held input |x| peaks at an end of
   each piece);
 - odometry, released ``world.odom_latency_s`` after its sample instant: with
@@ -136,6 +137,7 @@ class WorldCore:
         self.timeout_ns = round(sc.world.command_timeout_s * 1e9)
         self.record_period_ns = round(1e9 / sc.world.record_hz)
         self.next_record_ns = t0_ns
+        self._last_truth_ns = t0_ns - 1  # the newest truth record's instant (none yet)
         odom_hz = sc.world.odom_rate_hz
         self.odom_period_ns = round(1e9 / odom_hz) if odom_hz > 0 else 0
         self.next_odom_ns = t0_ns
@@ -249,6 +251,17 @@ class WorldCore:
             out.odometry.append(self._odom_out.popleft()[1])
         return out
 
+    def finish(self, out: WorldOutput | None = None) -> WorldOutput:
+        """The run's last instant (:attr:`t_ns`: its end, or where it stopped): a truth
+        record there, with the energy peak since the last one, unless one was taken there
+        (or at a divergence). A record grid that does not divide the run would otherwise
+        leave its last part in no record (a 5.9 s run at 1 Hz ended its log at 5 s, and an
+        energy bound broken at 5.45 s read as held)."""
+        out = WorldOutput() if out is None else out
+        if self.t_ns > self._last_truth_ns:
+            out.truth.append(self._truth(self.t_ns))
+        return out
+
     def _next_switch(self) -> int | None:
         """The next instant after which something changes or is observed (or None)."""
         s = min(
@@ -287,6 +300,7 @@ class WorldCore:
             out.events.append(WorldEvent(at_ns, "diverged", None, why))
 
     def _truth(self, at_ns: int) -> TruthSample:
+        self._last_truth_ns = at_ns
         return TruthSample(at_ns, self.z, self.x, self.peak.take(self.x), self.theta)
 
     def _observe(self, at_ns: int, out: WorldOutput) -> None:

@@ -225,7 +225,14 @@ class WorldNode:
 
     def advance(self, now_ns: int) -> WorldOutput:
         """Advance the core to ``now_ns``; publish the odometry it released; record."""
-        out = self.core.advance(now_ns)
+        return self._out(self.core.advance(now_ns))
+
+    def finish(self) -> WorldOutput:
+        """The run's last truth record, where the core stopped (:meth:`WorldCore.finish`)."""
+        return self._out(self.core.finish())
+
+    def _out(self, out: WorldOutput) -> WorldOutput:
+        """Publish the odometry the core released; record its truth, scene and events."""
         for o in out.odometry:
             (self.odom if o.robot is None else self.odom_of[o.robot]).put(o)
         if self.sink is not None:

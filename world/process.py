@@ -130,6 +130,7 @@ def _recorded(
         reason = _loop(node, role, progress, start, batcher)
     else:
         reason = role.stop_reason or "stopped"
+    node.finish()  # the state where it ended, in a record (with the energy peak since)
     end = role.clock()
     node.scene_step(1 << 30)  # the frames still queued
     _settle(node)
