@@ -228,3 +228,30 @@ def test_a_unicycles_key_on_a_double_integrator_is_warned_about() -> None:
     assert res.exit_code == 0 and "warning: robot.projection_distance_m = 0.1 does nothing" in (
         res.output
     )
+
+
+def test_settings_that_defeat_the_run_are_warned_about() -> None:
+    """A period past the command timeout, dtcbf without a budget for robots at rest, a
+    target shape in contact: each is warned about, on its boundary exactly, and none of
+    the bundled scenarios is."""
+    for name in bundled_scenarios():
+        assert warnings_of(load_scenario(name)) == [], name
+
+    def said(*sets: str) -> list[str]:
+        return warnings_of(load_scenario("hexagon", list(sets)))
+
+    # 4 Hz: 250 ms, the default timeout exactly (in time); 3.9 Hz: 256 ms, past it
+    assert said("control.rate_hz=4") == []
+    (slow,) = said("control.rate_hz=3.9")
+    assert slow.startswith("control.rate_hz = 3.9 gives a period of 256 ms, longer than ")
+    assert said("control.rate_hz=3.9", "world.command_timeout_s=0.3") == []
+    (still,) = said("control.h0=0", "control.passivity=dtcbf")
+    assert "none of them will ever move" in still
+    assert said("control.h0=0", "control.passivity=qp2") == []
+    moving = [f"start.velocities=[{', '.join(['[0.1, 0.0]'] * 6)}]"]
+    assert said("control.h0=0", "control.passivity=dtcbf", *moving) == []
+    # the hexagon's nearest target points are 0.3 m apart (0.29999 as written): contact
+    # from r = 0.15 m
+    assert said("robot.radius_m=0.149") == []
+    (contact,) = said("robot.radius_m=0.151")
+    assert "puts robots 0 and 1 in contact (0.3 m apart, under 2 r = 0.302 m)" in contact

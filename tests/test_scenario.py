@@ -207,6 +207,32 @@ def test_self_loop_and_duplicate_edges() -> None:
     }
 
 
+def test_coincident_target_points_are_refused_on_either_kind_of_graph() -> None:
+    """Two robots with one target point: an edge between them has d_ij = 0, which the
+    law cannot hold (a trial's scenario validated, ran, and then its own log did not
+    parse: "formation.edges[0]: desired distance must be ... > 0")."""
+    data = triangle_data()
+    data["formation"]["points"] = [[0.0, 0.0], [0.0, 0.0], [1.0, 0.0]]
+    data["formation"]["edges"] = "complete"
+    issues = issue_map(issues_of(data))
+    assert list(issues) == ["formation.points"]
+    assert "robots 0 and 1 have the same target point" in issues["formation.points"]
+    data["formation"]["edges"] = [[0, 1], [1, 2]]
+    issues = issue_map(issues_of(data))
+    assert issues == {"formation.edges[0]": "robots 0 and 1 have the same target point"}
+    data["formation"]["edges"] = [[0, 2], [1, 2]]  # not neighbours: allowed
+    assert parse_scenario(data).formation.neighbours(0) == [(2, 1.0)]
+
+
+def test_two_robots_starting_at_one_point_are_refused() -> None:
+    data = triangle_data()
+    data["start"] = {"positions": [[0.0, 0.0], [0.5, 0.5], [0.5, 0.5]]}
+    assert issue_map(issues_of(data)) == {
+        "start.positions": "robots 1 and 2 start at the same point (the formation law's "
+        "pull between them is zero there: they would never part)"
+    }
+
+
 def test_malformed_edges() -> None:
     data = triangle_data()
     data["formation"]["edges"] = [[0, 1, -0.3], [0, "b"], [1, 2]]

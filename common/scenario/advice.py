@@ -33,6 +33,7 @@ from delayfleet.scenario.model import FormationConfig, JitterSpec, RobotConfig, 
 
 __all__ = [
     "TRIANGLES_CHECKED_UP_TO",
+    "control_warnings",
     "event_warnings",
     "formation_warnings",
     "jitter_warnings",
@@ -52,6 +53,7 @@ def warnings_of(scenario: Scenario) -> list[str]:
     events')."""
     return [
         *robot_warnings(scenario.robot),
+        *control_warnings(scenario),
         *formation_warnings(scenario.formation),
         *start_warnings(scenario),
         *jitter_warnings(scenario),
@@ -75,6 +77,42 @@ def robot_warnings(robot: RobotConfig) -> list[str]:
         for name in UNICYCLE_ONLY
         if getattr(robot, name) != key_of(RobotConfig, name).default
     ]
+
+
+def control_warnings(scenario: Scenario) -> list[str]:
+    """Settings that defeat the run: a control period longer than the world's command
+    timeout (every robot's input is zeroed between its ticks, a fault each period: a trial
+    at 3 Hz diverged with 24 faults, and only the analysis said why), dtcbf with no energy
+    budget for robots that start at rest (its exact bound keeps them still), and a target
+    shape that puts two robots in contact."""
+    out: list[str] = []
+    c, w = scenario.control, scenario.world
+    period_s = c.period_ns * 1e-9
+    if period_s > w.command_timeout_s:
+        out.append(
+            f"control.rate_hz = {c.rate_hz:g} gives a period of {period_s * 1e3:.0f} ms, longer "
+            f"than world.command_timeout_s = {w.command_timeout_s:g} s: every robot's input "
+            "is zeroed between its ticks (a fault event each period); raise the timeout"
+        )
+    still = not any(vx or vy for vx, vy in scenario.start.velocities)
+    if c.passivity == "dtcbf" and c.h0 == 0.0 and still:
+        out.append(
+            "control.h0 = 0 with passivity dtcbf: the energy bound H_i <= H_i(t0) + h0 is 0 "
+            "for robots that start at rest, so none of them will ever move"
+        )
+    r = scenario.robot.radius_m
+    pts = np.asarray(scenario.formation.points, dtype=np.float64)
+    if r > 0 and len(pts) >= 2:
+        gaps = np.hypot(*(pts[:, None, :] - pts[None, :, :]).transpose(2, 0, 1))
+        gaps[np.diag_indices(len(pts))] = np.inf
+        i, j = np.unravel_index(int(np.argmin(gaps)), gaps.shape)
+        if gaps[i, j] < 2 * r:
+            out.append(
+                f"robot.radius_m = {r:g}: the target shape itself puts robots {min(i, j)} and "
+                f"{max(i, j)} in contact ({gaps[i, j]:.4g} m apart, under 2 r = {2 * r:g} m): "
+                "collisions will be counted at the goal"
+            )
+    return out
 
 
 def start_warnings(scenario: Scenario) -> list[str]:

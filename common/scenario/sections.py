@@ -156,6 +156,15 @@ def _read_formation(t: Table) -> tuple[FormationConfig, int | None]:
                 for i in range(len(points))
                 for j in range(i + 1, len(points))
             ]
+            same = [f"{e.i} and {e.j}" for e in edges if not e.d > 0]
+            if same:  # their edge's desired distance would be 0 (the law's d_ij > 0)
+                shown_pairs = ", ".join(same[:4]) + (", ..." if len(same) > 4 else "")
+                t.error(
+                    "points",
+                    f"robots {shown_pairs} have the same target point: on the complete "
+                    'graph (edges = "complete") each pair is an edge, whose desired '
+                    "distance must be > 0",
+                )
     elif isinstance(spec, list):
         edges = _read_edges(t, spec, points)
         if not spec:
@@ -288,6 +297,20 @@ def _read_start(t: Table, n: int | None, seed: int, robot: RobotConfig) -> Start
         if positions is not None and n is not None and len(positions) != n:
             t.error("positions", f"has {_entries(len(positions))}, but there are {n} robots")
             positions = None
+        if positions is not None:  # one point, two robots: the law holds them there
+            seen: dict[Point, int] = {}
+            same = []
+            for i, q in enumerate(positions):
+                if q in seen:
+                    same.append(f"{seen[q]} and {i}")
+                seen.setdefault(q, i)
+            if same:
+                t.error(
+                    "positions",
+                    f"robots {', '.join(same[:4])}{', ...' if len(same) > 4 else ''} start at "
+                    "the same point (the formation law's pull between them is zero there: "
+                    "they would never part)",
+                )
     else:
         r = t.table("random")
         raw_box = r.raw("box")
