@@ -721,6 +721,10 @@ def event_window(
         start = None
     before = peak(at - span, at)
     envelope = before if before is not None and math.isfinite(before) else start
+    if not np.any(t < at) and not (envelope is not None and envelope <= CONVERGED_TOLERANCE_M):
+        # from the run's start, not at the shape: there is no formation to get back to (the
+        # start's error would be "recovered" at once)
+        envelope = None
     settled = None if envelope is None else envelope <= CONVERGED_TOLERANCE_M
     last_t = float(t[-1]) if t.size else -math.inf
     ended = bool(t.size) and end <= (last_t if run_end_s is None else max(run_end_s, last_t))

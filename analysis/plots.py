@@ -69,12 +69,21 @@ def _robot_legend(fig: Any, log: LogData) -> None:
 
 
 def _event_spans(log: LogData) -> list[tuple[float, float, str]]:
-    """(start, end [s], what) of every scripted network event of the log's scenario."""
+    """(start, end [s], what) of every scripted network event of the log's scenario that
+    happened: it starts before the log's last record and lasts at least the relay's 1 ns
+    (as the analysis' ``happened``), cut at that record (a run made shorter: its x axis
+    is not stretched to an event that never came)."""
     try:
         sc = scenario_of(log)
     except DelayfleetError:
         return []
-    return [(e.at_s, e.at_s + e.duration_s, e.describe()) for e in sc.netem.events]
+    t = log.truth.t
+    end = float(t[-1]) if t.size else -math.inf
+    return [
+        (e.at_s, min(e.at_s + e.duration_s, end), e.describe())
+        for e in sc.netem.events
+        if e.at_s < end and not e.empty
+    ]
 
 
 def _shade(ax: Any, spans: list[tuple[float, float, str]], *, name: bool = False) -> None:

@@ -569,9 +569,10 @@ def _links(
             stats[(link["from"], link["to"])] = link
     keys = sorted(set(configured) | set(stats))
     ev = log.link_events
-    # the links an event hit: one that starts after the log's end never happened
+    # the links an event hit: one that starts after the log's end never happened, nor
+    # one shorter than the relay's 1 ns
     end_s = float(log.truth.t[-1]) if len(log.truth.t) else math.inf
-    happened = [] if sc is None else [e for e in sc.netem.events if e.at_s < end_s]
+    happened = [] if sc is None else [e for e in sc.netem.events if e.at_s < end_s and not e.empty]
     evented = {(i, j) for i, j in keys if any(e.hits(i, j) for e in happened)}
     models = {} if sc is None else _link_models(sc)
     if rows_of is None:
@@ -885,8 +886,11 @@ def _network_events(
             {
                 "what": e.describe(),
                 # False: it starts at or after the end of the log's ground truth (e.g. a run
-                # made shorter by --set run.duration_s): it never happened
-                "happened": bool(log.truth.t.size) and win.at_s < float(log.truth.t[-1]),
+                # made shorter by --set run.duration_s), or lasts less than the relay's 1 ns:
+                # it never happened
+                "happened": bool(log.truth.t.size)
+                and win.at_s < float(log.truth.t[-1])
+                and not e.empty,
                 "duration_s": e.duration_s,
                 "links": len(hit),
                 "sent": sent,
@@ -1353,13 +1357,23 @@ def format_summary(report: Report) -> str:
             )
         rec = ne["time_to_recover_s"]
         if not ne.get("happened", True):
+            why = (
+                "it lasts less than the relay's 1 ns"
+                if ne["end_s"] <= ne["at_s"]
+                else "it starts after the run's end"
+            )
             lines.append(
                 f"  network    {ne['at_s']:g}-{ne['end_s']:g} s {ne['what']}: did not happen "
-                "(it starts after the run's end)"
+                f"({why})"
             )
             continue
         if not ne.get("ended", True):
             outcome = "still on at the run's end"
+        elif ne.get("settled_at_start") is None:  # no record before it: the run's start
+            outcome = (
+                "it starts with the run: no formation before it to recover to (its cost is "
+                "best seen against a run without it, same seed)"
+            )
         else:
             outcome = (
                 "not back for good"

@@ -320,3 +320,24 @@ def test_an_event_that_never_happens_hits_no_link(tmp_path: Path) -> None:
     assert not any(r["hit_by_events"] for r in report["links"])
     assert "scripted events hit" not in format_summary(report)
     assert report["network_events"][0]["happened"] is False
+
+
+def test_an_event_shorter_than_a_nanosecond_leaves_every_link_in_the_figures() -> None:
+    """It hits no message (the validator says so): its links are judged as any other's,
+    and its line says it did not happen (all 30 links were left out of the worst-link
+    figures, which read n/a)."""
+    import io
+
+    from delayfleet.analysis.reader import read_stream
+    from delayfleet.analysis.report import analyze, format_summary
+    from tests.conftest import hexagon, run_recorded
+
+    ev = "netem.event=[{ at_s = 1.0, duration_s = 1e-10, loss = 0.5 }]"
+    sc = hexagon("run.duration_s=2", "control.solver=closed_form", ev)
+    report = analyze(read_stream(io.BytesIO(run_recorded(sc)[1])))
+    assert report["link_summary"]["hit_by_events"] == 0
+    err = report["link_summary"]["max_abs_mean_error_ms"]
+    assert err is not None and err < 1e-3  # every link judged (exact: ns rounding only)
+    (ne,) = report["network_events"]
+    assert ne["happened"] is False
+    assert "did not happen (it lasts less than the relay's 1 ns)" in format_summary(report)

@@ -185,7 +185,7 @@ def event_warnings(scenario: Scenario) -> list[str]:
                 f"netem.event[{k}] starts at {e.at_s:g} s, at or after the run's end "
                 f"(run.duration_s = {end:g} s): it never happens"
             )
-        elif round((e.at_s + e.duration_s) * 1e9) <= round(e.at_s * 1e9):
+        elif e.empty:
             out.append(
                 f"netem.event[{k}] lasts {e.duration_s:g} s, less than the relay's 1 ns: "
                 "it hits no message"

@@ -712,6 +712,12 @@ class NetemEvent:
         _ROBOT_ID, default=None, doc="every link to or from this robot (instead of `links`)"
     )
 
+    @property
+    def empty(self) -> bool:
+        """Whether it is shorter than the relay's 1 ns (its span in integer ns is empty):
+        it hits no message."""
+        return round((self.at_s + self.duration_s) * 1e9) <= round(self.at_s * 1e9)
+
     def hits(self, src: int, dst: int) -> bool:
         """Whether the event acts on the directed link src -> dst."""
         if self.robot is not None:

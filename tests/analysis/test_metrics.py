@@ -594,3 +594,17 @@ def test_event_bounds_are_the_relays_nanoseconds() -> None:
 def test_changed_fraction_of_infinite_inputs_warns_of_nothing() -> None:
     u = [np.array([[np.inf, 0.0], [0.1, 0.0]])]
     assert M.changed_fraction(u, [u[0].copy()], [np.zeros(2)]) == 0.0
+
+
+def test_an_event_from_the_runs_start_has_nothing_to_recover_to() -> None:
+    """No record before it, and not at the shape: the error at its start is the start's
+    own, not a formation's (a partition at 0 s read as "back within its envelope 0.00 s
+    after", an instant recovery in a sweep). Started at the shape, it has one
+    (test_an_event_at_t0_has_the_first_record_as_its_start)."""
+    t = np.arange(0, 101) / 100
+    err = np.linspace(2.5, 0.001, 101)  # converging from the start, through the event
+    (w,) = M.event_windows(t, err, [(0.0, 0.2)], 1.0, 0.01)
+    assert (w.settled_at_start, w.time_to_recover_s, w.before_max_m) == (None, None, None)
+    assert w.ended is True and w.error_at_start_m == 2.5
+    (later,) = M.event_windows(t, err, [(0.01, 0.2)], 1.0, 0.01)  # one record before it
+    assert later.settled_at_start is False and later.time_to_recover_s == 0.0
