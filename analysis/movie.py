@@ -59,6 +59,14 @@ class MovieResult:
     last_max_error_m: float = float("nan")
 
 
+def gif_delays_ms(frames: int, fps: float) -> list[int]:
+    """Each frame's delay [ms] in a GIF, which stores whole centiseconds: frame k ends at
+    k + 1 frame periods rounded to 10 ms, so the movie keeps ``fps`` on average (60 and
+    70 ms in turn at 15 fps; one delay of 67 ms, stored as 60, played 10 % fast)."""
+    ends = [10 * round((k + 1) * 100 / fps) for k in range(frames)]
+    return [max(10, b - a) for a, b in zip([0, *ends[:-1]], ends, strict=True)]
+
+
 def frame_times(t_end_s: float, fps: float, speed: float) -> Arr:
     """Run times [s] of the frames: ``speed`` seconds of run per second of movie, from 0
     to ``t_end_s`` inclusive."""
@@ -282,7 +290,7 @@ def render_movie(
             out,
             save_all=True,
             append_images=frames[1:],
-            duration=round(1000 / fps),
+            duration=gif_delays_ms(len(frames), fps),
             loop=0,
             optimize=False,
         )

@@ -1232,7 +1232,20 @@ def format_summary(report: Report) -> str:
     if ls["count"]:
         conf = _configured_means_ms(report)
         meas = [r["measured_mean_ms"] for r in report["links"] if r["measured_mean_ms"] is not None]
+        # both means over the links that delivered something (a short run's slow links
+        # deliver nothing yet: "configured 164.4 ms, measured 36.5 ms" compared two sets)
+        both = [
+            r
+            for r in report["links"]
+            if r["measured_mean_ms"] is not None and r["configured_mean_ms"] is not None
+        ]
+        silent = sum(1 for r in report["links"] if r["measured_mean_ms"] is None)
+        if meas and silent:
+            conf = [r["configured_mean_ms"] for r in both]
+            meas = [r["measured_mean_ms"] for r in both]
         lost = "" if ls["lost"] is None else f", lost {ls['lost']} of {ls['sent']} sent"
+        if meas and silent:
+            lost += f"; means over the {len(both)} links that delivered ({silent} delivered none)"
         # a message or so per link is still on its way to the relay when the run ends
         unrecorded = ls.get("unrecorded") or 0
         if (ls["unforwarded"] or 0) > 2 * ls["count"]:

@@ -139,9 +139,15 @@ def events_in(rows: Iterable[Mapping[str, Any]]) -> int:
     return 1 + max(ks) if ks else 0
 
 
-def summarize(axes: Sequence[str], rows: Sequence[Mapping[str, Any]]) -> list[PointSummary]:
-    """One summary per grid point, in the order the points first appear."""
-    groups: dict[tuple[str, ...], list[Mapping[str, Any]]] = {}
+def summarize(
+    axes: Sequence[str],
+    rows: Sequence[Mapping[str, Any]],
+    planned: Sequence[tuple[str, ...]] = (),
+) -> list[PointSummary]:
+    """One summary per grid point, in the order the points first appear; ``planned``: the
+    plan's points (their grid values as text), in its order, each summarized even with no
+    row (no run finished there yet: no figure, and no evidence for a delay margin)."""
+    groups: dict[tuple[str, ...], list[Mapping[str, Any]]] = {p: [] for p in planned}
     for r in rows:
         groups.setdefault(tuple(str(r[f"grid.{a}"]) for a in axes), []).append(r)
     out = []
@@ -257,11 +263,13 @@ class Margin:
     reached: False when P(converge) never fell below the level (the margin is at least
         the largest scale swept).
     first_below: the smallest scale where it fell below, and P(converge) there.
-    no_data: the scales up to ``first_below`` (all, when it never fell below) at which
-        every run failed: no evidence either way, so they neither end nor extend the
-        margin (a failed run is never counted as one that did not converge).
+    no_data: the scales up to ``first_below`` (all, when it never fell below) without a
+        completed run (every run failed, or none has run yet): no evidence either way, so
+        they neither end nor extend the margin (a failed run is never counted as one that
+        did not converge).
     failed: failed runs at the scales up to ``first_below`` (all, when it never fell
         below), left out of the probabilities the margin rests on.
+    not_run: those of ``no_data`` with no row at all (planned, not run yet).
     """
 
     series: str
@@ -270,6 +278,7 @@ class Margin:
     first_below: tuple[float, float] | None
     no_data: tuple[float, ...] = ()
     failed: int = 0
+    not_run: tuple[float, ...] = ()
 
 
 def delay_margins(
@@ -283,17 +292,22 @@ def delay_margins(
         margin: float | None = None
         below: tuple[float, float] | None = None
         no_data: list[float] = []
+        not_run: list[float] = []
         failed = 0
         for x, p in pts:
             failed += p.failed
-            if p.p_converge is None:  # every run at this scale failed
+            if p.p_converge is None:  # every run at this scale failed, or none ran
                 no_data.append(x)
+                if p.runs + p.failed == 0:
+                    not_run.append(x)
                 continue
             if p.p_converge < level:
                 below = (x, p.p_converge)
                 break
             margin = x
-        out.append(Margin(label, margin, below is not None, below, tuple(no_data), failed))
+        out.append(
+            Margin(label, margin, below is not None, below, tuple(no_data), failed, tuple(not_run))
+        )
     return out
 
 
@@ -371,7 +385,11 @@ def format_sweep_report(axes: Sequence[str], points: Sequence[PointSummary]) -> 
                     f"{m.margin:g} (P(converge) = {m.first_below[1]:.2f} at {m.first_below[0]:g})"
                 )
             if m.no_data:
-                text += "; every run failed at " + ", ".join(f"{x:g}" for x in m.no_data)
+                gone = [x for x in m.no_data if x not in m.not_run]
+                if gone:
+                    text += "; every run failed at " + ", ".join(f"{x:g}" for x in gone)
+                if m.not_run:
+                    text += "; not run yet at " + ", ".join(f"{x:g}" for x in m.not_run)
             elif m.failed:
                 text += f"; {m.failed} failed run(s) left out"
             lines.append(f"  {m.series}: {text}")

@@ -145,7 +145,7 @@ def _report(folder: Path, plots: Path | None, *, json_: bool) -> None:
         summarize,
         write_sweep_plots,
     )
-    from delayfleet.launch.sweep import missing_runs, read_results
+    from delayfleet.launch.sweep import missing_runs, planned_points, read_results
     from delayfleet.outputs import check_dir
 
     if folder.exists() and not folder.is_dir():
@@ -155,7 +155,7 @@ def _report(folder: Path, plots: Path | None, *, json_: bool) -> None:
     axes, rows = read_results(folder)
     for text in missing_runs(folder, rows):
         err.print(styled("yellow", "warning: ", text))
-    points = summarize(axes, rows)
+    points = summarize(axes, rows, planned_points(folder, axes))
     if json_:
         typer.echo(json.dumps(report_dict(axes, points), indent=2, allow_nan=False))
     else:
@@ -182,4 +182,6 @@ def sweep_report_cmd(
     median min distance and (with robot.radius_m) P(collision); the delay margin of each
     filter; delay_margin.png and (two-axis grids) heatmap.png."""
     with errors_to_exit():
+        if no_plots and plots is not None:
+            raise DelayfleetError(f"--plots {plots} and --no-plots contradict each other: give one")
         _report(folder, None if no_plots else (plots or folder), json_=json_)

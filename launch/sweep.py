@@ -878,6 +878,19 @@ def _cell(text: str, tp: type) -> Any:
     return text
 
 
+def planned_points(out: Path, axes: Sequence[str]) -> list[tuple[str, ...]]:
+    """The grid points of the folder's plan (``sweep.json``), their values as text in the
+    plan's order, if its axes are ``axes``; [] without a plan that reads."""
+    try:
+        plan = json.loads((Path(out) / PLAN_FILE).read_text(encoding="utf-8"))
+        grid = [(str(a["key"]), [str(v) for v in a["values"]]) for a in plan["axes"]]
+    except (OSError, ValueError, KeyError, TypeError):
+        return []
+    if [k for k, _ in grid] != list(axes):
+        return []
+    return list(itertools.product(*(values for _, values in grid)))
+
+
 def missing_runs(out: Path, rows: Sequence[Mapping[str, Any]]) -> list[str]:
     """What the table lacks against the folder's plan (``sweep.json``): planned runs with
     no row (not run yet, or a table cut short), lines of the table that could not be

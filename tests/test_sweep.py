@@ -956,6 +956,26 @@ def test_sweep_and_sweep_report_commands(tri: str, tmp_path: Path) -> None:
     assert not math.isnan(report["points"][0]["p_converge_ci"][1])
     bad = runner.invoke(app, ["sweep-report", str(tmp_path / "nothing")])
     assert bad.exit_code == 2 and "no sweep results" in bad.output
+    # a planned point with no row (a table cut short): summarized as not run, and no
+    # evidence for the margin (the margin read as if the grid began at the next scale)
+    table = out / CSV_FILE
+    lines = table.read_text(encoding="utf-8").splitlines(keepends=True)
+    head = next(csv.reader(lines[:1]))
+    col = [head.index(f"grid.{k}") for k in ("control.passivity", "netem.scale")]
+    keep = [x for x in lines[1:] if [next(csv.reader([x]))[c] for c in col] != ["dtcbf", "0.5"]]
+    assert len(keep) == len(lines) - 2
+    table.write_text("".join([lines[0], *keep]), encoding="utf-8")
+    cut = runner.invoke(app, ["sweep-report", str(out), "--no-plots"])
+    assert cut.exit_code == 0, cut.output
+    assert "| dtcbf | 0.5 | 0 | 0 | - |" in cut.stdout
+    margin = next(x for x in cut.stdout.splitlines() if x.startswith("  dtcbf: "))
+    assert "at 1, the smallest scale with a completed run)" in margin, margin
+    assert margin.endswith("; not run yet at 0.5"), margin
+    both = runner.invoke(
+        app, ["sweep-report", str(out), "--plots", str(tmp_path / "p"), "--no-plots"]
+    )
+    assert both.exit_code == 2 and "contradict each other" in both.output
+    assert not (tmp_path / "p").exists()
 
 
 def test_sweep_report_says_what_the_table_lacks_against_the_plan(tri: str, tmp_path: Path) -> None:

@@ -40,8 +40,14 @@ def test_the_cli_renders_a_gif_with_one_frame_per_step(short_log: Path, tmp_path
     assert f"movie: {out}" in res.output
     with Image.open(out) as im:
         assert im.format == "GIF" and im.size == (560, 560)
-        frames = [f.convert("RGB") for f in ImageSequence.Iterator(im)]
+        frames, delays = [], []
+        for f in ImageSequence.Iterator(im):
+            frames.append(f.convert("RGB"))
+            delays.append(f.info["duration"])
     assert len(frames) == len(frame_times(1.5, 15.0, 1.0)) == 23
+    # whole centiseconds (a GIF's), 15 frames per second on average: 23 frames play
+    # 1.53 s (one delay of 67 ms was stored as 60: 1.38 s, 10 % fast)
+    assert set(delays) == {60, 70} and sum(delays) == 1530
     last = np.asarray(frames[-1], dtype=np.float64) / 255.0
     # every robot is drawn in its own colour in the last frame
     for c in robot_colors(6):

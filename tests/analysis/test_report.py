@@ -1084,3 +1084,23 @@ def test_a_senders_first_odometry_is_part_of_the_start_up() -> None:
     report = report_of(run_recorded(hexagon(*sets))[1])
     assert report["filter"]["unheard_tick_fraction"] == 0.0
     assert _health_line(report) is None
+
+
+def test_the_headline_link_means_are_over_the_same_links() -> None:
+    """A 0.1 s hexagon: the slow links deliver nothing yet. Configured and measured are
+    averaged over the links that delivered, and the line says how many did not (it
+    compared the mean of all 30 configured with that of the 10 measured)."""
+    from tests.conftest import hexagon, run_recorded
+
+    report = report_of(run_recorded(hexagon("run.duration_s=0.1"))[1])
+    rows = report["links"]
+    heard = [r for r in rows if r["measured_mean_ms"] is not None]
+    assert 0 < len(heard) < len(rows)
+    conf = float(np.mean([r["configured_mean_ms"] for r in heard]))
+    meas = float(np.mean([r["measured_mean_ms"] for r in heard]))
+    line = next(x for x in format_summary(report).splitlines() if x.startswith("  links"))
+    assert f"mean delay configured {conf:.1f} ms, measured {meas:.1f} ms" in line
+    assert line.endswith(
+        f"; means over the {len(heard)} links that delivered ({len(rows) - len(heard)} "
+        "delivered none)"
+    )
