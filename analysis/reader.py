@@ -2,7 +2,7 @@
 
 :func:`read_log` opens a file; :func:`read_stream` takes any binary stream (tests use
 BytesIO). A finished log is read through its summary, chunk after chunk. A file that
-ends before its summary (a writer that was killed, or a copy cut short) has none:
+ends before its summary (a writer that was killed or is still writing, or a copy cut short) has none:
 ``make_reader(...).get_summary()`` fails or returns None, and the reader then streams the
 file (mcap's ``StreamReader``, the record reader of ``NonSeekingReader``), keeping every
 message of every complete chunk until the truncated tail raises; the result says so
@@ -50,6 +50,7 @@ from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, Message, Schema
 from mcap.stream_reader import CRCValidationError, StreamReader, get_chunk_data_stream
 from mcap.summary import Summary
+from mcap.writer import MCAP0_MAGIC
 from numpy.typing import NDArray
 
 from delayfleet import channels, records
@@ -483,6 +484,10 @@ def _iter_raw(stream: IO[bytes], raw: _Collect) -> Iterator[tuple[str, bytes]]:
             raw.note = _damaged_note(damaged, len(summary.chunk_indexes))
         return
     stream.seek(0)
+    head = stream.read(len(MCAP0_MAGIC))
+    if not MCAP0_MAGIC.startswith(head) or not head:  # too short to say otherwise: junk
+        raise LogError(f"not an MCAP file (it starts with {head[:8]!r}, not {MCAP0_MAGIC!r})")
+    stream.seek(0)
     messages = _Messages()
     try:
         yield from _streamed_messages(stream, messages, damaged)
@@ -516,7 +521,7 @@ def _damaged_note(damaged: list[str], total: int | None) -> str:
     )
 
 
-_CUT_SHORT = "a writer that was killed, or a copy cut short"
+_CUT_SHORT = "a writer that was killed or is still writing, or a copy cut short"
 
 
 def _cut_short(exc: Exception, stream: IO[bytes]) -> bool:

@@ -431,7 +431,7 @@ def analyze_cmd(
 ) -> None:
     """Analyse one log: formation error, energy bound, filter and QP, links, timing.
 
-    A log that ends before its summary (a writer that was killed, or a copy cut short)
+    A log that ends before its summary (a writer killed or still writing, or a copy cut short)
     is read up to its last complete chunk, and the report says so ("recovered").
     """
     from delayfleet.analysis.reader import read_log

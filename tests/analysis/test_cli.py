@@ -197,7 +197,7 @@ def test_analyze_recovers_a_killed_log(tmp_path: Path) -> None:
         make_reader(io.BytesIO(cut.read_bytes())).get_summary()
     chunks = len(make_reader(io.BytesIO(data)).get_summary().chunk_indexes)  # type: ignore[union-attr]
     note = r["recovery_note"]
-    ends = "the file ends before its summary (a writer that was killed, or a copy cut short): "
+    ends = "the file ends before its summary (a writer that was killed or is still writing, or a copy cut short): "
     assert note.startswith(ends)
     got = int(note[len(ends) :].split()[0])
     assert 0 < got < chunks

@@ -277,7 +277,7 @@ def test_a_log_cut_in_the_middle_recovers_exactly_its_complete_chunks(tmp_path: 
     complete = sum(1 for end, _ in ends if end <= cut)
     messages = sum(log.topics.values())
     assert log.recovery_note == (
-        "the file ends before its summary (a writer that was killed, or a copy cut short): "
+        "the file ends before its summary (a writer that was killed or is still writing, or a copy cut short): "
         f"{complete} complete chunks recovered ({messages} messages); "
         "the rest of the file was dropped"
     )
@@ -303,7 +303,7 @@ def test_a_cut_anywhere_in_the_record_after_a_chunk_reads_as_the_files_end() -> 
         assert log.recovered is True and log.recovery_note is not None
         notes.add(log.recovery_note.split(":")[0])
     assert notes == {
-        "the file ends before its summary (a writer that was killed, or a copy cut short)"
+        "the file ends before its summary (a writer that was killed or is still writing, or a copy cut short)"
     }
 
 
@@ -330,6 +330,13 @@ def test_a_file_that_is_not_mcap_is_a_log_error(tmp_path: Path) -> None:
     p = tmp_path / "junk.mcap"
     p.write_bytes(b"this is not an mcap file at all")
     with pytest.raises(LogError, match="not an MCAP file"):
+        read_log(p)
+    for short in (b"hello\n", b"x"):  # shorter than the magic: junk too, not "cut short"
+        p.write_bytes(short)
+        with pytest.raises(LogError, match="not an MCAP file"):
+            read_log(p)
+    p.write_bytes(b"\x89MCAP")  # the start of an MCAP file: cut short
+    with pytest.raises(LogError, match="no complete MCAP chunk"):
         read_log(p)
 
 
