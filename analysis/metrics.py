@@ -721,9 +721,11 @@ def event_window(
         start = None
     before = peak(at - span, at)
     envelope = before if before is not None and math.isfinite(before) else start
-    if not np.any(t < at) and not (envelope is not None and envelope <= CONVERGED_TOLERANCE_M):
-        # from the run's start, not at the shape: there is no formation to get back to (the
-        # start's error would be "recovered" at once)
+    settled_before = envelope is not None and envelope <= CONVERGED_TOLERANCE_M
+    if t.size and at - span < float(t[0]) and not settled_before:
+        # its span before reaches back past the run's start, and the formation is not at
+        # the shape: the start's transient is no formation to get back to (an event at or
+        # just after 0 s read as "back within its envelope 0.00 s after")
         envelope = None
     settled = None if envelope is None else envelope <= CONVERGED_TOLERANCE_M
     last_t = float(t[-1]) if t.size else -math.inf

@@ -485,7 +485,9 @@ def _iter_raw(stream: IO[bytes], raw: _Collect) -> Iterator[tuple[str, bytes]]:
         return
     stream.seek(0)
     head = stream.read(len(MCAP0_MAGIC))
-    if not MCAP0_MAGIC.startswith(head) or not head:  # too short to say otherwise: junk
+    if not head:
+        raise LogError("empty (0 bytes): nothing was written to it yet")
+    if not MCAP0_MAGIC.startswith(head):  # shorter than the magic or not: junk
         raise LogError(f"not an MCAP file (it starts with {head[:8]!r}, not {MCAP0_MAGIC!r})")
     stream.seek(0)
     messages = _Messages()
@@ -500,7 +502,8 @@ def _iter_raw(stream: IO[bytes], raw: _Collect) -> Iterator[tuple[str, bytes]]:
         if damaged:
             raw.note += "; " + _damaged_note(damaged, None)
         if messages.count == 0:
-            raise LogError(f"no complete MCAP chunk: {_nothing(cut)}") from exc
+            also = f"; {_damaged_note(damaged, None)}" if damaged else ""
+            raise LogError(f"no complete MCAP chunk: {_nothing(cut)}{also}") from exc
         return
     if damaged:
         raw.recovered = True
@@ -1143,6 +1146,8 @@ def _assemble(raw: _Collect, source: str) -> LogData:
     counts = raw.counts
     valid = _Valid(raw)
     lost = " (the file was cut short: it may have been in the part that was lost)"
+    if raw.note is not None and "damaged and left out" in raw.note:  # not cut: damaged
+        lost = f" (it may have been in a damaged chunk: {raw.note})"
     extra = lost if raw.recovered else ""
     if not counts.get(channels.RUN_INFO):
         raise LogError(f"{source}: no {channels.RUN_INFO} message{extra}: not a delayfleet log?")

@@ -1240,7 +1240,9 @@ def format_summary(report: Report) -> str:
             if r["measured_mean_ms"] is not None and r["configured_mean_ms"] is not None
         ]
         silent = sum(1 for r in report["links"] if r["measured_mean_ms"] is None)
+        same = report["links"]  # the links the means are over (the model's too)
         if meas and silent:
+            same = both
             conf = [r["configured_mean_ms"] for r in both]
             meas = [r["measured_mean_ms"] for r in both]
         lost = "" if ls["lost"] is None else f", lost {ls['lost']} of {ls['sent']} sent"
@@ -1275,7 +1277,7 @@ def format_summary(report: Report) -> str:
             f"worst link |measured - configured| {_num(ls['max_abs_mean_error_ms'], '.2f', ' ms')}"
             f"{lost}"
         )
-        exp = [r["expected_mean_ms"] for r in report["links"] if r["expected_mean_ms"] is not None]
+        exp = [r["expected_mean_ms"] for r in same if r["expected_mean_ms"] is not None]
         if exp and conf and abs(float(np.mean(exp)) - float(np.mean(conf))) > 0.05:
             # the model itself delays otherwise than its configured mean (FIFO push-back
             # behind earlier messages, the clamp at zero, and without FIFO the long delays

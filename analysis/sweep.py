@@ -17,9 +17,11 @@ which the convergence probability stays >= :data:`MARGIN_LEVEL` at every scale.
 
 from __future__ import annotations
 
+import json
 import math
 import re
 import statistics
+import tomllib
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -139,6 +141,20 @@ def events_in(rows: Iterable[Mapping[str, Any]]) -> int:
     return 1 + max(ks) if ks else 0
 
 
+def _canonical(text: str) -> str:
+    """A grid value's text as the value it reads as (TOML: ``1`` and ``1.0`` are one
+    number, ``"qp2"`` and ``qp2`` one string), to match a plan's points with a table's."""
+    try:
+        v = tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text  # a bare word (qp2), as the grid options take it
+    if isinstance(v, int | float) and not isinstance(v, bool):
+        return repr(float(v))
+    if isinstance(v, str):
+        return v
+    return json.dumps(v, sort_keys=True, default=str)
+
+
 def summarize(
     axes: Sequence[str],
     rows: Sequence[Mapping[str, Any]],
@@ -147,9 +163,17 @@ def summarize(
     """One summary per grid point, in the order the points first appear; ``planned``: the
     plan's points (their grid values as text), in its order, each summarized even with no
     row (no run finished there yet: no figure, and no evidence for a delay margin)."""
-    groups: dict[tuple[str, ...], list[Mapping[str, Any]]] = {p: [] for p in planned}
+    groups: dict[tuple[str, ...], list[Mapping[str, Any]]] = {}
     for r in rows:
         groups.setdefault(tuple(str(r[f"grid.{a}"]) for a in axes), []).append(r)
+    if planned:  # in the plan's order; a point is one value however it is spelled
+        have = {tuple(map(_canonical, k)) for k in groups}
+        missing = [p for p in planned if tuple(map(_canonical, p)) not in have]
+        if missing:
+            order = {tuple(map(_canonical, p)): k for k, p in enumerate(planned)}
+            merged = list(groups.items()) + [(p, []) for p in missing]
+            merged.sort(key=lambda kv: order.get(tuple(map(_canonical, kv[0])), len(order)))
+            groups = dict(merged)
     out = []
     events = events_in(rows)
     for key, rs in groups.items():

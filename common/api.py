@@ -346,20 +346,20 @@ def compare(
     bad = [x for x in logs if isinstance(x, dict) and not isinstance(x.get("run"), dict)]
     if bad:
         raise TypeError("a dict given to compare must be a report of analyze (with 'run')")
-    datas: list[LogData | None] = []
+    truths: list[Any] = []  # each log's ground truth (None: a report), not the whole log
     reports: list[Report] = []
     for x in logs:
         if isinstance(x, dict):
-            datas.append(None)
+            truths.append(None)
             reports.append(x)
             continue
         if not isinstance(x, LogData | str | Path):
             raise TypeError(f"expected a log path, read_log()'s result or a report, got {x!r}")
         data = x if isinstance(x, LogData) else read_log(x)
-        datas.append(data)
+        truths.append(data.truth)
         reports.append(analyze(data))
     # as the command: logs of the first one's scenario, how far their robots went from its
-    add_trajectory_gaps([None if d is None else d.truth for d in datas], reports)
+    add_trajectory_gaps(truths, reports)
     if fmt == "rows":
         return [("metric", column_labels(reports)), *compare_rows(reports)]
     if fmt == "markdown":

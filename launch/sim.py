@@ -150,7 +150,8 @@ def simulate(
     progress: called with the simulated time [s] about every 0.2 s of wall time.
     t0_ns: the log's t0 (host clock, ns); default: now. Metrics do not depend on it.
     observe: called with what the world produced at every step (ground truth on the
-        record grid, events): a sweep computes its metrics from that without a recorder.
+        record grid and at the run's end, events): a sweep computes its metrics from that
+        without a recorder.
     sink: where the world node's records go instead of ``recorder`` (the live view's tee
         of the recorder and the server, :class:`~delayfleet.launch.live.LiveTee`).
     pace: called with the simulated time [s] before each instant is simulated (the live

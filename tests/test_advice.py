@@ -255,3 +255,17 @@ def test_settings_that_defeat_the_run_are_warned_about() -> None:
     assert said("robot.radius_m=0.149") == []
     (contact,) = said("robot.radius_m=0.151")
     assert "puts robots 0 and 1 in contact (0.3 m apart, under 2 r = 0.302 m)" in contact
+
+
+def test_two_robots_starting_at_one_point_are_warned_about_not_refused() -> None:
+    """They part when their links' delays, start velocities or headings differ (a review
+    ran such hexagons to the shape), so it is a warning, not an error."""
+    sc = load_scenario(
+        "hexagon",
+        ["start={ positions = [[0, 0], [0, 0], [1, 0], [1, 1], [0, 1], [0.5, 0.5]] }"],
+    )
+    assert [w for w in warnings_of(sc) if w.startswith("start:")] == [
+        "start: robots 0 and 1 start at the same point (in contact; the formation law's pull "
+        "between them is zero there, so only unequal delays, start velocities or headings "
+        "part them)"
+    ]

@@ -224,15 +224,6 @@ def test_coincident_target_points_are_refused_on_either_kind_of_graph() -> None:
     assert parse_scenario(data).formation.neighbours(0) == [(2, 1.0)]
 
 
-def test_two_robots_starting_at_one_point_are_refused() -> None:
-    data = triangle_data()
-    data["start"] = {"positions": [[0.0, 0.0], [0.5, 0.5], [0.5, 0.5]]}
-    assert issue_map(issues_of(data)) == {
-        "start.positions": "robots 1 and 2 start at the same point (the formation law's "
-        "pull between them is zero there: they would never part)"
-    }
-
-
 def test_malformed_edges() -> None:
     data = triangle_data()
     data["formation"]["edges"] = [[0, 1, -0.3], [0, "b"], [1, 2]]

@@ -358,6 +358,18 @@ def test_summary_of_proximity_median_distance_and_collision_probability() -> Non
     assert "P(collision)" not in format_sweep_report(axes, [two, three])
 
 
+def test_a_planned_point_is_one_value_however_it_is_spelled() -> None:
+    """The plan says 1.0 where the table says 1 (a resumed sweep that spelled it so): one
+    point, not a phantom "not run" beside the real one; a point of the plan with no row is
+    summarized, in the plan's order."""
+    axes = ["control.passivity", "netem.scale"]
+    rows = [_row("qp2", "0.5", True), _row("qp2", "1", True)]
+    planned = [("qp2", "0.5"), ("qp2", "1.0"), ("qp2", "2")]
+    points = summarize(axes, rows, planned)
+    assert [(p.values["netem.scale"], p.runs) for p in points] == [("0.5", 1), ("1", 1), ("2", 0)]
+    assert summarize(axes, rows, [('"qp2"', "5e-1"), ("qp2", "1")]) == summarize(axes, rows)
+
+
 def _points(curves: dict[str, list[float]], scales: list[str]) -> list[PointSummary]:
     rows = []
     for f, ps in curves.items():

@@ -117,8 +117,8 @@ def control_warnings(scenario: Scenario) -> list[str]:
 
 def start_warnings(scenario: Scenario) -> list[str]:
     """Starts that are valid but probably not meant: given headings beyond a full turn
-    (degrees written where radians are read: 90 rad is over 14 turns), and start
-    positions outside ``world.arena``."""
+    (degrees written where radians are read: 90 rad is over 14 turns), two robots at one
+    start position, and start positions outside ``world.arena``."""
     out: list[str] = []
     st = scenario.start
     if not st.headings_drawn:
@@ -129,6 +129,18 @@ def start_warnings(scenario: Scenario) -> list[str]:
                     f"read in radians); if it is in degrees, {th:g} degrees is "
                     f"{math.radians(th):.6g} rad"
                 )
+    seen: dict[tuple[float, float], int] = {}
+    same = []
+    for i, q in enumerate(st.positions):
+        if q in seen:
+            same.append(f"{seen[q]} and {i}")
+        seen.setdefault(q, i)
+    if same:  # they part only by unequal delays, velocities or headings
+        out.append(
+            f"start: robots {', '.join(same[:4])}{', ...' if len(same) > 4 else ''} start at "
+            "the same point (in contact; the formation law's pull between them is zero "
+            "there, so only unequal delays, start velocities or headings part them)"
+        )
     arena = scenario.world.arena
     if arena is not None:
         (x0, y0), (x1, y1) = arena

@@ -297,20 +297,6 @@ def _read_start(t: Table, n: int | None, seed: int, robot: RobotConfig) -> Start
         if positions is not None and n is not None and len(positions) != n:
             t.error("positions", f"has {_entries(len(positions))}, but there are {n} robots")
             positions = None
-        if positions is not None:  # one point, two robots: the law holds them there
-            seen: dict[Point, int] = {}
-            same = []
-            for i, q in enumerate(positions):
-                if q in seen:
-                    same.append(f"{seen[q]} and {i}")
-                seen.setdefault(q, i)
-            if same:
-                t.error(
-                    "positions",
-                    f"robots {', '.join(same[:4])}{', ...' if len(same) > 4 else ''} start at "
-                    "the same point (the formation law's pull between them is zero there: "
-                    "they would never part)",
-                )
     else:
         r = t.table("random")
         raw_box = r.raw("box")

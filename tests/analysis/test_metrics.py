@@ -606,5 +606,9 @@ def test_an_event_from_the_runs_start_has_nothing_to_recover_to() -> None:
     (w,) = M.event_windows(t, err, [(0.0, 0.2)], 1.0, 0.01)
     assert (w.settled_at_start, w.time_to_recover_s, w.before_max_m) == (None, None, None)
     assert w.ended is True and w.error_at_start_m == 2.5
-    (later,) = M.event_windows(t, err, [(0.01, 0.2)], 1.0, 0.01)  # one record before it
+    # just after the start (one record before it, its span before reaching past 0 s): the
+    # same; once its span before fits in the run, the formation before it is judged
+    (early,) = M.event_windows(t, err, [(0.01, 0.2)], 1.0, 0.01)
+    assert (early.settled_at_start, early.time_to_recover_s) == (None, None)
+    (later,) = M.event_windows(t, err, [(0.3, 0.2)], 1.0, 0.01)
     assert later.settled_at_start is False and later.time_to_recover_s == 0.0

@@ -417,3 +417,13 @@ def test_a_damaged_chunk_is_left_out_and_said_never_read_as_data(tmp_path: Path)
     log = read_stream(io.BytesIO(cut))
     assert log.recovered is True and log.recovery_note is not None
     assert "chunk damaged and left out" in log.recovery_note
+
+
+def test_a_damaged_first_chunk_is_named_in_the_error() -> None:
+    """The first chunk holds /run/info (and every channel record): damaged, nothing can be
+    read, and the error names the damaged chunk (it said the file was cut short)."""
+    full = to_bytes(_long_log, chunk_size=4096)
+    with pytest.raises(LogError, match=r"it may have been in a damaged chunk: 1 of \d+ chunks"):
+        read_stream(io.BytesIO(_damage(full, 0, "bit")))
+    with pytest.raises(LogError, match="empty"):
+        read_stream(io.BytesIO(b""))

@@ -1104,3 +1104,6 @@ def test_the_headline_link_means_are_over_the_same_links() -> None:
         f"; means over the {len(heard)} links that delivered ({len(rows) - len(heard)} "
         "delivered none)"
     )
+    # the model's mean over the same links: constant delays, no line of its own (it
+    # compared the model's mean of all 30 with the configured of the 10)
+    assert "the model alone" not in format_summary(report)
