@@ -1055,14 +1055,14 @@ def test_the_analysis_stall_threshold_is_the_worlds() -> None:
     assert STALL_MS * 1e6 == STALL_NS
 
 
-def test_a_log_cut_short_blames_no_relay_for_the_states_in_flight() -> None:
+def test_a_log_cut_short_blames_no_relay_for_the_states_in_flight(
+    sim_logs: dict[str, Path],
+) -> None:
     """The simulator's relay is exact; cut, its log ends with states in flight (up to the
     links' 333 ms) whose link events were never written: only the states sent long enough
     before the end count, and none of them is unforwarded (it said "251 of 2405 offered
     never forwarded (the relay stopped taking messages)")."""
-    from tests.conftest import hexagon, run_recorded
-
-    _, data = run_recorded(hexagon("run.duration_s=3", "control.solver=closed_form"))
+    data = sim_logs["qp2"].read_bytes()
     whole = report_of(data)
     assert whole["link_summary"]["unforwarded"] == 0
     cut = report_of(data[: len(data) // 2])
