@@ -84,6 +84,12 @@ class FidelityMonitor:
     _missed_seen: dict[int, int] = field(default_factory=dict)
     unfaithful_windows: int = 0
 
+    def __post_init__(self) -> None:
+        # numpy imports numpy.ma on the first percentile (10 to 20 ms): done now, before
+        # t0, not in the world's step that judges the first window (every fleet's world
+        # stalled some 20 ms at t = 2 s, and its robots' ticks used odometry that old)
+        _p99([0.0])
+
     def tick(self, robot: int, late_ms: float, missed_total: int) -> None:
         """One diagnostics record: its lateness and the robot's cumulative missed ticks."""
         self.ticks += 1

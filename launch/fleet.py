@@ -422,6 +422,7 @@ def _run_in(
     stop_heard: list[str] = []
     stop_heard_ns: list[int] = []  # when each was heard (host clock)
     stop_reason = "end of run"
+    run_end_ns: int | None = None  # the run's end (host clock), once t0 is set
     subs: list[Any] = []
 
     digest = scenario.digest()
@@ -622,6 +623,7 @@ def _run_in(
                     )
             t0 = time.time_ns() + int(START_MARGIN_S * 1e9)
             end = t0 + round(scenario.run.duration_s * 1e9)
+            run_end_ns = end
             start_msg = StartMsg(t0, end).encode()
             world = children[0]
             next_start = 0.0
@@ -672,8 +674,16 @@ def _run_in(
                 found = tokens.lost(ended, opts.remote_grace_s, before_ns=ended - END_MARGIN_NS)
             report_lost(found)
         except _Interrupted as sig:
-            stop_reason = f"interrupted ({sig})"
-            router.put(keys.stop, StopMsg(stop_reason).encode())
+            ended = run_end_ns is not None and time.time_ns() >= run_end_ns
+            if ended and stop_reason == "end of run":
+                # the run reached its end (the world is settling and closing its log,
+                # ~0.4 s): it is whole, and the signal only hurries the shutdown (it read
+                # as "interrupted", exit 130, beside a log that says "end of run")
+                if opts.announce is not None:
+                    opts.announce(f"{sig} after the run's end: the run is complete")
+            else:
+                stop_reason = f"interrupted ({sig})"
+                router.put(keys.stop, StopMsg(stop_reason).encode())
         except StartError as exc:  # every role, a remote one too, is told why (_shutdown):
             once.stopping = True  # first, a plain store (see SignalsOnce): the error is raised
             # in one line within StopMsg's 1024 characters (a longer one is dropped as invalid)

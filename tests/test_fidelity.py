@@ -77,3 +77,23 @@ def test_warnings_come_at_most_every_ten_seconds_and_say_what_they_held_back() -
         "1 more unfaithful window(s) until 14.0 s, the last: d"
     )
     assert th.flush() is None
+
+
+def test_the_monitor_pays_numpys_first_percentile_when_built_not_in_the_run() -> None:
+    """numpy imports numpy.ma on its first percentile (10 to 20 ms on this machine): the
+    world's first fidelity window (t = 2 s) stalled every fleet's world by that much. The
+    monitor is built before t0 and takes it then (a fresh interpreter: nothing imported
+    it before)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "from delayfleet.fidelity import FidelityMonitor\n"
+        "before = 'numpy.ma' in sys.modules\n"
+        "FidelityMonitor()\n"
+        "print(before, 'numpy.ma' in sys.modules)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["False", "True"]

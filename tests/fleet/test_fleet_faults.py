@@ -446,6 +446,37 @@ def test_sigint_leaves_a_finished_log(tmp_path: Path, no_orphans: list[str], twi
     assert processes_of(run_id) == []
 
 
+def test_sigint_after_the_runs_end_leaves_it_complete(
+    tmp_path: Path, no_orphans: list[str]
+) -> None:
+    """Ctrl-C once the run has reached its end, while the world settles and closes its
+    log (~0.4 s): the run is whole, exit 0, and the launcher says the signal came after
+    the end (it said "interrupted", exit 130, beside a log whose stop is "end of run").
+    The condition: the world was still running when the signal was sent (else the signal
+    came after it, in the launcher's own shutdown, and this case was not met)."""
+    run_id = new_run_id()
+    keys = Keys(run_id)
+    port = free_port()
+    no_orphans.append(run_id)
+    out = tmp_path / "end.mcap"
+    proc = _cli_run(run_id, port, out, 3)
+    try:
+        _wait_run_time(port, keys, 3.0)  # the world's progress at the end itself
+        world_alive = pid_of(run_id, "world") is not None
+        proc.send_signal(signal.SIGINT)
+        _, stderr = proc.communicate(timeout=60)
+    finally:
+        _reap(proc)
+    assert proc.returncode == 0, stderr.decode()
+    assert finished(out)
+    stops = [e["detail"] for e in read_log(out).events if e["kind"] == "stop"]
+    assert stops == ["end of run"]
+    assert b"interrupted" not in stderr, stderr.decode()
+    if not world_alive:
+        pytest.skip("the world had left before the signal: its settling window was not met")
+    assert b"SIGINT after the run's end: the run is complete" in stderr, stderr.decode()
+
+
 def test_sigint_as_the_roles_are_spawned_exits_130_says_so_and_leaves_nothing(
     tmp_path: Path, no_orphans: list[str]
 ) -> None:
