@@ -376,7 +376,15 @@ def run(
         t_start = time.monotonic()
         next_line = [t_start]  # stderr not a terminal: a plain line every LINE_EVERY_S
 
+        told = [0]  # the failures said so far
+
         def progress(p: ProgressMsg, failures: list[ChildFailure]) -> None:
+            for f in failures[told[0] :]:  # at once, not only after the run's end
+                text = f"{f.role} {f.what} (the run at {p.t:.1f} s)"
+                (live.console if live is not None else err).print(
+                    styled("yellow", "child: ", text), highlight=False
+                )
+            told[0] = len(failures)
             parts = progress_parts(sc, p, len(failures), time.monotonic() - t_start)
             if live is not None:
                 live.update(Text(status_line(parts, err.width - 1)))

@@ -8,6 +8,7 @@ import functools
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -475,6 +476,30 @@ def test_sigint_after_the_runs_end_leaves_it_complete(
     if not world_alive:
         pytest.skip("the world had left before the signal: its settling window was not met")
     assert b"SIGINT after the run's end: the run is complete" in stderr, stderr.decode()
+
+
+def test_a_dead_child_is_said_while_the_run_goes_on(tmp_path: Path, no_orphans: list[str]) -> None:
+    """kill -9 of an agent at 1 s of a 6 s run: the command names it as soon as the
+    launcher sees it, with the run time then (it was named only after the run's end, a
+    minute late in a 60 s run), and the run goes on to its end (exit 1)."""
+    run_id = new_run_id()
+    port = free_port()
+    no_orphans.append(run_id)
+    proc = _cli_run(run_id, port, tmp_path / "dead.mcap", 6)
+    try:
+        _wait_run_time(port, Keys(run_id), 1.0)
+        agent = pid_of(run_id, "--id", "2")
+        assert agent is not None
+        os.kill(agent, signal.SIGKILL)
+        _, stderr = proc.communicate(timeout=90)
+    finally:
+        _reap(proc)
+    assert proc.returncode == 1, stderr.decode()
+    text = stderr.decode()
+    said = re.search(r"child: agent/2 exited with code -9 \(the run at ([0-9.]+) s\)", text)
+    assert said is not None, text
+    assert 1.0 <= float(said.group(1)) < 6.0  # said during the run
+    assert said.start() < text.index("run hexagon (qp2):")  # before the end's summary
 
 
 def test_sigint_as_the_roles_are_spawned_exits_130_says_so_and_leaves_nothing(
