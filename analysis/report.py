@@ -1154,6 +1154,9 @@ def format_summary(report: Report) -> str:
         )
     if run.get("outcome") not in (None, "complete", "diverged"):
         detail = " ".join(str(run.get("outcome_detail") or "").split())
+        # the world's "stop requested: aborted: agent/2 ..." says the outcome twice
+        detail = detail.removeprefix("stop requested: ")
+        detail = detail.removeprefix(f"{run['outcome']}: ")
         lines.append(f"  OUTCOME    {str(run['outcome']).upper()}: {detail}")
     if form["diverged"]:
         verdict = f"DIVERGED ({form['diverged_detail']})"

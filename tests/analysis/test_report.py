@@ -1107,3 +1107,19 @@ def test_the_headline_link_means_are_over_the_same_links() -> None:
     # the model's mean over the same links: constant delays, no line of its own (it
     # compared the model's mean of all 30 with the configured of the 10)
     assert "the model alone" not in format_summary(report)
+
+
+def test_the_outcome_line_says_the_outcome_once() -> None:
+    """The world's stop after an abort reads "stop requested: aborted: agent/2 ..."; the
+    summary said "OUTCOME ABORTED: stop requested: aborted: agent/2 ...". Only the cause."""
+
+    def write(rec: Recorder) -> None:
+        write_triangle(rec)
+        stop = {"t": 1.0, "kind": "stop", "robot": None}
+        stop["detail"] = "stop requested: aborted: agent/2 exited with code -9"
+        rec.write(channels.EVENTS, stop, T0_NS + 10**9)
+
+    line = next(
+        x for x in format_summary(report_of(to_bytes(write))).splitlines() if "OUTCOME" in x
+    )
+    assert line == "  OUTCOME    ABORTED: agent/2 exited with code -9"
