@@ -10,7 +10,8 @@ in step)::
                against their record type and were left out; {} when none)
     run        name, mode, passivity, robots, edges, duration_s, configured_duration_s,
                seed, netem_scale, scenario_digest (of the resolved scenario), hold, solver,
-               rate_hz, h0, version
+               rate_hz, h0, version, access (fleet runs: authenticated, authenticated with
+               tls, or insecure; null for a simulation or a log written before it)
     formation  final_rms_error_m, final_max_abs_error_m, tail_max_abs_error_m, converged,
                time_to_converge_s, diverged, diverged_detail
     proximity  min_distance_m, min_distance_t_s, min_distance_pair, radius_m, collisions,
@@ -177,6 +178,7 @@ def _run(log: LogData, sc: Scenario) -> dict[str, Any]:
         "rate_hz": c.rate_hz,
         "h0": c.h0,
         "version": log.info.get("version"),
+        "access": log.info.get("access"),
         **_outcome(log),
     }
 
@@ -1144,6 +1146,11 @@ def format_summary(report: Report) -> str:
     lines.append(f"  log        {report['log']}")
     if report["recovered"]:
         lines.append(f"  RECOVERED  {report['recovery_note']}")
+    if run.get("access") == "insecure":  # its messages may not all be the roles'
+        lines.append(
+            "  INSECURE   run with --insecure: no authentication or access control, any "
+            "local user could have put messages in it"
+        )
     skipped = report.get("skipped") or {}
     if skipped:  # records that failed validation are left out of every figure: say so
         n = sum(skipped.values())

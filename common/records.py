@@ -940,6 +940,13 @@ class RunInfoRecord(Record):
     t0_ns: int = spec(Integer(), "ns", "the run's t0 (host clock)")
     scenario: dict[str, Any] = spec(JsonObject(), "", "the resolved scenario")
     links: tuple[LinkInfo, ...] = spec(Nested(LinkInfo), "", "every directed link")
+    access: str | None = spec(
+        String(32),
+        "",
+        "fleet runs: authenticated (per-run credentials and access control), authenticated "
+        "with tls, or insecure (--insecure: any local user could put messages in the run)",
+        default=None,
+    )
 
 
 @record(

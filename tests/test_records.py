@@ -179,6 +179,11 @@ def test_every_field_the_code_writes_is_in_the_schema_and_every_field_is_written
     # the unicycles' fields (headings, their commands) are written by a unicycle run only
     for name, msgs in _sim_log("robot.model=unicycle").items():
         by_schema[name].extend(msgs)
+    # a fleet's world says how the run was protected (tests/fleet/test_security.py reads it
+    # in real runs' logs)
+    from delayfleet.world.recorder import run_info
+
+    by_schema["delayfleet.RunInfo"].append(run_info(hexagon(), "run", 1, "insecure"))
     for name, msgs in by_schema.items():
         cls = records.CHANNEL_RECORDS[name]
         validator = jsonschema.Draft202012Validator(cls.schema())

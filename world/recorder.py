@@ -171,11 +171,13 @@ class Recorder:
             media_type=media_type,
         )
 
-    def write_run_info(self, scenario: Scenario, mode: str, t0_ns: int) -> None:
+    def write_run_info(
+        self, scenario: Scenario, mode: str, t0_ns: int, access: str | None = None
+    ) -> None:
         """How the log was made, three ways: the ``/run/info`` message (what the analysis
         reads, also after a crash), an MCAP metadata record and a ``scenario.toml``
         attachment with the resolved scenario (what Foxglove and ``mcap`` tools show)."""
-        info = run_info(scenario, mode, t0_ns)
+        info = run_info(scenario, mode, t0_ns, access)
         self.write(RUN_INFO, info, t0_ns)
         self.metadata(
             "delayfleet",
@@ -229,8 +231,12 @@ def link_info(scenario: Scenario) -> list[dict[str, object]]:
     ]
 
 
-def run_info(scenario: Scenario, mode: str, t0_ns: int) -> dict[str, object]:
-    """The ``/run/info`` record (:class:`~delayfleet.records.RunInfoRecord`) as JSON."""
+def run_info(
+    scenario: Scenario, mode: str, t0_ns: int, access: str | None = None
+) -> dict[str, object]:
+    """The ``/run/info`` record (:class:`~delayfleet.records.RunInfoRecord`) as JSON;
+    ``access``: a fleet run's (``authenticated``, ``authenticated with tls``,
+    ``insecure``)."""
     rec = RunInfoRecord(
         0.0,
         mode,
@@ -238,5 +244,6 @@ def run_info(scenario: Scenario, mode: str, t0_ns: int) -> dict[str, object]:
         t0_ns,
         scenario.to_dict(),
         tuple(LinkInfo.validate(d, scenario.robots) for d in link_info(scenario)),
+        access,
     )
     return rec.to_json()

@@ -52,6 +52,7 @@ def test_a_triangle_at_its_target_reports_zero_error_and_convergence() -> None:
         "rate_hz": 10.0,
         "h0": 0.02,
         "version": "test",
+        "access": None,  # a simulation's log says nothing of a fleet's protection
         # this hand-made log has no stop event: the analysis cannot call it complete
         "completed": False,
         "outcome": "truncated",

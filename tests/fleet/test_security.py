@@ -21,7 +21,7 @@ import zenoh
 from mcap.reader import make_reader
 
 from delayfleet.analysis.reader import read_log
-from delayfleet.analysis.report import analyze
+from delayfleet.analysis.report import analyze, format_summary
 from delayfleet.bus import client_config, free_port, open_router
 from delayfleet.keys import Keys, new_run_id
 from delayfleet.security import (
@@ -270,6 +270,7 @@ def test_hostile_peer_probes_fail_against_a_default_run(
     assert MARK_TICK not in command_ticks(res.out, 1)  # no forged command reached the world
     assert command_ticks(res.out, 1)  # while robot 1's own did
     report = analyze(log)
+    assert log.info["access"] == report["run"]["access"] == "authenticated"  # said in the log
     assert not report["formation"]["diverged"]
     assert np.abs(log.truth.z).max() < 5.0
     # nobody acted on the forged odometry: each agent's energy is the one of the velocity
@@ -312,7 +313,11 @@ def test_an_insecure_run_lets_a_forged_command_reach_the_world(
     # cut short by a stop no role sent: aborted (exit 3), not 'complete' (a trial's exit 0)
     assert FORGED in res.stop_reason
     assert (res.outcome, res.exit_code) == ("aborted", 3)
-    assert analyze(read_log(res.out))["run"]["outcome"] == "stopped"
+    report = analyze(read_log(res.out))
+    assert report["run"]["outcome"] == "stopped"
+    # the log says it was open to anyone, and its summary too
+    assert report["run"]["access"] == "insecure"
+    assert "  INSECURE   run with --insecure" in format_summary(report)
 
 
 def test_each_role_puts_and_hears_only_its_own_keys(tmp_path: Path) -> None:
@@ -417,6 +422,7 @@ def test_a_short_fleet_over_mutual_tls(tmp_path: Path, no_orphans: list[str]) ->
     assert res.endpoint.startswith("tls/127.0.0.1:")
     assert res.failures == [] and res.stop_reason == "end of run"
     log = read_log(res.out)
+    assert log.info["access"] == "authenticated with tls"
     assert sorted(log.diag) == list(range(sc.robots))
     assert all(len(d) > 0 for d in log.diag.values())
     assert log.truth.t[-1] == pytest.approx(3.0, abs=0.05)
