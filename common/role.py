@@ -175,6 +175,7 @@ class Role:
         self.launcher_pid = launcher_pid_from_env()
         self._watch: threading.Thread | None = None
         self.clock_offset_ns = clock_offset_from_env(name)
+        self.access = "insecure"  # set when it connects (see __enter__)
 
     # -- lifecycle
     def __enter__(self) -> Role:
@@ -184,10 +185,18 @@ class Role:
         try:
             # a secure run's child gets the path of its credentials file (and the TLS
             # folder) in its environment, never the password itself (delayfleet.security)
-            config = client_config(
-                self.connect, credentials=credentials_from_env(), tls=tls_from_env()
-            )
+            credentials = credentials_from_env()
+            config = client_config(self.connect, credentials=credentials, tls=tls_from_env())
             self.session = zenoh.open(config)
+            # how this connection is protected (the world's log says it): with the run's
+            # credentials, over TLS (a tls/ endpoint), or neither (--insecure)
+            self.access = (
+                "insecure"
+                if credentials is None
+                else "authenticated with tls"
+                if self.connect.startswith("tls/")
+                else "authenticated"
+            )
         except zenoh.ZError as exc:
             hint = connect_hint(
                 self.connect, credentials_from_env() is not None, tls_from_env() is not None

@@ -448,6 +448,12 @@ def run(
             f"run {sc.run.name} ({sc.control.passivity}): {result.stop_reason}; {result.wall_s:.1f} s wall",
             highlight=False,
         )
+        if result.held_signals and result.outcome != "interrupted":
+            err.print(
+                f"{', '.join(dict.fromkeys(result.held_signals))} came as the run ended: held "
+                "until its log was closed (the outcome below is the run's own)",
+                highlight=False,
+            )
         if result.workdir is not None:
             err.print(f"children's stderr kept in {result.workdir}", highlight=False)
         if path.exists() and path.stat().st_size == 0:  # reserved, never written: the world

@@ -252,6 +252,9 @@ class FleetResult:
     stop_reason: str
     failures: list[ChildFailure] = field(default_factory=list)
     workdir: Path | None = None  # the resolved scenario and children's stderr, kept on failure
+    # signals held while the run ended or stopped (a Ctrl-C after its end, while the world
+    # closed its log; a second one during a stop): they changed nothing
+    held_signals: tuple[str, ...] = ()
 
     @property
     def outcome(self) -> str:
@@ -293,6 +296,11 @@ class _Child:
 
 class _Interrupted(Exception):
     pass
+
+
+def _hold(once: SignalsOnce) -> None:
+    """From now on every signal is held (the run has reached its end)."""
+    once.stopping = True
 
 
 def _signals_once() -> SignalsOnce:
@@ -422,7 +430,10 @@ def _run_in(
     stop_heard: list[str] = []
     stop_heard_ns: list[int] = []  # when each was heard (host clock)
     stop_reason = "end of run"
-    run_end_ns: int | None = None  # the run's end (host clock), once t0 is set
+    # the fleet's SignalsOnce, once made: a stop heard (the world's divergence, its end, an
+    # abort) makes every later signal held, as the run's end does (see the wait loop)
+    hold: list[SignalsOnce] = []
+    timers: list[threading.Timer] = []  # cancelled when the run ends
     subs: list[Any] = []
 
     digest = scenario.digest()
@@ -473,29 +484,38 @@ def _run_in(
         with contextlib.suppress(WireError):
             stop_heard.append(StopMsg.decode(sample.payload.to_bytes(), scenario.robots).reason)
             stop_heard_ns.append(time.time_ns())
+            for o in hold:  # the run is ending: a signal from now on cuts nothing short
+                o.stopping = True
 
     def check_children(running: bool) -> None:
         for c in children:
             code = c.proc.poll()
             if code is None or c.reported:
                 continue
-            c.reported = True
             if c.stopped_starting:  # asked to (it started too late to hear ctl/stop)
+                c.reported = True
                 continue
             # exit 0 is a failure only if the child left a run that nobody stopped
             if code != 0 or (running and not stop_heard):
-                failures.append(ChildFailure(c.role, code, c.tail()))
+                # recorded before it is marked (a signal in between loses no failure), and
+                # its stderr's tail read last (reading a file is where a signal lands)
+                failures.append(ChildFailure(c.role, code, ""))
+                c.reported = True
+                failures[-1] = ChildFailure(c.role, code, c.tail())
                 if c.role != "world":  # the log says who died, when, with which code
                     with contextlib.suppress(zenoh.ZError):
                         router.put(
                             keys.child_exit, ChildExitMsg(c.role, code, time.time_ns()).encode()
                         )
+            else:
+                c.reported = True
 
     token = None
     live = None
     # the first Ctrl-C or SIGTERM interrupts; any later one, until the fleet is stopped, is
     # held (one in the gap before the stopping began could cut it short)
     with _signals_once() as once:
+        hold.append(once)
         try:
             if opts.live_port is not None:
                 from delayfleet.launch.live import FleetLive, live_banner
@@ -623,7 +643,12 @@ def _run_in(
                     )
             t0 = time.time_ns() + int(START_MARGIN_S * 1e9)
             end = t0 + round(scenario.run.duration_s * 1e9)
-            run_end_ns = end
+            # at the run's end every signal is held (the wait loop does it too, but it may
+            # wake late on a busy machine): a plain store, from a timer's thread
+            at_end = threading.Timer(max(0.0, (end - time.time_ns()) * 1e-9), _hold, (once,))
+            at_end.daemon = True
+            at_end.start()
+            timers.append(at_end)
             start_msg = StartMsg(t0, end).encode()
             world = children[0]
             next_start = 0.0
@@ -647,7 +672,14 @@ def _run_in(
                 if opts.progress is not None and latest_progress:
                     opts.progress(latest_progress[0], failures)
                 show_unfaithful()
-                time.sleep(0.05)
+                now_ns = time.time_ns()
+                if now_ns >= end or stop_heard:
+                    # the run has reached its end (or is stopping): the world settles and
+                    # closes its log, and a signal now is held, not taken as an interrupt
+                    # of a run that is whole (it read as "interrupted", exit 130, beside a
+                    # log saying "end of run"); the outcome is judged as without it
+                    once.stopping = True
+                time.sleep(min(0.05, max(0.0, (end - now_ns) * 1e-9)) or 0.05)
             left_ns = time.time_ns()  # the world's exit, seen
             # a stop the world put just before it exited may still be on its way here
             hear_by = time.monotonic() + STOP_HEARD_WAIT_S
@@ -674,16 +706,8 @@ def _run_in(
                 found = tokens.lost(ended, opts.remote_grace_s, before_ns=ended - END_MARGIN_NS)
             report_lost(found)
         except _Interrupted as sig:
-            ended = run_end_ns is not None and time.time_ns() >= run_end_ns
-            if ended and stop_reason == "end of run":
-                # the run reached its end (the world is settling and closing its log,
-                # ~0.4 s): it is whole, and the signal only hurries the shutdown (it read
-                # as "interrupted", exit 130, beside a log that says "end of run")
-                if opts.announce is not None:
-                    opts.announce(f"{sig} after the run's end: the run is complete")
-            else:
-                stop_reason = f"interrupted ({sig})"
-                router.put(keys.stop, StopMsg(stop_reason).encode())
+            stop_reason = f"interrupted ({sig})"
+            router.put(keys.stop, StopMsg(stop_reason).encode())
         except StartError as exc:  # every role, a remote one too, is told why (_shutdown):
             once.stopping = True  # first, a plain store (see SignalsOnce): the error is raised
             # in one line within StopMsg's 1024 characters (a longer one is dropped as invalid)
@@ -694,6 +718,8 @@ def _run_in(
             # a second Ctrl-C must not cut the stop short: the children are waited for (or
             # killed) and the router closed whatever arrives meanwhile (bounded: the graces)
             once.stopping = True  # first, a plain store (see SignalsOnce)
+            for timer in timers:
+                timer.cancel()
             with alive_lock:
                 ready = set(ever_alive)
             _shutdown(children, router, keys, stop_reason, ready)
@@ -719,7 +745,14 @@ def _run_in(
     # the children's stderr is only worth keeping when one failed
     kept = _tidy_work_folder(workdir, keep=bool(failures))
     return FleetResult(
-        opts.out, run_id, endpoint, time.monotonic() - wall0, stop_reason, failures, kept
+        opts.out,
+        run_id,
+        endpoint,
+        time.monotonic() - wall0,
+        stop_reason,
+        failures,
+        kept,
+        tuple(once.noted),
     )
 
 

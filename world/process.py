@@ -24,7 +24,6 @@ from delayfleet.errors import LogWriteError
 from delayfleet.keys import Keys
 from delayfleet.role import Role
 from delayfleet.scenario import Scenario
-from delayfleet.security import credentials_from_env, tls_from_env
 from delayfleet.transport import Publisher
 from delayfleet.wire import ProgressMsg, StartMsg
 from delayfleet.world.live import LiveBatcher
@@ -119,16 +118,7 @@ def _recorded(
     if start is None:
         return 0 if role.stopping.is_set() else 3
     t0 = start.t0_ns
-    # how the run was protected, from this role's own connection: with its run's
-    # credentials (the launcher gives every role of a secure run its own), or none
-    access = (
-        "insecure"
-        if credentials_from_env() is None
-        else "authenticated with tls"
-        if tls_from_env() is not None
-        else "authenticated"
-    )
-    rec.write_run_info(scenario, "run", t0, access)
+    rec.write_run_info(scenario, "run", t0, role.access)
     node.begin(t0)
     sc = scenario
     node.lifecycle(

@@ -451,10 +451,12 @@ def test_sigint_after_the_runs_end_leaves_it_complete(
     tmp_path: Path, no_orphans: list[str]
 ) -> None:
     """Ctrl-C once the run has reached its end, while the world settles and closes its
-    log (~0.4 s): the run is whole, exit 0, and the launcher says the signal came after
-    the end (it said "interrupted", exit 130, beside a log whose stop is "end of run").
-    The condition: the world was still running when the signal was sent (else the signal
-    came after it, in the launcher's own shutdown, and this case was not met)."""
+    log (~0.4 s): the run is whole, exit 0, and the launcher says the signal was held
+    (it said "interrupted", exit 130, beside a log whose stop is "end of run"). The
+    launcher holds signals from the end on (a timer at the end, and its wait loop): the
+    signal is sent once the world's own report of the end has reached the test. The
+    condition: the world was still running when the signal was sent (else the signal came
+    in the launcher's own shutdown, where it is held too, and the window was not met)."""
     run_id = new_run_id()
     keys = Keys(run_id)
     port = free_port()
@@ -475,7 +477,7 @@ def test_sigint_after_the_runs_end_leaves_it_complete(
     assert b"interrupted" not in stderr, stderr.decode()
     if not world_alive:
         pytest.skip("the world had left before the signal: its settling window was not met")
-    assert b"SIGINT after the run's end: the run is complete" in stderr, stderr.decode()
+    assert b"SIGINT came as the run ended: held until its log was closed" in stderr
 
 
 def test_a_dead_child_is_said_while_the_run_goes_on(tmp_path: Path, no_orphans: list[str]) -> None:
