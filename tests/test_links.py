@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 import math
 import random
+from typing import Any
 
 import numpy as np
 import pytest
@@ -464,21 +465,25 @@ def test_expected_delays_are_the_models_own_fifo_and_clamp_included() -> None:
     assert first.tolist() != every[:250].tolist()  # not the first ones sent
 
 
-def test_the_analysis_judges_the_emulation_against_the_model_not_its_configured_mean() -> None:
+def _analysis_of(*sets: str) -> dict[str, Any]:
+    """The analysis of a recorded simulation of the hexagon with ``sets``."""
+    import io
+
     from delayfleet.analysis.reader import read_stream
     from delayfleet.analysis.report import analyze
     from tests.conftest import run_recorded
 
-    sc = hexagon(
+    _, data = run_recorded(hexagon(*sets))
+    return analyze(read_stream(io.BytesIO(data)))
+
+
+def test_the_analysis_judges_the_emulation_against_the_model_not_its_configured_mean() -> None:
+    report = _analysis_of(
         "run.duration_s=6",
         "netem.default.jitter.dist=pareto",
         "netem.default.jitter.scale_ms=20",
         "netem.default.jitter.shape=2.5",
     )
-    _, data = run_recorded(sc)
-    import io
-
-    report = analyze(read_stream(io.BytesIO(data)))
     ls = report["link_summary"]
     # heavy-tailed jitter in FIFO order: measured - configured is the model's own queueing
     assert ls["max_abs_mean_error_ms"] > 5.0
@@ -493,21 +498,15 @@ def test_without_fifo_the_emulation_is_judged_on_the_states_delivered_by_the_end
     """With ``order = "any"`` the states left in flight at the end are the long delays, not
     the last ones sent: the model's first to arrive are compared, and the exact simulator
     shows no emulation error (the first ones sent gave up to 9 ms)."""
-    from delayfleet.analysis.reader import read_stream
-    from delayfleet.analysis.report import analyze, format_summary
-    from tests.conftest import run_recorded
+    from delayfleet.analysis.report import format_summary
 
-    sc = hexagon(
+    report = _analysis_of(
         "run.duration_s=3",
         "netem.default.jitter.dist=exponential",
         "netem.default.jitter.scale_ms=100",
         "netem.default.order=any",
         "control.solver=closed_form",
     )
-    _, data = run_recorded(sc)
-    import io
-
-    report = analyze(read_stream(io.BytesIO(data)))
     rows = [r for r in report["links"] if r["expected_mean_ms"] is not None]
     assert rows and all(r["delivered"] < r["sent"] for r in rows)  # some left in flight
     assert report["link_summary"]["max_abs_emulation_error_ms"] < 1e-6

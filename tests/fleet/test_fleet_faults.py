@@ -369,6 +369,17 @@ def _cli_run(run_id: str, port: int, out: Path, duration_s: float) -> subprocess
     )
 
 
+def _cli_started(
+    no_orphans: list[str], out: Path, duration_s: float
+) -> tuple[str, Keys, int, subprocess.Popen[bytes]]:
+    """(run id, its keys, the router's port, the process) of a run started as a user
+    starts it (:func:`_cli_run`) on a free port, its processes checked by ``no_orphans``."""
+    run_id = new_run_id()
+    port = free_port()
+    no_orphans.append(run_id)
+    return run_id, Keys(run_id), port, _cli_run(run_id, port, out, duration_s)
+
+
 def _wait_run_time(port: int, keys: Keys, t_s: float) -> None:
     """Block until the world reports run time >= t_s on the run's own progress key
     (bounded: 90 s, start-up included)."""
@@ -418,12 +429,8 @@ def test_sigint_leaves_a_finished_log(tmp_path: Path, no_orphans: list[str], twi
     printed, nothing left running; pressed twice (0.3 s apart, while the launcher stops its
     children), the same (the second one cut the stop short: children unwaited for, and the
     command said the run had not started beside a log of 760 kB)."""
-    run_id = new_run_id()
-    keys = Keys(run_id)
-    port = free_port()
-    no_orphans.append(run_id)
     out = tmp_path / "int.mcap"
-    proc = _cli_run(run_id, port, out, 60)
+    run_id, keys, port, proc = _cli_started(no_orphans, out, 60)
     try:
         _wait_run_time(port, keys, 1.0)  # on what the run says: 1 s of run time
         proc.send_signal(signal.SIGINT)
@@ -457,12 +464,8 @@ def test_sigint_after_the_runs_end_leaves_it_complete(
     signal is sent once the world's own report of the end has reached the test. The
     condition: the world was still running when the signal was sent (else the signal came
     in the launcher's own shutdown, where it is held too, and the window was not met)."""
-    run_id = new_run_id()
-    keys = Keys(run_id)
-    port = free_port()
-    no_orphans.append(run_id)
     out = tmp_path / "end.mcap"
-    proc = _cli_run(run_id, port, out, 3)
+    run_id, keys, port, proc = _cli_started(no_orphans, out, 3)
     try:
         _wait_run_time(port, keys, 3.0)  # the world's progress at the end itself
         world_alive = pid_of(run_id, "world") is not None
@@ -484,12 +487,9 @@ def test_a_dead_child_is_said_while_the_run_goes_on(tmp_path: Path, no_orphans: 
     """kill -9 of an agent at 1 s of a 6 s run: the command names it as soon as the
     launcher sees it, with the run time then (it was named only after the run's end, a
     minute late in a 60 s run), and the run goes on to its end (exit 1)."""
-    run_id = new_run_id()
-    port = free_port()
-    no_orphans.append(run_id)
-    proc = _cli_run(run_id, port, tmp_path / "dead.mcap", 6)
+    run_id, keys, port, proc = _cli_started(no_orphans, tmp_path / "dead.mcap", 6)
     try:
-        _wait_run_time(port, Keys(run_id), 1.0)
+        _wait_run_time(port, keys, 1.0)
         agent = pid_of(run_id, "--id", "2")
         assert agent is not None
         os.kill(agent, signal.SIGKILL)
