@@ -1164,7 +1164,11 @@ def format_summary(report: Report) -> str:
         # the world's "stop requested: aborted: agent/2 ..." says the outcome twice
         detail = detail.removeprefix("stop requested: ")
         detail = detail.removeprefix(f"{run['outcome']}: ")
-        lines.append(f"  OUTCOME    {str(run['outcome']).upper()}: {detail}")
+        kind = str(run["outcome"])
+        if detail.startswith(f"{kind} ("):  # "interrupted (SIGINT)": INTERRUPTED (SIGINT)
+            lines.append(f"  OUTCOME    {kind.upper()} {detail[len(kind) + 1 :]}")
+        else:
+            lines.append(f"  OUTCOME    {kind.upper()}: {detail}")
     if form["diverged"]:
         verdict = f"DIVERGED ({form['diverged_detail']})"
     elif form["converged"] and form["time_to_converge_s"] is None:  # 1 cm < 5 % of a short d

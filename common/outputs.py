@@ -23,11 +23,22 @@ from pathlib import Path
 
 from delayfleet.errors import OutputError
 
-__all__ = ["check_dir", "prepare_dir", "release_if_empty", "reserve_default_log", "reserve_file"]
+__all__ = [
+    "check_dir",
+    "prepare_dir",
+    "release",
+    "release_if_empty",
+    "reserve_default_log",
+    "reserve_file",
+]
 
 
 def _why(exc: OSError) -> str:
     return exc.strerror or type(exc).__name__
+
+
+_CREATED: set[Path] = set()
+"""The folders this process made for a reserved file (a release may remove them again)."""
 
 
 def _make_parent(path: Path, what: str) -> None:
@@ -38,6 +49,8 @@ def _make_parent(path: Path, what: str) -> None:
                 raise OutputError(f"{what} {path}: {p} is a file, not a folder")
             break
     try:
+        if not parent.exists():
+            _CREATED.add(parent.resolve())
         parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise OutputError(
@@ -96,11 +109,22 @@ def reserve_default_log(base: str, folder: str | Path = "logs") -> Path:
             k += 1
 
 
+def release(path: Path) -> None:
+    """Remove the reserved file ``path``, and its folder if this process made it for the
+    file and it is empty now (a failed start left an empty ``logs/``)."""
+    with contextlib.suppress(OSError):
+        path.unlink(missing_ok=True)
+        parent = path.parent.resolve()
+        if parent in _CREATED and not any(parent.iterdir()):
+            parent.rmdir()
+            _CREATED.discard(parent)
+
+
 def release_if_empty(path: Path) -> None:
-    """Remove ``path`` if it is an empty file (reserved, then never written)."""
+    """:func:`release` ``path`` if it is an empty file (reserved, then never written)."""
     with contextlib.suppress(OSError):
         if path.is_file() and path.stat().st_size == 0:
-            path.unlink()
+            release(path)
 
 
 def check_dir(path: str | Path, *, what: str) -> Path:

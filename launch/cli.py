@@ -153,14 +153,13 @@ def released_on_error(path: Path, recorded: Callable[[], int] | None = None) -> 
     """Remove the reserved log again if the command fails before writing to it: while it
     is empty, or (``recorded``: how many messages its recorder took) while no message was
     recorded, although the recorder's closing wrote the MCAP header and footer."""
-    from delayfleet.outputs import release_if_empty
+    from delayfleet.outputs import release, release_if_empty
 
     try:
         yield
     except BaseException:
         if recorded is not None and recorded() == 0:
-            with contextlib.suppress(OSError):
-                path.unlink()
+            release(path)
         release_if_empty(path)
         raise
 

@@ -35,6 +35,7 @@ from delayfleet.launch.cli import (
     styled,
     warn_about,
 )
+from delayfleet.outputs import release
 from delayfleet.scenario import Scenario, load_scenario
 from delayfleet.schedule import ticks_due
 from delayfleet.transport import endpoint_problem
@@ -433,7 +434,7 @@ def run(
             if path.exists() and path.stat().st_size > 0:  # (not expected: said if so)
                 err.print(f"run {sc.run.name} interrupted ({interrupt_name(exc)}); log: {path}")
             else:
-                path.unlink(missing_ok=True)
+                release(path)
                 err.print(
                     f"run {sc.run.name} interrupted ({interrupt_name(exc)}) while starting; "
                     "no log: the run was stopped before it started",
@@ -457,7 +458,7 @@ def run(
         if result.workdir is not None:
             err.print(f"children's stderr kept in {result.workdir}", highlight=False)
         if path.exists() and path.stat().st_size == 0:  # reserved, never written: the world
-            path.unlink()  # was stopped before it began the log (a Ctrl-C while it started)
+            release(path)  # was stopped before it began the log (a Ctrl-C while it started)
         if path.exists():
             err.print(f"log: {path}", highlight=False)
             _print_summary(path)

@@ -301,7 +301,7 @@ def test_ctrl_c_finishes_the_sims_log_as_interrupted_and_exits_130(
     result = _invoke("sim", "-o", str(out), "-q")
     assert result.exit_code == 130, result.output
     assert "sim hexagon (qp2): interrupted (SIGINT); 1.00 s simulated" in result.stderr
-    assert "OUTCOME    INTERRUPTED: interrupted (SIGINT)" in result.stdout
+    assert "OUTCOME    INTERRUPTED (SIGINT)" in result.stdout  # the outcome said once
     from delayfleet.analysis.report import analyze_log
 
     run = analyze_log(out)["run"]

@@ -201,6 +201,13 @@ def test_reserve_and_release(tmp_path: Path) -> None:
         reserve_file(p)
     release_if_empty(p)
     assert not p.exists()
+    # the folder made for it goes with it (a failed start left an empty logs/); one that
+    # was there before stays
+    assert not (tmp_path / "a" / "b").exists() and (tmp_path / "a").is_dir()
+    kept = reserve_file(tmp_path / "a" / "log.mcap")
+    release_if_empty(kept)
+    assert not kept.exists() and (tmp_path / "a").is_dir()
+    p = reserve_file(tmp_path / "a" / "b" / "log.mcap")
     p.write_bytes(b"data")
     release_if_empty(p)
     assert p.read_bytes() == b"data"

@@ -1124,3 +1124,14 @@ def test_the_outcome_line_says_the_outcome_once() -> None:
         x for x in format_summary(report_of(to_bytes(write))).splitlines() if "OUTCOME" in x
     )
     assert line == "  OUTCOME    ABORTED: agent/2 exited with code -9"
+
+    def interrupted(rec: Recorder) -> None:  # a fleet's world: "stop requested: ..."
+        write_triangle(rec)
+        stop = {"t": 1.0, "kind": "stop", "robot": None}
+        stop["detail"] = "stop requested: interrupted (SIGINT)"
+        rec.write(channels.EVENTS, stop, T0_NS + 10**9)
+
+    summary = format_summary(report_of(to_bytes(interrupted)))
+    assert next(x for x in summary.splitlines() if "OUTCOME" in x) == (
+        "  OUTCOME    INTERRUPTED (SIGINT)"
+    )
