@@ -431,9 +431,9 @@ def _run_in(
     stop_heard_ns: list[int] = []  # when each was heard (host clock)
     stop_reason = "end of run"
     # the fleet's SignalsOnce, once made: a stop heard (the world's divergence, its end, an
-    # abort) makes every later signal held, as the run's end does (see the wait loop)
+    # abort) makes every later signal held, as the run's end does (at_end)
     hold: list[SignalsOnce] = []
-    timers: list[threading.Timer] = []  # cancelled when the run ends
+    at_end: threading.Timer | None = None  # holds every signal from the run's end on
     subs: list[Any] = []
 
     digest = scenario.digest()
@@ -643,12 +643,14 @@ def _run_in(
                     )
             t0 = time.time_ns() + int(START_MARGIN_S * 1e9)
             end = t0 + round(scenario.run.duration_s * 1e9)
-            # at the run's end every signal is held (the wait loop does it too, but it may
-            # wake late on a busy machine): a plain store, from a timer's thread
+            # from the run's end on, the world settles and closes its log: a signal then
+            # is held, not taken as an interrupt of a run that is whole (it read as
+            # "interrupted", exit 130, beside a log saying "end of run"), and the outcome
+            # is judged as without it. A plain store, from a timer's thread (the wait loop
+            # below may wake late on a busy machine)
             at_end = threading.Timer(max(0.0, (end - time.time_ns()) * 1e-9), _hold, (once,))
             at_end.daemon = True
             at_end.start()
-            timers.append(at_end)
             start_msg = StartMsg(t0, end).encode()
             world = children[0]
             next_start = 0.0
@@ -672,14 +674,7 @@ def _run_in(
                 if opts.progress is not None and latest_progress:
                     opts.progress(latest_progress[0], failures)
                 show_unfaithful()
-                now_ns = time.time_ns()
-                if now_ns >= end or stop_heard:
-                    # the run has reached its end (or is stopping): the world settles and
-                    # closes its log, and a signal now is held, not taken as an interrupt
-                    # of a run that is whole (it read as "interrupted", exit 130, beside a
-                    # log saying "end of run"); the outcome is judged as without it
-                    once.stopping = True
-                time.sleep(min(0.05, max(0.0, (end - now_ns) * 1e-9)) or 0.05)
+                time.sleep(0.05)
             left_ns = time.time_ns()  # the world's exit, seen
             # a stop the world put just before it exited may still be on its way here
             hear_by = time.monotonic() + STOP_HEARD_WAIT_S
@@ -718,8 +713,8 @@ def _run_in(
             # a second Ctrl-C must not cut the stop short: the children are waited for (or
             # killed) and the router closed whatever arrives meanwhile (bounded: the graces)
             once.stopping = True  # first, a plain store (see SignalsOnce)
-            for timer in timers:
-                timer.cancel()
+            if at_end is not None:
+                at_end.cancel()
             with alive_lock:
                 ready = set(ever_alive)
             _shutdown(children, router, keys, stop_reason, ready)
