@@ -411,8 +411,12 @@ class DamagedChunk(McapError):
     none of its messages can be trusted."""
 
 
+_Damage = tuple[int, int, int, str]
+"""A damaged chunk: its number (from 1), its first and last message's log time [ns], why."""
+
+
 def _summary_messages(
-    stream: IO[bytes], summary: Summary, damaged: list[str] | None = None
+    stream: IO[bytes], summary: Summary, damaged: list[_Damage] | None = None
 ) -> Iterator[tuple[str, bytes]]:
     """(topic, data) of every JSON message of a finished log, chunk after chunk in the
     order of its chunk indexes (one chunk in memory at a time; mcap's ``iter_messages``
@@ -431,12 +435,11 @@ def _summary_messages(
         except DamagedChunk as exc:  # raised before any of its messages is handed on
             if damaged is None:
                 raise
-            t0, t1 = index.message_start_time, index.message_end_time
-            damaged.append(f"chunk {k + 1} (log times {t0} to {t1} ns): {exc}")
+            damaged.append((k + 1, index.message_start_time, index.message_end_time, str(exc)))
 
 
 def _streamed_messages(
-    stream: IO[bytes], messages: _Messages, damaged: list[str] | None = None
+    stream: IO[bytes], messages: _Messages, damaged: list[_Damage] | None = None
 ) -> Iterator[tuple[str, bytes]]:
     """(topic, data) of every JSON message, streaming the file's records in order (as
     ``NonSeekingReader.iter_messages(log_time_order=False)``, with its checks); a chunk's
@@ -451,8 +454,7 @@ def _streamed_messages(
             except DamagedChunk as exc:
                 if damaged is None:
                     raise
-                t0, t1 = record.message_start_time, record.message_end_time
-                damaged.append(f"chunk {k} (log times {t0} to {t1} ns): {exc}")
+                damaged.append((k, record.message_start_time, record.message_end_time, str(exc)))
         elif isinstance(record, Message):
             yield from messages.message(record.channel_id, record.data)
         elif isinstance(record, Schema):
@@ -472,7 +474,7 @@ def _iter_raw(stream: IO[bytes], raw: _Collect) -> Iterator[tuple[str, bytes]]:
         summary = reader.get_summary()
     except Exception:  # any failure here means: read it the hard way (summary stays None)
         pass
-    damaged: list[str] = []
+    damaged: list[_Damage] = []
     if summary is not None:
         stream.seek(0)
         try:
@@ -481,7 +483,7 @@ def _iter_raw(stream: IO[bytes], raw: _Collect) -> Iterator[tuple[str, bytes]]:
             raise LogError(f"corrupt MCAP data ({type(exc).__name__}: {exc})") from exc
         if damaged:  # read without them, and said (a recovered log)
             raw.recovered = True
-            raw.note = _damaged_note(damaged, len(summary.chunk_indexes))
+            raw.note = _damaged_note(damaged, len(summary.chunk_indexes), raw)
         return
     stream.seek(0)
     head = stream.read(len(MCAP0_MAGIC))
@@ -500,28 +502,46 @@ def _iter_raw(stream: IO[bytes], raw: _Collect) -> Iterator[tuple[str, bytes]]:
         cut = _cut_short(exc, stream)
         raw.note = _recovery_note(messages, cut)
         if damaged:
-            raw.note += "; " + _damaged_note(damaged, None)
+            raw.note += "; " + _damaged_note(damaged, None, raw)
         if messages.count == 0:
-            also = f"; {_damaged_note(damaged, None)}" if damaged else ""
+            also = f"; {_damaged_note(damaged, None, raw)}" if damaged else ""
             raise LogError(f"no complete MCAP chunk: {_nothing(cut)}{also}") from exc
         return
     if damaged:
         raw.recovered = True
-        raw.note = _damaged_note(damaged, None)
+        raw.note = _damaged_note(damaged, None, raw)
         return
     # streamed to the end without error: a file written without a summary, nothing lost
     raw.note = "the log has no summary section; read by streaming, nothing lost"
 
 
-def _damaged_note(damaged: list[str], total: int | None) -> str:
-    """What was left out of a log with damaged chunks (``total``: its chunks, if known)."""
+def _damaged_note(damaged: list[_Damage], total: int | None, raw: _Collect) -> str:
+    """What was left out of a log with damaged chunks (``total``: its chunks, if known):
+    the first one by its run time [s] when the log's t0 was read (its ``/run/info``, in
+    the first chunk), else by its log times [ns]."""
     n = len(damaged)
     of = "" if total is None else f" of {total}"
+    k, first_ns, last_ns, why = damaged[0]
+    t0 = _t0_read(raw)
+    when = (
+        f"log times {first_ns} to {last_ns} ns"
+        if t0 is None
+        else f"run time {(first_ns - t0) / 1e9:.3f} to {(last_ns - t0) / 1e9:.3f} s"
+    )
     return (
         f"{n}{of} chunk{'' if n == 1 and total is None else 's'} damaged and left out with every message in "
-        f"{'it' if n == 1 else 'them'} (the analysis has a gap there): {damaged[0]}"
+        f"{'it' if n == 1 else 'them'} (the analysis has a gap there): chunk {k} ({when}): {why}"
         + ("; ..." if n > 1 else "")
     )
+
+
+def _t0_read(raw: _Collect) -> int | None:
+    """The log's t0 [ns] from the ``/run/info`` read so far, if one holds an integer."""
+    for info in raw.small.get(channels.RUN_INFO, ()):
+        t0 = info.get("t0_ns")
+        if type(t0) is int:
+            return t0
+    return None
 
 
 _CUT_SHORT = "a writer that was killed or is still writing, or a copy cut short"

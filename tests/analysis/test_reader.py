@@ -395,10 +395,11 @@ def test_a_damaged_chunk_is_left_out_and_said_never_read_as_data(tmp_path: Path)
     """A flipped bit can still decompress and parse into different numbers (a trial's
     turned a kept energy bound into "VIOLATED by 4.4e21 J/kg", silently); corrupt data
     raised zstandard's own error. The chunk's CRC is checked: a damaged chunk is left out
-    whole, and the log reads as recovered, saying which."""
+    whole, and the log reads as recovered, saying which, by its run time (from t0)."""
     full = to_bytes(_long_log, chunk_size=4096)
     whole = read_stream(io.BytesIO(full))
     chunks = len(_chunk_ends(full))
+    idx = make_reader(io.BytesIO(full)).get_summary().chunk_indexes  # type: ignore[union-attr]
     for k, how in [(chunks // 2, "bit"), (chunks // 3, "bit"), (chunks // 2, "zero")]:
         path = tmp_path / f"damaged-{k}-{how}.mcap"
         path.write_bytes(_damage(full, k, how))
@@ -407,7 +408,12 @@ def test_a_damaged_chunk_is_left_out_and_said_never_read_as_data(tmp_path: Path)
         assert log.recovery_note is not None
         assert log.recovery_note.startswith(f"1 of {chunks} chunks damaged and left out")
         why = "does not decompress" if how == "zero" else "CRC does not match"
-        assert f"chunk {k + 1} (log times" in log.recovery_note and why in log.recovery_note
+        first, last = (
+            (t - T0_NS) / 1e9 for t in (idx[k].message_start_time, idx[k].message_end_time)
+        )
+        span = f"chunk {k + 1} (run time {first:.3f} to {last:.3f} s): "
+        assert span in log.recovery_note and why in log.recovery_note
+        assert 0 < first < last
         assert 0 < log.truth.t.size < whole.truth.t.size  # that chunk's records, and no more
         kept = np.isin(whole.truth.t, log.truth.t)
         np.testing.assert_array_equal(log.truth.z, whole.truth.z[kept])
