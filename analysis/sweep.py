@@ -80,8 +80,10 @@ class PointSummary:
     (``robot.radius_m`` set): ``collided`` (None when none did) runs had a contact.
 
     Per scripted event k (the table's ``event<k>.*`` columns): ``event_ended`` runs in which
-    it ended within the run, ``recovered`` of them back within their envelope, and the
-    median of those times (``median_time_to_recover_s``).
+    it ended within the run, ``event_no_envelope`` of them with nothing to recover to (no
+    formation known before it: ``settled_at_start`` null, e.g. an event from the run's
+    start), ``recovered`` of the others back within their envelope, and the median of those
+    times (``median_time_to_recover_s``).
 
     ``median_time_to_converge_s`` is over the runs that stayed within 5 % of every d_ij to
     their end, over their last 20 % at least (``time_to_converge_s``), converged (1 cm
@@ -115,6 +117,7 @@ class PointSummary:
     recovered: tuple[int, ...] = ()
     median_time_to_recover_s: tuple[float | None, ...] = ()
     event_ended: tuple[int, ...] = ()
+    event_no_envelope: tuple[int, ...] = ()
     errors: tuple[str, ...] = ()
     filter_failure_runs: int = 0
 
@@ -139,6 +142,13 @@ def events_in(rows: Iterable[Mapping[str, Any]]) -> int:
     """How many scripted events the rows' columns cover (1 + the largest k)."""
     ks = [int(m.group(1)) for r in rows for c in r if (m := EVENT_COLUMN.fullmatch(c))]
     return 1 + max(ks) if ks else 0
+
+
+def _no_envelope(row: Mapping[str, Any], k: int) -> bool:
+    """Whether event k of a run had nothing to recover to (no formation known before it).
+    A row without the column (made before it existed) counts as having one."""
+    key = f"event{k}.settled_at_start"
+    return key in row and row[key] is None
 
 
 def _canonical(text: str) -> str:
@@ -218,6 +228,9 @@ def summarize(
                 **_proximity(ok),
                 recovered=tuple(len(b) for b in back),
                 event_ended=tuple(len(e) for e in ended),
+                event_no_envelope=tuple(
+                    sum(1 for r in e if _no_envelope(r, k)) for k, e in enumerate(ended)
+                ),
                 median_time_to_recover_s=tuple(statistics.median(b) if b else None for b in back),
                 errors=tuple(
                     dict.fromkeys(error_kind(r.get("error")) for r in rs if r["status"] != "ok")
@@ -342,6 +355,19 @@ def _g(v: float | None, fmt: str = ".3g") -> str:
     return "-" if v is None else format(v, fmt)
 
 
+def _recovery_cell(p: PointSummary, k: int) -> str:
+    """Event k's cell: the median time to recover (back / ended with an envelope), and how
+    many runs had nothing to recover to ("n/a": it ended in no run)."""
+    ended = p.event_ended[k]
+    if not ended:
+        return "n/a"
+    none = p.event_no_envelope[k] if k < len(p.event_no_envelope) else 0
+    if none == ended:
+        return f"nothing to recover to ({ended}/{ended})"
+    cell = f"{_g(p.median_time_to_recover_s[k], '.2f')} ({p.recovered[k]}/{ended - none})"
+    return cell + (f", {none} with nothing to recover to" if none else "")
+
+
 def _p(p: float | None, ci: tuple[float, float]) -> str:
     return "-" if p is None else f"{p:.2f} [{ci[0]:.2f}, {ci[1]:.2f}]"
 
@@ -362,7 +388,10 @@ def format_sweep_report(axes: Sequence[str], points: Sequence[PointSummary]) -> 
         "kept the bound",
         "median min distance [m]",
         *(["P(collision) [95 % CI]"] if collisions else []),
-        *(f"event {k}: median time to recover [s] (back / ended)" for k in range(events)),
+        *(
+            f"event {k}: median time to recover [s] (back / ended with a formation before it)"
+            for k in range(events)
+        ),
     ]
     lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
     for p in points:
@@ -377,13 +406,7 @@ def format_sweep_report(axes: Sequence[str], points: Sequence[PointSummary]) -> 
             "-" if p.share_kept_bound is None else f"{p.kept_bound}/{p.runs}",
             _g(p.median_min_distance_m),
             *([_p(p.p_collision, p.p_collision_ci)] if collisions else []),
-            *(
-                "n/a"
-                if not p.event_ended[k]
-                else f"{_g(p.median_time_to_recover_s[k], '.2f')} "
-                f"({p.recovered[k]}/{p.event_ended[k]})"
-                for k in range(min(events, len(p.recovered)))
-            ),
+            *(_recovery_cell(p, k) for k in range(min(events, len(p.recovered)))),
         ]
         lines.append("| " + " | ".join(cells) + " |")
     lines.extend(_judgement(points))

@@ -423,6 +423,7 @@ def run_metrics(
 
 EVENT_FIELDS: dict[str, type] = {
     "ended": bool,
+    "settled_at_start": bool,  # None: nothing known before it, no envelope to recover to
     "during_max_m": float,
     "after_max_m": float,
     "time_to_recover_s": float,
@@ -801,9 +802,10 @@ class _RunsLog:
 
 
 # What a row's metrics mean; a row of another version (an older release's, e.g. before the
-# proximity fields, or before unicycles were judged on their virtual integrators) is not
-# done: a resumed sweep runs it again rather than mix two definitions in one table
-METRICS_VERSION = 4
+# proximity fields, before unicycles were judged on their virtual integrators, or before
+# each scripted event's settled_at_start) is not done: a resumed sweep runs it again
+# rather than mix two definitions in one table
+METRICS_VERSION = 5
 
 
 def read_rows(out: Path) -> dict[str, dict[str, Any]]:

@@ -775,7 +775,7 @@ def test_a_sweep_over_a_scripted_event_gives_its_window_as_the_analysis_does(
         row = run_one(task)
         assert row["status"] == "ok", row["error"]
         (net,) = analyze_log(row["log"])["network_events"]
-        for f in ("ended", "during_max_m", "after_max_m", "time_to_recover_s"):
+        for f in ("ended", "settled_at_start", "during_max_m", "after_max_m", "time_to_recover_s"):
             assert row[f"event0.{f}"] == net[f], f
         rows[task.run_id] = row
     assert any(r["event0.time_to_recover_s"] is not None for r in rows.values())
@@ -791,9 +791,44 @@ def test_a_sweep_over_a_scripted_event_gives_its_window_as_the_analysis_does(
         assert pt.median_time_to_recover_s == (r["event0.time_to_recover_s"],)
         assert pt.recovered == (0 if r["event0.time_to_recover_s"] is None else 1,)
         assert pt.event_ended == (1,) and r["event0.ended"] is True
-    assert "event 0: median time to recover [s] (back / ended) |" in format_sweep_report(
-        ["control.passivity"], points
-    )
+        assert pt.event_no_envelope == (0,) and r["event0.settled_at_start"] is not None
+    head = "event 0: median time to recover [s] (back / ended with a formation before it) |"
+    assert head in format_sweep_report(["control.passivity"], points)
+
+
+def test_an_event_with_nothing_to_recover_to_is_said_apart_from_one_never_recovered() -> None:
+    """An event whose run had no formation before it (one from the run's start: its
+    ``settled_at_start`` is null) has no recovery to measure; the report said "- (0/2)",
+    as for runs that never got back. They are now counted apart, also when mixed."""
+    axes = ["control.passivity", "netem.scale"]
+
+    def ev(settled: bool | None, ttr: float | None) -> dict[str, Any]:
+        return {
+            "event0.ended": True,
+            "event0.settled_at_start": settled,
+            "event0.time_to_recover_s": ttr,
+        }
+
+    cases = {
+        "none": [ev(None, None), ev(None, None)],
+        "mixed": [ev(None, None), ev(True, 1.5), ev(False, None)],
+        "never": [ev(True, None), ev(False, None)],
+        "old": [{"event0.ended": True, "event0.time_to_recover_s": 2.0}],  # before the column
+    }
+    rows = [{**_row(k, "1", True), **e} for k, es in cases.items() for e in es]
+    points = summarize(axes, rows)
+    got = {p.values["control.passivity"]: p for p in points}
+    assert got["none"].event_no_envelope == (2,) and got["none"].recovered == (0,)
+    assert got["mixed"].event_no_envelope == (1,) and got["mixed"].recovered == (1,)
+    assert got["never"].event_no_envelope == (0,) and got["never"].event_ended == (2,)
+    assert got["old"].event_no_envelope == (0,) and got["old"].recovered == (1,)
+    table = format_sweep_report(axes, points)
+    rows_of = [line.strip("| ").split(" | ") for line in table.splitlines()[2:] if line[:2] == "| "]
+    cells = {r[0]: r[-1] for r in rows_of}
+    assert cells["none"] == "nothing to recover to (2/2)"
+    assert cells["mixed"] == "1.50 (1/2), 1 with nothing to recover to"
+    assert cells["never"] == "- (0/2)"
+    assert cells["old"] == "2.00 (1/1)"
 
 
 def test_local_sweep_end_to_end_then_resumed_after_an_interruption(
