@@ -629,7 +629,9 @@ class EventWindow:
     during_max_m: max over the event [m].
     after_max_m: max over the span of equal length after it [m].
     ended: the event ended within the log's records (False: still on at the run's end;
-        then nothing is after it, and there is no recovery to measure).
+        then nothing is after it, and there is no recovery to measure; also False for an
+        event shorter than the relay's 1 ns, which did not happen: nothing but
+        ``error_at_start_m`` is measured of it).
     time_to_recover_s: from the event's end until max |e_ij| is back within the envelope
         it had before the event (``before_max_m``, or ``error_at_start_m`` without a span
         before it) + :data:`RECOVERY_TOLERANCE_M`, and stays there up to the next event or
@@ -719,6 +721,8 @@ def event_window(
     start = float(err_max[upto[-1]]) if upto.size else None
     if start is not None and not math.isfinite(start):
         start = None
+    if end <= at:  # shorter than the relay's 1 ns: it hits no message, it did not happen
+        return EventWindow(at, end, start, None, None, None, None, False, None)
     before = peak(at - span, at)
     envelope = before if before is not None and math.isfinite(before) else start
     settled_before = envelope is not None and envelope <= CONVERGED_TOLERANCE_M

@@ -1398,10 +1398,11 @@ def format_summary(report: Report) -> str:
             continue
         if not ne.get("ended", True):
             outcome = "still on at the run's end"
-        elif ne.get("settled_at_start") is None:  # no record before it: the run's start
+        elif ne.get("settled_at_start") is None:  # the span before it reaches the start
             outcome = (
-                "it starts with the run: no formation before it to recover to (its cost is "
-                "best seen against a run without it, same seed)"
+                "no formation before it to recover to: the span before it, as long as the "
+                "event, reaches back to the run's start, where the robots were not at the "
+                "shape yet (its cost is best seen against a run without it, same seed)"
             )
         else:
             outcome = (

@@ -69,6 +69,12 @@ WORK_PREFIX = "delayfleet-"  # work folders: <temp dir>/delayfleet-<run-id>-<ran
 LAUNCHER_FILE = "launcher.pid"  # in a work folder: "<pid> <start time>" of its launcher
 START_MARGIN_S = 1.0  # t0 = ready time + this: every role hears ctl/start and settles first
 STOP_GRACE_S = 4.0  # after ctl/stop, SIGTERM; after as long again, SIGKILL
+END_HOLD_S = 10.0
+"""From the run's end (or a stop heard), signals are held while the world settles and
+closes its log (well under a second on this machine), for at most this long [s]: a world
+still running then (hung, or stopped by SIGSTOP) no longer shields the launcher. A signal
+held meanwhile acts then, as an interrupt (the fleet is stopped within the shutdown's
+graces), and so does any later one."""
 REMOTE_GRACE_S = LAUNCHER_GRACE_S
 """A remote agent's liveliness token gone this long during the run [s]: it is lost (the
 grace an agent gives its launcher's token, :data:`~delayfleet.role.LAUNCHER_GRACE_S`: a
@@ -93,6 +99,8 @@ class FleetOptions:
         the run is lost [s] (a child failure, a ``child_exit`` event): the launcher cannot
         see its process, and a shorter absence is a stall it survives (default
         :data:`REMOTE_GRACE_S`).
+    end_hold_s: how long signals are held from the run's end or a stop heard, while the
+        world closes its log [s] (default :data:`END_HOLD_S`).
     agent_nice: niceness added to agent processes, so that when the machine saturates the
         world (the physics) and the relay (the network) keep their clocks and the agents
         are the ones that run late: late agents are the asynchrony under study, a late
@@ -127,6 +135,7 @@ class FleetOptions:
     remote_agents: frozenset[int] = frozenset()
     ready_timeout_s: float = 60.0
     remote_grace_s: float = REMOTE_GRACE_S
+    end_hold_s: float = END_HOLD_S
     agent_nice: int = 0
     progress: Callable[[ProgressMsg, list[ChildFailure]], None] | None = None
     announce: Callable[[str], None] | None = None
@@ -298,9 +307,45 @@ class _Interrupted(Exception):
     pass
 
 
-def _hold(once: SignalsOnce) -> None:
-    """From now on every signal is held (the run has reached its end)."""
-    once.stopping = True
+class _Hold:
+    """Holds the launcher's signals from the run's end (a timer's thread) or a stop heard
+    (Zenoh's), for at most ``hold_s`` (:data:`END_HOLD_S`): the wait loop then releases
+    them (:meth:`expired`, :meth:`release`), for good. Under a lock, so that a hold that
+    comes as the release is made cannot undo it."""
+
+    def __init__(self, hold_s: float) -> None:
+        self.once: SignalsOnce | None = None
+        self.hold_ns = round(hold_s * 1e9)
+        self.since_ns: int | None = None  # when the hold began (host clock)
+        self.released = False
+        self._lock = threading.Lock()
+
+    def hold(self) -> None:
+        """From now on every signal is held (the run has reached its end, or stops)."""
+        with self._lock:
+            if self.once is not None and not self.released:
+                self.once.stopping = True
+                if self.since_ns is None:
+                    self.since_ns = time.time_ns()
+
+    def expired(self, now_ns: int) -> bool:
+        """Whether signals have been held for ``hold_s`` by ``now_ns`` (and still are)."""
+        since = self.since_ns
+        return not self.released and since is not None and now_ns - since >= self.hold_ns
+
+    def release(self) -> str | None:
+        """Let signals act again (in the main thread); the first one held meanwhile, which
+        the caller then acts on (it is no longer in the noted ones), or None."""
+        with self._lock:
+            self.released = True
+            once = self.once
+            if once is None:
+                return None
+            first = once.noted.pop(0) if once.noted else None
+            if first is not None:
+                once.fired = True  # a plain store: any later one is noted, as after a first
+            once.stopping = False
+            return first
 
 
 def _signals_once() -> SignalsOnce:
@@ -431,8 +476,8 @@ def _run_in(
     stop_heard_ns: list[int] = []  # when each was heard (host clock)
     stop_reason = "end of run"
     # the fleet's SignalsOnce, once made: a stop heard (the world's divergence, its end, an
-    # abort) makes every later signal held, as the run's end does (at_end)
-    hold: list[SignalsOnce] = []
+    # abort) makes every later signal held, as the run's end does (at_end), for a while
+    hold = _Hold(opts.end_hold_s)
     at_end: threading.Timer | None = None  # holds every signal from the run's end on
     subs: list[Any] = []
 
@@ -484,8 +529,7 @@ def _run_in(
         with contextlib.suppress(WireError):
             stop_heard.append(StopMsg.decode(sample.payload.to_bytes(), scenario.robots).reason)
             stop_heard_ns.append(time.time_ns())
-            for o in hold:  # the run is ending: a signal from now on cuts nothing short
-                o.stopping = True
+            hold.hold()  # the run is ending: a signal from now on cuts nothing short
 
     def check_children(running: bool) -> None:
         for c in children:
@@ -515,7 +559,7 @@ def _run_in(
     # the first Ctrl-C or SIGTERM interrupts; any later one, until the fleet is stopped, is
     # held (one in the gap before the stopping began could cut it short)
     with _signals_once() as once:
-        hold.append(once)
+        hold.once = once
         try:
             if opts.live_port is not None:
                 from delayfleet.launch.live import FleetLive, live_banner
@@ -647,8 +691,8 @@ def _run_in(
             # is held, not taken as an interrupt of a run that is whole (it read as
             # "interrupted", exit 130, beside a log saying "end of run"), and the outcome
             # is judged as without it. A plain store, from a timer's thread (the wait loop
-            # below may wake late on a busy machine)
-            at_end = threading.Timer(max(0.0, (end - time.time_ns()) * 1e-9), _hold, (once,))
+            # below may wake late on a busy machine); released after opts.end_hold_s
+            at_end = threading.Timer(max(0.0, (end - time.time_ns()) * 1e-9), hold.hold)
             at_end.daemon = True
             at_end.start()
             start_msg = StartMsg(t0, end).encode()
@@ -674,6 +718,10 @@ def _run_in(
                 if opts.progress is not None and latest_progress:
                     opts.progress(latest_progress[0], failures)
                 show_unfaithful()
+                if hold.expired(time.time_ns()):  # the world is still not done: a signal
+                    held = hold.release()  # held meanwhile acts now, as any later one will
+                    if held is not None:
+                        raise _Interrupted(held)
                 time.sleep(0.05)
             left_ns = time.time_ns()  # the world's exit, seen
             # a stop the world put just before it exited may still be on its way here

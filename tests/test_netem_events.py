@@ -341,3 +341,27 @@ def test_an_event_shorter_than_a_nanosecond_leaves_every_link_in_the_figures() -
     (ne,) = report["network_events"]
     assert ne["happened"] is False
     assert "did not happen (it lasts less than the relay's 1 ns)" in format_summary(report)
+    # and nothing is measured of it: no recovery of 0 s (a sweep's median read it so)
+    window = [ne[k] for k in ("ended", "during_max_m", "after_max_m", "time_to_recover_s")]
+    assert window == [False, None, None, None] and ne["settled_at_start"] is None
+
+
+def test_an_event_whose_span_before_reaches_the_start_says_so_not_that_it_starts_with_it() -> None:
+    """An event at 0.5 s lasting 1 s, the robots not at the shape yet: its span before
+    (as long as the event) reaches back past the run's start, so it has nothing to recover
+    to; its line said "it starts with the run", of an event that does not."""
+    import io
+
+    from delayfleet.analysis.reader import read_stream
+    from delayfleet.analysis.report import analyze
+    from tests.conftest import hexagon, run_recorded
+
+    ev = "netem.event=[{ at_s = 0.5, duration_s = 1.0, robot = 2, partition = true }]"
+    sc = hexagon("run.duration_s=2.5", "control.solver=closed_form", ev)
+    report = analyze(read_stream(io.BytesIO(run_recorded(sc)[1])))
+    (ne,) = report["network_events"]
+    assert (ne["at_s"], ne["settled_at_start"], ne["time_to_recover_s"]) == (0.5, None, None)
+    assert ne["before_max_m"] is not None  # measured: 0.5 s of it, the start's transient
+    text = format_summary(report)
+    assert "reaches back to the run's start, where the robots were not at the shape" in text
+    assert "starts with the run" not in text

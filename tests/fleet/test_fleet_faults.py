@@ -31,7 +31,7 @@ from delayfleet.bus import LIMITS, client_config, free_port, open_router
 from delayfleet.errors import WireError
 from delayfleet.keys import Keys, new_run_id
 from delayfleet.launch.fleet import sweep_work_folders
-from delayfleet.wire import WIRE_VERSION, ProgressMsg
+from delayfleet.wire import WIRE_VERSION, ProgressMsg, StartMsg
 from tests.fleet.conftest import (
     Fleet,
     may_use_realtime,
@@ -481,6 +481,82 @@ def test_sigint_after_the_runs_end_leaves_it_complete(
     if not world_alive:
         pytest.skip("the world had left before the signal: its settling window was not met")
     assert b"SIGINT came as the run ended: held until its log was closed" in stderr
+
+
+_HOLD_DRIVER = """
+import json, sys
+from pathlib import Path
+from delayfleet.launch.fleet import FleetOptions, run_fleet
+from delayfleet.scenario import load_scenario
+out, run_id, port, hold = sys.argv[1:5]
+sc = load_scenario("hexagon", ["run.duration_s=3", "formation.gain=0.05"])
+opts = FleetOptions(out=Path(out), run_id=run_id, listen=f"tcp/127.0.0.1:{port}",
+                    insecure=True, end_hold_s=float(hold))
+r = run_fleet(sc, opts)
+print(json.dumps({"outcome": r.outcome, "stop": r.stop_reason, "held": list(r.held_signals)}))
+"""
+
+
+def _run_end_ns(port: int, keys: Keys) -> int:
+    """The run's end [ns, host clock], from the launcher's repeated start message."""
+    got: list[int] = []
+    heard = threading.Event()
+
+    def on_start(sample: zenoh.Sample) -> None:
+        with contextlib.suppress(WireError):
+            got.append(StartMsg.decode(sample.payload.to_bytes(), 6).end_ns)
+            heard.set()
+
+    with connect(port, timeout_s=30) as s:
+        sub = s.declare_subscriber(keys.start, on_start)
+        assert heard.wait(30), "no start message"
+        sub.undeclare()  # type: ignore[no-untyped-call]
+    return got[0]
+
+
+def test_a_signal_after_the_end_acts_once_the_hold_is_over_if_the_world_is_not_done(
+    tmp_path: Path, no_orphans: list[str]
+) -> None:
+    """Signals are held from the run's end while the world closes its log, for at most
+    FleetOptions.end_hold_s (here 1 s): a world that is not done by then (here stopped by
+    SIGSTOP during the run) no longer shields the launcher. The SIGINT sent after the end
+    acts once the hold is over: interrupted, and the launcher ends (within its shutdown's
+    graces: it kills the stopped world). Before, every signal was held for as long as the
+    world lived: only SIGKILL stopped the launcher. Run through the API in a process of its
+    own, whose main thread takes the signals."""
+    run_id, port = new_run_id(), free_port()
+    no_orphans.append(run_id)
+    keys = Keys(run_id)
+    out = tmp_path / "hold.mcap"
+    cmd = [sys.executable, "-c", _HOLD_DRIVER, str(out), run_id, str(port), "1.0"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    world = None
+    try:
+        _wait_run_time(port, keys, 1.0)
+        end_ns = _run_end_ns(port, keys)
+        world = pid_of(run_id, "world")
+        assert world is not None
+        os.kill(world, signal.SIGSTOP)
+        while time.time_ns() < end_ns + 300_000_000:  # the host clock past the end
+            time.sleep(0.05)
+        sent = time.monotonic()
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=60)
+        took = time.monotonic() - sent
+    finally:
+        if world is not None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(world, signal.SIGCONT)
+        _reap(proc)
+    assert proc.returncode == 0, stderr.decode()
+    res = json.loads(stdout.decode().strip().splitlines()[-1])
+    assert (res["outcome"], res["stop"], res["held"]) == (
+        "interrupted",
+        "interrupted (SIGINT)",
+        [],
+    ), res
+    # held until the hold was over: 1 s from the end, which was 0.3 s before the signal
+    assert took >= 0.6, took
 
 
 def test_a_dead_child_is_said_while_the_run_goes_on(tmp_path: Path, no_orphans: list[str]) -> None:
