@@ -47,7 +47,7 @@ from mcap.data_stream import ReadDataStream
 from mcap.exceptions import EndOfFile, InvalidMagic, McapError
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.records import Channel, Chunk, Message, Schema
+from mcap.records import Channel, Chunk, ChunkIndex, Message, Schema
 from mcap.stream_reader import CRCValidationError, StreamReader, get_chunk_data_stream
 from mcap.summary import Summary
 from mcap.writer import MCAP0_MAGIC
@@ -431,11 +431,42 @@ def _summary_messages(
     for k, index in enumerate(summary.chunk_indexes):
         stream.seek(index.chunk_start_offset + 1 + 8)  # past the opcode and the length
         try:
-            yield from messages.chunk(Chunk.read(ReadDataStream(stream)))
+            yield from messages.chunk(_read_chunk(stream, index))
         except DamagedChunk as exc:  # raised before any of its messages is handed on
             if damaged is None:
                 raise
             damaged.append((k + 1, index.message_start_time, index.message_end_time, str(exc)))
+
+
+def _read_chunk(stream: IO[bytes], index: ChunkIndex) -> Chunk:
+    """The chunk record ``index`` points at; DamagedChunk if it does not parse or its
+    header is not what the index says (a flipped bit in its compression name raised
+    UnicodeDecodeError, in its sizes read past it)."""
+    try:
+        chunk: Chunk = Chunk.read(ReadDataStream(stream))
+    except Exception as exc:
+        raise DamagedChunk(f"its record does not parse ({type(exc).__name__}: {exc})") from exc
+    # the index's chunk_length is the whole record's: opcode, length, times, size, CRC,
+    # compression name and records, each with its fixed-size prefix
+    records = index.chunk_length - (1 + 8 + 8 + 8 + 8 + 4 + 4 + len(index.compression) + 8)
+    header = (
+        chunk.compression,
+        chunk.uncompressed_size,
+        chunk.message_start_time,
+        chunk.message_end_time,
+        len(chunk.data),
+    )
+    if header != (
+        index.compression,
+        index.uncompressed_size,
+        index.message_start_time,
+        index.message_end_time,
+        records,
+    ):
+        raise DamagedChunk(
+            "its header does not match the file's index of it (compression, sizes, times)"
+        )
+    return chunk
 
 
 def _streamed_messages(

@@ -425,6 +425,35 @@ def test_a_damaged_chunk_is_left_out_and_said_never_read_as_data(tmp_path: Path)
     assert "chunk damaged and left out" in log.recovery_note
 
 
+def test_a_flipped_bit_in_a_chunks_header_is_damage_never_a_traceback(tmp_path: Path) -> None:
+    """Every bit flip in the header of a middle chunk (its times, sizes, CRC, compression
+    name, records length): the log reads whole (a byte the reader does not use, as the
+    record's opcode and length, which the file's index gives), or as recovered with that
+    chunk said damaged; never another error (a flip in the compression name raised
+    UnicodeDecodeError, 23 times in 200 flips of a cold review's fuzzing)."""
+    full = to_bytes(_long_log, chunk_size=4096)
+    whole = read_stream(io.BytesIO(full))
+    idx = make_reader(io.BytesIO(full)).get_summary().chunk_indexes  # type: ignore[union-attr]
+    k = len(idx) // 2
+    head = 1 + 8 + 8 + 8 + 8 + 4 + 4 + len("zstd") + 8  # up to the compressed records
+    damaged = 0
+    for offset in range(head):
+        for bit in (0x01, 0x80):
+            out = bytearray(full)
+            out[idx[k].chunk_start_offset + offset] ^= bit
+            log = read_stream(io.BytesIO(bytes(out)))  # raises nothing
+            if log.recovered:
+                assert log.recovery_note is not None
+                assert (
+                    f"damaged and left out with every message in it (the analysis has a gap there): chunk {k + 1} "
+                    in log.recovery_note
+                )
+                damaged += 1
+            else:
+                np.testing.assert_array_equal(log.truth.z, whole.truth.z)
+    assert damaged >= 2 * (head - 9)  # every flip past the opcode and length is seen
+
+
 def test_a_damaged_first_chunk_is_named_in_the_error() -> None:
     """The first chunk holds /run/info (and every channel record): damaged, nothing can be
     read, and the error names the damaged chunk (it said the file was cut short)."""
