@@ -270,6 +270,10 @@ class LogData:
         complete chunks (the file ends before its summary: a writer that was killed, or a
         copy cut short); messages of the cut tail are lost.
     recovery_note: what the recovery found, or None.
+    damaged_chunks: chunks left out as damaged (a CRC that does not match, data that does
+        not decompress, a header unlike the file's index): every record in them is
+        missing, so counts that compare two streams (states offered and forwarded) do
+        not hold.
     run_info: the ``/run/info`` record, typed (:class:`~delayfleet.records.RunInfoRecord`).
     skipped: per topic, the records that failed validation against their record type
         (wrongly typed fields, inconsistent lengths) and were left out of the analysis.
@@ -289,6 +293,7 @@ class LogData:
     topics: dict[str, int] = field(default_factory=dict)
     recovered: bool = False
     recovery_note: str | None = None
+    damaged_chunks: int = 0
     run_info: records.RunInfoRecord | None = None
     skipped: dict[str, int] = field(default_factory=dict)
     clocks: list[dict[str, Any]] | None = None
@@ -505,7 +510,7 @@ def _iter_raw(stream: IO[bytes], raw: _Collect) -> Iterator[tuple[str, bytes]]:
         summary = reader.get_summary()
     except Exception:  # any failure here means: read it the hard way (summary stays None)
         pass
-    damaged: list[_Damage] = []
+    damaged = raw.damaged
     if summary is not None:
         stream.seek(0)
         try:
@@ -910,6 +915,7 @@ class _Collect:
         self.skipped: dict[str, int] = {}
         self.recovered = False
         self.note: str | None = None
+        self.damaged: list[_Damage] = []  # chunks left out as damaged
         self.robots = robots
         self.routes: dict[str, _Route] = {}
         self.truth = _Table(records.TruthRecord, _TRUTH_FIELDS, self, waits=False)
@@ -1245,6 +1251,7 @@ def _assemble(raw: _Collect, source: str) -> LogData:
         topics=dict(sorted(counts.items())),
         recovered=raw.recovered,
         recovery_note=raw.note,
+        damaged_chunks=len(raw.damaged),
         run_info=infos[0][1],
         skipped=dict(sorted(raw.skipped.items())),
         clocks=clocks,

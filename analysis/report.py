@@ -666,7 +666,8 @@ def _links(
                     cutoff = end_s - longest * 1e-3 - EVENT_BATCH_S - 2 * period_s
                     before = dg.tick[dg.t <= cutoff]
                     settled = int(np.max(before)) + 1 if before.size else 0
-            if settled is not None:
+            if settled is not None and (st or not log.damaged_chunks):  # (else sent came
+                # from the link events, less those of the damaged chunks: nothing to say)
                 row["unforwarded"] = max(0, settled - row["sent"])
         # the emulation's error: measured against what the model itself gives (not
         # judged on links that scripted events hit: their extra delay is the events')
@@ -960,6 +961,7 @@ def analyze(log: LogData) -> Report:
         "log": log.source,
         "recovered": log.recovered,
         "recovery_note": log.recovery_note,
+        "damaged_chunks": log.damaged_chunks,
         "skipped": dict(log.skipped),
         "run": _run(log, sc),
         "formation": {**asdict(form), "diverged_detail": diverged_detail},
@@ -1264,7 +1266,13 @@ def format_summary(report: Report) -> str:
             lost += f"; means over the {len(both)} links that delivered ({silent} delivered none)"
         # a message or so per link is still on its way to the relay when the run ends
         unrecorded = ls.get("unrecorded") or 0
-        if (ls["unforwarded"] or 0) > 2 * ls["count"]:
+        damaged = report.get("damaged_chunks") or 0
+        if damaged and unrecorded > 2 * ls["count"]:  # not the world's doing: the damage
+            lost += (
+                f"; {unrecorded} releases the relay counted are not in the log (some were in "
+                f"the {damaged} damaged chunk(s) left out): sent and lost are short"
+            )
+        elif (ls["unforwarded"] or 0) > 2 * ls["count"]:
             if unrecorded > ls["unforwarded"] // 2:  # the relay did forward them
                 lost += (
                     f"; {unrecorded} releases the relay counted are not in the log (the world "
@@ -1279,7 +1287,7 @@ def format_summary(report: Report) -> str:
         # flight at the end is not released yet: it does not count)
         released, delivered = ls.get("released"), ls["delivered"]
         undelivered = None if released is None or delivered is None else released - delivered
-        if undelivered is not None and undelivered > 2 * ls["count"]:
+        if undelivered is not None and undelivered > 2 * ls["count"] and not damaged:
             lost += (
                 f"; {undelivered} released and never delivered (their receiver did not take "
                 "them: stalled, or gone)"
@@ -1347,10 +1355,14 @@ def format_summary(report: Report) -> str:
         lines.append(f"  messages   invalid (dropped) {msg['invalid']}")
     gone = msg.get("unrecorded_ticks") or 0
     if gone > 2 * report["run"]["robots"]:  # a tick or so each may end after the world
+        why = (
+            f"some were in the {report['damaged_chunks']} damaged chunk(s) left out"
+            if report.get("damaged_chunks")
+            else "the world did not record them, e.g. while it was stalled"
+        )
         lines.append(
-            f"  WARNING    {gone} ticks the agents counted have no diagnostics in the log (the "
-            "world did not record them, e.g. while it was stalled): the filter figures and "
-            "the timing leave them out"
+            f"  WARNING    {gone} ticks the agents counted have no diagnostics in the log "
+            f"({why}): the filter figures and the timing leave them out"
         )
     counts = ", ".join(f"{k} {v}" for k, v in ev["counts"].items()) or "none"
     lines.append(f"  events     {counts}")

@@ -454,6 +454,31 @@ def test_a_flipped_bit_in_a_chunks_header_is_damage_never_a_traceback(tmp_path: 
     assert damaged >= 2 * (head - 9)  # every flip past the opcode and length is seen
 
 
+def test_a_damaged_chunk_is_not_blamed_on_the_relay_or_the_world() -> None:
+    """A simulator's log cut short, with a damaged chunk in it: the link events of that
+    chunk are missing, not the relay's forwarding (it read "263 of 8460 offered never
+    forwarded (the relay stopped taking messages)", of the exact simulator's relay, where
+    the same cut without the damage says nothing of it)."""
+    from tests.conftest import hexagon
+
+    buf = io.BytesIO()
+    with Recorder(buf, chunk_size=1 << 18) as rec:  # ~0.3 s of the run per chunk
+        simulate(hexagon("run.duration_s=4", "control.solver=closed_form"), rec, t0_ns=T0_NS)
+    full = buf.getvalue()
+    ends = _chunk_ends(full)
+    assert len(ends) > 6
+    cut_at = ends[-2][0]  # a log cut short (no stop event, no final link events)
+    clean = analyze(read_stream(io.BytesIO(full[:cut_at])))
+    assert clean["damaged_chunks"] == 0 and clean["link_summary"]["unforwarded"] == 0
+    damaged = _damage(full, len(ends) // 3, "bit")[:cut_at]
+    report = analyze(read_stream(io.BytesIO(damaged)))
+    assert report["damaged_chunks"] == 1
+    assert report["link_summary"]["unforwarded"] is None  # nothing to say: not 0, not a count
+    text = format_summary(report)
+    assert "never forwarded" not in text and "the world did not record" not in text
+    assert "damaged and left out" in text
+
+
 def test_a_damaged_first_chunk_is_named_in_the_error() -> None:
     """The first chunk holds /run/info (and every channel record): damaged, nothing can be
     read, and the error names the damaged chunk (it said the file was cut short)."""
