@@ -49,9 +49,9 @@ def _make_parent(path: Path, what: str) -> None:
                 raise OutputError(f"{what} {path}: {p} is a file, not a folder")
             break
     try:
-        if not parent.exists():
-            _CREATED.add(parent.resolve())
+        missing = [q for q in (parent, *parent.parents) if not q.exists()]
         parent.mkdir(parents=True, exist_ok=True)
+        _CREATED.update(q.resolve() for q in missing)  # every level made here
     except OSError as exc:
         raise OutputError(
             f"{what} {path}: cannot create the folder {parent}: {_why(exc)}"
@@ -110,14 +110,17 @@ def reserve_default_log(base: str, folder: str | Path = "logs") -> Path:
 
 
 def release(path: Path) -> None:
-    """Remove the reserved file ``path``, and its folder if this process made it for the
-    file and it is empty now (a failed start left an empty ``logs/``)."""
+    """Remove the reserved file ``path``, and each folder above it that this process made
+    for it and that is empty now, innermost first (a failed start left an empty
+    ``logs/``, or ``a/b/`` of ``--out a/b/run.mcap``)."""
     with contextlib.suppress(OSError):
         path.unlink(missing_ok=True)
         parent = path.parent.resolve()
-        if parent in _CREATED and not any(parent.iterdir()):
-            parent.rmdir()
-            _CREATED.discard(parent)
+        for q in (parent, *parent.parents):
+            if q not in _CREATED or any(q.iterdir()):
+                break
+            q.rmdir()
+            _CREATED.discard(q)
 
 
 def release_if_empty(path: Path) -> None:

@@ -20,7 +20,13 @@ from delayfleet.errors import OutputError
 from delayfleet.launch import fleet
 from delayfleet.launch.cli import app
 from delayfleet.launch.fleet import FleetOptions, run_fleet, sweep_work_folders
-from delayfleet.outputs import prepare_dir, release_if_empty, reserve_default_log, reserve_file
+from delayfleet.outputs import (
+    prepare_dir,
+    release,
+    release_if_empty,
+    reserve_default_log,
+    reserve_file,
+)
 from delayfleet.scenario import load_scenario
 from tests.conftest import triangle_data
 
@@ -201,8 +207,12 @@ def test_reserve_and_release(tmp_path: Path) -> None:
         reserve_file(p)
     release_if_empty(p)
     assert not p.exists()
-    # the folder made for it goes with it (a failed start left an empty logs/); one that
-    # was there before stays
+    # the folders made for it go with it, every level (a failed start left an empty
+    # logs/, and a/ of a/b/); one that was there before stays
+    assert not (tmp_path / "a").exists()
+    (tmp_path / "a").mkdir()
+    p = reserve_file(tmp_path / "a" / "b" / "c" / "log.mcap")
+    release(p)
     assert not (tmp_path / "a" / "b").exists() and (tmp_path / "a").is_dir()
     kept = reserve_file(tmp_path / "a" / "log.mcap")
     release_if_empty(kept)
