@@ -178,7 +178,14 @@ def summarize(
         groups.setdefault(tuple(str(r[f"grid.{a}"]) for a in axes), []).append(r)
     if planned:  # in the plan's order; a point is one value however it is spelled
         have = {tuple(map(_canonical, k)) for k in groups}
-        missing = [p for p in planned if tuple(map(_canonical, p)) not in have]
+        # spelled as the table spells each value, where it has it (a plan's 100 for its
+        # 100.0): a point not run yet joins its series
+        spelling = [{_canonical(k[a]): k[a] for k in groups} for a in range(len(axes))]
+        missing = [
+            tuple(spelling[a].get(_canonical(v), v) for a, v in enumerate(p))
+            for p in planned
+            if tuple(map(_canonical, p)) not in have
+        ]
         if missing:
             order = {tuple(map(_canonical, p)): k for k, p in enumerate(planned)}
             merged = list(groups.items()) + [(p, []) for p in missing]

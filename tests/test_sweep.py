@@ -368,6 +368,11 @@ def test_a_planned_point_is_one_value_however_it_is_spelled() -> None:
     points = summarize(axes, rows, planned)
     assert [(p.values["netem.scale"], p.runs) for p in points] == [("0.5", 1), ("1", 1), ("2", 0)]
     assert summarize(axes, rows, [('"qp2"', "5e-1"), ("qp2", "1")]) == summarize(axes, rows)
+    # a point not run yet is spelled as the table spells its values: it joins their series
+    # (the plan's "qp2" against the table's '"qp2"' made a series of its own)
+    quoted = [_row('"qp2"', "0.5", True)]
+    got = summarize(axes, quoted, [("qp2", "0.5"), ("qp2", "1")])
+    assert [tuple(p.values.values()) for p in got] == [('"qp2"', "0.5"), ('"qp2"', "1")]
 
 
 def _points(curves: dict[str, list[float]], scales: list[str]) -> list[PointSummary]:
