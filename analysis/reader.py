@@ -331,6 +331,11 @@ class _Messages:
         self.schemas: set[int] = set()
         self.count = 0  # messages taken apart (of every channel)
         self.chunks = 0  # chunks read whole
+        # set once a chunk was left out as damaged: it may have held the only record of a
+        # channel (the writer puts each in one chunk), whose messages are then left out and
+        # counted here instead of ending the read as an unknown channel would
+        self.after_damage = False
+        self.orphans = 0
         if summary is not None:
             self.schemas.update(summary.schemas)
             for ch in summary.channels.values():
@@ -338,7 +343,8 @@ class _Messages:
 
     def channel(self, channel: Channel) -> McapError | None:
         """Register a channel; the error when its schema is unknown."""
-        if channel.schema_id != 0 and channel.schema_id not in self.schemas:
+        known = channel.schema_id == 0 or channel.schema_id in self.schemas
+        if not known and not self.after_damage:  # (its schema may have been in it)
             return McapError(f"no schema record found with id {channel.schema_id}")
         self.topics[channel.id] = channel.topic if channel.message_encoding == "json" else None
         return None
@@ -389,6 +395,8 @@ class _Messages:
                 elif topic is not _UNKNOWN:
                     count += 1
                     append((topic, data[body + _MESSAGE_HEAD : pos]))
+                elif self.after_damage:
+                    self.orphans += 1
                 else:
                     error = McapError(
                         f"no channel record found with id {channel_of(data, body)[0]}"
@@ -491,6 +499,7 @@ def _streamed_messages(
                 if damaged is None:
                     raise
                 damaged.append((k, record.message_start_time, record.message_end_time, str(exc)))
+                messages.after_damage = True
         elif isinstance(record, Message):
             yield from messages.message(record.channel_id, record.data)
         elif isinstance(record, Schema):
@@ -538,23 +547,26 @@ def _iter_raw(stream: IO[bytes], raw: _Collect) -> Iterator[tuple[str, bytes]]:
         cut = _cut_short(exc, stream)
         raw.note = _recovery_note(messages, cut)
         if damaged:
-            raw.note += "; " + _damaged_note(damaged, None, raw)
+            raw.note += "; " + _damaged_note(damaged, None, raw, messages.orphans)
         if messages.count == 0:
-            also = f"; {_damaged_note(damaged, None, raw)}" if damaged else ""
+            also = f"; {_damaged_note(damaged, None, raw, messages.orphans)}" if damaged else ""
             raise LogError(f"no complete MCAP chunk: {_nothing(cut)}{also}") from exc
         return
     if damaged:
         raw.recovered = True
-        raw.note = _damaged_note(damaged, None, raw)
+        raw.note = _damaged_note(damaged, None, raw, messages.orphans)
         return
     # streamed to the end without error: a file written without a summary, nothing lost
     raw.note = "the log has no summary section; read by streaming, nothing lost"
 
 
-def _damaged_note(damaged: list[_Damage], total: int | None, raw: _Collect) -> str:
+def _damaged_note(
+    damaged: list[_Damage], total: int | None, raw: _Collect, orphans: int = 0
+) -> str:
     """What was left out of a log with damaged chunks (``total``: its chunks, if known):
     the first one by its run time [s] when the log's t0 was read (its ``/run/info``, in
-    the first chunk), else by its log times [ns]."""
+    the first chunk), else by its log times [ns]; ``orphans``: messages of later chunks
+    whose channel's only record was in a damaged one (a read by streaming)."""
     n = len(damaged)
     of = "" if total is None else f" of {total}"
     k, first_ns, last_ns, why = damaged[0]
@@ -568,6 +580,12 @@ def _damaged_note(damaged: list[_Damage], total: int | None, raw: _Collect) -> s
         f"{n}{of} chunk{'' if n == 1 and total is None else 's'} damaged and left out with every message in "
         f"{'it' if n == 1 else 'them'} (the analysis has a gap there): chunk {k} ({when}): {why}"
         + ("; ..." if n > 1 else "")
+        + (
+            f"; {orphans} later messages of channels recorded only in "
+            f"{'it' if n == 1 else 'them'} were left out too"
+            if orphans
+            else ""
+        )
     )
 
 

@@ -479,6 +479,56 @@ def test_a_damaged_chunk_is_not_blamed_on_the_relay_or_the_world() -> None:
     assert "damaged and left out" in text
 
 
+def test_a_damaged_chunk_that_held_a_channels_record_does_not_end_a_streamed_read() -> None:
+    """The writer records each channel once, in the chunk of its first message: damaged
+    there, the channel's later messages have no channel record. Read by streaming (no
+    summary), they are left out and counted, and the read goes on (it stopped there, as
+    at an unreadable record, losing the rest of the log)."""
+
+    def late_channel(rec: Recorder) -> None:
+        rec.write(channels.RUN_INFO, run_info(), T0_NS)
+        for k in range(400):
+            at = T0_NS + k * 10_000_000
+            rec.write(channels.TRUTH, truth_msg(0.01 * k, TRIANGLE), at)
+            if k >= 200:  # a channel first recorded in the middle of the log
+                rec.write(channels.diag_topic(1), diag_msg(1, k, 0.01 * k), at)
+
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Channel, Chunk, Schema
+    from mcap.stream_reader import breakup_chunk
+
+    full = to_bytes(late_channel, chunk_size=4096)
+    whole = read_stream(io.BytesIO(full))
+    idx = make_reader(io.BytesIO(full)).get_summary().chunk_indexes  # type: ignore[union-attr]
+    end = idx[-1].chunk_start_offset + idx[-1].chunk_length  # cut there: no summary, streamed
+
+    def holding(kind: type) -> int:  # the chunk with the diag channel's record of kind
+        for k, c in enumerate(idx):
+            stream = io.BytesIO(full)
+            stream.seek(c.chunk_start_offset + 1 + 8)  # past the opcode and the length
+            for r in breakup_chunk(Chunk.read(ReadDataStream(stream))):
+                if (
+                    kind is Schema and isinstance(r, Schema) and r.name == "delayfleet.Diagnostics"
+                ) or (
+                    kind is Channel and isinstance(r, Channel) and r.topic == channels.diag_topic(1)
+                ):
+                    return k
+        raise AssertionError(kind)
+
+    assert holding(Schema) != holding(Channel)  # both cases (the boundary falls between)
+    for k in sorted({holding(Schema), holding(Channel)}):
+        log = read_stream(io.BytesIO(_damage(full, k, "bit")[:end]))
+        assert log.recovered and log.recovery_note is not None
+        assert f"chunk {k + 1} (" in log.recovery_note
+        # the truth records after the damaged chunk are all there (the read went on)
+        assert log.truth.t[-1] == whole.truth.t[-1]
+        assert 0 < whole.truth.t.size - log.truth.t.size < 40
+        if k == holding(Channel):  # its messages after it are left out, and said
+            said = "later messages of channels recorded only in it were left out too"
+            assert said in log.recovery_note
+            assert 1 not in log.diag
+
+
 def test_a_damaged_first_chunk_is_named_in_the_error() -> None:
     """The first chunk holds /run/info (and every channel record): damaged, nothing can be
     read, and the error names the damaged chunk (it said the file was cut short)."""
