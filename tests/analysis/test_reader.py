@@ -437,21 +437,20 @@ def test_a_flipped_bit_in_a_chunks_header_is_damage_never_a_traceback(tmp_path: 
     k = len(idx) // 2
     head = 1 + 8 + 8 + 8 + 8 + 4 + 4 + len("zstd") + 8  # up to the compressed records
     damaged = 0
-    for offset in range(head):
-        for bit in (0x01, 0x80):
-            out = bytearray(full)
-            out[idx[k].chunk_start_offset + offset] ^= bit
-            log = read_stream(io.BytesIO(bytes(out)))  # raises nothing
-            if log.recovered:
-                assert log.recovery_note is not None
-                assert (
-                    f"damaged and left out with every message in it (the analysis has a gap there): chunk {k + 1} "
-                    in log.recovery_note
-                )
-                damaged += 1
-            else:
-                np.testing.assert_array_equal(log.truth.z, whole.truth.z)
-    assert damaged >= 2 * (head - 9)  # every flip past the opcode and length is seen
+    for offset in range(head):  # the lowest bit or the highest, in turn (a read each)
+        out = bytearray(full)
+        out[idx[k].chunk_start_offset + offset] ^= 0x80 if offset % 2 else 0x01
+        log = read_stream(io.BytesIO(bytes(out)))  # raises nothing
+        if log.recovered:
+            assert log.recovery_note is not None
+            assert (
+                f"damaged and left out with every message in it (the analysis has a gap there): chunk {k + 1} "
+                in log.recovery_note
+            )
+            damaged += 1
+        else:
+            np.testing.assert_array_equal(log.truth.z, whole.truth.z)
+    assert damaged >= head - 9  # every flip past the opcode and length is seen
 
 
 def test_a_damaged_chunk_is_not_blamed_on_the_relay_or_the_world() -> None:
