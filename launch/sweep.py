@@ -880,6 +880,23 @@ def _cell(text: str, tp: type) -> Any:
     return text
 
 
+def _results_from_runs(out: Path) -> tuple[list[str], list[dict[str, Any]]] | None:
+    """The axes and rows of a sweep that wrote no table (killed outright: the table is
+    written as it ends) from its plan and ``runs.jsonl``, in the plan's order; None
+    without both, or without a row."""
+    try:
+        plan = json.loads((out / PLAN_FILE).read_text(encoding="utf-8"))
+        axes = [str(a["key"]) for a in plan["axes"]]
+        order = {str(r): k for k, r in enumerate(plan["runs"])}
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    rows = [r for r in read_rows(out).values() if all(f"grid.{a}" in r for a in axes)]
+    if not rows:
+        return None
+    rows.sort(key=lambda r: order.get(str(r["run_id"]), len(order)))
+    return axes, rows
+
+
 def planned_points(out: Path, axes: Sequence[str]) -> list[tuple[str, ...]]:
     """The grid points of the folder's plan (``sweep.json``), their values as text in the
     plan's order, if its axes are ``axes``; [] without a plan that reads."""
@@ -899,6 +916,12 @@ def missing_runs(out: Path, rows: Sequence[Mapping[str, Any]]) -> list[str]:
     read, and runs measured by another release's metrics (:data:`METRICS_VERSION`, in
     ``runs.jsonl``); [] when it is whole (or there is no plan to check against)."""
     out_texts = []
+    if rows and not (Path(out) / CSV_FILE).exists():
+        out_texts.append(
+            f"no {CSV_FILE}: the sweep was stopped before it wrote its table (killed); this "
+            f"report is of the {len(rows)} run(s) in {RUNS_FILE}: run the sweep again with "
+            "its arguments to resume it and write the table"
+        )
     try:
         plan = json.loads((Path(out) / PLAN_FILE).read_text(encoding="utf-8"))
         planned = [str(r) for r in plan["runs"]]
@@ -958,6 +981,9 @@ def read_results(out: Path) -> tuple[list[str], list[dict[str, Any]]]:
             header = next(reader)
             body = list(reader)
     except (OSError, StopIteration) as exc:
+        found = _results_from_runs(Path(out)) if not path.exists() else None
+        if found is not None:  # a sweep killed before it wrote its table: its runs' rows
+            return found
         raise SweepError(f"{path}: no sweep results here ({exc})") from None
     types = {**HEAD_COLUMNS, **METRIC_COLUMNS, **TAIL_COLUMNS}
     for c in header:

@@ -1028,6 +1028,14 @@ def test_sweep_and_sweep_report_commands(tri: str, tmp_path: Path) -> None:
     )
     assert both.exit_code == 2 and "contradict each other" in both.output
     assert not (tmp_path / "p").exists()
+    # a sweep killed outright writes no table (it is written as the sweep ends): the
+    # report comes from its runs' rows, and says so (it said "no sweep results here")
+    table.unlink()
+    (out / "results.parquet").unlink(missing_ok=True)
+    killed = runner.invoke(app, ["sweep-report", str(out), "--json", "--no-plots"])
+    assert killed.exit_code == 0, killed.output
+    assert "no results.csv: the sweep was stopped before it wrote its table" in killed.stderr
+    assert json.loads(killed.stdout) == report  # the same as from the whole table
 
 
 def test_sweep_report_says_what_the_table_lacks_against_the_plan(tri: str, tmp_path: Path) -> None:
