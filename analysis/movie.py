@@ -68,11 +68,15 @@ def gif_delays_ms(frames: int, fps: float) -> list[int]:
 
 
 def frame_times(t_end_s: float, fps: float, speed: float) -> Arr:
-    """Run times [s] of the frames: ``speed`` seconds of run per second of movie, from 0
-    to ``t_end_s`` inclusive."""
+    """Run times [s] of the frames: ``speed`` seconds of run per second of movie, from 0,
+    and ``t_end_s`` itself last (the run's last record: a diverged run's last frame showed
+    the state up to a frame period before the divergence)."""
     step = speed / fps
     k = int(np.floor(t_end_s / step + 1e-9))
-    return np.asarray(np.arange(k + 1) * step, dtype=np.float64)
+    times = np.arange(k + 1) * step
+    if t_end_s - float(times[-1]) > 1e-9 * max(1.0, t_end_s):
+        times = np.append(times, t_end_s)
+    return np.asarray(times, dtype=np.float64)
 
 
 def check_movie_path(path: str | Path) -> str | None:
@@ -109,11 +113,18 @@ def check_movie_speed(speed: float) -> None:
 
 
 def _limits(z: Arr) -> tuple[float, float, float, float]:
+    """The square the frames show, of positions z (T, N, 2) [m]: every start, and the
+    middle 99 % of all positions (a diverged run's far-away tail would leave the formation
+    a dot; the starts alone, the percentiles left out of the frame when most records
+    are at the finished shape: three of the hexagon's six)."""
     finite = z[np.all(np.isfinite(z), axis=-1)]
     if finite.size == 0:
         return (-1.0, 1.0, -1.0, 1.0)
     lo = np.percentile(finite, 0.5, axis=0)  # a diverged run: keep the formation visible
     hi = np.percentile(finite, 99.5, axis=0)
+    start = z[0][np.all(np.isfinite(z[0]), axis=-1)]
+    if start.size:
+        lo, hi = np.minimum(lo, start.min(axis=0)), np.maximum(hi, start.max(axis=0))
     c = 0.5 * (lo + hi)
     half = 0.5 * float(max(hi[0] - lo[0], hi[1] - lo[1])) * 1.15 + 0.05
     return (c[0] - half, c[0] + half, c[1] - half, c[1] + half)

@@ -31,6 +31,25 @@ def short_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_frame_times_cover_the_run_at_the_speed() -> None:
     np.testing.assert_allclose(frame_times(2.0, 10.0, 1.0), np.arange(21) * 0.1)
     assert len(frame_times(60.0, 15.0, 4.0)) == 226  # a 60 s run plays in 15 s
+    # the last record is the last frame (a diverged run's divergence was never shown)
+    diverged = frame_times(3.003333333, 15.0, 4.0)
+    assert diverged[-1] == 3.003333333 and len(diverged) == 13
+    np.testing.assert_allclose(np.diff(diverged[:-1]), 4.0 / 15.0)
+
+
+def test_the_frame_holds_every_start_and_most_of_the_run() -> None:
+    """Most records at the finished shape (within 0.3 m), the starts spread to 1.5 m: the
+    frame holds the starts (three of the hexagon's six were outside it), and a far tail
+    of a diverged run does not shrink the formation to a dot."""
+    from delayfleet.analysis.movie import _limits
+
+    rng = np.random.default_rng(0)
+    z = rng.uniform(-0.3, 0.3, (400, 6, 2))
+    z[0] = [[1.5, 0.2], [-1.5, 0.1], [0.0, 1.4], [0.0, -1.45], [1.2, 1.2], [-0.1, 0.0]]
+    x0, x1, y0, y1 = _limits(z)
+    assert x0 < -1.5 and x1 > 1.5 and y0 < -1.45 and y1 > 1.4
+    z[-1] = 1e4  # a blow-up in the last record
+    assert _limits(z)[1] < 10.0
 
 
 def test_the_cli_renders_a_gif_with_one_frame_per_step(short_log: Path, tmp_path: Path) -> None:
@@ -44,10 +63,10 @@ def test_the_cli_renders_a_gif_with_one_frame_per_step(short_log: Path, tmp_path
         for f in ImageSequence.Iterator(im):
             frames.append(f.convert("RGB"))
             delays.append(f.info["duration"])
-    assert len(frames) == len(frame_times(1.5, 15.0, 1.0)) == 23
-    # whole centiseconds (a GIF's), 15 frames per second on average: 23 frames play
-    # 1.53 s (one delay of 67 ms was stored as 60: 1.38 s, 10 % fast)
-    assert set(delays) == {60, 70} and sum(delays) == 1530
+    assert len(frames) == len(frame_times(1.5, 15.0, 1.0)) == 24  # the last at 1.5 s
+    # whole centiseconds (a GIF's), 15 frames per second on average: 24 frames play
+    # 1.6 s (one delay of 67 ms was stored as 60: 1.44 s, 10 % fast)
+    assert set(delays) == {60, 70} and sum(delays) == 1600
     last = np.asarray(frames[-1], dtype=np.float64) / 255.0
     # every robot is drawn in its own colour in the last frame
     for c in robot_colors(6):
