@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import datetime as _dt
 import sys
+import time
 import traceback
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -369,10 +370,33 @@ def _print_summary(path: Path) -> None:
     out.print(format_summary(analyze_log(path)), markup=False, highlight=False)
 
 
+LINE_EVERY_S = 10.0  # progress when stderr is not a terminal: one plain line this often
+
+
 @contextlib.contextmanager
 def _progress(sc: Scenario, quiet: bool) -> Iterator[Callable[[float], None] | None]:
-    if quiet or not sys.stderr.isatty():
+    """The simulation's progress on stderr: a bar on a terminal; elsewhere (a batch job's
+    log, ``2> file``) a plain line every :data:`LINE_EVERY_S` of wall time (a long sim
+    with a log printed nothing until its end, and looked hung); none with ``quiet``."""
+    if quiet:
         yield None
+        return
+    if not sys.stderr.isatty():
+        start = time.monotonic()
+        next_line = [start + LINE_EVERY_S]
+
+        def line(t_s: float) -> None:
+            now = time.monotonic()
+            if now >= next_line[0]:
+                err.print(
+                    f"{sc.run.name}: {t_s:.1f}/{sc.run.duration_s:g} s simulated, "
+                    f"{now - start:.0f} s wall",
+                    highlight=False,
+                    markup=False,
+                )
+                next_line[0] = now + LINE_EVERY_S
+
+        yield line
         return
     with Progress(
         TextColumn("[bold]{task.description}"),

@@ -22,6 +22,7 @@ from rich.text import Text
 from delayfleet.errors import FleetError
 from delayfleet.keys import valid_run_id
 from delayfleet.launch.cli import (
+    LINE_EVERY_S,
     ForceOpt,
     OutOpt,
     ScenarioArg,
@@ -219,9 +220,6 @@ def raise_session_niceness(
     thread = threading.Thread(target=retry, name="session-niceness", daemon=True)
     thread.start()
     return thread
-
-
-LINE_EVERY_S = 10.0  # the status line when stderr is not a terminal: one line this often
 
 
 def status_line(parts: list[str], width: int) -> str:

@@ -630,3 +630,23 @@ def test_a_remote_role_is_lost_when_its_last_token_of_the_run_is_gone_long_enoug
     assert t.lost(30 * s, 2.0) == []
     assert t.lost(30 * s, 2.0, before_ns=28 * s) == []  # at the end, as its agent leaves
     assert t.lost(30 * s, 2.0, before_ns=29_500_000_000) == [("agent/4", 29 * s, 1.0)]
+
+
+def test_sim_shows_progress_as_plain_lines_when_stderr_is_not_a_terminal(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A batch job's log (``2> file``) got nothing from a long sim until its end; it now
+    gets a line every LINE_EVERY_S of wall time (here 0: every progress call, about every
+    0.2 s), and none with --quiet."""
+    import delayfleet.launch.cli as cli
+
+    monkeypatch.setattr(cli, "LINE_EVERY_S", 0.0)
+    args = ["sim", "--set", "run.duration_s=6", "--set", "control.solver=closed_form"]
+    res = runner.invoke(app, [*args, "--out", str(tmp_path / "a.mcap")])
+    assert res.exit_code == 0, res.output
+    lines = [x for x in res.stderr.splitlines() if " s simulated, " in x]
+    assert lines and all(x.startswith("hexagon: ") for x in lines)
+    done = [float(x.split(": ")[1].split("/")[0]) for x in lines]
+    assert done == sorted(done) and done[-1] == 6.0  # the end, from simulate's last call
+    quiet = runner.invoke(app, [*args, "--out", str(tmp_path / "b.mcap"), "-q"])
+    assert quiet.exit_code == 0 and " s simulated, " not in quiet.stderr
