@@ -37,6 +37,7 @@ __all__ = [
     "PointSummary",
     "delay_margins",
     "format_sweep_report",
+    "no_figure_reason",
     "summarize",
     "wilson_interval",
     "write_sweep_plots",
@@ -516,7 +517,11 @@ def write_sweep_plots(
     axes: Sequence[str], points: Sequence[PointSummary], out_dir: str | Path
 ) -> list[Path]:
     """``delay_margin.png`` (P(converge) against the x axis, one curve per series, Wilson
-    intervals) when an axis is numeric, ``heatmap.png`` when the grid has two axes."""
+    intervals) when an axis is numeric, ``heatmap.png`` when the grid has two axes;
+    neither (and no folder made) otherwise: :func:`no_figure_reason` says why."""
+    x_axis = _x_axis(axes, points)
+    if x_axis is None and len(axes) != 2:
+        return []
     import matplotlib
 
     matplotlib.use("Agg")
@@ -526,7 +531,6 @@ def write_sweep_plots(
 
     out = prepare_dir(out_dir, what="--plots")
     written: list[Path] = []
-    x_axis = _x_axis(axes, points)
     if x_axis is not None:
         fig, ax = plt.subplots(figsize=(7, 4.5))
         series = _series(points, x_axis)
@@ -566,6 +570,15 @@ def write_sweep_plots(
     if len(axes) == 2:
         written.append(_heatmap(axes, points, out, plt))
     return written
+
+
+def no_figure_reason(axes: Sequence[str]) -> str:
+    """Why a sweep has no figure (:func:`write_sweep_plots` wrote none)."""
+    return (
+        f"no figure: the delay-margin figure needs a numeric grid axis (e.g. {SCALE_KEY}) "
+        f"and the heat map two axes; this grid has {len(axes)} ({', '.join(axes) or 'none'})"
+        ", none numeric"
+    )
 
 
 def _ordered(axis: str, points: Sequence[PointSummary]) -> list[str]:

@@ -141,6 +141,7 @@ def _count(n: int, noun: str) -> str:
 def _report(folder: Path, plots: Path | None, *, json_: bool) -> None:
     from delayfleet.analysis.sweep import (
         format_sweep_report,
+        no_figure_reason,
         report_dict,
         summarize,
         write_sweep_plots,
@@ -161,8 +162,11 @@ def _report(folder: Path, plots: Path | None, *, json_: bool) -> None:
     else:
         out.print(format_sweep_report(axes, points), markup=False, highlight=False)
     if plots is not None:
-        for path in write_sweep_plots(axes, points, plots):
+        written = write_sweep_plots(axes, points, plots)
+        for path in written:
             err.print(f"figure: {path}")
+        if not written:
+            err.print(no_figure_reason(axes), highlight=False)
 
 
 @app.command("sweep-report")

@@ -1038,6 +1038,18 @@ def test_sweep_and_sweep_report_commands(tri: str, tmp_path: Path) -> None:
     assert json.loads(killed.stdout) == report  # the same as from the whole table
 
 
+def test_a_sweep_with_nothing_to_plot_says_so_and_makes_no_folder(tmp_path: Path) -> None:
+    """One axis, not numeric: neither figure can be drawn; --plots made an empty folder and
+    said nothing (a new user's trial)."""
+    from delayfleet.analysis.sweep import no_figure_reason, write_sweep_plots
+
+    points = summarize(["control.passivity"], [{**_row("qp2", "1", True)}])
+    assert write_sweep_plots(["control.passivity"], points, tmp_path / "figs") == []
+    assert not (tmp_path / "figs").exists()
+    why = no_figure_reason(["control.passivity"])
+    assert "needs a numeric grid axis (e.g. netem.scale)" in why and "control.passivity" in why
+
+
 def test_sweep_report_says_what_the_table_lacks_against_the_plan(tri: str, tmp_path: Path) -> None:
     """A table cut short (or a sweep stopped half way) is reported as such, not as the
     whole sweep: the planned runs without a row and the unreadable lines are counted; a
