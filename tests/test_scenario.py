@@ -413,6 +413,38 @@ def test_set_values_still_go_through_validation() -> None:
 
 
 @pytest.mark.parametrize(
+    ("overrides", "path", "merged"),
+    [
+        (["netem.default.delay_ms.normal=[50.0, 10.0]"], "netem.default.delay_ms", "netem.default.delay_ms"),
+        (["netem.default.jitter.dist=pareto"], "netem.default.jitter.scale_ms", "netem.default.jitter"),
+        (["formation.points=[[0, 0], [1, 0]]", "start.positions=[[0, 0], [2, 0]]"], "start.random", "start"),
+    ],
+)  # fmt: skip
+def test_a_set_merged_into_the_files_table_is_named_with_how_to_replace_it(
+    overrides: list[str], path: str, merged: str
+) -> None:
+    """A --set of a key merges into the file's table: the issue is at a key of the file's
+    (its line), caused by the override, which it did not name (a new user's trial)."""
+    with pytest.raises(ScenarioError) as info:
+        load_scenario("hexagon", overrides)
+    message = issue_map(info.value.issues)[path]
+    named = next(o for o in reversed(overrides) if o.split("=")[0].startswith(merged))
+    assert message.endswith(
+        f"[--set {named} merged into the file's {merged}: to replace it whole, "
+        f"--set '{merged}={{ ... }}']"
+    ), message
+
+
+def test_a_files_own_issue_is_not_blamed_on_a_set_beside_it(tmp_path: Path) -> None:
+    hexagon = Path(__file__).parent.parent / "scenarios" / "hexagon.toml"
+    bad = tmp_path / "bad.toml"
+    bad.write_text(hexagon.read_text(encoding="utf-8").replace('name = "hexagon"', "name = 5"))
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(str(bad), ["run.duration_s=4"])
+    assert issue_map(info.value.issues) == {"run.name": "must be a string, got an integer"}
+
+
+@pytest.mark.parametrize(
     ("text", "path", "fragment"),
     [
         ("run.seed", "run.seed", "needs dotted.key=value"),

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -755,7 +755,19 @@ def load_scenario(
     try:
         return parse_scenario(data, source)
     except ScenarioError as exc:
-        raise blame_overrides(_with_lines(exc, text, overrides), overrides, named) from None
+        own = _own_issues(text, source) if overrides else None
+        raise blame_overrides(
+            _with_lines(exc, text, overrides), overrides, named, own=own
+        ) from None
+
+
+def _own_issues(text: str, source: str) -> set[tuple[str, str]]:
+    """(path, message) of the issues the file has without any override."""
+    try:
+        parse_scenario(read_toml(text, source), source)
+    except ScenarioError as exc:
+        return {(i.path, i.message) for i in exc.issues}
+    return set()
 
 
 def _with_lines(exc: ScenarioError, text: str, overrides: Sequence[str]) -> ScenarioError:
@@ -779,11 +791,17 @@ def _with_lines(exc: ScenarioError, text: str, overrides: Sequence[str]) -> Scen
 
 
 def blame_overrides(
-    exc: ScenarioError, overrides: Sequence[str], named: Mapping[str, str]
+    exc: ScenarioError,
+    overrides: Sequence[str],
+    named: Mapping[str, str],
+    *,
+    own: Collection[tuple[str, str]] | None = None,
 ) -> ScenarioError:
     """``exc`` with each issue of a key an override set tagged with that override's name
     (``named``, by its text: ``[--set run.duration_s=abc]``), and the source the overrides
-    when they caused every issue (:func:`load_scenario`, :func:`delayfleet.api.override`)."""
+    when they caused every issue (:func:`load_scenario`, :func:`delayfleet.api.override`).
+    An issue of the file's that an override merged into is told so (:func:`_merged_hint`),
+    unless it is one of ``own``, (path, message) of the file's issues without overrides."""
     keys = override_keys(overrides)
     if not keys:
         return exc
@@ -803,13 +821,38 @@ def blame_overrides(
             None,
         )
         if text is None:
-            issues.append(issue)
+            mine = own is not None and (issue.path, issue.message) in own
+            issues.append(issue if mine else _merged_hint(issue, keys, named))
             continue
         blamed.append(named[text])
         issues.append(Issue(issue.path, f"{issue.message} [{named[text]}]", issue.line))
     return ScenarioError(
         issues, override_source(blamed) if len(blamed) == len(issues) else exc.source
     )
+
+
+def _parent(path: str) -> str:
+    """The table a dotted key is in ("" at the top): netem.default for netem.default.loss."""
+    return re.sub(r"(\.[^.\[]+|\[\d+\])$", "", path) if "." in path or "[" in path else ""
+
+
+def _merged_hint(issue: Issue, keys: Sequence[tuple[str, str]], named: Mapping[str, str]) -> Issue:
+    """An issue of the file's that an override merged into: one inside the issue's value,
+    or beside it in its table (``--set start.positions=...`` beside the file's
+    ``start.random``). A ``--set`` of a key merges into the file's table, so the two
+    meet: the issue names the override and how to replace the table whole."""
+    table = _parent(issue.path)
+    for k, t in reversed(keys):
+        inside = k.startswith((f"{issue.path}.", f"{issue.path}[")) and bool(issue.path)
+        beside = bool(table) and _parent(k) == table
+        if inside or beside:
+            where = issue.path if inside else table
+            hint = (
+                f" [{named[t]} merged into the file's {where}: to replace it whole, "
+                f"--set '{where}={{ ... }}']"
+            )
+            return Issue(issue.path, issue.message + hint, issue.line)
+    return issue
 
 
 def _scenario_text(path: str | Path | None) -> tuple[str, str]:
