@@ -151,13 +151,13 @@ def _deliveries(log: LogData) -> Columns:
 
 def _link_events(log: LogData) -> Columns:
     ev = log.link_events
-    t0 = float(log.info.get("t0_ns") or 0)
+    t0 = int(log.info.get("t0_ns") or 0)  # int: sent_ns - t0 exact, then ns / 1e9 rounded
     if ev is None:
         names = ["sent_s", "from", "to", "seq", "sent_ns", "scheduled_ns", "released_ns"]
         names += ["delay_scheduled_ms", "delay_released_ms", "lost"]
         return {k: np.zeros(0) for k in names}
     return {
-        "sent_s": (ev.sent_ns - t0) * 1e-9,
+        "sent_s": (ev.sent_ns - t0) / 1e9,  # 0.006666667, not 0.006666752000000001
         "from": ev.src,
         "to": ev.dst,
         "seq": ev.seq,

@@ -70,6 +70,12 @@ def test_export_csv_holds_every_record_of_the_log(
     ev = _read_csv(tmp_path / "tables" / "link_events.csv")
     assert log.link_events is not None
     assert [int(x) for x in ev["sent_ns"]] == [int(x) for x in log.link_events.sent_ns]
+    # seconds from t0, correctly rounded from the integer ns (a float t0 made them off by
+    # up to 128 ns: 0.006666752000000001 for 0.006666667)
+    t0 = int(log.info["t0_ns"])
+    assert [float(x) for x in ev["sent_s"]] == [
+        (ns - t0) / 1e9 for ns in log.link_events.sent_ns.tolist()
+    ]
     assert set(ev["lost"]) <= {"true", "false"}
     # a lost message has no release: an empty cell, never "nan"
     assert all(c != "nan" for col in ev.values() for c in col)
