@@ -387,7 +387,7 @@ def format_sweep_report(axes: Sequence[str], points: Sequence[PointSummary]) -> 
     events = max((len(p.recovered) for p in points), default=0)
     head = [
         *axes,
-        "runs",
+        "completed",
         "failed",
         "P(converge) [95 % CI]",
         "P(diverge) [95 % CI]",
