@@ -435,6 +435,16 @@ def test_a_set_merged_into_the_files_table_is_named_with_how_to_replace_it(
     ), message
 
 
+def test_a_set_of_a_name_that_reads_as_a_number_says_how_to_quote_it() -> None:
+    with pytest.raises(ScenarioError) as info:
+        load_scenario("hexagon", ["run.name=2024"])
+    assert issue_map(info.value.issues) == {
+        "run.name": "must be a string, got an integer (as a string: --set 'run.name=\"2024\"')"
+        " [--set run.name=2024]"
+    }
+    assert load_scenario("hexagon", ['run.name="2024"']).run.name == "2024"  # as it says
+
+
 def test_a_files_own_issue_is_not_blamed_on_a_set_beside_it(tmp_path: Path) -> None:
     hexagon = Path(__file__).parent.parent / "scenarios" / "hexagon.toml"
     bad = tmp_path / "bad.toml"

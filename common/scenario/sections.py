@@ -825,7 +825,12 @@ def blame_overrides(
             issues.append(issue if mine else _merged_hint(issue, keys, named))
             continue
         blamed.append(named[text])
-        issues.append(Issue(issue.path, f"{issue.message} [{named[text]}]", issue.line))
+        message = issue.message
+        if re.match(r"must be a string, got (an integer|a float|a boolean)", message):
+            # the value read as TOML: 2024 is a number, "2024" the name
+            key, _, given = text.partition("=")
+            message += f" (as a string: --set '{key.strip()}=\"{given.strip()}\"')"
+        issues.append(Issue(issue.path, f"{message} [{named[text]}]", issue.line))
     return ScenarioError(
         issues, override_source(blamed) if len(blamed) == len(issues) else exc.source
     )
