@@ -1038,6 +1038,26 @@ def test_sweep_and_sweep_report_commands(tri: str, tmp_path: Path) -> None:
     assert json.loads(killed.stdout) == report  # the same as from the whole table
 
 
+def test_resuming_with_or_without_keep_logs_unlike_before_is_said(tmp_path: Path) -> None:
+    """A sweep whose runs so far kept their logs, resumed without --keep-logs (or the
+    other way round), mixes runs with and without one: it is said (it was silent)."""
+    from delayfleet.launch.cli_sweep import _logs_mismatch
+
+    out = tmp_path / "s"
+    out.mkdir()
+    rows = [{"run_id": f"r{k}", "status": "ok", "log": f"logs/r{k}.mcap"} for k in range(3)]
+    (out / "runs.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    (said,) = _logs_mismatch(out, keep_logs=False)
+    assert said.startswith("3 of the 3 runs already done kept their logs (--keep-logs)")
+    assert _logs_mismatch(out, keep_logs=True) == []
+    rows = [{**r, "log": ""} for r in rows]
+    (out / "runs.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert _logs_mismatch(out, keep_logs=False) == []
+    (said,) = _logs_mismatch(out, keep_logs=True)
+    assert said.startswith("3 of the 3 runs already done kept no log")
+    assert _logs_mismatch(tmp_path / "new", keep_logs=True) == []  # a sweep not begun
+
+
 def test_a_sweep_with_nothing_to_plot_says_so_and_makes_no_folder(tmp_path: Path) -> None:
     """One axis, not numeric: neither figure can be drawn; --plots made an empty folder and
     said nothing (a new user's trial)."""
