@@ -4,7 +4,8 @@
 BytesIO). A finished log is read through its summary, chunk after chunk. A file that
 ends before its summary (a writer that was killed or is still writing, or a copy cut short) has none:
 ``make_reader(...).get_summary()`` fails or returns None, and the reader then streams the
-file (mcap's ``StreamReader``, the record reader of ``NonSeekingReader``), keeping every
+file record by record (framed by each record's opcode and length, parsed by mcap's
+record classes, so that a damaged chunk is left out and the read goes on), keeping every
 message of every complete chunk until the truncated tail raises; the result says so
 (:attr:`LogData.recovered`, :attr:`LogData.recovery_note`: how many complete chunks were
 recovered, in words, without the exception's class).
@@ -47,8 +48,8 @@ from mcap.data_stream import ReadDataStream
 from mcap.exceptions import EndOfFile, InvalidMagic, McapError
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.records import Channel, Chunk, ChunkIndex, Message, Schema
-from mcap.stream_reader import CRCValidationError, StreamReader, get_chunk_data_stream
+from mcap.records import Channel, Chunk, Message, Schema
+from mcap.stream_reader import CRCValidationError, get_chunk_data_stream
 from mcap.summary import Summary
 from mcap.writer import MCAP0_MAGIC
 from numpy.typing import NDArray
@@ -314,6 +315,7 @@ class LogData:
 _U16 = struct.Struct("<H")
 _HEAD = struct.Struct("<BQ")  # a record's opcode and length [bytes]
 _MESSAGE, _CHANNEL, _SCHEMA = int(Opcode.MESSAGE), int(Opcode.CHANNEL), int(Opcode.SCHEMA)
+_CHUNK, _FOOTER = int(Opcode.CHUNK), int(Opcode.FOOTER)
 _MESSAGE_HEAD = 22
 """A message record's fields before its data: channel id (2 bytes), sequence (4), log
 time (8), publish time (8) [bytes]."""
@@ -424,8 +426,9 @@ class DamagedChunk(McapError):
     none of its messages can be trusted."""
 
 
-_Damage = tuple[int, int, int, str]
-"""A damaged chunk: its number (from 1), its first and last message's log time [ns], why."""
+_Damage = tuple[int, int | None, int | None, str]
+"""A damaged chunk: its number (from 1), its first and last message's log time [ns] (None:
+not known, its header did not parse), why."""
 
 
 def _summary_messages(
@@ -444,41 +447,23 @@ def _summary_messages(
     for k, index in enumerate(summary.chunk_indexes):
         stream.seek(index.chunk_start_offset + 1 + 8)  # past the opcode and the length
         try:
-            yield from messages.chunk(_read_chunk(stream, index))
+            yield from messages.chunk(_read_chunk(stream))
         except DamagedChunk as exc:  # raised before any of its messages is handed on
             if damaged is None:
                 raise
             damaged.append((k + 1, index.message_start_time, index.message_end_time, str(exc)))
 
 
-def _read_chunk(stream: IO[bytes], index: ChunkIndex) -> Chunk:
-    """The chunk record ``index`` points at; DamagedChunk if it does not parse or its
-    header is not what the index says (a flipped bit in its compression name raised
-    UnicodeDecodeError, in its sizes read past it)."""
+def _read_chunk(stream: IO[bytes]) -> Chunk:
+    """The chunk record at the stream's position (past its opcode and length); DamagedChunk
+    if it does not parse (a flipped bit in its compression name raised UnicodeDecodeError)."""
     try:
         chunk: Chunk = Chunk.read(ReadDataStream(stream))
     except Exception as exc:
         raise DamagedChunk(f"its record does not parse ({type(exc).__name__}: {exc})") from exc
-    # the index's chunk_length is the whole record's: opcode, length, times, size, CRC,
-    # compression name and records, each with its fixed-size prefix
-    records = index.chunk_length - (1 + 8 + 8 + 8 + 8 + 4 + 4 + len(index.compression) + 8)
-    header = (
-        chunk.compression,
-        chunk.uncompressed_size,
-        chunk.message_start_time,
-        chunk.message_end_time,
-        len(chunk.data),
-    )
-    if header != (
-        index.compression,
-        index.uncompressed_size,
-        index.message_start_time,
-        index.message_end_time,
-        records,
-    ):
-        raise DamagedChunk(
-            "its header does not match the file's index of it (compression, sizes, times)"
-        )
+    # not compared with the index: a flipped bit in the index would throw away a chunk
+    # whose own data checks; a header field that is wrong but parses reads as the data it
+    # frames (its CRC, checked when it is taken apart, says whether that is whole)
     return chunk
 
 
@@ -488,26 +473,65 @@ def _streamed_messages(
     """(topic, data) of every JSON message, streaming the file's records in order (as
     ``NonSeekingReader.iter_messages(log_time_order=False)``, with its checks); a chunk's
     messages come once the whole chunk has been read, so a cut chunk gives none. A
-    damaged chunk is left out and said in ``damaged`` (without that list it raises)."""
+    damaged chunk (its record framed by the outer opcode and length, but its fields do
+    not parse, or its data does not check) is left out and said in ``damaged``, and the
+    read goes on with the next record (without that list it raises)."""
     k = 0
-    for record in StreamReader(stream, emit_chunks=True).records:
-        if isinstance(record, Chunk):
+    for opcode, body in _framed_records(stream):
+        if opcode == _CHUNK:
             k += 1
+            first = last = None
             try:
-                yield from messages.chunk(record)
+                try:
+                    chunk = Chunk.read(ReadDataStream(io.BytesIO(body)))
+                except Exception as exc:  # a flipped bit in its compression name, say
+                    raise DamagedChunk(
+                        f"its record does not parse ({type(exc).__name__}: {exc})"
+                    ) from exc
+                first, last = chunk.message_start_time, chunk.message_end_time
+                yield from messages.chunk(chunk)
             except DamagedChunk as exc:
                 if damaged is None:
                     raise
-                damaged.append((k, record.message_start_time, record.message_end_time, str(exc)))
+                damaged.append((k, first, last, str(exc)))
                 messages.after_damage = True
-        elif isinstance(record, Message):
+        elif opcode == _MESSAGE:
+            record = Message.read(ReadDataStream(io.BytesIO(body)), len(body))
             yield from messages.message(record.channel_id, record.data)
-        elif isinstance(record, Schema):
-            messages.schemas.add(record.id)
-        elif isinstance(record, Channel):
-            error = messages.channel(record)
+        elif opcode == _SCHEMA:
+            messages.schemas.add(Schema.read(ReadDataStream(io.BytesIO(body))).id)
+        elif opcode == _CHANNEL:
+            error = messages.channel(Channel.read(ReadDataStream(io.BytesIO(body))))
             if error is not None:
                 raise error
+
+
+_RECORD_LIMIT = 4 << 30  # a record longer than this [bytes] is damaged framing (mcap's limit)
+
+
+def _framed_records(stream: IO[bytes]) -> Iterator[tuple[int, bytes]]:
+    """(opcode, body) of every record after the magic, up to the footer: the framing alone
+    (each record's opcode and length), so that a record whose fields are damaged does not
+    stop the read. EndOfFile where the file ends (none after a footer); InvalidMagic for
+    a file that is no MCAP."""
+    magic = stream.read(len(MCAP0_MAGIC))
+    if magic != MCAP0_MAGIC:
+        if MCAP0_MAGIC.startswith(magic):
+            raise EndOfFile()
+        raise InvalidMagic(magic)
+    while True:
+        prefix = stream.read(9)
+        if len(prefix) < 9:
+            raise EndOfFile()
+        opcode, length = _HEAD.unpack(prefix)
+        if length > _RECORD_LIMIT:
+            raise McapError(f"a record of {length} bytes (opcode {opcode}): damaged framing")
+        body = stream.read(length)
+        if len(body) < length:
+            raise EndOfFile()
+        yield opcode, body
+        if opcode == _FOOTER:
+            return
 
 
 def _iter_raw(stream: IO[bytes], raw: _Collect) -> Iterator[tuple[str, bytes]]:
@@ -572,7 +596,9 @@ def _damaged_note(
     k, first_ns, last_ns, why = damaged[0]
     t0 = _t0_read(raw)
     when = (
-        f"log times {first_ns} to {last_ns} ns"
+        "its times unknown"
+        if first_ns is None or last_ns is None
+        else f"log times {first_ns} to {last_ns} ns"
         if t0 is None
         else f"run time {(first_ns - t0) / 1e9:.3f} to {(last_ns - t0) / 1e9:.3f} s"
     )

@@ -425,32 +425,55 @@ def test_a_damaged_chunk_is_left_out_and_said_never_read_as_data(tmp_path: Path)
     assert "chunk damaged and left out" in log.recovery_note
 
 
-def test_a_flipped_bit_in_a_chunks_header_is_damage_never_a_traceback(tmp_path: Path) -> None:
-    """Every bit flip in the header of a middle chunk (its times, sizes, CRC, compression
-    name, records length): the log reads whole (a byte the reader does not use, as the
-    record's opcode and length, which the file's index gives), or as recovered with that
-    chunk said damaged; never another error (a flip in the compression name raised
-    UnicodeDecodeError, 23 times in 200 flips of a cold review's fuzzing)."""
+def test_a_flipped_bit_in_a_chunks_header_is_damage_never_a_traceback() -> None:
+    """A bit flipped in each byte of a middle chunk's header past its framing (its times,
+    sizes, CRC, compression name, records length), read with the summary and, cut short,
+    by streaming: the log reads whole (a field that parses and frames the same data,
+    whose CRC then checks), or with that chunk said damaged and the rest of the log read;
+    never another error (a flip in the compression name raised UnicodeDecodeError, 23 times
+    in 200 flips of a cold review's fuzzing; streamed, it stopped the read there, losing
+    half the log). The record's own opcode and length frame the file: not flipped here."""
     full = to_bytes(_long_log, chunk_size=4096)
-    whole = read_stream(io.BytesIO(full))
     idx = make_reader(io.BytesIO(full)).get_summary().chunk_indexes  # type: ignore[union-attr]
+    end = idx[-1].chunk_start_offset + idx[-1].chunk_length  # cut there: no summary
     k = len(idx) // 2
-    head = 1 + 8 + 8 + 8 + 8 + 4 + 4 + len("zstd") + 8  # up to the compressed records
-    damaged = 0
-    for offset in range(head):  # the lowest bit or the highest, in turn (a read each)
-        out = bytearray(full)
-        out[idx[k].chunk_start_offset + offset] ^= 0x80 if offset % 2 else 0x01
-        log = read_stream(io.BytesIO(bytes(out)))  # raises nothing
-        if log.recovered:
-            assert log.recovery_note is not None
-            assert (
-                f"damaged and left out with every message in it (the analysis has a gap there): chunk {k + 1} "
-                in log.recovery_note
-            )
-            damaged += 1
-        else:
-            np.testing.assert_array_equal(log.truth.z, whole.truth.z)
-    assert damaged >= head - 9  # every flip past the opcode and length is seen
+    name = 9 + 8 + 8 + 8 + 4  # the compression name's length and text ("zstd")
+    head = name + 4 + len("zstd") + 8  # up to the compressed records
+    said = f"damaged and left out with every message in it (the analysis has a gap there): chunk {k + 1} "
+    for cut in (len(full), end):
+        whole = read_stream(io.BytesIO(full[:cut]))
+        for offset in range(9, head):  # the lowest bit or the highest, in turn
+            out = bytearray(full[:cut])
+            out[idx[k].chunk_start_offset + offset] ^= 0x80 if offset % 2 else 0x01
+            log = read_stream(io.BytesIO(bytes(out)))  # raises nothing
+            if name <= offset < name + 8:  # the traceback's case: damage, always
+                assert log.recovery_note is not None and said in log.recovery_note, offset
+            if log.recovery_note is not None and said in log.recovery_note:
+                kept = np.isin(whole.truth.t, log.truth.t)
+                assert 0 < np.count_nonzero(~kept) < 20, offset  # that chunk's records only
+                np.testing.assert_array_equal(log.truth.z, whole.truth.z[kept])
+            else:
+                np.testing.assert_array_equal(log.truth.z, whole.truth.z)
+
+
+def test_a_flipped_bit_in_the_files_chunk_index_loses_no_chunk() -> None:
+    """The summary's index of a chunk with a flipped bit (its start time): the chunk's own
+    record and CRC are whole, so it is read (a check of the chunk against its index threw
+    it away as damaged)."""
+    import struct
+
+    full = to_bytes(_long_log, chunk_size=4096)
+    idx = make_reader(io.BytesIO(full)).get_summary().chunk_indexes  # type: ignore[union-attr]
+    ci = idx[len(idx) // 2]
+    at = full.rfind(
+        struct.pack("<QQQ", ci.message_start_time, ci.message_end_time, ci.chunk_start_offset)
+    )
+    assert at > ci.chunk_start_offset  # in the summary
+    out = bytearray(full)
+    out[at] ^= 0x01
+    log = read_stream(io.BytesIO(bytes(out)))
+    assert not log.recovered and log.recovery_note is None
+    np.testing.assert_array_equal(log.truth.z, read_stream(io.BytesIO(full)).truth.z)
 
 
 def test_a_damaged_chunk_is_not_blamed_on_the_relay_or_the_world() -> None:
