@@ -174,24 +174,30 @@ def summarize(
     """One summary per grid point, in the order the points first appear; ``planned``: the
     plan's points (their grid values as text), in its order, each summarized even with no
     row (no run finished there yet: no figure, and no evidence for a delay margin)."""
-    groups: dict[tuple[str, ...], list[Mapping[str, Any]]] = {}
+    # a point is one value however it is spelled (rows of a sweep extended with 1.0 where
+    # it first said 1, read from runs.jsonl), shown as first spelled; by the table, or,
+    # for a planned point not run yet, value by value as the table spells it (so that it
+    # joins its series), else as the plan does
+    by_canon: dict[tuple[str, ...], list[Mapping[str, Any]]] = {}
+    spelled: dict[tuple[str, ...], tuple[str, ...]] = {}
     for r in rows:
-        groups.setdefault(tuple(str(r[f"grid.{a}"]) for a in axes), []).append(r)
-    if planned:  # in the plan's order; a point is one value however it is spelled
-        have = {tuple(map(_canonical, k)) for k in groups}
-        # spelled as the table spells each value, where it has it (a plan's 100 for its
-        # 100.0): a point not run yet joins its series
-        spelling = [{_canonical(k[a]): k[a] for k in groups} for a in range(len(axes))]
-        missing = [
-            tuple(spelling[a].get(_canonical(v), v) for a, v in enumerate(p))
-            for p in planned
-            if tuple(map(_canonical, p)) not in have
-        ]
-        if missing:
-            order = {tuple(map(_canonical, p)): k for k, p in enumerate(planned)}
-            merged = list(groups.items()) + [(p, []) for p in missing]
-            merged.sort(key=lambda kv: order.get(tuple(map(_canonical, kv[0])), len(order)))
-            groups = dict(merged)
+        raw = tuple(str(r[f"grid.{a}"]) for a in axes)
+        canon = tuple(map(_canonical, raw))
+        spelled.setdefault(canon, raw)
+        by_canon.setdefault(canon, []).append(r)
+    if planned:  # in the plan's order
+        spelling = [{c[a]: k[a] for c, k in spelled.items()} for a in range(len(axes))]
+        order: dict[tuple[str, ...], int] = {}
+        for p in planned:
+            canon = tuple(map(_canonical, p))
+            order.setdefault(canon, len(order))
+            if canon not in by_canon:
+                spelled[canon] = tuple(
+                    spelling[a].get(c, v) for a, (c, v) in enumerate(zip(canon, p, strict=True))
+                )
+                by_canon[canon] = []
+        by_canon = dict(sorted(by_canon.items(), key=lambda kv: order.get(kv[0], len(order))))
+    groups = {spelled[c]: rs for c, rs in by_canon.items()}
     out = []
     events = events_in(rows)
     for key, rs in groups.items():

@@ -368,6 +368,10 @@ def test_a_planned_point_is_one_value_however_it_is_spelled() -> None:
     points = summarize(axes, rows, planned)
     assert [(p.values["netem.scale"], p.runs) for p in points] == [("0.5", 1), ("1", 1), ("2", 0)]
     assert summarize(axes, rows, [('"qp2"', "5e-1"), ("qp2", "1")]) == summarize(axes, rows)
+    # rows that spell one value two ways (a sweep extended with 1.0 where it said 1, read
+    # from runs.jsonl, which keeps each run's own text): one point, as first spelled
+    (one,) = summarize(axes, [_row("qp2", "1", True), _row("qp2", "1.0", False)])
+    assert (one.values["netem.scale"], one.runs, one.converged) == ("1", 2, 1)
     # a point not run yet is spelled as the table spells its values: it joins their series
     # (the plan's "qp2" against the table's '"qp2"' made a series of its own)
     quoted = [_row('"qp2"', "0.5", True)]
