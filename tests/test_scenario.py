@@ -443,6 +443,24 @@ def test_a_set_of_a_name_that_reads_as_a_number_says_how_to_quote_it() -> None:
         " [--set run.name=2024]"
     }
     assert load_scenario("hexagon", ['run.name="2024"']).run.name == "2024"  # as it says
+    # a --set of the table holding it: no such hint (quoting the table is no fix)
+    with pytest.raises(ScenarioError) as info:
+        load_scenario("hexagon", ["run={ name = 2024, duration_s = 3 }"])
+    assert "as a string" not in issue_map(info.value.issues)["run.name"]
+
+
+def test_every_set_merged_into_the_table_is_named() -> None:
+    """Which of two --set of one table caused its problem is not known: both are named
+    (the last one was, shape = 2, where dist = pareto wanted scale_ms)."""
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(
+            "hexagon", ["netem.default.jitter.dist=pareto", "netem.default.jitter.shape=2"]
+        )
+    message = issue_map(info.value.issues)["netem.default.jitter.scale_ms"]
+    assert (
+        "[--set netem.default.jitter.dist=pareto, --set netem.default.jitter.shape=2 merged"
+        in message
+    )
 
 
 def test_a_files_own_issue_is_not_blamed_on_a_set_beside_it(tmp_path: Path) -> None:

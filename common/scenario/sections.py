@@ -826,9 +826,10 @@ def blame_overrides(
             continue
         blamed.append(named[text])
         message = issue.message
-        if re.match(r"must be a string, got (an integer|a float|a boolean)", message):
-            # the value read as TOML: 2024 is a number, "2024" the name
-            key, _, given = text.partition("=")
+        key, _, given = text.partition("=")
+        if key.strip() == issue.path and re.match(
+            r"must be a string, got (an integer|a float|a boolean)", message
+        ):  # the value read as TOML: 2024 is a number, "2024" the name
             message += f" (as a string: --set '{key.strip()}=\"{given.strip()}\"')"
         issues.append(Issue(issue.path, f"{message} [{named[text]}]", issue.line))
     return ScenarioError(
@@ -847,17 +848,18 @@ def _merged_hint(issue: Issue, keys: Sequence[tuple[str, str]], named: Mapping[s
     ``start.random``). A ``--set`` of a key merges into the file's table, so the two
     meet: the issue names the override and how to replace the table whole."""
     table = _parent(issue.path)
-    for k, t in reversed(keys):
-        inside = k.startswith((f"{issue.path}.", f"{issue.path}[")) and bool(issue.path)
-        beside = bool(table) and _parent(k) == table
-        if inside or beside:
-            where = issue.path if inside else table
-            hint = (
-                f" [{named[t]} merged into the file's {where}: to replace it whole, "
-                f"--set '{where}={{ ... }}']"
-            )
-            return Issue(issue.path, issue.message + hint, issue.line)
-    return issue
+    inside = [
+        t for k, t in keys if issue.path and k.startswith((f"{issue.path}.", f"{issue.path}["))
+    ]
+    beside = [t for k, t in keys if table and _parent(k) == table]
+    found, where = (inside, issue.path) if inside else (beside, table)
+    if not found:
+        return issue
+    which = ", ".join(dict.fromkeys(named[t] for t in found))  # every one: which it was
+    hint = (  # is not known (dist = pareto wants scale_ms, shape = 2 came last)
+        f" [{which} merged into the file's {where}: to replace it whole, --set '{where}={{ ... }}']"
+    )
+    return Issue(issue.path, issue.message + hint, issue.line)
 
 
 def _scenario_text(path: str | Path | None) -> tuple[str, str]:
