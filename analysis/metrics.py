@@ -669,7 +669,8 @@ def event_windows(
     ends at its last record, however near its end that was). The analysis and the sweep
     both use it."""
     ends = [round((a + d) * 1e9) for a, d in spans]
-    starts = [round(a * 1e9) for a, _ in spans]
+    # an event shorter than the relay's 1 ns did not happen: it bounds no one's recovery
+    starts = [s for s, e in zip((round(a * 1e9) for a, _ in spans), ends, strict=True) if e > s]
     reached = bool(t.size) and float(t[-1]) >= duration_s - record_period_s and not stopped_early
     out = []
     for (a, d), end in zip(spans, ends, strict=True):

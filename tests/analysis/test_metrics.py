@@ -546,6 +546,17 @@ def test_recovery_must_hold_only_up_to_the_next_event() -> None:
     assert w.time_to_recover_s == 1.0
 
 
+def test_an_event_that_did_not_happen_bounds_no_recovery() -> None:
+    """One shorter than the relay's 1 ns hits no message: the event before it is judged
+    up to the run's end, as without it (its start cut the window: "not back for good")."""
+    t = np.arange(0, 1001) / 100
+    err = np.where((t > 4.0) & (t < 5.5), 0.5, 0.005)  # disturbed from 4 to 5.5 s
+    (alone,) = M.event_windows(t, err, [(4.0, 1.0)], 10.0, 0.01)
+    first, empty = M.event_windows(t, err, [(4.0, 1.0), (5.0, 1e-10)], 10.0, 0.01)
+    assert alone.time_to_recover_s == first.time_to_recover_s == 0.5
+    assert empty.ended is False and empty.time_to_recover_s is None
+
+
 def test_back_to_back_events_each_recover_up_to_the_next_on_the_ns_grid() -> None:
     """A (0.1 s + 0.2 s) ends where B (0.3 s) starts: on the relay's grid, not in floats
     (0.30000000000000004). A's recovery holds up to B's start, whose own instant is still
