@@ -13,6 +13,7 @@ its liveliness token vanishes and every child stops by itself: no orphans.
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import shutil
 import signal
@@ -158,6 +159,8 @@ class FleetOptions:
             raise FleetError(f"on_failure must be continue or abort, got {self.on_failure!r}")
         if self.shards < 1:
             raise FleetError(f"shards must be >= 1 (netem relay processes), got {self.shards}")
+        if not self.end_hold_s >= 0:  # (NaN too); inf: held until the world is done
+            raise FleetError(f"end_hold_s must be >= 0 [s] (inf: no limit), got {self.end_hold_s}")
         if self.tls is not None and self.insecure:
             raise FleetError(
                 "--tls and --insecure contradict each other (--insecure turns authentication "
@@ -315,7 +318,7 @@ class _Hold:
 
     def __init__(self, hold_s: float) -> None:
         self.once: SignalsOnce | None = None
-        self.hold_ns = round(hold_s * 1e9)
+        self.hold_ns = round(hold_s * 1e9) if math.isfinite(hold_s) else None  # None: no limit
         self.since_ns: int | None = None  # when the hold began (host clock)
         self.released = False
         self._lock = threading.Lock()
@@ -330,8 +333,10 @@ class _Hold:
 
     def expired(self, now_ns: int) -> bool:
         """Whether signals have been held for ``hold_s`` by ``now_ns`` (and still are)."""
-        since = self.since_ns
-        return not self.released and since is not None and now_ns - since >= self.hold_ns
+        since, hold = self.since_ns, self.hold_ns
+        return (
+            not self.released and since is not None and hold is not None and now_ns - since >= hold
+        )
 
     def release(self) -> str | None:
         """Let signals act again (in the main thread); the first one held meanwhile, which

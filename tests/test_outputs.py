@@ -355,3 +355,22 @@ def test_run_help_states_the_launchers_wait_for_ready_roles() -> None:
     wait = FleetOptions(Path("x")).ready_timeout_s
     text = " ".join(res.output.replace("│", " ").split())  # rich's box, wrapped lines
     assert f"waits up to {wait:g} s for every role" in text
+
+
+def test_the_end_hold_is_checked_before_anything_and_inf_never_expires() -> None:
+    """FleetOptions.end_hold_s: NaN or negative is refused at once (inf crashed with an
+    OverflowError after the log was reserved and the router opened); inf holds signals
+    until the world is done."""
+    import math
+
+    from delayfleet.errors import FleetError
+
+    for bad in (math.nan, -1.0):
+        with pytest.raises(FleetError, match=r"end_hold_s must be >= 0"):
+            FleetOptions(Path("x.mcap"), end_hold_s=bad)
+    hold = fleet._Hold(math.inf)
+    hold.since_ns = 0
+    assert not hold.expired(2**62)
+    finite = fleet._Hold(1.0)
+    finite.since_ns = 0
+    assert not finite.expired(999_999_999) and finite.expired(1_000_000_000)
