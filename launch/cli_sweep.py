@@ -93,8 +93,6 @@ def sweep_cmd(
         check_dir(out_dir, what="--out")  # before the plan is announced (run_sweep checks too)
         for text in plan.warnings:  # every grid point's, each once
             err.print(styled("yellow", "warning: ", text))
-        for text in _logs_mismatch(out_dir, keep_logs):
-            err.print(styled("yellow", "warning: ", text))
         where = (
             f"Dask scheduler {scheduler}"
             if scheduler
@@ -138,26 +136,6 @@ def sweep_cmd(
 def _count(n: int, noun: str) -> str:
     """``1 seed``, ``2 seeds``."""
     return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
-
-
-def _logs_mismatch(out_dir: Path, keep_logs: bool) -> list[str]:
-    """A resumed sweep whose earlier runs kept their logs and this one not (or the other
-    way round): said, since the table then mixes runs with and without one."""
-    from delayfleet.launch.sweep import read_rows
-
-    rows = [r for r in read_rows(out_dir).values() if r.get("status") == "ok"]
-    logged = sum(1 for r in rows if r.get("log"))
-    if logged and not keep_logs:
-        return [
-            f"{logged} of the {len(rows)} runs already done kept their logs (--keep-logs); "
-            "the runs made now keep none: give --keep-logs to keep theirs too"
-        ]
-    if rows and keep_logs and logged < len(rows):
-        return [
-            f"{len(rows) - logged} of the {len(rows)} runs already done kept no log; only "
-            "the runs made now keep theirs (--keep-logs)"
-        ]
-    return []
 
 
 def _report(folder: Path, plots: Path | None, *, json_: bool) -> None:

@@ -1097,6 +1097,8 @@ def run_sweep(
                 return run_local(ts, k)
 
     progress = Progress(len(plan.tasks), skipped, stream)
+    for text in _logs_mismatch(plan, rows, code, todo):
+        stream.write(f"warning: {text}\n")
     if skipped:
         stream.write(f"sweep: {skipped} of {len(plan.tasks)} runs already done in {out}\n")
     if metrics_older:
@@ -1150,6 +1152,30 @@ def run_sweep(
                 log.write_plan()
                 write_table(out, plan, rows)
     return {"total": len(plan.tasks), "skipped": skipped, "ran": progress.fresh, "failed": failed}
+
+
+def _logs_mismatch(
+    plan: SweepPlan, rows: Mapping[str, Mapping[str, Any]], code: str, todo: Sequence[RunTask]
+) -> list[str]:
+    """A resumed sweep whose runs done kept their logs and whose runs to make now will
+    not (no --keep-logs), or the other way round: said, since the table then mixes runs
+    with and without one (nothing when nothing is left to run)."""
+    done = [rows[t.run_id] for t in plan.tasks if _done(dict(rows.get(t.run_id) or {}), code)]
+    if not todo or not done:
+        return []
+    logged = sum(1 for r in done if r.get("log"))
+    keeps = any(t.log_path for t in todo)
+    if logged and not keeps:
+        return [
+            f"{logged} of the {len(done)} runs already done kept their logs (--keep-logs); "
+            f"the {len(todo)} made now keep none: give --keep-logs to keep theirs too"
+        ]
+    if keeps and logged < len(done):
+        return [
+            f"{len(done) - logged} of the {len(done)} runs already done kept no log; only "
+            f"the {len(todo)} made now keep theirs (--keep-logs)"
+        ]
+    return []
 
 
 def _done(row: dict[str, Any] | None, code: str) -> bool:

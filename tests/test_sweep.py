@@ -36,6 +36,7 @@ from delayfleet.launch.sweep import (
     RUNS_FILE,
     RunTask,
     SweepError,
+    SweepPlan,
     code_digest,
     parse_grid,
     plan_sweep,
@@ -1042,24 +1043,33 @@ def test_sweep_and_sweep_report_commands(tri: str, tmp_path: Path) -> None:
     assert json.loads(killed.stdout) == report  # the same as from the whole table
 
 
-def test_resuming_with_or_without_keep_logs_unlike_before_is_said(tmp_path: Path) -> None:
-    """A sweep whose runs so far kept their logs, resumed without --keep-logs (or the
-    other way round), mixes runs with and without one: it is said (it was silent)."""
-    from delayfleet.launch.cli_sweep import _logs_mismatch
-
+def test_resuming_with_or_without_keep_logs_unlike_before_is_said(tri: str, tmp_path: Path) -> None:
+    """A sweep whose runs so far kept their logs, extended without --keep-logs (or the
+    other way round), mixes runs with and without one: it is said (it was silent); not
+    when nothing is left to run, nor of runs that will be made again."""
     out = tmp_path / "s"
-    out.mkdir()
-    rows = [{"run_id": f"r{k}", "status": "ok", "log": f"logs/r{k}.mcap"} for k in range(3)]
-    (out / "runs.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
-    (said,) = _logs_mismatch(out, keep_logs=False)
-    assert said.startswith("3 of the 3 runs already done kept their logs (--keep-logs)")
-    assert _logs_mismatch(out, keep_logs=True) == []
-    rows = [{**r, "log": ""} for r in rows]
-    (out / "runs.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
-    assert _logs_mismatch(out, keep_logs=False) == []
-    (said,) = _logs_mismatch(out, keep_logs=True)
-    assert said.startswith("3 of the 3 runs already done kept no log")
-    assert _logs_mismatch(tmp_path / "new", keep_logs=True) == []  # a sweep not begun
+
+    def fake(ts: Sequence[RunTask]) -> Iterator[dict[str, Any]]:
+        for t in ts:
+            yield {"run_id": t.run_id, "point": t.point, "seed": t.seed, "status": "ok",
+                   "error": "", "metrics": METRICS_VERSION, "code": code_digest(),
+                   "log": t.log_path or ""}  # fmt: skip
+
+    def said(plan: SweepPlan) -> list[str]:
+        stream = io.StringIO()
+        run_sweep(plan, out, stream=stream, executor=fake)
+        return [x for x in stream.getvalue().splitlines() if x.startswith("warning: ")]
+
+    logs = tmp_path / "logs"
+    assert said(plan_sweep(tri, ["control.passivity=none,dtcbf"], 1, logs_dir=logs)) == []
+    assert said(plan_sweep(tri, ["control.passivity=none,dtcbf"], 1)) == []  # nothing to run
+    (text,) = said(plan_sweep(tri, ["control.passivity=none,dtcbf"], 2))
+    assert text == (
+        "warning: 2 of the 2 runs already done kept their logs (--keep-logs); the 2 made "
+        "now keep none: give --keep-logs to keep theirs too"
+    )
+    (text,) = said(plan_sweep(tri, ["control.passivity=none,dtcbf"], 3, logs_dir=logs))
+    assert text.startswith("warning: 2 of the 4 runs already done kept no log; only the 2")
 
 
 def test_a_sweep_with_nothing_to_plot_says_so_and_makes_no_folder(tmp_path: Path) -> None:
