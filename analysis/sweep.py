@@ -377,7 +377,7 @@ def _recovery_cell(p: PointSummary, k: int) -> str:
         return "n/a"
     none = p.event_no_envelope[k] if k < len(p.event_no_envelope) else 0
     if none == ended:
-        return f"nothing to recover to ({ended}/{ended})"
+        return f"nothing to recover to (all {ended} ended)"
     cell = f"{_g(p.median_time_to_recover_s[k], '.2f')} ({p.recovered[k]}/{ended - none})"
     return cell + (f", {none} with nothing to recover to" if none else "")
 

@@ -340,14 +340,15 @@ class _Hold:
 
     def release(self) -> str | None:
         """Let signals act again (in the main thread); the first one held meanwhile, which
-        the caller then acts on (it is no longer in the noted ones), or None."""
+        the caller then acts on (none of those held stays in the noted ones), or None."""
         with self._lock:
             self.released = True
             once = self.once
             if once is None:
                 return None
-            first = once.noted.pop(0) if once.noted else None
-            if first is not None:
+            first = once.noted[0] if once.noted else None
+            if first is not None:  # it acts, for every one held (a second, from timeout(1)'s
+                once.noted.clear()  # signal to the group, changes nothing more)
                 once.fired = True  # a plain store: any later one is noted, as after a first
             once.stopping = False
             return first

@@ -835,7 +835,7 @@ def test_an_event_with_nothing_to_recover_to_is_said_apart_from_one_never_recove
     table = format_sweep_report(axes, points)
     rows_of = [line.strip("| ").split(" | ") for line in table.splitlines()[2:] if line[:2] == "| "]
     cells = {r[0]: r[-1] for r in rows_of}
-    assert cells["none"] == "nothing to recover to (2/2)"
+    assert cells["none"] == "nothing to recover to (all 2 ended)"
     assert cells["mixed"] == "1.50 (1/2), 1 with nothing to recover to"
     assert cells["never"] == "- (0/2)"
     assert cells["old"] == "2.00 (1/1)"
