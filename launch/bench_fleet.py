@@ -53,7 +53,7 @@ def ring_scenario(
         ]
         for k in range(n)
     ]
-    hops = min(neighbours, (n - 1) // 2)
+    hops = max(1, min(neighbours, (n - 1) // 2))  # 2 robots: their one edge
     edges = sorted(
         {(min(i, (i + h) % n), max(i, (i + h) % n)) for i in range(n) for h in range(1, hops + 1)}
     )

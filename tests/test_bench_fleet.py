@@ -14,6 +14,11 @@ def test_the_ring_links_each_robot_to_its_nearest_three_on_each_side_at_the_rate
     assert len(sc.netem.links) == 48 * 6
     assert {j for j, _ in sc.formation.neighbours(0)} == {1, 2, 3, 45, 46, 47}
     assert sc.netem.delivery == "tick" and sc.world.odom_rate_hz == 0
+    # the smallest sizes bench fleet takes (-n 2 had no edge: "formation.edges: must not
+    # be empty"): each robot linked to every other
+    for n in (2, 3):
+        small = ring_scenario(n, 1.0)
+        assert {j for j, _ in small.formation.neighbours(0)} == set(range(1, n)), n
 
 
 def _run(name: str, late: float, missed: float, queued: int = 0) -> dict[str, Any]:
