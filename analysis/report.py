@@ -211,7 +211,9 @@ def _outcome(log: LogData) -> dict[str, Any]:
     if not stops:
         why = "no stop event: the recorder ended before the run did"
         return {"completed": False, "outcome": "truncated", "outcome_detail": why}
-    detail = stops[-1]
+    # the fleet's world records a stop it was sent as "stop requested: <reason>": the
+    # reason is the detail ("aborted: stop requested: aborted: agent/3 ..." said it twice)
+    detail = stops[-1].removeprefix("stop requested: ")
     if detail == "end of run":
         kind = "failed children" if dead else "complete"
     elif detail.startswith("failed: "):  # first: its error's text may say "interrupted"
@@ -1163,9 +1165,7 @@ def format_summary(report: Report) -> str:
         )
     if run.get("outcome") not in (None, "complete", "diverged"):
         detail = " ".join(str(run.get("outcome_detail") or "").split())
-        # the world's "stop requested: aborted: agent/2 ..." says the outcome twice
-        detail = detail.removeprefix("stop requested: ")
-        detail = detail.removeprefix(f"{run['outcome']}: ")
+        detail = detail.removeprefix(f"{run['outcome']}: ")  # "aborted: agent/2 ...": once
         kind = str(run["outcome"])
         if detail.startswith(f"{kind} ("):  # "interrupted (SIGINT)": INTERRUPTED (SIGINT)
             lines.append(f"  OUTCOME    {kind.upper()} {detail[len(kind) + 1 :]}")

@@ -511,7 +511,7 @@ def test_an_aborts_detail_names_its_death_once() -> None:
     ]  # fmt: skip
     got = _outcome(log)
     assert got["outcome"] == "aborted"
-    assert got["outcome_detail"] == "stop requested: aborted: agent/3 exited with code -9"
+    assert got["outcome_detail"] == "aborted: agent/3 exited with code -9"  # said once
 
 
 @pytest.mark.parametrize(
