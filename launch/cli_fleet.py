@@ -406,25 +406,29 @@ def run(
             tls=tls,
             realtime=realtime,
             live_port=live_port if live_view else None,
+            on_spawn=lambda: on_spawn(),
         )
         local = sc.robots - len(set(remote or [])) + shards + 1
         starting = f"{sc.run.name}: starting {local} processes" + (
             f" (and waiting for {len(set(remote or []))} remote robot(s))" if remote else ""
         )
+
+        def on_spawn() -> None:
+            """Once the router (and the live view) are open, as the roles are spawned: a
+            port in use is an error before anything starts, with no "starting" before it."""
+            if live is not None:
+                live.update(Text(starting))
+            elif not quiet:
+                err.print(starting, highlight=False, markup=False)
+
         try:
             if quiet or not err.is_terminal:
-                if not quiet:
-                    err.print(starting, highlight=False, markup=False)
                 with released_on_error(path):
                     result = run_fleet(sc, opts)
             else:
                 with (
                     released_on_error(path),
-                    Live(
-                        Text(starting),
-                        console=err,
-                        transient=False,
-                    ) as live,
+                    Live(Text(""), console=err, transient=False) as live,
                 ):
                     result = run_fleet(sc, opts)
         except KeyboardInterrupt as exc:  # before the launcher took signals over (while it

@@ -123,6 +123,9 @@ class FleetOptions:
         on 127.0.0.1 at this port (0: a free one); None: no live view.
     on_live: called with the live server once it listens (its ``port``; ``announce`` gets
         the address too).
+    on_spawn: called once the router (and the live view) are open, before the roles are
+        spawned (the command says "starting N processes" then, not before a port in use
+        refuses the run).
     warn: called with a text each time the world judges the fleet unfaithful (missed
         ticks, relay error or delivered delay beyond :mod:`delayfleet.fidelity`'s
         thresholds in a window of the run).
@@ -146,6 +149,7 @@ class FleetOptions:
     live_port: int | None = None
     on_live: Callable[[Any], None] | None = None
     warn: Callable[[str], None] | None = None
+    on_spawn: Callable[[], None] | None = None
 
     def __post_init__(self) -> None:
         if self.realtime and self.agent_nice:
@@ -582,6 +586,8 @@ def _run_in(
             subs.append(router.declare_subscriber(keys.stop, on_stop))
             token = router.liveliness().declare_token(keys.alive("launcher", digest))
             common = ["--connect", endpoint, "--run-id", run_id]
+            if opts.on_spawn is not None:
+                opts.on_spawn()
             # the agent adds this niceness to its own (os.nice): agents end up at the
             # launcher's niceness + agent_nice, the world and the relays stay at the launcher's
             nice = ["--nice", str(opts.agent_nice)] if opts.agent_nice else []

@@ -216,9 +216,14 @@ def test_a_live_port_in_use_leaves_no_log(tmp_path: Path) -> None:
         taken.listen()
         port = str(taken.getsockname()[1])
         result = _invoke("sim", "--live", "--live-port", port, "--out", str(log))
+        fleet = _invoke("run", "--live", "--live-port", port, "--out", str(log))
     assert result.exit_code == 2, result.output
     assert f"--live-port {port}: cannot serve on 127.0.0.1:{port}" in result.stderr
     assert not log.exists()  # was a 306-byte log without a message
+    # a fleet refused before anything starts: no "starting 8 processes" before the error
+    assert fleet.exit_code == 2, fleet.output
+    assert f"--live-port {port}: cannot serve on" in fleet.stderr
+    assert "starting" not in fleet.stderr and not log.exists()
 
 
 # ----------------------------------------------------------------------------- sim
