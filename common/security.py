@@ -318,9 +318,14 @@ class TlsFiles:
         folder = folder.resolve()
         if not folder.is_dir():
             what = "is a file, not" if folder.exists() else "does not exist: it must be"
-            raise FleetError(
-                f"TLS folder {folder} {what} a folder made by `delayfleet certs {folder}`"
+            made = (
+                f"a folder made by `delayfleet certs {folder}`"
+                if router
+                else "a folder made by `delayfleet certs` on the launcher's host, or, on a "
+                "robot's own host, one holding copies of its ca.pem, client.pem and client.key "
+                "(not one made there: certificates of another CA are refused)"
             )
+            raise FleetError(f"TLS folder {folder} {what} {made}")
         files = cls(
             folder / "ca.pem",
             folder / "router.pem",

@@ -659,17 +659,29 @@ def _run_in(
                         f"HOST below: an address of this machine that the robot's host "
                         f"reaches (the router listens on every address: {opts.listen})"
                     )
+                # the command with this host's paths (as printed, it runs here: a robot on
+                # loopback); on another host, the paths of the copies
+                opts.announce(
+                    "on another host, copy the files each command names there and give "
+                    "their paths"
+                    + (
+                        f" (for --tls, a folder holding ca.pem, client.pem and client.key of "
+                        f"{opts.tls.resolve()}: not one of its own, whose CA the router does not trust)"
+                        if opts.tls is not None
+                        else ""
+                    )
+                )
                 for i in sorted(opts.remote_agents):
                     how = (
-                        f"delayfleet agent {scen_path.name} --id {i} --connect "
+                        f"delayfleet agent {scen_path} --id {i} --connect "
                         f"{remote_endpoint} --run-id {run_id}"
                     )
                     if security is not None:
                         cred = security.files[f"agent/{i}"]
                         opts.announce(f"credentials of remote robot {i}: {cred}")
-                        how += f" --credentials {cred.name}"
-                    if tls is not None:
-                        how += " --tls CERTS_DIR"
+                        how += f" --credentials {cred}"
+                    if opts.tls is not None:
+                        how += f" --tls {opts.tls.resolve()}"
                     if opts.realtime:  # as the local agents are (where its host allows it)
                         how += f" --realtime {AGENT_PRIORITY}"
                     opts.announce(f"waiting for remote robot {i}: {how}")

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
 import subprocess
 import sys
 import threading
@@ -411,14 +412,45 @@ def test_each_role_puts_and_hears_only_its_own_keys(tmp_path: Path) -> None:
         router.close()
 
 
-def test_a_short_fleet_over_mutual_tls(tmp_path: Path, no_orphans: list[str]) -> None:
+def test_a_short_fleet_over_mutual_tls(
+    tmp_path: Path, no_orphans: list[str], procs: list[Any]
+) -> None:
+    """A TLS run with one robot started by hand, by the very command the launcher prints
+    (it said ``--tls CERTS_DIR`` and bare file names, which failed as printed)."""
     certs = make_certs(tmp_path / "certs", ["fleet.example"])
     for key in (certs.router_key, certs.client_key, tmp_path / "certs" / "ca.key"):
         assert key.stat().st_mode & 0o777 == 0o600
     sc = short("hexagon", "run.duration_s=3", "control.passivity=speed_clip")
-    fleet = Fleet(sc, tmp_path / "tls.mcap", tls=tmp_path / "certs")
+    printed: list[str] = []
+    told = threading.Event()
+
+    def announce(text: str) -> None:
+        head = "waiting for remote robot 5: "
+        if text.startswith(head):
+            printed.append(text[len(head) :])
+            told.set()
+
+    fleet = Fleet(
+        sc,
+        tmp_path / "tls.mcap",
+        tls=tmp_path / "certs",
+        remote_agents=frozenset({5}),
+        announce=announce,
+    )
     no_orphans.append(fleet.run_id)
-    res = fleet.start().join(120)
+    fleet.start()
+    assert told.wait(60), "the launcher never printed the remote robot's command"
+    cmd = shlex.split(printed[0])
+    assert cmd[0] == "delayfleet" and "CERTS_DIR" not in cmd
+    remote = subprocess.Popen(
+        [sys.executable, "-m", "delayfleet.launch", *cmd[1:]],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    procs.append(remote)
+    res = fleet.join(120)
+    _, remote_err = remote.communicate(timeout=60)
+    assert remote.returncode == 0, remote_err.decode()
     assert res.endpoint.startswith("tls/127.0.0.1:")
     assert res.failures == [] and res.stop_reason == "end of run"
     log = read_log(res.out)
