@@ -22,7 +22,7 @@ from delayfleet.agent.core import AgentCore, Odometry
 from delayfleet.agent.node import AgentNode
 from delayfleet.bus import ZenohBus
 from delayfleet.keys import Keys
-from delayfleet.role import LAUNCHER_PID_ENV, Role, not_ready_roles
+from delayfleet.role import LAUNCHER_PID_ENV, NOT_STARTED, Role, not_ready_roles
 from delayfleet.scenario import Scenario
 
 __all__ = ["agent_main", "not_started"]
@@ -84,7 +84,7 @@ def not_started(robot: int, why: str, *, stopped: bool, remote: bool) -> tuple[i
     not this process's). A robot that hears the stop is on the launcher's router and run:
     only its credentials can be wrong."""
     name = f"agent/{robot}"
-    text = f"{name}: the run did not start: {why}"
+    text = f"{name}: {NOT_STARTED} {why}"
     refused = "refused:" in why and f"{name} (scenario digest" in why
     unheard_roles, all_named = not_ready_roles(why)
     unheard = remote and name in unheard_roles

@@ -39,6 +39,7 @@ from delayfleet.wire import ClockPing, ClockPong, Counters, StartMsg, StopMsg
 __all__ = [
     "LAUNCHER_GRACE_S",
     "LAUNCHER_PID_ENV",
+    "NOT_STARTED",
     "WATCH_S",
     "Role",
     "not_ready_reason",
@@ -46,6 +47,10 @@ __all__ = [
 ]
 
 LAUNCHER_PID_ENV = "DELAYFLEET_LAUNCHER_PID"
+NOT_STARTED = "the run did not start:"
+"""How a role says it left before t0 (``agent/3: the run did not start: <why>``): a why of
+``stop requested: not started: ...`` repeats the launcher's own error, and a stderr of
+nothing else is of no use to keep (:func:`delayfleet.launch.fleet._tidy_work_folder`)."""
 
 
 def connect_hint(endpoint: str, credentials: bool, tls: bool) -> str:

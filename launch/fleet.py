@@ -42,7 +42,7 @@ from delayfleet.launch.realtime import (
 )
 from delayfleet.launch.signals import SignalsOnce
 from delayfleet.outputs import reserve_file
-from delayfleet.role import LAUNCHER_GRACE_S, LAUNCHER_PID_ENV, not_ready_reason
+from delayfleet.role import LAUNCHER_GRACE_S, LAUNCHER_PID_ENV, NOT_STARTED, not_ready_reason
 from delayfleet.scenario import Scenario
 from delayfleet.security import CREDENTIALS_ENV, TLS_ENV, RunSecurity, TlsFiles, make_run_security
 from delayfleet.wire import (
@@ -1001,7 +1001,7 @@ def _tidy_work_folder(workdir: Path, keep: bool) -> Path | None:
     A kept folder loses its credentials (the run is over: they open nothing any more)
     and its empty files. Returns the kept folder, or None when it was removed.
     """
-    if not (keep and any(_written(p) for p in workdir.glob("*.stderr"))):
+    if not (keep and any(_useful(p) for p in workdir.glob("*.stderr"))):
         shutil.rmtree(workdir, ignore_errors=True)
         return None
     for p in workdir.iterdir():
@@ -1009,6 +1009,21 @@ def _tidy_work_folder(workdir: Path, keep: bool) -> Path | None:
             with contextlib.suppress(OSError):
                 p.unlink()
     return workdir
+
+
+_ECHO = f"{NOT_STARTED} stop requested: not started: "
+
+
+def _useful(stderr: Path) -> bool:
+    """Whether a child's stderr says something: written, and not only the launcher's own
+    start error echoed back (``agent/3: the run did not start: stop requested: not
+    started: roles not ready ...``: a failed remote start kept a folder of those alone)."""
+    if not _written(stderr):
+        return False
+    with contextlib.suppress(OSError, UnicodeDecodeError):
+        lines = stderr.read_text(encoding="utf-8").splitlines()
+        return any(line.strip() and _ECHO not in line for line in lines)
+    return True
 
 
 def _launcher_stamp(pid: int) -> str:

@@ -244,6 +244,26 @@ def test_a_failed_start_keeps_its_work_folder_only_with_something_in_it(tmp_path
     assert not told.exists()
 
 
+def test_a_work_folder_of_echoes_of_the_launchers_own_error_is_not_kept(tmp_path: Path) -> None:
+    """A failed remote start (roles not ready): every local agent's stderr only repeats
+    the launcher's error; such a folder was kept, with nothing in it to read."""
+    echo = tmp_path / "echo"
+    echo.mkdir()
+    (echo / "scenario.toml").write_text("x")
+    for i in range(3):
+        (echo / f"agent-{i}.stderr").write_text(
+            f"agent/{i}: the run did not start: stop requested: not started: roles not "
+            "ready after 60 s: agent/4\n"
+        )
+    assert fleet._tidy_work_folder(echo, keep=True) is None and not echo.exists()
+    said = tmp_path / "said"
+    said.mkdir()
+    (said / "agent-0.stderr").write_text(
+        "agent/0: the run did not start: stop requested: not started: x\nTraceback ...\n"
+    )
+    assert fleet._tidy_work_folder(said, keep=True) == said
+
+
 def test_the_work_folders_of_killed_launchers_are_swept(tmp_path: Path) -> None:
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
