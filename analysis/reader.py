@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import dataclasses
 import gc
 import io
 import math
@@ -313,6 +314,7 @@ class LogData:
 # --------------------------------------------------------------------------- raw messages
 
 _U16 = struct.Struct("<H")
+_U32 = struct.Struct("<I")
 _HEAD = struct.Struct("<BQ")  # a record's opcode and length [bytes]
 _MESSAGE, _CHANNEL, _SCHEMA = int(Opcode.MESSAGE), int(Opcode.CHANNEL), int(Opcode.SCHEMA)
 _CHUNK, _FOOTER = int(Opcode.CHUNK), int(Opcode.FOOTER)
@@ -471,67 +473,141 @@ def _streamed_messages(
     stream: IO[bytes], messages: _Messages, damaged: list[_Damage] | None = None
 ) -> Iterator[tuple[str, bytes]]:
     """(topic, data) of every JSON message, streaming the file's records in order (as
-    ``NonSeekingReader.iter_messages(log_time_order=False)``, with its checks); a chunk's
-    messages come once the whole chunk has been read, so a cut chunk gives none. A
-    damaged chunk (its record framed by the outer opcode and length, but its fields do
-    not parse, or its data does not check) is left out and said in ``damaged``, and the
-    read goes on with the next record (without that list it raises)."""
-    k = 0
-    for opcode, body in _framed_records(stream):
-        if opcode == _CHUNK:
-            k += 1
-            first = last = None
-            try:
-                try:
-                    chunk = Chunk.read(ReadDataStream(io.BytesIO(body)))
-                except Exception as exc:  # a flipped bit in its compression name, say
-                    raise DamagedChunk(
-                        f"its record does not parse ({type(exc).__name__}: {exc})"
-                    ) from exc
-                first, last = chunk.message_start_time, chunk.message_end_time
-                yield from messages.chunk(chunk)
-            except DamagedChunk as exc:
-                if damaged is None:
-                    raise
-                damaged.append((k, first, last, str(exc)))
-                messages.after_damage = True
-        elif opcode == _MESSAGE:
-            record = Message.read(ReadDataStream(io.BytesIO(body)), len(body))
-            yield from messages.message(record.channel_id, record.data)
-        elif opcode == _SCHEMA:
-            messages.schemas.add(Schema.read(ReadDataStream(io.BytesIO(body))).id)
-        elif opcode == _CHANNEL:
-            error = messages.channel(Channel.read(ReadDataStream(io.BytesIO(body))))
-            if error is not None:
-                raise error
+    ``NonSeekingReader.iter_messages(log_time_order=False)`` does, with its checks); a
+    chunk's messages come once the whole chunk has been read, so a cut chunk gives none.
 
-
-_RECORD_LIMIT = 4 << 30  # a record longer than this [bytes] is damaged framing (mcap's limit)
-
-
-def _framed_records(stream: IO[bytes]) -> Iterator[tuple[int, bytes]]:
-    """(opcode, body) of every record after the magic, up to the footer: the framing alone
-    (each record's opcode and length), so that a record whose fields are damaged does not
-    stop the read. EndOfFile where the file ends (none after a footer); InvalidMagic for
-    a file that is no MCAP."""
+    Records are read as mcap's ``StreamReader`` reads them: each by its own fields, then
+    the padding its outer length gives. A damaged record is left out and said in
+    ``damaged``, and the read goes on (without that list it raises): a chunk whose fields
+    do not parse or whose data does not check (then the read resumes where its outer
+    length ends), and a record of a kind that has no place there or whose size is not its
+    kind's (a chunk's opcode flipped to a footer's read as the file's end, "nothing
+    lost"). EndOfFile where the file ends; InvalidMagic for a file that is no MCAP."""
     magic = stream.read(len(MCAP0_MAGIC))
     if magic != MCAP0_MAGIC:
         if MCAP0_MAGIC.startswith(magic):
             raise EndOfFile()
         raise InvalidMagic(magic)
+    here = stream.tell()
+    size = stream.seek(0, io.SEEK_END)
+    stream.seek(here)
+    k = 0  # chunks (and records of a damaged kind) so far
     while True:
         prefix = stream.read(9)
         if len(prefix) < 9:
             raise EndOfFile()
         opcode, length = _HEAD.unpack(prefix)
-        if length > _RECORD_LIMIT:
-            raise McapError(f"a record of {length} bytes (opcode {opcode}): damaged framing")
-        body = stream.read(length)
-        if len(body) < length:
+        start = stream.tell()
+        outer = start + length  # where its outer length says it ends
+        if opcode == _CHUNK:
+            k += 1
+            first = last = None
+            try:
+                try:
+                    chunk = Chunk.read(ReadDataStream(stream))
+                except Exception as exc:  # a flipped bit in its compression name, say
+                    raise DamagedChunk(
+                        f"its record does not parse ({type(exc).__name__}: {exc})"
+                    ) from exc
+                end = stream.tell()
+                first, last = chunk.message_start_time, chunk.message_end_time
+                if end > outer:  # its own records length says more than the outer one
+                    chunk, end = _by_outer_length(chunk, start, length, end)
+                yield from messages.chunk(chunk)  # its CRC checked first
+                # the chunk checks by its own fields: where they end, if a record starts
+                # there (its outer length may be the damaged one); else past the padding
+                # the outer length gives, as StreamReader reads
+                stream.seek(end if end == outer or _record_at(stream, end, size) else outer)
+            except DamagedChunk as exc:
+                if outer > size:  # it runs past the file's end: a cut, not damage
+                    raise EndOfFile() from exc
+                if damaged is None:
+                    raise
+                damaged.append((k, first, last, str(exc)))
+                messages.after_damage = True
+                stream.seek(outer)
+            continue
+        if outer > size:  # what the file holds ends inside it: cut
             raise EndOfFile()
-        yield opcode, body
+        body = stream.read(length)
+        problem = _record_problem(opcode, body)
+        error: McapError | None = None
+        if problem is None:
+            try:
+                if opcode == _MESSAGE:
+                    record = Message.read(ReadDataStream(io.BytesIO(body)), len(body))
+                    yield from messages.message(record.channel_id, record.data)
+                elif opcode == _SCHEMA:
+                    messages.schemas.add(Schema.read(ReadDataStream(io.BytesIO(body))).id)
+                elif opcode == _CHANNEL:
+                    error = messages.channel(Channel.read(ReadDataStream(io.BytesIO(body))))
+            except McapError:
+                raise  # (an unknown channel's message: as mcap's reader)
+            except Exception as exc:  # a chunk's opcode flipped to a channel's, say
+                problem = f"its record does not parse (opcode {opcode:#04x}: {type(exc).__name__})"
+        if error is not None:
+            raise error
+        if problem is not None:
+            if damaged is None:
+                raise McapError(problem)
+            k += 1
+            damaged.append((k, None, None, problem))
+            messages.after_damage = True
+            continue
         if opcode == _FOOTER:
+            if stream.read(len(MCAP0_MAGIC)) != MCAP0_MAGIC:
+                raise EndOfFile()  # cut in its end magic
             return
+
+
+def _by_outer_length(chunk: Chunk, start: int, length: int, end: int) -> tuple[Chunk, int]:
+    """A chunk whose records length reaches past its outer length (``start + length``):
+    one of the two is damaged. The chunk cut to the outer length, if its data checks so
+    (a flipped high bit of the records length read the rest of the file as its data,
+    which zstd ignores, and the read ended there); else as it is, to ``end``."""
+    fixed = 8 + 8 + 8 + 4 + 4 + len(chunk.compression.encode()) + 8
+    if 0 <= length - fixed <= len(chunk.data):
+        cut = dataclasses.replace(chunk, data=chunk.data[: length - fixed])
+        with contextlib.suppress(Exception):
+            get_chunk_data_stream(cut, validate_crc=True)
+            return cut, start + length
+    return chunk, end
+
+
+def _record_at(stream: IO[bytes], at: int, size: int) -> bool:
+    """Whether a record of a kind MCAP has, whole in the file, starts at ``at``."""
+    here = stream.tell()
+    stream.seek(at)
+    prefix = stream.read(9)
+    stream.seek(here)
+    if len(prefix) < 9:
+        return at == size
+    opcode, length = _HEAD.unpack(prefix)
+    return opcode in _KINDS and at + 9 + length <= size
+
+
+# a record's size by its kind, where it is fixed [bytes]: footer (summary start, summary
+# offset start, CRC), summary offset (opcode, start, length), data end (CRC)
+_FIXED_SIZE = {int(Opcode.FOOTER): 20, int(Opcode.SUMMARY_OFFSET): 17, int(Opcode.DATA_END): 4}
+_KINDS = frozenset(int(o) for o in Opcode)
+
+
+def _record_problem(opcode: int, body: bytes) -> str | None:
+    """Why a record (not a chunk) read by streaming is damaged, or None: a kind MCAP does
+    not have, a size its kind cannot have, or a message index whose array does not fill
+    it (a chunk's opcode flipped to another kind, most likely: it is counted as a chunk)."""
+    what = f"its record's kind is damaged (opcode {opcode:#04x}, {len(body)} bytes)"
+    if opcode not in _KINDS:
+        return what
+    fixed = _FIXED_SIZE.get(opcode)
+    if fixed is not None and len(body) != fixed:
+        return what
+    index = opcode == int(Opcode.MESSAGE_INDEX)  # channel id, then (time, offset) pairs
+    if index and (len(body) < 6 or _U32.unpack_from(body, 2)[0] != len(body) - 6):
+        return what
+    if index and (len(body) - 6) % 16:
+        return what
+    return None
 
 
 def _iter_raw(stream: IO[bytes], raw: _Collect) -> Iterator[tuple[str, bytes]]:

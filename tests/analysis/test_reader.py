@@ -426,13 +426,15 @@ def test_a_damaged_chunk_is_left_out_and_said_never_read_as_data(tmp_path: Path)
 
 
 def test_a_flipped_bit_in_a_chunks_header_is_damage_never_a_traceback() -> None:
-    """A bit flipped in each byte of a middle chunk's header past its framing (its times,
+    """A bit flipped in each byte of a middle chunk's header (its times,
     sizes, CRC, compression name, records length), read with the summary and, cut short,
     by streaming: the log reads whole (a field that parses and frames the same data,
     whose CRC then checks), or with that chunk said damaged and the rest of the log read;
     never another error (a flip in the compression name raised UnicodeDecodeError, 23 times
     in 200 flips of a cold review's fuzzing; streamed, it stopped the read there, losing
-    half the log). The record's own opcode and length frame the file: not flipped here."""
+    half the log). Its opcode and outer length too: streamed, the chunk is read by its own
+    fields (a flipped length lost the rest of the log, a flipped opcode read it as a footer:
+    "nothing lost"), and a record of a kind or size that has no place there is damage."""
     full = to_bytes(_long_log, chunk_size=4096)
     idx = make_reader(io.BytesIO(full)).get_summary().chunk_indexes  # type: ignore[union-attr]
     end = idx[-1].chunk_start_offset + idx[-1].chunk_length  # cut there: no summary
@@ -442,11 +444,11 @@ def test_a_flipped_bit_in_a_chunks_header_is_damage_never_a_traceback() -> None:
     said = f"damaged and left out with every message in it (the analysis has a gap there): chunk {k + 1} "
     for cut in (len(full), end):
         whole = read_stream(io.BytesIO(full[:cut]))
-        for offset in range(9, head):  # the lowest bit or the highest, in turn
+        for offset in range(head):  # the lowest bit or the highest, in turn
             out = bytearray(full[:cut])
             out[idx[k].chunk_start_offset + offset] ^= 0x80 if offset % 2 else 0x01
             log = read_stream(io.BytesIO(bytes(out)))  # raises nothing
-            if name <= offset < name + 8:  # the traceback's case: damage, always
+            if name <= offset < name + 8 or (offset == 0 and cut == end):  # damage, always
                 assert log.recovery_note is not None and said in log.recovery_note, offset
             if log.recovery_note is not None and said in log.recovery_note:
                 kept = np.isin(whole.truth.t, log.truth.t)
@@ -454,6 +456,24 @@ def test_a_flipped_bit_in_a_chunks_header_is_damage_never_a_traceback() -> None:
                 np.testing.assert_array_equal(log.truth.z, whole.truth.z[kept])
             else:
                 np.testing.assert_array_equal(log.truth.z, whole.truth.z)
+
+
+def test_a_chunk_read_as_a_footer_or_a_cut_end_magic_is_never_nothing_lost() -> None:
+    """Streamed: a middle chunk's opcode flipped to a footer's read as the file's end, and
+    the read said "no summary section; nothing lost" of half the log; a file cut in its
+    last 8 bytes (its end magic) said the same of a log that had a summary. The first is a
+    damaged chunk, the second a file cut short (every chunk read)."""
+    full = to_bytes(_long_log, chunk_size=4096)
+    idx = make_reader(io.BytesIO(full)).get_summary().chunk_indexes  # type: ignore[union-attr]
+    end = idx[-1].chunk_start_offset + idx[-1].chunk_length
+    out = bytearray(full[:end])
+    out[idx[len(idx) // 2].chunk_start_offset] = 0x02  # a chunk's opcode: a footer's
+    log = read_stream(io.BytesIO(bytes(out)))
+    assert log.recovered and log.recovery_note is not None
+    assert "damaged and left out" in log.recovery_note and log.truth.t.size > 390
+    magic = read_stream(io.BytesIO(full[:-3]))
+    assert magic.recovered and magic.truth.t.size == 400
+    assert magic.recovery_note is not None and "nothing lost" not in magic.recovery_note
 
 
 def test_a_flipped_bit_in_the_files_chunk_index_loses_no_chunk() -> None:
