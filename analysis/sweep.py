@@ -24,6 +24,7 @@ import statistics
 import tomllib
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass
+from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +36,7 @@ __all__ = [
     "SCALE_KEY",
     "Margin",
     "PointSummary",
+    "canonical_value",
     "delay_margins",
     "format_sweep_report",
     "no_figure_reason",
@@ -152,18 +154,23 @@ def _no_envelope(row: Mapping[str, Any], k: int) -> bool:
     return key in row and row[key] is None
 
 
-def _canonical(text: str) -> str:
+def canonical_value(text: str) -> str:
     """A grid value's text as the value it reads as (TOML: ``1`` and ``1.0`` are one
-    number, ``"qp2"`` and ``qp2`` one string), to match a plan's points with a table's."""
+    number, ``"qp2"`` and ``qp2`` one string), to match a plan's points with a table's and
+    to refuse a grid that repeats a value; tagged by kind, so a string never matches a
+    number."""
     try:
         v = tomllib.loads(f"v = {text}")["v"]
     except tomllib.TOMLDecodeError:
-        return text  # a bare word (qp2), as the grid options take it
+        return f"str:{text}"  # a bare word (qp2), as the grid options take it
     if isinstance(v, int | float) and not isinstance(v, bool):
-        return repr(float(v))
+        if isinstance(v, float) and not math.isfinite(v):
+            return f"num:{v!r}"
+        # exact: 1 and 1.0 one value, 2**53 and 2**53 + 1 two (floats merged them)
+        return f"num:{Fraction(v)}"
     if isinstance(v, str):
-        return v
-    return json.dumps(v, sort_keys=True, default=str)
+        return f"str:{v}"
+    return "toml:" + json.dumps(v, sort_keys=True, default=str)
 
 
 def summarize(
@@ -182,14 +189,14 @@ def summarize(
     spelled: dict[tuple[str, ...], tuple[str, ...]] = {}
     for r in rows:
         raw = tuple(str(r[f"grid.{a}"]) for a in axes)
-        canon = tuple(map(_canonical, raw))
+        canon = tuple(map(canonical_value, raw))
         spelled.setdefault(canon, raw)
         by_canon.setdefault(canon, []).append(r)
     if planned:  # in the plan's order
         spelling = [{c[a]: k[a] for c, k in spelled.items()} for a in range(len(axes))]
         order: dict[tuple[str, ...], int] = {}
         for p in planned:
-            canon = tuple(map(_canonical, p))
+            canon = tuple(map(canonical_value, p))
             order.setdefault(canon, len(order))
             if canon not in by_canon:
                 spelled[canon] = tuple(

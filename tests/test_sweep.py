@@ -369,6 +369,14 @@ def test_a_planned_point_is_one_value_however_it_is_spelled() -> None:
     points = summarize(axes, rows, planned)
     assert [(p.values["netem.scale"], p.runs) for p in points] == [("0.5", 1), ("1", 1), ("2", 0)]
     assert summarize(axes, rows, [('"qp2"', "5e-1"), ("qp2", "1")]) == summarize(axes, rows)
+    # values compared exactly: integers beyond 2**53 stay apart (through floats they were
+    # one point), a string never matches a number
+    from delayfleet.analysis.sweep import canonical_value
+
+    assert canonical_value("9007199254740992") != canonical_value("9007199254740993")
+    assert canonical_value("1") == canonical_value("1.0") == canonical_value("1e0")
+    assert canonical_value('"1"') != canonical_value("1")
+    assert canonical_value("qp2") == canonical_value('"qp2"')
     # rows that spell one value two ways (a sweep extended with 1.0 where it said 1, read
     # from runs.jsonl, which keeps each run's own text): one point, as first spelled
     (one,) = summarize(axes, [_row("qp2", "1", True), _row("qp2", "1.0", False)])
