@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import shlex
 import shutil
 import signal
 import subprocess
@@ -322,7 +323,8 @@ class _Hold:
 
     def __init__(self, hold_s: float) -> None:
         self.once: SignalsOnce | None = None
-        self.hold_ns = round(hold_s * 1e9) if math.isfinite(hold_s) else None  # None: no limit
+        ns = hold_s * 1e9  # (1e300 s is finite, its ns are not)
+        self.hold_ns = round(ns) if math.isfinite(ns) else None  # None: no limit
         self.since_ns: int | None = None  # when the hold began (host clock)
         self.released = False
         self._lock = threading.Lock()
@@ -672,16 +674,17 @@ def _run_in(
                     )
                 )
                 for i in sorted(opts.remote_agents):
+                    # quoted for a shell: a path with a space (TMPDIR) runs as printed
                     how = (
-                        f"delayfleet agent {scen_path} --id {i} --connect "
+                        f"delayfleet agent {shlex.quote(str(scen_path))} --id {i} --connect "
                         f"{remote_endpoint} --run-id {run_id}"
                     )
                     if security is not None:
                         cred = security.files[f"agent/{i}"]
                         opts.announce(f"credentials of remote robot {i}: {cred}")
-                        how += f" --credentials {cred}"
+                        how += f" --credentials {shlex.quote(str(cred))}"
                     if opts.tls is not None:
-                        how += f" --tls {opts.tls.resolve()}"
+                        how += f" --tls {shlex.quote(str(opts.tls.resolve()))}"
                     if opts.realtime:  # as the local agents are (where its host allows it)
                         how += f" --realtime {AGENT_PRIORITY}"
                     opts.announce(f"waiting for remote robot {i}: {how}")

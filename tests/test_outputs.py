@@ -388,9 +388,10 @@ def test_the_end_hold_is_checked_before_anything_and_inf_never_expires() -> None
     for bad in (math.nan, -1.0):
         with pytest.raises(FleetError, match=r"end_hold_s must be >= 0"):
             FleetOptions(Path("x.mcap"), end_hold_s=bad)
-    hold = fleet._Hold(math.inf)
-    hold.since_ns = 0
-    assert not hold.expired(2**62)
+    for no_limit in (math.inf, 1e300):  # (1e300 s in ns overflowed after the start)
+        hold = fleet._Hold(no_limit)
+        hold.since_ns = 0
+        assert not hold.expired(2**62)
     finite = fleet._Hold(1.0)
     finite.since_ns = 0
     assert not finite.expired(999_999_999) and finite.expired(1_000_000_000)
