@@ -67,6 +67,10 @@ def agent_main(
                 _publish_stats(role, node.core)
                 last_stats = time.monotonic()
         _publish_stats(role, node.core)
+        # past its last tick, up to a period before the end: it stays until the end, as
+        # the launcher judges an agent that exits 0 before it (and before any stop) a
+        # failed child ("agent/0 exited with code 0", a CI run's flake)
+        role.sleep_until(start.end_ns)
     return 0
 
 
