@@ -559,6 +559,61 @@ def test_a_signal_after_the_end_acts_once_the_hold_is_over_if_the_world_is_not_d
     assert took >= 0.6, took
 
 
+_END_DRIVER = """
+import json, sys
+from pathlib import Path
+from delayfleet.launch.fleet import FleetOptions, run_fleet
+from delayfleet.scenario import load_scenario
+out, run_id, port = sys.argv[1:4]
+sc = load_scenario("hexagon", ["run.duration_s=3", "formation.gain=0.05",
+                               "control.rate_hz=5", "world.command_timeout_s=1"])
+opts = FleetOptions(out=Path(out), run_id=run_id, listen=f"tcp/127.0.0.1:{port}",
+                    insecure=True)
+r = run_fleet(sc, opts)
+print(json.dumps({"outcome": r.outcome, "failures": [f.role for f in r.failures]}))
+"""
+
+
+def _exited(pid: int) -> bool:
+    """Whether process ``pid`` has ended (gone, or a zombie its parent has not reaped)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] == "Z"
+    except OSError:
+        return True
+
+
+def test_every_agent_stays_until_the_runs_end(tmp_path: Path, no_orphans: list[str]) -> None:
+    """At 5 Hz an agent's last tick comes up to 200 ms before the run's end. It left then,
+    and a launcher poll in between (before the end, no stop heard yet) judged its exit 0 a
+    failed child: "agent/0 exited with code 0", a CI flake at 25 Hz. Every agent now stays
+    until the end: all six are running 40 ms before it. The condition: the check was made
+    before the end (on a machine too loaded for that the test is skipped)."""
+    run_id, port = new_run_id(), free_port()
+    no_orphans.append(run_id)
+    keys = Keys(run_id)
+    cmd = [sys.executable, "-c", _END_DRIVER, str(tmp_path / "end.mcap"), run_id, str(port)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        _wait_run_time(port, keys, 1.0)
+        end_ns = _run_end_ns(port, keys)
+        agents = {i: pid_of(run_id, "--id", str(i)) for i in range(6)}
+        assert None not in agents.values(), agents
+        while time.time_ns() < end_ns - 40_000_000:
+            time.sleep(0.002)
+        gone = [i for i, pid in agents.items() if pid is not None and _exited(pid)]
+        checked_ns = time.time_ns()
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        _reap(proc)
+    assert proc.returncode == 0, stderr.decode()
+    res = json.loads(stdout.decode().strip().splitlines()[-1])
+    assert res == {"outcome": "complete", "failures": []}, res
+    if checked_ns >= end_ns:
+        pytest.skip(f"the check came {(checked_ns - end_ns) * 1e-6:.1f} ms after the end")
+    assert gone == [], f"agents {gone} had left before the run's end"
+
+
 def test_a_dead_child_is_said_while_the_run_goes_on(tmp_path: Path, no_orphans: list[str]) -> None:
     """kill -9 of an agent at 1 s of a 6 s run: the command names it as soon as the
     launcher sees it, with the run time then (it was named only after the run's end, a
