@@ -4,8 +4,8 @@
 BytesIO). A finished log is read through its summary, chunk after chunk. A file that
 ends before its summary (a writer that was killed or is still writing, or a copy cut short) has none:
 ``make_reader(...).get_summary()`` fails or returns None, and the reader then streams the
-file record by record (framed by each record's opcode and length, parsed by mcap's
-record classes, so that a damaged chunk is left out and the read goes on), keeping every
+file record by record (each read by its own fields, as mcap's ``StreamReader`` reads it,
+so that a damaged chunk is left out and the read goes on), keeping every
 message of every complete chunk until the truncated tail raises; the result says so
 (:attr:`LogData.recovered`, :attr:`LogData.recovery_note`: how many complete chunks were
 recovered, in words, without the exception's class).
@@ -273,7 +273,8 @@ class LogData:
         copy cut short); messages of the cut tail are lost.
     recovery_note: what the recovery found, or None.
     damaged_chunks: chunks left out as damaged (a CRC that does not match, data that does
-        not decompress, a header unlike the file's index): every record in them is
+        not decompress, a header that does not parse; read by streaming, a record of a
+        kind or size that has no place there): every record in them is
         missing, so counts that compare two streams (states offered and forwarded) do
         not hold.
     run_info: the ``/run/info`` record, typed (:class:`~delayfleet.records.RunInfoRecord`).
@@ -503,12 +504,7 @@ def _streamed_messages(
             k += 1
             first = last = None
             try:
-                try:
-                    chunk = Chunk.read(ReadDataStream(stream))
-                except Exception as exc:  # a flipped bit in its compression name, say
-                    raise DamagedChunk(
-                        f"its record does not parse ({type(exc).__name__}: {exc})"
-                    ) from exc
+                chunk = _read_chunk(stream)
                 end = stream.tell()
                 first, last = chunk.message_start_time, chunk.message_end_time
                 if end > outer:  # its own records length says more than the outer one
@@ -602,11 +598,10 @@ def _record_problem(opcode: int, body: bytes) -> str | None:
     fixed = _FIXED_SIZE.get(opcode)
     if fixed is not None and len(body) != fixed:
         return what
-    index = opcode == int(Opcode.MESSAGE_INDEX)  # channel id, then (time, offset) pairs
-    if index and (len(body) < 6 or _U32.unpack_from(body, 2)[0] != len(body) - 6):
-        return what
-    if index and (len(body) - 6) % 16:
-        return what
+    if opcode == int(Opcode.MESSAGE_INDEX):  # channel id, then (time, offset) pairs
+        pairs = len(body) - 6
+        if pairs < 0 or _U32.unpack_from(body, 2)[0] != pairs or pairs % 16:
+            return what
     return None
 
 
@@ -1323,7 +1318,7 @@ def _assemble(raw: _Collect, source: str) -> LogData:
     counts = raw.counts
     valid = _Valid(raw)
     lost = " (the file was cut short: it may have been in the part that was lost)"
-    if raw.note is not None and "damaged and left out" in raw.note:  # not cut: damaged
+    if raw.damaged:  # not cut: damaged
         lost = f" (it may have been in a damaged chunk: {raw.note})"
     extra = lost if raw.recovered else ""
     if not counts.get(channels.RUN_INFO):

@@ -156,8 +156,8 @@ def _no_envelope(row: Mapping[str, Any], k: int) -> bool:
 
 def canonical_value(text: str) -> str:
     """A grid value's text as the value it reads as (TOML: ``1`` and ``1.0`` are one
-    number, ``"qp2"`` and ``qp2`` one string), to match a plan's points with a table's and
-    to refuse a grid that repeats a value; tagged by kind, so a string never matches a
+    number, ``"qp2"`` and ``qp2`` one string), to match a plan's points with a table's
+    and rows that spell one point two ways; tagged by kind, so a string never matches a
     number."""
     try:
         v = tomllib.loads(f"v = {text}")["v"]

@@ -391,6 +391,19 @@ def run(
                 err.print("  ".join(parts), highlight=False, markup=False)
                 next_line[0] = time.monotonic() + LINE_EVERY_S
 
+        local = sc.robots - len(set(remote or [])) + shards + 1
+        starting = f"{sc.run.name}: starting {local} processes" + (
+            f" (and waiting for {len(set(remote or []))} remote robot(s))" if remote else ""
+        )
+
+        def on_spawn() -> None:
+            """Once the router (and the live view) are open, as the roles are spawned: a
+            port in use is an error before anything starts, with no "starting" before it."""
+            if live is not None:
+                live.update(Text(starting))
+            elif not quiet:
+                err.print(starting, highlight=False, markup=False)
+
         opts = FleetOptions(
             out=path,
             on_failure=cast(Literal["continue", "abort"], on_failure),
@@ -406,21 +419,8 @@ def run(
             tls=tls,
             realtime=realtime,
             live_port=live_port if live_view else None,
-            on_spawn=lambda: on_spawn(),
+            on_spawn=on_spawn,
         )
-        local = sc.robots - len(set(remote or [])) + shards + 1
-        starting = f"{sc.run.name}: starting {local} processes" + (
-            f" (and waiting for {len(set(remote or []))} remote robot(s))" if remote else ""
-        )
-
-        def on_spawn() -> None:
-            """Once the router (and the live view) are open, as the roles are spawned: a
-            port in use is an error before anything starts, with no "starting" before it."""
-            if live is not None:
-                live.update(Text(starting))
-            elif not quiet:
-                err.print(starting, highlight=False, markup=False)
-
         try:
             if quiet or not err.is_terminal:
                 with released_on_error(path):

@@ -880,15 +880,23 @@ def _cell(text: str, tp: type) -> Any:
     return text
 
 
+def _saved_plan(out: Path) -> Any:
+    """The folder's plan (``sweep.json``) as decoded JSON, or None when it does not read."""
+    try:
+        return json.loads((Path(out) / PLAN_FILE).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+
+
 def _results_from_runs(out: Path) -> tuple[list[str], list[dict[str, Any]]] | None:
     """The axes and rows of a sweep that wrote no table (killed outright: the table is
     written as it ends) from its plan and ``runs.jsonl``, in the plan's order; None
     without both, or without a row."""
     try:
-        plan = json.loads((out / PLAN_FILE).read_text(encoding="utf-8"))
+        plan = _saved_plan(out)
         axes = [str(a["key"]) for a in plan["axes"]]
         order = {str(r): k for k, r in enumerate(plan["runs"])}
-    except (OSError, ValueError, KeyError, TypeError):
+    except (KeyError, TypeError):  # (no plan: None)
         return None
     rows = [r for r in read_rows(out).values() if all(f"grid.{a}" in r for a in axes)]
     if not rows:
@@ -901,9 +909,9 @@ def planned_points(out: Path, axes: Sequence[str]) -> list[tuple[str, ...]]:
     """The grid points of the folder's plan (``sweep.json``), their values as text in the
     plan's order, if its axes are ``axes``; [] without a plan that reads."""
     try:
-        plan = json.loads((Path(out) / PLAN_FILE).read_text(encoding="utf-8"))
+        plan = _saved_plan(out)
         grid = [(str(a["key"]), [str(v) for v in a["values"]]) for a in plan["axes"]]
-    except (OSError, ValueError, KeyError, TypeError):
+    except (KeyError, TypeError):  # (no plan: None)
         return []
     if [k for k, _ in grid] != list(axes):
         return []
@@ -923,9 +931,9 @@ def missing_runs(out: Path, rows: Sequence[Mapping[str, Any]]) -> list[str]:
             "its arguments to resume it and write the table"
         )
     try:
-        plan = json.loads((Path(out) / PLAN_FILE).read_text(encoding="utf-8"))
+        plan = _saved_plan(out)
         planned = [str(r) for r in plan["runs"]]
-    except (OSError, ValueError, KeyError, TypeError):
+    except (KeyError, TypeError):  # (no plan: None)
         planned = []
     have = {r.get("run_id") for r in rows}
     gone = [r for r in planned if r not in have]
